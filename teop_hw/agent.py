@@ -1,0 +1,249 @@
+"""The mobile agent: the paper's Algorithm 2, its payload and its migration policy.
+
+An agent carries its task program(s), the resources it holds (it *is* the token for them),
+the job-bound state it serves and the state it sets, and its memory of visits. On a node it
+compares the robot's state with the one it serves; on a match it stays resident while the
+robot runs the task(s), sets the next state, leaves and goes back to the Job Distributor to
+relinquish. Otherwise it moves on conscientiously: to the neighbour it visited least
+recently, never-visited ones first.
+
+No busy spinning: an agent's first round over the nodes it knows is immediate; after each
+further full round without a match it dwells longer at each node (exponential back-off up
+to ``backoff_max_s``). The dwell is interruptible: hosts keep a board of the robot states
+they hear on the site's state beacons, and a dwelling agent resumes its walk as soon as a
+robot enters a state it serves. The beacon decides only *when* to walk; the agent still has
+to reach the robot and find the state there, so mutual exclusion never rests on it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Protocol, Sequence
+
+from .errors import AgentRejected
+from .model import FREE, MigrationSpec, RobotState, Step
+from .programs import parse_program
+
+ROAMING, RETURNING = "roaming", "returning"
+
+
+@dataclass
+class AgentTask:
+    """One task an agent carries: its id, resources, program and nominal duration."""
+
+    task: str
+    resources: tuple[str, ...]
+    program: tuple[Step, ...]
+    duration_s: float
+
+    def to_json(self) -> dict[str, Any]:
+        return {"task": self.task, "resources": list(self.resources),
+                "program": [s.to_json() for s in self.program], "duration_s": self.duration_s}
+
+
+@dataclass
+class MobileAgent:
+    """The payload that travels between hosts (JSON on the wire)."""
+
+    id: str
+    site: str
+    job: str
+    seq: int
+    tasks: list[AgentTask]
+    serves: RobotState
+    sets: RobotState
+    epoch: int = 0
+    mode: str = ROAMING
+    hop_seq: int = 0
+    hops: int = 0
+    visits: dict[str, int] = field(default_factory=dict)
+    misses: int = 0
+    outcome: dict[str, Any] | None = None
+
+    @property
+    def resources(self) -> list[str]:
+        return sorted({r for t in self.tasks for r in t.resources})
+
+    @property
+    def task_ids(self) -> list[str]:
+        return [t.task for t in self.tasks]
+
+    @property
+    def key(self) -> tuple[str, int]:
+        """Identity of one incarnation of the agent (the epoch fences re-issued copies)."""
+        return (self.id, self.epoch)
+
+    def remember(self, node: str) -> None:
+        """Record a visit: the memory behind the conscientious choice."""
+        self.visits[node] = self.hops
+
+    def to_bytes(self) -> bytes:
+        return json.dumps({
+            "v": 1, "id": self.id, "site": self.site, "job": self.job, "seq": self.seq,
+            "tasks": [t.to_json() for t in self.tasks], "serves": self.serves.to_json(),
+            "sets": self.sets.to_json(), "epoch": self.epoch, "mode": self.mode,
+            "hop_seq": self.hop_seq, "hops": self.hops, "visits": self.visits,
+            "misses": self.misses, "outcome": self.outcome,
+        }, separators=(",", ":")).encode()
+
+    @classmethod
+    def from_bytes(cls, raw: bytes, *, site: str) -> "MobileAgent":
+        """Parse and validate a received agent; anything off raises AgentRejected."""
+        try:
+            d = json.loads(raw)
+            if not isinstance(d, dict) or d.get("v") != 1:
+                raise ValueError("not a version-1 agent")
+            if d["site"] != site:
+                raise AgentRejected(f"agent {d.get('id')!r} belongs to site {d['site']!r}, not {site!r}")
+            tasks = []
+            for t in d["tasks"]:
+                program, sub, reason = parse_program(t["program"])
+                if program is None:
+                    raise ValueError(f"task {t.get('task')!r} program{sub}: {reason}")
+                duration = float(t["duration_s"])
+                if not duration > 0:
+                    raise ValueError("duration_s must be > 0")
+                tasks.append(AgentTask(_s(t["task"]), tuple(_s(r) for r in t["resources"]),
+                                       program, duration))
+            if not tasks:
+                raise ValueError("an agent carries at least one task")
+            mode = d["mode"]
+            if mode not in (ROAMING, RETURNING):
+                raise ValueError(f"unknown mode {mode!r}")
+            visits = {_s(k): int(v) for k, v in dict(d["visits"]).items()}
+            outcome = d.get("outcome")
+            if outcome is not None and not isinstance(outcome, dict):
+                raise ValueError("outcome must be an object")
+            return cls(_s(d["id"]), site, _s(d["job"]), int(d["seq"]), tasks,
+                       RobotState.from_json(d["serves"]), RobotState.from_json(d["sets"]),
+                       int(d["epoch"]), mode, int(d["hop_seq"]), int(d["hops"]), visits,
+                       int(d["misses"]), outcome)
+        except AgentRejected:
+            raise
+        except (ValueError, KeyError, TypeError, AttributeError) as exc:
+            raise AgentRejected(f"malformed agent: {exc}") from None
+
+
+def _s(value: Any) -> str:
+    if not isinstance(value, str):
+        raise ValueError(f"expected a string, got {type(value).__name__}")
+    return value
+
+
+# -- migration policy ---------------------------------------------------------------------
+
+
+class StateBoard(Protocol):
+    """What a host knows of the robots' states from their beacons."""
+
+    def matches(self, serves: RobotState) -> set[str]: ...
+
+    async def wait_for(self, serves: RobotState, timeout: float) -> bool: ...
+
+
+@dataclass(frozen=True)
+class MigrationPolicy:
+    """Conscientious choice of the next hop, and the back-off of an unmatched agent."""
+
+    spec: MigrationSpec = MigrationSpec()
+
+    def next_hop(self, agent: MobileAgent, neighbours: Sequence[str], *,
+                 exclude: set[str] = frozenset(), prefer: set[str] = frozenset()) -> str | None:
+        candidates = [n for n in neighbours if n not in exclude]
+        if not candidates:
+            return None
+        # A neighbour whose beacon shows a state this agent serves goes first.
+        for n in candidates:
+            if n in prefer:
+                return n
+        for n in candidates:
+            if n not in agent.visits:
+                return n
+        return min(candidates, key=lambda n: agent.visits[n])
+
+    def dwell_s(self, agent: MobileAgent) -> float:
+        """Seconds to dwell before the next hop: 0 in the first round, then doubling."""
+        known = max(1, len(agent.visits))
+        rounds = agent.misses // known
+        if rounds < 1:
+            return 0.0
+        return min(self.spec.backoff_max_s, self.spec.backoff_base_s * 2 ** (rounds - 1))
+
+
+# -- Algorithm 2 ----------------------------------------------------------------------------
+
+
+class AgentPlatform(Protocol):
+    """What a host offers an agent (the paper's migrate_to, get_state, update_state ...)."""
+
+    node_id: str
+    board: StateBoard
+
+    def neighbours(self) -> Sequence[str]: ...
+
+    def job_cancelled(self, job: str) -> bool: ...
+
+    def try_book(self, agent: MobileAgent) -> bool:
+        """Atomically: the robot's state == agent.serves and it is free to run; make the
+        agent resident. False on a non-robot node or a mismatch."""
+
+    async def commence_execution(self, agent: MobileAgent) -> dict[str, Any]:
+        """Run the agent's task(s) back to back; return the outcome (``ok``, ``reason``)."""
+
+    def update_state(self, agent: MobileAgent, outcome: Mapping[str, Any]) -> None:
+        """Set the robot's next state (agent.sets, unless the node's database says else)."""
+
+    async def migrate(self, agent: MobileAgent, dst: str) -> bool:
+        """Hand the agent over to ``dst``; True once the receiver has acknowledged."""
+
+    async def return_home(self, agent: MobileAgent) -> None:
+        """Hand the agent back to the Job Distributor (retrying until it is taken)."""
+
+
+async def run_agent(agent: MobileAgent, host: AgentPlatform, policy: MigrationPolicy) -> None:
+    """Algorithm 2, from the agent's arrival at ``host`` until it leaves it."""
+    while True:
+        agent.remember(host.node_id)
+        if host.job_cancelled(agent.job):
+            agent.mode = RETURNING
+            agent.outcome = {"ok": False, "reason": "job cancelled", "cancelled": True}
+            await host.return_home(agent)
+            return
+        if host.try_book(agent):  # S_x == get_state(R_k): resident until the task is done
+            outcome = await host.commence_execution(agent)
+            host.update_state(agent, outcome)
+            agent.mode = RETURNING
+            agent.outcome = dict(outcome)
+            await host.return_home(agent)
+            return
+        agent.misses += 1
+        dwell = 0.0 if host.board.matches(agent.serves) else policy.dwell_s(agent)
+        if dwell > 0 and await host.board.wait_for(agent.serves, dwell):
+            # Woken by a beacon: look again here first, then walk on without dwelling.
+            agent.misses = 0
+            continue
+        if await _leave(agent, host, policy):
+            return
+
+
+async def _leave(agent: MobileAgent, host: AgentPlatform, policy: MigrationPolicy) -> bool:
+    """leave_robot(R_k): migrate to the next neighbour; the agent stays here until one acks.
+
+    False when no neighbour took it; the caller then looks at this node again."""
+    tried: set[str] = set()
+    while True:
+        prefer = host.board.matches(agent.serves)
+        dst = policy.next_hop(agent, host.neighbours(), exclude=tried, prefer=prefer)
+        if dst is None:
+            # Every neighbour refused or is gone: the agent stays here; look again later.
+            await asyncio.sleep(policy.spec.backoff_max_s)
+            return False
+        if await host.migrate(agent, dst):
+            return True
+        tried.add(dst)
+
+
+__all__ = ["AgentTask", "MobileAgent", "MigrationPolicy", "AgentPlatform", "run_agent",
+           "ROAMING", "RETURNING", "FREE"]

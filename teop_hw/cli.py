@@ -1,0 +1,384 @@
+"""``teop``: the one command-line entry point (``teop --help``; ``teop CMD --help``)."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import logging
+import signal
+import sys
+from pathlib import Path
+from typing import Any, Sequence
+
+from . import __version__
+from .errors import ConfigError, MigrationError, TeopError
+
+EPILOG = "Exit status: 0 ok, 1 failure (or violations), 2 bad input, 130 interrupted."
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return value
+
+
+def _count(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
+    return value
+
+
+def _counts(text: str) -> list[int]:
+    try:
+        values = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a list like 1,2,3,4") from None
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: robot counts are whole numbers >= 1")
+    return values
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="teop", epilog=EPILOG,
+        description="Run a warehouse of robots with mobile agents over Eclipse Zenoh "
+                    "(no central controller).")
+    p.add_argument("--version", action="version", version=f"teop-hw {__version__}")
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output on stderr")
+    sub = p.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
+
+    r = sub.add_parser("run", help="run a whole site on this machine to the end",
+                       description="Run every host, J_Dist and the robots of SITE on this machine, "
+                                   "submit the site's jobs, run until they are done, print a summary.",
+                       epilog=EPILOG)
+    r.add_argument("site", type=Path, metavar="SITE.toml")
+    r.add_argument("--headless", action="store_true",
+                   help="no terminal UI: live progress and a summary on the terminal")
+    r.add_argument("--events", type=Path, metavar="FILE",
+                   help="event log to write (default teop-runs/<site>-<time>.jsonl)")
+    r.add_argument("--time-scale", type=_positive, default=1.0, metavar="X",
+                   help="multiply every duration by X (0.1 runs ten times faster)")
+    r.add_argument("--processes", type=_count, default=1, metavar="N",
+                   help="spread the hosts over N worker processes (default 1: all in this one)")
+    r.add_argument("--timeout", type=_positive, metavar="S",
+                   help="give up after S seconds (default: 60 + 3x the nominal work)")
+    r.add_argument("--json", type=Path, metavar="FILE", help="also write the summary as JSON")
+
+    c = sub.add_parser("check", help="verify the five invariants on an event log",
+                       description="Independent checker: mutual exclusion, one task per robot, "
+                                   "order, exactly once, nothing lost. Exit 1 on any violation.",
+                       epilog=EPILOG)
+    c.add_argument("log", type=Path, metavar="EVENTS.jsonl")
+    c.add_argument("--tolerance", type=float, default=0.0, metavar="S",
+                   help="forgive S seconds of clock skew between PCs (default 0)")
+
+    v = sub.add_parser("validate", help="check a site file (and job files) without running",
+                       epilog=EPILOG)
+    v.add_argument("site", type=Path, metavar="SITE.toml")
+    v.add_argument("jobs", type=Path, nargs="*", metavar="JOBS.toml")
+
+    b = sub.add_parser("bench", help="benchmarks (pipeline speedup, idle agents)")
+    bsub = b.add_subparsers(dest="bench", required=True, metavar="BENCH")
+    bp = bsub.add_parser("pipeline", help="the paper's pipeline experiment on timed robots",
+                         description="Runs J jobs of N equal sequential tasks on 1..K robots; reports "
+                                     "makespan, speedup over one robot, the ideal pipeline bound, "
+                                     "hops per task and hand-over overheads.")
+    bp.add_argument("--robots", type=_counts, default=[1, 2, 3, 4], metavar="1,2,3,4")
+    bp.add_argument("--jobs", type=_count, default=4)
+    bp.add_argument("--tasks", type=_count, default=4)
+    bp.add_argument("--task-seconds", type=_positive, default=0.5, metavar="S")
+    bp.add_argument("--events-dir", type=Path, metavar="DIR",
+                    help="write each run's log as DIR/robots-K.jsonl")
+    bp.add_argument("--json", type=Path, metavar="FILE", help="write the results as JSON")
+    bi = bsub.add_parser("idle", help="CPU used by agents roaming with nothing to serve")
+    bi.add_argument("--agents", type=_count, default=20)
+    bi.add_argument("--seconds", type=_positive, default=10.0)
+    bi.add_argument("--relays", type=int, default=6)
+    bi.add_argument("--json", type=Path, metavar="FILE")
+
+    h = sub.add_parser("host", help="run the hosts of some nodes (a lab PC's daemon)",
+                       description="Run the agent platform of the given nodes of SITE, connected to "
+                                   "a Zenoh router, until interrupted or told to shut down.",
+                       epilog=EPILOG)
+    h.add_argument("site", type=Path, metavar="SITE.toml")
+    h.add_argument("--node", action="append", required=True, metavar="ID",
+                   help="node to host (repeat for several)")
+    h.add_argument("--connect", action="append", required=True, metavar="ENDPOINT",
+                   help="Zenoh endpoint, e.g. tcp/192.0.2.10:7447")
+    h.add_argument("--time-scale", type=_positive, default=1.0, metavar="X")
+
+    j = sub.add_parser("jdist", help="run the Job Distributor daemon",
+                       description="Run J_Dist for SITE. With --listen its session is the Zenoh "
+                                   "router the hosts connect to.", epilog=EPILOG)
+    j.add_argument("site", type=Path, metavar="SITE.toml")
+    j.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="act as the router, listening here (e.g. tcp/0.0.0.0:7447)")
+    j.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="connect to an existing router instead")
+    j.add_argument("--events", type=Path, metavar="FILE", help="write the site's event log here")
+    j.add_argument("--submit-site-jobs", action="store_true",
+                   help="submit the jobs in the site file once every robot is up")
+
+    s = sub.add_parser("submit", help="submit jobs to a running J_Dist", epilog=EPILOG)
+    s.add_argument("jobs", type=Path, metavar="JOBS.toml")
+    s.add_argument("--site", type=Path, required=True, metavar="SITE.toml",
+                   help="the site the jobs are for (its tasks and key prefix)")
+    s.add_argument("--connect", action="append", required=True, metavar="ENDPOINT")
+    s.add_argument("--wait", action="store_true", help="wait until the jobs are done")
+
+    rb = sub.add_parser("robot", help="robot tools")
+    rsub = rb.add_subparsers(dest="robot_cmd", required=True, metavar="ACTION")
+    rc = rsub.add_parser("check", help="hardware self-test: connect, battery, sensors, motors",
+                         epilog=EPILOG)
+    rc.add_argument("--driver", required=True, help="driver name")
+    rc.add_argument("--device", help="device (port, address or path) for the driver")
+    rc.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                    help="extra driver option (repeatable)")
+    rc.add_argument("--no-motors", action="store_true", help="do not pulse the motors")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=[logging.WARNING, logging.INFO, logging.DEBUG][min(args.verbose, 2)],
+                        format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    try:
+        return _dispatch(args)
+    except TeopError as exc:
+        print(f"teop: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print("teop: interrupted", file=sys.stderr)
+        return 130
+
+
+def _dispatch(args: argparse.Namespace) -> int:
+    from .config import load_jobs, load_site
+
+    if args.cmd == "check":
+        return _check(args)
+    if args.cmd == "validate":
+        site = load_site(args.site)
+        for path in args.jobs:
+            load_jobs(path, site)
+        print(f"{args.site}: ok ({len(site.nodes)} nodes, {len(site.robot_nodes)} robots, "
+              f"{len(site.tasks)} tasks, {len(site.jobs)} jobs)")
+        return 0
+    if args.cmd == "run":
+        return asyncio.run(_run(load_site(args.site), args))
+    if args.cmd == "bench":
+        return asyncio.run(_bench(args))
+    if args.cmd == "host":
+        from .runner import serve_hosts
+
+        site = load_site(args.site)
+        for nid in args.node:
+            if nid not in site.nodes:
+                raise ConfigError(str(args.site), "nodes", f"no node {nid!r} in this site")
+        asyncio.run(serve_hosts(site, args.node, args.connect,
+                                time_scale=site.time_scale * args.time_scale))
+        return 0
+    if args.cmd == "jdist":
+        return asyncio.run(_jdist(load_site(args.site), args))
+    if args.cmd == "submit":
+        site = load_site(args.site)
+        load_jobs(args.jobs, site)  # one-line errors name the jobs file before anything is sent
+        return asyncio.run(_submit(site, args))
+    if args.cmd == "robot":
+        return asyncio.run(_robot_check(args))
+    raise AssertionError(args.cmd)
+
+
+def _check(args: argparse.Namespace) -> int:
+    from .checker import check_file
+
+    if not args.log.is_file():
+        raise ConfigError(str(args.log), "", "no such file")
+    report = check_file(args.log, tolerance_s=args.tolerance)
+    for v in report.violations:
+        print(v)
+    if report.violations:
+        print(f"{args.log}: {len(report.violations)} violation(s)", file=sys.stderr)
+        return 1
+    print(f"{args.log}: ok ({report.jobs} jobs, {report.tasks_run} tasks on {report.robots} robots, "
+          f"{report.events} events)")
+    return 0
+
+
+async def _run(site, args: argparse.Namespace) -> int:
+    from .runner import default_events_path, run_site
+
+    events = args.events or default_events_path(site)
+    scale = site.time_scale * args.time_scale
+    res = await run_site(site, events_path=events, time_scale=scale, processes=args.processes,
+                         timeout_s=args.timeout, progress=True)
+    hops = sum(1 for r in res.records if r["kind"] == "agent_hop")
+    visited = {r["dst"] for r in res.records if r["kind"] == "agent_hop"} | \
+              {r["src"] for r in res.records if r["kind"] == "agent_hop"}
+    summary = {
+        "site": site.name, "jobs": len(res.jobs), "done": len(res.done), "failed": res.failed,
+        "tasks": sum(1 for r in res.records if r["kind"] == "task_end"),
+        "hops": hops, "nodes_visited": len(visited - {"jdist"}), "nodes": len(site.nodes),
+        "makespan_s": round(res.makespan_s, 3), "wall_s": round(res.wall_s, 3),
+        "cpu_s": round(res.cpu_s, 3), "peak_rss_mb": round(res.peak_rss_mb, 1),
+        "processes": args.processes, "time_scale": scale, "events": str(events),
+        "check": "ok" if res.report.ok else res.report.violations,
+    }
+    print(f"site {site.name}: {summary['done']}/{summary['jobs']} jobs done, "
+          f"{len(res.failed)} failed, {summary['tasks']} tasks, {hops} hops over "
+          f"{summary['nodes_visited']}/{summary['nodes']} nodes")
+    print(f"makespan {summary['makespan_s']} s, wall {summary['wall_s']} s, cpu {summary['cpu_s']} s, "
+          f"peak rss {summary['peak_rss_mb']} MB")
+    for jid, reason in res.failed.items():
+        print(f"  job {jid} failed: {reason}")
+    print(f"events: {events}")
+    if res.report.ok:
+        print("check: ok")
+    else:
+        print(f"check: {len(res.report.violations)} violation(s)")
+        for v in res.report.violations[:20]:
+            print(f"  {v}")
+    if args.json:
+        from .bench import write_json
+
+        write_json(args.json, summary)
+    return 0 if res.report.ok and not res.failed else 1
+
+
+async def _bench(args: argparse.Namespace) -> int:
+    from .bench import bench_idle, bench_pipeline, write_json
+
+    if args.bench == "pipeline":
+        data = await bench_pipeline(args.robots, jobs=args.jobs, tasks=args.tasks,
+                                    task_seconds=args.task_seconds, events_dir=args.events_dir)
+        ok = all(r["check"] == "ok" and r["jobs_failed"] == 0 for r in data["results"])
+    else:
+        data = await bench_idle(agents=args.agents, seconds=args.seconds, relays=args.relays)
+        ok = True
+    if args.json:
+        write_json(args.json, data)
+    return 0 if ok else 1
+
+
+async def _jdist(site, args: argparse.Namespace) -> int:
+    from .distributor import JobDistributor
+    from .events import EventLog
+    from .transport import Transport
+
+    if not args.listen and not args.connect:
+        raise ConfigError("<command line>", "--listen/--connect", "give at least one endpoint")
+    mode = "router" if args.listen else "client"
+    transport = await Transport.open(site.prefix, mode=mode, listen=args.listen, connect=args.connect)
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(sig, stop.set)
+    log = EventLog(transport, args.events) if args.events else None
+    dist = JobDistributor(site, transport)
+    try:
+        if log:
+            log.start()
+        await dist.start()
+        print(f"jdist for {site.name} ({site.prefix}) up; Ctrl-C to stop", file=sys.stderr)
+        if args.submit_site_jobs:
+            want = {n.id for n in site.robot_nodes}
+            while not want <= dist.pool and not stop.is_set():
+                await asyncio.sleep(0.1)
+            dist.submit(site.jobs)
+        await stop.wait()
+    finally:
+        await dist.stop()
+        await transport.close()
+        if log:
+            log.close()
+    return 0
+
+
+async def _submit(site, args: argparse.Namespace) -> int:
+    from .config import read_toml
+    from .events import EventLog
+    from .transport import Transport
+
+    tables = read_toml(args.jobs).get("jobs", [])
+    transport = await Transport.open(site.prefix, connect=args.connect)
+    try:
+        log = EventLog(transport, None)
+        if args.wait:
+            log.start()
+        try:
+            reply = await transport.request(
+                transport.key("jdist", "submit"),
+                json.dumps({"source": str(args.jobs), "jobs": tables}).encode(), timeout=5.0)
+        except MigrationError as exc:
+            reason = exc.reason.removeprefix("refused: ")
+            raise TeopError(f"submit to {site.prefix}: {reason}") from None
+        accepted = json.loads(reply)["accepted"]
+        print(f"accepted: {', '.join(accepted)}")
+        if args.wait:
+            await log.wait_finished(set(accepted))
+            failed = [j for j in accepted if log.finished[j]["kind"] == "job_failed"]
+            for j in failed:
+                print(f"job {j} failed: {log.finished[j].get('reason')}")
+            return 1 if failed else 0
+    finally:
+        await transport.close()
+    return 0
+
+
+async def _robot_check(args: argparse.Namespace) -> int:
+    from drivers import DRIVERS, make_driver
+
+    from .errors import DriverError, UnsupportedError
+
+    if args.driver not in DRIVERS:
+        raise ConfigError("<command line>", "--driver",
+                          f"unknown driver {args.driver!r} (known: {', '.join(DRIVERS)})")
+    options: dict[str, Any] = {}
+    for item in args.option:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ConfigError("<command line>", "--option", f"{item!r} is not KEY=VALUE")
+        options[key] = value
+    if args.device:
+        options["device"] = args.device
+    driver = make_driver(args.driver, "check", options)
+    print(f"connecting ({args.driver}{' ' + args.device if args.device else ''}) ...")
+    await driver.connect()
+    try:
+        for key, value in (await driver.info()).items():
+            print(f"  {key}: {value}")
+        print(f"  battery: {await driver.battery_mv()} mV")
+        print(f"  link: {driver.link_state()}")
+        probes = [("distance", driver.distance_cm, "cm"), ("colour", driver.floor_colour, ""),
+                  ("line", driver.line_reflect_pct, "%"), ("touch", driver.touch_pressed, "")]
+        for name, probe, unit in probes:
+            try:
+                print(f"  {name}: {await probe()} {unit}".rstrip())
+            except UnsupportedError:
+                print(f"  {name}: not supported")
+        if not args.no_motors:
+            try:
+                await driver.set_wheel_speeds(30, 30)
+                await asyncio.sleep(0.3)
+                await driver.stop()
+                print("  motors: pulsed")
+            except UnsupportedError:
+                print("  motors: not supported")
+    except DriverError:
+        raise
+    finally:
+        await driver.close()
+    print("ok")
+    return 0

@@ -1,0 +1,154 @@
+"""Typed model of a site: resources, tasks, jobs, nodes, robots, and robot states.
+
+Everything here is built once by :mod:`teop_hw.config` from a validated file and then
+passed around read-only (frozen dataclasses).
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+
+class NodeKind(enum.StrEnum):
+    """The three node kinds of the paper's network W."""
+
+    ROBOT = "robot"
+    """R: hosts an agent platform and drives one paired robot."""
+    RESOURCE = "resource"
+    """Phi: a shared-resource node (smart rack, packing station); passes agents on."""
+    RELAY = "relay"
+    """Sigma: only passes agents on."""
+
+
+@dataclass(frozen=True)
+class Resource:
+    id: str
+    description: str = ""
+
+
+@dataclass(frozen=True)
+class Step:
+    """One step of a task program (the declarative step language of :mod:`programs`)."""
+
+    op: str
+    args: tuple[tuple[str, Any], ...] = ()
+
+    def arg(self, name: str, default: Any = None) -> Any:
+        return dict(self.args).get(name, default)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"op": self.op, **dict(self.args)}
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> "Step":
+        items = {k: v for k, v in data.items() if k != "op"}
+        return cls(str(data["op"]), tuple(sorted(items.items())))
+
+
+@dataclass(frozen=True)
+class Task:
+    """A task template: the resources it holds, its program and its nominal duration."""
+
+    id: str
+    resources: frozenset[str]
+    program: tuple[Step, ...]
+    duration_s: float
+    description: str = ""
+
+
+@dataclass(frozen=True)
+class Job:
+    """A job: one or more sequences of task ids; sequences are independent of each other."""
+
+    id: str
+    sequences: tuple[tuple[str, ...], ...]
+
+    @property
+    def tasks(self) -> list[str]:
+        return [t for seq in self.sequences for t in seq]
+
+
+@dataclass(frozen=True)
+class RobotSpec:
+    """The robot paired with a robot node: which driver, and the driver's own options."""
+
+    driver: str
+    options: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class NodeSpec:
+    id: str
+    kind: NodeKind
+    neighbours: tuple[str, ...]
+    robot: RobotSpec | None = None
+    resource: str | None = None
+
+
+@dataclass(frozen=True)
+class MigrationSpec:
+    """How roaming agents pace themselves (see :class:`teop_hw.agent.MigrationPolicy`)."""
+
+    ack_timeout_s: float = 2.0
+    backoff_base_s: float = 0.02
+    backoff_max_s: float = 1.0
+
+
+@dataclass(frozen=True)
+class Site:
+    name: str
+    prefix: str
+    path: Path
+    resources: Mapping[str, Resource]
+    tasks: Mapping[str, Task]
+    nodes: Mapping[str, NodeSpec]
+    jobs: tuple[Job, ...]
+    distributor_neighbours: tuple[str, ...]
+    time_scale: float = 1.0
+    migration: MigrationSpec = MigrationSpec()
+
+    @property
+    def robot_nodes(self) -> list[NodeSpec]:
+        return [n for n in self.nodes.values() if n.kind is NodeKind.ROBOT]
+
+
+# -- robot states -------------------------------------------------------------------------
+
+DISTRIBUTOR = "jdist"
+"""Node id of the Job Distributor in the agents' hop records."""
+
+
+@dataclass(frozen=True, order=True)
+class RobotState:
+    """A robot's state, bound to a job: the paper's S_x^{Tj} "for job J".
+
+    ``RobotState()`` is S1*, the free state. A robot that did T1 of job J2 (sequence 0) is
+    in ``RobotState("J2", 0, "T2")``: waiting for T2 *of J2*. Because the job and sequence
+    are part of the state, the T2 agent of J1 can never serve it.
+    """
+
+    job: str | None = None
+    seq: int | None = None
+    task: str | None = None
+
+    @property
+    def free(self) -> bool:
+        return self.job is None
+
+    def label(self) -> str:
+        return "S1*" if self.free else f"S^{self.task}@{self.job}.{self.seq}"
+
+    def to_json(self) -> dict[str, Any] | None:
+        return None if self.free else {"job": self.job, "seq": self.seq, "task": self.task}
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any] | None) -> "RobotState":
+        if data is None:
+            return FREE
+        return cls(str(data["job"]), int(data["seq"]), str(data["task"]))
+
+
+FREE = RobotState()

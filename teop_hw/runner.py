@@ -1,0 +1,298 @@
+"""Run a whole site on this machine: a Zenoh router, the event log, J_Dist and every host.
+
+Every host and the distributor is its own Zenoh client session on a router that listens on
+loopback only (multicast scouting off). Hosts run in this process, or spread over worker
+processes (``processes > 1``; each worker is ``teop host`` on a share of the nodes), as the
+paper spread 100 nodes over 10 PCs.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import os
+import resource
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import zenoh
+
+from drivers import make_driver
+
+from .checker import Report, check_records
+from .distributor import JobDistributor
+from .errors import ConfigError, RunError, TeopError, TransportError
+from .events import EventLog
+from .host import Host
+from .model import Job, NodeKind, Site
+from .transport import Transport, open_session
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def default_events_path(site: Site) -> Path:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    return Path("teop-runs") / f"{site.name}-{stamp}-{os.getpid()}.jsonl"
+
+
+def nominal_work_s(site: Site, jobs: Sequence[Job]) -> float:
+    return sum(site.tasks[t].duration_s for job in jobs for t in job.tasks)
+
+
+@dataclass
+class RunResult:
+    site: str
+    events_path: Path | None
+    jobs: list[str]
+    done: list[str]
+    failed: dict[str, str]
+    wall_s: float
+    cpu_s: float
+    peak_rss_mb: float
+    records: list[dict[str, Any]] = field(repr=False, default_factory=list)
+    report: Report | None = None
+
+    @property
+    def makespan_s(self) -> float:
+        starts = [r["ts"] for r in self.records if r["kind"] == "task_start"]
+        ends = [r["ts"] for r in self.records if r["kind"] == "task_end"]
+        return (max(ends) - min(starts)) if starts and ends else 0.0
+
+
+async def start_hosts(site: Site, node_ids: Sequence[str], connect: Sequence[str], *,
+                      time_scale: float) -> list[tuple[Host, Transport]]:
+    """Open one session per node and start its host (robots connect their drivers)."""
+    started: list[tuple[Host, Transport]] = []
+    try:
+        for nid in node_ids:
+            node = site.nodes[nid]
+            transport = await Transport.open(site.prefix, connect=connect)
+            driver = None
+            if node.kind is NodeKind.ROBOT and node.robot is not None:
+                driver = make_driver(node.robot.driver, nid, node.robot.options)
+            host = Host(site, node, transport, driver=driver, time_scale=time_scale)
+            started.append((host, transport))
+            await host.start()
+    except BaseException:
+        await stop_hosts(started)
+        raise
+    return started
+
+
+async def stop_hosts(hosts: Sequence[tuple[Host, Transport]]) -> None:
+    await asyncio.gather(*(h.stop() for h, _ in hosts), return_exceptions=True)
+    await asyncio.gather(*(t.close() for _, t in hosts), return_exceptions=True)
+
+
+async def serve_hosts(site: Site, node_ids: Sequence[str], connect: Sequence[str], *,
+                      time_scale: float) -> None:
+    """``teop host``: run these nodes' hosts until a shutdown message or a signal."""
+    loop = asyncio.get_running_loop()
+    stop = asyncio.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(sig, stop.set)
+    hosts = await start_hosts(site, node_ids, connect, time_scale=time_scale)
+    try:
+        hosts[0][1].subscribe(hosts[0][1].key("control", "shutdown"), lambda _k, _p: stop.set())
+        await stop.wait()
+    finally:
+        await stop_hosts(hosts)
+
+
+def split_nodes(site: Site, parts: int) -> list[list[str]]:
+    ids = list(site.nodes)
+    parts = max(1, min(parts, len(ids)))
+    return [ids[i::parts] for i in range(parts)]
+
+
+class SiteRun:
+    """An embedded site: router, event log, distributor and hosts, as one context."""
+
+    def __init__(self, site: Site, *, events_path: Path | None, time_scale: float = 1.0,
+                 processes: int = 1) -> None:
+        self.site = site
+        self.events_path = events_path
+        self.time_scale = time_scale
+        self.processes = processes
+        self.endpoint = ""
+        self._router: zenoh.Session | None = None
+        self._transports: list[Transport] = []
+        self._hosts: list[tuple[Host, Transport]] = []
+        self._workers: list[subprocess.Popen] = []
+        self.log: EventLog | None = None
+        self.distributor: JobDistributor | None = None
+        self.alive: set[str] = set()
+
+    async def __aenter__(self) -> "SiteRun":
+        try:
+            await self._start()
+        except BaseException:
+            await self.close()
+            raise
+        return self
+
+    async def __aexit__(self, *exc: Any) -> None:
+        await self.close()
+
+    async def _open(self) -> Transport:
+        t = await Transport.open(self.site.prefix, connect=[self.endpoint])
+        self._transports.append(t)
+        return t
+
+    async def _start(self) -> None:
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self._router = await asyncio.to_thread(open_session, mode="router", listen=[self.endpoint])
+        log_t = await self._open()
+        self.log = EventLog(log_t, self.events_path)
+        self.log.start()
+        log_t.watch_tokens(log_t.key("alive", "node", "*"), self._on_node_token)
+        self.distributor = JobDistributor(self.site, await self._open())
+        await self.distributor.start()
+        if self.processes <= 1:
+            self._hosts = await start_hosts(self.site, list(self.site.nodes), [self.endpoint],
+                                            time_scale=self.time_scale)
+        else:
+            self._spawn_workers()
+        await self._wait_hosts_up(timeout=30.0 + 0.2 * len(self.site.nodes))
+
+    def _on_node_token(self, key: str, alive: bool) -> None:
+        node = key.rsplit("/", 1)[-1]
+        (self.alive.add if alive else self.alive.discard)(node)
+
+    def _spawn_workers(self) -> None:
+        if not self.site.path.is_file():
+            raise RunError("--processes needs a site file on disk")
+        for part in split_nodes(self.site, self.processes):
+            cmd = [sys.executable, "-m", "teop_hw", "host", str(self.site.path),
+                   "--connect", self.endpoint, "--time-scale", repr(self.time_scale)]
+            for nid in part:
+                cmd += ["--node", nid]
+            self._workers.append(subprocess.Popen(cmd, stdin=subprocess.DEVNULL))
+
+    async def _wait_hosts_up(self, timeout: float) -> None:
+        end = time.monotonic() + timeout
+        want = set(self.site.nodes)
+        while not want <= self.alive:
+            for w in self._workers:
+                if w.poll() is not None:
+                    raise RunError(f"a host process exited with status {w.returncode} at start-up")
+            if time.monotonic() > end:
+                missing = sorted(want - self.alive)
+                raise RunError(f"hosts not up after {timeout:.0f} s: {', '.join(missing[:10])}"
+                               + (" ..." if len(missing) > 10 else ""))
+            await asyncio.sleep(0.05)
+        # Robots must also be in the distributor's pool before jobs are admitted.
+        robots = {n.id for n in self.site.robot_nodes}
+        while not robots <= self.distributor.pool:
+            if time.monotonic() > end:
+                raise RunError("robots did not register with the distributor")
+            await asyncio.sleep(0.02)
+
+    async def close(self) -> None:
+        if self._transports:
+            with contextlib.suppress(TeopError):
+                self._transports[0].publish(self._transports[0].key("control", "shutdown"), b"{}")
+        if self.distributor:
+            await self.distributor.stop()
+        await stop_hosts(self._hosts)
+        self._hosts = []
+        for w in self._workers:
+            try:
+                await asyncio.to_thread(w.wait, 10)
+            except subprocess.TimeoutExpired:
+                w.kill()
+                await asyncio.to_thread(w.wait)
+        self._workers = []
+        await asyncio.gather(*(t.close() for t in self._transports), return_exceptions=True)
+        self._transports = []
+        if self.log:
+            self.log.close()
+        if self._router is not None:
+            with contextlib.suppress(Exception):
+                await asyncio.to_thread(self._router.close)
+            self._router = None
+
+
+class Progress:
+    """Live one-line progress on stderr (overwritten on a terminal, every 5 s otherwise)."""
+
+    def __init__(self, total_jobs: int, total_tasks: int, stream=sys.stderr) -> None:
+        self.total_jobs, self.total_tasks = total_jobs, total_tasks
+        self.stream = stream
+        self.tty = stream.isatty()
+        self.started = time.monotonic()
+        self._last = 0.0
+
+    def show(self, log: EventLog, *, final: bool = False) -> None:
+        now = time.monotonic()
+        if not final and now - self._last < (0.5 if self.tty else 5.0):
+            return
+        self._last = now
+        c = log.counts
+        line = (f"[{now - self.started:7.1f}s] jobs {len(log.finished)}/{self.total_jobs} "
+                f"tasks {c['task_end']}/{self.total_tasks} hops {c['agent_hop']} "
+                f"failed {c['job_failed']}")
+        if self.tty:
+            self.stream.write("\r" + line + ("\n" if final else ""))
+        else:
+            self.stream.write(line + "\n")
+        self.stream.flush()
+
+
+async def run_site(site: Site, *, events_path: Path | None, time_scale: float = 1.0,
+                   processes: int = 1, timeout_s: float | None = None,
+                   progress: bool = False, jobs: Sequence[Job] | None = None) -> RunResult:
+    """Run ``site`` with its jobs (or ``jobs``) to the end; returns what happened."""
+    jobs = list(site.jobs if jobs is None else jobs)
+    if not jobs:
+        raise ConfigError(str(site.path), "jobs", "the site has no [[jobs]] to run")
+    if timeout_s is None:
+        timeout_s = 60.0 + 3.0 * nominal_work_s(site, jobs) * time_scale
+    wall0, cpu0 = time.monotonic(), _cpu_s()
+    async with SiteRun(site, events_path=events_path, time_scale=time_scale,
+                       processes=processes) as run:
+        assert run.log and run.distributor
+        bar = Progress(len(jobs), sum(len(j.tasks) for j in jobs)) if progress else None
+        ids = set(run.distributor.submit(jobs))
+        deadline = time.monotonic() + timeout_s
+        while not await run.log.wait_finished(ids, timeout=0.5):
+            if bar:
+                bar.show(run.log)
+            if time.monotonic() > deadline:
+                for jid in run.distributor.unfinished():
+                    run.distributor.fail_job(jid, f"run timed out after {timeout_s:.0f} s")
+                await run.log.wait_finished(ids, timeout=5.0)
+                break
+        await run.log.settle()
+        if bar:
+            bar.show(run.log, final=True)
+        records = list(run.log.records)
+        finished = dict(run.log.finished)
+    wall = time.monotonic() - wall0
+    done = [j for j, r in finished.items() if r["kind"] == "job_done"]
+    failed = {j: r.get("reason", "") for j, r in finished.items() if r["kind"] == "job_failed"}
+    return RunResult(site.name, events_path, sorted(ids), sorted(done), failed, wall,
+                     _cpu_s() - cpu0, _peak_rss_mb(), records, check_records(records))
+
+
+def _cpu_s() -> float:
+    me = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def _peak_rss_mb() -> float:
+    me = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return max(me, kids) / 1024.0  # ru_maxrss is in KiB on Linux

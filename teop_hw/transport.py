@@ -1,0 +1,282 @@
+"""The network boundary: every host and the distributor talks through one :class:`Transport`.
+
+A transport is one Zenoh session. All keys sit under the site prefix, so two sites on one
+network never mix::
+
+    <prefix>/node/<id>/inbox     queryable: agent hand-over to node <id>
+    <prefix>/jdist/inbox         queryable: agents returning to the Job Distributor
+    <prefix>/jdist/submit        queryable: job submission (``teop submit``)
+    <prefix>/jdist/status        queryable: distributor status
+    <prefix>/state/<robot>       beacon (put) and queryable: a robot's current state
+    <prefix>/events/<source>     event log records
+    <prefix>/control/...         shutdown, job cancellation
+    <prefix>/alive/node/<id>     liveliness token of every running host
+
+Hand-over is a query with acknowledgement: the sender keeps the agent until the receiver
+replies "ack" (after it has taken the agent over); an error reply or no answer raises
+:class:`MigrationError` and the sender picks another neighbour. A key with no queryable
+(a host that is gone) is finalised by Zenoh at once, so a dead neighbour costs well under a
+millisecond, not a timeout.
+
+Callbacks arrive on Zenoh's threads; they are handed to the asyncio loop and never block.
+Zenoh errors are translated into :class:`TransportError` here.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+from typing import Any, Awaitable, Callable, Sequence
+
+import zenoh
+
+from .errors import AgentRejected, MigrationError, TransportError
+
+log = logging.getLogger(__name__)
+
+LEASE_MS = 3000  # a crashed host's liveliness token vanishes within ~3 s (default is 10 s)
+
+ReplyHandler = Callable[[bytes, str], Awaitable[bytes]]
+
+
+def zenoh_config(*, mode: str, connect: Sequence[str] = (), listen: Sequence[str] = ()) -> zenoh.Config:
+    """Session config: loopback/explicit endpoints, no multicast scouting, short lease."""
+    cfg = zenoh.Config()
+    try:
+        cfg.insert_json5("mode", json.dumps(mode))
+        cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        cfg.insert_json5("scouting/multicast/enabled", "false")
+        cfg.insert_json5("scouting/gossip/enabled", "false")
+        cfg.insert_json5("transport/link/tx/lease", str(LEASE_MS))
+        cfg.insert_json5("transport/link/tx/keep_alive", "4")
+        cfg.insert_json5("adminspace/enabled", "false")
+    except zenoh.ZError as exc:
+        raise TransportError(f"bad Zenoh configuration: {exc}") from exc
+    return cfg
+
+
+def open_session(*, mode: str, connect: Sequence[str] = (), listen: Sequence[str] = ()) -> zenoh.Session:
+    try:
+        return zenoh.open(zenoh_config(mode=mode, connect=connect, listen=listen))
+    except zenoh.ZError as exc:
+        where = ", ".join(list(listen) + list(connect)) or "no endpoint"
+        raise TransportError(f"cannot open a Zenoh {mode} session on {where}: {exc}") from exc
+
+
+class Transport:
+    """One Zenoh session bound to a site prefix and an asyncio loop."""
+
+    def __init__(self, prefix: str, session: zenoh.Session, loop: asyncio.AbstractEventLoop) -> None:
+        self.prefix = prefix
+        self._session = session
+        self._loop = loop
+        self._entities: list[Any] = []
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._tasks: set[asyncio.Task] = set()
+        self._closed = False
+
+    @classmethod
+    async def open(cls, prefix: str, *, mode: str = "client", connect: Sequence[str] = (),
+                   listen: Sequence[str] = ()) -> "Transport":
+        loop = asyncio.get_running_loop()
+        session = await asyncio.to_thread(open_session, mode=mode, connect=connect, listen=listen)
+        return cls(prefix, session, loop)
+
+    def key(self, *parts: str) -> str:
+        return "/".join((self.prefix, *parts))
+
+    # -- plumbing ---------------------------------------------------------------------------
+    def _post(self, fn: Callable[..., Any], *args: Any) -> None:
+        """Run ``fn(*args)`` on the loop thread (called from Zenoh's threads)."""
+        if self._closed:
+            return
+        try:
+            self._loop.call_soon_threadsafe(fn, *args)
+        except RuntimeError:  # loop closed while Zenoh was still delivering
+            pass
+
+    def _spawn(self, coro: Awaitable[Any]) -> None:
+        task = asyncio.ensure_future(coro)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
+    # -- queries ------------------------------------------------------------------------------
+    def serve(self, key: str, handler: ReplyHandler) -> None:
+        """Answer queries on ``key`` with ``await handler(payload, key)``.
+
+        AgentRejected / TransportError raised by the handler become an error reply.
+        """
+
+        async def answer(query: zenoh.Query) -> None:
+            try:
+                payload = query.payload.to_bytes() if query.payload is not None else b""
+                asked = str(query.key_expr)
+                try:
+                    reply = await handler(payload, asked)
+                    query.reply(asked, reply)
+                except (AgentRejected, TransportError, ValueError) as exc:
+                    query.reply_err(str(exc))
+                except Exception as exc:  # a bug must not hang the querier
+                    log.exception("handler for %s failed", key)
+                    query.reply_err(f"internal error: {type(exc).__name__}")
+            except zenoh.ZError as exc:
+                log.debug("reply on %s failed: %s", key, exc)
+            finally:
+                try:
+                    query.drop()
+                except Exception:
+                    pass
+
+        def on_query(query: zenoh.Query) -> None:
+            self._post(lambda: self._spawn(answer(query)))
+
+        try:
+            self._entities.append(self._session.declare_queryable(key, on_query))
+        except zenoh.ZError as exc:
+            raise TransportError(f"cannot serve {key}: {exc}") from exc
+
+    async def request(self, key: str, payload: bytes, *, timeout: float) -> bytes:
+        """One query, first reply wins. Raises MigrationError on refusal or no answer."""
+        fut: asyncio.Future = self._loop.create_future()
+
+        def settle(value: Any) -> None:
+            if not fut.done():
+                fut.set_result(value)
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            if reply.ok is not None:
+                self._post(settle, ("ok", reply.ok.payload.to_bytes()))
+            else:
+                self._post(settle, ("err", reply.err.payload.to_string()))
+
+        def on_done() -> None:
+            self._post(settle, ("none", ""))
+
+        try:
+            self._session.get(key, zenoh.handlers.Callback(on_reply, on_done), payload=payload,
+                              timeout=timeout, target=zenoh.QueryTarget.BEST_MATCHING)
+        except zenoh.ZError as exc:
+            raise MigrationError(key, f"query failed: {exc}") from exc
+        try:
+            status, value = await asyncio.wait_for(fut, timeout + 1.0)
+        except asyncio.TimeoutError:
+            raise MigrationError(key, "no answer") from None
+        if status == "ok":
+            return value
+        if status == "err":
+            raise MigrationError(key, f"refused: {value}")
+        raise MigrationError(key, "no one answers")
+
+    async def gather(self, key_expr: str, payload: bytes = b"", *, timeout: float = 2.0) -> list[tuple[str, bytes]]:
+        """A query to every matching queryable; all OK replies as (key, payload)."""
+        fut: asyncio.Future = self._loop.create_future()
+        replies: list[tuple[str, bytes]] = []
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            if reply.ok is not None:
+                item = (str(reply.ok.key_expr), reply.ok.payload.to_bytes())
+                self._post(replies.append, item)
+
+        def on_done() -> None:
+            self._post(lambda: fut.done() or fut.set_result(None))
+
+        try:
+            self._session.get(key_expr, zenoh.handlers.Callback(on_reply, on_done), payload=payload,
+                              timeout=timeout, target=zenoh.QueryTarget.ALL)
+        except zenoh.ZError as exc:
+            raise TransportError(f"query {key_expr} failed: {exc}") from exc
+        try:
+            await asyncio.wait_for(fut, timeout + 1.0)
+        except asyncio.TimeoutError:
+            pass
+        await asyncio.sleep(0)  # let replies posted just before 'done' land
+        return replies
+
+    # -- pub/sub --------------------------------------------------------------------------------
+    def publish(self, key: str, payload: bytes) -> None:
+        pub = self._publishers.get(key)
+        try:
+            if pub is None:
+                pub = self._session.declare_publisher(
+                    key, congestion_control=zenoh.CongestionControl.BLOCK)
+                self._publishers[key] = pub
+            pub.put(payload)
+        except zenoh.ZError as exc:
+            raise TransportError(f"cannot publish on {key}: {exc}") from exc
+
+    def subscribe(self, key_expr: str, callback: Callable[[str, bytes], None]) -> None:
+        """``callback(key, payload)`` runs on the loop thread for every sample."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            self._post(callback, str(sample.key_expr), sample.payload.to_bytes())
+
+        try:
+            self._entities.append(self._session.declare_subscriber(key_expr, on_sample))
+        except zenoh.ZError as exc:
+            raise TransportError(f"cannot subscribe to {key_expr}: {exc}") from exc
+
+    # -- liveliness -------------------------------------------------------------------------------
+    def declare_token(self, key: str) -> None:
+        try:
+            self._entities.append(self._session.liveliness().declare_token(key))
+        except zenoh.ZError as exc:
+            raise TransportError(f"cannot declare liveliness {key}: {exc}") from exc
+
+    def watch_tokens(self, key_expr: str, callback: Callable[[str, bool], None]) -> None:
+        """``callback(key, alive)`` for every token appearing or vanishing (and those present)."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            self._post(callback, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+        try:
+            self._entities.append(
+                self._session.liveliness().declare_subscriber(key_expr, on_sample, history=True))
+        except zenoh.ZError as exc:
+            raise TransportError(f"cannot watch liveliness {key_expr}: {exc}") from exc
+
+    async def alive(self, key_expr: str, *, timeout: float = 2.0) -> list[str]:
+        """Keys of the liveliness tokens now present under ``key_expr``."""
+        fut: asyncio.Future = self._loop.create_future()
+        keys: list[str] = []
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            if reply.ok is not None:
+                self._post(keys.append, str(reply.ok.key_expr))
+
+        def on_done() -> None:
+            self._post(lambda: fut.done() or fut.set_result(None))
+
+        try:
+            self._session.liveliness().get(key_expr, zenoh.handlers.Callback(on_reply, on_done),
+                                           timeout=timeout)
+        except zenoh.ZError as exc:
+            raise TransportError(f"liveliness query {key_expr} failed: {exc}") from exc
+        try:
+            await asyncio.wait_for(fut, timeout + 1.0)
+        except asyncio.TimeoutError:
+            pass
+        await asyncio.sleep(0)
+        return keys
+
+    # -- shutdown ------------------------------------------------------------------------------------
+    async def close(self) -> None:
+        """Undeclare everything and close the session (idempotent; never raises)."""
+        if self._closed:
+            return
+        self._closed = True
+        for task in list(self._tasks):
+            task.cancel()
+        await asyncio.to_thread(self._close_sync)
+
+    def _close_sync(self) -> None:
+        for entity in reversed(self._entities + list(self._publishers.values())):
+            try:
+                entity.undeclare()
+            except Exception:
+                pass
+        try:
+            self._session.close()
+        except Exception:
+            pass
