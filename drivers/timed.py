@@ -19,7 +19,8 @@ from .base import LinkState, RobotDriver
 
 
 class TimedRobot(RobotDriver):
-    """Options: ``data_size`` (elements, default 2000), ``seed``, ``battery_mv`` (fixed)."""
+    """Options: ``data_size`` (elements, default 2000), ``seed``, ``battery_mv`` (fixed),
+    ``fail_op`` (an op that always fails: fault injection for drills and tests)."""
 
     def __init__(self, robot_id: str, options: Mapping[str, Any] | None = None) -> None:
         super().__init__(robot_id)
@@ -27,6 +28,7 @@ class TimedRobot(RobotDriver):
         self._size = int(options.get("data_size", 2000))
         self._seed = options.get("seed", robot_id)
         self._battery_mv = int(options.get("battery_mv", 8000))
+        self._fail_op = options.get("fail_op")
         self._data: list[float] = []
         self._link = LinkState.DISCONNECTED
         self.ops_done: list[str] = []
@@ -55,6 +57,8 @@ class TimedRobot(RobotDriver):
     async def compute(self, op: str, args: Mapping[str, Any], seconds: float) -> None:
         if self._link is not LinkState.OK:
             raise DriverError(self.robot_id, "not connected")
+        if op == self._fail_op:
+            raise DriverError(self.robot_id, f"injected fault in {op!r}")
         started = time.monotonic()
         # Sorting a few thousand floats takes ~1 ms; a thread keeps even that off the loop.
         self._data = await asyncio.to_thread(_apply, op, args, self._data)

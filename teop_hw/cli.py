@@ -232,14 +232,17 @@ async def _run(site, args: argparse.Namespace) -> int:
         "hops": hops, "nodes_visited": len(visited - {"jdist"}), "nodes": len(site.nodes),
         "makespan_s": round(res.makespan_s, 3), "wall_s": round(res.wall_s, 3),
         "cpu_s": round(res.cpu_s, 3), "peak_rss_mb": round(res.peak_rss_mb, 1),
+        "worker_peak_rss_mb": [round(m, 1) for m in res.worker_peak_mb],
         "processes": args.processes, "time_scale": scale, "events": str(events),
         "check": "ok" if res.report.ok else res.report.violations,
     }
     print(f"site {site.name}: {summary['done']}/{summary['jobs']} jobs done, "
           f"{len(res.failed)} failed, {summary['tasks']} tasks, {hops} hops over "
           f"{summary['nodes_visited']}/{summary['nodes']} nodes")
+    workers = (f" + workers {'+'.join(f'{m:.0f}' for m in res.worker_peak_mb)} MB"
+               if res.worker_peak_mb else "")
     print(f"makespan {summary['makespan_s']} s, wall {summary['wall_s']} s, cpu {summary['cpu_s']} s, "
-          f"peak rss {summary['peak_rss_mb']} MB")
+          f"peak rss {summary['peak_rss_mb']} MB{workers}")
     for jid, reason in res.failed.items():
         print(f"  job {jid} failed: {reason}")
     print(f"events: {events}")

@@ -7,6 +7,7 @@ too, so a typo never silently falls back to a default.
 
 from __future__ import annotations
 
+import math
 import re
 import tomllib
 from collections import deque
@@ -29,8 +30,10 @@ from .model import (
 )
 from .programs import parse_program
 
-_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$")
-_PREFIX = re.compile(r"^[A-Za-z0-9_\-]+(/[A-Za-z0-9_\-]+)*$")
+_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}")
+_PREFIX = re.compile(r"[A-Za-z0-9_\-]+(/[A-Za-z0-9_\-]+)*")
+_KEY = re.compile(r"[A-Za-z0-9_.\-\[\]]+")
+MAX_COUNT = 10_000
 
 
 class _Reader:
@@ -43,6 +46,8 @@ class _Reader:
         self.data: Mapping[str, Any] = data
 
     def path(self, key: str) -> str:
+        if key and not _KEY.fullmatch(key):
+            key = repr(key)  # a quoted TOML key may hold anything, newlines included
         return f"{self.where}.{key}" if self.where else key
 
     def fail(self, key: str, reason: str) -> None:
@@ -69,7 +74,7 @@ class _Reader:
 
     def ident(self, key: str, default: Any = ...) -> str:
         value = self.get(key, str, default, what="an identifier")
-        if value is not default and not _ID.match(value):
+        if value is not default and not _ID.fullmatch(value):
             self.fail(key, f"{value!r} is not a valid id (letters, digits, _ . -; at most 64)")
         return value
 
@@ -78,6 +83,8 @@ class _Reader:
         if value is default:
             return value
         value = float(value)
+        if not math.isfinite(value):
+            self.fail(key, f"must be a finite number, got {value}")
         if positive and value <= 0:
             self.fail(key, f"must be > 0, got {value:g}")
         if minimum is not None and value < minimum:
@@ -91,7 +98,7 @@ class _Reader:
         if not allow_empty and not value:
             self.fail(key, "must not be empty")
         for i, item in enumerate(value):
-            if not isinstance(item, str) or not _ID.match(item):
+            if not isinstance(item, str) or not _ID.fullmatch(item):
                 self.fail(f"{key}[{i}]", f"{item!r} is not a valid id")
         if len(set(value)) != len(value):
             dup = next(v for v in value if value.count(v) > 1)
@@ -154,7 +161,7 @@ def site_from_dict(data: Mapping[str, Any], path: str | Path = "<site>") -> Site
     site_t.allow("name", "prefix", "time_scale", "description")
     name = site_t.ident("name")
     prefix = site_t.get("prefix", str, f"teop/{name}")
-    if not _PREFIX.match(prefix):
+    if not _PREFIX.fullmatch(prefix):
         site_t.fail("prefix", f"{prefix!r} is not a Zenoh key prefix like 'teop/site-a'")
     time_scale = site_t.number("time_scale", 1.0, positive=True)
 
@@ -180,11 +187,11 @@ def site_from_dict(data: Mapping[str, Any], path: str | Path = "<site>") -> Site
 
     tasks: dict[str, Task] = {}
     for t in top.tables("tasks"):
-        t.allow("id", "resources", "duration_s", "program", "description")
         tid = t.ident("id")
         if tid in tasks:
             t.fail("id", f"duplicate task id {tid!r}")
         t.where = f"tasks.{tid}"
+        t.allow("id", "resources", "duration_s", "program", "description")
         res = t.id_list("resources")
         if not res:
             t.fail("resources", "a task must hold at least one resource")
@@ -217,7 +224,6 @@ def _nodes(top: _Reader, file: str, resources: Mapping[str, Resource]) -> dict[s
     raw: list[tuple[_Reader, str, NodeKind, list[str]]] = []
     seen: set[str] = set()
     for n in top.tables("nodes"):
-        n.allow("id", "kind", "neighbours", "driver", "options", "resource", "description")
         nid = n.ident("id")
         if nid == DISTRIBUTOR:
             n.fail("id", f"{DISTRIBUTOR!r} is reserved for the Job Distributor")
@@ -225,6 +231,7 @@ def _nodes(top: _Reader, file: str, resources: Mapping[str, Resource]) -> dict[s
             n.fail("id", f"duplicate node id {nid!r}")
         seen.add(nid)
         n.where = f"nodes.{nid}"
+        n.allow("id", "kind", "neighbours", "driver", "options", "resource", "description")
         kind_s = n.get("kind", str)
         try:
             kind = NodeKind(kind_s)
@@ -285,12 +292,12 @@ def jobs_from_tables(tables: list[_Reader], file: str, tasks: Mapping[str, Task]
     jobs: list[Job] = []
     ids = set(taken)
     for j in tables:
-        j.allow("id", "count", "sequences", "tasks", "after", "description")
         jid = j.ident("id")
         j.where = f"jobs.{jid}"
+        j.allow("id", "count", "sequences", "tasks", "after", "description")
         count = j.get("count", int, 1)
-        if count < 1:
-            j.fail("count", f"must be >= 1, got {count}")
+        if not 1 <= count <= MAX_COUNT:
+            j.fail("count", f"must be 1 to {MAX_COUNT}, got {count}")
         sequences = _sequences(j, tasks)
         names = [jid] if count == 1 else [f"{jid}-{k}" for k in range(1, count + 1)]
         for name in names:
@@ -331,6 +338,7 @@ def _sequences(j: _Reader, tasks: Mapping[str, Task]) -> tuple[tuple[str, ...], 
         if not raw:
             j.fail("sequences", "a job needs at least one sequence")
         order: list[str] = []
+        where: dict[str, int] = {}
         for s, seq in enumerate(raw):
             if not isinstance(seq, list) or not seq:
                 j.fail(f"sequences[{s}]", "must be a non-empty list of task ids")
@@ -339,6 +347,9 @@ def _sequences(j: _Reader, tasks: Mapping[str, Task]) -> tuple[tuple[str, ...], 
                     j.fail(f"sequences[{s}][{i}]", f"must be a task id, not {_tname(tid)}")
                 if tid not in tasks:
                     j.fail(f"sequences[{s}][{i}]", f"unknown task {tid!r}")
+                if where.setdefault(tid, s) != s:
+                    j.fail(f"sequences[{s}][{i}]", f"task {tid!r} is already in sequences[{where[tid]}]; "
+                                                   "a task may appear once per job")
                 if tid not in order:
                     order.append(tid)
                 if i:

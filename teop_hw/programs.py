@@ -23,6 +23,7 @@ robot pads each to its share, so a task lasts its nominal duration times the tim
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Callable, Mapping, Sequence
@@ -82,6 +83,8 @@ def parse_step(data: Any) -> tuple[Step | None, str, str]:
         arg = spec[name]
         if isinstance(value, bool) or not isinstance(value, arg.kind):
             return None, name, f"wrong type {type(value).__name__}"
+        if isinstance(value, float) and not math.isfinite(value):
+            return None, name, f"must be a finite number, got {value}"
         if arg.check and (reason := arg.check(value)):
             return None, name, reason
     for name, arg in spec.items():

@@ -59,6 +59,7 @@ class RunResult:
     wall_s: float
     cpu_s: float
     peak_rss_mb: float
+    worker_peak_mb: list[float]
     records: list[dict[str, Any]] = field(repr=False, default_factory=list)
     report: Report | None = None
 
@@ -133,6 +134,7 @@ class SiteRun:
         self.log: EventLog | None = None
         self.distributor: JobDistributor | None = None
         self.alive: set[str] = set()
+        self.worker_peak_mb: list[float] = []
 
     async def __aenter__(self) -> "SiteRun":
         try:
@@ -199,7 +201,23 @@ class SiteRun:
                 raise RunError("robots did not register with the distributor")
             await asyncio.sleep(0.02)
 
+    async def stop_host(self, node_id: str) -> None:
+        """Stop one in-process host as if its PC went away (for fault drills and tests)."""
+        for item in list(self._hosts):
+            if item[0].node_id == node_id:
+                self._hosts.remove(item)
+                await stop_hosts([item])
+                return
+        raise RunError(f"no in-process host {node_id!r}")
+
+    def host(self, node_id: str) -> Host:
+        for h, _ in self._hosts:
+            if h.node_id == node_id:
+                return h
+        raise RunError(f"no in-process host {node_id!r}")
+
     async def close(self) -> None:
+        self.worker_peak_mb = [_vm_hwm_mb(w.pid) for w in self._workers if w.poll() is None]
         if self._transports:
             with contextlib.suppress(TeopError):
                 self._transports[0].publish(self._transports[0].key("control", "shutdown"), b"{}")
@@ -279,11 +297,12 @@ async def run_site(site: Site, *, events_path: Path | None, time_scale: float = 
             bar.show(run.log, final=True)
         records = list(run.log.records)
         finished = dict(run.log.finished)
+    workers_mb = run.worker_peak_mb
     wall = time.monotonic() - wall0
     done = [j for j, r in finished.items() if r["kind"] == "job_done"]
     failed = {j: r.get("reason", "") for j, r in finished.items() if r["kind"] == "job_failed"}
     return RunResult(site.name, events_path, sorted(ids), sorted(done), failed, wall,
-                     _cpu_s() - cpu0, _peak_rss_mb(), records, check_records(records))
+                     _cpu_s() - cpu0, _peak_rss_mb(), workers_mb, records, check_records(records))
 
 
 def _cpu_s() -> float:
@@ -293,6 +312,16 @@ def _cpu_s() -> float:
 
 
 def _peak_rss_mb() -> float:
-    me = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    return max(me, kids) / 1024.0  # ru_maxrss is in KiB on Linux
+    """Peak resident memory of this process (ru_maxrss is in KiB on Linux)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _vm_hwm_mb(pid: int) -> float:
+    """Peak resident memory of a live worker, from /proc (0 where unavailable)."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        pass
+    return 0.0

@@ -1,0 +1,37 @@
+# teop-hw: `make demo` runs the demo warehouse, `make test` runs the test suite.
+# Both create .venv with python3 (3.11 or newer) and install the project into it.
+
+PYTHON ?= python3
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+
+.PHONY: demo test bench clean help
+
+help:
+	@echo "make demo    run the demo site (configs/demo.toml)"
+	@echo "make test    run the whole test suite"
+	@echo "make bench   the pipeline benchmark of the paper (about 30 s)"
+	@echo "make clean   remove .venv and run logs"
+
+$(BIN)/python:
+	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "teop-hw needs Python 3.11 or newer; set PYTHON=python3.11")'
+	$(PYTHON) -m venv $(VENV)
+
+$(STAMP): $(BIN)/python pyproject.toml
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	@touch $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/teop run configs/demo.toml --headless
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+bench: $(STAMP)
+	$(BIN)/teop bench pipeline --robots 1,2,3,4 --jobs 4 --tasks 4 --task-seconds 0.5 \
+		--events-dir teop-runs/bench --json teop-runs/bench/pipeline.json
+
+clean:
+	rm -rf $(VENV) teop-runs .pytest_cache

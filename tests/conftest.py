@@ -1,0 +1,59 @@
+"""Shared fixtures: small sites built in code, and the real-hardware opt-in."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from teop_hw.config import site_from_dict
+from teop_hw.model import Site
+
+ROOT = Path(__file__).resolve().parent.parent
+CONFIGS = ROOT / "configs"
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption("--run-hardware", action="store_true", default=False,
+                     help="run tests that need a real robot attached")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    if config.getoption("--run-hardware"):
+        return
+    skip = pytest.mark.skip(reason="needs real hardware: pass --run-hardware")
+    for item in items:
+        if "hardware" in item.keywords:
+            item.add_marker(skip)
+
+
+def chain_site(*, robots: int = 2, jobs: int = 2, tasks: int = 3, seconds: float = 0.05,
+               relays: int = 1, extra: dict[str, Any] | None = None) -> Site:
+    """Robots and relays on a ring; tasks T1..Tn on resources psi1..psin; jobs J1..Jm."""
+    ring = [f"R{i}" for i in range(1, robots + 1)] + [f"X{i}" for i in range(1, relays + 1)]
+    nodes = []
+    for i, nid in enumerate(ring):
+        node: dict[str, Any] = {"id": nid, "kind": "robot" if nid[0] == "R" else "relay",
+                                "neighbours": [ring[(i + 1) % len(ring)]]}
+        if nid[0] == "R":
+            node["driver"] = "timed"
+            node["options"] = {"data_size": 200}
+        nodes.append(node)
+    data: dict[str, Any] = {
+        "site": {"name": "t"},
+        "distributor": {"neighbours": [ring[0]]},
+        "resources": [{"id": f"psi{i}"} for i in range(1, tasks + 1)],
+        "tasks": [{"id": f"T{i}", "resources": [f"psi{i}"], "duration_s": seconds,
+                   "program": [{"op": "sort"}]} for i in range(1, tasks + 1)],
+        "nodes": nodes,
+        "jobs": [{"id": f"J{j}", "sequences": [[f"T{i}" for i in range(1, tasks + 1)]]}
+                 for j in range(1, jobs + 1)],
+    }
+    for key, value in (extra or {}).items():
+        data[key] = value
+    return site_from_dict(data, "<test site>")
+
+
+def kinds(records: list[dict[str, Any]], kind: str) -> list[dict[str, Any]]:
+    return [r for r in records if r["kind"] == kind]

@@ -1,0 +1,109 @@
+"""Algorithm 2's pieces: conscientious choice, back-off, job-bound matching, the payload."""
+
+from __future__ import annotations
+
+import asyncio
+
+import pytest
+
+from drivers import make_driver
+from teop_hw.agent import AgentTask, MigrationPolicy, MobileAgent
+from teop_hw.errors import AgentRejected, MigrationError
+from teop_hw.host import Host
+from teop_hw.model import FREE, MigrationSpec, RobotState, Step
+from teop_hw.runner import SiteRun
+from teop_hw.transport import Transport
+
+from .conftest import chain_site, kinds
+
+
+def _agent(job="J1", serves=FREE, sets=FREE, site="teop/t", **kw) -> MobileAgent:
+    return MobileAgent(id=f"{job}:0:T2", site=site, job=job, seq=0,
+                       tasks=[AgentTask("T2", ("psi2",), (Step("sort"),), 0.05)],
+                       serves=serves, sets=sets, **kw)
+
+
+def test_never_visited_neighbour_first_then_least_recently_visited():
+    policy = MigrationPolicy()
+    agent = _agent()
+    assert policy.next_hop(agent, ["A", "B", "C"]) == "A"
+    agent.visits = {"A": 5, "B": 2}
+    assert policy.next_hop(agent, ["A", "B", "C"]) == "C"  # never visited beats all
+    agent.visits = {"A": 5, "B": 2, "C": 9}
+    assert policy.next_hop(agent, ["A", "B", "C"]) == "B"  # least recently visited
+    assert policy.next_hop(agent, ["A", "B", "C"], exclude={"B"}) == "A"
+    assert policy.next_hop(agent, ["A", "B", "C"], prefer={"C"}) == "C"
+    assert policy.next_hop(agent, ["A"], exclude={"A"}) is None
+
+
+def test_backoff_is_free_in_the_first_round_then_doubles_to_a_cap():
+    policy = MigrationPolicy(MigrationSpec(backoff_base_s=0.01, backoff_max_s=0.05))
+    agent = _agent()
+    agent.visits = {n: i for i, n in enumerate("ABCD")}
+    dwell = []
+    for misses in (0, 3, 4, 8, 12, 16, 40):
+        agent.misses = misses
+        dwell.append(policy.dwell_s(agent))
+    assert dwell == [0.0, 0.0, 0.01, 0.02, 0.04, 0.05, 0.05]
+
+
+def test_payload_round_trip_and_rejections():
+    agent = _agent(serves=RobotState("J1", 0, "T2"), sets=RobotState("J1", 0, "T3"))
+    agent.visits = {"R1": 1}
+    back = MobileAgent.from_bytes(agent.to_bytes(), site="teop/t")
+    assert back.serves == agent.serves and back.sets == agent.sets and back.visits == {"R1": 1}
+    assert back.tasks[0].program == (Step("sort"),)
+    with pytest.raises(AgentRejected, match="belongs to site"):
+        MobileAgent.from_bytes(agent.to_bytes(), site="teop/other")
+    with pytest.raises(AgentRejected, match="malformed"):
+        MobileAgent.from_bytes(b"{not json", site="teop/t")
+    forged = agent.to_bytes().replace(b'"op":"sort"', b'"op":"exec"')
+    with pytest.raises(AgentRejected, match="unknown op"):
+        MobileAgent.from_bytes(forged, site="teop/t")
+
+
+async def test_a_robot_bound_to_one_job_is_never_served_by_another_jobs_agent():
+    site = chain_site(robots=1)
+    async with SiteRun(site, events_path=None) as run:
+        host = run.host("R1")
+        host.state = RobotState("J2", 0, "T2")  # did T1 of J2: waits for T2 *of J2*
+        assert not host.try_book(_agent(job="J1", serves=RobotState("J1", 0, "T2")))
+        assert not host.try_book(_agent(job="J2", serves=FREE))
+        assert host.try_book(_agent(job="J2", serves=RobotState("J2", 0, "T2")))
+        # and while one agent is resident, no other can book the robot
+        assert not host.try_book(_agent(job="J2", serves=RobotState("J2", 0, "T2")))
+
+
+async def test_forged_agent_is_refused_over_zenoh_and_logged():
+    site = chain_site(robots=1)
+    async with SiteRun(site, events_path=None) as run:
+        t = run.distributor.transport
+        with pytest.raises(MigrationError, match="refused"):
+            await t.request(t.key("node", "R1", "inbox"), _agent(site="teop/evil").to_bytes(),
+                            timeout=2.0)
+        with pytest.raises(MigrationError, match="refused"):
+            await t.request(t.key("node", "R1", "inbox"), b"\x00garbage", timeout=2.0)
+        with pytest.raises(MigrationError, match="no one answers"):
+            await t.request(t.key("node", "nowhere", "inbox"), _agent().to_bytes(), timeout=2.0)
+        await run.log.settle()
+        rejected = kinds(run.log.records, "agent_rejected")
+        assert len(rejected) == 2 and all(r["node"] == "R1" for r in rejected)
+
+
+async def test_duplicate_hand_over_is_acknowledged_but_not_run_twice():
+    site = chain_site(robots=1)
+    async with SiteRun(site, events_path=None) as run:
+        t = run.distributor.transport
+        # An agent nobody can serve: it roams; the same hop sent twice must make one copy.
+        ghost = _agent(job="ghost", serves=RobotState("ghost", 0, "T2"), hop_seq=7)
+        for _ in range(2):
+            assert await t.request(t.key("node", "X1", "inbox"), ghost.to_bytes(), timeout=2.0) == b"ack"
+        await asyncio.sleep(0.3)
+        await run.log.settle()
+        hops_from_x1 = [r for r in kinds(run.log.records, "agent_hop")
+                        if r["agent"] == ghost.id and r["src"] == "X1"]
+        first = hops_from_x1[0]["ts"]
+        # one copy walks a 2-node ring: hops alternate X1 -> R1 -> X1; two copies would double up
+        assert len([r for r in hops_from_x1 if r["ts"] - first < 0.001]) == 1
+        present = sum(1 for h in ("R1", "X1") for k in run.host(h)._present if k[0] == ghost.id)
+        assert present == 1
