@@ -47,6 +47,16 @@ class Colour(enum.StrEnum):
 class RobotDriver(abc.ABC):
     """A robot as the host sees it. ``robot_id`` names it in errors and events."""
 
+    own_clock = False
+    """True when the robot lives on a simulated clock: program durations are then given to
+    it unscaled (the simulation applies the time scale itself)."""
+
+    control_period_s = 0.05
+    """Period of the host's closed-loop behaviours (line and wall following)."""
+
+    wheel_diameter_cm = 5.6
+    track_cm = 11.0
+
     def __init__(self, robot_id: str) -> None:
         self.robot_id = robot_id
 
@@ -90,6 +100,18 @@ class RobotDriver(abc.ABC):
     async def distance_cm(self) -> float:
         """Ultrasonic range ahead, in centimetres (255 when nothing is in range)."""
         raise self._unsupported("measure distance")
+
+    async def side_distance_cm(self, side: str) -> float:
+        """Range to the ``"left"`` or ``"right"`` (a side-mounted ultrasonic, for wall following)."""
+        raise self._unsupported(f"measure distance to the {side}")
+
+    async def wheel_odometry_deg(self) -> tuple[float, float]:
+        """Accumulated rotation of the left and right wheel motors (tachometers), in degrees."""
+        raise self._unsupported("count wheel rotations")
+
+    async def control_tick(self) -> None:
+        """Wait for the next control period (a simulated robot waits for its world's tick)."""
+        await asyncio.sleep(self.control_period_s)
 
     async def floor_colour(self) -> Colour:
         """The colour under the floor-facing colour sensor."""

@@ -8,7 +8,11 @@ jobs' sequences in ``job_submitted``:
 3. order: within a sequence of a job, task i+1 starts after task i ended, on the same robot;
 4. exactly once: every task of every done job ran once (a re-run after a fault is marked
    ``rerun: true`` and follows a failed attempt);
-5. nothing lost: every submitted job ends in ``job_done`` or ``job_failed`` with a reason.
+5. nothing lost: every submitted job ends in ``job_done`` or ``job_failed`` with a reason;
+6. physical safety: the simulation recorded no ``collision`` and no ``zone_shared``.
+
+A ``resource_released`` record (a hand-off spot the robot has left, mid-task) ends that
+resource's interval early.
 
 Timestamps of different PCs are compared directly, so clocks must agree (NTP);
 ``tolerance_s`` forgives that much skew.
@@ -52,7 +56,7 @@ class Report:
 
     def add(self, invariant: int, text: str) -> None:
         names = {0: "log", 1: "mutual exclusion", 2: "one task per robot", 3: "order",
-                 4: "exactly once", 5: "nothing lost"}
+                 4: "exactly once", 5: "nothing lost", 6: "physical safety"}
         self.violations.append(f"invariant {invariant} ({names[invariant]}): {text}")
 
 
@@ -71,6 +75,7 @@ def check_records(records: Iterable[dict[str, Any]], *, tolerance_s: float = 0.0
     open_: dict[tuple[str, str, str], Interval] = {}
     jobs: dict[str, list[list[str]]] = {}
     ends: dict[str, dict[str, Any]] = {}
+    released: dict[tuple[str, str], float] = {}
     for rec in records:
         kind = rec["kind"]
         line = rec.get("_line", 0)
@@ -96,6 +101,15 @@ def check_records(records: Iterable[dict[str, Any]], *, tolerance_s: float = 0.0
                                   "without a task_start")
                     continue
                 iv.end, iv.ok = float(rec["ts"]), bool(rec["ok"])
+            elif kind == "resource_released":
+                for r in rec["resources"]:
+                    released.setdefault((str(rec["agent"]), str(r)), float(rec["ts"]))
+            elif kind == "collision":
+                report.add(6, f"line {line}: robots {', '.join(map(str, rec['robots']))} collided "
+                              f"at {rec.get('sim_time_s')} s (simulated)")
+            elif kind == "zone_shared":
+                report.add(6, f"line {line}: robots {', '.join(map(str, rec['robots']))} were in "
+                              f"{rec['zone']} together at {rec.get('sim_time_s')} s (simulated)")
             elif kind in ("job_done", "job_failed"):
                 job = str(rec["job"])
                 if job in ends:
@@ -117,7 +131,12 @@ def check_records(records: Iterable[dict[str, Any]], *, tolerance_s: float = 0.0
     by_robot: dict[str, list[Interval]] = defaultdict(list)
     for iv in closed:
         for r in iv.resources:
-            by_resource[r].append(iv)
+            cut = released.get((iv.agent, r))
+            if cut is not None and iv.start <= cut < (iv.end or cut):
+                by_resource[r].append(Interval(iv.robot, iv.job, iv.task, iv.agent, iv.resources,
+                                               iv.start, cut, iv.ok, iv.rerun, iv.line))
+            else:
+                by_resource[r].append(iv)
         by_robot[iv.robot].append(iv)
     for resource, ivs in by_resource.items():
         for a, b in _overlaps(ivs, tolerance_s):

@@ -73,6 +73,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--timeout", type=_positive, metavar="S",
                    help="give up after S seconds (default: 60 + 3x the nominal work)")
     r.add_argument("--json", type=Path, metavar="FILE", help="also write the summary as JSON")
+    r.add_argument("--robots", type=_count, metavar="K",
+                   help="use only the site's first K robots (the others stay out of the pool)")
+    r.add_argument("--snapshot", type=Path, metavar="PNG",
+                   help="write a PNG of the simulated floor (sites with a [world])")
+    r.add_argument("--snapshot-at", type=_positive, default=60.0, metavar="S",
+                   help="simulated second of the snapshot (default 60)")
 
     c = sub.add_parser("check", help="verify the five invariants on an event log",
                        description="Independent checker: mutual exclusion, one task per robot, "
@@ -176,7 +182,14 @@ def _dispatch(args: argparse.Namespace) -> int:
               f"{len(site.tasks)} tasks, {len(site.jobs)} jobs)")
         return 0
     if args.cmd == "run":
-        return asyncio.run(_run(load_site(args.site), args))
+        from .config import restrict_robots
+
+        site = load_site(args.site)
+        if args.robots:
+            site = restrict_robots(site, args.robots)
+        if args.snapshot and site.world is None:
+            raise ConfigError(str(args.site), "world", "--snapshot needs a simulated [world]")
+        return asyncio.run(_run(site, args))
     if args.cmd == "bench":
         return asyncio.run(_bench(args))
     if args.cmd == "host":
@@ -221,8 +234,11 @@ async def _run(site, args: argparse.Namespace) -> int:
 
     events = args.events or default_events_path(site)
     scale = site.time_scale * args.time_scale
+    from .report import idle_periods, makespan, task_durations
+
+    snapshot = (args.snapshot, args.snapshot_at) if args.snapshot else None
     res = await run_site(site, events_path=events, time_scale=scale, processes=args.processes,
-                         timeout_s=args.timeout, progress=True)
+                         timeout_s=args.timeout, progress=True, snapshot=snapshot)
     hops = sum(1 for r in res.records if r["kind"] == "agent_hop")
     visited = {r["dst"] for r in res.records if r["kind"] == "agent_hop"} | \
               {r["src"] for r in res.records if r["kind"] == "agent_hop"}
@@ -235,6 +251,11 @@ async def _run(site, args: argparse.Namespace) -> int:
         "worker_peak_rss_mb": [round(m, 1) for m in res.worker_peak_mb],
         "processes": args.processes, "time_scale": scale, "events": str(events),
         "check": "ok" if res.report.ok else res.report.violations,
+        "robots": len(site.robot_nodes),
+        "task_durations_s": task_durations(res.records),
+        "idle_periods_s": idle_periods(res.records),
+        "robot_makespan_s": round(makespan(res.records), 3),
+        "world": res.world,
     }
     print(f"site {site.name}: {summary['done']}/{summary['jobs']} jobs done, "
           f"{len(res.failed)} failed, {summary['tasks']} tasks, {hops} hops over "
@@ -245,6 +266,19 @@ async def _run(site, args: argparse.Namespace) -> int:
           f"peak rss {summary['peak_rss_mb']} MB{workers}")
     for jid, reason in res.failed.items():
         print(f"  job {jid} failed: {reason}")
+    if res.world is not None:
+        idle = [p["seconds"] for p in summary["idle_periods_s"]]
+        print(f"world: {res.world['sim_time_s']} s simulated, robot makespan "
+              f"{summary['robot_makespan_s']} s, items packed {res.world['items_packed']}, "
+              f"physical breaches {len(res.world['breaches'])}")
+        for task, d in summary["task_durations_s"].items():
+            print(f"  {task}: {d['n']} runs, {d['min']}-{d['max']} s (median {d['median']}, "
+                  f"spread {d['spread']})")
+        if idle:
+            print(f"  idle between tasks: {len(idle)} waits, median {sorted(idle)[len(idle) // 2]:.2f} s, "
+                  f"max {max(idle):.2f} s")
+        if args.snapshot:
+            print(f"snapshot: {args.snapshot}")
     print(f"events: {events}")
     if res.report.ok:
         print("check: ok")

@@ -7,6 +7,7 @@ too, so a typo never silently falls back to a default.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 import tomllib
@@ -14,7 +15,7 @@ from collections import deque
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
-from drivers import DRIVERS
+from drivers import DRIVERS, NEEDS_WORLD, check_fleet, check_options
 
 from .errors import ConfigError
 from .model import (
@@ -27,6 +28,7 @@ from .model import (
     RobotSpec,
     Site,
     Task,
+    WorldSpec,
 )
 from .programs import parse_program
 
@@ -156,7 +158,7 @@ def site_from_dict(data: Mapping[str, Any], path: str | Path = "<site>") -> Site
     """Validate an already-parsed site (benchmarks build sites this way)."""
     file = str(path)
     top = _Reader(file, data, "")
-    top.allow("site", "migration", "distributor", "resources", "tasks", "nodes", "jobs")
+    top.allow("site", "migration", "distributor", "resources", "tasks", "nodes", "jobs", "world")
     site_t = _Reader(file, top.get("site", dict), "site")
     site_t.allow("name", "prefix", "time_scale", "description")
     name = site_t.ident("name")
@@ -177,13 +179,16 @@ def site_from_dict(data: Mapping[str, Any], path: str | Path = "<site>") -> Site
         if migration.backoff_max_s < migration.backoff_base_s:
             m.fail("backoff_max_s", "must be >= backoff_base_s")
 
+    world = _world(top, file) if "world" in data else None
+
     resources: dict[str, Resource] = {}
     for r in top.tables("resources"):
-        r.allow("id", "description")
         rid = r.ident("id")
         if rid in resources:
             r.fail("id", f"duplicate resource id {rid!r}")
-        resources[rid] = Resource(rid, r.get("description", str, ""))
+        r.where = f"resources.{rid}"
+        r.allow("id", "description", "handoff")
+        resources[rid] = Resource(rid, r.get("description", str, ""), r.get("handoff", bool, False))
 
     tasks: dict[str, Task] = {}
     for t in top.tables("tasks"):
@@ -202,6 +207,10 @@ def site_from_dict(data: Mapping[str, Any], path: str | Path = "<site>") -> Site
         program, sub, reason = parse_program(t.get("program", list))
         if program is None:
             t.fail("program" + sub, reason)
+        for i, step in enumerate(program):
+            for j, rid in enumerate(step.arg("resources") or () if step.op == "release" else ()):
+                if rid not in res:
+                    t.fail(f"program[{i}].resources[{j}]", f"{rid!r} is not a resource of this task")
         tasks[tid] = Task(tid, frozenset(res), program, duration, t.get("description", str, ""))
 
     nodes = _nodes(top, file, resources)
@@ -215,9 +224,94 @@ def site_from_dict(data: Mapping[str, Any], path: str | Path = "<site>") -> Site
     if not any(n.kind is NodeKind.ROBOT for n in nodes.values()):
         top.fail("nodes", "the site has no robot node, so no task could ever run")
 
+    _check_fleet(file, nodes, world)
+    _check_programs(file, tasks, nodes, world)
     jobs = jobs_from_tables(top.tables("jobs"), file, tasks)
     return Site(name, prefix, Path(path), resources, tasks, nodes, tuple(jobs), tuple(entries),
-                time_scale, migration)
+                time_scale, migration, world)
+
+
+def _world(top: _Reader, file: str) -> WorldSpec:
+    from sim_backend.layout import LAYOUTS
+
+    w = _Reader(file, top.get("world", dict), "world")
+    w.allow("layout", "seed", "noise", "physics_hz", "items", "charger")
+    layout = w.get("layout", str, "paper-testbed")
+    if layout not in LAYOUTS:
+        w.fail("layout", f"unknown layout {layout!r} (known: {', '.join(LAYOUTS)})")
+    hz = w.get("physics_hz", int, 100)
+    if not 20 <= hz <= 1000:
+        w.fail("physics_hz", f"must be 20 to 1000, got {hz}")
+    items = w.get("items", int, 4)
+    if not 0 <= items <= 1000:
+        w.fail("items", f"must be 0 to 1000, got {items}")
+    return WorldSpec(layout, w.get("seed", int, 0), w.number("noise", 0.0, minimum=0.0), hz,
+                     items, w.get("charger", bool, True))
+
+
+def _check_fleet(file: str, nodes: Mapping[str, NodeSpec], world: WorldSpec | None) -> None:
+    by_driver: dict[str, dict[str, Mapping[str, Any]]] = {}
+    for n in nodes.values():
+        if n.robot is not None:
+            by_driver.setdefault(n.robot.driver, {})[n.id] = n.robot.options
+    for driver, robots in by_driver.items():
+        if driver in NEEDS_WORLD and world is None:
+            raise ConfigError(file, f"nodes.{next(iter(robots))}.driver",
+                              f"{driver!r} robots live in a simulated world: add a [world] table")
+        slots = None
+        if world is not None and driver in NEEDS_WORLD:
+            from sim_backend.layout import LAYOUTS
+
+            slots = len(LAYOUTS[world.layout]().slots)
+        problem = check_fleet(driver, robots, slots)
+        if problem:
+            raise ConfigError(file, f"nodes.{problem[0]}.options.{problem[1]}", problem[2])
+
+
+def restrict_robots(site: Site, count: int) -> Site:
+    """The site with only its first ``count`` robot nodes (``teop run --robots K``)."""
+    robots = [n.id for n in site.robot_nodes]
+    if not 1 <= count <= len(robots):
+        raise ConfigError(str(site.path), "nodes", f"--robots {count}: the site has {len(robots)} robots")
+    dropped = set(robots[count:])
+    nodes = {nid: NodeSpec(n.id, n.kind, tuple(x for x in n.neighbours if x not in dropped),
+                           n.robot, n.resource)
+             for nid, n in site.nodes.items() if nid not in dropped}
+    entries = tuple(e for e in site.distributor_neighbours if e not in dropped)
+    for n in nodes.values():
+        if not n.neighbours:
+            raise ConfigError(str(site.path), f"nodes.{n.id}",
+                              f"--robots {count} leaves this node without neighbours")
+    if not entries:
+        raise ConfigError(str(site.path), "distributor.neighbours", f"--robots {count} removes them all")
+    _check_reachable(str(site.path), nodes, entries)
+    return dataclasses.replace(site, nodes=nodes, distributor_neighbours=entries)
+
+
+def _check_programs(file: str, tasks: Mapping[str, Task], nodes: Mapping[str, NodeSpec],
+                    world: WorldSpec | None) -> None:
+    """Conditions a program waits for must be reachable; robot options it names must exist."""
+    colours = None
+    if world is not None:
+        from sim_backend.layout import LAYOUTS
+
+        colours = {c.value for c in LAYOUTS[world.layout]().colours}
+    robots = [n for n in nodes.values() if n.robot is not None]
+    for task in tasks.values():
+        for i, step in enumerate(task.program):
+            args = dict(step.args)
+            colour = args.get("colour") if step.op == "drive" else args.get("until")
+            if colours is not None and step.op in ("drive", "follow_line", "follow_wall") \
+                    and colour in {"red", "green", "blue", "yellow", "black", "white"} \
+                    and colour not in colours:
+                raise ConfigError(file, f"tasks.{task.id}.program[{i}]",
+                                  f"waits for {colour!r}, which the {world.layout} floor does not have")
+            count = args.get("count")
+            if isinstance(count, str):
+                for n in robots:
+                    if count[1:] not in n.robot.options:
+                        raise ConfigError(file, f"tasks.{task.id}.program[{i}].count",
+                                          f"robot {n.id} has no option {count[1:]!r}")
 
 
 def _nodes(top: _Reader, file: str, resources: Mapping[str, Resource]) -> dict[str, NodeSpec]:
@@ -258,6 +352,9 @@ def _nodes(top: _Reader, file: str, resources: Mapping[str, Resource]) -> dict[s
             if driver not in DRIVERS:
                 n.fail("driver", f"unknown driver {driver!r} (known: {', '.join(DRIVERS)})")
             robot = RobotSpec(driver, dict(n.get("options", dict, {})))
+            problem = check_options(driver, robot.options)
+            if problem:
+                n.fail(f"options.{problem[0]}" if problem[0] else "options", problem[1])
         else:
             for key in ("driver", "options"):
                 if key in n.data:

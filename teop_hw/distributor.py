@@ -47,14 +47,22 @@ log = logging.getLogger(__name__)
 # -- Algorithm 1: packing ---------------------------------------------------------------------
 
 
-def group_shared(seq: Sequence[str], tasks: Mapping[str, Task]) -> list[list[str]]:
-    """Split a sequence into agent groups: tasks that share resources go together (case C)."""
+def group_shared(seq: Sequence[str], tasks: Mapping[str, Task],
+                 handoff: frozenset[str] = frozenset()) -> list[list[str]]:
+    """Split a sequence into agent groups: tasks that share resources go together (case C).
+
+    A hand-off spot shared only by two consecutive tasks (one ends there, the next starts
+    there) does not merge them: the ledger passes it from one agent to the next."""
     first: dict[str, int] = {}
     last: dict[str, int] = {}
+    uses: dict[str, list[int]] = {}
     for i, tid in enumerate(seq):
         for r in tasks[tid].resources:
-            first.setdefault(r, i)
-            last[r] = i
+            uses.setdefault(r, []).append(i)
+    for r, idx in uses.items():
+        if r in handoff and len(idx) == 2 and idx[1] == idx[0] + 1:
+            continue
+        first[r], last[r] = idx[0], idx[-1]
     # Each shared resource spans [first, last]; merge overlapping spans.
     reach = list(range(len(seq)))
     for r in first:
@@ -72,11 +80,12 @@ def group_shared(seq: Sequence[str], tasks: Mapping[str, Task]) -> list[list[str
     return groups
 
 
-def pack_job(job: Job, tasks: Mapping[str, Task], site_prefix: str, epoch: int = 0) -> list[MobileAgent]:
+def pack_job(job: Job, tasks: Mapping[str, Task], site_prefix: str, epoch: int = 0,
+             handoff: frozenset[str] = frozenset()) -> list[MobileAgent]:
     """Algorithm 1: pack a job into mobile agents (cases A, B and C), in release order."""
     agents: list[MobileAgent] = []
     for s, seq in enumerate(job.sequences):
-        groups = group_shared(seq, tasks)
+        groups = group_shared(seq, tasks, handoff)
         for g, group in enumerate(groups):
             serves = FREE if g == 0 else RobotState(job.id, s, group[0])
             sets = FREE if g == len(groups) - 1 else RobotState(job.id, s, groups[g + 1][0])
@@ -106,6 +115,10 @@ class ResourceLedger:
             raise RuntimeError(f"resources {taken} already held by {[self._holder[r] for r in taken]}")
         for r in resources:
             self._holder[r] = agent_id
+
+    def release_one(self, agent_id: str, resource: str) -> None:
+        if self._holder.get(resource) == agent_id:
+            del self._holder[resource]
 
     def release(self, agent_id: str) -> list[str]:
         freed = [r for r, a in self._holder.items() if a == agent_id]
@@ -144,12 +157,14 @@ class JobDistributor:
         self._tasks: set[asyncio.Task] = set()
         self._idle = asyncio.Event()
         self._idle.set()
+        self._handoff = frozenset(r.id for r in site.resources.values() if r.handoff)
 
     async def start(self) -> None:
         t = self.transport
         t.serve(t.key("jdist", "inbox"), self._on_return)
         t.serve(t.key("jdist", "submit"), self._on_submit)
         t.serve(t.key("jdist", "status"), self._on_status)
+        t.serve(t.key("jdist", "release"), self._on_release)
         t.watch_tokens(t.key("alive", "robot", "*"), self._on_robot_token)
 
     async def stop(self) -> None:
@@ -176,7 +191,7 @@ class JobDistributor:
         for job in jobs:
             if job.id in self._jobs:
                 raise ConfigError("<submit>", f"jobs.{job.id}", "a job with this id was already submitted")
-            agents = pack_job(job, self.site.tasks, self.site.prefix)
+            agents = pack_job(job, self.site.tasks, self.site.prefix, handoff=self._handoff)
             self._jobs[job.id] = _JobState(job, {a.id: a for a in agents})
             self.events.emit("job_submitted", job=job.id, tasks=job.tasks,
                              sequences=[list(s) for s in job.sequences])
@@ -281,6 +296,28 @@ class JobDistributor:
         if agent.id not in js.out:
             raise AgentRejected(f"agent {agent.id!r} is not out")
         self.relinquish(agent)
+        return b"ack"
+
+    async def _on_release(self, payload: bytes, _key: str) -> bytes:
+        """A resident agent relinquishes hand-off resources its robot has left (mid-task)."""
+        try:
+            d = json.loads(payload)
+            agent_id, epoch, robot = str(d["agent"]), int(d["epoch"]), str(d["robot"])
+            wanted = [str(r) for r in d["resources"]]
+        except (ValueError, KeyError, TypeError):
+            raise AgentRejected("malformed release") from None
+        job = agent_id.split(":", 1)[0]
+        js = self._jobs.get(job)
+        if js is None or agent_id not in js.out or js.agents[agent_id].epoch != epoch:
+            if js is not None and agent_id in js.returned:
+                return b"ack"
+            raise AgentRejected(f"agent {agent_id!r} is not out")
+        freed = [r for r in wanted if self.ledger.holder(r) == agent_id]
+        for r in freed:
+            self.ledger.release_one(agent_id, r)
+        if freed:
+            self.events.emit("resource_released", agent=agent_id, job=job, robot=robot, resources=freed)
+            self._try_release()
         return b"ack"
 
     def relinquish(self, agent: MobileAgent) -> None:

@@ -199,25 +199,50 @@ class Host:
 
     async def commence_execution(self, agent: MobileAgent) -> dict[str, Any]:
         assert self.driver is not None and self.resident is agent
+        params = self.node.robot.options if self.node.robot else {}
+
+        async def release(resources: list[str]) -> None:
+            await self._release(agent, resources)
+
         for i, task in enumerate(agent.tasks):
             fields = dict(robot=self.node_id, job=agent.job, task=task.task, agent=agent.id,
                           resources=list(task.resources), seq=agent.seq)
-            self.events.emit("task_start", **fields)
+            self.events.emit("task_start", **fields, **self._robot_clock())
             try:
                 result = await run_program(task.program, self.driver, duration_s=task.duration_s,
-                                           time_scale=self.time_scale)
+                                           time_scale=self.time_scale, params=params, release=release)
             except TeopError as exc:
-                self.events.emit("task_end", **fields, ok=False, reason=str(exc))
+                self.events.emit("task_end", **fields, ok=False, reason=str(exc), **self._robot_clock())
                 return {"ok": False, "robot": self.node_id, "task": task.task, "reason": str(exc)}
             except Exception as exc:  # a driver bug: the task failed, the host goes on
                 log.exception("task %s on %s", task.task, self.node_id)
                 reason = f"robot {self.node_id}: {type(exc).__name__}: {exc}"
                 self.events.emit("task_end", **fields, ok=False, reason=reason)
                 return {"ok": False, "robot": self.node_id, "task": task.task, "reason": reason}
-            self.events.emit("task_end", **fields, ok=True, seconds=result["seconds"])
+            self.events.emit("task_end", **fields, ok=True, seconds=result["seconds"], **self._robot_clock())
             if i + 1 < len(agent.tasks):
                 self.state = RobotState(agent.job, agent.seq, agent.tasks[i + 1].task)
         return {"ok": True, "robot": self.node_id}
+
+    def _robot_clock(self) -> dict[str, float]:
+        clock = getattr(self.driver, "clock_s", None)
+        return {"robot_time_s": round(clock(), 4)} if clock else {}
+
+    async def _release(self, agent: MobileAgent, resources: list[str]) -> None:
+        """Relinquish hand-off resources mid-task; the robot waits until J_Dist has them."""
+        payload = json.dumps({"agent": agent.id, "epoch": agent.epoch, "robot": self.node_id,
+                              "resources": resources}).encode()
+        delay = 0.05
+        while True:
+            try:
+                await self.transport.request(self.transport.key("jdist", "release"), payload,
+                                             timeout=self.site.migration.ack_timeout_s)
+                return
+            except MigrationError as exc:
+                if "refused" in exc.reason:
+                    raise DriverError(self.node_id, f"release of {resources} refused: {exc.reason}") from None
+                await asyncio.sleep(delay)
+                delay = min(2.0, delay * 2)
 
     def update_state(self, agent: MobileAgent, outcome: Mapping[str, Any]) -> None:
         self.state = agent.sets if outcome.get("ok") and agent.job not in self._cancelled else FREE

@@ -25,8 +25,25 @@ class NodeKind(enum.StrEnum):
 
 @dataclass(frozen=True)
 class Resource:
+    """A shared resource. A ``handoff`` resource is a spot where one task of a sequence
+    ends and the next begins: it passes from the one to the other (never merging them into
+    one agent), and the next task releases it once the robot has left."""
+
     id: str
     description: str = ""
+    handoff: bool = False
+
+
+@dataclass(frozen=True)
+class WorldSpec:
+    """The simulated warehouse (pymunk) the site's ``sim`` robots live in."""
+
+    layout: str = "paper-testbed"
+    seed: int = 0
+    noise: float = 0.0
+    physics_hz: int = 100
+    items: int = 4
+    charger: bool = True
 
 
 @dataclass(frozen=True)
@@ -109,6 +126,7 @@ class Site:
     distributor_neighbours: tuple[str, ...]
     time_scale: float = 1.0
     migration: MigrationSpec = MigrationSpec()
+    world: WorldSpec | None = None
 
     @property
     def robot_nodes(self) -> list[NodeSpec]:

@@ -1,24 +1,32 @@
 """Task programs as data: a small declarative step language run by hosts.
 
-Agents carry programs as JSON lists of steps (``{"op": "sort"}``); a host validates and runs
-them against its robot through the driver interface. Nothing received over the network is
-ever executed as code: an unknown op or a bad argument is refused.
+Agents carry programs as JSON lists of steps (``{"op": "follow_line", "until": "green"}``);
+a host validates them and runs them against its robot through the driver interface.
+Nothing received over the network is ever executed as code: an unknown op or a bad
+argument is refused, at site load and again when an agent arrives.
 
-Ops of this module (the paper's emulation tasks, Section 7.1):
+=============  =====================================================================
+op             arguments (defaults)
+=============  =====================================================================
+sort, merge    soft compute tasks of the paper's emulation, on the node's data
+add, sub       ``value`` (1)
+div            ``value`` (2, non-zero)
+wait           ``seconds``
+drive          ``until`` = distance | colour | line | cm; ``distance_cm`` (stop when the
+               range ahead is at most this), ``colour`` and ``count`` (1), ``cm``;
+               ``speed_pct`` (40), ``reverse`` (false), ``timeout_s`` (60)
+turn           ``direction`` = left | right; ``angle_deg`` or ``until_line = true``;
+               ``speed_pct`` (25)
+follow_line    ``until`` (a colour), ``count`` (1), ``speed_pct`` (30), ``timeout_s``
+follow_wall    ``side`` = left | right, ``distance_cm``, ``until`` (a colour), ``count``,
+               ``speed_pct`` (35), ``timeout_s``
+claw           ``open`` (true or false)
+release        ``resources``: hand-off resources of this task the robot has now left
+=============  =====================================================================
 
-=========  ===============================  =============================================
-op         arguments                        meaning
-=========  ===============================  =============================================
-sort       none                             sort the node's data
-merge      none                             merge the two sorted halves of the data
-add        ``value`` (number, default 1)    add a constant to every element
-sub        ``value`` (number, default 1)    subtract a constant
-div        ``value`` (non-zero, default 2)  divide by a constant
-wait       ``seconds`` (>= 0)               stand still for that long (scaled)
-=========  ===============================  =============================================
-
-A task's nominal duration is shared evenly by its compute steps (sort .. div); the timed
-robot pads each to its share, so a task lasts its nominal duration times the time scale.
+``count`` may name a robot option (``count = "$bay_count"``): each robot fills in its own.
+A task's nominal duration is shared evenly by its compute steps (sort .. div); motion steps
+take the time the robot takes.
 """
 
 from __future__ import annotations
@@ -26,14 +34,20 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Callable, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Awaitable, Callable, Mapping, Sequence
 
+from drivers.base import Colour
+
+from . import behaviours
+from .errors import DriverError
 from .model import Step
 
 if TYPE_CHECKING:
     from drivers.base import RobotDriver
 
 COMPUTE_OPS = ("sort", "merge", "add", "sub", "div")
+MOTION_OPS = ("drive", "turn", "follow_line", "follow_wall", "claw")
+COLOURS = tuple(c.value for c in Colour if c is not Colour.NONE)
 
 
 @dataclass(frozen=True)
@@ -41,17 +55,44 @@ class ArgSpec:
     kind: type | tuple[type, ...]
     required: bool = False
     check: Callable[[Any], str | None] | None = None
+    choices: tuple[str, ...] = ()
 
 
 def _non_negative(v: Any) -> str | None:
     return None if v >= 0 else "must be >= 0"
 
 
+def _positive(v: Any) -> str | None:
+    return None if v > 0 else "must be > 0"
+
+
 def _non_zero(v: Any) -> str | None:
     return None if v != 0 else "must not be 0"
 
 
+def _pct(v: Any) -> str | None:
+    return None if 0 < v <= 100 else "must be in (0, 100]"
+
+
+def _angle(v: Any) -> str | None:
+    return None if 0 < v <= 360 else "must be in (0, 360]"
+
+
+def _count(v: Any) -> str | None:
+    if isinstance(v, str):
+        return None if v.startswith("$") and len(v) > 1 else "must be a number or \"$option\""
+    return None if v >= 1 else "must be >= 1"
+
+
+def _ids(v: Any) -> str | None:
+    return None if v and all(isinstance(x, str) for x in v) else "must be a non-empty list of ids"
+
+
 _NUMBER = (int, float)
+_SPEED = ArgSpec(_NUMBER, check=_pct)
+_TIMEOUT = ArgSpec(_NUMBER, check=_positive)
+_COUNT = ArgSpec((int, str), check=_count)
+_COLOUR = ArgSpec(str, choices=COLOURS)
 OPS: dict[str, dict[str, ArgSpec]] = {
     "sort": {},
     "merge": {},
@@ -59,7 +100,24 @@ OPS: dict[str, dict[str, ArgSpec]] = {
     "sub": {"value": ArgSpec(_NUMBER)},
     "div": {"value": ArgSpec(_NUMBER, check=_non_zero)},
     "wait": {"seconds": ArgSpec(_NUMBER, required=True, check=_non_negative)},
+    "drive": {"until": ArgSpec(str, required=True, choices=("distance", "colour", "line", "cm")),
+              "distance_cm": ArgSpec(_NUMBER, check=_positive), "colour": _COLOUR,
+              "count": _COUNT, "cm": ArgSpec(_NUMBER, check=_positive), "speed_pct": _SPEED,
+              "reverse": ArgSpec(bool), "timeout_s": _TIMEOUT},
+    "turn": {"direction": ArgSpec(str, required=True, choices=("left", "right")),
+             "angle_deg": ArgSpec(_NUMBER, check=_angle), "until_line": ArgSpec(bool),
+             "speed_pct": _SPEED, "timeout_s": _TIMEOUT},
+    "follow_line": {"until": ArgSpec(str, required=True, choices=COLOURS), "count": _COUNT,
+                    "speed_pct": _SPEED, "timeout_s": _TIMEOUT},
+    "follow_wall": {"side": ArgSpec(str, required=True, choices=("left", "right")),
+                    "distance_cm": ArgSpec(_NUMBER, required=True, check=_positive),
+                    "until": ArgSpec(str, required=True, choices=COLOURS), "count": _COUNT,
+                    "speed_pct": _SPEED, "timeout_s": _TIMEOUT},
+    "claw": {"open": ArgSpec(bool, required=True)},
+    "release": {"resources": ArgSpec(list, required=True, check=_ids)},
 }
+# An argument a step needs, given another argument's value.
+_NEEDS = {("drive", "distance"): "distance_cm", ("drive", "colour"): "colour", ("drive", "cm"): "cm"}
 
 
 def parse_step(data: Any) -> tuple[Step | None, str, str]:
@@ -81,15 +139,23 @@ def parse_step(data: Any) -> tuple[Step | None, str, str]:
             known = ", ".join(sorted(spec)) or "none"
             return None, name, f"unknown argument of {op!r} (arguments: {known})"
         arg = spec[name]
-        if isinstance(value, bool) or not isinstance(value, arg.kind):
+        kinds = arg.kind if isinstance(arg.kind, tuple) else (arg.kind,)
+        if isinstance(value, bool) != (bool in kinds) or not isinstance(value, arg.kind):
             return None, name, f"wrong type {type(value).__name__}"
         if isinstance(value, float) and not math.isfinite(value):
             return None, name, f"must be a finite number, got {value}"
+        if arg.choices and value not in arg.choices:
+            return None, name, f"{value!r} is not one of {', '.join(arg.choices)}"
         if arg.check and (reason := arg.check(value)):
             return None, name, reason
     for name, arg in spec.items():
         if arg.required and name not in data:
             return None, name, f"required by {op!r}"
+    need = _NEEDS.get((op, data.get("until")))
+    if need and need not in data:
+        return None, need, f"required by {op!r} until {data['until']!r}"
+    if op == "turn" and ("angle_deg" in data) == bool(data.get("until_line")):
+        return None, "angle_deg", "a turn needs either angle_deg or until_line = true"
     return Step.from_json(data), "", ""
 
 
@@ -107,22 +173,65 @@ def parse_program(data: Any) -> tuple[tuple[Step, ...] | None, str, str]:
 
 
 def step_plan(program: Sequence[Step], duration_s: float) -> list[tuple[Step, float]]:
-    """Each step with the (unscaled) seconds it should last."""
+    """Each step with the (unscaled) seconds it should last (0 for motion steps)."""
     waits = sum(float(s.arg("seconds", 0)) for s in program if s.op == "wait")
     n_compute = sum(1 for s in program if s.op in COMPUTE_OPS)
     share = max(0.0, duration_s - waits) / n_compute if n_compute else 0.0
-    return [(s, float(s.arg("seconds", 0)) if s.op == "wait" else share) for s in program]
+    return [(s, float(s.arg("seconds", 0)) if s.op == "wait" else share if s.op in COMPUTE_OPS else 0.0)
+            for s in program]
+
+
+def resolve(value: Any, params: Mapping[str, Any], robot: str) -> Any:
+    """Fill in a ``"$option"`` reference from the robot's options."""
+    if isinstance(value, str) and value.startswith("$"):
+        name = value[1:]
+        if name not in params:
+            raise DriverError(robot, f"program needs robot option {name!r}")
+        return params[name]
+    return value
+
+
+Releaser = Callable[[list[str]], Awaitable[None]]
 
 
 async def run_program(
-    program: Sequence[Step], driver: "RobotDriver", *, duration_s: float, time_scale: float
+    program: Sequence[Step], driver: "RobotDriver", *, duration_s: float, time_scale: float,
+    params: Mapping[str, Any] | None = None, release: Releaser | None = None,
 ) -> dict[str, Any]:
     """Run a validated program on ``driver``; returns a small result record."""
+    params = params or {}
+    scale = 1.0 if driver.own_clock else time_scale
     started = time.monotonic()
     for step, seconds in step_plan(program, duration_s):
-        scaled = seconds * time_scale
+        a = dict(step.args)
+        count = int(resolve(a.get("count", 1), params, driver.robot_id))
         if step.op == "wait":
-            await driver.hold(scaled)
-        else:
-            await driver.compute(step.op, dict(step.args), scaled)
+            await driver.hold(seconds * scale)
+        elif step.op in COMPUTE_OPS:
+            await driver.compute(step.op, a, seconds * scale)
+        elif step.op == "drive":
+            await behaviours.drive(driver, until=a["until"], distance_cm=a.get("distance_cm"),
+                                   colour=Colour(a["colour"]) if "colour" in a else None, count=count,
+                                   cm=a.get("cm"), speed_pct=a.get("speed_pct", 40),
+                                   reverse=a.get("reverse", False), timeout_s=a.get("timeout_s", 60))
+        elif step.op == "turn":
+            await behaviours.turn(driver, direction=a["direction"], angle_deg=a.get("angle_deg"),
+                                  until_line=a.get("until_line", False),
+                                  speed_pct=a.get("speed_pct", 25), timeout_s=a.get("timeout_s", 30))
+        elif step.op == "follow_line":
+            await behaviours.follow_line(driver, colour=Colour(a["until"]), count=count,
+                                         speed_pct=a.get("speed_pct", 30),
+                                         timeout_s=a.get("timeout_s", 120))
+        elif step.op == "follow_wall":
+            await behaviours.follow_wall(driver, side=a["side"], distance_cm=a["distance_cm"],
+                                         colour=Colour(a["until"]), count=count,
+                                         speed_pct=a.get("speed_pct", 35),
+                                         timeout_s=a.get("timeout_s", 120))
+        elif step.op == "claw":
+            await driver.set_claw(open_claw=a["open"])
+        elif step.op == "release":
+            if release is not None:
+                await release(list(a["resources"]))
+        else:  # parse_step admits only the ops above
+            raise DriverError(driver.robot_id, f"cannot run op {step.op!r}")
     return {"seconds": round(time.monotonic() - started, 6)}

@@ -23,12 +23,12 @@ from typing import Any, Callable, Sequence
 
 import zenoh
 
-from drivers import make_driver
+from drivers import NEEDS_WORLD, make_driver
 
 from .checker import Report, check_records
 from .distributor import JobDistributor
 from .errors import ConfigError, RunError, TeopError, TransportError
-from .events import EventLog
+from .events import EventLog, EventSink
 from .host import Host
 from .model import Job, NodeKind, Site
 from .transport import Transport, open_session
@@ -62,6 +62,7 @@ class RunResult:
     worker_peak_mb: list[float]
     records: list[dict[str, Any]] = field(repr=False, default_factory=list)
     report: Report | None = None
+    world: dict[str, Any] | None = None
 
     @property
     def makespan_s(self) -> float:
@@ -70,8 +71,20 @@ class RunResult:
         return (max(ends) - min(starts)) if starts and ends else 0.0
 
 
+def build_world(site: Site):
+    """The site's simulated world, or None when it has none."""
+    if site.world is None:
+        return None
+    from sim_backend.layout import LAYOUTS
+    from sim_backend.world import World
+
+    w = site.world
+    return World(LAYOUTS[w.layout](), seed=w.seed, noise=w.noise, physics_hz=w.physics_hz,
+                 items=w.items, charger=w.charger)
+
+
 async def start_hosts(site: Site, node_ids: Sequence[str], connect: Sequence[str], *,
-                      time_scale: float) -> list[tuple[Host, Transport]]:
+                      time_scale: float, world=None) -> list[tuple[Host, Transport]]:
     """Open one session per node and start its host (robots connect their drivers)."""
     started: list[tuple[Host, Transport]] = []
     try:
@@ -80,7 +93,7 @@ async def start_hosts(site: Site, node_ids: Sequence[str], connect: Sequence[str
             transport = await Transport.open(site.prefix, connect=connect)
             driver = None
             if node.kind is NodeKind.ROBOT and node.robot is not None:
-                driver = make_driver(node.robot.driver, nid, node.robot.options)
+                driver = make_driver(node.robot.driver, nid, node.robot.options, world=world)
             host = Host(site, node, transport, driver=driver, time_scale=time_scale)
             started.append((host, transport))
             await host.start()
@@ -121,8 +134,11 @@ class SiteRun:
     """An embedded site: router, event log, distributor and hosts, as one context."""
 
     def __init__(self, site: Site, *, events_path: Path | None, time_scale: float = 1.0,
-                 processes: int = 1) -> None:
+                 processes: int = 1, snapshot: tuple[Path, float] | None = None) -> None:
         self.site = site
+        self.world = build_world(site)
+        self.snapshot = snapshot
+        self._world_tasks: list[asyncio.Task] = []
         self.events_path = events_path
         self.time_scale = time_scale
         self.processes = processes
@@ -161,12 +177,33 @@ class SiteRun:
         log_t.watch_tokens(log_t.key("alive", "node", "*"), self._on_node_token)
         self.distributor = JobDistributor(self.site, await self._open())
         await self.distributor.start()
+        if self.world is not None:
+            sink = EventSink(log_t, "world")
+            self.world.on_breach = lambda rec: sink.emit(rec["kind"], **{k: v for k, v in rec.items() if k != "kind"})
+            self._world_tasks.append(asyncio.ensure_future(self.world.run(self.time_scale)))
+            if self.snapshot:
+                self._world_tasks.append(asyncio.ensure_future(self._snapshot(*self.snapshot)))
         if self.processes <= 1:
             self._hosts = await start_hosts(self.site, list(self.site.nodes), [self.endpoint],
-                                            time_scale=self.time_scale)
+                                            time_scale=self.time_scale, world=self.world)
         else:
+            if any(n.robot.driver in NEEDS_WORLD for n in self.site.robot_nodes):
+                raise RunError("simulated robots share one physics world: run them with --processes 1")
             self._spawn_workers()
         await self._wait_hosts_up(timeout=30.0 + 0.2 * len(self.site.nodes))
+
+    def raise_if_world_died(self) -> None:
+        for task in self._world_tasks:
+            if task.done() and not task.cancelled() and task.exception() is not None:
+                exc = task.exception()
+                raise RunError(f"the simulated world stopped: {type(exc).__name__}: {exc}") from exc
+
+    async def _snapshot(self, path: Path, at_s: float) -> None:
+        from sim_backend.render import render_png
+
+        while self.world.sim_time_s < at_s:
+            await self.world.wait_ticks(10)
+        await asyncio.to_thread(render_png, self.world, path)
 
     def _on_node_token(self, key: str, alive: bool) -> None:
         node = key.rsplit("/", 1)[-1]
@@ -225,6 +262,9 @@ class SiteRun:
             await self.distributor.stop()
         await stop_hosts(self._hosts)
         self._hosts = []
+        for task in self._world_tasks:
+            task.cancel()
+        self._world_tasks = []
         for w in self._workers:
             try:
                 await asyncio.to_thread(w.wait, 10)
@@ -270,7 +310,8 @@ class Progress:
 
 async def run_site(site: Site, *, events_path: Path | None, time_scale: float = 1.0,
                    processes: int = 1, timeout_s: float | None = None,
-                   progress: bool = False, jobs: Sequence[Job] | None = None) -> RunResult:
+                   progress: bool = False, jobs: Sequence[Job] | None = None,
+                   snapshot: tuple[Path, float] | None = None) -> RunResult:
     """Run ``site`` with its jobs (or ``jobs``) to the end; returns what happened."""
     jobs = list(site.jobs if jobs is None else jobs)
     if not jobs:
@@ -279,7 +320,7 @@ async def run_site(site: Site, *, events_path: Path | None, time_scale: float = 
         timeout_s = 60.0 + 3.0 * nominal_work_s(site, jobs) * time_scale
     wall0, cpu0 = time.monotonic(), _cpu_s()
     async with SiteRun(site, events_path=events_path, time_scale=time_scale,
-                       processes=processes) as run:
+                       processes=processes, snapshot=snapshot) as run:
         assert run.log and run.distributor
         bar = Progress(len(jobs), sum(len(j.tasks) for j in jobs)) if progress else None
         ids = set(run.distributor.submit(jobs))
@@ -287,6 +328,7 @@ async def run_site(site: Site, *, events_path: Path | None, time_scale: float = 
         while not await run.log.wait_finished(ids, timeout=0.5):
             if bar:
                 bar.show(run.log)
+            run.raise_if_world_died()
             if time.monotonic() > deadline:
                 for jid in run.distributor.unfinished():
                     run.distributor.fail_job(jid, f"run timed out after {timeout_s:.0f} s")
@@ -297,12 +339,21 @@ async def run_site(site: Site, *, events_path: Path | None, time_scale: float = 
             bar.show(run.log, final=True)
         records = list(run.log.records)
         finished = dict(run.log.finished)
+        world = None
+        if run.world is not None:
+            world = {"sim_time_s": round(run.world.sim_time_s, 2),
+                     "items_packed": run.world.items_in_packaging(),
+                     "breaches": list(run.world.breaches),
+                     "robots": {n: {"pose": [round(v, 1) for v in r.pose],
+                                    "battery_mv": round(r.battery_mv), "zones": run.world.zone_of(n)}
+                                for n, r in run.world.robots.items()}}
     workers_mb = run.worker_peak_mb
     wall = time.monotonic() - wall0
     done = [j for j, r in finished.items() if r["kind"] == "job_done"]
     failed = {j: r.get("reason", "") for j, r in finished.items() if r["kind"] == "job_failed"}
     return RunResult(site.name, events_path, sorted(ids), sorted(done), failed, wall,
-                     _cpu_s() - cpu0, _peak_rss_mb(), workers_mb, records, check_records(records))
+                     _cpu_s() - cpu0, _peak_rss_mb(), workers_mb, records, check_records(records),
+                     world)
 
 
 def _cpu_s() -> float:

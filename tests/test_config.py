@@ -304,7 +304,7 @@ def test_resource_without_id(write):
 
 def test_resource_unknown_key(write):
     expect_error(write(resources='[[resources]]\nid = "psi1"\nkind = "rack"\n'),
-                 "resources[0].kind", "unknown key")
+                 "resources.psi1.kind", "unknown key")
 
 
 def test_resources_not_array_of_tables(write):
@@ -812,14 +812,14 @@ def test_site_without_jobs_loads(write):
 
 def test_site_options_load(write):
     site_t = '[site]\nname = "lab-2"\nprefix = "lab/two"\ntime_scale = 0.5\ndescription = "x"\n'
-    nodes = (node("R1", "robot", '["P1"]', extra='options = { device = "/dev/null", speed = 3 }')
+    nodes = (node("R1", "robot", '["P1"]', extra='options = { seed = "a", data_size = 3 }')
              + node("P1", "resource", '["R1"]', extra='resource = "psi1"'))
     progs = task("T1", program='["sort", { op = "add", value = 2 }, { op = "wait", seconds = 0 },'
                                ' { op = "div", value = -1.5 }]', duration="2")
     site = load_site(write(site=site_t, nodes=nodes, tasks=progs,
                            extra="[migration]\nack_timeout_s = 3\n"))
     assert (site.name, site.prefix, site.time_scale) == ("lab-2", "lab/two", 0.5)
-    assert site.nodes["R1"].robot.options == {"device": "/dev/null", "speed": 3}
+    assert site.nodes["R1"].robot.options == {"seed": "a", "data_size": 3}
     assert site.nodes["P1"].resource == "psi1"
     assert site.migration.ack_timeout_s == 3.0
     t1 = site.tasks["T1"]
@@ -965,3 +965,16 @@ def test_count_has_an_upper_bound(write):
 def test_infinite_duration_rejected(write):
     expect_error(write(tasks='[[tasks]]\nid = "T1"\nresources = ["psi1"]\nduration_s = inf\n'
                              'program = [{ op = "sort" }]\n'), "tasks.T1.duration_s", "finite")
+
+
+def test_unknown_driver_option_rejected(write):
+    nodes = node("R1", "robot", '["X1"]', extra='options = { speed = 3 }') + node("X1", "relay", '["R1"]')
+    expect_error(write(nodes=nodes), "nodes.R1.options.speed", "unknown option")
+
+
+def test_sim_robot_needs_a_world_and_a_free_slot(write):
+    sim = node("R1", "robot", '["R2"]', extra='driver = "sim"\noptions = { slot = 1 }')
+    sim2 = node("R2", "robot", '["R1"]', extra='driver = "sim"\noptions = { slot = 1 }')
+    expect_error(write(nodes=sim + sim2), "nodes.R1.driver", "[world]")
+    expect_error(write(nodes=sim + sim2, extra="[world]\nseed = 1\n"), "nodes.R2.options.slot",
+                 "already R1")

@@ -1,0 +1,124 @@
+"""The floor plan of the paper's test bed (Section 7.2, Fig. 5a), in centimetres.
+
+    y
+  300 +---------------------------------------------------------------+
+      |                 north wall (followed in T3)                   |
+      |            rack  | green    wall_zone   blue  red  packaging  |
+  222 |         (item) G |                                  | (items) |
+      |             line_zone                               |         |
+  150 |            |  blue (T2 leaves the hand-off spot)    | return  |
+  140 |=== wall ===|  spot_line                      blue --+ line    |
+      |  bay_exit  |<- T1 turns right to the line           |         |
+   55 |  ^  ^  ^  ^                                          |         |
+      |  1  2  3  4   bay slots (yellow)                    /          |
+   12 |--b--b--b--b----Y--- return line into the bay -----'            |
+    0 +---------------------------------------------------------------+ x
+      0          170 200                         315 325             400
+
+Zones are the shared resources; ``handoff`` zones are where one task ends and the next
+begins (the next task releases them once the robot has left, at a blue marker).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from drivers.base import Colour
+
+Rect = tuple[float, float, float, float]  # x0, y0, x1, y1
+Point = tuple[float, float]
+
+
+@dataclass(frozen=True)
+class Layout:
+    name: str
+    width_cm: float
+    height_cm: float
+    walls: tuple[tuple[Point, Point], ...]
+    lines: tuple[tuple[Point, ...], ...]
+    line_width_cm: float
+    markers: tuple[tuple[Colour, Rect], ...]
+    zones: dict[str, Rect]
+    handoff_zones: frozenset[str]
+    bay: Rect
+    slots: tuple[tuple[float, float, float], ...]  # x, y, heading_deg
+    rack_cm: Point
+    packaging: Rect
+    charger: Rect
+    colours: frozenset[Colour] = field(default=frozenset())
+
+
+def _arc(cx: float, cy: float, r: float, a0: float, a1: float, n: int = 9) -> list[Point]:
+    return [(cx + r * math.cos(math.radians(a0 + (a1 - a0) * i / n)),
+             cy + r * math.sin(math.radians(a0 + (a1 - a0) * i / n))) for i in range(n + 1)]
+
+
+def paper_testbed() -> Layout:
+    slots_x = (25.0, 60.0, 95.0, 130.0)
+    w, h = 400.0, 300.0
+    walls = (((0, 0), (w, 0)), ((w, 0), (w, h)), ((w, h), (0, h)), ((0, h), (0, 0)),
+             ((0, 140), (170, 140)))  # the wall ahead of the bay
+    line_to_rack = ((200.0, 100.0), (200.0, 234.0))
+    return_line = tuple([(325.0, 200.0), (325.0, 42.0)] + _arc(295, 42, 30, 0, -90)[1:] + [(10.0, 12.0)])
+    markers: list[tuple[Colour, Rect]] = [
+        (Colour.BLUE, (190, 158, 210, 164)),     # T2 has left spot_line
+        (Colour.GREEN, (185, 234, 215, 242)),    # the smart rack
+        (Colour.BLUE, (245, 200, 251, 298)),     # T3 has left the rack
+        (Colour.RED, (330, 200, 336, 298)),      # the packaging zone
+        (Colour.BLUE, (315, 185, 335, 191)),     # T4 has left the packaging zone
+        (Colour.YELLOW, (172, 2, 178, 22)),      # entrance of the bay
+    ]
+    for x in slots_x:
+        markers.append((Colour.BLUE, (x - 8, 2, x - 5, 22)))     # turn here for this slot
+        markers.append((Colour.YELLOW, (x - 8, 40, x + 8, 44)))  # the slot itself
+    zones = {
+        "bay_exit": (0, 55, 170, 140),
+        "spot_line": (170, 90, 235, 150),
+        "line_zone": (170, 150, 235, 222),
+        "rack": (170, 222, 235, 300),
+        "wall_zone": (235, 200, 315, 300),
+        "packaging_zone": (315, 200, 400, 300),
+        "return_line": (300, 22, 400, 200),
+        "bay_entry": (0, 0, 400, 22),
+    }
+    return Layout(
+        name="paper-testbed", width_cm=w, height_cm=h, walls=walls,
+        lines=(line_to_rack, return_line), line_width_cm=2.0, markers=tuple(markers), zones=zones,
+        handoff_zones=frozenset({"spot_line", "rack", "packaging_zone"}),
+        bay=(0, 22, 170, 55), slots=tuple((x, 35.0, 90.0) for x in slots_x),
+        rack_cm=(200.0, 241.0), packaging=(315, 200, 400, 300), charger=(0, 22, 170, 55),
+        colours=frozenset({Colour.BLACK, Colour.WHITE} | {c for c, _ in markers}),
+    )
+
+
+LAYOUTS = {"paper-testbed": paper_testbed}
+
+
+def inside(rect: Rect, x: float, y: float) -> bool:
+    return rect[0] <= x <= rect[2] and rect[1] <= y <= rect[3]
+
+
+def dist_to_segment(p: Point, a: Point, b: Point) -> float:
+    ax, ay = a
+    bx, by = b
+    dx, dy = bx - ax, by - ay
+    L2 = dx * dx + dy * dy
+    t = 0.0 if L2 == 0 else max(0.0, min(1.0, ((p[0] - ax) * dx + (p[1] - ay) * dy) / L2))
+    return math.hypot(p[0] - (ax + t * dx), p[1] - (ay + t * dy))
+
+
+def floor_colour(layout: Layout, x: float, y: float) -> Colour:
+    for colour, rect in layout.markers:
+        if inside(rect, x, y):
+            return colour
+    half = layout.line_width_cm / 2
+    for line in layout.lines:
+        for a, b in zip(line, line[1:]):
+            if dist_to_segment((x, y), a, b) <= half:
+                return Colour.BLACK
+    return Colour.WHITE
+
+
+REFLECT = {Colour.BLACK: 8.0, Colour.WHITE: 72.0, Colour.YELLOW: 62.0, Colour.GREEN: 38.0,
+           Colour.RED: 45.0, Colour.BLUE: 30.0, Colour.NONE: 72.0}

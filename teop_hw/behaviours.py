@@ -1,0 +1,144 @@
+"""Closed-loop behaviours run by the host against a robot's live sensors.
+
+As the paper's PCs drove their NXT robots over Bluetooth, the host samples the sensors once
+a control period (``driver.control_tick()``) and sets the wheel speeds. Every behaviour has
+a timeout in robot time and fails with a DriverError naming the robot and what was missing.
+"""
+
+from __future__ import annotations
+
+import math
+
+from drivers.base import Colour, RobotDriver
+
+from .errors import DriverError
+
+
+class _Clock:
+    def __init__(self, driver: RobotDriver, timeout_s: float, what: str) -> None:
+        self.driver, self.left, self.what = driver, timeout_s, what
+
+    async def tick(self) -> None:
+        await self.driver.control_tick()
+        self.left -= self.driver.control_period_s
+        if self.left < 0:
+            await self.driver.stop()
+            raise DriverError(self.driver.robot_id, f"{self.what}: timed out")
+
+
+class _ColourCounter:
+    """Counts entries into a colour band (standing on one at the start does not count)."""
+
+    def __init__(self, colour: Colour, count: int, first: Colour) -> None:
+        self.colour, self.count, self.seen, self.prev = colour, count, 0, first
+
+    def update(self, now: Colour) -> bool:
+        if now == self.colour and self.prev != self.colour:
+            self.seen += 1
+        self.prev = now
+        return self.seen >= self.count
+
+
+def _cm_per_deg(driver: RobotDriver) -> float:
+    return math.pi * driver.wheel_diameter_cm / 360.0
+
+
+async def drive(driver: RobotDriver, *, until: str, distance_cm: float | None = None,
+                colour: Colour | None = None, count: int = 1, cm: float | None = None,
+                speed_pct: float = 40.0, reverse: bool = False, timeout_s: float = 60.0) -> None:
+    """Drive straight until the range ahead is below ``distance_cm``, a colour is seen
+    (``count`` times), a line is found, or ``cm`` have been travelled."""
+    clock = _Clock(driver, timeout_s, f"drive until {until}")
+    speed = -speed_pct if reverse else speed_pct
+    counter = _ColourCounter(colour, count, await driver.floor_colour()) if until == "colour" else None
+    start = await driver.wheel_odometry_deg() if until == "cm" else (0.0, 0.0)
+    try:
+        while True:
+            if until == "distance" and await driver.distance_cm() <= distance_cm:
+                return
+            if until == "line" and min(await driver.line_reflect_pct()) < 20.0:
+                return
+            if counter and counter.update(await driver.floor_colour()):
+                return
+            if until == "cm":
+                now = await driver.wheel_odometry_deg()
+                done = abs((now[0] - start[0]) + (now[1] - start[1])) / 2 * _cm_per_deg(driver)
+                left = cm - done
+                if left <= 0.05:
+                    return
+                speed = math.copysign(max(8.0, min(speed_pct, left * 12.0)), -1 if reverse else 1)
+            await driver.set_wheel_speeds(speed, speed)
+            await clock.tick()
+    finally:
+        await driver.stop()
+
+
+async def turn(driver: RobotDriver, *, direction: str, angle_deg: float | None = None,
+               until_line: bool = False, speed_pct: float = 25.0, timeout_s: float = 30.0) -> None:
+    """Turn on the spot by ``angle_deg`` (wheel odometry) or until a line sensor sees black."""
+    clock = _Clock(driver, timeout_s, f"turn {direction}")
+    sign = 1.0 if direction == "left" else -1.0
+    start = await driver.wheel_odometry_deg()
+    target_deg = 0.0
+    if angle_deg is not None:
+        wheel_cm = math.radians(angle_deg) * driver.track_cm / 2
+        target_deg = wheel_cm / _cm_per_deg(driver)
+    try:
+        while True:
+            now = await driver.wheel_odometry_deg()
+            turned = (abs(now[0] - start[0]) + abs(now[1] - start[1])) / 2
+            if angle_deg is not None:
+                left = target_deg - turned
+                if left <= 0.5:
+                    return
+                speed = max(6.0, min(speed_pct, left * 0.35))
+            else:
+                if turned > 20 and min(await driver.line_reflect_pct()) < 20.0:
+                    return
+                speed = speed_pct
+            await driver.set_wheel_speeds(-sign * speed, sign * speed)
+            await clock.tick()
+    finally:
+        await driver.stop()
+
+
+async def follow_line(driver: RobotDriver, *, colour: Colour, count: int = 1, speed_pct: float = 30.0,
+                      gain: float = 0.9, timeout_s: float = 120.0) -> None:
+    """Follow a black line between the two line sensors until ``colour`` is seen ``count`` times."""
+    clock = _Clock(driver, timeout_s, f"follow line until {colour}")
+    counter = _ColourCounter(colour, count, await driver.floor_colour())
+    try:
+        while not counter.update(await driver.floor_colour()):
+            left, right = await driver.line_reflect_pct()
+            err = (right - left) / 64.0  # > 0: the line is under the left sensor
+            turn_ = max(-1.0, min(1.0, gain * err))
+            await driver.set_wheel_speeds(speed_pct * (1 - turn_), speed_pct * (1 + turn_))
+            await clock.tick()
+    finally:
+        await driver.stop()
+
+
+async def follow_wall(driver: RobotDriver, *, side: str, distance_cm: float, colour: Colour,
+                      count: int = 1, speed_pct: float = 35.0, timeout_s: float = 120.0) -> None:
+    """Keep ``distance_cm`` to the wall on ``side`` until ``colour`` is seen ``count`` times.
+
+    The robot starts roughly parallel to the wall. Its heading relative to that start comes
+    from the wheel odometry; the side range is corrected by it (an angled ray reads long),
+    and the distance error sets a heading of at most 20 degrees towards or away from the
+    wall, which a proportional loop then holds."""
+    clock = _Clock(driver, timeout_s, f"follow wall until {colour}")
+    counter = _ColourCounter(colour, count, await driver.floor_colour())
+    sign = 1.0 if side == "left" else -1.0
+    k = _cm_per_deg(driver) / driver.track_cm
+    t0 = await driver.wheel_odometry_deg()
+    try:
+        while not counter.update(await driver.floor_colour()):
+            t = await driver.wheel_odometry_deg()
+            heading = ((t[1] - t0[1]) - (t[0] - t0[0])) * k  # radians, + is to the left
+            d = (await driver.side_distance_cm(side)) * math.cos(heading)
+            want = sign * max(-0.35, min(0.35, 0.03 * (d - distance_cm)))
+            turn_ = max(-0.3, min(0.3, 1.5 * (want - heading)))
+            await driver.set_wheel_speeds(speed_pct * (1 - turn_), speed_pct * (1 + turn_))
+            await clock.tick()
+    finally:
+        await driver.stop()
