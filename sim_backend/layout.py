@@ -11,12 +11,14 @@
       |  bay_exit  |<- T1 turns right to the line           |         |
    55 |  ^  ^  ^  ^                                          |         |
       |  1  2  3  4   bay slots (yellow)                    /          |
-   12 |--b--b--b--b----Y--- return line into the bay -----'            |
+   12 |--b--b--b--b------- return line into the bay --b-Y-'            |
     0 +---------------------------------------------------------------+ x
       0          170 200                         315 325             400
 
 Zones are the shared resources; ``handoff`` zones are where one task ends and the next
-begins (the next task releases them once the robot has left, at a blue marker).
+begins (the next task releases them once the robot has left, at a blue marker). The lane
+along the bay is split: ``bay_lane`` (east of x = 255, where T4 ends at the yellow start
+location) and ``bay_entry`` (towards the slots, where T5 parks the robot in its own slot).
 """
 
 from __future__ import annotations
@@ -62,30 +64,32 @@ def paper_testbed() -> Layout:
     line_to_rack = ((200.0, 100.0), (200.0, 234.0))
     return_line = tuple([(325.0, 200.0), (325.0, 42.0)] + _arc(295, 42, 30, 0, -90)[1:] + [(10.0, 12.0)])
     markers: list[tuple[Colour, Rect]] = [
-        (Colour.BLUE, (190, 158, 210, 164)),     # T2 has left spot_line
+        (Colour.BLUE, (190, 145, 210, 149)),     # T2 has left spot_line
         (Colour.GREEN, (185, 234, 215, 242)),    # the smart rack
         (Colour.BLUE, (245, 200, 251, 298)),     # T3 has left the rack
         (Colour.RED, (330, 200, 336, 298)),      # the packaging zone
         (Colour.BLUE, (315, 185, 335, 191)),     # T4 has left the packaging zone
-        (Colour.YELLOW, (172, 2, 178, 22)),      # entrance of the bay
+        (Colour.YELLOW, (262, 2, 268, 22)),      # entrance of the bay (the start location)
+        (Colour.BLUE, (245, 2, 248, 22)),        # parking robot has left the bay lane
     ]
     for x in slots_x:
         markers.append((Colour.BLUE, (x - 8, 2, x - 5, 22)))     # turn here for this slot
         markers.append((Colour.YELLOW, (x - 8, 40, x + 8, 44)))  # the slot itself
     zones = {
         "bay_exit": (0, 55, 170, 140),
-        "spot_line": (170, 90, 235, 150),
-        "line_zone": (170, 150, 235, 222),
+        "spot_line": (170, 100, 235, 139),
+        "line_zone": (170, 139, 235, 222),
         "rack": (170, 222, 235, 300),
         "wall_zone": (235, 200, 315, 300),
         "packaging_zone": (315, 200, 400, 300),
         "return_line": (300, 22, 400, 200),
-        "bay_entry": (0, 0, 400, 22),
+        "bay_lane": (255, 0, 400, 22),
+        "bay_entry": (0, 0, 255, 22),
     }
     return Layout(
         name="paper-testbed", width_cm=w, height_cm=h, walls=walls,
         lines=(line_to_rack, return_line), line_width_cm=2.0, markers=tuple(markers), zones=zones,
-        handoff_zones=frozenset({"spot_line", "rack", "packaging_zone"}),
+        handoff_zones=frozenset({"spot_line", "rack", "packaging_zone", "bay_lane"}),
         bay=(0, 22, 170, 55), slots=tuple((x, 35.0, 90.0) for x in slots_x),
         rack_cm=(200.0, 241.0), packaging=(315, 200, 400, 300), charger=(0, 22, 170, 55),
         colours=frozenset({Colour.BLACK, Colour.WHITE} | {c for c, _ in markers}),
