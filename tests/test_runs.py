@@ -111,7 +111,8 @@ async def test_a_neighbour_that_is_gone_makes_agents_pick_another():
     assert check_records(records).ok
 
 
-@pytest.mark.parametrize("config,scale", [("demo.toml", 0.05), ("paper-warehouse.toml", 0.01)])
+@pytest.mark.parametrize("config,scale", [("demo.toml", 0.04), ("paper-warehouse-timed.toml", 0.01),
+                                          ("emulation-100.toml", 0.02)])
 async def test_shipped_sites_run_clean(config, scale, tmp_path):
     site = load_site(CONFIGS / config)
     res = await run_site(site, events_path=tmp_path / "ev.jsonl", time_scale=scale)
@@ -120,8 +121,8 @@ async def test_shipped_sites_run_clean(config, scale, tmp_path):
 
 
 async def test_hosts_spread_over_worker_processes(tmp_path):
-    site = load_site(CONFIGS / "demo.toml")
-    res = await run_site(site, events_path=tmp_path / "ev.jsonl", time_scale=0.05, processes=3)
+    site = load_site(CONFIGS / "paper-warehouse-timed.toml")
+    res = await run_site(site, events_path=tmp_path / "ev.jsonl", time_scale=0.01, processes=3)
     assert len(res.done) == len(site.jobs) and res.report.ok, res.report.violations
     robots = {r["robot"] for r in kinds(res.records, "task_start")}
     assert len(robots) >= 2
@@ -131,10 +132,11 @@ async def test_hosts_spread_over_worker_processes(tmp_path):
 def test_cli_run_then_check(tmp_path):
     events = tmp_path / "demo.jsonl"
     out = subprocess.run([sys.executable, "-m", "teop_hw", "run", str(CONFIGS / "demo.toml"),
-                          "--headless", "--time-scale", "0.05", "--events", str(events)],
+                          "--headless", "--time-scale", "0.04", "--events", str(events)],
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert "check: ok" in out.stdout and "5/5 jobs done" in out.stdout
+    assert "items packed 6, physical breaches 0" in out.stdout
     chk = subprocess.run([sys.executable, "-m", "teop_hw", "check", str(events)],
                          capture_output=True, text=True, timeout=60)
     assert chk.returncode == 0 and "ok" in chk.stdout
@@ -162,3 +164,26 @@ async def test_pipeline_speedup_close_to_ideal(tmp_path):
     assert two["check"] == "ok"
     assert two["ratio_to_ideal"] > 0.93, two
     assert (tmp_path / "robots-1.jsonl").is_file() and (tmp_path / "robots-2.jsonl").is_file()
+
+
+def test_cli_refuses_sim_robots_across_processes():
+    out = subprocess.run([sys.executable, "-m", "teop_hw", "run", str(CONFIGS / "demo.toml"),
+                          "--headless", "--processes", "2"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 1 and "--processes 1" in out.stderr and "Traceback" not in out.stderr
+    assert out.stderr.strip().count("\n") == 0
+
+
+def test_cli_robots_option_and_snapshot(tmp_path):
+    png = tmp_path / "floor.png"
+    out = subprocess.run([sys.executable, "-m", "teop_hw", "run", str(CONFIGS / "paper-warehouse.toml"),
+                          "--headless", "--robots", "3", "--time-scale", "0.01", "--snapshot", str(png),
+                          "--snapshot-at", "30", "--events", str(tmp_path / "ev.jsonl")],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "items packed 4, physical breaches 0" in out.stdout and png.stat().st_size > 10_000
+    robots = {r["robot"] for r in map(__import__("json").loads, (tmp_path / "ev.jsonl").read_text().splitlines())
+              if r["kind"] == "task_start"}
+    assert robots == {"R1", "R2", "R3"}
+    bad = subprocess.run([sys.executable, "-m", "teop_hw", "run", str(CONFIGS / "paper-warehouse.toml"),
+                          "--headless", "--robots", "9"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "has 4 robots" in bad.stderr
