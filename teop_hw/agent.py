@@ -61,6 +61,8 @@ class MobileAgent:
     visits: dict[str, int] = field(default_factory=dict)
     misses: int = 0
     outcome: dict[str, Any] | None = None
+    plan: list[str] = field(default_factory=list)
+    plan_version: int = 0
 
     @property
     def resources(self) -> list[str]:
@@ -85,7 +87,8 @@ class MobileAgent:
             "tasks": [t.to_json() for t in self.tasks], "serves": self.serves.to_json(),
             "sets": self.sets.to_json(), "epoch": self.epoch, "mode": self.mode,
             "hop_seq": self.hop_seq, "hops": self.hops, "visits": self.visits,
-            "misses": self.misses, "outcome": self.outcome,
+            "misses": self.misses, "outcome": self.outcome, "plan": self.plan,
+            "plan_version": self.plan_version,
         }, separators=(",", ":")).encode()
 
     @classmethod
@@ -116,10 +119,11 @@ class MobileAgent:
             outcome = d.get("outcome")
             if outcome is not None and not isinstance(outcome, dict):
                 raise ValueError("outcome must be an object")
+            plan = [_s(t) for t in d.get("plan", [])]
             return cls(_s(d["id"]), site, _s(d["job"]), int(d["seq"]), tasks,
                        RobotState.from_json(d["serves"]), RobotState.from_json(d["sets"]),
                        int(d["epoch"]), mode, int(d["hop_seq"]), int(d["hops"]), visits,
-                       int(d["misses"]), outcome)
+                       int(d["misses"]), outcome, plan, int(d.get("plan_version", 0)))
         except AgentRejected:
             raise
         except (ValueError, KeyError, TypeError, AttributeError) as exc:
@@ -185,6 +189,8 @@ class AgentPlatform(Protocol):
 
     def job_cancelled(self, job: str) -> bool: ...
 
+    def recalled(self, agent_id: str) -> bool: ...
+
     def try_book(self, agent: MobileAgent) -> bool:
         """Atomically: the robot's state == agent.serves and it is free to run; make the
         agent resident. False on a non-robot node or a mismatch."""
@@ -206,9 +212,9 @@ async def run_agent(agent: MobileAgent, host: AgentPlatform, policy: MigrationPo
     """Algorithm 2, from the agent's arrival at ``host`` until it leaves it."""
     while True:
         agent.remember(host.node_id)
-        if host.job_cancelled(agent.job):
+        if host.job_cancelled(agent.job) or host.recalled(agent.id):
             agent.mode = RETURNING
-            agent.outcome = {"ok": False, "reason": "job cancelled", "cancelled": True}
+            agent.outcome = {"ok": False, "reason": "recalled by the distributor", "cancelled": True}
             await host.return_home(agent)
             return
         if host.try_book(agent):  # S_x == get_state(R_k): resident until the task is done

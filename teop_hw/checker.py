@@ -7,7 +7,8 @@ jobs' sequences in ``job_submitted``:
 2. one task at a time per robot;
 3. order: within a sequence of a job, task i+1 starts after task i ended, on the same robot;
 4. exactly once: every task of every done job ran once (a re-run after a fault is marked
-   ``rerun: true`` and follows a failed attempt);
+   ``rerun: true`` and follows a failed attempt); with on-the-fly edits the job's last plan
+   (``job_replanned``) is the one that must have run, and order is checked along it;
 5. nothing lost: every submitted job ends in ``job_done`` or ``job_failed`` with a reason;
 6. physical safety: the simulation recorded no ``collision`` and no ``zone_shared``.
 
@@ -74,15 +75,20 @@ def check_records(records: Iterable[dict[str, Any]], *, tolerance_s: float = 0.0
     intervals: list[Interval] = []
     open_: dict[tuple[str, str, str], Interval] = {}
     jobs: dict[str, list[list[str]]] = {}
+    ever: dict[str, set[str]] = {}  # every task any plan of the job had (edits change plans)
     ends: dict[str, dict[str, Any]] = {}
     released: dict[tuple[str, str], float] = {}
     for rec in records:
         kind = rec["kind"]
         line = rec.get("_line", 0)
         try:
-            if kind == "job_submitted":
+            if kind in ("job_submitted", "job_replanned"):
                 seqs = rec.get("sequences") or [rec["tasks"]]
-                jobs[str(rec["job"])] = [list(map(str, s)) for s in seqs]
+                job = str(rec["job"])
+                if kind == "job_replanned" and job not in jobs:
+                    report.add(0, f"line {line}: job {job} replanned before it was submitted")
+                jobs[job] = [list(map(str, s)) for s in seqs]
+                ever.setdefault(job, set()).update(t for s in jobs[job] for t in s)
             elif kind == "task_start":
                 key = (str(rec["robot"]), str(rec["job"]), str(rec["task"]))
                 if key in open_:
@@ -155,7 +161,7 @@ def check_records(records: Iterable[dict[str, Any]], *, tolerance_s: float = 0.0
     for (job, task), ivs in runs.items():
         if job not in jobs:
             report.add(4, f"task {task} ran for job {job}, which was never submitted")
-        elif not any(task in s for s in jobs[job]):
+        elif task not in ever.get(job, set()):
             report.add(4, f"task {task} ran for job {job}, which has no such task")
         oks = [iv for iv in ivs if iv.ok]
         if len(oks) > 1:

@@ -79,6 +79,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="write a PNG of the simulated floor (sites with a [world])")
     r.add_argument("--snapshot-at", type=_positive, default=60.0, metavar="S",
                    help="simulated second of the snapshot (default 60)")
+    r.add_argument("--port", type=int, metavar="PORT",
+                   help="loopback port of the run's Zenoh router (default: a free one); "
+                        "`teop edit` and `teop fleet` connect to it")
 
     c = sub.add_parser("check", help="verify the five invariants on an event log",
                        description="Independent checker: mutual exclusion, one task per robot, "
@@ -141,6 +144,27 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the site the jobs are for (its tasks and key prefix)")
     s.add_argument("--connect", action="append", required=True, metavar="ENDPOINT")
     s.add_argument("--wait", action="store_true", help="wait until the jobs are done")
+
+    e = sub.add_parser("edit", help="edit the task sequence of a running site (on the fly)",
+                       description="Insert, delete, move or replace a task while jobs run. J_Dist "
+                                   "refuses an edit that would make a job cyclic or name an unknown "
+                                   "task or resource; nothing changes then.", epilog=EPILOG)
+    e.add_argument("kind", choices=["insert", "delete", "move", "replace"])
+    e.add_argument("task", metavar="TASK")
+    e.add_argument("--after", metavar="TASK", help="insert/move: the task it follows")
+    e.add_argument("--program", metavar="TOML",
+                   help='new program as a TOML array, e.g. \'[{op = "sort"}]\'')
+    e.add_argument("--resources", metavar="A,B", help="new resources, comma separated")
+    e.add_argument("--duration", type=_positive, metavar="S", help="new nominal duration")
+    e.add_argument("--site", type=Path, required=True, metavar="SITE.toml")
+    e.add_argument("--connect", action="append", required=True, metavar="ENDPOINT")
+
+    f = sub.add_parser("fleet", help="take a robot out of the pool after its job, or back in",
+                       epilog=EPILOG)
+    f.add_argument("action", choices=["drain", "resume"])
+    f.add_argument("robot", metavar="ROBOT")
+    f.add_argument("--site", type=Path, required=True, metavar="SITE.toml")
+    f.add_argument("--connect", action="append", required=True, metavar="ENDPOINT")
 
     rb = sub.add_parser("robot", help="robot tools")
     rsub = rb.add_subparsers(dest="robot_cmd", required=True, metavar="ACTION")
@@ -210,6 +234,13 @@ def _dispatch(args: argparse.Namespace) -> int:
         return asyncio.run(_submit(site, args))
     if args.cmd == "robot":
         return asyncio.run(_robot_check(args))
+    if args.cmd == "edit":
+        return asyncio.run(_edit(load_site(args.site), args))
+    if args.cmd == "fleet":
+        site = load_site(args.site)
+        if args.robot not in site.nodes or site.nodes[args.robot].robot is None:
+            raise ConfigError(str(args.site), "nodes", f"no robot node {args.robot!r}")
+        return asyncio.run(_fleet(site, args))
     raise AssertionError(args.cmd)
 
 
@@ -238,7 +269,7 @@ async def _run(site, args: argparse.Namespace) -> int:
 
     snapshot = (args.snapshot, args.snapshot_at) if args.snapshot else None
     res = await run_site(site, events_path=events, time_scale=scale, processes=args.processes,
-                         timeout_s=args.timeout, progress=True, snapshot=snapshot)
+                         timeout_s=args.timeout, progress=True, snapshot=snapshot, port=args.port)
     hops = sum(1 for r in res.records if r["kind"] == "agent_hop")
     visited = {r["dst"] for r in res.records if r["kind"] == "agent_hop"} | \
               {r["src"] for r in res.records if r["kind"] == "agent_hop"}
@@ -371,6 +402,50 @@ async def _submit(site, args: argparse.Namespace) -> int:
             return 1 if failed else 0
     finally:
         await transport.close()
+    return 0
+
+
+async def _edit(site, args: argparse.Namespace) -> int:
+    import tomllib
+
+    from .transport import Transport
+
+    edit: dict[str, Any] = {"kind": args.kind, "task": args.task}
+    if args.after:
+        edit["after"] = args.after
+    if args.program:
+        try:
+            edit["program"] = tomllib.loads(f"program = {args.program}")["program"]
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError("<command line>", "--program", f"not a TOML array: {exc}") from None
+    if args.resources:
+        edit["resources"] = [r.strip() for r in args.resources.split(",") if r.strip()]
+    if args.duration:
+        edit["duration_s"] = args.duration
+    transport = await Transport.open(site.prefix, connect=args.connect)
+    try:
+        reply = await transport.request(transport.key("jdist", "edit"), json.dumps(edit).encode(),
+                                        timeout=5.0)
+    except MigrationError as exc:
+        raise ConfigError("<command line>", args.kind, exc.reason.removeprefix("refused: ")) from None
+    finally:
+        await transport.close()
+    print(f"{args.kind} {args.task}: sequence version {json.loads(reply)['version']}")
+    return 0
+
+
+async def _fleet(site, args: argparse.Namespace) -> int:
+    from .transport import Transport
+
+    transport = await Transport.open(site.prefix, connect=args.connect)
+    try:
+        await asyncio.sleep(0.3)  # let the session reach the router before the put
+        transport.publish(transport.key("control", "fleet"),
+                          json.dumps({"robot": args.robot, "action": args.action}).encode())
+        await asyncio.sleep(0.2)
+    finally:
+        await transport.close()
+    print(f"{args.action} {args.robot}: sent")
     return 0
 
 

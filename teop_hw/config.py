@@ -27,10 +27,11 @@ from .model import (
     Resource,
     RobotSpec,
     Site,
+    ScriptStep,
     Task,
     WorldSpec,
 )
-from .programs import parse_program
+from .programs import parse_program  # noqa: E402  (also used by _script)
 
 _ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}")
 _PREFIX = re.compile(r"[A-Za-z0-9_\-]+(/[A-Za-z0-9_\-]+)*")
@@ -158,7 +159,8 @@ def site_from_dict(data: Mapping[str, Any], path: str | Path = "<site>") -> Site
     """Validate an already-parsed site (benchmarks build sites this way)."""
     file = str(path)
     top = _Reader(file, data, "")
-    top.allow("site", "migration", "distributor", "resources", "tasks", "nodes", "jobs", "world")
+    top.allow("site", "migration", "distributor", "resources", "tasks", "nodes", "jobs", "world",
+              "script")
     site_t = _Reader(file, top.get("site", dict), "site")
     site_t.allow("name", "prefix", "time_scale", "description")
     name = site_t.ident("name")
@@ -227,8 +229,64 @@ def site_from_dict(data: Mapping[str, Any], path: str | Path = "<site>") -> Site
     _check_fleet(file, nodes, world)
     _check_programs(file, tasks, nodes, world)
     jobs = jobs_from_tables(top.tables("jobs"), file, tasks)
+    script, deferred = _script(top, file, tasks, nodes, resources)
     return Site(name, prefix, Path(path), resources, tasks, nodes, tuple(jobs), tuple(entries),
-                time_scale, migration, world)
+                time_scale, migration, world, script, deferred)
+
+
+_WHEN_KEYS = ("kind", "job", "task", "robot", "agent")
+_ACTIONS = ("edit", "drain", "resume", "start")
+
+
+def _script(top: _Reader, file: str, tasks: Mapping[str, Task], nodes: Mapping[str, NodeSpec],
+            resources: Mapping[str, Resource]) -> tuple[tuple[ScriptStep, ...], tuple[str, ...]]:
+    steps: list[ScriptStep] = []
+    deferred: list[str] = []
+    for sr in top.tables("script"):
+        sr.allow("when", "at_s", "delay_s", "edit", "drain", "resume", "start", "description")
+        if ("when" in sr.data) == ("at_s" in sr.data):
+            sr.fail("", "give either 'when' (an event to wait for) or 'at_s'")
+        when: dict[str, Any] = {}
+        if "when" in sr.data:
+            w = _Reader(file, sr.get("when", dict), sr.path("when"))
+            w.allow(*_WHEN_KEYS)
+            when = {k: w.get(k, str) for k in w.data}
+            if "kind" not in when:
+                w.fail("kind", "missing (an event kind such as task_start or job_done)")
+        at_s = sr.number("at_s", None, minimum=0.0)
+        delay = sr.number("delay_s", 0.0, minimum=0.0)
+        actions = [a for a in _ACTIONS if a in sr.data]
+        if len(actions) != 1:
+            sr.fail("", f"give exactly one action of {', '.join(_ACTIONS)}")
+        action = actions[0]
+        if action == "edit":
+            e = _Reader(file, sr.get("edit", dict), sr.path("edit"))
+            e.allow("kind", "task", "after", "program", "resources", "duration_s")
+            kind = e.get("kind", str)
+            if kind not in ("insert", "delete", "move", "replace"):
+                e.fail("kind", f"unknown edit {kind!r} (insert, delete, move or replace)")
+            tid = e.ident("task")
+            if "program" in e.data:
+                program, sub, reason = parse_program(e.get("program", list))
+                if program is None:
+                    e.fail("program" + sub, reason)
+            elif tid not in tasks:
+                e.fail("task", f"unknown task {tid!r} (define it in [[tasks]] or give its program)")
+            if "after" in e.data and e.ident("after") not in tasks:
+                e.fail("after", f"unknown task {e.data['after']!r}")
+            for i, rid in enumerate(e.id_list("resources", [])):
+                if rid not in resources:
+                    e.fail(f"resources[{i}]", f"unknown resource {rid!r}")
+            args: dict[str, Any] = dict(e.data)
+        else:
+            robot = sr.ident(action)
+            if robot not in nodes or nodes[robot].robot is None:
+                sr.fail(action, f"no robot node {robot!r}")
+            if action == "start":
+                deferred.append(robot)
+            args = {"robot": robot}
+        steps.append(ScriptStep(when, action, args, at_s, delay))
+    return tuple(steps), tuple(deferred)
 
 
 def _world(top: _Reader, file: str) -> WorldSpec:
@@ -274,8 +332,7 @@ def restrict_robots(site: Site, count: int) -> Site:
     if not 1 <= count <= len(robots):
         raise ConfigError(str(site.path), "nodes", f"--robots {count}: the site has {len(robots)} robots")
     dropped = set(robots[count:])
-    nodes = {nid: NodeSpec(n.id, n.kind, tuple(x for x in n.neighbours if x not in dropped),
-                           n.robot, n.resource)
+    nodes = {nid: dataclasses.replace(n, neighbours=tuple(x for x in n.neighbours if x not in dropped))
              for nid, n in site.nodes.items() if nid not in dropped}
     entries = tuple(e for e in site.distributor_neighbours if e not in dropped)
     for n in nodes.values():
@@ -325,7 +382,8 @@ def _nodes(top: _Reader, file: str, resources: Mapping[str, Resource]) -> dict[s
             n.fail("id", f"duplicate node id {nid!r}")
         seen.add(nid)
         n.where = f"nodes.{nid}"
-        n.allow("id", "kind", "neighbours", "driver", "options", "resource", "description")
+        n.allow("id", "kind", "neighbours", "driver", "options", "resource", "description",
+                "battery_threshold_mv", "rejoin_mv")
         kind_s = n.get("kind", str)
         try:
             kind = NodeKind(kind_s)
@@ -347,6 +405,9 @@ def _nodes(top: _Reader, file: str, resources: Mapping[str, Resource]) -> dict[s
     for n, nid, kind, neigh in raw:
         robot = None
         resource = None
+        for key in ("battery_threshold_mv", "rejoin_mv"):
+            if key in n.data and kind is not NodeKind.ROBOT:
+                n.fail(key, "only robot nodes have a battery")
         if kind is NodeKind.ROBOT:
             driver = n.get("driver", str)
             if driver not in DRIVERS:
@@ -366,7 +427,9 @@ def _nodes(top: _Reader, file: str, resources: Mapping[str, Resource]) -> dict[s
             if resource not in resources:
                 n.fail("resource", f"unknown resource {resource!r}")
         ordered = tuple(neigh) + tuple(sorted(adjacency[nid] - set(neigh)))
-        nodes[nid] = NodeSpec(nid, kind, ordered, robot, resource)
+        threshold = n.number("battery_threshold_mv", None, minimum=0.0)
+        rejoin = n.number("rejoin_mv", None, minimum=0.0)
+        nodes[nid] = NodeSpec(nid, kind, ordered, robot, resource, threshold, rejoin)
     return nodes
 
 

@@ -34,11 +34,15 @@ import logging
 from dataclasses import dataclass, field
 from typing import Any, Iterable, Mapping, Sequence
 
+import time
+
 from .agent import RETURNING, AgentTask, MobileAgent
 from .config import jobs_from_json
 from .errors import AgentRejected, ConfigError, MigrationError, TeopError
 from .events import EventSink
-from .model import DISTRIBUTOR, FREE, Job, RobotState, Site, Task
+from .model import DISTRIBUTOR, FREE, Job, RobotState, Site, Step, Task
+from .programs import parse_program
+from .sequence import Edit, EditError, SequenceAgent, StateTransitionDB, apply_edit, apply_edits
 from .transport import Transport
 
 log = logging.getLogger(__name__)
@@ -60,8 +64,8 @@ def group_shared(seq: Sequence[str], tasks: Mapping[str, Task],
         for r in tasks[tid].resources:
             uses.setdefault(r, []).append(i)
     for r, idx in uses.items():
-        if r in handoff and len(idx) == 2 and idx[1] == idx[0] + 1:
-            continue
+        if r in handoff and idx == list(range(idx[0], idx[-1] + 1)):
+            continue  # a spot handed along a run of consecutive tasks
         first[r], last[r] = idx[0], idx[-1]
     # Each shared resource spans [first, last]; merge overlapping spans.
     reach = list(range(len(seq)))
@@ -80,20 +84,35 @@ def group_shared(seq: Sequence[str], tasks: Mapping[str, Task],
     return groups
 
 
-def pack_job(job: Job, tasks: Mapping[str, Task], site_prefix: str, epoch: int = 0,
-             handoff: frozenset[str] = frozenset()) -> list[MobileAgent]:
-    """Algorithm 1: pack a job into mobile agents (cases A, B and C), in release order."""
-    agents: list[MobileAgent] = []
-    for s, seq in enumerate(job.sequences):
-        groups = group_shared(seq, tasks, handoff)
-        for g, group in enumerate(groups):
-            serves = FREE if g == 0 else RobotState(job.id, s, group[0])
-            sets = FREE if g == len(groups) - 1 else RobotState(job.id, s, groups[g + 1][0])
-            carried = [AgentTask(t, tuple(sorted(tasks[t].resources)), tasks[t].program,
-                                 tasks[t].duration_s) for t in group]
-            agents.append(MobileAgent(id=f"{job.id}:{s}:{group[0]}", site=site_prefix, job=job.id,
-                                      seq=s, tasks=carried, serves=serves, sets=sets, epoch=epoch))
+def carry(tasks: Mapping[str, Task], tid: str) -> AgentTask:
+    t = tasks[tid]
+    return AgentTask(tid, tuple(sorted(t.resources)), t.program, t.duration_s)
+
+
+def pack_sequence(job: str, s: int, seq: Sequence[str], tasks: Mapping[str, Task], site_prefix: str,
+                  *, epoch: int = 0, handoff: frozenset[str] = frozenset(), first_is_head: bool = True,
+                  version: int = 0) -> list[MobileAgent]:
+    """Algorithm 1 for one sequence: an agent per group of tasks (cases A and C)."""
+    groups = group_shared(seq, tasks, handoff)
+    agents = []
+    for g, group in enumerate(groups):
+        serves = FREE if g == 0 and first_is_head else RobotState(job, s, group[0])
+        sets = FREE if g == len(groups) - 1 else RobotState(job, s, groups[g + 1][0])
+        agents.append(MobileAgent(id=f"{job}:{s}:{group[0]}", site=site_prefix, job=job, seq=s,
+                                  tasks=[carry(tasks, t) for t in group], serves=serves, sets=sets,
+                                  epoch=epoch, plan=list(seq), plan_version=version))
     return agents
+
+
+def pack_job(job: Job, tasks: Mapping[str, Task], site_prefix: str, epoch: int = 0,
+             handoff: frozenset[str] = frozenset(), version: int = 0) -> list[MobileAgent]:
+    """Algorithm 1: pack a job into mobile agents (cases A, B and C), in release order.
+
+    Case B falls out of the loop: every sequence's first agent serves S1*, so each
+    independent sequence books a robot of its own."""
+    return [a for s, seq in enumerate(job.sequences)
+            for a in pack_sequence(job.id, s, seq, tasks, site_prefix, epoch=epoch,
+                                   handoff=handoff, version=version)]
 
 
 class ResourceLedger:
@@ -131,11 +150,26 @@ class ResourceLedger:
 
 
 @dataclass
+class _SeqPlan:
+    """J_Dist's current plan for one sequence of a running job."""
+
+    tasks: list[str]
+    pos: dict[str, float]
+    done: set[str] = field(default_factory=set)
+    agent_of: dict[str, str] = field(default_factory=dict)
+    finished: bool = False
+
+
+@dataclass
 class _JobState:
     job: Job
-    agents: dict[str, MobileAgent]
+    order: int
+    seqs: list[_SeqPlan]
+    agents: dict[str, MobileAgent] = field(default_factory=dict)
+    pending: set[str] = field(default_factory=set)
     out: set[str] = field(default_factory=set)
     returned: set[str] = field(default_factory=set)
+    recalled: set[str] = field(default_factory=set)
     failed: str | None = None
     finished: bool = False
 
@@ -148,6 +182,8 @@ class JobDistributor:
         self.transport = transport
         self.events = EventSink(transport, DISTRIBUTOR)
         self.ledger = ResourceLedger()
+        self.tasks: dict[str, Task] = dict(site.tasks)
+        self.db = StateTransitionDB()
         self._jobs: dict[str, _JobState] = {}
         self._waiting: list[MobileAgent] = []
         self._active_seqs: set[tuple[str, int]] = set()
@@ -155,9 +191,8 @@ class JobDistributor:
         self._entry_visits: dict[str, int] = {}
         self._sends = 0
         self._tasks: set[asyncio.Task] = set()
-        self._idle = asyncio.Event()
-        self._idle.set()
         self._handoff = frozenset(r.id for r in site.resources.values() if r.handoff)
+        self._seq_agents = 0
 
     async def start(self) -> None:
         t = self.transport
@@ -165,6 +200,8 @@ class JobDistributor:
         t.serve(t.key("jdist", "submit"), self._on_submit)
         t.serve(t.key("jdist", "status"), self._on_status)
         t.serve(t.key("jdist", "release"), self._on_release)
+        t.serve(t.key("jdist", "edit"), self._on_edit)
+        t.serve(t.key("jdist", "stdb"), self._on_stdb)
         t.watch_tokens(t.key("alive", "robot", "*"), self._on_robot_token)
 
     async def stop(self) -> None:
@@ -186,20 +223,41 @@ class JobDistributor:
 
     # -- submission -------------------------------------------------------------------------------
     def submit(self, jobs: Iterable[Job]) -> list[str]:
-        """Accept jobs (already validated); they may arrive at any time."""
+        """Accept jobs (already validated); they may arrive at any time. Edits made so far
+        apply to them from the start."""
         accepted = []
+        edits = [e for _, e in self.db.edits]
         for job in jobs:
             if job.id in self._jobs:
                 raise ConfigError("<submit>", f"jobs.{job.id}", "a job with this id was already submitted")
-            agents = pack_job(job, self.site.tasks, self.site.prefix, handoff=self._handoff)
-            self._jobs[job.id] = _JobState(job, {a.id: a for a in agents})
+            seqs = tuple(tuple(apply_edits(seq, edits)) for seq in job.sequences)
+            job = Job(job.id, tuple(s for s in seqs if s))
+            js = _JobState(job, len(self._jobs),
+                           [_SeqPlan(list(seq), {t: float(i) for i, t in enumerate(seq)}) for seq in job.sequences])
+            self._jobs[job.id] = js
             self.events.emit("job_submitted", job=job.id, tasks=job.tasks,
                              sequences=[list(s) for s in job.sequences])
-            self._waiting.extend(agents)
+            for agent in pack_job(job, self.tasks, self.site.prefix, handoff=self._handoff,
+                                  version=self.db.version):
+                self._queue(js, agent)
             accepted.append(job.id)
-        self._idle.clear()
         self._try_release()
         return accepted
+
+    def _queue(self, js: _JobState, agent: MobileAgent) -> None:
+        base, n = agent.id, 1
+        while agent.id in js.agents:  # a task deleted and inserted again gets a fresh agent
+            n += 1
+            agent.id = f"{base}#{n}"
+        js.agents[agent.id] = agent
+        js.pending.add(agent.id)
+        for t in agent.task_ids:
+            js.seqs[agent.seq].agent_of[t] = agent.id
+        self._waiting.append(agent)
+
+    def _order_key(self, agent: MobileAgent) -> tuple:
+        js = self._jobs[agent.job]
+        return (js.order, agent.seq, js.seqs[agent.seq].pos.get(agent.task_ids[0], 0.0))
 
     async def _on_submit(self, payload: bytes, _key: str) -> bytes:
         try:
@@ -215,14 +273,20 @@ class JobDistributor:
     async def _on_status(self, _payload: bytes, _key: str) -> bytes:
         return json.dumps(self.status()).encode()
 
+    async def _on_stdb(self, _payload: bytes, _key: str) -> bytes:
+        return json.dumps(self.db.to_json()).encode()
+
     def status(self) -> dict[str, Any]:
         return {
             "robots": sorted(self._robots),
             "held": self.ledger.snapshot(),
-            "waiting": [a.id for a in self._waiting],
+            "waiting": [a.id for a in sorted(self._waiting, key=self._order_key)],
             "active_sequences": sorted(f"{j}.{s}" for j, s in self._active_seqs),
+            "stdb_version": self.db.version,
             "jobs": {jid: ("failed" if js.failed else "done" if js.finished else "running")
                      for jid, js in self._jobs.items()},
+            "plans": {jid: [sp.tasks for sp in js.seqs] for jid, js in self._jobs.items()
+                      if not js.finished},
         }
 
     # -- Algorithm 1: release when resources are free, else wait ----------------------------------
@@ -230,6 +294,7 @@ class JobDistributor:
         held = self.ledger.held()
         blocked: set[str] = set()
         slots = len(self._robots) - len(self._active_seqs)
+        self._waiting.sort(key=self._order_key)
         for agent in list(self._waiting):
             needs = set(agent.resources)
             head = agent.serves.free
@@ -243,9 +308,13 @@ class JobDistributor:
             self._waiting.remove(agent)
             self.ledger.acquire(agent.id, needs)
             held |= needs
+            js = self._jobs[agent.job]
             if head:
                 self._active_seqs.add((agent.job, agent.seq))
-            self._jobs[agent.job].out.add(agent.id)
+            js.pending.discard(agent.id)
+            js.out.add(agent.id)
+            agent.plan = list(js.seqs[agent.seq].tasks)
+            agent.plan_version = self.db.version
             self.events.emit("agent_released", agent=agent.id, job=agent.job,
                              tasks=agent.task_ids, resources=agent.resources,
                              serves=agent.serves.label(), sets=agent.sets.label(),
@@ -257,13 +326,14 @@ class JobDistributor:
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
 
-    async def _send(self, agent: MobileAgent) -> None:
+    async def _send(self, agent: MobileAgent | SequenceAgent, entries: Sequence[str] | None = None) -> None:
         """Hand a released agent to one of J_Dist's neighbours; it is never dropped."""
+        entries = list(entries or self.site.distributor_neighbours)
         delay = 0.05
         while True:
             tried: set[str] = set()
-            for _ in self.site.distributor_neighbours:
-                dst = min((n for n in self.site.distributor_neighbours if n not in tried),
+            for _ in entries:
+                dst = min((n for n in entries if n not in tried),
                           key=lambda n: self._entry_visits.get(n, -1))
                 tried.add(dst)
                 self._sends += 1
@@ -285,6 +355,15 @@ class JobDistributor:
 
     # -- agents coming back -----------------------------------------------------------------------
     async def _on_return(self, payload: bytes, _key: str) -> bytes:
+        try:
+            raw = json.loads(payload)
+        except ValueError:
+            raise AgentRejected("malformed agent: not JSON") from None
+        if isinstance(raw, dict) and raw.get("type") == "sequence":
+            seq_agent = SequenceAgent.from_json(raw, site=self.site.prefix)
+            self.events.emit("sequence_done", agent=seq_agent.id, version=seq_agent.db.version,
+                             updated=seq_agent.updated, hops=seq_agent.hops)
+            return b"ack"
         agent = MobileAgent.from_bytes(payload, site=self.site.prefix)
         js = self._jobs.get(agent.job)
         if js is None or agent.id not in js.agents or agent.mode != RETURNING:
@@ -329,18 +408,67 @@ class JobDistributor:
         freed = self.ledger.release(agent.id)
         self.events.emit("agent_returned", agent=agent.id, job=agent.job, resources=freed, ok=ok,
                          hops=agent.hops)
-        seq_key = (agent.job, agent.seq)
-        if not ok or agent.sets.free:
-            self._active_seqs.discard(seq_key)
-        if not ok and not outcome.get("cancelled") and js.failed is None:
+        sp = js.seqs[agent.seq]
+        if ok:
+            sp.done |= set(agent.task_ids)
+            self._reconcile(js, agent.seq, agent.task_ids[-1],
+                            outcome["next"] if "next" in outcome else
+                            (None if agent.sets.free else agent.sets.task))
+        elif not outcome.get("cancelled") and js.failed is None:
             self._fail(js, str(outcome.get("reason") or "task failed"))
         self._check_finished(js)
         self._try_release()
+
+    def _reconcile(self, js: _JobState, s: int, last: str, nxt: str | None) -> None:
+        """The robot decided its next task from its own database; follow it. Tasks of the
+        plan it went past (an insert its database did not have yet) are not run for this job."""
+        sp = js.seqs[s]
+        after = sp.pos.get(last, -1.0)
+        remaining = [t for t in sp.tasks if t not in sp.done and sp.pos[t] > after]
+        if nxt is None:
+            skip = remaining
+        elif nxt in remaining:
+            skip = remaining[:remaining.index(nxt)]
+        else:
+            skip = []  # the robot waits for a task deleted since; mu_seq moves it on
+        for t in skip:
+            self._drop_task(js, s, t, "the robot had passed that point when the edit reached it")
+        if skip:
+            self.events.emit("job_replanned", job=js.job.id, version=self.db.version,
+                             sequences=[list(p.tasks) for p in js.seqs])
+        if nxt is None or not [t for t in sp.tasks if t not in sp.done]:
+            self._end_sequence(js, s)
+
+    def _end_sequence(self, js: _JobState, s: int) -> None:
+        js.seqs[s].finished = True
+        self._active_seqs.discard((js.job.id, s))
+
+    def _drop_task(self, js: _JobState, s: int, task: str, reason: str) -> None:
+        """Take ``task`` out of a running job's plan, with its agent if that carries only it."""
+        sp = js.seqs[s]
+        if task in sp.tasks:
+            sp.tasks.remove(task)
+        aid = sp.agent_of.pop(task, None)
+        self.events.emit("task_skipped", job=js.job.id, task=task, reason=reason)
+        if aid is None:
+            return
+        agent = js.agents[aid]
+        if aid in js.pending:
+            agent.tasks = [t for t in agent.tasks if t.task != task]
+            if not agent.tasks:
+                js.pending.discard(aid)
+                js.returned.add(aid)
+                self._waiting.remove(agent)
+        elif aid in js.out and len(agent.tasks) == 1:
+            js.recalled.add(aid)
+            self.transport.publish(self.transport.key("control", "recall"),
+                                   json.dumps({"agents": [aid]}).encode())
 
     def _fail(self, js: _JobState, reason: str) -> None:
         js.failed = reason
         for agent in [a for a in self._waiting if a.job == js.job.id]:
             self._waiting.remove(agent)
+            js.pending.discard(agent.id)
         for key in [k for k in self._active_seqs if k[0] == js.job.id]:
             self._active_seqs.discard(key)
         self.transport.publish(self.transport.key("control", "cancel"),
@@ -349,11 +477,12 @@ class JobDistributor:
         js.finished = True
 
     def _check_finished(self, js: _JobState) -> None:
-        if js.failed is None and not js.finished and js.returned == set(js.agents):
+        if js.failed is None and not js.finished and not js.out and not js.pending \
+                and all(sp.finished or not [t for t in sp.tasks if t not in sp.done] for sp in js.seqs):
             js.finished = True
+            for s, sp in enumerate(js.seqs):
+                self._end_sequence(js, s)
             self.events.emit("job_done", job=js.job.id)
-        if all(j.finished and not j.out for j in self._jobs.values()):
-            self._idle.set()
 
     def fail_job(self, job_id: str, reason: str) -> None:
         """Give up on a job (operator or run timeout); its agents are recalled."""
@@ -363,3 +492,134 @@ class JobDistributor:
 
     def unfinished(self) -> list[str]:
         return [jid for jid, js in self._jobs.items() if not js.finished]
+
+    # -- on-the-fly programming -----------------------------------------------------------------
+    async def _on_edit(self, payload: bytes, _key: str) -> bytes:
+        try:
+            edit = Edit.from_json(json.loads(payload))
+        except (ValueError, KeyError, TypeError) as exc:
+            raise ValueError(f"malformed edit: {exc}") from None
+        try:
+            version = self.edit(edit)
+        except EditError as exc:
+            raise ValueError(str(exc)) from None
+        return json.dumps({"version": version}).encode()
+
+    def _validate(self, edit: Edit) -> Task | None:
+        """Raise EditError if the edit cannot apply; the task an insert brings, if new."""
+        known = self.tasks
+        new_task = None
+        if edit.kind not in ("insert", "delete", "move", "replace"):
+            raise EditError(f"unknown edit {edit.kind!r}")
+        if edit.program is not None or edit.resources is not None or edit.duration_s is not None:
+            if edit.kind not in ("insert", "replace"):
+                raise EditError(f"{edit.kind}: program, resources and duration go with insert or replace")
+        base = known.get(edit.task)
+        if edit.kind == "insert" and base is None and edit.program is None:
+            raise EditError(f"insert: task {edit.task!r} is not defined (give its program and resources)")
+        if edit.kind != "insert" and base is None:
+            raise EditError(f"{edit.kind}: unknown task {edit.task!r}")
+        if edit.kind in ("insert", "replace") and (edit.program is not None or edit.resources is not None
+                                                   or edit.duration_s is not None or base is None):
+            program = base.program if base else ()
+            if edit.program is not None:
+                program, sub, reason = parse_program(list(edit.program))
+                if program is None:
+                    raise EditError(f"{edit.kind} {edit.task}: program{sub}: {reason}")
+            resources = frozenset(edit.resources) if edit.resources is not None else (
+                base.resources if base else frozenset())
+            if not resources:
+                raise EditError(f"{edit.kind} {edit.task}: a task must hold at least one resource")
+            unknown = sorted(r for r in resources if r not in self.site.resources)
+            if unknown:
+                raise EditError(f"{edit.kind} {edit.task}: unknown resource {unknown[0]!r}")
+            duration = edit.duration_s if edit.duration_s is not None else (base.duration_s if base else 1.0)
+            if not duration > 0:
+                raise EditError(f"{edit.kind} {edit.task}: duration_s must be > 0")
+            new_task = Task(edit.task, resources, program, duration)
+        if edit.kind in ("insert", "move"):
+            if edit.after is None:
+                raise EditError(f"{edit.kind} {edit.task}: say after which task")
+            if edit.after not in known:
+                raise EditError(f"{edit.kind} {edit.task}: unknown task {edit.after!r}")
+            if edit.after == edit.task:
+                raise EditError(f"{edit.kind} {edit.task}: a task cannot follow itself")
+        for js in self._jobs.values():
+            if js.finished:
+                continue
+            for sp in js.seqs:
+                if edit.kind == "insert" and edit.after in sp.tasks and edit.task in sp.tasks:
+                    raise EditError(f"insert {edit.task} after {edit.after} would make job {js.job.id} "
+                                    f"cyclic: {edit.task} is already in its sequence")
+                if edit.kind == "delete" and sp.tasks == [edit.task] and not sp.done:
+                    raise EditError(f"delete {edit.task} would leave job {js.job.id} with an empty sequence")
+        return new_task
+
+    def edit(self, edit: Edit) -> int:
+        """Apply an edit to the sequence (Python API; ``teop edit`` calls it over Zenoh).
+
+        Returns the new database version. A bad edit raises EditError and changes nothing."""
+        new_task = self._validate(edit)
+        if new_task is not None:
+            self.tasks[edit.task] = new_task
+        version = self.db.version + 1
+        self.db.update(version, self.db.edits + [(version, edit)])
+        for js in self._jobs.values():
+            if not js.finished:
+                self._replan(js, edit)
+        self.events.emit("sequence_edit", version=version, edit=edit.to_json(), text=edit.describe())
+        self._release_sequence_agents()
+        for js in list(self._jobs.values()):
+            self._check_finished(js)
+        self._try_release()
+        return version
+
+    def _replan(self, js: _JobState, edit: Edit) -> None:
+        changed = False
+        for s, sp in enumerate(js.seqs):
+            if sp.finished:
+                continue
+            if edit.kind == "replace":
+                for aid in [a for a in js.pending if edit.task in js.agents[a].task_ids]:
+                    agent = js.agents[aid]
+                    agent.tasks = [carry(self.tasks, t.task) if t.task == edit.task else t for t in agent.tasks]
+                continue
+            passed = set(sp.done)
+            new = apply_edits(sp.tasks, [edit], passed)
+            if new == sp.tasks:
+                continue
+            changed = True
+            for t in [t for t in sp.tasks if t not in new and t not in sp.done]:
+                sp.tasks.remove(t)
+                self._drop_task(js, s, t, f"deleted ({edit.describe()})")
+            if edit.kind in ("insert", "move"):
+                i = new.index(edit.task)
+                before = sp.pos[new[i - 1]] if i > 0 else -1.0
+                after = next((sp.pos[t] for t in new[i + 1:] if t in sp.pos and t != edit.task), before + 2.0)
+                sp.pos[edit.task] = (before + after) / 2
+            sp.tasks = [t for t in new]
+            if edit.kind == "insert":
+                agent = pack_sequence(js.job.id, s, [edit.task], self.tasks, self.site.prefix,
+                                      first_is_head=False, version=self.db.version)[0]
+                nxt = new[new.index(edit.task) + 1] if new.index(edit.task) + 1 < len(new) else None
+                agent.sets = RobotState(js.job.id, s, nxt) if nxt else FREE
+                self._queue(js, agent)
+        if changed:
+            self.events.emit("job_replanned", job=js.job.id, sequences=[list(sp.tasks) for sp in js.seqs],
+                             version=self.db.version)
+
+    def _release_sequence_agents(self) -> None:
+        """mu_seq: one copy per entry neighbour, the robots split among them."""
+        robots = sorted(self._robots)
+        if not robots:
+            return
+        entries = list(self.site.distributor_neighbours)
+        copies = max(1, min(len(entries), len(robots), 4))
+        for i in range(copies):
+            self._seq_agents += 1
+            agent = SequenceAgent(id=f"mu_seq-v{self.db.version}-{i + 1}", site=self.site.prefix,
+                                  db=StateTransitionDB(self.db.version, list(self.db.edits)),
+                                  targets=robots[i::copies], released_ts=time.time())
+            self.events.emit("sequence_released", agent=agent.id, version=self.db.version,
+                             targets=agent.targets)
+            self._spawn(self._send(agent, [entries[i % len(entries)]]))

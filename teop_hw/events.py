@@ -68,6 +68,10 @@ class EventLog:
             self._file = self.path.open("w", encoding="utf-8")
         self._transport.subscribe(self._transport.key("events", "**"), self._on_event)
 
+    def note(self, kind: str, **fields: Any) -> None:
+        """A record from the run itself (e.g. a script step that could not apply)."""
+        self._on_event("", json.dumps({"ts": time.time(), "kind": kind, **fields}).encode())
+
     def on_event(self, listener: Callable[[dict[str, Any]], None]) -> None:
         self._listeners.append(listener)
 

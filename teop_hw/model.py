@@ -103,6 +103,8 @@ class NodeSpec:
     neighbours: tuple[str, ...]
     robot: RobotSpec | None = None
     resource: str | None = None
+    battery_threshold_mv: float | None = None
+    rejoin_mv: float | None = None
 
 
 @dataclass(frozen=True)
@@ -112,6 +114,18 @@ class MigrationSpec:
     ack_timeout_s: float = 2.0
     backoff_base_s: float = 0.02
     backoff_max_s: float = 1.0
+
+
+@dataclass(frozen=True)
+class ScriptStep:
+    """A scripted change during a run: when an event matching ``when`` is logged (or
+    ``at_s`` seconds after the start), do ``action`` (edit, drain, resume, start)."""
+
+    when: Mapping[str, Any]
+    action: str
+    args: Mapping[str, Any]
+    at_s: float | None = None
+    delay_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -127,6 +141,9 @@ class Site:
     time_scale: float = 1.0
     migration: MigrationSpec = MigrationSpec()
     world: WorldSpec | None = None
+    script: tuple[ScriptStep, ...] = ()
+    deferred: tuple[str, ...] = ()
+    """Robot nodes whose hosts start later (by a script step ``start``)."""
 
     @property
     def robot_nodes(self) -> list[NodeSpec]:

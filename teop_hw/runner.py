@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import os
 import resource
 import signal
@@ -134,8 +135,10 @@ class SiteRun:
     """An embedded site: router, event log, distributor and hosts, as one context."""
 
     def __init__(self, site: Site, *, events_path: Path | None, time_scale: float = 1.0,
-                 processes: int = 1, snapshot: tuple[Path, float] | None = None) -> None:
+                 processes: int = 1, snapshot: tuple[Path, float] | None = None,
+                 port: int | None = None) -> None:
         self.site = site
+        self.port = port
         self.world = build_world(site)
         self.snapshot = snapshot
         self._world_tasks: list[asyncio.Task] = []
@@ -169,7 +172,7 @@ class SiteRun:
         return t
 
     async def _start(self) -> None:
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.endpoint = f"tcp/127.0.0.1:{self.port or free_port()}"
         self._router = await asyncio.to_thread(open_session, mode="router", listen=[self.endpoint])
         log_t = await self._open()
         self.log = EventLog(log_t, self.events_path)
@@ -184,7 +187,8 @@ class SiteRun:
             if self.snapshot:
                 self._world_tasks.append(asyncio.ensure_future(self._snapshot(*self.snapshot)))
         if self.processes <= 1:
-            self._hosts = await start_hosts(self.site, list(self.site.nodes), [self.endpoint],
+            now = [n for n in self.site.nodes if n not in self.site.deferred]
+            self._hosts = await start_hosts(self.site, now, [self.endpoint],
                                             time_scale=self.time_scale, world=self.world)
         else:
             if any(n.robot.driver in NEEDS_WORLD for n in self.site.robot_nodes):
@@ -219,9 +223,18 @@ class SiteRun:
                 cmd += ["--node", nid]
             self._workers.append(subprocess.Popen(cmd, stdin=subprocess.DEVNULL))
 
+    async def start_host(self, node_id: str) -> Host:
+        """Start the host of a node that was left out at start-up (a robot joining)."""
+        if any(h.node_id == node_id for h, _ in self._hosts):
+            raise RunError(f"host {node_id!r} is already running")
+        started = await start_hosts(self.site, [node_id], [self.endpoint],
+                                    time_scale=self.time_scale, world=self.world)
+        self._hosts += started
+        return started[0][0]
+
     async def _wait_hosts_up(self, timeout: float) -> None:
         end = time.monotonic() + timeout
-        want = set(self.site.nodes)
+        want = set(self.site.nodes) - set(self.site.deferred)
         while not want <= self.alive:
             for w in self._workers:
                 if w.poll() is not None:
@@ -232,7 +245,7 @@ class SiteRun:
                                + (" ..." if len(missing) > 10 else ""))
             await asyncio.sleep(0.05)
         # Robots must also be in the distributor's pool before jobs are admitted.
-        robots = {n.id for n in self.site.robot_nodes}
+        robots = {n.id for n in self.site.robot_nodes} - set(self.site.deferred)
         while not robots <= self.distributor.pool:
             if time.monotonic() > end:
                 raise RunError("robots did not register with the distributor")
@@ -311,7 +324,7 @@ class Progress:
 async def run_site(site: Site, *, events_path: Path | None, time_scale: float = 1.0,
                    processes: int = 1, timeout_s: float | None = None,
                    progress: bool = False, jobs: Sequence[Job] | None = None,
-                   snapshot: tuple[Path, float] | None = None) -> RunResult:
+                   snapshot: tuple[Path, float] | None = None, port: int | None = None) -> RunResult:
     """Run ``site`` with its jobs (or ``jobs``) to the end; returns what happened."""
     jobs = list(site.jobs if jobs is None else jobs)
     if not jobs:
@@ -320,9 +333,13 @@ async def run_site(site: Site, *, events_path: Path | None, time_scale: float = 
         timeout_s = 60.0 + 3.0 * nominal_work_s(site, jobs) * time_scale
     wall0, cpu0 = time.monotonic(), _cpu_s()
     async with SiteRun(site, events_path=events_path, time_scale=time_scale,
-                       processes=processes, snapshot=snapshot) as run:
+                       processes=processes, snapshot=snapshot, port=port) as run:
         assert run.log and run.distributor
+        if progress:
+            print(f"zenoh endpoint {run.endpoint} (for teop edit / teop fleet --connect)",
+                  file=sys.stderr, flush=True)
         bar = Progress(len(jobs), sum(len(j.tasks) for j in jobs)) if progress else None
+        script = Script(run) if site.script else None
         ids = set(run.distributor.submit(jobs))
         deadline = time.monotonic() + timeout_s
         while not await run.log.wait_finished(ids, timeout=0.5):
@@ -334,6 +351,8 @@ async def run_site(site: Site, *, events_path: Path | None, time_scale: float = 
                     run.distributor.fail_job(jid, f"run timed out after {timeout_s:.0f} s")
                 await run.log.wait_finished(ids, timeout=5.0)
                 break
+        if script:
+            await script.finish()
         await run.log.settle()
         if bar:
             bar.show(run.log, final=True)
@@ -354,6 +373,52 @@ async def run_site(site: Site, *, events_path: Path | None, time_scale: float = 
     return RunResult(site.name, events_path, sorted(ids), sorted(done), failed, wall,
                      _cpu_s() - cpu0, _peak_rss_mb(), workers_mb, records, check_records(records),
                      world)
+
+
+class Script:
+    """Carries out a site's ``[[script]]`` steps when their events show up in the log."""
+
+    def __init__(self, run: SiteRun) -> None:
+        self.run = run
+        self.pending = list(run.site.script)
+        self.errors: list[str] = []
+        self._tasks: list[asyncio.Task] = []
+        self._t0 = time.monotonic()
+        run.log.on_event(self._on_event)
+        for step in [s for s in self.pending if s.at_s is not None]:
+            self.pending.remove(step)
+            self._tasks.append(asyncio.ensure_future(self._later(step, step.at_s * run.time_scale)))
+
+    def _on_event(self, rec: dict[str, Any]) -> None:
+        for step in list(self.pending):
+            if all(str(rec.get(k)) == v for k, v in step.when.items()):
+                self.pending.remove(step)
+                self._tasks.append(asyncio.ensure_future(self._later(step, step.delay_s * self.run.time_scale)))
+
+    async def _later(self, step, delay_s: float) -> None:
+        if delay_s > 0:
+            await asyncio.sleep(delay_s)
+        try:
+            await self.apply(step)
+        except TeopError as exc:
+            self.errors.append(str(exc))
+            self.run.log.note("script_error", reason=str(exc), action=step.action)
+
+    async def apply(self, step) -> None:
+        from .sequence import Edit
+
+        dist = self.run.distributor
+        if step.action == "edit":
+            dist.edit(Edit.from_json(step.args))
+        elif step.action in ("drain", "resume"):
+            t = dist.transport
+            t.publish(t.key("control", "fleet"),
+                      json.dumps({"robot": step.args["robot"], "action": step.action}).encode())
+        elif step.action == "start":
+            await self.run.start_host(step.args["robot"])
+
+    async def finish(self) -> None:
+        await asyncio.gather(*self._tasks, return_exceptions=True)
 
 
 def _cpu_s() -> float:

@@ -74,6 +74,7 @@ class Transport:
         self._loop = loop
         self._entities: list[Any] = []
         self._publishers: dict[str, zenoh.Publisher] = {}
+        self._tokens: dict[str, Any] = {}
         self._tasks: set[asyncio.Task] = set()
         self._closed = False
 
@@ -220,9 +221,20 @@ class Transport:
     # -- liveliness -------------------------------------------------------------------------------
     def declare_token(self, key: str) -> None:
         try:
-            self._entities.append(self._session.liveliness().declare_token(key))
+            token = self._session.liveliness().declare_token(key)
         except zenoh.ZError as exc:
             raise TransportError(f"cannot declare liveliness {key}: {exc}") from exc
+        self._entities.append(token)
+        self._tokens[key] = token
+
+    def undeclare_token(self, key: str) -> None:
+        token = self._tokens.pop(key, None)
+        if token is not None:
+            try:
+                token.undeclare()
+            except zenoh.ZError:
+                pass
+            self._entities.remove(token)
 
     def watch_tokens(self, key_expr: str, callback: Callable[[str, bool], None]) -> None:
         """``callback(key, alive)`` for every token appearing or vanishing (and those present)."""

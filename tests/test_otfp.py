@@ -1,0 +1,180 @@
+"""On-the-fly programming and a changing fleet, over real Zenoh sessions on timed robots."""
+
+from __future__ import annotations
+
+import asyncio
+
+import pytest
+
+from teop_hw.checker import check_records
+from teop_hw.config import site_from_dict
+from teop_hw.model import Job
+from teop_hw.runner import SiteRun
+from teop_hw.sequence import Edit, EditError, apply_edits, successor
+
+from .conftest import chain_site, kinds
+
+X = dict(program=({"op": "merge"},), resources=("psiX",), duration_s=0.1)
+
+
+def _site(robots=1, tasks=3, seconds=0.25, **kw):
+    site = chain_site(robots=robots, jobs=0, tasks=tasks, seconds=seconds, **kw)
+    data = {"site": {"name": "otfp"}, "distributor": {"neighbours": ["R1"]},
+            "resources": [{"id": f"psi{i}"} for i in range(1, tasks + 1)] + [{"id": "psiX"}],
+            "tasks": [{"id": t.id, "resources": sorted(t.resources), "duration_s": t.duration_s,
+                       "program": [s.to_json() for s in t.program]} for t in site.tasks.values()],
+            "nodes": [{"id": n.id, "kind": n.kind.value, "neighbours": list(n.neighbours),
+                       **({"driver": "timed"} if n.robot else {})} for n in site.nodes.values()]}
+    return site_from_dict(data, "<otfp site>")
+
+
+def _plan(n=3):
+    return tuple(f"T{i}" for i in range(1, n + 1))
+
+
+async def _wait(run, kind, timeout=10.0, **match):
+    end = asyncio.get_running_loop().time() + timeout
+    while True:
+        for r in run.log.records:
+            if r["kind"] == kind and all(r.get(k) == v for k, v in match.items()):
+                return r
+        if asyncio.get_running_loop().time() > end:
+            raise AssertionError(f"no {kind} {match}")
+        await asyncio.sleep(0.005)
+
+
+def _ran(records, job):
+    return [r["task"] for r in sorted(kinds(records, "task_start"), key=lambda r: r["ts"]) if r["job"] == job]
+
+
+async def _finish(run, jobs):
+    assert await run.log.wait_finished(set(jobs), timeout=30)
+    await run.log.settle()
+    records = list(run.log.records)
+    report = check_records(records)
+    assert report.ok, report.violations
+    assert all(run.log.finished[j]["kind"] == "job_done" for j in jobs)
+    return records
+
+
+def test_successor_follows_the_database_and_never_goes_back():
+    plan = ["T1", "T2", "T3"]
+    ins = Edit("insert", "X", after="T1")
+    assert successor(plan, {"T1"}, "T1", [ins]) == "X"          # insert right after the task just done
+    assert successor(plan, {"T1", "T2"}, "T2", [ins]) == "T3"   # the robot had passed T1: not for this job
+    assert successor(plan, {"T1"}, "T1", [Edit("delete", "T2")]) == "T3"
+    assert successor(plan, {"T1"}, "T1", [Edit("move", "T3", after="T1")]) == "T3"
+    assert successor(plan, {"T1", "T2"}, "T2", [Edit("delete", "T2")]) == "T3"  # deleted while it ran
+    assert successor(plan, {"T1", "T2", "T3"}, "T3", [ins]) is None
+    assert apply_edits(plan, [ins, Edit("delete", "X")]) == plan
+
+
+async def test_a_task_deleted_before_the_robot_reaches_it_is_skipped():
+    site = _site()
+    async with SiteRun(site, events_path=None) as run:
+        run.distributor.submit([Job("J1", (_plan(),))])
+        await _wait(run, "task_start", job="J1", task="T1")
+        run.distributor.edit(Edit("delete", "T2"))
+        records = await _finish(run, ["J1"])
+    assert _ran(records, "J1") == ["T1", "T3"]
+    assert any(r["task"] == "T2" for r in kinds(records, "task_skipped"))
+    assert "J1:0:T2" in {r["agent"] for r in kinds(records, "agent_returned")}  # resources given back
+
+
+async def test_an_insert_runs_next_if_the_robot_has_not_passed_it_and_not_otherwise():
+    site = _site(robots=2)
+    async with SiteRun(site, events_path=None) as run:
+        run.distributor.submit([Job("J1", (_plan(),))])
+        await _wait(run, "task_start", job="J1", task="T2")   # J1 has passed T1
+        run.distributor.submit([Job("J2", (_plan(),))])       # J2 has not started
+        run.distributor.edit(Edit("insert", "X", after="T1", **X))
+        records = await _finish(run, ["J1", "J2"])
+    assert _ran(records, "J1") == ["T1", "T2", "T3"]
+    assert _ran(records, "J2") == ["T1", "X", "T2", "T3"]
+
+
+async def test_an_insert_after_the_running_task_is_picked_up_by_that_robot():
+    site = _site()
+    async with SiteRun(site, events_path=None) as run:
+        run.distributor.submit([Job("J1", (_plan(),))])
+        await _wait(run, "task_start", job="J1", task="T1")
+        run.distributor.edit(Edit("insert", "X", after="T1", **X))
+        await _wait(run, "sequence_updated", robot="R1", version=1)
+        records = await _finish(run, ["J1"])
+    assert _ran(records, "J1") == ["T1", "X", "T2", "T3"]
+
+
+async def test_a_reorder_takes_effect_for_the_next_task():
+    site = _site()
+    async with SiteRun(site, events_path=None) as run:
+        run.distributor.submit([Job("J1", (_plan(),))])
+        await _wait(run, "task_start", job="J1", task="T1")
+        run.distributor.edit(Edit("move", "T3", after="T1"))
+        records = await _finish(run, ["J1"])
+    assert _ran(records, "J1") == ["T1", "T3", "T2"]
+
+
+async def test_bad_edits_are_refused_and_change_nothing():
+    site = _site()
+    async with SiteRun(site, events_path=None) as run:
+        run.distributor.submit([Job("J1", (_plan(),))])
+        await _wait(run, "task_start", job="J1", task="T1")
+        bad = [(Edit("insert", "T1", after="T3"), "cyclic"),
+               (Edit("insert", "Y", after="T1", program=({"op": "sort"},), resources=("nowhere",)),
+                "unknown resource 'nowhere'"),
+               (Edit("insert", "Y", after="T1"), "not defined"),
+               (Edit("insert", "Y", after="T9", **X), "unknown task 'T9'"),
+               (Edit("delete", "T7"), "unknown task"),
+               (Edit("replace", "T2", program=({"op": "explode"},)), "unknown op")]
+        for edit, reason in bad:
+            with pytest.raises(EditError, match=reason):
+                run.distributor.edit(edit)
+            assert "\n" not in str(reason)
+        assert run.distributor.db.version == 0
+        records = await _finish(run, ["J1"])
+    assert _ran(records, "J1") == ["T1", "T2", "T3"]
+    assert not kinds(records, "sequence_updated")
+
+
+async def test_the_sequence_agent_reaches_every_robot():
+    site = chain_site(robots=4, relays=4, jobs=0)
+    async with SiteRun(site, events_path=None) as run:
+        version = run.distributor.edit(Edit("delete", "T2"))
+        await _wait(run, "sequence_done", version=version)
+        await run.log.settle()
+        updated = {r["robot"]: r for r in kinds(run.log.records, "sequence_updated")}
+        assert set(updated) == {"R1", "R2", "R3", "R4"}
+        assert all(r["version"] == version for r in updated.values())
+        for h in ("R1", "R2", "R3", "R4"):
+            assert run.host(h).stdb.version == version
+
+
+async def test_a_robot_joining_mid_run_takes_work_at_once():
+    site = _site(robots=2)
+    site = site.__class__(**{**site.__dict__, "deferred": ("R2",)})
+    async with SiteRun(site, events_path=None) as run:
+        assert run.distributor.pool == {"R1"}
+        run.distributor.submit([Job(f"J{i}", (_plan(),)) for i in range(1, 4)])
+        await _wait(run, "task_start", job="J1", task="T1")
+        await run.start_host("R2")
+        records = await _finish(run, ["J1", "J2", "J3"])
+    joined = [r for r in kinds(records, "robot_joined") if r["robot"] == "R2"]
+    assert joined
+    r2 = [r for r in kinds(records, "task_start") if r["robot"] == "R2"]
+    assert r2 and r2[0]["ts"] > joined[0]["ts"]
+
+
+async def test_an_operator_drain_takes_the_robot_out_after_its_job():
+    site = _site(robots=2)
+    async with SiteRun(site, events_path=None) as run:
+        run.distributor.submit([Job(f"J{i}", (_plan(),)) for i in range(1, 5)])
+        start = await _wait(run, "task_start", task="T1")
+        robot = start["robot"]
+        t = run.distributor.transport
+        t.publish(t.key("control", "fleet"), b'{"robot": "%s", "action": "drain"}' % robot.encode())
+        left = await _wait(run, "robot_left", robot=robot)
+        records = await _finish(run, ["J1", "J2", "J3", "J4"])
+        assert run.distributor.pool == {"R1", "R2"} - {robot}
+    assert left["reason"] == "operator"
+    mine = [r for r in kinds(records, "task_start") if r["robot"] == robot]
+    assert [r["job"] for r in mine] == [start["job"]] * 3  # it finished its job, then took none
