@@ -80,6 +80,7 @@ def paper_testbed() -> Layout:
         "spot_line": (170, 100, 235, 139),
         "line_zone": (170, 139, 235, 222),
         "rack": (170, 222, 235, 300),
+        "detour": (110, 190, 170, 270),  # the detour T2A of Fig. 7
         "wall_zone": (235, 200, 315, 300),
         "packaging_zone": (315, 200, 400, 300),
         "return_line": (300, 22, 400, 200),

@@ -20,7 +20,7 @@ from __future__ import annotations
 import asyncio
 import json
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Protocol, Sequence
+from typing import Any, Callable, Mapping, Protocol, Sequence
 
 from .errors import AgentRejected
 from .model import FREE, MigrationSpec, RobotState, Step
@@ -144,6 +144,8 @@ class StateBoard(Protocol):
 
     def matches(self, serves: RobotState) -> set[str]: ...
 
+    def booked_for(self, job: str | None, seq: int | None) -> set[str]: ...
+
     async def wait_for(self, serves: RobotState, timeout: float) -> bool: ...
 
 
@@ -154,10 +156,13 @@ class MigrationPolicy:
     spec: MigrationSpec = MigrationSpec()
 
     def next_hop(self, agent: MobileAgent, neighbours: Sequence[str], *,
-                 exclude: set[str] = frozenset(), prefer: set[str] = frozenset()) -> str | None:
+                 exclude: set[str] = frozenset(), prefer: set[str] = frozenset(),
+                 distance: Callable[[str], int] | None = None) -> str | None:
         candidates = [n for n in neighbours if n not in exclude]
         if not candidates:
             return None
+        if distance is not None:  # guided: shortest path first, least recently visited on ties
+            return min(candidates, key=lambda n: (distance(n), agent.visits.get(n, -1)))
         # A neighbour whose beacon shows a state this agent serves goes first.
         for n in candidates:
             if n in prefer:
@@ -188,6 +193,9 @@ class AgentPlatform(Protocol):
     def neighbours(self) -> Sequence[str]: ...
 
     def job_cancelled(self, job: str) -> bool: ...
+
+    def distance_to(self, nodes: set[str]) -> Callable[[str], int]:
+        """Hops from a neighbour to the nearest of ``nodes`` (the site's topology)."""
 
     def recalled(self, agent_id: str) -> bool: ...
 
@@ -225,7 +233,18 @@ async def run_agent(agent: MobileAgent, host: AgentPlatform, policy: MigrationPo
             await host.return_home(agent)
             return
         agent.misses += 1
-        dwell = 0.0 if host.board.matches(agent.serves) else policy.dwell_s(agent)
+        matches = host.board.matches(agent.serves)
+        if policy.spec.policy == "guided" and not matches:
+            # No robot is in the state this agent serves yet. If one is busy with this job,
+            # wait at that robot (it will be the one); else wait here for a beacon.
+            booked = host.board.booked_for(agent.serves.job, agent.serves.seq)
+            if booked and host.node_id not in booked:
+                if await _leave(agent, host, policy, toward=booked):
+                    return
+                continue
+            await host.board.wait_for(agent.serves, policy.spec.backoff_max_s)
+            continue
+        dwell = 0.0 if matches else policy.dwell_s(agent)
         if dwell > 0 and await host.board.wait_for(agent.serves, dwell):
             # Woken by a beacon: look again here first, then walk on without dwelling.
             agent.misses = 0
@@ -234,14 +253,16 @@ async def run_agent(agent: MobileAgent, host: AgentPlatform, policy: MigrationPo
             return
 
 
-async def _leave(agent: MobileAgent, host: AgentPlatform, policy: MigrationPolicy) -> bool:
+async def _leave(agent: MobileAgent, host: AgentPlatform, policy: MigrationPolicy,
+                 toward: set[str] | None = None) -> bool:
     """leave_robot(R_k): migrate to the next neighbour; the agent stays here until one acks.
 
     False when no neighbour took it; the caller then looks at this node again."""
     tried: set[str] = set()
     while True:
-        prefer = host.board.matches(agent.serves)
-        dst = policy.next_hop(agent, host.neighbours(), exclude=tried, prefer=prefer)
+        prefer = toward if toward else host.board.matches(agent.serves)
+        distance = host.distance_to(prefer) if policy.spec.policy == "guided" and prefer else None
+        dst = policy.next_hop(agent, host.neighbours(), exclude=tried, prefer=prefer, distance=distance)
         if dst is None:
             # Every neighbour refused or is gone: the agent stays here; look again later.
             await asyncio.sleep(policy.spec.backoff_max_s)

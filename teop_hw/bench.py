@@ -9,7 +9,6 @@ import resource
 import statistics
 import sys
 import time
-from collections import defaultdict
 from pathlib import Path
 from typing import Any, Sequence
 

@@ -172,11 +172,15 @@ def site_from_dict(data: Mapping[str, Any], path: str | Path = "<site>") -> Site
     migration = MigrationSpec()
     if "migration" in data:
         m = _Reader(file, top.get("migration", dict), "migration")
-        m.allow("ack_timeout_s", "backoff_base_s", "backoff_max_s")
+        m.allow("ack_timeout_s", "backoff_base_s", "backoff_max_s", "policy")
+        policy = m.get("policy", str, "conscientious")
+        if policy not in ("conscientious", "guided"):
+            m.fail("policy", f"unknown policy {policy!r} (conscientious or guided)")
         migration = MigrationSpec(
             ack_timeout_s=m.number("ack_timeout_s", migration.ack_timeout_s, positive=True),
             backoff_base_s=m.number("backoff_base_s", migration.backoff_base_s, positive=True),
             backoff_max_s=m.number("backoff_max_s", migration.backoff_max_s, positive=True),
+            policy=policy,
         )
         if migration.backoff_max_s < migration.backoff_base_s:
             m.fail("backoff_max_s", "must be >= backoff_base_s")

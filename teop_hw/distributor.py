@@ -38,11 +38,11 @@ import time
 
 from .agent import RETURNING, AgentTask, MobileAgent
 from .config import jobs_from_json
-from .errors import AgentRejected, ConfigError, MigrationError, TeopError
+from .errors import AgentRejected, ConfigError, MigrationError
 from .events import EventSink
-from .model import DISTRIBUTOR, FREE, Job, RobotState, Site, Step, Task
+from .model import DISTRIBUTOR, FREE, Job, RobotState, Site, Task
 from .programs import parse_program
-from .sequence import Edit, EditError, SequenceAgent, StateTransitionDB, apply_edit, apply_edits
+from .sequence import Edit, EditError, SequenceAgent, StateTransitionDB, apply_edits
 from .transport import Transport
 
 log = logging.getLogger(__name__)
@@ -170,6 +170,7 @@ class _JobState:
     out: set[str] = field(default_factory=set)
     returned: set[str] = field(default_factory=set)
     recalled: set[str] = field(default_factory=set)
+    robot_of: dict[int, str] = field(default_factory=dict)  # sequence -> robot booked for it
     failed: str | None = None
     finished: bool = False
 
@@ -319,7 +320,10 @@ class JobDistributor:
                              tasks=agent.task_ids, resources=agent.resources,
                              serves=agent.serves.label(), sets=agent.sets.label(),
                              epoch=agent.epoch)
-            self._spawn(self._send(agent))
+            robot = js.robot_of.get(agent.seq)
+            guided = self.site.migration.policy == "guided" and robot in self._robots
+            # Guided: the sequence's robot is known, so the agent starts there.
+            self._spawn(self._send(agent, [robot] if guided and not head else None))
 
     def _spawn(self, coro) -> None:
         task = asyncio.ensure_future(coro)
@@ -409,6 +413,8 @@ class JobDistributor:
         self.events.emit("agent_returned", agent=agent.id, job=agent.job, resources=freed, ok=ok,
                          hops=agent.hops)
         sp = js.seqs[agent.seq]
+        if outcome.get("robot"):
+            js.robot_of[agent.seq] = str(outcome["robot"])
         if ok:
             sp.done |= set(agent.task_ids)
             self._reconcile(js, agent.seq, agent.task_ids[-1],
@@ -555,19 +561,25 @@ class JobDistributor:
                     raise EditError(f"delete {edit.task} would leave job {js.job.id} with an empty sequence")
         return new_task
 
-    def edit(self, edit: Edit) -> int:
-        """Apply an edit to the sequence (Python API; ``teop edit`` calls it over Zenoh).
+    def edit(self, *edits: Edit) -> int:
+        """Apply edits to the sequence (Python API; ``teop edit`` calls it over Zenoh), as
+        one new database version carried by one sweep of mu_seq.
 
-        Returns the new database version. A bad edit raises EditError and changes nothing."""
-        new_task = self._validate(edit)
-        if new_task is not None:
-            self.tasks[edit.task] = new_task
+        Returns the new version. A bad edit raises EditError and changes nothing (in a
+        batch, the edits before it stay applied only if they were valid on their own)."""
+        if not edits:
+            return self.db.version
         version = self.db.version + 1
-        self.db.update(version, self.db.edits + [(version, edit)])
-        for js in self._jobs.values():
-            if not js.finished:
-                self._replan(js, edit)
-        self.events.emit("sequence_edit", version=version, edit=edit.to_json(), text=edit.describe())
+        for edit in edits:
+            new_task = self._validate(edit)
+            if new_task is not None:
+                self.tasks[edit.task] = new_task
+            self.db.edits.append((version, edit))
+            self.db.version = version
+            for js in self._jobs.values():
+                if not js.finished:
+                    self._replan(js, edit)
+            self.events.emit("sequence_edit", version=version, edit=edit.to_json(), text=edit.describe())
         self._release_sequence_agents()
         for js in list(self._jobs.values()):
             self._check_finished(js)
@@ -609,12 +621,13 @@ class JobDistributor:
                              version=self.db.version)
 
     def _release_sequence_agents(self) -> None:
-        """mu_seq: one copy per entry neighbour, the robots split among them."""
+        """mu_seq: a copy per robot (at most 16), so the new version spreads in parallel
+        along shortest paths instead of one long sweep."""
         robots = sorted(self._robots)
         if not robots:
             return
         entries = list(self.site.distributor_neighbours)
-        copies = max(1, min(len(entries), len(robots), 4))
+        copies = max(1, min(len(robots), 16))
         for i in range(copies):
             self._seq_agents += 1
             agent = SequenceAgent(id=f"mu_seq-v{self.db.version}-{i + 1}", site=self.site.prefix,

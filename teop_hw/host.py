@@ -12,7 +12,7 @@ import asyncio
 import json
 import logging
 import time
-from typing import Any, Mapping, Sequence
+from typing import Any, Sequence
 
 from drivers.base import RobotDriver
 
@@ -70,6 +70,12 @@ class StateBoard:
     def matches(self, serves: RobotState) -> set[str]:
         return {r for r, (s, busy) in self._states.items() if s == serves and not busy}
 
+    def booked_for(self, job: str | None, seq: int | None) -> set[str]:
+        """Robots now working on (or waiting in) that job's sequence."""
+        if job is None:
+            return set()
+        return {r for r, (s, _) in self._states.items() if s.job == job and s.seq == seq}
+
     def get(self, robot: str) -> tuple[RobotState, bool] | None:
         return self._states.get(robot)
 
@@ -117,6 +123,7 @@ class Host:
         self.in_pool = False
         self.draining: str | None = None  # why the robot leaves the pool after this job
         self._job_start_mv: float | None = None
+        self._last_mv: float | None = None
         self.max_job_drain_mv = 0.0
         self.battery_threshold_mv = float(node.battery_threshold_mv or 0.0)
         self.rejoin_mv = float(node.rejoin_mv or 0.0)
@@ -252,9 +259,19 @@ class Host:
             self.draining = None
             self._join("operator")
 
+    def _battery_low(self) -> bool:
+        mv = self.driver_battery_hint()
+        if mv is None:
+            mv = self._last_mv
+        return mv is not None and bool(self.threshold_mv()) and mv < self.threshold_mv()
+
     def _maybe_leave(self) -> None:
         """Leave the pool once the robot is free (its job finished, back in the bay)."""
-        if self.in_pool and self.draining and self.state.free and self.resident is None:
+        if not (self.in_pool and self.state.free and self.resident is None):
+            return
+        if self.draining is None and self._battery_low():
+            self.draining = "battery"
+        if self.draining:
             self._leave(self.draining)
 
     async def _watch_battery(self) -> None:
@@ -262,14 +279,12 @@ class Host:
         while True:
             await asyncio.sleep(0.25)
             try:
-                mv = await self.driver.battery_mv()
+                mv = self._last_mv = float(await self.driver.battery_mv())
             except TeopError:
                 continue
-            if self.in_pool and self.draining is None and self.state.free and self.resident is None \
-                    and self.threshold_mv() and mv < self.threshold_mv():
-                self.draining = "battery"
+            if self.in_pool:
                 self._maybe_leave()
-            elif not self.in_pool and self.draining == "battery":
+            elif self.draining == "battery":
                 if mv >= max(self.rejoin_mv, self.threshold_mv() + 200.0):
                     self.draining = None
                     self._join("charged")
@@ -313,13 +328,15 @@ class Host:
         """mu_seq on this node: rewrite the database, then head for the nearest robot left."""
         sa.visits[self.node_id] = sa.hops
         old = self.stdb.version
+        if self.is_robot and old > sa.db.version:
+            sa.updated = list(sa.targets)  # a newer version is out: this copy is redundant
         if self.is_robot and self.stdb.update(sa.db.version, sa.db.edits):
             self.events.emit("sequence_updated", robot=self.node_id, version=self.stdb.version,
                              agent=sa.id, since_release_ms=round((time.time() - sa.released_ts) * 1e3, 3))
             self._adopt(old)
         if self.node_id in sa.targets and self.node_id not in sa.updated:
             sa.updated.append(self.node_id)
-        hops = _hops(id(self.site), tuple((n.id, n.neighbours) for n in self.site.nodes.values()))
+        hops = self._hop_table()
         tried: set[str] = set()
         while True:
             left = [t for t in sa.targets if t not in sa.updated]
@@ -363,11 +380,20 @@ class Host:
     def neighbours(self) -> Sequence[str]:
         return self.node.neighbours
 
+    def _hop_table(self) -> dict[str, dict[str, int]]:
+        return _hops(id(self.site), tuple((n.id, n.neighbours) for n in self.site.nodes.values()))
+
+    def distance_to(self, nodes: set[str]):
+        table = self._hop_table()
+        return lambda n: min((table.get(n, {}).get(t, 10**6) for t in nodes), default=10**6)
+
     def try_book(self, agent: MobileAgent) -> bool:
         if not self.is_robot or self.resident is not None or self.state != agent.serves:
             return False
-        if agent.serves.free and (not self.in_pool or self.draining):
-            return False  # a robot leaving the pool takes no new job
+        if agent.serves.free:
+            self._maybe_leave()  # a low battery is noticed before a new job, not during it
+            if not self.in_pool or self.draining:
+                return False  # a robot leaving the pool takes no new job
         self.resident = agent
         self._beacon()
         return True
@@ -477,219 +503,6 @@ class Host:
         if prog is None or self.state.task in prog["now"]:
             return
         nxt = next_task(prog["now"], prog["done"])
-        self.state = RobotState(self.state.job, self.state.seq, nxt) if nxt else FREE
-        if self.state.free:
-            self._progress.pop(key, None)
-        self._beacon()
-        self._maybe_leave()
-
-    # -- receiving agents ----------------------------------------------------------------------------
-    async def _on_inbox(self, payload: bytes, _key: str) -> bytes:
-        try:
-            raw = json.loads(payload)
-        except ValueError:
-            raw = None
-        if isinstance(raw, dict) and raw.get("type") == "sequence":
-            return self._take_sequence_agent(raw)
-        try:
-            agent = MobileAgent.from_bytes(payload, site=self.site.prefix)
-            if agent.mode != ROAMING:
-                raise AgentRejected(f"agent {agent.id!r} is returning; it goes to the distributor")
-        except AgentRejected as exc:
-            self.events.emit("agent_rejected", node=self.node_id, reason=str(exc))
-            raise
-        key = agent.key
-        if agent.hop_seq <= self._last_hop.get(key, -1):
-            return b"ack"  # the sender retried a hand-over we already took
-        self._last_hop[key] = agent.hop_seq
-        self._present[key] = agent
-        self._spawn(self._host_agent(agent))
-        return b"ack"
-
-    def _take_sequence_agent(self, raw: dict[str, Any]) -> bytes:
-        try:
-            sa = SequenceAgent.from_json(raw, site=self.site.prefix)
-        except AgentRejected as exc:
-            self.events.emit("agent_rejected", node=self.node_id, reason=str(exc))
-            raise
-        if sa.hop_seq <= self._last_hop.get(sa.key, -1):
-            return b"ack"
-        self._last_hop[sa.key] = sa.hop_seq
-        self._spawn(self._run_sequence_agent(sa))
-        return b"ack"
-
-    async def _run_sequence_agent(self, sa: SequenceAgent) -> None:
-        """mu_seq on this node: rewrite the database, then head for the nearest robot left."""
-        sa.visits[self.node_id] = sa.hops
-        old = self.stdb.version
-        if self.is_robot and self.stdb.update(sa.db.version, sa.db.edits):
-            self.events.emit("sequence_updated", robot=self.node_id, version=self.stdb.version,
-                             agent=sa.id, since_release_ms=round((time.time() - sa.released_ts) * 1e3, 3))
-            self._adopt(old)
-        if self.node_id in sa.targets and self.node_id not in sa.updated:
-            sa.updated.append(self.node_id)
-        hops = _hops(id(self.site), tuple((n.id, n.neighbours) for n in self.site.nodes.values()))
-        tried: set[str] = set()
-        while True:
-            left = [t for t in sa.targets if t not in sa.updated]
-            if not left:
-                break
-            options = [n for n in self.neighbours() if n not in tried]
-            if not options:
-                break  # nowhere to go: report what was reached
-            dst = min(options, key=lambda n: (min(hops.get(n, {}).get(t, 10**6) for t in left),
-                                             sa.visits.get(n, -1)))
-            sa.hop_seq += 1
-            sa.hops += 1
-            try:
-                await self.transport.request(self.transport.key("node", dst, "inbox"), sa.to_bytes(),
-                                             timeout=self.site.migration.ack_timeout_s)
-            except MigrationError:
-                sa.hops -= 1
-                tried.add(dst)
-                if dst in left:
-                    sa.updated.append(dst)  # that robot's host is gone; it fetches the db on start
-                continue
-            self.events.emit("agent_hop", agent=sa.id, src=self.node_id, dst=dst)
-            return
-        while True:  # every robot reached: end by reporting to J_Dist
-            sa.hop_seq += 1
-            try:
-                await self.transport.request(self.transport.key("jdist", "inbox"), sa.to_bytes(),
-                                             timeout=self.site.migration.ack_timeout_s)
-                self.events.emit("agent_hop", agent=sa.id, src=self.node_id, dst=DISTRIBUTOR)
-                return
-            except MigrationError:
-                await asyncio.sleep(0.2)
-
-    async def _host_agent(self, agent: MobileAgent) -> None:
-        try:
-            await run_agent(agent, self, self.policy)
-        finally:
-            self._present.pop(agent.key, None)
-
-    # -- the platform offered to agents (Algorithm 2) ---------------------------------------------------
-    def neighbours(self) -> Sequence[str]:
-        return self.node.neighbours
-
-    def try_book(self, agent: MobileAgent) -> bool:
-        if not self.is_robot or self.resident is not None or self.state != agent.serves:
-            return False
-        if agent.serves.free and (not self.in_pool or self.draining):
-            return False  # a robot leaving the pool takes no new job
-        self.resident = agent
-        self._beacon()
-        return True
-
-    async def commence_execution(self, agent: MobileAgent) -> dict[str, Any]:
-        assert self.driver is not None and self.resident is agent
-        if agent.serves.free:
-            self._job_start_mv = float(await self.driver.battery_mv())
-        params = self.node.robot.options if self.node.robot else {}
-
-        async def release(resources: list[str]) -> None:
-            await self._release(agent, resources)
-
-        for i, task in enumerate(agent.tasks):
-            fields = dict(robot=self.node_id, job=agent.job, task=task.task, agent=agent.id,
-                          resources=list(task.resources), seq=agent.seq)
-            self.events.emit("task_start", **fields, **self._robot_clock())
-            try:
-                result = await run_program(task.program, self.driver, duration_s=task.duration_s,
-                                           time_scale=self.time_scale, params=params, release=release)
-            except TeopError as exc:
-                self.events.emit("task_end", **fields, ok=False, reason=str(exc), **self._robot_clock())
-                return {"ok": False, "robot": self.node_id, "task": task.task, "reason": str(exc)}
-            except Exception as exc:  # a driver bug: the task failed, the host goes on
-                log.exception("task %s on %s", task.task, self.node_id)
-                reason = f"robot {self.node_id}: {type(exc).__name__}: {exc}"
-                self.events.emit("task_end", **fields, ok=False, reason=reason)
-                return {"ok": False, "robot": self.node_id, "task": task.task, "reason": reason}
-            self.events.emit("task_end", **fields, ok=True, seconds=result["seconds"], **self._robot_clock())
-            if i + 1 < len(agent.tasks):
-                self.state = RobotState(agent.job, agent.seq, agent.tasks[i + 1].task)
-        return {"ok": True, "robot": self.node_id}
-
-    def _robot_clock(self) -> dict[str, float]:
-        clock = getattr(self.driver, "clock_s", None)
-        return {"robot_time_s": round(clock(), 4)} if clock else {}
-
-    async def _release(self, agent: MobileAgent, resources: list[str]) -> None:
-        """Relinquish hand-off resources mid-task; the robot waits until J_Dist has them."""
-        payload = json.dumps({"agent": agent.id, "epoch": agent.epoch, "robot": self.node_id,
-                              "resources": resources}).encode()
-        delay = 0.05
-        while True:
-            try:
-                await self.transport.request(self.transport.key("jdist", "release"), payload,
-                                             timeout=self.site.migration.ack_timeout_s)
-                return
-            except MigrationError as exc:
-                if "refused" in exc.reason:
-                    raise DriverError(self.node_id, f"release of {resources} refused: {exc.reason}") from None
-                await asyncio.sleep(delay)
-                delay = min(2.0, delay * 2)
-
-    def update_state(self, agent: MobileAgent, outcome: dict[str, Any]) -> None:
-        """S_{x+1}: the successor this node's state transition database names."""
-        key = (agent.job, agent.seq)
-        if outcome.get("ok") and agent.job not in self._cancelled:
-            prog = self._progress.get(key)
-            done = (prog["done"] if prog else set()) | {t.task for t in agent.tasks}
-            plan = agent.plan or [t.task for t in agent.tasks]
-            if prog is None or agent.plan_version > prog["version"]:
-                # The plan J_Dist gave this agent, plus what this node learnt since.
-                now = apply_edits(plan, self.stdb.since(agent.plan_version), done - {agent.tasks[-1].task})
-            else:
-                now = prog["now"]
-            prog = {"now": now, "done": done, "version": max(self.stdb.version, agent.plan_version)}
-            self._progress[key] = prog
-            nxt = next_task(now, done) if agent.plan else (None if agent.sets.free else agent.sets.task)
-            outcome["next"], outcome["stdb_version"] = nxt, self.stdb.version
-            self.state = RobotState(agent.job, agent.seq, nxt) if nxt else FREE
-        else:
-            self.state = FREE
-        if self.state.free:
-            self._progress.pop(key, None)
-            if self._job_start_mv is not None:
-                mv = self.driver_battery_hint()
-                if mv is not None:
-                    self.max_job_drain_mv = max(self.max_job_drain_mv, self._job_start_mv - mv)
-                self._job_start_mv = None
-        self.resident = None
-        self._beacon()
-        self._maybe_leave()
-
-    def _adopt(self, old_version: int) -> None:
-        """A newer database: each job in progress applies the new edits once, now. Edits
-        about a point the robot has passed come too late for that job."""
-        edits = [e for v, e in self.stdb.edits if v > old_version]
-        for prog in self._progress.values():
-            prog["now"] = apply_edits(prog["now"], edits, prog["done"])
-            prog["version"] = self.stdb.version
-        self._fix_waiting()
-
-    def driver_battery_hint(self) -> float | None:
-        """The battery reading without awaiting (simulated robots expose it directly)."""
-        body = getattr(self.driver, "_body", None)
-        try:
-            return float(body().battery_mv) if body else None
-        except TeopError:
-            return None
-
-    def _fix_waiting(self) -> None:
-        """After a database update: a robot waiting for a task that was deleted moves on."""
-        if self.resident is not None or self.state.free:
-            return
-        key = (self.state.job, self.state.seq)
-        prog = self._progress.get(key)
-        if prog is None:
-            return
-        edits = self.stdb.since(prog["plan_version"])
-        now = apply_edits(prog["plan"], edits, set(prog["done"]) - {prog["last"]})
-        if self.state.task in now:
-            return
-        nxt = successor(prog["plan"], prog["done"], prog["last"], edits)
         self.state = RobotState(self.state.job, self.state.seq, nxt) if nxt else FREE
         if self.state.free:
             self._progress.pop(key, None)

@@ -114,6 +114,10 @@ class MigrationSpec:
     ack_timeout_s: float = 2.0
     backoff_base_s: float = 0.02
     backoff_max_s: float = 1.0
+    policy: str = "conscientious"
+    """``conscientious`` (the paper: least recently visited neighbour first) or ``guided``
+    (towards the nearest robot whose beacon shows the state the agent serves; an agent
+    with no such robot anywhere waits for one instead of walking)."""
 
 
 @dataclass(frozen=True)

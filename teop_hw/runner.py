@@ -20,7 +20,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Sequence
 
 import zenoh
 
@@ -28,7 +28,7 @@ from drivers import NEEDS_WORLD, make_driver
 
 from .checker import Report, check_records
 from .distributor import JobDistributor
-from .errors import ConfigError, RunError, TeopError, TransportError
+from .errors import ConfigError, RunError, TeopError
 from .events import EventLog, EventSink
 from .host import Host
 from .model import Job, NodeKind, Site
@@ -390,26 +390,34 @@ class Script:
             self._tasks.append(asyncio.ensure_future(self._later(step, step.at_s * run.time_scale)))
 
     def _on_event(self, rec: dict[str, Any]) -> None:
-        for step in list(self.pending):
-            if all(str(rec.get(k)) == v for k, v in step.when.items()):
-                self.pending.remove(step)
-                self._tasks.append(asyncio.ensure_future(self._later(step, step.delay_s * self.run.time_scale)))
+        fired = [s for s in self.pending if all(str(rec.get(k)) == v for k, v in s.when.items())]
+        for step in fired:
+            self.pending.remove(step)
+        edits = [s for s in fired if s.action == "edit" and not s.delay_s]
+        if edits:  # edits set off by one event are one new version
+            self._tasks.append(asyncio.ensure_future(self._later(edits, 0.0)))
+        for step in fired:
+            if step not in edits:
+                self._tasks.append(asyncio.ensure_future(self._later([step], step.delay_s * self.run.time_scale)))
 
-    async def _later(self, step, delay_s: float) -> None:
+    async def _later(self, steps, delay_s: float) -> None:
+        if not isinstance(steps, list):
+            steps = [steps]
         if delay_s > 0:
             await asyncio.sleep(delay_s)
         try:
-            await self.apply(step)
+            await self.apply(steps)
         except TeopError as exc:
             self.errors.append(str(exc))
-            self.run.log.note("script_error", reason=str(exc), action=step.action)
+            self.run.log.note("script_error", reason=str(exc), action=steps[0].action)
 
-    async def apply(self, step) -> None:
+    async def apply(self, steps) -> None:
         from .sequence import Edit
 
         dist = self.run.distributor
+        step = steps[0]
         if step.action == "edit":
-            dist.edit(Edit.from_json(step.args))
+            dist.edit(*(Edit.from_json(s.args) for s in steps))
         elif step.action in ("drain", "resume"):
             t = dist.transport
             t.publish(t.key("control", "fleet"),

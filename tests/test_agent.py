@@ -6,13 +6,10 @@ import asyncio
 
 import pytest
 
-from drivers import make_driver
 from teop_hw.agent import AgentTask, MigrationPolicy, MobileAgent
 from teop_hw.errors import AgentRejected, MigrationError
-from teop_hw.host import Host
 from teop_hw.model import FREE, MigrationSpec, RobotState, Step
 from teop_hw.runner import SiteRun
-from teop_hw.transport import Transport
 
 from .conftest import chain_site, kinds
 
