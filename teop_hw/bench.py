@@ -175,3 +175,43 @@ def _cpu() -> float:
 def write_json(path: Path, data: Any) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(data, indent=2) + "\n")
+
+
+async def bench_sequence(site: Site, *, edits: int, interval_s: float, time_scale: float,
+                         out=sys.stdout) -> dict[str, Any]:
+    """Apply ``edits`` reorders while the site's jobs run; how long until every robot has
+    each new version (``sequence_updated`` after ``sequence_released``)."""
+    from .sequence import Edit
+
+    tasks = [t for t in site.jobs[0].sequences[0]] if site.jobs else []
+    if len(tasks) < 3:
+        raise ValueError("the site's first job needs at least 3 tasks to reorder")
+    async with SiteRun(site, events_path=None, time_scale=time_scale) as run:
+        run.distributor.submit(site.jobs)
+        for i in range(edits):
+            await asyncio.sleep(interval_s)
+            a, b = (tasks[2], tasks[1]) if i % 2 == 0 else (tasks[1], tasks[2])
+            run.distributor.edit(Edit("move", a, after=tasks[0]))
+        await asyncio.sleep(1.0)
+        await run.log.settle()
+        records = list(run.log.records)
+    robots = len(site.robot_nodes)
+    delays = [r["since_release_ms"] for r in records if r["kind"] == "sequence_updated"]
+    per_version: dict[int, list[float]] = {}
+    for r in records:
+        if r["kind"] == "sequence_updated":
+            per_version.setdefault(r["version"], []).append(r["since_release_ms"])
+    complete = [max(v) for v in per_version.values() if len(v) == robots]
+    row = {"bench": "sequence", "site": site.name, "robots": robots, "nodes": len(site.nodes),
+           "edits": edits, "updates": len(delays),
+           "versions_reaching_every_robot": len(complete),
+           "update_ms": {"median": round(statistics.median(delays), 2) if delays else None,
+                         "p99": round(_pct(delays, 0.99), 2), "max": round(max(delays), 2) if delays else None},
+           "all_robots_ms": {"median": round(statistics.median(complete), 2) if complete else None,
+                             "max": round(max(complete), 2) if complete else None}}
+    print(f"mu_seq on {len(site.nodes)} nodes / {robots} robots, {edits} edits while jobs run: "
+          f"{row['versions_reaching_every_robot']}/{edits} versions reached every robot; per robot "
+          f"median {row['update_ms']['median']} ms max {row['update_ms']['max']} ms; last robot "
+          f"median {row['all_robots_ms']['median']} ms max {row['all_robots_ms']['max']} ms",
+          file=out, flush=True)
+    return row

@@ -109,6 +109,14 @@ def build_parser() -> argparse.ArgumentParser:
     bp.add_argument("--events-dir", type=Path, metavar="DIR",
                     help="write each run's log as DIR/robots-K.jsonl")
     bp.add_argument("--json", type=Path, metavar="FILE", help="write the results as JSON")
+    bs = bsub.add_parser("sequence", help="how fast mu_seq brings every robot to a new version",
+                         description="Runs SITE's jobs and reorders two tasks EDITS times while they "
+                                     "run; reports the delay from each release to every robot's update.")
+    bs.add_argument("site", type=Path, metavar="SITE.toml")
+    bs.add_argument("--edits", type=_count, default=10)
+    bs.add_argument("--interval", type=_positive, default=0.5, metavar="S")
+    bs.add_argument("--time-scale", type=_positive, default=0.05, metavar="X")
+    bs.add_argument("--json", type=Path, metavar="FILE")
     bi = bsub.add_parser("idle", help="CPU used by agents roaming with nothing to serve")
     bi.add_argument("--agents", type=_count, default=20)
     bi.add_argument("--seconds", type=_positive, default=10.0)
@@ -325,9 +333,14 @@ async def _run(site, args: argparse.Namespace) -> int:
 
 
 async def _bench(args: argparse.Namespace) -> int:
-    from .bench import bench_idle, bench_pipeline, write_json
+    from .bench import bench_idle, bench_pipeline, bench_sequence, write_json
+    from .config import load_site
 
-    if args.bench == "pipeline":
+    if args.bench == "sequence":
+        data = await bench_sequence(load_site(args.site), edits=args.edits, interval_s=args.interval,
+                                    time_scale=args.time_scale)
+        ok = data["versions_reaching_every_robot"] == args.edits
+    elif args.bench == "pipeline":
         data = await bench_pipeline(args.robots, jobs=args.jobs, tasks=args.tasks,
                                     task_seconds=args.task_seconds, events_dir=args.events_dir)
         ok = all(r["check"] == "ok" and r["jobs_failed"] == 0 for r in data["results"])

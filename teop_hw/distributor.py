@@ -336,9 +336,10 @@ class JobDistributor:
         delay = 0.05
         while True:
             tried: set[str] = set()
-            for _ in entries:
-                dst = min((n for n in entries if n not in tried),
-                          key=lambda n: self._entry_visits.get(n, -1))
+            for i, _ in enumerate(entries):
+                left = [n for n in entries if n not in tried]
+                dst = left[0] if isinstance(agent, SequenceAgent) else \
+                    min(left, key=lambda n: self._entry_visits.get(n, -1))
                 tried.add(dst)
                 self._sends += 1
                 self._entry_visits[dst] = self._sends
@@ -627,12 +628,21 @@ class JobDistributor:
         if not robots:
             return
         entries = list(self.site.distributor_neighbours)
+        hops = self._hop_table()
         copies = max(1, min(len(robots), 16))
         for i in range(copies):
             self._seq_agents += 1
+            targets = robots[i::copies]
             agent = SequenceAgent(id=f"mu_seq-v{self.db.version}-{i + 1}", site=self.site.prefix,
                                   db=StateTransitionDB(self.db.version, list(self.db.edits)),
-                                  targets=robots[i::copies], released_ts=time.time())
+                                  targets=targets, released_ts=time.time())
             self.events.emit("sequence_released", agent=agent.id, version=self.db.version,
                              targets=agent.targets)
-            self._spawn(self._send(agent, [entries[i % len(entries)]]))
+            # Enter the network at the neighbour nearest to this copy's robots.
+            entry = min(entries, key=lambda e: min(hops.get(e, {}).get(t, 10**6) for t in targets))
+            self._spawn(self._send(agent, [entry] + [e for e in entries if e != entry]))
+
+    def _hop_table(self) -> dict[str, dict[str, int]]:
+        from .host import _hops
+
+        return _hops(id(self.site), tuple((n.id, n.neighbours) for n in self.site.nodes.values()))
