@@ -78,6 +78,7 @@ def check_records(records: Iterable[dict[str, Any]], *, tolerance_s: float = 0.0
     ever: dict[str, set[str]] = {}  # every task any plan of the job had (edits change plans)
     ends: dict[str, dict[str, Any]] = {}
     released: dict[tuple[str, str], float] = {}
+    agents_out: dict[str, int] = {}
     for rec in records:
         kind = rec["kind"]
         line = rec.get("_line", 0)
@@ -107,6 +108,10 @@ def check_records(records: Iterable[dict[str, Any]], *, tolerance_s: float = 0.0
                                   "without a task_start")
                     continue
                 iv.end, iv.ok = float(rec["ts"]), bool(rec["ok"])
+            elif kind == "agent_released":
+                agents_out[str(rec["agent"])] = line
+            elif kind == "agent_returned":
+                agents_out.pop(str(rec["agent"]), None)
             elif kind == "resource_released":
                 for r in rec["resources"]:
                     released.setdefault((str(rec["agent"]), str(r)), float(rec["ts"]))
@@ -127,6 +132,8 @@ def check_records(records: Iterable[dict[str, Any]], *, tolerance_s: float = 0.0
             report.add(0, f"line {line}: {kind} record lacks or garbles a field ({exc})")
     for iv in open_.values():
         report.add(5, f"line {iv.line}: {iv.robot} started {iv.task} of {iv.job} and never ended it")
+    for agent, line in agents_out.items():
+        report.add(5, f"line {line}: agent {agent} was released and never came back to relinquish")
 
     closed = [iv for iv in intervals if iv.end is not None]
     report.jobs, report.tasks_run = len(jobs), len(closed)

@@ -295,6 +295,7 @@ async def _run(site, args: argparse.Namespace) -> int:
         "idle_periods_s": idle_periods(res.records),
         "robot_makespan_s": round(makespan(res.records), 3),
         "world": res.world,
+        "script_errors": res.script_errors,
     }
     print(f"site {site.name}: {summary['done']}/{summary['jobs']} jobs done, "
           f"{len(res.failed)} failed, {summary['tasks']} tasks, {hops} hops over "
@@ -318,6 +319,8 @@ async def _run(site, args: argparse.Namespace) -> int:
                   f"max {max(idle):.2f} s")
         if args.snapshot:
             print(f"snapshot: {args.snapshot}")
+    for err in res.script_errors:
+        print(f"script step refused: {err}")
     print(f"events: {events}")
     if res.report.ok:
         print("check: ok")
@@ -329,7 +332,7 @@ async def _run(site, args: argparse.Namespace) -> int:
         from .bench import write_json
 
         write_json(args.json, summary)
-    return 0 if res.report.ok and not res.failed else 1
+    return 0 if res.report.ok and not res.failed and not res.script_errors else 1
 
 
 async def _bench(args: argparse.Namespace) -> int:

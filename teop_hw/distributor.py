@@ -156,6 +156,7 @@ class _SeqPlan:
     tasks: list[str]
     pos: dict[str, float]
     done: set[str] = field(default_factory=set)
+    ran: list[str] = field(default_factory=list)  # done tasks, in the order they ran
     agent_of: dict[str, str] = field(default_factory=dict)
     finished: bool = False
 
@@ -193,7 +194,6 @@ class JobDistributor:
         self._sends = 0
         self._tasks: set[asyncio.Task] = set()
         self._handoff = frozenset(r.id for r in site.resources.values() if r.handoff)
-        self._seq_agents = 0
 
     async def start(self) -> None:
         t = self.transport
@@ -367,7 +367,13 @@ class JobDistributor:
         if isinstance(raw, dict) and raw.get("type") == "sequence":
             seq_agent = SequenceAgent.from_json(raw, site=self.site.prefix)
             self.events.emit("sequence_done", agent=seq_agent.id, version=seq_agent.db.version,
-                             updated=seq_agent.updated, hops=seq_agent.hops)
+                             updated=seq_agent.updated, missed=seq_agent.missed, hops=seq_agent.hops)
+            missed = [r for r in seq_agent.missed if r in self._robots]
+            if missed and seq_agent.db.version == self.db.version and seq_agent.retries < 3:
+                again = SequenceAgent(id=f"{seq_agent.id}r", site=self.site.prefix, db=seq_agent.db,
+                                      targets=missed, released_ts=seq_agent.released_ts,
+                                      retries=seq_agent.retries + 1)
+                self._spawn(self._send(again, [r for r in missed]))
             return b"ack"
         agent = MobileAgent.from_bytes(payload, site=self.site.prefix)
         js = self._jobs.get(agent.job)
@@ -418,26 +424,59 @@ class JobDistributor:
             js.robot_of[agent.seq] = str(outcome["robot"])
         if ok:
             sp.done |= set(agent.task_ids)
+            sp.ran += [t for t in agent.task_ids if t not in sp.ran]
+            for t in agent.task_ids:  # a copy queued for a task that has now run (re-inserted)
+                other = sp.agent_of.get(t)
+                if other and other != agent.id:
+                    self._discard_agent(js, other)
+                sp.agent_of.pop(t, None)
             self._reconcile(js, agent.seq, agent.task_ids[-1],
                             outcome["next"] if "next" in outcome else
-                            (None if agent.sets.free else agent.sets.task))
+                            (None if agent.sets.free else agent.sets.task),
+                            outcome.get("now"), int(outcome.get("stdb_version", 0)))
         elif not outcome.get("cancelled") and js.failed is None:
             self._fail(js, str(outcome.get("reason") or "task failed"))
+        elif agent.serves.free and not sp.done and not sp.finished and js.failed is None:
+            # A recalled first agent never booked a robot: the sequence has not started.
+            self._active_seqs.discard((agent.job, agent.seq))
+            self._restart_sequence(js, agent.seq)
         self._check_finished(js)
         self._try_release()
 
-    def _reconcile(self, js: _JobState, s: int, last: str, nxt: str | None) -> None:
+    def _reconcile(self, js: _JobState, s: int, last: str, nxt: str | None,
+                   robot_plan: Sequence[str] | None = None, robot_version: int = 0) -> None:
         """The robot decided its next task from its own database; follow it. Tasks of the
-        plan it went past (an insert its database did not have yet) are not run for this job."""
+        plan it will not run (an insert its database did not have yet) are not run for this
+        job; its order is the order."""
         sp = js.seqs[s]
-        after = sp.pos.get(last, -1.0)
-        remaining = [t for t in sp.tasks if t not in sp.done and sp.pos[t] > after]
-        if nxt is None:
-            skip = remaining
-        elif nxt in remaining:
-            skip = remaining[:remaining.index(nxt)]
+        if robot_plan is not None:
+            robot_plan = [str(t) for t in robot_plan]
+            newer = [t for t in sp.tasks if t not in robot_plan and t not in sp.done
+                     and self._introduced_after(t, robot_version)]
+            skip = [t for t in sp.tasks if t not in sp.done and t not in robot_plan and t not in newer]
+            # What ran, in the order it ran; then the robot's order for what it will run;
+            # then J_Dist's inserts the robot has not heard of yet.
+            order = [t for t in sp.ran if t in sp.tasks] + \
+                    [t for t in robot_plan if t in sp.tasks and t not in sp.done] + newer
+            order += [t for t in sp.tasks if t not in order]
+            reordered = order != sp.tasks
+            for i, t in enumerate(order):
+                sp.pos[t] = float(i)
+            sp.tasks = order
+            if nxt is None:
+                skip += [t for t in newer]
+            if reordered and not skip:
+                self.events.emit("job_replanned", job=js.job.id, version=self.db.version,
+                                 sequences=[list(p.tasks) for p in js.seqs])
         else:
-            skip = []  # the robot waits for a task deleted since; mu_seq moves it on
+            after = sp.pos.get(last, -1.0)
+            remaining = [t for t in sp.tasks if t not in sp.done and sp.pos[t] > after]
+            if nxt is None:
+                skip = remaining
+            elif nxt in remaining:
+                skip = remaining[:remaining.index(nxt)]
+            else:
+                skip = []  # the robot waits for a task deleted since; mu_seq moves it on
         for t in skip:
             self._drop_task(js, s, t, "the robot had passed that point when the edit reached it")
         if skip:
@@ -445,6 +484,38 @@ class JobDistributor:
                              sequences=[list(p.tasks) for p in js.seqs])
         if nxt is None or not [t for t in sp.tasks if t not in sp.done]:
             self._end_sequence(js, s)
+
+    def _introduced_after(self, task: str, robot_version: int) -> bool:
+        """An edit the robot's database did not have yet put ``task`` into the plan: keep it,
+        the robot takes it once mu_seq reaches it (or reports it passed)."""
+        return any(v > robot_version and e.kind in ("insert", "move") and e.task == task
+                   for v, e in self.db.edits)
+
+    def _discard_agent(self, js: _JobState, aid: str) -> None:
+        agent = js.agents[aid]
+        if aid in js.pending:
+            js.pending.discard(aid)
+            js.returned.add(aid)
+            if agent in self._waiting:
+                self._waiting.remove(agent)
+        elif aid in js.out:
+            js.recalled.add(aid)
+            self.transport.publish(self.transport.key("control", "recall"),
+                                   json.dumps({"agents": [aid]}).encode())
+
+    def _restart_sequence(self, js: _JobState, s: int) -> None:
+        """Re-pack a sequence that has not started, so its (new) first task books a robot."""
+        sp = js.seqs[s]
+        for t in list(sp.tasks):
+            aid = sp.agent_of.pop(t, None)
+            if aid:
+                self._discard_agent(js, aid)
+        if not sp.tasks:
+            self._end_sequence(js, s)
+            return
+        for agent in pack_sequence(js.job.id, s, sp.tasks, self.tasks, self.site.prefix,
+                                   handoff=self._handoff, version=self.db.version):
+            self._queue(js, agent)
 
     def _end_sequence(self, js: _JobState, s: int) -> None:
         js.seqs[s].finished = True
@@ -461,11 +532,16 @@ class JobDistributor:
             return
         agent = js.agents[aid]
         if aid in js.pending:
+            head = agent.serves.free
             agent.tasks = [t for t in agent.tasks if t.task != task]
             if not agent.tasks:
                 js.pending.discard(aid)
                 js.returned.add(aid)
                 self._waiting.remove(agent)
+                if head and not sp.done:
+                    self._restart_sequence(js, s)  # the next task now starts the sequence
+            elif not head:
+                agent.serves = RobotState(js.job.id, s, agent.tasks[0].task)
         elif aid in js.out and len(agent.tasks) == 1:
             js.recalled.add(aid)
             self.transport.publish(self.transport.key("control", "recall"),
@@ -558,6 +634,12 @@ class JobDistributor:
                 if edit.kind == "insert" and edit.after in sp.tasks and edit.task in sp.tasks:
                     raise EditError(f"insert {edit.task} after {edit.after} would make job {js.job.id} "
                                     f"cyclic: {edit.task} is already in its sequence")
+                applies = edit.kind == "insert" and edit.after in sp.tasks and edit.after not in sp.done
+                if applies and any(edit.task in (o.tasks + list(o.done)) for o in js.seqs if o is not sp):
+                    raise EditError(f"insert {edit.task}: job {js.job.id} has it in another sequence "
+                                    "already (a task appears once per job)")
+                if applies and edit.task in sp.done:
+                    raise EditError(f"insert {edit.task}: it has already run in job {js.job.id}")
                 if edit.kind == "delete" and sp.tasks == [edit.task] and not sp.done:
                     raise EditError(f"delete {edit.task} would leave job {js.job.id} with an empty sequence")
         return new_task
@@ -571,20 +653,26 @@ class JobDistributor:
         if not edits:
             return self.db.version
         version = self.db.version + 1
-        for edit in edits:
-            new_task = self._validate(edit)
-            if new_task is not None:
-                self.tasks[edit.task] = new_task
-            self.db.edits.append((version, edit))
-            self.db.version = version
-            for js in self._jobs.values():
-                if not js.finished:
-                    self._replan(js, edit)
-            self.events.emit("sequence_edit", version=version, edit=edit.to_json(), text=edit.describe())
-        self._release_sequence_agents()
-        for js in list(self._jobs.values()):
-            self._check_finished(js)
-        self._try_release()
+        applied = 0
+        try:
+            for edit in edits:
+                new_task = self._validate(edit)
+                if new_task is not None:
+                    self.tasks[edit.task] = new_task
+                self.db.edits.append((version, edit))
+                self.db.version = version
+                applied += 1
+                for js in self._jobs.values():
+                    if not js.finished:
+                        self._replan(js, edit)
+                self.events.emit("sequence_edit", version=version, edit=edit.to_json(),
+                                 text=edit.describe())
+        finally:
+            if applied:  # what was applied must reach the robots, whatever came after
+                self._release_sequence_agents()
+                for js in list(self._jobs.values()):
+                    self._check_finished(js)
+                self._try_release()
         return version
 
     def _replan(self, js: _JobState, edit: Edit) -> None:
@@ -631,7 +719,6 @@ class JobDistributor:
         hops = self._hop_table()
         copies = max(1, min(len(robots), 16))
         for i in range(copies):
-            self._seq_agents += 1
             targets = robots[i::copies]
             agent = SequenceAgent(id=f"mu_seq-v{self.db.version}-{i + 1}", site=self.site.prefix,
                                   db=StateTransitionDB(self.db.version, list(self.db.edits)),

@@ -64,9 +64,6 @@ class StateBoard:
                 if serves == state and not fut.done():
                     fut.set_result(True)
 
-    def forget(self, robot: str) -> None:
-        self._states.pop(robot, None)
-
     def matches(self, serves: RobotState) -> set[str]:
         return {r for r, (s, busy) in self._states.items() if s == serves and not busy}
 
@@ -75,9 +72,6 @@ class StateBoard:
         if job is None:
             return set()
         return {r for r, (s, _) in self._states.items() if s.job == job and s.seq == seq}
-
-    def get(self, robot: str) -> tuple[RobotState, bool] | None:
-        return self._states.get(robot)
 
     async def wait_for(self, serves: RobotState, timeout: float) -> bool:
         """True as soon as some robot is free in ``serves``; False after ``timeout``."""
@@ -152,12 +146,7 @@ class Host:
         t.declare_token(t.key("alive", "node", self.node_id))
         if self.driver is not None:
             t.subscribe(t.key("control", "fleet"), self._on_fleet)
-            try:  # a host joining a running site starts from the current database
-                db = StateTransitionDB.from_json(json.loads(await t.request(
-                    t.key("jdist", "stdb"), b"", timeout=1.0)))
-                self.stdb.update(db.version, db.edits)
-            except (MigrationError, ValueError, KeyError, TypeError):
-                pass
+            await self._fetch_db()  # a host joining a running site starts from the current one
             self._beacon()
             self._join("started")
             self._spawn(self._watch_battery())
@@ -222,9 +211,24 @@ class Host:
         return agent_id in self._recalled
 
     # -- the robot pool: joining, draining, battery --------------------------------------------------
+    async def _fetch_db(self) -> None:
+        t = self.transport
+        try:
+            db = StateTransitionDB.from_json(json.loads(await t.request(
+                t.key("jdist", "stdb"), b"", timeout=1.0)))
+        except (MigrationError, ValueError, KeyError, TypeError):
+            return
+        old = self.stdb.version
+        if self.stdb.update(db.version, db.edits):
+            self.events.emit("sequence_updated", robot=self.node_id, version=db.version,
+                             agent="fetched", since_release_ms=None)
+            self._adopt(old)
+
     def _join(self, reason: str) -> None:
         if self.in_pool:
             return
+        if reason != "started":  # robots out of the pool missed mu_seq: catch up
+            self._spawn(self._fetch_db())
         self.in_pool = True
         self._pool_token = self.transport.key("alive", "robot", self.node_id)
         self.transport.declare_token(self._pool_token)
@@ -344,6 +348,7 @@ class Host:
                 break
             options = [n for n in self.neighbours() if n not in tried]
             if not options:
+                sa.missed += [t for t in left if t not in sa.missed]
                 break  # nowhere to go: report what was reached
             dst = min(options, key=lambda n: (min(hops.get(n, {}).get(t, 10**6) for t in left),
                                              sa.visits.get(n, -1)))
@@ -356,7 +361,8 @@ class Host:
                 sa.hops -= 1
                 tried.add(dst)
                 if dst in left:
-                    sa.updated.append(dst)  # that robot's host is gone; it fetches the db on start
+                    sa.missed.append(dst)  # J_Dist sends it again; a host coming up fetches the db
+                    sa.updated.append(dst)
                 continue
             self.events.emit("agent_hop", agent=sa.id, src=self.node_id, dst=dst)
             return
@@ -463,6 +469,7 @@ class Host:
             self._progress[key] = prog
             nxt = next_task(now, done) if agent.plan else (None if agent.sets.free else agent.sets.task)
             outcome["next"], outcome["stdb_version"] = nxt, self.stdb.version
+            outcome["now"] = list(now)
             self.state = RobotState(agent.job, agent.seq, nxt) if nxt else FREE
         else:
             self.state = FREE
@@ -480,8 +487,9 @@ class Host:
     def _adopt(self, old_version: int) -> None:
         """A newer database: each job in progress applies the new edits once, now. Edits
         about a point the robot has passed come too late for that job."""
-        edits = [e for v, e in self.stdb.edits if v > old_version]
         for prog in self._progress.values():
+            # Per job: only edits newer than the plan it holds (moves are not idempotent).
+            edits = [e for v, e in self.stdb.edits if v > prog["version"]]
             prog["now"] = apply_edits(prog["now"], edits, prog["done"])
             prog["version"] = self.stdb.version
         self._fix_waiting()
@@ -500,9 +508,11 @@ class Host:
             return
         key = (self.state.job, self.state.seq)
         prog = self._progress.get(key)
-        if prog is None or self.state.task in prog["now"]:
+        if prog is None:
             return
         nxt = next_task(prog["now"], prog["done"])
+        if nxt == self.state.task:
+            return
         self.state = RobotState(self.state.job, self.state.seq, nxt) if nxt else FREE
         if self.state.free:
             self._progress.pop(key, None)
@@ -512,13 +522,21 @@ class Host:
     async def migrate(self, agent: MobileAgent, dst: str) -> bool:
         agent.hop_seq += 1
         agent.hops += 1
-        try:
-            await self.transport.request(self.transport.key("node", dst, "inbox"), agent.to_bytes(),
-                                         timeout=self.site.migration.ack_timeout_s)
-        except MigrationError as exc:
-            agent.hops -= 1
-            log.debug("hop %s -> %s failed: %s", self.node_id, dst, exc.reason)
-            return False
+        payload = agent.to_bytes()
+        for attempt in range(2):
+            try:
+                await self.transport.request(self.transport.key("node", dst, "inbox"), payload,
+                                             timeout=self.site.migration.ack_timeout_s)
+                break
+            except MigrationError as exc:
+                # No answer in time: the receiver may have taken it. The same copy (same hop
+                # number) goes to the same receiver once more, which acks a duplicate without
+                # running it; only then another neighbour is tried.
+                if exc.reason == "no answer" and attempt == 0:
+                    continue
+                agent.hops -= 1
+                log.debug("hop %s -> %s failed: %s", self.node_id, dst, exc.reason)
+                return False
         self.events.emit("agent_hop", agent=agent.id, src=self.node_id, dst=dst)
         return True
 

@@ -64,6 +64,7 @@ class RunResult:
     records: list[dict[str, Any]] = field(repr=False, default_factory=list)
     report: Report | None = None
     world: dict[str, Any] | None = None
+    script_errors: list[str] = field(default_factory=list)
 
     @property
     def makespan_s(self) -> float:
@@ -351,8 +352,10 @@ async def run_site(site: Site, *, events_path: Path | None, time_scale: float = 
                     run.distributor.fail_job(jid, f"run timed out after {timeout_s:.0f} s")
                 await run.log.wait_finished(ids, timeout=5.0)
                 break
+        script_errors: list[str] = []
         if script:
             await script.finish()
+            script_errors = list(script.errors)
         await run.log.settle()
         if bar:
             bar.show(run.log, final=True)
@@ -372,7 +375,7 @@ async def run_site(site: Site, *, events_path: Path | None, time_scale: float = 
     failed = {j: r.get("reason", "") for j, r in finished.items() if r["kind"] == "job_failed"}
     return RunResult(site.name, events_path, sorted(ids), sorted(done), failed, wall,
                      _cpu_s() - cpu0, _peak_rss_mb(), workers_mb, records, check_records(records),
-                     world)
+                     world, script_errors)
 
 
 class Script:

@@ -159,6 +159,8 @@ class SequenceAgent:
     hops: int = 0
     hop_seq: int = 0
     released_ts: float = 0.0
+    missed: list[str] = field(default_factory=list)
+    retries: int = 0
 
     @property
     def key(self) -> tuple[str, int]:
@@ -168,7 +170,8 @@ class SequenceAgent:
         return json.dumps({"v": 1, "type": "sequence", "id": self.id, "site": self.site,
                            "db": self.db.to_json(), "targets": self.targets, "updated": self.updated,
                            "visits": self.visits, "hops": self.hops, "hop_seq": self.hop_seq,
-                           "released_ts": self.released_ts}, separators=(",", ":")).encode()
+                           "released_ts": self.released_ts, "missed": self.missed,
+                           "retries": self.retries}, separators=(",", ":")).encode()
 
     @classmethod
     def from_json(cls, d: Mapping[str, Any], *, site: str) -> "SequenceAgent":
@@ -178,7 +181,8 @@ class SequenceAgent:
             return cls(str(d["id"]), site, StateTransitionDB.from_json(d["db"]),
                        [str(t) for t in d["targets"]], [str(t) for t in d["updated"]],
                        {str(k): int(v) for k, v in d["visits"].items()}, int(d["hops"]),
-                       int(d["hop_seq"]), float(d["released_ts"]))
+                       int(d["hop_seq"]), float(d["released_ts"]),
+                       [str(t) for t in d.get("missed", [])], int(d.get("retries", 0)))
         except AgentRejected:
             raise
         except (KeyError, TypeError, ValueError, AttributeError) as exc:

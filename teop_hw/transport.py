@@ -248,30 +248,6 @@ class Transport:
         except zenoh.ZError as exc:
             raise TransportError(f"cannot watch liveliness {key_expr}: {exc}") from exc
 
-    async def alive(self, key_expr: str, *, timeout: float = 2.0) -> list[str]:
-        """Keys of the liveliness tokens now present under ``key_expr``."""
-        fut: asyncio.Future = self._loop.create_future()
-        keys: list[str] = []
-
-        def on_reply(reply: zenoh.Reply) -> None:
-            if reply.ok is not None:
-                self._post(keys.append, str(reply.ok.key_expr))
-
-        def on_done() -> None:
-            self._post(lambda: fut.done() or fut.set_result(None))
-
-        try:
-            self._session.liveliness().get(key_expr, zenoh.handlers.Callback(on_reply, on_done),
-                                           timeout=timeout)
-        except zenoh.ZError as exc:
-            raise TransportError(f"liveliness query {key_expr} failed: {exc}") from exc
-        try:
-            await asyncio.wait_for(fut, timeout + 1.0)
-        except asyncio.TimeoutError:
-            pass
-        await asyncio.sleep(0)
-        return keys
-
     # -- shutdown ------------------------------------------------------------------------------------
     async def close(self) -> None:
         """Undeclare everything and close the session (idempotent; never raises)."""

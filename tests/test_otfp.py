@@ -178,3 +178,36 @@ async def test_an_operator_drain_takes_the_robot_out_after_its_job():
     assert left["reason"] == "operator"
     mine = [r for r in kinds(records, "task_start") if r["robot"] == robot]
     assert [r["job"] for r in mine] == [start["job"]] * 3  # it finished its job, then took none
+
+
+async def test_a_task_deleted_while_it_runs_and_inserted_again_runs_once():
+    site = _site()
+    async with SiteRun(site, events_path=None) as run:
+        run.distributor.submit([Job("J1", (_plan(),))])
+        await _wait(run, "task_start", job="J1", task="T2")
+        run.distributor.edit(Edit("delete", "T2"))         # too late: T2 is running
+        run.distributor.edit(Edit("insert", "T2", after="T3"))  # and the operator undoes it
+        records = await _finish(run, ["J1"])
+    assert sorted(_ran(records, "J1")) == ["T1", "T2", "T3"]  # T2 ran once, the copy is dropped
+
+
+async def test_deleting_the_first_task_of_a_queued_job_still_books_a_robot():
+    site = _site()
+    async with SiteRun(site, events_path=None) as run:
+        run.distributor.submit([Job("J1", (_plan(),)), Job("J2", (_plan(),))])  # one robot: J2 waits
+        await _wait(run, "task_start", job="J1", task="T1")
+        run.distributor.edit(Edit("delete", "T1"))
+        records = await _finish(run, ["J1", "J2"])
+    assert _ran(records, "J2") == ["T2", "T3"]
+
+
+async def test_a_batch_with_a_bad_edit_still_carries_the_good_ones_to_the_robots():
+    site = _site()
+    async with SiteRun(site, events_path=None) as run:
+        run.distributor.submit([Job("J1", (_plan(),))])
+        await _wait(run, "task_start", job="J1", task="T1")
+        with pytest.raises(EditError):
+            run.distributor.edit(Edit("delete", "T2"), Edit("delete", "nope"))
+        await _wait(run, "sequence_updated", robot="R1", version=1)
+        records = await _finish(run, ["J1"])
+    assert _ran(records, "J1") == ["T1", "T3"]
