@@ -178,7 +178,7 @@ def write_json(path: Path, data: Any) -> None:
 
 
 async def bench_sequence(site: Site, *, edits: int, interval_s: float, time_scale: float,
-                         out=sys.stdout) -> dict[str, Any]:
+                         processes: int = 1, out=sys.stdout) -> dict[str, Any]:
     """Apply ``edits`` reorders while the site's jobs run; how long until every robot has
     each new version (``sequence_updated`` after ``sequence_released``)."""
     from .sequence import Edit
@@ -186,7 +186,7 @@ async def bench_sequence(site: Site, *, edits: int, interval_s: float, time_scal
     tasks = [t for t in site.jobs[0].sequences[0]] if site.jobs else []
     if len(tasks) < 3:
         raise ValueError("the site's first job needs at least 3 tasks to reorder")
-    async with SiteRun(site, events_path=None, time_scale=time_scale) as run:
+    async with SiteRun(site, events_path=None, time_scale=time_scale, processes=processes) as run:
         run.distributor.submit(site.jobs)
         for i in range(edits):
             await asyncio.sleep(interval_s)
@@ -203,6 +203,7 @@ async def bench_sequence(site: Site, *, edits: int, interval_s: float, time_scal
             per_version.setdefault(r["version"], []).append(r["since_release_ms"])
     complete = [max(v) for v in per_version.values() if len(v) == robots]
     row = {"bench": "sequence", "site": site.name, "robots": robots, "nodes": len(site.nodes),
+           "processes": processes,
            "edits": edits, "updates": len(delays),
            "versions_reaching_every_robot": len(complete),
            "update_ms": {"median": round(statistics.median(delays), 2) if delays else None,

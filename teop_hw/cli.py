@@ -116,6 +116,7 @@ def build_parser() -> argparse.ArgumentParser:
     bs.add_argument("--edits", type=_count, default=10)
     bs.add_argument("--interval", type=_positive, default=0.5, metavar="S")
     bs.add_argument("--time-scale", type=_positive, default=0.05, metavar="X")
+    bs.add_argument("--processes", type=_count, default=1, metavar="N")
     bs.add_argument("--json", type=Path, metavar="FILE")
     bi = bsub.add_parser("idle", help="CPU used by agents roaming with nothing to serve")
     bi.add_argument("--agents", type=_count, default=20)
@@ -341,7 +342,7 @@ async def _bench(args: argparse.Namespace) -> int:
 
     if args.bench == "sequence":
         data = await bench_sequence(load_site(args.site), edits=args.edits, interval_s=args.interval,
-                                    time_scale=args.time_scale)
+                                    time_scale=args.time_scale, processes=args.processes)
         ok = data["versions_reaching_every_robot"] == args.edits
     elif args.bench == "pipeline":
         data = await bench_pipeline(args.robots, jobs=args.jobs, tasks=args.tasks,
