@@ -194,6 +194,7 @@ class JobDistributor:
         self._sends = 0
         self._tasks: set[asyncio.Task] = set()
         self._handoff = frozenset(r.id for r in site.resources.values() if r.handoff)
+        self._seq_pending: dict[int, set[str]] = {}  # version -> robots not yet confirmed
 
     async def start(self) -> None:
         t = self.transport
@@ -203,6 +204,7 @@ class JobDistributor:
         t.serve(t.key("jdist", "release"), self._on_release)
         t.serve(t.key("jdist", "edit"), self._on_edit)
         t.serve(t.key("jdist", "stdb"), self._on_stdb)
+        t.serve(t.key("jdist", "freed"), self._on_freed)
         t.watch_tokens(t.key("alive", "robot", "*"), self._on_robot_token)
 
     async def stop(self) -> None:
@@ -368,6 +370,7 @@ class JobDistributor:
             seq_agent = SequenceAgent.from_json(raw, site=self.site.prefix)
             self.events.emit("sequence_done", agent=seq_agent.id, version=seq_agent.db.version,
                              updated=seq_agent.updated, missed=seq_agent.missed, hops=seq_agent.hops)
+            self._seq_pending.get(seq_agent.db.version, set()).difference_update(seq_agent.updated)
             missed = [r for r in seq_agent.missed if r in self._robots]
             if missed and seq_agent.db.version == self.db.version and seq_agent.retries < 3:
                 again = SequenceAgent(id=f"{seq_agent.id}r", site=self.site.prefix, db=seq_agent.db,
@@ -386,6 +389,26 @@ class JobDistributor:
         if agent.id not in js.out:
             raise AgentRejected(f"agent {agent.id!r} is not out")
         self.relinquish(agent)
+        return b"ack"
+
+    async def _on_freed(self, payload: bytes, _key: str) -> bytes:
+        """A robot ended its part of a job because an edit left it nothing to do."""
+        try:
+            d = json.loads(payload)
+            job, seq, robot = str(d["job"]), int(d["seq"]), str(d["robot"])
+        except (ValueError, KeyError, TypeError):
+            raise AgentRejected("malformed report") from None
+        js = self._jobs.get(job)
+        if js is None or js.finished or not 0 <= seq < len(js.seqs) or js.seqs[seq].finished:
+            return b"ack"
+        sp = js.seqs[seq]
+        for t in [t for t in sp.tasks if t not in sp.done]:
+            self._drop_task(js, seq, t, f"robot {robot} had finished this job's part when the edit came")
+        self.events.emit("job_replanned", job=job, version=self.db.version,
+                         sequences=[list(p.tasks) for p in js.seqs])
+        self._end_sequence(js, seq)
+        self._check_finished(js)
+        self._try_release()
         return b"ack"
 
     async def _on_release(self, payload: bytes, _key: str) -> bytes:
@@ -718,6 +741,8 @@ class JobDistributor:
         entries = list(self.site.distributor_neighbours)
         hops = self._hop_table()
         copies = max(1, min(len(robots), 16))
+        self._seq_pending[self.db.version] = set(robots)
+        self._spawn(self._watch_sequence(self.db.version))
         for i in range(copies):
             targets = robots[i::copies]
             agent = SequenceAgent(id=f"mu_seq-v{self.db.version}-{i + 1}", site=self.site.prefix,
@@ -728,6 +753,21 @@ class JobDistributor:
             # Enter the network at the neighbour nearest to this copy's robots.
             entry = min(entries, key=lambda e: min(hops.get(e, {}).get(t, 10**6) for t in targets))
             self._spawn(self._send(agent, [entry] + [e for e in entries if e != entry]))
+
+    async def _watch_sequence(self, version: int, wait_s: float = 3.0) -> None:
+        """A copy of mu_seq that has not reported back in time is sent again, straight to
+        the robots it had (a copy can be lost with a host, or stall)."""
+        for attempt in range(3):
+            await asyncio.sleep(wait_s)
+            left = self._seq_pending.get(version, set()) & self._robots
+            if not left or version != self.db.version:
+                break
+            again = SequenceAgent(id=f"mu_seq-v{version}-again{attempt + 1}", site=self.site.prefix,
+                                  db=StateTransitionDB(self.db.version, list(self.db.edits)),
+                                  targets=sorted(left), released_ts=time.time())
+            self.events.emit("sequence_released", agent=again.id, version=version, targets=again.targets)
+            self._spawn(self._send(again, sorted(left)))
+        self._seq_pending.pop(version, None)
 
     def _hop_table(self) -> dict[str, dict[str, int]]:
         from .host import _hops

@@ -164,7 +164,14 @@ class Host:
     def _spawn(self, coro) -> None:
         task = asyncio.ensure_future(coro)
         self._tasks.add(task)
-        task.add_done_callback(self._tasks.discard)
+        task.add_done_callback(self._task_done)
+
+    def _task_done(self, task: asyncio.Task) -> None:
+        self._tasks.discard(task)
+        if not task.cancelled() and task.exception() is not None:
+            exc = task.exception()
+            log.error("host %s: %s", self.node_id, exc, exc_info=exc)
+            self.events.emit("host_error", node=self.node_id, reason=f"{type(exc).__name__}: {exc}")
 
     # -- beacons and control -------------------------------------------------------------------------
     def _beacon(self) -> None:
@@ -513,11 +520,25 @@ class Host:
         nxt = next_task(prog["now"], prog["done"])
         if nxt == self.state.task:
             return
-        self.state = RobotState(self.state.job, self.state.seq, nxt) if nxt else FREE
+        job, seq = self.state.job, self.state.seq
+        self.state = RobotState(job, seq, nxt) if nxt else FREE
         if self.state.free:
+            # Nothing left for this job here: say so, or J_Dist would wait for this robot.
             self._progress.pop(key, None)
+            self._spawn(self._report_free(job, seq, prog))
         self._beacon()
         self._maybe_leave()
+
+    async def _report_free(self, job: str, seq: int, prog: dict[str, Any]) -> None:
+        payload = json.dumps({"job": job, "seq": seq, "robot": self.node_id, "now": list(prog["now"]),
+                              "stdb_version": self.stdb.version}).encode()
+        for _ in range(20):
+            try:
+                await self.transport.request(self.transport.key("jdist", "freed"), payload,
+                                             timeout=self.site.migration.ack_timeout_s)
+                return
+            except MigrationError:
+                await asyncio.sleep(0.2)
 
     async def migrate(self, agent: MobileAgent, dst: str) -> bool:
         agent.hop_seq += 1
