@@ -154,6 +154,6 @@ async def test_paper_warehouse_with_two_robots_packs_every_item(site, tmp_path):
     assert {r["robot"] for r in kinds(res.records, "task_start")} == {"R1", "R2"}
     released = kinds(res.records, "resource_released")
     assert {tuple(r["resources"]) for r in released} == {("spot_line",), ("rack",), ("packaging_zone",),
-                                                          ("bay_lane",)}
+                                                          ("bay_lane",), ("bay_entry",)}
     for name, robot in res.world["robots"].items():  # every robot parked back in the bay
         assert robot["zones"] == [] and robot["pose"][1] < 55
