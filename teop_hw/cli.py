@@ -467,7 +467,7 @@ async def _fleet(site, args: argparse.Namespace) -> int:
 
 
 async def _robot_check(args: argparse.Namespace) -> int:
-    from drivers import DRIVERS, make_driver
+    from drivers import DRIVERS, NEEDS_WORLD, make_driver
 
     from .errors import DriverError, UnsupportedError
 
@@ -482,7 +482,19 @@ async def _robot_check(args: argparse.Namespace) -> int:
         options[key] = value
     if args.device:
         options["device"] = args.device
-    driver = make_driver(args.driver, "check", options)
+    world = None
+    world_task = None
+    if args.driver in NEEDS_WORLD:  # a simulated robot checks out on the test bed
+        from sim_backend.layout import paper_testbed
+        from sim_backend.world import World
+
+        options = {"slot": int(options.get("slot", 1)), **{k: v for k, v in options.items() if k != "slot"}}
+        world = World(paper_testbed())
+        world_task = asyncio.ensure_future(world.run(0.1))
+    try:
+        driver = make_driver(args.driver, "check", options, world=world)
+    except ValueError as exc:
+        raise ConfigError("<command line>", "--option", str(exc)) from None
     print(f"connecting ({args.driver}{' ' + args.device if args.device else ''}) ...")
     await driver.connect()
     try:
@@ -494,7 +506,12 @@ async def _robot_check(args: argparse.Namespace) -> int:
                   ("line", driver.line_reflect_pct, "%"), ("touch", driver.touch_pressed, "")]
         for name, probe, unit in probes:
             try:
-                print(f"  {name}: {await probe()} {unit}".rstrip())
+                value = await probe()
+                if isinstance(value, float):
+                    value = f"{value:.1f}"
+                elif isinstance(value, tuple):
+                    value = " / ".join(f"{v:.1f}" for v in value)
+                print(f"  {name}: {value} {unit}".rstrip())
             except UnsupportedError:
                 print(f"  {name}: not supported")
         if not args.no_motors:
@@ -509,5 +526,7 @@ async def _robot_check(args: argparse.Namespace) -> int:
         raise
     finally:
         await driver.close()
+        if world_task is not None:
+            world_task.cancel()
     print("ok")
     return 0

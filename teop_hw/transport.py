@@ -62,7 +62,8 @@ def open_session(*, mode: str, connect: Sequence[str] = (), listen: Sequence[str
         return zenoh.open(zenoh_config(mode=mode, connect=connect, listen=listen))
     except zenoh.ZError as exc:
         where = ", ".join(list(listen) + list(connect)) or "no endpoint"
-        raise TransportError(f"cannot open a Zenoh {mode} session on {where}: {exc}") from exc
+        reason = str(exc).split(" at /")[0].strip()  # drop Zenoh's Rust source location
+        raise TransportError(f"cannot open a Zenoh {mode} session on {where}: {reason}") from exc
 
 
 class Transport:

@@ -187,3 +187,15 @@ def test_cli_robots_option_and_snapshot(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "teop_hw", "run", str(CONFIGS / "paper-warehouse.toml"),
                           "--headless", "--robots", "9"], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "has 4 robots" in bad.stderr
+
+
+@pytest.mark.parametrize("driver,expect", [("timed", "distance: not supported"),
+                                           ("sim", "motors: pulsed")])
+def test_robot_self_test(driver, expect):
+    out = subprocess.run([sys.executable, "-m", "teop_hw", "robot", "check", "--driver", driver],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "battery: 8000 mV" in out.stdout and expect in out.stdout and out.stdout.rstrip().endswith("ok")
+    bad = subprocess.run([sys.executable, "-m", "teop_hw", "robot", "check", "--driver", "nxt"],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "unknown driver" in bad.stderr and "Traceback" not in bad.stderr
