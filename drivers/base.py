@@ -73,6 +73,10 @@ class RobotDriver(abc.ABC):
     async def battery_mv(self) -> int:
         """Battery voltage in millivolts."""
 
+    def battery_reading_mv(self) -> float | None:
+        """The last battery reading without I/O (None where only :meth:`battery_mv` knows)."""
+        return None
+
     @abc.abstractmethod
     def link_state(self) -> LinkState:
         """Current link health (cheap, no I/O)."""

@@ -54,6 +54,10 @@ class SimRobot(RobotDriver):
     async def battery_mv(self) -> int:
         return int(self._body().battery_mv)
 
+    def battery_reading_mv(self) -> float | None:
+        body = self.world.robots.get(self.robot_id)
+        return float(body.battery_mv) if body is not None and self._link is LinkState.OK else None
+
     def link_state(self) -> LinkState:
         return self._link
 

@@ -739,7 +739,7 @@ class JobDistributor:
         if not robots:
             return
         entries = list(self.site.distributor_neighbours)
-        hops = self._hop_table()
+        hops = self.site.hops
         copies = max(1, min(len(robots), 16))
         self._seq_pending[self.db.version] = set(robots)
         self._spawn(self._watch_sequence(self.db.version))
@@ -769,7 +769,3 @@ class JobDistributor:
             self._spawn(self._send(again, sorted(left)))
         self._seq_pending.pop(version, None)
 
-    def _hop_table(self) -> dict[str, dict[str, int]]:
-        from .host import _hops
-
-        return _hops(id(self.site), tuple((n.id, n.neighbours) for n in self.site.nodes.values()))

@@ -28,11 +28,6 @@ from typing import Any, Callable, TextIO
 
 from .transport import Transport
 
-KINDS = (
-    "job_submitted", "agent_released", "agent_hop", "task_start", "task_end",
-    "agent_returned", "job_done", "job_failed", "robot_joined", "robot_left",
-    "sequence_updated", "agent_rejected", "host_up", "host_down",
-)
 
 
 class EventSink:

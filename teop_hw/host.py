@@ -16,9 +16,6 @@ from typing import Any, Sequence
 
 from drivers.base import RobotDriver
 
-import functools
-from collections import deque
-
 from .agent import ROAMING, MigrationPolicy, MobileAgent, run_agent
 from .errors import AgentRejected, DriverError, MigrationError, TeopError
 from .events import EventSink
@@ -28,24 +25,6 @@ from .sequence import SequenceAgent, StateTransitionDB, apply_edits, next_task
 from .transport import Transport
 
 FLOOR_MV = 5500.0  # below this a robot cannot drive (the sim's motors stop there too)
-
-
-@functools.lru_cache(maxsize=8)
-def _hops(site_key: int, nodes: tuple[tuple[str, tuple[str, ...]], ...]) -> dict[str, dict[str, int]]:
-    """All-pairs hop counts of the site's topology (BFS from every node; computed once)."""
-    adj = dict(nodes)
-    out = {}
-    for src in adj:
-        dist = {src: 0}
-        queue = deque([src])
-        while queue:
-            n = queue.popleft()
-            for m in adj[n]:
-                if m not in dist:
-                    dist[m] = dist[n] + 1
-                    queue.append(m)
-        out[src] = dist
-    return out
 
 log = logging.getLogger(__name__)
 
@@ -271,7 +250,7 @@ class Host:
             self._join("operator")
 
     def _battery_low(self) -> bool:
-        mv = self.driver_battery_hint()
+        mv = self.driver.battery_reading_mv() if self.driver else None
         if mv is None:
             mv = self._last_mv
         return mv is not None and bool(self.threshold_mv()) and mv < self.threshold_mv()
@@ -347,7 +326,7 @@ class Host:
             self._adopt(old)
         if self.node_id in sa.targets and self.node_id not in sa.updated:
             sa.updated.append(self.node_id)
-        hops = self._hop_table()
+        hops = self.site.hops
         tried: set[str] = set()
         while True:
             left = [t for t in sa.targets if t not in sa.updated]
@@ -393,11 +372,8 @@ class Host:
     def neighbours(self) -> Sequence[str]:
         return self.node.neighbours
 
-    def _hop_table(self) -> dict[str, dict[str, int]]:
-        return _hops(id(self.site), tuple((n.id, n.neighbours) for n in self.site.nodes.values()))
-
     def distance_to(self, nodes: set[str]):
-        table = self._hop_table()
+        table = self.site.hops
         return lambda n: min((table.get(n, {}).get(t, 10**6) for t in nodes), default=10**6)
 
     def try_book(self, agent: MobileAgent) -> bool:
@@ -483,7 +459,7 @@ class Host:
         if self.state.free:
             self._progress.pop(key, None)
             if self._job_start_mv is not None:
-                mv = self.driver_battery_hint()
+                mv = self.driver.battery_reading_mv()
                 if mv is not None:
                     self.max_job_drain_mv = max(self.max_job_drain_mv, self._job_start_mv - mv)
                 self._job_start_mv = None
@@ -500,14 +476,6 @@ class Host:
             prog["now"] = apply_edits(prog["now"], edits, prog["done"])
             prog["version"] = self.stdb.version
         self._fix_waiting()
-
-    def driver_battery_hint(self) -> float | None:
-        """The battery reading without awaiting (simulated robots expose it directly)."""
-        body = getattr(self.driver, "_body", None)
-        try:
-            return float(body().battery_mv) if body else None
-        except TeopError:
-            return None
 
     def _fix_waiting(self) -> None:
         """A robot waiting for a task that was deleted moves on to the next one."""

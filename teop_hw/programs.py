@@ -46,7 +46,6 @@ if TYPE_CHECKING:
     from drivers.base import RobotDriver
 
 COMPUTE_OPS = ("sort", "merge", "add", "sub", "div")
-MOTION_OPS = ("drive", "turn", "follow_line", "follow_wall", "claw")
 COLOURS = tuple(c.value for c in Colour if c is not Colour.NONE)
 
 

@@ -404,8 +404,6 @@ class Script:
                 self._tasks.append(asyncio.ensure_future(self._later([step], step.delay_s * self.run.time_scale)))
 
     async def _later(self, steps, delay_s: float) -> None:
-        if not isinstance(steps, list):
-            steps = [steps]
         if delay_s > 0:
             await asyncio.sleep(delay_s)
         try:

@@ -187,7 +187,3 @@ class SequenceAgent:
             raise
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise AgentRejected(f"malformed sequence agent: {exc}") from None
-
-
-def is_sequence_agent(raw: Mapping[str, Any]) -> bool:
-    return raw.get("type") == "sequence"
