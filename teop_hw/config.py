@@ -172,12 +172,14 @@ def site_from_dict(data: Mapping[str, Any], path: str | Path = "<site>") -> Site
     migration = MigrationSpec()
     if "migration" in data:
         m = _Reader(file, top.get("migration", dict), "migration")
-        m.allow("ack_timeout_s", "backoff_base_s", "backoff_max_s", "policy")
+        m.allow("ack_timeout_s", "lease_s", "safety_delay_s", "backoff_base_s", "backoff_max_s", "policy")
         policy = m.get("policy", str, "conscientious")
         if policy not in ("conscientious", "guided"):
             m.fail("policy", f"unknown policy {policy!r} (conscientious or guided)")
         migration = MigrationSpec(
             ack_timeout_s=m.number("ack_timeout_s", migration.ack_timeout_s, positive=True),
+            lease_s=m.number("lease_s", migration.lease_s, positive=True),
+            safety_delay_s=m.number("safety_delay_s", migration.safety_delay_s, positive=True),
             backoff_base_s=m.number("backoff_base_s", migration.backoff_base_s, positive=True),
             backoff_max_s=m.number("backoff_max_s", migration.backoff_max_s, positive=True),
             policy=policy,
@@ -202,7 +204,7 @@ def site_from_dict(data: Mapping[str, Any], path: str | Path = "<site>") -> Site
         if tid in tasks:
             t.fail("id", f"duplicate task id {tid!r}")
         t.where = f"tasks.{tid}"
-        t.allow("id", "resources", "duration_s", "program", "description")
+        t.allow("id", "resources", "duration_s", "program", "description", "idempotent")
         res = t.id_list("resources")
         if not res:
             t.fail("resources", "a task must hold at least one resource")
@@ -217,7 +219,8 @@ def site_from_dict(data: Mapping[str, Any], path: str | Path = "<site>") -> Site
             for j, rid in enumerate(step.arg("resources") or () if step.op == "release" else ()):
                 if rid not in res:
                     t.fail(f"program[{i}].resources[{j}]", f"{rid!r} is not a resource of this task")
-        tasks[tid] = Task(tid, frozenset(res), program, duration, t.get("description", str, ""))
+        tasks[tid] = Task(tid, frozenset(res), program, duration, t.get("description", str, ""),
+                          t.get("idempotent", bool, False))
 
     nodes = _nodes(top, file, resources)
     dist = _Reader(file, top.get("distributor", dict), "distributor")

@@ -76,6 +76,9 @@ class Task:
     program: tuple[Step, ...]
     duration_s: float
     description: str = ""
+    idempotent: bool = False
+    """Safe to run again after an interrupted attempt (a robot lost mid-task): the
+    distributor then re-runs it, logged ``rerun: true``; otherwise the job fails."""
 
 
 @dataclass(frozen=True)
@@ -114,6 +117,12 @@ class MigrationSpec:
     """How roaming agents pace themselves (see :class:`teop_hw.agent.MigrationPolicy`)."""
 
     ack_timeout_s: float = 2.0
+    lease_s: float = 3.0
+    """A robot that cannot renew its lease with the distributor for this long stops moving
+    and holds its task (see README "Leases and fencing")."""
+    safety_delay_s: float = 1.0
+    """After a robot's lease ran out, the distributor waits this much longer before it
+    re-issues that robot's agents (Chubby's lock-delay)."""
     backoff_base_s: float = 0.02
     backoff_max_s: float = 1.0
     policy: str = "conscientious"
