@@ -1,0 +1,1 @@
+"""Fault-injection tests: real ``teop jdist``/``teop host`` processes hurt by a nemesis."""

@@ -1,0 +1,16 @@
+"""No fault: the harness itself runs a clean site (on loopback and across namespaces)."""
+
+from __future__ import annotations
+
+from .harness import CONFIGS, judge
+
+
+def test_a_site_of_processes_without_faults_runs_clean(make_site, where):
+    fs = make_site(CONFIGS / "fault-chain4.toml", where=where).start()
+    sub = fs.submit(fs.jobs_file(8), timeout_s=40)
+    res = fs.submit_result(sub, 50)
+    jobs = [f"J-{i}" for i in range(1, 9)]
+    v = judge(fs, jobs, res)
+    assert v.done == jobs and res.accepted == jobs
+    robots = {r["robot"] for r in v.records if r["kind"] == "task_start"}
+    assert len(robots) >= 2, f"only {robots} worked: no pipeline"

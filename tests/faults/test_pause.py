@@ -1,0 +1,80 @@
+"""A host frozen (SIGSTOP) across a hand-over and past the ack timeout, then resumed.
+
+The first agent's first hand-over goes to the frozen host, so its outcome is unknown to
+the sender for as long as the pause lasts: nothing may run twice, the checker stays clean
+and, as nothing was lost for good, every job is done.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+
+import pytest
+
+from .harness import CONFIGS, FaultSite, Nemesis, judge
+
+JOBS = [f"J-{i}" for i in range(1, 5)]
+
+
+def _sleep_until(ts: float) -> None:
+    time.sleep(max(0.0, ts - time.time()))
+
+
+def _pause_across_first_release(fs: FaultSite, node: str, seconds_after_release: float, bound_s: float):
+    """Freeze ``node``'s host before the jobs arrive; thaw it ``seconds_after_release``
+    after the first ``agent_released``. Returns the submit result."""
+    nem = Nemesis(fs)
+    proc = fs.hosts[node]
+    nem.stop(proc)
+    sub = fs.submit(fs.jobs_file(len(JOBS)), timeout_s=bound_s)
+    first = fs.wait_event(lambda r: r.get("kind") == "agent_released", 20, what="first agent_released")
+    _sleep_until(float(first["ts"]) + seconds_after_release)
+    nem.cont(proc)
+    return fs.submit_result(sub, bound_s + 10)
+
+
+def _assert_nothing_ran_twice(records):
+    starts = Counter((r["job"], r["task"]) for r in records if r["kind"] == "task_start")
+    twice = {k: n for k, n in starts.items() if n > 1}
+    assert not twice, f"tasks started more than once after a pause (nothing was lost): {twice}"
+
+
+@pytest.mark.parametrize("past_s", [1.0, 3.0, pytest.param(10.0, marks=pytest.mark.slow)],
+                         ids=["1s", "3s", "10s"])
+def test_robot_host_paused_past_the_ack_timeout_runs_nothing_twice(make_site, past_s):
+    fs = make_site(CONFIGS / "fault-chain2.toml").start()
+    ack = fs.site.migration.ack_timeout_s
+    res = _pause_across_first_release(fs, "R1", ack + past_s, bound_s=30 + past_s)
+    v = judge(fs, JOBS, res)
+    _assert_nothing_ran_twice(v.records)
+    assert v.done == JOBS, f"no host was lost, yet jobs failed: {v.failed}"
+
+
+def test_robot_host_paused_past_the_ack_timeout_across_namespaces(make_site):
+    """The 3 s case with J_Dist, the relay and each robot in a namespace of its own."""
+    fs = make_site(CONFIGS / "fault-chain2.toml", where="netns").start()
+    ack = fs.site.migration.ack_timeout_s
+    res = _pause_across_first_release(fs, "R1", ack + 3.0, bound_s=33)
+    v = judge(fs, JOBS, res)
+    _assert_nothing_ran_twice(v.records)
+    assert v.done == JOBS, f"no host was lost, yet jobs failed: {v.failed}"
+
+
+@pytest.mark.parametrize("where_", ["loopback", pytest.param("netns", marks=pytest.mark.slow)])
+def test_relay_host_paused_right_after_the_first_release(make_site, where_):
+    """Issue 7, point 6: the relay frozen 2.5 s from the first release made order-1 run
+    three times at once while ``teop submit --wait`` returned 0."""
+    fs = make_site(CONFIGS / "fault-chain4.toml", where=where_).start()
+    jobs = [f"J-{i}" for i in range(1, 9)]
+    nem = Nemesis(fs)
+    relay = fs.hosts["X1"]
+    nem.stop(relay)
+    sub = fs.submit(fs.jobs_file(len(jobs)), timeout_s=35)
+    first = fs.wait_event(lambda r: r.get("kind") == "agent_released", 20, what="first agent_released")
+    _sleep_until(float(first["ts"]) + 2.5)
+    nem.cont(relay)
+    res = fs.submit_result(sub, 45)
+    v = judge(fs, jobs, res)
+    _assert_nothing_ran_twice(v.records)
+    assert v.done == jobs, f"no host was lost, yet jobs failed: {v.failed}"
