@@ -1,0 +1,226 @@
+"""Paper-style figures from event logs (matplotlib, drawn off screen).
+
+* :func:`draw_log` / ``teop gantt LOG --out FILE.png|svg``: the Gantt charts of the paper's
+  Fig. 6-8: a row per robot (and/or per job), a box per task labelled with its id and
+  coloured by job, idle periods blank, sequence edits as dashed lines, robots leaving and
+  joining the pool marked on their row, failed tasks hatched.
+* :func:`plot_pipeline` / ``teop bench pipeline --plot FILE.png``: the measured speedup
+  against robots, with the ideal pipeline bound and the paper's NXT robots (Section 7.2).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+from .errors import ConfigError
+
+JOB_COLOURS = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2",
+               "#7f7f7f", "#bcbd22", "#17becf"]
+
+PAPER_SPEEDUP = {1: 1.0, 2: 1.75, 3: 1.84, 4: 2.21}
+"""Speedups the paper measured on its NXT robots for 1-4 robots (Section 7.2, Fig. 6)."""
+
+
+@dataclass(frozen=True)
+class Box:
+    robot: str
+    job: str
+    task: str
+    start: float
+    end: float
+    ok: bool
+
+
+@dataclass(frozen=True)
+class Mark:
+    at: float
+    kind: str  # "edit", "left", "joined"
+    text: str
+    robot: str | None = None
+
+
+def _robot_clock(records: Sequence[dict[str, Any]]) -> bool:
+    tasks = [r for r in records if r.get("kind") in ("task_start", "task_end")]
+    return bool(tasks) and all(isinstance(r.get("robot_time_s"), (int, float)) for r in tasks)
+
+
+def boxes_and_marks(records: Sequence[dict[str, Any]], clock: str = "auto"
+                    ) -> tuple[list[Box], list[Mark], str]:
+    """Task boxes and event marks on one time axis starting at 0; the axis's clock name."""
+    robot_clock = _robot_clock(records) if clock == "auto" else clock == "robot"
+    if robot_clock and not _robot_clock(records):
+        raise ConfigError("<log>", "robot_time_s", "--clock robot: the log's task records have no robot clock")
+    tasks = [r for r in records if r.get("kind") in ("task_start", "task_end")]
+    if not tasks:
+        raise ConfigError("<log>", "", "no task_start/task_end records to draw")
+
+    # Robot-clock times for records without one (edits, pool changes) by the nearest task record.
+    pairs = sorted((float(r["ts"]), float(r["robot_time_s"])) for r in tasks) if robot_clock else []
+
+    def at(rec: dict[str, Any]) -> float:
+        if not robot_clock:
+            return float(rec["ts"])
+        if isinstance(rec.get("robot_time_s"), (int, float)):
+            return float(rec["robot_time_s"])
+        ts = float(rec["ts"])
+        before = [p for p in pairs if p[0] <= ts]
+        base = before[-1] if before else pairs[0]
+        return base[1] + (ts - base[0]) * (pairs[-1][1] - pairs[0][1]) / max(1e-9, pairs[-1][0] - pairs[0][0])
+
+    open_: dict[tuple[str, str, str], dict[str, Any]] = {}
+    boxes: list[Box] = []
+    for rec in tasks:
+        key = (str(rec["robot"]), str(rec["job"]), str(rec["task"]))
+        if rec["kind"] == "task_start":
+            open_[key] = rec
+        elif key in open_:
+            start = open_.pop(key)
+            boxes.append(Box(*key, at(start), at(rec), bool(rec.get("ok", True))))
+    last = max(at(r) for r in tasks)
+    for key, start in open_.items():  # a task still running when the log ends
+        boxes.append(Box(*key, at(start), last, False))
+    marks: list[Mark] = []
+    for rec in records:
+        kind = rec.get("kind")
+        if kind == "sequence_edit":
+            marks.append(Mark(at(rec), "edit", str(rec.get("text") or rec.get("edit"))))
+        elif kind in ("robot_left", "robot_joined") and rec.get("reason") != "started":
+            marks.append(Mark(at(rec), "left" if kind == "robot_left" else "joined",
+                              f"{rec['robot']} {'leaves' if kind == 'robot_left' else 'joins'} "
+                              f"({rec.get('reason', '')})", str(rec["robot"])))
+    t0 = min(b.start for b in boxes)
+    boxes = [Box(b.robot, b.job, b.task, b.start - t0, b.end - t0, b.ok) for b in boxes]
+    marks = [Mark(m.at - t0, m.kind, m.text, m.robot) for m in marks if m.at >= t0 - 1e-6]
+    return boxes, marks, "robot clock (simulated s)" if robot_clock else "wall clock (s)"
+
+
+def _ordered(items: Iterable[str]) -> list[str]:
+    """Ids in natural order (R2 before R10, order-2 before order-10)."""
+    import re
+
+    return sorted(set(items), key=lambda s: [int(p) if p.isdigit() else p for p in re.split(r"(\d+)", s)])
+
+
+def draw(records: Sequence[dict[str, Any]], out: str | Path, *, by: str = "both", clock: str = "auto",
+         title: str = "") -> Path:
+    """Draw ``records`` as Gantt charts into ``out`` (.png or .svg)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Patch
+
+    out = Path(out)
+    if out.suffix.lower() not in (".png", ".svg"):
+        raise ConfigError(str(out), "--out", "the figure is a .png or a .svg")
+    boxes, marks, axis = boxes_and_marks(records, clock)
+    jobs = [str(r["job"]) for r in records if r.get("kind") == "job_submitted"]
+    jobs = list(dict.fromkeys(jobs + [b.job for b in boxes]))
+    colour = {j: JOB_COLOURS[i % len(JOB_COLOURS)] for i, j in enumerate(jobs)}
+    robots = _ordered(b.robot for b in boxes)
+    panels = ["robot", "job"] if by == "both" else [by]
+    heights = [max(2, len(robots)) if p == "robot" else max(2, len(jobs)) for p in panels]
+    fig, axes = plt.subplots(len(panels), 1, figsize=(13, 1.2 + 0.55 * sum(heights) + 0.8 * len(panels)),
+                             gridspec_kw={"height_ratios": heights}, squeeze=False, sharex=True)
+    span = max(b.end for b in boxes)
+    for ax, panel in zip(axes[:, 0], panels):
+        rows = robots if panel == "robot" else [j for j in jobs if any(b.job == j for b in boxes)]
+        for y, row in enumerate(rows):
+            for b in (b for b in boxes if (b.robot if panel == "robot" else b.job) == row):
+                width = max(b.end - b.start, span * 0.002)
+                ax.broken_barh([(b.start, width)], (y - 0.38, 0.76), facecolors=colour[b.job],
+                               edgecolors="black", linewidth=0.6, hatch=None if b.ok else "///")
+                label = b.task if panel == "robot" else f"{b.task}·{b.robot}"
+                if width > span * 0.012 * len(label) / 2:
+                    ax.text(b.start + width / 2, y, label, ha="center", va="center", fontsize=7,
+                            color="white", fontweight="bold", clip_on=True)
+        for m in marks:
+            if m.kind == "edit":
+                ax.axvline(m.at, color="#7a1fa2", linestyle="--", linewidth=0.9)
+            elif panel == "robot" and m.robot in rows:
+                y = rows.index(m.robot)
+                ax.plot([m.at], [y], marker="v" if m.kind == "left" else "^", markersize=10,
+                        color="#b00000" if m.kind == "left" else "#007a00", zorder=5)
+                ax.annotate(m.text, (m.at, y + 0.42), fontsize=7, ha="left", va="bottom",
+                            color="#b00000" if m.kind == "left" else "#007a00")
+        ax.set_yticks(range(len(rows)))
+        ax.set_yticklabels(rows)
+        ax.set_ylim(len(rows) - 0.5, -0.6)
+        ax.set_ylabel("robot" if panel == "robot" else "job")
+        ax.grid(axis="x", linestyle=":", linewidth=0.5)
+    top = axes[0, 0]
+    for m in marks:
+        if m.kind == "edit":
+            top.annotate(m.text, (m.at, -0.55), fontsize=7, color="#7a1fa2", rotation=0, ha="left",
+                         va="bottom", annotation_clip=False)
+    axes[-1, 0].set_xlabel(f"time, {axis}")
+    handles = [Patch(facecolor=colour[j], edgecolor="black", label=j) for j in jobs if any(b.job == j for b in boxes)]
+    if any(not b.ok for b in boxes):
+        handles.append(Patch(facecolor="white", edgecolor="black", hatch="///", label="failed / cut off"))
+    fig.legend(handles=handles, loc="upper center", ncol=min(8, len(handles)), fontsize=8, frameon=False,
+               bbox_to_anchor=(0.5, 1.0))
+    n_tasks = len(boxes)
+    fig.suptitle(title or "", y=1.04 if title else None, fontsize=11)
+    top.set_title(f"{n_tasks} tasks, {len(jobs)} jobs, {len(robots)} robots, makespan {span:.1f} s",
+                  fontsize=9, loc="right", pad=14)
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=130, bbox_inches="tight")
+    plt.close(fig)
+    return out
+
+
+def draw_log(log: str | Path, out: str | Path, *, by: str = "both", clock: str = "auto",
+             title: str | None = None) -> Path:
+    """``teop gantt``: read a log file and draw it (one-line errors name the file)."""
+    from .events import read_log
+
+    log = Path(log)
+    if not log.is_file():
+        raise ConfigError(str(log), "", "no such file")
+    records, problems = read_log(log)
+    if not records:
+        raise ConfigError(str(log), "", problems[0] if problems else "empty log: nothing to draw")
+    try:
+        return draw(records, out, by=by, clock=clock, title=log.name if title is None else title)
+    except ConfigError as exc:
+        if exc.file == "<log>":
+            raise ConfigError(str(log), exc.field, exc.reason) from None
+        raise
+
+
+def plot_pipeline(data: dict[str, Any], out: str | Path) -> Path:
+    """``teop bench pipeline --plot``: speedup against robots, the ideal and the paper's."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out)
+    rows = sorted(data["results"], key=lambda r: r["robots"])
+    if not rows:
+        raise ConfigError(str(out), "results", "no benchmark results to plot")
+    k = [r["robots"] for r in rows]
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    ax.plot(k, [r["ideal_speedup"] for r in rows], "k--", marker="o", label="ideal pipeline")
+    ax.plot(k, [r["speedup"] for r in rows], "-", marker="s", color="#1f77b4", label="measured (teop-hw)")
+    paper = [(n, PAPER_SPEEDUP[n]) for n in k if n in PAPER_SPEEDUP]
+    if paper:
+        ax.plot(*zip(*paper), ":", marker="^", color="#d62728", label="paper, NXT robots (Sec. 7.2)")
+    for r in rows:
+        ax.annotate(f"{r['speedup']:.2f}", (r["robots"], r["speedup"]), textcoords="offset points",
+                    xytext=(6, -12), fontsize=8, color="#1f77b4")
+    ax.set_xticks(k)
+    ax.set_xlabel("robots")
+    ax.set_ylabel("speedup over one robot")
+    ax.set_title(f"pipeline: {data.get('jobs')} jobs x {data.get('tasks')} tasks of "
+                 f"{data.get('task_seconds')} s", fontsize=10)
+    ax.grid(linestyle=":", linewidth=0.5)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=130)
+    plt.close(fig)
+    return out

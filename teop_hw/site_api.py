@@ -1,0 +1,816 @@
+"""The seam between a running site and whoever operates it (the console, the CLI, scripts).
+
+Two things, the same whether the site runs in this process or on other PCs:
+
+* :class:`SiteStream`: the site's records as a typed, in-process stream. A subscriber gets
+  a :class:`SiteState` snapshot (everything known so far) and then every later record as an
+  async iterator, so a late subscriber sees the same state as one that was there from the
+  start. Records are the event log's (``ts``, ``kind``, ...), plus ``live_*`` records made
+  from liveliness tokens, state beacons and robot telemetry, which never go into the log.
+* :class:`SiteControl`: the one control facade: submit, edit, drain, resume, cancel, set a
+  battery threshold, pause/resume the distributor, status. Every action is an acknowledged
+  query to the distributor (``jdist/submit``, ``jdist/edit``, ``jdist/control``,
+  ``jdist/status``); a refusal raises :class:`ControlError` with the distributor's one-line
+  reason and changes nothing.
+
+Back ends: :func:`open_embedded` (a :class:`~teop_hw.runner.SiteRun` on this machine, its
+control and records reached through the same queries as a remote site), :func:`open_remote`
+(``teop tui --connect``) and :func:`open_replay` (a finished log, read-only).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import copy
+import json
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, AsyncIterator, Callable, Iterable, Sequence
+
+from .errors import ConfigError, MigrationError, RunError, TeopError, TransportError
+from .model import DISTRIBUTOR, NodeKind, Site
+from .sequence import Edit
+
+Record = dict[str, Any]
+"""One event-log record: ``ts`` (Unix seconds), ``kind`` and the kind's fields."""
+
+LIVE_KINDS = frozenset({"live_node", "live_pool", "live_state", "live_telemetry", "live_status"})
+"""Records made from liveliness, beacons, telemetry and status replies (never logged)."""
+
+CONTROL_OPS = ("drain", "resume", "cancel", "threshold", "pause", "unpause")
+TELEMETRY_PERIOD_S = 0.2
+
+
+class ControlError(TeopError):
+    """An operator action the site refused (or could not be asked); nothing changed."""
+
+    def __init__(self, action: str, reason: str) -> None:
+        self.action, self.reason = action, reason
+        super().__init__(f"{action}: {reason}")
+
+
+# -- the state a console shows ------------------------------------------------------------------
+@dataclass
+class RobotView:
+    id: str
+    driver: str = ""
+    host_up: bool = False
+    in_pool: bool = False
+    state: str = "S1*"
+    job: str | None = None  # the job the robot is booked for (its state's job)
+    busy: bool = False
+    task: str | None = None  # the task running now
+    task_job: str | None = None
+    task_started: float | None = None
+    nominal_s: float | None = None
+    battery_mv: float | None = None
+    threshold_mv: float | None = None
+    link: str | None = None
+    pose: tuple[float, float, float] | None = None
+    carrying: bool = False
+    left_reason: str | None = None
+    tasks_done: int = 0
+    stdb_version: int = 0
+    deferred: bool = False
+
+
+@dataclass
+class AgentView:
+    id: str
+    job: str = ""
+    tasks: list[str] = field(default_factory=list)
+    resources: list[str] = field(default_factory=list)
+    kind: str = "task"  # "task" (Algorithm 2) or "sequence" (mu_seq)
+    at: str = DISTRIBUTOR
+    resident: bool = False
+    hops: int = 0
+    epoch: int = 0
+
+
+@dataclass
+class JobView:
+    id: str
+    tasks: list[str] = field(default_factory=list)
+    sequences: list[list[str]] = field(default_factory=list)
+    done: list[str] = field(default_factory=list)
+    running: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    status: str = "queued"  # queued, running, done, failed
+    reason: str = ""
+    submitted: float = 0.0
+    ended: float | None = None
+
+    @property
+    def progress(self) -> float:
+        total = len(set(self.tasks) - set(self.skipped))
+        return min(1.0, len(self.done) / total) if total else 1.0
+
+
+@dataclass
+class Bar:
+    """One task execution: a box in the Gantt chart."""
+
+    robot: str
+    job: str
+    task: str
+    start: float
+    end: float | None = None
+    ok: bool | None = None
+
+
+@dataclass
+class SiteState:
+    """Everything a console shows, folded from records (see :meth:`apply`)."""
+
+    name: str
+    time_scale: float = 1.0
+    robots: dict[str, RobotView] = field(default_factory=dict)
+    agents: dict[str, AgentView] = field(default_factory=dict)
+    jobs: dict[str, JobView] = field(default_factory=dict)
+    held: dict[str, str] = field(default_factory=dict)  # resource -> agent holding it
+    nodes_up: set[str] = field(default_factory=set)
+    bars: list[Bar] = field(default_factory=list)
+    events: deque[Record] = field(default_factory=lambda: deque(maxlen=2000))
+    edits: list[str] = field(default_factory=list)
+    stdb_version: int = 0
+    paused: bool = False
+    agents_returned: int = 0
+    hops: int = 0
+    t0: float | None = None
+    last_ts: float = 0.0
+    sim_time_s: float | None = None
+    items_packed: int | None = None
+    nominal: dict[str, float] = field(default_factory=dict)  # task -> nominal seconds
+    records: int = 0
+
+    @classmethod
+    def for_site(cls, site: Site, time_scale: float = 1.0) -> "SiteState":
+        state = cls(site.name, time_scale)
+        for node in site.robot_nodes:
+            state.robots[node.id] = RobotView(node.id, driver=node.robot.driver if node.robot else "",
+                                              threshold_mv=node.battery_threshold_mv,
+                                              deferred=node.id in site.deferred)
+        state.nominal = {t.id: t.duration_s for t in site.tasks.values()}
+        return state
+
+    def copy(self) -> "SiteState":
+        return copy.deepcopy(self)
+
+    def robot(self, rid: str) -> RobotView:
+        view = self.robots.get(rid)
+        if view is None:
+            view = self.robots[rid] = RobotView(rid)
+        return view
+
+    def task_progress(self, r: RobotView, now: float) -> float | None:
+        """How far the running task is, against its nominal duration (capped below 1)."""
+        if r.task is None or r.task_started is None:
+            return None
+        nominal = (r.nominal_s or self.nominal.get(r.task, 0.0)) * self.time_scale
+        return min(0.99, max(0.0, (now - r.task_started) / nominal)) if nominal > 0 else None
+
+    def apply(self, rec: Record) -> None:
+        """Fold one record into the state (unknown kinds are kept in the event list only)."""
+        kind = str(rec.get("kind", ""))
+        ts = float(rec.get("ts", 0.0) or 0.0)
+        self.records += 1
+        if kind not in LIVE_KINDS:
+            self.events.append(rec)
+            if ts and (self.t0 is None or ts < self.t0):
+                self.t0 = ts
+        self.last_ts = max(self.last_ts, ts)
+        handler = getattr(self, f"_on_{kind}", None)
+        if handler is not None:
+            try:
+                handler(rec, ts)
+            except (KeyError, TypeError, ValueError, AttributeError):
+                pass  # a malformed record must not stop the console; it stays in the event list
+
+    # -- log records -----------------------------------------------------------------------------
+    def _on_job_submitted(self, rec: Record, ts: float) -> None:
+        jid = str(rec["job"])
+        self.jobs[jid] = JobView(jid, list(rec.get("tasks", [])),
+                                 [list(s) for s in rec.get("sequences", [rec.get("tasks", [])])], submitted=ts)
+
+    def _job(self, jid: str) -> JobView:
+        job = self.jobs.get(jid)
+        if job is None:
+            job = self.jobs[jid] = JobView(jid)
+        return job
+
+    def _on_agent_released(self, rec: Record, ts: float) -> None:
+        aid = str(rec["agent"])
+        self.agents[aid] = AgentView(aid, str(rec.get("job", "")), list(rec.get("tasks", [])),
+                                     list(rec.get("resources", [])), epoch=int(rec.get("epoch", 0) or 0))
+        for res in rec.get("resources", []):
+            self.held[str(res)] = aid
+        job = self._job(str(rec.get("job", "")))
+        if job.status == "queued":
+            job.status = "running"
+
+    def _on_sequence_released(self, rec: Record, ts: float) -> None:
+        aid = str(rec["agent"])
+        self.agents[aid] = AgentView(aid, job="", tasks=[f"v{rec.get('version', '?')}"], kind="sequence")
+
+    def _on_agent_hop(self, rec: Record, ts: float) -> None:
+        self.hops += 1
+        aid = str(rec["agent"])
+        agent = self.agents.get(aid)
+        if agent is None:
+            return  # an agent released before we attached: its next record names it
+        agent.hops += 1
+        agent.at = str(rec["dst"])
+        agent.resident = False
+
+    def _on_sequence_done(self, rec: Record, ts: float) -> None:
+        self.agents.pop(str(rec.get("agent", "")), None)
+
+    def _on_task_start(self, rec: Record, ts: float) -> None:
+        rid, job, task = str(rec["robot"]), str(rec["job"]), str(rec["task"])
+        r = self.robot(rid)
+        r.task, r.task_job, r.task_started, r.busy = task, job, ts, True
+        r.job = job
+        self.bars.append(Bar(rid, job, task, ts))
+        agent = self.agents.get(str(rec.get("agent", "")))
+        if agent is not None:
+            agent.at, agent.resident = rid, True
+        j = self._job(job)
+        j.status = "running" if j.status == "queued" else j.status
+        if task not in j.running:
+            j.running.append(task)
+
+    def _on_task_end(self, rec: Record, ts: float) -> None:
+        rid, job, task = str(rec["robot"]), str(rec["job"]), str(rec["task"])
+        r = self.robot(rid)
+        if r.task == task:
+            r.task, r.task_started = None, None
+        r.tasks_done += 1
+        for bar in reversed(self.bars):
+            if bar.robot == rid and bar.task == task and bar.job == job and bar.end is None:
+                bar.end, bar.ok = ts, bool(rec.get("ok", True))
+                break
+        agent = self.agents.get(str(rec.get("agent", "")))
+        if agent is not None:
+            agent.resident = False
+        j = self._job(job)
+        if task in j.running:
+            j.running.remove(task)
+        if rec.get("ok", True) and task not in j.done:
+            j.done.append(task)
+
+    def _on_agent_returned(self, rec: Record, ts: float) -> None:
+        aid = str(rec["agent"])
+        self.agents.pop(aid, None)
+        self.agents_returned += 1
+        for res in [r for r, holder in self.held.items() if holder == aid]:
+            del self.held[res]
+
+    def _on_resource_released(self, rec: Record, ts: float) -> None:
+        aid = str(rec.get("agent", ""))
+        for res in rec.get("resources", []):
+            if self.held.get(str(res)) == aid:
+                del self.held[str(res)]
+
+    def _on_job_done(self, rec: Record, ts: float) -> None:
+        job = self._job(str(rec["job"]))
+        job.status, job.ended = "done", ts
+
+    def _on_job_failed(self, rec: Record, ts: float) -> None:
+        job = self._job(str(rec["job"]))
+        job.status, job.ended, job.reason = "failed", ts, str(rec.get("reason", ""))
+        for aid in [a.id for a in self.agents.values() if a.job == job.id and not a.resident]:
+            self.agents.pop(aid, None)
+
+    def _on_task_skipped(self, rec: Record, ts: float) -> None:
+        job = self._job(str(rec["job"]))
+        if rec["task"] not in job.skipped:
+            job.skipped.append(str(rec["task"]))
+
+    def _on_job_replanned(self, rec: Record, ts: float) -> None:
+        if "sequences" in rec:
+            job = self._job(str(rec["job"]))
+            job.sequences = [list(s) for s in rec["sequences"]]
+            seen = list(job.done)
+            job.tasks = seen + [t for s in job.sequences for t in s if t not in seen]
+
+    def _on_robot_joined(self, rec: Record, ts: float) -> None:
+        r = self.robot(str(rec["robot"]))
+        r.in_pool, r.left_reason, r.host_up = True, None, True
+
+    def _on_robot_left(self, rec: Record, ts: float) -> None:
+        r = self.robot(str(rec["robot"]))
+        r.in_pool, r.left_reason = False, str(rec.get("reason", ""))
+
+    def _on_sequence_edit(self, rec: Record, ts: float) -> None:
+        self.stdb_version = max(self.stdb_version, int(rec.get("version", 0)))
+        self.edits.append(f"v{rec.get('version')}: {rec.get('text') or rec.get('edit')}")
+
+    def _on_sequence_updated(self, rec: Record, ts: float) -> None:
+        r = self.robot(str(rec["robot"]))
+        r.stdb_version = max(r.stdb_version, int(rec.get("version", 0)))
+
+    def _on_distributor_paused(self, rec: Record, ts: float) -> None:
+        self.paused = True
+
+    def _on_distributor_resumed(self, rec: Record, ts: float) -> None:
+        self.paused = False
+
+    # -- live records ----------------------------------------------------------------------------
+    def _on_live_node(self, rec: Record, ts: float) -> None:
+        node = str(rec["node"])
+        (self.nodes_up.add if rec["alive"] else self.nodes_up.discard)(node)
+        if node in self.robots:
+            self.robots[node].host_up = bool(rec["alive"])
+
+    def _on_live_pool(self, rec: Record, ts: float) -> None:
+        self.robot(str(rec["robot"])).in_pool = bool(rec["alive"])
+
+    def _on_live_state(self, rec: Record, ts: float) -> None:
+        r = self.robot(str(rec["robot"]))
+        st = rec.get("state")
+        if st:
+            r.state, r.job = f"S^{st.get('task')}", st.get("job")
+        else:
+            r.state, r.job = "S1*", None
+        r.busy = bool(rec.get("busy", False))
+        for name in ("battery_mv", "threshold_mv"):
+            if rec.get(name) is not None:
+                setattr(r, name, float(rec[name]))
+        if rec.get("link"):
+            r.link = str(rec["link"])
+
+    def _on_live_telemetry(self, rec: Record, ts: float) -> None:
+        if rec.get("sim_time_s") is not None:
+            self.sim_time_s = float(rec["sim_time_s"])
+        if rec.get("items_packed") is not None:
+            self.items_packed = int(rec["items_packed"])
+        for rid, t in (rec.get("robots") or {}).items():
+            r = self.robot(str(rid))
+            if t.get("pose") is not None:
+                x, y, h = t["pose"]
+                r.pose = (float(x), float(y), float(h))
+            for name in ("battery_mv", "threshold_mv"):
+                if t.get(name) is not None:
+                    setattr(r, name, float(t[name]))
+            if t.get("link"):
+                r.link = str(t["link"])
+            if t.get("driver") and not r.driver:
+                r.driver = str(t["driver"])
+            if t.get("carrying") is not None:
+                r.carrying = bool(t["carrying"])
+
+    def _on_live_status(self, rec: Record, ts: float) -> None:
+        """A ``jdist/status`` reply: the pool, the ledger and job states for a late subscriber."""
+        st = rec["status"]
+        pool = set(st.get("robots", []))
+        for rid, r in self.robots.items():
+            r.in_pool = rid in pool
+        for rid in pool:
+            self.robot(rid).in_pool = True
+        if "held" in st:
+            self.held = {str(k): str(v) for k, v in st["held"].items()}
+        for jid, status in st.get("jobs", {}).items():
+            job = self._job(str(jid))
+            if status in ("done", "failed") and job.status not in ("done", "failed"):
+                job.status = str(status)
+        for jid, plans in st.get("plans", {}).items():
+            job = self._job(str(jid))
+            if not job.sequences:
+                job.sequences = [list(p) for p in plans]
+                job.tasks = [t for p in plans for t in p]
+        self.stdb_version = max(self.stdb_version, int(st.get("stdb_version", 0) or 0))
+        if "paused" in st:
+            self.paused = bool(st["paused"])
+
+
+# -- the stream -------------------------------------------------------------------------------------
+class Subscription:
+    """A late subscriber's view: ``snapshot`` now, then ``async for rec in subscription``."""
+
+    def __init__(self, stream: "SiteStream", snapshot: SiteState) -> None:
+        self.snapshot = snapshot
+        self._stream = stream
+        self._queue: asyncio.Queue[Record | None] = asyncio.Queue()
+
+    def _put(self, rec: Record | None) -> None:
+        self._queue.put_nowait(rec)
+
+    def __aiter__(self) -> AsyncIterator[Record]:
+        return self
+
+    async def __anext__(self) -> Record:
+        rec = await self._queue.get()
+        if rec is None:
+            raise StopAsyncIteration
+        return rec
+
+    def drain_nowait(self, limit: int = 10_000) -> list[Record]:
+        """Every record queued so far (for a UI that folds records in batches)."""
+        out: list[Record] = []
+        while len(out) < limit:
+            try:
+                rec = self._queue.get_nowait()
+            except asyncio.QueueEmpty:
+                break
+            if rec is None:
+                self._queue.put_nowait(None)
+                break
+            out.append(rec)
+        return out
+
+    def close(self) -> None:
+        self._stream._subs.discard(self)
+        self._put(None)
+
+
+class SiteStream:
+    """Fan-out of one site's records to any number of in-process subscribers."""
+
+    def __init__(self, state: SiteState) -> None:
+        self.state = state
+        self._subs: set[Subscription] = set()
+        self._seen_ids: set[str] = set()
+        self._closed = False
+
+    def push(self, rec: Record) -> None:
+        """Fold a record into the state and hand it to every subscriber (dupes by ``id`` dropped)."""
+        rid = rec.get("id")
+        if rid is not None:
+            if rid in self._seen_ids:
+                return  # the same record re-published on log/** and events/**
+            self._seen_ids.add(str(rid))
+        self.state.apply(rec)
+        for sub in list(self._subs):
+            sub._put(rec)
+
+    def subscribe(self) -> Subscription:
+        sub = Subscription(self, self.state.copy())
+        if self._closed:
+            sub._put(None)
+        else:
+            self._subs.add(sub)
+        return sub
+
+    def close(self) -> None:
+        self._closed = True
+        for sub in list(self._subs):
+            sub.close()
+
+
+# -- the control facade -------------------------------------------------------------------------------
+class SiteControl:
+    """Operate one site over acknowledged queries (see the module docstring)."""
+
+    read_only = False
+
+    def __init__(self, site: Site, transport: Any, stream: SiteStream, *,
+                 start_host: Callable[[str], Any] | None = None, timeout_s: float = 5.0) -> None:
+        self.site = site
+        self.transport = transport
+        self.events = stream
+        self._start_host = start_host
+        self.timeout_s = timeout_s
+
+    @property
+    def mode(self) -> str:
+        return "embedded" if self._start_host is not None else "attached"
+
+    async def _ask(self, action: str, key: str, payload: Record) -> Record:
+        t = self.transport
+        try:
+            reply = await t.request(t.key(*key.split("/")), json.dumps(payload).encode(), timeout=self.timeout_s)
+        except MigrationError as exc:
+            raise ControlError(action, _reason(exc.reason)) from None
+        except TransportError as exc:
+            raise ControlError(action, str(exc)) from None
+        try:
+            data = json.loads(reply)
+        except ValueError:
+            raise ControlError(action, "the distributor answered with something that is not JSON") from None
+        if not isinstance(data, dict):
+            raise ControlError(action, "unexpected answer from the distributor")
+        return data
+
+    def _robot(self, action: str, robot: str) -> str:
+        node = self.site.nodes.get(robot)
+        if node is None or node.kind is not NodeKind.ROBOT:
+            known = ", ".join(n.id for n in self.site.robot_nodes)
+            raise ControlError(action, f"unknown robot {robot!r} (robots: {known})")
+        return robot
+
+    async def control(self, op: str, **args: Any) -> str:
+        """One ``jdist/control`` operation; returns the distributor's one-line ``applied``."""
+        if op not in CONTROL_OPS:
+            raise ControlError(op, f"unknown operation (one of {', '.join(CONTROL_OPS)})")
+        reply = await self._ask(op, "jdist/control", {"op": op, **{k: v for k, v in args.items() if v is not None}})
+        applied = str(reply.get("applied", f"{op} applied"))
+        if op in ("pause", "unpause"):
+            self.events.push({"ts": time.time(), "kind": "live_status", "status": {"paused": op == "pause"}})
+        return applied
+
+    async def submit(self, jobs: Sequence[Record], *, source: str = "console") -> list[str]:
+        """Submit job tables (as in a jobs file's ``[[jobs]]``); returns the accepted ids."""
+        if not jobs:
+            raise ControlError("submit", "no jobs to submit")
+        reply = await self._ask("submit", "jdist/submit", {"source": source, "jobs": list(jobs)})
+        return [str(j) for j in reply.get("accepted", [])]
+
+    async def submit_file(self, path: str | Path) -> list[str]:
+        from .config import load_jobs, read_toml
+
+        try:
+            load_jobs(path, self.site)  # one-line errors naming the file, before anything is sent
+            tables = read_toml(path).get("jobs", [])
+        except ConfigError as exc:
+            raise ControlError("submit", str(exc)) from None
+        return await self.submit(tables, source=str(path))
+
+    async def edit(self, edit: Edit) -> int:
+        """Insert, delete, move or replace a task on the fly; returns the new sequence version."""
+        reply = await self._ask(edit.describe(), "jdist/edit", edit.to_json())
+        return int(reply.get("version", 0))
+
+    async def drain(self, robot: str) -> str:
+        return await self.control("drain", robot=self._robot("drain", robot))
+
+    async def resume(self, robot: str) -> str:
+        return await self.control("resume", robot=self._robot("resume", robot))
+
+    async def cancel(self, job: str) -> str:
+        return await self.control("cancel", job=job)
+
+    async def set_threshold(self, robot: str, mv: float) -> str:
+        if not mv >= 0:
+            raise ControlError("threshold", f"{mv} mV: a battery threshold is >= 0")
+        return await self.control("threshold", robot=self._robot("threshold", robot), mv=float(mv))
+
+    async def pause(self) -> str:
+        return await self.control("pause")
+
+    async def unpause(self) -> str:
+        return await self.control("unpause")
+
+    async def status(self) -> Record:
+        return await self._ask("status", "jdist/status", {})
+
+    async def start_host(self, robot: str) -> str:
+        """Start a robot's host (a robot joining); only a site run on this machine can."""
+        self._robot("start", robot)
+        if self._start_host is None:
+            raise ControlError("start", f"attached to a remote site: run `teop host SITE.toml --node {robot} "
+                                        "--connect ...` on the robot's PC")
+        try:
+            await self._start_host(robot)
+        except TeopError as exc:
+            raise ControlError("start", str(exc)) from None
+        return f"host of {robot} started"
+
+
+def _reason(text: str) -> str:
+    return text.removeprefix("refused: ").strip() or "refused"
+
+
+def _listen(transport: Any, stream: SiteStream) -> None:
+    """Feed ``stream`` from a site's bus: events, liveliness, beacons and telemetry."""
+
+    def on_event(_key: str, payload: bytes) -> None:
+        try:
+            rec = json.loads(payload)
+        except ValueError:
+            return
+        if isinstance(rec, dict) and "kind" in rec:
+            stream.push(rec)
+
+    def on_node(key: str, alive: bool) -> None:
+        stream.push({"ts": time.time(), "kind": "live_node", "node": key.rsplit("/", 1)[-1], "alive": alive})
+
+    def on_pool(key: str, alive: bool) -> None:
+        stream.push({"ts": time.time(), "kind": "live_pool", "robot": key.rsplit("/", 1)[-1], "alive": alive})
+
+    def on_beacon(_key: str, payload: bytes) -> None:
+        try:
+            d = json.loads(payload)
+            stream.push({"ts": time.time(), "kind": "live_state", **d, "robot": str(d["robot"])})
+        except (ValueError, KeyError, TypeError):
+            return
+
+    def on_telemetry(_key: str, payload: bytes) -> None:
+        try:
+            d = json.loads(payload)
+        except ValueError:
+            return
+        if isinstance(d, dict):
+            stream.push({"ts": time.time(), "kind": "live_telemetry", **d})
+
+    t = transport
+    t.subscribe(t.key("events", "**"), on_event)
+    t.subscribe(t.key("log", "**"), on_event)
+    t.subscribe(t.key("state", "*"), on_beacon)
+    t.subscribe(t.key("telemetry", "**"), on_telemetry)
+    t.watch_tokens(t.key("alive", "node", "*"), on_node)
+    t.watch_tokens(t.key("alive", "robot", "*"), on_pool)
+
+
+async def _catch_up(control: SiteControl) -> None:
+    """What a late subscriber cannot have seen: robot states and the distributor's status."""
+    t = control.transport
+    with contextlib.suppress(TeopError):
+        for _key, payload in await t.gather(t.key("state", "*"), timeout=1.0):
+            with contextlib.suppress(ValueError, KeyError, TypeError):
+                d = json.loads(payload)
+                control.events.push({"ts": time.time(), "kind": "live_state", **d, "robot": str(d["robot"])})
+    with contextlib.suppress(ControlError):
+        control.events.push({"ts": time.time(), "kind": "live_status", "status": await control.status()})
+
+
+# -- telemetry of robots run on this machine -----------------------------------------------------------
+def robot_telemetry(hosts: Iterable[Any], world: Any = None) -> Record:
+    """Battery, threshold, driver, link and pose of the robots of in-process hosts."""
+    robots: dict[str, Record] = {}
+    for host in hosts:
+        driver = getattr(host, "driver", None)
+        if driver is None:
+            continue
+        t: Record = {"driver": type(driver).__name__}
+        with contextlib.suppress(Exception):
+            mv = driver.battery_reading_mv()
+            t["battery_mv"] = None if mv is None else round(float(mv))
+        with contextlib.suppress(Exception):
+            t["threshold_mv"] = round(float(host.threshold_mv())) or None
+        with contextlib.suppress(Exception):
+            t["link"] = str(getattr(driver.link_state(), "value", driver.link_state()))
+        robots[host.node_id] = t
+    out: Record = {"robots": robots}
+    if world is not None:
+        for rid, body in world.robots.items():
+            t = robots.setdefault(rid, {})
+            x, y, h = body.pose
+            t["pose"] = [round(x, 1), round(y, 1), round(h, 1)]
+            t["battery_mv"] = round(body.battery_mv)
+            t["carrying"] = body.item is not None
+        out["sim_time_s"] = round(world.sim_time_s, 2)
+        out["items_packed"] = world.items_in_packaging()
+    return out
+
+
+async def publish_telemetry(transport: Any, hosts: Callable[[], Iterable[Any]], world: Any = None,
+                            period_s: float = TELEMETRY_PERIOD_S) -> None:
+    """Put :func:`robot_telemetry` on ``telemetry/robots`` every ``period_s`` until cancelled."""
+    key = transport.key("telemetry", "robots")
+    while True:
+        with contextlib.suppress(TeopError):
+            transport.publish(key, json.dumps(robot_telemetry(hosts(), world)).encode())
+        await asyncio.sleep(period_s)
+
+
+class _ControlShim:
+    """``jdist/control`` for a distributor that does not serve it yet, on the run's own
+    public API (drain/resume as fleet messages, cancel, a host's threshold)."""
+
+    def __init__(self, run: Any) -> None:
+        self.run = run
+
+    async def __call__(self, payload: bytes, _key: str) -> bytes:
+        try:
+            d = json.loads(payload)
+            op = str(d["op"])
+        except (ValueError, KeyError, TypeError):
+            raise ValueError("malformed control request") from None
+        run, t = self.run, self.run.distributor.transport
+        if op in ("drain", "resume"):
+            robot = str(d.get("robot", ""))
+            if robot not in {n.id for n in run.site.robot_nodes}:
+                raise ValueError(f"unknown robot {robot!r}")
+            t.publish(t.key("control", "fleet"), json.dumps({"robot": robot, "action": op}).encode())
+            what = "leaves the pool after its current job" if op == "drain" else "back in the pool"
+            return json.dumps({"applied": f"{op} {robot}: {what}"}).encode()
+        if op == "cancel":
+            job = str(d.get("job", ""))
+            if job not in run.distributor.unfinished():
+                raise ValueError(f"no unfinished job {job!r}")
+            run.distributor.fail_job(job, "cancelled by the operator")
+            return json.dumps({"applied": f"cancel {job}: its agents are recalled"}).encode()
+        if op == "threshold":
+            robot, mv = str(d.get("robot", "")), float(d.get("mv", -1))
+            try:
+                host = run.host(robot)
+            except RunError:
+                raise ValueError(f"no running host for robot {robot!r}") from None
+            host.battery_threshold_mv = mv
+            return json.dumps({"applied": f"threshold {robot}: {mv:.0f} mV"}).encode()
+        if op in ("pause", "unpause"):
+            raise ValueError("this distributor cannot pause yet")
+        raise ValueError(f"unknown operation {op!r}")
+
+
+def _local_hosts(run: Any) -> list[Any]:
+    hosts = []
+    for node in run.site.robot_nodes:
+        with contextlib.suppress(RunError):
+            hosts.append(run.host(node.id))
+    return hosts
+
+
+async def _control_served(transport: Any) -> bool:
+    try:
+        await transport.request(transport.key("jdist", "control"), b'{"op": "probe"}', timeout=1.0)
+    except MigrationError as exc:
+        return "refused" in exc.reason  # an error reply means someone serves the key
+    return True
+
+
+# -- back ends -----------------------------------------------------------------------------------------
+@contextlib.asynccontextmanager
+async def open_embedded(site: Site, *, events_path: Path | None, time_scale: float = 1.0,
+                        port: int | None = None, submit_site_jobs: bool = True
+                        ) -> AsyncIterator[tuple[SiteControl, Any]]:
+    """Run ``site`` here (router, log, J_Dist, hosts, world); yields (control, run).
+
+    The control and the stream go through the run's Zenoh router exactly as an attached
+    console's would; the stream is seeded with the run's log so nothing is missed."""
+    from .runner import SiteRun
+    from .transport import Transport
+
+    async with SiteRun(site, events_path=events_path, time_scale=time_scale, port=port) as run:
+        assert run.log is not None and run.distributor is not None
+        stream = SiteStream(SiteState.for_site(site, time_scale))
+        transport = await Transport.open(site.prefix, connect=[run.endpoint])
+        tasks: list[asyncio.Task] = []
+        try:
+            for rec in list(run.log.records):
+                stream.push(rec)
+            _listen(transport, stream)
+            if not await _control_served(transport):
+                transport.serve(transport.key("jdist", "control"), _ControlShim(run))
+            control = SiteControl(site, transport, stream, start_host=run.start_host)
+            tasks.append(asyncio.ensure_future(publish_telemetry(
+                transport, lambda: _local_hosts(run), run.world)))
+            await _catch_up(control)
+            if submit_site_jobs and site.jobs:
+                run.distributor.submit(site.jobs)
+            yield control, run
+        finally:
+            for task in tasks:
+                task.cancel()
+            stream.close()
+            await transport.close()
+
+
+@contextlib.asynccontextmanager
+async def open_remote(site: Site, connect: Sequence[str], *, time_scale: float = 1.0
+                      ) -> AsyncIterator[SiteControl]:
+    """Attach to a site running elsewhere (``teop jdist`` / ``teop host`` processes)."""
+    from .transport import Transport
+
+    transport = await Transport.open(site.prefix, connect=list(connect))
+    stream = SiteStream(SiteState.for_site(site, time_scale))
+    try:
+        _listen(transport, stream)
+        control = SiteControl(site, transport, stream)
+        await asyncio.sleep(0.2)  # let the session reach the router before asking
+        await _catch_up(control)
+        yield control
+    finally:
+        stream.close()
+        await transport.close()
+
+
+class ReplayControl(SiteControl):
+    """A finished run's log, shown read-only: every action is refused."""
+
+    read_only = True
+
+    def __init__(self, site: Site, stream: SiteStream, path: Path) -> None:
+        super().__init__(site, None, stream)
+        self.path = path
+
+    @property
+    def mode(self) -> str:
+        return "replay"
+
+    async def _ask(self, action: str, key: str, payload: Record) -> Record:
+        raise ControlError(action, f"replay of {self.path} is read-only")
+
+    async def start_host(self, robot: str) -> str:
+        raise ControlError("start", f"replay of {self.path} is read-only")
+
+
+def open_replay(site: Site, path: str | Path, *, time_scale: float = 1.0) -> ReplayControl:
+    """A console over a finished log: the state at the log's end."""
+    from .events import read_log
+
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(str(path), "", "no such file")
+    records, problems = read_log(path)
+    if problems and not records:
+        raise ConfigError(str(path), "", problems[0])
+    stream = SiteStream(SiteState.for_site(site, time_scale))
+    for rec in records:
+        rec.pop("_line", None)
+        stream.push(rec)
+    stream.close()
+    return ReplayControl(site, stream, path)

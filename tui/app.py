@@ -1,0 +1,324 @@
+"""The operator console: a Textual app over one :class:`~teop_hw.site_api.SiteControl`.
+
+It only talks to the facade (actions) and to the facade's event stream (what it shows), so
+it works the same on a site run in this process, attached to one on other PCs, or on a
+finished log (read-only)."""
+
+from __future__ import annotations
+
+import time
+import tomllib
+from typing import Any, Awaitable, Callable, Iterable
+
+from textual import work
+from textual.app import App, SystemCommand
+from textual.binding import Binding
+from textual.screen import Screen
+from textual.widgets import Input, TabbedContent
+
+from teop_hw.errors import TeopError
+from teop_hw.sequence import Edit
+from teop_hw.site_api import ControlError, Record, SiteControl, SiteState
+
+from .screens import ConfirmScreen, EditScreen, FieldsScreen, MainScreen, SubmitScreen
+from .screens.forms import Field
+from .screens.main import StatusLine
+from .widgets import EventLogView, GanttChart, JobsTable, RobotsTable
+
+REFRESH_S = 0.25
+TABS = ("overview", "jobs-tab", "resources-tab", "agents-tab", "floor-tab", "events-tab")
+
+
+class TeopApp(App[None]):
+    CSS_PATH = "teop.tcss"
+    TITLE = "teop operator console"
+    ENABLE_COMMAND_PALETTE = True
+
+    BINDINGS = [
+        Binding("s", "submit", "Submit"),
+        Binding("e", "edit", "Edit"),
+        Binding("d", "drain", "Drain"),
+        Binding("r", "resume", "Resume"),
+        Binding("b", "threshold", "Battery"),
+        Binding("j", "start_robot", "Join"),
+        Binding("c", "cancel_job", "Cancel"),
+        Binding("p", "toggle_pause", "Pause"),
+        Binding("g", "gantt_rows", "Gantt rows"),
+        Binding("slash", "filter", "Filter"),
+        Binding("q", "quit", "Quit"),
+        *[Binding(str(i + 1), f"tab('{tab}')", tab.removesuffix("-tab"), show=False) for i, tab in enumerate(TABS)],
+    ]
+
+    def __init__(self, control: SiteControl, *, frozen_clock: bool | None = None) -> None:
+        super().__init__()
+        self.control = control
+        self.site = control.site
+        self.sub = control.events.subscribe()
+        self.state: SiteState = self.sub.snapshot
+        self.frozen_clock = control.read_only if frozen_clock is None else frozen_clock
+        self._new: list[Record] = list(self.state.events)
+        self._all_done_told = False
+        self.outcomes: list[tuple[str, bool]] = []  # (message, ok) of every action, newest last
+        self.sub_title = f"{self.site.name} · {control.mode}"
+
+    # -- life cycle -------------------------------------------------------------------------------------
+    def on_mount(self) -> None:
+        self.push_screen(MainScreen(self.site))
+        self._follow()
+        self.set_interval(REFRESH_S, self.refresh_views)
+        self.call_after_refresh(self.refresh_views)
+
+    @work(exclusive=True, group="stream")
+    async def _follow(self) -> None:
+        """Fold the site's records into our copy of the state as they come."""
+        async for rec in self.sub:
+            self.state.apply(rec)
+            self._new.append(rec)
+
+    def on_unmount(self) -> None:
+        self.sub.close()
+
+    def now(self) -> float:
+        return self.state.last_ts if self.frozen_clock else time.time()
+
+    def refresh_views(self) -> None:
+        screen = self.screen if isinstance(self.screen, MainScreen) else self._main()
+        if screen is None:
+            return
+        now, state = self.now(), self.state
+        screen.query_one(StatusLine).refresh_from(state, now, self.control.mode)
+        for widget in screen.query("RobotsTable, AgentsTable, JobsTable, ResourcesTable, GanttChart, FloorMap"):
+            if widget.display and widget.parent is not None and _shown(widget):
+                widget.refresh_from(state, now)  # type: ignore[attr-defined]
+        if self._new:
+            new, self._new = self._new, []
+            screen.query_one(EventLogView).show(new, state.t0)
+        jobs = state.jobs.values()
+        if jobs and not self._all_done_told and all(j.status in ("done", "failed") for j in jobs):
+            self._all_done_told = True
+            failed = sum(1 for j in jobs if j.status == "failed")
+            self.notify(f"all {len(state.jobs)} jobs finished ({failed} failed); q quits", title="site idle")
+
+    def _main(self) -> MainScreen | None:
+        for screen in self.screen_stack:
+            if isinstance(screen, MainScreen):
+                return screen
+        return None
+
+    def refilter_events(self, flt: str) -> None:
+        main = self._main()
+        if main is not None:
+            main.query_one(EventLogView).refilter(flt, list(self.state.events), self.state.t0)
+
+    # -- what is selected --------------------------------------------------------------------------------
+    def selected_robot(self) -> str:
+        main = self._main()
+        key = main.query_one("#robots", RobotsTable).selected_key() if main else None
+        return key or (sorted(self.state.robots)[0] if self.state.robots else "")
+
+    def selected_job(self) -> str:
+        main = self._main()
+        key = main.query_one("#jobs", JobsTable).selected_key() if main else None
+        if key and self.state.jobs.get(key) and self.state.jobs[key].status in ("queued", "running"):
+            return key
+        running = [j.id for j in self.state.jobs.values() if j.status in ("queued", "running")]
+        return running[0] if running else (key or "")
+
+    # -- carrying out an action ----------------------------------------------------------------------------
+    def _act(self, what: str, call: Callable[[], Awaitable[str]]) -> None:
+        self._run_action(what, call)
+
+    @work(group="control")
+    async def _run_action(self, what: str, call: Callable[[], Awaitable[str]]) -> None:
+        try:
+            message = await call()
+        except ControlError as exc:
+            self.outcomes.append((str(exc), False))
+            self.notify(str(exc), title=f"{what} refused", severity="error", timeout=8)
+            return
+        except TeopError as exc:  # anything else the site said no to, still one line
+            self.outcomes.append((str(exc), False))
+            self.notify(str(exc), title=f"{what} failed", severity="error", timeout=8)
+            return
+        self.outcomes.append((message, True))
+        self.notify(message, title=what)
+
+    def _confirm(self, question: str, then: Callable[[], None]) -> None:
+        self.push_screen(ConfirmScreen(question), lambda yes: then() if yes else None)
+
+    # -- actions -------------------------------------------------------------------------------------------
+    def action_submit(self) -> None:
+        self.push_screen(SubmitScreen(sorted(self.site.tasks)), self._submit_form)
+
+    def _submit_form(self, values: dict[str, str] | None) -> None:
+        if not values:
+            return
+        if values.get("file"):
+            path = values["file"]
+
+            async def from_file() -> str:
+                return f"accepted: {', '.join(await self.control.submit_file(path))}"
+
+            self._act("submit", from_file)
+            return
+
+        async def from_form() -> str:
+            table = job_table(values)
+            return f"accepted: {', '.join(await self.control.submit([table]))}"
+
+        self._act("submit", from_form)
+
+    def action_edit(self) -> None:
+        self.push_screen(EditScreen(sorted(self.site.tasks)), self._edit_form)
+
+    def _edit_form(self, values: dict[str, str] | None) -> None:
+        if not values:
+            return
+
+        async def apply() -> str:
+            edit = edit_from_form(values)
+            version = await self.control.edit(edit)
+            return f"{edit.describe()}: sequence version {version}"
+
+        self._act("edit", apply)
+
+    def action_drain(self) -> None:
+        robot = self.selected_robot()
+        self._confirm(f"Drain {robot}? It finishes the job it is booked for, parks and leaves the pool.",
+                      lambda: self._act("drain", lambda: self.control.drain(robot)))
+
+    def action_resume(self) -> None:
+        robot = self.selected_robot()
+        self._act("resume", lambda: self.control.resume(robot))
+
+    def action_threshold(self) -> None:
+        robot = self.selected_robot()
+        current = self.state.robots.get(robot)
+        mv = f"{current.threshold_mv:.0f}" if current and current.threshold_mv else ""
+        self.push_screen(FieldsScreen("Battery threshold", [Field("robot", "Robot", robot),
+                                                            Field("mv", "Threshold (mV)", mv, "7400")],
+                                      ok="Set", help="below it a robot starts no new job"), self._threshold_form)
+
+    def _threshold_form(self, values: dict[str, str] | None) -> None:
+        if not values:
+            return
+
+        async def apply() -> str:
+            try:
+                mv = float(values["mv"])
+            except ValueError:
+                raise ControlError("threshold", f"{values['mv']!r} is not a number of mV") from None
+            return await self.control.set_threshold(values["robot"], mv)
+
+        self._act("threshold", apply)
+
+    def action_start_robot(self) -> None:
+        waiting = [r.id for r in self.state.robots.values() if not r.host_up]
+        robot = waiting[0] if waiting else self.selected_robot()
+        self.push_screen(FieldsScreen("Start a robot's host (a robot joining)", [Field("robot", "Robot", robot)],
+                                      ok="Start"), self._start_form)
+
+    def _start_form(self, values: dict[str, str] | None) -> None:
+        if values:
+            self._act("start", lambda: self.control.start_host(values["robot"]))
+
+    def action_cancel_job(self) -> None:
+        self.push_screen(FieldsScreen("Cancel a job", [Field("job", "Job", self.selected_job())], ok="Cancel job"),
+                         self._cancel_form)
+
+    def _cancel_form(self, values: dict[str, str] | None) -> None:
+        if not values:
+            return
+        job = values["job"]
+        self._confirm(f"Cancel job {job}? Its robots stop working for it and its agents are recalled.",
+                      lambda: self._act("cancel", lambda: self.control.cancel(job)))
+
+    def action_toggle_pause(self) -> None:
+        if self.state.paused:
+            self._act("resume distributor", self.control.unpause)
+        else:
+            self._act("pause distributor", self.control.pause)
+
+    def action_gantt_rows(self) -> None:
+        main = self._main()
+        if main is not None:
+            gantt = main.query_one(GanttChart)
+            gantt.by = "job" if gantt.by == "robot" else "robot"
+            self.refresh_views()
+
+    def action_filter(self) -> None:
+        self.action_tab("events-tab")
+        main = self._main()
+        if main is not None:
+            main.query_one("#filter", Input).focus()
+
+    def action_tab(self, tab: str) -> None:
+        main = self._main()
+        if main is not None:
+            main.query_one(TabbedContent).active = tab
+            self.call_after_refresh(self.refresh_views)
+
+    def get_system_commands(self, screen: Screen) -> Iterable[SystemCommand]:
+        yield from super().get_system_commands(screen)
+        for name, help_, action in [
+            ("Submit jobs", "a job from a form, or a jobs file (s)", self.action_submit),
+            ("Edit the task sequence", "insert, delete, move or replace a task on the fly (e)", self.action_edit),
+            ("Drain robot", "the selected robot leaves the pool after its job (d)", self.action_drain),
+            ("Resume robot", "the selected robot comes back into the pool (r)", self.action_resume),
+            ("Battery threshold", "set a robot's battery threshold in mV (b)", self.action_threshold),
+            ("Start robot host", "a robot joins: start its host (j)", self.action_start_robot),
+            ("Cancel job", "give up on a job, its agents are recalled (c)", self.action_cancel_job),
+            ("Pause / resume distributor", "stop or restart releasing agents (p)", self.action_toggle_pause),
+            ("Gantt rows", "a row per robot or per job (g)", self.action_gantt_rows),
+            ("Filter events", "show only matching event-log records (/)", self.action_filter),
+        ]:
+            yield SystemCommand(name, help_, action)
+
+
+def _shown(widget: Any) -> bool:
+    """In the active tab (widgets on hidden tabs are not redrawn)."""
+    node = widget
+    while node is not None:
+        if not getattr(node, "display", True):
+            return False
+        node = node.parent
+    return True
+
+
+def job_table(values: dict[str, str]) -> Record:
+    """The ``[[jobs]]`` table the submit form describes."""
+    jid = values.get("id", "").strip()
+    if not jid:
+        raise ControlError("submit", "give the job an id")
+    seqs = [s.replace(",", " ").split() for s in values.get("sequences", "").split("|")]
+    seqs = [s for s in seqs if s]
+    if not seqs:
+        raise ControlError("submit", "give at least one sequence of task ids")
+    table: Record = {"id": jid, "sequences": seqs}
+    count = values.get("count", "1").strip() or "1"
+    if not count.isdigit() or int(count) < 1:
+        raise ControlError("submit", f"count {count!r} is not a whole number >= 1")
+    if int(count) > 1:
+        table["count"] = int(count)
+    return table
+
+
+def edit_from_form(values: dict[str, str]) -> Edit:
+    """The :class:`Edit` the edit form describes (malformed fields are one-line refusals)."""
+    kind, task = values.get("kind", ""), values.get("task", "").strip()
+    if not task:
+        raise ControlError(kind or "edit", "name the task")
+    program = None
+    if values.get("program"):
+        try:
+            program = tuple(tomllib.loads(f"program = {values['program']}")["program"])
+        except tomllib.TOMLDecodeError as exc:
+            raise ControlError(f"{kind} {task}", f"program: not a TOML array: {exc}") from None
+    resources = tuple(r.strip() for r in values.get("resources", "").split(",") if r.strip()) or None
+    duration = None
+    if values.get("duration"):
+        try:
+            duration = float(values["duration"])
+        except ValueError:
+            raise ControlError(f"{kind} {task}", f"duration {values['duration']!r} is not a number") from None
+    return Edit(kind, task, values.get("after") or None, program, resources, duration)

@@ -1,0 +1,83 @@
+"""The main console: the floor, robots, Gantt chart and agents at a glance; jobs, resources
+and the event log on their own tabs. Narrow terminals get the same tabs, fewer panes."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from textual import on
+from textual.app import ComposeResult
+from textual.containers import Horizontal, Vertical, VerticalScroll
+from textual.screen import Screen
+from textual.widgets import Footer, Header, Input, Label, Static, TabbedContent, TabPane
+
+from teop_hw.model import Site
+from teop_hw.site_api import SiteState
+
+from ..widgets import AgentsTable, EventLogView, FloorMap, GanttChart, JobsTable, ResourcesTable, RobotsTable
+
+
+class StatusLine(Static):
+    """One line: mode, site time, jobs, hops, paused, last edit."""
+
+    def refresh_from(self, state: SiteState, now: float, mode: str) -> None:
+        jobs = state.jobs.values()
+        done = sum(1 for j in jobs if j.status == "done")
+        failed = sum(1 for j in jobs if j.status == "failed")
+        t = now - state.t0 if state.t0 else 0.0
+        parts = [f"[b]{state.name}[/b] ({mode})", f"t {t:6.1f}s"]
+        if state.sim_time_s is not None:
+            parts.append(f"sim {state.sim_time_s:6.1f}s")
+        parts += [f"jobs {done}/{len(state.jobs)} done" + (f", [red]{failed} failed[/red]" if failed else ""),
+                  f"agents {len(state.agents)} out, {state.agents_returned} back", f"hops {state.hops}",
+                  f"stdb v{state.stdb_version}"]
+        if state.items_packed is not None:
+            parts.append(f"packed {state.items_packed}")
+        if state.paused:
+            parts.append("[b yellow]PAUSED[/b yellow]")
+        if state.edits:
+            parts.append(f"last edit {state.edits[-1]}")
+        self.update(" · ".join(parts))
+
+
+class MainScreen(Screen):
+    HORIZONTAL_BREAKPOINTS = [(0, "-narrow"), (120, "-wide")]
+
+    def __init__(self, site: Site, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        self.site = site
+
+    def compose(self) -> ComposeResult:
+        yield Header(show_clock=False)
+        yield StatusLine(id="status")
+        with TabbedContent(id="tabs", initial="overview"):
+            with TabPane("Overview", id="overview"):
+                with Horizontal(id="top"):
+                    with Vertical(id="floor-pane", classes="pane"):
+                        yield Label("Floor", classes="pane-title")
+                        yield FloorMap(self.site, id="floor")
+                    with Vertical(id="robots-pane", classes="pane"):
+                        yield Label("Robots", classes="pane-title")
+                        yield RobotsTable(id="robots")
+                        yield Label("Agents", classes="pane-title", id="agents-title")
+                        yield AgentsTable(id="agents")
+                with VerticalScroll(id="gantt-pane", classes="pane"):
+                    yield Label("Gantt", classes="pane-title")
+                    yield GanttChart(id="gantt")
+            with TabPane("Jobs", id="jobs-tab"):
+                yield JobsTable(id="jobs")
+            with TabPane("Resources", id="resources-tab"):
+                yield ResourcesTable(list(self.site.resources), id="resources")
+            with TabPane("Agents", id="agents-tab"):
+                yield AgentsTable(id="agents-full")
+            with TabPane("Floor", id="floor-tab"):
+                yield FloorMap(self.site, id="floor-full")
+            with TabPane("Events", id="events-tab"):
+                yield Input(placeholder="filter: words, or kind:task_start robot:R2 job:order-1 (hops hidden "
+                                        "unless asked: kind:agent_hop)", id="filter")
+                yield EventLogView(id="events")
+        yield Footer()
+
+    @on(Input.Changed, "#filter")
+    def _filter(self, event: Input.Changed) -> None:
+        self.app.refilter_events(event.value)  # type: ignore[attr-defined]

@@ -1,0 +1,9 @@
+"""The console's widgets, grouped by area: the floor, the tables, the Gantt chart, the log."""
+
+from .floor import FloorMap
+from .gantt import GanttChart
+from .log import EventLogView
+from .tables import AgentsTable, JobsTable, ResourcesTable, RobotsTable
+
+__all__ = ["AgentsTable", "EventLogView", "FloorMap", "GanttChart", "JobsTable", "ResourcesTable",
+           "RobotsTable"]

@@ -1,0 +1,126 @@
+"""Tables: robots (state, task, battery, pool), agents, jobs and resources."""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+from rich.text import Text
+from textual.widgets import DataTable
+
+from teop_hw.site_api import SiteState
+
+from .colours import bar, job_colour
+
+Row = tuple[str, Sequence[Any]]
+
+
+class LiveTable(DataTable):
+    """A DataTable refreshed from the state: rows are replaced in place, the cursor stays."""
+
+    COLUMNS: tuple[str, ...] = ()
+
+    def on_mount(self) -> None:
+        self.cursor_type = "row"
+        self.zebra_stripes = True
+        for col in self.COLUMNS:
+            self.add_column(col, key=col)
+
+    def set_rows(self, rows: list[Row]) -> None:
+        keys = [k for k, _ in rows]
+        current = [str(r.value) for r in self.rows]
+        if keys == current:
+            for key, cells in rows:
+                for col, value in zip(self.COLUMNS, cells):
+                    if self.get_cell(key, col) != value:
+                        self.update_cell(key, col, value)
+            return
+        selected = self.selected_key()
+        self.clear()
+        for key, cells in rows:
+            self.add_row(*cells, key=key)
+        if selected in keys:
+            self.move_cursor(row=keys.index(selected), animate=False)
+
+    def selected_key(self) -> str | None:
+        if not self.row_count:
+            return None
+        try:
+            return str(self.coordinate_to_cell_key(self.cursor_coordinate).row_key.value)
+        except Exception:  # the cursor sits outside a table being rebuilt
+            return None
+
+    def refresh_from(self, state: SiteState, now: float) -> None:
+        raise NotImplementedError
+
+
+class RobotsTable(LiveTable):
+    COLUMNS = ("robot", "state", "job", "task", "progress", "battery", "mV", "threshold", "driver", "link",
+               "pool")
+
+    def refresh_from(self, state: SiteState, now: float) -> None:
+        jobs = list(state.jobs)
+        rows: list[Row] = []
+        for rid, r in sorted(state.robots.items()):
+            progress = state.task_progress(r, now)
+            prog = Text(bar(progress, 8) + f" {progress * 100:3.0f}%") if progress is not None else Text("")
+            batt_frac = None
+            if r.battery_mv is not None:
+                lo = r.threshold_mv or 7000.0
+                batt_frac = (r.battery_mv - lo * 0.9) / max(1.0, 8400.0 - lo * 0.9)
+            low = r.battery_mv is not None and r.threshold_mv is not None and r.battery_mv < r.threshold_mv
+            batt = Text(bar(batt_frac, 8), style="red" if low else "green") if batt_frac is not None else Text("—")
+            pool = ("in" if r.in_pool else f"out ({r.left_reason})" if r.left_reason
+                    else "not started" if not r.host_up and r.deferred else "down" if not r.host_up else "out")
+            task = Text(r.task or "", style=job_colour(jobs, r.task_job or "") if r.task else "")
+            rows.append((rid, (
+                Text(rid, style="bold"), r.state, r.job or "", task, prog, batt,
+                f"{r.battery_mv:.0f}" if r.battery_mv is not None else "—",
+                f"{r.threshold_mv:.0f}" if r.threshold_mv else "—",
+                r.driver, r.link or ("up" if r.host_up else "—"),
+                Text(pool, style="green" if r.in_pool else "yellow"))))
+        self.set_rows(rows)
+
+
+class AgentsTable(LiveTable):
+    COLUMNS = ("agent", "kind", "at", "where", "carries", "resources", "hops", "epoch")
+
+    def refresh_from(self, state: SiteState, now: float) -> None:
+        rows: list[Row] = []
+        for aid, a in state.agents.items():
+            where = "resident" if a.resident else "home" if a.at == "jdist" and a.hops else "roaming"
+            rows.append((aid, (aid, a.kind, a.at, where, " ".join(a.tasks), " ".join(a.resources),
+                               str(a.hops), str(a.epoch))))
+        self.set_rows(rows)
+
+
+class JobsTable(LiveTable):
+    COLUMNS = ("job", "status", "progress", "done", "running", "sequences", "reason")
+
+    def refresh_from(self, state: SiteState, now: float) -> None:
+        jobs = list(state.jobs)
+        rows: list[Row] = []
+        styles = {"done": "green", "failed": "red", "running": "yellow", "queued": "dim"}
+        for jid, j in state.jobs.items():
+            rows.append((jid, (
+                Text(jid, style=job_colour(jobs, jid)), Text(j.status, style=styles.get(j.status, "")),
+                Text(bar(j.progress, 10) + f" {j.progress * 100:3.0f}%"),
+                f"{len(j.done)}/{len(set(j.tasks) - set(j.skipped))}", " ".join(j.running),
+                " | ".join(" ".join(s) for s in j.sequences), j.reason)))
+        self.set_rows(rows)
+
+
+class ResourcesTable(LiveTable):
+    COLUMNS = ("resource", "held by", "job", "robot")
+
+    def __init__(self, resources: Sequence[str], **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        self.resources = list(resources)
+
+    def refresh_from(self, state: SiteState, now: float) -> None:
+        rows: list[Row] = []
+        for res in sorted(set(self.resources) | set(state.held)):
+            holder = state.held.get(res)
+            agent = state.agents.get(holder or "")
+            robot = agent.at if agent is not None and agent.resident else ""
+            rows.append((res, (res, holder or Text("free", style="green"), agent.job if agent else "", robot)))
+        self.set_rows(rows)
