@@ -7,11 +7,16 @@ passed around read-only (frozen dataclasses).
 from __future__ import annotations
 
 import enum
+import json
+import math
+import re
 from collections import deque
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, TypeVar
+
+_T = TypeVar("_T")
 
 
 class NodeKind(enum.StrEnum):
@@ -218,3 +223,305 @@ class RobotState:
 
 
 FREE = RobotState()
+
+
+# -- the one schema for every number and id -------------------------------------------------
+# Site files, jobs files, edits, fleet commands, CLI flags and wire messages all take their
+# ranges from LIMITS and their ids from ID_PATTERN, so a number is refused the same way
+# wherever it comes from. Shapes are msgspec Structs (extra fields forbidden); cross-checks
+# (reachability, Kahn, fleet, capabilities) stay as code in :mod:`teop_hw.config`.
+
+ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}\Z"
+"""An id: a letter or digit, then letters, digits, ``_ . -``; 1 to 64 characters."""
+PREFIX_PATTERN = r"^[A-Za-z0-9_\-]+(/[A-Za-z0-9_\-]+)*\Z"
+"""A Zenoh key prefix such as ``teop/site-a`` (no wildcards, no empty chunks)."""
+_PATTERN_REASONS = {
+    ID_PATTERN: "is not a valid id (letters, digits, _ . -; 1 to 64 characters)",
+    PREFIX_PATTERN: "is not a Zenoh key prefix like 'teop/site-a'",
+}
+MAX_FILE_BYTES = 4 * 1024 * 1024
+"""Largest site or jobs file read (the 100-node emulation is 12 kB)."""
+MAX_MESSAGE_BYTES = 1024 * 1024
+"""Largest submission or edit accepted over the network."""
+MAX_DEPTH = 32
+"""Deepest nesting of tables and arrays in any input (a site needs 5)."""
+MAX_ITEMS = 10_000
+"""Most entries of any one list (nodes, tasks, jobs, sequences, steps)."""
+MAX_TEXT = 4096
+"""Longest free text (descriptions)."""
+
+
+@dataclass(frozen=True)
+class Limit:
+    """The documented sane range of one number: ``lo`` .. ``hi`` (``lo`` excluded if
+    ``open_lo``), in ``unit``; ``integer`` numbers must be whole."""
+
+    lo: float
+    hi: float
+    unit: str = ""
+    integer: bool = False
+    open_lo: bool = False
+    doc: str = ""
+
+    def describe(self) -> str:
+        unit = f" {self.unit}" if self.unit else ""
+        if self.open_lo:
+            return f"> {self.lo:g} and <= {self.hi:g}{unit}"
+        return f"{self.lo:g} to {self.hi:g}{unit}"
+
+    def check(self, value: Any) -> str | None:
+        """The reason ``value`` is refused, or None."""
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            return f"must be {'an integer' if self.integer else 'a number'}, not {type_name(value)}"
+        if self.integer and not isinstance(value, int):
+            return f"must be an integer, not {type_name(value)}"
+        if isinstance(value, float) and not math.isfinite(value):
+            return f"must be a finite number, got {value}"
+        got = f"got {value:g}" if isinstance(value, float) else f"got {show_number(value)}"
+        if self.open_lo and value <= self.lo:
+            return f"must be > {self.lo:g} (range {self.describe()}), {got}"
+        if value < self.lo:
+            return f"must be >= {self.lo:g} (range {self.describe()}), {got}"
+        if value > self.hi:
+            return f"must be <= {self.hi:g} (range {self.describe()}), {got}"
+        return None
+
+    def meta(self) -> Any:
+        """This range as msgspec constraints (``Annotated[float, limit.meta()]``)."""
+        import msgspec
+
+        lo: float = int(self.lo) if self.integer else self.lo
+        hi: float = int(self.hi) if self.integer else self.hi
+        if self.open_lo:
+            return msgspec.Meta(gt=lo, le=hi, extra={"limit": self})
+        return msgspec.Meta(ge=lo, le=hi, extra={"limit": self})
+
+
+_DAY_S = 86_400.0
+LIMITS: dict[str, Limit] = {
+    "time_scale": Limit(0, 100, open_lo=True, doc="multiplies every duration"),
+    "duration_s": Limit(0, 3600, "s", open_lo=True, doc="a task's nominal duration"),
+    "ack_timeout_s": Limit(0, 60, "s", open_lo=True, doc="hand-over acknowledgement timeout"),
+    "lease_s": Limit(0, 60, "s", open_lo=True, doc="a robot's lease with the distributor"),
+    "safety_delay_s": Limit(0, 60, "s", open_lo=True, doc="wait after a lease ran out before re-issuing"),
+    "backoff_base_s": Limit(0, 10, "s", open_lo=True, doc="first dwell of an unmatched agent"),
+    "backoff_max_s": Limit(0, 60, "s", open_lo=True, doc="cap of the doubling dwell"),
+    "seed": Limit(0, 2**32 - 1, integer=True, doc="world random seed"),
+    "noise": Limit(0, 10, "cm", doc="sensor noise (standard deviation)"),
+    "physics_hz": Limit(20, 1000, "Hz", integer=True, doc="physics steps per simulated second"),
+    "items": Limit(0, 1000, integer=True, doc="items on the shelves"),
+    "battery_mv": Limit(0, 20_000, "mV", doc="battery threshold and rejoin level"),
+    "count": Limit(1, MAX_ITEMS, integer=True, doc="copies of a job"),
+    "at_s": Limit(0, _DAY_S, "s", doc="seconds after the start a script step fires"),
+    "delay_s": Limit(0, 3600, "s", doc="delay after a script step's event"),
+    # step arguments of task programs
+    "seconds": Limit(0, 3600, "s", doc="wait step"),
+    "value": Limit(-1e9, 1e9, doc="add/sub/div operand"),
+    "distance_cm": Limit(0, 1000, "cm", open_lo=True, doc="range to stop at or keep to a wall"),
+    "cm": Limit(0, 10_000, "cm", open_lo=True, doc="distance to drive by odometry"),
+    "speed_pct": Limit(0, 100, "%", open_lo=True, doc="motor speed"),
+    "angle_deg": Limit(0, 360, "deg", open_lo=True, doc="turn angle"),
+    "timeout_s": Limit(0, 3600, "s", open_lo=True, doc="motion step timeout"),
+    "step_count": Limit(1, 1000, integer=True, doc="markers to count"),
+    # command-line flags
+    "run_timeout_s": Limit(0, 7 * _DAY_S, "s", open_lo=True, doc="--timeout"),
+    "snapshot_at_s": Limit(0, _DAY_S, "s", open_lo=True, doc="--snapshot-at"),
+    "tolerance_s": Limit(0, 3600, "s", doc="--tolerance (clock skew)"),
+    "processes": Limit(1, 64, integer=True, doc="--processes"),
+    "robots": Limit(1, MAX_ITEMS, integer=True, doc="--robots"),
+    "port": Limit(1, 65_535, integer=True, doc="--port"),
+    "bench_seconds": Limit(0, 3600, "s", open_lo=True, doc="bench --seconds/--interval/--task-seconds"),
+    "bench_count": Limit(1, MAX_ITEMS, integer=True, doc="bench --jobs/--tasks/--edits/--agents"),
+    "relays": Limit(0, MAX_ITEMS, integer=True, doc="bench idle --relays"),
+}
+
+
+def type_name(value: Any) -> str:
+    """How a value's type is named in messages (TOML's words)."""
+    names = {str: "a string", int: "an integer", float: "a number", bool: "a boolean",
+             list: "a list", dict: "a table", type(None): "nothing"}
+    return names.get(type(value), type(value).__name__)
+
+
+def show_id(value: Any, limit: int = 40) -> str:
+    """A user-given id (or any value) for a message: escaped, quoted and at most ``limit``
+    characters, so a hostile id can neither span lines nor drive the terminal."""
+    text = value if isinstance(value, str) else repr(value)
+    if len(text) > limit:
+        return repr(text[:limit]) + f"... ({len(text)} characters)"
+    return repr(text)
+
+
+def show_number(value: int) -> str:
+    text = str(value) if abs(value) < 10**30 else f"{value:.3e}"
+    return text
+
+
+class ShapeError(ValueError):
+    """An input that does not fit its shape: ``field`` (dotted, relative) and ``reason``."""
+
+    def __init__(self, field: str, reason: str) -> None:
+        self.field, self.reason = field, reason
+        super().__init__(f"{field}: {reason}" if field else reason)
+
+
+def too_deep(data: Any, max_depth: int = MAX_DEPTH) -> bool:
+    """True if tables and arrays nest deeper than ``max_depth`` (checked without recursion)."""
+    stack = [(data, 1)]
+    while stack:
+        item, depth = stack.pop()
+        if isinstance(item, Mapping):
+            children: Any = item.values()
+        elif isinstance(item, (list, tuple)):
+            children = item
+        else:
+            continue
+        if depth > max_depth:
+            return True
+        stack.extend((c, depth + 1) for c in children)
+    return False
+
+
+def decode_json(payload: bytes | str, *, limit: int = MAX_MESSAGE_BYTES) -> Any:
+    """JSON from the network, size- and depth-limited; ShapeError on anything wrong."""
+    if len(payload) > limit:
+        raise ShapeError("", f"message of {len(payload)} bytes (at most {limit})")
+    try:
+        data = json.loads(payload)
+    except RecursionError:
+        raise ShapeError("", f"nested deeper than {MAX_DEPTH} levels") from None
+    except (ValueError, TypeError) as exc:  # UnicodeDecodeError is a ValueError
+        raise ShapeError("", f"not JSON: {str(exc).splitlines()[0]}") from None
+    if too_deep(data):
+        raise ShapeError("", f"nested deeper than {MAX_DEPTH} levels")
+    return data
+
+
+def shape(data: Any, cls: type[_T]) -> _T:
+    """``data`` converted to the msgspec Struct ``cls``; ShapeError (one line) if it does not fit."""
+    import msgspec
+
+    try:
+        return msgspec.convert(data, cls)
+    except msgspec.ValidationError as exc:
+        raise _explain(str(exc), data, cls) from None
+    except RecursionError:
+        raise ShapeError("", f"nested deeper than {MAX_DEPTH} levels") from None
+
+
+_AT = re.compile(r"(?s)(.*) - at `(?:key` in `)?\$(.*)`\Z")
+_TOKEN = re.compile(r"\.([^.\[]+)|\[(\d+|\.\.\.)\]")
+_WHAT = {"str": "a string", "int": "an integer", "float": "a number", "bool": "a boolean",
+         "array": "a list", "object": "a table", "null": "nothing", "datetime": "a date-time",
+         "date": "a date", "time": "a time"}
+
+
+def _explain(message: str, data: Any, cls: type) -> ShapeError:
+    import msgspec.inspect as mi
+
+    match = _AT.fullmatch(message)
+    body, path = (match.group(1), match.group(2)) if match else (message, "")
+    tokens: list[str | int] = []
+    for name, index in _TOKEN.findall(path):
+        tokens.append(name if name else (int(index) if index.isdigit() else "..."))
+    info: Any = mi.type_info(cls)
+    value: Any = data
+    for tok in tokens:
+        info = _step(info, tok)
+        if isinstance(tok, int) and isinstance(value, (list, tuple)) and tok < len(value):
+            value = value[tok]
+        elif isinstance(tok, str) and isinstance(value, Mapping):
+            value = value.get(tok)
+        else:
+            value = None
+    field = _join(tokens)
+    if m := re.fullmatch(r"(?s)Object contains unknown field `(.*)`", body):
+        key = m.group(1)
+        allowed = ", ".join(f.encode_name for f in _bare(info).fields) if isinstance(
+            _bare(info), mi.StructType) else ""
+        return ShapeError(_join([*tokens, key]), f"unknown key (allowed: {allowed})")
+    if m := re.fullmatch(r"(?s)Object missing required field `(.*)`", body):
+        return ShapeError(_join([*tokens, m.group(1)]), "missing")
+    leaf = _bare(info)
+    if m := re.fullmatch(r"Expected `([^`]*)`, got `([^`]*)`", body):
+        got = _WHAT.get(m.group(2), m.group(2))
+        if isinstance(leaf, mi.StrType) and leaf.pattern == ID_PATTERN:
+            return ShapeError(field, f"must be an identifier, not {got} ({show_id(value)} is not a valid id)")
+        want = " or ".join(_WHAT.get(w, w) for w in m.group(1).split(" | ") if w != "null")
+        return ShapeError(field, f"must be {want}, not {got}")
+    if body.startswith("Invalid enum value") and isinstance(leaf, mi.LiteralType):
+        return ShapeError(field, f"{show_id(value)} is not one of {', '.join(map(str, leaf.values))}")
+    limit = _limit(info)
+    if limit is not None:
+        return ShapeError(field, limit.check(value) or body)
+    if isinstance(leaf, mi.StrType):
+        if leaf.pattern in _PATTERN_REASONS:
+            return ShapeError(field, f"{show_id(value)} {_PATTERN_REASONS[leaf.pattern]}")
+        if leaf.max_length is not None and isinstance(value, str) and len(value) > leaf.max_length:
+            return ShapeError(field, f"at most {leaf.max_length} characters, got {len(value)}")
+    if isinstance(leaf, (mi.ListType, mi.DictType)) and isinstance(value, (list, Mapping)):
+        if leaf.min_length and len(value) < leaf.min_length:
+            return ShapeError(field, "must not be empty")
+        if leaf.max_length is not None and len(value) > leaf.max_length:
+            return ShapeError(field, f"at most {leaf.max_length} entries, got {len(value)}")
+    return ShapeError(field, " ".join(body.split()))
+
+
+def _bare(info: Any) -> Any:
+    """The type inside Metadata and optional unions (``X | None``)."""
+    import msgspec.inspect as mi
+
+    while True:
+        if isinstance(info, mi.Metadata):
+            info = info.type
+        elif isinstance(info, mi.UnionType):
+            real = [t for t in info.types if not isinstance(t, mi.NoneType)]
+            if len(real) != 1:
+                return info
+            info = real[0]
+        else:
+            return info
+
+
+def _limit(info: Any) -> "Limit | None":
+    import msgspec.inspect as mi
+
+    while True:
+        if isinstance(info, mi.Metadata):
+            limit = (info.extra or {}).get("limit")
+            if isinstance(limit, Limit):
+                return limit
+            info = info.type
+        elif isinstance(info, mi.UnionType):
+            real = [t for t in info.types if not isinstance(t, mi.NoneType)]
+            if len(real) != 1:
+                return None
+            info = real[0]
+        else:
+            return None
+
+
+def _step(info: Any, tok: str | int) -> Any:
+    import msgspec.inspect as mi
+
+    info = _bare(info)
+    if isinstance(info, mi.StructType) and isinstance(tok, str):
+        return next((f.type for f in info.fields if f.encode_name == tok), mi.AnyType())
+    if isinstance(info, (mi.ListType, mi.VarTupleType)):
+        return info.item_type
+    if isinstance(info, mi.DictType):
+        return info.value_type
+    return mi.AnyType()
+
+
+def _join(tokens: list[str | int]) -> str:
+    out = ""
+    for tok in tokens:
+        if isinstance(tok, int):
+            out += f"[{tok}]"
+        elif tok == "...":
+            out += "[...]"
+        else:
+            key = tok if re.fullmatch(r"[A-Za-z0-9_\-]+", tok) else show_id(tok)
+            out += f".{key}" if out else key
+    return out

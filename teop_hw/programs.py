@@ -32,6 +32,7 @@ take the time the robot takes.
 from __future__ import annotations
 
 import math
+import re
 import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Awaitable, Callable, Mapping, Sequence
@@ -40,7 +41,7 @@ from drivers.base import Colour
 
 from . import behaviours
 from .errors import DriverError
-from .model import Step
+from .model import ID_PATTERN, LIMITS, Limit, Step, show_id
 
 if TYPE_CHECKING:
     from drivers.base import RobotDriver
@@ -55,68 +56,86 @@ class ArgSpec:
     required: bool = False
     check: Callable[[Any], str | None] | None = None
     choices: tuple[str, ...] = ()
-
-
-def _non_negative(v: Any) -> str | None:
-    return None if v >= 0 else "must be >= 0"
-
-
-def _positive(v: Any) -> str | None:
-    return None if v > 0 else "must be > 0"
+    limit: Limit | None = None
+    """The documented range of a numeric argument (:data:`teop_hw.model.LIMITS`)."""
 
 
 def _non_zero(v: Any) -> str | None:
     return None if v != 0 else "must not be 0"
 
 
-def _pct(v: Any) -> str | None:
-    return None if 0 < v <= 100 else "must be in (0, 100]"
-
-
-def _angle(v: Any) -> str | None:
-    return None if 0 < v <= 360 else "must be in (0, 360]"
-
-
 def _count(v: Any) -> str | None:
     if isinstance(v, str):
-        return None if v.startswith("$") and len(v) > 1 else "must be a number or \"$option\""
-    return None if v >= 1 else "must be >= 1"
+        if v.startswith("$") and re.fullmatch(ID_PATTERN, v[1:]):
+            return None
+        return "must be a number or \"$option\" (a robot option's name)"
+    return LIMITS["step_count"].check(v)
 
 
 def _ids(v: Any) -> str | None:
-    return None if v and all(isinstance(x, str) for x in v) else "must be a non-empty list of ids"
+    if not v or len(v) > 64:
+        return "must be a non-empty list of at most 64 ids"
+    bad = next((x for x in v if not isinstance(x, str) or not re.fullmatch(ID_PATTERN, x)), None)
+    return None if bad is None else f"{show_id(bad)} is not a valid id"
+
+
+def _arg(kind: type | tuple[type, ...], limit: str | None = None, **kw: Any) -> ArgSpec:
+    return ArgSpec(kind, limit=LIMITS[limit] if limit else None, **kw)
 
 
 _NUMBER = (int, float)
-_SPEED = ArgSpec(_NUMBER, check=_pct)
-_TIMEOUT = ArgSpec(_NUMBER, check=_positive)
+_SPEED = _arg(_NUMBER, "speed_pct")
+_TIMEOUT = _arg(_NUMBER, "timeout_s")
 _COUNT = ArgSpec((int, str), check=_count)
 _COLOUR = ArgSpec(str, choices=COLOURS)
 OPS: dict[str, dict[str, ArgSpec]] = {
     "sort": {},
     "merge": {},
-    "add": {"value": ArgSpec(_NUMBER)},
-    "sub": {"value": ArgSpec(_NUMBER)},
-    "div": {"value": ArgSpec(_NUMBER, check=_non_zero)},
-    "wait": {"seconds": ArgSpec(_NUMBER, required=True, check=_non_negative)},
+    "add": {"value": _arg(_NUMBER, "value")},
+    "sub": {"value": _arg(_NUMBER, "value")},
+    "div": {"value": _arg(_NUMBER, "value", check=_non_zero)},
+    "wait": {"seconds": _arg(_NUMBER, "seconds", required=True)},
     "drive": {"until": ArgSpec(str, required=True, choices=("distance", "colour", "line", "cm")),
-              "distance_cm": ArgSpec(_NUMBER, check=_positive), "colour": _COLOUR,
-              "count": _COUNT, "cm": ArgSpec(_NUMBER, check=_positive), "speed_pct": _SPEED,
+              "distance_cm": _arg(_NUMBER, "distance_cm"), "colour": _COLOUR,
+              "count": _COUNT, "cm": _arg(_NUMBER, "cm"), "speed_pct": _SPEED,
               "reverse": ArgSpec(bool), "timeout_s": _TIMEOUT},
     "turn": {"direction": ArgSpec(str, required=True, choices=("left", "right")),
-             "angle_deg": ArgSpec(_NUMBER, check=_angle), "until_line": ArgSpec(bool),
+             "angle_deg": _arg(_NUMBER, "angle_deg"), "until_line": ArgSpec(bool),
              "speed_pct": _SPEED, "timeout_s": _TIMEOUT},
     "follow_line": {"until": ArgSpec(str, required=True, choices=COLOURS), "count": _COUNT,
                     "speed_pct": _SPEED, "timeout_s": _TIMEOUT},
     "follow_wall": {"side": ArgSpec(str, required=True, choices=("left", "right")),
-                    "distance_cm": ArgSpec(_NUMBER, required=True, check=_positive),
+                    "distance_cm": _arg(_NUMBER, "distance_cm", required=True),
                     "until": ArgSpec(str, required=True, choices=COLOURS), "count": _COUNT,
                     "speed_pct": _SPEED, "timeout_s": _TIMEOUT},
     "claw": {"open": ArgSpec(bool, required=True)},
     "release": {"resources": ArgSpec(list, required=True, check=_ids)},
 }
+MAX_STEPS = 1000
 # An argument a step needs, given another argument's value.
-_NEEDS = {("drive", "distance"): "distance_cm", ("drive", "colour"): "colour", ("drive", "cm"): "cm"}
+_NEEDS: dict[tuple[str, Any], str] = {("drive", "distance"): "distance_cm", ("drive", "colour"): "colour",
+                                      ("drive", "cm"): "cm"}
+
+
+def step_needs(step: Step) -> frozenset[str]:
+    """The optional driver capabilities (RobotDriver method names) running ``step`` needs."""
+    op = step.op
+    if op in COMPUTE_OPS:
+        return frozenset({"compute"})
+    if op == "drive":
+        sensor = {"distance": "distance_cm", "colour": "floor_colour", "line": "line_reflect_pct",
+                  "cm": "wheel_odometry_deg"}[step.arg("until")]
+        return frozenset({"set_wheel_speeds", sensor})
+    if op == "turn":
+        extra = {"line_reflect_pct"} if step.arg("until_line") else set()
+        return frozenset({"set_wheel_speeds", "wheel_odometry_deg", *extra})
+    if op == "follow_line":
+        return frozenset({"set_wheel_speeds", "floor_colour", "line_reflect_pct"})
+    if op == "follow_wall":
+        return frozenset({"set_wheel_speeds", "floor_colour", "wheel_odometry_deg", "side_distance_cm"})
+    if op == "claw":
+        return frozenset({"set_claw"})
+    return frozenset()  # wait, release: every driver can
 
 
 def parse_step(data: Any) -> tuple[Step | None, str, str]:
@@ -129,11 +148,13 @@ def parse_step(data: Any) -> tuple[Step | None, str, str]:
     if not isinstance(op, str):
         return None, "op", "missing or not a string"
     if op not in OPS:
-        return None, "op", f"unknown op {op!r} (known: {', '.join(sorted(OPS))})"
+        return None, "op", f"unknown op {show_id(op)} (known: {', '.join(sorted(OPS))})"
     spec = OPS[op]
     for name, value in data.items():
         if name == "op":
             continue
+        if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9_]{1,64}", name):
+            return None, show_id(name), f"unknown argument of {op!r}"
         if name not in spec:
             known = ", ".join(sorted(spec)) or "none"
             return None, name, f"unknown argument of {op!r} (arguments: {known})"
@@ -143,8 +164,10 @@ def parse_step(data: Any) -> tuple[Step | None, str, str]:
             return None, name, f"wrong type {type(value).__name__}"
         if isinstance(value, float) and not math.isfinite(value):
             return None, name, f"must be a finite number, got {value}"
+        if arg.limit is not None and (reason := arg.limit.check(value)):
+            return None, name, reason
         if arg.choices and value not in arg.choices:
-            return None, name, f"{value!r} is not one of {', '.join(arg.choices)}"
+            return None, name, f"{show_id(value)} is not one of {', '.join(arg.choices)}"
         if arg.check and (reason := arg.check(value)):
             return None, name, reason
     for name, arg in spec.items():
@@ -162,6 +185,8 @@ def parse_program(data: Any) -> tuple[tuple[Step, ...] | None, str, str]:
     """Parse a whole program; returns (steps, "", "") or (None, subfield, reason)."""
     if not isinstance(data, list) or not data:
         return None, "", "a program is a non-empty list of steps"
+    if len(data) > MAX_STEPS:
+        return None, "", f"at most {MAX_STEPS} steps, got {len(data)}"
     steps = []
     for i, item in enumerate(data):
         step, sub, reason = parse_step(item)

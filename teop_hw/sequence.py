@@ -18,9 +18,13 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Annotated, Any, Iterable, Literal, Mapping, Sequence
+
+import msgspec
 
 from .errors import AgentRejected, TeopError
+from .model import ID_PATTERN, LIMITS, MAX_ITEMS, ShapeError, decode_json, shape, too_deep, type_name
+from .programs import parse_program
 
 EDIT_KINDS = ("insert", "delete", "move", "replace")
 
@@ -29,6 +33,70 @@ class EditError(TeopError):
     """An edit that would break a job or names something unknown; nothing was changed."""
 
     exit_code = 2
+
+
+class MalformedEdit(EditError, ValueError):
+    """An edit that does not fit the schema: ``field`` of the edit and the ``reason``.
+    (Also a ValueError, so callers that catch malformed JSON catch it too.)"""
+
+    def __init__(self, field: str, reason: str) -> None:
+        self.field, self.reason = field, reason
+        super().__init__(f"edit.{field}: {reason}" if field else f"edit: {reason}")
+
+
+_Id = Annotated[str, msgspec.Meta(pattern=ID_PATTERN)]
+
+
+class EditShape(msgspec.Struct, forbid_unknown_fields=True):
+    """The shape of an edit, the same in a site's ``[[script]]``, ``teop edit`` and on the wire."""
+
+    kind: Literal["insert", "delete", "move", "replace"]
+    task: _Id
+    after: _Id | None = None
+    program: Annotated[list[Any], msgspec.Meta(max_length=MAX_ITEMS)] | None = None
+    resources: Annotated[list[_Id], msgspec.Meta(max_length=64)] | None = None
+    duration_s: Annotated[float, LIMITS["duration_s"].meta()] | None = None
+
+
+def check_edit(data: Any) -> EditShape:
+    """Validate an edit's shape, ranges, ids and program; MalformedEdit names the field."""
+    if not isinstance(data, Mapping):
+        raise MalformedEdit("", f"an edit is a table like {{kind = \"delete\", task = \"T2\"}}, "
+                                f"not {type_name(data)}")
+    if too_deep(data):
+        raise MalformedEdit("", "nested too deeply")
+    try:
+        e = shape(data, EditShape)
+    except ShapeError as exc:
+        raise MalformedEdit(exc.field, exc.reason) from None
+    if e.kind in ("insert", "move") and e.after is None:
+        raise MalformedEdit("after", f"{e.kind} needs the task it follows")
+    if e.kind in ("delete", "replace") and e.after is not None:
+        raise MalformedEdit("after", f"goes with insert or move, not {e.kind}")
+    if e.after is not None and e.after == e.task:
+        raise MalformedEdit("after", "a task cannot follow itself")
+    for name in ("program", "resources", "duration_s"):
+        if e.kind in ("delete", "move") and getattr(e, name) is not None:
+            raise MalformedEdit(name, f"goes with insert or replace, not {e.kind}")
+    if e.program is not None:
+        program, sub, reason = parse_program(e.program)
+        if program is None:
+            raise MalformedEdit("program" + sub, reason)
+    if e.resources is not None:
+        if not e.resources:
+            raise MalformedEdit("resources", "a task must hold at least one resource")
+        if len(set(e.resources)) != len(e.resources):
+            raise MalformedEdit("resources", "a resource is listed twice")
+    return e
+
+
+def parse_edit(payload: bytes | str) -> "Edit":
+    """An edit received over the network (size-, depth- and schema-checked)."""
+    try:
+        data = decode_json(payload)
+    except ShapeError as exc:
+        raise MalformedEdit("", exc.reason) from None
+    return Edit.from_json(data)
 
 
 @dataclass(frozen=True)
@@ -54,13 +122,12 @@ class Edit:
 
     @classmethod
     def from_json(cls, d: Mapping[str, Any]) -> "Edit":
-        kind = str(d["kind"])
-        if kind not in EDIT_KINDS:
-            raise ValueError(f"unknown edit {kind!r} (one of {', '.join(EDIT_KINDS)})")
-        return cls(kind, str(d["task"]), d.get("after"),
-                   tuple(d["program"]) if d.get("program") is not None else None,
-                   tuple(d["resources"]) if d.get("resources") is not None else None,
-                   float(d["duration_s"]) if d.get("duration_s") is not None else None)
+        """An edit from its JSON/TOML table; MalformedEdit (a ValueError) if it does not fit."""
+        e = check_edit(d)
+        return cls(e.kind, e.task, e.after,
+                   tuple(e.program) if e.program is not None else None,
+                   tuple(e.resources) if e.resources is not None else None,
+                   e.duration_s)
 
     def describe(self) -> str:
         if self.kind in ("insert", "move"):
