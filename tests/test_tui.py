@@ -1,0 +1,136 @@
+"""The operator console driven with Textual's Pilot on a real embedded site: every action
+changes the site as it should, and a refused one shows its reason and changes nothing."""
+
+from __future__ import annotations
+
+import time
+from typing import Callable
+
+from textual.widgets import Input, Select
+
+from teop_hw.site_api import open_embedded
+from tests.conftest import chain_site, kinds
+from tui.app import TeopApp
+from tui.screens import ConfirmScreen, EditScreen, FieldsScreen, SubmitScreen
+from tui.widgets import RobotsTable
+
+SIZE = (140, 44)
+
+
+async def until(pilot, cond: Callable[[], bool], timeout: float = 15.0) -> bool:
+    end = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > end:
+            return False
+        await pilot.pause(0.05)
+    return True
+
+
+def _site(**kw):
+    return chain_site(robots=3, jobs=2, tasks=3, seconds=0.05, **kw)
+
+
+async def test_a_job_submitted_from_the_form_runs(tmp_path) -> None:
+    async with open_embedded(_site(), events_path=tmp_path / "e.jsonl") as (control, run):
+        app = TeopApp(control)
+        async with app.run_test(size=SIZE) as pilot:
+            await pilot.press("s")
+            assert await until(pilot, lambda: isinstance(app.screen, SubmitScreen))
+            await pilot.press(*"rush")
+            app.screen.query_one("#field-sequences", Input).value = "T1 T2 T3"
+            await pilot.press("enter")
+            assert await until(pilot, lambda: app.outcomes != [])
+            assert app.outcomes[-1] == ("accepted: rush", True)
+            assert await until(pilot, lambda: app.state.jobs.get("rush") is not None
+                               and app.state.jobs["rush"].status == "done")
+            assert app.state.jobs["rush"].progress == 1.0
+            await pilot.press("2")  # the jobs tab lists it
+            assert "rush" in [str(r.value) for r in app.screen.query_one("#jobs").rows]
+    assert "rush" in {r["job"] for r in kinds(run.log.records, "job_done")}
+
+
+async def test_a_drained_robot_leaves_after_confirming_and_rejoins(tmp_path) -> None:
+    async with open_embedded(_site(), events_path=tmp_path / "e.jsonl") as (control, run):
+        app = TeopApp(control)
+        async with app.run_test(size=SIZE) as pilot:
+            table = app.screen.query_one("#robots", RobotsTable)
+            assert await until(pilot, lambda: table.row_count == 3)
+            table.focus()
+            await pilot.press("down")  # R2
+            assert app.selected_robot() == "R2"
+            await pilot.press("d")
+            assert await until(pilot, lambda: isinstance(app.screen, ConfirmScreen))
+            await pilot.press("n")  # a robot is stopped only on a yes
+            await pilot.pause(0.3)
+            assert app.state.robots["R2"].in_pool and not app.outcomes
+            await pilot.press("d")
+            assert await until(pilot, lambda: isinstance(app.screen, ConfirmScreen))
+            await pilot.press("y")
+            assert await until(pilot, lambda: not app.state.robots["R2"].in_pool)
+            assert app.outcomes[-1][1]
+            await pilot.press("r")
+            assert await until(pilot, lambda: app.state.robots["R2"].in_pool)
+    assert [r["robot"] for r in kinds(run.log.records, "robot_left")] == ["R2"]
+
+
+async def test_an_edit_reaches_every_robot_and_a_bad_one_shows_its_reason(tmp_path) -> None:
+    async with open_embedded(_site(), events_path=tmp_path / "e.jsonl") as (control, run):
+        app = TeopApp(control)
+        async with app.run_test(size=SIZE) as pilot:
+            await pilot.press("e")
+            assert await until(pilot, lambda: isinstance(app.screen, EditScreen))
+            app.screen.query_one("#field-kind", Select).value = "delete"
+            app.screen.query_one("#field-task", Input).focus()
+            await pilot.press(*"nope", "enter")
+            assert await until(pilot, lambda: app.outcomes != [])
+            message, ok = app.outcomes[-1]
+            assert not ok and "unknown task 'nope'" in message
+            assert app.state.stdb_version == 0  # nothing changed
+            assert any("nope" in n.message for n in app._notifications)
+            await pilot.press("e")
+            assert await until(pilot, lambda: isinstance(app.screen, EditScreen))
+            app.screen.query_one("#field-kind", Select).value = "move"
+            app.screen.query_one("#field-task", Input).value = "T3"
+            app.screen.query_one("#field-after", Input).value = "T1"
+            app.screen.query_one("#field-after", Input).focus()
+            await pilot.press("enter")
+            assert await until(pilot, lambda: len(app.outcomes) == 2)
+            assert app.outcomes[-1] == ("move T3 after T1: sequence version 1", True)
+            assert await until(pilot, lambda: all(r.stdb_version == 1 for r in app.state.robots.values()))
+
+
+async def test_threshold_for_an_unknown_robot_is_refused_and_pause_resumes(tmp_path) -> None:
+    async with open_embedded(_site(), events_path=tmp_path / "e.jsonl") as (control, run):
+        app = TeopApp(control)
+        async with app.run_test(size=SIZE) as pilot:
+            await pilot.press("b")
+            assert await until(pilot, lambda: isinstance(app.screen, FieldsScreen))
+            app.screen.query_one("#field-robot", Input).value = "R9"
+            app.screen.query_one("#field-mv", Input).value = "7400"
+            app.screen.query_one("#field-mv", Input).focus()
+            await pilot.press("enter")
+            assert await until(pilot, lambda: app.outcomes != [])
+            assert app.outcomes[-1] == ("threshold: unknown robot 'R9' (robots: R1, R2, R3)", False)
+            await pilot.press("b")
+            assert await until(pilot, lambda: isinstance(app.screen, FieldsScreen))
+            app.screen.query_one("#field-mv", Input).value = "7400"
+            app.screen.query_one("#field-mv", Input).focus()
+            await pilot.press("enter")
+            assert await until(pilot, lambda: len(app.outcomes) == 2)
+            assert app.outcomes[-1][1], app.outcomes[-1]
+            await pilot.press("p")
+            assert await until(pilot, lambda: app.state.paused)
+            await pilot.press("p")
+            assert await until(pilot, lambda: not app.state.paused)
+    assert kinds(run.log.records, "distributor_paused") and kinds(run.log.records, "distributor_resumed")
+
+
+async def test_every_action_is_in_the_command_palette(tmp_path) -> None:
+    async with open_embedded(_site(), events_path=tmp_path / "e.jsonl") as (control, run):
+        app = TeopApp(control)
+        async with app.run_test(size=SIZE):
+            titles = {c.title for c in app.get_system_commands(app.screen)}
+        keys = {b.key for b in app.BINDINGS if b.show}
+    assert {"Submit jobs", "Edit the task sequence", "Drain robot", "Resume robot", "Battery threshold",
+            "Start robot host", "Cancel job", "Pause / resume distributor"} <= titles
+    assert {"s", "e", "d", "r", "b", "j", "c", "p", "q"} <= keys
