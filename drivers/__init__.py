@@ -1,78 +1,107 @@
 """Robot drivers behind one interface (:class:`drivers.base.RobotDriver`).
 
-:func:`make_driver` is the one place that picks a driver by name; each backend is imported
-inside its own branch, so a missing optional package only matters to whoever picks it.
-:func:`check_options` and :func:`check_fleet` validate a driver's options at site load.
+:data:`REGISTRY` is the one place that knows the drivers: each entry names the module and
+class (imported only when that driver is picked, so a missing optional package such as
+nxt-python or bleak only matters to whoever picks it) and the typed options model that
+:func:`check_options` validates at site load. Adding a driver touches this file only.
 """
 
 from __future__ import annotations
 
+import importlib
+from dataclasses import dataclass
 from typing import Any, Mapping
 
 from .base import Colour, LinkState, RobotDriver
+from .options import (
+    BleOptions,
+    NxtOptions,
+    OptionError,
+    Options,
+    SerialOptions,
+    SimOptions,
+    TimedOptions,
+    parse,
+)
 
-DRIVERS = ("timed", "sim")
-NEEDS_WORLD = frozenset({"sim"})
-"""Drivers whose robots live in the site's simulated world."""
+
+@dataclass(frozen=True)
+class DriverEntry:
+    module: str
+    cls: str
+    options: type[Options]
+    extra: str = ""
+    """The pip extra that installs the driver's library (``pip install 'teop-hw[nxt]'``)."""
+    in_world: bool = False
+    """Its robots always live in the site's simulated world."""
+
+
+REGISTRY: dict[str, DriverEntry] = {
+    "timed": DriverEntry("drivers.timed", "TimedRobot", TimedOptions),
+    "sim": DriverEntry("sim_backend.robot", "SimRobot", SimOptions, in_world=True),
+    "nxt": DriverEntry("drivers.nxt", "NxtRobot", NxtOptions, extra="nxt"),
+    "serial": DriverEntry("drivers.serial_robot", "SerialRobot", SerialOptions),
+    "ble": DriverEntry("drivers.ble_robot", "BleRobot", BleOptions, extra="ble"),
+}
+DRIVERS = tuple(REGISTRY)
+NEEDS_WORLD = frozenset(name for name, e in REGISTRY.items() if e.in_world)
+"""Drivers whose robots always live in the site's simulated world."""
+
+
+def needs_world(name: str, options: Mapping[str, Any] | None) -> bool:
+    """Whether a robot of driver ``name`` with ``options`` lives in the simulated world
+    (a ``sim`` robot, or a real driver against an emulated device: ``emulate = true``)."""
+    entry = REGISTRY.get(name)
+    return entry is not None and (entry.in_world or bool((options or {}).get("emulate")))
 
 
 def make_driver(name: str, robot_id: str, options: Mapping[str, Any] | None = None, *,
-                world: Any = None) -> RobotDriver:
-    """Build the driver called ``name`` for robot ``robot_id``."""
-    match name:
-        case "timed":
-            from .timed import TimedRobot
+                world: Any = None, strict: bool = True) -> RobotDriver:
+    """Build the driver called ``name`` for robot ``robot_id``.
 
-            return TimedRobot(robot_id, options)
-        case "sim":
-            from sim_backend.robot import SimRobot
+    Raises ValueError for an unknown driver or a bad option (``strict=False`` converts
+    option strings from a command line); DriverError if the driver's library is missing."""
+    entry = REGISTRY.get(name)
+    if entry is None:
+        raise ValueError(f"unknown driver {name!r} (known: {', '.join(DRIVERS)})")
+    opts = parse(entry.options, options, strict=strict)
+    if needs_world(name, options) and world is None:
+        raise ValueError(f"{name} robots with these options live in a simulated world: the site needs a [world]")
+    try:
+        module = importlib.import_module(entry.module)
+    except ImportError as exc:
+        from teop_hw.errors import DriverError
 
-            if world is None:
-                raise ValueError("sim robots need a world")
-            return SimRobot(robot_id, options or {}, world)
-        case _:
-            raise ValueError(f"unknown driver {name!r} (known: {', '.join(DRIVERS)})")
-
-
-def _number(options: Mapping[str, Any], key: str, lo: float, hi: float) -> tuple[str, str] | None:
-    if key in options:
-        v = options[key]
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi:
-            return key, f"must be a number from {lo:g} to {hi:g}"
-    return None
+        hint = f": pip install 'teop-hw[{entry.extra}]'" if entry.extra else ""
+        raise DriverError(robot_id, f"the {name} driver needs {exc.name}{hint}") from exc
+    cls = getattr(module, entry.cls)
+    if entry.in_world:
+        return cls(robot_id, dict(options or {}), world)
+    if name == "timed":
+        return cls(robot_id, options)
+    return cls(robot_id, opts, world=world)
 
 
 def check_options(name: str, options: Mapping[str, Any]) -> tuple[str, str] | None:
     """(field, reason) of the first bad option of driver ``name``, or None."""
-    match name:
-        case "timed":
-            allowed = {"data_size", "seed", "battery_mv", "fail_op"}
-            checks = [_number(options, "data_size", 1, 10_000_000), _number(options, "battery_mv", 0, 20000)]
-        case "sim":
-            allowed = {"slot", "battery_mv", "drain_mv_per_s", "bay_count"}
-            if "slot" not in options:
-                return "slot", "a sim robot needs its bay slot (1, 2, ...)"
-            slot = options["slot"]
-            if isinstance(slot, bool) or not isinstance(slot, int) or not 1 <= slot <= 64:
-                return "slot", "must be a whole number from 1"
-            checks = [_number(options, "battery_mv", 0, 20000),
-                      _number(options, "drain_mv_per_s", 0, 10000),
-                      _number(options, "bay_count", 1, 64)]
-        case _:
-            return None
-    for key in options:
-        if key not in allowed:
-            return key, f"unknown option of the {name} driver (options: {', '.join(sorted(allowed))})"
-    return next((c for c in checks if c), None)
+    entry = REGISTRY.get(name)
+    if entry is None:
+        return None
+    try:
+        parse(entry.options, options)
+    except OptionError as exc:
+        return exc.field, exc.reason
+    return None
 
 
 def check_fleet(name: str, robots: Mapping[str, Mapping[str, Any]], slots: int | None = None
                 ) -> tuple[str, str, str] | None:
-    """(robot, field, reason) if robots of driver ``name`` conflict (two in one slot), or None."""
-    if name != "sim":
-        return None
+    """(robot, field, reason) if robots of driver ``name`` in the world conflict (two in one
+    slot, a slot the world lacks), or None."""
     seen: dict[int, str] = {}
     for robot, options in robots.items():
+        if not needs_world(name, options) or "slot" not in options:
+            continue
         slot = options["slot"]
         if slots is not None and slot > slots:
             return robot, "slot", f"the world has {slots} bay slots"
@@ -82,5 +111,5 @@ def check_fleet(name: str, robots: Mapping[str, Mapping[str, Any]], slots: int |
     return None
 
 
-__all__ = ["Colour", "DRIVERS", "LinkState", "NEEDS_WORLD", "RobotDriver", "check_fleet",
-           "check_options", "make_driver"]
+__all__ = ["Colour", "DRIVERS", "DriverEntry", "LinkState", "NEEDS_WORLD", "REGISTRY", "RobotDriver",
+           "check_fleet", "check_options", "make_driver", "needs_world"]

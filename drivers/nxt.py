@@ -1,0 +1,339 @@
+"""The LEGO NXT driver (nxt-python): a brick over USB, Bluetooth or its serial device file.
+
+Options (typed in :class:`drivers.options.NxtOptions`): ``backend`` = devfile (``device =
+"/dev/rfcomm0"``, the Bluetooth serial port bound with ``rfcomm``), usb or bluetooth;
+``name`` / ``host`` pick one brick. Wheel motors B and C, the claw on A; the front
+ultrasonic on port 1 (I2C address 0x02) and a side range sensor chained on the same port
+at 0x04; the NXT 2.0 colour sensor on 2 for the floor markers; two light sensors on 3 and
+4 for the line. Each is a port option; ``None`` leaves the capability out.
+
+Every call runs on the robot's own worker thread with a timeout. Motor commands go
+without a reply request (a fire-and-forget telegram: no round trip). Each wheel command
+carries a tacho limit worth ``deadman_s`` of travel, so the brick itself stops the wheels
+if the commands stop coming (a lost link). A reply costs one Bluetooth round trip (tens
+of ms): reading the colour sensor and both line sensors takes three, the ultrasonic three
+more (nxt-python's I2C write, status poll and read), so line following runs at about
+1 / (3 x round trip) and wall following at 1 / (6 x round trip).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import termios
+import time
+from typing import Any, Mapping
+
+import nxt.backend.devfile
+import nxt.brick
+import nxt.error
+import nxt.locator
+import nxt.motor
+import nxt.sensor
+import nxt.sensor.analog
+import nxt.sensor.generic
+from nxt.motor import Mode, RegulationMode, RunState
+from nxt.sensor import Type
+
+from teop_hw.errors import DriverError
+
+from .base import Colour, LinkState
+from .link import Emulation, LinkedDriver
+from .options import NxtOptions
+
+COLOURS = {1: Colour.BLACK, 2: Colour.BLUE, 3: Colour.GREEN, 4: Colour.YELLOW, 5: Colour.RED,
+           6: Colour.WHITE}
+_MOTOR = {"A": nxt.motor.Port.A, "B": nxt.motor.Port.B, "C": nxt.motor.Port.C}
+_INPUT = {1: nxt.sensor.Port.S1, 2: nxt.sensor.Port.S2, 3: nxt.sensor.Port.S3, 4: nxt.sensor.Port.S4}
+
+
+class _SideUltrasonic(nxt.sensor.generic.Ultrasonic):
+    """An ultrasonic answering at another I2C address (chained on a shared port)."""
+
+
+class NxtRobot(LinkedDriver):
+    opts: NxtOptions
+
+    def __init__(self, robot_id: str, opts: NxtOptions, *, world: Any = None) -> None:
+        super().__init__(robot_id, opts, world=world)
+        self._brick: nxt.brick.Brick | None = None
+        self._sensors: dict[str, Any] = {}
+        self._motors: dict[str, nxt.motor.Motor] = {}
+        self._info: dict[str, Any] = {}
+        self.sleep_timeout_s = 0.0
+        self._last_io = 0.0
+        self._keepalive: Any = None
+
+    # -- link ------------------------------------------------------------------------------------
+    async def _start_emulation(self) -> Emulation:
+        from sim_backend.nxt_brick import start_world_brick
+
+        return await start_world_brick(self.world, self.robot_id, self.opts)
+
+    def _is_link_error(self, exc: BaseException) -> bool:
+        if isinstance(exc, (nxt.error.DirectProtocolError, nxt.error.SystemProtocolError)):
+            return False  # the brick answered: it refused a command
+        return isinstance(exc, (OSError, EOFError, TimeoutError, ValueError, nxt.error.ProtocolError,
+                                nxt.locator.BrickNotFoundError))
+
+    def _device(self) -> str:
+        if self.emulation is not None:
+            return self.emulation.device
+        return self.opts.device or ""
+
+    def _open_blocking(self) -> None:
+        o = self.opts
+        if o.backend == "devfile" or self.emulation is not None:
+            sock = nxt.backend.devfile.DevFileSock(self._device())
+            brick = sock.connect()
+            # Bound every read by the device itself, so a silent brick cannot hang the thread.
+            fd = sock._device.fileno()
+            attrs = termios.tcgetattr(fd)
+            attrs[6][termios.VMIN] = 0
+            attrs[6][termios.VTIME] = max(1, min(255, round(o.call_timeout_s * 10)))
+            termios.tcsetattr(fd, termios.TCSANOW, attrs)
+            termios.tcflush(fd, termios.TCIOFLUSH)  # stale bytes from before a reconnect
+        else:
+            brick = nxt.locator.find(backends=[o.backend], name=o.name, host=o.host, config=None)
+        self._brick = brick
+        try:
+            self._setup(brick)
+        except BaseException:
+            self._close_blocking()
+            raise
+
+    def _setup(self, brick: nxt.brick.Brick) -> None:
+        o = self.opts
+        name, address, _, flash = brick.get_device_info()
+        if o.name and name != o.name:
+            raise DriverError(self.robot_id, f"the brick at {self._device()} is {name!r}, not {o.name!r}")
+        if o.host and address.upper() != o.host.upper():
+            raise DriverError(self.robot_id, f"the brick at {self._device()} is {address}, not {o.host}")
+        (pmaj, pmin), (fmaj, fmin) = brick.get_firmware_version()
+        self.sleep_timeout_s = brick.keep_alive() / 1000.0
+        self._info = {"driver": "nxt", "name": name, "address": address, "firmware": f"{fmaj}.{fmin:02d}",
+                      "protocol": f"{pmaj}.{pmin}", "free_flash_bytes": flash,
+                      "link": f"{o.backend} {self._device()}".strip(),
+                      "sleep_timeout_s": self.sleep_timeout_s}
+        self._motors = {}
+        for role, port in (("left", o.left_motor), ("right", o.right_motor), ("claw", o.claw_motor)):
+            if port is not None:
+                self._motors[role] = brick.get_motor(_MOTOR[port])
+        self._sensors = {}
+        if o.colour_port is not None:
+            self._sensors["colour"] = nxt.sensor.generic.Color(brick, _INPUT[o.colour_port])
+        for role, inport in (("light_left", o.light_left_port), ("light_right", o.light_right_port)):
+            if inport is not None:
+                light = nxt.sensor.generic.Light(brick, _INPUT[inport])
+                light.set_input_mode(Type.LIGHT_ACTIVE, nxt.sensor.Mode.PERCENT)
+                self._sensors[role] = light
+        if o.touch_port is not None:
+            self._sensors["touch"] = nxt.sensor.generic.Touch(brick, _INPUT[o.touch_port])
+        scale = self.clock.real_per_clock_s
+        if o.ultrasonic_port is not None:
+            self._sensors["front"] = self._ultrasonic(brick, o.ultrasonic_port, 0x02, scale)
+        if o.side_ultrasonic_port is not None:
+            self._sensors["side"] = self._ultrasonic(brick, o.side_ultrasonic_port,
+                                                     o.side_ultrasonic_address, scale)
+        self._last_io = time.monotonic()
+
+    def _ultrasonic(self, brick: nxt.brick.Brick, port: int, address: int, scale: float) -> Any:
+        cls = nxt.sensor.generic.Ultrasonic if address == 0x02 else \
+            type(f"Ultrasonic{address:02X}", (_SideUltrasonic,), {"I2C_DEV": address})
+        us = cls(brick, _INPUT[port], check_compatible=False)
+        us.poll_delay *= scale  # nxt-python's pause between I2C polls, on this robot's clock
+        kind = us.read_value("sensor_type")[0].split(b"\0")[0]
+        if kind != b"Sonar":
+            raise DriverError(self.robot_id, f"port {port} address {address:#04x}: expected an "
+                                             f"ultrasonic sensor, found {kind!r}")
+        return us
+
+    def _close_blocking(self) -> None:
+        brick, self._brick = self._brick, None
+        if brick is not None:
+            try:
+                brick.close()
+            except Exception:  # already gone
+                pass
+
+    def _stop_blocking(self) -> None:
+        brick = self._need()
+        for m in self._motors.values():
+            brick.set_output_state(m.port, 0, Mode.ON | Mode.BRAKE | Mode.REGULATED, RegulationMode.SPEED,
+                                   0, RunState.RUNNING, 0)
+
+    def _need(self) -> nxt.brick.Brick:
+        if self._brick is None:
+            raise OSError("no brick connected")
+        return self._brick
+
+    def _has(self, role: str) -> bool:
+        o = self.opts
+        port = {"left": o.left_motor, "right": o.right_motor, "claw": o.claw_motor,
+                "front": o.ultrasonic_port, "side": o.side_ultrasonic_port, "colour": o.colour_port,
+                "light_left": o.light_left_port, "light_right": o.light_right_port,
+                "touch": o.touch_port}[role]
+        return port is not None
+
+    def _port(self, role: str) -> nxt.motor.Port:
+        return _MOTOR[{"left": self.opts.left_motor, "right": self.opts.right_motor,
+                       "claw": self.opts.claw_motor}[role] or "A"]
+
+    # Blocking helpers: each looks its brick and sensor up on the worker thread, so a call
+    # queued before a reconnect uses the new connection.
+    def _out(self, role: str, power: int, limit: int, brake_hold: bool = False) -> None:
+        if brake_hold:
+            self._need().set_output_state(self._port(role), 0, Mode.ON | Mode.BRAKE | Mode.REGULATED,
+                                          RegulationMode.SPEED, 0, RunState.RUNNING, 0)
+        else:
+            self._need().set_output_state(self._port(role), power, Mode.ON | Mode.BRAKE,
+                                          RegulationMode.IDLE, 0, RunState.RUNNING, limit)
+
+    def _out_state(self, role: str) -> tuple[Any, ...]:
+        return self._need().get_output_state(self._port(role))
+
+    def _rotation(self, role: str) -> int:
+        return int(self._out_state(role)[9])
+
+    def _scaled(self, role: str) -> int:
+        self._need()
+        return int(self._sensors[role].get_valid_input_values().scaled_value)
+
+    def _distance(self, role: str) -> int:
+        self._need()
+        return int(self._sensors[role].get_distance())
+
+    def _pressed(self) -> bool:
+        self._need()
+        return bool(self._sensors["touch"].is_pressed())
+
+    def _battery(self) -> int:
+        return int(self._need().get_battery_level())
+
+    def _require(self, role: str, what: str) -> None:
+        if not self._has(role):
+            raise self._unsupported(what)
+
+    # -- the interface ---------------------------------------------------------------------------
+    async def connect(self) -> None:
+        await super().connect()
+        if self._keepalive is None and self.sleep_timeout_s > 0:
+            self._keepalive = asyncio.ensure_future(self._keep_alive())
+
+    async def close(self) -> None:
+        if self._keepalive is not None:
+            self._keepalive.cancel()
+            self._keepalive = None
+        await super().close()
+
+    async def _keep_alive(self) -> None:
+        """Reset the brick's sleep timer when nothing else has for half its interval."""
+        while True:
+            interval = max(0.05, self.sleep_timeout_s / 2 * self.clock.real_per_clock_s)
+            await asyncio.sleep(interval)
+            if time.monotonic() - self._last_io >= interval and self.link_state() in (LinkState.OK, LinkState.DEGRADED):
+                try:
+                    await self._io("keep alive", self._keep_alive_blocking)
+                except DriverError:  # the reconnect loop deals with the link
+                    pass
+
+    def _keep_alive_blocking(self) -> int:
+        return int(self._need().keep_alive())
+
+    async def _io(self, what: str, fn: Any, *args: Any) -> Any:
+        self._last_io = time.monotonic()
+        return await self._call(what, fn, *args)
+
+    async def info(self) -> Mapping[str, Any]:
+        await self._io("device info", self._need)
+        return dict(self._info)
+
+    async def battery_mv(self) -> int:
+        return int(await self._io("battery", self._battery))
+
+    async def set_wheel_speeds(self, left_pct: float, right_pct: float) -> None:
+        self._require("left", "drive its wheels")
+        self._require("right", "drive its wheels")
+        await self._io("set wheel speeds", self._wheels_blocking, left_pct, right_pct)
+
+    def _wheels_blocking(self, left_pct: float, right_pct: float) -> None:
+        sign = -1 if self.opts.reverse_wheels else 1
+        for role, pct in (("left", left_pct), ("right", right_pct)):
+            power = int(round(max(-100.0, min(100.0, pct)))) * sign
+            if power == 0:
+                self._out(role, 0, 0, brake_hold=True)
+                continue
+            # The self-stop: the brick halts the wheel after deadman_s of travel without a new command.
+            limit = max(10, round(abs(power) / 100.0 * self.opts.max_wheel_dps * self.opts.deadman_s))
+            self._out(role, power, limit)
+
+    async def stop(self) -> None:
+        await self._io("stop", self._stop_blocking)
+
+    async def set_claw(self, *, open_claw: bool) -> None:
+        self._require("claw", "move a claw")
+        power = int(round(self.opts.claw_power)) * (-1 if open_claw else 1)
+        await self._io("claw", self._out, "claw", power, self.opts.claw_deg)
+        start = self.clock.now()
+        last = None
+        while self.clock.now() - start < 1.5:  # a claw at its mechanical stop stalls short of the limit
+            await self.clock.sleep(0.05)
+            state = await self._io("claw", self._out_state, "claw")
+            if state[5] == RunState.IDLE or state[9] == last:
+                break
+            last = state[9]
+        await self._io("claw", self._out, "claw", 0, 0, True)
+
+    async def distance_cm(self) -> float:
+        self._require("front", "measure distance")
+        return float(await self._io("ultrasonic", self._distance, "front"))
+
+    async def side_distance_cm(self, side: str) -> float:
+        if side != self.opts.side or not self._has("side"):
+            raise self._unsupported(f"measure distance to the {side}")
+        return float(await self._io("side ultrasonic", self._distance, "side"))
+
+    async def floor_colour(self) -> Colour:
+        self._require("colour", "see colours")
+        # One round trip: the mode was set once at connect (Color.get_color would set it again).
+        code = await self._io("colour sensor", self._scaled, "colour")
+        return COLOURS.get(code, Colour.NONE)
+
+    async def line_reflect_pct(self) -> tuple[float, float]:
+        self._require("light_left", "see lines")
+        self._require("light_right", "see lines")
+        a = await self._io("line sensor", self._scaled, "light_left")
+        b = await self._io("line sensor", self._scaled, "light_right")
+        return self._calibrated(a), self._calibrated(b)
+
+    def _calibrated(self, pct: float) -> float:
+        lo, hi = self.opts.light_black_pct, self.opts.light_white_pct
+        return max(0.0, min(100.0, (pct - lo) / (hi - lo) * 100.0))
+
+    async def touch_pressed(self) -> bool:
+        self._require("touch", "feel touch")
+        return bool(await self._io("touch sensor", self._pressed))
+
+    async def wheel_odometry_deg(self) -> tuple[float, float]:
+        self._require("left", "count wheel rotations")
+        self._require("right", "count wheel rotations")
+        sign = -1.0 if self.opts.reverse_wheels else 1.0
+        left = await self._io("tacho", self._rotation, "left")
+        right = await self._io("tacho", self._rotation, "right")
+        return sign * left, sign * right
+
+    def motor_roles(self) -> list[str]:
+        """The motors this robot has (``left``, ``right``, ``claw``)."""
+        return [r for r in ("left", "right", "claw") if self._has(r)]
+
+    async def motor_tacho_deg(self, role: str) -> float:
+        """Rotation count of one motor (for ``teop robot check``)."""
+        self._require(role, f"read the {role} motor")
+        return float(await self._io("tacho", self._rotation, role))
+
+    async def pulse_motor(self, role: str, power_pct: float, seconds: float) -> None:
+        """Run one motor for ``seconds``, then brake it (for ``teop robot check``)."""
+        self._require(role, f"run the {role} motor")
+        limit = max(10, round(abs(power_pct) / 100 * self.opts.max_wheel_dps * (seconds + 0.2)))
+        await self._io("pulse", self._out, role, int(power_pct), limit)
+        await self.clock.sleep(seconds)
+        await self._io("pulse", self._out, role, 0, 0, True)

@@ -1,0 +1,203 @@
+"""Typed driver options: one msgspec model per driver class, validated once at site load.
+
+A site file's ``options = {...}`` table of a robot is converted into its driver's model;
+a wrong type, a value out of range or an unknown key becomes ``(field, reason)``, which
+the config loader turns into one line naming the robot and the option.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Annotated, Any, Literal, Mapping, TypeVar
+
+import msgspec
+
+Pct = Annotated[float, msgspec.Meta(ge=0, le=100)]
+Millivolts = Annotated[float, msgspec.Meta(ge=0, le=20000)]
+Seconds = Annotated[float, msgspec.Meta(gt=0, le=3600)]
+Slot = Annotated[int, msgspec.Meta(ge=1, le=64)]
+NxtInput = Annotated[int, msgspec.Meta(ge=1, le=4)]
+I2cAddress = Annotated[int, msgspec.Meta(ge=0x02, le=0xFE, multiple_of=2)]
+Side = Literal["left", "right"]
+
+
+class Options(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """Fields every robot may carry: program parameters (``count = "$bay_count"``)."""
+
+    bay_count: Annotated[int, msgspec.Meta(ge=1, le=64)] | None = None
+
+    def problem(self) -> tuple[str, str] | None:
+        """A conflict between fields, as (field, reason), or None."""
+        return None
+
+
+class TimedOptions(Options):
+    data_size: Annotated[int, msgspec.Meta(ge=1, le=10_000_000)] = 2000
+    seed: str | int | None = None
+    battery_mv: Millivolts = 8000
+    fail_op: str | None = None
+
+
+class SimOptions(Options):
+    slot: Slot
+    battery_mv: Millivolts = 8000
+    drain_mv_per_s: Annotated[float, msgspec.Meta(ge=0, le=10000)] = 4.0
+
+
+class LinkOptions(Options):
+    """How a driver over a real link times out, notices trouble and reconnects."""
+
+    call_timeout_s: Seconds = 2.0
+    """Longest wait for one reply before the link counts as lost."""
+    link_timeout_s: Seconds = 3.0
+    """How long a call waits for a lost link to come back before the task fails."""
+    degraded_ms: Annotated[float, msgspec.Meta(gt=0, le=60000)] = 250.0
+    """A reply slower than this (median of the last few) marks the link degraded."""
+    reconnect_max_s: Seconds = 5.0
+    """Ceiling of the reconnect back-off (it starts at 0.1 s and doubles)."""
+    deadman_s: Annotated[float, msgspec.Meta(ge=0.05, le=10)] = 0.5
+    """The robot stops on its own this long after the last motor command."""
+    emulate: bool = False
+    """Run against an emulated device backed by the site's pymunk world (needs ``slot``)."""
+    slot: Slot | None = None
+    latency_ms: Annotated[float, msgspec.Meta(ge=0, le=2000)] = 30.0
+    """Round-trip latency of the emulated device (30 ms: like Bluetooth)."""
+    battery_mv: Millivolts = 8000
+    drain_mv_per_s: Annotated[float, msgspec.Meta(ge=0, le=10000)] = 4.0
+    control_period_s: Annotated[float, msgspec.Meta(ge=0.005, le=1)] = 0.05
+    """Shortest period of the closed loops (a loop slower than it runs flat out)."""
+
+    def problem(self) -> tuple[str, str] | None:
+        if self.emulate and self.slot is None:
+            return "slot", "an emulated robot needs its bay slot in the world (1, 2, ...)"
+        if self.slot is not None and not self.emulate:
+            return "slot", "only an emulated robot (emulate = true) has a slot"
+        return None
+
+
+class NxtOptions(LinkOptions):
+    backend: Literal["devfile", "usb", "bluetooth"] = "devfile"
+    device: str | None = None
+    """The Bluetooth serial device file (``/dev/rfcomm0``) for the devfile backend."""
+    name: str | None = None
+    """The brick's name (``NXT``): only that brick is accepted."""
+    host: str | None = None
+    """The brick's Bluetooth address (``00:16:53:01:02:03``)."""
+    left_motor: Literal["A", "B", "C"] = "B"
+    right_motor: Literal["A", "B", "C"] = "C"
+    claw_motor: Literal["A", "B", "C"] | None = "A"
+    reverse_wheels: bool = False
+    claw_power: Pct = 40
+    claw_deg: Annotated[int, msgspec.Meta(ge=10, le=720)] = 90
+    ultrasonic_port: NxtInput | None = 1
+    side_ultrasonic_port: NxtInput | None = 1
+    side_ultrasonic_address: I2cAddress = 0x04
+    """Two range sensors share port 1 as chained I2C devices at distinct addresses."""
+    side: Side = "left"
+    colour_port: NxtInput | None = 2
+    light_left_port: NxtInput | None = 3
+    light_right_port: NxtInput | None = 4
+    touch_port: NxtInput | None = None
+    light_black_pct: Pct = 20.0
+    """Calibration: what the light sensors read (PCT_FULL_SCALE) on the black line..."""
+    light_white_pct: Pct = 60.0
+    """... and on the white floor; both map onto 0..100 reflect."""
+    max_wheel_dps: Annotated[float, msgspec.Meta(gt=0, le=2000)] = 614.0
+    """Wheel motor speed at 100 % (deg/s), to size the self-stop tacho limit."""
+
+    def problem(self) -> tuple[str, str] | None:
+        if p := super().problem():
+            return p
+        if self.backend == "devfile" and not self.device and not self.emulate:
+            return "device", "the devfile backend needs the device file (device = \"/dev/rfcomm0\")"
+        motors: dict[str, str] = {}
+        for field in ("left_motor", "right_motor", "claw_motor"):
+            port = getattr(self, field)
+            if port is not None:
+                if port in motors:
+                    return field, f"motor port {port} is already the {motors[port]}"
+                motors[port] = field
+        analog: dict[int, str] = {}
+        for field in ("colour_port", "light_left_port", "light_right_port", "touch_port",
+                      "ultrasonic_port", "side_ultrasonic_port"):
+            port = getattr(self, field)
+            if port is None:
+                continue
+            digital = field.endswith("ultrasonic_port")
+            if port in analog and not (digital and analog[port].endswith("ultrasonic_port")):
+                return field, f"sensor port {port} is already the {analog[port]}"
+            analog.setdefault(port, field)
+        if (self.ultrasonic_port is not None and self.ultrasonic_port == self.side_ultrasonic_port
+                and self.side_ultrasonic_address == 0x02):
+            return "side_ultrasonic_address", "two range sensors on one port need distinct I2C addresses (0x02 is the front one's)"
+        if self.light_white_pct <= self.light_black_pct:
+            return "light_white_pct", "must be above light_black_pct"
+        return None
+
+
+class LineOptions(LinkOptions):
+    """Robots speaking the teop line protocol (firmware/PROTOCOL.md)."""
+
+    reverse_wheels: bool = False
+
+
+class SerialOptions(LineOptions):
+    device: str | None = None
+    """The serial port (``/dev/ttyACM0``, ``/dev/rfcomm1`` for an HC-05)."""
+    baud: Literal[9600, 19200, 38400, 57600, 115200] = 115200
+    reset_wait_s: Annotated[float, msgspec.Meta(ge=0, le=10)] = 2.0
+    """Opening the port resets an Arduino: wait this long for its HELLO."""
+
+    def problem(self) -> tuple[str, str] | None:
+        if p := super().problem():
+            return p
+        if not self.device and not self.emulate:
+            return "device", "a serial robot needs its port (device = \"/dev/ttyACM0\")"
+        return None
+
+
+class BleOptions(LineOptions):
+    address: str | None = None
+    name: str | None = None
+    """Scan for a peripheral advertising this name (when there is no address)."""
+    scan_timeout_s: Seconds = 5.0
+
+    def problem(self) -> tuple[str, str] | None:
+        if p := super().problem():
+            return p
+        if not self.address and not self.name and not self.emulate:
+            return "address", "a BLE robot needs its address or its advertised name"
+        return None
+
+
+M = TypeVar("M", bound=Options)
+_AT = re.compile(r"^(?P<msg>.*?)(?: - at `\$(?:\.(?P<path>[^`]*))?`)?$")
+_UNKNOWN = re.compile(r"unknown field `(?P<field>[^`]+)`")
+_MISSING = re.compile(r"missing required field `(?P<field>[^`]+)`")
+
+
+def parse(model: type[M], options: Mapping[str, Any] | None, *, strict: bool = True) -> M:
+    """``options`` as ``model``; raises :class:`OptionError` naming the field."""
+    try:
+        parsed = msgspec.convert(dict(options or {}), model, strict=strict)
+    except msgspec.ValidationError as exc:
+        text = str(exc)
+        if m := _UNKNOWN.search(text):
+            known = ", ".join(sorted(f for f in model.__struct_fields__))
+            raise OptionError(m["field"], f"unknown option (options: {known})") from None
+        if m := _MISSING.search(text):
+            raise OptionError(m["field"], "required") from None
+        m = _AT.match(text)
+        field, msg = (m["path"] or "", m["msg"]) if m else ("", text)
+        raise OptionError(field, msg.replace("Expected", "expected")) from None
+    if p := parsed.problem():
+        raise OptionError(*p)
+    return parsed
+
+
+class OptionError(ValueError):
+    """A driver option is wrong: ``field`` and ``reason``."""
+
+    def __init__(self, field: str, reason: str) -> None:
+        self.field, self.reason = field, reason
+        super().__init__(f"{field}: {reason}" if field else reason)

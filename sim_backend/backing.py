@@ -1,0 +1,229 @@
+"""The physical robot behind an emulated device: a pymunk world body, or wheels on blocks.
+
+An emulated NXT brick, serial robot or BLE robot answers its protocol from a
+:class:`Backing`: :class:`WorldBacking` drives a robot of the site's pymunk world (so a
+whole warehouse job runs through nxt-python, pyserial or bleak against the physics) and
+keeps time on the world's clock; :class:`BenchBacking` is a robot on a test bench, wheels
+in the air, fixed sensor readings and a draining battery, on the wall clock, for
+``teop robot check`` and the driver tests.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from typing import Callable
+
+from drivers.base import Colour
+
+from .layout import REFLECT
+from .world import MAX_SPEED_CM_S, NOMINAL_MV, WHEEL_DIAMETER_CM, World
+
+WHEEL_DPS_AT_100 = MAX_SPEED_CM_S / (math.pi * WHEEL_DIAMETER_CM) * 360.0
+"""Wheel motor speed at 100 % power and a nominal battery (deg/s), as the world drives it."""
+
+
+class WorldClock:
+    """The world's simulated time (the clock of a robot living in it)."""
+
+    def __init__(self, world: World) -> None:
+        self.world = world
+
+    def now(self) -> float:
+        return self.world.sim_time_s
+
+    async def sleep(self, seconds: float) -> None:
+        ticks = math.ceil(seconds / self.world.dt - 1e-9)
+        if ticks > 0:
+            await self.world.wait_ticks(ticks)
+
+    @property
+    def real_per_clock_s(self) -> float:
+        return self.world.time_scale
+
+
+class BenchClock:
+    real_per_clock_s = 1.0
+
+    def now(self) -> float:
+        return time.monotonic()
+
+    async def sleep(self, seconds: float) -> None:
+        if seconds > 0:
+            await asyncio.sleep(seconds)
+
+
+class Backing:
+    """What an emulated device's firmware can sense and move."""
+
+    clock: WorldClock | BenchClock
+    dt: float
+
+    def set_wheels(self, left_pct: float, right_pct: float) -> None:
+        raise NotImplementedError
+
+    def wheel_tacho_deg(self) -> tuple[float, float]:
+        raise NotImplementedError
+
+    def set_claw(self, open_claw: bool) -> None:
+        raise NotImplementedError
+
+    def distance_cm(self) -> float:
+        raise NotImplementedError
+
+    def side_distance_cm(self, side: str) -> float:
+        raise NotImplementedError
+
+    def floor_colour(self) -> Colour:
+        raise NotImplementedError
+
+    def reflect_pct(self) -> tuple[float, float]:
+        raise NotImplementedError
+
+    def touching(self) -> bool:
+        raise NotImplementedError
+
+    def battery_mv(self) -> float:
+        raise NotImplementedError
+
+    def on_step(self, hook: Callable[[], None]) -> None:
+        """Call ``hook`` after every physics step (``dt`` seconds of the clock)."""
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Stop the wheels and detach the hooks (the body stays where it is)."""
+
+
+class WorldBacking(Backing):
+    """A robot of the pymunk world (placed in its bay ``slot`` when first used)."""
+
+    def __init__(self, world: World, name: str, *, slot: int, battery_mv: float = NOMINAL_MV,
+                 drain_mv_per_s: float = 4.0) -> None:
+        self.world, self.name = world, name
+        if name not in world.robots:
+            world.add_robot(name, slot=slot, battery_mv=battery_mv, drain_mv_per_s=drain_mv_per_s)
+        self.body = world.robots[name]
+        self.clock = WorldClock(world)
+        self.dt = world.dt
+        self._hooks: list[Callable[[], None]] = []
+
+    def set_wheels(self, left_pct: float, right_pct: float) -> None:
+        self.body.left_pct = max(-100.0, min(100.0, left_pct))
+        self.body.right_pct = max(-100.0, min(100.0, right_pct))
+
+    def wheel_tacho_deg(self) -> tuple[float, float]:
+        return self.body.tacho_deg[0], self.body.tacho_deg[1]
+
+    def set_claw(self, open_claw: bool) -> None:
+        self.world.set_claw(self.name, open_claw)
+
+    def distance_cm(self) -> float:
+        return self.world.distance_cm(self.name)
+
+    def side_distance_cm(self, side: str) -> float:
+        return self.world.side_distance_cm(self.name, side)
+
+    def floor_colour(self) -> Colour:
+        return self.world.floor_colour(self.name)
+
+    def reflect_pct(self) -> tuple[float, float]:
+        return self.world.line_reflect_pct(self.name)
+
+    def touching(self) -> bool:
+        return self.body.touching
+
+    def battery_mv(self) -> float:
+        return self.body.battery_mv
+
+    def on_step(self, hook: Callable[[], None]) -> None:
+        self._hooks.append(hook)
+        self.world.step_hooks.append(hook)
+
+    def close(self) -> None:
+        self.set_wheels(0.0, 0.0)
+        for hook in self._hooks:
+            if hook in self.world.step_hooks:
+                self.world.step_hooks.remove(hook)
+        self._hooks.clear()
+
+
+class BenchBacking(Backing):
+    """A robot on the bench: wheels turn freely, sensors read what they are set to."""
+
+    def __init__(self, *, battery_mv: float = NOMINAL_MV, drain_mv_per_s: float = 40.0,
+                 distance_cm: float = 42.0, side_cm: float = 30.0,
+                 colour: Colour = Colour.WHITE, hz: float = 100.0) -> None:
+        self.clock = BenchClock()
+        self.dt = 1.0 / hz
+        self.battery = float(battery_mv)
+        self.drain = float(drain_mv_per_s)
+        self.distance, self.side, self.colour = distance_cm, side_cm, colour
+        self.touch = False
+        self.claw_open = False
+        self.left_pct = self.right_pct = 0.0
+        self.tacho = [0.0, 0.0]
+        self._hooks: list[Callable[[], None]] = []
+        self._task: asyncio.Task[None] | None = None
+
+    def start(self) -> None:
+        if self._task is None:
+            self._task = asyncio.ensure_future(self._run())
+
+    async def _run(self) -> None:
+        last = time.monotonic()
+        while True:
+            await asyncio.sleep(self.dt)
+            now = time.monotonic()
+            for _ in range(min(10, max(1, round((now - last) / self.dt)))):
+                self._step()
+            last = now
+
+    def _step(self) -> None:
+        f = max(0.0, min(1.1, self.battery / NOMINAL_MV)) if self.battery > 5500 else 0.0
+        self.tacho[0] += self.left_pct / 100.0 * WHEEL_DPS_AT_100 * f * self.dt
+        self.tacho[1] += self.right_pct / 100.0 * WHEEL_DPS_AT_100 * f * self.dt
+        load = (abs(self.left_pct) + abs(self.right_pct)) / 200.0
+        self.battery = max(0.0, self.battery - (self.drain * load + 0.05) * self.dt)
+        for hook in list(self._hooks):
+            hook()
+
+    def set_wheels(self, left_pct: float, right_pct: float) -> None:
+        self.left_pct = max(-100.0, min(100.0, left_pct))
+        self.right_pct = max(-100.0, min(100.0, right_pct))
+
+    def wheel_tacho_deg(self) -> tuple[float, float]:
+        return self.tacho[0], self.tacho[1]
+
+    def set_claw(self, open_claw: bool) -> None:
+        self.claw_open = open_claw
+
+    def distance_cm(self) -> float:
+        return self.distance
+
+    def side_distance_cm(self, side: str) -> float:
+        return self.side
+
+    def floor_colour(self) -> Colour:
+        return self.colour
+
+    def reflect_pct(self) -> tuple[float, float]:
+        r = REFLECT[self.colour]
+        return r, r
+
+    def touching(self) -> bool:
+        return self.touch
+
+    def battery_mv(self) -> float:
+        return self.battery
+
+    def on_step(self, hook: Callable[[], None]) -> None:
+        self._hooks.append(hook)
+        self.start()
+
+    def close(self) -> None:
+        self.set_wheels(0.0, 0.0)
+        self._hooks.clear()
+        if self._task is not None:
+            self._task.cancel()
+            self._task = None

@@ -1,0 +1,93 @@
+"""A ``sim`` site with its robots swapped for real drivers against emulated devices.
+
+Every ``sim`` robot of the site file becomes an ``nxt`` (or ``serial`` / ``ble``) robot
+with ``emulate = true``: its driver talks nxt-python (pyserial, bleak) to an emulated
+device on a pty (bleak's backend seam), and the device drives the same pymunk body. So the
+paper's warehouse runs end to end through the real library code paths::
+
+    python -m sim_backend.emulated_site configs/paper-warehouse.toml --driver nxt \\
+        --robots 1,2,3,4 --time-scale 0.1
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from teop_hw.config import read_toml, restrict_robots, site_from_dict
+from teop_hw.model import Site
+
+_KEEP = ("slot", "bay_count", "battery_mv", "drain_mv_per_s")
+
+
+def emulated_site(path: str | Path, *, driver: str = "nxt", latency_ms: float = 30.0,
+                  jobs: int | None = None, extra: dict[str, Any] | None = None) -> Site:
+    """The site at ``path`` with each sim robot on ``driver`` against an emulated device."""
+    data = read_toml(path)
+    for node in data.get("nodes", []):
+        if node.get("driver") == "sim":
+            options = {k: v for k, v in node.get("options", {}).items() if k in _KEEP}
+            node["driver"] = driver
+            node["options"] = {**options, "emulate": True, "latency_ms": latency_ms, **(extra or {})}
+    if jobs is not None:
+        for job in data.get("jobs", []):
+            if "count" in job:
+                job["count"] = jobs
+    return site_from_dict(data, path)
+
+
+async def _measure(args: argparse.Namespace) -> list[dict[str, Any]]:
+    from teop_hw.report import makespan
+    from teop_hw.runner import run_site
+
+    out = []
+    for k in args.robots:
+        site = emulated_site(args.site, driver=args.driver, latency_ms=args.latency_ms, jobs=args.jobs)
+        site = restrict_robots(site, k)
+        events = Path(args.events_dir) / f"{args.driver}-robots-{k}.jsonl" if args.events_dir else None
+        if events:
+            events.parent.mkdir(parents=True, exist_ok=True)
+        res = await run_site(site, events_path=events, time_scale=site.time_scale * args.time_scale)
+        world = res.world or {}
+        row = {"robots": k, "done": len(res.done), "jobs": len(res.jobs), "failed": res.failed,
+               "makespan_s": round(makespan(res.records), 2), "wall_s": round(res.wall_s, 1),
+               "check": "ok" if res.report.ok else res.report.violations,
+               "breaches": world.get("breaches"), "items_packed": world.get("items_packed"),
+               "events": str(events) if events else None, "poses": {n: r["pose"] for n, r in world.get("robots", {}).items()}}
+        out.append(row)
+        print(json.dumps(row), flush=True)
+    base = out[0]["makespan_s"] if out and out[0]["robots"] == 1 else None
+    for row in out:
+        if base:
+            row["speedup"] = round(base / row["makespan_s"], 2) if row["makespan_s"] else None
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m sim_backend.emulated_site", description=__doc__.split("\n")[0])
+    p.add_argument("site")
+    p.add_argument("--driver", default="nxt", choices=["nxt", "serial", "ble"])
+    p.add_argument("--robots", type=lambda s: [int(x) for x in s.split(",")], default=[1, 2, 3, 4])
+    p.add_argument("--time-scale", type=float, default=0.1)
+    p.add_argument("--latency-ms", type=float, default=30.0)
+    p.add_argument("--jobs", type=int, default=None, help="override the job count")
+    p.add_argument("--events-dir", default=None)
+    p.add_argument("--json", default=None, help="write the rows here")
+    args = p.parse_args(argv)
+    rows = asyncio.run(_measure(args))
+    print("robots  makespan  speedup  done  check  breaches")
+    for r in rows:
+        print(f"{r['robots']:>6}  {r['makespan_s']:>8}  {r.get('speedup', '-'):>7}  "
+              f"{r['done']}/{r['jobs']}  {r['check'] if r['check'] == 'ok' else 'FAIL'}  {len(r['breaches'] or [])}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
+    ok = all(r["check"] == "ok" and not r["breaches"] and r["done"] == r["jobs"] for r in rows)
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
