@@ -92,6 +92,10 @@ class World:
         self._waiters: list[tuple[int, asyncio.Future]] = []
         self._shape_owner: dict[pymunk.Shape, str] = {}
         self._running = False
+        self.time_scale = 1.0
+        """Real seconds per simulated second of the current run (emulated devices pace by it)."""
+        self.step_hooks: list[Callable[[], None]] = []
+        """Called after every physics step (emulated devices' firmware runs here)."""
         wall_filter = pymunk.ShapeFilter(categories=WALL_CAT, mask=ROBOT_CAT)
         for a, b in layout.walls:
             seg = pymunk.Segment(self.space.static_body, a, b, 1.0)
@@ -112,6 +116,7 @@ class World:
     async def run(self, time_scale: float) -> None:
         """Advance the world until cancelled, ``time_scale`` real s per simulated s."""
         self._running = True
+        self.time_scale = time_scale
         start = time.monotonic()
         base_tick = self.tick
         try:
@@ -137,6 +142,8 @@ class World:
         self._carry_items()
         self._dispense()
         self._check_safety()
+        for hook in self.step_hooks:
+            hook()
         if self._waiters:
             ready = [w for w in self._waiters if w[0] <= self.tick]
             if ready:
