@@ -48,6 +48,7 @@ class ControlError(TeopError):
     """An operator action the site refused (or could not be asked); nothing changed."""
 
     def __init__(self, action: str, reason: str) -> None:
+        reason = reason.removeprefix(f"{action}: ").removeprefix(f"{action.split()[0]}: ")
         self.action, self.reason = action, reason
         super().__init__(f"{action}: {reason}")
 
@@ -739,6 +740,7 @@ async def open_embedded(site: Site, *, events_path: Path | None, time_scale: flo
         stream = SiteStream(SiteState.for_site(site, time_scale))
         transport = await Transport.open(site.prefix, connect=[run.endpoint])
         tasks: list[asyncio.Task] = []
+        script: Any = None
         try:
             for rec in list(run.log.records):
                 stream.push(rec)
@@ -749,10 +751,17 @@ async def open_embedded(site: Site, *, events_path: Path | None, time_scale: flo
             tasks.append(asyncio.ensure_future(publish_telemetry(
                 transport, lambda: _local_hosts(run), run.world)))
             await _catch_up(control)
+            if site.script:  # the site's [[script]] runs as under `teop run`
+                from .runner import Script
+
+                script = Script(run)
             if submit_site_jobs and site.jobs:
                 run.distributor.submit(site.jobs)
             yield control, run
         finally:
+            if script is not None:
+                with contextlib.suppress(asyncio.TimeoutError, asyncio.CancelledError):
+                    await asyncio.wait_for(script.finish(), 0.5)  # steps still waiting are dropped
             for task in tasks:
                 task.cancel()
             stream.close()

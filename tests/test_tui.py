@@ -134,3 +134,42 @@ async def test_every_action_is_in_the_command_palette(tmp_path) -> None:
     assert {"Submit jobs", "Edit the task sequence", "Drain robot", "Resume robot", "Battery threshold",
             "Start robot host", "Cancel job", "Pause / resume distributor"} <= titles
     assert {"s", "e", "d", "r", "b", "j", "c", "p", "q"} <= keys
+
+
+async def test_a_job_cancelled_after_confirming_fails_with_the_reason(tmp_path) -> None:
+    site = chain_site(robots=2, jobs=1, tasks=3, seconds=1.0)
+    async with open_embedded(site, events_path=tmp_path / "e.jsonl") as (control, run):
+        app = TeopApp(control)
+        async with app.run_test(size=SIZE) as pilot:
+            assert await until(pilot, lambda: app.state.jobs.get("J1") is not None)
+            await pilot.press("c")
+            assert await until(pilot, lambda: isinstance(app.screen, FieldsScreen))
+            assert app.screen.query_one("#field-job", Input).value == "J1"
+            await pilot.press("enter")
+            assert await until(pilot, lambda: isinstance(app.screen, ConfirmScreen))
+            await pilot.press("y")
+            assert await until(pilot, lambda: app.state.jobs["J1"].status == "failed")
+            assert app.state.jobs["J1"].reason == "cancelled by the operator"
+            await pilot.press("c", "enter")
+            assert await until(pilot, lambda: isinstance(app.screen, ConfirmScreen))
+            await pilot.press("y")
+            assert await until(pilot, lambda: len(app.outcomes) == 2)
+            assert not app.outcomes[-1][1] and "J1" in app.outcomes[-1][0]  # already ended: refused
+
+
+async def test_starting_a_robots_host_makes_it_join(tmp_path) -> None:
+    site = chain_site(robots=3, jobs=1, tasks=3, seconds=0.05,
+                      extra={"script": [{"at_s": 1000.0, "start": "R3"}]})
+    async with open_embedded(site, events_path=tmp_path / "e.jsonl") as (control, run):
+        app = TeopApp(control)
+        async with app.run_test(size=SIZE) as pilot:
+            assert not app.state.robots["R3"].in_pool
+            await pilot.press("j")
+            assert await until(pilot, lambda: isinstance(app.screen, FieldsScreen))
+            assert app.screen.query_one("#field-robot", Input).value == "R3"
+            await pilot.press("enter")
+            assert await until(pilot, lambda: app.state.robots["R3"].in_pool)
+            assert app.outcomes[-1] == ("host of R3 started", True)
+            await pilot.press("j", "enter")  # once more: its host already runs
+            assert await until(pilot, lambda: len(app.outcomes) == 2)
+            assert not app.outcomes[-1][1] and "already running" in app.outcomes[-1][0]

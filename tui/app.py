@@ -122,7 +122,7 @@ class TeopApp(App[None]):
         if key and self.state.jobs.get(key) and self.state.jobs[key].status in ("queued", "running"):
             return key
         running = [j.id for j in self.state.jobs.values() if j.status in ("queued", "running")]
-        return running[0] if running else (key or "")
+        return running[0] if running else (key or next(reversed(self.state.jobs), ""))
 
     # -- carrying out an action ----------------------------------------------------------------------------
     def _act(self, what: str, call: Callable[[], Awaitable[str]]) -> None:
