@@ -86,6 +86,7 @@ class AgentView:
     resources: list[str] = field(default_factory=list)
     kind: str = "task"  # "task" (Algorithm 2) or "sequence" (mu_seq)
     at: str = DISTRIBUTOR
+    sets: str = ""  # the state it moves its robot to (S1* when the sequence ends)
     resident: bool = False
     hops: int = 0
     epoch: int = 0
@@ -205,7 +206,8 @@ class SiteState:
     def _on_agent_released(self, rec: Record, ts: float) -> None:
         aid = str(rec["agent"])
         self.agents[aid] = AgentView(aid, str(rec.get("job", "")), list(rec.get("tasks", [])),
-                                     list(rec.get("resources", [])), epoch=int(rec.get("epoch", 0) or 0))
+                                     list(rec.get("resources", [])), epoch=int(rec.get("epoch", 0) or 0),
+                                     sets=str(rec.get("sets", "")))
         for res in rec.get("resources", []):
             self.held[str(res)] = aid
         job = self._job(str(rec.get("job", "")))
@@ -233,7 +235,7 @@ class SiteState:
         rid, job, task = str(rec["robot"]), str(rec["job"]), str(rec["task"])
         r = self.robot(rid)
         r.task, r.task_job, r.task_started, r.busy = task, job, ts, True
-        r.job = job
+        r.job, r.state = job, f"S^{task}"  # the state its agent serves
         self.bars.append(Bar(rid, job, task, ts))
         agent = self.agents.get(str(rec.get("agent", "")))
         if agent is not None:
@@ -253,9 +255,14 @@ class SiteState:
             if bar.robot == rid and bar.task == task and bar.job == job and bar.end is None:
                 bar.end, bar.ok = ts, bool(rec.get("ok", True))
                 break
+        r.busy = False
         agent = self.agents.get(str(rec.get("agent", "")))
         if agent is not None:
             agent.resident = False
+            if agent.sets and (not agent.tasks or agent.tasks[-1] == task):
+                free = agent.sets == "S1*" or not rec.get("ok", True)
+                r.state = "S1*" if free else agent.sets.split("@", 1)[0]
+                r.job = None if free else job
         j = self._job(job)
         if task in j.running:
             j.running.remove(task)
