@@ -63,6 +63,11 @@ class MobileAgent:
     outcome: dict[str, Any] | None = None
     plan: list[str] = field(default_factory=list)
     plan_version: int = 0
+    inc: str = ""
+    """The incarnation of the distributor that issued it (a new one without saved state
+    never honours an older one's agents)."""
+    rerun: bool = False
+    """Re-issued after a robot was lost mid-task: its task runs again, logged as a rerun."""
 
     @property
     def resources(self) -> list[str]:
@@ -73,9 +78,9 @@ class MobileAgent:
         return [t.task for t in self.tasks]
 
     @property
-    def key(self) -> tuple[str, int]:
+    def key(self) -> tuple[str, str, int]:
         """Identity of one incarnation of the agent (the epoch fences re-issued copies)."""
-        return (self.id, self.epoch)
+        return (self.id, self.inc, self.epoch)
 
     def remember(self, node: str) -> None:
         """Record a visit: the memory behind the conscientious choice."""
@@ -88,7 +93,7 @@ class MobileAgent:
             "sets": self.sets.to_json(), "epoch": self.epoch, "mode": self.mode,
             "hop_seq": self.hop_seq, "hops": self.hops, "visits": self.visits,
             "misses": self.misses, "outcome": self.outcome, "plan": self.plan,
-            "plan_version": self.plan_version,
+            "plan_version": self.plan_version, "inc": self.inc, "rerun": self.rerun,
         }, separators=(",", ":")).encode()
 
     @classmethod
@@ -123,7 +128,8 @@ class MobileAgent:
             return cls(_s(d["id"]), site, _s(d["job"]), int(d["seq"]), tasks,
                        RobotState.from_json(d["serves"]), RobotState.from_json(d["sets"]),
                        int(d["epoch"]), mode, int(d["hop_seq"]), int(d["hops"]), visits,
-                       int(d["misses"]), outcome, plan, int(d.get("plan_version", 0)))
+                       int(d["misses"]), outcome, plan, int(d.get("plan_version", 0)),
+                       _s(d.get("inc", "")), bool(d.get("rerun", False)))
         except AgentRejected:
             raise
         except (ValueError, KeyError, TypeError, AttributeError) as exc:
@@ -173,9 +179,12 @@ class MigrationPolicy:
         return min(candidates, key=lambda n: agent.visits[n])
 
     def dwell_s(self, agent: MobileAgent) -> float:
-        """Seconds to dwell before the next hop: 0 in the first round, then doubling."""
+        """Seconds to dwell before the next hop: 0 in the first round, then doubling.
+
+        ``agent.misses`` counts the miss just made, so the first round (one miss per node
+        known) has ``misses - 1 < known``."""
         known = max(1, len(agent.visits))
-        rounds = agent.misses // known
+        rounds = (agent.misses - 1) // known
         if rounds < 1:
             return 0.0
         return min(self.spec.backoff_max_s, self.spec.backoff_base_s * 2 ** (rounds - 1))
@@ -199,9 +208,16 @@ class AgentPlatform(Protocol):
 
     def recalled(self, agent_id: str) -> bool: ...
 
-    def try_book(self, agent: MobileAgent) -> bool:
-        """Atomically: the robot's state == agent.serves and it is free to run; make the
-        agent resident. False on a non-robot node or a mismatch."""
+    def fenced(self, agent: MobileAgent) -> bool:
+        """True if the distributor re-issued this agent with a higher epoch (a stale copy)."""
+
+    def drop(self, agent: MobileAgent, reason: str) -> None:
+        """Forget a stale copy (logged), without returning it anywhere."""
+
+    async def try_book(self, agent: MobileAgent) -> bool:
+        """The robot's state == agent.serves, it is free to run and the distributor confirms
+        the agent is current: make the agent resident. False on a non-robot node, a
+        mismatch, or when the distributor cannot confirm it now."""
 
     async def commence_execution(self, agent: MobileAgent) -> dict[str, Any]:
         """Run the agent's task(s) back to back; return the outcome (``ok``, ``reason``)."""
@@ -219,20 +235,26 @@ class AgentPlatform(Protocol):
 async def run_agent(agent: MobileAgent, host: AgentPlatform, policy: MigrationPolicy) -> None:
     """Algorithm 2, from the agent's arrival at ``host`` until it leaves it."""
     while True:
-        agent.remember(host.node_id)
+        if host.fenced(agent):
+            host.drop(agent, "fenced: re-issued with a higher epoch")
+            return
         if host.job_cancelled(agent.job) or host.recalled(agent.id):
             agent.mode = RETURNING
             agent.outcome = {"ok": False, "reason": "recalled by the distributor", "cancelled": True}
             await host.return_home(agent)
             return
-        if host.try_book(agent):  # S_x == get_state(R_k): resident until the task is done
+        if await host.try_book(agent):  # S_x == get_state(R_k): resident until the task is done
             outcome = await host.commence_execution(agent)
             host.update_state(agent, outcome)
+            if outcome.get("fenced"):
+                host.drop(agent, str(outcome.get("reason", "fenced")))
+                return
             agent.mode = RETURNING
             agent.outcome = dict(outcome)
             await host.return_home(agent)
             return
         agent.misses += 1
+        agent.remember(host.node_id)
         matches = host.board.matches(agent.serves)
         if policy.spec.policy == "guided" and not matches:
             # No robot is in the state this agent serves yet. If one is busy with this job,

@@ -31,15 +31,16 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import secrets
+import time
 from dataclasses import dataclass, field
 from typing import Any, Iterable, Mapping, Sequence
 
-import time
-
 from .agent import RETURNING, AgentTask, MobileAgent
 from .config import jobs_from_json
-from .errors import AgentRejected, ConfigError, MigrationError
+from .errors import AgentRejected, ConfigError
 from .events import EventSink
+from .migration import Delivery, Liveness, hand_over
 from .model import DISTRIBUTOR, FREE, Job, RobotState, Site, Task
 from .programs import parse_program
 from .sequence import Edit, EditError, SequenceAgent, StateTransitionDB, apply_edits
@@ -195,9 +196,29 @@ class JobDistributor:
         self._tasks: set[asyncio.Task] = set()
         self._handoff = frozenset(r.id for r in site.resources.values() if r.handoff)
         self._seq_pending: dict[int, set[str]] = {}  # version -> robots not yet confirmed
+        self.inc = secrets.token_hex(4)
+        """This distributor's incarnation: agents it issues carry it (kept in --state)."""
+        self.nodes = Liveness()
+        self.paused = False
+        self._cancelled: set[str] = set()
+        self._recalled: set[str] = set()
+        self._fenced: dict[tuple[str, str], int] = {}
+        self._control_version = 0
+        self._sending: set[str] = set()
+        self.store: Any = None  # a StateStore when run with --state
+        from .recovery import Recovery
+
+        self.recovery = Recovery(self)
 
     async def start(self) -> None:
         t = self.transport
+        if await t.alive(t.key("alive", "jdist"), timeout=0.5):
+            from .errors import RunError
+
+            raise RunError(f"a Job Distributor already runs on site {self.site.prefix}; stop it first")
+        t.serve(t.key("jdist", "control"), self._on_control)
+        t.serve(t.key("jdist", "control-state"), self._on_control_state)
+        self.recovery.start()
         t.serve(t.key("jdist", "inbox"), self._on_return)
         t.serve(t.key("jdist", "submit"), self._on_submit)
         t.serve(t.key("jdist", "status"), self._on_status)
@@ -206,10 +227,90 @@ class JobDistributor:
         t.serve(t.key("jdist", "stdb"), self._on_stdb)
         t.serve(t.key("jdist", "freed"), self._on_freed)
         t.watch_tokens(t.key("alive", "robot", "*"), self._on_robot_token)
+        self.nodes.watch(t, t.key("alive", "node", "*"))
+        t.declare_token(t.key("alive", "jdist"))
 
     async def stop(self) -> None:
+        self.recovery.stop()
         for task in list(self._tasks):
             task.cancel()
+
+    # -- standing orders: cancelled jobs, recalled and fenced agents ----------------------------
+    def control_state(self) -> dict[str, Any]:
+        live = {jid for jid, js in self._jobs.items() if not js.finished}
+        return {"version": self._control_version, "inc": self.inc,
+                "cancelled": sorted(self._cancelled),
+                "recalled": sorted(a for a in self._recalled if a.split(":", 1)[0] in live),
+                "fenced": [[a, i, e] for (a, i), e in self._fenced.items()]}
+
+    def _orders_changed(self) -> None:
+        """Standing orders changed: publish them (hosts also read them on start and lease)."""
+        self._control_version += 1
+        self.transport.publish(self.transport.key("control", "state"),
+                               json.dumps(self.control_state()).encode())
+
+    def recall(self, aid: str) -> None:
+        self._recalled.add(aid)
+        self._orders_changed()
+
+    def fence(self, aid: str, epoch: int) -> None:
+        """Copies of ``aid`` below ``epoch`` are stale everywhere from now on."""
+        self._fenced[(aid, self.inc)] = max(epoch, self._fenced.get((aid, self.inc), 0))
+        self._orders_changed()
+
+    async def _on_control_state(self, _payload: bytes, _key: str) -> bytes:
+        return json.dumps(self.control_state()).encode()
+
+    async def _on_control(self, payload: bytes, _key: str) -> bytes:
+        """The operator's control plane: each order answered once applied, or refused."""
+        try:
+            d = json.loads(payload)
+            if not isinstance(d, dict):
+                raise TypeError("not an object")
+        except (ValueError, TypeError, RecursionError):
+            raise AgentRejected("malformed control message") from None
+        return json.dumps(await self.order(d)).encode()
+
+    async def order(self, d: dict[str, Any]) -> dict[str, Any]:
+        """Apply one operator order (also from scripts and the console); the reply says what
+        was applied. Raises AgentRejected with the reason when it cannot be applied."""
+        op = str(d.get("op"))
+        if op in ("drain", "resume", "threshold"):
+            robot = d.get("robot")
+            node = self.site.nodes.get(robot) if isinstance(robot, str) else None
+            if node is None or node.robot is None:
+                raise AgentRejected(f"{op}: {str(robot)[:40]!r} is not a robot of site {self.site.name}")
+            t = self.transport
+            res = await hand_over(t, t.key("node", robot, "control"), json.dumps(d).encode(),
+                                  timeout=self.site.migration.ack_timeout_s,
+                                  alive=lambda: robot in self.nodes, give_up_s=5.0)
+            if res.delivery is Delivery.ACKED:
+                reply = json.loads(res.reply)
+                self.events.emit("operator_order", op=op, robot=robot, applied=reply.get("applied"))
+                return dict(reply)
+            if res.delivery is Delivery.REFUSED:
+                raise AgentRejected(f"{op} {robot}: {res.reason}")
+            raise AgentRejected(f"{op} {robot}: its host is not running ({res.reason})")
+        if op == "cancel":
+            job = d.get("job")
+            js = self._jobs.get(job) if isinstance(job, str) else None
+            if js is None:
+                raise AgentRejected(f"cancel: no job {str(job)[:40]!r}")
+            if js.finished:
+                raise AgentRejected(f"cancel: job {job} has already ended "
+                                    f"({'failed' if js.failed else 'done'})")
+            self.fail_job(job, "cancelled by the operator")
+            return {"applied": f"job {job} cancelled"}
+        if op in ("pause", "unpause"):
+            self.paused = op == "pause"
+            self.events.emit("distributor_paused" if self.paused else "distributor_resumed")
+            if not self.paused:
+                self._try_release()
+            return {"applied": "distributor paused: no new agent is released"
+                    if self.paused else "distributor resumed"}
+        if op == "status":
+            return self.status()
+        raise AgentRejected(f"unknown order {op[:40]!r} (drain, resume, threshold, cancel, pause, unpause, status)")
 
     # -- pool -------------------------------------------------------------------------------------
     def _on_robot_token(self, key: str, alive: bool) -> None:
@@ -245,9 +346,11 @@ class JobDistributor:
                 self._queue(js, agent)
             accepted.append(job.id)
         self._try_release()
+        self.persist()
         return accepted
 
     def _queue(self, js: _JobState, agent: MobileAgent) -> None:
+        agent.inc = self.inc
         base, n = agent.id, 1
         while agent.id in js.agents:  # a task deleted and inserted again gets a fresh agent
             n += 1
@@ -290,17 +393,24 @@ class JobDistributor:
                      for jid, js in self._jobs.items()},
             "plans": {jid: [sp.tasks for sp in js.seqs] for jid, js in self._jobs.items()
                       if not js.finished},
+            "reasons": {jid: js.failed for jid, js in self._jobs.items() if js.failed},
+            "paused": self.paused,
+            "lost_robots": sorted(self.recovery.lost),
         }
 
     # -- Algorithm 1: release when resources are free, else wait ----------------------------------
     def _try_release(self) -> None:
+        if self.paused:
+            return
         held = self.ledger.held()
         blocked: set[str] = set()
         slots = len(self._robots) - len(self._active_seqs)
+        released = False
         self._waiting.sort(key=self._order_key)
         for agent in list(self._waiting):
             needs = set(agent.resources)
-            head = agent.serves.free
+            # A re-issued agent that books a new robot for a started sequence has its slot.
+            head = agent.serves.free and (agent.job, agent.seq) not in self._active_seqs
             ok = not (needs & held) and not (needs & blocked)
             if head:
                 ok = ok and slots > 0
@@ -321,44 +431,63 @@ class JobDistributor:
             self.events.emit("agent_released", agent=agent.id, job=agent.job,
                              tasks=agent.task_ids, resources=agent.resources,
                              serves=agent.serves.label(), sets=agent.sets.label(),
-                             epoch=agent.epoch)
+                             epoch=agent.epoch, **({"rerun": True} if agent.rerun else {}))
             robot = js.robot_of.get(agent.seq)
             guided = self.site.migration.policy == "guided" and robot in self._robots
+            released = True
+            self._sending.add(agent.id)  # in custody of J_Dist until a neighbour acks it
             # Guided: the sequence's robot is known, so the agent starts there.
             self._spawn(self._send(agent, [robot] if guided and not head else None))
+        if released:
+            self.persist()  # saved before any send of it can leave
 
     def _spawn(self, coro) -> None:
         task = asyncio.ensure_future(coro)
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
 
+    def persist(self) -> None:
+        """One transaction per decision when run with --state (no-op otherwise)."""
+        if self.store is not None:
+            self.store.save(self)
+
     async def _send(self, agent: MobileAgent | SequenceAgent, entries: Sequence[str] | None = None) -> None:
-        """Hand a released agent to one of J_Dist's neighbours; it is never dropped."""
+        """Hand a released agent to one of J_Dist's neighbours; it is never dropped: a
+        neighbour that is down or refuses is skipped, one that died with the outcome unknown
+        leaves the agent in doubt, for the recovery audit to settle."""
         entries = list(entries or self.site.distributor_neighbours)
         delay = 0.05
-        while True:
-            tried: set[str] = set()
-            for i, _ in enumerate(entries):
-                left = [n for n in entries if n not in tried]
-                dst = left[0] if isinstance(agent, SequenceAgent) else \
-                    min(left, key=lambda n: self._entry_visits.get(n, -1))
-                tried.add(dst)
-                self._sends += 1
-                self._entry_visits[dst] = self._sends
-                agent.hop_seq += 1
-                agent.hops += 1
-                try:
-                    await self.transport.request(self.transport.key("node", dst, "inbox"),
-                                                 agent.to_bytes(),
-                                                 timeout=self.site.migration.ack_timeout_s)
-                except MigrationError as exc:
+        self._sending.add(agent.id)
+        try:
+            while True:
+                tried: set[str] = set()
+                for _ in entries:
+                    left = [n for n in entries if n not in tried]
+                    dst = left[0] if isinstance(agent, SequenceAgent) else \
+                        min(left, key=lambda n: self._entry_visits.get(n, -1))
+                    tried.add(dst)
+                    self._sends += 1
+                    self._entry_visits[dst] = self._sends
+                    agent.hop_seq += 1
+                    agent.hops += 1
+                    res = await hand_over(self.transport, self.transport.key("node", dst, "inbox"),
+                                          agent.to_bytes(), timeout=self.site.migration.ack_timeout_s,
+                                          alive=lambda d=dst: d in self.nodes)  # type: ignore[misc]
+                    if res.delivery is Delivery.ACKED:
+                        self.events.emit("agent_hop", agent=agent.id, src=DISTRIBUTOR, dst=dst)
+                        return
+                    if res.delivery is Delivery.IN_DOUBT:
+                        self.events.emit("agent_in_doubt", agent=agent.id, src=DISTRIBUTOR, dst=dst,
+                                         reason=res.reason)
+                        if isinstance(agent, MobileAgent):
+                            self.recovery.doubt(dst)
+                        return
                     agent.hops -= 1
-                    log.info("release of %s to %s failed: %s", agent.id, dst, exc.reason)
-                    continue
-                self.events.emit("agent_hop", agent=agent.id, src=DISTRIBUTOR, dst=dst)
-                return
-            await asyncio.sleep(delay)
-            delay = min(2.0, delay * 2)
+                    log.info("release of %s to %s: %s %s", agent.id, dst, res.delivery.value, res.reason)
+                await asyncio.sleep(delay)
+                delay = min(2.0, delay * 2)
+        finally:
+            self._sending.discard(agent.id)
 
     # -- agents coming back -----------------------------------------------------------------------
     async def _on_return(self, payload: bytes, _key: str) -> bytes:
@@ -382,13 +511,17 @@ class JobDistributor:
         js = self._jobs.get(agent.job)
         if js is None or agent.id not in js.agents or agent.mode != RETURNING:
             raise AgentRejected(f"agent {agent.id!r} was not released by this distributor")
+        if agent.inc != self.inc:
+            raise AgentRejected(f"agent {agent.id!r} was issued by another distributor incarnation")
         if agent.epoch != js.agents[agent.id].epoch:
-            raise AgentRejected(f"agent {agent.id!r} epoch {agent.epoch} is stale")
+            raise AgentRejected(f"agent {agent.id!r} epoch {agent.epoch} is stale "
+                                f"(re-issued with epoch {js.agents[agent.id].epoch})")
         if agent.id in js.returned:
             return b"ack"  # a retried hand-over: already relinquished
         if agent.id not in js.out:
             raise AgentRejected(f"agent {agent.id!r} is not out")
         self.relinquish(agent)
+        self.persist()
         return b"ack"
 
     async def _on_freed(self, payload: bytes, _key: str) -> bytes:
@@ -409,6 +542,7 @@ class JobDistributor:
         self._end_sequence(js, seq)
         self._check_finished(js)
         self._try_release()
+        self.persist()
         return b"ack"
 
     async def _on_release(self, payload: bytes, _key: str) -> bytes:
@@ -421,7 +555,8 @@ class JobDistributor:
             raise AgentRejected("malformed release") from None
         job = agent_id.split(":", 1)[0]
         js = self._jobs.get(job)
-        if js is None or agent_id not in js.out or js.agents[agent_id].epoch != epoch:
+        if js is None or agent_id not in js.out or js.agents[agent_id].epoch != epoch \
+                or str(d.get("inc", self.inc)) != self.inc:
             if js is not None and agent_id in js.returned:
                 return b"ack"
             raise AgentRejected(f"agent {agent_id!r} is not out")
@@ -431,6 +566,7 @@ class JobDistributor:
         if freed:
             self.events.emit("resource_released", agent=agent_id, job=job, robot=robot, resources=freed)
             self._try_release()
+            self.persist()
         return b"ack"
 
     def relinquish(self, agent: MobileAgent) -> None:
@@ -523,8 +659,7 @@ class JobDistributor:
                 self._waiting.remove(agent)
         elif aid in js.out:
             js.recalled.add(aid)
-            self.transport.publish(self.transport.key("control", "recall"),
-                                   json.dumps({"agents": [aid]}).encode())
+            self.recall(aid)
 
     def _restart_sequence(self, js: _JobState, s: int) -> None:
         """Re-pack a sequence that has not started, so its (new) first task books a robot."""
@@ -567,8 +702,7 @@ class JobDistributor:
                 agent.serves = RobotState(js.job.id, s, agent.tasks[0].task)
         elif aid in js.out and len(agent.tasks) == 1:
             js.recalled.add(aid)
-            self.transport.publish(self.transport.key("control", "recall"),
-                                   json.dumps({"agents": [aid]}).encode())
+            self.recall(aid)
 
     def _fail(self, js: _JobState, reason: str) -> None:
         js.failed = reason
@@ -577,18 +711,20 @@ class JobDistributor:
             js.pending.discard(agent.id)
         for key in [k for k in self._active_seqs if k[0] == js.job.id]:
             self._active_seqs.discard(key)
-        self.transport.publish(self.transport.key("control", "cancel"),
-                               json.dumps({"job": js.job.id}).encode())
+        self._cancelled.add(js.job.id)
+        self._orders_changed()
         self.events.emit("job_failed", job=js.job.id, reason=reason)
         js.finished = True
+        self.persist()
 
     def _check_finished(self, js: _JobState) -> None:
         if js.failed is None and not js.finished and not js.out and not js.pending \
                 and all(sp.finished or not [t for t in sp.tasks if t not in sp.done] for sp in js.seqs):
             js.finished = True
-            for s, sp in enumerate(js.seqs):
+            for s in range(len(js.seqs)):
                 self._end_sequence(js, s)
             self.events.emit("job_done", job=js.job.id)
+            self.persist()
 
     def fail_job(self, job_id: str, reason: str) -> None:
         """Give up on a job (operator or run timeout); its agents are recalled."""
@@ -696,6 +832,7 @@ class JobDistributor:
                 for js in list(self._jobs.values()):
                     self._check_finished(js)
                 self._try_release()
+                self.persist()
         return version
 
     def _replan(self, js: _JobState, edit: Edit) -> None:

@@ -7,6 +7,7 @@
     ├── TransportError           Zenoh could not open, declare or deliver
     │   └── MigrationError       an agent hand-over was refused or not acknowledged
     ├── AgentRejected            a received agent is forged, malformed or stale
+    ├── Fenced                   this robot's copy of an agent was re-issued elsewhere
     └── RunError                 a run could not complete (hosts missing, timeout)
 
 Library errors (zenoh, serial, bleak, nxt) are translated into these at the driver and
@@ -59,6 +60,11 @@ class MigrationError(TransportError):
 
 class AgentRejected(TeopError):
     """A received agent failed validation (wrong site, bad signature, malformed)."""
+
+
+class Fenced(TeopError):
+    """The distributor re-issued this agent with a higher epoch (its robot's lease ran out):
+    the local copy is stale and must stop acting."""
 
 
 class RunError(TeopError):

@@ -9,20 +9,24 @@ Relay and resource nodes only pass agents on.
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import inspect
 import json
 import logging
 import time
+from collections import deque
 from typing import Any, Sequence
 
 from drivers.base import RobotDriver
 
 from .agent import ROAMING, MigrationPolicy, MobileAgent, run_agent
-from .errors import AgentRejected, DriverError, MigrationError, TeopError
+from .errors import AgentRejected, DriverError, Fenced, MigrationError, RunError, TeopError
 from .events import EventSink
+from .migration import Delivery, HandOver, HopFilter, Liveness, hand_over
 from .model import DISTRIBUTOR, FREE, NodeKind, NodeSpec, RobotState, Site
 from .programs import run_program
 from .sequence import SequenceAgent, StateTransitionDB, apply_edits, next_task
-from .transport import Transport
+from .transport import Outcome, Transport
 
 FLOOR_MV = 5500.0  # below this a robot cannot drive (the sim's motors stop there too)
 
@@ -30,27 +34,38 @@ log = logging.getLogger(__name__)
 
 
 class StateBoard:
-    """The robot states this host has heard on the beacons, and waiters on them."""
+    """The robot states this host has heard on the beacons, and waiters on them.
+
+    A beacon also says whether the robot takes new work (in the pool, not draining, its
+    lease valid): an agent that would book a robot (it serves S1*) is attracted only by
+    robots that do, so a drained robot never makes agents spin towards it."""
 
     def __init__(self) -> None:
-        self._states: dict[str, tuple[RobotState, bool]] = {}
+        self._states: dict[str, tuple[RobotState, bool, bool]] = {}
         self._waiters: list[tuple[RobotState, asyncio.Future]] = []
 
-    def update(self, robot: str, state: RobotState, busy: bool) -> None:
-        self._states[robot] = (state, busy)
-        if not busy:
+    def update(self, robot: str, state: RobotState, busy: bool, accepting: bool = True) -> None:
+        self._states[robot] = (state, busy, accepting)
+        if self._serves(state, busy, accepting, state):
             for serves, fut in list(self._waiters):
                 if serves == state and not fut.done():
                     fut.set_result(True)
 
+    def forget(self, robot: str) -> None:
+        self._states.pop(robot, None)
+
+    @staticmethod
+    def _serves(state: RobotState, busy: bool, accepting: bool, serves: RobotState) -> bool:
+        return state == serves and not busy and (accepting or not serves.free)
+
     def matches(self, serves: RobotState) -> set[str]:
-        return {r for r, (s, busy) in self._states.items() if s == serves and not busy}
+        return {r for r, (s, busy, acc) in self._states.items() if self._serves(s, busy, acc, serves)}
 
     def booked_for(self, job: str | None, seq: int | None) -> set[str]:
         """Robots now working on (or waiting in) that job's sequence."""
         if job is None:
             return set()
-        return {r for r, (s, _) in self._states.items() if s.job == job and s.seq == seq}
+        return {r for r, (s, _, _) in self._states.items() if s.job == job and s.seq == seq}
 
     async def wait_for(self, serves: RobotState, timeout: float) -> bool:
         """True as soon as some robot is free in ``serves``; False after ``timeout``."""
@@ -65,6 +80,29 @@ class StateBoard:
             return False
         finally:
             self._waiters.remove(item)
+
+
+class LeaseGate:
+    """The driver as programs see it: every call waits for a valid lease first.
+
+    When the robot's lease with the distributor has run out, the first call stops the motors
+    and holds the task until the lease is renewed; if the distributor has fenced the agent
+    meanwhile, the call raises :class:`Fenced` and the task ends without moving again."""
+
+    def __init__(self, driver: RobotDriver, host: "Host") -> None:
+        self._driver = driver
+        self._host = host
+
+    def __getattr__(self, name: str) -> Any:
+        attr = getattr(self._driver, name)
+        if not inspect.iscoroutinefunction(attr):
+            return attr
+
+        async def gated(*args: Any, **kwargs: Any) -> Any:
+            await self._host.lease_ok()
+            return await attr(*args, **kwargs)
+
+        return gated
 
 
 class Host:
@@ -85,12 +123,17 @@ class Host:
         self.policy = MigrationPolicy(site.migration)
         self.state: RobotState = FREE
         self.resident: MobileAgent | None = None
-        self._present: dict[tuple[str, int], MobileAgent] = {}
-        self._last_hop: dict[tuple[str, int], int] = {}
+        self._present: dict[tuple[str, str, int], MobileAgent] = {}
+        self._hops = HopFilter()
+        self._fence: dict[tuple[str, str], int] = {}  # (agent, incarnation) -> lowest valid epoch
+        self._recent: deque[tuple[str, str, int, str, float]] = deque(maxlen=512)
+        self.peers = Liveness()
         self._cancelled: set[str] = set()
         self._recalled: set[str] = set()
+        self._control_version = -1
         self._tasks: set[asyncio.Task] = set()
         self.stopped = asyncio.Event()
+        self.closing = False
         self.stdb = StateTransitionDB()
         self._progress: dict[tuple[str, int], dict[str, Any]] = {}
         self.in_pool = False
@@ -100,14 +143,27 @@ class Host:
         self.max_job_drain_mv = 0.0
         self.battery_threshold_mv = float(node.battery_threshold_mv or 0.0)
         self.rejoin_mv = float(node.rejoin_mv or 0.0)
+        self.lease_until = 0.0  # monotonic; a robot moves only before this
+        self._resident_fenced: str | None = None
+        self._lease_held_since: float | None = None  # wall clock when the robot stopped
+        self.robot = LeaseGate(driver, self) if driver is not None else None
 
     @property
     def is_robot(self) -> bool:
         return self.driver is not None
 
+    @property
+    def accepting(self) -> bool:
+        """Takes a new job: in the pool, not draining or closing, its lease valid."""
+        return (self.in_pool and not self.draining and not self.closing
+                and time.monotonic() < self.lease_until)
+
     # -- life cycle ---------------------------------------------------------------------------------
     async def start(self) -> None:
         t = self.transport
+        if await t.alive(t.key("alive", "node", self.node_id), timeout=0.5):
+            raise RunError(f"node {self.node_id} is already hosted by another running teop host "
+                           f"on site {self.site.prefix}; stop that one first")
         if self.driver is not None:
             try:
                 await self.driver.connect()
@@ -116,21 +172,27 @@ class Host:
             except Exception as exc:  # a driver bug or library error must not escape raw
                 raise DriverError(self.node_id, f"connect failed: {exc}") from exc
             t.serve(t.key("state", self.node_id), self._on_state_query)
+            t.serve(t.key("node", self.node_id, "control"), self._on_control)
         t.subscribe(t.key("state", "*"), self._on_beacon)
-        t.subscribe(t.key("control", "cancel"), self._on_cancel)
-        t.subscribe(t.key("control", "recall"), self._on_recall)
+        t.subscribe(t.key("control", "state"), self._on_control_state)
         t.serve(t.key("node", self.node_id, "inbox"), self._on_inbox)
+        t.serve(t.key("node", self.node_id, "custody"), self._on_custody)
+        for n in self.node.neighbours:
+            self.peers.watch(t, t.key("alive", "node", n))
         for _key, payload in await t.gather(t.key("state", "*"), timeout=0.5):
             self._on_beacon("", payload)
+        await self._fetch_control_state()
         t.declare_token(t.key("alive", "node", self.node_id))
         if self.driver is not None:
-            t.subscribe(t.key("control", "fleet"), self._on_fleet)
             await self._fetch_db()  # a host joining a running site starts from the current one
+            await self._renew_lease()
             self._beacon()
             self._join("started")
             self._spawn(self._watch_battery())
+            self._spawn(self._lease_loop())
 
     async def stop(self) -> None:
+        self.closing = True
         for task in list(self._tasks):
             task.cancel()
         if self.driver is not None:
@@ -139,6 +201,28 @@ class Host:
             except Exception as exc:
                 log.warning("closing robot %s: %s", self.node_id, exc)
         self.stopped.set()
+
+    async def shutdown(self, grace_s: float = 60.0) -> None:
+        """Leave the site without losing an agent (SIGINT/SIGTERM of ``teop host``).
+
+        The robot takes no new job; a job it is booked for is finished (its agents still come
+        here); agents roaming here move on; after ``grace_s`` whatever is left stays with the
+        distributor's recovery (the node's token goes, its agents are re-issued)."""
+        self.closing = True
+        if self.is_robot:
+            self._leave("shutdown")
+            self._beacon()
+        self.events.emit("host_draining", node=self.node_id, agents=len(self._present),
+                         booked=None if self.state.free else self.state.label())
+        end = time.monotonic() + grace_s
+        while time.monotonic() < end and (self._present or (self.is_robot and not self.state.free)):
+            await asyncio.sleep(0.05)
+        left = len(self._present)
+        self.events.emit("host_stopped", node=self.node_id, agents_left=left,
+                         booked=None if self.state.free else self.state.label())
+        with contextlib.suppress(Exception):
+            await self.events.flush(2.0) if hasattr(self.events, "flush") else None
+        await self.stop()
 
     def _spawn(self, coro) -> None:
         task = asyncio.ensure_future(coro)
@@ -153,16 +237,17 @@ class Host:
             self.events.emit("host_error", node=self.node_id, reason=f"{type(exc).__name__}: {exc}")
 
     # -- beacons and control -------------------------------------------------------------------------
+    def _beacon_json(self) -> dict[str, Any]:
+        return {"robot": self.node_id, "state": self.state.to_json(),
+                "busy": self.resident is not None, "accepting": self.accepting}
+
     def _beacon(self) -> None:
-        payload = {"robot": self.node_id, "state": self.state.to_json(),
-                   "busy": self.resident is not None}
-        self.board.update(self.node_id, self.state, self.resident is not None)
+        self.board.update(self.node_id, self.state, self.resident is not None, self.accepting)
         self.transport.publish(self.transport.key("state", self.node_id),
-                               json.dumps(payload).encode())
+                               json.dumps(self._beacon_json()).encode())
 
     async def _on_state_query(self, _payload: bytes, _key: str) -> bytes:
-        return json.dumps({"robot": self.node_id, "state": self.state.to_json(),
-                           "busy": self.resident is not None}).encode()
+        return json.dumps(self._beacon_json()).encode()
 
     def _on_beacon(self, _key: str, payload: bytes) -> None:
         try:
@@ -170,31 +255,148 @@ class Host:
             robot = str(d["robot"])
             if robot == self.node_id:
                 return  # our own state is set locally, never from an echo
-            self.board.update(robot, RobotState.from_json(d["state"]), bool(d["busy"]))
-        except (ValueError, KeyError, TypeError):
+            self.board.update(robot, RobotState.from_json(d["state"]), bool(d["busy"]),
+                              bool(d.get("accepting", True)))
+        except (ValueError, KeyError, TypeError, RecursionError):
             log.debug("ignoring malformed beacon %r", payload[:80])
 
-    def _on_cancel(self, _key: str, payload: bytes) -> None:
+    async def _fetch_control_state(self) -> None:
+        t = self.transport
+        answer = await t.ask(t.key("jdist", "control-state"), b"", timeout=1.0)
+        if answer.ok:
+            self._on_control_state("", answer.payload)
+
+    def _on_control_state(self, _key: str, payload: bytes) -> None:
+        """The distributor's standing orders: cancelled jobs, recalled and fenced agents."""
         try:
-            job = str(json.loads(payload)["job"])
-        except (ValueError, KeyError, TypeError):
+            d = json.loads(payload)
+            version = int(d["version"])
+            cancelled = {str(j) for j in d["cancelled"]}
+            recalled = {str(a) for a in d["recalled"]}
+            fenced = [(str(a), str(i), int(e)) for a, i, e in d["fenced"]]
+        except (ValueError, KeyError, TypeError, RecursionError):
+            log.debug("ignoring malformed control state")
             return
-        self._cancelled.add(job)
-        if self.is_robot and self.state.job == job and self.resident is None:
-            self.state = FREE  # booked for a job that will never come: free the robot
-            self._beacon()
+        if version <= self._control_version and self._control_version >= 0:
+            return
+        self._control_version = version
+        for job in cancelled - self._cancelled:
+            self._cancelled.add(job)
+            if self.is_robot and self.state.job == job and self.resident is None:
+                self.state = FREE  # booked for a job that will never come: free the robot
+                self._beacon()
+        self._recalled |= recalled
+        for aid, inc, epoch in fenced:
+            self._fence_agent(aid, inc, epoch)
+
+    def _fence_agent(self, aid: str, inc: str, epoch: int) -> None:
+        key = (aid, inc)
+        if epoch > self._fence.get(key, 0):
+            self._fence[key] = epoch
+        res = self.resident
+        if res is not None and res.id == aid and res.inc == inc and res.epoch < epoch:
+            self._resident_fenced = f"agent {aid} was re-issued with epoch {epoch}"
 
     def job_cancelled(self, job: str) -> bool:
         return job in self._cancelled
 
-    def _on_recall(self, _key: str, payload: bytes) -> None:
-        try:
-            self._recalled |= {str(a) for a in json.loads(payload)["agents"]}
-        except (ValueError, KeyError, TypeError):
-            pass
-
     def recalled(self, agent_id: str) -> bool:
         return agent_id in self._recalled
+
+    def fenced(self, agent: MobileAgent) -> bool:
+        return self._fence.get((agent.id, agent.inc), 0) > agent.epoch
+
+    def drop(self, agent: MobileAgent, reason: str) -> None:
+        self.events.emit("agent_dropped", agent=agent.id, job=agent.job, node=self.node_id,
+                         epoch=agent.epoch, reason=reason)
+
+    async def _on_control(self, payload: bytes, _key: str) -> bytes:
+        """Operator orders for this robot (forwarded by the distributor): answered once applied."""
+        try:
+            d = json.loads(payload)
+            op = str(d["op"])
+        except (ValueError, KeyError, TypeError, RecursionError):
+            raise AgentRejected("malformed control message") from None
+        if op == "drain":
+            self.draining = self.draining or "operator"
+            self._maybe_leave()
+            self._beacon()
+            applied = (f"{self.node_id} left the pool" if not self.in_pool else
+                       f"{self.node_id} leaves the pool after its job ({self.state.label()})")
+        elif op == "resume":
+            self.draining = None
+            self._join("operator")
+            self._beacon()
+            applied = f"{self.node_id} is in the pool"
+        elif op == "threshold":
+            mv = d.get("mv")
+            if isinstance(mv, bool) or not isinstance(mv, (int, float)) or not 0 <= mv <= 20000:
+                raise AgentRejected("threshold: mv must be a number from 0 to 20000")
+            self.battery_threshold_mv = float(mv)
+            applied = f"{self.node_id} battery threshold {mv:g} mV"
+        else:
+            raise AgentRejected(f"unknown robot order {op!r}")
+        return json.dumps({"applied": applied, "in_pool": self.in_pool,
+                           "state": self.state.label()}).encode()
+
+    # -- the lease: a robot moves only while the distributor hears it ---------------------------------
+    async def _renew_lease(self) -> bool:
+        t = self.transport
+        spec = self.site.migration
+        res = self.resident
+        payload = json.dumps({"robot": self.node_id, "state": self.state.to_json(),
+                              "resident": [res.id, res.inc, res.epoch] if res else None,
+                              "in_pool": self.in_pool}).encode()
+        sent = time.monotonic()
+        answer = await t.ask(t.key("jdist", "lease"), payload, timeout=min(spec.ack_timeout_s, spec.lease_s / 2))
+        if not answer.ok:
+            return False
+        try:
+            d = json.loads(answer.payload)
+        except ValueError:
+            return False
+        if d.get("lost"):
+            # The distributor gave up on this robot while it was cut off: whatever it held was
+            # re-issued. Drop it, forget the job it was booked for, and start again free.
+            if self.resident is not None:
+                self._resident_fenced = "the distributor declared this robot lost"
+            self._progress.clear()
+            if self.resident is None and not self.state.free:
+                self.state = FREE
+        if int(d.get("control_version", -1)) > self._control_version:
+            self._spawn(self._fetch_control_state())
+        self.lease_until = sent + spec.lease_s
+        return True
+
+    async def _lease_loop(self) -> None:
+        period = self.site.migration.lease_s / 4
+        while True:
+            await asyncio.sleep(period)
+            was_valid = time.monotonic() < self.lease_until
+            if await self._renew_lease() and not was_valid:
+                self._beacon()  # accepting again
+
+    async def lease_ok(self) -> None:
+        """Return at once while the lease holds; else stop the robot and hold until renewed."""
+        if self._resident_fenced:
+            raise Fenced(self._resident_fenced)
+        if time.monotonic() < self.lease_until:
+            return
+        held = time.time() - max(0.0, time.monotonic() - self.lease_until)
+        self._lease_held_since = held
+        self.events.emit("lease_expired", robot=self.node_id, ts=held,
+                         agent=self.resident.id if self.resident else None)
+        assert self.driver is not None
+        with contextlib.suppress(Exception):
+            await self.driver.stop()
+        while time.monotonic() >= self.lease_until:
+            if self._resident_fenced:
+                raise Fenced(self._resident_fenced)
+            await asyncio.sleep(0.05)
+        if self._resident_fenced:
+            raise Fenced(self._resident_fenced)
+        self._lease_held_since = None
+        self.events.emit("lease_renewed", robot=self.node_id)
 
     # -- the robot pool: joining, draining, battery --------------------------------------------------
     async def _fetch_db(self) -> None:
@@ -211,7 +413,7 @@ class Host:
             self._adopt(old)
 
     def _join(self, reason: str) -> None:
-        if self.in_pool:
+        if self.in_pool or self.closing:
             return
         if reason != "started":  # robots out of the pool missed mu_seq: catch up
             self._spawn(self._fetch_db())
@@ -234,21 +436,6 @@ class Host:
         learnt = FLOOR_MV + 1.25 * self.max_job_drain_mv if self.max_job_drain_mv else 0.0
         return max(self.battery_threshold_mv, learnt)
 
-    def _on_fleet(self, _key: str, payload: bytes) -> None:
-        try:
-            d = json.loads(payload)
-            robot, action = str(d["robot"]), str(d["action"])
-        except (ValueError, KeyError, TypeError):
-            return
-        if robot != self.node_id:
-            return
-        if action == "drain":
-            self.draining = "operator"
-            self._maybe_leave()
-        elif action == "resume":
-            self.draining = None
-            self._join("operator")
-
     def _battery_low(self) -> bool:
         mv = self.driver.battery_reading_mv() if self.driver else None
         if mv is None:
@@ -270,7 +457,7 @@ class Host:
             await asyncio.sleep(0.25)
             try:
                 mv = self._last_mv = float(await self.driver.battery_mv())
-            except TeopError:
+            except Exception:  # a flaky reading is retried; the task path reports real failures
                 continue
             if self.in_pool:
                 self._maybe_leave()
@@ -283,7 +470,7 @@ class Host:
     async def _on_inbox(self, payload: bytes, _key: str) -> bytes:
         try:
             raw = json.loads(payload)
-        except ValueError:
+        except (ValueError, RecursionError):
             raw = None
         if isinstance(raw, dict) and raw.get("type") == "sequence":
             return self._take_sequence_agent(raw)
@@ -291,16 +478,29 @@ class Host:
             agent = MobileAgent.from_bytes(payload, site=self.site.prefix)
             if agent.mode != ROAMING:
                 raise AgentRejected(f"agent {agent.id!r} is returning; it goes to the distributor")
+            if self.fenced(agent):
+                raise AgentRejected(f"agent {agent.id!r} epoch {agent.epoch} is stale "
+                                    f"(epoch {self._fence[(agent.id, agent.inc)]} seen)")
         except AgentRejected as exc:
             self.events.emit("agent_rejected", node=self.node_id, reason=str(exc))
             raise
-        key = agent.key
-        if agent.hop_seq <= self._last_hop.get(key, -1):
+        if not self._hops.fresh(agent.key, agent.hop_seq):
             return b"ack"  # the sender retried a hand-over we already took
-        self._last_hop[key] = agent.hop_seq
-        self._present[key] = agent
+        if self.closing:
+            # Nothing taken (the hop filter forgets nothing, a retry is refused the same way).
+            raise AgentRejected(f"node {self.node_id} is shutting down")
+        self._fence_agent(agent.id, agent.inc, agent.epoch)  # lower epochs are stale from now on
+        self._present[agent.key] = agent
         self._spawn(self._host_agent(agent))
         return b"ack"
+
+    async def _on_custody(self, _payload: bytes, _key: str) -> bytes:
+        """Which agents this node holds, and which it handed on lately (recovery audits)."""
+        now = time.monotonic()
+        present = [[a.id, a.inc, a.epoch, a is self.resident] for a in self._present.values()]
+        recent = [[aid, inc, ep, dst, round(now - t, 3)] for aid, inc, ep, dst, t in self._recent
+                  if now - t < 30.0]
+        return json.dumps({"node": self.node_id, "present": present, "recent": recent}).encode()
 
     def _take_sequence_agent(self, raw: dict[str, Any]) -> bytes:
         try:
@@ -308,11 +508,29 @@ class Host:
         except AgentRejected as exc:
             self.events.emit("agent_rejected", node=self.node_id, reason=str(exc))
             raise
-        if sa.hop_seq <= self._last_hop.get(sa.key, -1):
+        if not self._hops.fresh(sa.key, sa.hop_seq):
             return b"ack"
-        self._last_hop[sa.key] = sa.hop_seq
         self._spawn(self._run_sequence_agent(sa))
         return b"ack"
+
+    def _node_alive(self, node: str):
+        return lambda: node in self.peers
+
+    async def _to_distributor(self, key: str, payload: bytes, what: str) -> HandOver:
+        """Hand a message to the distributor, however long it is away (it restarts, never
+        moves): an unknown outcome is retried as is, an absent distributor waited for."""
+        delay = 0.05
+        warned = False
+        while True:
+            res = await hand_over(self.transport, self.transport.key("jdist", key), payload,
+                                  timeout=self.site.migration.ack_timeout_s)
+            if res.delivery is not Delivery.NO_RECEIVER:
+                return res
+            if not warned:
+                log.warning("%s waits on %s: the distributor is not reachable", what, self.node_id)
+                warned = True
+            await asyncio.sleep(delay)
+            delay = min(2.0, delay * 2)
 
     async def _run_sequence_agent(self, sa: SequenceAgent) -> None:
         """mu_seq on this node: rewrite the database, then head for the nearest robot left."""
@@ -340,27 +558,23 @@ class Host:
                                              sa.visits.get(n, -1)))
             sa.hop_seq += 1
             sa.hops += 1
-            try:
-                await self.transport.request(self.transport.key("node", dst, "inbox"), sa.to_bytes(),
-                                             timeout=self.site.migration.ack_timeout_s)
-            except MigrationError:
+            res = await hand_over(self.transport, self.transport.key("node", dst, "inbox"), sa.to_bytes(),
+                                  timeout=self.site.migration.ack_timeout_s, alive=self._node_alive(dst))
+            if res.delivery in (Delivery.REFUSED, Delivery.NO_RECEIVER):
                 sa.hops -= 1
                 tried.add(dst)
                 if dst in left:
                     sa.missed.append(dst)  # J_Dist sends it again; a host coming up fetches the db
                     sa.updated.append(dst)
                 continue
+            # Acked, or in doubt with a dead receiver: J_Dist's watchdog resends what is missing.
             self.events.emit("agent_hop", agent=sa.id, src=self.node_id, dst=dst)
             return
-        while True:  # every robot reached: end by reporting to J_Dist
-            sa.hop_seq += 1
-            try:
-                await self.transport.request(self.transport.key("jdist", "inbox"), sa.to_bytes(),
-                                             timeout=self.site.migration.ack_timeout_s)
-                self.events.emit("agent_hop", agent=sa.id, src=self.node_id, dst=DISTRIBUTOR)
-                return
-            except MigrationError:
-                await asyncio.sleep(0.2)
+        # every robot reached: end by reporting to J_Dist
+        sa.hop_seq += 1
+        res = await self._to_distributor("inbox", sa.to_bytes(), f"mu_seq {sa.id}")
+        if res.ok:
+            self.events.emit("agent_hop", agent=sa.id, src=self.node_id, dst=DISTRIBUTOR)
 
     async def _host_agent(self, agent: MobileAgent) -> None:
         try:
@@ -376,21 +590,37 @@ class Host:
         table = self.site.hops
         return lambda n: min((table.get(n, {}).get(t, 10**6) for t in nodes), default=10**6)
 
-    def try_book(self, agent: MobileAgent) -> bool:
+    async def try_book(self, agent: MobileAgent) -> bool:
         if not self.is_robot or self.resident is not None or self.state != agent.serves:
             return False
         if agent.serves.free:
             self._maybe_leave()  # a low battery is noticed before a new job, not during it
-            if not self.in_pool or self.draining:
-                return False  # a robot leaving the pool takes no new job
-        self.resident = agent
+            if not self.accepting:
+                return False  # a robot leaving the pool (or cut off) takes no new job
+        elif time.monotonic() >= self.lease_until:
+            return False  # cut off from the distributor: no new task until the lease is back
+        self.resident = agent  # reserved now: no other agent books the robot while we ask
+        self._resident_fenced = None
+        t = self.transport
+        claim = json.dumps({"robot": self.node_id, "agent": [agent.id, agent.inc, agent.epoch],
+                            "job": agent.job, "seq": agent.seq}).encode()
+        answer = await t.ask(t.key("jdist", "claim"), claim, timeout=self.site.migration.ack_timeout_s)
+        verdict: dict[str, Any] = {}
+        if answer.ok:
+            with contextlib.suppress(ValueError):
+                verdict = json.loads(answer.payload)
+        if not verdict.get("ok"):
+            self.resident = None
+            if verdict.get("stale"):  # re-issued meanwhile: this copy must go
+                self._fence_agent(agent.id, agent.inc, agent.epoch + 1)
+            elif answer.outcome is not Outcome.ACKED:
+                await asyncio.sleep(self.policy.spec.backoff_max_s)  # distributor away: no spin
+            return False
         self._beacon()
         return True
 
     async def commence_execution(self, agent: MobileAgent) -> dict[str, Any]:
-        assert self.driver is not None and self.resident is agent
-        if agent.serves.free:
-            self._job_start_mv = float(await self.driver.battery_mv())
+        assert self.robot is not None and self.resident is agent
         params = self.node.robot.options if self.node.robot else {}
 
         async def release(resources: list[str]) -> None:
@@ -398,11 +628,21 @@ class Host:
 
         for i, task in enumerate(agent.tasks):
             fields = dict(robot=self.node_id, job=agent.job, task=task.task, agent=agent.id,
-                          resources=list(task.resources), seq=agent.seq)
+                          resources=list(task.resources), seq=agent.seq, epoch=agent.epoch)
+            if agent.rerun:
+                fields["rerun"] = True
             self.events.emit("task_start", **fields, **self._robot_clock())
             try:
-                result = await run_program(task.program, self.driver, duration_s=task.duration_s,
+                if i == 0 and agent.serves.free:
+                    self._job_start_mv = float(await self.robot.battery_mv())
+                result = await run_program(task.program, self.robot, duration_s=task.duration_s,
                                            time_scale=self.time_scale, params=params, release=release)
+            except Fenced as exc:
+                # Stopped since its lease ran out; the task ends where the robot stopped.
+                held = self._lease_held_since or time.time()
+                self.events.emit("task_end", **fields, ok=False, reason=f"fenced: {exc}", fenced=True, ts=held)
+                return {"ok": False, "fenced": True, "robot": self.node_id, "task": task.task,
+                        "reason": f"fenced: {exc}"}
             except TeopError as exc:
                 self.events.emit("task_end", **fields, ok=False, reason=str(exc), **self._robot_clock())
                 return {"ok": False, "robot": self.node_id, "task": task.task, "reason": str(exc)}
@@ -422,19 +662,11 @@ class Host:
 
     async def _release(self, agent: MobileAgent, resources: list[str]) -> None:
         """Relinquish hand-off resources mid-task; the robot waits until J_Dist has them."""
-        payload = json.dumps({"agent": agent.id, "epoch": agent.epoch, "robot": self.node_id,
-                              "resources": resources}).encode()
-        delay = 0.05
-        while True:
-            try:
-                await self.transport.request(self.transport.key("jdist", "release"), payload,
-                                             timeout=self.site.migration.ack_timeout_s)
-                return
-            except MigrationError as exc:
-                if "refused" in exc.reason:
-                    raise DriverError(self.node_id, f"release of {resources} refused: {exc.reason}") from None
-                await asyncio.sleep(delay)
-                delay = min(2.0, delay * 2)
+        payload = json.dumps({"agent": agent.id, "epoch": agent.epoch, "inc": agent.inc,
+                              "robot": self.node_id, "resources": resources}).encode()
+        res = await self._to_distributor("release", payload, f"release of {resources}")
+        if res.delivery is Delivery.REFUSED:
+            raise DriverError(self.node_id, f"release of {resources} refused: {res.reason}")
 
     def update_state(self, agent: MobileAgent, outcome: dict[str, Any]) -> None:
         """S_{x+1}: the successor this node's state transition database names."""
@@ -464,6 +696,7 @@ class Host:
                     self.max_job_drain_mv = max(self.max_job_drain_mv, self._job_start_mv - mv)
                 self._job_start_mv = None
         self.resident = None
+        self._resident_fenced = None
         self._beacon()
         self._maybe_leave()
 
@@ -500,53 +733,41 @@ class Host:
     async def _report_free(self, job: str, seq: int, prog: dict[str, Any]) -> None:
         payload = json.dumps({"job": job, "seq": seq, "robot": self.node_id, "now": list(prog["now"]),
                               "stdb_version": self.stdb.version}).encode()
-        for _ in range(20):
-            try:
-                await self.transport.request(self.transport.key("jdist", "freed"), payload,
-                                             timeout=self.site.migration.ack_timeout_s)
-                return
-            except MigrationError:
-                await asyncio.sleep(0.2)
+        res = await self._to_distributor("freed", payload, f"report that {self.node_id} is free")
+        if not res.ok:
+            self.events.emit("host_error", node=self.node_id,
+                             reason=f"the distributor refused the report that {job}.{seq} needs no more of "
+                                    f"{self.node_id}: {res.reason}")
 
     async def migrate(self, agent: MobileAgent, dst: str) -> bool:
         agent.hop_seq += 1
         agent.hops += 1
-        payload = agent.to_bytes()
-        for attempt in range(2):
-            try:
-                await self.transport.request(self.transport.key("node", dst, "inbox"), payload,
-                                             timeout=self.site.migration.ack_timeout_s)
-                break
-            except MigrationError as exc:
-                # No answer in time: the receiver may have taken it. The same copy (same hop
-                # number) goes to the same receiver once more, which acks a duplicate without
-                # running it; only then another neighbour is tried.
-                if exc.reason == "no answer" and attempt == 0:
-                    continue
-                agent.hops -= 1
-                log.debug("hop %s -> %s failed: %s", self.node_id, dst, exc.reason)
-                return False
-        self.events.emit("agent_hop", agent=agent.id, src=self.node_id, dst=dst)
-        return True
+        res = await hand_over(self.transport, self.transport.key("node", dst, "inbox"), agent.to_bytes(),
+                              timeout=self.site.migration.ack_timeout_s, alive=self._node_alive(dst))
+        if res.delivery is Delivery.ACKED:
+            self._recent.append((agent.id, agent.inc, agent.epoch, dst, time.monotonic()))
+            self.events.emit("agent_hop", agent=agent.id, src=self.node_id, dst=dst)
+            return True
+        if res.delivery is Delivery.IN_DOUBT:
+            # The receiver died with the outcome unknown: it may hold a copy. Ours must not go
+            # elsewhere; the distributor decides after the node's lease (re-issue, epoch + 1).
+            self._recent.append((agent.id, agent.inc, agent.epoch, dst, time.monotonic()))
+            self.events.emit("agent_in_doubt", agent=agent.id, job=agent.job, src=self.node_id, dst=dst,
+                             epoch=agent.epoch, reason=res.reason)
+            payload = json.dumps({"agent": [agent.id, agent.inc, agent.epoch], "node": dst,
+                                  "reporter": self.node_id}).encode()
+            self._spawn(self._to_distributor("doubt", payload, f"doubt about {agent.id}"))
+            return True
+        agent.hops -= 1
+        log.debug("hop %s -> %s: %s (%s)", self.node_id, dst, res.delivery.value, res.reason)
+        return False
 
     async def return_home(self, agent: MobileAgent) -> None:
-        delay = 0.05
-        while True:
-            agent.hop_seq += 1
-            agent.hops += 1
-            try:
-                await self.transport.request(self.transport.key("jdist", "inbox"), agent.to_bytes(),
-                                             timeout=self.site.migration.ack_timeout_s)
-            except MigrationError as exc:
-                agent.hops -= 1
-                if "refused" in exc.reason:
-                    # The distributor will never take it (e.g. stale epoch): drop it loudly.
-                    self.events.emit("agent_rejected", node=DISTRIBUTOR, reason=exc.reason)
-                    return
-                log.warning("agent %s waits on %s: distributor unreachable (%s)",
-                            agent.id, self.node_id, exc.reason)
-                await asyncio.sleep(delay)
-                delay = min(2.0, delay * 2)
-                continue
-            self.events.emit("agent_hop", agent=agent.id, src=self.node_id, dst=DISTRIBUTOR)
+        agent.hop_seq += 1
+        agent.hops += 1
+        res = await self._to_distributor("inbox", agent.to_bytes(), f"agent {agent.id}")
+        if res.delivery is Delivery.REFUSED:
+            # The distributor will never take it (e.g. stale epoch): drop it loudly.
+            self.events.emit("agent_rejected", node=DISTRIBUTOR, agent=agent.id, reason=res.reason)
             return
+        self.events.emit("agent_hop", agent=agent.id, src=self.node_id, dst=DISTRIBUTOR)

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import os
 import resource
 import signal
@@ -112,16 +111,40 @@ async def stop_hosts(hosts: Sequence[tuple[Host, Transport]]) -> None:
 
 async def serve_hosts(site: Site, node_ids: Sequence[str], connect: Sequence[str], *,
                       time_scale: float) -> None:
-    """``teop host``: run these nodes' hosts until a shutdown message or a signal."""
+    """``teop host``: run these nodes' hosts until a signal.
+
+    The first SIGINT/SIGTERM drains: robots finish the job they are booked for and every
+    agent here moves on before the host leaves; a second one stops at once."""
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
+    signals = 0
+
+    def on_signal() -> None:
+        nonlocal signals
+        signals += 1
+        stop.set()
+        if signals > 1:
+            for h, _ in hosts:
+                for task in list(h._tasks):
+                    task.cancel()
+            drain.cancel()
+
     for sig in (signal.SIGINT, signal.SIGTERM):
         with contextlib.suppress(NotImplementedError, RuntimeError):
-            loop.add_signal_handler(sig, stop.set)
+            loop.add_signal_handler(sig, on_signal)
     hosts = await start_hosts(site, node_ids, connect, time_scale=time_scale)
+    robots = [h.node_id for h, _ in hosts if h.is_robot]
+    print(f"teop host: hosting {', '.join(h.node_id for h, _ in hosts)} of site {site.prefix} "
+          f"({len(robots)} robots) via {', '.join(connect)}; Ctrl-C drains, twice stops",
+          file=sys.stderr, flush=True)
+    drain: asyncio.Future = loop.create_future()
     try:
-        hosts[0][1].subscribe(hosts[0][1].key("control", "shutdown"), lambda _k, _p: stop.set())
         await stop.wait()
+        print("teop host: draining (finishing booked jobs, handing agents on); Ctrl-C again to stop now",
+              file=sys.stderr, flush=True)
+        drain = asyncio.ensure_future(asyncio.gather(*(h.shutdown() for h, _ in hosts)))
+        with contextlib.suppress(asyncio.CancelledError):
+            await drain
     finally:
         await stop_hosts(hosts)
 
@@ -269,9 +292,9 @@ class SiteRun:
 
     async def close(self) -> None:
         self.worker_peak_mb = [_vm_hwm_mb(w.pid) for w in self._workers if w.poll() is None]
-        if self._transports:
-            with contextlib.suppress(TeopError):
-                self._transports[0].publish(self._transports[0].key("control", "shutdown"), b"{}")
+        for w in self._workers:
+            if w.poll() is None:
+                w.send_signal(signal.SIGTERM)  # a worker drains: its robots are free by now
         if self.distributor:
             await self.distributor.stop()
         await stop_hosts(self._hosts)
@@ -420,9 +443,8 @@ class Script:
         if step.action == "edit":
             dist.edit(*(Edit.from_json(s.args) for s in steps))
         elif step.action in ("drain", "resume"):
-            t = dist.transport
-            t.publish(t.key("control", "fleet"),
-                      json.dumps({"robot": step.args["robot"], "action": step.action}).encode())
+            reply = await dist.order({"op": step.action, "robot": step.args["robot"]})
+            self.run.log.note("script_applied", action=step.action, applied=reply.get("applied"))
         elif step.action == "start":
             await self.run.start_host(step.args["robot"])
 

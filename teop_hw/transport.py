@@ -12,11 +12,13 @@ network never mix::
     <prefix>/control/...         shutdown, job cancellation
     <prefix>/alive/node/<id>     liveliness token of every running host
 
-Hand-over is a query with acknowledgement: the sender keeps the agent until the receiver
-replies "ack" (after it has taken the agent over); an error reply or no answer raises
-:class:`MigrationError` and the sender picks another neighbour. A key with no queryable
-(a host that is gone) is finalised by Zenoh at once, so a dead neighbour costs well under a
-millisecond, not a timeout.
+Every query ends in one typed :class:`Answer` (:meth:`Transport.ask`): ``ACKED`` (the
+receiver replied), ``REFUSED`` (the receiver's handler said no, with a reason),
+``NO_RECEIVER`` (no queryable matched: nobody took anything) or ``UNKNOWN`` (a timeout,
+or the receiver vanished mid-query: it may or may not have acted). A refusal from a
+handler is marked on the wire (``teop:`` prefix) so a Zenoh timeout, which also comes as
+an error reply, is never read as one. What to do with an unknown outcome is
+:mod:`teop_hw.migration`'s business.
 
 Callbacks arrive on Zenoh's threads; they are handed to the asyncio loop and never block.
 Zenoh errors are translated into :class:`TransportError` here.
@@ -25,8 +27,10 @@ Zenoh errors are translated into :class:`TransportError` here.
 from __future__ import annotations
 
 import asyncio
+import enum
 import json
 import logging
+from dataclasses import dataclass
 from typing import Any, Awaitable, Callable, Sequence
 
 import zenoh
@@ -38,6 +42,32 @@ log = logging.getLogger(__name__)
 LEASE_MS = 3000  # a crashed host's liveliness token vanishes within ~3 s (default is 10 s)
 
 ReplyHandler = Callable[[bytes, str], Awaitable[bytes]]
+
+REFUSAL = "teop:"  # marks an error reply written by a handler (a real refusal)
+
+
+class Outcome(enum.Enum):
+    """How one query ended, as far as the asker can know."""
+
+    ACKED = "acked"
+    """The receiver answered; ``Answer.payload`` is its reply."""
+    REFUSED = "refused"
+    """The receiver's handler refused; ``Answer.reason`` says why. It did not act."""
+    NO_RECEIVER = "no receiver"
+    """No queryable matched the key: nobody received the query."""
+    UNKNOWN = "unknown"
+    """No reply in time, or the receiver vanished mid-query: it may have acted."""
+
+
+@dataclass(frozen=True)
+class Answer:
+    outcome: Outcome
+    payload: bytes = b""
+    reason: str = ""
+
+    @property
+    def ok(self) -> bool:
+        return self.outcome is Outcome.ACKED
 
 
 def zenoh_config(*, mode: str, connect: Sequence[str] = (), listen: Sequence[str] = ()) -> zenoh.Config:
@@ -119,10 +149,12 @@ class Transport:
                     reply = await handler(payload, asked)
                     query.reply(asked, reply)
                 except (AgentRejected, TransportError, ValueError) as exc:
-                    query.reply_err(str(exc))
+                    query.reply_err(REFUSAL + str(exc))
+                except RecursionError:
+                    query.reply_err(REFUSAL + "message nested too deeply")
                 except Exception as exc:  # a bug must not hang the querier
                     log.exception("handler for %s failed", key)
-                    query.reply_err(f"internal error: {type(exc).__name__}")
+                    query.reply_err(f"{REFUSAL}internal error: {type(exc).__name__}")
             except zenoh.ZError as exc:
                 log.debug("reply on %s failed: %s", key, exc)
             finally:
@@ -139,37 +171,75 @@ class Transport:
         except zenoh.ZError as exc:
             raise TransportError(f"cannot serve {key}: {exc}") from exc
 
-    async def request(self, key: str, payload: bytes, *, timeout: float) -> bytes:
-        """One query, first reply wins. Raises MigrationError on refusal or no answer."""
+    async def ask(self, key: str, payload: bytes, *, timeout: float) -> Answer:
+        """One query, first reply wins, its outcome typed (see :class:`Outcome`)."""
+        if self._closed:
+            return Answer(Outcome.UNKNOWN, reason="transport closed")
         fut: asyncio.Future = self._loop.create_future()
 
-        def settle(value: Any) -> None:
+        def settle(value: Answer) -> None:
             if not fut.done():
                 fut.set_result(value)
 
         def on_reply(reply: zenoh.Reply) -> None:
             if reply.ok is not None:
-                self._post(settle, ("ok", reply.ok.payload.to_bytes()))
-            else:
-                self._post(settle, ("err", reply.err.payload.to_string()))
+                self._post(settle, Answer(Outcome.ACKED, reply.ok.payload.to_bytes()))
+                return
+            text = reply.err.payload.to_string()
+            if text.startswith(REFUSAL):
+                self._post(settle, Answer(Outcome.REFUSED, reason=text[len(REFUSAL):]))
+            else:  # Zenoh's own error reply, e.g. "Timeout": the receiver may have acted
+                self._post(settle, Answer(Outcome.UNKNOWN, reason=text.split(" at /")[0] or "error"))
 
         def on_done() -> None:
-            self._post(settle, ("none", ""))
+            # A reply (posted before this) settles first; else no queryable answered.
+            self._post(settle, Answer(Outcome.NO_RECEIVER, reason="no one answers"))
 
         try:
-            self._session.get(key, zenoh.handlers.Callback(on_reply, on_done), payload=payload,
-                              timeout=timeout, target=zenoh.QueryTarget.BEST_MATCHING)
+            # indirect=False: the callbacks only post to the loop, no Python thread per query
+            self._session.get(key, zenoh.handlers.Callback(on_reply, on_done, indirect=False),
+                              payload=payload, timeout=timeout, target=zenoh.QueryTarget.BEST_MATCHING)
         except zenoh.ZError as exc:
-            raise MigrationError(key, f"query failed: {exc}") from exc
+            return Answer(Outcome.UNKNOWN, reason=f"query failed: {str(exc).split(' at /')[0]}")
         try:
-            status, value = await asyncio.wait_for(fut, timeout + 1.0)
+            return await asyncio.wait_for(fut, timeout + 1.0)
         except asyncio.TimeoutError:
-            raise MigrationError(key, "no answer") from None
-        if status == "ok":
-            return value
-        if status == "err":
-            raise MigrationError(key, f"refused: {value}")
-        raise MigrationError(key, "no one answers")
+            return Answer(Outcome.UNKNOWN, reason="no answer")
+
+    async def request(self, key: str, payload: bytes, *, timeout: float) -> bytes:
+        """One query; its reply, or MigrationError naming the outcome (refused, no answer)."""
+        answer = await self.ask(key, payload, timeout=timeout)
+        if answer.ok:
+            return answer.payload
+        if answer.outcome is Outcome.REFUSED:
+            raise MigrationError(key, f"refused: {answer.reason}")
+        if answer.outcome is Outcome.NO_RECEIVER:
+            raise MigrationError(key, "no one answers")
+        raise MigrationError(key, f"no answer ({answer.reason})")
+
+    async def alive(self, key_expr: str, *, timeout: float = 1.0) -> list[str]:
+        """Keys of the liveliness tokens matching ``key_expr`` that exist right now."""
+        fut: asyncio.Future = self._loop.create_future()
+        keys: list[str] = []
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            if reply.ok is not None:
+                self._post(keys.append, str(reply.ok.key_expr))
+
+        def on_done() -> None:
+            self._post(lambda: fut.done() or fut.set_result(None))
+
+        try:
+            self._session.liveliness().get(key_expr, zenoh.handlers.Callback(on_reply, on_done),
+                                           timeout=timeout)
+        except zenoh.ZError as exc:
+            raise TransportError(f"liveliness query {key_expr} failed: {exc}") from exc
+        try:
+            await asyncio.wait_for(fut, timeout + 1.0)
+        except asyncio.TimeoutError:
+            pass
+        await asyncio.sleep(0)
+        return keys
 
     async def gather(self, key_expr: str, payload: bytes = b"", *, timeout: float = 2.0) -> list[tuple[str, bytes]]:
         """A query to every matching queryable; all OK replies as (key, payload)."""

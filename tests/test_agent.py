@@ -38,10 +38,11 @@ def test_backoff_is_free_in_the_first_round_then_doubles_to_a_cap():
     agent = _agent()
     agent.visits = {n: i for i, n in enumerate("ABCD")}
     dwell = []
-    for misses in (0, 3, 4, 8, 12, 16, 40):
+    # run_agent counts a miss before it asks: the first miss is misses == 1
+    for misses in (1, 4, 5, 8, 9, 13, 17, 40):
         agent.misses = misses
         dwell.append(policy.dwell_s(agent))
-    assert dwell == [0.0, 0.0, 0.01, 0.02, 0.04, 0.05, 0.05]
+    assert dwell == [0.0, 0.0, 0.01, 0.01, 0.02, 0.04, 0.05, 0.05]
 
 
 def test_payload_round_trip_and_rejections():
@@ -64,11 +65,15 @@ async def test_a_robot_bound_to_one_job_is_never_served_by_another_jobs_agent():
     async with SiteRun(site, events_path=None) as run:
         host = run.host("R1")
         host.state = RobotState("J2", 0, "T2")  # did T1 of J2: waits for T2 *of J2*
-        assert not host.try_book(_agent(job="J1", serves=RobotState("J1", 0, "T2")))
-        assert not host.try_book(_agent(job="J2", serves=FREE))
-        assert host.try_book(_agent(job="J2", serves=RobotState("J2", 0, "T2")))
+        assert not await host.try_book(_agent(job="J1", serves=RobotState("J1", 0, "T2")))
+        assert not await host.try_book(_agent(job="J2", serves=FREE))
+        # The state matches, but the distributor never released this agent: the robot's
+        # claim before the task is refused, so a forged or stale agent never starts a task.
+        assert not await host.try_book(_agent(job="J2", serves=RobotState("J2", 0, "T2")))
+        assert host.resident is None
         # and while one agent is resident, no other can book the robot
-        assert not host.try_book(_agent(job="J2", serves=RobotState("J2", 0, "T2")))
+        host.resident = _agent(job="J2", serves=RobotState("J2", 0, "T2"))
+        assert not await host.try_book(_agent(job="J2", serves=RobotState("J2", 0, "T2")))
 
 
 async def test_forged_agent_is_refused_over_zenoh_and_logged():

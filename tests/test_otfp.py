@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import json
 
 import pytest
 
@@ -171,7 +172,10 @@ async def test_an_operator_drain_takes_the_robot_out_after_its_job():
         start = await _wait(run, "task_start", task="T1")
         robot = start["robot"]
         t = run.distributor.transport
-        t.publish(t.key("control", "fleet"), b'{"robot": "%s", "action": "drain"}' % robot.encode())
+        # over the acknowledged control plane, as `teop fleet drain` sends it
+        reply = json.loads(await t.request(t.key("jdist", "control"),
+                                           json.dumps({"op": "drain", "robot": robot}).encode(), timeout=5.0))
+        assert reply["applied"].startswith(f"{robot} leaves the pool after its job")
         left = await _wait(run, "robot_left", robot=robot)
         records = await _finish(run, ["J1", "J2", "J3", "J4"])
         assert run.distributor.pool == {"R1", "R2"} - {robot}

@@ -1,0 +1,209 @@
+"""The processes a lab runs on its PCs: ``teop jdist`` and the clients that talk to it
+(``teop submit``, ``teop fleet``, ``teop cancel``). Each waits with a bound and says what
+was applied, never just "sent"."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+from .errors import ConfigError, RunError, TeopError
+from .migration import Delivery, hand_over
+from .model import Site
+from .transport import Transport
+
+GRACE_S = 3.0  # after start, how long hosts get to come up before unhosted nodes are named
+
+
+def _say(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
+
+
+def _stop_on_signals(stop: asyncio.Event) -> None:
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(sig, stop.set)
+
+
+async def run_jdist(site: Site, *, listen: Sequence[str], connect: Sequence[str], events: Path | None,
+                    state: Path | None, submit_site_jobs: bool) -> int:
+    """``teop jdist``: the distributor until SIGINT/SIGTERM, every job accounted for."""
+    from .distributor import JobDistributor
+    from .events import EventLog
+    from .state_store import StateStore
+
+    if not listen and not connect:
+        raise ConfigError("<command line>", "--listen/--connect", "give at least one endpoint")
+    store = StateStore(state) if state else None
+    mode = "router" if listen else "client"
+    transport = await Transport.open(site.prefix, mode=mode, listen=listen, connect=connect)
+    stop = asyncio.Event()
+    _stop_on_signals(stop)
+    log = EventLog(transport, events) if events else None
+    dist = JobDistributor(site, transport)
+    try:
+        if store is not None and store.load(dist):
+            running = dist.unfinished()
+            _say(f"jdist: restored {len(dist._jobs)} jobs ({len(running)} running) from {state}")
+        dist.store = store
+        if log:
+            log.start()
+        await dist.start()
+        where = ", ".join(list(listen) + list(connect))
+        _say(f"jdist for {site.name} ({site.prefix}) up on {where}; Ctrl-C to stop")
+        asyncio.ensure_future(_report_hosting(site, dist, stop))
+        if submit_site_jobs and not dist._jobs:
+            want = {n.id for n in site.robot_nodes}
+            while not want <= dist.pool and not stop.is_set():
+                await asyncio.sleep(0.1)
+            dist.submit(site.jobs)
+        await stop.wait()
+        running = dist.unfinished()
+        if store is not None:
+            dist.events.emit("distributor_stopped", running=running, kept=True,
+                             reason=f"stopped; {len(running)} running jobs kept in {state}")
+            dist.persist()
+            _say(f"jdist: stopped; {len(running)} running jobs kept in {state} for the next start")
+        else:
+            for job in running:
+                dist.fail_job(job, "the distributor was stopped (run it with --state to keep jobs)")
+            _say(f"jdist: stopped; {len(running)} running jobs failed"
+                 + (f": {', '.join(running)}" if running else ""))
+        await asyncio.sleep(0.2)  # let the last records reach the log
+    finally:
+        await dist.stop()
+        if log:
+            with contextlib.suppress(Exception):
+                await log.settle(quiet_s=0.1, max_s=1.0)
+            log.close()
+        await transport.close()
+        if store is not None:
+            store.close()
+    return 0
+
+
+async def _report_hosting(site: Site, dist: Any, stop: asyncio.Event) -> None:
+    """Say once which nodes are hosted after a grace period, then every change."""
+    await asyncio.sleep(GRACE_S)
+    if stop.is_set():
+        return
+    up = dist.nodes.names() & set(site.nodes)
+    missing = sorted(set(site.nodes) - up)
+    _say(f"jdist: {len(up)} of {len(site.nodes)} nodes hosted"
+         + (f"; nobody hosts {', '.join(missing[:20])}{' ...' if len(missing) > 20 else ''}"
+            " (start `teop host SITE --node ID --connect ...` for them)" if missing else ""))
+
+
+async def _ask_jdist(transport: Transport, site: Site, what: str, payload: dict[str, Any],
+                     timeout_s: float) -> bytes:
+    res = await hand_over(transport, transport.key("jdist", what), json.dumps(payload).encode(),
+                          timeout=min(5.0, timeout_s), give_up_s=timeout_s)
+    if res.ok:
+        return res.reply
+    if res.delivery is Delivery.REFUSED:
+        raise TeopError(f"{site.prefix}: {res.reason}")
+    if res.delivery is Delivery.NO_RECEIVER:
+        raise RunError(f"no Job Distributor answers on site {site.prefix} "
+                       "(is `teop jdist` running, and does --connect reach it?)")
+    raise RunError(f"the Job Distributor of {site.prefix} did not answer in {timeout_s:g} s")
+
+
+async def submit(site: Site, jobs_path: Path, *, connect: Sequence[str], wait: bool,
+                 timeout_s: float | None) -> int:
+    """``teop submit``: send a jobs file; with ``wait``, follow the jobs to their end."""
+    from .config import read_toml
+
+    tables = read_toml(jobs_path).get("jobs", [])
+    transport = await Transport.open(site.prefix, connect=connect)
+    try:
+        seen: list[dict[str, Any]] = []
+        if wait:
+            transport.subscribe(transport.key("events", "**"),
+                                lambda _k, p: seen.append(_record(p)))
+        await asyncio.sleep(0.2)  # the session reaches the router before the first query
+        reply = await _ask_jdist(transport, site, "submit", {"source": str(jobs_path), "jobs": tables}, 10.0)
+        accepted = json.loads(reply)["accepted"]
+        print(f"accepted: {', '.join(accepted)}", flush=True)
+        if not wait:
+            return 0
+        return await _follow(transport, site, accepted, seen, timeout_s)
+    finally:
+        await transport.close()
+
+
+def _record(payload: bytes) -> dict[str, Any]:
+    try:
+        rec = json.loads(payload)
+        return rec if isinstance(rec, dict) else {}
+    except (ValueError, RecursionError):
+        return {}
+
+
+async def _follow(transport: Transport, site: Site, jobs: list[str], seen: list[dict[str, Any]],
+                  timeout_s: float | None) -> int:
+    """Print faults and job ends as they come; the distributor's status settles the rest."""
+    left = set(jobs)
+    failed: dict[str, str] = {}
+    start = time.monotonic()
+    last_poll = 0.0
+    shown = 0
+    while left:
+        for rec in seen[shown:]:
+            kind = rec.get("kind")
+            if kind == "job_done" and rec.get("job") in left:
+                left.discard(rec["job"])
+                print(f"job {rec['job']} done", flush=True)
+            elif kind == "job_failed" and rec.get("job") in left:
+                left.discard(rec["job"])
+                failed[rec["job"]] = str(rec.get("reason"))
+                print(f"job {rec['job']} failed: {rec.get('reason')}", flush=True)
+            elif kind in ("robot_lost", "node_down", "agent_fenced", "robot_left"):
+                detail = rec.get("reason") or ""
+                what = rec.get("robot") or rec.get("node") or rec.get("agent")
+                print(f"{kind.replace('_', ' ')}: {what}{f' ({detail})' if detail else ''}", flush=True)
+        shown = len(seen)
+        now = time.monotonic()
+        if timeout_s is not None and now - start > timeout_s:
+            print(f"timed out after {timeout_s:g} s; still running: {', '.join(sorted(left))}", flush=True)
+            return 1
+        if now - last_poll > 2.0:  # records can be missed; the distributor's book cannot
+            last_poll = now
+            with contextlib.suppress(TeopError):
+                status = json.loads(await _ask_jdist(transport, site, "status", {}, 5.0))
+                for job in list(left):
+                    verdict = status.get("jobs", {}).get(job)
+                    if verdict == "done":
+                        left.discard(job)
+                        print(f"job {job} done", flush=True)
+                    elif verdict == "failed":
+                        left.discard(job)
+                        failed[job] = status.get("reasons", {}).get(job, "failed")
+                        print(f"job {job} failed: {failed[job]}", flush=True)
+        await asyncio.sleep(0.05)
+    if failed:
+        print(f"{len(failed)} of {len(jobs)} jobs failed", flush=True)
+        return 1
+    print(f"all {len(jobs)} jobs done", flush=True)
+    return 0
+
+
+async def control(site: Site, order: dict[str, Any], *, connect: Sequence[str], timeout_s: float = 10.0) -> int:
+    """``teop fleet`` / ``teop cancel``: one order, printed as the distributor applied it."""
+    transport = await Transport.open(site.prefix, connect=connect)
+    try:
+        await asyncio.sleep(0.2)
+        reply = json.loads(await _ask_jdist(transport, site, "control", order, timeout_s))
+    finally:
+        await transport.close()
+    print(reply.get("applied", "applied"), flush=True)
+    return 0
+
+
+__all__ = ["control", "run_jdist", "submit"]

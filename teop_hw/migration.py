@@ -1,0 +1,150 @@
+"""The one hand-over: how an agent (or any message that must not be lost or doubled) goes
+from one node to another. Hosts, the distributor and mu_seq all send through :func:`hand_over`.
+
+The sender keeps the agent until the receiver acknowledged it. A timeout is *not* a
+refusal: after an unknown outcome the very same payload (same agent, epoch and hop id) goes
+to the very same receiver again, until the outcome is known or the receiver is declared
+dead (its liveliness token is gone). The receiver is idempotent on (agent, epoch, hop id),
+so a retry of a hand-over it already took is acknowledged without running the agent twice.
+Only an outcome that proves nobody took the agent (``NO_RECEIVER`` before any unknown
+outcome, or ``REFUSED``) lets the sender try another neighbour. A receiver that died with
+the outcome unknown leaves the agent *in doubt*: the sender drops its copy and the
+distributor decides, after the dead node's lease and a safety delay, whether to re-issue it
+with a higher epoch (see :mod:`teop_hw.distributor`).
+
+:class:`Liveness` is the sender's view of which nodes are up, from their liveliness tokens.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import enum
+import logging
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import Callable
+
+from .transport import Outcome, Transport
+
+log = logging.getLogger(__name__)
+
+
+class Delivery(enum.Enum):
+    """The end of one hand-over, as the sender knows it."""
+
+    ACKED = "acked"
+    """The receiver owns it now."""
+    REFUSED = "refused"
+    """The receiver said no (with a reason); the sender still owns it."""
+    NO_RECEIVER = "no receiver"
+    """Nobody is there (no queryable, or its liveliness token is absent); the sender owns it."""
+    IN_DOUBT = "in doubt"
+    """The receiver died while the outcome was unknown: it may own a copy."""
+
+
+@dataclass(frozen=True)
+class HandOver:
+    delivery: Delivery
+    reply: bytes = b""
+    reason: str = ""
+    attempts: int = 1
+
+    @property
+    def ok(self) -> bool:
+        return self.delivery is Delivery.ACKED
+
+
+async def hand_over(transport: Transport, key: str, payload: bytes, *, timeout: float,
+                    alive: Callable[[], bool] | None = None, give_up_s: float | None = None,
+                    retry_s: float = 0.05, retry_max_s: float = 1.0) -> HandOver:
+    """Deliver ``payload`` to the queryable on ``key``, retrying only the same receiver.
+
+    ``alive`` says whether the receiver is still up (its liveliness token); without it the
+    sender retries an unknown outcome until ``give_up_s`` (forever when None), which is
+    right for the distributor, which restarts but never moves."""
+    if alive is not None and not alive():
+        return HandOver(Delivery.NO_RECEIVER, reason="not alive")
+    doubt = False
+    attempts = 0
+    delay = retry_s
+    started = time.monotonic()
+    while True:
+        attempts += 1
+        answer = await transport.ask(key, payload, timeout=timeout)
+        if answer.outcome is Outcome.ACKED:
+            return HandOver(Delivery.ACKED, answer.payload, attempts=attempts)
+        if answer.outcome is Outcome.REFUSED:
+            return HandOver(Delivery.REFUSED, reason=answer.reason, attempts=attempts)
+        if answer.outcome is Outcome.NO_RECEIVER and not doubt:
+            return HandOver(Delivery.NO_RECEIVER, reason=answer.reason, attempts=attempts)
+        # Unknown (or the receiver vanished after an unknown outcome): same receiver again.
+        doubt = True
+        if alive is not None and not alive():
+            return HandOver(Delivery.IN_DOUBT, reason=f"receiver died ({answer.reason})",
+                            attempts=attempts)
+        if give_up_s is not None and time.monotonic() - started > give_up_s:
+            return HandOver(Delivery.IN_DOUBT, reason=f"no outcome after {give_up_s:g} s ({answer.reason})",
+                            attempts=attempts)
+        log.debug("hand-over to %s: %s; retrying the same receiver", key, answer.reason)
+        await asyncio.sleep(delay)
+        delay = min(retry_max_s, delay * 2)
+
+
+class Liveness:
+    """Which of some liveliness tokens exist, kept current by a token watch."""
+
+    def __init__(self) -> None:
+        self._alive: set[str] = set()
+        self._changed: asyncio.Event | None = None
+
+    def watch(self, transport: Transport, key_expr: str) -> None:
+        transport.watch_tokens(key_expr, self._on_token)
+
+    def _on_token(self, key: str, alive: bool) -> None:
+        name = key.rsplit("/", 1)[-1]
+        if alive:
+            self._alive.add(name)
+        else:
+            self._alive.discard(name)
+        if self._changed is not None:
+            self._changed.set()
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._alive
+
+    def names(self) -> set[str]:
+        return set(self._alive)
+
+    async def wait_change(self, timeout: float) -> None:
+        if self._changed is None:
+            self._changed = asyncio.Event()
+        self._changed.clear()
+        try:
+            await asyncio.wait_for(self._changed.wait(), timeout)
+        except asyncio.TimeoutError:
+            pass
+
+
+class HopFilter:
+    """The receiver's memory of hand-overs taken: (agent, incarnation, epoch) -> last hop id.
+
+    Bounded (least recently used entries forgotten first) so a long run does not grow it."""
+
+    def __init__(self, size: int = 50_000) -> None:
+        self._last: OrderedDict[tuple, int] = OrderedDict()
+        self._size = size
+
+    def fresh(self, key: tuple, hop: int) -> bool:
+        """True (and remembered) if ``hop`` is newer than any taken for ``key``."""
+        last = self._last.get(key)
+        if last is not None and hop <= last:
+            return False
+        self._last[key] = hop
+        self._last.move_to_end(key)
+        if len(self._last) > self._size:
+            self._last.popitem(last=False)
+        return True
+
+
+__all__ = ["Delivery", "HandOver", "HopFilter", "Liveness", "hand_over"]

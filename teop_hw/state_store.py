@@ -1,0 +1,159 @@
+"""The distributor's state in SQLite (``teop jdist ... --state FILE``), so that a crashed or
+stopped J_Dist restarts where it was: the ledger, the job book (plans, agents and their
+epochs, who is booked for which sequence), the standing orders and the edit versions.
+
+One row per job plus one row of site-wide state; every decision of the distributor is one
+transaction (WAL mode, ``synchronous=NORMAL``: a committed decision survives ``kill -9`` of
+the process). A decision is saved before the message that announces it leaves, so a
+restart never forgets an agent it had sent. Only rows that changed are written.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from .agent import MobileAgent
+from .errors import RunError
+from .model import Job, Step, Task
+from .sequence import StateTransitionDB
+
+if TYPE_CHECKING:
+    from .distributor import JobDistributor, _JobState
+
+SCHEMA = 1
+
+
+def _task_json(t: Task) -> dict[str, Any]:
+    return {"id": t.id, "resources": sorted(t.resources), "program": [s.to_json() for s in t.program],
+            "duration_s": t.duration_s, "description": t.description, "idempotent": t.idempotent}
+
+
+def _task_from(d: dict[str, Any]) -> Task:
+    return Task(str(d["id"]), frozenset(d["resources"]), tuple(Step.from_json(s) for s in d["program"]),
+                float(d["duration_s"]), str(d.get("description", "")), bool(d.get("idempotent", False)))
+
+
+class StateStore:
+    """A SQLite file holding one distributor's state."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        if self.path.is_dir():
+            raise RunError(f"--state {self.path}: is a directory, not a state file")
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._db = sqlite3.connect(str(self.path), isolation_level=None)
+            self._db.execute("PRAGMA journal_mode=WAL")
+            self._db.execute("PRAGMA synchronous=NORMAL")
+            self._db.execute("CREATE TABLE IF NOT EXISTS state (key TEXT PRIMARY KEY, value TEXT NOT NULL)")
+        except (sqlite3.Error, OSError) as exc:
+            raise RunError(f"--state {self.path}: cannot open the state file: {exc}") from exc
+        self._written: dict[str, str] = {}
+        self.saves = 0
+
+    def close(self) -> None:
+        try:
+            self._db.close()
+        except sqlite3.Error:
+            pass
+
+    # -- writing ------------------------------------------------------------------------------
+    def save(self, jd: "JobDistributor") -> None:
+        rows = {"meta": json.dumps(self._meta(jd), separators=(",", ":"))}
+        for jid, js in jd._jobs.items():
+            key = f"job:{jid}"
+            if js.finished and key in self._written:
+                continue  # a finished job's row does not change any more
+            rows[key] = json.dumps(self._job(js), separators=(",", ":"))
+        changed = [(k, v) for k, v in rows.items() if self._written.get(k) != v]
+        if not changed:
+            return
+        try:
+            self._db.execute("BEGIN IMMEDIATE")
+            self._db.executemany("INSERT OR REPLACE INTO state (key, value) VALUES (?, ?)", changed)
+            self._db.execute("COMMIT")
+        except sqlite3.Error as exc:
+            raise RunError(f"--state {self.path}: cannot save the distributor's state: {exc}") from exc
+        self._written.update(changed)
+        self.saves += 1
+
+    @staticmethod
+    def _meta(jd: "JobDistributor") -> dict[str, Any]:
+        return {
+            "schema": SCHEMA, "site": jd.site.prefix, "inc": jd.inc, "saved": time.time(),
+            "db": jd.db.to_json(), "tasks": [_task_json(t) for t in jd.tasks.values()],
+            "ledger": jd.ledger.snapshot(), "active": sorted([j, s] for j, s in jd._active_seqs),
+            "cancelled": sorted(jd._cancelled), "recalled": sorted(jd._recalled),
+            "fenced": [[a, i, e] for (a, i), e in jd._fenced.items()],
+            "control_version": jd._control_version, "sends": jd._sends,
+        }
+
+    @staticmethod
+    def _job(js: "_JobState") -> dict[str, Any]:
+        return {
+            "id": js.job.id, "sequences": [list(s) for s in js.job.sequences], "order": js.order,
+            "seqs": [{"tasks": sp.tasks, "pos": sp.pos, "done": sorted(sp.done), "ran": sp.ran,
+                      "agent_of": sp.agent_of, "finished": sp.finished} for sp in js.seqs],
+            "agents": {aid: json.loads(a.to_bytes()) for aid, a in js.agents.items()
+                       if not js.finished},
+            "pending": sorted(js.pending), "out": sorted(js.out), "returned": sorted(js.returned),
+            "recalled": sorted(js.recalled), "robot_of": {str(k): v for k, v in js.robot_of.items()},
+            "failed": js.failed, "finished": js.finished,
+        }
+
+    # -- reading ------------------------------------------------------------------------------
+    def load(self, jd: "JobDistributor") -> bool:
+        """Restore ``jd`` from the file; False if the file holds no state yet."""
+        from .distributor import ResourceLedger, _JobState, _SeqPlan
+
+        try:
+            rows = dict(self._db.execute("SELECT key, value FROM state").fetchall())
+        except sqlite3.Error as exc:
+            raise RunError(f"--state {self.path}: cannot read the state file: {exc}") from exc
+        if "meta" not in rows:
+            return False
+        try:
+            meta = json.loads(rows["meta"])
+            if meta.get("schema") != SCHEMA:
+                raise ValueError(f"schema {meta.get('schema')!r}, this teop-hw writes {SCHEMA}")
+            if meta["site"] != jd.site.prefix:
+                raise ValueError(f"it belongs to site {meta['site']!r}, not {jd.site.prefix!r}")
+            jd.inc = str(meta["inc"])
+            jd.db = StateTransitionDB.from_json(meta["db"])
+            jd.tasks = {t["id"]: _task_from(t) for t in meta["tasks"]}
+            jd.ledger = ResourceLedger()
+            for r, holder in meta["ledger"].items():
+                jd.ledger.acquire(holder, [r])
+            jd._active_seqs = {(str(j), int(s)) for j, s in meta["active"]}
+            jd._cancelled = set(meta["cancelled"])
+            jd._recalled = set(meta["recalled"])
+            jd._fenced = {(str(a), str(i)): int(e) for a, i, e in meta["fenced"]}
+            jd._control_version = int(meta["control_version"]) + 1
+            jd._sends = int(meta.get("sends", 0))
+            jobs = sorted((json.loads(v) for k, v in rows.items() if k.startswith("job:")),
+                          key=lambda d: d["order"])
+            jd._jobs = {}
+            jd._waiting = []
+            for d in jobs:
+                job = Job(d["id"], tuple(tuple(s) for s in d["sequences"]))
+                seqs = [_SeqPlan(list(sp["tasks"]), {k: float(v) for k, v in sp["pos"].items()},
+                                 set(sp["done"]), list(sp["ran"]), dict(sp["agent_of"]), bool(sp["finished"]))
+                        for sp in d["seqs"]]
+                agents = {aid: MobileAgent.from_bytes(json.dumps(a).encode(), site=jd.site.prefix)
+                          for aid, a in d["agents"].items()}
+                js = _JobState(job, int(d["order"]), seqs, agents, set(d["pending"]), set(d["out"]),
+                               set(d["returned"]), set(d["recalled"]),
+                               {int(k): v for k, v in d["robot_of"].items()}, d["failed"], bool(d["finished"]))
+                jd._jobs[job.id] = js
+                jd._waiting += [agents[a] for a in d["pending"]]
+        except (ValueError, KeyError, TypeError, RuntimeError) as exc:
+            raise RunError(f"--state {self.path}: cannot restore from it: {exc}") from exc
+        self._written = dict(rows)
+        return True
+
+
+__all__ = ["StateStore"]
