@@ -1,0 +1,94 @@
+"""``teop gantt`` and ``bench pipeline --plot``: figures drawn from logs, errors in one line."""
+
+from __future__ import annotations
+
+import json
+import struct
+from pathlib import Path
+
+import pytest
+
+from teop_hw.cli import main
+from teop_hw.errors import ConfigError
+from teop_hw.gantt import PAPER_SPEEDUP, boxes_and_marks, draw, plot_pipeline
+from tests.test_tui_snapshots import demo_log
+
+
+def _png_size(path: Path) -> tuple[int, int]:
+    head = path.read_bytes()[:24]
+    assert head[:8] == b"\x89PNG\r\n\x1a\n"
+    return struct.unpack(">II", head[16:24])
+
+
+def _fig8_like() -> list[dict]:
+    """Robot clock on every task record; R2 leaves on a low battery after its job."""
+    recs, t = [], 100.0
+    for i, (robot, job, task, start, end) in enumerate([
+            ("R1", "J1", "T1", 0.0, 5.0), ("R1", "J1", "T2", 5.0, 9.0), ("R2", "J2", "T1", 5.5, 10.0),
+            ("R2", "J2", "T2", 10.0, 14.0), ("R3", "J3", "T1", 10.5, 15.0)]):
+        recs.append({"ts": t + start / 10, "kind": "task_start", "robot": robot, "job": job, "task": task,
+                     "robot_time_s": start})
+        recs.append({"ts": t + end / 10, "kind": "task_end", "robot": robot, "job": job, "task": task, "ok": i != 4,
+                     "robot_time_s": end})
+    recs.append({"ts": t + 1.45, "kind": "robot_left", "robot": "R2", "reason": "battery"})
+    recs.append({"ts": t + 0.6, "kind": "sequence_edit", "version": 1, "text": "insert T2A after T2"})
+    return sorted(recs, key=lambda r: r["ts"])
+
+
+def test_boxes_use_the_robot_clock_and_place_marks_between_task_records() -> None:
+    boxes, marks, axis = boxes_and_marks(_fig8_like())
+    assert axis.startswith("robot clock")
+    assert [(b.robot, b.task, b.start, b.end, b.ok) for b in boxes][:2] == [("R1", "T1", 0.0, 5.0, True),
+                                                                           ("R1", "T2", 5.0, 9.0, True)]
+    assert not boxes[-1].ok
+    left = next(m for m in marks if m.kind == "left")
+    assert left.robot == "R2" and 14.0 <= left.at <= 15.0
+    edit = next(m for m in marks if m.kind == "edit")
+    assert 5.0 <= edit.at <= 6.5
+    wall_boxes, _, wall_axis = boxes_and_marks(_fig8_like(), clock="wall")
+    assert wall_axis.startswith("wall") and wall_boxes[0].end == pytest.approx(0.5)
+
+
+def test_a_log_without_a_robot_clock_is_drawn_on_wall_time(tmp_path: Path) -> None:
+    recs = [r for r in demo_log()]
+    boxes, _, axis = boxes_and_marks(recs)
+    assert axis.startswith("wall") and boxes[0].start == 0.0
+    out = draw(recs, tmp_path / "g.svg", by="robot")
+    assert out.read_text().lstrip().startswith(("<?xml", "<svg"))
+
+
+def test_teop_gantt_writes_png_rows_for_robots_and_jobs(tmp_path: Path, capsys) -> None:
+    log = tmp_path / "run.jsonl"
+    log.write_text("".join(json.dumps(r) + "\n" for r in _fig8_like()))
+    assert main(["gantt", str(log), "--out", str(tmp_path / "both.png")]) == 0
+    assert main(["gantt", str(log), "--out", str(tmp_path / "robot.png"), "--by", "robot"]) == 0
+    w_both, h_both = _png_size(tmp_path / "both.png")
+    w_robot, h_robot = _png_size(tmp_path / "robot.png")
+    assert w_both > 800 and h_both > h_robot  # the job panel adds rows
+    assert "Gantt chart" in capsys.readouterr().out
+
+
+def test_bad_logs_and_outputs_are_one_line_errors(tmp_path: Path, capsys) -> None:
+    empty = tmp_path / "empty.jsonl"
+    empty.write_text("")
+    assert main(["gantt", str(empty), "--out", str(tmp_path / "x.png")]) == 2
+    assert main(["gantt", str(tmp_path / "none.jsonl"), "--out", str(tmp_path / "x.png")]) == 2
+    log = tmp_path / "nothing.jsonl"
+    log.write_text(json.dumps({"ts": 1.0, "kind": "job_submitted", "job": "J1"}) + "\n")
+    assert main(["gantt", str(log), "--out", str(tmp_path / "x.png")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 3 and all(line.startswith("teop: error: ") for line in err)
+    assert "no task_start/task_end records" in err[-1] and str(log) in err[-1]
+    with pytest.raises(ConfigError, match=r"\.png or a \.svg"):
+        draw(_fig8_like(), tmp_path / "x.jpg")
+
+
+def test_pipeline_plot_has_measured_ideal_and_paper_points(tmp_path: Path) -> None:
+    data = {"jobs": 4, "tasks": 4, "task_seconds": 0.5, "results": [
+        {"robots": k, "speedup": s, "ideal_speedup": i} for k, s, i in
+        [(1, 1.0, 1.0), (2, 1.7, 1.6), (3, 2.1, 2.29), (4, 2.5, 2.29)]]}
+    out = plot_pipeline(data, tmp_path / "p.png")
+    assert _png_size(out)[0] > 500
+    assert PAPER_SPEEDUP[4] == 2.21
+    with pytest.raises(ConfigError):
+        plot_pipeline({"results": []}, tmp_path / "q.png")
