@@ -263,11 +263,15 @@ class Limit:
     open_lo: bool = False
     doc: str = ""
 
+    def _fmt(self, x: float) -> str:
+        return str(int(x)) if self.integer or (x == int(x) and abs(x) < 1e6) else f"{x:g}"
+
     def describe(self) -> str:
         unit = f" {self.unit}" if self.unit else ""
+        lo, hi = self._fmt(self.lo), self._fmt(self.hi)
         if self.open_lo:
-            return f"> {self.lo:g} and <= {self.hi:g}{unit}"
-        return f"{self.lo:g} to {self.hi:g}{unit}"
+            return f"> {lo} and <= {hi}{unit}"
+        return f"{lo} to {hi}{unit}"
 
     def check(self, value: Any) -> str | None:
         """The reason ``value`` is refused, or None."""
@@ -279,11 +283,11 @@ class Limit:
             return f"must be a finite number, got {value}"
         got = f"got {value:g}" if isinstance(value, float) else f"got {show_number(value)}"
         if self.open_lo and value <= self.lo:
-            return f"must be > {self.lo:g} (range {self.describe()}), {got}"
+            return f"must be > {self._fmt(self.lo)} (range {self.describe()}), {got}"
         if value < self.lo:
-            return f"must be >= {self.lo:g} (range {self.describe()}), {got}"
+            return f"must be >= {self._fmt(self.lo)} (range {self.describe()}), {got}"
         if value > self.hi:
-            return f"must be <= {self.hi:g} (range {self.describe()}), {got}"
+            return f"must be <= {self._fmt(self.hi)} (range {self.describe()}), {got}"
         return None
 
     def meta(self) -> Any:

@@ -893,7 +893,8 @@ def test_several_jobs_keep_file_order(write):
     assert [j.id for j in load_site(write(jobs=jobs)).jobs] == ["B", "A"]
 
 
-CONFIGS = sorted((ROOT / "configs").glob("*.toml"))
+CONFIGS = sorted(p for p in (ROOT / "configs").glob("*.toml") if not p.name.startswith("jobs-"))
+"""Shipped site files (jobs files for ``teop submit`` are called ``jobs-*.toml``)."""
 
 
 @pytest.mark.parametrize(
@@ -978,3 +979,107 @@ def test_sim_robot_needs_a_world_and_a_free_slot(write):
     expect_error(write(nodes=sim + sim2), "nodes.R1.driver", "[world]")
     expect_error(write(nodes=sim + sim2, extra="[world]\nseed = 1\n"), "nodes.R2.options.slot",
                  "already R1")
+
+
+# -- the README's example site, the sample jobs file and the ranges table --------------------
+
+README = (ROOT / "README.md").read_text(encoding="utf-8")
+EXAMPLE = ROOT / "configs" / "readme-example.toml"
+SAMPLE_JOBS = ROOT / "configs" / "jobs-sample.toml"
+
+
+def test_readme_shows_the_shipped_example_site_as_it_is():
+    text = EXAMPLE.read_text(encoding="utf-8")
+    body = text[text.index("[site]"):]
+    start = README.index("```toml\n[site]\n") + len("```toml\n")
+    assert README[start:README.index("```\n", start)] == body
+
+
+def test_the_example_site_uses_every_section_a_site_may_have():
+    site = load_site(EXAMPLE)
+    assert {n.kind for n in site.nodes.values()} == set(NodeKind)
+    assert [j.id for j in site.jobs] == ["order-1", "order-2", "order-3", "order-4", "audit"]
+    assert any(r.handoff for r in site.resources.values())
+    assert site.nodes["R1"].battery_threshold_mv == 6500 and site.nodes["R1"].rejoin_mv == 7200
+    assert [s.action for s in site.script] == ["drain", "resume"]
+
+
+@pytest.mark.parametrize("site", ["readme-example.toml", "paper-warehouse-timed.toml"])
+def test_sample_jobs_file_loads_against_the_sites_it_names(site):
+    from teop_hw.config import load_jobs
+
+    loaded = load_site(ROOT / "configs" / site)
+    jobs = load_jobs(SAMPLE_JOBS, loaded, taken=[j.id for j in loaded.jobs])
+    assert [j.id for j in jobs] == ["sample-order-1", "sample-order-2", "sample-restock", "sample-audit"]
+    assert jobs[2].sequences == (("T1", "T2"), ("T3", "T4"))
+
+
+def test_readme_ranges_table_is_the_schema():
+    from teop_hw.model import LIMITS
+
+    rows = {line.split("|")[1].strip().strip("`"): line.split("|")[3].strip()
+            for line in README.splitlines() if line.startswith("| `") and line.count("|") == 4}
+    for name, limit in LIMITS.items():
+        assert rows.get(name) == limit.describe(), name
+
+
+@pytest.mark.timeout(120)
+def test_the_example_site_runs_to_the_end(tmp_path):
+    events = tmp_path / "example.jsonl"
+    proc = subprocess.run([PYTHON, "-m", "teop_hw", "run", str(EXAMPLE), "--headless", "--time-scale", "0.05",
+                           "--timeout", "90", "--events", str(events)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=110)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "5/5 jobs done, 0 failed" in proc.stdout
+    assert "check: ok" in proc.stdout
+
+
+# -- driver capabilities, batteries and scripts ---------------------------------------------
+
+
+def test_driver_capabilities_come_from_the_driver_classes():
+    from teop_hw.config import driver_capabilities
+
+    timed, sim = driver_capabilities("timed"), driver_capabilities("sim")
+    assert timed is not None and "compute" in timed and "set_wheel_speeds" not in timed
+    assert sim is not None and {"set_wheel_speeds", "set_claw", "floor_colour"} <= sim
+    assert driver_capabilities("no-such-driver") is None
+
+
+def test_driver_capabilities_hook_is_asked_first(write, monkeypatch):
+    import drivers
+
+    monkeypatch.setattr(drivers, "capabilities", lambda name: frozenset({"set_claw"}), raising=False)
+    expect_error(write(), "tasks.T1.program[0]", "'sort' needs a robot that can compute", "R1")
+
+
+def test_motion_step_on_a_robot_without_wheels_is_refused(write):
+    expect_error(write(tasks=with_program('[{ op = "turn", direction = "left", angle_deg = 90 }]')),
+                 "tasks.T1.program[0]", "drive its wheels", "timed driver")
+
+
+def test_wait_and_release_need_no_capability(write):
+    site = load_site(write(tasks=task("T1", program='[{ op = "wait", seconds = 1 }, '
+                                                    '{ op = "release", resources = ["psi1"] }]')))
+    assert [s.op for s in site.tasks["T1"].program] == ["wait", "release"]
+
+
+def test_battery_levels_in_range_and_ordered_load(write):
+    nodes = node("R1", "robot", '["X1"]', extra="battery_threshold_mv = 6500\nrejoin_mv = 6500") \
+        + node("X1", "relay", '["R1"]')
+    site = load_site(write(nodes=nodes))
+    assert (site.nodes["R1"].battery_threshold_mv, site.nodes["R1"].rejoin_mv) == (6500, 6500)
+
+
+def test_script_waiting_for_an_inserted_task_is_accepted(write):
+    extra = ('[[script]]\nwhen = { kind = "task_start", job = "J1", task = "T1" }\n'
+             'edit = { kind = "insert", task = "T9", after = "T1", program = ["sort"], resources = ["psi1"] }\n'
+             '[[script]]\nwhen = { kind = "task_end", job = "J1", task = "T9" }\ndrain = "R1"\n')
+    site = load_site(write(extra=extra))
+    assert [s.action for s in site.script] == ["edit", "drain"]
+
+
+def test_ids_in_messages_are_escaped_and_cut(write):
+    exc = expect_error(write(tasks=task("T1", resources='["' + "\\u001b" + "x" * 200 + '"]')),
+                       "tasks.T1.resources[0]", "not a valid id")
+    assert "\x1b" not in str(exc) and "x" * 41 not in str(exc)
