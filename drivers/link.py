@@ -108,6 +108,24 @@ class LinkedDriver(RobotDriver, abc.ABC):
     def _stop_blocking(self) -> None:
         """Stop every motor (on the worker thread)."""
 
+    # The async face of the hooks: on the worker thread by default; an asyncio library
+    # (bleak) overrides these four and needs no thread.
+    def _new_worker(self) -> Worker | None:
+        return Worker(f"{type(self).__name__}-{self.robot_id}")
+
+    async def _run(self, worker: Worker | None, fn: Callable[..., T], *args: Any, timeout: float) -> T:
+        assert worker is not None
+        return await worker.call(fn, *args, timeout=timeout)
+
+    async def _open(self, worker: Worker | None) -> None:
+        await self._run(worker, self._open_blocking, timeout=self._open_timeout())
+
+    async def _close(self, worker: Worker | None) -> None:
+        await self._run(worker, self._close_blocking, timeout=self.opts.call_timeout_s)
+
+    async def _stop_now(self, worker: Worker | None) -> None:
+        await self._run(worker, self._stop_blocking, timeout=self.opts.call_timeout_s)
+
     def _is_link_error(self, exc: BaseException) -> bool:
         """True if ``exc`` means the link is gone (not a refused command)."""
         return isinstance(exc, (OSError, EOFError, TimeoutError))
@@ -135,9 +153,9 @@ class LinkedDriver(RobotDriver, abc.ABC):
             self.own_clock = True
             clock = self.clock
             self.clock_s = clock.now
-        self._worker = Worker(f"{type(self).__name__}-{self.robot_id}")
+        self._worker = self._new_worker()
         try:
-            await self._worker.call(self._open_blocking, timeout=self._open_timeout())
+            await self._open(self._worker)
         except DriverError:
             await self._drop_worker()
             raise
@@ -155,14 +173,12 @@ class LinkedDriver(RobotDriver, abc.ABC):
         if self._reconnect is not None:
             self._reconnect.cancel()
             self._reconnect = None
-        worker = self._worker
-        if worker is not None:
-            if self._link in (LinkState.OK, LinkState.DEGRADED):
-                try:
-                    await worker.call(self._stop_blocking, timeout=self.opts.call_timeout_s)
-                except Exception:  # closing anyway: the self-stop halts the motors
-                    pass
-            await self._drop_worker()
+        if self._link in (LinkState.OK, LinkState.DEGRADED):
+            try:
+                await self._stop_now(self._worker)
+            except Exception:  # closing anyway: the self-stop halts the motors
+                pass
+        await self._drop_worker()
         if self.emulation is not None:
             await self.emulation.stop()
             self.emulation = None
@@ -170,24 +186,21 @@ class LinkedDriver(RobotDriver, abc.ABC):
 
     async def _drop_worker(self) -> None:
         worker, self._worker = self._worker, None
-        if worker is None:
-            return
         try:
-            await worker.call(self._close_blocking, timeout=self.opts.call_timeout_s)
+            await self._close(worker)
         except Exception:  # the thread is stuck in a read bounded by the device timeout
             pass
-        worker.stop()
+        if worker is not None:
+            worker.stop()
 
     # -- calls ---------------------------------------------------------------------------------
     async def _call(self, what: str, fn: Callable[..., T], *args: Any) -> T:
         """Run a library call; a lost link is waited for (``link_timeout_s``) and retried once."""
         for attempt in (1, 2):
             await self._wait_up(what)
-            worker = self._worker
-            assert worker is not None
             t0 = time.perf_counter()
             try:
-                value = await worker.call(fn, *args, timeout=self.opts.call_timeout_s)
+                value = await self._run(self._worker, fn, *args, timeout=self.opts.call_timeout_s)
             except TimeoutError:
                 self._lost(f"{what}: no reply within {self.opts.call_timeout_s:g} s")
             except DriverError:
@@ -234,17 +247,18 @@ class LinkedDriver(RobotDriver, abc.ABC):
         delay = 0.1
         await self._drop_worker()
         while not self._closing:
-            worker = Worker(f"{type(self).__name__}-{self.robot_id}")
+            worker = self._new_worker()
             try:
-                await worker.call(self._open_blocking, timeout=self._open_timeout())
+                await self._open(worker)
                 # Stop first: a robot coming back must not resume an old command.
-                await worker.call(self._stop_blocking, timeout=self.opts.call_timeout_s)
+                await self._stop_now(worker)
             except Exception:
                 try:
-                    await worker.call(self._close_blocking, timeout=self.opts.call_timeout_s)
+                    await self._close(worker)
                 except Exception:  # the device is gone; the thread ends with its read
                     pass
-                worker.stop()
+                if worker is not None:
+                    worker.stop()
                 await asyncio.sleep(delay)
                 delay = min(delay * 2, self.opts.reconnect_max_s)
                 continue

@@ -258,7 +258,7 @@ class NxtRobot(LinkedDriver):
     def _wheels_blocking(self, left_pct: float, right_pct: float) -> None:
         sign = -1 if self.opts.reverse_wheels else 1
         for role, pct in (("left", left_pct), ("right", right_pct)):
-            power = int(round(max(-100.0, min(100.0, pct)))) * sign
+            power = int(round(max(-100.0, min(100.0, pct)) * self.opts.speed_scale)) * sign
             if power == 0:
                 self._out(role, 0, 0, brake_hold=True)
                 continue

@@ -66,6 +66,8 @@ class LinkOptions(Options):
     drain_mv_per_s: Annotated[float, msgspec.Meta(ge=0, le=10000)] = 4.0
     control_period_s: Annotated[float, msgspec.Meta(ge=0.005, le=1)] = 0.05
     """Shortest period of the closed loops (a loop slower than it runs flat out)."""
+    speed_scale: Annotated[float, msgspec.Meta(ge=0.1, le=1)] = 1.0
+    """What a program's 100 % means on this robot: a slower link wants slower wheels."""
 
     def problem(self) -> tuple[str, str] | None:
         if self.emulate and self.slot is None:

@@ -46,13 +46,15 @@ async def _measure(args: argparse.Namespace) -> list[dict[str, Any]]:
 
     out = []
     for k in args.robots:
-        site = emulated_site(args.site, driver=args.driver, latency_ms=args.latency_ms, jobs=args.jobs)
+        site = emulated_site(args.site, driver=args.driver, latency_ms=args.latency_ms, jobs=args.jobs,
+                             extra={"speed_scale": args.speed_scale})
         site = restrict_robots(site, k)
         events = Path(args.events_dir) / f"{args.driver}-robots-{k}.jsonl" if args.events_dir else None
         if events:
             events.parent.mkdir(parents=True, exist_ok=True)
         res = await run_site(site, events_path=events, time_scale=site.time_scale * args.time_scale)
         world = res.world or {}
+        assert res.report is not None
         row = {"robots": k, "done": len(res.done), "jobs": len(res.jobs), "failed": res.failed,
                "makespan_s": round(makespan(res.records), 2), "wall_s": round(res.wall_s, 1),
                "check": "ok" if res.report.ok else res.report.violations,
@@ -74,6 +76,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--robots", type=lambda s: [int(x) for x in s.split(",")], default=[1, 2, 3, 4])
     p.add_argument("--time-scale", type=float, default=0.1)
     p.add_argument("--latency-ms", type=float, default=30.0)
+    p.add_argument("--speed-scale", type=float, default=0.6,
+                   help="what the programs' 100 %% means on these robots (0.6: slowed for Bluetooth)")
     p.add_argument("--jobs", type=int, default=None, help="override the job count")
     p.add_argument("--events-dir", default=None)
     p.add_argument("--json", default=None, help="write the rows here")
