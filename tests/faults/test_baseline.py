@@ -7,8 +7,8 @@ from .harness import CONFIGS, judge
 
 def test_a_site_of_processes_without_faults_runs_clean(make_site, where):
     fs = make_site(CONFIGS / "fault-chain4.toml", where=where).start()
-    sub = fs.submit(fs.jobs_file(8), timeout_s=40)
-    res = fs.submit_result(sub, 50)
+    sub = fs.submit(fs.jobs_file(8), timeout_s=20)
+    res = fs.submit_result(sub, 25)
     jobs = [f"J-{i}" for i in range(1, 9)]
     v = judge(fs, jobs, res)
     assert v.done == jobs and res.accepted == jobs

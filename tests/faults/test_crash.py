@@ -14,7 +14,7 @@ import pytest
 from .harness import CONFIGS, FaultSite, Nemesis, Record, decision_after, judge
 
 JOBS = [f"J-{i}" for i in range(1, 9)]
-BOUND_S = 30.0  # 8 jobs of 1.5 s on 4 robots take ~4 s; the rest is room for recovery
+BOUND_S = 20.0  # 8 jobs of 1.2 s on 4 robots take ~3 s; the rest is room for recovery
 
 
 def _nth_start(fs: FaultSite, n: int, *, task: str | None = None, robots: set[str] | None = None) -> Record:
@@ -34,7 +34,7 @@ def _nth_start(fs: FaultSite, n: int, *, task: str | None = None, robots: set[st
 def _mid_task(fs: FaultSite, **kw) -> Record:
     """A task that has just started (and not ended): the moment to hurt its robot."""
     start = _nth_start(fs, 1, **kw)
-    time.sleep(0.15)  # a task lasts 0.5 s: well inside it
+    time.sleep(0.1)  # a task lasts 0.4 s: well inside it
     ended = [r for r in fs.tail.poll() + fs.tail.records if r.get("kind") == "task_end"
              and (r.get("job"), r.get("task"), r.get("robot")) == (start["job"], start["task"], start["robot"])]
     assert not ended, f"the task ended before the fault could hit it: {start}"
@@ -63,7 +63,7 @@ def test_robot_host_killed_mid_task(make_site, where, site_file):
     sub = fs.submit(fs.jobs_file(len(JOBS)), timeout_s=BOUND_S)
     hit = _mid_task(fs, task="T2")
     t_kill = Nemesis(fs).kill9(fs.hosts[hit["robot"]])
-    res = fs.submit_result(sub, BOUND_S + 10)
+    res = fs.submit_result(sub, BOUND_S + 5)
     v = judge(fs, JOBS, res)
     job = hit["job"]
     others = [j for j in JOBS if j != job]
@@ -89,7 +89,7 @@ def test_relay_host_killed_and_restarted(make_site, where):
     nem.kill9(relay)
     time.sleep(1.0)
     nem.restart(relay)
-    res = fs.submit_result(sub, BOUND_S + 10)
+    res = fs.submit_result(sub, BOUND_S + 5)
     v = judge(fs, JOBS, res)
     assert v.done == JOBS, f"no robot was lost, yet jobs failed: {v.failed}"
 
@@ -103,7 +103,7 @@ def test_distributor_killed_and_restarted_with_its_state(make_site, where):
     nem.kill9(jd)
     time.sleep(0.5)
     nem.restart(jd)
-    res = fs.submit_result(sub, BOUND_S + 10)
+    res = fs.submit_result(sub, BOUND_S + 5)
     v = judge(fs, JOBS, res)
     assert v.done == JOBS, f"J_Dist came back with its state: every job must be done ({v.failed})"
     for job in JOBS:
@@ -120,7 +120,7 @@ def test_robot_link_down_for_good(make_site):
     sub = fs.submit(fs.jobs_file(len(JOBS)), timeout_s=BOUND_S)
     hit = _mid_task(fs, task="T2")
     t_cut = Nemesis(fs).link_down(hit["robot"])
-    res = fs.submit_result(sub, BOUND_S + 10)
+    res = fs.submit_result(sub, BOUND_S + 5)
     v = judge(fs, JOBS, res)
     job = hit["job"]
     assert [j for j in JOBS if j != job and j not in v.done] == [], f"jobs not on the cut robot failed: {v.failed}"

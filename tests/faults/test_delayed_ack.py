@@ -77,8 +77,8 @@ async def test_a_late_acknowledgement_makes_no_second_copy(make_site, tmp_path, 
     try:
         await host.start()
         await asyncio.to_thread(fs.wait_alive, ["R1"], 15)
-        sub = fs.submit(fs.jobs_file(len(JOBS)), timeout_s=30)
-        res = await asyncio.to_thread(fs.submit_result, sub, 40)
+        sub = fs.submit(fs.jobs_file(len(JOBS)), timeout_s=20)
+        res = await asyncio.to_thread(fs.submit_result, sub, 25)
     finally:
         await host.stop()
         await transport.close()

@@ -31,7 +31,7 @@ def _pause_across_first_release(fs: FaultSite, node: str, seconds_after_release:
     first = fs.wait_event(lambda r: r.get("kind") == "agent_released", 20, what="first agent_released")
     _sleep_until(float(first["ts"]) + seconds_after_release)
     nem.cont(proc)
-    return fs.submit_result(sub, bound_s + 10)
+    return fs.submit_result(sub, bound_s + 5)
 
 
 def _assert_nothing_ran_twice(records):
@@ -45,7 +45,7 @@ def _assert_nothing_ran_twice(records):
 def test_robot_host_paused_past_the_ack_timeout_runs_nothing_twice(make_site, past_s):
     fs = make_site(CONFIGS / "fault-chain2.toml").start()
     ack = fs.site.migration.ack_timeout_s
-    res = _pause_across_first_release(fs, "R1", ack + past_s, bound_s=30 + past_s)
+    res = _pause_across_first_release(fs, "R1", ack + past_s, bound_s=20 + past_s)
     v = judge(fs, JOBS, res)
     _assert_nothing_ran_twice(v.records)
     assert v.done == JOBS, f"no host was lost, yet jobs failed: {v.failed}"
@@ -55,7 +55,7 @@ def test_robot_host_paused_past_the_ack_timeout_across_namespaces(make_site):
     """The 3 s case with J_Dist, the relay and each robot in a namespace of its own."""
     fs = make_site(CONFIGS / "fault-chain2.toml", where="netns").start()
     ack = fs.site.migration.ack_timeout_s
-    res = _pause_across_first_release(fs, "R1", ack + 3.0, bound_s=33)
+    res = _pause_across_first_release(fs, "R1", ack + 3.0, bound_s=23)
     v = judge(fs, JOBS, res)
     _assert_nothing_ran_twice(v.records)
     assert v.done == JOBS, f"no host was lost, yet jobs failed: {v.failed}"
@@ -70,11 +70,11 @@ def test_relay_host_paused_right_after_the_first_release(make_site, where_):
     nem = Nemesis(fs)
     relay = fs.hosts["X1"]
     nem.stop(relay)
-    sub = fs.submit(fs.jobs_file(len(jobs)), timeout_s=35)
+    sub = fs.submit(fs.jobs_file(len(jobs)), timeout_s=25)
     first = fs.wait_event(lambda r: r.get("kind") == "agent_released", 20, what="first agent_released")
     _sleep_until(float(first["ts"]) + 2.5)
     nem.cont(relay)
-    res = fs.submit_result(sub, 45)
+    res = fs.submit_result(sub, 30)
     v = judge(fs, jobs, res)
     _assert_nothing_ran_twice(v.records)
     assert v.done == jobs, f"no host was lost, yet jobs failed: {v.failed}"

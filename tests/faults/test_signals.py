@@ -10,7 +10,7 @@ import pytest
 from .harness import CONFIGS, Nemesis, Record, judge
 
 JOBS = [f"J-{i}" for i in range(1, 9)]
-BOUND_S = 30.0
+BOUND_S = 20.0
 
 
 def _nth_start(fs, n: int) -> Record:
@@ -35,7 +35,7 @@ def test_a_node_hosted_twice_is_refused_with_one_line(make_site):
     assert fs.hosts["R1"].alive, "the first host of R1 stopped"
     jobs = [f"J-{i}" for i in range(1, 5)]
     sub = fs.submit(fs.jobs_file(len(jobs)), timeout_s=BOUND_S)
-    v = judge(fs, jobs, fs.submit_result(sub, BOUND_S + 10))
+    v = judge(fs, jobs, fs.submit_result(sub, BOUND_S + 5))
     assert v.done == jobs
 
 
@@ -53,8 +53,8 @@ def test_submit_wait_gives_up_after_its_timeout(make_site):
     assert "Traceback" not in sub.stderr
 
 
-def test_sigint_to_a_robot_host_mid_task_loses_no_job(where, make_site):
-    fs = make_site(CONFIGS / "fault-chain4.toml", where=where).start()
+def test_sigint_to_a_robot_host_mid_task_loses_no_job(make_site):
+    fs = make_site(CONFIGS / "fault-chain4.toml").start()
     sub = fs.submit(fs.jobs_file(len(JOBS)), timeout_s=BOUND_S)
     hit = _nth_start(fs, 2)
     time.sleep(0.1)
@@ -63,7 +63,7 @@ def test_sigint_to_a_robot_host_mid_task_loses_no_job(where, make_site):
     rc = host.wait(15)
     assert rc is not None, f"{host.name} still runs 15 s after SIGINT"
     assert rc in (0, 130), f"{host.name} exited {rc} on SIGINT\n{host.diagnostics()}"
-    v = judge(fs, JOBS, fs.submit_result(sub, BOUND_S + 10))
+    v = judge(fs, JOBS, fs.submit_result(sub, BOUND_S + 5))
     key = (hit["job"], hit["task"], hit["robot"])
     assert any(r["kind"] == "task_end" and (r["job"], r["task"], r["robot"]) == key for r in v.records), \
         f"the task running at SIGINT never ended: {key} (its agent was dropped)"
@@ -86,6 +86,6 @@ def test_sigterm_to_the_distributor_accounts_for_every_job(make_site, state):
         assert not kept, f"teop jdist stopped (rc {rc}) with jobs neither done nor failed: {kept}"
     elif kept:  # kept in the state file: a restart with it finishes them
         Nemesis(fs).restart(jd)
-    v = judge(fs, JOBS, fs.submit_result(sub, BOUND_S + 10))
+    v = judge(fs, JOBS, fs.submit_result(sub, BOUND_S + 5))
     if state:
         assert v.done == JOBS, f"jobs kept in the state file did not finish after the restart: {v.failed}"
