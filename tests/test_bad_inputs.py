@@ -510,3 +510,23 @@ def test_fuzzed_site_is_a_site_or_one_config_error(text):
         assert exc.exit_code == 2
     else:
         assert isinstance(site, Site) and site.robot_nodes
+
+
+_JSON = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=8)
+    | st.sampled_from(["insert", "delete", "move", "replace", "T1", "T2", "rack", "sort", "wait"]),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(
+        st.sampled_from(["kind", "task", "after", "program", "resources", "duration_s", "op", "seconds", "x"]),
+        inner, max_size=5),
+    max_leaves=20)
+
+
+@settings(max_examples=400, deadline=None, derandomize=True)
+@given(_JSON)
+def test_fuzzed_edit_is_an_edit_or_one_malformed_edit(data):
+    try:
+        edit = Edit.from_json(data)
+    except MalformedEdit as exc:
+        assert "\n" not in str(exc) and isinstance(exc, ValueError)
+    else:
+        assert Edit.from_json(edit.to_json()) == edit  # what is accepted survives the wire
