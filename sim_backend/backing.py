@@ -43,6 +43,36 @@ class WorldClock:
         return self.world.time_scale
 
 
+class HostClock(WorldClock):
+    """The world's clock as a driver sees it: going to sleep on it tells the device
+    that its host has finished working out the next command."""
+
+    def __init__(self, world: World, on_sleep: Callable[[], None]) -> None:
+        super().__init__(world)
+        self.on_sleep = on_sleep
+
+    async def sleep(self, seconds: float) -> None:
+        self.on_sleep()
+        await super().sleep(seconds)
+
+
+class HostWait:
+    """Tracks whether a device's host is between a reply and its next request."""
+
+    def __init__(self, cap_s: float = 0.003) -> None:
+        self.cap_s = cap_s
+        self._since: float | None = None
+
+    def replied(self) -> None:
+        self._since = time.monotonic()
+
+    def heard(self) -> None:
+        self._since = None
+
+    def __call__(self) -> bool:
+        return self._since is not None and time.monotonic() - self._since < self.cap_s
+
+
 class BenchClock:
     real_per_clock_s = 1.0
 
@@ -94,6 +124,12 @@ class Backing:
     def close(self) -> None:
         """Stop the wheels and detach the hooks (the body stays where it is)."""
 
+    def replied(self) -> None:
+        """A reply went to the host (the world may wait for its next request)."""
+
+    def heard(self) -> None:
+        """A request came from the host."""
+
 
 class WorldBacking(Backing):
     """A robot of the pymunk world (placed in its bay ``slot`` when first used)."""
@@ -107,6 +143,16 @@ class WorldBacking(Backing):
         self.clock = WorldClock(world)
         self.dt = world.dt
         self._hooks: list[Callable[[], None]] = []
+        self.host_wait = HostWait()
+        world.holds.append(self.host_wait)
+        self.host_clock = HostClock(world, self.host_wait.heard)
+        """The clock to give the driver of this robot."""
+
+    def replied(self) -> None:
+        self.host_wait.replied()
+
+    def heard(self) -> None:
+        self.host_wait.heard()
 
     def set_wheels(self, left_pct: float, right_pct: float) -> None:
         self.body.left_pct = max(-100.0, min(100.0, left_pct))
@@ -146,6 +192,8 @@ class WorldBacking(Backing):
             if hook in self.world.step_hooks:
                 self.world.step_hooks.remove(hook)
         self._hooks.clear()
+        if self.host_wait in self.world.holds:
+            self.world.holds.remove(self.host_wait)
 
 
 class BenchBacking(Backing):

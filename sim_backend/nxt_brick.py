@@ -22,7 +22,7 @@ import signal
 import struct
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Any, Callable
 
 from drivers.base import Colour
 from drivers.options import NxtOptions
@@ -89,7 +89,9 @@ class EmulatedNxtBrick:
         self.sleep_after_s = sleep_after_s
         self.firmware = firmware
         self.address = bytes((0x00, 0x16, 0x53, 0x0E, 0x40, 0x01))
-        self.clock = backing.clock
+        self._fw_clock = backing.clock
+        self.clock: Any = backing.clock
+        """The clock the brick's driver keeps time by (a world robot's: the host clock)."""
         self.pty = PtyLink(self._on_bytes, link=link)
         self.motors = [MotorState() for _ in range(3)]
         self.inputs = [InputPort() for _ in range(4)]
@@ -129,7 +131,7 @@ class EmulatedNxtBrick:
     async def start(self) -> str:
         """Open the pty and serve; returns the device path."""
         self._wake = asyncio.Event()
-        self._last_command = self.clock.now()
+        self._last_command = self._fw_clock.now()
         self.pty.open()
         if self._server is None:
             self._server = asyncio.ensure_future(self._serve())
@@ -151,7 +153,7 @@ class EmulatedNxtBrick:
     def restore(self) -> str:
         """The brick is back in range at the same device path."""
         self.asleep = False
-        self._last_command = self.clock.now()
+        self._last_command = self._fw_clock.now()
         return self.pty.open()
 
     # -- the wire ----------------------------------------------------------------------------------
@@ -169,7 +171,8 @@ class EmulatedNxtBrick:
                 return
             frame = bytes(self._buf[2:2 + n])
             del self._buf[:2 + n]
-            self._queue.append((self.clock.now(), frame))
+            self.backing.heard()
+            self._queue.append((self._fw_clock.now(), frame))
             assert self._wake is not None
             self._wake.set()
 
@@ -180,15 +183,16 @@ class EmulatedNxtBrick:
                 self._wake.clear()
                 await self._wake.wait()
             arrived, frame = self._queue.popleft()
-            await self.clock.sleep(arrived + self.latency_s / 2 - self.clock.now())
+            await self._fw_clock.sleep(arrived + self.latency_s / 2 - self._fw_clock.now())
             reply = self._handle(frame)
             if reply is not None:  # one full round trip after the request left the host
                 asyncio.ensure_future(self._send_later(reply, arrived + self.latency_s))
 
     async def _send_later(self, reply: bytes, due: float) -> None:
-        await self.clock.sleep(due - self.clock.now())
+        await self._fw_clock.sleep(due - self._fw_clock.now())
         if not self.muted and not self.asleep:
             self.pty.write(struct.pack("<H", len(reply)) + reply)
+            self.backing.replied()
 
     # -- firmware ----------------------------------------------------------------------------------
     def _handle(self, frame: bytes) -> bytes | None:
@@ -196,7 +200,7 @@ class EmulatedNxtBrick:
         body = frame[2:]
         self.frames += 1
         self.opcodes.append(op)
-        self._last_command = self.clock.now()
+        self._last_command = self._fw_clock.now()
         handler = _HANDLERS.get(op)
         try:
             status, payload = handler(self, body) if handler else (UNKNOWN, b"")
@@ -227,7 +231,7 @@ class EmulatedNxtBrick:
         left = next((self.motors[p].pct for p, w in self._wheel.items() if w == 0), 0.0)
         right = next((self.motors[p].pct for p, w in self._wheel.items() if w == 1), 0.0)
         self.backing.set_wheels(left, right)
-        if self.sleep_after_s and not self.asleep and self.clock.now() - self._last_command > self.sleep_after_s:
+        if self.sleep_after_s and not self.asleep and self._fw_clock.now() - self._last_command > self.sleep_after_s:
             self.asleep = True  # the brick switched itself off
             for m in self.motors:
                 m.run_state, m.power = RUN_IDLE, 0
@@ -407,6 +411,7 @@ async def start_world_brick(world, robot_id: str, opts: NxtOptions) -> EmulatedN
     backing = WorldBacking(world, robot_id, slot=int(opts.slot or 1), battery_mv=opts.battery_mv,
                            drain_mv_per_s=opts.drain_mv_per_s)
     brick = EmulatedNxtBrick(backing, build=opts, name=f"NXT-{robot_id}"[:15], latency_ms=opts.latency_ms)
+    brick.clock = backing.host_clock  # what the driver keeps time by; the firmware keeps backing.clock
     await brick.start()
     return brick
 

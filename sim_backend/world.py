@@ -32,6 +32,7 @@ MAX_SPEED_CM_S = 30.0  # at 100 % and a nominal battery
 NOMINAL_MV = 8000.0
 US_MAX_CM = 255.0
 CLAW_REACH_CM = 11.0
+HOLD_MAX_S = 0.005  # longest real-time wait of the world for one emulated device's host
 
 
 @dataclass
@@ -96,6 +97,10 @@ class World:
         """Real seconds per simulated second of the current run (emulated devices pace by it)."""
         self.step_hooks: list[Callable[[], None]] = []
         """Called after every physics step (emulated devices' firmware runs here)."""
+        self.holds: list[Callable[[], bool]] = []
+        """Emulated devices whose host is still working out its next command: while one
+        says True the world waits (a few ms of real time at most), so a busy CPU does not
+        cost the robots simulated time."""
         wall_filter = pymunk.ShapeFilter(categories=WALL_CAT, mask=ROBOT_CAT)
         for a, b in layout.walls:
             seg = pymunk.Segment(self.space.static_body, a, b, 1.0)
@@ -121,6 +126,11 @@ class World:
         base_tick = self.tick
         try:
             while True:
+                if self.holds:
+                    held = time.monotonic()
+                    while any(hold() for hold in self.holds) and time.monotonic() - held < HOLD_MAX_S:
+                        await asyncio.sleep(0)
+                    start += time.monotonic() - held
                 self.step()
                 due = start + (self.tick - base_tick) * self.dt * time_scale
                 await asyncio.sleep(max(0.0, due - time.monotonic()))

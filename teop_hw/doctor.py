@@ -1,0 +1,192 @@
+"""``teop doctor``: what a lab PC needs to run a robot, checked, with how to fix each.
+
+Checks the driver libraries, the Bluetooth adapter and rfcomm bindings, USB access to a
+LEGO NXT (vendor 0x0694, product 0x0002; udev rule ``configs/99-lego-nxt.rules``),
+permission on serial ports, that the ``teop host`` systemd unit is installed, and, given
+a site or endpoints, that each robot's device exists and the distributor's Zenoh endpoint
+answers. Each finding is one line: ``ok``, ``warn`` or ``FAIL`` and, unless ok, the fix.
+Exit status 0 when nothing failed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import grp
+import importlib.util
+import os
+import socket
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable, TextIO
+
+LEGO_VENDOR, NXT_PRODUCT = "0694", "0002"
+RULES = "99-lego-nxt.rules"
+UNIT = "teop-host@.service"
+LIBRARIES = {"nxt": ("nxt", "nxt-python", "nxt"), "ble": ("bleak", "bleak", "ble"),
+             "serial": ("serial", "pyserial", "")}
+
+
+@dataclass(frozen=True)
+class Finding:
+    status: str  # "ok", "warn" or "FAIL"
+    what: str
+    fix: str = ""
+
+    def line(self) -> str:
+        return f"{self.status:<4} {self.what}" + (f"\n       fix: {self.fix}" if self.fix else "")
+
+
+class Doctor:
+    """The checks, against a file system root (tests point it at a fake one)."""
+
+    def __init__(self, *, sys_root: str | Path = "/sys", dev_root: str | Path = "/dev",
+                 etc_root: str | Path = "/etc") -> None:
+        self.sys, self.dev, self.etc = Path(sys_root), Path(dev_root), Path(etc_root)
+
+    def libraries(self, drivers: Iterable[str]) -> list[Finding]:
+        out = []
+        for name in sorted(set(drivers)):
+            if name not in LIBRARIES:
+                continue
+            module, package, extra = LIBRARIES[name]
+            if importlib.util.find_spec(module) is None:
+                how = f"pip install 'teop-hw[{extra}]'" if extra else f"pip install {package}"
+                out.append(Finding("FAIL", f"the {name} driver needs {package}, which is not installed", how))
+            else:
+                out.append(Finding("ok", f"{package} is installed (the {name} driver)"))
+        return out
+
+    def bluetooth(self) -> list[Finding]:
+        adapters = sorted(p.name for p in (self.sys / "class" / "bluetooth").glob("hci*"))
+        if not adapters:
+            return [Finding("warn", "no Bluetooth adapter (needed for NXT over Bluetooth and for BLE robots)",
+                            "plug in a USB Bluetooth dongle; check `rfkill list` and `systemctl status bluetooth`")]
+        out = [Finding("ok", f"Bluetooth adapter {', '.join(adapters)}")]
+        bound = sorted(p.name for p in self.dev.glob("rfcomm*"))
+        if bound:
+            out.append(Finding("ok", f"rfcomm bound: {', '.join(bound)}"))
+        else:
+            out.append(Finding("warn", "no rfcomm binding (the NXT's Bluetooth serial port)",
+                               "pair the brick (bluetoothctl: pair 00:16:53:XX:XX:XX, PIN 1234), then "
+                               "`sudo rfcomm bind 0 00:16:53:XX:XX:XX` gives /dev/rfcomm0"))
+        return out
+
+    def nxt_usb(self) -> list[Finding]:
+        out = []
+        for dev in sorted((self.sys / "bus" / "usb" / "devices").glob("*")):
+            try:
+                vendor = (dev / "idVendor").read_text().strip()
+                product = (dev / "idProduct").read_text().strip()
+            except OSError:
+                continue
+            if vendor != LEGO_VENDOR or product != NXT_PRODUCT:
+                continue
+            bus = int((dev / "busnum").read_text())
+            num = int((dev / "devnum").read_text())
+            node = self.dev / "bus" / "usb" / f"{bus:03d}" / f"{num:03d}"
+            if os.access(node, os.R_OK | os.W_OK):
+                out.append(Finding("ok", f"LEGO NXT on USB at {node}, accessible"))
+            else:
+                out.append(Finding("FAIL", f"LEGO NXT on USB at {node}, but this user may not open it",
+                                   f"sudo cp configs/{RULES} /etc/udev/rules.d/ && sudo udevadm control --reload"
+                                   " && sudo udevadm trigger (then replug the brick)"))
+        if not out and not (self.etc / "udev" / "rules.d" / RULES).exists():
+            out.append(Finding("warn", "no NXT on USB, and its udev rule is not installed",
+                               f"sudo cp configs/{RULES} /etc/udev/rules.d/ && sudo udevadm control --reload"))
+        return out
+
+    def serial_ports(self, extra: Iterable[str] = ()) -> list[Finding]:
+        ports = sorted({*map(str, self.dev.glob("ttyACM*")), *map(str, self.dev.glob("ttyUSB*")),
+                        *map(str, self.dev.glob("rfcomm*")), *extra})
+        out = []
+        for port in ports:
+            path = Path(port)
+            if not path.exists():
+                out.append(Finding("FAIL", f"{port} does not exist",
+                                   "plug the robot in (USB) or bind it (`sudo rfcomm bind N ADDRESS`); "
+                                   "`ls /dev/ttyACM* /dev/ttyUSB* /dev/rfcomm*` lists what is there"))
+            elif os.access(path, os.R_OK | os.W_OK):
+                out.append(Finding("ok", f"{port} is readable and writable"))
+            else:
+                group = _group_of(path)
+                out.append(Finding("FAIL", f"{port} is not readable and writable by this user",
+                                   f"sudo usermod -aG {group} $USER, then log out and in again"))
+        return out
+
+    def unit(self) -> list[Finding]:
+        if (self.etc / "systemd" / "system" / UNIT).exists():
+            return [Finding("ok", f"systemd unit {UNIT} is installed")]
+        return [Finding("warn", f"systemd unit {UNIT} is not installed (teop host will not start at boot)",
+                        f"sudo cp configs/{UNIT} /etc/systemd/system/ && sudo systemctl daemon-reload && "
+                        "sudo systemctl enable --now teop-host@R1 (your robot's node id)")]
+
+
+def _group_of(path: Path) -> str:
+    try:
+        return grp.getgrgid(path.stat().st_gid).gr_name
+    except (KeyError, OSError):
+        return "dialout"
+
+
+def zenoh_reachable(endpoints: Iterable[str], timeout_s: float = 2.0) -> list[Finding]:
+    """A TCP connection to each ``tcp/HOST:PORT`` endpoint (where the distributor listens)."""
+    out = []
+    for ep in endpoints:
+        proto, _, addr = ep.partition("/")
+        host, _, port = addr.rpartition(":")
+        if proto != "tcp" or not host or not port.isdigit():
+            out.append(Finding("warn", f"{ep}: only tcp/HOST:PORT endpoints are checked"))
+            continue
+        try:
+            with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
+                pass
+        except OSError as exc:
+            out.append(Finding("FAIL", f"Zenoh endpoint {ep} does not answer ({exc.strerror or exc})",
+                               "start the distributor there (teop jdist SITE.toml --listen "
+                               f"{ep}); check the address and that the firewall lets TCP {port} in"))
+        else:
+            out.append(Finding("ok", f"Zenoh endpoint {ep} answers"))
+    return out
+
+
+def _site_devices(site: Any, nodes: list[str]) -> tuple[list[str], list[str], list[Finding]]:
+    drivers, devices, out = [], [], []
+    for n in site.robot_nodes:
+        if nodes and n.id not in nodes:
+            continue
+        drivers.append(n.robot.driver)
+        options = n.robot.options
+        if options.get("emulate"):
+            out.append(Finding("ok", f"robot {n.id}: emulated ({n.robot.driver}), needs no device"))
+        elif isinstance(options.get("device"), str):
+            devices.append(options["device"])
+    return drivers, devices, out
+
+
+async def doctor(args: argparse.Namespace, out: TextIO = sys.stdout, d: Doctor | None = None) -> int:
+    d = d or Doctor()
+    findings: list[Finding] = []
+    drivers: list[str] = ["nxt", "serial", "ble"]
+    devices: list[str] = []
+    endpoints = list(args.connect)
+    if args.site:
+        from .config import load_site
+
+        site = load_site(args.site)
+        drivers, devices, found = _site_devices(site, args.node)
+        findings += found
+        endpoints += list(getattr(site, "endpoints", ()) or ())
+    findings += d.libraries(drivers)
+    findings += d.bluetooth()
+    findings += d.nxt_usb()
+    findings += d.serial_ports(devices)
+    findings += d.unit()
+    findings += await asyncio.to_thread(zenoh_reachable, endpoints)
+    for f in findings:
+        print(f.line(), file=out)
+    failed = sum(1 for f in findings if f.status == "FAIL")
+    warned = sum(1 for f in findings if f.status == "warn")
+    print(f"{failed} failed, {warned} warnings, {len(findings) - failed - warned} ok", file=out)
+    return 1 if failed else 0

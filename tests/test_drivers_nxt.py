@@ -1,0 +1,290 @@
+"""The NXT driver through nxt-python's devfile backend against the emulated brick on a pty."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from drivers import LinkState, make_driver
+from drivers.base import Colour
+from sim_backend.backing import BenchBacking
+from sim_backend.nxt_brick import NO_REPLY, EmulatedNxtBrick
+from teop_hw.errors import DriverError, UnsupportedError
+
+ROOT = Path(__file__).resolve().parent.parent
+
+FAST = {"call_timeout_s": 0.5, "link_timeout_s": 1.0, "reconnect_max_s": 0.2}
+
+
+async def _brick(tmp_path: Path, **kw) -> tuple[EmulatedNxtBrick, BenchBacking]:
+    backing = BenchBacking(distance_cm=kw.pop("distance_cm", 42.0), colour=kw.pop("colour", Colour.WHITE))
+    brick = EmulatedNxtBrick(backing, link=str(tmp_path / "rfcomm0"), latency_ms=kw.pop("latency_ms", 5.0), **kw)
+    await brick.start()
+    return brick, backing
+
+
+async def _until(pred, timeout: float = 5.0) -> None:
+    end = time.monotonic() + timeout
+    while not pred():
+        assert time.monotonic() < end, "condition not reached in time"
+        await asyncio.sleep(0.02)
+
+
+async def test_info_battery_and_every_sensor(tmp_path):
+    brick, backing = await _brick(tmp_path, distance_cm=37.0, colour=Colour.GREEN)
+    robot = make_driver("nxt", "R1", {"device": brick.device, **FAST})
+    await robot.connect()
+    try:
+        info = await robot.info()
+        assert info["firmware"] == "1.29" and info["name"] == "NXT" and info["address"].startswith("00:16:53")
+        backing.battery = 7421.0
+        assert await robot.battery_mv() == 7421
+        assert await robot.distance_cm() == 37.0
+        assert await robot.side_distance_cm("left") == 30.0
+        with pytest.raises(UnsupportedError):
+            await robot.side_distance_cm("right")
+        assert await robot.floor_colour() is Colour.GREEN
+        left, right = await robot.line_reflect_pct()
+        assert left == pytest.approx(38.0, abs=1.0) and right == pytest.approx(38.0, abs=1.0)
+        with pytest.raises(UnsupportedError):
+            await robot.touch_pressed()  # no touch sensor in the default build
+        assert robot.link_state() is LinkState.OK
+        # The ultrasonic went over low-speed I2C: write, status poll, read.
+        assert {0x0F, 0x0E, 0x10} <= set(brick.opcodes)
+    finally:
+        await robot.close()
+        await brick.stop()
+    assert robot.link_state() is LinkState.DISCONNECTED
+
+
+async def test_touch_and_a_build_without_light_sensors(tmp_path):
+    backing = BenchBacking()
+    opts = {"touch_port": 4, "light_left_port": None, "light_right_port": None}
+    from drivers.options import NxtOptions
+
+    brick = EmulatedNxtBrick(backing, build=NxtOptions(device="-", **opts), latency_ms=2.0)
+    await brick.start()
+    robot = make_driver("nxt", "R1", {"device": brick.device, **opts, **FAST})
+    await robot.connect()
+    try:
+        assert await robot.touch_pressed() is False
+        backing.touch = True
+        assert await robot.touch_pressed() is True
+        with pytest.raises(UnsupportedError):
+            await robot.line_reflect_pct()
+    finally:
+        await robot.close()
+        await brick.stop()
+
+
+async def test_motors_count_tacho_without_replies_and_the_claw_moves(tmp_path):
+    brick, backing = await _brick(tmp_path)
+    robot = make_driver("nxt", "R1", {"device": brick.device, **FAST})
+    await robot.connect()
+    try:
+        t0 = await robot.wheel_odometry_deg()
+        await robot.set_wheel_speeds(50, -50)
+        await asyncio.sleep(0.3)
+        await robot.stop()
+        t1 = await robot.wheel_odometry_deg()
+        assert t1[0] - t0[0] > 40 and t1[1] - t0[1] < -40
+        # Wheel commands ask for no reply: a SET_OUTPUT_STATE telegram of type 0x80.
+        replies_before = brick.pty.bytes_out
+        await robot.set_wheel_speeds(20, 20)
+        await asyncio.sleep(0.05)
+        assert brick.pty.bytes_out == replies_before
+        await robot.stop()
+        await robot.set_claw(open_claw=True)
+        assert backing.claw_open
+        await robot.set_claw(open_claw=False)
+        assert not backing.claw_open
+    finally:
+        await robot.close()
+        await brick.stop()
+    assert NO_REPLY == 0x80
+
+
+async def test_the_brick_stops_the_wheels_itself_when_commands_stop(tmp_path):
+    brick, backing = await _brick(tmp_path)
+    robot = make_driver("nxt", "R1", {"device": brick.device, "deadman_s": 0.2, **FAST})
+    await robot.connect()
+    try:
+        await robot.set_wheel_speeds(60, 60)
+        await asyncio.sleep(0.05)
+        assert backing.left_pct == 60
+        brick.pull()  # the link drops right after a motor command
+        await _until(lambda: backing.left_pct == 0 and backing.right_pct == 0, timeout=2.0)
+        moved = backing.tacho[0]
+        assert moved < 60 / 100 * 614 * 0.2 + 15  # no more than the tacho limit (plus a step)
+    finally:
+        await robot.close()
+        await brick.stop()
+
+
+async def test_pulled_link_is_lost_then_reconnects_and_stops_the_motors(tmp_path):
+    brick, backing = await _brick(tmp_path)
+    robot = make_driver("nxt", "R1", {"device": brick.device, "deadman_s": 5.0, **FAST})
+    await robot.connect()
+    try:
+        await robot.set_wheel_speeds(30, 30)
+        brick.pull()
+        with pytest.raises(DriverError) as err:
+            await robot.distance_cm()
+        assert err.value.robot == "R1" and "link lost" in err.value.reason
+        assert robot.link_state() is LinkState.LOST
+        backing.set_wheels(30, 30)  # whatever the brick did meanwhile ...
+        brick.restore()
+        await _until(lambda: robot.link_state() is LinkState.OK)
+        assert robot.reconnects == 1
+        await _until(lambda: backing.left_pct == 0)  # ... the reconnect stopped it first
+        assert await robot.distance_cm() == 42.0
+    finally:
+        await robot.close()
+        await brick.stop()
+
+
+async def test_a_short_drop_is_ridden_out(tmp_path):
+    brick, _ = await _brick(tmp_path)
+    robot = make_driver("nxt", "R1", {"device": brick.device, "call_timeout_s": 0.5, "link_timeout_s": 3.0,
+                                      "reconnect_max_s": 0.2})
+    await robot.connect()
+    try:
+        brick.pull()
+        asyncio.get_running_loop().call_later(0.3, brick.restore)
+        assert await robot.battery_mv() == 8000  # waited for the link, then retried
+        assert robot.reconnects == 1
+    finally:
+        await robot.close()
+        await brick.stop()
+
+
+async def test_silent_brick_times_out_with_the_robot_named(tmp_path):
+    brick, _ = await _brick(tmp_path)
+    robot = make_driver("nxt", "R7", {"device": brick.device, **FAST})
+    await robot.connect()
+    try:
+        brick.muted = True
+        t0 = time.monotonic()
+        with pytest.raises(DriverError) as err:
+            await robot.battery_mv()
+        assert time.monotonic() - t0 < 4.0
+        assert err.value.robot == "R7"
+        assert robot.link_state() is LinkState.LOST
+        brick.muted = False
+        await _until(lambda: robot.link_state() is LinkState.OK)
+    finally:
+        await robot.close()
+        await brick.stop()
+
+
+async def test_garbage_on_the_wire_resynchronises(tmp_path):
+    brick, _ = await _brick(tmp_path)
+    robot = make_driver("nxt", "R1", {"device": brick.device, **FAST, "link_timeout_s": 3.0})
+    await robot.connect()
+    try:
+        brick.pty.write(b"\x05\x00\xff\xee\x01\x02\x03")  # a bogus frame from the brick's side
+        assert await robot.battery_mv() == 8000
+        assert await robot.distance_cm() == 42.0
+        # And garbage towards the brick is skipped by its framing.
+        assert brick.garbage_bytes == 0
+        brick._on_bytes(b"\xff\xff\x00\x01")
+        assert brick.garbage_bytes > 0
+        assert await robot.battery_mv() == 8000
+    finally:
+        await robot.close()
+        await brick.stop()
+
+
+async def test_keep_alive_keeps_an_idle_brick_awake(tmp_path):
+    brick, _ = await _brick(tmp_path, sleep_after_s=0.6)
+    robot = make_driver("nxt", "R1", {"device": brick.device, **FAST})
+    await robot.connect()
+    try:
+        await asyncio.sleep(1.5)
+        assert not brick.asleep
+        assert 0x0D in brick.opcodes
+    finally:
+        await robot.close()
+        await brick.stop()
+    idle, _ = await _brick(tmp_path, sleep_after_s=0.3)
+    await asyncio.sleep(0.6)
+    assert idle.asleep  # without keep-alives the brick switches itself off
+    await idle.stop()
+
+
+async def test_wrong_brick_name_is_refused(tmp_path):
+    brick, _ = await _brick(tmp_path)
+    robot = make_driver("nxt", "R1", {"device": brick.device, "name": "LAB-3", **FAST})
+    with pytest.raises(DriverError, match="is 'NXT', not 'LAB-3'"):
+        await robot.connect()
+    await brick.stop()
+
+
+async def test_missing_device_is_one_line(tmp_path):
+    robot = make_driver("nxt", "R1", {"device": str(tmp_path / "nope"), **FAST})
+    with pytest.raises(DriverError, match="robot R1: cannot connect: .*No such file"):
+        await robot.connect()
+
+
+def _emulator(link: Path) -> subprocess.Popen:
+    proc = subprocess.Popen([sys.executable, "-m", "sim_backend.nxt_brick", "--link", str(link),
+                             "--latency-ms", "30"], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    assert proc.stdout is not None
+    assert proc.stdout.readline().strip() == str(link)
+    return proc
+
+
+def test_robot_check_against_the_emulated_brick(tmp_path):
+    proc = _emulator(tmp_path / "nxt0")
+    try:
+        out = subprocess.run([sys.executable, "-m", "teop_hw", "robot", "check", "--driver", "nxt",
+                              "--device", str(tmp_path / "nxt0")], cwd=ROOT, capture_output=True,
+                             text=True, timeout=60)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=10)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "firmware: 1.29" in out.stdout and "battery: 8000 mV" in out.stdout
+    for motor in ("left", "right", "claw"):
+        assert f"motor {motor}: pulsed, tacho moved" in out.stdout
+    assert out.stdout.rstrip().endswith("ok")
+
+
+def test_robot_check_fails_when_nothing_answers(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "teop_hw", "robot", "check", "--driver", "nxt",
+                          "--device", str(tmp_path / "none")], cwd=ROOT, capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 1
+    assert "Traceback" not in out.stderr + out.stdout
+    assert "FAILED" in out.stdout
+
+
+async def test_killing_the_emulator_process_mid_task_and_starting_it_again(tmp_path):
+    link = tmp_path / "nxt0"
+    proc = _emulator(link)
+    robot = make_driver("nxt", "R1", {"device": str(link), "call_timeout_s": 0.5, "link_timeout_s": 0.5,
+                                      "reconnect_max_s": 0.3})
+    await robot.connect()
+    try:
+        await robot.set_wheel_speeds(40, 40)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+        with pytest.raises(DriverError, match="robot R1: .*link lost"):
+            for _ in range(20):  # the control loop of a task: it ends with the reason
+                await robot.wheel_odometry_deg()
+                await asyncio.sleep(0.05)
+        assert robot.link_state() is LinkState.LOST
+        proc = _emulator(link)
+        await _until(lambda: robot.link_state() is LinkState.OK, timeout=10.0)
+        assert await robot.battery_mv() == 8000
+    finally:
+        await robot.close()
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=10)
