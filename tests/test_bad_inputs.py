@@ -495,7 +495,7 @@ def _mutated(draw) -> str:
 _FUZZ_DIR = Path(tempfile.mkdtemp(prefix="teop-fuzz-"))
 
 
-@settings(max_examples=600, deadline=None, derandomize=True,
+@settings(max_examples=600, deadline=None, derandomize=True, database=None,
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 @given(_mutated())
 def test_fuzzed_site_is_a_site_or_one_config_error(text):
@@ -521,7 +521,7 @@ _JSON = st.recursive(
     max_leaves=20)
 
 
-@settings(max_examples=400, deadline=None, derandomize=True)
+@settings(max_examples=400, deadline=None, derandomize=True, database=None)
 @given(_JSON)
 def test_fuzzed_edit_is_an_edit_or_one_malformed_edit(data):
     try:
