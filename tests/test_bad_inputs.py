@@ -530,3 +530,25 @@ def test_fuzzed_edit_is_an_edit_or_one_malformed_edit(data):
         assert "\n" not in str(exc) and isinstance(exc, ValueError)
     else:
         assert Edit.from_json(edit.to_json()) == edit  # what is accepted survives the wire
+
+
+_SITE = load_site(BASE_PATH)
+_JOB_JSON = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=6)
+    | st.sampled_from(["T1", "T2", "T3", "T4", "j1", "order-1"]),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(
+        st.sampled_from(["jobs", "id", "count", "sequences", "tasks", "after", "T2", "x"]), inner, max_size=4),
+    max_leaves=24)
+
+
+@settings(max_examples=400, deadline=None, derandomize=True, database=None)
+@given(_JOB_JSON)
+def test_fuzzed_submission_is_jobs_or_one_config_error(data):
+    from teop_hw.config import jobs_from_json
+
+    try:
+        jobs = jobs_from_json(data, "<submit>", _SITE, taken=[j.id for j in _SITE.jobs])
+    except ConfigError as exc:
+        assert "\n" not in str(exc) and str(exc).startswith("<submit>")
+    else:
+        assert all(set(j.tasks) <= set(_SITE.tasks) for j in jobs)
