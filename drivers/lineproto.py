@@ -37,8 +37,8 @@ def crc8(data: bytes) -> int:
 
 def frame(kind: str, seq: int | None, words: list[str] | tuple[str, ...]) -> bytes:
     """One line: ``kind`` is ``@`` (request), ``=`` (reply) or ``!`` (event)."""
-    head = kind if seq is None else f"{kind}{seq}"
-    body = " ".join([head, *words]).encode("ascii")
+    text = kind + " ".join(words) if seq is None else " ".join([f"{kind}{seq}", *words])
+    body = text.encode("ascii")
     return body + b"*%02X\n" % crc8(body)
 
 

@@ -59,7 +59,7 @@ class HostClock(WorldClock):
 class HostWait:
     """Tracks whether a device's host is between a reply and its next request."""
 
-    def __init__(self, cap_s: float = 0.003) -> None:
+    def __init__(self, cap_s: float = 0.02) -> None:
         self.cap_s = cap_s
         self._since: float | None = None
 

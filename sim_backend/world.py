@@ -32,7 +32,7 @@ MAX_SPEED_CM_S = 30.0  # at 100 % and a nominal battery
 NOMINAL_MV = 8000.0
 US_MAX_CM = 255.0
 CLAW_REACH_CM = 11.0
-HOLD_MAX_S = 0.005  # longest real-time wait of the world for one emulated device's host
+HOLD_MAX_S = 0.05  # longest real-time wait of the world for one emulated device's host
 
 
 @dataclass

@@ -1,0 +1,177 @@
+"""The serial driver through pyserial against the emulated line-protocol robot on a pty."""
+
+from __future__ import annotations
+
+import asyncio
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from drivers import LinkState, make_driver
+from drivers.base import Colour
+from drivers.lineproto import LineAssembler, Snapshot, crc8, frame, parse
+from sim_backend.backing import BenchBacking
+from sim_backend.serial_robot import EmulatedSerialRobot
+from teop_hw.errors import DriverError
+
+ROOT = Path(__file__).resolve().parent.parent
+FAST = {"call_timeout_s": 0.4, "link_timeout_s": 1.5, "reconnect_max_s": 0.2, "reset_wait_s": 0.1}
+
+
+async def _robot(tmp_path: Path, **kw) -> tuple[EmulatedSerialRobot, BenchBacking]:
+    backing = BenchBacking(distance_cm=kw.pop("distance_cm", 42.0), colour=kw.pop("colour", Colour.WHITE))
+    robot = EmulatedSerialRobot(backing, link=str(tmp_path / "ttyACM0"), latency_ms=kw.pop("latency_ms", 4.0))
+    await robot.start()
+    return robot, backing
+
+
+async def _until(pred, timeout: float = 5.0) -> None:
+    end = time.monotonic() + timeout
+    while not pred():
+        assert time.monotonic() < end, "condition not reached in time"
+        await asyncio.sleep(0.02)
+
+
+def test_frames_carry_a_crc_and_garbage_is_refused():
+    line = frame("@", 17, ["S"])
+    assert line.endswith(b"\n") and parse(line[:-1]) is not None
+    body = line[:-1]
+    assert parse(body[:-1] + (b"0" if body[-1:] != b"0" else b"1")) is None  # a flipped CRC digit
+    assert parse(b"@17 S*" + b"%02X" % crc8(b"@17 X")) is None
+    assert parse(b"\xff\xfe*00") is None and parse(b"no star") is None
+    asm = LineAssembler()
+    assert asm.feed(b"=3 OK") == [] and asm.feed(b" 1*") == [] and asm.feed(b"00\n") == [b"=3 OK 1*00"]
+    assert asm.feed(b"x" * 200 + b"\n") == [] and asm.garbage == 1
+    snap = Snapshot(42, 30, 255, Colour.RED, 45, 46, True, 10, -12, 7900)
+    assert Snapshot.from_words(tuple(snap.to_words())) == snap
+
+
+async def test_handshake_sensors_motors_claw(tmp_path):
+    emu, backing = await _robot(tmp_path, distance_cm=25.0, colour=Colour.YELLOW)
+    robot = make_driver("serial", "A1", {"device": emu.device, **FAST})
+    await robot.connect()
+    try:
+        info = await robot.info()
+        assert info["protocol"] == "1" and info["firmware"] == "0.3" and "W" in info["capabilities"]
+        backing.battery = 7654
+        assert await robot.battery_mv() == 7654
+        assert await robot.distance_cm() == 25.0
+        assert await robot.side_distance_cm("left") == 30.0
+        assert await robot.floor_colour() is Colour.YELLOW
+        assert await robot.line_reflect_pct() == (62.0, 62.0)
+        requests = emu.firmware.requests
+        await robot.distance_cm()
+        await robot.floor_colour()
+        assert emu.firmware.requests == requests  # one S request serves a control period
+        t0 = await robot.wheel_odometry_deg()
+        await robot.set_wheel_speeds(50, 50)
+        await asyncio.sleep(0.3)
+        await robot.stop()
+        await asyncio.sleep(0.05)
+        t1 = await robot.wheel_odometry_deg()
+        assert t1[0] - t0[0] > 40
+        await robot.set_claw(open_claw=True)
+        assert backing.claw_open
+    finally:
+        await robot.close()
+        await emu.stop()
+
+
+async def test_deadman_stops_the_wheels(tmp_path):
+    emu, backing = await _robot(tmp_path)
+    robot = make_driver("serial", "A1", {"device": emu.device, "deadman_s": 0.2, **FAST})
+    await robot.connect()
+    try:
+        await robot.set_wheel_speeds(40, 40)
+        await asyncio.sleep(0.05)
+        assert backing.left_pct == 40
+        await _until(lambda: backing.left_pct == 0, timeout=1.0)
+        assert emu.firmware.deadman_stops == 1
+    finally:
+        await robot.close()
+        await emu.stop()
+
+
+async def test_garbage_partial_lines_and_stale_replies_are_survived(tmp_path):
+    emu, _ = await _robot(tmp_path)
+    robot = make_driver("serial", "A1", {"device": emu.device, **FAST})
+    await robot.connect()
+    try:
+        emu.inject(b"\x00\xff\xfe garbage\n=9 OK*00\n=200 OK 1 2 3")  # noise, a bad CRC, half a line
+        emu.inject(b"*00\n" + frame("=", 201, ["OK", "5"]))  # the rest of it, then a stale reply
+        assert await robot.battery_mv() == 8000
+        assert robot.garbage >= 2 and robot.stale_replies >= 1
+        assert robot.link_state() is LinkState.OK
+    finally:
+        await robot.close()
+        await emu.stop()
+
+
+async def test_board_reset_mid_session(tmp_path):
+    emu, backing = await _robot(tmp_path)
+    robot = make_driver("serial", "A1", {"device": emu.device, **FAST})
+    await robot.connect()
+    try:
+        await robot.set_wheel_speeds(30, 30)
+        emu.reset()
+        assert await robot.battery_mv() == 8000  # lost, reconnected (handshake again), retried
+        assert robot.resets == 1 and robot.reconnects == 1
+        assert backing.left_pct == 0
+    finally:
+        await robot.close()
+        await emu.stop()
+
+
+async def test_cable_pulled_mid_task_then_replugged(tmp_path):
+    emu, backing = await _robot(tmp_path)
+    robot = make_driver("serial", "A1", {"device": emu.device, **FAST, "link_timeout_s": 0.5})
+    await robot.connect()
+    try:
+        await robot.set_wheel_speeds(30, 30)
+        emu.pull()
+        assert backing.left_pct == 0
+        with pytest.raises(DriverError) as err:
+            for _ in range(20):
+                await robot.distance_cm()
+                await asyncio.sleep(0.05)
+        assert err.value.robot == "A1" and "link lost" in err.value.reason
+        emu.restore()
+        await _until(lambda: robot.link_state() is LinkState.OK)
+        assert await robot.distance_cm() == 42.0
+    finally:
+        await robot.close()
+        await emu.stop()
+
+
+async def test_refused_command_is_a_driver_error_not_a_lost_link(tmp_path):
+    emu, _ = await _robot(tmp_path)
+    robot = make_driver("serial", "A1", {"device": emu.device, **FAST})
+    await robot.connect()
+    try:
+        with pytest.raises(DriverError, match="robot A1: version: unknown"):
+            await robot._request("version", "Q")
+        assert robot.link_state() is LinkState.OK
+    finally:
+        await robot.close()
+        await emu.stop()
+
+
+def test_robot_check_against_the_emulated_serial_robot(tmp_path):
+    link = tmp_path / "ttyACM0"
+    proc = subprocess.Popen([sys.executable, "-m", "sim_backend.serial_robot", "--link", str(link)], cwd=ROOT,
+                            stdout=subprocess.PIPE, text=True)
+    assert proc.stdout is not None and proc.stdout.readline().strip() == str(link)
+    try:
+        out = subprocess.run([sys.executable, "-m", "teop_hw", "robot", "check", "--driver", "serial",
+                              "--device", str(link), "--option", "reset_wait_s=0.2"], cwd=ROOT,
+                             capture_output=True, text=True, timeout=60)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=10)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "battery: 8000 mV" in out.stdout and "firmware: 0.3" in out.stdout
+    assert "motor left: pulsed, tacho moved" in out.stdout and "motor right: pulsed" in out.stdout
