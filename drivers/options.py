@@ -8,7 +8,7 @@ the config loader turns into one line naming the robot and the option.
 from __future__ import annotations
 
 import re
-from typing import Annotated, Any, Literal, Mapping, TypeVar
+from typing import Annotated, Any, Literal, Mapping, TypeVar, get_args, get_origin, get_type_hints
 
 import msgspec
 
@@ -191,10 +191,21 @@ def parse(model: type[M], options: Mapping[str, Any] | None, *, strict: bool = T
             raise OptionError(m["field"], "required") from None
         m = _AT.match(text)
         field, msg = (m["path"] or "", m["msg"]) if m else ("", text)
+        if msg.startswith("Invalid enum value") and (choices := _choices(model, field)):
+            msg += f" (one of {', '.join(map(repr, choices))})"
         raise OptionError(field, msg.replace("Expected", "expected")) from None
     if p := parsed.problem():
         raise OptionError(*p)
     return parsed
+
+
+def _choices(model: type, field: str) -> list[Any]:
+    def walk(t: Any) -> list[Any]:
+        if get_origin(t) is Literal:
+            return list(get_args(t))
+        return [c for a in get_args(t) for c in walk(a)]
+
+    return walk(get_type_hints(model, include_extras=True).get(field))
 
 
 class OptionError(ValueError):

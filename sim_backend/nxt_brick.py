@@ -20,6 +20,7 @@ import argparse
 import asyncio
 import signal
 import struct
+import weakref
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -138,6 +139,9 @@ class EmulatedNxtBrick:
         return self.device
 
     async def stop(self) -> None:
+        for robot, brick in list(BRICKS.items()):
+            if brick is self:
+                del BRICKS[robot]
         if self._server is not None:
             self._server.cancel()
             self._server = None
@@ -406,6 +410,10 @@ _HANDLERS: dict[int, Callable[[EmulatedNxtBrick, bytes], tuple[int, bytes]]] = {
 }
 
 
+BRICKS: "weakref.WeakValueDictionary[str, EmulatedNxtBrick]" = weakref.WeakValueDictionary()
+"""The world-backed bricks of this process by robot id (for drills: pull one's link)."""
+
+
 async def start_world_brick(world, robot_id: str, opts: NxtOptions) -> EmulatedNxtBrick:
     """An emulated brick driving ``robot_id`` of the pymunk ``world`` (placed in ``opts.slot``)."""
     backing = WorldBacking(world, robot_id, slot=int(opts.slot or 1), battery_mv=opts.battery_mv,
@@ -413,6 +421,7 @@ async def start_world_brick(world, robot_id: str, opts: NxtOptions) -> EmulatedN
     brick = EmulatedNxtBrick(backing, build=opts, name=f"NXT-{robot_id}"[:15], latency_ms=opts.latency_ms)
     brick.clock = backing.host_clock  # what the driver keeps time by; the firmware keeps backing.clock
     await brick.start()
+    BRICKS[robot_id] = brick
     return brick
 
 

@@ -1,0 +1,156 @@
+"""Whole sites on emulated devices: the paper warehouse through nxt-python against the pymunk
+world, a pulled link in the middle of a task, and a multi-process site on emulated bricks."""
+
+from __future__ import annotations
+
+import asyncio
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from sim_backend.emulated_site import emulated_site
+from teop_hw.config import restrict_robots
+from teop_hw.report import makespan
+from teop_hw.runner import run_site
+
+ROOT = Path(__file__).resolve().parent.parent
+PAPER = ROOT / "configs" / "paper-warehouse.toml"
+
+pytestmark = pytest.mark.slow
+
+
+def _clean(res) -> None:
+    assert res.report.ok, res.report.violations
+    assert res.world is not None and res.world["breaches"] == []
+
+
+async def test_paper_warehouse_on_four_emulated_nxt_bricks():
+    site = emulated_site(PAPER, driver="nxt", jobs=4, extra={"speed_scale": 0.6})
+    assert {n.robot.driver for n in site.robot_nodes} == {"nxt"}
+    res = await run_site(site, events_path=None, time_scale=0.2, timeout_s=400)
+    assert sorted(res.done) == sorted(res.jobs) and not res.failed, res.failed
+    _clean(res)
+    assert res.world["items_packed"] == 4
+    ran = {r["robot"] for r in res.records if r["kind"] == "task_end" and r["ok"]}
+    assert len(ran) >= 2  # the pipeline used several bricks
+    assert 0 < makespan(res.records) < 400
+
+
+async def test_paper_warehouse_jobs_on_emulated_serial_and_ble_robots():
+    for driver in ("serial", "ble"):
+        site = restrict_robots(emulated_site(PAPER, driver=driver, jobs=1, extra={"speed_scale": 0.6}), 1)
+        res = await run_site(site, events_path=None, time_scale=0.1, timeout_s=200)
+        assert res.done == res.jobs and not res.failed, (driver, res.failed)
+        _clean(res)
+
+
+async def test_pulling_a_bricks_link_mid_task():
+    from sim_backend.nxt_brick import BRICKS
+
+    site = restrict_robots(emulated_site(PAPER, driver="nxt", jobs=2,
+                                         extra={"speed_scale": 0.6, "link_timeout_s": 0.5,
+                                                "reconnect_max_s": 0.2}), 1)
+    seen: dict[str, object] = {}
+
+    async def drill() -> None:
+        while "R1" not in BRICKS:
+            await asyncio.sleep(0.01)
+        brick = BRICKS["R1"]
+        world = brick.backing.world
+        while world.sim_time_s < 22.0:  # R1 is following the line to the rack (T2)
+            await asyncio.sleep(0.01)
+        body = world.robots["R1"]
+        seen["moving"] = body.left_pct != 0 or body.right_pct != 0
+        brick.pull()
+        t = world.sim_time_s
+        while world.sim_time_s < t + 1.0:  # the brick's own tacho limit stops the wheels
+            await asyncio.sleep(0.01)
+        seen["stopped"] = body.left_pct == 0 and body.right_pct == 0
+        await asyncio.sleep(1.5)
+        frames = brick.frames
+        brick.restore()
+        while brick.frames == frames:
+            await asyncio.sleep(0.01)
+        seen["reconnected"] = True
+
+    task = asyncio.ensure_future(drill())
+    res = await run_site(site, events_path=None, time_scale=0.1, timeout_s=240)
+    await asyncio.wait_for(task, 5)
+    assert seen == {"moving": True, "stopped": True, "reconnected": True}
+    failed = [r for r in res.records if r["kind"] == "task_end" and not r["ok"]]
+    assert failed and failed[0]["robot"] == "R1" and "link lost" in failed[0]["reason"]
+    _clean(res)
+
+
+SITE = """
+[site]
+name = "bench-nxt"
+
+[distributor]
+neighbours = ["R1"]
+
+[[resources]]
+id = "psi1"
+
+[[resources]]
+id = "psi2"
+
+[[tasks]]
+id = "T1"
+resources = ["psi1"]
+duration_s = 1.0
+program = [{ op = "claw", open = true }, { op = "drive", until = "cm", cm = 8, speed_pct = 60 }]
+
+[[tasks]]
+id = "T2"
+resources = ["psi2"]
+duration_s = 1.0
+program = [{ op = "turn", direction = "left", angle_deg = 45 }, { op = "claw", open = false }]
+
+[[nodes]]
+id = "R1"
+kind = "robot"
+driver = "nxt"
+options = { device = "DEV1", call_timeout_s = 1.0 }
+neighbours = ["R2"]
+
+[[nodes]]
+id = "R2"
+kind = "robot"
+driver = "nxt"
+options = { device = "DEV2", call_timeout_s = 1.0 }
+neighbours = ["R1"]
+
+[[jobs]]
+id = "J"
+count = 3
+sequences = [["T1", "T2"]]
+"""
+
+
+def test_multi_process_site_on_emulated_bricks(tmp_path):
+    procs = []
+    try:
+        for i in (1, 2):
+            link = tmp_path / f"nxt{i}"
+            p = subprocess.Popen([sys.executable, "-m", "sim_backend.nxt_brick", "--link", str(link),
+                                  "--latency-ms", "20"], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+            procs.append(p)
+            assert p.stdout is not None and p.stdout.readline().strip() == str(link)
+        site = tmp_path / "bench.toml"
+        site.write_text(SITE.replace("DEV1", str(tmp_path / "nxt1")).replace("DEV2", str(tmp_path / "nxt2")))
+        events = tmp_path / "events.jsonl"
+        out = subprocess.run([sys.executable, "-m", "teop_hw", "run", str(site), "--headless", "--processes", "2",
+                              "--events", str(events)], cwd=ROOT, capture_output=True, text=True, timeout=180)
+        assert out.returncode == 0, out.stdout + out.stderr
+        assert "3/3 jobs done" in out.stdout, out.stdout
+        check = subprocess.run([sys.executable, "-m", "teop_hw", "check", str(events)], cwd=ROOT,
+                               capture_output=True, text=True, timeout=60)
+        assert check.returncode == 0, check.stdout + check.stderr
+    finally:
+        for p in procs:
+            p.send_signal(signal.SIGTERM)
+            p.wait(timeout=10)
