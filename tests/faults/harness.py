@@ -335,8 +335,14 @@ class FaultSite:
             argv += ["--state", str(self.state_file)]
         return argv
 
-    def start(self, groups: Sequence[Sequence[str]] | None = None, *, timeout: float = 30.0) -> "FaultSite":
-        """Start J_Dist, the watcher and the hosts (one process per group; default one per node)."""
+    def start(self, groups: Sequence[Sequence[str]] | None = None, *, own: Sequence[str] | None = None,
+              timeout: float = 30.0) -> "FaultSite":
+        """Start J_Dist, the watcher and the hosts: one process per group (default one per
+        node), or with ``own`` those nodes in a process each and the rest in one (fewer
+        processes on a 2-core machine; across namespaces every node keeps its own)."""
+        if groups is None and own is not None and self.netns is None:
+            rest = [n for n in self.site.nodes if n not in own]
+            groups = [[n] for n in own] + ([rest] if rest else [])
         groups = [list(g) for g in (groups or [[n] for n in self.site.nodes])]
         jd = self.procs["jdist"] = Proc("jdist", self.jdist_argv(), self.workdir,
                                         prefix=self._prefix("jdist")).start()
@@ -603,14 +609,15 @@ def judge(site: FaultSite, jobs: Sequence[str], sub: SubmitResult, *, jdist_rc_o
     and :func:`teop_hw.checker.check_file`) is clean on the distributor's log."""
     from teop_hw.checker import check_file
 
+    t_stop = time.time()  # a job the distributor fails only because it is stopped now did not end in time
     rc = site.stop_jdist()
     records = site.records()
     diag = site.diagnostics()
     assert records, f"the distributor wrote no event log at {site.events}\n{diag}"
     ends = {str(r["job"]): r for r in records if r.get("kind") in ("job_done", "job_failed")}
-    missing = [j for j in jobs if j not in ends]
-    assert not missing, (f"jobs that never ended (no job_done or job_failed) within the bound: {missing}; "
-                         f"submit rc={sub.rc} after {sub.seconds:.1f} s\n{diag}")
+    late = [j for j in jobs if j not in ends or float(ends[j].get("ts", 0)) >= t_stop]
+    assert not late, (f"jobs that did not end (job_done or job_failed) within the bound: {late}; "
+                      f"teop submit rc={sub.rc} after {sub.seconds:.1f} s: {sub.stdout.strip()[-300:]}\n{diag}")
     failed = {j: str(ends[j].get("reason", "")) for j in jobs if ends[j]["kind"] == "job_failed"}
     assert all(r.strip() for r in failed.values()), f"a job failed without a reason: {failed}"
     done = [j for j in jobs if ends[j]["kind"] == "job_done"]

@@ -58,10 +58,10 @@ def _report_decision(what: str, fs: FaultSite, records: list[Record], t_fault: f
 def test_robot_host_killed_mid_task(make_site, where, site_file):
     if where == "netns" and site_file == "fault-chain4.toml":
         pytest.skip("one namespace variant (the re-run) is enough")
-    fs = make_site(CONFIGS / site_file, where=where).start()
+    fs = make_site(CONFIGS / site_file, where=where).start(own=["X1", "R1"])
     idempotent = all(getattr(t, "idempotent", False) for t in fs.site.tasks.values())
     sub = fs.submit(fs.jobs_file(len(JOBS)), timeout_s=BOUND_S)
-    hit = _mid_task(fs, task="T2")
+    hit = _mid_task(fs, task="T2", robots={"R1"})  # R1 takes the first job
     t_kill = Nemesis(fs).kill9(fs.hosts[hit["robot"]])
     res = fs.submit_result(sub, BOUND_S + 5)
     v = judge(fs, JOBS, res)
@@ -78,7 +78,7 @@ def test_robot_host_killed_mid_task(make_site, where, site_file):
 
 
 def test_relay_host_killed_and_restarted(make_site, where):
-    fs = make_site(CONFIGS / "fault-chain4.toml", where=where).start()
+    fs = make_site(CONFIGS / "fault-chain4.toml", where=where).start(own=["X1"])
     nem = Nemesis(fs)
     relay = fs.hosts["X1"]
     sub = fs.submit(fs.jobs_file(len(JOBS)), timeout_s=BOUND_S)
@@ -95,7 +95,7 @@ def test_relay_host_killed_and_restarted(make_site, where):
 
 
 def test_distributor_killed_and_restarted_with_its_state(make_site, where):
-    fs = make_site(CONFIGS / "fault-chain4.toml", where=where, state=True).start()
+    fs = make_site(CONFIGS / "fault-chain4.toml", where=where, state=True).start(own=["X1"])
     nem = Nemesis(fs)
     jd = fs.procs["jdist"]
     sub = fs.submit(fs.jobs_file(len(JOBS)), timeout_s=BOUND_S)
@@ -118,7 +118,7 @@ def test_robot_link_down_for_good(make_site):
     (the site's tasks are not idempotent), the others finish, the decision is timed."""
     fs = make_site(CONFIGS / "fault-chain4.toml", where="netns").start()
     sub = fs.submit(fs.jobs_file(len(JOBS)), timeout_s=BOUND_S)
-    hit = _mid_task(fs, task="T2")
+    hit = _mid_task(fs, task="T2", robots={"R1"})
     t_cut = Nemesis(fs).link_down(hit["robot"])
     res = fs.submit_result(sub, BOUND_S + 5)
     v = judge(fs, JOBS, res)

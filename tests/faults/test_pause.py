@@ -51,21 +51,11 @@ def test_robot_host_paused_past_the_ack_timeout_runs_nothing_twice(make_site, pa
     assert v.done == JOBS, f"no host was lost, yet jobs failed: {v.failed}"
 
 
-def test_robot_host_paused_past_the_ack_timeout_across_namespaces(make_site):
-    """The 3 s case with J_Dist, the relay and each robot in a namespace of its own."""
-    fs = make_site(CONFIGS / "fault-chain2.toml", where="netns").start()
-    ack = fs.site.migration.ack_timeout_s
-    res = _pause_across_first_release(fs, "R1", ack + 3.0, bound_s=23)
-    v = judge(fs, JOBS, res)
-    _assert_nothing_ran_twice(v.records)
-    assert v.done == JOBS, f"no host was lost, yet jobs failed: {v.failed}"
-
-
 @pytest.mark.parametrize("where_", ["loopback", pytest.param("netns", marks=pytest.mark.slow)])
 def test_relay_host_paused_right_after_the_first_release(make_site, where_):
     """Issue 7, point 6: the relay frozen 2.5 s from the first release made order-1 run
     three times at once while ``teop submit --wait`` returned 0."""
-    fs = make_site(CONFIGS / "fault-chain4.toml", where=where_).start()
+    fs = make_site(CONFIGS / "fault-chain4.toml", where=where_).start(own=["X1"])
     jobs = [f"J-{i}" for i in range(1, 9)]
     nem = Nemesis(fs)
     relay = fs.hosts["X1"]

@@ -13,15 +13,15 @@ JOBS = [f"J-{i}" for i in range(1, 9)]
 BOUND_S = 20.0
 
 
-def _nth_start(fs, n: int) -> Record:
+def _nth_start(fs, n: int, robot: str | None = None) -> Record:
     seen: list[Record] = []
 
     def pred(r: Record) -> bool:
-        if r.get("kind") == "task_start" and r not in seen:
+        if r.get("kind") == "task_start" and robot in (None, r.get("robot")) and r not in seen:
             seen.append(r)
         return len(seen) >= n
 
-    return fs.wait_event(pred, 20, what=f"task_start #{n}")
+    return fs.wait_event(pred, 20, what=f"task_start #{n}" + (f" on {robot}" if robot else ""))
 
 
 def test_a_node_hosted_twice_is_refused_with_one_line(make_site):
@@ -54,9 +54,9 @@ def test_submit_wait_gives_up_after_its_timeout(make_site):
 
 
 def test_sigint_to_a_robot_host_mid_task_loses_no_job(make_site):
-    fs = make_site(CONFIGS / "fault-chain4.toml").start()
+    fs = make_site(CONFIGS / "fault-chain4.toml").start(own=["X1", "R2"])
     sub = fs.submit(fs.jobs_file(len(JOBS)), timeout_s=BOUND_S)
-    hit = _nth_start(fs, 2)
+    hit = _nth_start(fs, 1, robot="R2")  # R2 takes the second job
     time.sleep(0.1)
     host = fs.hosts[hit["robot"]]
     Nemesis(fs).interrupt(host)
@@ -72,7 +72,7 @@ def test_sigint_to_a_robot_host_mid_task_loses_no_job(make_site):
 
 @pytest.mark.parametrize("state", [False, True], ids=["no-state", "state-file"])
 def test_sigterm_to_the_distributor_accounts_for_every_job(make_site, state):
-    fs = make_site(CONFIGS / "fault-chain4.toml", state=state).start()
+    fs = make_site(CONFIGS / "fault-chain4.toml", state=state).start(own=["X1"])
     jd = fs.procs["jdist"]
     sub = fs.submit(fs.jobs_file(len(JOBS)), timeout_s=BOUND_S)
     _nth_start(fs, 4)
