@@ -1,19 +1,32 @@
 """The independent invariant checker behind ``teop check EVENTS.jsonl``.
 
-It trusts nothing but the log and proves, from ``task_start``/``task_end`` intervals and the
-jobs' sequences in ``job_submitted``:
+It trusts nothing but the log (a record with a missing or mistyped field is a problem line,
+never evidence) and proves, from ``task_start``/``task_end`` intervals, the jobs' plans in
+``job_submitted``/``job_replanned`` and the distributor's ledger records:
 
 1. mutual exclusion: per resource, intervals of different robots never overlap;
 2. one task at a time per robot;
-3. order: within a sequence of a job, task i+1 starts after task i ended, on the same robot;
-4. exactly once: every task of every done job ran once (a re-run after a fault is marked
-   ``rerun: true`` and follows a failed attempt); with on-the-fly edits the job's last plan
-   (``job_replanned``) is the one that must have run, and order is checked along it;
-5. nothing lost: every submitted job ends in ``job_done`` or ``job_failed`` with a reason;
-6. physical safety: the simulation recorded no ``collision`` and no ``zone_shared``.
+3. order: within a sequence of a job, task i+1 starts after task i ended, on the same robot
+   (another robot only after the first was lost or its agent fenced);
+4. exactly once: every task of every done job ran once; a re-run is marked ``rerun: true``
+   and starts only after a failed or interrupted attempt ended; with on-the-fly edits the
+   job's last plan (``job_replanned``) is the one that must have run;
+5. nothing lost: every submitted job ends in ``job_done`` or ``job_failed`` with a reason,
+   every task that started ended (or was interrupted by a lost robot), every released
+   agent came back (or was fenced);
+6. physical safety: the simulation recorded no ``collision`` and no ``zone_shared``;
+7. job binding: a robot booked for a sequence (from its first ``task_start`` of it) runs
+   that sequence's tasks back to back and takes no other task until the sequence ends
+   (its last task ended, a task failed, the job ended, or the robot was lost);
+8. ledger custody: a resource is released to a second agent only after its holder returned
+   (``agent_returned``), released it mid-task (``resource_released``) or was fenced
+   (``agent_fenced``); and a task uses only resources the ledger had released to its agent.
 
-A ``resource_released`` record (a hand-off spot the robot has left, mid-task) ends that
-resource's interval early.
+Open intervals: a ``task_start`` without a ``task_end`` counts as running to the end of the
+log for (1) and (2), unless a ``robot_lost`` of its robot or an ``agent_fenced`` of its agent
+closes it earlier (a ``task_end`` arriving later still overrides that). A
+``resource_released`` record ends that resource's interval early. Records repeated with the
+same ``id`` (a retried hand-over) count once.
 
 Timestamps of different PCs are compared directly, so clocks must agree (NTP);
 ``tolerance_s`` forgives that much skew.
@@ -21,12 +34,80 @@ Timestamps of different PCs are compared directly, so clocks must agree (NTP);
 
 from __future__ import annotations
 
+import math
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Iterable, Iterator
 
-from .events import read_log
+from .errors import ConfigError
+from .events import read_log_lines
+
+NAMES = {0: "log", 1: "mutual exclusion", 2: "one task per robot", 3: "order", 4: "exactly once",
+         5: "nothing lost", 6: "physical safety", 7: "job binding", 8: "ledger custody"}
+INVARIANTS = 8
+
+# Field types a record of each kind must have ("?" marks an optional field).
+_SCHEMA: dict[str, dict[str, str]] = {
+    "job_submitted": {"job": "id", "tasks": "?ids", "sequences": "?seqs"},
+    "job_replanned": {"job": "id", "tasks": "?ids", "sequences": "?seqs"},
+    "task_start": {"robot": "id", "job": "id", "task": "id", "resources": "ids", "agent": "?id",
+                   "seq": "?int", "epoch": "?int", "rerun": "?bool"},
+    "task_end": {"robot": "id", "job": "id", "task": "id", "ok": "bool", "agent": "?id",
+                 "seq": "?int", "epoch": "?int", "resources": "?ids"},
+    "agent_released": {"agent": "id", "job": "?id", "resources": "ids", "epoch": "?int"},
+    "agent_returned": {"agent": "id", "resources": "?ids"},
+    "resource_released": {"agent": "id", "resources": "ids"},
+    "agent_fenced": {"agent": "id", "job": "?id", "resources": "?ids", "epoch": "?int"},
+    "robot_lost": {"robot": "id", "agent": "?id"},
+    "job_done": {"job": "id"},
+    "job_failed": {"job": "id"},
+    "collision": {"robots": "ids"},
+    "zone_shared": {"robots": "ids", "zone": "id"},
+}
+
+
+def _type_ok(value: Any, kind: str) -> bool:
+    if kind == "id":
+        return isinstance(value, str) and bool(value)
+    if kind == "ids":
+        return isinstance(value, list) and all(isinstance(v, str) and v for v in value)
+    if kind == "seqs":
+        return isinstance(value, list) and all(_type_ok(s, "ids") for s in value)
+    if kind == "int":
+        return isinstance(value, int) and not isinstance(value, bool)
+    if kind == "bool":
+        return isinstance(value, bool)
+    raise AssertionError(kind)
+
+
+_WHAT = {"id": "a non-empty string", "ids": "a list of strings", "seqs": "a list of lists of strings",
+         "int": "a whole number", "bool": "true or false"}
+
+
+def _schema_problem(rec: dict[str, Any]) -> str | None:
+    spec = _SCHEMA.get(rec["kind"])
+    if spec is None:
+        return None
+    for name, kind in spec.items():
+        optional = kind.startswith("?")
+        kind = kind.lstrip("?")
+        value = rec.get(name)
+        if value is None and optional:
+            continue
+        if name not in rec:
+            return f"lacks the field {name!r}"
+        if not _type_ok(value, kind):
+            return f"field {name!r} must be {_WHAT[kind]}, got {_short(value)}"
+    if rec["kind"] in ("job_submitted", "job_replanned") and rec.get("sequences") is None \
+            and rec.get("tasks") is None:
+        return "lacks 'sequences' (or 'tasks')"
+    return None
+
+
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
 
 
 @dataclass
@@ -41,181 +122,406 @@ class Interval:
     ok: bool | None = None
     rerun: bool = False
     line: int = 0
+    seq: int = 0
+    epoch: int | None = None
+    never_ended: bool = False  # no task_end: open to the end of the log
+    interrupted: bool = False  # closed by robot_lost / agent_fenced
+
+    @property
+    def stop(self) -> float:
+        return self.start if self.end is None else self.end
 
 
 @dataclass
 class Report:
     violations: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
     jobs: int = 0
     tasks_run: int = 0
     robots: int = 0
     events: int = 0
+    duplicates: int = 0
 
     @property
     def ok(self) -> bool:
         return not self.violations
 
     def add(self, invariant: int, text: str) -> None:
-        names = {0: "log", 1: "mutual exclusion", 2: "one task per robot", 3: "order",
-                 4: "exactly once", 5: "nothing lost", 6: "physical safety"}
-        self.violations.append(f"invariant {invariant} ({names[invariant]}): {text}")
+        self.violations.append(f"invariant {invariant} ({NAMES[invariant]}): {text}")
 
 
 def check_file(path: str | Path, *, tolerance_s: float = 0.0) -> Report:
-    records, problems = read_log(path)
+    """Check a log file. Raises ConfigError for a log that proves nothing (exit 2):
+    missing, unreadable, binary, truncated, empty, or without a ``job_submitted``."""
+    where = str(path)
+    records, problems = read_log_lines(path)
+    if not records:
+        raise ConfigError(where, "", "empty: no event records, the log proves nothing"
+                          if not problems else f"no event records ({len(problems)} bad lines): "
+                                               "the log proves nothing")
+    if not any(r["kind"] == "job_submitted" for r in records):
+        raise ConfigError(where, "", "no job_submitted record: the log proves nothing")
+    restarts = {r["_line"] for r in records if r["kind"] == "log_started"}
     report = check_records(records, tolerance_s=tolerance_s)
-    for p in problems:
-        report.add(0, p)
+    for n, text in problems:
+        if n + 1 in restarts and text.startswith("not JSON"):
+            # The writer crashed mid-line and a new one appended: that record was never
+            # acknowledged, so its sink sent it again.
+            report.notes.append(f"line {n}: a record cut off by a crash of the log's writer")
+        else:
+            report.add(0, f"line {n}: {text}")
     return report
 
 
 def check_records(records: Iterable[dict[str, Any]], *, tolerance_s: float = 0.0) -> Report:
-    records = sorted(records, key=lambda r: r["ts"])
-    report = Report(events=len(records))
-    intervals: list[Interval] = []
-    open_: dict[tuple[str, str, str], Interval] = {}
-    jobs: dict[str, list[list[str]]] = {}
-    ever: dict[str, set[str]] = {}  # every task any plan of the job had (edits change plans)
-    ends: dict[str, dict[str, Any]] = {}
-    released: dict[tuple[str, str], float] = {}
-    agents_out: dict[str, int] = {}
-    for rec in records:
-        kind = rec["kind"]
-        line = rec.get("_line", 0)
-        try:
-            if kind in ("job_submitted", "job_replanned"):
-                seqs = rec.get("sequences") or [rec["tasks"]]
-                job = str(rec["job"])
-                if kind == "job_replanned" and job not in jobs:
-                    report.add(0, f"line {line}: job {job} replanned before it was submitted")
-                jobs[job] = [list(map(str, s)) for s in seqs]
-                ever.setdefault(job, set()).update(t for s in jobs[job] for t in s)
-            elif kind == "task_start":
-                key = (str(rec["robot"]), str(rec["job"]), str(rec["task"]))
-                if key in open_:
-                    report.add(2, f"line {line}: {key[0]} starts {key[2]} of {key[1]} again "
-                                  "before it ended")
-                iv = Interval(key[0], key[1], key[2], str(rec.get("agent", "")),
-                              tuple(map(str, rec["resources"])), float(rec["ts"]),
-                              rerun=bool(rec.get("rerun", False)), line=line)
-                open_[key] = iv
-                intervals.append(iv)
-            elif kind == "task_end":
-                key = (str(rec["robot"]), str(rec["job"]), str(rec["task"]))
-                iv = open_.pop(key, None)
-                if iv is None:
-                    report.add(0, f"line {line}: task_end of {key[2]} ({key[1]}) on {key[0]} "
-                                  "without a task_start")
+    return _Checker(tolerance_s).run(records)
+
+
+class _Checker:
+    def __init__(self, tolerance_s: float) -> None:
+        self.tol = tolerance_s
+        self.report = Report()
+        self.plans: dict[str, list[list[str]]] = {}
+        self.ever: dict[str, set[str]] = {}  # every task any plan of the job had
+        self.intervals: list[Interval] = []
+        self.open: dict[tuple[str, str, int, str], Interval] = {}
+        self.ends: dict[str, dict[str, Any]] = {}
+        self.cut: dict[tuple[str, str], float] = {}  # (agent, resource) -> released mid-task
+        self.agents_out: dict[str, int] = {}
+        self.holder: dict[str, tuple[str, int | None, int]] = {}  # resource -> agent, epoch, line
+        self.custody: dict[tuple[str, str], list[list[Any]]] = defaultdict(list)  # [start, end, epoch]
+        self.ledger_seen = False
+        self.bound: dict[str, tuple[str, int, int]] = {}  # robot -> job, seq, line booked
+        self.done_tasks: dict[tuple[str, int], set[str]] = defaultdict(set)
+        self.dropouts: dict[str, list[float]] = defaultdict(list)  # robot -> lost/fenced at
+        self.last_robot_of_agent: dict[str, str] = {}
+
+    # -- the sweep ---------------------------------------------------------------------------------
+    def run(self, records: Iterable[dict[str, Any]]) -> Report:
+        report = self.report
+        recs = self._dedupe(records)
+        recs.sort(key=lambda r: r["ts"])  # stable: equal stamps keep their arrival order
+        report.events = len(recs)
+        self.last_ts = max((float(r["ts"]) for r in recs), default=0.0)
+        for rec in recs:
+            problem = _schema_problem(rec)
+            if problem:
+                report.add(0, f"line {rec.get('_line', 0)}: {rec['kind']} record {problem}")
+                continue
+            handler = getattr(self, "_on_" + rec["kind"], None)
+            if handler is not None:
+                handler(rec, float(rec["ts"]), int(rec.get("_line", 0)))
+        self._finish()
+        return report
+
+    def _dedupe(self, records: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
+        out: list[dict[str, Any]] = []
+        seen: dict[str, dict[str, Any]] = {}
+        for rec in records:
+            ts = rec.get("ts")
+            if not isinstance(ts, (int, float)) or isinstance(ts, bool) or not math.isfinite(ts) \
+                    or not isinstance(rec.get("kind"), str):
+                self.report.add(0, f"line {rec.get('_line', 0)}: not an event record")
+                continue
+            rid = rec.get("id")
+            if isinstance(rid, str):
+                first = seen.get(rid)
+                if first is not None:
+                    if _content(first) == _content(rec):
+                        self.report.duplicates += 1
+                    else:
+                        self.report.add(0, f"line {rec.get('_line', 0)}: id {rid} repeats line "
+                                           f"{first.get('_line', 0)} with other content")
                     continue
-                iv.end, iv.ok = float(rec["ts"]), bool(rec["ok"])
-            elif kind == "agent_released":
-                agents_out[str(rec["agent"])] = line
-            elif kind == "agent_returned":
-                agents_out.pop(str(rec["agent"]), None)
-            elif kind == "resource_released":
-                for r in rec["resources"]:
-                    released.setdefault((str(rec["agent"]), str(r)), float(rec["ts"]))
-            elif kind == "collision":
-                report.add(6, f"line {line}: robots {', '.join(map(str, rec['robots']))} collided "
-                              f"at {rec.get('sim_time_s')} s (simulated)")
-            elif kind == "zone_shared":
-                report.add(6, f"line {line}: robots {', '.join(map(str, rec['robots']))} were in "
-                              f"{rec['zone']} together at {rec.get('sim_time_s')} s (simulated)")
-            elif kind in ("job_done", "job_failed"):
-                job = str(rec["job"])
-                if job in ends:
-                    report.add(5, f"line {line}: job {job} ends twice")
-                ends[job] = rec
-                if kind == "job_failed" and not str(rec.get("reason", "")).strip():
-                    report.add(5, f"line {line}: job {job} failed without a reason")
-        except (KeyError, TypeError, ValueError) as exc:
-            report.add(0, f"line {line}: {kind} record lacks or garbles a field ({exc})")
-    for iv in open_.values():
-        report.add(5, f"line {iv.line}: {iv.robot} started {iv.task} of {iv.job} and never ended it")
-    for agent, line in agents_out.items():
-        report.add(5, f"line {line}: agent {agent} was released and never came back to relinquish")
+                seen[rid] = rec
+            out.append(rec)
+        return out
 
-    closed = [iv for iv in intervals if iv.end is not None]
-    report.jobs, report.tasks_run = len(jobs), len(closed)
-    report.robots = len({iv.robot for iv in intervals})
+    def _seq_of(self, rec: dict[str, Any]) -> int:
+        seq = rec.get("seq")
+        if isinstance(seq, int):
+            return seq
+        for i, s in enumerate(self.plans.get(rec["job"], [])):
+            if rec["task"] in s:
+                return i
+        return 0
 
-    # 1. mutual exclusion per resource, 2. one task at a time per robot
-    by_resource: dict[str, list[Interval]] = defaultdict(list)
-    by_robot: dict[str, list[Interval]] = defaultdict(list)
-    for iv in closed:
-        for r in iv.resources:
-            cut = released.get((iv.agent, r))
-            if cut is not None and iv.start <= cut < (iv.end or cut):
-                by_resource[r].append(Interval(iv.robot, iv.job, iv.task, iv.agent, iv.resources,
-                                               iv.start, cut, iv.ok, iv.rerun, iv.line))
-            else:
-                by_resource[r].append(iv)
-        by_robot[iv.robot].append(iv)
-    for resource, ivs in by_resource.items():
-        for a, b in _overlaps(ivs, tolerance_s):
-            if a.robot != b.robot:
-                report.add(1, f"{resource} held by {a.robot} ({a.task} of {a.job}, "
-                              f"{a.start:.3f}-{a.end:.3f}) and {b.robot} ({b.task} of {b.job}, "
-                              f"{b.start:.3f}-{b.end:.3f}) at once")
-    for robot, ivs in by_robot.items():
-        for a, b in _overlaps(ivs, tolerance_s):
-            report.add(2, f"{robot} runs {a.task} of {a.job} and {b.task} of {b.job} at once")
+    def _on_job_submitted(self, rec: dict[str, Any], ts: float, line: int) -> None:
+        job = rec["job"]
+        if rec["kind"] == "job_replanned" and job not in self.plans:
+            self.report.add(0, f"line {line}: job {job} replanned before it was submitted")
+        seqs: list[list[str]] = rec["sequences"] if rec.get("sequences") is not None else [rec["tasks"]]
+        self.plans[job] = [list(s) for s in seqs]
+        self.ever.setdefault(job, set()).update(t for s in self.plans[job] for t in s)
+        for robot, (bjob, bseq, _) in list(self.bound.items()):
+            if bjob == job:
+                self._maybe_unbind(robot, job, bseq, None)
 
-    # 3. order, 4. exactly once
-    runs: dict[tuple[str, str], list[Interval]] = defaultdict(list)
-    for iv in closed:
-        runs[(iv.job, iv.task)].append(iv)
-    for (job, task), ivs in runs.items():
-        if job not in jobs:
-            report.add(4, f"task {task} ran for job {job}, which was never submitted")
-        elif task not in ever.get(job, set()):
-            report.add(4, f"task {task} ran for job {job}, which has no such task")
-        oks = [iv for iv in ivs if iv.ok]
-        if len(oks) > 1:
-            report.add(4, f"task {task} of {job} ran {len(oks)} times")
-        for prev, iv in zip(ivs, ivs[1:]):
-            if not iv.rerun:
-                report.add(4, f"task {task} of {job} started again at line {iv.line} "
-                              "without being logged as a re-run")
-            elif prev.ok:
-                report.add(4, f"task {task} of {job} re-run at line {iv.line} after it succeeded")
-    for job, seqs in jobs.items():
-        done = ends.get(job, {}).get("kind") == "job_done"
-        for seq in seqs:
-            for i, task in enumerate(seq):
-                ok_runs = [iv for iv in runs.get((job, task), []) if iv.ok]
-                if done and not ok_runs:
-                    report.add(4, f"job {job} is done but task {task} never ran to its end")
-                if i == 0 or not ok_runs:
+    _on_job_replanned = _on_job_submitted
+
+    def _on_task_start(self, rec: dict[str, Any], ts: float, line: int) -> None:
+        robot, job, task = rec["robot"], rec["job"], rec["task"]
+        seq = self._seq_of(rec)
+        key = (robot, job, seq, task)
+        old = self.open.get(key)
+        if old is not None:
+            self.report.add(2, f"line {line}: {robot} starts {task} of {job} again before it ended "
+                               f"(started at line {old.line})")
+            old.end, old.never_ended = ts, True
+        iv = Interval(robot, job, task, rec.get("agent") or "", tuple(rec["resources"]), ts,
+                      rerun=bool(rec.get("rerun", False)), line=line, seq=seq, epoch=rec.get("epoch"))
+        self.open[key] = iv
+        self.intervals.append(iv)
+        if iv.agent:
+            self.last_robot_of_agent[iv.agent] = robot
+        booked = self.bound.get(robot)
+        if booked is not None and booked[:2] != (job, seq):
+            bjob, bseq, bline = booked
+            self.report.add(7, f"line {line}: {robot} starts {task} of {job} while booked for "
+                               f"sequence {bseq} of {bjob} (since line {bline}), which has not ended")
+        if booked is None or booked[:2] != (job, seq):
+            self.bound[robot] = (job, seq, line)
+
+    def _on_task_end(self, rec: dict[str, Any], ts: float, line: int) -> None:
+        robot, job, task = rec["robot"], rec["job"], rec["task"]
+        seq = self._seq_of(rec)
+        iv = self.open.pop((robot, job, seq, task), None)
+        if iv is None:
+            iv = next((i for i in reversed(self.intervals) if i.interrupted and i.robot == robot
+                       and i.job == job and i.task == task and i.seq == seq), None)
+            if iv is None:
+                self.report.add(0, f"line {line}: task_end of {task} ({job}) on {robot} "
+                                   "without a task_start")
+                return
+        iv.end, iv.ok = ts, rec["ok"]  # a late task_end says when the robot really stopped
+        if rec["ok"]:
+            self.done_tasks[(job, seq)].add(task)
+            self._maybe_unbind(robot, job, seq, task)
+        elif self.bound.get(robot, ("", -1))[:2] == (job, seq):
+            del self.bound[robot]  # a failed task frees the robot (job fails or is re-run)
+
+    def _maybe_unbind(self, robot: str, job: str, seq: int, task: str | None) -> None:
+        if self.bound.get(robot, ("", -1))[:2] != (job, seq):
+            return
+        plan = self.plans.get(job)
+        if plan is None:
+            return  # plan not known yet (skewed clocks): job_submitted decides when it comes
+        tasks = plan[seq] if 0 <= seq < len(plan) else []
+        if not tasks or (task is not None and task == tasks[-1]) or \
+                set(tasks) <= self.done_tasks[(job, seq)]:
+            del self.bound[robot]
+
+    def _on_agent_released(self, rec: dict[str, Any], ts: float, line: int) -> None:
+        agent, epoch = rec["agent"], rec.get("epoch")
+        self.ledger_seen = True
+        for r in rec["resources"]:
+            held = self.holder.get(r)
+            if held is not None:
+                hagent, hepoch, hline = held
+                if hagent != agent:
+                    self.report.add(8, f"line {line}: {r} released to {agent} while {hagent} "
+                                       f"(released at line {hline}) still held it: not returned, "
+                                       "released or fenced")
+                elif hepoch != epoch:
+                    self.report.add(8, f"line {line}: {agent} released again with epoch {epoch} "
+                                       f"while its epoch {hepoch} copy (line {hline}) held {r} "
+                                       "and was never fenced")
+            self.holder[r] = (agent, epoch, line)
+            self._close_custody(agent, r, ts)
+            self.custody[(agent, r)].append([ts, None, epoch])
+        self.agents_out[agent] = line
+
+    def _free(self, agent: str, resources: Iterable[str] | None, ts: float) -> None:
+        wanted = set(resources) if resources is not None else None
+        for r, (hagent, _, _) in list(self.holder.items()):
+            if hagent == agent and (wanted is None or r in wanted):
+                del self.holder[r]
+                self._close_custody(agent, r, ts)
+
+    def _close_custody(self, agent: str, r: str, ts: float) -> None:
+        spans = self.custody.get((agent, r))
+        if spans and spans[-1][1] is None:
+            spans[-1][1] = ts
+
+    def _on_agent_returned(self, rec: dict[str, Any], ts: float, line: int) -> None:
+        self._free(rec["agent"], None, ts)  # a returned agent relinquishes everything it held
+        self.agents_out.pop(rec["agent"], None)
+
+    def _on_resource_released(self, rec: dict[str, Any], ts: float, line: int) -> None:
+        agent = rec["agent"]
+        for r in rec["resources"]:
+            self.cut.setdefault((agent, r), ts)
+        self._free(agent, rec["resources"], ts)
+
+    def _on_agent_fenced(self, rec: dict[str, Any], ts: float, line: int) -> None:
+        agent, epoch = rec["agent"], rec.get("epoch")
+        self._free(agent, None, ts)
+        self.agents_out.pop(agent, None)
+        robots = set()
+        for key, iv in list(self.open.items()):
+            if iv.agent == agent and (epoch is None or iv.epoch is None or iv.epoch <= epoch):
+                self._interrupt(key, iv, ts)
+                robots.add(iv.robot)
+        robots.add(self.last_robot_of_agent.get(agent, ""))
+        for robot in robots - {""}:
+            self.dropouts[robot].append(ts)
+            if rec.get("job") and self.bound.get(robot, ("",))[0] == rec["job"]:
+                del self.bound[robot]
+
+    def _on_robot_lost(self, rec: dict[str, Any], ts: float, line: int) -> None:
+        robot = rec["robot"]
+        for key, iv in list(self.open.items()):
+            if iv.robot == robot:
+                self._interrupt(key, iv, ts)
+        self.dropouts[robot].append(ts)
+        self.bound.pop(robot, None)
+
+    def _interrupt(self, key: tuple[str, str, int, str], iv: Interval, ts: float) -> None:
+        del self.open[key]
+        iv.end, iv.interrupted = ts, True
+
+    def _on_collision(self, rec: dict[str, Any], ts: float, line: int) -> None:
+        self.report.add(6, f"line {line}: robots {', '.join(rec['robots'])} collided "
+                           f"at {rec.get('sim_time_s')} s (simulated)")
+
+    def _on_zone_shared(self, rec: dict[str, Any], ts: float, line: int) -> None:
+        self.report.add(6, f"line {line}: robots {', '.join(rec['robots'])} were in "
+                           f"{rec['zone']} together at {rec.get('sim_time_s')} s (simulated)")
+
+    def _on_job_done(self, rec: dict[str, Any], ts: float, line: int) -> None:
+        job = rec["job"]
+        if job in self.ends:
+            self.report.add(5, f"line {line}: job {job} ends twice")
+        self.ends[job] = rec
+        if rec["kind"] == "job_failed" and not str(rec.get("reason") or "").strip():
+            self.report.add(5, f"line {line}: job {job} failed without a reason")
+        for robot, booked in list(self.bound.items()):
+            if booked[0] == job:
+                del self.bound[robot]
+
+    _on_job_failed = _on_job_done
+
+    # -- after the sweep -------------------------------------------------------------------------------
+    def _finish(self) -> None:
+        report, tol = self.report, self.tol
+        for iv in self.open.values():
+            iv.end, iv.never_ended = max(self.last_ts, iv.start), True
+            report.add(5, f"line {iv.line}: {iv.robot} started {iv.task} of {iv.job} and never "
+                          "ended it (counted as running to the end of the log)")
+        for agent, line in self.agents_out.items():
+            report.add(5, f"line {line}: agent {agent} was released and never came back to relinquish")
+        ivs = self.intervals
+        report.jobs = len(self.plans)
+        report.tasks_run = sum(1 for iv in ivs if iv.ok is not None)
+        report.robots = len({iv.robot for iv in ivs})
+
+        # 1. mutual exclusion per resource, 2. one task at a time per robot
+        by_resource: dict[str, list[Interval]] = defaultdict(list)
+        by_robot: dict[str, list[Interval]] = defaultdict(list)
+        for iv in ivs:
+            for r in iv.resources:
+                cut = self.cut.get((iv.agent, r))
+                if cut is not None and iv.start <= cut < iv.stop:
+                    by_resource[r].append(Interval(iv.robot, iv.job, iv.task, iv.agent, iv.resources,
+                                                   iv.start, cut, iv.ok, iv.rerun, iv.line, iv.seq))
+                else:
+                    by_resource[r].append(iv)
+            by_robot[iv.robot].append(iv)
+        for resource, rivs in by_resource.items():
+            for a, b in _overlaps(rivs, tol):
+                if a.robot != b.robot:
+                    report.add(1, f"{resource} held by {a.robot} ({a.task} of {a.job}, "
+                                  f"{_span(a)}) and {b.robot} ({b.task} of {b.job}, {_span(b)}) at once")
+        for robot, rivs in by_robot.items():
+            for a, b in _overlaps(rivs, tol):
+                report.add(2, f"{robot} runs {a.task} of {a.job} (line {a.line}) and {b.task} of "
+                              f"{b.job} (line {b.line}) at once")
+
+        # 4. exactly once (re-runs only after a failed or interrupted attempt)
+        runs: dict[tuple[str, int, str], list[Interval]] = defaultdict(list)
+        for iv in ivs:
+            runs[(iv.job, iv.seq, iv.task)].append(iv)
+        for (job, _seq, task), tries in runs.items():
+            tries.sort(key=lambda iv: iv.start)
+            if job not in self.plans:
+                report.add(4, f"task {task} ran for job {job}, which was never submitted")
+            elif task not in self.ever.get(job, set()):
+                report.add(4, f"task {task} ran for job {job}, which has no such task")
+            oks = [iv for iv in tries if iv.ok]
+            if len(oks) > 1:
+                report.add(4, f"task {task} of {job} ran {len(oks)} times")
+            for prev, iv in zip(tries, tries[1:]):
+                if not iv.rerun:
+                    report.add(4, f"task {task} of {job} started again at line {iv.line} "
+                                  "without being logged as a re-run")
+                elif prev.ok:
+                    report.add(4, f"task {task} of {job} re-run at line {iv.line} after it succeeded")
+                elif prev.never_ended or iv.start + tol < prev.stop:
+                    report.add(4, f"task {task} of {job} re-run at line {iv.line} while the attempt "
+                                  f"of line {prev.line} had not ended")
+
+        # 3. order along the last plan; 4. a done job ran every task of it
+        for job, seqs in self.plans.items():
+            done = self.ends.get(job, {}).get("kind") == "job_done"
+            for s, seq in enumerate(seqs):
+                for i, task in enumerate(seq):
+                    ok_runs = [iv for iv in runs.get((job, s, task), []) if iv.ok]
+                    if done and not ok_runs:
+                        report.add(4, f"job {job} is done but task {task} never ran to its end")
+                    if i == 0 or not ok_runs:
+                        continue
+                    before = seq[i - 1]
+                    prev_runs = [iv for iv in runs.get((job, s, before), []) if iv.ok]
+                    if not prev_runs:
+                        report.add(3, f"task {task} of {job} ran but its predecessor {before} did not")
+                        continue
+                    prev, cur = prev_runs[-1], ok_runs[0]
+                    if cur.start + tol < prev.stop:
+                        report.add(3, f"task {task} of {job} started at {cur.start:.3f} before "
+                                      f"{before} ended at {prev.stop:.3f}")
+                    if cur.robot != prev.robot and not any(
+                            prev.start <= t <= cur.start + tol for t in self.dropouts.get(prev.robot, [])):
+                        report.add(3, f"task {task} of {job} ran on {cur.robot} but {before} "
+                                      f"on {prev.robot}: a sequence stays on one robot")
+
+        # 8. every task used only resources its agent held in the ledger
+        if self.ledger_seen:
+            for iv in ivs:
+                if not iv.agent:
                     continue
-                prev_runs = [iv for iv in runs.get((job, seq[i - 1]), []) if iv.ok]
-                if not prev_runs:
-                    report.add(3, f"task {task} of {job} ran but its predecessor {seq[i - 1]} did not")
-                    continue
-                prev, cur = prev_runs[-1], ok_runs[0]
-                if cur.start + tolerance_s < (prev.end or 0):
-                    report.add(3, f"task {task} of {job} started at {cur.start:.3f} before "
-                                  f"{seq[i - 1]} ended at {prev.end:.3f}")
-                if cur.robot != prev.robot:
-                    report.add(3, f"task {task} of {job} ran on {cur.robot} but {seq[i - 1]} "
-                                  f"on {prev.robot}: a sequence stays on one robot")
+                for r in iv.resources:
+                    spans = self.custody.get((iv.agent, r), [])
+                    if not any(s - tol <= iv.start <= (self.last_ts if e is None else e) + tol
+                               and (ep is None or iv.epoch is None or ep == iv.epoch)
+                               for s, e, ep in spans):
+                        epoch = f" epoch {iv.epoch}" if iv.epoch is not None else ""
+                        report.add(8, f"line {iv.line}: {iv.robot} started {iv.task} of {iv.job} "
+                                      f"using {r}, which the ledger had not released to "
+                                      f"{iv.agent}{epoch}")
 
-    # 5. nothing lost
-    for job in jobs:
-        if job not in ends:
-            report.add(5, f"job {job} was submitted and never ended (no job_done or job_failed)")
-    for job in ends:
-        if job not in jobs:
-            report.add(5, f"job {job} ended but was never submitted")
-    return report
+        # 5. nothing lost
+        for job in self.plans:
+            if job not in self.ends:
+                report.add(5, f"job {job} was submitted and never ended (no job_done or job_failed)")
+        for job in self.ends:
+            if job not in self.plans:
+                report.add(5, f"job {job} ended but was never submitted")
 
 
-def _overlaps(ivs: list[Interval], tolerance_s: float):
+def _content(rec: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in rec.items() if k != "_line"}
+
+
+def _span(iv: Interval) -> str:
+    return f"{iv.start:.3f}-{iv.stop:.3f}" + (" open" if iv.never_ended else "")
+
+
+def _overlaps(ivs: list[Interval], tolerance_s: float) -> Iterator[tuple[Interval, Interval]]:
     """Pairs of intervals that overlap by more than ``tolerance_s`` (sweep by start)."""
     ivs = sorted(ivs, key=lambda iv: iv.start)
     active: list[Interval] = []
     for iv in ivs:
-        active = [a for a in active if (a.end or 0) - tolerance_s > iv.start]
+        active = [a for a in active if a.stop - tolerance_s > iv.start]
         for a in active:
             yield a, iv
         active.append(iv)

@@ -1,7 +1,23 @@
-"""The event log: JSON Lines, one object a line, every line with ``ts`` and ``kind``.
+"""The event log: JSON Lines, one object a line, every line with ``ts``, ``kind`` and ``id``.
 
-Components emit through an :class:`EventSink` (a Zenoh publisher on
-``<prefix>/events/<source>``); one :class:`EventLog` per run subscribes and writes the file.
+Every record reaches the log exactly once, also across reconnects::
+
+    EventSink (each host, the distributor)          EventLog (one per site)
+      emit() -> bounded buffer --batch by query-->  <prefix>/events/inbox (queryable)
+             <-- ack (after the batch is written)   dedupe by id, append + flush, ack
+                                                    re-publish on <prefix>/log/<source>
+
+A record's ``id`` is ``<source>/<boot>/<seq>``: ``boot`` names one sink instance of one
+process, ``seq`` counts its records from 1. The sink keeps a record until a batch holding
+it is acknowledged and retries unacknowledged batches with back-off (a site may run
+without an EventLog for a while); the log drops any id it has already written, so a retry
+after a lost acknowledgement is harmless. Followers (``EventLog(..., follow=True)``, the
+operator console) subscribe to ``<prefix>/log/**``: one record a message, deduped by id.
+
+The file is opened for appending (an existing log is never truncated; the ids already in
+it are not written again), begins with a ``log_started`` record, is flushed before every
+acknowledgement (``kill -9`` loses nothing already received) and ends with ``log_closed``.
+
 Kinds and their fields (README "Event log" has the full table)::
 
     job_submitted   job, tasks, sequences
@@ -10,44 +26,242 @@ Kinds and their fields (README "Event log" has the full table)::
     task_start      robot, job, task, agent, resources, seq
     task_end        robot, job, task, agent, resources, seq, ok
     agent_returned  agent, job, resources, ok
+    agent_fenced    agent, job, epoch, resources, reason
     job_done        job
     job_failed      job, reason
-    robot_joined / robot_left   robot, reason
+    robot_joined / robot_left / robot_lost      robot, reason
     sequence_updated            robot, version
     agent_rejected  node, reason
+    records_dropped source, count (a sink's buffer overflowed; the oldest records went)
+    log_started     site, version, pid        log_closed   records
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import itertools
 import json
+import logging
+import math
+import os
+import random
 import time
-from collections import Counter
+from collections import Counter, deque
 from pathlib import Path
 from typing import Any, Callable, TextIO
 
+from . import __version__
+from .errors import ConfigError, TransportError
 from .transport import Transport
 
+log = logging.getLogger(__name__)
+
+BOOT = os.urandom(4).hex()  # this process; with a per-sink counter it makes ids unique
+_sinks = itertools.count()
+
+CAPACITY = 100_000  # records a sink keeps while no log acknowledges
+BATCH_MAX = 500  # records per hand-over query
+ACK_TIMEOUT_S = 2.0
+BACKOFF_S = (0.05, 1.0)  # first and longest pause between retries while no log answers
+
+
+def _encode(record: dict[str, Any]) -> str:
+    return json.dumps(record, separators=(",", ":"), default=str)
+
+
+def parse_id(rid: Any) -> tuple[str, int] | None:
+    """``"R1/ab12cd34.0/17"`` -> (stream ``"R1/ab12cd34.0"``, 17); None if not an id."""
+    if not isinstance(rid, str):
+        return None
+    stream, _, seq = rid.rpartition("/")
+    if not stream or not seq.isdigit():
+        return None
+    return stream, int(seq)
+
+
+class _Seen:
+    """The sequence numbers of one stream already written: a floor plus those above it."""
+
+    __slots__ = ("floor", "above")
+
+    def __init__(self) -> None:
+        self.floor = 0
+        self.above: set[int] = set()
+
+    def __contains__(self, seq: int) -> bool:
+        return seq <= self.floor or seq in self.above
+
+    def add(self, seq: int) -> None:
+        if seq > self.floor:
+            self.above.add(seq)
+            self._compact()
+
+    def raise_floor(self, low: int) -> None:
+        """Everything below ``low`` was delivered or dropped by the sink: no need to remember it."""
+        if low - 1 > self.floor:
+            self.floor = low - 1
+            self.above = {s for s in self.above if s > self.floor}
+        self._compact()
+
+    def _compact(self) -> None:
+        while self.floor + 1 in self.above:
+            self.floor += 1
+            self.above.discard(self.floor)
 
 
 class EventSink:
-    """Emits events of one source (a host or the distributor) onto the site's event bus."""
+    """Emits events of one source (a host or the distributor) towards the site's event log.
 
-    def __init__(self, transport: Transport, source: str) -> None:
+    ``emit`` is synchronous and cheap: it stamps the record, buffers it and schedules a
+    hand-over on the next loop iteration. One batch is in flight at a time; a batch that
+    is not acknowledged goes again after a back-off. Call ``await flush(timeout)`` before
+    the process or the transport goes away, then ``close()``.
+    """
+
+    def __init__(self, transport: Transport, source: str, *, capacity: int = CAPACITY,
+                 batch_max: int = BATCH_MAX, ack_timeout_s: float = ACK_TIMEOUT_S) -> None:
         self._transport = transport
-        self._key = transport.key("events", source)
+        self.source = source
+        self.stream = f"{source}/{BOOT}.{next(_sinks)}"
+        self._key = transport.key("events", "inbox")
+        self.capacity = max(1, capacity)
+        self.batch_max = max(1, batch_max)
+        self.ack_timeout_s = ack_timeout_s
+        self._seq = 0
+        self._buf: deque[dict[str, Any]] = deque()
+        self._inflight: list[dict[str, Any]] = []
+        self._dropped = 0  # not yet reported in a records_dropped record
+        self.dropped_total = 0
+        self.delivered = 0
+        self.attempts = 0  # hand-over queries sent, acknowledged or not
+        self._pump: asyncio.Task | None = None
+        self._hurry = asyncio.Event()  # cuts a back-off short (flush)
+        self._closed = False
+
+    @property
+    def pending(self) -> int:
+        """Records not yet acknowledged by a log."""
+        return len(self._buf) + len(self._inflight)
 
     def emit(self, kind: str, **fields: Any) -> dict[str, Any]:
-        record = {"ts": time.time(), "kind": kind, **fields}
-        self._transport.publish(self._key, json.dumps(record, separators=(",", ":")).encode())
+        """Record an event now; returns the record. Call it on the event loop's thread."""
+        self._seq += 1
+        record = {"ts": time.time(), "kind": kind, **fields, "id": f"{self.stream}/{self._seq}"}
+        self._buf.append(record)
+        if len(self._buf) + len(self._inflight) > self.capacity:
+            self._trim()
+        self._wake()
         return record
+
+    def _trim(self) -> None:
+        """Drop the oldest buffered records beyond capacity (they are counted and reported)."""
+        while self._buf and len(self._buf) + len(self._inflight) > self.capacity:
+            old = self._buf.popleft()
+            # A lost records_dropped report carries its count over to the next one.
+            self._dropped += int(old.get("count", 0)) if old["kind"] == "records_dropped" else 1
+            if old["kind"] != "records_dropped":
+                self.dropped_total += 1
+
+    def _wake(self) -> None:
+        if self._closed or (self._pump is not None and not self._pump.done()):
+            return
+        try:
+            loop = asyncio.get_running_loop()
+        except RuntimeError:
+            return  # no loop here: the records wait for the next emit or flush on the loop
+        self._pump = loop.create_task(self._run())  # starts on the next loop iteration
+
+    def _next_batch(self) -> list[dict[str, Any]]:
+        batch: list[dict[str, Any]] = []
+        if self._dropped:
+            self._seq += 1
+            batch.append({"ts": time.time(), "kind": "records_dropped", "source": self.source,
+                          "count": self._dropped, "id": f"{self.stream}/{self._seq}"})
+            log.warning("event sink %s: buffer full, %d oldest records dropped", self.source,
+                        self._dropped)
+            self._dropped = 0
+        while self._buf and len(batch) < self.batch_max:
+            batch.append(self._buf.popleft())
+        return batch
+
+    async def _run(self) -> None:
+        delay = BACKOFF_S[0]
+        while self._buf or self._dropped:
+            self._inflight = self._next_batch()
+            ok = await self._send(self._inflight)
+            if ok:
+                self.delivered += len(self._inflight)
+                self._inflight = []
+                delay = BACKOFF_S[0]
+                continue
+            # Not acknowledged: the batch goes back to the front, oldest first, and waits.
+            self._buf.extendleft(reversed(self._inflight))
+            self._inflight = []
+            self._trim()
+            self._hurry.clear()
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(self._hurry.wait(), delay * random.uniform(0.5, 1.0))
+            delay = min(BACKOFF_S[1], delay * 2)
+
+    def _low(self, batch: list[dict[str, Any]]) -> int:
+        """The lowest seq not yet acknowledged: everything below it was delivered or dropped."""
+        head: list[dict[str, Any]] = []
+        for rec in self._buf:  # in seq order but for records_dropped reports in front
+            head.append(rec)
+            if rec["kind"] != "records_dropped":
+                break
+        return min((int(r["id"].rpartition("/")[2]) for r in itertools.chain(batch, head)),
+                   default=self._seq + 1)
+
+    async def _send(self, batch: list[dict[str, Any]]) -> bool:
+        self.attempts += 1
+        try:
+            payload = json.dumps({"stream": self.stream, "source": self.source, "low": self._low(batch),
+                                  "records": batch}, separators=(",", ":"), default=str).encode()
+            await self._transport.request(self._key, payload, timeout=self.ack_timeout_s)
+        except TransportError as exc:  # refused, no log yet, no answer: keep and retry
+            log.debug("event sink %s: %d records not acknowledged: %s", self.source, len(batch), exc)
+            return False
+        except Exception:  # a bug must not cost the buffer: keep the batch, retry later
+            log.exception("event sink %s: hand-over failed", self.source)
+            return False
+        return True
+
+    async def flush(self, timeout: float) -> bool:
+        """Hand every buffered record over; True once all are acknowledged within ``timeout``."""
+        end = time.monotonic() + timeout
+        while self.pending or self._dropped:
+            if self._closed:
+                return False
+            self._wake()
+            self._hurry.set()
+            left = end - time.monotonic()
+            if left <= 0 or self._pump is None:
+                return False
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(asyncio.shield(self._pump), min(left, 0.05))
+        return True
+
+    def close(self) -> None:
+        """Stop handing over; records still pending are given up (``pending`` says how many)."""
+        self._closed = True
+        if self._pump is not None:
+            self._pump.cancel()
 
 
 class EventLog:
-    """Subscribes to a site's events and writes them to a JSON Lines file (or nowhere)."""
+    """Serves a site's event inbox and writes the records to a JSON Lines file (or nowhere).
 
-    def __init__(self, transport: Transport, path: str | Path | None) -> None:
+    With ``follow=True`` it serves nothing and only watches the records another log
+    accepted (``<prefix>/log/**``): ``teop submit --wait`` and the console use that.
+    """
+
+    def __init__(self, transport: Transport, path: str | Path | None, *, follow: bool = False,
+                 site: str | None = None) -> None:
         self.path = Path(path) if path else None
+        self.follow = follow
+        self.site = site or transport.prefix
         self._file: TextIO | None = None
         self._transport = transport
         self.counts: Counter[str] = Counter()
@@ -55,38 +269,159 @@ class EventLog:
         self.records: list[dict[str, Any]] = []
         self._listeners: list[Callable[[dict[str, Any]], None]] = []
         self._changed = asyncio.Event()
+        self._seen: dict[str, _Seen] = {}
+        self.duplicates = 0
         self.last_ts = 0.0
+        self.stream = f"log/{BOOT}.{next(_sinks)}"
+        self._seq = 0
+        self._started = False
+        self._closed = False
 
+    # -- lifecycle ------------------------------------------------------------------------------
     def start(self) -> None:
-        if self.path:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._file = self.path.open("w", encoding="utf-8")
-        self._transport.subscribe(self._transport.key("events", "**"), self._on_event)
+        """Open the file for appending, write the header and start serving (or following).
 
+        Raises ConfigError naming the path when it cannot be written.
+        """
+        if self._started:
+            return
+        if self.path:
+            self._open_file(self.path)
+        self._started = True
+        if self.follow:
+            self._transport.subscribe(self._transport.key("log", "**"), self._on_follow)
+        else:
+            self._transport.serve(self._transport.key("events", "inbox"), self._inbox)
+        if self.path:
+            self.note("log_started", site=self.site, version=__version__, pid=os.getpid(),
+                      path=str(self.path))
+
+    def _open_file(self, path: Path) -> None:
+        where = str(path)
+        if path.is_dir():
+            raise ConfigError(where, "--events", "is a directory, not an event log file")
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tail = b""
+            if path.is_file() and path.stat().st_size:
+                self._seed(path)
+                with path.open("rb") as fh:
+                    fh.seek(-1, os.SEEK_END)
+                    tail = fh.read(1)
+            self._file = path.open("a", encoding="utf-8", buffering=1)  # line buffered
+            if tail and tail != b"\n":
+                self._file.write("\n")  # a line cut off by a crash stays alone on its line
+        except OSError as exc:
+            raise ConfigError(where, "--events", f"cannot write the event log: "
+                                                 f"{exc.strerror or exc}") from exc
+
+    def _seed(self, path: Path) -> None:
+        """Ids already in an existing log are never written again (a restart after a crash)."""
+        with path.open("rb") as fh:
+            for line in fh:
+                at = line.rfind(b'"id":"')  # the record's own id is its last key
+                if at < 0:
+                    continue
+                end = line.find(b'"', at + 6)
+                parsed = parse_id(line[at + 6:end].decode("utf-8", "replace"))
+                if parsed:
+                    self._seen.setdefault(parsed[0], _Seen()).add(parsed[1])
+
+    def close(self) -> None:
+        """Write ``log_closed`` and close the file; later batches are refused (sinks keep them)."""
+        if self._closed:
+            return
+        if self._file and self._started:
+            with contextlib.suppress(OSError, ValueError):
+                self.note("log_closed", records=len(self.records), duplicates=self.duplicates)
+        self._closed = True
+        if self._file:
+            with contextlib.suppress(OSError):
+                self._file.close()
+            self._file = None
+
+    # -- records ---------------------------------------------------------------------------------
     def note(self, kind: str, **fields: Any) -> None:
         """A record from the run itself (e.g. a script step that could not apply)."""
-        self._on_event("", json.dumps({"ts": time.time(), "kind": kind, **fields}).encode())
+        if self._closed:
+            return
+        self._seq += 1
+        record = {"ts": time.time(), "kind": kind, **fields, "id": f"{self.stream}/{self._seq}"}
+        self._accept([record], "log")
 
     def on_event(self, listener: Callable[[dict[str, Any]], None]) -> None:
         self._listeners.append(listener)
 
-    def _on_event(self, _key: str, payload: bytes) -> None:
+    async def _inbox(self, payload: bytes, _key: str) -> bytes:
+        if self._closed:
+            raise TransportError("the event log is closed")
         try:
-            record = json.loads(payload)
-        except ValueError:
+            msg = json.loads(payload)
+            stream, source, batch = str(msg["stream"]), str(msg.get("source", "")), msg["records"]
+            low = int(msg.get("low", 0))
+            if not isinstance(batch, list):
+                raise TypeError("records is not a list")
+        except (ValueError, KeyError, TypeError, AttributeError, RecursionError) as exc:
+            raise ValueError(f"malformed event batch: {exc}") from None
+        seen = self._seen.setdefault(stream, _Seen())
+        fresh: list[dict[str, Any]] = []
+        for rec in batch:
+            parsed = parse_id(rec.get("id")) if isinstance(rec, dict) else None
+            if parsed is None or parsed[0] != stream or not _is_event(rec):
+                continue  # not a record of this stream: never written
+            if parsed[1] in seen:
+                self.duplicates += 1
+                continue
+            seen.add(parsed[1])
+            fresh.append(rec)
+        self._accept(fresh, source or stream.split("/", 1)[0])
+        seen.raise_floor(low)
+        return json.dumps({"acked": len(batch), "new": len(fresh)}).encode()
+
+    def _on_follow(self, _key: str, payload: bytes) -> None:
+        try:
+            rec = json.loads(payload)
+        except (ValueError, RecursionError):
             return
+        parsed = parse_id(rec.get("id")) if isinstance(rec, dict) else None
+        if parsed is None or not _is_event(rec):
+            return
+        seen = self._seen.setdefault(parsed[0], _Seen())
+        if parsed[1] in seen:
+            self.duplicates += 1
+            return
+        seen.add(parsed[1])
+        self._accept([rec], None)
+
+    def _accept(self, fresh: list[dict[str, Any]], source: str | None) -> None:
+        """Write, count, tell listeners and (serving) re-publish records seen for the first time."""
+        if not fresh:
+            return
+        lines = [_encode(rec) for rec in fresh]
         if self._file:
-            self._file.write(json.dumps(record, separators=(",", ":")) + "\n")
-        self.records.append(record)
-        kind = record.get("kind", "")
-        self.counts[kind] += 1
+            self._file.write("\n".join(lines) + "\n")  # one write, flushed before the ack
+        if source is not None and not self.follow and self._started:
+            key = self._transport.key("log", source)
+            try:
+                for line in lines:
+                    self._transport.publish(key, line.encode())
+            except TransportError as exc:  # followers miss it; the file has it
+                log.debug("event log: cannot re-publish: %s", exc)
+        for rec in fresh:
+            self.records.append(rec)
+            kind = rec["kind"]
+            self.counts[kind] += 1
+            if kind in ("job_done", "job_failed") and "job" in rec:
+                self.finished[str(rec["job"])] = rec
+            for listener in self._listeners:
+                try:
+                    listener(rec)
+                except Exception:  # a listener's bug must not cost the log a record
+                    log.exception("event listener failed on %s", kind)
         self.last_ts = time.monotonic()
-        if kind in ("job_done", "job_failed"):
-            self.finished[record["job"]] = record
-        for listener in self._listeners:
-            listener(record)
         self._changed.set()
 
+    # -- waiting ---------------------------------------------------------------------------------
     async def wait_finished(self, jobs: set[str], timeout: float | None = None) -> bool:
         """Wait until every job in ``jobs`` has a job_done or job_failed record."""
         deadline = None if timeout is None else time.monotonic() + timeout
@@ -107,29 +442,70 @@ class EventLog:
         while time.monotonic() < end and time.monotonic() - self.last_ts < quiet_s:
             await asyncio.sleep(quiet_s / 4)
 
-    def close(self) -> None:
-        if self._file:
-            self._file.flush()
-            self._file.close()
-            self._file = None
+
+def _is_event(rec: dict[str, Any]) -> bool:
+    ts = rec.get("ts")
+    return (isinstance(ts, (int, float)) and not isinstance(ts, bool) and math.isfinite(ts)
+            and isinstance(rec.get("kind"), str))
 
 
 def read_log(path: str | Path) -> tuple[list[dict[str, Any]], list[str]]:
-    """Read a log file; returns (records, problems) where problems name bad lines."""
-    records, problems = [], []
-    with Path(path).open(encoding="utf-8") as fh:
-        for n, line in enumerate(fh, 1):
-            if not line.strip():
-                continue
-            try:
-                rec = json.loads(line)
-            except ValueError as exc:
-                problems.append(f"line {n}: not JSON ({exc.msg})")
-                continue
-            if not isinstance(rec, dict) or not isinstance(rec.get("ts"), (int, float)) \
-                    or not isinstance(rec.get("kind"), str):
-                problems.append(f"line {n}: a record needs a numeric 'ts' and a string 'kind'")
-                continue
-            rec["_line"] = n
-            records.append(rec)
+    """Read a log file; returns (records, problems) where problems name bad lines.
+
+    Raises ConfigError for what is no event log at all (see :func:`read_log_lines`).
+    """
+    records, problems = read_log_lines(path)
+    return records, [f"line {n}: {text}" for n, text in problems]
+
+
+def read_log_lines(path: str | Path) -> tuple[list[dict[str, Any]], list[tuple[int, str]]]:
+    """Read a log file; returns (records, [(line number, problem)]).
+
+    Every record gets its line number as ``_line``. Raises ConfigError for what is no event
+    log at all: a missing, unreadable or non-regular file, binary data, or a last line cut
+    off mid-record (a truncated log).
+    """
+    p = Path(path)
+    where = str(p)
+    if p.is_dir():
+        raise ConfigError(where, "", "is a directory, not an event log")
+    if not p.exists():
+        raise ConfigError(where, "", "no such file")
+    if not p.is_file():
+        raise ConfigError(where, "", "not a regular file")
+    try:
+        data = p.read_bytes()
+    except OSError as exc:
+        raise ConfigError(where, "", f"cannot read: {exc.strerror or exc}") from exc
+    if b"\x00" in data:
+        raise ConfigError(where, "", "binary data, not a JSON Lines event log")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(where, "", f"not UTF-8 text (byte {exc.start}): not an event log") from None
+    records: list[dict[str, Any]] = []
+    problems: list[tuple[int, str]] = []
+    lines = text.split("\n")
+    if lines and not lines[-1].strip():
+        lines.pop()  # the text after the last newline
+    for n, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+        except RecursionError:
+            problems.append((n, "nested too deeply"))
+            continue
+        except ValueError as exc:
+            if n == len(lines) and not text.endswith("\n"):
+                raise ConfigError(where, f"line {n}", "truncated: the last record is cut off "
+                                                      "(is the log still being written?)") from None
+            problems.append((n, f"not JSON ({getattr(exc, 'msg', exc)})"))
+            continue
+        if not isinstance(rec, dict) or not _is_event(rec):
+            problems.append((n, "not an event record (a record needs a finite numeric 'ts' and "
+                                "a string 'kind')"))
+            continue
+        rec["_line"] = n
+        records.append(rec)
     return records, problems
