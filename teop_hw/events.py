@@ -287,11 +287,17 @@ class EventLog:
             return
         if self.path:
             self._open_file(self.path)
+        try:
+            if self.follow:
+                self._transport.subscribe(self._transport.key("log", "**"), self._on_follow)
+            else:
+                self._transport.serve(self._transport.key("events", "inbox"), self._inbox)
+        except TransportError:
+            if self._file:
+                self._file.close()
+                self._file = None
+            raise
         self._started = True
-        if self.follow:
-            self._transport.subscribe(self._transport.key("log", "**"), self._on_follow)
-        else:
-            self._transport.serve(self._transport.key("events", "inbox"), self._inbox)
         if self.path:
             self.note("log_started", site=self.site, version=__version__, pid=os.getpid(),
                       path=str(self.path))
