@@ -87,14 +87,15 @@ async def test_console_attached_to_separate_jdist_and_host_processes(tmp_path: P
     site = load_site(path)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     teop = [sys.executable, "-m", "teop_hw"]
-    jdist = subprocess.Popen([*teop, "jdist", str(path), "--listen", endpoint], stdin=subprocess.DEVNULL,
-                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    logs = (tmp_path / "jdist.err").open("w"), (tmp_path / "hosts.err").open("w")
+    jdist = subprocess.Popen([*teop, "jdist", str(path), "--listen", endpoint, "--events", str(tmp_path / "e.jsonl")],
+                             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=logs[0])
     hosts = None
     try:
         await asyncio.sleep(1.0)
         hosts = subprocess.Popen([*teop, "host", str(path), "--node", "R1", "--node", "R2", "--node", "X1",
                                   "--connect", endpoint], stdin=subprocess.DEVNULL,
-                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+                                 stdout=subprocess.DEVNULL, stderr=logs[1])
         async with open_remote(site, [endpoint]) as control:
             app = TeopApp(control)
             async with app.run_test(size=(120, 40)) as pilot:
@@ -108,7 +109,9 @@ async def test_console_attached_to_separate_jdist_and_host_processes(tmp_path: P
                 await pilot.press("enter")
                 assert await until(lambda: bool(app.outcomes), pilot=pilot)
                 assert app.outcomes[-1] == ("accepted: J9-1, J9-2", True)
-                assert await until(lambda: {j.status for j in app.state.jobs.values()} == {"done"}, pilot=pilot)
+                assert await until(lambda: {j.status for j in app.state.jobs.values()} == {"done"}, pilot=pilot), \
+                    (view(app.state), (tmp_path / "jdist.err").read_text()[-2000:],
+                     (tmp_path / "hosts.err").read_text()[-2000:])
                 assert len(app.state.bars) == 6 and app.state.held == {}
                 await pilot.press("d", "y")  # drain R1 over the network
                 assert await until(lambda: not app.state.robots["R1"].in_pool, pilot=pilot)

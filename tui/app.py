@@ -8,11 +8,14 @@ from __future__ import annotations
 
 import time
 import tomllib
+from collections import deque
 from typing import Any, Awaitable, Callable, Iterable
 
-from textual import work
+from textual import events, work
+from textual._time import get_time
 from textual.app import App, SystemCommand
 from textual.binding import Binding
+from textual.css.query import NoMatches
 from textual.screen import Screen
 from textual.widgets import Input, TabbedContent
 
@@ -59,6 +62,7 @@ class TeopApp(App[None]):
         self._new: list[Record] = list(self.state.events)
         self._all_done_told = False
         self.outcomes: list[tuple[str, bool]] = []  # (message, ok) of every action, newest last
+        self.key_latency_ms: deque[float] = deque(maxlen=500)
         self.sub_title = f"{self.site.name} · {control.mode}"
 
     # -- life cycle -------------------------------------------------------------------------------------
@@ -78,6 +82,20 @@ class TeopApp(App[None]):
     def on_unmount(self) -> None:
         self.sub.close()
 
+    async def on_event(self, event: events.Event) -> None:
+        if isinstance(event, events.Key) and not event.is_forwarded:
+            made = event.time  # when the driver read the key
+            self.call_after_refresh(lambda: self.key_latency_ms.append((get_time() - made) * 1000.0))
+        await super().on_event(event)
+
+    def latency_report(self) -> str:
+        """Key read -> screen repainted, over the last keys (the "Key latency" command)."""
+        lat = sorted(self.key_latency_ms)
+        if not lat:
+            return "no keys yet"
+        return (f"{len(lat)} keys: median {lat[len(lat) // 2]:.0f} ms, p90 {lat[int(len(lat) * 0.9)]:.0f} ms, "
+                f"max {lat[-1]:.0f} ms (key read to screen repainted)")
+
     def now(self) -> float:
         return self.state.last_ts if self.frozen_clock else time.time()
 
@@ -86,7 +104,11 @@ class TeopApp(App[None]):
         if screen is None:
             return
         now, state = self.now(), self.state
-        screen.query_one(StatusLine).refresh_from(state, now, self.control.mode)
+        try:
+            status = screen.query_one(StatusLine)
+        except NoMatches:  # the screen is still being built, or already torn down
+            return
+        status.refresh_from(state, now, self.control.mode)
         for widget in screen.query("RobotsTable, AgentsTable, JobsTable, ResourcesTable, GanttChart, FloorMap"):
             if widget.display and widget.parent is not None and _shown(widget):
                 widget.refresh_from(state, now)  # type: ignore[attr-defined]
@@ -271,6 +293,7 @@ class TeopApp(App[None]):
             ("Pause / resume distributor", "stop or restart releasing agents (p)", self.action_toggle_pause),
             ("Gantt rows", "a row per robot or per job (g)", self.action_gantt_rows),
             ("Filter events", "show only matching event-log records (/)", self.action_filter),
+            ("Key latency", "how fast the console answers keys", lambda: self.notify(self.latency_report())),
         ]:
             yield SystemCommand(name, help_, action)
 

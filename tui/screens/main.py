@@ -8,8 +8,10 @@ from typing import Any
 from textual import on
 from textual.app import ComposeResult
 from textual.containers import Horizontal, Vertical, VerticalScroll
+from textual.content import Content
 from textual.screen import Screen
-from textual.widgets import Footer, Header, Input, Label, Static, TabbedContent, TabPane
+from textual.widget import Widget
+from textual.widgets import Footer, Header, Input, Label, TabbedContent, TabPane
 
 from teop_hw.model import Site
 from teop_hw.site_api import SiteState
@@ -17,8 +19,19 @@ from teop_hw.site_api import SiteState
 from ..widgets import AgentsTable, EventLogView, FloorMap, GanttChart, JobsTable, ResourcesTable, RobotsTable
 
 
-class StatusLine(Static):
+class StatusLine(Widget):
     """One line: mode, site time, jobs, hops, paused, last edit."""
+
+    DEFAULT_CSS = """
+    StatusLine { height: 1; }
+    """
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        self._text = Content("")
+
+    def render(self) -> Content:
+        return self._text
 
     def refresh_from(self, state: SiteState, now: float, mode: str) -> None:
         jobs = state.jobs.values()
@@ -37,7 +50,10 @@ class StatusLine(Static):
             parts.append("[b yellow]PAUSED[/b yellow]")
         if state.edits:
             parts.append(f"last edit {state.edits[-1]}")
-        self.update(" · ".join(parts))
+        text = Content.from_markup(" · ".join(parts))
+        if text.plain != self._text.plain:
+            self._text = text
+            self.refresh()  # one line, fixed height: a repaint, never a new layout
 
 
 class MainScreen(Screen):
