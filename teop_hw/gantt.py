@@ -103,9 +103,31 @@ def _ordered(items: Iterable[str]) -> list[str]:
     return sorted(set(items), key=lambda s: [int(p) if p.isdigit() else p for p in re.split(r"(\d+)", s)])
 
 
+@dataclass
+class _Run:
+    title: str
+    boxes: list[Box]
+    marks: list[Mark]
+    axis: str
+    jobs: list[str]
+
+    @classmethod
+    def of(cls, title: str, records: Sequence[dict[str, Any]], clock: str) -> "_Run":
+        boxes, marks, axis = boxes_and_marks(records, clock)
+        jobs = [str(r["job"]) for r in records if r.get("kind") == "job_submitted"]
+        return cls(title, boxes, marks, axis, list(dict.fromkeys(jobs + [b.job for b in boxes])))
+
+
 def draw(records: Sequence[dict[str, Any]], out: str | Path, *, by: str = "both", clock: str = "auto",
          title: str = "") -> Path:
     """Draw ``records`` as Gantt charts into ``out`` (.png or .svg)."""
+    return draw_runs([(title, records)], out, by=by, clock=clock)
+
+
+def draw_runs(runs: Sequence[tuple[str, Sequence[dict[str, Any]]]], out: str | Path, *, by: str = "both",
+              clock: str = "auto") -> Path:
+    """One figure of the panels of several runs (e.g. Fig. 6(a)-(d): 1 to 4 robots), on one
+    time scale so the makespans compare at a glance."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -115,31 +137,39 @@ def draw(records: Sequence[dict[str, Any]], out: str | Path, *, by: str = "both"
     out = Path(out)
     if out.suffix.lower() not in (".png", ".svg"):
         raise ConfigError(str(out), "--out", "the figure is a .png or a .svg")
-    boxes, marks, axis = boxes_and_marks(records, clock)
-    jobs = [str(r["job"]) for r in records if r.get("kind") == "job_submitted"]
-    jobs = list(dict.fromkeys(jobs + [b.job for b in boxes]))
+    parsed = [_Run.of(t, recs, clock) for t, recs in runs]
+    jobs = list(dict.fromkeys(j for r in parsed for j in r.jobs))
     colour = {j: JOB_COLOURS[i % len(JOB_COLOURS)] for i, j in enumerate(jobs)}
-    robots = _ordered(b.robot for b in boxes)
-    panels = ["robot", "job"] if by == "both" else [by]
-    heights = [max(2, len(robots)) if p == "robot" else max(2, len(jobs)) for p in panels]
+    kinds = ["robot", "job"] if by == "both" else [by]
+    panels = [(run, kind) for run in parsed for kind in kinds]
+
+    def rows_of(run: _Run, kind: str) -> list[str]:
+        if kind == "robot":
+            return _ordered(b.robot for b in run.boxes)
+        return [j for j in run.jobs if any(b.job == j for b in run.boxes)]
+
+    heights = [max(2, len(rows_of(run, kind))) for run, kind in panels]
     fig, axes = plt.subplots(len(panels), 1, figsize=(13, 1.2 + 0.55 * sum(heights) + 0.8 * len(panels)),
-                             gridspec_kw={"height_ratios": heights}, squeeze=False, sharex=True)
-    span = max(b.end for b in boxes)
-    for ax, panel in zip(axes[:, 0], panels):
-        rows = robots if panel == "robot" else [j for j in jobs if any(b.job == j for b in boxes)]
+                             gridspec_kw={"height_ratios": heights}, squeeze=False, sharex=True,
+                             layout="constrained")
+    span = max(b.end for run in parsed for b in run.boxes)
+    for ax, (run, kind) in zip(axes[:, 0], panels):
+        rows = rows_of(run, kind)
         for y, row in enumerate(rows):
-            for b in (b for b in boxes if (b.robot if panel == "robot" else b.job) == row):
+            for b in (b for b in run.boxes if (b.robot if kind == "robot" else b.job) == row):
                 width = max(b.end - b.start, span * 0.002)
                 ax.broken_barh([(b.start, width)], (y - 0.38, 0.76), facecolors=colour[b.job],
                                edgecolors="black", linewidth=0.6, hatch=None if b.ok else "///")
-                label = b.task if panel == "robot" else f"{b.task}·{b.robot}"
+                label = b.task if kind == "robot" else f"{b.task}·{b.robot}"
                 if width > span * 0.012 * len(label) / 2:
                     ax.text(b.start + width / 2, y, label, ha="center", va="center", fontsize=7,
                             color="white", fontweight="bold", clip_on=True)
-        for m in marks:
+        for m in run.marks:
             if m.kind == "edit":
                 ax.axvline(m.at, color="#7a1fa2", linestyle="--", linewidth=0.9)
-            elif panel == "robot" and m.robot in rows:
+                if kind == kinds[0]:
+                    ax.annotate(" " + m.text, (m.at, -0.82), fontsize=7, color="#7a1fa2", ha="left", va="top")
+            elif kind == "robot" and m.robot in rows:
                 y = rows.index(m.robot)
                 ax.plot([m.at], [y], marker="v" if m.kind == "left" else "^", markersize=10,
                         color="#b00000" if m.kind == "left" else "#007a00", zorder=5)
@@ -147,48 +177,47 @@ def draw(records: Sequence[dict[str, Any]], out: str | Path, *, by: str = "both"
                             color="#b00000" if m.kind == "left" else "#007a00")
         ax.set_yticks(range(len(rows)))
         ax.set_yticklabels(rows)
-        ax.set_ylim(len(rows) - 0.5, -0.6)
-        ax.set_ylabel("robot" if panel == "robot" else "job")
+        ax.set_ylim(len(rows) - 0.5, -0.85)  # room above the first row for the edit labels
+        ax.set_ylabel(kind)
         ax.grid(axis="x", linestyle=":", linewidth=0.5)
-    top = axes[0, 0]
-    for m in marks:
-        if m.kind == "edit":
-            top.annotate(m.text, (m.at, -0.55), fontsize=7, color="#7a1fa2", rotation=0, ha="left",
-                         va="bottom", annotation_clip=False)
-    axes[-1, 0].set_xlabel(f"time, {axis}")
-    handles = [Patch(facecolor=colour[j], edgecolor="black", label=j) for j in jobs if any(b.job == j for b in boxes)]
-    if any(not b.ok for b in boxes):
+        if kind == kinds[0]:
+            run_span = max(b.end for b in run.boxes)
+            robots = len({b.robot for b in run.boxes})
+            if run.title:
+                ax.set_title(run.title, fontsize=10, loc="left", fontweight="bold")
+            ax.set_title(f"{len(run.boxes)} tasks, {len(run.jobs)} jobs, {robots} robot{'s' * (robots != 1)}, "
+                         f"makespan {run_span:.1f} s", fontsize=9, loc="right")
+    axes[-1, 0].set_xlabel(f"time, {parsed[0].axis}")
+    handles = [Patch(facecolor=colour[j], edgecolor="black", label=j) for j in jobs]
+    if any(not b.ok for run in parsed for b in run.boxes):
         handles.append(Patch(facecolor="white", edgecolor="black", hatch="///", label="failed / cut off"))
-    fig.legend(handles=handles, loc="upper center", ncol=min(8, len(handles)), fontsize=8, frameon=False,
-               bbox_to_anchor=(0.5, 1.0))
-    n_tasks = len(boxes)
-    fig.suptitle(title or "", y=1.04 if title else None, fontsize=11)
-    top.set_title(f"{n_tasks} tasks, {len(jobs)} jobs, {len(robots)} robots, makespan {span:.1f} s",
-                  fontsize=9, loc="right", pad=14)
-    fig.tight_layout(rect=(0, 0, 1, 0.95))
+    fig.legend(handles=handles, loc="outside upper center", ncol=min(8, len(handles)), fontsize=8, frameon=False)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=130, bbox_inches="tight")
     plt.close(fig)
     return out
 
 
-def draw_log(log: str | Path, out: str | Path, *, by: str = "both", clock: str = "auto",
-             title: str | None = None) -> Path:
-    """``teop gantt``: read a log file and draw it (one-line errors name the file)."""
+def draw_log(logs: str | Path | Sequence[str | Path], out: str | Path, *, by: str = "both",
+             clock: str = "auto", title: str | None = None) -> Path:
+    """``teop gantt``: read one or several log files and draw them (one-line errors name the file)."""
     from .events import read_log
 
-    log = Path(log)
-    if not log.is_file():
-        raise ConfigError(str(log), "", "no such file")
-    records, problems = read_log(log)
-    if not records:
-        raise ConfigError(str(log), "", problems[0] if problems else "empty log: nothing to draw")
-    try:
-        return draw(records, out, by=by, clock=clock, title=log.name if title is None else title)
-    except ConfigError as exc:
-        if exc.file == "<log>":
+    paths = [Path(logs)] if isinstance(logs, (str, Path)) else [Path(p) for p in logs]
+    runs = []
+    for log in paths:
+        if not log.is_file():
+            raise ConfigError(str(log), "", "no such file")
+        records, problems = read_log(log)
+        if not records:
+            raise ConfigError(str(log), "", problems[0] if problems else "empty log: nothing to draw")
+        try:
+            _Run.of("", records, clock)
+        except ConfigError as exc:
             raise ConfigError(str(log), exc.field, exc.reason) from None
-        raise
+        name = log.name if title is None or len(paths) > 1 else title
+        runs.append((f"{title}: {log.name}" if title and len(paths) > 1 else name, records))
+    return draw_runs(runs, out, by=by, clock=clock)
 
 
 def plot_pipeline(data: dict[str, Any], out: str | Path) -> Path:

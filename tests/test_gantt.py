@@ -92,3 +92,15 @@ def test_pipeline_plot_has_measured_ideal_and_paper_points(tmp_path: Path) -> No
     assert PAPER_SPEEDUP[4] == 2.21
     with pytest.raises(ConfigError):
         plot_pipeline({"results": []}, tmp_path / "q.png")
+
+
+def test_several_logs_make_one_figure_with_a_panel_each(tmp_path: Path) -> None:
+    logs = []
+    for k in (1, 2):
+        recs = [r for r in _fig8_like() if k == 2 or r.get("robot") in (None, "R1")]
+        log = tmp_path / f"robots-{k}.jsonl"
+        log.write_text("".join(json.dumps(r) + "\n" for r in recs))
+        logs.append(str(log))
+    assert main(["gantt", *logs, "--out", str(tmp_path / "one.png"), "--by", "robot"]) == 0
+    assert main(["gantt", logs[1], "--out", str(tmp_path / "two.png"), "--by", "robot"]) == 0
+    assert _png_size(tmp_path / "one.png")[1] > _png_size(tmp_path / "two.png")[1]
