@@ -173,3 +173,19 @@ async def test_starting_a_robots_host_makes_it_join(tmp_path) -> None:
             await pilot.press("j", "enter")  # once more: its host already runs
             assert await until(pilot, lambda: len(app.outcomes) == 2)
             assert not app.outcomes[-1][1] and "already running" in app.outcomes[-1][0]
+
+
+async def test_the_event_filter_and_escape_back_to_keys(tmp_path) -> None:
+    async with open_embedded(_site(), events_path=tmp_path / "e.jsonl") as (control, run):
+        app = TeopApp(control)
+        async with app.run_test(size=SIZE) as pilot:
+            assert await until(pilot, lambda: {j.status for j in app.state.jobs.values()} == {"done"})
+            await pilot.press("slash")
+            assert isinstance(app.focused, Input)
+            await pilot.press(*"kind:job_done")
+            await pilot.pause(0.3)
+            log = app.screen.query_one("#events")
+            assert log.shown == 2  # J1 and J2
+            await pilot.press("escape", "1")
+            assert app.focused is None or not isinstance(app.focused, Input)
+            assert app.screen.query_one("#tabs").active == "overview"

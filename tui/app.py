@@ -49,6 +49,7 @@ class TeopApp(App[None]):
         Binding("g", "gantt_rows", "Gantt rows"),
         Binding("slash", "filter", "Filter"),
         Binding("q", "quit", "Quit"),
+        Binding("escape", "leave_input", "Back", show=False),
         *[Binding(str(i + 1), f"tab('{tab}')", tab.removesuffix("-tab"), show=False) for i, tab in enumerate(TABS)],
     ]
 
@@ -273,6 +274,11 @@ class TeopApp(App[None]):
         main = self._main()
         if main is not None:
             main.query_one("#filter", Input).focus()
+
+    def action_leave_input(self) -> None:
+        """Escape from the filter: keys are actions again (the filter stays applied)."""
+        if isinstance(self.focused, Input):
+            self.set_focus(None)
 
     def action_tab(self, tab: str) -> None:
         main = self._main()
