@@ -14,7 +14,7 @@ from typing import Any, Mapping
 
 from teop_hw.errors import DriverError
 
-from .base import Colour
+from .base import Colour, LinkState
 from .lineproto import PROTOCOL_MAJOR, Snapshot
 from .link import LinkedDriver
 from .options import LineOptions
@@ -99,6 +99,8 @@ class LineRobot(LinkedDriver):
         self._snap = None
 
     async def stop(self) -> None:
+        if self.link_state() is LinkState.LOST:
+            return  # the robot's deadman stops the wheels; the reconnect stops them again first
         await self._request("stop", "X")
         self._snap = None
 

@@ -267,6 +267,8 @@ class NxtRobot(LinkedDriver):
             self._out(role, power, limit)
 
     async def stop(self) -> None:
+        if self.link_state() is LinkState.LOST:
+            return  # the brick's tacho limit stops the wheels; the reconnect stops them again first
         await self._io("stop", self._stop_blocking)
 
     async def set_claw(self, *, open_claw: bool) -> None:

@@ -55,8 +55,10 @@ async def test_pulling_a_bricks_link_mid_task():
                                                 "reconnect_max_s": 0.2}), 1)
     seen: dict[str, object] = {}
 
+    before = BRICKS.get("R1")
+
     async def drill() -> None:
-        while "R1" not in BRICKS:
+        while BRICKS.get("R1") in (None, before):  # this run's brick, not an earlier test's
             await asyncio.sleep(0.01)
         brick = BRICKS["R1"]
         world = brick.backing.world
@@ -69,7 +71,7 @@ async def test_pulling_a_bricks_link_mid_task():
         while world.sim_time_s < t + 1.0:  # the brick's own tacho limit stops the wheels
             await asyncio.sleep(0.01)
         seen["stopped"] = body.left_pct == 0 and body.right_pct == 0
-        await asyncio.sleep(1.5)
+        await asyncio.sleep(0.7)  # longer than link_timeout_s: the task has ended by now
         frames = brick.frames
         brick.restore()
         while brick.frames == frames:
