@@ -41,16 +41,22 @@ def _mid_task(fs: FaultSite, **kw) -> Record:
     return start
 
 
-def _report_decision(what: str, fs: FaultSite, records: list[Record], t_fault: float, job: str) -> float:
-    rec = decision_after(records, t_fault, job)
+def _decision(what: str, fs: FaultSite, t_fault: float, job: str) -> tuple[Record | None, float]:
+    """The first decision about ``job`` after the fault, printed (before any other check can fail)."""
+    rec = decision_after(fs.records() + fs.watched(), t_fault, job)
     m = fs.site.migration
     goal = m.lease_s + m.safety_delay_s + 1.0
+    took = float(rec["ts"]) - t_fault if rec is not None else float("inf")
+    print(f"\n{what}: {took:.2f} s from the fault to the decision ({rec['kind'] if rec else 'none'}); "
+          f"goal lease {m.lease_s:g} + safety {m.safety_delay_s:g} + 1 = {goal:g} s")
+    return rec, goal
+
+
+def _assert_decided(what: str, decision: tuple[Record | None, float], t_fault: float, job: str) -> None:
+    rec, goal = decision
     assert rec is not None, f"{what}: no decision about {job} (job_failed, a re-run or agent_fenced) in the log"
     took = float(rec["ts"]) - t_fault
-    print(f"\n{what}: {took:.2f} s from the fault to the decision ({rec['kind']}); "
-          f"goal lease {m.lease_s:g} + safety {m.safety_delay_s:g} + 1 = {goal:g} s")
     assert took < goal + 0.5, f"{what}: the decision took {took:.2f} s (goal {goal:g} s): {rec}"
-    return took
 
 
 @pytest.mark.parametrize("site_file", ["fault-chain4.toml", "fault-chain4-idempotent.toml"],
@@ -64,11 +70,13 @@ def test_robot_host_killed_mid_task(make_site, where, site_file):
     hit = _mid_task(fs, task="T2", robots={"R1"})  # R1 takes the first job
     t_kill = Nemesis(fs).kill9(fs.hosts[hit["robot"]])
     res = fs.submit_result(sub, BOUND_S + 5)
-    v = judge(fs, JOBS, res)
     job = hit["job"]
+    what = f"kill -9 {hit['robot']} during {hit['task']} of {job}"
+    decision = _decision(what, fs, t_kill, job)
+    v = judge(fs, JOBS, res)
     others = [j for j in JOBS if j != job]
     assert [j for j in others if j not in v.done] == [], f"jobs not on the killed robot failed: {v.failed}"
-    _report_decision(f"kill -9 {hit['robot']} during {hit['task']} of {job}", fs, v.records, t_kill, job)
+    _assert_decided(what, decision, t_kill, job)
     if idempotent:
         reruns = [r for r in v.records if r["kind"] == "task_start" and r["job"] == job and r.get("rerun")]
         assert job in v.done and reruns, f"{job}'s tasks are idempotent: it must be re-run and done ({v.failed})"
@@ -121,8 +129,10 @@ def test_robot_link_down_for_good(make_site):
     hit = _mid_task(fs, task="T2", robots={"R1"})
     t_cut = Nemesis(fs).link_down(hit["robot"])
     res = fs.submit_result(sub, BOUND_S + 5)
-    v = judge(fs, JOBS, res)
     job = hit["job"]
+    what = f"link of {hit['robot']} down during {hit['task']} of {job}"
+    decision = _decision(what, fs, t_cut, job)
+    v = judge(fs, JOBS, res)
     assert [j for j in JOBS if j != job and j not in v.done] == [], f"jobs not on the cut robot failed: {v.failed}"
     assert job in v.failed, f"{job} lost its robot mid-task for good: it must fail with a reason"
-    _report_decision(f"link of {hit['robot']} down during {hit['task']} of {job}", fs, v.records, t_cut, job)
+    _assert_decided(what, decision, t_cut, job)

@@ -84,6 +84,8 @@ def test_sigterm_to_the_distributor_accounts_for_every_job(make_site, state):
     kept = [j for j in JOBS if j not in ended]
     if not state:
         assert not kept, f"teop jdist stopped (rc {rc}) with jobs neither done nor failed: {kept}"
+        # The jobs failed and J_Dist is gone: a fault submit --wait can see, so it need not wait out its timeout.
+        assert sub.wait(10) is not None, "teop submit --wait still waits 10 s after J_Dist failed its jobs and stopped"
     elif kept:  # kept in the state file: a restart with it finishes them
         Nemesis(fs).restart(jd)
     v = judge(fs, JOBS, fs.submit_result(sub, BOUND_S + 5))
