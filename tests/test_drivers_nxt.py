@@ -288,3 +288,20 @@ async def test_killing_the_emulator_process_mid_task_and_starting_it_again(tmp_p
         await robot.close()
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=10)
+
+
+async def test_slow_replies_mark_the_link_degraded_then_ok_again(tmp_path):
+    brick, _ = await _brick(tmp_path, latency_ms=60.0)
+    robot = make_driver("nxt", "R1", {"device": brick.device, "degraded_ms": 40, **FAST})
+    await robot.connect()
+    try:
+        for _ in range(5):
+            await robot.battery_mv()
+        assert robot.link_state() is LinkState.DEGRADED
+        brick.latency_s = 0.002
+        for _ in range(8):
+            await robot.battery_mv()
+        assert robot.link_state() is LinkState.OK
+    finally:
+        await robot.close()
+        await brick.stop()
