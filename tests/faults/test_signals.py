@@ -37,6 +37,7 @@ def test_a_node_hosted_twice_is_refused_with_one_line(make_site):
     sub = fs.submit(fs.jobs_file(len(jobs)), timeout_s=BOUND_S)
     v = judge(fs, jobs, fs.submit_result(sub, BOUND_S + 5))
     assert v.done == jobs
+    assert any(r["kind"] == "task_start" and r["robot"] == "R1" for r in v.records), "the first R1 host ran nothing"
 
 
 def test_submit_wait_gives_up_after_its_timeout(make_site):
