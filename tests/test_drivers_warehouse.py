@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import asyncio
 import signal
+import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -133,8 +135,30 @@ sequences = [["T1", "T2"]]
 """
 
 
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    for sig in (signal.SIGINT, signal.SIGINT, signal.SIGTERM):  # a host drains on the first, stops on the second
+        if proc.poll() is not None:
+            return
+        proc.send_signal(sig)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            continue
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait(timeout=10)
+
+
 def test_multi_process_site_on_emulated_bricks(tmp_path):
-    procs = []
+    """teop jdist and one teop host per robot as processes, each brick an emulator process."""
+    teop = [sys.executable, "-m", "teop_hw"]
+    procs: list[subprocess.Popen] = []
     try:
         for i in (1, 2):
             link = tmp_path / f"nxt{i}"
@@ -142,17 +166,24 @@ def test_multi_process_site_on_emulated_bricks(tmp_path):
                                   "--latency-ms", "20"], cwd=ROOT, stdout=subprocess.PIPE, text=True)
             procs.append(p)
             assert p.stdout is not None and p.stdout.readline().strip() == str(link)
-        site = tmp_path / "bench.toml"
-        site.write_text(SITE.replace("DEV1", str(tmp_path / "nxt1")).replace("DEV2", str(tmp_path / "nxt2")))
-        events = tmp_path / "events.jsonl"
-        out = subprocess.run([sys.executable, "-m", "teop_hw", "run", str(site), "--headless", "--processes", "2",
-                              "--events", str(events)], cwd=ROOT, capture_output=True, text=True, timeout=180)
+        text = SITE.replace("DEV1", str(tmp_path / "nxt1")).replace("DEV2", str(tmp_path / "nxt2"))
+        jobs = text[text.index("[[jobs]]"):]
+        site, jobs_file, events = tmp_path / "bench.toml", tmp_path / "jobs.toml", tmp_path / "events.jsonl"
+        site.write_text(text.replace(jobs, ""))
+        jobs_file.write_text(jobs)
+        ep = f"tcp/127.0.0.1:{_free_port()}"
+        quiet = {"cwd": ROOT, "stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
+        procs.append(subprocess.Popen(teop + ["jdist", str(site), "--listen", ep, "--events", str(events)], **quiet))
+        time.sleep(1.0)
+        for node in ("R1", "R2"):
+            procs.append(subprocess.Popen(teop + ["host", str(site), "--node", node, "--connect", ep], **quiet))
+        out = subprocess.run(teop + ["submit", str(jobs_file), "--site", str(site), "--connect", ep, "--wait"],
+                             cwd=ROOT, capture_output=True, text=True, timeout=120)
         assert out.returncode == 0, out.stdout + out.stderr
-        assert "3/3 jobs done" in out.stdout, out.stdout
-        check = subprocess.run([sys.executable, "-m", "teop_hw", "check", str(events)], cwd=ROOT,
-                               capture_output=True, text=True, timeout=60)
-        assert check.returncode == 0, check.stdout + check.stderr
+        assert "all 3 jobs done" in out.stdout, out.stdout
     finally:
-        for p in procs:
-            p.send_signal(signal.SIGTERM)
-            p.wait(timeout=10)
+        for p in reversed(procs):
+            _stop(p)
+    check = subprocess.run(teop + ["check", str(events)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert check.returncode == 0, check.stdout + check.stderr
+    assert "on 2 robots" in check.stdout
