@@ -189,3 +189,46 @@ async def test_the_event_filter_and_escape_back_to_keys(tmp_path) -> None:
             await pilot.press("escape", "1")
             assert app.focused is None or not isinstance(app.focused, Input)
             assert app.screen.query_one("#tabs").active == "overview"
+
+
+async def test_a_jobs_file_is_submitted_and_a_bad_one_names_file_and_field(tmp_path) -> None:
+    good, bad = tmp_path / "good.toml", tmp_path / "bad.toml"
+    good.write_text('[[jobs]]\nid = "filed"\ncount = 2\nsequences = [["T1", "T3"]]\n')
+    bad.write_text('[[jobs]]\nid = "oops"\nsequences = [["T1", "T9"]]\n')
+    async with open_embedded(_site(), events_path=tmp_path / "e.jsonl") as (control, run):
+        app = TeopApp(control)
+        async with app.run_test(size=SIZE) as pilot:
+            for n, path in enumerate((bad, good), 1):
+                await pilot.press("s")
+                assert await until(pilot, lambda: isinstance(app.screen, SubmitScreen))
+                app.screen.query_one("#field-file", Input).value = str(path)
+                app.screen.query_one("#field-file", Input).focus()
+                await pilot.press("enter")
+                assert await until(pilot, lambda n=n: len(app.outcomes) == n), app.outcomes
+            (first, ok1), (second, ok2) = app.outcomes
+            assert not ok1 and str(bad) in first and "sequences[0][1]" in first and "T9" in first
+            assert ok2 and second == "accepted: filed-1, filed-2"
+            assert await until(pilot, lambda: all(app.state.jobs[j].status == "done" for j in ("filed-1", "filed-2")))
+    assert "oops" not in {r.get("job") for r in run.log.records}
+
+
+async def test_an_inserted_task_with_its_own_program_runs_on_the_robots(tmp_path) -> None:
+    site = chain_site(robots=2, jobs=1, tasks=3, seconds=0.3)
+    async with open_embedded(site, events_path=tmp_path / "e.jsonl", submit_site_jobs=False) as (control, run):
+        app = TeopApp(control)
+        async with app.run_test(size=SIZE) as pilot:
+            await pilot.press("e")
+            assert await until(pilot, lambda: isinstance(app.screen, EditScreen))
+            form = app.screen
+            form.query_one("#field-kind", Select).value = "insert"
+            for name, value in (("task", "T2A"), ("after", "T2"), ("program", '[{op = "sort"}]'),
+                                ("resources", "psi2"), ("duration", "0.1")):
+                form.query_one(f"#field-{name}", Input).value = value
+            form.query_one("#field-duration", Input).focus()
+            await pilot.press("enter")
+            assert await until(pilot, lambda: bool(app.outcomes))
+            assert app.outcomes[-1] == ("insert T2A after T2: sequence version 1", True)
+            await control.submit([{"id": "after-edit", "sequences": [["T1", "T2", "T3"]]}])
+            assert await until(pilot, lambda: app.state.jobs.get("after-edit") is not None
+                               and app.state.jobs["after-edit"].status == "done")
+            assert [b.task for b in app.state.bars if b.job == "after-edit"] == ["T1", "T2", "T2A", "T3"]
