@@ -136,3 +136,26 @@ def test_robot_link_down_for_good(make_site):
     assert [j for j in JOBS if j != job and j not in v.done] == [], f"jobs not on the cut robot failed: {v.failed}"
     assert job in v.failed, f"{job} lost its robot mid-task for good: it must fail with a reason"
     _assert_decided(what, decision, t_cut, job)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("down_s", [1.5, 6.0], ids=["within-lease", "past-lease"])
+def test_robot_link_down_and_up_again(make_site, down_s):
+    """A robot's cable out mid-task and back in: within the lease nothing changes (every job
+    done, nothing re-run); past lease + safety delay the robot was given up (its job failed
+    or re-run) and, back on the network, must not carry on with what it no longer owns."""
+    fs = make_site(CONFIGS / "fault-chain4.toml", where="netns").start()
+    nem = Nemesis(fs)
+    sub = fs.submit(fs.jobs_file(len(JOBS)), timeout_s=BOUND_S)
+    hit = _mid_task(fs, task="T2", robots={"R1"})
+    nem.link_down("R1")
+    time.sleep(down_s)
+    nem.link_up("R1")
+    v = judge(fs, JOBS, fs.submit_result(sub, BOUND_S + 5))
+    job = hit["job"]
+    assert [j for j in JOBS if j != job and j not in v.done] == [], f"jobs not on R1 failed: {v.failed}"
+    m = fs.site.migration
+    if down_s < m.lease_s:
+        assert v.done == JOBS, f"R1 was away {down_s} s, less than its {m.lease_s} s lease: {v.failed}"
+        reruns = [r for r in v.records if r["kind"] == "task_start" and r.get("rerun")]
+        assert not reruns, f"nothing was lost, yet tasks were re-run: {reruns}"
