@@ -76,6 +76,7 @@ class LineRobot(LinkedDriver):
         except ValueError as exc:
             raise DriverError(self.robot_id, str(exc)) from None
         self._snap_at = now
+        self.last_battery_mv = float(self._snap.battery_mv)
         return self._snap
 
     # -- the interface ---------------------------------------------------------------------------
@@ -86,6 +87,7 @@ class LineRobot(LinkedDriver):
 
     async def battery_mv(self) -> int:
         words = await self._request("battery", "B")
+        self.last_battery_mv = float(words[0])
         return int(words[0])
 
     async def set_wheel_speeds(self, left_pct: float, right_pct: float) -> None:

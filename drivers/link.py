@@ -91,6 +91,8 @@ class LinkedDriver(RobotDriver, abc.ABC):
         self.loop_periods_s: collections.deque[float] = collections.deque(maxlen=20000)
         """Every control period the closed loops actually ran at (clock seconds)."""
         self.reconnects = 0
+        self.last_battery_mv: float | None = None
+        """The last battery reading (kept by every call that reads it)."""
         self._last_tick: float | None = None
         self._closing = False
         self.control_period_s = opts.control_period_s
@@ -136,6 +138,9 @@ class LinkedDriver(RobotDriver, abc.ABC):
     # -- connection ----------------------------------------------------------------------------
     def link_state(self) -> LinkState:
         return self._link
+
+    def battery_reading_mv(self) -> float | None:
+        return self.last_battery_mv if self._link in (LinkState.OK, LinkState.DEGRADED) else None
 
     @property
     def link_reason(self) -> str:

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import asyncio
 import termios
-import time
 from typing import Any, Mapping
 
 import nxt.backend.devfile
@@ -40,6 +39,7 @@ from .base import Colour, LinkState
 from .link import Emulation, LinkedDriver
 from .options import NxtOptions
 
+BATTERY_POLL_S = 20.0
 COLOURS = {1: Colour.BLACK, 2: Colour.BLUE, 3: Colour.GREEN, 4: Colour.YELLOW, 5: Colour.RED,
            6: Colour.WHITE}
 _MOTOR = {"A": nxt.motor.Port.A, "B": nxt.motor.Port.B, "C": nxt.motor.Port.C}
@@ -60,7 +60,6 @@ class NxtRobot(LinkedDriver):
         self._motors: dict[str, nxt.motor.Motor] = {}
         self._info: dict[str, Any] = {}
         self.sleep_timeout_s = 0.0
-        self._last_io = 0.0
         self._keepalive: Any = None
 
     # -- link ------------------------------------------------------------------------------------
@@ -110,6 +109,7 @@ class NxtRobot(LinkedDriver):
             raise DriverError(self.robot_id, f"the brick at {self._device()} is {address}, not {o.host}")
         (pmaj, pmin), (fmaj, fmin) = brick.get_firmware_version()
         self.sleep_timeout_s = brick.keep_alive() / 1000.0
+        self.last_battery_mv = float(brick.get_battery_level())
         self._info = {"driver": "nxt", "name": name, "address": address, "firmware": f"{fmaj}.{fmin:02d}",
                       "protocol": f"{pmaj}.{pmin}", "free_flash_bytes": flash,
                       "link": f"{o.backend} {self._device()}".strip(),
@@ -134,7 +134,6 @@ class NxtRobot(LinkedDriver):
         if o.side_ultrasonic_port is not None:
             self._sensors["side"] = self._ultrasonic(brick, o.side_ultrasonic_port,
                                                      o.side_ultrasonic_address, scale)
-        self._last_io = time.monotonic()
 
     def _ultrasonic(self, brick: nxt.brick.Brick, port: int, address: int, scale: float) -> Any:
         cls = nxt.sensor.generic.Ultrasonic if address == 0x02 else \
@@ -226,21 +225,19 @@ class NxtRobot(LinkedDriver):
         await super().close()
 
     async def _keep_alive(self) -> None:
-        """Reset the brick's sleep timer when nothing else has for half its interval."""
+        """Reset the brick's sleep timer when nothing else has for half its interval, and
+        read the battery every ``BATTERY_POLL_S`` (for the host's battery decisions)."""
+        interval = max(0.05, min(BATTERY_POLL_S, self.sleep_timeout_s / 2) * self.clock.real_per_clock_s)
         while True:
-            interval = max(0.05, self.sleep_timeout_s / 2 * self.clock.real_per_clock_s)
             await asyncio.sleep(interval)
-            if time.monotonic() - self._last_io >= interval and self.link_state() in (LinkState.OK, LinkState.DEGRADED):
-                try:
-                    await self._io("keep alive", self._keep_alive_blocking)
-                except DriverError:  # the reconnect loop deals with the link
-                    pass
-
-    def _keep_alive_blocking(self) -> int:
-        return int(self._need().keep_alive())
+            if self.link_state() not in (LinkState.OK, LinkState.DEGRADED):
+                continue
+            try:
+                await self.battery_mv()  # any command resets the brick's sleep timer
+            except DriverError:  # the reconnect loop deals with the link
+                pass
 
     async def _io(self, what: str, fn: Any, *args: Any) -> Any:
-        self._last_io = time.monotonic()
         return await self._call(what, fn, *args)
 
     async def info(self) -> Mapping[str, Any]:
@@ -248,7 +245,9 @@ class NxtRobot(LinkedDriver):
         return dict(self._info)
 
     async def battery_mv(self) -> int:
-        return int(await self._io("battery", self._battery))
+        mv = int(await self._io("battery", self._battery))
+        self.last_battery_mv = float(mv)
+        return mv
 
     async def set_wheel_speeds(self, left_pct: float, right_pct: float) -> None:
         self._require("left", "drive its wheels")

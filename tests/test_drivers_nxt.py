@@ -207,9 +207,11 @@ async def test_keep_alive_keeps_an_idle_brick_awake(tmp_path):
     robot = make_driver("nxt", "R1", {"device": brick.device, **FAST})
     await robot.connect()
     try:
+        polls = list(brick.opcodes).count(0x0B)
         await asyncio.sleep(1.5)
         assert not brick.asleep
-        assert 0x0D in brick.opcodes
+        assert list(brick.opcodes).count(0x0B) > polls  # the battery poll reset its sleep timer
+        assert robot.battery_reading_mv() == 8000
     finally:
         await robot.close()
         await brick.stop()
