@@ -40,6 +40,29 @@ def test_a_node_hosted_twice_is_refused_with_one_line(make_site):
     assert any(r["kind"] == "task_start" and r["robot"] == "R1" for r in v.records), "the first R1 host ran nothing"
 
 
+def test_two_hosts_of_one_node_started_at_once_leave_one(make_site):
+    """Two ``teop host --node R2`` started in the same instant (a check-then-declare race):
+    exactly one keeps R2, the other is refused with one line."""
+    fs = make_site(CONFIGS / "fault-chain2.toml")
+    fs.start(groups=[["X1"], ["R1"]])
+    a = fs.start_host(["R2"], name="host-R2-a")
+    b = fs.start_host(["R2"], name="host-R2-b")
+    fs.wait_alive(["R2"], 20)
+    deadline = time.monotonic() + 15
+    while a.alive and b.alive and time.monotonic() < deadline:
+        time.sleep(0.1)
+    running = [p for p in (a, b) if p.alive]
+    assert len(running) == 1, f"{len(running)} hosts of R2 run side by side" if running else "both hosts exited"
+    refused = b if running[0] is a else a
+    lines = [ln for ln in refused.stderr.splitlines() if ln.strip()]
+    assert refused.returncode != 0 and len(lines) == 1 and "R2" in lines[0], \
+        f"want one line naming R2 and a non-zero exit, got rc={refused.returncode}:\n{refused.stderr}"
+    jobs = [f"J-{i}" for i in range(1, 5)]
+    sub = fs.submit(fs.jobs_file(len(jobs)), timeout_s=BOUND_S)
+    v = judge(fs, jobs, fs.submit_result(sub, BOUND_S + 5))
+    assert v.done == jobs
+
+
 def test_submit_wait_gives_up_after_its_timeout(make_site):
     """``teop submit --wait --timeout S`` with no robot to run the jobs: exits non-zero
     within S (plus start-up), with one line, instead of waiting forever."""
