@@ -60,6 +60,7 @@ class NxtRobot(LinkedDriver):
         self._motors: dict[str, nxt.motor.Motor] = {}
         self._info: dict[str, Any] = {}
         self.sleep_timeout_s = 0.0
+        self._zeroed = False
         self._keepalive: Any = None
 
     # -- link ------------------------------------------------------------------------------------
@@ -118,6 +119,9 @@ class NxtRobot(LinkedDriver):
         for role, port in (("left", o.left_motor), ("right", o.right_motor), ("claw", o.claw_motor)):
             if port is not None:
                 self._motors[role] = brick.get_motor(_MOTOR[port])
+                if not self._zeroed:  # odometry from zero per session; a reconnect keeps counting
+                    brick.reset_motor_position(_MOTOR[port], False)
+        self._zeroed = True
         self._sensors = {}
         if o.colour_port is not None:
             self._sensors["colour"] = nxt.sensor.generic.Color(brick, _INPUT[o.colour_port])
@@ -223,6 +227,7 @@ class NxtRobot(LinkedDriver):
             self._keepalive.cancel()
             self._keepalive = None
         await super().close()
+        self._zeroed = False
 
     async def _keep_alive(self) -> None:
         """Reset the brick's sleep timer when nothing else has for half its interval, and

@@ -105,6 +105,10 @@ async def test_motors_count_tacho_without_replies_and_the_claw_moves(tmp_path):
         assert backing.claw_open
         await robot.set_claw(open_claw=False)
         assert not backing.claw_open
+        await robot.close()
+        await robot.connect()  # a new session resets the tacho counts
+        assert await robot.wheel_odometry_deg() == (0.0, 0.0)
+        assert backing.tacho[0] > 40
     finally:
         await robot.close()
         await brick.stop()
