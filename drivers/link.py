@@ -116,7 +116,8 @@ class LinkedDriver(RobotDriver, abc.ABC):
         return Worker(f"{type(self).__name__}-{self.robot_id}")
 
     async def _run(self, worker: Worker | None, fn: Callable[..., T], *args: Any, timeout: float) -> T:
-        assert worker is not None
+        if worker is None:  # a reconnect is replacing it
+            raise ConnectionError("the link is being re-established")
         return await worker.call(fn, *args, timeout=timeout)
 
     async def _open(self, worker: Worker | None) -> None:
