@@ -68,3 +68,22 @@ def test_relay_host_paused_right_after_the_first_release(make_site, where_):
     v = judge(fs, jobs, res)
     _assert_nothing_ran_twice(v.records)
     assert v.done == jobs, f"no host was lost, yet jobs failed: {v.failed}"
+
+
+@pytest.mark.slow
+def test_robot_host_frozen_mid_task_past_its_lease(make_site):
+    """R1 frozen during T2 for longer than lease + safety delay, then thawed: J_Dist gave it
+    up and re-issued its agent (the tasks are idempotent), so R1, back, must not finish the
+    task as if it still held the resources: the checker stays clean, every job is done."""
+    fs = make_site(CONFIGS / "fault-chain4-idempotent.toml").start(own=["X1", "R1"])
+    jobs = [f"J-{i}" for i in range(1, 9)]
+    m = fs.site.migration
+    sub = fs.submit(fs.jobs_file(len(jobs)), timeout_s=25)
+    hit = fs.wait_event(lambda r: r.get("kind") == "task_start" and r.get("robot") == "R1"
+                        and r.get("task") == "T2", 20, what="T2 starting on R1")
+    time.sleep(0.1)
+    Nemesis(fs).pause(fs.hosts["R1"], m.lease_s + m.safety_delay_s + 2.0)
+    v = judge(fs, jobs, fs.submit_result(sub, 30))
+    assert v.done == jobs, f"R1 came back; every job can be done: {v.failed}"
+    reruns = [r for r in v.records if r["kind"] == "task_start" and r["job"] == hit["job"] and r.get("rerun")]
+    assert reruns, f"{hit['job']} was not re-run while R1 was frozen past its lease"
