@@ -232,3 +232,31 @@ async def test_an_inserted_task_with_its_own_program_runs_on_the_robots(tmp_path
             assert await until(pilot, lambda: app.state.jobs.get("after-edit") is not None
                                and app.state.jobs["after-edit"].status == "done")
             assert [b.task for b in app.state.bars if b.job == "after-edit"] == ["T1", "T2", "T2A", "T3"]
+
+
+async def test_keys_are_answered_fast_while_4_robots_run_20_jobs(tmp_path) -> None:
+    """Key read -> screen repainted, measured by the console itself (its "Key latency")."""
+    import asyncio
+
+    from textual import events
+
+    from teop_hw.config import load_site
+    from tests.conftest import CONFIGS
+
+    text = (CONFIGS / "demo.toml").read_text().replace("count = 3\n", "count = 18\n")
+    (tmp_path / "demo20.toml").write_text(text)
+    site = load_site(tmp_path / "demo20.toml")
+    assert len(site.jobs) == 20 and len(site.robot_nodes) == 4
+    async with open_embedded(site, events_path=None, time_scale=site.time_scale) as (control, run):
+        app = TeopApp(control)
+        async with app.run_test(size=(160, 48)) as pilot:
+            assert await until(pilot, lambda: sum(r.busy for r in app.state.robots.values()) >= 2)
+            app.key_latency_ms.clear()
+            for i in range(24):
+                key = "21g"[i % 3]  # jobs tab, overview, Gantt rows
+                app.post_message(events.Key(key, key))
+                await asyncio.sleep(0.25)
+            lat = sorted(app.key_latency_ms)
+            print(app.latency_report())
+    assert len(lat) == 24
+    assert lat[len(lat) // 2] < 100.0, app.latency_report()

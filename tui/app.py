@@ -27,6 +27,7 @@ from .screens import ConfirmScreen, EditScreen, FieldsScreen, MainScreen, Submit
 from .screens.forms import Field
 from .screens.main import StatusLine
 from .widgets import EventLogView, GanttChart, JobsTable, RobotsTable
+from .widgets.tables import LiveTable
 
 REFRESH_S = 0.25
 TABS = ("overview", "jobs-tab", "resources-tab", "agents-tab", "floor-tab", "events-tab")
@@ -62,6 +63,7 @@ class TeopApp(App[None]):
         self.frozen_clock = control.read_only if frozen_clock is None else frozen_clock
         self._new: list[Record] = list(self.state.events)
         self._all_done_told = False
+        self._ticks = 0
         self.outcomes: list[tuple[str, bool]] = []  # (message, ok) of every action, newest last
         self.key_latency_ms: deque[float] = deque(maxlen=500)
         self.sub_title = f"{self.site.name} · {control.mode}"
@@ -110,8 +112,11 @@ class TeopApp(App[None]):
         except NoMatches:  # the screen is still being built, or already torn down
             return
         status.refresh_from(state, now, self.control.mode)
+        self._ticks += 1
         for widget in screen.query("RobotsTable, AgentsTable, JobsTable, ResourcesTable, GanttChart, FloorMap"):
-            if widget.display and widget.parent is not None and _shown(widget):
+            # Hidden tables are kept nearly current (every 2 s) so that showing a tab is only a paint.
+            hidden_table = isinstance(widget, LiveTable) and self._ticks % 8 == 0
+            if widget.parent is not None and (_shown(widget) or hidden_table):
                 widget.refresh_from(state, now)  # type: ignore[attr-defined]
         if self._new:
             new, self._new = self._new, []
