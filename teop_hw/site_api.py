@@ -491,9 +491,9 @@ class SiteControl:
         try:
             reply = await t.request(t.key(*key.split("/")), json.dumps(payload).encode(), timeout=self.timeout_s)
         except MigrationError as exc:
-            raise ControlError(action, _reason(exc.reason)) from None
+            raise ControlError(action, _reason(exc.reason)) from exc
         except TransportError as exc:
-            raise ControlError(action, str(exc)) from None
+            raise ControlError(action, str(exc)) from exc
         try:
             data = json.loads(reply)
         except ValueError:
@@ -581,8 +581,9 @@ def _reason(text: str) -> str:
     return text.removeprefix("refused: ").strip() or "refused"
 
 
-def _listen(transport: Any, stream: SiteStream) -> None:
-    """Feed ``stream`` from a site's bus: events, liveliness, beacons and telemetry."""
+def _listen(transport: Any, stream: SiteStream, *, events: bool = True) -> None:
+    """Feed ``stream`` from a site's bus: events (unless the run's own log feeds them),
+    liveliness, beacons and telemetry."""
 
     def on_event(_key: str, payload: bytes) -> None:
         try:
@@ -614,8 +615,9 @@ def _listen(transport: Any, stream: SiteStream) -> None:
             stream.push({"ts": time.time(), "kind": "live_telemetry", **d})
 
     t = transport
-    t.subscribe(t.key("events", "**"), on_event)
-    t.subscribe(t.key("log", "**"), on_event)
+    if events:
+        t.subscribe(t.key("events", "**"), on_event)
+        t.subscribe(t.key("log", "**"), on_event)
     t.subscribe(t.key("state", "*"), on_beacon)
     t.subscribe(t.key("telemetry", "**"), on_telemetry)
     t.watch_tokens(t.key("alive", "node", "*"), on_node)
@@ -737,8 +739,9 @@ async def open_embedded(site: Site, *, events_path: Path | None, time_scale: flo
                         ) -> AsyncIterator[tuple[SiteControl, Any]]:
     """Run ``site`` here (router, log, J_Dist, hosts, world); yields (control, run).
 
-    The control and the stream go through the run's Zenoh router exactly as an attached
-    console's would; the stream is seeded with the run's log so nothing is missed."""
+    Control goes through the run's Zenoh router exactly as an attached console's would;
+    records come from the run's own event log (all of them, in its order), liveliness,
+    beacons and telemetry from the bus as for an attached console."""
     from .runner import SiteRun
     from .transport import Transport
 
@@ -749,9 +752,12 @@ async def open_embedded(site: Site, *, events_path: Path | None, time_scale: flo
         tasks: list[asyncio.Task] = []
         script: Any = None
         try:
+            # The run's log is the complete, ordered record: replay it, then follow it (no await
+            # in between, so no record falls between the two).
             for rec in list(run.log.records):
                 stream.push(rec)
-            _listen(transport, stream)
+            run.log.on_event(stream.push)
+            _listen(transport, stream, events=False)
             if not await _control_served(transport):
                 transport.serve(transport.key("jdist", "control"), _ControlShim(run))
             control = SiteControl(site, transport, stream, start_host=run.start_host)
