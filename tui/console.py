@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import asyncio
 import resource
+import sys
 import time
 from pathlib import Path
 from typing import Any, Sequence
@@ -13,6 +15,7 @@ from teop_hw.site_api import open_embedded, open_remote, open_replay
 from .app import TeopApp
 
 QUIT_REASON = "the operator closed the console before it finished"
+SETTLE_S = 15.0  # at most this long for tasks still running at quit to end
 
 
 def world_summary(world: Any) -> dict[str, Any] | None:
@@ -44,6 +47,12 @@ async def run_embedded(site: Site, *, events_path: Path | None, time_scale: floa
         for jid in unfinished:
             run.distributor.fail_job(jid, QUIT_REASON)
         await run.log.wait_finished(unfinished, timeout=5.0)  # their job_failed records reach the log
+        running = [r.id for r in control.events.state.robots.values() if r.task]
+        if running:  # a task under way ends on its robot; wait for it so the log stays whole
+            print(f"closing: waiting for the tasks running on {', '.join(running)} to end", file=sys.stderr)
+            deadline = time.monotonic() + SETTLE_S
+            while any(r.task for r in control.events.state.robots.values()) and time.monotonic() < deadline:
+                await asyncio.sleep(0.1)
         await run.log.settle()
         records = list(run.log.records)
         finished = dict(run.log.finished)
