@@ -407,7 +407,8 @@ class FaultSite:
         """Nodes whose host liveliness token the watcher last saw present."""
         state: dict[str, bool] = {}
         for rec in self.tail.records:
-            if rec.get("kind") == "_alive":
+            # Hosts hold <prefix>/alive/node/<id>; robots in the pool also hold alive/robot/<id>.
+            if rec.get("kind") == "_alive" and "/alive/node/" in str(rec["key"]):
                 state[str(rec["key"]).rsplit("/", 1)[-1]] = bool(rec["alive"])
         return {n for n, up in state.items() if up}
 

@@ -114,6 +114,8 @@ def test_distributor_killed_and_restarted_with_its_state(make_site, where):
     res = fs.submit_result(sub, BOUND_S + 5)
     v = judge(fs, JOBS, res)
     assert v.done == JOBS, f"J_Dist came back with its state: every job must be done ({v.failed})"
+    submitted = {r["job"] for r in v.records if r["kind"] == "job_submitted"}
+    assert submitted == set(JOBS), f"the restart lost the log written before the crash: {sorted(submitted)}"
     for job in JOBS:
         for task in ("T1", "T2", "T3"):
             runs = [r for r in v.records if r["kind"] == "task_start" and r["job"] == job and r["task"] == task]
