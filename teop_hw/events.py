@@ -62,6 +62,7 @@ _sinks = itertools.count()
 
 CAPACITY = 100_000  # records a sink keeps while no log acknowledges
 BATCH_MAX = 500  # records per hand-over query
+FLUSH_DELAY_S = 0.005  # gathers a hand-over's records into one batch sent after it, not during it
 ACK_TIMEOUT_S = 2.0
 BACKOFF_S = (0.05, 1.0)  # first and longest pause between retries while no log answers
 
@@ -114,13 +115,15 @@ class EventSink:
     """Emits events of one source (a host or the distributor) towards the site's event log.
 
     ``emit`` is synchronous and cheap: it stamps the record, buffers it and schedules a
-    hand-over on the next loop iteration. One batch is in flight at a time; a batch that
-    is not acknowledged goes again after a back-off. Call ``await flush(timeout)`` before
+    hand-over ``flush_delay_s`` later (at once when ``batch_max`` records are waiting; 0
+    means the next loop iteration). One batch is in flight at a time; a batch that is not
+    acknowledged goes again after a back-off. Call ``await flush(timeout)`` before
     the process or the transport goes away, then ``close()``.
     """
 
     def __init__(self, transport: Transport, source: str, *, capacity: int = CAPACITY,
-                 batch_max: int = BATCH_MAX, ack_timeout_s: float = ACK_TIMEOUT_S) -> None:
+                 batch_max: int = BATCH_MAX, ack_timeout_s: float = ACK_TIMEOUT_S,
+                 flush_delay_s: float = FLUSH_DELAY_S) -> None:
         self._transport = transport
         self.source = source
         self.stream = f"{source}/{BOOT}.{next(_sinks)}"
@@ -128,6 +131,8 @@ class EventSink:
         self.capacity = max(1, capacity)
         self.batch_max = max(1, batch_max)
         self.ack_timeout_s = ack_timeout_s
+        self.flush_delay_s = flush_delay_s
+        self._timer: asyncio.TimerHandle | None = None
         self._seq = 0
         self._buf: deque[dict[str, Any]] = deque()
         self._inflight: list[dict[str, Any]] = []
@@ -151,7 +156,7 @@ class EventSink:
         self._buf.append(record)
         if len(self._buf) + len(self._inflight) > self.capacity:
             self._trim()
-        self._wake()
+        self._wake(now=len(self._buf) >= self.batch_max)
         return record
 
     def _trim(self) -> None:
@@ -163,14 +168,26 @@ class EventSink:
             if old["kind"] != "records_dropped":
                 self.dropped_total += 1
 
-    def _wake(self) -> None:
+    def _wake(self, now: bool = False) -> None:
         if self._closed or (self._pump is not None and not self._pump.done()):
             return
+        if self._timer is not None and not now:
+            return  # a hand-over is already due
         try:
             loop = asyncio.get_running_loop()
         except RuntimeError:
             return  # no loop here: the records wait for the next emit or flush on the loop
-        self._pump = loop.create_task(self._run())  # starts on the next loop iteration
+        if now or self.flush_delay_s <= 0:
+            if self._timer is not None:
+                self._timer.cancel()
+                self._timer = None
+            self._pump = loop.create_task(self._run())  # starts on the next loop iteration
+        else:
+            self._timer = loop.call_later(self.flush_delay_s, self._due)
+
+    def _due(self) -> None:
+        self._timer = None
+        self._wake(now=True)
 
     def _next_batch(self) -> list[dict[str, Any]]:
         batch: list[dict[str, Any]] = []
@@ -234,7 +251,7 @@ class EventSink:
         while self.pending or self._dropped:
             if self._closed:
                 return False
-            self._wake()
+            self._wake(now=True)
             self._hurry.set()
             left = end - time.monotonic()
             if left <= 0 or self._pump is None:
@@ -246,6 +263,9 @@ class EventSink:
     def close(self) -> None:
         """Stop handing over; records still pending are given up (``pending`` says how many)."""
         self._closed = True
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
         if self._pump is not None:
             self._pump.cancel()
 

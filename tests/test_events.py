@@ -21,7 +21,7 @@ from typing import Any, AsyncIterator
 
 import pytest
 
-from teop_hw.errors import ConfigError
+from teop_hw.errors import ConfigError, MigrationError
 from teop_hw.events import EventLog, EventSink, read_log
 from teop_hw.transport import Transport, open_session
 
@@ -79,6 +79,18 @@ async def _until(cond, timeout: float = 10.0) -> None:
         await asyncio.sleep(0.01)
 
 
+async def _ask(t: Transport, key: str, payload: bytes) -> bytes:
+    """A query, retried while the queryable's declaration is still on its way to us."""
+    end = time.monotonic() + 10.0
+    while True:
+        try:
+            return await t.request(key, payload, timeout=2.0)
+        except MigrationError:
+            if time.monotonic() > end:
+                raise
+            await asyncio.sleep(0.05)
+
+
 def _lines(path: Path) -> list[dict[str, Any]]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
@@ -121,6 +133,22 @@ async def test_one_batch_in_flight_and_emit_is_cheap(site, tmp_path):
     # 2000 records in batches of at most 100, one query at a time
     assert 20 <= sink.attempts <= 40
     assert [r["i"] for r in log.records] == list(range(2000))
+
+
+async def test_a_lone_record_reaches_the_log_within_milliseconds(site):
+    log = EventLog(await site.session(), None)
+    log.start()
+    sink = EventSink(await site.session(), "R1")
+    sink.emit("warm-up")
+    assert await sink.flush(5.0)
+    delays = []
+    for i in range(20):
+        t0 = time.monotonic()
+        sink.emit("agent_hop", i=i)
+        await _until(lambda n=i + 1: log.counts["agent_hop"] == n, timeout=5.0)
+        delays.append(time.monotonic() - t0)
+    # gathered for FLUSH_DELAY_S (5 ms), then one query: well under 50 ms
+    assert sorted(delays)[10] < 0.05, delays
 
 
 async def test_a_sink_waits_for_a_late_log_without_spinning(site, tmp_path):
@@ -198,7 +226,7 @@ async def test_a_replayed_batch_is_written_once(site, tmp_path):
         for i in range(1, 4)]}
     key = raw.key("events", "inbox")
     for _ in range(3):  # a sender that never saw the acknowledgement
-        reply = json.loads(await raw.request(key, json.dumps(batch).encode(), timeout=2.0))
+        reply = json.loads(await _ask(raw, key, json.dumps(batch).encode()))
         assert reply["acked"] == 3
     assert log.duplicates == 6 and log.counts["task_start"] == 3
     log.close()
@@ -206,7 +234,7 @@ async def test_a_replayed_batch_is_written_once(site, tmp_path):
     # The same batch after a restart of the log: the ids already in the file are not written again.
     log2 = EventLog(await site.session(), path)
     log2.start()
-    await raw.request(key, json.dumps(batch).encode(), timeout=2.0)
+    await _ask(raw, key, json.dumps(batch).encode())
     log2.close()
     _ids_once(path)
     assert sum(1 for r in _lines(path) if r["kind"] == "task_start") == 3
