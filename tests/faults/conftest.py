@@ -27,17 +27,19 @@ def where(request: pytest.FixtureRequest) -> str:
 
 @pytest.fixture
 def make_site(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Callable[..., FaultSite]]:
-    """``make_site(SITE.toml, where="loopback"|"netns", state=False)``: a FaultSite that is
-    always closed (processes killed, namespaces deleted); its logs are printed on failure."""
+    """``make_site(SITE.toml, where="loopback"|"netns", state=False, extra=("pc2",))``: a
+    FaultSite (``extra``: more namespaces, PCs that host no node at first) that is always
+    closed (processes killed, namespaces deleted); its logs are printed on failure."""
     made: list[FaultSite] = []
 
-    def make(site_file: Path, *, where: str = "loopback", state: bool = False) -> FaultSite:
+    def make(site_file: Path, *, where: str = "loopback", state: bool = False,
+             extra: tuple[str, ...] = ()) -> FaultSite:
         ns = None
         if where == "netns":
             reason = netns_unavailable()
             if reason:
                 pytest.skip(f"network namespaces unavailable: {reason}")
-            ns = Netns(["jdist", *load_site(site_file).nodes]).setup()
+            ns = Netns(["jdist", *load_site(site_file).nodes, *extra]).setup()
         try:
             fs = FaultSite(site_file, tmp_path / f"site{len(made) + 1}", netns=ns, state=state)
         except BaseException:

@@ -363,10 +363,11 @@ class FaultSite:
             argv += ["--node", n]
         return argv
 
-    def start_host(self, nodes: Sequence[str], *, name: str | None = None) -> Proc:
-        """A ``teop host`` process for ``nodes`` (in the namespace of the first node)."""
+    def start_host(self, nodes: Sequence[str], *, name: str | None = None, member: str | None = None) -> Proc:
+        """A ``teop host`` process for ``nodes``, in the namespace of the first node (or of
+        ``member``, another PC of the namespaced site)."""
         name = name or "host-" + "+".join(nodes)
-        proc = Proc(name, self.host_argv(nodes), self.workdir, prefix=self._prefix(nodes[0]))
+        proc = Proc(name, self.host_argv(nodes), self.workdir, prefix=self._prefix(member or nodes[0]))
         self.procs[name] = proc.start()
         for n in nodes:
             self.hosts.setdefault(n, proc)

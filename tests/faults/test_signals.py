@@ -24,9 +24,11 @@ def _nth_start(fs, n: int, robot: str | None = None) -> Record:
     return fs.wait_event(pred, 20, what=f"task_start #{n}" + (f" on {robot}" if robot else ""))
 
 
-def test_a_node_hosted_twice_is_refused_with_one_line(make_site):
-    fs = make_site(CONFIGS / "fault-chain2.toml").start()
-    second = fs.start_host(["R1"], name="host-R1-again")
+def test_a_node_hosted_twice_is_refused_with_one_line(make_site, where):
+    """Across namespaces the second host runs on another PC: the refusal must come from
+    the network (R1's liveliness), not from anything local to one machine's network stack."""
+    fs = make_site(CONFIGS / "fault-chain2.toml", where=where, extra=("pc2",)).start()
+    second = fs.start_host(["R1"], name="host-R1-again", member="pc2" if where == "netns" else None)
     rc = second.wait(15)
     assert rc is not None, "a second `teop host --node R1` is still running after 15 s: R1 is hosted twice"
     lines = [ln for ln in second.stderr.splitlines() if ln.strip()]
@@ -77,8 +79,8 @@ def test_submit_wait_gives_up_after_its_timeout(make_site):
     assert "Traceback" not in sub.stderr
 
 
-def test_sigint_to_a_robot_host_mid_task_loses_no_job(make_site):
-    fs = make_site(CONFIGS / "fault-chain4.toml").start(own=["X1", "R2"])
+def test_sigint_to_a_robot_host_mid_task_loses_no_job(make_site, where):
+    fs = make_site(CONFIGS / "fault-chain4.toml", where=where).start(own=["X1", "R2"])
     sub = fs.submit(fs.jobs_file(len(JOBS)), timeout_s=BOUND_S)
     hit = _nth_start(fs, 1, robot="R2")  # R2 takes the second job
     time.sleep(0.1)
@@ -95,8 +97,10 @@ def test_sigint_to_a_robot_host_mid_task_loses_no_job(make_site):
 
 
 @pytest.mark.parametrize("state", [False, True], ids=["no-state", "state-file"])
-def test_sigterm_to_the_distributor_accounts_for_every_job(make_site, state):
-    fs = make_site(CONFIGS / "fault-chain4.toml", state=state).start(own=["X1"])
+def test_sigterm_to_the_distributor_accounts_for_every_job(make_site, where, state):
+    if where == "netns" and state:
+        pytest.skip("one namespace variant (without a state file) is enough")
+    fs = make_site(CONFIGS / "fault-chain4.toml", where=where, state=state).start(own=["X1"])
     jd = fs.procs["jdist"]
     sub = fs.submit(fs.jobs_file(len(JOBS)), timeout_s=BOUND_S)
     _nth_start(fs, 4)
