@@ -9,7 +9,7 @@ STAMP  := $(VENV)/.installed
 .PHONY: demo test bench clean help
 
 help:
-	@echo "make demo    run the demo site (configs/demo.toml)"
+	@echo "make demo    run the demo site (configs/demo.toml) in the operator console"
 	@echo "make test    run the whole test suite"
 	@echo "make bench   the pipeline benchmark of the paper (about 30 s)"
 	@echo "make clean   remove .venv and run logs"
@@ -20,18 +20,21 @@ $(BIN)/python:
 
 $(STAMP): $(BIN)/python pyproject.toml
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	$(BIN)/python -m pip install --quiet -e '.[dev,nxt,ble]'
 	@touch $(STAMP)
 
+# In a terminal the operator console opens (q quits and prints the run's summary);
+# elsewhere (CI, a pipe) the same site runs headless and prints the same summary.
 demo: $(STAMP)
-	$(BIN)/teop run configs/demo.toml --headless
+	@if [ -t 0 ] && [ -t 1 ]; then $(BIN)/teop tui configs/demo.toml; \
+	else $(BIN)/teop run configs/demo.toml --headless; fi
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)
 	$(BIN)/teop bench pipeline --robots 1,2,3,4 --jobs 4 --tasks 4 --task-seconds 0.5 \
-		--events-dir teop-runs/bench --json teop-runs/bench/pipeline.json
+		--events-dir teop-runs/bench --json teop-runs/bench/pipeline.json --plot teop-runs/bench/pipeline.png
 
 clean:
 	rm -rf $(VENV) teop-runs .pytest_cache

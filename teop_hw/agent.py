@@ -198,6 +198,8 @@ class AgentPlatform(Protocol):
 
     node_id: str
     board: StateBoard
+    closing: bool
+    """The node is shutting down: agents move on without dwelling."""
 
     def neighbours(self) -> Sequence[str]: ...
 
@@ -266,7 +268,7 @@ async def run_agent(agent: MobileAgent, host: AgentPlatform, policy: MigrationPo
                 continue
             await host.board.wait_for(agent.serves, policy.spec.backoff_max_s)
             continue
-        dwell = 0.0 if matches else policy.dwell_s(agent)
+        dwell = 0.0 if matches or host.closing else policy.dwell_s(agent)
         if dwell > 0 and await host.board.wait_for(agent.serves, dwell):
             # Woken by a beacon: look again here first, then walk on without dwelling.
             agent.misses = 0

@@ -4,13 +4,11 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
 import json
 import logging
-import signal
 import sys
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, NoReturn, Sequence
 
 from . import __version__
 from .errors import ConfigError, MigrationError, TeopError
@@ -18,38 +16,68 @@ from .errors import ConfigError, MigrationError, TeopError
 EPILOG = "Exit status: 0 ok, 1 failure (or violations), 2 bad input, 130 interrupted."
 
 
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
-    return value
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (``teop run: error: argument --time-scale: ...``)."""
+
+    def error(self, message: str) -> NoReturn:
+        message = " ".join(message.split())
+        if "required" in message or "invalid choice" in message:
+            usage = " ".join(self.format_usage().split()).removeprefix("usage: ")
+            self.exit(2, f"{self.prog}: error: {message} (usage: {usage})\n")
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
-def _count(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
-    return value
+def _ranged(limit_name: str) -> Callable[[str], float]:
+    """An argparse type for a number within ``LIMITS[limit_name]`` (the one schema)."""
+    from .model import LIMITS, show_id
+
+    limit = LIMITS[limit_name]
+
+    def parse(text: str) -> float:
+        try:
+            value: float = int(text) if limit.integer else float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"{show_id(text)} is not {'a whole number' if limit.integer else 'a number'}") from None
+        reason = limit.check(value)
+        if reason:
+            raise argparse.ArgumentTypeError(reason)
+        return value
+
+    parse.__name__ = limit_name  # argparse names the type in its messages
+    return parse
+
+
+_positive = _ranged("duration_s")
+"""A positive number of seconds (at most an hour)."""
+_count = _ranged("bench_count")
 
 
 def _counts(text: str) -> list[int]:
     try:
         values = [int(x) for x in text.split(",") if x.strip()]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a list like 1,2,3,4") from None
-    if not values or min(values) < 1:
-        raise argparse.ArgumentTypeError(f"{text!r}: robot counts are whole numbers >= 1")
+        raise argparse.ArgumentTypeError(f"{text[:40]!r} is not a list like 1,2,3,4") from None
+    if not values or min(values) < 1 or max(values) > 10_000 or len(values) > 64:
+        raise argparse.ArgumentTypeError(f"{text[:40]!r}: robot counts are whole numbers 1 to 10000")
     return values
 
 
+def _endpoint(text: str, *, listen: bool = False) -> str:
+    from .config import check_endpoint
+
+    reason = check_endpoint(text, listen=listen)
+    if reason:
+        raise argparse.ArgumentTypeError(reason)
+    return text
+
+
+def _listen_endpoint(text: str) -> str:
+    return _endpoint(text, listen=True)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="teop", epilog=EPILOG,
         description="Run a warehouse of robots with mobile agents over Eclipse Zenoh "
                     "(no central controller).")
@@ -63,38 +91,71 @@ def build_parser() -> argparse.ArgumentParser:
                        epilog=EPILOG)
     r.add_argument("site", type=Path, metavar="SITE.toml")
     r.add_argument("--headless", action="store_true",
-                   help="no terminal UI: live progress and a summary on the terminal")
+                   help="no terminal UI: live progress and a summary on the terminal (the default "
+                        "when stdout is not a terminal; otherwise the operator console opens)")
     r.add_argument("--events", type=Path, metavar="FILE",
                    help="event log to write (default teop-runs/<site>-<time>.jsonl)")
-    r.add_argument("--time-scale", type=_positive, default=1.0, metavar="X",
+    r.add_argument("--time-scale", type=_ranged("time_scale"), default=1.0, metavar="X",
                    help="multiply every duration by X (0.1 runs ten times faster)")
-    r.add_argument("--processes", type=_count, default=1, metavar="N",
+    r.add_argument("--processes", type=_ranged("processes"), default=1, metavar="N",
                    help="spread the hosts over N worker processes (default 1: all in this one)")
-    r.add_argument("--timeout", type=_positive, metavar="S",
+    r.add_argument("--timeout", type=_ranged("run_timeout_s"), metavar="S",
                    help="give up after S seconds (default: 60 + 3x the nominal work)")
     r.add_argument("--json", type=Path, metavar="FILE", help="also write the summary as JSON")
-    r.add_argument("--robots", type=_count, metavar="K",
+    r.add_argument("--robots", type=_ranged("robots"), metavar="K",
                    help="use only the site's first K robots (the others stay out of the pool)")
     r.add_argument("--snapshot", type=Path, metavar="PNG",
                    help="write a PNG of the simulated floor (sites with a [world])")
-    r.add_argument("--snapshot-at", type=_positive, default=60.0, metavar="S",
+    r.add_argument("--snapshot-at", type=_ranged("snapshot_at_s"), default=60.0, metavar="S",
                    help="simulated second of the snapshot (default 60)")
-    r.add_argument("--port", type=int, metavar="PORT",
+    r.add_argument("--port", type=_ranged("port"), metavar="PORT",
                    help="loopback port of the run's Zenoh router (default: a free one); "
                         "`teop edit` and `teop fleet` connect to it")
 
-    c = sub.add_parser("check", help="verify the five invariants on an event log",
-                       description="Independent checker: mutual exclusion, one task per robot, "
-                                   "order, exactly once, nothing lost. Exit 1 on any violation.",
+    t = sub.add_parser("tui", help="the operator console (Textual)",
+                       description="Run SITE here and operate it live (map, robots, agents, jobs, Gantt, "
+                                   "edits, drain/resume), or attach with --connect to a site run elsewhere, "
+                                   "or look at a finished run with --replay. Quitting prints the run's summary.",
+                       epilog=EPILOG)
+    t.add_argument("site", type=Path, nargs="?", metavar="SITE.toml")
+    t.add_argument("--site", type=Path, dest="site_opt", metavar="SITE.toml",
+                   help="the site file (with --connect: the remote site's)")
+    t.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="attach to a running site's Zenoh router instead of starting one")
+    t.add_argument("--replay", type=Path, metavar="EVENTS.jsonl", help="show a finished run's log (read-only)")
+    t.add_argument("--events", type=Path, metavar="FILE", help="event log to write (embedded)")
+    t.add_argument("--time-scale", type=_ranged("time_scale"), default=1.0, metavar="X",
+                   help="multiply every duration by X (0.1 runs ten times faster)")
+    t.add_argument("--port", type=_ranged("port"), metavar="PORT", help="loopback port of the embedded site's router")
+
+    g = sub.add_parser("gantt", help="draw an event log as the paper's Gantt figures",
+                       description="A row per robot and a row per job, a box per task coloured by job, "
+                                   "idle periods blank, edits and robots leaving/joining marked (Fig. 6-8).",
+                       epilog=EPILOG)
+    g.add_argument("log", type=Path, nargs="+", metavar="EVENTS.jsonl",
+                   help="one log, or several (one panel each, as Fig. 6(a)-(d))")
+    g.add_argument("--out", type=Path, required=True, metavar="FILE.png|svg")
+    g.add_argument("--by", choices=["robot", "job", "both"], default="both", help="rows per robot, per job, or both")
+    g.add_argument("--clock", choices=["auto", "robot", "wall"], default="auto",
+                   help="robot: the robots' clock (simulated seconds), wall: log time (auto: robot if every "
+                        "task record has it)")
+    g.add_argument("--title", help="figure title (default: the log's file name)")
+
+    c = sub.add_parser("check", help="verify the eight invariants on an event log",
+                       description="Independent checker of an event log: (1) mutual exclusion, "
+                                   "(2) one task per robot, (3) order, (4) exactly once, (5) nothing "
+                                   "lost, (6) physical safety, (7) job binding, (8) ledger custody. "
+                                   "Exit 1 on any violation; exit 2 for a log that proves nothing "
+                                   "(empty, truncated, unreadable, or without a job_submitted).",
                        epilog=EPILOG)
     c.add_argument("log", type=Path, metavar="EVENTS.jsonl")
-    c.add_argument("--tolerance", type=float, default=0.0, metavar="S",
+    c.add_argument("--tolerance", type=_ranged("tolerance_s"), default=0.0, metavar="S",
                    help="forgive S seconds of clock skew between PCs (default 0)")
 
     v = sub.add_parser("validate", help="check a site file (and job files) without running",
                        epilog=EPILOG)
     v.add_argument("site", type=Path, metavar="SITE.toml")
-    v.add_argument("jobs", type=Path, nargs="*", metavar="JOBS.toml")
+    v.add_argument("jobs", type=Path, nargs="*", default=[], metavar="JOBS.toml")
 
     b = sub.add_parser("bench", help="benchmarks (pipeline speedup, idle agents)")
     bsub = b.add_subparsers(dest="bench", required=True, metavar="BENCH")
@@ -105,23 +166,25 @@ def build_parser() -> argparse.ArgumentParser:
     bp.add_argument("--robots", type=_counts, default=[1, 2, 3, 4], metavar="1,2,3,4")
     bp.add_argument("--jobs", type=_count, default=4)
     bp.add_argument("--tasks", type=_count, default=4)
-    bp.add_argument("--task-seconds", type=_positive, default=0.5, metavar="S")
+    bp.add_argument("--task-seconds", type=_ranged("bench_seconds"), default=0.5, metavar="S")
     bp.add_argument("--events-dir", type=Path, metavar="DIR",
                     help="write each run's log as DIR/robots-K.jsonl")
     bp.add_argument("--json", type=Path, metavar="FILE", help="write the results as JSON")
+    bp.add_argument("--plot", type=Path, metavar="FILE.png",
+                    help="draw the speedup against the ideal and the paper's robots")
     bs = bsub.add_parser("sequence", help="how fast mu_seq brings every robot to a new version",
                          description="Runs SITE's jobs and reorders two tasks EDITS times while they "
                                      "run; reports the delay from each release to every robot's update.")
     bs.add_argument("site", type=Path, metavar="SITE.toml")
     bs.add_argument("--edits", type=_count, default=10)
-    bs.add_argument("--interval", type=_positive, default=0.5, metavar="S")
-    bs.add_argument("--time-scale", type=_positive, default=0.05, metavar="X")
-    bs.add_argument("--processes", type=_count, default=1, metavar="N")
+    bs.add_argument("--interval", type=_ranged("bench_seconds"), default=0.5, metavar="S")
+    bs.add_argument("--time-scale", type=_ranged("time_scale"), default=0.05, metavar="X")
+    bs.add_argument("--processes", type=_ranged("processes"), default=1, metavar="N")
     bs.add_argument("--json", type=Path, metavar="FILE")
     bi = bsub.add_parser("idle", help="CPU used by agents roaming with nothing to serve")
     bi.add_argument("--agents", type=_count, default=20)
-    bi.add_argument("--seconds", type=_positive, default=10.0)
-    bi.add_argument("--relays", type=int, default=6)
+    bi.add_argument("--seconds", type=_ranged("bench_seconds"), default=10.0)
+    bi.add_argument("--relays", type=_ranged("relays"), default=6)
     bi.add_argument("--json", type=Path, metavar="FILE")
 
     h = sub.add_parser("host", help="run the hosts of some nodes (a lab PC's daemon)",
@@ -131,28 +194,34 @@ def build_parser() -> argparse.ArgumentParser:
     h.add_argument("site", type=Path, metavar="SITE.toml")
     h.add_argument("--node", action="append", required=True, metavar="ID",
                    help="node to host (repeat for several)")
-    h.add_argument("--connect", action="append", required=True, metavar="ENDPOINT",
+    h.add_argument("--connect", action="append", required=True, metavar="ENDPOINT", type=_endpoint,
                    help="Zenoh endpoint, e.g. tcp/192.0.2.10:7447")
-    h.add_argument("--time-scale", type=_positive, default=1.0, metavar="X")
+    h.add_argument("--time-scale", type=_ranged("time_scale"), default=1.0, metavar="X")
 
     j = sub.add_parser("jdist", help="run the Job Distributor daemon",
                        description="Run J_Dist for SITE. With --listen its session is the Zenoh "
                                    "router the hosts connect to.", epilog=EPILOG)
     j.add_argument("site", type=Path, metavar="SITE.toml")
-    j.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+    j.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", type=_listen_endpoint,
                    help="act as the router, listening here (e.g. tcp/0.0.0.0:7447)")
-    j.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+    j.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", type=_endpoint,
                    help="connect to an existing router instead")
     j.add_argument("--events", type=Path, metavar="FILE", help="write the site's event log here")
     j.add_argument("--submit-site-jobs", action="store_true",
                    help="submit the jobs in the site file once every robot is up")
+    j.add_argument("--state", type=Path, metavar="FILE",
+                   help="keep the distributor's state in this SQLite file: a restart with the "
+                        "same file (after a crash or a stop) carries on with every job")
 
     s = sub.add_parser("submit", help="submit jobs to a running J_Dist", epilog=EPILOG)
     s.add_argument("jobs", type=Path, metavar="JOBS.toml")
     s.add_argument("--site", type=Path, required=True, metavar="SITE.toml",
                    help="the site the jobs are for (its tasks and key prefix)")
-    s.add_argument("--connect", action="append", required=True, metavar="ENDPOINT")
-    s.add_argument("--wait", action="store_true", help="wait until the jobs are done")
+    s.add_argument("--connect", action="append", required=True, metavar="ENDPOINT", type=_endpoint)
+    s.add_argument("--wait", action="store_true",
+                   help="follow the jobs to their end (exit 1 if one failed), printing faults")
+    s.add_argument("--timeout", type=_ranged("run_timeout_s"), metavar="S",
+                   help="with --wait: give up after S seconds (exit 1)")
 
     e = sub.add_parser("edit", help="edit the task sequence of a running site (on the fly)",
                        description="Insert, delete, move or replace a task while jobs run. J_Dist "
@@ -166,14 +235,19 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--resources", metavar="A,B", help="new resources, comma separated")
     e.add_argument("--duration", type=_positive, metavar="S", help="new nominal duration")
     e.add_argument("--site", type=Path, required=True, metavar="SITE.toml")
-    e.add_argument("--connect", action="append", required=True, metavar="ENDPOINT")
+    e.add_argument("--connect", action="append", required=True, metavar="ENDPOINT", type=_endpoint)
 
     f = sub.add_parser("fleet", help="take a robot out of the pool after its job, or back in",
                        epilog=EPILOG)
     f.add_argument("action", choices=["drain", "resume"])
     f.add_argument("robot", metavar="ROBOT")
     f.add_argument("--site", type=Path, required=True, metavar="SITE.toml")
-    f.add_argument("--connect", action="append", required=True, metavar="ENDPOINT")
+    f.add_argument("--connect", action="append", required=True, metavar="ENDPOINT", type=_endpoint)
+
+    ca = sub.add_parser("cancel", help="cancel a running job (its agents are recalled)", epilog=EPILOG)
+    ca.add_argument("job", metavar="JOB")
+    ca.add_argument("--site", type=Path, required=True, metavar="SITE.toml")
+    ca.add_argument("--connect", action="append", required=True, metavar="ENDPOINT", type=_endpoint)
 
     rb = sub.add_parser("robot", help="robot tools")
     rsub = rb.add_subparsers(dest="robot_cmd", required=True, metavar="ACTION")
@@ -184,6 +258,13 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                     help="extra driver option (repeatable)")
     rc.add_argument("--no-motors", action="store_true", help="do not pulse the motors")
+
+    dr = sub.add_parser("doctor", help="check this PC for what running a robot needs, and say how to fix it",
+                        epilog=EPILOG)
+    dr.add_argument("--site", type=Path, metavar="SITE.toml", help="also check this site's devices and Zenoh")
+    dr.add_argument("--node", action="append", default=[], metavar="ID", help="only this node's robot (repeatable)")
+    dr.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                    help="the Zenoh endpoint of the distributor to try")
     return p
 
 
@@ -225,40 +306,70 @@ def _dispatch(args: argparse.Namespace) -> int:
         return asyncio.run(_run(site, args))
     if args.cmd == "bench":
         return asyncio.run(_bench(args))
+    if args.cmd == "tui":
+        return _tui(args)
+    if args.cmd == "gantt":
+        from .gantt import draw_log
+
+        draw_log(args.log, args.out, by=args.by, clock=args.clock, title=args.title)
+        print(f"{args.out}: Gantt chart of {', '.join(map(str, args.log))}")
+        return 0
     if args.cmd == "host":
         from .runner import serve_hosts
 
         site = load_site(args.site)
         for nid in args.node:
             if nid not in site.nodes:
-                raise ConfigError(str(args.site), "nodes", f"no node {nid!r} in this site")
+                from .model import show_id
+
+                raise ConfigError(str(args.site), "nodes", f"no node {show_id(nid)} in this site")
         asyncio.run(serve_hosts(site, args.node, args.connect,
                                 time_scale=site.time_scale * args.time_scale))
         return 0
     if args.cmd == "jdist":
-        return asyncio.run(_jdist(load_site(args.site), args))
+        from .daemons import run_jdist
+
+        return asyncio.run(run_jdist(load_site(args.site), listen=args.listen, connect=args.connect,
+                                     events=args.events, state=args.state,
+                                     submit_site_jobs=args.submit_site_jobs))
     if args.cmd == "submit":
+        from .daemons import submit
+
         site = load_site(args.site)
         load_jobs(args.jobs, site)  # one-line errors name the jobs file before anything is sent
-        return asyncio.run(_submit(site, args))
+        return asyncio.run(submit(site, args.jobs, connect=args.connect, wait=args.wait,
+                                  timeout_s=args.timeout))
+    if args.cmd == "cancel":
+        from .daemons import control
+
+        return asyncio.run(control(load_site(args.site), {"op": "cancel", "job": args.job},
+                                   connect=args.connect))
     if args.cmd == "robot":
         return asyncio.run(_robot_check(args))
+    if args.cmd == "doctor":
+        from .doctor import doctor
+
+        return asyncio.run(doctor(args))
     if args.cmd == "edit":
         return asyncio.run(_edit(load_site(args.site), args))
     if args.cmd == "fleet":
         site = load_site(args.site)
         if args.robot not in site.nodes or site.nodes[args.robot].robot is None:
-            raise ConfigError(str(args.site), "nodes", f"no robot node {args.robot!r}")
-        return asyncio.run(_fleet(site, args))
+            from .model import show_id
+
+            raise ConfigError(str(args.site), "nodes", f"no robot node {show_id(args.robot)}")
+        from .daemons import control
+
+        return asyncio.run(control(site, {"op": args.action, "robot": args.robot}, connect=args.connect))
     raise AssertionError(args.cmd)
 
 
 def _check(args: argparse.Namespace) -> int:
     from .checker import check_file
 
-    if not args.log.is_file():
-        raise ConfigError(str(args.log), "", "no such file")
-    report = check_file(args.log, tolerance_s=args.tolerance)
+    report = check_file(args.log, tolerance_s=args.tolerance)  # ConfigError: proves nothing
+    for note in report.notes:
+        print(f"note: {note}")
     for v in report.violations:
         print(v)
     if report.violations:
@@ -269,7 +380,28 @@ def _check(args: argparse.Namespace) -> int:
     return 0
 
 
-async def _run(site, args: argparse.Namespace) -> int:
+def _tui(args: argparse.Namespace) -> int:
+    from .config import load_site
+
+    path = args.site_opt or args.site
+    if path is None:
+        raise ConfigError("<command line>", "SITE.toml", "give the site file (with --connect: --site SITE.toml)")
+    site = load_site(path)
+    scale = site.time_scale * args.time_scale
+    from tui.console import run_attached, run_replay
+
+    if args.replay:
+        asyncio.run(run_replay(site, args.replay, time_scale=scale))
+        return 0
+    if args.connect:
+        asyncio.run(run_attached(site, args.connect, time_scale=scale))
+        print(f"detached from {site.name} at {', '.join(args.connect)}")
+        return 0
+    args.processes, args.json, args.snapshot, args.headless = 1, None, None, False
+    return asyncio.run(_run(site, args, console=True))
+
+
+async def _run(site, args: argparse.Namespace, console: bool = False) -> int:
     from .runner import default_events_path, run_site
 
     events = args.events or default_events_path(site)
@@ -277,8 +409,15 @@ async def _run(site, args: argparse.Namespace) -> int:
     from .report import idle_periods, makespan, task_durations
 
     snapshot = (args.snapshot, args.snapshot_at) if args.snapshot else None
-    res = await run_site(site, events_path=events, time_scale=scale, processes=args.processes,
-                         timeout_s=args.timeout, progress=True, snapshot=snapshot, port=args.port)
+    # In a terminal the console opens, unless asked for what only a headless run does.
+    interactive = not args.headless and sys.stdout.isatty() and sys.stdin.isatty()
+    if console or (interactive and args.processes == 1 and not snapshot):
+        from tui.console import run_embedded
+
+        res = await run_embedded(site, events_path=events, time_scale=scale, port=args.port)
+    else:
+        res = await run_site(site, events_path=events, time_scale=scale, processes=args.processes,
+                             timeout_s=args.timeout, progress=True, snapshot=snapshot, port=args.port)
     hops = sum(1 for r in res.records if r["kind"] == "agent_hop")
     visited = {r["dst"] for r in res.records if r["kind"] == "agent_hop"} | \
               {r["src"] for r in res.records if r["kind"] == "agent_hop"}
@@ -348,6 +487,10 @@ async def _bench(args: argparse.Namespace) -> int:
         data = await bench_pipeline(args.robots, jobs=args.jobs, tasks=args.tasks,
                                     task_seconds=args.task_seconds, events_dir=args.events_dir)
         ok = all(r["check"] == "ok" and r["jobs_failed"] == 0 for r in data["results"])
+        if args.plot:
+            from .gantt import plot_pipeline
+
+            plot_pipeline(data, args.plot)
     else:
         data = await bench_idle(agents=args.agents, seconds=args.seconds, relays=args.relays)
         ok = True
@@ -356,89 +499,34 @@ async def _bench(args: argparse.Namespace) -> int:
     return 0 if ok else 1
 
 
-async def _jdist(site, args: argparse.Namespace) -> int:
-    from .distributor import JobDistributor
-    from .events import EventLog
-    from .transport import Transport
-
-    if not args.listen and not args.connect:
-        raise ConfigError("<command line>", "--listen/--connect", "give at least one endpoint")
-    mode = "router" if args.listen else "client"
-    transport = await Transport.open(site.prefix, mode=mode, listen=args.listen, connect=args.connect)
-    stop = asyncio.Event()
-    loop = asyncio.get_running_loop()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        with contextlib.suppress(NotImplementedError, RuntimeError):
-            loop.add_signal_handler(sig, stop.set)
-    log = EventLog(transport, args.events) if args.events else None
-    dist = JobDistributor(site, transport)
-    try:
-        if log:
-            log.start()
-        await dist.start()
-        print(f"jdist for {site.name} ({site.prefix}) up; Ctrl-C to stop", file=sys.stderr)
-        if args.submit_site_jobs:
-            want = {n.id for n in site.robot_nodes}
-            while not want <= dist.pool and not stop.is_set():
-                await asyncio.sleep(0.1)
-            dist.submit(site.jobs)
-        await stop.wait()
-    finally:
-        await dist.stop()
-        await transport.close()
-        if log:
-            log.close()
-    return 0
-
-
-async def _submit(site, args: argparse.Namespace) -> int:
-    from .config import read_toml
-    from .events import EventLog
-    from .transport import Transport
-
-    tables = read_toml(args.jobs).get("jobs", [])
-    transport = await Transport.open(site.prefix, connect=args.connect)
-    try:
-        log = EventLog(transport, None)
-        if args.wait:
-            log.start()
-        try:
-            reply = await transport.request(
-                transport.key("jdist", "submit"),
-                json.dumps({"source": str(args.jobs), "jobs": tables}).encode(), timeout=5.0)
-        except MigrationError as exc:
-            reason = exc.reason.removeprefix("refused: ")
-            raise TeopError(f"submit to {site.prefix}: {reason}") from None
-        accepted = json.loads(reply)["accepted"]
-        print(f"accepted: {', '.join(accepted)}")
-        if args.wait:
-            await log.wait_finished(set(accepted))
-            failed = [j for j in accepted if log.finished[j]["kind"] == "job_failed"]
-            for j in failed:
-                print(f"job {j} failed: {log.finished[j].get('reason')}")
-            return 1 if failed else 0
-    finally:
-        await transport.close()
-    return 0
-
-
 async def _edit(site, args: argparse.Namespace) -> int:
     import tomllib
 
+    from .sequence import MalformedEdit, check_edit
     from .transport import Transport
 
     edit: dict[str, Any] = {"kind": args.kind, "task": args.task}
-    if args.after:
+    if args.after is not None:
         edit["after"] = args.after
-    if args.program:
+    if args.program is not None:
         try:
             edit["program"] = tomllib.loads(f"program = {args.program}")["program"]
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError("<command line>", "--program", f"not a TOML array: {exc}") from None
-    if args.resources:
-        edit["resources"] = [r.strip() for r in args.resources.split(",") if r.strip()]
-    if args.duration:
+        except (RecursionError, ValueError):
+            raise ConfigError("<command line>", "--program", "not a TOML array of steps") from None
+    if args.resources is not None:
+        edit["resources"] = [r.strip() for r in args.resources.split(",")]
+    if args.duration is not None:
         edit["duration_s"] = args.duration
+    try:
+        check_edit(edit)  # the same schema J_Dist applies: refuse here, before anything is sent
+    except MalformedEdit as exc:
+        flags = {"task": "TASK", "after": "--after", "program": "--program", "resources": "--resources",
+                 "duration_s": "--duration", "kind": "KIND"}
+        name = exc.field.split(".")[0].split("[")[0]
+        field = flags.get(name, name) + exc.field[len(name):] if exc.field else "edit"
+        raise ConfigError("<command line>", field, exc.reason) from None
     transport = await Transport.open(site.prefix, connect=args.connect)
     try:
         reply = await transport.request(transport.key("jdist", "edit"), json.dumps(edit).encode(),
@@ -451,82 +539,7 @@ async def _edit(site, args: argparse.Namespace) -> int:
     return 0
 
 
-async def _fleet(site, args: argparse.Namespace) -> int:
-    from .transport import Transport
-
-    transport = await Transport.open(site.prefix, connect=args.connect)
-    try:
-        await asyncio.sleep(0.3)  # let the session reach the router before the put
-        transport.publish(transport.key("control", "fleet"),
-                          json.dumps({"robot": args.robot, "action": args.action}).encode())
-        await asyncio.sleep(0.2)
-    finally:
-        await transport.close()
-    print(f"{args.action} {args.robot}: sent")
-    return 0
-
-
 async def _robot_check(args: argparse.Namespace) -> int:
-    from drivers import DRIVERS, NEEDS_WORLD, make_driver
+    from .robotcheck import robot_check
 
-    from .errors import DriverError, UnsupportedError
-
-    if args.driver not in DRIVERS:
-        raise ConfigError("<command line>", "--driver",
-                          f"unknown driver {args.driver!r} (known: {', '.join(DRIVERS)})")
-    options: dict[str, Any] = {}
-    for item in args.option:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise ConfigError("<command line>", "--option", f"{item!r} is not KEY=VALUE")
-        options[key] = value
-    if args.device:
-        options["device"] = args.device
-    world = None
-    world_task = None
-    if args.driver in NEEDS_WORLD:  # a simulated robot checks out on the test bed
-        from sim_backend.layout import paper_testbed
-        from sim_backend.world import World
-
-        options = {"slot": int(options.get("slot", 1)), **{k: v for k, v in options.items() if k != "slot"}}
-        world = World(paper_testbed())
-        world_task = asyncio.ensure_future(world.run(0.1))
-    try:
-        driver = make_driver(args.driver, "check", options, world=world)
-    except ValueError as exc:
-        raise ConfigError("<command line>", "--option", str(exc)) from None
-    print(f"connecting ({args.driver}{' ' + args.device if args.device else ''}) ...")
-    await driver.connect()
-    try:
-        for key, value in (await driver.info()).items():
-            print(f"  {key}: {value}")
-        print(f"  battery: {await driver.battery_mv()} mV")
-        print(f"  link: {driver.link_state()}")
-        probes = [("distance", driver.distance_cm, "cm"), ("colour", driver.floor_colour, ""),
-                  ("line", driver.line_reflect_pct, "%"), ("touch", driver.touch_pressed, "")]
-        for name, probe, unit in probes:
-            try:
-                value = await probe()
-                if isinstance(value, float):
-                    value = f"{value:.1f}"
-                elif isinstance(value, tuple):
-                    value = " / ".join(f"{v:.1f}" for v in value)
-                print(f"  {name}: {value} {unit}".rstrip())
-            except UnsupportedError:
-                print(f"  {name}: not supported")
-        if not args.no_motors:
-            try:
-                await driver.set_wheel_speeds(30, 30)
-                await asyncio.sleep(0.3)
-                await driver.stop()
-                print("  motors: pulsed")
-            except UnsupportedError:
-                print("  motors: not supported")
-    except DriverError:
-        raise
-    finally:
-        await driver.close()
-        if world_task is not None:
-            world_task.cancel()
-    print("ok")
-    return 0
+    return await robot_check(args)

@@ -19,6 +19,7 @@ from .model import Site
 from .transport import Transport
 
 GRACE_S = 3.0  # after start, how long hosts get to come up before unhosted nodes are named
+RECALL_WAIT_S = 30.0  # on stop without --state: how long recalled agents get to come home
 
 
 def _say(text: str) -> None:
@@ -65,6 +66,11 @@ async def run_jdist(site: Site, *, listen: Sequence[str], connect: Sequence[str]
                 await asyncio.sleep(0.1)
             dist.submit(site.jobs)
         await stop.wait()
+        stop_now = asyncio.Event()  # a second signal: do not wait for agents
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(NotImplementedError, RuntimeError):
+                loop.add_signal_handler(sig, stop_now.set)
         running = dist.unfinished()
         if store is not None:
             dist.events.emit("distributor_stopped", running=running, kept=True,
@@ -74,8 +80,15 @@ async def run_jdist(site: Site, *, listen: Sequence[str], connect: Sequence[str]
         else:
             for job in running:
                 dist.fail_job(job, "the distributor was stopped (run it with --state to keep jobs)")
-            _say(f"jdist: stopped; {len(running)} running jobs failed"
+            _say(f"jdist: stopping; {len(running)} running jobs failed"
                  + (f": {', '.join(running)}" if running else ""))
+            # Their agents come home (a task under way ends first), so the log is complete.
+            end = time.monotonic() + RECALL_WAIT_S
+            while dist.agents_out() and time.monotonic() < end and not stop_now.is_set():
+                await asyncio.sleep(0.05)
+            if dist.agents_out():
+                _say(f"jdist: {len(dist.agents_out())} agents did not come back in {RECALL_WAIT_S:g} s: "
+                     f"{', '.join(sorted(dist.agents_out())[:10])}")
         await asyncio.sleep(0.2)  # let the last records reach the log
     finally:
         await dist.stop()

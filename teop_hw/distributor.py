@@ -426,7 +426,7 @@ class JobDistributor:
                 self._active_seqs.add((agent.job, agent.seq))
             js.pending.discard(agent.id)
             js.out.add(agent.id)
-            agent.plan = list(js.seqs[agent.seq].tasks)
+            agent.plan = self.plan_for(js, agent)
             agent.plan_version = self.db.version
             self.events.emit("agent_released", agent=agent.id, job=agent.job,
                              tasks=agent.task_ids, resources=agent.resources,
@@ -440,6 +440,13 @@ class JobDistributor:
             self._spawn(self._send(agent, [robot] if guided and not head else None))
         if released:
             self.persist()  # saved before any send of it can leave
+
+    @staticmethod
+    def plan_for(js: _JobState, agent: MobileAgent) -> list[str]:
+        """The plan an agent carries: a robot it books from S1* takes the sequence from
+        there (a sequence moved to a new robot has tasks done elsewhere already)."""
+        sp = js.seqs[agent.seq]
+        return [t for t in sp.tasks if t not in sp.done] if agent.serves.free else list(sp.tasks)
 
     def _spawn(self, coro) -> None:
         task = asyncio.ensure_future(coro)
@@ -731,6 +738,10 @@ class JobDistributor:
         js = self._jobs.get(job_id)
         if js is not None and not js.finished:
             self._fail(js, reason)
+
+    def agents_out(self) -> set[str]:
+        """Agents released and not yet back (or written off)."""
+        return {a for js in self._jobs.values() for a in js.out}
 
     def unfinished(self) -> list[str]:
         return [jid for jid, js in self._jobs.items() if not js.finished]

@@ -26,7 +26,7 @@ from .migration import Delivery, HandOver, HopFilter, Liveness, hand_over
 from .model import DISTRIBUTOR, FREE, NodeKind, NodeSpec, RobotState, Site
 from .programs import run_program
 from .sequence import SequenceAgent, StateTransitionDB, apply_edits, next_task
-from .transport import Outcome, Transport
+from .transport import LEASE_MS, Outcome, Transport
 
 FLOOR_MV = 5500.0  # below this a robot cannot drive (the sim's motors stop there too)
 
@@ -161,9 +161,14 @@ class Host:
     # -- life cycle ---------------------------------------------------------------------------------
     async def start(self) -> None:
         t = self.transport
-        if await t.alive(t.key("alive", "node", self.node_id), timeout=0.5):
-            raise RunError(f"node {self.node_id} is already hosted by another running teop host "
-                           f"on site {self.site.prefix}; stop that one first")
+        # A host killed a moment ago leaves its token until Zenoh's link lease ends: wait that
+        # long before deciding that another host really runs this node.
+        deadline = time.monotonic() + LEASE_MS / 1000 + 1.0
+        while await t.alive(t.key("alive", "node", self.node_id), timeout=0.5):
+            if time.monotonic() > deadline:
+                raise RunError(f"node {self.node_id} is already hosted by another running teop host "
+                               f"on site {self.site.prefix}; stop that one first")
+            await asyncio.sleep(0.25)
         if self.driver is not None:
             try:
                 await self.driver.connect()
@@ -486,8 +491,8 @@ class Host:
             raise
         if not self._hops.fresh(agent.key, agent.hop_seq):
             return b"ack"  # the sender retried a hand-over we already took
-        if self.closing:
-            # Nothing taken (the hop filter forgets nothing, a retry is refused the same way).
+        if self.closing and not (self.is_robot and not agent.serves.free and agent.serves == self.state):
+            # Only the job this robot is booked for still comes in; a retry is refused the same way.
             raise AgentRejected(f"node {self.node_id} is shutting down")
         self._fence_agent(agent.id, agent.inc, agent.epoch)  # lower epochs are stale from now on
         self._present[agent.key] = agent

@@ -50,6 +50,7 @@ class Recovery:
         self._tasks: set[asyncio.Task] = set()
         self._audit_due: float | None = None
         self._dead_nodes: set[str] = set()
+        self._down_at: dict[str, float] = {}  # node -> monotonic time its token last vanished
 
     # -- life cycle -----------------------------------------------------------------------------
     def start(self) -> None:
@@ -157,6 +158,7 @@ class Recovery:
             self._dead_nodes.discard(node)
             return
         self._dead_nodes.add(node)
+        self._down_at[node] = time.monotonic()
         self.jd.events.emit("node_down", node=node)
         self.schedule_audit(self.spec.safety_delay_s)
 
@@ -182,7 +184,7 @@ class Recovery:
                     self.robot_lost(robot, f"no lease renewal for {now - last:.1f} s")
             if self._audit_due is not None and now >= self._audit_due:
                 self._audit_due = None
-                self._spawn(self._audit())
+                self._spawn(self._audit_logged())
 
     def robot_lost(self, robot: str, reason: str) -> None:
         """The robot has stood still for at least the safety delay: take its work back."""
@@ -201,26 +203,45 @@ class Recovery:
         jd._try_release()
 
     def _rebook(self, js: "_JobState", s: int, robot: str, res: tuple[str, str, int] | None) -> None:
-        """Sequence ``s`` of ``js`` lost its robot: its agents book another robot from S1*."""
+        """Sequence ``s`` of ``js`` lost its robot: the work left books another robot from S1*.
+
+        If a task was running there, its agent is re-run from S1* (an idempotent task) or
+        the job fails; the later agents keep the states they serve, which the new robot
+        reaches. If the robot was waiting between tasks, the agent of its next task books
+        the new robot."""
         jd = self.jd
-        for aid in sorted(js.out | js.pending):
-            agent = js.agents[aid]
-            if agent.seq != s:
-                continue
-            interrupted = res is not None and res[0] == aid
-            if interrupted:
-                task = agent.tasks[0].task
-                if not all(jd.tasks[t.task].idempotent if t.task in jd.tasks else False for t in agent.tasks):
-                    jd._fail(js, f"robot {robot} was lost during task {task} of this job, "
-                                 "which is not idempotent (declare idempotent = true to re-run it)")
-                    return
-                self.reissue(js, agent, f"robot {robot} lost during {task}", serves_free=True, rerun=True)
-            elif agent.serves.job == js.job.id and agent.serves.seq == s:
-                if aid in js.pending:
-                    agent.serves = FREE  # it will book a new robot when released
-                else:
-                    self.reissue(js, agent, f"robot {robot} booked for this sequence was lost",
-                                 serves_free=True)
+        mine = [js.agents[a] for a in sorted(js.out | js.pending) if js.agents[a].seq == s]
+        running = next((a for a in mine if res is not None and res[0] == a.id and a.id in js.out), None)
+        if running is not None:
+            task = running.tasks[0].task
+            if not all(jd.tasks[t.task].idempotent if t.task in jd.tasks else False for t in running.tasks):
+                reason = (f"robot {robot} was lost during task {task} of this job, "
+                          "which is not idempotent (declare idempotent = true to re-run it)")
+                self.write_off(js, running, reason)
+                jd._fail(js, reason)
+                return
+            self.reissue(js, running, f"robot {robot} lost during {task}", serves_free=True, rerun=True)
+            return
+        pos = js.seqs[s].pos
+        waiting = [a for a in mine if a.serves.job == js.job.id and a.serves.seq == s]
+        if not waiting:
+            return
+        nxt = min(waiting, key=lambda a: pos.get(str(a.serves.task), 1e9))
+        if nxt.id in js.pending:
+            nxt.serves = FREE  # it will book a new robot when released
+        else:
+            self.reissue(js, nxt, f"robot {robot} booked for this sequence was lost", serves_free=True)
+
+    def write_off(self, js: "_JobState", agent: MobileAgent, reason: str) -> None:
+        """The copy is gone with its robot and will not be re-issued: fence it and give its
+        resources back (it can never come home to relinquish them)."""
+        jd = self.jd
+        jd.events.emit("agent_fenced", agent=agent.id, job=agent.job, epoch=agent.epoch,
+                       resources=agent.resources, reason=reason, reissued=False)
+        jd.fence(agent.id, agent.epoch + 1)
+        jd.ledger.release(agent.id)
+        js.out.discard(agent.id)
+        js.returned.add(agent.id)
 
     def reissue(self, js: "_JobState", agent: MobileAgent, reason: str, *,
                 serves_free: bool = False, rerun: bool = False) -> None:
@@ -236,7 +257,7 @@ class Recovery:
         if serves_free:
             agent.serves = FREE
         agent.rerun = rerun
-        agent.plan = list(js.seqs[agent.seq].tasks)
+        agent.plan = jd.plan_for(js, agent)
         agent.plan_version = jd.db.version
         jd.events.emit("agent_released", agent=agent.id, job=agent.job, tasks=agent.task_ids,
                        resources=agent.resources, serves=agent.serves.label(), sets=agent.sets.label(),
@@ -250,12 +271,19 @@ class Recovery:
             self._audit_due = due
 
     async def _custody(self) -> set[tuple[str, str, int]]:
+        """Agents some live host holds, or handed to a live node in the last 2 s (a reply
+        per host comes at its own moment, so an agent on the move shows up in neither)."""
         t = self.jd.transport
         held: set[tuple[str, str, int]] = set()
+        now = time.monotonic()
         for _key, payload in await t.gather(t.key("node", "*", "custody"), timeout=1.0):
             try:
                 d = json.loads(payload)
                 held |= {(str(a), str(i), int(e)) for a, i, e, *_ in d["present"]}
+                # Handed to a node that has been up ever since (a restarted node lost it).
+                held |= {(str(a), str(i), int(e)) for a, i, e, dst, age in d["recent"]
+                         if float(age) < 2.0 and str(dst) in self.jd.nodes
+                         and now - float(age) > self._down_at.get(str(dst), -1e18) + 0.05}
             except (ValueError, KeyError, TypeError, RecursionError):
                 continue
         return held
@@ -264,9 +292,7 @@ class Recovery:
         running = set(self.resident.values())
         out = []
         for js in self.jd._jobs.values():
-            if js.finished:
-                continue
-            for aid in sorted(js.out):
+            for aid in sorted(js.out):  # a failed job's agents still hold resources till home
                 agent = js.agents[aid]
                 key = (aid, agent.inc, agent.epoch)
                 if key in held or key in running or aid in self.jd._sending or aid in js.returned:
@@ -274,19 +300,38 @@ class Recovery:
                 out.append((js, agent))
         return out
 
-    async def _audit(self) -> None:
-        """Re-issue agents that no live host holds (twice, to let hand-overs in flight land)."""
-        first = self._unaccounted(await self._custody())
-        if not first:
-            return
-        await asyncio.sleep(0.3)
-        second = {(js.job.id, a.id, a.epoch) for js, a in self._unaccounted(await self._custody())}
-        lost = [(js, a) for js, a in first if (js.job.id, a.id, a.epoch) in second and not js.finished]
-        for js, agent in lost:
-            self.reissue(js, agent, "lost in transit or with a host that stopped "
-                         f"(nodes down: {', '.join(sorted(self._dead_nodes)) or 'none'})")
-        if lost:
-            self.jd.persist()
+    async def _audit_logged(self) -> None:
+        try:
+            await self._audit()
+        except asyncio.CancelledError:
+            raise
+        except Exception as exc:  # a bug here must show, and the next fault audits again
+            log.exception("custody audit failed")
+            self.jd.events.emit("host_error", node="jdist", reason=f"custody audit: {type(exc).__name__}: {exc}")
+
+    async def _audit(self, rounds: int = 12) -> None:
+        """Re-issue agents that no live host holds in two audits in a row (hand-overs in
+        flight land in between); go on while some agent is only seen in transit."""
+        before: set[tuple[str, str, int]] = set()
+        for _ in range(rounds):
+            missing = {(js.job.id, a.id, a.epoch): (js, a) for js, a in self._unaccounted(await self._custody())}
+            if missing:
+                self.jd.events.emit("custody_audit", missing=sorted(a.id for _, a in missing.values()))
+            lost = [missing[k] for k in missing.keys() & before]
+            for js, agent in lost:
+                why = ("lost in transit or with a host that stopped "
+                       f"(nodes down: {', '.join(sorted(self._dead_nodes)) or 'none'})")
+                if js.finished:  # its job has failed: nothing to re-run, only resources to free
+                    self.write_off(js, agent, why)
+                    self.jd._try_release()
+                else:
+                    self.reissue(js, agent, why)
+            if lost:
+                self.jd.persist()
+            before = set(missing) - {(js.job.id, a.id, a.epoch - 1) for js, a in lost}
+            if not missing:
+                return
+            await asyncio.sleep(0.3)
 
 
 __all__ = ["Recovery"]
