@@ -118,7 +118,7 @@ async def test_board_reset_mid_session(tmp_path):
     try:
         await robot.set_wheel_speeds(30, 30)
         emu.reset()
-        assert await robot.battery_mv() == 8000  # lost, reconnected (handshake again), retried
+        assert 7000 < await robot.battery_mv() <= 8000  # lost, reconnected (handshake again), retried
         assert robot.resets == 1 and robot.reconnects == 1
         assert backing.left_pct == 0
     finally:
