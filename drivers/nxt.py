@@ -84,14 +84,22 @@ class NxtRobot(LinkedDriver):
         o = self.opts
         if o.backend == "devfile" or self.emulation is not None:
             sock = nxt.backend.devfile.DevFileSock(self._device())
-            brick = sock.connect()
+            try:
+                brick = sock.connect()
+            except termios.error as exc:  # nxt-python's tty.setraw on something that is no tty
+                sock.close()
+                raise OSError(f"{self._device()} is not a serial device ({exc.args[-1]})") from exc
             # Bound every read by the device itself, so a silent brick cannot hang the thread.
-            fd = sock._device.fileno()
-            attrs = termios.tcgetattr(fd)
-            attrs[6][termios.VMIN] = 0
-            attrs[6][termios.VTIME] = max(1, min(255, round(o.call_timeout_s * 10)))
-            termios.tcsetattr(fd, termios.TCSANOW, attrs)
-            termios.tcflush(fd, termios.TCIOFLUSH)  # stale bytes from before a reconnect
+            try:
+                fd = sock._device.fileno()
+                attrs = termios.tcgetattr(fd)
+                attrs[6][termios.VMIN] = 0
+                attrs[6][termios.VTIME] = max(1, min(255, round(o.call_timeout_s * 10)))
+                termios.tcsetattr(fd, termios.TCSANOW, attrs)
+                termios.tcflush(fd, termios.TCIOFLUSH)  # stale bytes from before a reconnect
+            except termios.error as exc:
+                sock.close()
+                raise OSError(f"{self._device()} is not a serial device ({exc.args[-1]})") from exc
         else:
             brick = nxt.locator.find(backends=[o.backend], name=o.name, host=o.host, config=None)
         self._brick = brick

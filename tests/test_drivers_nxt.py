@@ -311,3 +311,11 @@ async def test_slow_replies_mark_the_link_degraded_then_ok_again(tmp_path):
     finally:
         await robot.close()
         await brick.stop()
+
+
+async def test_a_device_that_is_no_tty_is_one_line(tmp_path):
+    plain = tmp_path / "plain"
+    plain.write_text("not a brick")
+    robot = make_driver("nxt", "R1", {"device": str(plain), **FAST})
+    with pytest.raises(DriverError, match="robot R1: cannot connect: .* is not a serial device"):
+        await robot.connect()
