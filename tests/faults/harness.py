@@ -10,10 +10,11 @@ Everything is bounded: every wait has a deadline, every process is killed at tea
 every namespace is deleted (even when the test failed), and each process's stderr goes to
 a file that :meth:`FaultSite.diagnostics` shows on failure.
 
-Triggers ("right after the first release", "mid-task") come from a watcher subprocess
-(``python -m tests.faults.harness watch``) that subscribes to the site's events over Zenoh
-and writes each one at once, and from the distributor's own ``--events`` file; the file is
-the log the checker judges.
+Triggers ("right after the first release", "mid-task") come from the distributor's own
+``--events`` file (the log the checker judges) and from a watcher subprocess (``python -m
+tests.faults.harness watch``) that writes, as they happen, the event records published on
+the site's bus and every liveliness token appearing or vanishing (how the harness knows
+that hosts are up).
 """
 
 from __future__ import annotations
@@ -504,7 +505,8 @@ class FaultSite:
             for p in rest + order:
                 p.send(signal.SIGCONT)
                 p.send(signal.SIGINT)
-            deadline = time.monotonic() + 3.0
+            # The scenario was judged already: a host still draining after this is just killed.
+            deadline = time.monotonic() + 0.5
             for p in rest + order:
                 if p.wait(max(0.05, deadline - time.monotonic())) is None:
                     p.kill9()
