@@ -188,8 +188,9 @@ def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
 
 def netns_unavailable() -> str | None:
     """Why network-namespace tests cannot run here, or None when they can."""
-    if shutil.which("ip") is None:
-        return "no `ip` command (iproute2)"
+    for tool in ("ip", "ss"):
+        if shutil.which(tool) is None:
+            return f"no `{tool}` command (iproute2)"
     probe = f"teopft-probe{os.getpid()}"
     out = _ip("netns", "add", probe, check=False)
     if out.returncode != 0:
