@@ -19,7 +19,8 @@ from .model import Site
 from .transport import Transport
 
 GRACE_S = 3.0  # after start, how long hosts get to come up before unhosted nodes are named
-RECALL_WAIT_S = 30.0  # on stop without --state: how long recalled agents get to come home
+RECALL_WAIT_S = 30.0
+GONE_S = 15.0  # submit --wait gives up when the distributor has not answered this long  # on stop without --state: how long recalled agents get to come home
 
 
 def _say(text: str) -> None:
@@ -47,15 +48,14 @@ async def run_jdist(site: Site, *, listen: Sequence[str], connect: Sequence[str]
     transport = await Transport.open(site.prefix, mode=mode, listen=listen, connect=connect)
     stop = asyncio.Event()
     _stop_on_signals(stop)
-    log = EventLog(transport, events) if events else None
+    log = EventLog(transport, events)  # without a file it still takes the hosts' records for followers
     dist = JobDistributor(site, transport)
     try:
         if store is not None and store.load(dist):
             running = dist.unfinished()
             _say(f"jdist: restored {len(dist._jobs)} jobs ({len(running)} running) from {state}")
         dist.store = store
-        if log:
-            log.start()
+        log.start()
         await dist.start()
         where = ", ".join(list(listen) + list(connect))
         _say(f"jdist for {site.name} ({site.prefix}) up on {where}; Ctrl-C to stop")
@@ -92,10 +92,9 @@ async def run_jdist(site: Site, *, listen: Sequence[str], connect: Sequence[str]
         await asyncio.sleep(0.2)  # let the last records reach the log
     finally:
         await dist.stop()
-        if log:
-            with contextlib.suppress(Exception):
-                await log.settle(quiet_s=0.1, max_s=1.0)
-            log.close()
+        with contextlib.suppress(Exception):
+            await log.settle(quiet_s=0.1, max_s=1.0)
+        log.close()
         await transport.close()
         if store is not None:
             store.close()
@@ -138,7 +137,7 @@ async def submit(site: Site, jobs_path: Path, *, connect: Sequence[str], wait: b
     try:
         seen: list[dict[str, Any]] = []
         if wait:
-            transport.subscribe(transport.key("events", "**"),
+            transport.subscribe(transport.key("log", "**"),  # records the site's log accepted
                                 lambda _k, p: seen.append(_record(p)))
         await asyncio.sleep(0.2)  # the session reaches the router before the first query
         reply = await _ask_jdist(transport, site, "submit", {"source": str(jobs_path), "jobs": tables}, 10.0)
@@ -167,6 +166,7 @@ async def _follow(transport: Transport, site: Site, jobs: list[str], seen: list[
     start = time.monotonic()
     last_poll = 0.0
     shown = 0
+    unreachable_since: float | None = None
     while left:
         for rec in seen[shown:]:
             kind = rec.get("kind")
@@ -188,8 +188,17 @@ async def _follow(transport: Transport, site: Site, jobs: list[str], seen: list[
             return 1
         if now - last_poll > 2.0:  # records can be missed; the distributor's book cannot
             last_poll = now
-            with contextlib.suppress(TeopError):
+            try:
                 status = json.loads(await _ask_jdist(transport, site, "status", {}, 5.0))
+                unreachable_since = None
+            except TeopError as exc:
+                unreachable_since = unreachable_since or now
+                if now - unreachable_since > GONE_S:
+                    print(f"the Job Distributor is gone ({exc}); still running: {', '.join(sorted(left))}",
+                          flush=True)
+                    return 1
+                status = {}
+            if status:
                 for job in list(left):
                     verdict = status.get("jobs", {}).get(job)
                     if verdict == "done":

@@ -578,6 +578,7 @@ class JobDistributor:
 
     def relinquish(self, agent: MobileAgent) -> None:
         js = self._jobs[agent.job]
+        self.recovery.returned(agent.id)
         js.out.discard(agent.id)
         js.returned.add(agent.id)
         outcome = agent.outcome or {}

@@ -17,7 +17,7 @@ import time
 from collections import deque
 from typing import Any, Sequence
 
-from drivers.base import RobotDriver
+from drivers.base import LinkState, RobotDriver
 
 from .agent import ROAMING, MigrationPolicy, MobileAgent, run_agent
 from .errors import AgentRejected, DriverError, Fenced, MigrationError, RunError, TeopError
@@ -100,7 +100,9 @@ class LeaseGate:
 
         async def gated(*args: Any, **kwargs: Any) -> Any:
             await self._host.lease_ok()
-            return await attr(*args, **kwargs)
+            result = await attr(*args, **kwargs)
+            await self._host.lease_ok()  # a call that outlived the lease (a frozen PC) counts not
+            return result
 
         return gated
 
@@ -154,9 +156,18 @@ class Host:
 
     @property
     def accepting(self) -> bool:
-        """Takes a new job: in the pool, not draining or closing, its lease valid."""
+        """Takes a new job: in the pool, not draining or closing, its lease valid, its link up."""
         return (self.in_pool and not self.draining and not self.closing
-                and time.monotonic() < self.lease_until)
+                and time.monotonic() < self.lease_until and self._link_up())
+
+    def _link_up(self) -> bool:
+        """The robot answers (a lost or closed link takes no task until it is back)."""
+        if self.driver is None:
+            return True
+        try:
+            return self.driver.link_state() in (LinkState.OK, LinkState.DEGRADED)
+        except Exception:
+            return False
 
     # -- life cycle ---------------------------------------------------------------------------------
     async def start(self) -> None:
@@ -247,7 +258,8 @@ class Host:
                 "busy": self.resident is not None, "accepting": self.accepting}
 
     def _beacon(self) -> None:
-        self.board.update(self.node_id, self.state, self.resident is not None, self.accepting)
+        self._beaconed_accepting = self.accepting
+        self.board.update(self.node_id, self.state, self.resident is not None, self._beaconed_accepting)
         self.transport.publish(self.transport.key("state", self.node_id),
                                json.dumps(self._beacon_json()).encode())
 
@@ -464,6 +476,8 @@ class Host:
                 mv = self._last_mv = float(await self.driver.battery_mv())
             except Exception:  # a flaky reading is retried; the task path reports real failures
                 continue
+            if self.accepting != getattr(self, "_beaconed_accepting", None):
+                self._beacon()  # the link or the lease changed: say whether work is taken
             if self.in_pool:
                 self._maybe_leave()
             elif self.draining == "battery":
@@ -602,8 +616,8 @@ class Host:
             self._maybe_leave()  # a low battery is noticed before a new job, not during it
             if not self.accepting:
                 return False  # a robot leaving the pool (or cut off) takes no new job
-        elif time.monotonic() >= self.lease_until:
-            return False  # cut off from the distributor: no new task until the lease is back
+        elif time.monotonic() >= self.lease_until or not self._link_up():
+            return False  # cut off from the site or from its robot: no task until it is back
         self.resident = agent  # reserved now: no other agent books the robot while we ask
         self._resident_fenced = None
         t = self.transport
@@ -642,6 +656,7 @@ class Host:
                     self._job_start_mv = float(await self.robot.battery_mv())
                 result = await run_program(task.program, self.robot, duration_s=task.duration_s,
                                            time_scale=self.time_scale, params=params, release=release)
+                await self.lease_ok()  # a task is done only if the lease held to its end
             except Fenced as exc:
                 # Stopped since its lease ran out; the task ends where the robot stopped.
                 held = self._lease_held_since or time.time()
@@ -756,7 +771,6 @@ class Host:
         if res.delivery is Delivery.IN_DOUBT:
             # The receiver died with the outcome unknown: it may hold a copy. Ours must not go
             # elsewhere; the distributor decides after the node's lease (re-issue, epoch + 1).
-            self._recent.append((agent.id, agent.inc, agent.epoch, dst, time.monotonic()))
             self.events.emit("agent_in_doubt", agent=agent.id, job=agent.job, src=self.node_id, dst=dst,
                              epoch=agent.epoch, reason=res.reason)
             payload = json.dumps({"agent": [agent.id, agent.inc, agent.epoch], "node": dst,

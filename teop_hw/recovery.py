@@ -130,6 +130,11 @@ class Recovery:
         self.jd.persist()
         return json.dumps({"ok": True}).encode()
 
+    def returned(self, aid: str) -> None:
+        """An agent came home: the robot it ran on holds nothing of it any more."""
+        for robot in [r for r, res in self.resident.items() if res[0] == aid]:
+            del self.resident[robot]
+
     async def _on_doubt(self, payload: bytes, _key: str) -> bytes:
         try:
             d = json.loads(payload)

@@ -23,7 +23,7 @@ from typing import Any, Sequence
 
 import zenoh
 
-from drivers import NEEDS_WORLD, make_driver
+from drivers import make_driver, needs_world
 
 from .checker import Report, check_records
 from .distributor import JobDistributor
@@ -215,7 +215,7 @@ class SiteRun:
             self._hosts = await start_hosts(self.site, now, [self.endpoint],
                                             time_scale=self.time_scale, world=self.world)
         else:
-            if any(n.robot.driver in NEEDS_WORLD for n in self.site.robot_nodes):
+            if any(n.robot is not None and needs_world(n.robot.driver, n.robot.options) for n in self.site.robot_nodes):
                 raise RunError("simulated robots share one physics world: run them with --processes 1")
             self._spawn_workers()
         await self._wait_hosts_up(timeout=30.0 + 0.2 * len(self.site.nodes))
