@@ -75,7 +75,7 @@ def paper_testbed() -> Layout:
     for x in slots_x:
         markers.append((Colour.BLUE, (x - 8, 2, x - 5, 22)))     # turn here for this slot
         markers.append((Colour.YELLOW, (x - 8, 40, x + 8, 44)))  # the slot itself
-    zones = {
+    zones: dict[str, Rect] = {
         "bay_exit": (0, 55, 170, 140),
         "spot_line": (170, 100, 235, 139),
         "line_zone": (170, 139, 235, 222),

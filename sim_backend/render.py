@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 from drivers.base import Colour
 
-from .layout import dist_to_segment, floor_colour
+from .layout import Rect, dist_to_segment, floor_colour
 from .world import ROBOT_LENGTH_CM, ROBOT_WIDTH_CM, World
 
 _CHAR = {Colour.BLACK: ".", Colour.RED: "r", Colour.GREEN: "g", Colour.BLUE: "b",
@@ -61,11 +62,11 @@ def render_png(world: World, path: str | Path, *, px_per_cm: float = 3.0) -> Pat
     def pt(x: float, y: float) -> tuple[float, float]:
         return x * px_per_cm, h - y * px_per_cm
 
-    def rect(r, **kw) -> None:
+    def rect(r: Rect, **kw: Any) -> None:
         (x0, y0), (x1, y1) = pt(r[0], r[3]), pt(r[2], r[1])
         d.rectangle([x0, y0, x1, y1], **kw)
 
-    for i, (zone, r) in enumerate(L.zones.items()):
+    for zone, r in L.zones.items():
         tint = (120, 160, 230, 28) if zone not in L.handoff_zones else (230, 160, 80, 40)
         rect(r, fill=tint, outline=(120, 120, 160, 120))
         d.text(pt(r[0] + 2, r[3] - 2), zone, fill=(60, 60, 90))
@@ -81,17 +82,18 @@ def render_png(world: World, path: str | Path, *, px_per_cm: float = 3.0) -> Pat
         cx, cy = pt(x, y)
         d.rectangle([cx - s, cy - s, cx + s, cy + s], fill=(160, 100, 40), outline=(60, 30, 0))
     for i, name in enumerate(sorted(world.robots)):
-        r = world.robots[name]
-        x, y, heading = r.pose
-        a = math.radians(heading)
+        robot = world.robots[name]
+        x, y, heading = robot.pose
+        ang = math.radians(heading)
         corners = []
         for fx, fy in ((1, 1), (1, -1), (-1, -1), (-1, 1)):
             lx, ly = fx * ROBOT_LENGTH_CM / 2, fy * ROBOT_WIDTH_CM / 2
-            corners.append(pt(x + lx * math.cos(a) - ly * math.sin(a), y + lx * math.sin(a) + ly * math.cos(a)))
+            corners.append(pt(x + lx * math.cos(ang) - ly * math.sin(ang),
+                              y + lx * math.sin(ang) + ly * math.cos(ang)))
         d.polygon(corners, fill=_ROBOT_RGB[i % len(_ROBOT_RGB)], outline=(0, 0, 0))
-        nose = pt(x + 9 * math.cos(a), y + 9 * math.sin(a))
+        nose = pt(x + 9 * math.cos(ang), y + 9 * math.sin(ang))
         d.line([pt(x, y), nose], fill=(255, 255, 255), width=2)
-        d.text(pt(x - 4, y + 12), f"{name} {int(r.battery_mv)}mV", fill=(0, 0, 0))
+        d.text(pt(x - 4, y + 12), f"{name} {int(robot.battery_mv)}mV", fill=(0, 0, 0))
     d.text((6, 6), f"{L.name}  t={world.sim_time_s:.1f} s  items packed: {world.items_in_packaging()}",
            fill=(0, 0, 0))
     path = Path(path)

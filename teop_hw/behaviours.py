@@ -48,19 +48,22 @@ async def drive(driver: RobotDriver, *, until: str, distance_cm: float | None = 
                 speed_pct: float = 40.0, reverse: bool = False, timeout_s: float = 60.0) -> None:
     """Drive straight until the range ahead is below ``distance_cm``, a colour is seen
     (``count`` times), a line is found, or ``cm`` have been travelled."""
+    needs = {"distance": ("distance_cm", distance_cm), "colour": ("colour", colour), "cm": ("cm", cm)}
+    if until in needs and needs[until][1] is None:  # programs.validate requires it; a direct caller may not
+        raise DriverError(driver.robot_id, f"drive until {until}: no {needs[until][0]} given")
     clock = _Clock(driver, timeout_s, f"drive until {until}")
     speed = -speed_pct if reverse else speed_pct
-    counter = _ColourCounter(colour, count, await driver.floor_colour()) if until == "colour" else None
+    counter = _ColourCounter(colour, count, await driver.floor_colour()) if colour is not None and until == "colour" else None
     start = await driver.wheel_odometry_deg() if until == "cm" else (0.0, 0.0)
     try:
         while True:
-            if until == "distance" and await driver.distance_cm() <= distance_cm:
+            if distance_cm is not None and until == "distance" and await driver.distance_cm() <= distance_cm:
                 return
             if until == "line" and min(await driver.line_reflect_pct()) < 20.0:
                 return
             if counter and counter.update(await driver.floor_colour()):
                 return
-            if until == "cm":
+            if cm is not None and until == "cm":
                 now = await driver.wheel_odometry_deg()
                 done = abs((now[0] - start[0]) + (now[1] - start[1])) / 2 * _cm_per_deg(driver)
                 left = cm - done

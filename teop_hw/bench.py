@@ -10,7 +10,7 @@ import statistics
 import sys
 import time
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Sequence, TextIO
 
 from .agent import AgentTask, MobileAgent
 from .config import site_from_dict
@@ -57,7 +57,7 @@ def handover_overheads(records: Sequence[dict[str, Any]]) -> list[float]:
     recs = sorted((r for r in records if r["kind"] in ("task_start", "task_end")), key=lambda r: r["ts"])
     last_end_robot: dict[str, float] = {}
     last_end_res: dict[str, float] = {}
-    out = []
+    out: list[float] = []
     for r in recs:
         if r["kind"] == "task_end":
             last_end_robot[r["robot"]] = r["ts"]
@@ -65,9 +65,9 @@ def handover_overheads(records: Sequence[dict[str, Any]]) -> list[float]:
                 last_end_res[res] = r["ts"]
             continue
         enablers = [last_end_robot.get(r["robot"])] + [last_end_res.get(x) for x in r["resources"]]
-        enablers = [e for e in enablers if e is not None]
-        if enablers:
-            out.append(r["ts"] - max(enablers))
+        known = [e for e in enablers if e is not None]
+        if known:
+            out.append(r["ts"] - max(known))
     return out
 
 
@@ -79,7 +79,7 @@ def _pct(values: Sequence[float], q: float) -> float:
 
 
 async def bench_pipeline(robot_counts: Sequence[int], *, jobs: int, tasks: int, task_seconds: float,
-                         events_dir: Path | None, out=sys.stdout) -> dict[str, Any]:
+                         events_dir: Path | None, out: TextIO = sys.stdout) -> dict[str, Any]:
     results = []
     base = None
     counts = list(dict.fromkeys(robot_counts))
@@ -98,7 +98,7 @@ async def bench_pipeline(robot_counts: Sequence[int], *, jobs: int, tasks: int, 
             base = makespan  # counts[0] == 1
         ideal = ideal_makespan_slots(1, jobs, tasks) / ideal_makespan_slots(k, jobs, tasks)
         speedup = base / makespan if makespan else 0.0
-        row = {
+        row: dict[str, Any] = {
             "robots": k, "makespan_s": round(makespan, 4), "speedup": round(speedup, 4),
             "ideal_speedup": round(ideal, 4), "ratio_to_ideal": round(speedup / ideal, 4),
             "jobs_done": len(res.done), "jobs_failed": len(res.failed),
@@ -140,10 +140,11 @@ def idle_site(relays: int) -> Site:
 
 
 async def bench_idle(*, agents: int, seconds: float, relays: int = 6, warmup_s: float = 3.0,
-                     out=sys.stdout) -> dict[str, Any]:
+                     out: TextIO = sys.stdout) -> dict[str, Any]:
     """Release ``agents`` agents that serve a state no robot is in; measure this process's CPU."""
     site = idle_site(relays)
     async with SiteRun(site, events_path=None) as run:
+        assert run.log is not None and run.distributor is not None  # SiteRun.__aenter__ sets both
         t = run.distributor.transport
         for i in range(agents):
             ghost = MobileAgent(id=f"ghost:{i}", site=site.prefix, job=f"ghost{i}", seq=0,
@@ -178,7 +179,7 @@ def write_json(path: Path, data: Any) -> None:
 
 
 async def bench_sequence(site: Site, *, edits: int, interval_s: float, time_scale: float,
-                         processes: int = 1, out=sys.stdout) -> dict[str, Any]:
+                         processes: int = 1, out: TextIO = sys.stdout) -> dict[str, Any]:
     """Apply ``edits`` reorders while the site's jobs run; how long until every robot has
     each new version (``sequence_updated`` after ``sequence_released``)."""
     from .sequence import Edit
@@ -187,6 +188,7 @@ async def bench_sequence(site: Site, *, edits: int, interval_s: float, time_scal
     if len(tasks) < 3:
         raise ValueError("the site's first job needs at least 3 tasks to reorder")
     async with SiteRun(site, events_path=None, time_scale=time_scale, processes=processes) as run:
+        assert run.log is not None and run.distributor is not None  # SiteRun.__aenter__ sets both
         run.distributor.submit(site.jobs)
         for i in range(edits):
             await asyncio.sleep(interval_s)
@@ -202,7 +204,7 @@ async def bench_sequence(site: Site, *, edits: int, interval_s: float, time_scal
         if r["kind"] == "sequence_updated":
             per_version.setdefault(r["version"], []).append(r["since_release_ms"])
     complete = [max(v) for v in per_version.values() if len(v) == robots]
-    row = {"bench": "sequence", "site": site.name, "robots": robots, "nodes": len(site.nodes),
+    row: dict[str, Any] = {"bench": "sequence", "site": site.name, "robots": robots, "nodes": len(site.nodes),
            "processes": processes,
            "edits": edits, "updates": len(delays),
            "versions_reaching_every_robot": len(complete),
