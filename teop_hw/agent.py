@@ -20,7 +20,7 @@ from __future__ import annotations
 import asyncio
 import json
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping, Protocol, Sequence
+from typing import AbstractSet, Any, Callable, Protocol, Sequence
 
 from .errors import AgentRejected
 from .model import FREE, MigrationSpec, RobotState, Step
@@ -162,7 +162,7 @@ class MigrationPolicy:
     spec: MigrationSpec = MigrationSpec()
 
     def next_hop(self, agent: MobileAgent, neighbours: Sequence[str], *,
-                 exclude: set[str] = frozenset(), prefer: set[str] = frozenset(),
+                 exclude: AbstractSet[str] = frozenset(), prefer: AbstractSet[str] = frozenset(),
                  distance: Callable[[str], int] | None = None) -> str | None:
         candidates = [n for n in neighbours if n not in exclude]
         if not candidates:
@@ -196,10 +196,15 @@ class MigrationPolicy:
 class AgentPlatform(Protocol):
     """What a host offers an agent (the paper's migrate_to, get_state, update_state ...)."""
 
-    node_id: str
-    board: StateBoard
-    closing: bool
-    """The node is shutting down: agents move on without dwelling."""
+    @property
+    def node_id(self) -> str: ...
+
+    @property
+    def board(self) -> StateBoard: ...
+
+    @property
+    def closing(self) -> bool:
+        """The node is shutting down: agents move on without dwelling."""
 
     def neighbours(self) -> Sequence[str]: ...
 
@@ -224,7 +229,7 @@ class AgentPlatform(Protocol):
     async def commence_execution(self, agent: MobileAgent) -> dict[str, Any]:
         """Run the agent's task(s) back to back; return the outcome (``ok``, ``reason``)."""
 
-    def update_state(self, agent: MobileAgent, outcome: Mapping[str, Any]) -> None:
+    def update_state(self, agent: MobileAgent, outcome: dict[str, Any]) -> None:
         """Set the robot's next state (agent.sets, unless the node's database says else)."""
 
     async def migrate(self, agent: MobileAgent, dst: str) -> bool:

@@ -234,6 +234,8 @@ class JobDistributor:
         self.recovery.stop()
         for task in list(self._tasks):
             task.cancel()
+        await self.events.flush(1.0)
+        self.events.close()
 
     # -- standing orders: cancelled jobs, recalled and fenced agents ----------------------------
     def control_state(self) -> dict[str, Any]:
@@ -276,10 +278,11 @@ class JobDistributor:
         was applied. Raises AgentRejected with the reason when it cannot be applied."""
         op = str(d.get("op"))
         if op in ("drain", "resume", "threshold"):
-            robot = d.get("robot")
-            node = self.site.nodes.get(robot) if isinstance(robot, str) else None
+            name = d.get("robot")
+            node = self.site.nodes.get(name) if isinstance(name, str) else None
             if node is None or node.robot is None:
-                raise AgentRejected(f"{op}: {str(robot)[:40]!r} is not a robot of site {self.site.name}")
+                raise AgentRejected(f"{op}: {str(name)[:40]!r} is not a robot of site {self.site.name}")
+            robot = node.id
             t = self.transport
             res = await hand_over(t, t.key("node", robot, "control"), json.dumps(d).encode(),
                                   timeout=self.site.migration.ack_timeout_s,
@@ -292,10 +295,11 @@ class JobDistributor:
                 raise AgentRejected(f"{op} {robot}: {res.reason}")
             raise AgentRejected(f"{op} {robot}: its host is not running ({res.reason})")
         if op == "cancel":
-            job = d.get("job")
-            js = self._jobs.get(job) if isinstance(job, str) else None
+            name = d.get("job")
+            js = self._jobs.get(name) if isinstance(name, str) else None
             if js is None:
-                raise AgentRejected(f"cancel: no job {str(job)[:40]!r}")
+                raise AgentRejected(f"cancel: no job {str(name)[:40]!r}")
+            job = js.job.id
             if js.finished:
                 raise AgentRejected(f"cancel: job {job} has already ended "
                                     f"({'failed' if js.failed else 'done'})")
@@ -437,7 +441,7 @@ class JobDistributor:
             released = True
             self._sending.add(agent.id)  # in custody of J_Dist until a neighbour acks it
             # Guided: the sequence's robot is known, so the agent starts there.
-            self._spawn(self._send(agent, [robot] if guided and not head else None))
+            self._spawn(self._send(agent, [robot] if robot is not None and guided and not head else None))
         if released:
             self.persist()  # saved before any send of it can leave
 
@@ -487,7 +491,7 @@ class JobDistributor:
                         self.events.emit("agent_in_doubt", agent=agent.id, src=DISTRIBUTOR, dst=dst,
                                          reason=res.reason)
                         if isinstance(agent, MobileAgent):
-                            self.recovery.doubt(dst)
+                            self.recovery.schedule_audit(self.site.migration.safety_delay_s)
                         return
                     agent.hops -= 1
                     log.info("release of %s to %s: %s %s", agent.id, dst, res.delivery.value, res.reason)
@@ -777,9 +781,10 @@ class JobDistributor:
                                                    or edit.duration_s is not None or base is None):
             program = base.program if base else ()
             if edit.program is not None:
-                program, sub, reason = parse_program(list(edit.program))
-                if program is None:
+                parsed, sub, reason = parse_program(list(edit.program))
+                if parsed is None:
                     raise EditError(f"{edit.kind} {edit.task}: program{sub}: {reason}")
+                program = parsed
             resources = frozenset(edit.resources) if edit.resources is not None else (
                 base.resources if base else frozenset())
             if not resources:

@@ -15,7 +15,7 @@ import json
 import logging
 import time
 from collections import deque
-from typing import Any, Sequence
+from typing import Any, Sequence, cast
 
 from drivers.base import LinkState, RobotDriver
 
@@ -216,6 +216,8 @@ class Host:
                 await self.driver.close()
             except Exception as exc:
                 log.warning("closing robot %s: %s", self.node_id, exc)
+        await self.events.flush(1.0)  # what this node logged reaches the log before it goes
+        self.events.close()
         self.stopped.set()
 
     async def shutdown(self, grace_s: float = 60.0) -> None:
@@ -236,8 +238,6 @@ class Host:
         left = len(self._present)
         self.events.emit("host_stopped", node=self.node_id, agents_left=left,
                          booked=None if self.state.free else self.state.label())
-        with contextlib.suppress(Exception):
-            await self.events.flush(2.0) if hasattr(self.events, "flush") else None
         await self.stop()
 
     def _spawn(self, coro) -> None:
@@ -654,7 +654,7 @@ class Host:
             try:
                 if i == 0 and agent.serves.free:
                     self._job_start_mv = float(await self.robot.battery_mv())
-                result = await run_program(task.program, self.robot, duration_s=task.duration_s,
+                result = await run_program(task.program, cast(RobotDriver, self.robot), duration_s=task.duration_s,
                                            time_scale=self.time_scale, params=params, release=release)
                 await self.lease_ok()  # a task is done only if the lease held to its end
             except Fenced as exc:
@@ -710,7 +710,7 @@ class Host:
             self.state = FREE
         if self.state.free:
             self._progress.pop(key, None)
-            if self._job_start_mv is not None:
+            if self._job_start_mv is not None and self.driver is not None:
                 mv = self.driver.battery_reading_mv()
                 if mv is not None:
                     self.max_job_drain_mv = max(self.max_job_drain_mv, self._job_start_mv - mv)
@@ -732,16 +732,16 @@ class Host:
 
     def _fix_waiting(self) -> None:
         """A robot waiting for a task that was deleted moves on to the next one."""
-        if self.resident is not None or self.state.free:
+        job, seq = self.state.job, self.state.seq
+        if self.resident is not None or job is None or seq is None:
             return
-        key = (self.state.job, self.state.seq)
+        key = (job, seq)
         prog = self._progress.get(key)
         if prog is None:
             return
         nxt = next_task(prog["now"], prog["done"])
         if nxt == self.state.task:
             return
-        job, seq = self.state.job, self.state.seq
         self.state = RobotState(job, seq, nxt) if nxt else FREE
         if self.state.free:
             # Nothing left for this job here: say so, or J_Dist would wait for this robot.

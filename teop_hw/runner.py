@@ -270,6 +270,7 @@ class SiteRun:
             await asyncio.sleep(0.05)
         # Robots must also be in the distributor's pool before jobs are admitted.
         robots = {n.id for n in self.site.robot_nodes} - set(self.site.deferred)
+        assert self.distributor is not None
         while not robots <= self.distributor.pool:
             if time.monotonic() > end:
                 raise RunError("robots did not register with the distributor")
@@ -410,10 +411,12 @@ class Script:
         self.errors: list[str] = []
         self._tasks: list[asyncio.Task] = []
         self._t0 = time.monotonic()
-        run.log.on_event(self._on_event)
+        assert run.log is not None and run.distributor is not None, "the run has started"
+        self.log, self.dist = run.log, run.distributor
+        self.log.on_event(self._on_event)
         for step in [s for s in self.pending if s.at_s is not None]:
             self.pending.remove(step)
-            self._tasks.append(asyncio.ensure_future(self._later(step, step.at_s * run.time_scale)))
+            self._tasks.append(asyncio.ensure_future(self._later([step], (step.at_s or 0.0) * run.time_scale)))
 
     def _on_event(self, rec: dict[str, Any]) -> None:
         fired = [s for s in self.pending if all(str(rec.get(k)) == v for k, v in s.when.items())]
@@ -433,18 +436,18 @@ class Script:
             await self.apply(steps)
         except TeopError as exc:
             self.errors.append(str(exc))
-            self.run.log.note("script_error", reason=str(exc), action=steps[0].action)
+            self.log.note("script_error", reason=str(exc), action=steps[0].action)
 
     async def apply(self, steps) -> None:
         from .sequence import Edit
 
-        dist = self.run.distributor
+        dist = self.dist
         step = steps[0]
         if step.action == "edit":
             dist.edit(*(Edit.from_json(s.args) for s in steps))
         elif step.action in ("drain", "resume"):
             reply = await dist.order({"op": step.action, "robot": step.args["robot"]})
-            self.run.log.note("script_applied", action=step.action, applied=reply.get("applied"))
+            self.log.note("script_applied", action=step.action, applied=reply.get("applied"))
         elif step.action == "start":
             await self.run.start_host(step.args["robot"])
 

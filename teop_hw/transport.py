@@ -185,7 +185,7 @@ class Transport:
             if reply.ok is not None:
                 self._post(settle, Answer(Outcome.ACKED, reply.ok.payload.to_bytes()))
                 return
-            text = reply.err.payload.to_string()
+            text = reply.err.payload.to_string() if reply.err is not None else "error"
             if text.startswith(REFUSAL):
                 self._post(settle, Answer(Outcome.REFUSED, reason=text[len(REFUSAL):]))
             else:  # Zenoh's own error reply, e.g. "Timeout": the receiver may have acted
@@ -227,7 +227,7 @@ class Transport:
                 self._post(keys.append, str(reply.ok.key_expr))
 
         def on_done() -> None:
-            self._post(lambda: fut.done() or fut.set_result(None))
+            self._post(lambda: None if fut.done() else fut.set_result(None))
 
         try:
             self._session.liveliness().get(key_expr, zenoh.handlers.Callback(on_reply, on_done),
@@ -252,7 +252,7 @@ class Transport:
                 self._post(replies.append, item)
 
         def on_done() -> None:
-            self._post(lambda: fut.done() or fut.set_result(None))
+            self._post(lambda: None if fut.done() else fut.set_result(None))
 
         try:
             self._session.get(key_expr, zenoh.handlers.Callback(on_reply, on_done), payload=payload,

@@ -189,8 +189,8 @@ def test_cli_robots_option_and_snapshot(tmp_path):
     assert bad.returncode == 2 and "has 4 robots" in bad.stderr
 
 
-@pytest.mark.parametrize("driver,expect", [("timed", "distance: not supported"),
-                                           ("sim", "motors: pulsed")])
+@pytest.mark.parametrize("driver,expect", [("timed", "distance ahead: not fitted"),
+                                           ("sim", "motor left: pulsed, tacho moved")])
 def test_robot_self_test(driver, expect):
     out = subprocess.run([sys.executable, "-m", "teop_hw", "robot", "check", "--driver", driver],
                          capture_output=True, text=True, timeout=60)
@@ -198,4 +198,5 @@ def test_robot_self_test(driver, expect):
     assert "battery: 8000 mV" in out.stdout and expect in out.stdout and out.stdout.rstrip().endswith("ok")
     bad = subprocess.run([sys.executable, "-m", "teop_hw", "robot", "check", "--driver", "nxt"],
                          capture_output=True, text=True, timeout=60)
-    assert bad.returncode == 2 and "unknown driver" in bad.stderr and "Traceback" not in bad.stderr
+    assert bad.returncode == 2 and "needs the device file" in bad.stderr and "Traceback" not in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1
