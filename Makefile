@@ -6,11 +6,12 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench clean help
+.PHONY: demo test lint bench clean help
 
 help:
 	@echo "make demo    run the demo site (configs/demo.toml) in the operator console"
-	@echo "make test    run the whole test suite"
+	@echo "make test    run the whole test suite (after make lint)"
+	@echo "make lint    ruff and mypy"
 	@echo "make bench   the pipeline benchmark of the paper (about 30 s)"
 	@echo "make clean   remove .venv and run logs"
 
@@ -29,8 +30,12 @@ demo: $(STAMP)
 	@if [ -t 0 ] && [ -t 1 ]; then $(BIN)/teop tui configs/demo.toml; \
 	else $(BIN)/teop run configs/demo.toml --headless; fi
 
-test: $(STAMP)
+test: $(STAMP) lint
 	$(BIN)/python -m pytest -q
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/mypy
 
 bench: $(STAMP)
 	$(BIN)/teop bench pipeline --robots 1,2,3,4 --jobs 4 --tasks 4 --task-seconds 0.5 \

@@ -55,7 +55,6 @@ async def _crash_mid_t2(site: Site) -> tuple[list[dict], float, str]:
         start = await _first(run, lambda r: r["kind"] == "task_start" and r["task"] == "T2"
                              and r["robot"] != "R1")
         await _crash(run, start["robot"])
-        crashed = asyncio.get_running_loop().time()
         assert await run.log.wait_finished({j.id for j in site.jobs}, timeout=30)
         await run.log.settle()
         lost = next(r for r in run.log.records if r["kind"] == "robot_lost")

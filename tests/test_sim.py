@@ -155,5 +155,5 @@ async def test_paper_warehouse_with_two_robots_packs_every_item(site, tmp_path):
     released = kinds(res.records, "resource_released")
     assert {tuple(r["resources"]) for r in released} == {("spot_line",), ("rack",), ("packaging_zone",),
                                                           ("bay_lane",), ("bay_entry",)}
-    for name, robot in res.world["robots"].items():  # every robot parked back in the bay
+    for robot in res.world["robots"].values():  # every robot parked back in the bay
         assert robot["zones"] == [] and robot["pose"][1] < 55
