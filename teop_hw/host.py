@@ -13,6 +13,7 @@ import contextlib
 import inspect
 import json
 import logging
+import secrets
 import time
 from collections import deque
 from typing import Any, Sequence, cast
@@ -172,14 +173,7 @@ class Host:
     # -- life cycle ---------------------------------------------------------------------------------
     async def start(self) -> None:
         t = self.transport
-        # A host killed a moment ago leaves its token until Zenoh's link lease ends: wait that
-        # long before deciding that another host really runs this node.
-        deadline = time.monotonic() + LEASE_MS / 1000 + 1.0
-        while await t.alive(t.key("alive", "node", self.node_id), timeout=0.5):
-            if time.monotonic() > deadline:
-                raise RunError(f"node {self.node_id} is already hosted by another running teop host "
-                               f"on site {self.site.prefix}; stop that one first")
-            await asyncio.sleep(0.25)
+        await self._claim_node()
         if self.driver is not None:
             try:
                 await self.driver.connect()
@@ -206,6 +200,31 @@ class Host:
             self._join("started")
             self._spawn(self._watch_battery())
             self._spawn(self._lease_loop())
+
+    async def _claim_node(self) -> None:
+        """Refuse to host a node another live host runs. Each host answers for its node
+        with its start time, so of two started at once the later one steps back; a host
+        killed a moment ago cannot answer, and its token is left to vanish."""
+        t = self.transport
+        key = t.key("node", self.node_id, "owner")
+        mine = [time.time(), secrets.token_hex(4)]
+
+        async def answer(_payload: bytes, _key: str) -> bytes:
+            return json.dumps(mine).encode()
+
+        t.serve(key, answer)
+        for _ in range(2):  # again after a moment: a twin may have declared since
+            for _k, payload in await t.gather(key, timeout=0.5):
+                with contextlib.suppress(ValueError, TypeError):
+                    other = json.loads(payload)
+                    if other != mine and (float(other[0]), str(other[1])) < (mine[0], mine[1]):
+                        raise RunError(f"node {self.node_id} is already hosted by another running teop "
+                                       f"host on site {self.site.prefix}; stop that one first")
+            await asyncio.sleep(0.1)
+        # A host killed a moment ago leaves its token until Zenoh's link lease ends.
+        deadline = time.monotonic() + LEASE_MS / 1000 + 1.0
+        while time.monotonic() < deadline and await t.alive(t.key("alive", "node", self.node_id), timeout=0.5):
+            await asyncio.sleep(0.25)
 
     async def stop(self) -> None:
         self.closing = True

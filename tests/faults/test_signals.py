@@ -49,6 +49,7 @@ def test_two_hosts_of_one_node_started_at_once_leave_one(make_site):
     fs.start(groups=[["X1"], ["R1"]])
     a = fs.start_host(["R2"], name="host-R2-a")
     b = fs.start_host(["R2"], name="host-R2-b")
+    fs.hosts.pop("R2", None)  # either may be the one that steps back
     fs.wait_alive(["R2"], 20)
     deadline = time.monotonic() + 15
     while a.alive and b.alive and time.monotonic() < deadline:
@@ -56,6 +57,7 @@ def test_two_hosts_of_one_node_started_at_once_leave_one(make_site):
     running = [p for p in (a, b) if p.alive]
     assert len(running) == 1, f"{len(running)} hosts of R2 run side by side" if running else "both hosts exited"
     refused = b if running[0] is a else a
+    fs.hosts["R2"] = running[0]
     lines = [ln for ln in refused.stderr.splitlines() if ln.strip()]
     assert refused.returncode != 0 and len(lines) == 1 and "R2" in lines[0], \
         f"want one line naming R2 and a non-zero exit, got rc={refused.returncode}:\n{refused.stderr}"
