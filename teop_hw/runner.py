@@ -138,6 +138,10 @@ async def serve_hosts(site: Site, node_ids: Sequence[str], connect: Sequence[str
           f"({len(robots)} robots) via {', '.join(connect)}; Ctrl-C drains, twice stops",
           file=sys.stderr, flush=True)
     drain: asyncio.Future = loop.create_future()
+    from .site_api import publish_telemetry
+
+    # batteries, thresholds and links for consoles attached to this site
+    telemetry = asyncio.ensure_future(publish_telemetry(hosts[0][1], lambda: [h for h, _ in hosts]))
     try:
         await stop.wait()
         print("teop host: draining (finishing booked jobs, handing agents on); Ctrl-C again to stop now",
@@ -146,6 +150,7 @@ async def serve_hosts(site: Site, node_ids: Sequence[str], connect: Sequence[str
         with contextlib.suppress(asyncio.CancelledError):
             await drain
     finally:
+        telemetry.cancel()
         await stop_hosts(hosts)
 
 

@@ -676,60 +676,12 @@ async def publish_telemetry(transport: Any, hosts: Callable[[], Iterable[Any]], 
         await asyncio.sleep(period_s)
 
 
-class _ControlShim:
-    """``jdist/control`` for a distributor that does not serve it yet, on the run's own
-    public API (drain/resume as fleet messages, cancel, a host's threshold)."""
-
-    def __init__(self, run: Any) -> None:
-        self.run = run
-
-    async def __call__(self, payload: bytes, _key: str) -> bytes:
-        try:
-            d = json.loads(payload)
-            op = str(d["op"])
-        except (ValueError, KeyError, TypeError):
-            raise ValueError("malformed control request") from None
-        run, t = self.run, self.run.distributor.transport
-        if op in ("drain", "resume"):
-            robot = str(d.get("robot", ""))
-            if robot not in {n.id for n in run.site.robot_nodes}:
-                raise ValueError(f"unknown robot {robot!r}")
-            t.publish(t.key("control", "fleet"), json.dumps({"robot": robot, "action": op}).encode())
-            what = "leaves the pool after its current job" if op == "drain" else "back in the pool"
-            return json.dumps({"applied": f"{op} {robot}: {what}"}).encode()
-        if op == "cancel":
-            job = str(d.get("job", ""))
-            if job not in run.distributor.unfinished():
-                raise ValueError(f"no unfinished job {job!r}")
-            run.distributor.fail_job(job, "cancelled by the operator")
-            return json.dumps({"applied": f"cancel {job}: its agents are recalled"}).encode()
-        if op == "threshold":
-            robot, mv = str(d.get("robot", "")), float(d.get("mv", -1))
-            try:
-                host = run.host(robot)
-            except RunError:
-                raise ValueError(f"no running host for robot {robot!r}") from None
-            host.battery_threshold_mv = mv
-            return json.dumps({"applied": f"threshold {robot}: {mv:.0f} mV"}).encode()
-        if op in ("pause", "unpause"):
-            raise ValueError("this distributor cannot pause yet")
-        raise ValueError(f"unknown operation {op!r}")
-
-
 def _local_hosts(run: Any) -> list[Any]:
     hosts = []
     for node in run.site.robot_nodes:
         with contextlib.suppress(RunError):
             hosts.append(run.host(node.id))
     return hosts
-
-
-async def _control_served(transport: Any) -> bool:
-    try:
-        await transport.request(transport.key("jdist", "control"), b'{"op": "probe"}', timeout=1.0)
-    except MigrationError as exc:
-        return "refused" in exc.reason  # an error reply means someone serves the key
-    return True
 
 
 # -- back ends -----------------------------------------------------------------------------------------
@@ -758,8 +710,6 @@ async def open_embedded(site: Site, *, events_path: Path | None, time_scale: flo
                 stream.push(rec)
             run.log.on_event(stream.push)
             _listen(transport, stream, events=False)
-            if not await _control_served(transport):
-                transport.serve(transport.key("jdist", "control"), _ControlShim(run))
             control = SiteControl(site, transport, stream, start_host=run.start_host)
             tasks.append(asyncio.ensure_future(publish_telemetry(
                 transport, lambda: _local_hosts(run), run.world)))
