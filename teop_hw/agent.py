@@ -7,9 +7,9 @@ robot runs the task(s), sets the next state, leaves and goes back to the Job Dis
 relinquish. Otherwise it moves on conscientiously: to the neighbour it visited least
 recently, never-visited ones first.
 
-No busy spinning: an agent's first round over the nodes it knows is immediate; after each
-further full round without a match it dwells longer at each node (exponential back-off up
-to ``backoff_max_s``). The dwell is interruptible: hosts keep a board of the robot states
+No busy spinning: an agent's first round over the nodes it knows is immediate; after that
+full round without a match it dwells at each node, twice as long at every further miss
+(exponential back-off up to ``backoff_max_s``). The dwell is interruptible: hosts keep a board of the robot states
 they hear on the site's state beacons, and a dwelling agent resumes its walk as soon as a
 robot enters a state it serves. The beacon decides only *when* to walk; the agent still has
 to reach the robot and find the state there, so mutual exclusion never rests on it.
@@ -179,15 +179,15 @@ class MigrationPolicy:
         return min(candidates, key=lambda n: agent.visits[n])
 
     def dwell_s(self, agent: MobileAgent) -> float:
-        """Seconds to dwell before the next hop: 0 in the first round, then doubling.
+        """Seconds to dwell before the next hop: 0 in the first round, then doubling with
+        every further miss up to ``backoff_max_s`` (a beacon still wakes a dwelling agent).
 
         ``agent.misses`` counts the miss just made, so the first round (one miss per node
-        known) has ``misses - 1 < known``."""
-        known = max(1, len(agent.visits))
-        rounds = (agent.misses - 1) // known
-        if rounds < 1:
+        known) has ``misses <= known``."""
+        past = agent.misses - max(1, len(agent.visits))
+        if past < 1:
             return 0.0
-        return min(self.spec.backoff_max_s, self.spec.backoff_base_s * 2 ** (rounds - 1))
+        return min(self.spec.backoff_max_s, self.spec.backoff_base_s * 2 ** min(past - 1, 30))
 
 
 # -- Algorithm 2 ----------------------------------------------------------------------------

@@ -183,7 +183,8 @@ class JobDistributor:
     def __init__(self, site: Site, transport: Transport) -> None:
         self.site = site
         self.transport = transport
-        self.events = EventSink(transport, DISTRIBUTOR)
+        # no batching delay: scripts and `submit --wait` react to its records
+        self.events = EventSink(transport, DISTRIBUTOR, flush_delay_s=0.0)
         self.ledger = ResourceLedger()
         self.tasks: dict[str, Task] = dict(site.tasks)
         self.db = StateTransitionDB()

@@ -39,10 +39,10 @@ def test_backoff_is_free_in_the_first_round_then_doubles_to_a_cap():
     agent.visits = {n: i for i, n in enumerate("ABCD")}
     dwell = []
     # run_agent counts a miss before it asks: the first miss is misses == 1
-    for misses in (1, 4, 5, 8, 9, 13, 17, 40):
+    for misses in (1, 4, 5, 6, 7, 8, 40):
         agent.misses = misses
         dwell.append(policy.dwell_s(agent))
-    assert dwell == [0.0, 0.0, 0.01, 0.01, 0.02, 0.04, 0.05, 0.05]
+    assert dwell == [0.0, 0.0, 0.01, 0.02, 0.04, 0.05, 0.05]
 
 
 def test_payload_round_trip_and_rejections():
@@ -87,6 +87,11 @@ async def test_forged_agent_is_refused_over_zenoh_and_logged():
             await t.request(t.key("node", "R1", "inbox"), b"\x00garbage", timeout=2.0)
         with pytest.raises(MigrationError, match="no one answers"):
             await t.request(t.key("node", "nowhere", "inbox"), _agent().to_bytes(), timeout=2.0)
+        for _ in range(100):  # the host's records reach the log in a batch, soon
+            rejected = kinds(run.log.records, "agent_rejected")
+            if len(rejected) >= 2:
+                break
+            await asyncio.sleep(0.05)
         await run.log.settle()
         rejected = kinds(run.log.records, "agent_rejected")
         assert len(rejected) == 2 and all(r["node"] == "R1" for r in rejected)
