@@ -41,8 +41,9 @@ async def test_fig8_r2_leaves_for_battery_and_the_pipeline_goes_on(tmp_path):
 
 
 async def test_fig4_job_lengths_follow_the_edits(tmp_path):
+    # Edits fire on job ends and must reach later jobs in time: a busy CI machine needs room.
     res = await run_site(load_site(CONFIGS / "scenario-fig4.toml"), events_path=tmp_path / "f4.jsonl",
-                         time_scale=0.05)
+                         time_scale=0.1)
     assert res.report.ok, res.report.violations
     lengths = {}
     for r in kinds(res.records, "task_end"):

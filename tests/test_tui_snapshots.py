@@ -82,7 +82,11 @@ def test_jobs_tab(snap_compare, app: TeopApp, size: tuple[int, int]) -> None:
 
 
 def test_gantt_per_job_and_events(snap_compare, app: TeopApp) -> None:
-    assert snap_compare(app, terminal_size=(160, 48), press=["g", "_"])
+    async def per_job(pilot) -> None:
+        await pilot.press("g")
+        await pilot.pause(0.3)  # the chart redraws per job before the shot is taken
+
+    assert snap_compare(app, terminal_size=(160, 48), run_before=per_job)
 
 
 def test_events_tab_filtered(snap_compare, app: TeopApp) -> None:
