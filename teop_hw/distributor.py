@@ -38,7 +38,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 from .agent import RETURNING, AgentTask, MobileAgent
 from .config import jobs_from_json
-from .errors import AgentRejected, ConfigError
+from .errors import AgentRejected, ConfigError, RunError
 from .events import EventSink
 from .migration import Delivery, Liveness, hand_over
 from .model import DISTRIBUTOR, FREE, Job, RobotState, Site, Task
@@ -214,8 +214,6 @@ class JobDistributor:
     async def start(self) -> None:
         t = self.transport
         if await t.alive(t.key("alive", "jdist"), timeout=0.5):
-            from .errors import RunError
-
             raise RunError(f"a Job Distributor already runs on site {self.site.prefix}; stop it first")
         t.serve(t.key("jdist", "control"), self._on_control)
         t.serve(t.key("jdist", "control-state"), self._on_control_state)
@@ -440,9 +438,8 @@ class JobDistributor:
             robot = js.robot_of.get(agent.seq)
             guided = self.site.migration.policy == "guided" and robot in self._robots
             released = True
-            self._sending.add(agent.id)  # in custody of J_Dist until a neighbour acks it
             # Guided: the sequence's robot is known, so the agent starts there.
-            self._spawn(self._send(agent, [robot] if robot is not None and guided and not head else None))
+            self.dispatch(agent, [robot] if robot is not None and guided and not head else None)
         if released:
             self.persist()  # saved before any send of it can leave
 
@@ -458,6 +455,11 @@ class JobDistributor:
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
 
+    def dispatch(self, agent: MobileAgent | SequenceAgent, entries: Sequence[str] | None = None) -> None:
+        """Send an agent out; from now until a neighbour acks it J_Dist has it in custody."""
+        self._sending.add(agent.id)
+        self._spawn(self._send(agent, entries))
+
     def persist(self) -> None:
         """One transaction per decision when run with --state (no-op otherwise)."""
         if self.store is not None:
@@ -469,7 +471,6 @@ class JobDistributor:
         leaves the agent in doubt, for the recovery audit to settle."""
         entries = list(entries or self.site.distributor_neighbours)
         delay = 0.05
-        self._sending.add(agent.id)
         try:
             while True:
                 tried: set[str] = set()
@@ -517,7 +518,7 @@ class JobDistributor:
                 again = SequenceAgent(id=f"{seq_agent.id}r", site=self.site.prefix, db=seq_agent.db,
                                       targets=missed, released_ts=seq_agent.released_ts,
                                       retries=seq_agent.retries + 1)
-                self._spawn(self._send(again, [r for r in missed]))
+                self.dispatch(again, missed)
             return b"ack"
         agent = MobileAgent.from_bytes(payload, site=self.site.prefix)
         js = self._jobs.get(agent.job)
@@ -907,7 +908,7 @@ class JobDistributor:
                              targets=agent.targets)
             # Enter the network at the neighbour nearest to this copy's robots.
             entry = min(entries, key=lambda e: min(hops.get(e, {}).get(t, 10**6) for t in targets))
-            self._spawn(self._send(agent, [entry] + [e for e in entries if e != entry]))
+            self.dispatch(agent, [entry] + [e for e in entries if e != entry])
 
     async def _watch_sequence(self, version: int, wait_s: float = 3.0) -> None:
         """A copy of mu_seq that has not reported back in time is sent again, straight to
@@ -921,6 +922,6 @@ class JobDistributor:
                                   db=StateTransitionDB(self.db.version, list(self.db.edits)),
                                   targets=sorted(left), released_ts=time.time())
             self.events.emit("sequence_released", agent=again.id, version=version, targets=again.targets)
-            self._spawn(self._send(again, sorted(left)))
+            self.dispatch(again, sorted(left))
         self._seq_pending.pop(version, None)
 

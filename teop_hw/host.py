@@ -134,6 +134,7 @@ class Host:
         self._cancelled: set[str] = set()
         self._recalled: set[str] = set()
         self._control_version = -1
+        self._control_inc: str | None = None  # whose standing orders these are
         self._tasks: set[asyncio.Task] = set()
         self.stopped = asyncio.Event()
         self.closing = False
@@ -150,6 +151,7 @@ class Host:
         self._resident_fenced: str | None = None
         self._lease_held_since: float | None = None  # wall clock when the robot stopped
         self.robot = LeaseGate(driver, self) if driver is not None else None
+        self._beaconed_accepting: bool | None = None  # what the last beacon said
 
     @property
     def is_robot(self) -> bool:
@@ -306,14 +308,19 @@ class Host:
         """The distributor's standing orders: cancelled jobs, recalled and fenced agents."""
         try:
             d = json.loads(payload)
-            version = int(d["version"])
+            version, inc = int(d["version"]), str(d["inc"])
             cancelled = {str(j) for j in d["cancelled"]}
             recalled = {str(a) for a in d["recalled"]}
             fenced = [(str(a), str(i), int(e)) for a, i, e in d["fenced"]]
         except (ValueError, KeyError, TypeError, RecursionError):
             log.debug("ignoring malformed control state")
             return
-        if version <= self._control_version and self._control_version >= 0:
+        if inc != self._control_inc:
+            # A new distributor (restarted without its state): job and agent ids repeat, so
+            # the old one's cancels and recalls mean nothing to it. Fences carry their incarnation.
+            self._control_inc, self._control_version = inc, -1
+            self._cancelled, self._recalled = set(), set()
+        if version <= self._control_version:
             return
         self._control_version = version
         for job in cancelled - self._cancelled:
@@ -399,7 +406,7 @@ class Host:
             self._progress.clear()
             if self.resident is None and not self.state.free:
                 self.state = FREE
-        if int(d.get("control_version", -1)) > self._control_version:
+        if d.get("inc") != self._control_inc or int(d.get("control_version", -1)) > self._control_version:
             self._spawn(self._fetch_control_state())
         self.lease_until = sent + spec.lease_s
         return True
@@ -495,7 +502,7 @@ class Host:
                 mv = self._last_mv = float(await self.driver.battery_mv())
             except Exception:  # a flaky reading is retried; the task path reports real failures
                 continue
-            if self.accepting != getattr(self, "_beaconed_accepting", None):
+            if self.accepting != self._beaconed_accepting:
                 self._beacon()  # the link or the lease changed: say whether work is taken
             if self.in_pool:
                 self._maybe_leave()
@@ -522,11 +529,12 @@ class Host:
         except AgentRejected as exc:
             self.events.emit("agent_rejected", node=self.node_id, reason=str(exc))
             raise
-        if not self._hops.fresh(agent.key, agent.hop_seq):
+        if self._hops.taken(agent.key, agent.hop_seq):
             return b"ack"  # the sender retried a hand-over we already took
         if self.closing and not (self.is_robot and not agent.serves.free and agent.serves == self.state):
-            # Only the job this robot is booked for still comes in; a retry is refused the same way.
+            # Only the job this robot is booked for still comes in; nothing is taken.
             raise AgentRejected(f"node {self.node_id} is shutting down")
+        self._hops.take(agent.key, agent.hop_seq)
         self._fence_agent(agent.id, agent.inc, agent.epoch)  # lower epochs are stale from now on
         self._present[agent.key] = agent
         self._spawn(self._host_agent(agent))
@@ -546,8 +554,9 @@ class Host:
         except AgentRejected as exc:
             self.events.emit("agent_rejected", node=self.node_id, reason=str(exc))
             raise
-        if not self._hops.fresh(sa.key, sa.hop_seq):
+        if self._hops.taken(sa.key, sa.hop_seq):
             return b"ack"
+        self._hops.take(sa.key, sa.hop_seq)
         self._spawn(self._run_sequence_agent(sa))
         return b"ack"
 

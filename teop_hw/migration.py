@@ -97,9 +97,14 @@ class Liveness:
     def __init__(self) -> None:
         self._alive: set[str] = set()
         self._changed: asyncio.Event | None = None
+        self._listeners: list[Callable[[str, bool], None]] = []
 
     def watch(self, transport: Transport, key_expr: str) -> None:
         transport.watch_tokens(key_expr, self._on_token)
+
+    def listen(self, listener: Callable[[str, bool], None]) -> None:
+        """``listener(name, alive)`` after every change (the set is already updated)."""
+        self._listeners.append(listener)
 
     def _on_token(self, key: str, alive: bool) -> None:
         name = key.rsplit("/", 1)[-1]
@@ -109,6 +114,8 @@ class Liveness:
             self._alive.discard(name)
         if self._changed is not None:
             self._changed.set()
+        for listener in self._listeners:
+            listener(name, alive)
 
     def __contains__(self, name: object) -> bool:
         return name in self._alive
@@ -135,16 +142,17 @@ class HopFilter:
         self._last: OrderedDict[tuple, int] = OrderedDict()
         self._size = size
 
-    def fresh(self, key: tuple, hop: int) -> bool:
-        """True (and remembered) if ``hop`` is newer than any taken for ``key``."""
+    def taken(self, key: tuple, hop: int) -> bool:
+        """True if a hand-over with this hop id (or a later one) was taken for ``key``."""
         last = self._last.get(key)
-        if last is not None and hop <= last:
-            return False
+        return last is not None and hop <= last
+
+    def take(self, key: tuple, hop: int) -> None:
+        """Remember that the hand-over ``hop`` of ``key`` was taken."""
         self._last[key] = hop
         self._last.move_to_end(key)
         if len(self._last) > self._size:
             self._last.popitem(last=False)
-        return True
 
 
 __all__ = ["Delivery", "HandOver", "HopFilter", "Liveness", "hand_over"]

@@ -49,7 +49,6 @@ class Recovery:
         self.started = time.monotonic()
         self._tasks: set[asyncio.Task] = set()
         self._audit_due: float | None = None
-        self._dead_nodes: set[str] = set()
         self._down_at: dict[str, float] = {}  # node -> monotonic time its token last vanished
 
     # -- life cycle -----------------------------------------------------------------------------
@@ -59,7 +58,7 @@ class Recovery:
         t.serve(t.key("jdist", "lease"), self._on_lease)
         t.serve(t.key("jdist", "claim"), self._on_claim)
         t.serve(t.key("jdist", "doubt"), self._on_doubt)
-        t.watch_tokens(t.key("alive", "node", "*"), self._on_node_token)
+        self.jd.nodes.listen(self._on_node)
         self._spawn(self._watchdog())
         if any(js.out for js in self.jd._jobs.values() if not js.finished):
             # Restarted with saved state: agents are somewhere; look once hosts had time to renew.
@@ -105,7 +104,8 @@ class Recovery:
             self.resident[robot] = resident
         elif resident is None:
             self.resident.pop(robot, None)
-        return json.dumps({"ok": True, "lost": lost, "control_version": self.jd._control_version}).encode()
+        return json.dumps({"ok": True, "lost": lost, "inc": self.jd.inc,
+                           "control_version": self.jd._control_version}).encode()
 
     async def _on_claim(self, payload: bytes, _key: str) -> bytes:
         """A robot asks, before a task starts, whether its agent is the current copy."""
@@ -157,12 +157,9 @@ class Recovery:
         return (js, agent) if agent.epoch == epoch else None
 
     # -- deciding: robots lost, agents lost -------------------------------------------------------
-    def _on_node_token(self, key: str, alive: bool) -> None:
-        node = key.rsplit("/", 1)[-1]
+    def _on_node(self, node: str, alive: bool) -> None:
         if alive:
-            self._dead_nodes.discard(node)
             return
-        self._dead_nodes.add(node)
         self._down_at[node] = time.monotonic()
         self.jd.events.emit("node_down", node=node)
         self.schedule_audit(self.spec.safety_delay_s)
@@ -267,8 +264,7 @@ class Recovery:
         jd.events.emit("agent_released", agent=agent.id, job=agent.job, tasks=agent.task_ids,
                        resources=agent.resources, serves=agent.serves.label(), sets=agent.sets.label(),
                        epoch=agent.epoch, reissued=True, **({"rerun": True} if rerun else {}))
-        jd._sending.add(agent.id)
-        jd._spawn(jd._send(agent))
+        jd.dispatch(agent)
 
     def schedule_audit(self, delay_s: float) -> None:
         due = time.monotonic() + delay_s
@@ -325,7 +321,7 @@ class Recovery:
             lost = [missing[k] for k in missing.keys() & before]
             for js, agent in lost:
                 why = ("lost in transit or with a host that stopped "
-                       f"(nodes down: {', '.join(sorted(self._dead_nodes)) or 'none'})")
+                       f"(nodes down: {', '.join(sorted(set(self._down_at) - self.jd.nodes.names())) or 'none'})")
                 if js.finished:  # its job has failed: nothing to re-run, only resources to free
                     self.write_off(js, agent, why)
                     self.jd._try_release()

@@ -170,3 +170,37 @@ async def test_the_saved_state_restores_the_job_book_ledger_and_orders(tmp_path)
     for key in ("held", "jobs", "plans", "active_sequences"):
         assert after[key] == before[key], key
     assert set(after["waiting"]) == set(before["waiting"])
+
+
+async def test_a_closing_host_refuses_a_retried_hand_over_too():
+    """A refusal takes nothing: the same hop sent again is refused again, never acked
+    (an ack would make the sender drop an agent nobody holds)."""
+    site = _site(idempotent=True, robots=2, jobs=1)
+    async with SiteRun(site, events_path=None) as run:
+        jd = run.distributor
+        jd.paused = True
+        jd.submit(site.jobs)
+        agent = next(iter(jd._jobs["J1"].agents.values()))
+        agent.hop_seq = 5
+        run.host("X1").closing = True
+        t = jd.transport
+        for _ in range(2):
+            with pytest.raises(MigrationError, match="shutting down"):
+                await t.request(t.key("node", "X1", "inbox"), agent.to_bytes(), timeout=2.0)
+        assert not run.host("X1")._present
+
+
+async def test_standing_orders_of_a_new_distributor_replace_the_old_ones():
+    site = _site(idempotent=True, robots=2, jobs=1)
+    async with SiteRun(site, events_path=None) as run:
+        host = run.host("R1")
+
+        def orders(inc: str, version: int, cancelled: list[str]) -> bytes:
+            return json.dumps({"version": version, "inc": inc, "cancelled": cancelled,
+                               "recalled": [], "fenced": []}).encode()
+
+        host._on_control_state("", orders("old", 7, ["J1"]))
+        assert host.job_cancelled("J1")
+        # restarted without --state: its versions start again and J1 is a new job
+        host._on_control_state("", orders("new", 0, []))
+        assert not host.job_cancelled("J1")
