@@ -7,6 +7,7 @@
     ├── TransportError           Zenoh could not open, declare or deliver
     │   └── MigrationError       an agent hand-over was refused or not acknowledged
     ├── AgentRejected            a received agent is forged, malformed or stale
+    ├── MessageRejected          a received message failed the transport's guard (reason)
     ├── Fenced                   this robot's copy of an agent was re-issued elsewhere
     └── RunError                 a run could not complete (hosts missing, timeout)
 
@@ -60,6 +61,14 @@ class MigrationError(TransportError):
 
 class AgentRejected(TeopError):
     """A received agent failed validation (wrong site, bad signature, malformed)."""
+
+
+class MessageRejected(TeopError):
+    """An incoming message failed the transport's guard (unsigned, forged, replayed ...)."""
+
+    def __init__(self, reason: str) -> None:
+        self.reason = reason
+        super().__init__(f"message rejected: {reason}")
 
 
 class Fenced(TeopError):

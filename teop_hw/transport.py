@@ -31,11 +31,11 @@ import enum
 import json
 import logging
 from dataclasses import dataclass
-from typing import Any, Awaitable, Callable, Sequence
+from typing import Any, Awaitable, Callable, Mapping, Protocol, Sequence
 
 import zenoh
 
-from .errors import AgentRejected, MigrationError, TransportError
+from .errors import AgentRejected, MessageRejected, MigrationError, TransportError
 
 log = logging.getLogger(__name__)
 
@@ -44,6 +44,24 @@ LEASE_MS = 3000  # a crashed host's liveliness token vanishes within ~3 s (defau
 ReplyHandler = Callable[[bytes, str], Awaitable[bytes]]
 
 REFUSAL = "teop:"  # marks an error reply written by a handler (a real refusal)
+_REFUSAL_B = REFUSAL.encode()
+
+
+class Guard(Protocol):
+    """Seals what a transport sends and opens what it receives (see :mod:`teop_hw.security`).
+
+    ``key`` is the key expression the message travels on (the query's key for a query and
+    its replies, the sample's key for a publication), the same on both ends."""
+
+    def seal(self, key: str, payload: bytes) -> bytes:
+        """Outgoing query payloads, replies (refusals too) and publications."""
+
+    def open(self, key: str, payload: bytes) -> bytes:
+        """Incoming ones; raises :class:`MessageRejected` (with the reason) to drop it."""
+
+
+RejectHandler = Callable[[str, str], None]
+"""``on_reject(key, reason)``: a message the guard rejected was dropped."""
 
 
 class Outcome(enum.Enum):
@@ -70,8 +88,11 @@ class Answer:
         return self.outcome is Outcome.ACKED
 
 
-def zenoh_config(*, mode: str, connect: Sequence[str] = (), listen: Sequence[str] = ()) -> zenoh.Config:
-    """Session config: loopback/explicit endpoints, no multicast scouting, short lease."""
+def zenoh_config(*, mode: str, connect: Sequence[str] = (), listen: Sequence[str] = (),
+                 extra: Mapping[str, str] | None = None) -> zenoh.Config:
+    """Session config: loopback/explicit endpoints, no multicast scouting, short lease.
+
+    ``extra`` maps config paths to JSON5 values inserted last (TLS, access control, limits)."""
     cfg = zenoh.Config()
     try:
         cfg.insert_json5("mode", json.dumps(mode))
@@ -84,12 +105,19 @@ def zenoh_config(*, mode: str, connect: Sequence[str] = (), listen: Sequence[str
         cfg.insert_json5("adminspace/enabled", "false")
     except zenoh.ZError as exc:
         raise TransportError(f"bad Zenoh configuration: {exc}") from exc
+    for path, value in (extra or {}).items():
+        try:
+            cfg.insert_json5(path, value)
+        except zenoh.ZError as exc:
+            reason = str(exc).split(" at /")[0].strip()
+            raise TransportError(f"bad Zenoh configuration {path} = {value}: {reason}") from exc
     return cfg
 
 
-def open_session(*, mode: str, connect: Sequence[str] = (), listen: Sequence[str] = ()) -> zenoh.Session:
+def open_session(*, mode: str, connect: Sequence[str] = (), listen: Sequence[str] = (),
+                 extra: Mapping[str, str] | None = None) -> zenoh.Session:
     try:
-        return zenoh.open(zenoh_config(mode=mode, connect=connect, listen=listen))
+        return zenoh.open(zenoh_config(mode=mode, connect=connect, listen=listen, extra=extra))
     except zenoh.ZError as exc:
         where = ", ".join(list(listen) + list(connect)) or "no endpoint"
         reason = str(exc).split(" at /")[0].strip()  # drop Zenoh's Rust source location
@@ -99,10 +127,13 @@ def open_session(*, mode: str, connect: Sequence[str] = (), listen: Sequence[str
 class Transport:
     """One Zenoh session bound to a site prefix and an asyncio loop."""
 
-    def __init__(self, prefix: str, session: zenoh.Session, loop: asyncio.AbstractEventLoop) -> None:
+    def __init__(self, prefix: str, session: zenoh.Session, loop: asyncio.AbstractEventLoop, *,
+                 guard: Guard | None = None, on_reject: RejectHandler | None = None) -> None:
         self.prefix = prefix
         self._session = session
         self._loop = loop
+        self._guard = guard
+        self._on_reject = on_reject
         self._entities: list[Any] = []
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._tokens: dict[str, Any] = {}
@@ -111,10 +142,12 @@ class Transport:
 
     @classmethod
     async def open(cls, prefix: str, *, mode: str = "client", connect: Sequence[str] = (),
-                   listen: Sequence[str] = ()) -> "Transport":
+                   listen: Sequence[str] = (), extra: Mapping[str, str] | None = None,
+                   guard: Guard | None = None, on_reject: RejectHandler | None = None) -> "Transport":
         loop = asyncio.get_running_loop()
-        session = await asyncio.to_thread(open_session, mode=mode, connect=connect, listen=listen)
-        return cls(prefix, session, loop)
+        session = await asyncio.to_thread(open_session, mode=mode, connect=connect, listen=listen,
+                                          extra=extra)
+        return cls(prefix, session, loop, guard=guard, on_reject=on_reject)
 
     def key(self, *parts: str) -> str:
         return "/".join((self.prefix, *parts))
@@ -128,6 +161,32 @@ class Transport:
             self._loop.call_soon_threadsafe(fn, *args)
         except RuntimeError:  # loop closed while Zenoh was still delivering
             pass
+
+    def _seal(self, key: str, payload: bytes) -> bytes:
+        return payload if self._guard is None else self._guard.seal(key, payload)
+
+    def _open_in(self, key: str, payload: bytes) -> tuple[bytes | None, str]:
+        """The guard's opening of an incoming payload, or (None, reason) once reported."""
+        if self._guard is None:
+            return payload, ""
+        try:
+            return self._guard.open(key, payload), ""
+        except MessageRejected as exc:
+            self._rejected(key, exc.reason)
+            return None, exc.reason
+
+    def _rejected(self, key: str, reason: str) -> None:
+        log.debug("rejected a message on %s: %s", key, reason)
+        if self._on_reject is not None:
+            try:
+                self._on_reject(key, reason)
+            except Exception:  # a reporting bug must not break delivery
+                log.exception("on_reject for %s failed", key)
+
+    def _refuse(self, query: zenoh.Query, key: str, text: str) -> None:
+        """An error reply marked as a handler's refusal (sealed after the mark when guarded)."""
+        body = text.encode()
+        query.reply_err(_REFUSAL_B + (body if self._guard is None else self._guard.seal(key, body)))
 
     def _spawn(self, coro: Awaitable[Any]) -> None:
         task = asyncio.ensure_future(coro)
@@ -143,18 +202,22 @@ class Transport:
 
         async def answer(query: zenoh.Query) -> None:
             try:
-                payload = query.payload.to_bytes() if query.payload is not None else b""
+                raw = query.payload.to_bytes() if query.payload is not None else b""
                 asked = str(query.key_expr)
+                payload, why = self._open_in(asked, raw)
+                if payload is None:
+                    self._refuse(query, asked, "rejected: " + why)
+                    return
                 try:
                     reply = await handler(payload, asked)
-                    query.reply(asked, reply)
+                    query.reply(asked, self._seal(asked, reply))
                 except (AgentRejected, TransportError, ValueError) as exc:
-                    query.reply_err(REFUSAL + str(exc))
+                    self._refuse(query, asked, str(exc))
                 except RecursionError:
-                    query.reply_err(REFUSAL + "message nested too deeply")
+                    self._refuse(query, asked, "message nested too deeply")
                 except Exception as exc:  # a bug must not hang the querier
                     log.exception("handler for %s failed", key)
-                    query.reply_err(f"{REFUSAL}internal error: {type(exc).__name__}")
+                    self._refuse(query, asked, f"internal error: {type(exc).__name__}")
             except zenoh.ZError as exc:
                 log.debug("reply on %s failed: %s", key, exc)
             finally:
@@ -183,13 +246,10 @@ class Transport:
 
         def on_reply(reply: zenoh.Reply) -> None:
             if reply.ok is not None:
-                self._post(settle, Answer(Outcome.ACKED, reply.ok.payload.to_bytes()))
+                self._post(settle, self._acked(key, reply.ok.payload.to_bytes()))
                 return
-            text = reply.err.payload.to_string() if reply.err is not None else "error"
-            if text.startswith(REFUSAL):
-                self._post(settle, Answer(Outcome.REFUSED, reason=text[len(REFUSAL):]))
-            else:  # Zenoh's own error reply, e.g. "Timeout": the receiver may have acted
-                self._post(settle, Answer(Outcome.UNKNOWN, reason=text.split(" at /")[0] or "error"))
+            raw = reply.err.payload.to_bytes() if reply.err is not None else b"error"
+            self._post(settle, self._errored(key, raw))
 
         def on_done() -> None:
             # A reply (posted before this) settles first; else no queryable answered.
@@ -198,13 +258,29 @@ class Transport:
         try:
             # indirect=False: the callbacks only post to the loop, no Python thread per query
             self._session.get(key, zenoh.handlers.Callback(on_reply, on_done, indirect=False),
-                              payload=payload, timeout=timeout, target=zenoh.QueryTarget.BEST_MATCHING)
+                              payload=self._seal(key, payload), timeout=timeout,
+                              target=zenoh.QueryTarget.BEST_MATCHING)
         except zenoh.ZError as exc:
             return Answer(Outcome.UNKNOWN, reason=f"query failed: {str(exc).split(' at /')[0]}")
         try:
             return await asyncio.wait_for(fut, timeout + 1.0)
         except asyncio.TimeoutError:
             return Answer(Outcome.UNKNOWN, reason="no answer")
+
+    def _acked(self, key: str, raw: bytes) -> Answer:
+        payload, why = self._open_in(key, raw)
+        if payload is None:  # an acknowledgement nobody can vouch for: the outcome is unknown
+            return Answer(Outcome.UNKNOWN, reason=f"reply rejected: {why}")
+        return Answer(Outcome.ACKED, payload)
+
+    def _errored(self, key: str, raw: bytes) -> Answer:
+        if not raw.startswith(_REFUSAL_B):  # Zenoh's own error reply, e.g. "Timeout": it may have acted
+            text = raw.decode("utf-8", "replace")
+            return Answer(Outcome.UNKNOWN, reason=text.split(" at /")[0] or "error")
+        body, why = self._open_in(key, raw[len(_REFUSAL_B):])
+        if body is None:
+            return Answer(Outcome.UNKNOWN, reason=f"refusal rejected: {why}")
+        return Answer(Outcome.REFUSED, reason=body.decode("utf-8", "replace"))
 
     async def request(self, key: str, payload: bytes, *, timeout: float) -> bytes:
         """One query; its reply, or MigrationError naming the outcome (refused, no answer)."""
@@ -248,15 +324,19 @@ class Transport:
 
         def on_reply(reply: zenoh.Reply) -> None:
             if reply.ok is not None:
-                item = (str(reply.ok.key_expr), reply.ok.payload.to_bytes())
-                self._post(replies.append, item)
+                raw = reply.ok.payload.to_bytes()
+                if self._guard is None:
+                    self._post(replies.append, (str(reply.ok.key_expr), raw))
+                else:  # replies to a query on key_expr are sealed under that key
+                    self._post(self._gathered, replies, key_expr, str(reply.ok.key_expr), raw)
 
         def on_done() -> None:
             self._post(lambda: None if fut.done() else fut.set_result(None))
 
         try:
-            self._session.get(key_expr, zenoh.handlers.Callback(on_reply, on_done), payload=payload,
-                              timeout=timeout, target=zenoh.QueryTarget.ALL)
+            self._session.get(key_expr, zenoh.handlers.Callback(on_reply, on_done),
+                              payload=self._seal(key_expr, payload), timeout=timeout,
+                              target=zenoh.QueryTarget.ALL)
         except zenoh.ZError as exc:
             raise TransportError(f"query {key_expr} failed: {exc}") from exc
         try:
@@ -266,6 +346,11 @@ class Transport:
         await asyncio.sleep(0)  # let replies posted just before 'done' land
         return replies
 
+    def _gathered(self, replies: list[tuple[str, bytes]], asked: str, key: str, raw: bytes) -> None:
+        payload, _ = self._open_in(asked, raw)
+        if payload is not None:
+            replies.append((key, payload))
+
     # -- pub/sub --------------------------------------------------------------------------------
     def publish(self, key: str, payload: bytes) -> None:
         pub = self._publishers.get(key)
@@ -274,7 +359,7 @@ class Transport:
                 pub = self._session.declare_publisher(
                     key, congestion_control=zenoh.CongestionControl.BLOCK)
                 self._publishers[key] = pub
-            pub.put(payload)
+            pub.put(self._seal(key, payload))
         except zenoh.ZError as exc:
             raise TransportError(f"cannot publish on {key}: {exc}") from exc
 
@@ -284,8 +369,17 @@ class Transport:
         def on_sample(sample: zenoh.Sample) -> None:
             self._post(callback, str(sample.key_expr), sample.payload.to_bytes())
 
+        def on_guarded(key: str, raw: bytes) -> None:
+            payload, _ = self._open_in(key, raw)
+            if payload is not None:
+                callback(key, payload)
+
+        def on_sealed(sample: zenoh.Sample) -> None:
+            self._post(on_guarded, str(sample.key_expr), sample.payload.to_bytes())
+
         try:
-            self._entities.append(self._session.declare_subscriber(key_expr, on_sample))
+            self._entities.append(self._session.declare_subscriber(
+                key_expr, on_sample if self._guard is None else on_sealed))
         except zenoh.ZError as exc:
             raise TransportError(f"cannot subscribe to {key_expr}: {exc}") from exc
 
