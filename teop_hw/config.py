@@ -759,21 +759,22 @@ def _sequences(j: _Reader, jt: JobTable, tasks: Mapping[str, Task]) -> tuple[tup
         raw = jt.sequences
         if not raw:
             j.fail("sequences", "a job needs at least one sequence")
-        order: list[str] = []
-        where: dict[str, int] = {}
+        chains: list[tuple[str, ...]] = []
         for s, seq in enumerate(raw):
             if not seq:
                 j.fail(f"sequences[{s}]", "must be a non-empty list of task ids")
+            seen: dict[str, int] = {}
             for i, tid in enumerate(seq):
                 if tid not in tasks:
                     j.fail(f"sequences[{s}][{i}]", f"unknown task {show_id(tid)}")
-                if where.setdefault(tid, s) != s:
-                    j.fail(f"sequences[{s}][{i}]", f"task {show_id(tid)} is already in sequences[{where[tid]}]; "
-                                                   "a task may appear once per job")
-                if tid not in order:
-                    order.append(tid)
-                if i:
-                    edges.append((seq[i - 1], tid))
+                if tid in seen:
+                    j.fail(f"sequences[{s}][{i}]", f"task {show_id(tid)} is already step {seen[tid]} of this "
+                                                   "sequence; a sequence runs each task once (other sequences "
+                                                   "of the job may use it again)")
+                seen[tid] = i
+            chains.append(tuple(seq))
+        # Each sequence is an instance of its task templates: (job, sequence, task) names a step.
+        return tuple(chains)
     else:
         assert jt.tasks is not None
         order = j.check_ids("tasks", jt.tasks, allow_empty=False)

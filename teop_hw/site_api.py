@@ -92,6 +92,15 @@ class AgentView:
     epoch: int = 0
 
 
+def step(task: str, seq: Any = 0) -> str:
+    """A job's step: its task template, told apart by sequence when two sequences use it."""
+    return task if not seq else f"{task}#{seq}"
+
+
+def steps(sequences: list[list[str]]) -> list[str]:
+    return [step(t, s) for s, seq in enumerate(sequences) for t in seq]
+
+
 @dataclass
 class JobView:
     id: str
@@ -194,8 +203,8 @@ class SiteState:
     # -- log records -----------------------------------------------------------------------------
     def _on_job_submitted(self, rec: Record, ts: float) -> None:
         jid = str(rec["job"])
-        self.jobs[jid] = JobView(jid, list(rec.get("tasks", [])),
-                                 [list(s) for s in rec.get("sequences", [rec.get("tasks", [])])], submitted=ts)
+        seqs = [list(s) for s in rec.get("sequences", [rec.get("tasks", [])])]
+        self.jobs[jid] = JobView(jid, steps(seqs), seqs, submitted=ts)
 
     def _job(self, jid: str) -> JobView:
         job = self.jobs.get(jid)
@@ -242,8 +251,8 @@ class SiteState:
             agent.at, agent.resident = rid, True
         j = self._job(job)
         j.status = "running" if j.status == "queued" else j.status
-        if task not in j.running:
-            j.running.append(task)
+        if step(task, rec.get("seq")) not in j.running:
+            j.running.append(step(task, rec.get("seq")))
 
     def _on_task_end(self, rec: Record, ts: float) -> None:
         rid, job, task = str(rec["robot"]), str(rec["job"]), str(rec["task"])
@@ -263,11 +272,11 @@ class SiteState:
                 free = agent.sets == "S1*" or not rec.get("ok", True)
                 r.state = "S1*" if free else agent.sets.split("@", 1)[0]
                 r.job = None if free else job
-        j = self._job(job)
-        if task in j.running:
-            j.running.remove(task)
-        if rec.get("ok", True) and task not in j.done:
-            j.done.append(task)
+        j, label = self._job(job), step(task, rec.get("seq"))
+        if label in j.running:
+            j.running.remove(label)
+        if rec.get("ok", True) and label not in j.done:
+            j.done.append(label)
 
     def _on_agent_returned(self, rec: Record, ts: float) -> None:
         aid = str(rec["agent"])
@@ -294,15 +303,16 @@ class SiteState:
 
     def _on_task_skipped(self, rec: Record, ts: float) -> None:
         job = self._job(str(rec["job"]))
-        if rec["task"] not in job.skipped:
-            job.skipped.append(str(rec["task"]))
+        label = step(str(rec["task"]), rec.get("seq"))
+        if label not in job.skipped:
+            job.skipped.append(label)
 
     def _on_job_replanned(self, rec: Record, ts: float) -> None:
         if "sequences" in rec:
             job = self._job(str(rec["job"]))
             job.sequences = [list(s) for s in rec["sequences"]]
             seen = list(job.done)
-            job.tasks = seen + [t for s in job.sequences for t in s if t not in seen]
+            job.tasks = seen + [t for t in steps(job.sequences) if t not in seen]
 
     def _on_robot_joined(self, rec: Record, ts: float) -> None:
         r = self.robot(str(rec["robot"]))
@@ -388,7 +398,7 @@ class SiteState:
             job = self._job(str(jid))
             if not job.sequences:
                 job.sequences = [list(p) for p in plans]
-                job.tasks = [t for p in plans for t in p]
+                job.tasks = steps(job.sequences)
         self.stdb_version = max(self.stdb_version, int(st.get("stdb_version", 0) or 0))
         if "paused" in st:
             self.paused = bool(st["paused"])

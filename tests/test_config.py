@@ -675,16 +675,17 @@ def test_task_after_itself(write):
 
 def test_task_repeated_in_one_sequence(write):
     expect_error(write(tasks=tasks("T1", "T2"), jobs=job('sequences = [["T1", "T2", "T1"]]')),
-                 "jobs.J1", "cyclic")
+                 "jobs.J1.sequences[0][2]", "already step 0 of this sequence")
 
 
 def test_task_repeated_back_to_back(write):
-    expect_error(write(jobs=job('sequences = [["T1", "T1"]]')), "jobs.J1", "cyclic")
+    expect_error(write(jobs=job('sequences = [["T1", "T1"]]')), "jobs.J1.sequences[0][1]", "already step 0")
 
 
-def test_task_in_two_sequences_rejected(write):
-    expect_error(write(jobs=job('sequences = [["T1"], ["T1"]]')), "jobs.J1.sequences[1][0]",
-                 "once per job")
+def test_task_template_in_two_sequences(write):
+    """A task is a template: two sequences of one job may each run an instance of it."""
+    site = load_site(write(tasks=tasks("T1", "T2"), jobs=job('sequences = [["T1", "T2"], ["T1", "T2"]]')))
+    assert site.jobs[0].sequences == (("T1", "T2"), ("T1", "T2"))
 
 
 def test_task_with_two_predecessors_merge(write):
@@ -700,16 +701,12 @@ def test_task_with_two_successors_fork(write):
                  "jobs.J1", "T1", "followed by 2")
 
 
-def test_fork_via_sequences(write):
-    expect_error(write(tasks=tasks("T1", "T2", "T3"),
-                       jobs=job('sequences = [["T1", "T2"], ["T1", "T3"]]')),
-                 "jobs.J1.sequences[1][0]", "once per job")
-
-
-def test_merge_via_sequences(write):
-    expect_error(write(tasks=tasks("T1", "T2", "T3"),
-                       jobs=job('sequences = [["T1", "T3"], ["T2", "T3"]]')),
-                 "jobs.J1.sequences[1][1]", "once per job")
+def test_sequences_share_templates_not_steps(write):
+    """Explicit sequences are independent: a shared task id is two instances, not a fork or merge."""
+    site = load_site(write(tasks=tasks("T1", "T2", "T3"), jobs=job('sequences = [["T1", "T2"], ["T1", "T3"]]')))
+    assert site.jobs[0].sequences == (("T1", "T2"), ("T1", "T3"))
+    site = load_site(write(tasks=tasks("T1", "T2", "T3"), jobs=job('sequences = [["T1", "T3"], ["T2", "T3"]]')))
+    assert site.jobs[0].sequences == (("T1", "T3"), ("T2", "T3"))
 
 
 def test_duplicate_job_ids(write):

@@ -140,6 +140,29 @@ def test_cli_run_then_check(tmp_path):
     chk = subprocess.run([sys.executable, "-m", "teop_hw", "check", str(events)],
                          capture_output=True, text=True, timeout=60)
     assert chk.returncode == 0 and "ok" in chk.stdout
+    assert_demo_shows_the_three_cases([__import__("json").loads(line) for line in events.read_text().splitlines()])
+
+
+def assert_demo_shows_the_three_cases(records):
+    """The demo's jobs exercise Algorithm 1's three packing cases, end to end."""
+    released = [r for r in records if r["kind"] == "agent_released"]
+    starts = [r for r in records if r["kind"] == "task_start"]
+    ends = {(r["job"], r["seq"], r["task"]): r for r in records if r["kind"] == "task_end" and r["ok"]}
+    # case A: one agent per task
+    assert sorted(len(r["tasks"]) for r in released if r["job"] == "order-1") == [1] * 5
+    # case B: the same five task templates in two sequences, on two robots at once
+    twice = [r for r in starts if r["job"] == "double-1"]
+    by_seq = {s: [r for r in twice if r["seq"] == s] for s in (0, 1)}
+    assert [r["task"] for r in by_seq[0]] == [r["task"] for r in by_seq[1]] == ["T1", "T2", "T3", "T4", "T5"]
+    robot = {s: {r["robot"] for r in by_seq[s]} for s in (0, 1)}
+    assert len(robot[0]) == len(robot[1]) == 1 and robot[0] != robot[1], robot
+    span = {s: (by_seq[s][0]["ts"], ends[("double-1", s, "T5")]["ts"]) for s in (0, 1)}
+    assert span[1][0] < span[0][1] and span[0][0] < span[1][1], f"the two sequences never overlapped: {span}"
+    # case C: T2, scan and T3 share resources: one agent runs them back to back on one robot
+    audit = [r for r in released if r["job"] == "audit-1"]
+    assert [r["tasks"] for r in audit if len(r["tasks"]) > 1] == [["T2", "scan", "T3"]]
+    run = [r for r in starts if r["job"] == "audit-1" and r["task"] in ("T2", "scan", "T3")]
+    assert len({r["robot"] for r in run}) == 1 and len({r["agent"] for r in run}) == 1
 
 
 def test_cli_run_rejects_a_bad_site_in_one_line(tmp_path):
