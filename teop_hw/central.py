@@ -1,0 +1,499 @@
+"""The centralized counterpart of the paper's Section 7.1.1 (Fig. 3): no mobile agents.
+
+A **server** owns every shared resource and every robot's next step; the robots have every
+task program on board a priori (the site's ``[[tasks]]``) and only ask and report, by
+Zenoh request/reply through :class:`teop_hw.transport.Transport`::
+
+    <prefix>/central/server        queryable of the server: ``ready``, ``done``, ``submit``, ``stats``
+    <prefix>/central/robot/<id>    queryable of a robot: ``go`` (run this task now)
+
+A free robot asks ``ready``; a robot that finished a task reports ``done`` (and so asks for
+its next one). The server releases that task's resources, grants the resources of every
+waiting robot whose next task is now free (strictly first come, first served per
+resource) and answers the asker with ``go`` or ``wait``; every other robot it unblocked is
+told ``go`` by a query of its own ("the server sends a message to R_{j+1} informing that
+psi_i has been relinquished", Section 7.1.1). A robot is bound to a sequence of a job from
+its first task to its last, as with the agents, and a new sequence is admitted only at
+the head of one FIFO queue, as J_Dist admits jobs.
+
+The baseline has no fault tolerance (nor had the paper's): a robot that stops answering
+fails its job. ``python -m teop_hw.central SITE.toml --connect EP`` runs the server alone
+in its own process (the saturation sweep measures its CPU there).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import logging
+import resource
+import signal
+import sys
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Any, Callable, Sequence
+
+from drivers import make_driver
+from drivers.base import RobotDriver
+
+from .errors import DriverError, RunError, TeopError, TransportError
+from .model import Job, NodeKind, Site
+from .programs import run_program
+from .transport import Transport, open_session
+
+log = logging.getLogger(__name__)
+
+Record = dict[str, Any]
+Sink = Callable[[Record], None]
+ASK_TIMEOUT_S = 10.0
+
+
+def server_key(t: Transport) -> str:
+    return t.key("central", "server")
+
+
+def robot_key(t: Transport, robot: str) -> str:
+    return t.key("central", "robot", robot)
+
+
+def _cpu_s() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+@dataclass
+class _Binding:
+    job: str
+    seq: int
+    tasks: tuple[str, ...]
+    index: int = 0  # the task the robot runs or waits to run
+
+    @property
+    def task(self) -> str:
+        return self.tasks[self.index]
+
+
+@dataclass
+class _JobState:
+    job: Job
+    left: int  # sequences not yet finished
+    failed: str = ""
+
+
+@dataclass
+class ServerStats:
+    requests: int = 0
+    go_sent: int = 0
+    grants: int = 0
+    cpu_s: float = 0.0
+    busy_s: float = 0.0  # time spent inside request handlers
+
+
+class CentralServer:
+    """Grants every task's resources and tells robots when to go (one asyncio loop)."""
+
+    def __init__(self, site: Site, transport: Transport, *, sink: Sink | None = None) -> None:
+        self.site = site
+        self.t = transport
+        self.sink = sink or (lambda rec: None)
+        self.pending: deque[tuple[str, int, tuple[str, ...]]] = deque()  # sequences not yet admitted
+        self.holder: dict[str, str] = {}  # resource -> robot
+        self.bound: dict[str, _Binding] = {}
+        self.waiting: list[str] = []  # robots waiting for a grant, in arrival order
+        self.jobs: dict[str, _JobState] = {}
+        self.finished: dict[str, str] = {}  # job -> "" (done) or the reason it failed
+        self.grant_log: list[tuple[float, str, str, str]] = []  # (ts, grant|release, resource, robot)
+        self.stats = ServerStats()
+        self._changed = asyncio.Event()
+        self._tasks: set[asyncio.Task] = set()
+        self._cpu0 = _cpu_s()
+
+    async def start(self) -> None:
+        self.t.serve(server_key(self.t), self._on_request)
+
+    async def stop(self) -> None:
+        for task in list(self._tasks):
+            task.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+
+    # -- jobs ---------------------------------------------------------------------------------------
+    def submit(self, jobs: Sequence[Job]) -> list[str]:
+        for job in jobs:
+            if job.id in self.jobs:
+                raise RunError(f"job {job.id} was already submitted")
+            for t in job.tasks:
+                if t not in self.site.tasks:
+                    raise RunError(f"job {job.id}: unknown task {t}")
+        ids = []
+        for job in jobs:
+            seqs = [s for s in job.sequences if s]
+            self.jobs[job.id] = _JobState(job, len(seqs))
+            self.sink({"kind": "job_submitted", "ts": time.time(), "job": job.id, "tasks": job.tasks,
+                       "sequences": [list(s) for s in seqs]})
+            for i, s in enumerate(seqs):
+                self.pending.append((job.id, i, tuple(s)))
+            if not seqs:
+                self._finish(job.id, "")
+            ids.append(job.id)
+        self._schedule(None)
+        return ids
+
+    async def wait_finished(self, jobs: set[str], timeout: float) -> bool:
+        end = time.monotonic() + timeout
+        while not jobs <= self.finished.keys():
+            self._changed.clear()
+            left = end - time.monotonic()
+            if left <= 0:
+                return False
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(self._changed.wait(), left)
+        return True
+
+    def _finish(self, job: str, reason: str) -> None:
+        if job in self.finished:
+            return
+        self.finished[job] = reason
+        rec: Record = {"kind": "job_failed" if reason else "job_done", "ts": time.time(), "job": job}
+        if reason:
+            rec["reason"] = reason
+        self.sink(rec)
+        self._changed.set()
+
+    # -- requests -----------------------------------------------------------------------------------
+    async def _on_request(self, payload: bytes, _key: str) -> bytes:
+        t0 = time.perf_counter()
+        self.stats.requests += 1
+        try:
+            req = json.loads(payload)
+            if not isinstance(req, dict):
+                raise ValueError("a request is a JSON object")
+            op = req.get("op")
+            if op == "stats":
+                s = self.stats
+                return json.dumps({"requests": s.requests, "go_sent": s.go_sent, "grants": s.grants,
+                                   "cpu_s": round(_cpu_s() - self._cpu0, 4),
+                                   "busy_s": round(s.busy_s, 4)}).encode()
+            if op == "submit":
+                jobs = [Job(str(j["id"]), tuple(tuple(str(t) for t in s) for s in j["sequences"]))
+                        for j in req["jobs"]]
+                return json.dumps({"accepted": self.submit(jobs)}).encode()
+            robot = str(req.get("robot"))
+            node = self.site.nodes.get(robot)
+            if node is None or node.kind is not NodeKind.ROBOT:
+                raise ValueError(f"not a robot of this site: {robot!r}")
+            if op == "ready":
+                if robot in self.bound:
+                    raise ValueError(f"{robot} is bound to a job and cannot be ready")
+            elif op == "done":
+                self._done(robot, str(req.get("job")), str(req.get("task")), bool(req.get("ok")),
+                           str(req.get("reason", "")))
+            else:
+                raise ValueError(f"unknown op {op!r}")
+            if robot not in self.waiting:
+                self.waiting.append(robot)
+            order = self._schedule(robot)
+            return json.dumps({"go": order} if order else {"wait": True}).encode()
+        finally:
+            self.stats.busy_s += time.perf_counter() - t0
+
+    def _done(self, robot: str, job: str, task: str, ok: bool, reason: str) -> None:
+        b = self.bound.get(robot)
+        if b is None or b.job != job or b.task != task:
+            raise ValueError(f"{robot} reports {task} of {job}, which it was not granted")
+        now = time.time()
+        for r in sorted(self.site.tasks[task].resources):
+            if self.holder.get(r) == robot:
+                del self.holder[r]
+                self.grant_log.append((now, "release", r, robot))
+        js = self.jobs[job]
+        if not ok and not js.failed:
+            js.failed = f"{task} failed on {robot}: {reason}"
+            # the job ends: its sequences not yet started are dropped, its robots that wait are free
+            self.pending = deque(p for p in self.pending if p[0] != job)
+            for other, ob in list(self.bound.items()):
+                if ob.job == job and other in self.waiting:
+                    del self.bound[other]
+        b.index += 1
+        if js.failed or b.index >= len(b.tasks):
+            del self.bound[robot]
+            js.left = sum(1 for rb in self.bound.values() if rb.job == job) if js.failed else js.left - 1
+            if js.left <= 0:
+                self._finish(job, js.failed)
+
+    def _schedule(self, asker: str | None) -> dict[str, Any] | None:
+        """Grant what can be granted, oldest waiter first; returns the asker's order, if any.
+
+        A waiter that cannot be granted reserves what it needs, so nobody behind it in the
+        queue takes those resources first (no starvation of multi-resource tasks)."""
+        reserved: set[str] = set()
+        mine: dict[str, Any] | None = None
+        still: list[str] = []
+        admitted = 0  # sequences admitted in this pass, from the head of the queue
+        blocked = False  # the head cannot start: nobody jumps it (FIFO admission)
+        for robot in self.waiting:
+            b = self.bound.get(robot)
+            if b is None:
+                if blocked or admitted >= len(self.pending):
+                    still.append(robot)
+                    continue
+                job, seq, tasks = self.pending[admitted]
+                need = self.site.tasks[tasks[0]].resources
+            else:
+                need = self.site.tasks[b.task].resources
+            if any(r in self.holder or r in reserved for r in need):
+                reserved |= need
+                still.append(robot)
+                blocked = blocked or b is None
+                continue
+            if b is None:
+                admitted += 1
+                b = self.bound[robot] = _Binding(job, seq, tasks)
+            now = time.time()
+            for r in sorted(need):
+                self.holder[r] = robot
+                self.grant_log.append((now, "grant", r, robot))
+            self.stats.grants += 1
+            order = {"job": b.job, "seq": b.seq, "task": b.task}
+            if robot == asker:
+                mine = order
+            else:
+                self._spawn(self._send_go(robot, order))
+        for _ in range(admitted):
+            self.pending.popleft()
+        self.waiting = still
+        return mine
+
+    def _spawn(self, coro: Any) -> None:
+        task = asyncio.ensure_future(coro)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
+    async def _send_go(self, robot: str, order: dict[str, Any]) -> None:
+        self.stats.go_sent += 1
+        answer = await self.t.ask(robot_key(self.t, robot), json.dumps({"op": "go", **order}).encode(),
+                                  timeout=ASK_TIMEOUT_S)
+        if not answer.ok:
+            log.warning("central: %s did not take its go for %s: %s", robot, order["task"], answer.reason)
+            b = self.bound.get(robot)
+            if b is not None:
+                # the robot is gone: its job fails and what it was granted is free again
+                self._done(robot, b.job, b.task, False, f"robot did not answer ({answer.reason})")
+                self._schedule(None)
+
+
+class CentralRobot:
+    """A robot client: programs on board, runs what the server says, reports back."""
+
+    def __init__(self, site: Site, node_id: str, transport: Transport, driver: RobotDriver, *,
+                 time_scale: float, sink: Sink | None = None) -> None:
+        self.site = site
+        self.node_id = node_id
+        self.t = transport
+        self.driver = driver
+        self.time_scale = time_scale
+        self.sink = sink or (lambda rec: None)
+        self.orders: asyncio.Queue[dict[str, Any]] = asyncio.Queue()
+        self.tasks_run = 0
+        self._loop: asyncio.Task | None = None
+
+    async def start(self) -> None:
+        await self.driver.connect()
+        self.t.serve(robot_key(self.t, self.node_id), self._on_go)
+        self._loop = asyncio.ensure_future(self._run())
+
+    async def stop(self) -> None:
+        if self._loop is not None:
+            self._loop.cancel()
+            with contextlib.suppress(asyncio.CancelledError, TeopError):
+                await self._loop
+        with contextlib.suppress(TeopError):
+            await self.driver.close()
+
+    async def _on_go(self, payload: bytes, _key: str) -> bytes:
+        order = json.loads(payload)
+        if not isinstance(order, dict) or order.get("op") != "go" or order.get("task") not in self.site.tasks:
+            raise ValueError("not a go order for a task of this site")
+        self.orders.put_nowait(order)
+        return b"{}"
+
+    async def _ask(self, req: dict[str, Any]) -> None:
+        reply = json.loads(await self.t.request(server_key(self.t), json.dumps(req).encode(),
+                                                timeout=ASK_TIMEOUT_S))
+        if reply.get("go"):
+            self.orders.put_nowait(reply["go"])
+
+    async def _run(self) -> None:
+        await self._ask({"op": "ready", "robot": self.node_id})
+        while True:
+            order = await self.orders.get()
+            task = self.site.tasks[order["task"]]
+            base = {"robot": self.node_id, "job": order["job"], "task": task.id, "seq": order["seq"],
+                    "resources": sorted(task.resources)}
+            self.sink({"kind": "task_start", "ts": time.time(), **base})
+            ok, reason = True, ""
+            try:
+                await run_program(task.program, self.driver, duration_s=task.duration_s,
+                                  time_scale=self.time_scale)
+            except DriverError as exc:
+                ok, reason = False, str(exc)
+            self.tasks_run += 1
+            self.sink({"kind": "task_end", "ts": time.time(), "ok": ok, **base})
+            await self._ask({"op": "done", "robot": self.node_id, "job": order["job"],
+                             "task": task.id, "ok": ok, "reason": reason})
+
+
+class CentralRun:
+    """A central site on this machine: a loopback router, the server (here or in its own
+    process) and one client session per robot."""
+
+    def __init__(self, site: Site, *, time_scale: float = 1.0, server_process: bool = False) -> None:
+        self.site = site
+        self.time_scale = time_scale
+        self.server_process = server_process
+        self.records: list[Record] = []
+        self.endpoint = ""
+        self.server: CentralServer | None = None
+        self.robots: list[CentralRobot] = []
+        self._client: Transport | None = None
+        self._router: Any = None
+        self._transports: list[Transport] = []
+        self._proc: Any = None
+        self._want: dict[str, int] = {}  # job -> tasks (to follow a server in its own process)
+
+    async def __aenter__(self) -> "CentralRun":
+        try:
+            await self._start()
+        except BaseException:
+            await self.close()
+            raise
+        return self
+
+    async def __aexit__(self, *exc: Any) -> None:
+        await self.close()
+
+    async def _open(self) -> Transport:
+        t = await Transport.open(self.site.prefix, connect=[self.endpoint])
+        self._transports.append(t)
+        return t
+
+    async def _start(self) -> None:
+        from .runner import free_port
+
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self._router = await asyncio.to_thread(open_session, mode="router", listen=[self.endpoint])
+        self._client = await self._open()
+        if self.server_process:
+            import subprocess
+
+            if not self.site.path.is_file():
+                raise RunError("a central server in its own process needs the site file on disk")
+            self._proc = subprocess.Popen([sys.executable, "-m", "teop_hw.central", str(self.site.path),
+                                           "--connect", self.endpoint], stdin=subprocess.DEVNULL)
+            await self._wait_server()
+        else:
+            self.server = CentralServer(self.site, await self._open(), sink=self.records.append)
+            await self.server.start()
+        for node in self.site.robot_nodes:
+            assert node.robot is not None  # robot nodes always have a driver spec
+            driver = make_driver(node.robot.driver, node.id, node.robot.options)
+            robot = CentralRobot(self.site, node.id, await self._open(), driver,
+                                 time_scale=self.time_scale, sink=self.records.append)
+            self.robots.append(robot)
+            await robot.start()
+
+    async def _wait_server(self, timeout: float = 30.0) -> None:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if self._proc.poll() is not None:
+                raise RunError(f"the central server exited with status {self._proc.returncode}")
+            answer = await self.client.ask(server_key(self.client), b'{"op": "stats"}', timeout=1.0)
+            if answer.ok:
+                return
+            await asyncio.sleep(0.1)
+        raise RunError(f"the central server did not answer within {timeout:.0f} s")
+
+    @property
+    def client(self) -> Transport:
+        if self._client is None:
+            raise RunError("the central run has not started")
+        return self._client
+
+    async def submit(self, jobs: Sequence[Job]) -> set[str]:
+        self._want.update((j.id, len(j.tasks)) for j in jobs)
+        if self.server is not None:
+            return set(self.server.submit(jobs))
+        req = {"op": "submit", "jobs": [{"id": j.id, "sequences": [list(s) for s in j.sequences]} for j in jobs]}
+        reply = await self.client.request(server_key(self.client), json.dumps(req).encode(), timeout=ASK_TIMEOUT_S)
+        return set(json.loads(reply)["accepted"])
+
+    async def wait_finished(self, jobs: set[str], timeout: float) -> bool:
+        """Until every job ended (in-process server), or every task of them ran (own process)."""
+        if self.server is not None:
+            return await self.server.wait_finished(jobs, timeout)
+        end = time.monotonic() + timeout
+        want = sum(self._want.get(j, 0) for j in jobs)
+        while time.monotonic() < end:
+            if sum(1 for r in self.records if r["kind"] == "task_end" and r["job"] in jobs) >= want:
+                return True
+            await asyncio.sleep(0.05)
+        return False
+
+    async def server_stats(self) -> dict[str, Any]:
+        reply = await self.client.request(server_key(self.client), b'{"op": "stats"}', timeout=ASK_TIMEOUT_S)
+        return dict(json.loads(reply))
+
+    async def close(self) -> None:
+        await asyncio.gather(*(r.stop() for r in self.robots), return_exceptions=True)
+        if self.server is not None:
+            await self.server.stop()
+        if self._proc is not None and self._proc.poll() is None:
+            self._proc.send_signal(signal.SIGTERM)
+            try:
+                await asyncio.to_thread(self._proc.wait, 10)
+            except Exception:
+                self._proc.kill()
+        await asyncio.gather(*(t.close() for t in self._transports), return_exceptions=True)
+        self._transports = []
+        if self._router is not None:
+            with contextlib.suppress(Exception):
+                await asyncio.to_thread(self._router.close)
+            self._router = None
+
+
+async def _serve(site: Site, connect: Sequence[str]) -> None:
+    loop = asyncio.get_running_loop()
+    stop = asyncio.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(sig, stop.set)
+    t = await Transport.open(site.prefix, connect=connect)
+    server = CentralServer(site, t)
+    try:
+        await server.start()
+        await stop.wait()
+    finally:
+        await server.stop()
+        await t.close()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from .config import load_site
+
+    p = argparse.ArgumentParser(prog="python -m teop_hw.central",
+                                description="the central server of the Fig. 3 baseline, on its own")
+    p.add_argument("site")
+    p.add_argument("--connect", action="append", required=True)
+    args = p.parse_args(argv)
+    try:
+        asyncio.run(_serve(load_site(args.site), args.connect))
+    except (TeopError, TransportError) as exc:
+        print(f"central server: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
