@@ -16,7 +16,7 @@ from typing import Any, Sequence
 from .errors import ConfigError, RunError, TeopError
 from .migration import Delivery, hand_over
 from .model import Site
-from .transport import Transport
+from .transport import Transport, sessions_for
 
 GRACE_S = 3.0  # after start, how long hosts get to come up before unhosted nodes are named
 RECALL_WAIT_S = 30.0
@@ -45,7 +45,8 @@ async def run_jdist(site: Site, *, listen: Sequence[str], connect: Sequence[str]
         raise ConfigError("<command line>", "--listen/--connect", "give at least one endpoint")
     store = StateStore(state) if state else None
     mode = "router" if listen else "client"
-    transport = await Transport.open(site.prefix, mode=mode, listen=listen, connect=connect)
+    transport = await Transport.open(site.prefix, mode=mode, listen=listen, connect=connect,
+                                     max_sessions=sessions_for(len(site.nodes)) if listen else None)
     stop = asyncio.Event()
     _stop_on_signals(stop)
     log = EventLog(transport, events)  # without a file it still takes the hosts' records for followers

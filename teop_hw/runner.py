@@ -1,9 +1,11 @@
 """Run a whole site on this machine: a Zenoh router, the event log, J_Dist and every host.
 
-Every host and the distributor is its own Zenoh client session on a router that listens on
-loopback only (multicast scouting off). Hosts run in this process, or spread over worker
-processes (``processes > 1``; each worker is ``teop host`` on a share of the nodes), as the
-paper spread 100 nodes over 10 PCs.
+One Zenoh session per process: the router (listening on loopback only, multicast scouting
+off) carries the event log, J_Dist and, with ``processes == 1``, every host, each on its own
+:class:`Transport` handle; a hop between two hosts of one process stays in it. With
+``processes > 1`` the hosts are spread over worker processes (each worker is ``teop host`` on
+a share of the nodes, one client session for all of them), as the paper spread 100 nodes
+over 10 PCs.
 """
 
 from __future__ import annotations
@@ -31,7 +33,9 @@ from .errors import ConfigError, RunError, TeopError
 from .events import EventLog, EventSink
 from .host import Host
 from .model import Job, NodeKind, Site
-from .transport import Transport, open_session
+from .transport import Transport, open_session, sessions_for
+
+START_AT_ONCE = 64  # hosts starting concurrently (each waits ~1 s to claim its node)
 
 
 def free_port() -> int:
@@ -85,23 +89,38 @@ def build_world(site: Site):
 
 
 async def start_hosts(site: Site, node_ids: Sequence[str], connect: Sequence[str], *,
-                      time_scale: float, world=None) -> list[tuple[Host, Transport]]:
-    """Open one session per node and start its host (robots connect their drivers)."""
+                      time_scale: float, world=None, transport: Transport | None = None,
+                      at_once: int = START_AT_ONCE) -> list[tuple[Host, Transport]]:
+    """Start these nodes' hosts (robots connect their drivers), each on its own handle of one
+    session: ``transport``'s, or one opened on ``connect`` for them (it closes with the last)."""
+    base = transport or await Transport.open(site.prefix, connect=connect)
     started: list[tuple[Host, Transport]] = []
-    try:
-        for nid in node_ids:
-            node = site.nodes[nid]
-            transport = await Transport.open(site.prefix, connect=connect)
-            driver = None
-            if node.kind is NodeKind.ROBOT and node.robot is not None:
-                driver = make_driver(node.robot.driver, nid, node.robot.options, world=world)
-            host = Host(site, node, transport, driver=driver, time_scale=time_scale)
-            started.append((host, transport))
+    gate = asyncio.Semaphore(max(1, at_once))
+
+    async def start(nid: str) -> None:
+        node = site.nodes[nid]
+        driver = None
+        if node.kind is NodeKind.ROBOT and node.robot is not None:
+            driver = make_driver(node.robot.driver, nid, node.robot.options, world=world)
+        handle = base.share()
+        host = Host(site, node, handle, driver=driver, time_scale=time_scale)
+        started.append((host, handle))
+        async with gate:
             await host.start()
+
+    try:
+        results = await asyncio.gather(*(start(n) for n in node_ids), return_exceptions=True)
+        for res in results:
+            if isinstance(res, BaseException):
+                raise res
     except BaseException:
         await stop_hosts(started)
         raise
-    return started
+    finally:
+        if transport is None:
+            await base.close()  # the hosts' handles keep the session open
+    order = {n: i for i, n in enumerate(node_ids)}
+    return sorted(started, key=lambda item: order[item[0].node_id])
 
 
 async def stop_hosts(hosts: Sequence[tuple[Host, Transport]]) -> None:
@@ -175,7 +194,7 @@ class SiteRun:
         self.time_scale = time_scale
         self.processes = processes
         self.endpoint = ""
-        self._router: zenoh.Session | None = None
+        self._base: Transport | None = None  # the router's session: log, J_Dist, in-process hosts
         self._transports: list[Transport] = []
         self._hosts: list[tuple[Host, Transport]] = []
         self._workers: list[subprocess.Popen] = []
@@ -196,13 +215,17 @@ class SiteRun:
         await self.close()
 
     async def _open(self) -> Transport:
-        t = await Transport.open(self.site.prefix, connect=[self.endpoint])
+        assert self._base is not None
+        t = self._base.share()
         self._transports.append(t)
         return t
 
     async def _start(self) -> None:
         self.endpoint = f"tcp/127.0.0.1:{self.port or free_port()}"
-        self._router = await asyncio.to_thread(open_session, mode="router", listen=[self.endpoint])
+        router: zenoh.Session = await asyncio.to_thread(
+            open_session, mode="router", listen=[self.endpoint],
+            max_sessions=sessions_for(len(self.site.nodes)))
+        self._base = Transport(self.site.prefix, router, asyncio.get_running_loop())
         log_t = await self._open()
         self.log = EventLog(log_t, self.events_path)
         self.log.start()
@@ -217,8 +240,8 @@ class SiteRun:
                 self._world_tasks.append(asyncio.ensure_future(self._snapshot(*self.snapshot)))
         if self.processes <= 1:
             now = [n for n in self.site.nodes if n not in self.site.deferred]
-            self._hosts = await start_hosts(self.site, now, [self.endpoint],
-                                            time_scale=self.time_scale, world=self.world)
+            self._hosts = await start_hosts(self.site, now, [self.endpoint], time_scale=self.time_scale,
+                                            world=self.world, transport=self._base)
         else:
             if any(n.robot is not None and needs_world(n.robot.driver, n.robot.options) for n in self.site.robot_nodes):
                 raise RunError("simulated robots share one physics world: run them with --processes 1")
@@ -256,8 +279,8 @@ class SiteRun:
         """Start the host of a node that was left out at start-up (a robot joining)."""
         if any(h.node_id == node_id for h, _ in self._hosts):
             raise RunError(f"host {node_id!r} is already running")
-        started = await start_hosts(self.site, [node_id], [self.endpoint],
-                                    time_scale=self.time_scale, world=self.world)
+        started = await start_hosts(self.site, [node_id], [self.endpoint], time_scale=self.time_scale,
+                                    world=self.world, transport=self._base)
         self._hosts += started
         return started[0][0]
 
@@ -319,10 +342,9 @@ class SiteRun:
         self._transports = []
         if self.log:
             self.log.close()
-        if self._router is not None:
-            with contextlib.suppress(Exception):
-                await asyncio.to_thread(self._router.close)
-            self._router = None
+        if self._base is not None:  # the last handle: the router's session closes with it
+            await self._base.close()
+            self._base = None
 
 
 class Progress:

@@ -1,7 +1,15 @@
 """The network boundary: every host and the distributor talks through one :class:`Transport`.
 
-A transport is one Zenoh session. All keys sit under the site prefix, so two sites on one
-network never mix::
+A process opens one Zenoh session (:meth:`Transport.open`) and hands every host, the
+distributor and the log their own :class:`Transport` on it (:meth:`Transport.share`): one
+session per process, not per node (a router refuses sessions by the thousand, and every
+session costs threads and memory). What the handles declare is multiplexed: one queryable
+per served key, one subscriber per key expression however many local handlers want it,
+dispatching on the loop. A query on a key served in this process is answered by the local
+handler without leaving the process, through the same :meth:`Transport.ask` (so the same
+hand-over code). Each handle undeclares only its own entities on :meth:`Transport.close`;
+the session closes with the last one. All keys sit under the site prefix, so two sites on
+one network never mix::
 
     <prefix>/node/<id>/inbox     queryable: agent hand-over to node <id>
     <prefix>/jdist/inbox         queryable: agents returning to the Job Distributor
@@ -20,13 +28,16 @@ handler is marked on the wire (``teop:`` prefix) so a Zenoh timeout, which also 
 an error reply, is never read as one. What to do with an unknown outcome is
 :mod:`teop_hw.migration`'s business.
 
-Callbacks arrive on Zenoh's threads; they are handed to the asyncio loop and never block.
+Callbacks arrive on Zenoh's threads; they are handed to the asyncio loop and never block
+(query callbacks are direct, ``indirect=False``: no Python thread per query). Shared memory
+is off unless asked for (each session maps a 16 MiB pool once it sends 3 KB payloads).
 Zenoh errors are translated into :class:`TransportError` here.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import enum
 import json
 import logging
@@ -89,10 +100,13 @@ class Answer:
 
 
 def zenoh_config(*, mode: str, connect: Sequence[str] = (), listen: Sequence[str] = (),
-                 extra: Mapping[str, str] | None = None) -> zenoh.Config:
+                 extra: Mapping[str, str] | None = None, shm: bool = False,
+                 max_sessions: int | None = None) -> zenoh.Config:
     """Session config: loopback/explicit endpoints, no multicast scouting, short lease.
 
-    ``extra`` maps config paths to JSON5 values inserted last (TLS, access control, limits)."""
+    Shared memory only when ``shm``; a router takes ``max_sessions`` client sessions (Zenoh's
+    default is 1000). ``extra`` maps config paths to JSON5 values inserted last (TLS, access
+    control, limits)."""
     cfg = zenoh.Config()
     try:
         cfg.insert_json5("mode", json.dumps(mode))
@@ -103,6 +117,9 @@ def zenoh_config(*, mode: str, connect: Sequence[str] = (), listen: Sequence[str
         cfg.insert_json5("transport/link/tx/lease", str(LEASE_MS))
         cfg.insert_json5("transport/link/tx/keep_alive", "4")
         cfg.insert_json5("adminspace/enabled", "false")
+        cfg.insert_json5("transport/shared_memory/enabled", json.dumps(shm))
+        if max_sessions is not None:
+            cfg.insert_json5("transport/unicast/max_sessions", str(max(1, max_sessions)))
     except zenoh.ZError as exc:
         raise TransportError(f"bad Zenoh configuration: {exc}") from exc
     for path, value in (extra or {}).items():
@@ -115,52 +132,169 @@ def zenoh_config(*, mode: str, connect: Sequence[str] = (), listen: Sequence[str
 
 
 def open_session(*, mode: str, connect: Sequence[str] = (), listen: Sequence[str] = (),
-                 extra: Mapping[str, str] | None = None) -> zenoh.Session:
+                 extra: Mapping[str, str] | None = None, shm: bool = False,
+                 max_sessions: int | None = None) -> zenoh.Session:
     try:
-        return zenoh.open(zenoh_config(mode=mode, connect=connect, listen=listen, extra=extra))
+        return zenoh.open(zenoh_config(mode=mode, connect=connect, listen=listen, extra=extra,
+                                       shm=shm, max_sessions=max_sessions))
     except zenoh.ZError as exc:
         where = ", ".join(list(listen) + list(connect)) or "no endpoint"
         reason = str(exc).split(" at /")[0].strip()  # drop Zenoh's Rust source location
         raise TransportError(f"cannot open a Zenoh {mode} session on {where}: {reason}") from exc
 
 
+def sessions_for(nodes: int) -> int:
+    """A router's client-session limit for a site of ``nodes`` nodes: a process per node at
+    most (a lab may run one ``teop host`` per node), plus consoles and clients."""
+    return max(1000, 2 * nodes + 64)
+
+
+Listener = Callable[[str, bytes], None]
+TokenListener = Callable[[str, bool], None]
+
+
+class _Watch:
+    """One liveliness subscriber and the local listeners it feeds."""
+
+    def __init__(self) -> None:
+        self.entity: Any = None
+        self.listeners: list[tuple["Transport", TokenListener]] = []
+        self.present: set[str] = set()
+
+
+class _Wire:
+    """One Zenoh session and what the handles on it declared (touched on the loop only)."""
+
+    live = 0  # sessions open in this process
+
+    def __init__(self, session: zenoh.Session, loop: asyncio.AbstractEventLoop) -> None:
+        self.session = session
+        self.loop = loop
+        self.handles = 0
+        self.closed = False
+        self.served: dict[str, tuple["Transport", ReplyHandler]] = {}
+        self.queryables: dict[str, Any] = {}
+        self.subs: dict[str, tuple[Any, list[tuple["Transport", Listener]]]] = {}
+        self.watches: dict[str, _Watch] = {}
+        self.publishers: dict[str, zenoh.Publisher] = {}
+        self.local_asks = 0
+        self.remote_asks = 0
+        _Wire.live += 1
+
+    def post(self, fn: Callable[..., Any], *args: Any) -> None:
+        """Run ``fn(*args)`` on the loop thread (called from Zenoh's threads)."""
+        if self.closed:
+            return
+        try:
+            self.loop.call_soon_threadsafe(fn, *args)
+        except RuntimeError:  # loop closed while Zenoh was still delivering
+            pass
+
+    def fan_out(self, listeners: list[tuple["Transport", Listener]], key: str, raw: bytes) -> None:
+        for handle, callback in list(listeners):
+            if handle._guard is None:
+                payload: bytes | None = raw
+            else:
+                payload, _ = handle._open_in(key, raw)
+            if payload is None:
+                continue
+            try:
+                callback(key, payload)
+            except Exception:  # one listener's bug must not starve the others
+                log.exception("subscriber callback for %s failed", key)
+
+    def on_token(self, watch: _Watch, key: str, alive: bool) -> None:
+        (watch.present.add if alive else watch.present.discard)(key)
+        for _handle, callback in list(watch.listeners):
+            try:
+                callback(key, alive)
+            except Exception:
+                log.exception("liveliness callback for %s failed", key)
+
+    def close_sync(self) -> None:
+        for entity in list(self.publishers.values()):
+            with contextlib.suppress(Exception):
+                entity.undeclare()
+        self.publishers.clear()
+        with contextlib.suppress(Exception):
+            self.session.close()
+        _Wire.live -= 1
+
+
 class Transport:
-    """One Zenoh session bound to a site prefix and an asyncio loop."""
+    """A handle on the process's Zenoh session, bound to a site prefix and an asyncio loop.
+
+    :meth:`open` opens a session; :meth:`share` gives another handle on it (one per host).
+    ``guard`` seals what the handle sends and opens what it receives from the network; a
+    message between two handles of one process never crosses the network and is not sealed."""
 
     def __init__(self, prefix: str, session: zenoh.Session, loop: asyncio.AbstractEventLoop, *,
                  guard: Guard | None = None, on_reject: RejectHandler | None = None) -> None:
+        self._attach(prefix, _Wire(session, loop), guard, on_reject)
+
+    def _attach(self, prefix: str, wire: _Wire, guard: Guard | None, on_reject: RejectHandler | None) -> None:
         self.prefix = prefix
-        self._session = session
-        self._loop = loop
+        self._wire = wire
+        self._session = wire.session
+        self._loop = wire.loop
         self._guard = guard
         self._on_reject = on_reject
-        self._entities: list[Any] = []
-        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._served: list[str] = []
+        self._subs: list[tuple[str, tuple["Transport", Listener]]] = []
+        self._watches: list[tuple[str, tuple["Transport", TokenListener]]] = []
         self._tokens: dict[str, Any] = {}
         self._tasks: set[asyncio.Task] = set()
         self._closed = False
+        wire.handles += 1
 
     @classmethod
     async def open(cls, prefix: str, *, mode: str = "client", connect: Sequence[str] = (),
                    listen: Sequence[str] = (), extra: Mapping[str, str] | None = None,
-                   guard: Guard | None = None, on_reject: RejectHandler | None = None) -> "Transport":
+                   guard: Guard | None = None, on_reject: RejectHandler | None = None,
+                   shm: bool = False, max_sessions: int | None = None) -> "Transport":
         loop = asyncio.get_running_loop()
         session = await asyncio.to_thread(open_session, mode=mode, connect=connect, listen=listen,
-                                          extra=extra)
+                                          extra=extra, shm=shm, max_sessions=max_sessions)
         return cls(prefix, session, loop, guard=guard, on_reject=on_reject)
+
+    def share(self, *, guard: Guard | None = None, on_reject: RejectHandler | None = None,
+              inherit: bool = True) -> "Transport":
+        """Another handle on this handle's session (same prefix); it closes on its own.
+
+        It keeps this handle's guard and reject callback unless given others (or ``inherit``
+        is False)."""
+        if self._wire.closed:
+            raise TransportError("the Zenoh session is closed")
+        t = Transport.__new__(Transport)
+        t._attach(self.prefix, self._wire,
+                  guard if guard is not None or not inherit else self._guard,
+                  on_reject if on_reject is not None or not inherit else self._on_reject)
+        return t
+
+    @staticmethod
+    def sessions_open() -> int:
+        """Zenoh sessions this process has open through transports."""
+        return _Wire.live
+
+    def stats(self) -> dict[str, int]:
+        """Of this session: handles, queries answered in-process and queries sent out."""
+        w = self._wire
+        return {"handles": w.handles, "served": len(w.served), "subscribers": len(w.subs),
+                "watches": len(w.watches), "local_asks": w.local_asks, "remote_asks": w.remote_asks}
 
     def key(self, *parts: str) -> str:
         return "/".join((self.prefix, *parts))
 
     # -- plumbing ---------------------------------------------------------------------------
     def _post(self, fn: Callable[..., Any], *args: Any) -> None:
-        """Run ``fn(*args)`` on the loop thread (called from Zenoh's threads)."""
-        if self._closed:
-            return
-        try:
-            self._loop.call_soon_threadsafe(fn, *args)
-        except RuntimeError:  # loop closed while Zenoh was still delivering
-            pass
+        if not self._closed:
+            self._wire.post(fn, *args)
+
+    def _spawn(self, coro: Awaitable[Any]) -> asyncio.Future:
+        task = asyncio.ensure_future(coro)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+        return task
 
     def _seal(self, key: str, payload: bytes) -> bytes:
         return payload if self._guard is None else self._guard.seal(key, payload)
@@ -188,17 +322,28 @@ class Transport:
         body = text.encode()
         query.reply_err(_REFUSAL_B + (body if self._guard is None else self._guard.seal(key, body)))
 
-    def _spawn(self, coro: Awaitable[Any]) -> None:
-        task = asyncio.ensure_future(coro)
-        self._tasks.add(task)
-        task.add_done_callback(self._tasks.discard)
+    @staticmethod
+    async def _run(handler: ReplyHandler, key: str, payload: bytes, asked: str) -> tuple[bool, bytes]:
+        """``handler``'s reply (True, bytes) or its refusal (False, reason)."""
+        try:
+            return True, await handler(payload, asked)
+        except (AgentRejected, TransportError, ValueError) as exc:
+            return False, str(exc).encode()
+        except RecursionError:
+            return False, b"message nested too deeply"
+        except Exception as exc:  # a bug must not hang the querier
+            log.exception("handler for %s failed", key)
+            return False, f"internal error: {type(exc).__name__}".encode()
 
     # -- queries ------------------------------------------------------------------------------
     def serve(self, key: str, handler: ReplyHandler) -> None:
         """Answer queries on ``key`` with ``await handler(payload, key)``.
 
-        AgentRejected / TransportError raised by the handler become an error reply.
-        """
+        AgentRejected / TransportError / ValueError raised by the handler become a refusal.
+        One handle per process serves a key; queries on it from this process stay in it."""
+        w = self._wire
+        if key in w.served:
+            raise TransportError(f"{key} is already served in this process")
 
         async def answer(query: zenoh.Query) -> None:
             try:
@@ -208,36 +353,37 @@ class Transport:
                 if payload is None:
                     self._refuse(query, asked, "rejected: " + why)
                     return
-                try:
-                    reply = await handler(payload, asked)
-                    query.reply(asked, self._seal(asked, reply))
-                except (AgentRejected, TransportError, ValueError) as exc:
-                    self._refuse(query, asked, str(exc))
-                except RecursionError:
-                    self._refuse(query, asked, "message nested too deeply")
-                except Exception as exc:  # a bug must not hang the querier
-                    log.exception("handler for %s failed", key)
-                    self._refuse(query, asked, f"internal error: {type(exc).__name__}")
+                ok, body = await self._run(handler, key, payload, asked)
+                if ok:
+                    query.reply(asked, self._seal(asked, body))
+                else:
+                    self._refuse(query, asked, body.decode("utf-8", "replace"))
             except zenoh.ZError as exc:
                 log.debug("reply on %s failed: %s", key, exc)
             finally:
-                try:
+                with contextlib.suppress(Exception):
                     query.drop()
-                except Exception:
-                    pass
 
         def on_query(query: zenoh.Query) -> None:
             self._post(lambda: self._spawn(answer(query)))
 
         try:
-            self._entities.append(self._session.declare_queryable(key, on_query))
+            w.queryables[key] = w.session.declare_queryable(key, on_query)
         except zenoh.ZError as exc:
             raise TransportError(f"cannot serve {key}: {exc}") from exc
+        w.served[key] = (self, handler)
+        self._served.append(key)
 
     async def ask(self, key: str, payload: bytes, *, timeout: float) -> Answer:
-        """One query, first reply wins, its outcome typed (see :class:`Outcome`)."""
+        """One query, first reply wins, its outcome typed (see :class:`Outcome`).
+
+        A key served in this process is answered by its handler here, as a query would be."""
         if self._closed:
             return Answer(Outcome.UNKNOWN, reason="transport closed")
+        local = self._wire.served.get(key)
+        if local is not None:
+            return await self._ask_local(local, key, payload, timeout)
+        self._wire.remote_asks += 1
         fut: asyncio.Future = self._loop.create_future()
 
         def settle(value: Answer) -> None:
@@ -266,6 +412,24 @@ class Transport:
             return await asyncio.wait_for(fut, timeout + 1.0)
         except asyncio.TimeoutError:
             return Answer(Outcome.UNKNOWN, reason="no answer")
+
+    async def _ask_local(self, local: tuple["Transport", ReplyHandler], key: str, payload: bytes,
+                         timeout: float) -> Answer:
+        """The receiver's handler, run as its own task as a received query would be."""
+        self._wire.local_asks += 1
+        server, handler = local
+        task = server._spawn(self._run(handler, key, payload, key))
+        try:
+            ok, body = await asyncio.wait_for(asyncio.shield(task), timeout)
+        except asyncio.TimeoutError:  # it may still act: as unknown as a remote timeout
+            return Answer(Outcome.UNKNOWN, reason="Timeout")
+        except asyncio.CancelledError:
+            if task.cancelled():  # the receiver stopped mid-query
+                return Answer(Outcome.UNKNOWN, reason="the receiver stopped")
+            raise
+        if ok:
+            return Answer(Outcome.ACKED, body)
+        return Answer(Outcome.REFUSED, reason=body.decode("utf-8", "replace"))
 
     def _acked(self, key: str, raw: bytes) -> Answer:
         payload, why = self._open_in(key, raw)
@@ -306,7 +470,7 @@ class Transport:
             self._post(lambda: None if fut.done() else fut.set_result(None))
 
         try:
-            self._session.liveliness().get(key_expr, zenoh.handlers.Callback(on_reply, on_done),
+            self._session.liveliness().get(key_expr, zenoh.handlers.Callback(on_reply, on_done, indirect=False),
                                            timeout=timeout)
         except zenoh.ZError as exc:
             raise TransportError(f"liveliness query {key_expr} failed: {exc}") from exc
@@ -318,7 +482,7 @@ class Transport:
         return keys
 
     async def gather(self, key_expr: str, payload: bytes = b"", *, timeout: float = 2.0) -> list[tuple[str, bytes]]:
-        """A query to every matching queryable; all OK replies as (key, payload)."""
+        """A query to every matching queryable (this process's too); all OK replies as (key, payload)."""
         fut: asyncio.Future = self._loop.create_future()
         replies: list[tuple[str, bytes]] = []
 
@@ -334,7 +498,7 @@ class Transport:
             self._post(lambda: None if fut.done() else fut.set_result(None))
 
         try:
-            self._session.get(key_expr, zenoh.handlers.Callback(on_reply, on_done),
+            self._session.get(key_expr, zenoh.handlers.Callback(on_reply, on_done, indirect=False),
                               payload=self._seal(key_expr, payload), timeout=timeout,
                               target=zenoh.QueryTarget.ALL)
         except zenoh.ZError as exc:
@@ -353,35 +517,34 @@ class Transport:
 
     # -- pub/sub --------------------------------------------------------------------------------
     def publish(self, key: str, payload: bytes) -> None:
-        pub = self._publishers.get(key)
+        w = self._wire
+        pub = w.publishers.get(key)
         try:
             if pub is None:
-                pub = self._session.declare_publisher(
-                    key, congestion_control=zenoh.CongestionControl.BLOCK)
-                self._publishers[key] = pub
+                pub = w.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+                w.publishers[key] = pub
             pub.put(self._seal(key, payload))
         except zenoh.ZError as exc:
             raise TransportError(f"cannot publish on {key}: {exc}") from exc
 
-    def subscribe(self, key_expr: str, callback: Callable[[str, bytes], None]) -> None:
-        """``callback(key, payload)`` runs on the loop thread for every sample."""
+    def subscribe(self, key_expr: str, callback: Listener) -> None:
+        """``callback(key, payload)`` runs on the loop thread for every sample (one Zenoh
+        subscriber per key expression in the process, whatever the number of callbacks)."""
+        w = self._wire
+        entry = w.subs.get(key_expr)
+        if entry is None:
+            listeners: list[tuple[Transport, Listener]] = []
 
-        def on_sample(sample: zenoh.Sample) -> None:
-            self._post(callback, str(sample.key_expr), sample.payload.to_bytes())
+            def on_sample(sample: zenoh.Sample) -> None:
+                w.post(w.fan_out, listeners, str(sample.key_expr), sample.payload.to_bytes())
 
-        def on_guarded(key: str, raw: bytes) -> None:
-            payload, _ = self._open_in(key, raw)
-            if payload is not None:
-                callback(key, payload)
-
-        def on_sealed(sample: zenoh.Sample) -> None:
-            self._post(on_guarded, str(sample.key_expr), sample.payload.to_bytes())
-
-        try:
-            self._entities.append(self._session.declare_subscriber(
-                key_expr, on_sample if self._guard is None else on_sealed))
-        except zenoh.ZError as exc:
-            raise TransportError(f"cannot subscribe to {key_expr}: {exc}") from exc
+            try:
+                entry = w.subs[key_expr] = (w.session.declare_subscriber(key_expr, on_sample), listeners)
+            except zenoh.ZError as exc:
+                raise TransportError(f"cannot subscribe to {key_expr}: {exc}") from exc
+        item = (self, callback)
+        entry[1].append(item)
+        self._subs.append((key_expr, item))
 
     # -- liveliness -------------------------------------------------------------------------------
     def declare_token(self, key: str) -> None:
@@ -389,47 +552,82 @@ class Transport:
             token = self._session.liveliness().declare_token(key)
         except zenoh.ZError as exc:
             raise TransportError(f"cannot declare liveliness {key}: {exc}") from exc
-        self._entities.append(token)
+        old = self._tokens.pop(key, None)
+        if old is not None:
+            with contextlib.suppress(zenoh.ZError):
+                old.undeclare()
         self._tokens[key] = token
 
     def undeclare_token(self, key: str) -> None:
         token = self._tokens.pop(key, None)
         if token is not None:
-            try:
+            with contextlib.suppress(zenoh.ZError):
                 token.undeclare()
-            except zenoh.ZError:
-                pass
-            self._entities.remove(token)
 
-    def watch_tokens(self, key_expr: str, callback: Callable[[str, bool], None]) -> None:
+    def watch_tokens(self, key_expr: str, callback: TokenListener) -> None:
         """``callback(key, alive)`` for every token appearing or vanishing (and those present)."""
+        w = self._wire
+        watch = w.watches.get(key_expr)
+        if watch is None:
+            watch = _Watch()
+            new = watch
 
-        def on_sample(sample: zenoh.Sample) -> None:
-            self._post(callback, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+            def on_sample(sample: zenoh.Sample) -> None:
+                w.post(w.on_token, new, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
 
-        try:
-            self._entities.append(
-                self._session.liveliness().declare_subscriber(key_expr, on_sample, history=True))
-        except zenoh.ZError as exc:
-            raise TransportError(f"cannot watch liveliness {key_expr}: {exc}") from exc
+            try:
+                watch.entity = w.session.liveliness().declare_subscriber(key_expr, on_sample, history=True)
+            except zenoh.ZError as exc:
+                raise TransportError(f"cannot watch liveliness {key_expr}: {exc}") from exc
+            w.watches[key_expr] = watch
+        else:  # the tokens already known, as a new subscriber's history would bring them
+            for key in sorted(watch.present):
+                self._loop.call_soon(self._replay, callback, key)
+        item = (self, callback)
+        watch.listeners.append(item)
+        self._watches.append((key_expr, item))
+
+    def _replay(self, callback: TokenListener, key: str) -> None:
+        if not self._closed:
+            callback(key, True)
 
     # -- shutdown ------------------------------------------------------------------------------------
     async def close(self) -> None:
-        """Undeclare everything and close the session (idempotent; never raises)."""
+        """Undeclare what this handle declared; the session closes with its last handle
+        (idempotent; never raises)."""
         if self._closed:
             return
         self._closed = True
         for task in list(self._tasks):
             task.cancel()
-        await asyncio.to_thread(self._close_sync)
+        w = self._wire
+        doomed: list[Any] = list(self._tokens.values())
+        self._tokens.clear()
+        for key in self._served:
+            if w.served.get(key, (None,))[0] is self:
+                del w.served[key]
+                doomed.append(w.queryables.pop(key))
+        for key_expr, item in self._subs:
+            sub = w.subs.get(key_expr)
+            if sub is not None and item in sub[1]:
+                sub[1].remove(item)
+                if not sub[1]:
+                    doomed.append(w.subs.pop(key_expr)[0])
+        for key_expr, titem in self._watches:
+            watch = w.watches.get(key_expr)
+            if watch is not None and titem in watch.listeners:
+                watch.listeners.remove(titem)
+                if not watch.listeners:
+                    doomed.append(w.watches.pop(key_expr).entity)
+        w.handles -= 1
+        last = w.handles <= 0
+        if last:
+            w.closed = True
+        await asyncio.to_thread(self._close_sync, doomed, last)
 
-    def _close_sync(self) -> None:
-        for entity in reversed(self._entities + list(self._publishers.values())):
-            try:
+    def _close_sync(self, doomed: list[Any], last: bool) -> None:
+        for entity in reversed(doomed):
+            with contextlib.suppress(Exception):
                 entity.undeclare()
-            except Exception:
-                pass
-        try:
-            self._session.close()
-        except Exception:
-            pass
+        if last:
+            self._wire.close_sync()

@@ -168,3 +168,89 @@ async def test_query_callbacks_start_no_thread(net: Net) -> None:
         threading.Thread.start = original  # type: ignore[method-assign]
     assert started == 0
     assert threading.active_count() <= before
+
+
+async def test_handles_share_one_session_and_a_local_query_stays_in_the_process(net: Net) -> None:
+    base = await net.open()
+    sessions = Transport.sessions_open()
+    a, b = base.share(), base.share()
+    remote = await net.open()
+    assert Transport.sessions_open() == sessions + 1  # `remote` only: handles open none
+    ran: list[bytes] = []
+
+    async def inbox(payload: bytes, _key: str) -> bytes:
+        ran.append(payload)
+        if payload == b"no":
+            raise AgentRejected("full")
+        return b"ack"
+
+    b.serve(b.key("node", "B", "inbox"), inbox)
+    sent = a.stats()["remote_asks"]
+    answer = await a.ask(a.key("node", "B", "inbox"), b"agent", timeout=1.0)
+    assert answer.ok and answer.payload == b"ack" and ran == [b"agent"]
+    refused = await a.ask(a.key("node", "B", "inbox"), b"no", timeout=1.0)
+    assert refused.outcome is Outcome.REFUSED and refused.reason == "full"
+    stats = a.stats()
+    assert stats["local_asks"] == 2 and stats["remote_asks"] == sent  # nothing went out
+    await _served(remote, remote.key("node", "B", "inbox"))  # still reachable from outside
+    with pytest.raises(Exception, match="already served"):
+        a.serve(a.key("node", "B", "inbox"), inbox)
+
+    # One subscriber per key expression, however many handles listen.
+    got_a: list[bytes] = []
+    got_b: list[bytes] = []
+    a.subscribe(a.key("state", "*"), lambda _k, p: got_a.append(p))
+    b.subscribe(b.key("state", "*"), lambda _k, p: got_b.append(p))
+    assert base.stats()["subscribers"] == 1
+    await asyncio.sleep(0.3)
+    remote.publish(remote.key("state", "R1"), b"free")
+    end = time.monotonic() + 5
+    while not (got_a and got_b) and time.monotonic() < end:
+        await asyncio.sleep(0.02)
+    assert got_a == [b"free"] and got_b == [b"free"]
+
+    # A handle that closes takes only its own: B's inbox and token go, A still hears.
+    seen: list[tuple[str, bool]] = []
+    b.declare_token(b.key("alive", "node", "B"))
+    a.watch_tokens(a.key("alive", "node", "*"), lambda k, alive: seen.append((k, alive)))
+    late: list[tuple[str, bool]] = []
+    end = time.monotonic() + 5
+    while not seen and time.monotonic() < end:
+        await asyncio.sleep(0.02)
+    base.watch_tokens(base.key("alive", "node", "*"), lambda k, alive: late.append((k, alive)))
+    await asyncio.sleep(0.05)
+    assert late == [(b.key("alive", "node", "B"), True)]  # a later watcher learns what is there
+    await b.close()
+    end = time.monotonic() + 5
+    while (b.key("alive", "node", "B"), False) not in seen and time.monotonic() < end:
+        await asyncio.sleep(0.02)
+    assert (b.key("alive", "node", "B"), False) in seen
+    gone = await a.ask(a.key("node", "B", "inbox"), b"agent", timeout=1.0)
+    assert gone.outcome is Outcome.NO_RECEIVER
+    remote.publish(remote.key("state", "R1"), b"busy")
+    end = time.monotonic() + 5
+    while len(got_a) < 2 and time.monotonic() < end:
+        await asyncio.sleep(0.02)
+    assert got_a == [b"free", b"busy"] and got_b == [b"free"]
+    await a.close()
+    await base.close()
+    assert Transport.sessions_open() == sessions  # the last handle closed the session
+
+
+async def test_a_local_receiver_that_answers_late_is_an_unknown_outcome(net: Net) -> None:
+    base = await net.open()
+    a, b = base.share(), base.share()
+    took: list[bytes] = []
+
+    async def slow(payload: bytes, _key: str) -> bytes:
+        await asyncio.sleep(0.3)
+        took.append(payload)  # it acts after the asker stopped waiting
+        return b"ack"
+
+    b.serve(b.key("slow"), slow)
+    answer = await a.ask(a.key("slow"), b"x", timeout=0.1)
+    assert answer.outcome is Outcome.UNKNOWN
+    await asyncio.sleep(0.4)
+    assert took == [b"x"]
+    await a.close()
+    await b.close()
