@@ -90,7 +90,7 @@ def build_world(site: Site):
 
 async def start_hosts(site: Site, node_ids: Sequence[str], connect: Sequence[str], *,
                       time_scale: float, world=None, transport: Transport | None = None,
-                      at_once: int = START_AT_ONCE) -> list[tuple[Host, Transport]]:
+                      at_once: int = START_AT_ONCE, security: Any = None) -> list[tuple[Host, Transport]]:
     """Start these nodes' hosts (robots connect their drivers), each on its own handle of one
     session: ``transport``'s, or one opened on ``connect`` for them (it closes with the last)."""
     base = transport or await Transport.open(site.prefix, connect=connect)
@@ -102,7 +102,7 @@ async def start_hosts(site: Site, node_ids: Sequence[str], connect: Sequence[str
         driver = None
         if node.kind is NodeKind.ROBOT and node.robot is not None:
             driver = make_driver(node.robot.driver, nid, node.robot.options, world=world)
-        handle = base.share()
+        handle = base.share() if security is None else security.share(base, nid)  # a guard per node
         host = Host(site, node, handle, driver=driver, time_scale=time_scale)
         started.append((host, handle))
         async with gate:
@@ -184,8 +184,9 @@ class SiteRun:
 
     def __init__(self, site: Site, *, events_path: Path | None, time_scale: float = 1.0,
                  processes: int = 1, snapshot: tuple[Path, float] | None = None,
-                 port: int | None = None) -> None:
+                 port: int | None = None, security: Any = None) -> None:
         self.site = site
+        self.security = security  # a teop_hw.security.SiteSecurity: every handle guarded
         self.port = port
         self.world = build_world(site)
         self.snapshot = snapshot
@@ -214,9 +215,9 @@ class SiteRun:
     async def __aexit__(self, *exc: Any) -> None:
         await self.close()
 
-    async def _open(self) -> Transport:
+    async def _open(self, name: str = "") -> Transport:
         assert self._base is not None
-        t = self._base.share()
+        t = self._base.share() if self.security is None else self.security.share(self._base, name)
         self._transports.append(t)
         return t
 
@@ -226,11 +227,11 @@ class SiteRun:
             open_session, mode="router", listen=[self.endpoint],
             max_sessions=sessions_for(len(self.site.nodes)))
         self._base = Transport(self.site.prefix, router, asyncio.get_running_loop())
-        log_t = await self._open()
+        log_t = await self._open("log")
         self.log = EventLog(log_t, self.events_path)
         self.log.start()
         log_t.watch_tokens(log_t.key("alive", "node", "*"), self._on_node_token)
-        self.distributor = JobDistributor(self.site, await self._open())
+        self.distributor = JobDistributor(self.site, await self._open("jdist"))
         await self.distributor.start()
         if self.world is not None:
             sink = EventSink(log_t, "world")
@@ -241,7 +242,7 @@ class SiteRun:
         if self.processes <= 1:
             now = [n for n in self.site.nodes if n not in self.site.deferred]
             self._hosts = await start_hosts(self.site, now, [self.endpoint], time_scale=self.time_scale,
-                                            world=self.world, transport=self._base)
+                                            world=self.world, transport=self._base, security=self.security)
         else:
             if any(n.robot is not None and needs_world(n.robot.driver, n.robot.options) for n in self.site.robot_nodes):
                 raise RunError("simulated robots share one physics world: run them with --processes 1")
@@ -280,7 +281,7 @@ class SiteRun:
         if any(h.node_id == node_id for h, _ in self._hosts):
             raise RunError(f"host {node_id!r} is already running")
         started = await start_hosts(self.site, [node_id], [self.endpoint], time_scale=self.time_scale,
-                                    world=self.world, transport=self._base)
+                                    world=self.world, transport=self._base, security=self.security)
         self._hosts += started
         return started[0][0]
 
