@@ -27,7 +27,8 @@ may only *send to it* (query) when their role allows::
     jdist/submit|edit|control                          distributor   operators (console, CLI)
     jdist/status|control-state                         distributor   anyone with a credential
     control/**          distributor        nobody (publications)
-    events/inbox        log                hosts, the distributor, the log (world records)
+    events/inbox        log                hosts, the distributor, the log (world records),
+                                           operators (their own message_rejected records)
     log/**              log                nobody (publications)
     node/N/inbox        host of N          the distributor, hosts of N's neighbours
     node/N/custody|control                 host of N     the distributor
@@ -562,7 +563,7 @@ class SiteGuard:
         if head == "control":
             return _Rule(("role", "distributor"), frozenset())
         if head == "events" and p[1:] == ["inbox"]:
-            return _Rule(("role", "log"), frozenset({"host", "distributor", "log"}), check="events")
+            return _Rule(("role", "log"), frozenset({"host", "distributor", "log", "operator"}), check="events")
         if head == "log":
             return _Rule(("role", "log"), frozenset())
         if head == "telemetry":
@@ -670,6 +671,9 @@ class SiteGuard:
             if not isinstance(rec, dict) or not _is_event(rec):
                 raise MessageRejected("a record that is not an event (needs a numeric ts and a string kind)")
             if not distributor and rec["kind"] in DISTRIBUTOR_KINDS:
+                raise MessageRejected(f"{cred.label()} may not write {rec['kind'][:40]} records")
+            if "operator" in cred.roles and not distributor and not (
+                    rec["kind"] == "message_rejected" or rec["kind"].startswith("operator")):
                 raise MessageRejected(f"{cred.label()} may not write {rec['kind'][:40]} records")
             if not distributor and "host" in cred.roles:
                 for fld in ("robot", "node"):
