@@ -28,12 +28,12 @@ import logging
 import time
 from typing import TYPE_CHECKING, Any
 
-from .agent import ROAMING, MobileAgent
+from .agent import MobileAgent
 from .errors import AgentRejected
-from .model import FREE
 
 if TYPE_CHECKING:
-    from .distributor import JobDistributor, _JobState
+    from .distributor import JobDistributor
+    from .jobbook import JobState
 
 log = logging.getLogger(__name__)
 
@@ -60,7 +60,7 @@ class Recovery:
         t.serve(t.key("jdist", "doubt"), self._on_doubt)
         self.jd.nodes.listen(self._on_node)
         self._spawn(self._watchdog())
-        if any(js.out for js in self.jd._jobs.values() if not js.finished):
+        if any(js.out for js in self.jd.book.jobs.values() if not js.finished):
             # Restarted with saved state: agents are somewhere; look once hosts had time to renew.
             self.schedule_audit(self.spec.lease_s + self.spec.safety_delay_s)
 
@@ -126,7 +126,7 @@ class Recovery:
             return json.dumps({"ok": False, "stale": True}).encode()
         self.seen[robot] = time.monotonic()
         self.resident[robot] = (aid, inc, epoch)
-        js.robot_of[agent.seq] = robot
+        self.jd.book.claimed(js, agent, robot)
         self.jd.persist()
         return json.dumps({"ok": True}).encode()
 
@@ -146,15 +146,9 @@ class Recovery:
         self.schedule_audit(self.spec.safety_delay_s)
         return b"ack"
 
-    def _current(self, aid: str, inc: str, epoch: int) -> "tuple[_JobState, MobileAgent] | None":
+    def _current(self, aid: str, inc: str, epoch: int) -> "tuple[JobState, MobileAgent] | None":
         """The job and agent if (aid, inc, epoch) is the copy now out, else None."""
-        if inc != self.jd.inc:
-            return None
-        js = self.jd._jobs.get(aid.split(":", 1)[0])
-        if js is None or aid not in js.out:
-            return None
-        agent = js.agents[aid]
-        return (js, agent) if agent.epoch == epoch else None
+        return self.jd.book.current(aid, inc, epoch)
 
     # -- deciding: robots lost, agents lost -------------------------------------------------------
     def _on_node(self, node: str, alive: bool) -> None:
@@ -166,14 +160,7 @@ class Recovery:
 
     def stakes(self) -> set[str]:
         """Robots that hold something: an agent running, or a sequence booked."""
-        out = set(self.resident)
-        for js in self.jd._jobs.values():
-            if js.finished:
-                continue
-            for s, robot in js.robot_of.items():
-                if not js.seqs[s].finished:
-                    out.add(robot)
-        return out
+        return set(self.resident) | self.jd.book.stakes()
 
     async def _watchdog(self) -> None:
         limit = self.spec.lease_s + self.spec.safety_delay_s
@@ -189,82 +176,15 @@ class Recovery:
                 self._spawn(self._audit_logged())
 
     def robot_lost(self, robot: str, reason: str) -> None:
-        """The robot has stood still for at least the safety delay: take its work back."""
+        """The robot has stood still for at least the safety delay: take its work back (the
+        job book re-issues or writes off what it held)."""
         jd = self.jd
         self.lost.add(robot)
         res = self.resident.pop(robot, None)
         jd.events.emit("robot_lost", robot=robot, reason=reason,
                        agent=res[0] if res else None)
-        for js in list(jd._jobs.values()):
-            if js.finished:
-                continue
-            for s in [s for s, r in js.robot_of.items() if r == robot and not js.seqs[s].finished]:
-                del js.robot_of[s]
-                self._rebook(js, s, robot, res)
+        jd.book.robot_lost(robot, res)
         jd.persist()
-        jd._try_release()
-
-    def _rebook(self, js: "_JobState", s: int, robot: str, res: tuple[str, str, int] | None) -> None:
-        """Sequence ``s`` of ``js`` lost its robot: the work left books another robot from S1*.
-
-        If a task was running there, its agent is re-run from S1* (an idempotent task) or
-        the job fails; the later agents keep the states they serve, which the new robot
-        reaches. If the robot was waiting between tasks, the agent of its next task books
-        the new robot."""
-        jd = self.jd
-        mine = [js.agents[a] for a in sorted(js.out | js.pending) if js.agents[a].seq == s]
-        running = next((a for a in mine if res is not None and res[0] == a.id and a.id in js.out), None)
-        if running is not None:
-            task = running.tasks[0].task
-            if not all(jd.tasks[t.task].idempotent if t.task in jd.tasks else False for t in running.tasks):
-                reason = (f"robot {robot} was lost during task {task} of this job, "
-                          "which is not idempotent (declare idempotent = true to re-run it)")
-                self.write_off(js, running, reason)
-                jd._fail(js, reason)
-                return
-            self.reissue(js, running, f"robot {robot} lost during {task}", serves_free=True, rerun=True)
-            return
-        pos = js.seqs[s].pos
-        waiting = [a for a in mine if a.serves.job == js.job.id and a.serves.seq == s]
-        if not waiting:
-            return
-        nxt = min(waiting, key=lambda a: pos.get(str(a.serves.task), 1e9))
-        if nxt.id in js.pending:
-            nxt.serves = FREE  # it will book a new robot when released
-        else:
-            self.reissue(js, nxt, f"robot {robot} booked for this sequence was lost", serves_free=True)
-
-    def write_off(self, js: "_JobState", agent: MobileAgent, reason: str) -> None:
-        """The copy is gone with its robot and will not be re-issued: fence it and give its
-        resources back (it can never come home to relinquish them)."""
-        jd = self.jd
-        jd.events.emit("agent_fenced", agent=agent.id, job=agent.job, epoch=agent.epoch,
-                       resources=agent.resources, reason=reason, reissued=False)
-        jd.fence(agent.id, agent.epoch + 1)
-        jd.ledger.release(agent.id)
-        js.out.discard(agent.id)
-        js.returned.add(agent.id)
-
-    def reissue(self, js: "_JobState", agent: MobileAgent, reason: str, *,
-                serves_free: bool = False, rerun: bool = False) -> None:
-        """Fence the copy out there (epoch + 1 from now on) and send a fresh one."""
-        jd = self.jd
-        old = agent.epoch
-        jd.events.emit("agent_fenced", agent=agent.id, job=agent.job, epoch=old,
-                       resources=agent.resources, reason=reason)
-        jd.fence(agent.id, old + 1)
-        agent.epoch = old + 1
-        agent.mode, agent.hop_seq, agent.hops, agent.visits, agent.misses = ROAMING, 0, 0, {}, 0
-        agent.outcome = None
-        if serves_free:
-            agent.serves = FREE
-        agent.rerun = rerun
-        agent.plan = jd.plan_for(js, agent)
-        agent.plan_version = jd.db.version
-        jd.events.emit("agent_released", agent=agent.id, job=agent.job, tasks=agent.task_ids,
-                       resources=agent.resources, serves=agent.serves.label(), sets=agent.sets.label(),
-                       epoch=agent.epoch, reissued=True, **({"rerun": True} if rerun else {}))
-        jd.dispatch(agent)
 
     def schedule_audit(self, delay_s: float) -> None:
         due = time.monotonic() + delay_s
@@ -289,16 +209,14 @@ class Recovery:
                 continue
         return held
 
-    def _unaccounted(self, held: set[tuple[str, str, int]]) -> list[tuple["_JobState", MobileAgent]]:
+    def _unaccounted(self, held: set[tuple[str, str, int]]) -> list[tuple["JobState", MobileAgent]]:
         running = set(self.resident.values())
         out = []
-        for js in self.jd._jobs.values():
-            for aid in sorted(js.out):  # a failed job's agents still hold resources till home
-                agent = js.agents[aid]
-                key = (aid, agent.inc, agent.epoch)
-                if key in held or key in running or aid in self.jd._sending or aid in js.returned:
-                    continue
-                out.append((js, agent))
+        for js, agent in self.jd.book.out_agents():  # a failed job's agents still hold resources till home
+            key = (agent.id, agent.inc, agent.epoch)
+            if key in held or key in running or agent.id in self.jd._sending or agent.id in js.returned:
+                continue
+            out.append((js, agent))
         return out
 
     async def _audit_logged(self) -> None:
@@ -323,10 +241,10 @@ class Recovery:
                 why = ("lost in transit or with a host that stopped "
                        f"(nodes down: {', '.join(sorted(set(self._down_at) - self.jd.nodes.names())) or 'none'})")
                 if js.finished:  # its job has failed: nothing to re-run, only resources to free
-                    self.write_off(js, agent, why)
-                    self.jd._try_release()
+                    self.jd.book.write_off(js, agent, why)
+                    self.jd.book.try_release()
                 else:
-                    self.reissue(js, agent, why)
+                    self.jd.book.reissue(js, agent, why)
             if lost:
                 self.jd.persist()
             before = set(missing) - {(js.job.id, a.id, a.epoch - 1) for js, a in lost}

@@ -5,7 +5,9 @@ epochs, who is booked for which sequence), the standing orders and the edit vers
 One row per job plus one row of site-wide state; every decision of the distributor is one
 transaction (WAL mode, ``synchronous=NORMAL``: a committed decision survives ``kill -9`` of
 the process). A decision is saved before the message that announces it leaves, so a
-restart never forgets an agent it had sent. Only rows that changed are written.
+restart never forgets an agent it had sent. Only rows that changed are written, and only
+the jobs the decision touched are looked at (the job book marks them), so a save costs the
+same with 50 or 5,000 jobs queued. An ended job's row shrinks to its id and outcome.
 """
 
 from __future__ import annotations
@@ -22,7 +24,8 @@ from .model import Job, Step, Task
 from .sequence import StateTransitionDB
 
 if TYPE_CHECKING:
-    from .distributor import JobDistributor, _JobState
+    from .distributor import JobDistributor
+    from .jobbook import JobState
 
 SCHEMA = 1
 
@@ -63,12 +66,18 @@ class StateStore:
 
     # -- writing ------------------------------------------------------------------------------
     def save(self, jd: "JobDistributor") -> None:
+        book = jd.book
         rows = {"meta": json.dumps(self._meta(jd), separators=(",", ":"))}
-        for jid, js in jd._jobs.items():
-            key = f"job:{jid}"
-            if js.finished and key in self._written:
-                continue  # a finished job's row does not change any more
-            rows[key] = json.dumps(self._job(js), separators=(",", ":"))
+        # The jobs this decision touched, and those in progress (their agents move on their own).
+        touched = set(book.dirty) | {j for j, _ in book.active}
+        for jid in touched:
+            js = book.jobs.get(jid)
+            if js is not None:
+                rows[f"job:{jid}"] = json.dumps(self._job(js), separators=(",", ":"))
+            elif jid in book.ended:
+                rows[f"job:{jid}"] = json.dumps({"id": jid, "ended": True, "failed": book.ended[jid]},
+                                                separators=(",", ":"))
+        book.dirty.clear()
         changed = [(k, v) for k, v in rows.items() if self._written.get(k) != v]
         if not changed:
             return
@@ -86,20 +95,21 @@ class StateStore:
         return {
             "schema": SCHEMA, "site": jd.site.prefix, "inc": jd.inc, "saved": time.time(),
             "db": jd.db.to_json(), "tasks": [_task_json(t) for t in jd.tasks.values()],
-            "ledger": jd.ledger.snapshot(), "active": sorted([j, s] for j, s in jd._active_seqs),
+            "ledger": jd.ledger.snapshot(), "active": sorted([j, s] for j, s in jd.book.active),
+            "next_order": jd.book.next_order, "paused": jd.paused,
             "cancelled": sorted(jd._cancelled), "recalled": sorted(jd._recalled),
             "fenced": [[a, i, e] for (a, i), e in jd._fenced.items()],
             "control_version": jd._control_version, "sends": jd._sends,
         }
 
     @staticmethod
-    def _job(js: "_JobState") -> dict[str, Any]:
+    def _job(js: "JobState") -> dict[str, Any]:
         return {
             "id": js.job.id, "sequences": [list(s) for s in js.job.sequences], "order": js.order,
             "seqs": [{"tasks": sp.tasks, "pos": sp.pos, "done": sorted(sp.done), "ran": sp.ran,
                       "agent_of": sp.agent_of, "finished": sp.finished} for sp in js.seqs],
             "agents": {aid: json.loads(a.to_bytes()) for aid, a in js.agents.items()
-                       if not js.finished},
+                       if not js.finished or aid in js.out},  # a failed job's agents out come home
             "pending": sorted(js.pending), "out": sorted(js.out), "returned": sorted(js.returned),
             "recalled": sorted(js.recalled), "robot_of": {str(k): v for k, v in js.robot_of.items()},
             "failed": js.failed, "finished": js.finished,
@@ -108,7 +118,8 @@ class StateStore:
     # -- reading ------------------------------------------------------------------------------
     def load(self, jd: "JobDistributor") -> bool:
         """Restore ``jd`` from the file; False if the file holds no state yet."""
-        from .distributor import ResourceLedger, _JobState, _SeqPlan
+        from .jobbook import JobState, SeqPlan
+        from .ledger import ReleaseQueues, ResourceLedger
 
         try:
             rows = dict(self._db.execute("SELECT key, value FROM state").fetchall())
@@ -116,6 +127,7 @@ class StateStore:
             raise RunError(f"--state {self.path}: cannot read the state file: {exc}") from exc
         if "meta" not in rows:
             return False
+        book = jd.book
         try:
             meta = json.loads(rows["meta"])
             if meta.get("schema") != SCHEMA:
@@ -123,36 +135,44 @@ class StateStore:
             if meta["site"] != jd.site.prefix:
                 raise ValueError(f"it belongs to site {meta['site']!r}, not {jd.site.prefix!r}")
             jd.inc = str(meta["inc"])
-            jd.db = StateTransitionDB.from_json(meta["db"])
-            jd.tasks = {t["id"]: _task_from(t) for t in meta["tasks"]}
-            jd.ledger = ResourceLedger()
+            book.db = StateTransitionDB.from_json(meta["db"])
+            book.tasks = {t["id"]: _task_from(t) for t in meta["tasks"]}
+            book.ledger = ResourceLedger()
+            book.queues = ReleaseQueues(book.ledger)
             for r, holder in meta["ledger"].items():
-                jd.ledger.acquire(holder, [r])
-            jd._active_seqs = {(str(j), int(s)) for j, s in meta["active"]}
+                book.ledger.acquire(holder, [r])
+            book.active = {(str(j), int(s)) for j, s in meta["active"]}
+            book.paused = bool(meta.get("paused", False))
             jd._cancelled = set(meta["cancelled"])
             jd._recalled = set(meta["recalled"])
             jd._fenced = {(str(a), str(i)): int(e) for a, i, e in meta["fenced"]}
             jd._control_version = int(meta["control_version"]) + 1
             jd._sends = int(meta.get("sends", 0))
-            jobs = sorted((json.loads(v) for k, v in rows.items() if k.startswith("job:")),
-                          key=lambda d: d["order"])
-            jd._jobs = {}
-            jd._waiting = []
-            for d in jobs:
+            jobs = [json.loads(v) for k, v in rows.items() if k.startswith("job:")]
+            book.jobs, book.ended = {}, {}
+            for d in [d for d in jobs if d.get("ended")]:
+                book.ended[str(d["id"])] = d["failed"]
+            for d in sorted((d for d in jobs if not d.get("ended")), key=lambda d: d["order"]):
+                if d["finished"] and not d["out"]:  # ended, written before compaction
+                    book.ended[str(d["id"])] = d["failed"]
+                    continue
                 job = Job(d["id"], tuple(tuple(s) for s in d["sequences"]))
-                seqs = [_SeqPlan(list(sp["tasks"]), {k: float(v) for k, v in sp["pos"].items()},
-                                 set(sp["done"]), list(sp["ran"]), dict(sp["agent_of"]), bool(sp["finished"]))
+                seqs = [SeqPlan(list(sp["tasks"]), {k: float(v) for k, v in sp["pos"].items()},
+                                set(sp["done"]), list(sp["ran"]), dict(sp["agent_of"]), bool(sp["finished"]))
                         for sp in d["seqs"]]
                 agents = {aid: MobileAgent.from_bytes(json.dumps(a).encode(), site=jd.site.prefix)
                           for aid, a in d["agents"].items()}
-                js = _JobState(job, int(d["order"]), seqs, agents, set(d["pending"]), set(d["out"]),
-                               set(d["returned"]), set(d["recalled"]),
-                               {int(k): v for k, v in d["robot_of"].items()}, d["failed"], bool(d["finished"]))
-                jd._jobs[job.id] = js
-                jd._waiting += [agents[a] for a in d["pending"]]
+                js = JobState(job, int(d["order"]), seqs, agents, set(d["pending"]), set(d["out"]),
+                              set(d["returned"]), set(d["recalled"]),
+                              {int(k): v for k, v in d["robot_of"].items()}, d["failed"], bool(d["finished"]))
+                book.jobs[job.id] = js
+                book.restore_waiting(js)
+                book.next_order = max(book.next_order, js.order + 1)
+            book.next_order = max(book.next_order, int(meta.get("next_order", 0)))
         except (ValueError, KeyError, TypeError, RuntimeError) as exc:
             raise RunError(f"--state {self.path}: cannot restore from it: {exc}") from exc
         self._written = dict(rows)
+        jd.restored = True
         return True
 
 
