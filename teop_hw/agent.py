@@ -18,18 +18,19 @@ to reach the robot and find the state there, so mutual exclusion never rests on 
 from __future__ import annotations
 
 import asyncio
-import json
 from dataclasses import dataclass, field
-from typing import AbstractSet, Any, Callable, Protocol, Sequence
+from typing import AbstractSet, Any, Callable, Protocol, Sequence, cast
 
+import msgspec
+
+from . import protocol, walk
 from .errors import AgentRejected
 from .model import FREE, MigrationSpec, RobotState, Step
-from .programs import parse_program
 
 ROAMING, RETURNING = "roaming", "returning"
 
 
-@dataclass
+@dataclass(frozen=True)
 class AgentTask:
     """One task an agent carries: its id, resources, program and nominal duration."""
 
@@ -42,10 +43,31 @@ class AgentTask:
         return {"task": self.task, "resources": list(self.resources),
                 "program": [s.to_json() for s in self.program], "duration_s": self.duration_s}
 
+    def wire(self) -> protocol.TaskWire:
+        """The task as it travels (built once: a task's fields never change)."""
+        cached = self.__dict__.get("_wire")
+        if cached is None:
+            cached = protocol.TaskWire(self.task, list(self.resources),
+                                       msgspec.Raw(protocol.program_raw(self.program)), self.duration_s)
+            object.__setattr__(self, "_wire", cached)
+        return cached
+
+    @classmethod
+    def from_wire(cls, w: protocol.TaskWire) -> "AgentTask":
+        task = cls(w.task, tuple(w.resources), protocol.program_of(w.program, task=w.task), w.duration_s)
+        object.__setattr__(task, "_wire", w)  # forwarded as received: its program is not re-encoded
+        return task
+
+
+VISIT_MEMORY = 64
+"""Nodes an agent remembers (the most recently visited): the conscientious walk's memory,
+bounded so an agent's payload does not grow with the site. A node forgotten counts as never
+visited, which is what it is to a walk that has not seen it for this long."""
+
 
 @dataclass
 class MobileAgent:
-    """The payload that travels between hosts (JSON on the wire)."""
+    """The payload that travels between hosts (:class:`teop_hw.protocol.AgentWire` on the wire)."""
 
     id: str
     site: str
@@ -59,6 +81,7 @@ class MobileAgent:
     hop_seq: int = 0
     hops: int = 0
     visits: dict[str, int] = field(default_factory=dict)
+    """Node -> hop count at the last visit, least recently visited first (bounded)."""
     misses: int = 0
     outcome: dict[str, Any] | None = None
     plan: list[str] = field(default_factory=list)
@@ -68,6 +91,8 @@ class MobileAgent:
     never honours an older one's agents)."""
     rerun: bool = False
     """Re-issued after a robot was lost mid-task: its task runs again, logged as a rerun."""
+    grant: str = ""
+    """The distributor's word on this agent (see :mod:`teop_hw.security`); hosts pass it on."""
 
     @property
     def resources(self) -> list[str]:
@@ -82,64 +107,44 @@ class MobileAgent:
         """Identity of one incarnation of the agent (the epoch fences re-issued copies)."""
         return (self.id, self.inc, self.epoch)
 
-    def remember(self, node: str) -> None:
-        """Record a visit: the memory behind the conscientious choice."""
-        self.visits[node] = self.hops
+    def remember(self, node: str, limit: int = VISIT_MEMORY) -> None:
+        """Record a visit: the memory behind the conscientious choice (the last ``limit`` nodes)."""
+        visits = self.visits
+        visits.pop(node, None)
+        visits[node] = self.hops
+        while len(visits) > max(1, limit):
+            del visits[next(iter(visits))]
+
+    def wire(self) -> protocol.AgentWire:
+        return protocol.AgentWire(
+            id=self.id, site=self.site, job=self.job, seq=self.seq, tasks=[t.wire() for t in self.tasks],
+            serves=protocol.state_wire(self.serves), sets=protocol.state_wire(self.sets), epoch=self.epoch,
+            mode=cast(Any, self.mode), hop_seq=self.hop_seq, hops=self.hops, visits=self.visits, misses=self.misses,
+            outcome=self.outcome, plan=self.plan, plan_version=self.plan_version, inc=self.inc,
+            rerun=self.rerun, grant=self.grant)
 
     def to_bytes(self) -> bytes:
-        return json.dumps({
-            "v": 1, "id": self.id, "site": self.site, "job": self.job, "seq": self.seq,
-            "tasks": [t.to_json() for t in self.tasks], "serves": self.serves.to_json(),
-            "sets": self.sets.to_json(), "epoch": self.epoch, "mode": self.mode,
-            "hop_seq": self.hop_seq, "hops": self.hops, "visits": self.visits,
-            "misses": self.misses, "outcome": self.outcome, "plan": self.plan,
-            "plan_version": self.plan_version, "inc": self.inc, "rerun": self.rerun,
-        }, separators=(",", ":")).encode()
+        return protocol.encode(self.wire())
+
+    @classmethod
+    def from_wire(cls, w: protocol.AgentWire, *, site: str) -> "MobileAgent":
+        """A received agent, checked; anything off raises AgentRejected."""
+        if w.site != site:
+            raise AgentRejected(f"agent {w.id[:40]!r} belongs to site {w.site[:40]!r}, not {site!r}")
+        if not w.tasks:
+            raise AgentRejected("malformed agent: an agent carries at least one task")
+        # Visits in the order they were made, so the least recent one is forgotten first.
+        visits = dict(sorted(w.visits.items(), key=lambda kv: kv[1])) if w.visits else {}
+        return cls(w.id, site, w.job, w.seq, [AgentTask.from_wire(t) for t in w.tasks],
+                   protocol.state_of(w.serves), protocol.state_of(w.sets), w.epoch, w.mode, w.hop_seq,
+                   w.hops, visits, w.misses, dict(w.outcome) if w.outcome is not None else None,
+                   list(w.plan), w.plan_version, w.inc, w.rerun, w.grant)
 
     @classmethod
     def from_bytes(cls, raw: bytes, *, site: str) -> "MobileAgent":
         """Parse and validate a received agent; anything off raises AgentRejected."""
-        try:
-            d = json.loads(raw)
-            if not isinstance(d, dict) or d.get("v") != 1:
-                raise ValueError("not a version-1 agent")
-            if d["site"] != site:
-                raise AgentRejected(f"agent {d.get('id')!r} belongs to site {d['site']!r}, not {site!r}")
-            tasks = []
-            for t in d["tasks"]:
-                program, sub, reason = parse_program(t["program"])
-                if program is None:
-                    raise ValueError(f"task {t.get('task')!r} program{sub}: {reason}")
-                duration = float(t["duration_s"])
-                if not duration > 0:
-                    raise ValueError("duration_s must be > 0")
-                tasks.append(AgentTask(_s(t["task"]), tuple(_s(r) for r in t["resources"]),
-                                       program, duration))
-            if not tasks:
-                raise ValueError("an agent carries at least one task")
-            mode = d["mode"]
-            if mode not in (ROAMING, RETURNING):
-                raise ValueError(f"unknown mode {mode!r}")
-            visits = {_s(k): int(v) for k, v in dict(d["visits"]).items()}
-            outcome = d.get("outcome")
-            if outcome is not None and not isinstance(outcome, dict):
-                raise ValueError("outcome must be an object")
-            plan = [_s(t) for t in d.get("plan", [])]
-            return cls(_s(d["id"]), site, _s(d["job"]), int(d["seq"]), tasks,
-                       RobotState.from_json(d["serves"]), RobotState.from_json(d["sets"]),
-                       int(d["epoch"]), mode, int(d["hop_seq"]), int(d["hops"]), visits,
-                       int(d["misses"]), outcome, plan, int(d.get("plan_version", 0)),
-                       _s(d.get("inc", "")), bool(d.get("rerun", False)))
-        except AgentRejected:
-            raise
-        except (ValueError, KeyError, TypeError, AttributeError) as exc:
-            raise AgentRejected(f"malformed agent: {exc}") from None
-
-
-def _s(value: Any) -> str:
-    if not isinstance(value, str):
-        raise ValueError(f"expected a string, got {type(value).__name__}")
-    return value
+        wire = protocol.decode(raw, protocol.AgentWire, what="agent")
+        return cls.from_wire(wire, site=site)
 
 
 # -- migration policy ---------------------------------------------------------------------
@@ -160,23 +165,14 @@ class MigrationPolicy:
     """Conscientious choice of the next hop, and the back-off of an unmatched agent."""
 
     spec: MigrationSpec = MigrationSpec()
+    memory: int = VISIT_MEMORY
+    """How many of the most recently visited nodes an agent remembers."""
 
     def next_hop(self, agent: MobileAgent, neighbours: Sequence[str], *,
                  exclude: AbstractSet[str] = frozenset(), prefer: AbstractSet[str] = frozenset(),
                  distance: Callable[[str], int] | None = None) -> str | None:
-        candidates = [n for n in neighbours if n not in exclude]
-        if not candidates:
-            return None
-        if distance is not None:  # guided: shortest path first, least recently visited on ties
-            return min(candidates, key=lambda n: (distance(n), agent.visits.get(n, -1)))
-        # A neighbour whose beacon shows a state this agent serves goes first.
-        for n in candidates:
-            if n in prefer:
-                return n
-        for n in candidates:
-            if n not in agent.visits:
-                return n
-        return min(candidates, key=lambda n: agent.visits[n])
+        """The walk's choice (:func:`teop_hw.walk.next_hop`): guided with ``distance``."""
+        return walk.next_hop(agent, neighbours, exclude=exclude, prefer=prefer, distance=distance)
 
     def dwell_s(self, agent: MobileAgent) -> float:
         """Seconds to dwell before the next hop: 0 in the first round, then doubling with
@@ -261,7 +257,7 @@ async def run_agent(agent: MobileAgent, host: AgentPlatform, policy: MigrationPo
             await host.return_home(agent)
             return
         agent.misses += 1
-        agent.remember(host.node_id)
+        agent.remember(host.node_id, policy.memory)
         matches = host.board.matches(agent.serves)
         if policy.spec.policy == "guided" and not matches:
             # No robot is in the state this agent serves yet. If one is busy with this job,

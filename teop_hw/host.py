@@ -11,7 +11,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import inspect
-import json
 import logging
 import secrets
 import time
@@ -20,8 +19,9 @@ from typing import Any, Sequence, cast
 
 from drivers.base import LinkState, RobotDriver
 
+from . import protocol as wire
 from .agent import ROAMING, MigrationPolicy, MobileAgent, run_agent
-from .errors import AgentRejected, DriverError, Fenced, MigrationError, RunError, TeopError
+from .errors import AgentRejected, DriverError, Fenced, RunError, TeopError, TransportError
 from .events import EventSink
 from .migration import Delivery, HandOver, HopFilter, Liveness, hand_over
 from .model import DISTRIBUTOR, FREE, NodeKind, NodeSpec, RobotState, Site
@@ -183,18 +183,18 @@ class Host:
                 raise
             except Exception as exc:  # a driver bug or library error must not escape raw
                 raise DriverError(self.node_id, f"connect failed: {exc}") from exc
-            t.serve(t.key("state", self.node_id), self._on_state_query)
-            t.serve(t.key("node", self.node_id, "control"), self._on_control)
-        t.subscribe(t.key("state", "*"), self._on_beacon)
-        t.subscribe(t.key("control", "state"), self._on_control_state)
-        t.serve(t.key("node", self.node_id, "inbox"), self._on_inbox)
-        t.serve(t.key("node", self.node_id, "custody"), self._on_custody)
+            t.serve(t.key(wire.state(self.node_id)), self._on_state_query)
+            t.serve(t.key(wire.node_control(self.node_id)), self._on_control)
+        t.subscribe(t.key(wire.BEACONS), self._on_beacon)
+        t.subscribe(t.key(wire.CONTROL_STATE), self._on_control_state)
+        t.serve(t.key(wire.node_inbox(self.node_id)), self._on_inbox)
+        t.serve(t.key(wire.node_custody(self.node_id)), self._on_custody)
         for n in self.node.neighbours:
-            self.peers.watch(t, t.key("alive", "node", n))
-        for _key, payload in await t.gather(t.key("state", "*"), timeout=0.5):
+            self.peers.watch(t, t.key(wire.alive_node(n)))
+        for _key, payload in await t.gather(t.key(wire.BEACONS), timeout=0.5):
             self._on_beacon("", payload)
         await self._fetch_control_state()
-        t.declare_token(t.key("alive", "node", self.node_id))
+        t.declare_token(t.key(wire.alive_node(self.node_id)))
         if self.driver is not None:
             await self._fetch_db()  # a host joining a running site starts from the current one
             await self._renew_lease()
@@ -208,24 +208,25 @@ class Host:
         with its start time, so of two started at once the later one steps back; a host
         killed a moment ago cannot answer, and its token is left to vanish."""
         t = self.transport
-        key = t.key("node", self.node_id, "owner")
-        mine = [time.time(), secrets.token_hex(4)]
+        key = t.key(wire.node_owner(self.node_id))
+        mine = (time.time(), secrets.token_hex(4))
+        answer_bytes = wire.encode(mine)
 
         async def answer(_payload: bytes, _key: str) -> bytes:
-            return json.dumps(mine).encode()
+            return answer_bytes
 
         t.serve(key, answer)
         for _ in range(2):  # again after a moment: a twin may have declared since
             for _k, payload in await t.gather(key, timeout=0.5):
-                with contextlib.suppress(ValueError, TypeError):
-                    other = json.loads(payload)
-                    if other != mine and (float(other[0]), str(other[1])) < (mine[0], mine[1]):
+                with contextlib.suppress(TransportError):
+                    other = tuple(wire.decode_reply(payload, wire.Owner, what="node owner"))
+                    if other != mine and other < mine:
                         raise RunError(f"node {self.node_id} is already hosted by another running teop "
                                        f"host on site {self.site.prefix}; stop that one first")
             await asyncio.sleep(0.1)
         # A host killed a moment ago leaves its token until Zenoh's link lease ends.
         deadline = time.monotonic() + LEASE_MS / 1000 + 1.0
-        while time.monotonic() < deadline and await t.alive(t.key("alive", "node", self.node_id), timeout=0.5):
+        while time.monotonic() < deadline and await t.alive(t.key(wire.alive_node(self.node_id)), timeout=0.5):
             await asyncio.sleep(0.25)
 
     async def stop(self) -> None:
@@ -274,47 +275,42 @@ class Host:
             self.events.emit("host_error", node=self.node_id, reason=f"{type(exc).__name__}: {exc}")
 
     # -- beacons and control -------------------------------------------------------------------------
-    def _beacon_json(self) -> dict[str, Any]:
-        return {"robot": self.node_id, "state": self.state.to_json(),
-                "busy": self.resident is not None, "accepting": self.accepting}
+    def _beacon_bytes(self) -> bytes:
+        return wire.encode(wire.Beacon(self.node_id, wire.state_wire(self.state), self.resident is not None,
+                                       self.accepting))
 
     def _beacon(self) -> None:
         self._beaconed_accepting = self.accepting
         self.board.update(self.node_id, self.state, self.resident is not None, self._beaconed_accepting)
-        self.transport.publish(self.transport.key("state", self.node_id),
-                               json.dumps(self._beacon_json()).encode())
+        self.transport.publish(self.transport.key(wire.state(self.node_id)), self._beacon_bytes())
 
     async def _on_state_query(self, _payload: bytes, _key: str) -> bytes:
-        return json.dumps(self._beacon_json()).encode()
+        return self._beacon_bytes()
 
     def _on_beacon(self, _key: str, payload: bytes) -> None:
         try:
-            d = json.loads(payload)
-            robot = str(d["robot"])
-            if robot == self.node_id:
-                return  # our own state is set locally, never from an echo
-            self.board.update(robot, RobotState.from_json(d["state"]), bool(d["busy"]),
-                              bool(d.get("accepting", True)))
-        except (ValueError, KeyError, TypeError, RecursionError):
-            log.debug("ignoring malformed beacon %r", payload[:80])
+            b = wire.decode(payload, wire.Beacon, what="beacon")
+        except AgentRejected as exc:
+            log.debug("ignoring a beacon: %s", exc)
+            return
+        if b.robot != self.node_id:  # our own state is set locally, never from an echo
+            self.board.update(b.robot, wire.state_of(b.state), b.busy, b.accepting)
 
     async def _fetch_control_state(self) -> None:
         t = self.transport
-        answer = await t.ask(t.key("jdist", "control-state"), b"", timeout=1.0)
+        answer = await t.ask(t.key(wire.JDIST_CONTROL_STATE), b"", timeout=1.0)
         if answer.ok:
             self._on_control_state("", answer.payload)
 
     def _on_control_state(self, _key: str, payload: bytes) -> None:
         """The distributor's standing orders: cancelled jobs, recalled and fenced agents."""
         try:
-            d = json.loads(payload)
-            version, inc = int(d["version"]), str(d["inc"])
-            cancelled = {str(j) for j in d["cancelled"]}
-            recalled = {str(a) for a in d["recalled"]}
-            fenced = [(str(a), str(i), int(e)) for a, i, e in d["fenced"]]
-        except (ValueError, KeyError, TypeError, RecursionError):
-            log.debug("ignoring malformed control state")
+            orders = wire.decode(payload, wire.ControlState, what="control state")
+        except AgentRejected as exc:
+            log.debug("ignoring standing orders: %s", exc)
             return
+        version, inc = orders.version, orders.inc
+        cancelled, recalled, fenced = set(orders.cancelled), set(orders.recalled), orders.fenced
         if inc != self._control_inc:
             # A new distributor (restarted without its state): job and agent ids repeat, so
             # the old one's cancels and recalls mean nothing to it. Fences carry their incarnation.
@@ -355,11 +351,8 @@ class Host:
 
     async def _on_control(self, payload: bytes, _key: str) -> bytes:
         """Operator orders for this robot (forwarded by the distributor): answered once applied."""
-        try:
-            d = json.loads(payload)
-            op = str(d["op"])
-        except (ValueError, KeyError, TypeError, RecursionError):
-            raise AgentRejected("malformed control message") from None
+        order = wire.decode(payload, wire.RobotOrder, what="control message")
+        op = order.op
         if op == "drain":
             self.draining = self.draining or "operator"
             self._maybe_leave()
@@ -372,33 +365,32 @@ class Host:
             self._beacon()
             applied = f"{self.node_id} is in the pool"
         elif op == "threshold":
-            mv = d.get("mv")
-            if isinstance(mv, bool) or not isinstance(mv, (int, float)) or not 0 <= mv <= 20000:
+            mv = order.mv
+            if mv is None or not 0 <= mv <= 20000:
                 raise AgentRejected("threshold: mv must be a number from 0 to 20000")
             self.battery_threshold_mv = float(mv)
             applied = f"{self.node_id} battery threshold {mv:g} mV"
         else:
             raise AgentRejected(f"unknown robot order {op!r}")
-        return json.dumps({"applied": applied, "in_pool": self.in_pool,
-                           "state": self.state.label()}).encode()
+        return wire.encode(wire.OrderApplied(applied, self.in_pool, self.state.label()))
 
     # -- the lease: a robot moves only while the distributor hears it ---------------------------------
     async def _renew_lease(self) -> bool:
         t = self.transport
         spec = self.site.migration
         res = self.resident
-        payload = json.dumps({"robot": self.node_id, "state": self.state.to_json(),
-                              "resident": [res.id, res.inc, res.epoch] if res else None,
-                              "in_pool": self.in_pool}).encode()
+        payload = wire.encode(wire.Lease(self.node_id, wire.state_wire(self.state),
+                                         res.key if res else None, self.in_pool))
         sent = time.monotonic()
-        answer = await t.ask(t.key("jdist", "lease"), payload, timeout=min(spec.ack_timeout_s, spec.lease_s / 2))
+        answer = await t.ask(t.key(wire.JDIST_LEASE), payload, timeout=min(spec.ack_timeout_s, spec.lease_s / 2))
         if not answer.ok:
             return False
         try:
-            d = json.loads(answer.payload)
-        except ValueError:
+            grant = wire.decode_reply(answer.payload, wire.LeaseGrant, what="lease grant")
+        except TransportError as exc:
+            log.warning("robot %s: %s", self.node_id, exc)
             return False
-        if d.get("lost"):
+        if grant.lost:
             # The distributor gave up on this robot while it was cut off: whatever it held was
             # re-issued. Drop it, forget the job it was booked for, and start again free.
             if self.resident is not None:
@@ -406,7 +398,7 @@ class Host:
             self._progress.clear()
             if self.resident is None and not self.state.free:
                 self.state = FREE
-        if d.get("inc") != self._control_inc or int(d.get("control_version", -1)) > self._control_version:
+        if grant.inc != self._control_inc or grant.control_version > self._control_version:
             self._spawn(self._fetch_control_state())
         self.lease_until = sent + spec.lease_s
         return True
@@ -445,9 +437,9 @@ class Host:
     async def _fetch_db(self) -> None:
         t = self.transport
         try:
-            db = StateTransitionDB.from_json(json.loads(await t.request(
-                t.key("jdist", "stdb"), b"", timeout=1.0)))
-        except (MigrationError, ValueError, KeyError, TypeError):
+            db = wire.stdb_of(wire.decode_reply(await t.request(t.key(wire.JDIST_STDB), b"", timeout=1.0),
+                                                wire.StdbWire, what="state transition database"))
+        except TransportError:
             return
         old = self.stdb.version
         if self.stdb.update(db.version, db.edits):
@@ -461,7 +453,7 @@ class Host:
         if reason != "started":  # robots out of the pool missed mu_seq: catch up
             self._spawn(self._fetch_db())
         self.in_pool = True
-        self._pool_token = self.transport.key("alive", "robot", self.node_id)
+        self._pool_token = self.transport.key(wire.alive_robot(self.node_id))
         self.transport.declare_token(self._pool_token)
         self.events.emit("robot_joined", robot=self.node_id, reason=reason)
 
@@ -514,13 +506,10 @@ class Host:
     # -- receiving agents ----------------------------------------------------------------------------
     async def _on_inbox(self, payload: bytes, _key: str) -> bytes:
         try:
-            raw = json.loads(payload)
-        except (ValueError, RecursionError):
-            raw = None
-        if isinstance(raw, dict) and raw.get("type") == "sequence":
-            return self._take_sequence_agent(raw)
-        try:
-            agent = MobileAgent.from_bytes(payload, site=self.site.prefix)
+            msg = wire.decode_inbox(payload)  # decoded once: what runs here is this object
+            if isinstance(msg, wire.SequenceWire):
+                return self._take_sequence_agent(wire.sequence_agent_of(msg, site=self.site.prefix))
+            agent = MobileAgent.from_wire(msg, site=self.site.prefix)
             if agent.mode != ROAMING:
                 raise AgentRejected(f"agent {agent.id!r} is returning; it goes to the distributor")
             if self.fenced(agent):
@@ -530,7 +519,7 @@ class Host:
             self.events.emit("agent_rejected", node=self.node_id, reason=str(exc))
             raise
         if self._hops.taken(agent.key, agent.hop_seq):
-            return b"ack"  # the sender retried a hand-over we already took
+            return wire.ACK  # the sender retried a hand-over we already took
         if self.closing and not (self.is_robot and not agent.serves.free and agent.serves == self.state):
             # Only the job this robot is booked for still comes in; nothing is taken.
             raise AgentRejected(f"node {self.node_id} is shutting down")
@@ -538,27 +527,22 @@ class Host:
         self._fence_agent(agent.id, agent.inc, agent.epoch)  # lower epochs are stale from now on
         self._present[agent.key] = agent
         self._spawn(self._host_agent(agent))
-        return b"ack"
+        return wire.ACK
 
     async def _on_custody(self, _payload: bytes, _key: str) -> bytes:
         """Which agents this node holds, and which it handed on lately (recovery audits)."""
         now = time.monotonic()
-        present = [[a.id, a.inc, a.epoch, a is self.resident] for a in self._present.values()]
-        recent = [[aid, inc, ep, dst, round(now - t, 3)] for aid, inc, ep, dst, t in self._recent
+        present = [(a.id, a.inc, a.epoch, a is self.resident) for a in self._present.values()]
+        recent = [(aid, inc, ep, dst, round(now - t, 3)) for aid, inc, ep, dst, t in self._recent
                   if now - t < 30.0]
-        return json.dumps({"node": self.node_id, "present": present, "recent": recent}).encode()
+        return wire.encode(wire.Custody(self.node_id, present, recent))
 
-    def _take_sequence_agent(self, raw: dict[str, Any]) -> bytes:
-        try:
-            sa = SequenceAgent.from_json(raw, site=self.site.prefix)
-        except AgentRejected as exc:
-            self.events.emit("agent_rejected", node=self.node_id, reason=str(exc))
-            raise
+    def _take_sequence_agent(self, sa: SequenceAgent) -> bytes:
         if self._hops.taken(sa.key, sa.hop_seq):
-            return b"ack"
+            return wire.ACK
         self._hops.take(sa.key, sa.hop_seq)
         self._spawn(self._run_sequence_agent(sa))
-        return b"ack"
+        return wire.ACK
 
     def _node_alive(self, node: str):
         return lambda: node in self.peers
@@ -569,7 +553,7 @@ class Host:
         delay = 0.05
         warned = False
         while True:
-            res = await hand_over(self.transport, self.transport.key("jdist", key), payload,
+            res = await hand_over(self.transport, self.transport.key(key), payload,
                                   timeout=self.site.migration.ack_timeout_s)
             if res.delivery is not Delivery.NO_RECEIVER:
                 return res
@@ -605,7 +589,7 @@ class Host:
                                              sa.visits.get(n, -1)))
             sa.hop_seq += 1
             sa.hops += 1
-            res = await hand_over(self.transport, self.transport.key("node", dst, "inbox"), sa.to_bytes(),
+            res = await hand_over(self.transport, self.transport.key(wire.node_inbox(dst)), sa.to_bytes(),
                                   timeout=self.site.migration.ack_timeout_s, alive=self._node_alive(dst))
             if res.delivery in (Delivery.REFUSED, Delivery.NO_RECEIVER):
                 sa.hops -= 1
@@ -619,7 +603,7 @@ class Host:
             return
         # every robot reached: end by reporting to J_Dist
         sa.hop_seq += 1
-        res = await self._to_distributor("inbox", sa.to_bytes(), f"mu_seq {sa.id}")
+        res = await self._to_distributor(wire.JDIST_RETURN, sa.to_bytes(), f"mu_seq {sa.id}")
         if res.ok:
             self.events.emit("agent_hop", agent=sa.id, src=self.node_id, dst=DISTRIBUTOR)
 
@@ -649,16 +633,17 @@ class Host:
         self.resident = agent  # reserved now: no other agent books the robot while we ask
         self._resident_fenced = None
         t = self.transport
-        claim = json.dumps({"robot": self.node_id, "agent": [agent.id, agent.inc, agent.epoch],
-                            "job": agent.job, "seq": agent.seq}).encode()
-        answer = await t.ask(t.key("jdist", "claim"), claim, timeout=self.site.migration.ack_timeout_s)
-        verdict: dict[str, Any] = {}
+        claim = wire.encode(wire.Claim(self.node_id, agent.key, agent.job, agent.seq))
+        answer = await t.ask(t.key(wire.JDIST_CLAIM), claim, timeout=self.site.migration.ack_timeout_s)
+        verdict = wire.ClaimVerdict(ok=False)
         if answer.ok:
-            with contextlib.suppress(ValueError):
-                verdict = json.loads(answer.payload)
-        if not verdict.get("ok"):
+            try:
+                verdict = wire.decode_reply(answer.payload, wire.ClaimVerdict, what="claim verdict")
+            except TransportError as exc:
+                log.warning("robot %s: %s", self.node_id, exc)
+        if not verdict.ok:
             self.resident = None
-            if verdict.get("stale"):  # re-issued meanwhile: this copy must go
+            if verdict.stale:  # re-issued meanwhile: this copy must go
                 self._fence_agent(agent.id, agent.inc, agent.epoch + 1)
             elif answer.outcome is not Outcome.ACKED:
                 await asyncio.sleep(self.policy.spec.backoff_max_s)  # distributor away: no spin
@@ -710,9 +695,8 @@ class Host:
 
     async def _release(self, agent: MobileAgent, resources: list[str]) -> None:
         """Relinquish hand-off resources mid-task; the robot waits until J_Dist has them."""
-        payload = json.dumps({"agent": agent.id, "epoch": agent.epoch, "inc": agent.inc,
-                              "robot": self.node_id, "resources": resources}).encode()
-        res = await self._to_distributor("release", payload, f"release of {resources}")
+        payload = wire.encode(wire.Release(agent.id, agent.epoch, self.node_id, resources, agent.inc))
+        res = await self._to_distributor(wire.JDIST_RELEASE, payload, f"release of {resources}")
         if res.delivery is Delivery.REFUSED:
             raise DriverError(self.node_id, f"release of {resources} refused: {res.reason}")
 
@@ -779,9 +763,8 @@ class Host:
         self._maybe_leave()
 
     async def _report_free(self, job: str, seq: int, prog: dict[str, Any]) -> None:
-        payload = json.dumps({"job": job, "seq": seq, "robot": self.node_id, "now": list(prog["now"]),
-                              "stdb_version": self.stdb.version}).encode()
-        res = await self._to_distributor("freed", payload, f"report that {self.node_id} is free")
+        payload = wire.encode(wire.Freed(job, seq, self.node_id, list(prog["now"]), self.stdb.version))
+        res = await self._to_distributor(wire.JDIST_FREED, payload, f"report that {self.node_id} is free")
         if not res.ok:
             self.events.emit("host_error", node=self.node_id,
                              reason=f"the distributor refused the report that {job}.{seq} needs no more of "
@@ -790,7 +773,7 @@ class Host:
     async def migrate(self, agent: MobileAgent, dst: str) -> bool:
         agent.hop_seq += 1
         agent.hops += 1
-        res = await hand_over(self.transport, self.transport.key("node", dst, "inbox"), agent.to_bytes(),
+        res = await hand_over(self.transport, self.transport.key(wire.node_inbox(dst)), agent.to_bytes(),
                               timeout=self.site.migration.ack_timeout_s, alive=self._node_alive(dst))
         if res.delivery is Delivery.ACKED:
             self._recent.append((agent.id, agent.inc, agent.epoch, dst, time.monotonic()))
@@ -801,9 +784,8 @@ class Host:
             # elsewhere; the distributor decides after the node's lease (re-issue, epoch + 1).
             self.events.emit("agent_in_doubt", agent=agent.id, job=agent.job, src=self.node_id, dst=dst,
                              epoch=agent.epoch, reason=res.reason)
-            payload = json.dumps({"agent": [agent.id, agent.inc, agent.epoch], "node": dst,
-                                  "reporter": self.node_id}).encode()
-            self._spawn(self._to_distributor("doubt", payload, f"doubt about {agent.id}"))
+            payload = wire.encode(wire.Doubt(agent.key, dst, self.node_id))
+            self._spawn(self._to_distributor(wire.JDIST_DOUBT, payload, f"doubt about {agent.id}"))
             return True
         agent.hops -= 1
         log.debug("hop %s -> %s: %s (%s)", self.node_id, dst, res.delivery.value, res.reason)
@@ -812,7 +794,7 @@ class Host:
     async def return_home(self, agent: MobileAgent) -> None:
         agent.hop_seq += 1
         agent.hops += 1
-        res = await self._to_distributor("inbox", agent.to_bytes(), f"agent {agent.id}")
+        res = await self._to_distributor(wire.JDIST_RETURN, agent.to_bytes(), f"agent {agent.id}")
         if res.delivery is Delivery.REFUSED:
             # The distributor will never take it (e.g. stale epoch): drop it loudly.
             self.events.emit("agent_rejected", node=DISTRIBUTOR, agent=agent.id, reason=res.reason)

@@ -1,0 +1,454 @@
+"""The wire protocol of a site: every Zenoh key expression and every message, in one place.
+
+Keys are relative to the site prefix (``Transport.key(keys...)`` puts the prefix in front)::
+
+    node/<id>/inbox      queryable  agent and mu_seq hand-overs to node <id>     Inbox
+    node/<id>/custody    queryable  which agents the node holds (recovery audit)   Custody
+    node/<id>/control    queryable  operator orders for a robot                   RobotOrder -> OrderApplied
+    node/<id>/owner      queryable  which host runs node <id> (start time, token)  Owner
+    state/<robot>        put+query  a robot's beacon                             Beacon
+    jdist/inbox          queryable  agents (and mu_seq reports) returning          Inbox
+    jdist/claim          queryable  "is this copy current?" before a task          Claim -> ClaimVerdict
+    jdist/lease          queryable  a robot's lease renewal                       Lease -> LeaseGrant
+    jdist/release        queryable  hand-off resources relinquished mid-task        Release
+    jdist/freed          queryable  a robot an edit left with nothing to do        Freed
+    jdist/doubt          queryable  a hand-over whose receiver died in doubt       Doubt
+    jdist/control        queryable  operator orders (cancel, drain, pause ...)     OperatorOrder
+    jdist/control-state  queryable  the standing orders, for late joiners          ControlState
+    jdist/stdb           queryable  the state transition database                  StdbWire
+    jdist/submit, jdist/status, jdist/edit   submissions, status, edits
+    control/state        put        standing orders (cancelled, recalled, fenced)  ControlState
+    events/inbox         queryable  event records from the sinks                   EventBatch
+    log/<source>         put        records the log accepted, for followers
+    telemetry/robots     put        robot telemetry for attached consoles
+    alive/node/<id>      token      a running host;  alive/robot/<id>: a robot in the pool
+    alive/jdist          token      the running Job Distributor
+
+Messages are msgspec Structs with today's JSON field names. Where one key carries several
+kinds (a node's inbox: mobile agents and mu_seq) they are tagged by ``type``. Everything
+received is decoded once, at the boundary, by :func:`decode`: size-limited, depth-limited by
+its schema, and any failure is one typed project error with a reason (:class:`AgentRejected`
+for what a handler was sent, :class:`TransportError` for a reply), never a library traceback.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from typing import Annotated, Any, Literal, TypeVar, Union
+
+import msgspec
+
+from .errors import AgentRejected, TeopError, TransportError
+from .model import LIMITS, MAX_ITEMS, MAX_MESSAGE_BYTES, Step
+from .programs import parse_program
+
+_T = TypeVar("_T")
+
+# -- key expressions ------------------------------------------------------------------------------
+
+_NOT_IN_ID = frozenset("/*$?#")
+
+
+def _id(name: str) -> str:
+    """A node or source id as a key chunk (never a wildcard or a second chunk)."""
+    if not name or _NOT_IN_ID & set(name):
+        raise ValueError(f"{name[:40]!r} cannot be part of a key")
+    return name
+
+
+def node_inbox(node: str) -> str:
+    return f"node/{_id(node)}/inbox"
+
+
+def node_custody(node: str) -> str:
+    return f"node/{_id(node)}/custody"
+
+
+def node_control(node: str) -> str:
+    return f"node/{_id(node)}/control"
+
+
+def node_owner(node: str) -> str:
+    return f"node/{_id(node)}/owner"
+
+
+def state(robot: str) -> str:
+    """A robot's beacon (published, and answered on query)."""
+    return f"state/{_id(robot)}"
+
+
+def log(source: str) -> str:
+    return f"log/{_id(source)}"
+
+
+def alive_node(node: str) -> str:
+    return f"alive/node/{_id(node)}"
+
+
+def alive_robot(robot: str) -> str:
+    return f"alive/robot/{_id(robot)}"
+
+
+ALL_CUSTODY = "node/*/custody"
+BEACONS = "state/*"
+JDIST_RETURN = "jdist/inbox"
+JDIST_CLAIM = "jdist/claim"
+JDIST_LEASE = "jdist/lease"
+JDIST_RELEASE = "jdist/release"
+JDIST_FREED = "jdist/freed"
+JDIST_DOUBT = "jdist/doubt"
+JDIST_CONTROL = "jdist/control"
+JDIST_CONTROL_STATE = "jdist/control-state"
+JDIST_STDB = "jdist/stdb"
+JDIST_SUBMIT = "jdist/submit"
+JDIST_STATUS = "jdist/status"
+JDIST_EDIT = "jdist/edit"
+CONTROL_STATE = "control/state"
+EVENTS_INBOX = "events/inbox"
+EVENTS_ALL = "events/**"
+LOG_ALL = "log/**"
+TELEMETRY_ROBOTS = "telemetry/robots"
+TELEMETRY_ALL = "telemetry/**"
+ALIVE_NODES = "alive/node/*"
+ALIVE_ROBOTS = "alive/robot/*"
+ALIVE_JDIST = "alive/jdist"
+
+ACK = b"ack"
+"""The reply of a hand-over the receiver took (or had taken already)."""
+
+# -- shared pieces --------------------------------------------------------------------------------
+
+_Str = Annotated[str, msgspec.Meta(max_length=256)]
+_Text = Annotated[str, msgspec.Meta(max_length=4096)]
+_Int = Annotated[int, msgspec.Meta(ge=-(2**62), le=2**62)]
+_Strs = Annotated[list[_Str], msgspec.Meta(max_length=MAX_ITEMS)]
+AgentKey = tuple[_Str, _Str, _Int]
+"""(agent id, distributor incarnation, epoch): one incarnation of an agent."""
+_Value = Union[_Text, int, float, bool, None, _Strs]
+
+
+class _Wire(msgspec.Struct, forbid_unknown_fields=True):
+    """A wire message: unknown fields are refused (a typo or a forgery is not ignored)."""
+
+
+class StateWire(_Wire):
+    """A robot state bound to a job (``null`` on the wire is S1*, the free state)."""
+
+    job: _Str
+    seq: _Int
+    task: _Str
+
+
+# -- agents ---------------------------------------------------------------------------------------
+
+
+class TaskWire(_Wire):
+    task: _Str
+    resources: Annotated[list[_Str], msgspec.Meta(max_length=64)]
+    program: msgspec.Raw
+    """The program's JSON as received: validated once per distinct program, not per hop."""
+    duration_s: Annotated[float, LIMITS["duration_s"].meta()]
+
+
+class AgentWire(_Wire, tag="agent", tag_field="type"):
+    """A mobile agent as it travels (``type`` may be absent: agents saved before it was added)."""
+
+    id: _Str
+    site: _Str
+    job: _Str
+    seq: _Int
+    tasks: Annotated[list[TaskWire], msgspec.Meta(max_length=MAX_ITEMS)]
+    serves: StateWire | None
+    sets: StateWire | None
+    epoch: _Int
+    mode: Literal["roaming", "returning"]
+    hop_seq: _Int
+    hops: _Int
+    visits: Annotated[dict[_Str, _Int], msgspec.Meta(max_length=MAX_ITEMS)]
+    misses: _Int
+    outcome: Annotated[dict[_Str, _Value], msgspec.Meta(max_length=64)] | None = None
+    plan: _Strs = msgspec.field(default_factory=list)
+    plan_version: _Int = 0
+    inc: _Str = ""
+    rerun: bool = False
+    grant: Annotated[str, msgspec.Meta(max_length=8192)] = ""
+    """The distributor's word on this agent (its signature, see :mod:`teop_hw.security`):
+    every host passes it on unchanged."""
+    v: Literal[1] = 1
+
+
+_Step = Union[_Str, Annotated[dict[_Str, Union[_Text, int, float, bool, _Strs]], msgspec.Meta(max_length=64)]]
+_Program = Annotated[list[_Step], msgspec.Meta(max_length=MAX_ITEMS)]
+
+
+class EditWire(_Wire):
+    kind: _Str
+    task: _Str
+    after: _Str | None = None
+    program: _Program | None = None
+    resources: Annotated[list[_Str], msgspec.Meta(max_length=64)] | None = None
+    duration_s: float | None = None
+
+
+class StdbWire(_Wire):
+    """A state transition database: its version and the edit log since version 0."""
+
+    version: _Int
+    edits: Annotated[list[tuple[_Int, EditWire]], msgspec.Meta(max_length=MAX_ITEMS)]
+
+
+class SequenceWire(_Wire, tag="sequence", tag_field="type"):
+    """mu_seq, the sequence agent carrying a database version to the robots."""
+
+    id: _Str
+    site: _Str
+    db: StdbWire
+    targets: _Strs
+    updated: _Strs
+    visits: Annotated[dict[_Str, _Int], msgspec.Meta(max_length=MAX_ITEMS)]
+    hops: _Int
+    hop_seq: _Int
+    released_ts: float
+    missed: _Strs = msgspec.field(default_factory=list)
+    retries: _Int = 0
+    grant: Annotated[str, msgspec.Meta(max_length=8192)] = ""
+    v: Literal[1] = 1
+
+
+Inbox = Union[AgentWire, SequenceWire]
+"""What a node's inbox (and J_Dist's) receives."""
+
+# -- robots and the distributor -------------------------------------------------------------------
+
+
+class Beacon(_Wire):
+    robot: _Str
+    state: StateWire | None
+    busy: bool
+    accepting: bool = True
+
+
+class ControlState(_Wire):
+    """J_Dist's standing orders (incarnation ``inc``, ``version`` counting changes)."""
+
+    version: _Int
+    inc: _Str
+    cancelled: _Strs
+    recalled: _Strs
+    fenced: Annotated[list[AgentKey], msgspec.Meta(max_length=MAX_ITEMS)]
+
+
+class Claim(_Wire):
+    robot: _Str
+    agent: AgentKey
+    job: _Str
+    seq: _Int
+
+
+class ClaimVerdict(_Wire):
+    ok: bool
+    stale: bool = False
+    lost: bool = False
+
+
+class Lease(_Wire):
+    robot: _Str
+    state: StateWire | None
+    resident: AgentKey | None
+    in_pool: bool
+
+
+class LeaseGrant(_Wire):
+    ok: bool
+    lost: bool = False
+    inc: _Str = ""
+    control_version: _Int = -1
+
+
+class Release(_Wire):
+    agent: _Str
+    epoch: _Int
+    robot: _Str
+    resources: Annotated[list[_Str], msgspec.Meta(max_length=64)]
+    inc: _Str = ""
+
+
+class Freed(_Wire):
+    job: _Str
+    seq: _Int
+    robot: _Str
+    now: _Strs
+    stdb_version: _Int
+
+
+class Doubt(_Wire):
+    agent: AgentKey
+    node: _Str
+    reporter: _Str
+
+
+class RobotOrder(msgspec.Struct):
+    """An operator order for one robot, as J_Dist forwards it (the whole order, so fields
+    another order kind uses are passed over, not refused)."""
+
+    op: _Str
+    robot: _Str | None = None
+    mv: float | None = None
+
+
+class OrderApplied(_Wire):
+    applied: _Text
+    in_pool: bool
+    state: _Str
+
+
+class OperatorOrder(msgspec.Struct):
+    op: _Str
+    robot: _Str | None = None
+    job: _Str | None = None
+    mv: float | None = None
+
+
+class Custody(_Wire):
+    node: _Str
+    present: Annotated[list[tuple[_Str, _Str, _Int, bool]], msgspec.Meta(max_length=MAX_ITEMS)]
+    recent: Annotated[list[tuple[_Str, _Str, _Int, _Str, float]], msgspec.Meta(max_length=MAX_ITEMS)]
+
+
+Owner = tuple[float, _Str]
+"""A host's answer for its node: its start time (wall clock) and a random token."""
+
+
+class EventBatch(_Wire):
+    """Records of one sink stream; ``low`` is its lowest unacknowledged sequence number."""
+
+    stream: _Str
+    source: _Str
+    low: _Int
+    records: Annotated[list[dict[_Str, Any]], msgspec.Meta(max_length=100_000)]
+
+
+class EventAck(_Wire):
+    acked: _Int
+    new: _Int
+
+
+# -- codec ----------------------------------------------------------------------------------------
+
+_decoders: dict[Any, msgspec.json.Decoder] = {}
+_encoder = msgspec.json.Encoder()
+
+
+def encode(message: Any) -> bytes:
+    """A message's compact JSON."""
+    return _encoder.encode(message)
+
+
+def decode(payload: bytes, cls: Any, *, what: str, error: type[TeopError] = AgentRejected,
+           limit: int = MAX_MESSAGE_BYTES) -> Any:
+    """``payload`` decoded as ``cls``, or ``error`` (one line: what, and why)."""
+    if len(payload) > limit:
+        raise error(f"malformed {what}: {len(payload)} bytes (at most {limit})")
+    dec = _decoders.get(cls)
+    if dec is None:
+        dec = _decoders[cls] = msgspec.json.Decoder(cls)
+    try:
+        return dec.decode(payload)
+    except msgspec.ValidationError as exc:
+        raise error(f"malformed {what}: {exc}") from None
+    except msgspec.DecodeError as exc:
+        raise error(f"malformed {what}: not JSON ({exc})") from None
+    except RecursionError:
+        raise error(f"malformed {what}: nested too deeply") from None
+
+
+def decode_reply(payload: bytes, cls: Any, *, what: str) -> Any:
+    """A reply to one of our queries: a malformed one is a :class:`TransportError`."""
+    return decode(payload, cls, what=what, error=TransportError)
+
+
+def decode_inbox(payload: bytes) -> AgentWire | SequenceWire:
+    """A hand-over to an inbox: a mobile agent or mu_seq (an untagged payload is an agent)."""
+    if len(payload) > MAX_MESSAGE_BYTES:
+        raise AgentRejected(f"malformed agent: {len(payload)} bytes (at most {MAX_MESSAGE_BYTES})")
+    try:
+        return decode(payload, Inbox, what="agent")
+    except AgentRejected as exc:
+        if "missing required field `type`" not in str(exc):
+            raise
+    return decode(payload, AgentWire, what="agent")  # an agent saved before "type" existed
+
+
+def state_of(wire: StateWire | None) -> Any:
+    """The :class:`~teop_hw.model.RobotState` of a wire state."""
+    from .model import FREE, RobotState
+
+    return FREE if wire is None else RobotState(wire.job, wire.seq, wire.task)
+
+
+def state_wire(robot_state: Any) -> StateWire | None:
+    return None if robot_state.free else StateWire(robot_state.job, robot_state.seq, robot_state.task)
+
+
+def stdb_of(w: StdbWire, *, error: type[TeopError] = TransportError) -> Any:
+    """The :class:`~teop_hw.sequence.StateTransitionDB` of a wire database (each edit checked)."""
+    from .sequence import Edit, StateTransitionDB
+
+    try:
+        return StateTransitionDB(w.version, [(v, Edit.from_json(msgspec.structs.asdict(e))) for v, e in w.edits])
+    except ValueError as exc:  # MalformedEdit names the field
+        raise error(f"malformed state transition database: {exc}") from None
+
+
+def stdb_wire(db: Any) -> StdbWire:
+    return msgspec.convert(db.to_json(), StdbWire)
+
+
+def sequence_agent_of(w: SequenceWire, *, site: str) -> Any:
+    """The :class:`~teop_hw.sequence.SequenceAgent` of a received mu_seq (AgentRejected if off)."""
+    from .sequence import SequenceAgent
+
+    if w.site != site:
+        raise AgentRejected(f"sequence agent belongs to site {w.site[:40]!r}, not {site!r}")
+    return SequenceAgent(w.id, site, stdb_of(w.db, error=AgentRejected), list(w.targets), list(w.updated),
+                         dict(w.visits), w.hops, w.hop_seq, w.released_ts, list(w.missed), w.retries)
+
+
+# -- programs: validated once per distinct program ------------------------------------------------
+
+_PROGRAM_CACHE = 256
+_programs: OrderedDict[bytes, tuple[Step, ...]] = OrderedDict()
+
+
+def program_of(raw: msgspec.Raw | bytes, *, task: str) -> tuple[Step, ...]:
+    """The validated steps of a program received as JSON; AgentRejected names what is wrong.
+
+    A program is checked the first time its exact bytes arrive; later hops of the same
+    agent (and every agent of the same task) find it here."""
+    key = bytes(raw)
+    steps = _programs.get(key)
+    if steps is not None:
+        _programs.move_to_end(key)
+        return steps
+    data = decode(key, _Program, what=f"task {task[:40]!r} program")
+    steps_, sub, reason = parse_program(data)
+    if steps_ is None:
+        raise AgentRejected(f"malformed agent: task {task[:40]!r} program{sub}: {reason}")
+    _programs[key] = steps_
+    if len(_programs) > _PROGRAM_CACHE:
+        _programs.popitem(last=False)
+    return steps_
+
+
+def program_raw(program: tuple[Step, ...]) -> bytes:
+    """A program's JSON as it travels."""
+    return encode([s.to_json() for s in program])
+
+
+__all__ = [
+    "ACK", "AgentKey", "AgentWire", "Beacon", "Claim", "ClaimVerdict", "ControlState", "Custody",
+    "Doubt", "EditWire", "EventAck", "EventBatch", "Freed", "Inbox", "Lease", "LeaseGrant",
+    "OperatorOrder", "OrderApplied", "Owner", "Release", "RobotOrder", "SequenceWire", "StateWire",
+    "StdbWire", "TaskWire", "decode", "decode_inbox", "decode_reply", "encode", "program_of",
+    "program_raw", "state_of", "state_wire",
+]
