@@ -529,7 +529,10 @@ class SiteGuard:
         if body[:1] in (b"{", b"[") and not json_depth_ok(body, lim.max_depth):
             raise MessageRejected(f"JSON nested deeper than {lim.max_depth}")
         if rule.check and body:
-            self._check_payload(key, rule, cred, body)
+            try:
+                self._check_payload(key, rule, cred, body)
+            except (TypeError, ValueError, KeyError, AttributeError, OverflowError):
+                raise MessageRejected(f"malformed payload from {cred.label()}") from None
         return body, cred
 
     def _take_token(self, name: str) -> None:
@@ -664,7 +667,7 @@ class SiteGuard:
         allowed = cred.nodes | {cred.name} | (LOG_SOURCES if "log" in cred.roles else frozenset())
         if "distributor" in cred.roles:
             allowed = allowed | {"jdist"}
-        if source not in allowed or not isinstance(stream, str) or not stream.startswith(f"{source}/"):
+        if not isinstance(source, str) or source not in allowed or not isinstance(stream, str) or not stream.startswith(f"{source}/"):
             raise MessageRejected(f"{cred.label()} may not write records of {str(source)[:40]!r}")
         distributor = "distributor" in cred.roles
         for rec in d["records"]:
