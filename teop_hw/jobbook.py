@@ -424,9 +424,10 @@ class JobBook:
             newer = [t for t in sp.tasks if t not in robot_plan and t not in sp.done
                      and self._introduced_after(t, robot_version)]
             skip = [t for t in sp.tasks if t not in sp.done and t not in robot_plan and t not in newer]
-            # What ran, in the order it ran; then the robot's order for what it will run;
-            # then J_Dist's inserts the robot has not heard of yet.
-            order = [t for t in sp.ran if t in sp.tasks] + \
+            # What ran, in the order it ran (a task an agent out carried runs even if deleted
+            # meanwhile); then the robot's order for what it will run; then J_Dist's inserts
+            # the robot has not heard of yet.
+            order = list(sp.ran) + \
                     [t for t in robot_plan if t in sp.tasks and t not in sp.done] + newer
             order += [t for t in sp.tasks if t not in order]
             reordered = order != sp.tasks

@@ -1,0 +1,255 @@
+"""The job book as a state machine, driven directly (no Zenoh): random submissions, returns,
+failures, cancels and edits against a small fleet of simulated robots that decide their next
+task from their own state transition database, as hosts do."""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from teop_hw.agent import RETURNING, MobileAgent
+from teop_hw.config import site_from_dict
+from teop_hw.errors import AgentRejected, ConfigError
+from teop_hw.jobbook import JobBook
+from teop_hw.model import FREE, Job, RobotState
+from teop_hw.sequence import Edit, EditError, apply_edits, next_task
+
+TASKS = {"T1": ["a"], "T2": ["b"], "T3": ["a", "c"], "T4": ["d"], "T5": ["e"], "X": ["x"]}
+
+
+def _site(robots: int = 2):
+    return site_from_dict({
+        "site": {"name": "book"},
+        "distributor": {"neighbours": ["R1"]},
+        "resources": [{"id": r} for r in sorted({r for rs in TASKS.values() for r in rs})],
+        "tasks": [{"id": t, "resources": rs, "duration_s": 1, "program": [{"op": "sort"}]}
+                  for t, rs in TASKS.items()],
+        "nodes": [{"id": f"R{i}", "kind": "robot", "driver": "timed", "neighbours": ["Y"]}
+                  for i in range(1, robots + 1)] + [{"id": "Y", "kind": "relay", "neighbours": ["R1"]}],
+    })
+
+
+class World:
+    """Effects of the book plus robots that run what it sends (the hosts' rules, in short)."""
+
+    def __init__(self, robots: int = 2) -> None:
+        self.site = _site(robots)
+        self.book = JobBook(self.site, self, "inc1")
+        self.records: list[dict[str, Any]] = []
+        self.out: dict[str, MobileAgent] = {}  # copies travelling, by agent id
+        self.recalled: set[str] = set()
+        self.cancelled_jobs: set[str] = set()
+        self.state = {f"R{i}": FREE for i in range(1, robots + 1)}
+        self.progress: dict[tuple[str, str, int], dict[str, Any]] = {}
+        self.ran: dict[tuple[str, int], list[str]] = {}
+        self.plans_at_end: dict[str, list[list[str]]] = {}
+        for r in self.state:
+            self.book.robot_joined(r)
+
+    # -- Effects ----------------------------------------------------------------------------------
+    def emit(self, kind: str, **fields: Any) -> None:
+        self.records.append({"kind": kind, **fields})
+        if kind == "job_done":
+            js = self.book.jobs[fields["job"]]
+            self.plans_at_end[js.job.id] = js.plans()
+
+    def send(self, agent: MobileAgent, entries: Sequence[str] | None) -> None:
+        # a copy travels; a second copy of one incarnation out at once is a bug
+        assert agent.id not in self.out or self.out[agent.id].epoch < agent.epoch
+        self.out[agent.id] = MobileAgent.from_bytes(agent.to_bytes(), site=self.site.prefix)
+
+    def recall(self, agent_id: str) -> None:
+        self.recalled.add(agent_id)
+
+    def fence(self, agent_id: str, epoch: int) -> None:
+        pass
+
+    def cancelled(self, job_id: str) -> None:
+        self.cancelled_jobs.add(job_id)
+
+    def new_version(self, version: int) -> None:
+        for p in self.progress.values():  # mu_seq reaches every robot at once here
+            p["now"] = apply_edits(p["now"], self.book.db.since(p["version"]), p["done"])
+            p["version"] = version
+        for robot, st_ in self.state.items():  # a robot waiting for a deleted task moves on
+            key = (robot, str(st_.job), int(st_.seq or 0))
+            if st_.free or key not in self.progress or self.busy(robot):
+                continue
+            nxt = next_task(self.progress[key]["now"], self.progress[key]["done"])
+            if nxt != st_.task:
+                self.state[robot] = RobotState(st_.job, st_.seq, nxt) if nxt else FREE
+                if not nxt:
+                    del self.progress[key]
+                    self.book.freed(str(st_.job), int(st_.seq or 0), robot)
+
+    def busy(self, robot: str) -> bool:
+        return False
+
+    # -- the robots -------------------------------------------------------------------------------
+    def _home(self, agent: MobileAgent, outcome: dict[str, Any]) -> None:
+        del self.out[agent.id]
+        agent.mode, agent.outcome = RETURNING, outcome
+        assert self.book.agent_returned(agent)
+        assert not self.book.agent_returned(agent)  # a retried hand-over is acked, nothing more
+
+    def step(self, fail: bool = False) -> bool:
+        """One agent does what it came for (or comes back recalled); False: nothing can."""
+        for robot, st_ in self.state.items():  # a host drops a cancelled job's state
+            if st_.job in self.cancelled_jobs:
+                self.state[robot] = FREE
+        for aid in sorted(self.out):
+            agent = self.out[aid]
+            if aid in self.recalled or agent.job in self.cancelled_jobs:
+                self.recalled.discard(aid)
+                self._home(agent, {"ok": False, "reason": "recalled", "cancelled": True})
+                return True
+            robot = next((r for r in sorted(self.state) if self.state[r] == agent.serves), None)
+            if robot is None:
+                continue
+            key = (robot, agent.job, agent.seq)
+            if fail:
+                self.state[robot] = FREE
+                self.progress.pop(key, None)
+                self._home(agent, {"ok": False, "robot": robot, "reason": "driver error"})
+                return True
+            self.ran.setdefault((agent.job, agent.seq), []).extend(agent.task_ids)
+            prog = self.progress.get(key)
+            done = (prog["done"] if prog else set()) | set(agent.task_ids)
+            if prog is None or agent.plan_version > prog["version"]:
+                now = apply_edits(agent.plan, self.book.db.since(agent.plan_version), done - {agent.task_ids[-1]})
+            else:
+                now = prog["now"]
+            self.progress[key] = {"now": now, "done": done, "version": self.book.db.version}
+            nxt = next_task(now, done)
+            self.state[robot] = RobotState(agent.job, agent.seq, nxt) if nxt else FREE
+            if nxt is None:
+                del self.progress[key]
+            self._home(agent, {"ok": True, "robot": robot, "next": nxt, "now": list(now),
+                               "stdb_version": self.book.db.version})
+            return True
+        return False
+
+    def check(self) -> None:
+        """One holder per resource, held only by agents out; every end recorded once."""
+        held = self.book.ledger.snapshot()
+        for r, aid in held.items():
+            js = self.book.jobs[aid.split(":", 1)[0]]
+            assert aid in js.out and r in js.agents[aid].resources
+        ends = [r["job"] for r in self.records if r["kind"] in ("job_done", "job_failed")]
+        assert len(ends) == len(set(ends))
+        for a, b in [(a, b) for a in self.out for b in self.out if a < b]:
+            assert not set(self.out[a].resources) & set(self.out[b].resources) or \
+                {a, b} & self.recalled, (a, b)
+
+
+plans = st.lists(st.permutations(["T1", "T2", "T3", "T4", "T5"]).map(lambda p: tuple(p[:3])),
+                 min_size=1, max_size=2)
+edits = st.one_of(
+    st.builds(lambda t: Edit("delete", t), st.sampled_from(["T1", "T2", "T3", "T4", "T5"])),
+    st.builds(lambda t, a: Edit("move", t, after=a), st.sampled_from(["T1", "T2", "T3", "T4", "T5"]),
+              st.sampled_from(["T1", "T2", "T3", "T4", "T5"])),
+    st.builds(lambda a: Edit("insert", "X", after=a), st.sampled_from(["T1", "T2", "T3", "T4", "T5"])),
+)
+actions = st.lists(st.one_of(
+    st.tuples(st.just("submit"), plans),
+    st.tuples(st.just("step"), st.integers(1, 4)),
+    st.tuples(st.just("fail")),
+    st.tuples(st.just("cancel"), st.integers(0, 20)),
+    st.tuples(st.just("edit"), edits),
+), max_size=25)
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.integers(1, 3), actions)
+def test_random_runs_keep_the_books_straight(robots, program):
+    w = World(robots)
+    submitted: list[str] = []
+    edits_at: dict[str, int] = {}
+    for act in program:
+        if act[0] == "submit":
+            jid = f"J{len(submitted)}"
+            try:
+                w.book.submit([Job(jid, tuple(act[1]))])
+            except ConfigError as exc:
+                assert "deleted by an edit" in str(exc)
+                continue
+            submitted.append(jid)
+            edits_at[jid] = w.book.db.version
+        elif act[0] == "step":
+            for _ in range(act[1]):
+                w.step()
+        elif act[0] == "fail":
+            w.step(fail=True)
+        elif act[0] == "cancel" and submitted:
+            w.book.fail_job(submitted[act[1] % len(submitted)], "cancelled by the operator")
+        elif act[0] == "edit":
+            try:
+                w.book.edit(act[1])
+            except EditError:
+                pass
+        w.check()
+    for _ in range(500):  # drain: every job ends
+        if not w.step():
+            break
+        w.check()
+    assert not w.out and not w.book.queues, (w.out, w.book.waiting())
+    ends = {r["job"]: r["kind"] for r in w.records if r["kind"] in ("job_done", "job_failed")}
+    assert sorted(ends) == sorted(submitted)  # every job ended, once
+    assert not w.book.jobs and set(w.book.ended) == set(submitted)  # all compacted
+    assert w.book.ledger.snapshot() == {}
+    for jid in submitted:
+        if ends[jid] != "job_done":
+            continue
+        for s, plan in enumerate(w.plans_at_end[jid]):
+            ran = w.ran.get((jid, s), [])
+            assert len(ran) == len(set(ran))  # no task ran twice
+            assert ran == plan  # the plan is what ran, in the order it ran
+        if edits_at[jid] == w.book.db.version:  # no edit during its life: the edited plan ran
+            job_edits = [e for _, e in w.book.db.edits]
+            js_plans = [list(p) for p in w.plans_at_end[jid]]
+            original = next(r["sequences"] for r in w.records if r["kind"] == "job_submitted" and r["job"] == jid)
+            assert js_plans == [apply_edits(p, job_edits[len(job_edits):]) for p in original]
+
+
+def test_a_job_naming_a_deleted_task_is_refused_not_rewritten():
+    w = World()
+    w.book.edit(Edit("delete", "T2"))
+    with pytest.raises(ConfigError, match=r"jobs\.J1\.sequences\[0\]\[1\]: task T2 was deleted by an edit"):
+        w.book.submit([Job("J0", (("T1", "T3"),)), Job("J1", (("T1", "T2", "T3"),))])
+    assert not w.book.jobs  # the whole batch, not half of it
+    w.book.edit(Edit("insert", "T2", after="T1"))
+    assert w.book.submit([Job("J1", (("T1", "T2", "T3"),))]) == ["J1"]
+
+
+def test_a_move_on_a_queued_job_repacks_it_from_its_new_first_task():
+    w = World(robots=1)
+    w.book.submit([Job("J0", (("T1", "T2", "T4"),)), Job("J1", (("T1", "T2", "T4"),))])
+    w.book.edit(Edit("move", "T1", after="T4"))  # J0 has not started either: nothing is out yet
+    # ... but J0's first agent went out at submission; J1 is queued and packed again
+    j1 = w.book.jobs["J1"]
+    heads = [j1.agents[a] for a in j1.pending if j1.agents[a].serves.free]
+    assert [a.task_ids for a in heads] == [["T2"]]
+    while w.step():
+        pass
+    assert w.ran[("J1", 0)] == ["T2", "T4", "T1"]
+    assert {r["job"] for r in w.records if r["kind"] == "job_done"} == {"J0", "J1"}
+
+
+def test_a_returning_agent_of_another_incarnation_or_epoch_is_refused():
+    w = World()
+    w.book.submit([Job("J0", (("T1",),))])
+    agent = MobileAgent.from_bytes(w.out["J0:0:T1"].to_bytes(), site=w.site.prefix)
+    agent.mode, agent.outcome = RETURNING, {"ok": True, "robot": "R1", "next": None}
+    stale = MobileAgent.from_bytes(agent.to_bytes(), site=w.site.prefix)
+    stale.inc = "other"
+    with pytest.raises(AgentRejected, match="another distributor incarnation"):
+        w.book.agent_returned(stale)
+    stale.inc, stale.epoch = "inc1", 5
+    with pytest.raises(AgentRejected, match="stale"):
+        w.book.agent_returned(stale)
+    assert w.book.agent_returned(agent)
+    assert not w.book.agent_returned(agent)  # compacted job: a retry is acked, nothing changes
+    assert w.book.state_of("J0") == "done"
