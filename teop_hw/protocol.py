@@ -33,6 +33,7 @@ for what a handler was sent, :class:`TransportError` for a reply), never a libra
 
 from __future__ import annotations
 
+import re
 from collections import OrderedDict
 from typing import Annotated, Any, Literal, TypeVar, Union
 
@@ -355,11 +356,20 @@ def decode(payload: bytes, cls: Any, *, what: str, error: type[TeopError] = Agen
     try:
         return dec.decode(payload)
     except msgspec.ValidationError as exc:
-        raise error(f"malformed {what}: {exc}") from None
+        raise error(f"malformed {what}: {_one_line(exc)}") from None
     except msgspec.DecodeError as exc:
-        raise error(f"malformed {what}: not JSON ({exc})") from None
+        raise error(f"malformed {what}: not JSON ({_one_line(exc)})") from None
     except RecursionError:
         raise error(f"malformed {what}: nested too deeply") from None
+
+
+_UNPRINTABLE = re.compile(r"[\x00-\x1f\x7f]")
+
+
+def _one_line(exc: Exception, limit: int = 300) -> str:
+    """A library's message as one printable line (field names in it come from the sender)."""
+    text = _UNPRINTABLE.sub(lambda m: repr(m.group())[1:-1], str(exc))
+    return text if len(text) <= limit else text[:limit] + "..."
 
 
 def decode_reply(payload: bytes, cls: Any, *, what: str) -> Any:
