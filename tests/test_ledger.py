@@ -134,3 +134,17 @@ def test_a_return_examines_only_the_heads_it_can_unblock(backlog):
         assert q.ready(slots=4) == [f"J{i + 1}:0:T1"]
     assert q.examined <= 20 * 5  # the head, and at most the 4 admission slots
     assert len(q) == backlog - 20
+
+
+def test_the_distributors_cost_per_event_is_flat_from_50_to_5000_queued_jobs():
+    from teop_hw.bench_dist import measure
+
+    ratios = []
+    for _ in range(3):  # timing on a shared machine: the best of three rounds
+        small, big = measure(50, events=300), measure(5000, events=300)
+        ratios.append(big["return_us_p50"] / small["return_us_p50"])
+        assert big["examined_per_return_max"] <= small["examined_per_return_max"]
+        assert big["jobs_in_memory"] <= 5000 + 4 and big["jobs_compacted"] > 0  # finished jobs leave
+        if min(ratios) <= 3.0:
+            break
+    assert min(ratios) <= 3.0, ratios
