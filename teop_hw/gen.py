@@ -22,7 +22,7 @@ from .errors import ConfigError
 OPS = ("sort", "merge", "add", "sub", "div")
 CHORD = 7
 BLOCK = 10
-MIN_NODES = 2 * BLOCK
+MIN_NODES = BLOCK
 
 
 def ring_toml(nodes: int, *, seed: int = 0, tasks: int = 10, jobs: int = 10, duration_s: float = 2.0,
@@ -88,7 +88,7 @@ def add_parser(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> No
     r = gsub.add_parser("ring", help="a ring with chords like configs/emulation-100.toml",
                         description="A ring of N nodes (i -> i+1, i+7), 10%% robots, 10%% resource "
                                     "nodes, the rest relays; 10 jobs of 10 soft 2 s tasks.")
-    r.add_argument("--nodes", type=int, required=True, metavar="N", help="a multiple of 10, at least 20")
+    r.add_argument("--nodes", type=int, required=True, metavar="N", help="a multiple of 10")
     r.add_argument("--seed", type=int, default=0, metavar="S",
                    help="0: robots at N000, N010, ... (the 100-node layout); else random offsets")
     r.add_argument("--jobs", type=int, default=10)

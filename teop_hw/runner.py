@@ -262,6 +262,11 @@ class SiteRun:
             await self.world.wait_ticks(10)
         await asyncio.to_thread(render_png, self.world, path)
 
+    @property
+    def worker_pids(self) -> list[int]:
+        """Process ids of the worker processes still running (``processes > 1``)."""
+        return [w.pid for w in self._workers if w.poll() is None]
+
     def _on_node_token(self, key: str, alive: bool) -> None:
         node = key.rsplit("/", 1)[-1]
         (self.alive.add if alive else self.alive.discard)(node)
