@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
+from .diagnose import hosted_nodes, stall_reason
 from .errors import ConfigError, RunError, TeopError
 from .migration import Delivery, hand_over
 from .model import Site
@@ -20,6 +21,8 @@ from .transport import Transport, sessions_for
 
 GRACE_S = 3.0  # after start, how long hosts get to come up before unhosted nodes are named
 RECALL_WAIT_S = 30.0
+STALL_S = 5.0  # submit --wait explains a site where none of its jobs moved this long
+STUCK_S = 60.0  # ... and gives up when the reason stays this long
 GONE_S = 15.0  # submit --wait gives up when the distributor has not answered this long  # on stop without --state: how long recalled agents get to come home
 
 
@@ -168,9 +171,13 @@ async def _follow(transport: Transport, site: Site, jobs: list[str], seen: list[
     last_poll = 0.0
     shown = 0
     unreachable_since: float | None = None
+    moved, said = start, ""
+    status: dict[str, Any] = {}
     while left:
         for rec in seen[shown:]:
             kind = rec.get("kind")
+            if rec.get("job") in left:
+                moved = time.monotonic()
             if kind == "job_done" and rec.get("job") in left:
                 left.discard(rec["job"])
                 print(f"job {rec['job']} done", flush=True)
@@ -185,8 +192,19 @@ async def _follow(transport: Transport, site: Site, jobs: list[str], seen: list[
         shown = len(seen)
         now = time.monotonic()
         if timeout_s is not None and now - start > timeout_s:
-            print(f"timed out after {timeout_s:g} s; still running: {', '.join(sorted(left))}", flush=True)
+            why = f" ({said})" if said else ""
+            print(f"timed out after {timeout_s:g} s; still running: {', '.join(sorted(left))}{why}", flush=True)
             return 1
+        if now - moved > STALL_S and now - last_poll > 2.0:  # nothing moves: say why, give up if it stays
+            why = stall_reason(site, await hosted_nodes(transport, site), status) or ""
+            if why and why != said:
+                print(f"waiting: {len(jobs) - len(left)} of {len(jobs)} jobs ended, nothing moved for "
+                      f"{now - moved:.0f} s: {why}", flush=True)
+            said = why
+            if why and now - moved > STUCK_S:
+                print(f"giving up after {now - moved:.0f} s without progress: {why}; "
+                      f"still running: {', '.join(sorted(left))}", flush=True)
+                return 1
         if now - last_poll > 2.0:  # records can be missed; the distributor's book cannot
             last_poll = now
             try:

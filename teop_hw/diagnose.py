@@ -1,0 +1,35 @@
+"""Why a site is not making progress, in one line a user can act on.
+
+``teop submit --wait`` asks this when no job has moved for a while: nodes of the site that no
+``teop host`` serves, or no robot in the pool, are the usual reasons a lab's first run hangs."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from .model import Site
+from .transport import Transport
+
+
+async def hosted_nodes(transport: Transport, site: Site, timeout: float = 1.0) -> set[str]:
+    """The site's nodes whose host has declared its liveliness token."""
+    keys = await transport.alive(transport.key("alive", "node", "*"), timeout=timeout)
+    return {k.rsplit("/", 1)[-1] for k in keys} & set(site.nodes)
+
+
+def stall_reason(site: Site, hosted: set[str], status: dict[str, Any]) -> str | None:
+    """The reason jobs cannot progress, or None when the site looks able to run them."""
+    missing = sorted(set(site.nodes) - hosted)
+    parts = []
+    if missing:
+        shown = ", ".join(missing[:12]) + (f" and {len(missing) - 12} more" if len(missing) > 12 else "")
+        parts.append(f"nobody hosts {shown} (start `teop host SITE --node ID --connect ...` for "
+                     f"{'it' if len(missing) == 1 else 'them'})")
+    if status and not status.get("robots"):
+        parts.append("no robot is in the pool (robot hosts down, drained or on low battery)")
+    if status.get("paused"):
+        parts.append("the site is paused (unpause it from the console)")
+    return "; ".join(parts) or None
+
+
+__all__ = ["hosted_nodes", "stall_reason"]
