@@ -114,3 +114,25 @@ async def test_duplicate_hand_over_is_acknowledged_but_not_run_twice():
         assert len([r for r in hops_from_x1 if r["ts"] - first < 0.001]) == 1
         present = sum(1 for h in ("R1", "X1") for k in run.host(h)._present if k[0] == ghost.id)
         assert present == 1
+
+
+async def test_the_real_walk_is_free_for_one_round_then_backs_off():
+    # Four nodes on a ring, an agent nobody serves: run_agent itself paces it. The first
+    # round over the nodes is immediate (no dwell at any of them, issue 12 point 6); every
+    # later miss waits, twice as long each time.
+    site = chain_site(robots=1, relays=3, extra={"migration": {"backoff_base_s": 0.15, "backoff_max_s": 1.0}})
+    async with SiteRun(site, events_path=None) as run:
+        t = run.distributor.transport
+        ghost = _agent(site=site.prefix, job="ghost", serves=RobotState("ghost", 0, "T2"), hop_seq=1)
+        assert await t.request(t.key("node", "X1", "inbox"), ghost.to_bytes(), timeout=2.0) == b"ack"
+        for _ in range(80):
+            hops = [r for r in kinds(run.log.records, "agent_hop") if r["agent"] == ghost.id]
+            if len(hops) >= 6:
+                break
+            await asyncio.sleep(0.05)
+        gaps = [b["ts"] - a["ts"] for a, b in zip(hops, hops[1:])]
+        assert len(gaps) >= 5, hops
+        # X1 -> X2 -> X3 -> R1 -> X1: the first round (three more nodes) goes without dwelling
+        assert max(gaps[:3]) < 0.1, gaps
+        # back on X1, known already: it dwells 0.15 s, then 0.3 s at the next node
+        assert 0.15 <= gaps[3] < 0.3 and 0.3 <= gaps[4] < 0.6, gaps
