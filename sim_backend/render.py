@@ -66,10 +66,15 @@ def render_png(world: World, path: str | Path, *, px_per_cm: float = 3.0) -> Pat
         (x0, y0), (x1, y1) = pt(r[0], r[3]), pt(r[2], r[1])
         d.rectangle([x0, y0, x1, y1], **kw)
 
+    def label(xy: tuple[float, float], text: str, ink: tuple[int, int, int]) -> None:
+        """Text on a pale box, so markers, lines and robots never hide it."""
+        box = d.multiline_textbbox(xy, text)
+        d.rectangle([box[0] - 2, box[1] - 1, box[2] + 2, box[3] + 1], fill=(255, 255, 255, 200))
+        d.multiline_text(xy, text, fill=ink)
+
     for zone, r in L.zones.items():
         tint = (120, 160, 230, 28) if zone not in L.handoff_zones else (230, 160, 80, 40)
         rect(r, fill=tint, outline=(120, 120, 160, 120))
-        d.text(pt(r[0] + 2, r[3] - 2), zone, fill=(60, 60, 90))
     for colour, r in L.markers:
         rect(r, fill=_RGB[colour])
     for line in L.lines:
@@ -81,6 +86,7 @@ def render_png(world: World, path: str | Path, *, px_per_cm: float = 3.0) -> Pat
         s = 2 * px_per_cm
         cx, cy = pt(x, y)
         d.rectangle([cx - s, cy - s, cx + s, cy + s], fill=(160, 100, 40), outline=(60, 30, 0))
+    robot_labels: list[tuple[tuple[float, float], str]] = []
     for i, name in enumerate(sorted(world.robots)):
         robot = world.robots[name]
         x, y, heading = robot.pose
@@ -93,7 +99,11 @@ def render_png(world: World, path: str | Path, *, px_per_cm: float = 3.0) -> Pat
         d.polygon(corners, fill=_ROBOT_RGB[i % len(_ROBOT_RGB)], outline=(0, 0, 0))
         nose = pt(x + 9 * math.cos(ang), y + 9 * math.sin(ang))
         d.line([pt(x, y), nose], fill=(255, 255, 255), width=2)
-        d.text(pt(x - 4, y + 12), f"{name} {int(robot.battery_mv)}mV", fill=(0, 0, 0))
+        robot_labels.append((pt(x - 4, y + 12), f"{name}\n{int(robot.battery_mv)} mV"))
+    for zone, r in L.zones.items():  # labels last: on top of markers, lines and robots
+        label(pt(r[0] + 2, r[3] - 2), zone, (60, 60, 90))
+    for xy, text in robot_labels:
+        label(xy, text, (0, 0, 0))
     d.text((6, 6), f"{L.name}  t={world.sim_time_s:.1f} s  items packed: {world.items_in_packaging()}",
            fill=(0, 0, 0))
     path = Path(path)
