@@ -21,7 +21,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import zenoh
 
@@ -184,9 +184,10 @@ class SiteRun:
 
     def __init__(self, site: Site, *, events_path: Path | None, time_scale: float = 1.0,
                  processes: int = 1, snapshot: tuple[Path, float] | None = None,
-                 port: int | None = None, security: Any = None) -> None:
+                 port: int | None = None, security: Any = None, tls: Mapping[str, str] | None = None) -> None:
         self.site = site
         self.security = security  # a teop_hw.security.SiteSecurity: every handle guarded
+        self.tls = tls  # Zenoh config insertions (teop_hw.keys.zenoh_tls): the router listens on tls/
         self.port = port
         self.world = build_world(site)
         self.snapshot = snapshot
@@ -222,10 +223,11 @@ class SiteRun:
         return t
 
     async def _start(self) -> None:
-        self.endpoint = f"tcp/127.0.0.1:{self.port or free_port()}"
+        scheme = "tls" if self.tls else "tcp"
+        self.endpoint = f"{scheme}/127.0.0.1:{self.port or free_port()}"
         router: zenoh.Session = await asyncio.to_thread(
             open_session, mode="router", listen=[self.endpoint],
-            max_sessions=sessions_for(len(self.site.nodes)))
+            max_sessions=sessions_for(len(self.site.nodes)), extra=self.tls)
         self._base = Transport(self.site.prefix, router, asyncio.get_running_loop())
         log_t = await self._open("log")
         self.log = EventLog(log_t, self.events_path)
