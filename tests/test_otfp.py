@@ -9,6 +9,7 @@ import pytest
 
 from teop_hw.checker import check_records
 from teop_hw.config import site_from_dict
+from teop_hw.errors import MigrationError
 from teop_hw.model import Job
 from teop_hw.runner import SiteRun
 from teop_hw.sequence import Edit, EditError, apply_edits, successor
@@ -215,3 +216,65 @@ async def test_a_batch_with_a_bad_edit_still_carries_the_good_ones_to_the_robots
         await _wait(run, "sequence_updated", robot="R1", version=1)
         records = await _finish(run, ["J1"])
     assert _ran(records, "J1") == ["T1", "T3"]
+
+
+def _handoff_site(release: bool, robots: int = 1):
+    """T1 ends at a hand-off spot where T2 begins (T2 ``release``s it once off it, if asked)."""
+    return site_from_dict({
+        "site": {"name": "handoff"}, "distributor": {"neighbours": ["R1"]},
+        "resources": [{"id": "psi1"}, {"id": "psi2"}, {"id": "psi3"}, {"id": "spot", "handoff": True}],
+        "tasks": [{"id": "T1", "resources": ["psi1", "spot"], "duration_s": 0.15, "program": [{"op": "sort"}]},
+                  {"id": "T2", "resources": ["spot", "psi2"], "duration_s": 0.15,
+                   "program": ([{"op": "release", "resources": ["spot"]}] if release else []) + [{"op": "sort"}]},
+                  {"id": "T3", "resources": ["psi3"], "duration_s": 0.15, "program": [{"op": "sort"}]}],
+        "nodes": [{"id": f"R{i}", "kind": "robot", "driver": "timed", "neighbours": ["X1"]}
+                  for i in range(1, robots + 1)] + [{"id": "X1", "kind": "relay", "neighbours": ["R1"]}],
+    }, "<handoff site>")
+
+
+async def test_an_edit_that_would_start_a_task_away_from_its_hand_off_spot_is_refused():
+    # issue 8: `teop edit move T1 --after T4` on the warehouse made queued jobs start with T2,
+    # which begins where T1 ends; their agents waited for a state no robot could be in.
+    site = _handoff_site(release=True)
+    async with SiteRun(site, events_path=None) as run:
+        run.distributor.submit([Job("J1", (_plan(),)), Job("J2", (_plan(),))])
+        await _wait(run, "task_start", job="J1", task="T1")
+        with pytest.raises(EditError, match="would make job J1 run T2 first .* begins at hand-off spot spot"):
+            run.distributor.edit(Edit("move", "T1", after="T3"))
+        t = run.distributor.transport  # the same refusal over the wire, as `teop edit` gets it
+        with pytest.raises(MigrationError, match="hand-off spot spot") as exc:
+            await t.request(t.key("jdist", "edit"), json.dumps({"kind": "move", "task": "T1", "after": "T3"}).encode(),
+                            timeout=5.0)
+        assert "\n" not in str(exc.value)
+        assert run.distributor.db.version == 0
+        records = await _finish(run, ["J1", "J2"])
+    assert _ran(records, "J1") == _ran(records, "J2") == ["T1", "T2", "T3"]
+
+
+async def test_a_move_that_changes_the_first_task_of_queued_jobs_is_applied_and_every_job_finishes():
+    # Without a hand-off chain to break the move is applied: the queued jobs are packed again
+    # from their new first task (before, their T2 agent went out first, held the spot the
+    # T1 agent needed and waited for a state no robot reached: every job stalled).
+    site = _handoff_site(release=False)
+    async with SiteRun(site, events_path=None) as run:
+        run.distributor.submit([Job(f"J{i}", (_plan(),)) for i in (1, 2, 3)])
+        await _wait(run, "task_start", job="J1", task="T1")
+        assert run.distributor.edit(Edit("move", "T1", after="T3")) == 1
+        records = await _finish(run, ["J1", "J2", "J3"])
+    assert _ran(records, "J1") in (["T1", "T2", "T3"], ["T1", "T3", "T2"])  # T1 had started: it stays first
+    assert _ran(records, "J2") == _ran(records, "J3") == ["T2", "T3", "T1"]
+
+
+async def test_a_jobs_file_naming_a_deleted_task_is_refused_with_its_field():
+    site = _site()
+    async with SiteRun(site, events_path=None) as run:
+        run.distributor.edit(Edit("delete", "T2"))
+        t = run.distributor.transport
+        with pytest.raises(MigrationError, match=r"jobs\.J1\.sequences\[0\]\[1\]: task T2 was deleted by an edit"):
+            await t.request(t.key("jdist", "submit"), json.dumps(
+                {"source": "jobs.toml", "jobs": [{"id": "J1", "sequences": [["T1", "T2", "T3"]]}]}).encode(),
+                timeout=5.0)
+        assert run.distributor.unfinished() == []
+        assert run.distributor.submit([Job("J2", (("T1", "T3"),))]) == ["J2"]
+        records = await _finish(run, ["J2"])
+    assert _ran(records, "J2") == ["T1", "T3"]
