@@ -33,15 +33,16 @@ import time
 from collections import Counter
 from contextlib import AsyncExitStack
 from pathlib import Path
-from typing import Any, Callable, Sequence, TextIO
+from typing import TYPE_CHECKING, Any, Callable, Sequence, TextIO
 
-from .central import CentralRun
 from .checker import check_records
 from .config import site_from_dict
 from .errors import ConfigError, RunError
 from .model import Job, Site
-from .runner import SiteRun
-from .transport import Outcome, Transport
+
+if TYPE_CHECKING:  # the runner and Zenoh load only when a bench runs (cli.py imports this module)
+    from .central import CentralRun
+    from .runner import SiteRun
 
 OPS = ("sort", "merge", "add", "sub", "div")
 TASK_SECONDS = 2.0  # the paper's emulated tasks (Section 7.1)
@@ -56,14 +57,20 @@ PAPER_FIG3 = ("Section 7.1.1 (Fig. 3): below 30 tasks per job the centralized me
 def emulation_site_dict(nodes: int = 100, tasks: int = 10, *, robots: int | None = None,
                         resource_nodes: int | None = None, task_seconds: float = TASK_SECONDS,
                         policy: str | None = None, name: str | None = None,
-                        jobs: Sequence[Job] = ()) -> dict[str, Any]:
+                        jobs: Sequence[Job] = (), task_specs: Sequence[dict[str, Any]] = ()) -> dict[str, Any]:
     """A generated emulation site: node i links to i+1 and i+7 (a ring with chords); robots
-    and resource nodes spread evenly (10% each by default), relays in between."""
+    and resource nodes spread evenly (10% each by default), relays in between.
+
+    Tasks T1..T``tasks`` hold psi1..psi``tasks`` (Sort, Merge, Add, Sub, Div repeated), or
+    ``task_specs`` (site-file task tables) replace them."""
     robots = max(1, nodes // 10) if robots is None else robots
     resource_nodes = max(0, nodes // 10) if resource_nodes is None else resource_nodes
     if nodes < 2 or robots < 1 or robots + resource_nodes > nodes:
         raise ConfigError("<bench central>", "--nodes", f"{nodes} nodes cannot hold {robots} robots "
                                                         f"and {resource_nodes} resource nodes")
+    specs = list(task_specs) or [{"id": f"T{i}", "resources": [f"psi{i}"], "duration_s": task_seconds,
+                                  "program": [{"op": OPS[(i - 1) % len(OPS)]}]} for i in range(1, tasks + 1)]
+    resources = list(dict.fromkeys(r for t in specs for r in t["resources"]))
     width = len(str(nodes - 1))
     ids = [f"N{i:0{width}d}" for i in range(nodes)]
     robot_at = {round(k * nodes / robots) for k in range(robots)}
@@ -81,16 +88,15 @@ def emulation_site_dict(nodes: int = 100, tasks: int = 10, *, robots: int | None
         if i in robot_at:
             node.update(kind="robot", driver="timed")
         elif i in res_at:
-            node.update(kind="resource", resource=f"psi{res_at[i] % tasks + 1}")
+            node.update(kind="resource", resource=resources[res_at[i] % len(resources)])
         else:
             node["kind"] = "relay"
         node_list.append(node)
     data: dict[str, Any] = {
         "site": {"name": name or f"bench-central-{nodes}"},
         "distributor": {"neighbours": sorted({ids[0], ids[nodes // 2]})},
-        "resources": [{"id": f"psi{i}"} for i in range(1, tasks + 1)],
-        "tasks": [{"id": f"T{i}", "resources": [f"psi{i}"], "duration_s": task_seconds,
-                   "program": [{"op": OPS[(i - 1) % len(OPS)]}]} for i in range(1, tasks + 1)],
+        "resources": [{"id": r} for r in resources],
+        "tasks": specs,
         "nodes": node_list,
     }
     if policy:
@@ -159,6 +165,8 @@ class WireCounter:
         self.counts[(prefix, kind, what)] += n
 
     def __enter__(self) -> "WireCounter":
+        from .transport import Outcome, Transport
+
         ask, gather, publish, subscribe = Transport.ask, Transport.gather, Transport.publish, Transport.subscribe
         self._saved = {"ask": ask, "gather": gather, "publish": publish, "subscribe": subscribe}
         counter = self
@@ -194,6 +202,8 @@ class WireCounter:
         return self
 
     def __exit__(self, *exc: Any) -> None:
+        from .transport import Transport
+
         for name, fn in self._saved.items():
             setattr(Transport, name, fn)
 
@@ -273,6 +283,9 @@ async def bench_central(tasks_per_job: Sequence[int], *, nodes: int = 100, jobs:
                         policy: str | None = None, processes: int = 1,
                         out: TextIO = sys.stdout) -> dict[str, Any]:
     """Both systems on one site, batch after batch; one row per tasks-per-job."""
+    from .central import CentralRun
+    from .runner import SiteRun
+
     counts = list(dict.fromkeys(tasks_per_job))
     with tempfile.TemporaryDirectory(prefix="teop-central-") as tmp:
         site = build_site(emulation_site_dict(nodes, max(counts), robots=robots, policy=policy), Path(tmp))
@@ -432,6 +445,9 @@ async def bench_sweep(robot_counts: Sequence[int], task_seconds: Sequence[float]
 
 
 async def _sweep_point(site: Site, central_site: Site, r: int, d: float, processes: int) -> dict[str, Any]:
+    from .central import CentralRun
+    from .runner import SiteRun
+
     timeout = 120.0 + 6.0 * 2 * r * d
     jobs = pipeline_jobs(r, r, f"{r}d{d:g}")
     async with CentralRun(central_site, server_process=True) as central:

@@ -92,13 +92,19 @@ class ServerStats:
     busy_s: float = 0.0  # time spent inside request handlers
 
 
-class CentralServer:
-    """Grants every task's resources and tells robots when to go (one asyncio loop)."""
+Grant = tuple[str, dict[str, Any]]  # (robot, order: job, seq, task)
 
-    def __init__(self, site: Site, transport: Transport, *, sink: Sink | None = None) -> None:
+
+class Scheduler:
+    """The server's decisions, without I/O (so the same rules also give the ideal schedule).
+
+    ``ready`` and ``done`` return the grants they made, the asker's own among them."""
+
+    def __init__(self, site: Site, *, sink: Sink | None = None,
+                 clock: Callable[[], float] = time.time) -> None:
         self.site = site
-        self.t = transport
         self.sink = sink or (lambda rec: None)
+        self.clock = clock
         self.pending: deque[tuple[str, int, tuple[str, ...]]] = deque()  # sequences not yet admitted
         self.holder: dict[str, str] = {}  # resource -> robot
         self.bound: dict[str, _Binding] = {}
@@ -106,21 +112,11 @@ class CentralServer:
         self.jobs: dict[str, _JobState] = {}
         self.finished: dict[str, str] = {}  # job -> "" (done) or the reason it failed
         self.grant_log: list[tuple[float, str, str, str]] = []  # (ts, grant|release, resource, robot)
-        self.stats = ServerStats()
-        self._changed = asyncio.Event()
-        self._tasks: set[asyncio.Task] = set()
-        self._cpu0 = _cpu_s()
+        self.grants = 0
+        self.gone: set[str] = set()  # robots that stopped answering
+        self.on_finish: Callable[[str], None] = lambda job: None
 
-    async def start(self) -> None:
-        self.t.serve(server_key(self.t), self._on_request)
-
-    async def stop(self) -> None:
-        for task in list(self._tasks):
-            task.cancel()
-        await asyncio.gather(*self._tasks, return_exceptions=True)
-
-    # -- jobs ---------------------------------------------------------------------------------------
-    def submit(self, jobs: Sequence[Job]) -> list[str]:
+    def submit(self, jobs: Sequence[Job]) -> tuple[list[str], list[Grant]]:
         for job in jobs:
             if job.id in self.jobs:
                 raise RunError(f"job {job.id} was already submitted")
@@ -131,79 +127,27 @@ class CentralServer:
         for job in jobs:
             seqs = [s for s in job.sequences if s]
             self.jobs[job.id] = _JobState(job, len(seqs))
-            self.sink({"kind": "job_submitted", "ts": time.time(), "job": job.id, "tasks": job.tasks,
+            self.sink({"kind": "job_submitted", "ts": self.clock(), "job": job.id, "tasks": job.tasks,
                        "sequences": [list(s) for s in seqs]})
             for i, s in enumerate(seqs):
                 self.pending.append((job.id, i, tuple(s)))
             if not seqs:
                 self._finish(job.id, "")
             ids.append(job.id)
-        self._schedule(None)
-        return ids
+        return ids, self._schedule()
 
-    async def wait_finished(self, jobs: set[str], timeout: float) -> bool:
-        end = time.monotonic() + timeout
-        while not jobs <= self.finished.keys():
-            self._changed.clear()
-            left = end - time.monotonic()
-            if left <= 0:
-                return False
-            with contextlib.suppress(asyncio.TimeoutError):
-                await asyncio.wait_for(self._changed.wait(), left)
-        return True
+    def ready(self, robot: str) -> list[Grant]:
+        """``robot`` is free and asks for work."""
+        if robot in self.bound:
+            raise ValueError(f"{robot} is bound to a job and cannot be ready")
+        return self._wait(robot)
 
-    def _finish(self, job: str, reason: str) -> None:
-        if job in self.finished:
-            return
-        self.finished[job] = reason
-        rec: Record = {"kind": "job_failed" if reason else "job_done", "ts": time.time(), "job": job}
-        if reason:
-            rec["reason"] = reason
-        self.sink(rec)
-        self._changed.set()
-
-    # -- requests -----------------------------------------------------------------------------------
-    async def _on_request(self, payload: bytes, _key: str) -> bytes:
-        t0 = time.perf_counter()
-        self.stats.requests += 1
-        try:
-            req = json.loads(payload)
-            if not isinstance(req, dict):
-                raise ValueError("a request is a JSON object")
-            op = req.get("op")
-            if op == "stats":
-                s = self.stats
-                return json.dumps({"requests": s.requests, "go_sent": s.go_sent, "grants": s.grants,
-                                   "cpu_s": round(_cpu_s() - self._cpu0, 4),
-                                   "busy_s": round(s.busy_s, 4)}).encode()
-            if op == "submit":
-                jobs = [Job(str(j["id"]), tuple(tuple(str(t) for t in s) for s in j["sequences"]))
-                        for j in req["jobs"]]
-                return json.dumps({"accepted": self.submit(jobs)}).encode()
-            robot = str(req.get("robot"))
-            node = self.site.nodes.get(robot)
-            if node is None or node.kind is not NodeKind.ROBOT:
-                raise ValueError(f"not a robot of this site: {robot!r}")
-            if op == "ready":
-                if robot in self.bound:
-                    raise ValueError(f"{robot} is bound to a job and cannot be ready")
-            elif op == "done":
-                self._done(robot, str(req.get("job")), str(req.get("task")), bool(req.get("ok")),
-                           str(req.get("reason", "")))
-            else:
-                raise ValueError(f"unknown op {op!r}")
-            if robot not in self.waiting:
-                self.waiting.append(robot)
-            order = self._schedule(robot)
-            return json.dumps({"go": order} if order else {"wait": True}).encode()
-        finally:
-            self.stats.busy_s += time.perf_counter() - t0
-
-    def _done(self, robot: str, job: str, task: str, ok: bool, reason: str) -> None:
+    def done(self, robot: str, job: str, task: str, ok: bool = True, reason: str = "") -> list[Grant]:
+        """``robot`` ended ``task`` of ``job``: its resources are free; it asks for its next."""
         b = self.bound.get(robot)
         if b is None or b.job != job or b.task != task:
             raise ValueError(f"{robot} reports {task} of {job}, which it was not granted")
-        now = time.time()
+        now = self.clock()
         for r in sorted(self.site.tasks[task].resources):
             if self.holder.get(r) == robot:
                 del self.holder[r]
@@ -222,14 +166,39 @@ class CentralServer:
             js.left = sum(1 for rb in self.bound.values() if rb.job == job) if js.failed else js.left - 1
             if js.left <= 0:
                 self._finish(job, js.failed)
+        return self._wait(robot)
 
-    def _schedule(self, asker: str | None) -> dict[str, Any] | None:
-        """Grant what can be granted, oldest waiter first; returns the asker's order, if any.
+    def lost(self, robot: str, reason: str) -> list[Grant]:
+        """``robot`` did not take a go: it gets nothing more, its job fails and what it was
+        granted is free again."""
+        self.gone.add(robot)
+        if robot in self.waiting:
+            self.waiting.remove(robot)
+        b = self.bound.get(robot)
+        return self.done(robot, b.job, b.task, False, reason) if b is not None else self._schedule()
+
+    def _wait(self, robot: str) -> list[Grant]:
+        if robot not in self.waiting and robot not in self.gone:
+            self.waiting.append(robot)
+        return self._schedule()
+
+    def _finish(self, job: str, reason: str) -> None:
+        if job in self.finished:
+            return
+        self.finished[job] = reason
+        rec: Record = {"kind": "job_failed" if reason else "job_done", "ts": self.clock(), "job": job}
+        if reason:
+            rec["reason"] = reason
+        self.sink(rec)
+        self.on_finish(job)
+
+    def _schedule(self) -> list[Grant]:
+        """Grant what can be granted, oldest waiter first.
 
         A waiter that cannot be granted reserves what it needs, so nobody behind it in the
         queue takes those resources first (no starvation of multi-resource tasks)."""
         reserved: set[str] = set()
-        mine: dict[str, Any] | None = None
+        grants: list[Grant] = []
         still: list[str] = []
         admitted = 0  # sequences admitted in this pass, from the head of the queue
         blocked = False  # the head cannot start: nobody jumps it (FIFO admission)
@@ -251,25 +220,107 @@ class CentralServer:
             if b is None:
                 admitted += 1
                 b = self.bound[robot] = _Binding(job, seq, tasks)
-            now = time.time()
+            now = self.clock()
             for r in sorted(need):
                 self.holder[r] = robot
                 self.grant_log.append((now, "grant", r, robot))
-            self.stats.grants += 1
-            order = {"job": b.job, "seq": b.seq, "task": b.task}
-            if robot == asker:
-                mine = order
-            else:
-                self._spawn(self._send_go(robot, order))
+            self.grants += 1
+            grants.append((robot, {"job": b.job, "seq": b.seq, "task": b.task}))
         for _ in range(admitted):
             self.pending.popleft()
         self.waiting = still
+        return grants
+
+
+class CentralServer:
+    """The scheduler behind ``<prefix>/central/server``; tells unblocked robots to go."""
+
+    def __init__(self, site: Site, transport: Transport, *, sink: Sink | None = None) -> None:
+        self.site = site
+        self.t = transport
+        self.scheduler = Scheduler(site, sink=sink)
+        self.scheduler.on_finish = lambda job: self._changed.set()
+        self.stats = ServerStats()
+        self._changed = asyncio.Event()
+        self._tasks: set[asyncio.Task] = set()
+        self._cpu0 = _cpu_s()
+
+    @property
+    def finished(self) -> dict[str, str]:
+        return self.scheduler.finished
+
+    @property
+    def grant_log(self) -> list[tuple[float, str, str, str]]:
+        return self.scheduler.grant_log
+
+    async def start(self) -> None:
+        self.t.serve(server_key(self.t), self._on_request)
+
+    async def stop(self) -> None:
+        for task in list(self._tasks):
+            task.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+
+    def submit(self, jobs: Sequence[Job]) -> list[str]:
+        ids, grants = self.scheduler.submit(jobs)
+        self._send(grants, None)
+        return ids
+
+    async def wait_finished(self, jobs: set[str], timeout: float) -> bool:
+        end = time.monotonic() + timeout
+        while not jobs <= self.finished.keys():
+            self._changed.clear()
+            left = end - time.monotonic()
+            if left <= 0:
+                return False
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(self._changed.wait(), left)
+        return True
+
+    def _send(self, grants: list[Grant], asker: str | None) -> dict[str, Any] | None:
+        """Spawn a go for every grant but the asker's, which is returned (its reply)."""
+        mine = None
+        for robot, order in grants:
+            if robot == asker:
+                mine = order
+            else:
+                task = asyncio.ensure_future(self._send_go(robot, order))
+                self._tasks.add(task)
+                task.add_done_callback(self._tasks.discard)
         return mine
 
-    def _spawn(self, coro: Any) -> None:
-        task = asyncio.ensure_future(coro)
-        self._tasks.add(task)
-        task.add_done_callback(self._tasks.discard)
+    async def _on_request(self, payload: bytes, _key: str) -> bytes:
+        t0 = time.perf_counter()
+        self.stats.requests += 1
+        try:
+            req = json.loads(payload)
+            if not isinstance(req, dict):
+                raise ValueError("a request is a JSON object")
+            op = req.get("op")
+            if op == "stats":
+                s = self.stats
+                return json.dumps({"requests": s.requests, "go_sent": s.go_sent, "grants": self.scheduler.grants,
+                                   "cpu_s": round(_cpu_s() - self._cpu0, 4),
+                                   "busy_s": round(s.busy_s, 4)}).encode()
+            if op == "submit":
+                jobs = [Job(str(j["id"]), tuple(tuple(str(t) for t in s) for s in j["sequences"]))
+                        for j in req["jobs"]]
+                return json.dumps({"accepted": self.submit(jobs)}).encode()
+            robot = str(req.get("robot"))
+            node = self.site.nodes.get(robot)
+            if node is None or node.kind is not NodeKind.ROBOT:
+                raise ValueError(f"not a robot of this site: {robot!r}")
+            if op == "ready":
+                grants = self.scheduler.ready(robot)
+            elif op == "done":
+                grants = self.scheduler.done(robot, str(req.get("job")), str(req.get("task")),
+                                             bool(req.get("ok")), str(req.get("reason", "")))
+            else:
+                raise ValueError(f"unknown op {op!r}")
+            order = self._send(grants, robot)
+            return json.dumps({"go": order} if order else {"wait": True}).encode()
+        finally:
+            self.stats.busy_s += time.perf_counter() - t0
 
     async def _send_go(self, robot: str, order: dict[str, Any]) -> None:
         self.stats.go_sent += 1
@@ -277,11 +328,38 @@ class CentralServer:
                                   timeout=ASK_TIMEOUT_S)
         if not answer.ok:
             log.warning("central: %s did not take its go for %s: %s", robot, order["task"], answer.reason)
-            b = self.bound.get(robot)
-            if b is not None:
-                # the robot is gone: its job fails and what it was granted is free again
-                self._done(robot, b.job, b.task, False, f"robot did not answer ({answer.reason})")
-                self._schedule(None)
+            self._send(self.scheduler.lost(robot, f"robot did not answer ({answer.reason})"), None)
+
+
+def simulate(site: Site, jobs: Sequence[Job], robots: Sequence[str]) -> list[Record]:
+    """The schedule the server's rules give with zero overheads and the site's durations:
+    task records on a virtual clock (seconds from 0), for the ideal a bench compares with."""
+    import heapq
+
+    now = 0.0
+    records: list[Record] = []
+    sched = Scheduler(site, sink=records.append, clock=lambda: now)
+    running: list[tuple[float, int, str, dict[str, Any]]] = []
+    n = 0
+
+    def start(grants: list[Grant]) -> None:
+        nonlocal n
+        for robot, order in grants:
+            task = site.tasks[order["task"]]
+            base = {"robot": robot, "job": order["job"], "task": task.id, "seq": order["seq"],
+                    "resources": sorted(task.resources)}
+            records.append({"kind": "task_start", "ts": now, **base})
+            n += 1
+            heapq.heappush(running, (now + task.duration_s, n, robot, base))
+
+    start(sched.submit(jobs)[1])
+    for robot in robots:
+        start(sched.ready(robot))
+    while running:
+        now, _, robot, base = heapq.heappop(running)
+        records.append({"kind": "task_end", "ts": now, "ok": True, **base})
+        start(sched.done(robot, base["job"], base["task"]))
+    return records
 
 
 class CentralRobot:
