@@ -149,6 +149,12 @@ def sessions_for(nodes: int) -> int:
     return max(1000, 2 * nodes + 64)
 
 
+def _direct(fn: Callable[[Any], Any]) -> Any:
+    """A Zenoh callback run on Zenoh's own thread (``indirect=False``, unstable in zenoh 1.x):
+    it only posts to the loop, so no Python thread per queryable or subscriber."""
+    return zenoh.handlers.Callback(fn, indirect=False)
+
+
 Listener = Callable[[str, bytes], None]
 TokenListener = Callable[[str, bool], None]
 
@@ -368,7 +374,7 @@ class Transport:
             self._post(lambda: self._spawn(answer(query)))
 
         try:
-            w.queryables[key] = w.session.declare_queryable(key, on_query)
+            w.queryables[key] = w.session.declare_queryable(key, _direct(on_query))
         except zenoh.ZError as exc:
             raise TransportError(f"cannot serve {key}: {exc}") from exc
         w.served[key] = (self, handler)
@@ -539,7 +545,7 @@ class Transport:
                 w.post(w.fan_out, listeners, str(sample.key_expr), sample.payload.to_bytes())
 
             try:
-                entry = w.subs[key_expr] = (w.session.declare_subscriber(key_expr, on_sample), listeners)
+                entry = w.subs[key_expr] = (w.session.declare_subscriber(key_expr, _direct(on_sample)), listeners)
             except zenoh.ZError as exc:
                 raise TransportError(f"cannot subscribe to {key_expr}: {exc}") from exc
         item = (self, callback)
@@ -576,7 +582,7 @@ class Transport:
                 w.post(w.on_token, new, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
 
             try:
-                watch.entity = w.session.liveliness().declare_subscriber(key_expr, on_sample, history=True)
+                watch.entity = w.session.liveliness().declare_subscriber(key_expr, _direct(on_sample), history=True)
             except zenoh.ZError as exc:
                 raise TransportError(f"cannot watch liveliness {key_expr}: {exc}") from exc
             w.watches[key_expr] = watch
