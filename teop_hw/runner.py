@@ -355,6 +355,24 @@ class SiteRun:
             self._base = None
 
 
+def news(rec: dict[str, Any]) -> str | None:
+    """One line for a record an operator wants to see as it happens (edits, robots leaving...)."""
+    kind = rec.get("kind")
+    what = rec.get("robot") or rec.get("node") or rec.get("agent") or ""
+    why = f" ({rec['reason']})" if rec.get("reason") else ""
+    if kind == "sequence_edit":
+        return f"edit applied: {rec.get('text') or rec.get('edit')} (sequence version {rec.get('version')})"
+    if kind == "robot_joined" and rec.get("reason") == "started":
+        return None  # every robot joins at start: only a re-join is news
+    if kind in ("robot_left", "robot_joined", "robot_lost", "node_down", "agent_fenced", "host_draining",
+                "distributor_paused", "operator_order", "agent_in_doubt", "task_skipped"):
+        detail = f" {rec['task']} of {rec.get('job')}" if kind == "task_skipped" else ""
+        return f"{kind.replace('_', ' ')}: {what}{detail}{why}"
+    if kind == "job_failed":
+        return f"job {rec.get('job')} failed{why}"
+    return None
+
+
 class Progress:
     """Live one-line progress on stderr (overwritten on a terminal, every 5 s otherwise)."""
 
@@ -364,15 +382,29 @@ class Progress:
         self.tty = stream.isatty()
         self.started = time.monotonic()
         self._last = 0.0
+        self._seen = 0  # records already looked at for the news lines
+        self._wall0 = time.time()
+        self._planned: dict[str, int] = {}  # tasks per job in its latest plan (edits change it)
 
     def show(self, log: EventLog, *, final: bool = False) -> None:
         now = time.monotonic()
         if not final and now - self._last < (0.5 if self.tty else 5.0):
             return
         self._last = now
+        records = log.records
+        for rec in list(records)[self._seen:]:
+            if rec.get("kind") in ("job_submitted", "job_replanned") and rec.get("job"):
+                seqs = rec.get("sequences") or [rec.get("tasks") or []]
+                self._planned[str(rec["job"])] = sum(len(q) for q in seqs)
+            text = news(rec)
+            if text:
+                at = float(rec.get("ts", time.time())) - self._wall0
+                self.stream.write(("\r\033[K" if self.tty else "") + f"[{at:7.1f}s] {text}\n")
+        self._seen = len(records)
         c = log.counts
+        total = max(self.total_tasks, sum(self._planned.values()))
         line = (f"[{now - self.started:7.1f}s] jobs {len(log.finished)}/{self.total_jobs} "
-                f"tasks {c['task_end']}/{self.total_tasks} hops {c['agent_hop']} "
+                f"tasks {c['task_end']}/{total} hops {c['agent_hop']} "
                 f"failed {c['job_failed']}")
         if self.tty:
             self.stream.write("\r" + line + ("\n" if final else ""))

@@ -223,3 +223,27 @@ def test_robot_self_test(driver, expect):
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "needs the device file" in bad.stderr and "Traceback" not in bad.stderr
     assert len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_progress_prints_what_an_operator_must_see():
+    """Edits, robots leaving and failed jobs appear as they happen; the task total follows edits."""
+    import io
+    from collections import Counter
+    from types import SimpleNamespace
+
+    from teop_hw.runner import Progress
+
+    out = io.StringIO()
+    bar = Progress(1, 2, stream=out)
+    log = SimpleNamespace(records=[], counts=Counter(task_end=1, agent_hop=3), finished={})
+    log.records += [{"kind": "job_submitted", "job": "J1", "sequences": [["T1", "T2"]], "ts": 0},
+                    {"kind": "robot_joined", "robot": "R1", "reason": "started", "ts": 0},
+                    {"kind": "sequence_edit", "version": 1, "text": "insert E1 after T1", "ts": 0},
+                    {"kind": "job_replanned", "job": "J1", "sequences": [["T1", "E1", "T2"]], "ts": 0},
+                    {"kind": "robot_left", "robot": "R2", "reason": "battery", "ts": 0},
+                    {"kind": "job_failed", "job": "J9", "reason": "robot R3 lost", "ts": 0}]
+    bar.show(log, final=True)
+    text = out.getvalue()
+    assert "edit applied: insert E1 after T1 (sequence version 1)" in text
+    assert "robot left: R2 (battery)" in text and "job J9 failed (robot R3 lost)" in text
+    assert "robot joined" not in text and "tasks 1/3" in text
