@@ -442,23 +442,30 @@ async def _run(site, args: argparse.Namespace, console: bool = False) -> int:
           f"{summary['nodes_visited']}/{summary['nodes']} nodes")
     workers = (f" + workers {'+'.join(f'{m:.0f}' for m in res.worker_peak_mb)} MB"
                if res.worker_peak_mb else "")
-    print(f"makespan {summary['makespan_s']} s, wall {summary['wall_s']} s, cpu {summary['cpu_s']} s, "
+    print(f"time: jobs took {summary['makespan_s']} s of wall clock (first submitted to last ended); "
+          f"the whole run {summary['wall_s']} s wall clock, {summary['cpu_s']} s CPU, "
           f"peak rss {summary['peak_rss_mb']} MB{workers}")
     for jid, reason in res.failed.items():
         print(f"  job {jid} failed: {reason}")
+    robot_clock = any("robot_time_s" in r for r in res.records)
+    unit = "simulated s" if robot_clock else "wall-clock s"
     if res.world is not None:
-        idle = [p["seconds"] for p in summary["idle_periods_s"]]
-        print(f"world: {res.world['sim_time_s']} s simulated, robot makespan "
-              f"{summary['robot_makespan_s']} s, items packed {res.world['items_packed']}, "
+        print(f"world: {res.world['sim_time_s']} simulated s at time scale {scale:g} "
+              f"(1 wall-clock s = {1 / scale:g} simulated s); robots busy {summary['robot_makespan_s']} "
+              f"simulated s from the first task to the last, items packed {res.world['items_packed']}, "
               f"physical breaches {len(res.world['breaches'])}")
+    if summary["task_durations_s"]:
+        print(f"task durations ({unit}, over every run of each task):")
         for task, d in summary["task_durations_s"].items():
-            print(f"  {task}: {d['n']} runs, {d['min']}-{d['max']} s (median {d['median']}, "
-                  f"spread {d['spread']})")
-        if idle:
-            print(f"  idle between tasks: {len(idle)} waits, median {sorted(idle)[len(idle) // 2]:.2f} s, "
-                  f"max {max(idle):.2f} s")
-        if args.snapshot:
-            print(f"snapshot: {args.snapshot}")
+            print(f"  {task}: {d['n']} run{'s' if d['n'] != 1 else ''}, {d['min']}-{d['max']} "
+                  f"(median {d['median']}, spread {d['spread']})")
+    idle = [p["seconds"] for p in summary["idle_periods_s"]]
+    if idle:
+        print(f"idle between two tasks of a job on one robot ({unit}): {len(idle)} waits, "
+              f"median {sorted(idle)[len(idle) // 2]:.2f}, max {max(idle):.2f}")
+    if args.snapshot:
+        print(f"snapshot: {args.snapshot}" if args.snapshot.exists()
+              else f"snapshot: not written (the run ended before simulated second {args.snapshot_at:g})")
     for err in res.script_errors:
         print(f"script step refused: {err}")
     print(f"events: {events}")
