@@ -1,0 +1,99 @@
+"""Scale: one Zenoh session per process, generated rings, the walks and ``teop bench scale``."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+from teop_hw.bench_scale import bench_scale, markdown
+from teop_hw.config import load_site
+from teop_hw.errors import ConfigError
+from teop_hw.gen import write_ring
+from teop_hw.model import NodeKind
+from teop_hw.runner import SiteRun
+from teop_hw.transport import Transport
+from teop_hw.walk import hop_table, next_hop
+
+from .conftest import CONFIGS
+
+
+def _os_threads() -> int:
+    return len(os.listdir("/proc/self/task"))
+
+
+def test_the_generated_100_node_ring_is_the_emulation_site(tmp_path: Path) -> None:
+    made = load_site(write_ring(tmp_path / "r.toml", 100))
+    paper = load_site(CONFIGS / "emulation-100.toml")
+    assert made.nodes == paper.nodes and made.tasks == paper.tasks and made.jobs == paper.jobs
+    assert made.distributor_neighbours == paper.distributor_neighbours
+    other = load_site(write_ring(tmp_path / "s.toml", 100, seed=3, policy="guided"))
+    assert other.migration.policy == "guided"
+    kinds = [n.kind for n in other.nodes.values()]
+    assert kinds.count(NodeKind.ROBOT) == 10 and kinds.count(NodeKind.RESOURCE) == 10
+    assert {n.id for n in other.robot_nodes} != {n.id for n in paper.robot_nodes}
+    with pytest.raises(ConfigError, match="multiple of 10"):
+        write_ring(tmp_path / "bad.toml", 25)
+
+
+def test_the_hop_table_matches_breadth_first_search_and_guides_the_walk(tmp_path: Path) -> None:
+    site = load_site(write_ring(tmp_path / "r.toml", 200, seed=1))
+    table = hop_table(site)
+    assert hop_table(site) is table  # computed once per site
+    robots = sorted(table.robots)
+    assert robots == sorted(n.id for n in site.robot_nodes)
+    for node in list(site.nodes)[::7]:
+        for robot in robots[::3]:
+            assert table.hops(node, robot) == site.hops[node][robot]
+
+    class Agent:
+        visits: dict[str, int] = {}
+
+    target = {robots[5]}
+    node = robots[0]
+    steps = 0
+    while node not in target:  # guided: every hop gets one closer
+        nxt = next_hop(Agent(), site.nodes[node].neighbours, prefer=target, distance=table.to(target))
+        assert nxt is not None and table.hops(nxt, robots[5]) == table.hops(node, robots[5]) - 1
+        node, steps = nxt, steps + 1
+    assert steps == table.hops(robots[0], robots[5])
+
+
+@pytest.mark.parametrize("nodes", [20, 40])
+async def test_a_site_in_one_process_runs_on_one_session_and_hops_never_leave_it(tmp_path: Path, nodes: int) -> None:
+    site = load_site(write_ring(tmp_path / "r.toml", nodes, jobs=3, tasks=3, policy="guided"))
+    before = Transport.sessions_open()
+    async with SiteRun(site, events_path=None, time_scale=0.05) as run:
+        assert run.log is not None and run.distributor is not None
+        assert Transport.sessions_open() == before + 1  # the router's session carries everything
+        # No thread per node, entity or query: Zenoh's few and asyncio's executor.
+        assert _os_threads() <= 12
+        ids = set(run.distributor.submit(site.jobs))
+        assert await run.log.wait_finished(ids, timeout=60)
+        await run.log.settle()
+        stats = run.host("N000").transport.stats()
+        hops = [r for r in run.log.records if r["kind"] == "agent_hop"]
+        assert all(run.log.finished[j]["kind"] == "job_done" for j in ids)
+    assert stats["remote_asks"] == 0  # every hand-over was answered in the process
+    assert stats["local_asks"] >= len(hops) > 0
+    assert stats["subscribers"] <= 3  # one per key expression, not one per host
+    assert Transport.sessions_open() == before
+
+
+def test_bench_scale_rows_over_worker_processes(tmp_path: Path) -> None:
+    data = bench_scale([30], ["guided", "conscientious"], processes=2, time_scale=0.05,
+                       jobs=2, tasks=3, idle_s=0.5, keep=tmp_path)
+    rows = {r["policy"]: r for r in data["rows"]}
+    for row in rows.values():
+        assert row["result"] == "ok", row
+        assert row["nodes"] == 30 and row["tasks"] == 6 and row["jobs_done"] == 2
+        assert len(row["rss_mb"]["workers"]) == 2 and row["rss_mb"]["sum"] > row["rss_mb"]["max"] > 0
+        assert row["startup_s"] > 0 and row["idle_cpu_pct"] >= 0 and row["cpu_s"] > 0
+        assert row["handover_ms"]["n"] > 0 and row["handover_ms"]["p50"] is not None
+        assert len(row["threads"]) == 3 and max(row["threads"]) <= 12
+    # The guided walk goes straight to the robot; the paper's walk searches.
+    assert rows["guided"]["hops_per_task"] < rows["conscientious"]["hops_per_task"]
+    assert (tmp_path / "ring-30-guided.jsonl").is_file()
+    table = markdown(data)
+    assert table.count("\n") == 3 and "| 30 | guided | 2 | ok |" in table
