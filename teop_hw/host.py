@@ -184,6 +184,8 @@ class Host:
             except Exception as exc:  # a driver bug or library error must not escape raw
                 raise DriverError(self.node_id, f"connect failed: {exc}") from exc
             t.serve(t.key(wire.state(self.node_id)), self._on_state_query)
+            # a J_Dist restarted without its state learns the site's edits from the robots
+            t.serve(t.key("node", self.node_id, "stdb"), self._on_stdb)
             t.serve(t.key(wire.node_control(self.node_id)), self._on_control)
         t.subscribe(t.key(wire.BEACONS), self._on_beacon)
         t.subscribe(t.key(wire.CONTROL_STATE), self._on_control_state)
@@ -286,6 +288,9 @@ class Host:
 
     async def _on_state_query(self, _payload: bytes, _key: str) -> bytes:
         return self._beacon_bytes()
+
+    async def _on_stdb(self, _payload: bytes, _key: str) -> bytes:
+        return wire.encode(wire.stdb_wire(self.stdb))
 
     def _on_beacon(self, _key: str, payload: bytes) -> None:
         try:
