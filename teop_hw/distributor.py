@@ -22,9 +22,10 @@ import secrets
 import time
 from typing import Any, Iterator, Mapping, Sequence
 
+from . import protocol as wire
 from .agent import MobileAgent
 from .config import jobs_from_json
-from .errors import AgentRejected, ConfigError, MigrationError, RunError
+from .errors import AgentRejected, ConfigError, RunError, TeopError
 from .events import EventSink
 from .jobbook import JobBook, JobState, SeqPlan
 from .ledger import ReleaseQueues, ResourceLedger
@@ -82,7 +83,7 @@ class JobDistributor:
         self._sending: set[str] = set()
         self.store: Any = None  # a StateStore when run with --state
         self.restored = False
-        """True once state was loaded from --state (then the hosts' databases are not asked)."""
+        """True once state was loaded from --state."""
         from .recovery import Recovery
 
         self.recovery = Recovery(self)
@@ -145,8 +146,6 @@ class JobDistributor:
         t = self.transport
         if await t.alive(t.key("alive", "jdist"), timeout=0.5):
             raise RunError(f"a Job Distributor already runs on site {self.site.prefix}; stop it first")
-        if not self.restored:
-            await self.learn_edits()
         t.serve(t.key("jdist", "control"), self._on_control)
         t.serve(t.key("jdist", "control-state"), self._on_control_state)
         self.recovery.start()
@@ -161,26 +160,21 @@ class JobDistributor:
         self.nodes.watch(t, t.key("alive", "node", "*"))
         t.declare_token(t.key("alive", "jdist"))
 
-    async def learn_edits(self, timeout: float = 1.0) -> int:
-        """A J_Dist started without saved state asks the robots for their state transition
-        databases and adopts the newest, so jobs submitted after a restart run the site's
-        current sequence (not version 0 of it). Returns the version adopted."""
+    async def learn_edits(self, robot: str, timeout: float = 1.0) -> int:
+        """Ask a robot that joined for its state transition database and adopt it if it is
+        newer (a J_Dist restarted without its state, or edits made through another one), so
+        jobs run the site's current sequence, not version 0 of it. Returns the version."""
         t = self.transport
         try:
-            replies = await t.gather(t.key("node", "*", "stdb"), timeout=timeout)
-        except MigrationError:
+            db = wire.stdb_of(wire.decode_reply(await t.request(t.key("node", robot, "stdb"), b"", timeout=timeout),
+                                                wire.StdbWire, what="state transition database"))
+        except TeopError as exc:
+            log.info("state transition database of %s: %s", robot, exc)
             return self.db.version
-        best: StateTransitionDB | None = None
-        for _key, payload in replies:
-            try:
-                db = StateTransitionDB.from_json(json.loads(payload))
-            except (ValueError, KeyError, TypeError, RecursionError):
-                continue
-            if best is None or db.version > best.version:
-                best = db
-        if best is not None and self.book.adopt(best):
-            self.events.emit("sequence_adopted", version=best.version,
-                             reason="learnt from the robots' state transition databases at start")
+        old = self.db.version
+        if self.book.adopt(db):
+            self.events.emit("sequence_adopted", version=db.version, robot=robot, previous=old,
+                             reason=f"robot {robot} had a newer state transition database")
             self.persist()
         return self.db.version
 
@@ -272,6 +266,7 @@ class JobDistributor:
     def _on_robot_token(self, key: str, alive: bool) -> None:
         robot = key.rsplit("/", 1)[-1]
         if alive:
+            self._spawn(self.learn_edits(robot))
             self.book.robot_joined(robot)
         else:
             self.book.robot_left(robot)

@@ -746,18 +746,29 @@ class JobBook:
         return version
 
     def adopt(self, db: StateTransitionDB) -> bool:
-        """Take a newer database found on the robots (a J_Dist restarted without its state):
-        its edits apply to jobs submitted from now on, the tasks they define too."""
+        """Take a newer database found on a robot (a J_Dist restarted without its state):
+        the edits it has and the book lacks are replanned into the jobs in flight, apply to
+        jobs submitted from now on, and reach the robots that lack them (``fx.new_version``).
+        They are facts on the robots already, so they are not refused."""
         if db.version <= self.db.version:
             return False
-        for _, e in db.edits:
+        mine = self.db.version
+        self.db = StateTransitionDB(db.version, list(db.edits))
+        for v, e in db.edits:
             try:
                 task = task_from_edit(e, self.tasks.get(e.task), self.site.resources)
             except EditError:
-                continue  # the robots run it as it is; new jobs will not name it
+                task = None  # the robots run it as it is; new jobs cannot name it
             if task is not None:
                 self.tasks[e.task] = task
-        self.db = StateTransitionDB(db.version, list(db.edits))
+            if v > mine:
+                for js in list(self.jobs.values()):
+                    if not js.finished:
+                        self._replan(js, e)
+        self.fx.new_version(db.version)
+        for js in list(self.jobs.values()):
+            self._check_finished(js)
+        self.try_release()
         return True
 
     def _started(self, js: JobState, s: int) -> bool:

@@ -4,17 +4,19 @@ from __future__ import annotations
 
 import asyncio
 import json
+import subprocess
 
 import pytest
 
 from teop_hw.checker import check_records
 from teop_hw.config import site_from_dict
+from teop_hw.distributor import JobDistributor
 from teop_hw.errors import MigrationError
 from teop_hw.model import Job
 from teop_hw.runner import SiteRun
 from teop_hw.sequence import Edit, EditError, apply_edits, successor
 
-from .conftest import chain_site, kinds
+from .conftest import ROOT, chain_site, kinds
 
 X = dict(program=({"op": "merge"},), resources=("psiX",), duration_s=0.1)
 
@@ -278,3 +280,49 @@ async def test_a_jobs_file_naming_a_deleted_task_is_refused_with_its_field():
         assert run.distributor.submit([Job("J2", (("T1", "T3"),))]) == ["J2"]
         records = await _finish(run, ["J2"])
     assert _ran(records, "J2") == ["T1", "T3"]
+
+
+async def test_a_new_distributor_learns_the_edits_from_the_robots():
+    # issue 8: a J_Dist restarted without --state started again at version 0 while the robots
+    # kept the edited sequence; a new job's agents then waited for states no robot set.
+    site = _site()
+    async with SiteRun(site, events_path=None) as run:
+        run.distributor.edit(Edit("insert", "X", after="T1", **X))
+        await _wait(run, "sequence_updated", robot="R1", version=1)
+        fresh = JobDistributor(site, run.distributor.transport)  # knows nothing, as after a restart
+        assert fresh.db.version == 0 and "X" not in fresh.tasks
+        assert await fresh.learn_edits("R1") == 1
+        assert fresh.tasks["X"].resources == frozenset({"psiX"})
+        assert fresh.submit([Job("K", (_plan(),))]) == ["K"]
+        assert sorted(t for a in fresh.book.jobs["K"].agents.values() for t in a.task_ids) == ["T1", "T2", "T3", "X"]
+        assert fresh.book.jobs["K"].plans() == [["T1", "X", "T2", "T3"]]
+        assert await fresh.learn_edits("R1") == 1  # as new as the robot: nothing changes
+
+
+def test_teop_jdist_restarted_without_state_runs_new_jobs_with_the_sites_edits(tmp_path):
+    from .faults.harness import FaultSite, teop_argv
+
+    fs = FaultSite(ROOT / "configs" / "fault-chain4.toml", tmp_path / "site").start(own=[])
+    try:
+        ep = ["--site", str(fs.site_file), "--connect", fs.endpoint]
+        ins = subprocess.run(teop_argv("edit", "insert", "X", "--after", "T1", "--program", '[{op = "sort"}]',
+                                       "--resources", "psi2", "--duration", "0.2", *ep),
+                             capture_output=True, text=True, timeout=30, cwd=ROOT)
+        assert ins.returncode == 0, ins.stderr
+        for robot in ("R1", "R2", "R3", "R4"):
+            fs.wait_event(lambda r, robot=robot: r["kind"] == "sequence_updated" and r.get("robot") == robot
+                          and r.get("version") == 1, 20, what=f"version 1 on {robot}")
+        assert fs.stop_jdist() == 0
+        fs.procs["jdist"].start()  # the same command: no --state
+        fs._wait_listening(fs.procs["jdist"], 30)
+        fs.wait_event(lambda r: r["kind"] == "sequence_adopted" and r.get("version") == 1, 30,
+                      what="the new J_Dist adopting version 1")
+        res = fs.submit_result(fs.submit(fs.jobs_file(2, name="K"), timeout_s=40), 45)
+        assert res.rc == 0, res.stdout + res.stderr
+        records = fs.records()
+        ran = {j: [r["task"] for r in records if r["kind"] == "task_start" and r.get("job") == j]
+               for j in ("K-1", "K-2")}
+        assert ran == {"K-1": ["T1", "X", "T2", "T3"], "K-2": ["T1", "X", "T2", "T3"]}, ran
+        assert check_records(records).ok
+    finally:
+        fs.close()
