@@ -147,7 +147,10 @@ async def robot_check(args: argparse.Namespace, out: TextIO = sys.stdout) -> int
         from sim_backend.layout import paper_testbed
         from sim_backend.world import World
 
-        options = {"slot": int(options.get("slot", 1)), **{k: v for k, v in options.items() if k != "slot"}}
+        slot = options.get("slot", 1)
+        if not isinstance(slot, int) and not (isinstance(slot, str) and slot.isdigit()):
+            raise ConfigError("<command line>", "--option slot", f"{str(slot)[:20]!r} is not a bay slot number")
+        options = {**options, "slot": int(slot)}
         world = World(paper_testbed())
         world_task = asyncio.ensure_future(world.run(0.1))
     try:

@@ -302,6 +302,7 @@ def test_bad_jobs_file_that_is_a_device(capsys):
 SITE = str(BASE_PATH)
 FLAG_CASES = {
     "run_time_scale_1e308": (["run", SITE, "--headless", "--time-scale", "1e308"], "--time-scale"),
+    "robot_check_slot_word": (["robot", "check", "--driver", "sim", "--option", "slot=abc"], "--option slot"),
     "run_time_scale_zero": (["run", SITE, "--headless", "--time-scale", "0"], "--time-scale"),
     "run_time_scale_nan": (["run", SITE, "--headless", "--time-scale", "nan"], "--time-scale"),
     "run_time_scale_word": (["run", SITE, "--headless", "--time-scale", "fast"], "--time-scale"),
