@@ -4,7 +4,8 @@ Checks the driver libraries, the Bluetooth adapter and rfcomm bindings, USB acce
 LEGO NXT (vendor 0x0694, product 0x0002; udev rule ``configs/99-lego-nxt.rules``),
 permission on serial ports, that the ``teop host`` systemd unit is installed, and, given
 a site or endpoints, that each robot's device exists and the distributor's Zenoh endpoint
-answers. Each finding is one line: ``ok``, ``warn`` or ``FAIL`` and, unless ok, the fix.
+answers, and the site's keys (``teop keys``: chain, expiry, key match; ``--keys DIR``), with
+a warning when a non-loopback endpoint runs without TLS. Each finding is one line: ``ok``, ``warn`` or ``FAIL`` and, unless ok, the fix.
 Exit status 0 when nothing failed.
 """
 
@@ -151,6 +152,23 @@ def zenoh_reachable(endpoints: Iterable[str], timeout_s: float = 2.0) -> list[Fi
     return out
 
 
+def _keys(args: argparse.Namespace, site: Any, endpoints: list[str]) -> list[Finding]:
+    """The site's keys (``[security] keys``, or ``--keys DIR``), and a loud note for plain TCP."""
+    from .keys import check_keys, plain_note, site_security
+
+    out: list[Finding] = []
+    spec = site_security(site) if site is not None else None
+    keys_dir = getattr(args, "keys", None) or (spec.keys if spec is not None and spec.on else None)
+    if keys_dir is not None:
+        out += check_keys(keys_dir)
+    if spec is not None and not spec.tls:
+        note = plain_note(endpoints)
+        if note:
+            out.append(Finding("warn", note, "teop keys init DIR --site SITE.toml; teop keys issue NAME --dir DIR; "
+                                             "[security] mode = \"sign\", keys = \"DIR/NAME\", tls = true"))
+    return out
+
+
 def _site_devices(site: Any, nodes: list[str]) -> tuple[list[str], list[str], list[Finding]]:
     drivers, devices, out = [], [], []
     for n in site.robot_nodes:
@@ -170,6 +188,7 @@ async def doctor(args: argparse.Namespace, out: TextIO = sys.stdout, d: Doctor |
     findings: list[Finding] = []
     drivers: list[str] = ["nxt", "serial", "ble"]
     devices: list[str] = []
+    site: Any = None
     endpoints = list(args.connect)
     if args.site:
         from .config import load_site
@@ -184,6 +203,7 @@ async def doctor(args: argparse.Namespace, out: TextIO = sys.stdout, d: Doctor |
     findings += d.serial_ports(devices)
     findings += d.unit()
     findings += await asyncio.to_thread(zenoh_reachable, endpoints)
+    findings += _keys(args, site if args.site else None, endpoints)
     for f in findings:
         print(f.line(), file=out)
     failed = sum(1 for f in findings if f.status == "FAIL")

@@ -1,0 +1,561 @@
+"""``teop keys``: the site CA, a certificate and signing key per PC, and what a process loads.
+
+Layout (``teop keys init DIR`` then ``teop keys issue NAME --dir DIR`` per PC)::
+
+    DIR/ca.key  ca.crt  site.secret        the CA (keep ca.key on the admin PC only)
+    DIR/NAME/   ca.crt                     copy this directory to the PC named NAME
+                tls.key  tls.crt           Zenoh TLS (ECDSA P-256, CN=NAME, signed by the CA)
+                sign.key cred              Ed25519 signing key and its credential (teop_hw.security)
+                site.secret                the minimal mode's HMAC secret (mode = "hmac")
+
+``init`` also issues ``jdist`` (roles distributor and log). A PC's credential names the
+nodes it hosts (``--nodes R1,R2``, default its own name) and its roles (``--role``:
+host, operator, distributor, log). Private keys are written mode 0600.
+
+The site file points at a PC's directory (outside the site file, so secrets stay out of the
+repository)::
+
+    [security]
+    mode = "sign"           # "off" (default), "sign" (Ed25519 under the site CA) or "hmac"
+    keys = "/etc/teop/keys/pc1"
+    tls = true              # Zenoh over TLS with mutual authentication, endpoints tls/HOST:PORT
+    acl = true              # Zenoh access control by certificate name (with tls, on the router)
+    pcs = { pc1 = ["R1", "R2"] }   # for the access control, when a PC is not named after its node
+
+``teop doctor --keys DIR`` checks a CA directory or a PC's: chain, expiry, key match.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import ipaddress
+import json
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence, TextIO
+
+from cryptography import x509
+from cryptography.exceptions import InvalidSignature
+from cryptography.hazmat.primitives import hashes, serialization
+from cryptography.hazmat.primitives.asymmetric import ec, ed25519
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+from .errors import ConfigError
+from .security import (
+    ROLES,
+    CertificateAuthority,
+    Credential,
+    EdSigner,
+    HmacSigner,
+    Limits,
+    SitePlan,
+    SiteSecurity,
+    Trust,
+)
+
+WARN_DAYS = 30
+MODES = ("off", "sign", "hmac")
+
+
+# -- files ---------------------------------------------------------------------------------------------
+
+
+def _write(path: Path, data: bytes, *, secret: bool = False) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if secret:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.chmod(path, 0o600)
+    else:
+        path.write_bytes(data)
+
+
+def _read(path: Path, what: str) -> bytes:
+    try:
+        return path.read_bytes()
+    except OSError as exc:
+        raise ConfigError(str(path), "", f"cannot read the {what}: {exc.strerror or exc}") from exc
+
+
+def _pem_key(key: Any) -> bytes:
+    return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                             serialization.NoEncryption())
+
+
+def _load_key(path: Path, what: str) -> Any:
+    try:
+        return serialization.load_pem_private_key(_read(path, what), password=None)
+    except ValueError as exc:
+        raise ConfigError(str(path), "", f"not a PEM private key ({what})") from exc
+
+
+def _load_cert(path: Path) -> x509.Certificate:
+    try:
+        return x509.load_pem_x509_certificate(_read(path, "certificate"))
+    except ValueError as exc:
+        raise ConfigError(str(path), "", "not a PEM certificate") from exc
+
+
+def _name(cn: str) -> x509.Name:
+    return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)])
+
+
+def _now() -> dt.datetime:
+    return dt.datetime.now(dt.timezone.utc)
+
+
+# -- teop keys init / issue --------------------------------------------------------------------------------
+
+
+def init(directory: str | Path, prefix: str, *, days: float = 3650.0) -> Path:
+    """Make the site CA in ``directory`` and issue the distributor's keys. Refuses to overwrite."""
+    d = Path(directory)
+    if (d / "ca.key").exists():
+        raise ConfigError(str(d / "ca.key"), "", "a site CA is already there (remove it to start over)")
+    key = ec.generate_private_key(ec.SECP256R1())
+    now = _now()
+    cert = (x509.CertificateBuilder().subject_name(_name(f"teop site CA {prefix}")).issuer_name(
+        _name(f"teop site CA {prefix}")).public_key(key.public_key()).serial_number(x509.random_serial_number())
+        .not_valid_before(now - dt.timedelta(minutes=5)).not_valid_after(now + dt.timedelta(days=days))
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
+                                     content_commitment=False, key_encipherment=False, data_encipherment=False,
+                                     key_agreement=False, encipher_only=False, decipher_only=False), critical=True)
+        .sign(key, hashes.SHA256()))
+    _write(d / "ca.key", _pem_key(key), secret=True)
+    _write(d / "ca.crt", cert.public_bytes(serialization.Encoding.PEM))
+    _write(d / "site.secret", os.urandom(32).hex().encode() + b"\n", secret=True)
+    (d / "site.json").write_text(json.dumps({"prefix": prefix}) + "\n")
+    issue(d, "jdist", roles=("distributor", "log"), days=min(days, 825.0))
+    return d
+
+
+def issue(directory: str | Path, name: str, *, roles: Sequence[str] = ("host",), nodes: Sequence[str] = (),
+          hosts: Sequence[str] = (), days: float = 825.0) -> Path:
+    """Issue PC ``name``'s TLS certificate, signing key and credential into ``directory/name``."""
+    d = Path(directory)
+    bad = [r for r in roles if r not in ROLES]
+    if bad:
+        raise ConfigError("<command line>", "--role", f"unknown role {bad[0]!r} (one of {', '.join(ROLES)})")
+    if not name or "/" in name or name.startswith("."):
+        raise ConfigError("<command line>", "NAME", f"{name!r} is no name for a PC (letters, digits, - and _)")
+    ca_key = _load_key(d / "ca.key", "CA key")
+    ca_cert = _load_cert(d / "ca.crt")
+    prefix = _prefix(d)
+    out = d / name
+    if "host" in roles and not nodes:
+        nodes = (name,)
+    tls_key = ec.generate_private_key(ec.SECP256R1())
+    sans: list[x509.GeneralName] = [x509.DNSName(name), x509.DNSName("localhost"),
+                                    x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]
+    for h in hosts:
+        try:
+            sans.append(x509.IPAddress(ipaddress.ip_address(h)))
+        except ValueError:
+            sans.append(x509.DNSName(h))
+    now = _now()
+    cert = (x509.CertificateBuilder().subject_name(_name(name)).issuer_name(ca_cert.subject)
+            .public_key(tls_key.public_key()).serial_number(x509.random_serial_number())
+            .not_valid_before(now - dt.timedelta(minutes=5)).not_valid_after(now + dt.timedelta(days=days))
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+            .add_extension(x509.SubjectAlternativeName(sans), critical=False)
+            .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]),
+                           critical=False)
+            .sign(ca_key, hashes.SHA256()))
+    sign_key = ed25519.Ed25519PrivateKey.generate()
+    pub = sign_key.public_key().public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
+    cred = CertificateAuthority(ca_key, prefix).issue(name, roles, nodes, pub, days=days)
+    _write(out / "tls.key", _pem_key(tls_key), secret=True)
+    _write(out / "tls.crt", cert.public_bytes(serialization.Encoding.PEM))
+    _write(out / "sign.key", _pem_key(sign_key), secret=True)
+    _write(out / "cred", cred.raw)
+    _write(out / "ca.crt", (d / "ca.crt").read_bytes())
+    _write(out / "site.secret", (d / "site.secret").read_bytes(), secret=True)
+    (out / "site.json").write_text(json.dumps({"prefix": prefix, "name": name, "roles": sorted(roles),
+                                               "nodes": sorted(nodes)}) + "\n")
+    return out
+
+
+def _prefix(d: Path) -> str:
+    try:
+        return str(json.loads((d / "site.json").read_text())["prefix"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ConfigError(str(d / "site.json"), "prefix", "missing or unreadable (made by teop keys init)") from exc
+
+
+# -- loading what one PC has ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SecuritySpec:
+    """The ``[security]`` table of a site file."""
+
+    mode: str = "off"
+    keys: Path | None = None
+    tls: bool = False
+    acl: bool = True
+    limits: Limits = Limits()
+    pcs: Mapping[str, tuple[str, ...]] | None = None
+    """PC name -> the nodes it hosts, for the access control (default: each PC is named after its node)."""
+
+    @property
+    def on(self) -> bool:
+        return self.mode != "off"
+
+
+_LIMIT_FIELDS = {"max_payload": int, "max_depth": int, "skew_s": float, "rate_per_s": float, "burst": float}
+
+
+def parse_security(table: Any, file: str, base: Path | None = None) -> SecuritySpec:
+    """Validate a ``[security]`` table; ConfigError names the field."""
+    if not isinstance(table, Mapping):
+        raise ConfigError(file, "security", "must be a table")
+    known = {"mode", "keys", "tls", "acl", "pcs", *_LIMIT_FIELDS}
+    for k in table:
+        if k not in known:
+            raise ConfigError(file, f"security.{k}", f"unknown field (known: {', '.join(sorted(known))})")
+    mode = table.get("mode", "sign" if "keys" in table else "off")
+    if mode not in MODES:
+        raise ConfigError(file, "security.mode", f"must be one of {', '.join(MODES)}, not {str(mode)[:40]!r}")
+    keys = table.get("keys")
+    if keys is not None and not isinstance(keys, str):
+        raise ConfigError(file, "security.keys", "must be a path (a string)")
+    if mode != "off" and not keys:
+        raise ConfigError(file, "security.keys", f"mode {mode!r} needs this PC's key directory (teop keys issue)")
+    for flag in ("tls", "acl"):
+        if not isinstance(table.get(flag, False), bool):
+            raise ConfigError(file, f"security.{flag}", "must be true or false")
+    limits: dict[str, Any] = {}
+    for k, kind in _LIMIT_FIELDS.items():
+        if k in table:
+            v = table[k]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0 or v > 1e9:
+                raise ConfigError(file, f"security.{k}", "must be a positive number")
+            limits[k] = kind(v)
+    pcs = table.get("pcs")
+    if pcs is not None and (not isinstance(pcs, Mapping) or not all(
+            isinstance(v, list) and all(isinstance(n, str) for n in v) for v in pcs.values())):
+        raise ConfigError(file, "security.pcs", "must map PC names to lists of node ids")
+    path = Path(keys).expanduser() if keys else None
+    if path is not None and not path.is_absolute() and base is not None:
+        path = base / path
+    tls = bool(table.get("tls", False))
+    if tls and mode == "off":
+        raise ConfigError(file, "security.tls", "TLS needs this PC's keys: set security.keys")
+    return SecuritySpec(mode, path, tls, bool(table.get("acl", True)), Limits(**limits),
+                        {str(k): tuple(v) for k, v in pcs.items()} if pcs else None)
+
+
+def site_security(site: Any) -> SecuritySpec:
+    """The ``[security]`` table of ``site``'s file (mode "off" without one, or without a file)."""
+    from .config import read_toml
+
+    path = Path(getattr(site, "path", "") or "")
+    if not path.is_file():
+        return SecuritySpec()
+    table = read_toml(path).get("security")
+    return SecuritySpec() if table is None else parse_security(table, str(path), base=path.parent)
+
+
+def site_guard(site: Any, spec: SecuritySpec | None = None) -> SiteSecurity | None:
+    """This PC's :class:`SiteSecurity` for ``site`` (None when the site runs unsigned)."""
+    spec = spec or site_security(site)
+    if not spec.on:
+        return None
+    assert spec.keys is not None
+    return load_pc(spec.keys, SitePlan.of(site), mode=spec.mode, limits=spec.limits)
+
+
+async def open_site_transport(site: Any, name: str, *, connect: Sequence[str] = (), listen: Sequence[str] = (),
+                              **kw: Any) -> Any:
+    """``Transport.open`` as the site file says: signed and over TLS when ``[security]`` asks,
+    else plain, with a loud note on stderr when plain TCP reaches beyond this machine.
+
+    ``name`` is the session's identity (``jdist``, a node id, ``operator``)."""
+    from .transport import Transport
+
+    spec = site_security(site)
+    security = site_guard(site, spec)
+    if security is None:
+        note = plain_note([*connect, *listen])
+        if note:
+            print(note, file=sys.stderr, flush=True)
+        return await Transport.open(site.prefix, connect=connect, listen=listen, **kw)
+    extra = dict(kw.pop("extra", None) or {})
+    if spec.tls:
+        assert spec.keys is not None
+        extra.update(zenoh_tls(spec.keys, acl=spec.acl and bool(listen), plan=security.plan, pcs=spec.pcs))
+    elif plain_note([*connect, *listen]):
+        print(plain_note([*connect, *listen]), file=sys.stderr, flush=True)
+    return await security.open_transport(name, connect=connect, listen=listen, extra=extra, **kw)
+
+
+def load_pc(directory: str | Path, plan: SitePlan, *, mode: str = "sign", limits: Limits = Limits()) -> SiteSecurity:
+    """What one PC's key directory gives a process: the trust and its signer(s)."""
+    d = Path(directory)
+    meta_path = d / "site.json"
+    try:
+        meta = json.loads(meta_path.read_text())
+        name, roles, nodes = str(meta["name"]), list(meta["roles"]), list(meta["nodes"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ConfigError(str(meta_path), "", "missing or unreadable: is this a PC's directory "
+                                              "made by `teop keys issue`?") from exc
+    if mode == "hmac":
+        secret = bytes.fromhex(_read(d / "site.secret", "site secret").decode().strip())
+        signer: Any = HmacSigner(name, plan.prefix, roles, nodes, secret)
+        return SiteSecurity(plan, Trust(plan.prefix, secret=secret), {name: signer}, limits)
+    ca_pub = _load_cert(d / "ca.crt").public_key().public_bytes(
+        serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo)
+    trust = Trust(plan.prefix, ca_public_pem=ca_pub)
+    cred = _credential(trust, d / "cred")
+    key = _load_key(d / "sign.key", "signing key")
+    if not isinstance(key, ed25519.Ed25519PrivateKey):
+        raise ConfigError(str(d / "sign.key"), "", "not an Ed25519 key")
+    return SiteSecurity(plan, trust, {name: EdSigner(cred, key)}, limits)
+
+
+def _credential(trust: Trust, path: Path) -> Credential:
+    from .errors import MessageRejected
+
+    try:
+        return trust.credential(trust.alg, _read(path, "credential"))
+    except MessageRejected as exc:
+        raise ConfigError(str(path), "", exc.reason) from exc
+
+
+def zenoh_tls(directory: str | Path, *, acl: bool = True, plan: SitePlan | None = None,
+              pcs: Mapping[str, Iterable[str]] | None = None) -> dict[str, str]:
+    """Zenoh config insertions (path -> JSON5) for TLS with mutual authentication, and, with
+    ``acl`` and a plan, access control by certificate name (liveliness tokens included)."""
+    d = Path(directory).resolve()
+    tls = "transport/link/tls/"
+    extra = {
+        tls + "root_ca_certificate": json.dumps(str(d / "ca.crt")),
+        tls + "listen_private_key": json.dumps(str(d / "tls.key")),
+        tls + "listen_certificate": json.dumps(str(d / "tls.crt")),
+        tls + "connect_private_key": json.dumps(str(d / "tls.key")),
+        tls + "connect_certificate": json.dumps(str(d / "tls.crt")),
+        tls + "enable_mtls": "true",
+        tls + "verify_name_on_connect": "false",  # the CA and the certificate's name decide, not the address
+    }
+    if acl and plan is not None:
+        extra["access_control"] = json.dumps(access_control(plan, pcs))
+    return extra
+
+
+def access_control(plan: SitePlan, names: Mapping[str, Iterable[str]] | None = None) -> dict[str, Any]:
+    """Zenoh's access control for a site: a node's certificate (CN = its PC's name, or the node
+    id) may declare only its own liveliness tokens and queryables; jdist holds the rest.
+
+    Router-side rules: they stop a session without the site's certificate from declaring a
+    token, a queryable or a subscription of the site at all (TLS stops it connecting first)."""
+    p = plan.prefix
+    node_rules = []
+    subjects = [{"id": "jdist", "cert_common_names": ["jdist"]}]
+    policies: list[dict[str, Any]] = [{"rules": ["all"], "subjects": ["jdist"]}]
+    by_pc: dict[str, list[str]] = {str(k): list(v) for k, v in (names or {}).items()}
+    for node in sorted(plan.neighbours):
+        pc = next((k for k, v in by_pc.items() if node in v), node)
+        rid = f"node-{node}"
+        node_rules.append({"id": rid, "messages": ["liveliness_token", "declare_queryable", "reply"],
+                           "flows": ["ingress"], "permission": "allow",
+                           "key_exprs": [f"{p}/alive/node/{node}", f"{p}/alive/robot/{node}",
+                                         f"{p}/node/{node}/**", f"{p}/state/{node}",
+                                         # replies to wildcard queries carry the query's key (the
+                                         # guard checks that they speak for the signer's own node)
+                                         f"{p}/node/*/custody", f"{p}/state/*"]})
+        if not any(s["id"] == pc for s in subjects):
+            subjects.append({"id": pc, "cert_common_names": [pc]})
+            policies.append({"rules": ["member", "hear"], "subjects": [pc]})
+        policies.append({"rules": [rid], "subjects": [pc]})
+    # What any member sends (its own declarations are the node rules), and all it may hear.
+    member = {"id": "member", "messages": ["put", "delete", "query", "declare_subscriber", "liveliness_query",
+                                           "declare_liveliness_subscriber"],
+              "flows": ["ingress"], "permission": "allow", "key_exprs": [f"{p}/**"]}
+    hear = {"id": "hear", "messages": ["put", "delete", "query", "reply", "declare_subscriber",
+                                       "declare_queryable", "liveliness_token", "liveliness_query",
+                                       "declare_liveliness_subscriber"],
+            "flows": ["egress"], "permission": "allow", "key_exprs": [f"{p}/**"]}
+    everything = dict(hear, id="all", flows=["ingress", "egress"])
+    subjects.append({"id": "operator", "cert_common_names": ["operator"]})
+    policies.append({"rules": ["member", "hear"], "subjects": ["operator"]})
+    return {"enabled": True, "default_permission": "deny", "rules": [everything, member, hear, *node_rules],
+            "subjects": subjects, "policies": policies}
+
+
+def non_loopback_without_tls(endpoints: Iterable[str]) -> list[str]:
+    """Endpoints that reach beyond this machine over plain TCP/UDP (for the loud note)."""
+    out = []
+    for ep in endpoints:
+        proto, _, addr = ep.partition("/")
+        host = addr.rpartition(":")[0].strip("[]")
+        if proto in ("tcp", "udp", "quic", "ws") and host not in ("localhost", ""):
+            try:
+                if ipaddress.ip_address(host).is_loopback:
+                    continue
+            except ValueError:
+                pass
+            out.append(ep)
+    return out
+
+
+def plain_note(endpoints: Iterable[str]) -> str | None:
+    """The loud note for a site reachable from the network without TLS, or None."""
+    open_eps = non_loopback_without_tls(endpoints)
+    if not open_eps:
+        return None
+    return ("WARNING: " + ", ".join(open_eps) + " is reachable from the network without TLS: anyone who can "
+            "reach it can steer this site's robots. Make keys (teop keys init/issue) and set [security] "
+            "mode, keys and tls = true in the site file.")
+
+
+# -- teop doctor --keys -----------------------------------------------------------------------------------------
+
+
+def check_keys(directory: str | Path) -> list[Any]:
+    """Findings (teop_hw.doctor.Finding) for a CA directory or a PC's: chain, expiry, key match."""
+    from .doctor import Finding
+
+    d = Path(directory)
+    out: list[Finding] = []
+    ca_path = d / "ca.crt"
+    if not ca_path.is_file():
+        return [Finding("FAIL", f"{ca_path} is missing", f"teop keys init {d} (or copy the PC's directory again)")]
+    try:
+        ca = _load_cert(ca_path)
+    except ConfigError as exc:
+        return [Finding("FAIL", str(exc), f"teop keys init {d}")]
+    out += _expiry("site CA", ca_path, ca)
+    ca_key_path = d / "ca.key"
+    if ca_key_path.is_file():
+        out += _mode(ca_key_path)
+        try:
+            if _public(_load_key(ca_key_path, "CA key")) != _public(ca):
+                out.append(Finding("FAIL", f"{ca_key_path} does not match {ca_path}", f"teop keys init a new {d}"))
+            else:
+                out.append(Finding("ok", f"CA key matches {ca_path}"))
+        except ConfigError as exc:
+            out.append(Finding("FAIL", str(exc)))
+    pcs = [d] if (d / "tls.crt").is_file() else sorted(p for p in d.iterdir() if (p / "tls.crt").is_file())
+    if not pcs:
+        out.append(Finding("warn", f"no PC keys under {d}", f"teop keys issue NAME --dir {d}"))
+    for pc in pcs:
+        out += _check_pc(pc, ca)
+    return out
+
+
+def _public(obj: Any) -> bytes:
+    key = obj.public_key()
+    return key.public_bytes(serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo)
+
+
+def _expiry(what: str, path: Path, cert: x509.Certificate) -> list[Any]:
+    from .doctor import Finding
+
+    left = (cert.not_valid_after_utc - _now()).total_seconds() / 86400
+    if left < 0:
+        return [Finding("FAIL", f"{what} {path} expired {-left:.0f} days ago", "issue it again (teop keys issue)")]
+    if left < WARN_DAYS:
+        return [Finding("warn", f"{what} {path} expires in {left:.0f} days", "issue it again soon (teop keys issue)")]
+    return [Finding("ok", f"{what} {path} valid for {left:.0f} more days")]
+
+
+def _mode(path: Path) -> list[Any]:
+    from .doctor import Finding
+
+    if path.stat().st_mode & 0o077:
+        return [Finding("FAIL", f"{path} is readable by other users", f"chmod 600 {path}")]
+    return []
+
+
+def _check_pc(pc: Path, ca: x509.Certificate) -> list[Any]:
+    from .doctor import Finding
+
+    out: list[Finding] = []
+    name = pc.name
+    fix = f"teop keys issue {name} --dir {pc.parent}"
+    try:
+        cert = _load_cert(pc / "tls.crt")
+        ca_pub = ca.public_key()
+        assert isinstance(ca_pub, ec.EllipticCurvePublicKey)
+        try:
+            ca_pub.verify(cert.signature, cert.tbs_certificate_bytes, ec.ECDSA(hashes.SHA256()))
+        except InvalidSignature:
+            out.append(Finding("FAIL", f"{pc / 'tls.crt'} was not issued by this site's CA", fix))
+        else:
+            cn = cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
+            cn_text = str(cn[0].value) if cn and isinstance(cn[0].value, str) else "?"
+            out.append(Finding("ok", f"{name}: certificate CN={cn_text} chains to the site CA"))
+        out += _expiry(f"{name}: certificate", pc / "tls.crt", cert)
+        for key_file in ("tls.key", "sign.key"):
+            if (pc / key_file).is_file():
+                out += _mode(pc / key_file)
+        if _public(_load_key(pc / "tls.key", "TLS key")) != _public(cert):
+            out.append(Finding("FAIL", f"{name}: tls.key does not match tls.crt", fix))
+        else:
+            out.append(Finding("ok", f"{name}: TLS key matches its certificate"))
+        ca_pem = ca.public_key().public_bytes(serialization.Encoding.PEM,
+                                              serialization.PublicFormat.SubjectPublicKeyInfo)
+        meta = json.loads((pc / "site.json").read_text())
+        trust = Trust(str(meta["prefix"]), ca_public_pem=ca_pem)
+        cred = _credential(trust, pc / "cred")
+        sign_key = _load_key(pc / "sign.key", "signing key")
+        pub = sign_key.public_key().public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
+        if pub != cred.public_key:
+            out.append(Finding("FAIL", f"{name}: sign.key does not match its credential", fix))
+        else:
+            out.append(Finding("ok", f"{name}: signing key matches its credential ({cred.label()}, "
+                                     f"nodes {', '.join(sorted(cred.nodes)) or '-'}, site {cred.site})"))
+    except (ConfigError, OSError, ValueError, KeyError) as exc:
+        out.append(Finding("FAIL", f"{name}: {exc}", fix))
+    return out
+
+
+# -- CLI ----------------------------------------------------------------------------------------------------------
+
+
+def add_parser(sub: Any) -> None:
+    """``teop keys init|issue``: the registration cli.py calls."""
+    p = sub.add_parser("keys", help="make the site CA and the per-PC certificates and signing keys")
+    ks = p.add_subparsers(dest="keys_cmd", required=True)
+    pi = ks.add_parser("init", help="make a site CA (and the distributor's keys) in DIR")
+    pi.add_argument("dir")
+    g = pi.add_mutually_exclusive_group(required=True)
+    g.add_argument("--site", help="the site file (its prefix binds the keys to the site)")
+    g.add_argument("--prefix", help="the site's key prefix (instead of --site)")
+    pi.add_argument("--days", type=float, default=3650.0)
+    pp = ks.add_parser("issue", help="issue a PC's certificate, signing key and credential")
+    pp.add_argument("name", help="the PC's name (its certificate's CN); a host PC hosts node NAME by default")
+    pp.add_argument("--dir", required=True, help="the CA directory (teop keys init)")
+    pp.add_argument("--role", action="append", choices=ROLES, help="repeat for several (default host)")
+    pp.add_argument("--nodes", default="", help="comma-separated nodes this PC hosts (default: NAME)")
+    pp.add_argument("--host", action="append", default=[], help="an address or DNS name of the PC (SAN)")
+    pp.add_argument("--days", type=float, default=825.0)
+
+
+def main(args: argparse.Namespace, out: TextIO = sys.stdout) -> int:
+    if not 0 < args.days <= 36500:
+        raise ConfigError("<command line>", "--days", "must be a number of days from 0 to 36500")
+    if args.keys_cmd == "init":
+        prefix = args.prefix
+        if args.site:
+            from .config import load_site
+
+            prefix = load_site(args.site).prefix
+        d = init(args.dir, prefix, days=args.days)
+        print(f"site CA for {prefix} in {d} (keep {d / 'ca.key'} on this PC only); distributor keys in "
+              f"{d / 'jdist'}", file=out)
+        return 0
+    nodes = [n for n in args.nodes.split(",") if n]
+    pc = issue(args.dir, args.name, roles=args.role or ["host"], nodes=nodes, hosts=args.host, days=args.days)
+    print(f"keys for {args.name} in {pc}: copy that directory to the PC and set [security] keys = "
+          f"\"{pc}\" there", file=out)
+    return 0
+
+
+__all__ = ["SecuritySpec", "open_site_transport", "site_guard", "site_security", "access_control", "check_keys", "init", "issue", "load_pc", "parse_security",
+           "plain_note", "zenoh_tls"]
