@@ -323,7 +323,11 @@ def site_from_dict(data: Mapping[str, Any], path: str | Path = "<site>") -> Site
         raise ConfigError(file, "", f"nested deeper than {MAX_DEPTH} levels")
     top = _Reader(file, data, "")
     top.allow("site", "migration", "distributor", "resources", "tasks", "nodes", "jobs", "world",
-              "script")
+              "script", "security")
+    if "security" in data:  # validated here; teop_hw.keys.site_security reads it for the sessions
+        from .keys import parse_security
+
+        parse_security(data["security"], file)
     site_t = _Reader(file, top.get("site", dict), "site").shape(SiteTable)
     name = site_t.name
     prefix = site_t.prefix if site_t.prefix is not None else f"teop/{name}"
