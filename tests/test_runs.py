@@ -189,9 +189,10 @@ async def test_pipeline_speedup_close_to_ideal(tmp_path):
     assert (tmp_path / "robots-1.jsonl").is_file() and (tmp_path / "robots-2.jsonl").is_file()
 
 
-def test_cli_refuses_sim_robots_across_processes():
+def test_cli_refuses_sim_robots_across_processes(tmp_path):
     out = subprocess.run([sys.executable, "-m", "teop_hw", "run", str(CONFIGS / "demo.toml"),
-                          "--headless", "--processes", "2"], capture_output=True, text=True, timeout=60)
+                          "--headless", "--processes", "2", "--events", str(tmp_path / "ev.jsonl")],
+                         capture_output=True, text=True, timeout=60)
     assert out.returncode == 1 and "--processes 1" in out.stderr and "Traceback" not in out.stderr
     assert out.stderr.strip().count("\n") == 0
 
