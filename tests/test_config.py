@@ -1029,6 +1029,8 @@ def test_the_example_site_runs_to_the_end(tmp_path):
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "5/5 jobs done, 0 failed" in proc.stdout
     assert "check: ok" in proc.stdout
+    # a site without a world still gets task durations and idle periods, on the wall clock
+    assert "task durations (wall-clock s" in proc.stdout and "idle between two tasks" in proc.stdout
 
 
 # -- driver capabilities, batteries and scripts ---------------------------------------------

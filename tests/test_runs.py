@@ -137,6 +137,10 @@ def test_cli_run_then_check(tmp_path):
     assert out.returncode == 0, out.stderr
     assert "check: ok" in out.stdout and "5/5 jobs done" in out.stdout
     assert "items packed 6, physical breaches 0" in out.stdout
+    # every time says which clock it is on
+    assert "s of wall clock (first submitted to last ended)" in out.stdout
+    assert "simulated s at time scale 0.01" in out.stdout and "task durations (simulated s" in out.stdout
+    assert "idle between two tasks of a job on one robot (simulated s)" in out.stdout
     chk = subprocess.run([sys.executable, "-m", "teop_hw", "check", str(events)],
                          capture_output=True, text=True, timeout=60)
     assert chk.returncode == 0 and "ok" in chk.stdout
