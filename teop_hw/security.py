@@ -31,7 +31,7 @@ may only *send to it* (query) when their role allows::
                                            operators (their own message_rejected records)
     log/**              log                nobody (publications)
     node/N/inbox        host of N          the distributor, hosts of N's neighbours
-    node/N/custody|control                 host of N     the distributor
+    node/N/custody|control|stdb            host of N     the distributor
     node/N/owner        host of N          host of N (twin detection)
     state/N             host of N          anyone with a credential (queries)
     telemetry/**        hosts, log         nobody (publications)
@@ -576,7 +576,7 @@ class SiteGuard:
             owner = ("host", "") if node == "*" else ("node", node)
             if what == "inbox" and node != "*":
                 return _Rule(owner, frozenset({"distributor", "host"}), node_senders="neighbours", check="inbox")
-            if what in ("custody", "control"):
+            if what in ("custody", "control", "stdb"):
                 return _Rule(owner, frozenset({"distributor"}), check="custody" if what == "custody" else "")
             if what == "owner" and node != "*":
                 return _Rule(owner, frozenset({"host"}), node_senders="self")
@@ -877,6 +877,9 @@ class SiteSecurity:
         if signer is None:
             # A PC key may cover several nodes: the first credential that hosts ``name``.
             signer = next((s for s in self.signers.values() if name in s.credential.nodes), None)
+        if signer is None and name in ROLES + ("operator",):
+            # "operator" (the CLI, the console): this PC's key if it has that role.
+            signer = next((s for s in self.signers.values() if name in s.credential.roles), None)
         if signer is None:
             raise MessageRejected(f"no key for {name!r} on this machine (teop keys issue {name})")
         return signer
