@@ -15,6 +15,7 @@ from typing import Any, Sequence
 
 from .diagnose import hosted_nodes, stall_reason
 from .errors import ConfigError, RunError, TeopError
+from .keys import open_site_transport
 from .migration import Delivery, hand_over
 from .model import Site
 from .transport import Transport, sessions_for
@@ -48,8 +49,8 @@ async def run_jdist(site: Site, *, listen: Sequence[str], connect: Sequence[str]
         raise ConfigError("<command line>", "--listen/--connect", "give at least one endpoint")
     store = StateStore(state) if state else None
     mode = "router" if listen else "client"
-    transport = await Transport.open(site.prefix, mode=mode, listen=listen, connect=connect,
-                                     max_sessions=sessions_for(len(site.nodes)) if listen else None)
+    transport = await open_site_transport(site, "jdist", mode=mode, listen=listen, connect=connect,
+                                          max_sessions=sessions_for(len(site.nodes)) if listen else None)
     stop = asyncio.Event()
     _stop_on_signals(stop)
     log = EventLog(transport, events)  # without a file it still takes the hosts' records for followers
@@ -137,7 +138,7 @@ async def submit(site: Site, jobs_path: Path, *, connect: Sequence[str], wait: b
     from .config import read_toml
 
     tables = read_toml(jobs_path).get("jobs", [])
-    transport = await Transport.open(site.prefix, connect=connect)
+    transport = await open_site_transport(site, "operator", connect=connect)
     try:
         seen: list[dict[str, Any]] = []
         if wait:
@@ -237,7 +238,7 @@ async def _follow(transport: Transport, site: Site, jobs: list[str], seen: list[
 
 async def control(site: Site, order: dict[str, Any], *, connect: Sequence[str], timeout_s: float = 10.0) -> int:
     """``teop fleet`` / ``teop cancel``: one order, printed as the distributor applied it."""
-    transport = await Transport.open(site.prefix, connect=connect)
+    transport = await open_site_transport(site, "operator", connect=connect)
     try:
         await asyncio.sleep(0.2)
         reply = json.loads(await _ask_jdist(transport, site, "control", order, timeout_s))
