@@ -83,14 +83,17 @@ async def run_row(site_path: Path, *, processes: int, time_scale: float, idle_s:
         pids = run.worker_pids
         row["threads"] = [_threads()] + [_threads(p) for p in pids]
 
-        def cpu_now() -> float:
-            return _cpu_self_s() + sum(_proc_cpu_s(p) for p in pids)
+        def cpu_now() -> list[float]:
+            return [_cpu_self_s()] + [_proc_cpu_s(p) for p in pids]
 
         if idle_s > 0:
             await asyncio.sleep(min(1.0, idle_s))  # start-up chatter settles first
             c0, t0 = cpu_now(), time.monotonic()
             await asyncio.sleep(idle_s)
-            row["idle_cpu_pct"] = round(100 * (cpu_now() - c0) / (time.monotonic() - t0), 2)
+            spent = [b - a for a, b in zip(c0, cpu_now())]
+            took = time.monotonic() - t0
+            row["idle_cpu_pct"] = round(100 * sum(spent) / took, 2)
+            row["idle_cpu_pct_by_process"] = [round(100 * x / took, 2) for x in spent]
         ids = set(run.distributor.submit(site.jobs))
         limit = timeout_s or 60.0 + 3.0 * nominal_work_s(site, site.jobs) * time_scale
         t_jobs = time.monotonic()
@@ -274,14 +277,14 @@ async def main(args: argparse.Namespace) -> int:
         bench_scale, args.nodes, args.policy, processes=args.processes, time_scale=args.time_scale,
         seed=args.seed, jobs=args.jobs, tasks=args.tasks, idle_s=args.idle, timeout_s=args.timeout, keep=args.keep)
     table = markdown(data)
-    print(table)
-    try:
+    try:  # the files first: a closed stdout must not lose them
         if args.json:
             args.json.write_text(json.dumps(data, indent=1) + "\n")
         if args.markdown:
             args.markdown.write_text(table + "\n")
     except OSError as exc:
         raise RunError(f"cannot write the results: {exc}") from exc
+    print(table, flush=True)
     return 0 if all(r.get("result") == "ok" for r in data["rows"]) else 1
 
 
