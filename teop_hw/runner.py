@@ -19,6 +19,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -174,9 +175,24 @@ async def serve_hosts(site: Site, node_ids: Sequence[str], connect: Sequence[str
 
 
 def split_nodes(site: Site, parts: int) -> list[list[str]]:
-    ids = list(site.nodes)
-    parts = max(1, min(parts, len(ids)))
-    return [ids[i::parts] for i in range(parts)]
+    """Contiguous runs of the nodes in breadth-first order from the distributor's entries:
+    neighbours mostly share a process, so most hops never leave it."""
+    order: list[str] = []
+    seen: set[str] = set()
+    for start in list(site.distributor_neighbours) + list(site.nodes):
+        if start in seen or start not in site.nodes:
+            continue
+        seen.add(start)
+        queue = deque([start])
+        while queue:
+            n = queue.popleft()
+            order.append(n)
+            for m in site.nodes[n].neighbours:
+                if m not in seen:
+                    seen.add(m)
+                    queue.append(m)
+    parts = max(1, min(parts, len(order)))
+    return [order[len(order) * i // parts:len(order) * (i + 1) // parts] for i in range(parts)]
 
 
 class SiteRun:
