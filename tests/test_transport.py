@@ -254,3 +254,36 @@ async def test_a_local_receiver_that_answers_late_is_an_unknown_outcome(net: Net
     assert took == [b"x"]
     await a.close()
     await b.close()
+
+
+async def test_a_site_spread_over_two_routers_reaches_across() -> None:
+    """A router per PC: sessions on different routers linked router to router still query,
+    publish and watch each other's tokens."""
+    ep_a, ep_b = f"tcp/127.0.0.1:{_free_port()}", f"tcp/127.0.0.1:{_free_port()}"
+    router_a = await asyncio.to_thread(open_session, mode="router", listen=[ep_a])
+    router_b = await asyncio.to_thread(open_session, mode="router", listen=[ep_b], connect=[ep_a])
+    ta = await Transport.open(PREFIX, connect=[ep_a])
+    tb = await Transport.open(PREFIX, connect=[ep_b])
+    try:
+        async def handler(payload: bytes, _key: str) -> bytes:
+            return b"A got " + payload
+
+        ta.serve(ta.key("node", "A", "inbox"), handler)
+        tokens: list[tuple[str, bool]] = []
+        ta.watch_tokens(ta.key("alive", "node", "*"), lambda k, alive: tokens.append((k, alive)))
+        got: list[bytes] = []
+        ta.subscribe(ta.key("state", "*"), lambda _k, p: got.append(p))
+        tb.declare_token(tb.key("alive", "node", "B"))
+        await _served(tb, tb.key("node", "A", "inbox"))
+        answer = await tb.ask(tb.key("node", "A", "inbox"), b"agent", timeout=2.0)
+        assert answer.ok and answer.payload == b"A got agent"
+        tb.publish(tb.key("state", "R1"), b"free")
+        end = time.monotonic() + 5
+        while not (got and tokens) and time.monotonic() < end:
+            await asyncio.sleep(0.02)
+        assert got == [b"free"] and tokens == [(tb.key("alive", "node", "B"), True)]
+    finally:
+        await ta.close()
+        await tb.close()
+        await asyncio.to_thread(router_b.close)
+        await asyncio.to_thread(router_a.close)
