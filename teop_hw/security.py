@@ -240,6 +240,7 @@ class Trust:
         self._secret = secret
         self._cache: OrderedDict[tuple[int, bytes], Credential | str] = OrderedDict()
         self._size = cache
+        self._good: OrderedDict[tuple[bytes, bytes, bytes], None] = OrderedDict()
         self._lock = threading.Lock()
 
     @property
@@ -291,10 +292,19 @@ class Trust:
     def verify(self, cred: Credential, data: bytes, sig: bytes) -> bool:
         if self._secret is not None:
             return hmac.compare_digest(hmac.new(self._secret, data, hashlib.sha256).digest(), sig)
+        # A publication reaches every handle of a process: verified once (replay is per guard).
+        seen = (sig, cred.public_key, hashlib.blake2b(data, digest_size=16).digest())
+        with self._lock:
+            if seen in self._good:
+                return True
         try:
             ed25519.Ed25519PublicKey.from_public_bytes(cred.public_key).verify(sig, data)
         except (InvalidSignature, ValueError):
             return False
+        with self._lock:
+            self._good[seen] = None
+            if len(self._good) > self._size:
+                self._good.popitem(last=False)
         return True
 
 
@@ -435,11 +445,13 @@ class SiteGuard:
         self._verified: OrderedDict[tuple[str, bytes], bool] = OrderedDict()
         self._claims: OrderedDict[tuple, set[str]] = OrderedDict()  # agent key -> claimants (distributor)
         self.rejected = 0
+        self.sealed = 0  # messages sent through this guard
         self.report: Callable[[dict[str, Any]], None] | None = None
         """Called with (key, reason, signer) of each rejection (see :class:`RejectionReporter`)."""
 
     # -- sealing --------------------------------------------------------------------------------------
     def seal(self, key: str, payload: bytes) -> bytes:
+        self.sealed += 1
         if payload[:1] == b"{" and key.endswith("/inbox") and (
                 "distributor" in self.me.roles or "host" in self.me.roles):
             payload = self._with_grant(key, payload)
