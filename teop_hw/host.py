@@ -20,6 +20,7 @@ from typing import Any, Sequence, cast
 from drivers.base import LinkState, RobotDriver
 
 from . import protocol as wire
+from . import walk
 from .agent import ROAMING, MigrationPolicy, MobileAgent, run_agent
 from .errors import AgentRejected, DriverError, Fenced, RunError, TeopError, TransportError
 from .events import EventSink
@@ -623,8 +624,7 @@ class Host:
         return self.node.neighbours
 
     def distance_to(self, nodes: set[str]):
-        table = self.site.hops
-        return lambda n: min((table.get(n, {}).get(t, 10**6) for t in nodes), default=10**6)
+        return walk.hop_table(self.site).to(nodes)  # hops to robots only: R x N, not N x N
 
     async def try_book(self, agent: MobileAgent) -> bool:
         if not self.is_robot or self.resident is not None or self.state != agent.serves:
