@@ -22,12 +22,14 @@ repository)::
     acl = true              # Zenoh access control by certificate name (with tls, on the router)
     pcs = { pc1 = ["R1", "R2"] }   # for the access control, when a PC is not named after its node
 
-``teop doctor --keys DIR`` checks a CA directory or a PC's: chain, expiry, key match.
+``TEOP_KEYS=DIR`` in a process's environment overrides ``keys``, so every PC can load the
+same site file. ``teop doctor --keys DIR`` checks a CA directory or a PC's: chain, expiry, key match.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime as dt
 import ipaddress
 import json
@@ -57,6 +59,7 @@ from .security import (
 )
 
 WARN_DAYS = 30
+KEYS_ENV = "TEOP_KEYS"  # overrides [security] keys: this PC's key directory
 MODES = ("off", "sign", "hmac")
 
 
@@ -258,7 +261,11 @@ def site_security(site: Any) -> SecuritySpec:
     if not path.is_file():
         return SecuritySpec()
     table = read_toml(path).get("security")
-    return SecuritySpec() if table is None else parse_security(table, str(path), base=path.parent)
+    spec = SecuritySpec() if table is None else parse_security(table, str(path), base=path.parent)
+    here = os.environ.get(KEYS_ENV)
+    if here and spec.on:  # one site file for every PC; each PC says where its own keys are
+        spec = dataclasses.replace(spec, keys=Path(here).expanduser())
+    return spec
 
 
 def site_guard(site: Any, spec: SecuritySpec | None = None) -> SiteSecurity | None:
@@ -279,7 +286,7 @@ async def open_site_transport(site: Any, name: str, *, connect: Sequence[str] = 
     from .transport import Transport
 
     spec = site_security(site)
-    security = site_guard(site, spec)
+    security = kw.pop("security", None) or site_guard(site, spec)
     if security is None:
         note = plain_note([*connect, *listen])
         if note:
