@@ -23,6 +23,8 @@ load.
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import dataclasses
 import json
 import resource
@@ -33,7 +35,7 @@ import time
 from collections import Counter
 from contextlib import AsyncExitStack
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Sequence, TextIO
+from typing import TYPE_CHECKING, Any, AsyncIterator, Callable, Sequence, TextIO
 
 from .checker import check_records
 from .config import site_from_dict
@@ -277,6 +279,22 @@ def _r(x: float, nd: int = 4) -> float | None:
 
 # -- the comparison ---------------------------------------------------------------------------------
 
+CLOSE_LIMIT_S = 60.0
+
+
+@contextlib.asynccontextmanager
+async def bounded(ctx: Any, name: str, out: TextIO, limit_s: float = CLOSE_LIMIT_S) -> AsyncIterator[Any]:
+    """``async with ctx``, but a stop that hangs is reported and left behind, not waited for
+    (a bench must end with its figures)."""
+    obj = await ctx.__aenter__()
+    try:
+        yield obj
+    finally:
+        try:
+            await asyncio.wait_for(ctx.__aexit__(None, None, None), limit_s)
+        except asyncio.TimeoutError:
+            print(f"  warning: {name} did not stop within {limit_s:.0f} s; left behind", file=out, flush=True)
+
 
 async def bench_central(tasks_per_job: Sequence[int], *, nodes: int = 100, jobs: int = 10,
                         robots: int | None = None, time_scale: float = 0.05, repeats: int = 1,
@@ -298,9 +316,10 @@ async def bench_central(tasks_per_job: Sequence[int], *, nodes: int = 100, jobs:
         with WireCounter([site.prefix, central_site.prefix]) as wire:
             async with AsyncExitStack() as stack:
                 t0 = time.monotonic()
-                agents = await stack.enter_async_context(
-                    SiteRun(site, events_path=None, time_scale=time_scale, processes=processes))
-                central = await stack.enter_async_context(CentralRun(central_site, time_scale=time_scale))
+                agents = await stack.enter_async_context(bounded(
+                    SiteRun(site, events_path=None, time_scale=time_scale, processes=processes), "the agents' site", out))
+                central = await stack.enter_async_context(bounded(
+                    CentralRun(central_site, time_scale=time_scale), "the central run", out))
                 print(f"  both systems up in {time.monotonic() - t0:.1f} s", file=out, flush=True)
                 for n in counts:
                     res: dict[str, list[float]] = {k: [] for k in ("a_spt", "c_spt", "a_msg", "c_msg", "a_log",
@@ -450,7 +469,7 @@ async def _sweep_point(site: Site, central_site: Site, r: int, d: float, process
 
     timeout = 120.0 + 6.0 * 2 * r * d
     jobs = pipeline_jobs(r, r, f"{r}d{d:g}")
-    async with CentralRun(central_site, server_process=True) as central:
+    async with bounded(CentralRun(central_site, server_process=True), "the central run", sys.stderr) as central:
         s0 = await central.server_stats()
         w0 = time.monotonic()
         ids = await central.submit(jobs)
@@ -458,7 +477,7 @@ async def _sweep_point(site: Site, central_site: Site, r: int, d: float, process
         w1 = time.monotonic()
         s1 = await central.server_stats()
         c_rate = steady_rate(central.records, ids)
-    async with SiteRun(site, events_path=None, processes=processes) as agents:
+    async with bounded(SiteRun(site, events_path=None, processes=processes), "the agents' site", sys.stderr) as agents:
         assert agents.log is not None and agents.distributor is not None  # set by __aenter__
         cpu0, w2 = _cpu_self(), time.monotonic()
         aids = set(agents.distributor.submit(jobs))

@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 from typing import Any, Sequence, TextIO
 
-from .bench_central import OPS, TASK_SECONDS, build_site, emulation_site_dict
+from .bench_central import OPS, TASK_SECONDS, bounded, build_site, emulation_site_dict
 from .checker import check_records
 from .errors import RunError
 from .model import Job, Site
@@ -90,7 +90,7 @@ async def run_both(site: Site, jobs: Sequence[Job], *, time_scale: float, label:
 
     timeout = 60.0 + 3.0 * sum(site.tasks[t].duration_s for j in jobs for t in j.tasks) * time_scale
     t0 = time.monotonic()
-    async with SiteRun(site, events_path=None, time_scale=time_scale) as run:
+    async with bounded(SiteRun(site, events_path=None, time_scale=time_scale), "the agents' site", out) as run:
         assert run.log is not None and run.distributor is not None  # set by __aenter__
         print(f"  {label}: agents up in {time.monotonic() - t0:.1f} s, running {len(jobs)} jobs",
               file=out, flush=True)
@@ -100,7 +100,7 @@ async def run_both(site: Site, jobs: Sequence[Job], *, time_scale: float, label:
         await run.log.settle(quiet_s=0.1, max_s=1.0)
         agents = list(run.log.records)
     central_site = dataclasses.replace(site, prefix=site.prefix + "-central")
-    async with CentralRun(central_site, time_scale=time_scale) as crun:
+    async with bounded(CentralRun(central_site, time_scale=time_scale), "the central run", out) as crun:
         print(f"  {label}: central server up, running {len(jobs)} jobs", file=out, flush=True)
         cids = await crun.submit(jobs)
         if not await crun.wait_finished(cids, timeout):
@@ -313,7 +313,7 @@ def plot_fig9(res: dict[str, Any], out: str | Path) -> Path:
 
     ideal = [dict(r, ts=r["ts"] * res["time_scale"]) for r in res["ideal"]]  # on the runs' wall-clock scale
     return draw_runs([("mobile agents", res["agents"]), ("central server", res["central"]),
-                      ("ideal (zero overhead)", ideal)], out, by="job", clock="wall")
+                      ("greedy schedule, zero overhead", ideal)], out, by="robot", clock="wall")
 
 
 def plot_pipelines(data: dict[str, Any], out: str | Path) -> Path:
