@@ -154,7 +154,9 @@ async def serve_hosts(site: Site, node_ids: Sequence[str], connect: Sequence[str
             loop.add_signal_handler(sig, on_signal)
     hosts = await start_hosts(site, node_ids, connect, time_scale=time_scale)
     robots = [h.node_id for h, _ in hosts if h.is_robot]
-    print(f"teop host: hosting {', '.join(h.node_id for h, _ in hosts)} of site {site.prefix} "
+    names = [h.node_id for h, _ in hosts]
+    shown = ", ".join(names) if len(names) <= 12 else f"{len(names)} nodes ({', '.join(names[:10])}, ...)"
+    print(f"teop host: hosting {shown} of site {site.prefix} "
           f"({len(robots)} robots) via {', '.join(connect)}; Ctrl-C drains, twice stops",
           file=sys.stderr, flush=True)
     drain: asyncio.Future = loop.create_future()
