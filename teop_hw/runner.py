@@ -94,7 +94,13 @@ async def start_hosts(site: Site, node_ids: Sequence[str], connect: Sequence[str
                       at_once: int = START_AT_ONCE, security: Any = None) -> list[tuple[Host, Transport]]:
     """Start these nodes' hosts (robots connect their drivers), each on its own handle of one
     session: ``transport``'s, or one opened on ``connect`` for them (it closes with the last)."""
-    base = transport or await Transport.open(site.prefix, connect=connect)
+    if transport is None:  # teop host: signed and over TLS when the site file's [security] says so
+        from .keys import open_site_transport, site_guard
+
+        security = security or site_guard(site)
+        base = await open_site_transport(site, node_ids[0] if node_ids else "", connect=connect, security=security)
+    else:
+        base = transport
     started: list[tuple[Host, Transport]] = []
     gate = asyncio.Semaphore(max(1, at_once))
 
