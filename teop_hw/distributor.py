@@ -144,21 +144,21 @@ class JobDistributor:
     # -- life cycle -------------------------------------------------------------------------------
     async def start(self) -> None:
         t = self.transport
-        if await t.alive(t.key("alive", "jdist"), timeout=0.5):
+        if await t.alive(t.key(wire.ALIVE_JDIST), timeout=0.5):
             raise RunError(f"a Job Distributor already runs on site {self.site.prefix}; stop it first")
-        t.serve(t.key("jdist", "control"), self._on_control)
-        t.serve(t.key("jdist", "control-state"), self._on_control_state)
+        t.serve(t.key(wire.JDIST_CONTROL), self._on_control)
+        t.serve(t.key(wire.JDIST_CONTROL_STATE), self._on_control_state)
         self.recovery.start()
-        t.serve(t.key("jdist", "inbox"), self._on_return)
-        t.serve(t.key("jdist", "submit"), self._on_submit)
-        t.serve(t.key("jdist", "status"), self._on_status)
-        t.serve(t.key("jdist", "release"), self._on_release)
-        t.serve(t.key("jdist", "edit"), self._on_edit)
-        t.serve(t.key("jdist", "stdb"), self._on_stdb)
-        t.serve(t.key("jdist", "freed"), self._on_freed)
-        t.watch_tokens(t.key("alive", "robot", "*"), self._on_robot_token)
-        self.nodes.watch(t, t.key("alive", "node", "*"))
-        t.declare_token(t.key("alive", "jdist"))
+        t.serve(t.key(wire.JDIST_RETURN), self._on_return)
+        t.serve(t.key(wire.JDIST_SUBMIT), self._on_submit)
+        t.serve(t.key(wire.JDIST_STATUS), self._on_status)
+        t.serve(t.key(wire.JDIST_RELEASE), self._on_release)
+        t.serve(t.key(wire.JDIST_EDIT), self._on_edit)
+        t.serve(t.key(wire.JDIST_STDB), self._on_stdb)
+        t.serve(t.key(wire.JDIST_FREED), self._on_freed)
+        t.watch_tokens(t.key(wire.ALIVE_ROBOTS), self._on_robot_token)
+        self.nodes.watch(t, t.key(wire.ALIVE_NODES))
+        t.declare_token(t.key(wire.ALIVE_JDIST))
 
     async def learn_edits(self, robot: str, timeout: float = 1.0) -> int:
         """Ask a robot that joined for its state transition database and adopt it if it is
@@ -186,19 +186,18 @@ class JobDistributor:
         self.events.close()
 
     # -- standing orders: cancelled jobs, recalled and fenced agents ----------------------------
-    def control_state(self) -> dict[str, Any]:
+    def control_state(self) -> wire.ControlState:
         jobs = self.book.jobs
-        return {"version": self._control_version, "inc": self.inc,
-                "cancelled": sorted(self._cancelled),
-                "recalled": sorted(a for a in self._recalled
-                                   if (js := jobs.get(a.split(":", 1)[0])) is not None and not js.finished),
-                "fenced": [[a, i, e] for (a, i), e in self._fenced.items()]}
+        return wire.ControlState(
+            self._control_version, self.inc, sorted(self._cancelled),
+            sorted(a for a in self._recalled
+                   if (js := jobs.get(a.split(":", 1)[0])) is not None and not js.finished),
+            [(a, i, e) for (a, i), e in self._fenced.items()])
 
     def _orders_changed(self) -> None:
         """Standing orders changed: publish them (hosts also read them on start and lease)."""
         self._control_version += 1
-        self.transport.publish(self.transport.key("control", "state"),
-                               json.dumps(self.control_state()).encode())
+        self.transport.publish(self.transport.key(wire.CONTROL_STATE), wire.encode(self.control_state()))
 
     def recall(self, aid: str) -> None:
         self._recalled.add(aid)
@@ -210,7 +209,7 @@ class JobDistributor:
         self._orders_changed()
 
     async def _on_control_state(self, _payload: bytes, _key: str) -> bytes:
-        return json.dumps(self.control_state()).encode()
+        return wire.encode(self.control_state())
 
     async def _on_control(self, payload: bytes, _key: str) -> bytes:
         """The operator's control plane: each order answered once applied, or refused."""
@@ -233,7 +232,7 @@ class JobDistributor:
                 raise AgentRejected(f"{op}: {str(name)[:40]!r} is not a robot of site {self.site.name}")
             robot = node.id
             t = self.transport
-            res = await hand_over(t, t.key("node", robot, "control"), json.dumps(d).encode(),
+            res = await hand_over(t, t.key(wire.node_control(robot)), json.dumps(d).encode(),
                                   timeout=self.site.migration.ack_timeout_s,
                                   alive=lambda: robot in self.nodes, give_up_s=5.0)
             if res.delivery is Delivery.ACKED:
@@ -297,7 +296,7 @@ class JobDistributor:
         return json.dumps(self.status()).encode()
 
     async def _on_stdb(self, _payload: bytes, _key: str) -> bytes:
-        return json.dumps(self.db.to_json()).encode()
+        return wire.encode(wire.stdb_wire(self.db))
 
     def status(self) -> dict[str, Any]:
         book = self.book
@@ -373,7 +372,7 @@ class JobDistributor:
                     self._entry_visits[dst] = self._sends
                     agent.hop_seq += 1
                     agent.hops += 1
-                    res = await hand_over(self.transport, self.transport.key("node", dst, "inbox"),
+                    res = await hand_over(self.transport, self.transport.key(wire.node_inbox(dst)),
                                           agent.to_bytes(), timeout=self.site.migration.ack_timeout_s,
                                           alive=lambda d=dst: d in self.nodes)  # type: ignore[misc]
                     if res.delivery is Delivery.ACKED:
@@ -394,41 +393,29 @@ class JobDistributor:
 
     # -- agents and reports coming back -----------------------------------------------------------
     async def _on_return(self, payload: bytes, _key: str) -> bytes:
-        try:
-            raw = json.loads(payload)
-        except ValueError:
-            raise AgentRejected("malformed agent: not JSON") from None
-        if isinstance(raw, dict) and raw.get("type") == "sequence":
-            self._sequence_back(SequenceAgent.from_json(raw, site=self.site.prefix))
-            return b"ack"
-        agent = MobileAgent.from_bytes(payload, site=self.site.prefix)
+        w = wire.decode_inbox(payload)
+        if isinstance(w, wire.SequenceWire):
+            self._sequence_back(wire.sequence_agent_of(w, site=self.site.prefix))
+            return wire.ACK
+        agent = MobileAgent.from_wire(w, site=self.site.prefix)
         if self.book.agent_returned(agent):
             self.recovery.returned(agent.id)
             self.persist()
-        return b"ack"
+        return wire.ACK
 
     async def _on_freed(self, payload: bytes, _key: str) -> bytes:
         """A robot ended its part of a job because an edit left it nothing to do."""
-        try:
-            d = json.loads(payload)
-            job, seq, robot = str(d["job"]), int(d["seq"]), str(d["robot"])
-        except (ValueError, KeyError, TypeError):
-            raise AgentRejected("malformed report") from None
-        self.book.freed(job, seq, robot)
+        d = wire.decode(payload, wire.Freed, what="report that a robot is free")
+        self.book.freed(d.job, d.seq, d.robot)
         self.persist()
-        return b"ack"
+        return wire.ACK
 
     async def _on_release(self, payload: bytes, _key: str) -> bytes:
         """A resident agent relinquishes hand-off resources its robot has left (mid-task)."""
-        try:
-            d = json.loads(payload)
-            agent_id, epoch, robot = str(d["agent"]), int(d["epoch"]), str(d["robot"])
-            wanted = [str(r) for r in d["resources"]]
-        except (ValueError, KeyError, TypeError):
-            raise AgentRejected("malformed release") from None
-        self.book.resource_released(agent_id, epoch, str(d.get("inc", self.inc)), robot, wanted)
+        d = wire.decode(payload, wire.Release, what="release")
+        self.book.resource_released(d.agent, d.epoch, d.inc or self.inc, d.robot, d.resources)
         self.persist()
-        return b"ack"
+        return wire.ACK
 
     def relinquish(self, agent: MobileAgent) -> None:
         self.recovery.returned(agent.id)

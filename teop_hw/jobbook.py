@@ -453,6 +453,8 @@ class JobBook:
             self.fx.emit("job_replanned", job=js.job.id, version=self.db.version, sequences=js.plans())
         if nxt is None or not sp.left():
             self._end_sequence(js, s)
+        else:
+            self._unstrand(js, s)
         self._sync(js)
 
     def _introduced_after(self, task: str, robot_version: int) -> bool:
@@ -511,9 +513,50 @@ class JobBook:
                     self._restart_sequence(js, s)  # the next task now starts the sequence
             elif not head:
                 agent.serves = RobotState(js.job.id, s, agent.tasks[0].task)
-        elif aid in js.out and len(agent.tasks) == 1:
+        elif aid in js.out and (len(agent.tasks) == 1 or agent.tasks[0].task == task):
+            # No robot will set the state it serves any more: call it back. If it carried
+            # more tasks, they go in a new agent serving the state of the first one left (a
+            # copy that was running already comes home done, and the new one is dropped).
             js.recalled.add(aid)
             self.fx.recall(aid)
+            rest = [t.task for t in agent.tasks if t.task != task]
+            if rest and not agent.serves.free:
+                spare = MobileAgent(id=f"{js.job.id}:{s}:{rest[0]}", site=agent.site, job=js.job.id, seq=s,
+                                    tasks=[carry(self.tasks, t) for t in rest],
+                                    serves=RobotState(js.job.id, s, rest[0]), sets=agent.sets,
+                                    plan=list(sp.tasks), plan_version=self.db.version)
+                self._queue(js, spare)
+
+    def _unstrand(self, js: JobState, s: int) -> None:
+        """An agent carrying several tasks (case C) serves the state of its first one, and a
+        robot runs them back to back: if the plan no longer has them as one run in that order
+        (an edit moved one away), no robot would ever be in the state it serves. It is called
+        back (or, still waiting, dropped) and each task left gets an agent of its own."""
+        sp = js.seqs[s]
+        for aid in sorted(js.out | js.pending):
+            agent = js.agents[aid]
+            if agent.seq != s or len(agent.tasks) < 2 or agent.serves.free or aid in js.recalled:
+                continue
+            present = [t for t in agent.task_ids if t in sp.tasks]
+            if not present or present[0] != agent.task_ids[0]:
+                continue  # its first task was deleted: _drop_task saw to it
+            i = sp.tasks.index(present[0])
+            if sp.tasks[i:i + len(present)] == present:
+                continue
+            if aid in js.out:
+                js.recalled.add(aid)
+                self.fx.recall(aid)
+            else:
+                self._unqueue(js, aid)
+                js.returned.add(aid)
+            for t in [t for t in present if t not in sp.done]:
+                k = sp.tasks.index(t)
+                nxt = sp.tasks[k + 1] if k + 1 < len(sp.tasks) else None
+                self._queue(js, MobileAgent(id=f"{js.job.id}:{s}:{t}", site=agent.site, job=js.job.id, seq=s,
+                                            tasks=[carry(self.tasks, t)], serves=RobotState(js.job.id, s, t),
+                                            sets=RobotState(js.job.id, s, nxt) if nxt else FREE,
+                                            plan=list(sp.tasks), plan_version=self.db.version))
+        self.dirty.add(js.job.id)
 
     # -- ends -------------------------------------------------------------------------------------
     def _fail(self, js: JobState, reason: str) -> None:
@@ -667,7 +710,8 @@ class JobBook:
             if js.finished:
                 continue
             for sp in js.seqs:
-                if edit.kind == "insert" and edit.after in sp.tasks and edit.task in sp.tasks:
+                if edit.kind == "insert" and edit.after in sp.tasks and edit.after not in sp.done \
+                        and edit.task in sp.tasks:
                     raise EditError(f"insert {edit.task} after {edit.after} would make job {js.job.id} "
                                     f"cyclic: {edit.task} is already in its sequence")
                 applies = edit.kind == "insert" and edit.after in sp.tasks and edit.after not in sp.done
@@ -815,6 +859,7 @@ class JobBook:
                 nxt = new[new.index(edit.task) + 1] if new.index(edit.task) + 1 < len(new) else None
                 agent.sets = RobotState(js.job.id, s, nxt) if nxt else FREE
                 self._queue(js, agent)
+            self._unstrand(js, s)
         self._sync(js)
         if changed:
             self.fx.emit("job_replanned", job=js.job.id, sequences=js.plans(), version=self.db.version)

@@ -23,13 +23,13 @@ that no host holds twice in a row is re-issued with the same state it served.
 from __future__ import annotations
 
 import asyncio
-import json
 import logging
 import time
 from typing import TYPE_CHECKING, Any
 
+from . import protocol as wire
 from .agent import MobileAgent
-from .errors import AgentRejected
+from .errors import AgentRejected, TransportError
 
 if TYPE_CHECKING:
     from .distributor import JobDistributor
@@ -55,9 +55,9 @@ class Recovery:
     def start(self) -> None:
         t = self.jd.transport
         self.started = time.monotonic()
-        t.serve(t.key("jdist", "lease"), self._on_lease)
-        t.serve(t.key("jdist", "claim"), self._on_claim)
-        t.serve(t.key("jdist", "doubt"), self._on_doubt)
+        t.serve(t.key(wire.JDIST_LEASE), self._on_lease)
+        t.serve(t.key(wire.JDIST_CLAIM), self._on_claim)
+        t.serve(t.key(wire.JDIST_DOUBT), self._on_doubt)
         self.jd.nodes.listen(self._on_node)
         self._spawn(self._watchdog())
         if any(js.out for js in self.jd.book.jobs.values() if not js.finished):
@@ -78,21 +78,16 @@ class Recovery:
         return self.jd.site.migration
 
     # -- the robots' side: leases and claims ------------------------------------------------------
-    def _robot(self, d: dict[str, Any]) -> str:
-        robot = d.get("robot")
-        node = self.jd.site.nodes.get(robot) if isinstance(robot, str) else None
+    def _robot(self, robot: str) -> str:
+        node = self.jd.site.nodes.get(robot)
         if node is None or node.robot is None:
-            raise AgentRejected(f"{str(robot)[:40]!r} is not a robot of this site")
-        return str(robot)
+            raise AgentRejected(f"{robot[:40]!r} is not a robot of this site")
+        return robot
 
     async def _on_lease(self, payload: bytes, _key: str) -> bytes:
-        try:
-            d = json.loads(payload)
-            robot = self._robot(d)
-            res = d.get("resident")
-            resident = (str(res[0]), str(res[1]), int(res[2])) if res else None
-        except (ValueError, TypeError, IndexError, RecursionError, AttributeError):
-            raise AgentRejected("malformed lease renewal") from None
+        d = wire.decode(payload, wire.Lease, what="lease renewal")
+        robot = self._robot(d.robot)
+        resident = tuple(d.resident) if d.resident is not None else None
         self.seen[robot] = time.monotonic()
         lost = robot in self.lost
         if lost:
@@ -104,31 +99,27 @@ class Recovery:
             self.resident[robot] = resident
         elif resident is None:
             self.resident.pop(robot, None)
-        return json.dumps({"ok": True, "lost": lost, "inc": self.jd.inc,
-                           "control_version": self.jd._control_version}).encode()
+        return wire.encode(wire.LeaseGrant(ok=True, lost=lost, inc=self.jd.inc,
+                                           control_version=self.jd._control_version))
 
     async def _on_claim(self, payload: bytes, _key: str) -> bytes:
         """A robot asks, before a task starts, whether its agent is the current copy."""
-        try:
-            d = json.loads(payload)
-            robot = self._robot(d)
-            aid, inc, epoch = str(d["agent"][0]), str(d["agent"][1]), int(d["agent"][2])
-            seq = int(d["seq"])
-        except (ValueError, KeyError, TypeError, IndexError, RecursionError, AttributeError):
-            raise AgentRejected("malformed claim") from None
+        d = wire.decode(payload, wire.Claim, what="claim")
+        robot = self._robot(d.robot)
+        aid, inc, epoch = d.agent
         if robot in self.lost:
-            return json.dumps({"ok": False, "lost": True}).encode()
+            return wire.encode(wire.ClaimVerdict(ok=False, lost=True))
         found = self._current(aid, inc, epoch)
         if found is None:
-            return json.dumps({"ok": False, "stale": True}).encode()
+            return wire.encode(wire.ClaimVerdict(ok=False, stale=True))
         js, agent = found
-        if js.finished or agent.seq != seq:
-            return json.dumps({"ok": False, "stale": True}).encode()
+        if js.finished or agent.seq != d.seq:
+            return wire.encode(wire.ClaimVerdict(ok=False, stale=True))
         self.seen[robot] = time.monotonic()
         self.resident[robot] = (aid, inc, epoch)
         self.jd.book.claimed(js, agent, robot)
         self.jd.persist()
-        return json.dumps({"ok": True}).encode()
+        return wire.encode(wire.ClaimVerdict(ok=True))
 
     def returned(self, aid: str) -> None:
         """An agent came home: the robot it ran on holds nothing of it any more."""
@@ -136,13 +127,8 @@ class Recovery:
             del self.resident[robot]
 
     async def _on_doubt(self, payload: bytes, _key: str) -> bytes:
-        try:
-            d = json.loads(payload)
-            node = str(d["node"])
-        except (ValueError, KeyError, TypeError, RecursionError):
-            raise AgentRejected("malformed doubt report") from None
-        self.jd.events.emit("agent_in_doubt_reported", agent=d.get("agent"), node=node,
-                            reporter=d.get("reporter"))
+        d = wire.decode(payload, wire.Doubt, what="doubt report")
+        self.jd.events.emit("agent_in_doubt_reported", agent=list(d.agent), node=d.node, reporter=d.reporter)
         self.schedule_audit(self.spec.safety_delay_s)
         return b"ack"
 
@@ -197,16 +183,16 @@ class Recovery:
         t = self.jd.transport
         held: set[tuple[str, str, int]] = set()
         now = time.monotonic()
-        for _key, payload in await t.gather(t.key("node", "*", "custody"), timeout=1.0):
+        for _key, payload in await t.gather(t.key(wire.ALL_CUSTODY), timeout=1.0):
             try:
-                d = json.loads(payload)
-                held |= {(str(a), str(i), int(e)) for a, i, e, *_ in d["present"]}
-                # Handed to a node that has been up ever since (a restarted node lost it).
-                held |= {(str(a), str(i), int(e)) for a, i, e, dst, age in d["recent"]
-                         if float(age) < 2.0 and str(dst) in self.jd.nodes
-                         and now - float(age) > self._down_at.get(str(dst), -1e18) + 0.05}
-            except (ValueError, KeyError, TypeError, RecursionError):
+                d = wire.decode_reply(payload, wire.Custody, what="custody report")
+            except TransportError as exc:
+                log.info("%s", exc)
                 continue
+            held |= {(a, i, e) for a, i, e, _resident in d.present}
+            # Handed to a node that has been up ever since (a restarted node lost it).
+            held |= {(a, i, e) for a, i, e, dst, age in d.recent
+                     if age < 2.0 and dst in self.jd.nodes and now - age > self._down_at.get(dst, -1e18) + 0.05}
         return held
 
     def _unaccounted(self, held: set[tuple[str, str, int]]) -> list[tuple["JobState", MobileAgent]]:

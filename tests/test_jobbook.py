@@ -132,6 +132,16 @@ class World:
             return True
         return False
 
+    def lose(self, robot: str) -> None:
+        """A robot booked between two tasks is declared lost (lease gone) and comes back
+        empty: its sequence's work books another robot from S1*."""
+        st_ = self.state[robot]
+        if st_.free:
+            return
+        self.state[robot] = FREE
+        self.progress.pop((robot, str(st_.job), int(st_.seq or 0)), None)
+        self.book.robot_lost(robot, None)
+
     def check(self) -> None:
         """One holder per resource, held only by agents out; every end recorded once."""
         held = self.book.ledger.snapshot()
@@ -159,10 +169,11 @@ actions = st.lists(st.one_of(
     st.tuples(st.just("fail")),
     st.tuples(st.just("cancel"), st.integers(0, 20)),
     st.tuples(st.just("edit"), edits),
+    st.tuples(st.just("lose"), st.integers(0, 2)),
 ), max_size=25)
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=500, deadline=None)
 @given(st.integers(1, 3), actions)
 def test_random_runs_keep_the_books_straight(robots, program):
     w = World(robots)
@@ -190,6 +201,8 @@ def test_random_runs_keep_the_books_straight(robots, program):
                 w.book.edit(act[1])
             except EditError:
                 pass
+        elif act[0] == "lose":
+            w.lose(f"R{act[1] % robots + 1}")
         w.check()
     for _ in range(500):  # drain: every job ends
         if not w.step():
