@@ -70,7 +70,7 @@ async def run_row(site_path: Path, *, processes: int, time_scale: float, idle_s:
     from .bench import handover_overheads
     from .checker import check_records
     from .config import load_site
-    from .runner import SiteRun, _peak_rss_mb, nominal_work_s
+    from .runner import SiteRun, _peak_rss_mb, nominal_work_s, split_nodes
 
     site = load_site(site_path)
     row: dict[str, Any] = {"nodes": len(site.nodes), "robots": len(site.robot_nodes),
@@ -111,7 +111,11 @@ async def run_row(site_path: Path, *, processes: int, time_scale: float, idle_s:
     done = [j for j, r in finished.items() if r["kind"] == "job_done"]
     failed = {j: r.get("reason", "") for j, r in finished.items() if r["kind"] == "job_failed"}
     tasks = sum(1 for r in records if r["kind"] == "task_end")
-    hops = sum(1 for r in records if r["kind"] == "agent_hop")
+    moves = [r for r in records if r["kind"] == "agent_hop"]
+    hops = len(moves)
+    part = {n: i for i, nodes in enumerate(split_nodes(site, processes)) for n in nodes}
+    between = [r for r in moves if r.get("src") in part and r.get("dst") in part]
+    local = sum(1 for r in between if part[r["src"]] == part[r["dst"]])
     over = handover_overheads(records)
     row.update({
         "result": "ok" if report.ok and not failed and len(done) == len(ids) else
@@ -119,6 +123,7 @@ async def run_row(site_path: Path, *, processes: int, time_scale: float, idle_s:
         "check": "ok" if report.ok else [str(v) for v in report.violations[:5]],
         "jobs": len(ids), "jobs_done": len(done), "tasks": tasks, "hops": hops,
         "hops_per_task": round(hops / tasks, 2) if tasks else None,
+        "hops_in_process_pct": round(100 * local / len(between), 1) if between else None,
         "handover_ms": {"p50": _ms(percentile(over, 0.5)), "p90": _ms(percentile(over, 0.9)),
                         "max": _ms(max(over) if over else None), "n": len(over)},
         "rss_mb": {"sum": round(main_mb + sum(workers_mb), 1), "max": round(max([main_mb, *workers_mb]), 1),
@@ -221,14 +226,17 @@ def format_row(row: dict[str, Any]) -> str:
 
 def markdown(data: dict[str, Any]) -> str:
     lines = ["| nodes | policy | procs | result | start-up | idle CPU | peak RSS (sum / max) | hops/task "
-             "| hand-over p50 | CPU | load |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "| hops in process | hand-over p50 / p90 | CPU | load |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in data["rows"]:
         if "rss_mb" not in r:
-            lines.append(f"| {r['nodes']} | {r['policy']} | {r['processes']} | {r['result']} | | | | | | | |")
+            lines.append(f"| {r['nodes']} | {r['policy']} | {r['processes']} | {r['result']} | | | | | | | | |")
             continue
+        h = r["handover_ms"]
         lines.append(f"| {r['nodes']} | {r['policy']} | {r['processes']} | {r['result']} | {r['startup_s']} s "
                      f"| {r.get('idle_cpu_pct', '-')}% | {r['rss_mb']['sum']} / {r['rss_mb']['max']} MB "
-                     f"| {r['hops_per_task']} | {r['handover_ms']['p50']} ms | {r['cpu_s']} s | {r['load_before'][0]} |")
+                     f"| {r['hops_per_task']} | {r.get('hops_in_process_pct', '-')}% | {h['p50']} / {h['p90']} ms "
+                     f"| {r['cpu_s']} s | {r['load_before'][0]} |")
     return "\n".join(lines)
 
 

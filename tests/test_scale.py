@@ -92,6 +92,7 @@ def test_bench_scale_rows_over_worker_processes(tmp_path: Path) -> None:
         assert row["startup_s"] > 0 and row["idle_cpu_pct"] >= 0 and row["cpu_s"] > 0
         assert row["handover_ms"]["n"] > 0 and row["handover_ms"]["p50"] is not None
         assert len(row["threads"]) == 3 and max(row["threads"]) <= 12
+        assert 0 <= row["hops_in_process_pct"] <= 100
     # The guided walk goes straight to the robot; the paper's walk searches.
     assert rows["guided"]["hops_per_task"] < rows["conscientious"]["hops_per_task"]
     assert (tmp_path / "ring-30-guided.jsonl").is_file()
