@@ -201,8 +201,9 @@ class Host:
         if self.driver is not None:
             await self._fetch_db()  # a host joining a running site starts from the current one
             await self._renew_lease()
-            self._beacon()
-            self._join("started")
+            self._join("started")  # its beacon says at once that the robot takes work
+            if not self.in_pool:
+                self._beacon()
             self._spawn(self._watch_battery())
             self._spawn(self._lease_loop())
 
@@ -462,6 +463,7 @@ class Host:
         self._pool_token = self.transport.key(wire.alive_robot(self.node_id))
         self.transport.declare_token(self._pool_token)
         self.events.emit("robot_joined", robot=self.node_id, reason=reason)
+        self._beacon()  # accepting now: agents stop passing this robot by
 
     def _leave(self, reason: str) -> None:
         if not self.in_pool:
