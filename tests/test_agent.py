@@ -136,3 +136,24 @@ async def test_the_real_walk_is_free_for_one_round_then_backs_off():
         assert max(gaps[:3]) < 0.1, gaps
         # back on X1, known already: it dwells 0.15 s, then 0.3 s at the next node
         assert 0.15 <= gaps[3] < 0.3 and 0.3 <= gaps[4] < 0.6, gaps
+
+
+async def test_a_robot_that_joins_says_at_once_that_it_takes_work():
+    # Its first beacon carries accepting = true: a beacon sent before it joined the pool
+    # made agents pass it by (guided ones wait) until the battery watch beaconed again.
+    from teop_hw import protocol
+
+    site = chain_site(robots=2, extra={"script": [{"at_s": 3600, "start": "R2"}]})
+    async with SiteRun(site, events_path=None) as run:
+        t = run.distributor.transport.share()
+        beacons: list[protocol.Beacon] = []
+        t.subscribe(t.key(protocol.state("R2")),
+                    lambda _k, raw: beacons.append(protocol.decode(raw, protocol.Beacon, what="beacon")))
+        await run.start_host("R2")
+        for _ in range(40):
+            if beacons:
+                break
+            await asyncio.sleep(0.005)
+        assert beacons and beacons[0].accepting and beacons[0].state is None
+        assert "R2" in run.host("X1").board.matches(FREE)
+        await t.close()
