@@ -110,6 +110,7 @@ class Limits:
     burst: float = 5000.0
     reports_per_s: float = 10.0
     peers: int = 4096
+    max_hops: int = 10_000_000  # an agent's hop number: beyond this it is a poisoning attempt
 
 
 # -- credentials ---------------------------------------------------------------------------------
@@ -702,6 +703,11 @@ class SiteGuard:
             raise MessageRejected("not an agent")
         if "type" not in d and not returning and not isinstance(d.get("tasks"), list):
             raise MessageRejected("not an agent")
+        for count in ("hop_seq", "hops"):
+            n = d.get(count, 0)
+            if not isinstance(n, int) or isinstance(n, bool) or not 0 <= n <= self.limits.max_hops:
+                raise MessageRejected(f"agent {str(d.get('id'))[:40]!r}: {count} {str(n)[:24]} out of bounds "
+                                      f"(0 to {self.limits.max_hops})")
         grant = d.get("grant")
         if not isinstance(grant, str) or not grant:
             raise MessageRejected(f"agent {str(d.get('id'))[:40]!r} carries no grant from the distributor")

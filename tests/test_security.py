@@ -98,6 +98,9 @@ def test_only_granted_agents_enter_a_node(sec):
     evil = dict(forwarded, tasks=[{"task": "EVIL", "resources": ["psi1", "psi2", "psi3"],
                                    "program": [{"op": "wait", "seconds": 1e9}], "duration_s": 1e9}])
     assert "grant does not match" in _reason(r2, inbox2, r1.seal(inbox2, json.dumps(evil).encode()))
+    # a granted agent with a poisoned hop number is refused before anything remembers it
+    poisoned = dict(forwarded, hop_seq=10**12)
+    assert "hop_seq 1000000000000 out of bounds" in _reason(r2, inbox2, r1.seal(inbox2, json.dumps(poisoned).encode()))
     # and the epoch: a copy claiming a later epoch is refused
     later = dict(forwarded, epoch=7)
     assert "grant does not match" in _reason(r2, inbox2, r1.seal(inbox2, json.dumps(later).encode()))
