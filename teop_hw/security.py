@@ -465,13 +465,14 @@ class SiteGuard:
     def _with_grant(self, key: str, payload: bytes) -> bytes:
         """The distributor grants what it sends to a node; hosts put back a grant a message lost."""
         to_node = key.startswith(self._prefix + "node/")
-        if b'"grant":"' in payload and b'"grant":""' not in payload:
-            return payload
+        granting = "distributor" in self.me.roles and to_node
+        if not granting and b'"grant":"' in payload and b'"grant":""' not in payload:
+            return payload  # a host passes a grant on as it came (J_Dist always grants anew: epochs change)
         try:
             d = json.loads(payload)
             if not isinstance(d, dict) or "id" not in d:
                 return payload
-            if "distributor" in self.me.roles and to_node:
+            if granting:
                 d["grant"] = self.grant(d)
             else:
                 with self._lock:
@@ -538,7 +539,7 @@ class SiteGuard:
             if not window.fresh(seq, lim.replay_window):
                 raise MessageRejected("replayed message")
             window.add(seq, lim.replay_window)
-            self._take_token(cred.name)
+            self._take_token(cred)
         if body[:1] in (b"{", b"[") and not json_depth_ok(body, lim.max_depth):
             raise MessageRejected(f"JSON nested deeper than {lim.max_depth}")
         if rule.check and body:
@@ -548,17 +549,20 @@ class SiteGuard:
                 raise MessageRejected(f"malformed payload from {cred.label()}") from None
         return body, cred
 
-    def _take_token(self, name: str) -> None:
+    def _take_token(self, cred: Credential) -> None:
+        # A PC that hosts many nodes speaks for all of them: its allowance grows with them.
+        scale = max(1, len(cred.nodes))
+        rate, burst = self.limits.rate_per_s * scale, self.limits.burst * scale
         now = time.monotonic()
-        b = self._buckets.get(name)
+        b = self._buckets.get(cred.name)
         if b is None:
-            b = self._buckets[name] = _Bucket(self.limits.burst, now)
+            b = self._buckets[cred.name] = _Bucket(burst, now)
             if len(self._buckets) > self.limits.peers:
                 self._buckets.popitem(last=False)
-        b.tokens = min(self.limits.burst, b.tokens + (now - b.at) * self.limits.rate_per_s)
+        b.tokens = min(burst, b.tokens + (now - b.at) * rate)
         b.at = now
         if b.tokens < 1:
-            raise MessageRejected(f"rate limit: {name} sends more than {self.limits.rate_per_s:g} messages/s")
+            raise MessageRejected(f"rate limit: {cred.name} sends more than {rate:g} messages/s")
         b.tokens -= 1
 
     # -- authorisation ----------------------------------------------------------------------------------

@@ -106,6 +106,14 @@ def test_only_granted_agents_enter_a_node(sec):
     assert "grant does not match" in _reason(r2, inbox2, r1.seal(inbox2, json.dumps(later).encode()))
 
 
+def test_the_distributor_grants_a_reissued_copy_anew(sec):
+    jd, r1 = sec.guard("jdist"), sec.guard("R1")
+    inbox = f"{P}/node/R1/inbox"
+    first = json.loads(r1.open(inbox, jd.seal(inbox, _agent())))
+    again = dict(first, epoch=1)  # re-issued with the old grant still in it
+    assert r1.open(inbox, jd.seal(inbox, json.dumps(again).encode()))
+
+
 def test_a_host_passes_on_a_grant_its_payload_lost(sec):
     jd, r1, r2 = sec.guard("jdist"), sec.guard("R1"), sec.guard("R2")
     r1.open(f"{P}/node/R1/inbox", jd.seal(f"{P}/node/R1/inbox", _agent()))
