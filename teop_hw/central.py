@@ -375,6 +375,7 @@ class CentralRobot:
         self.sink = sink or (lambda rec: None)
         self.orders: asyncio.Queue[dict[str, Any]] = asyncio.Queue()
         self.tasks_run = 0
+        self._stopping = False
         self._loop: asyncio.Task | None = None
 
     async def start(self) -> None:
@@ -383,10 +384,13 @@ class CentralRobot:
         self._loop = asyncio.ensure_future(self._run())
 
     async def stop(self) -> None:
+        self._stopping = True
         if self._loop is not None:
             self._loop.cancel()
-            with contextlib.suppress(asyncio.CancelledError, TeopError):
-                await self._loop
+            # Python 3.11's wait_for (inside Transport.ask) can swallow a cancel that lands as
+            # its reply does: the stop order wakes a loop that missed it
+            self.orders.put_nowait({"op": "stop"})
+            await asyncio.wait([self._loop], timeout=5.0)
         with contextlib.suppress(TeopError):
             await self.driver.close()
 
@@ -405,8 +409,10 @@ class CentralRobot:
 
     async def _run(self) -> None:
         await self._ask({"op": "ready", "robot": self.node_id})
-        while True:
+        while not self._stopping:
             order = await self.orders.get()
+            if self._stopping or order.get("op") == "stop":
+                return
             task = self.site.tasks[order["task"]]
             base = {"robot": self.node_id, "job": order["job"], "task": task.id, "seq": order["seq"],
                     "resources": sorted(task.resources)}
