@@ -32,6 +32,7 @@ Kinds and their fields (README "Event log" has the full table)::
     robot_joined / robot_left / robot_lost      robot, reason
     sequence_updated            robot, version
     agent_rejected  node, reason
+    message_rejected node, key, reason, signer, suppressed (teop_hw.security refused a message)
     records_dropped source, count (a sink's buffer overflowed; the oldest records went)
     log_started     site, version, pid        log_closed   records
 """
