@@ -277,6 +277,18 @@ def site_guard(site: Any, spec: SecuritySpec | None = None) -> SiteSecurity | No
     return load_pc(spec.keys, SitePlan.of(site), mode=spec.mode, limits=spec.limits)
 
 
+def embedded_security(site: Any, *, processes: int = 1) -> SiteSecurity | None:
+    """``teop run`` of a site whose file asks for security: every session of the embedded
+    site guarded, with keys made for this run (the hosts all run in this process)."""
+    spec = site_security(site)
+    if not spec.on:
+        return None
+    if processes > 1:
+        raise ConfigError(str(site.path), "security", "a secured site runs its hosts in one process under "
+                                                      "teop run (for several, run teop jdist and teop host with keys)")
+    return SiteSecurity.ephemeral(site, mode=spec.mode, limits=spec.limits)
+
+
 async def open_site_transport(site: Any, name: str, *, connect: Sequence[str] = (), listen: Sequence[str] = (),
                               **kw: Any) -> Any:
     """``Transport.open`` as the site file says: signed and over TLS when ``[security]`` asks,
@@ -564,5 +576,5 @@ def main(args: argparse.Namespace, out: TextIO = sys.stdout) -> int:
     return 0
 
 
-__all__ = ["SecuritySpec", "open_site_transport", "site_guard", "site_security", "access_control", "check_keys", "init", "issue", "load_pc", "parse_security",
+__all__ = ["SecuritySpec", "embedded_security", "open_site_transport", "site_guard", "site_security", "access_control", "check_keys", "init", "issue", "load_pc", "parse_security",
            "plain_note", "zenoh_tls"]

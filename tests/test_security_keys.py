@@ -3,10 +3,12 @@
 
 from __future__ import annotations
 
+import asyncio
 import io
 import json
 import shutil
 import time
+from pathlib import Path
 
 import pytest
 
@@ -204,3 +206,54 @@ neighbours = ["R1"]
     text = out.getvalue()
     assert "R1: signing key matches its credential" in text
     assert "without TLS" in text
+
+
+async def test_teop_run_of_a_secured_site_guards_every_session(tmp_path):
+    from teop_hw.config import load_site
+    from teop_hw.keys import embedded_security
+    from teop_hw.runner import run_site
+
+    text = (Path(__file__).parent / "hostile" / "test_daemons_tls.py").read_text()
+    site_text = text.split('SITE = """', 1)[1].split('"""', 1)[0].replace("{{", "{").replace("}}", "}")
+    path = tmp_path / "site.toml"
+    path.write_text(site_text.replace("{keys}", str(tmp_path / "nokeys")) + JOBS_IN_SITE)
+    site = load_site(path)
+    sec = embedded_security(site)
+    assert sec is not None and set(sec.signers) >= {"jdist", "log", "R1", "R2", "X1", "operator"}
+    with pytest.raises(ConfigError, match="one process"):
+        embedded_security(site, processes=2)
+    from teop_hw.runner import free_port
+    from teop_hw.transport import Transport
+
+    port = free_port()
+    run = asyncio.ensure_future(run_site(site, events_path=tmp_path / "ev.jsonl", port=port))
+    anon = None
+    try:
+        for _ in range(100):  # the router comes up, then the site runs its jobs for a few seconds
+            await asyncio.sleep(0.05)
+            try:
+                anon = await Transport.open(site.prefix, connect=[f"tcp/127.0.0.1:{port}"])
+                break
+            except TransportError:
+                continue
+        assert anon is not None
+        answer = await anon.ask(f"{site.prefix}/jdist/status", b"", timeout=2.0)
+        while answer.outcome.value == "no receiver" and not run.done():
+            await asyncio.sleep(0.05)
+            answer = await anon.ask(f"{site.prefix}/jdist/status", b"", timeout=2.0)
+        assert answer.outcome.value == "refused" and "not signed" in answer.reason
+    finally:
+        if anon is not None:
+            await anon.close()
+    res = await run
+    assert sorted(res.done) == [f"order-{i}" for i in range(1, 7)] and res.report.ok
+    rejected = [r for r in res.records if r["kind"] == "message_rejected"]
+    assert [r["key"] for r in rejected] == [f"{site.prefix}/jdist/status"]
+
+
+JOBS_IN_SITE = """
+[[jobs]]
+id = "order"
+count = 6
+sequences = [["T1", "T2"]]
+"""
