@@ -448,8 +448,10 @@ async def run_site(site: Site, *, events_path: Path | None, time_scale: float = 
     if timeout_s is None:
         timeout_s = 60.0 + 3.0 * nominal_work_s(site, jobs) * time_scale
     wall0, cpu0 = time.monotonic(), _cpu_s()
-    async with SiteRun(site, events_path=events_path, time_scale=time_scale,
-                       processes=processes, snapshot=snapshot, port=port) as run:
+    from .keys import embedded_security
+
+    async with SiteRun(site, events_path=events_path, time_scale=time_scale, processes=processes,
+                       snapshot=snapshot, port=port, security=embedded_security(site, processes=processes)) as run:
         assert run.log and run.distributor
         if progress:
             print(f"zenoh endpoint {run.endpoint} (for teop edit / teop fleet --connect)",
