@@ -21,7 +21,7 @@ from drivers.base import LinkState, RobotDriver
 
 from . import protocol as wire
 from . import walk
-from .agent import ROAMING, MigrationPolicy, MobileAgent, run_agent
+from .agent import ROAMING, VISIT_MEMORY, MigrationPolicy, MobileAgent, run_agent
 from .errors import AgentRejected, DriverError, Fenced, RunError, TeopError, TransportError
 from .events import EventSink
 from .migration import Delivery, HandOver, HopFilter, Liveness, hand_over
@@ -124,7 +124,9 @@ class Host:
         self.time_scale = time_scale
         self.events = EventSink(transport, node.id)
         self.board = StateBoard()
-        self.policy = MigrationPolicy(site.migration)
+        # a site's [migration] visit_memory once the schema has it; else the documented default
+        self.policy = MigrationPolicy(site.migration, memory=int(getattr(site.migration, "visit_memory",
+                                                                         VISIT_MEMORY)))
         self.state: RobotState = FREE
         self.resident: MobileAgent | None = None
         self._present: dict[tuple[str, str, int], MobileAgent] = {}

@@ -320,6 +320,13 @@ Owner = tuple[float, _Str]
 """A host's answer for its node: its start time (wall clock) and a random token."""
 
 
+class Submission(_Wire):
+    """Jobs for J_Dist (``teop submit``): the jobs are checked by :func:`teop_hw.config.jobs_from_json`."""
+
+    jobs: Annotated[list[Any], msgspec.Meta(max_length=MAX_ITEMS)]
+    source: _Str = "<submit>"
+
+
 class EventBatch(_Wire):
     """Records of one sink stream; ``low`` is its lowest unacknowledged sequence number."""
 
@@ -458,7 +465,7 @@ def program_raw(program: tuple[Step, ...]) -> bytes:
 __all__ = [
     "ACK", "AgentKey", "AgentWire", "Beacon", "Claim", "ClaimVerdict", "ControlState", "Custody",
     "Doubt", "EditWire", "EventAck", "EventBatch", "Freed", "Inbox", "Lease", "LeaseGrant",
-    "OperatorOrder", "OrderApplied", "Owner", "Release", "RobotOrder", "SequenceWire", "StateWire",
+    "OperatorOrder", "OrderApplied", "Owner", "Release", "RobotOrder", "SequenceWire", "StateWire", "Submission",
     "StdbWire", "TaskWire", "decode", "decode_inbox", "decode_reply", "encode", "program_of",
     "program_raw", "state_of", "state_wire",
 ]

@@ -156,6 +156,8 @@ def test_messages_round_trip_with_todays_field_names():
          {"agent": "a", "epoch": 1, "robot": "R1", "resources": ["spot"], "inc": "inc"}),
         (wire.Freed("J1", 0, "R1", ["T1"], 4), {"job": "J1", "seq": 0, "robot": "R1", "now": ["T1"], "stdb_version": 4}),
         (wire.Doubt(("a", "i", 0), "X1", "R1"), {"agent": ["a", "i", 0], "node": "X1", "reporter": "R1"}),
+        (wire.Submission([{"id": "J9", "sequences": [["T1"]]}], "jobs.toml"),
+         {"jobs": [{"id": "J9", "sequences": [["T1"]]}], "source": "jobs.toml"}),
         (wire.Custody("X1", [("a", "i", 0, False)], [("b", "i", 1, "R1", 0.5)]),
          {"node": "X1", "present": [["a", "i", 0, False]], "recent": [["b", "i", 1, "R1", 0.5]]}),
     ]
@@ -250,6 +252,7 @@ _DECODERS = {
     "custody": lambda b: wire.decode_reply(b, wire.Custody, what="custody"),
     "owner": lambda b: wire.decode_reply(b, wire.Owner, what="owner"),
     "events": lambda b: wire.decode(b, wire.EventBatch, what="event batch"),
+    "submission": lambda b: wire.decode(b, wire.Submission, what="submission"),
     "stdb": lambda b: wire.stdb_of(wire.decode_reply(b, wire.StdbWire, what="stdb")),
     "program": lambda b: wire.program_of(b, task="T"),
 }
