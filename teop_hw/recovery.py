@@ -60,7 +60,7 @@ class Recovery:
         t.serve(t.key(wire.JDIST_DOUBT), self._on_doubt)
         self.jd.nodes.listen(self._on_node)
         self._spawn(self._watchdog())
-        if any(js.out for js in self.jd.book.jobs.values() if not js.finished):
+        if any(js.out for js in self.jd.book.jobs.values()):
             # Restarted with saved state: agents are somewhere; look once hosts had time to renew.
             self.schedule_audit(self.spec.lease_s + self.spec.safety_delay_s)
 
