@@ -22,19 +22,20 @@ cannot be fed old traffic).
 Authorisation. Every key has an owner, who alone may *speak on it* (reply, publish); others
 may only *send to it* (query) when their role allows::
 
-    key                 owner              who may send to it
-    jdist/inbox|release|claim|lease|doubt|freed|stdb   distributor   hosts
-    jdist/submit|edit|control                          distributor   operators (console, CLI)
-    jdist/status|control-state                         distributor   anyone with a credential
-    control/**          distributor        nobody (publications)
-    events/inbox        log                hosts, the distributor, the log (world records),
-                                           operators (their own message_rejected records)
-    log/**              log                nobody (publications)
-    node/N/inbox        host of N          the distributor, hosts of N's neighbours
-    node/N/custody|control|stdb            host of N     the distributor
-    node/N/owner        host of N          host of N (twin detection)
-    state/N             host of N          anyone with a credential (queries)
-    telemetry/**        hosts, log         nobody (publications)
+    key                                   owner         who may send to it
+    jdist/inbox|release|claim|lease|      distributor   hosts
+          doubt|freed|stdb
+    jdist/submit|edit|control             distributor   operators (console, CLI)
+    jdist/status|control-state            distributor   anyone with a credential
+    control/**                            distributor   nobody (publications)
+    events/inbox                          log           hosts, the distributor, the log (world
+                                                        records), operators (their rejections)
+    log/**                                log           nobody (publications)
+    node/N/inbox                          host of N     the distributor, hosts of N's neighbours
+    node/N/custody|control|stdb           host of N     the distributor
+    node/N/owner                          host of N     host of N (twin detection)
+    state/N                               host of N     anyone with a credential (queries)
+    telemetry/**                          any host      nobody (publications)
 
 A guard tells queries from replies by ownership: on a key it owns, what comes in is a query;
 on any other key, what comes in must come from that key's owner. On top, the payloads that
