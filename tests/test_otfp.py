@@ -326,3 +326,47 @@ def test_teop_jdist_restarted_without_state_runs_new_jobs_with_the_sites_edits(t
         assert check_records(records).ok
     finally:
         fs.close()
+
+
+def _run_and_edit(tmp_path, site_file: str, *edit: str, time_scale: str):
+    """``teop run SITE --headless --port P`` and, once a task has started, ``teop edit ...``."""
+    from .faults.harness import free_port, teop_argv
+
+    port, events = free_port(), tmp_path / "ev.jsonl"
+    site = ROOT / "configs" / site_file
+    run = subprocess.Popen(teop_argv("run", str(site), "--headless", "--time-scale", time_scale, "--port", str(port),
+                                     "--events", str(events), "--timeout", "120"),
+                           cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        for _ in range(300):
+            if events.exists() and '"task_start"' in events.read_text():
+                break
+            __import__("time").sleep(0.05)
+        ed = subprocess.run(teop_argv("edit", *edit, "--site", str(site), "--connect", f"tcp/127.0.0.1:{port}"),
+                            cwd=ROOT, capture_output=True, text=True, timeout=30)
+        out, err = run.communicate(timeout=180)
+    finally:
+        if run.poll() is None:
+            run.kill()
+    records = [__import__("json").loads(line) for line in events.read_text().splitlines() if line.strip()]
+    return ed, run.returncode, out + err, records
+
+
+def test_teop_edit_move_t1_after_t4_on_the_warehouse_is_refused_and_every_job_finishes(tmp_path):
+    ed, rc, out, records = _run_and_edit(tmp_path, "paper-warehouse.toml", "move", "T1", "--after", "T4",
+                                         time_scale="0.1")
+    assert ed.returncode == 2 and ed.stderr.count("\n") == 1, ed.stderr
+    assert "hand-off spot spot_line" in ed.stderr and "nothing changed" in ed.stderr
+    assert rc == 0 and "check: ok" in out and "4/4 jobs done" in out, out[-2000:]
+    assert not [r for r in records if r["kind"] == "sequence_edit"]
+
+
+def test_teop_edit_move_t1_after_t4_on_the_timed_warehouse_is_applied_and_every_job_finishes(tmp_path):
+    ed, rc, out, records = _run_and_edit(tmp_path, "paper-warehouse-timed.toml", "move", "T1", "--after", "T4",
+                                         time_scale="0.05")
+    assert ed.returncode == 0 and "sequence version 1" in ed.stdout, ed.stderr
+    assert rc == 0 and "check: ok" in out and "4/4 jobs done" in out, out[-2000:]
+    ran = {j: [r["task"] for r in records if r["kind"] == "task_start" and r["job"] == j]
+           for j in sorted({r["job"] for r in records if r["kind"] == "task_start"})}
+    assert all(sorted(t) == ["T1", "T2", "T3", "T4"] for t in ran.values()), ran  # each ran once
+    assert ["T2", "T3", "T4", "T1"] in ran.values(), ran  # jobs not started yet took the new order
