@@ -11,7 +11,7 @@ import pytest
 from teop_hw.checker import check_records
 from teop_hw.config import site_from_dict
 from teop_hw.distributor import JobDistributor
-from teop_hw.errors import MigrationError
+from teop_hw.errors import ConfigError, MigrationError
 from teop_hw.model import Job
 from teop_hw.runner import SiteRun
 from teop_hw.sequence import Edit, EditError, apply_edits, successor
@@ -370,3 +370,27 @@ def test_teop_edit_move_t1_after_t4_on_the_timed_warehouse_is_applied_and_every_
            for j in sorted({r["job"] for r in records if r["kind"] == "task_start"})}
     assert all(sorted(t) == ["T1", "T2", "T3", "T4"] for t in ran.values()), ran  # each ran once
     assert ["T2", "T3", "T4", "T1"] in ran.values(), ran  # jobs not started yet took the new order
+
+
+async def test_ended_jobs_are_compacted_and_survive_a_restart_from_the_state_file(tmp_path):
+    from teop_hw.state_store import StateStore
+
+    site = _site(robots=2)
+    async with SiteRun(site, events_path=None) as run:
+        jd = run.distributor
+        jd.store = StateStore(tmp_path / "jd.state")
+        jd.submit([Job("J1", (_plan(),)), Job("J2", (_plan(),))])
+        await _finish(run, ["J1", "J2"])
+        jd.submit([Job("J3", (_plan(),))])
+        jd.fail_job("J3", "cancelled by the operator")
+        assert not jd.book.jobs or all(js.out for js in jd.book.jobs.values())  # ended, compacted
+        before = jd.status()["jobs"]
+        jd.store.close()
+        again = JobDistributor(site, jd.transport)
+        store = StateStore(tmp_path / "jd.state")
+        assert store.load(again)
+        store.close()
+    assert again.status()["jobs"] == before and before["J1"] == "done" and before["J3"] == "failed"
+    assert again.status()["reasons"]["J3"] == "cancelled by the operator"
+    with pytest.raises(ConfigError, match="already submitted"):
+        again.submit([Job("J1", (_plan(),))])
