@@ -252,6 +252,7 @@ async def run_agent(agent: MobileAgent, host: AgentPlatform, policy: MigrationPo
             if outcome.get("fenced"):
                 host.drop(agent, str(outcome.get("reason", "fenced")))
                 return
+            await asyncio.sleep(0)  # an agent the new state woke claims (its start) before this return
             agent.mode = RETURNING
             agent.outcome = dict(outcome)
             await host.return_home(agent)
