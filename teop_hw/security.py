@@ -348,6 +348,7 @@ def _canon(value: Any) -> str:
 # -- bounds -------------------------------------------------------------------------------------------
 
 _STRING = re.compile(rb'"(?:[^"\\]|\\.)*"', re.S)
+_JSON_START = re.compile(rb"\s*[\[{]")  # a JSON object or array, after any whitespace
 _NOT_BRACKETS = bytes(b for b in range(256) if b not in b"[]{}")
 _ONE_KIND = bytes.maketrans(b"{}", b"[]")  # depth is depth, whatever the bracket
 
@@ -541,7 +542,7 @@ class SiteGuard:
                 raise MessageRejected("replayed message")
             window.add(seq, lim.replay_window)
             self._take_token(cred)
-        if body[:1] in (b"{", b"[") and not json_depth_ok(body, lim.max_depth):
+        if _JSON_START.match(body) and not json_depth_ok(body, lim.max_depth):
             raise MessageRejected(f"JSON nested deeper than {lim.max_depth}")
         if rule.check and body:
             try:

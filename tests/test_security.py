@@ -171,6 +171,9 @@ def test_bounds_size_depth_and_rate(sec):
     assert "bytes" in _reason(jd, key, r1.seal(key, b"x" * 20_000))
     assert "nested deeper" in _reason(jd, key, r1.seal(key, b"[" * 9 + b"]" * 9))
     assert jd.open(key, r1.seal(key, b"[" * 8 + b"]" * 8))
+    jd1 = small.guard("jdist")
+    assert "nested deeper" in _reason(jd1, key, r1.seal(key, b" \n" + b"[" * 9 + b"]" * 9))  # leading blanks too
+    assert jd1.open(key, r1.seal(key, b"refused: [" * 20))  # a text, not JSON: no depth to check
     jd2 = small.guard("jdist")
     for _ in range(3):
         jd2.open(key, r1.seal(key, b""))
