@@ -155,6 +155,10 @@ def _direct(fn: Callable[[Any], Any]) -> Any:
     return zenoh.handlers.Callback(fn, indirect=False)
 
 
+# Every reply as it comes: Zenoh's default keeps one reply per key, so two hosts answering
+# on one key (a node claimed twice) would look like one, and the first reply would wait.
+_NO_CONSOLIDATION = zenoh.ConsolidationMode.NONE
+
 Listener = Callable[[str, bytes], None]
 TokenListener = Callable[[str, bool], None]
 
@@ -411,7 +415,7 @@ class Transport:
             # indirect=False: the callbacks only post to the loop, no Python thread per query
             self._session.get(key, zenoh.handlers.Callback(on_reply, on_done, indirect=False),
                               payload=self._seal(key, payload), timeout=timeout,
-                              target=zenoh.QueryTarget.BEST_MATCHING)
+                              target=zenoh.QueryTarget.BEST_MATCHING, consolidation=_NO_CONSOLIDATION)
         except zenoh.ZError as exc:
             return Answer(Outcome.UNKNOWN, reason=f"query failed: {str(exc).split(' at /')[0]}")
         try:
@@ -506,7 +510,7 @@ class Transport:
         try:
             self._session.get(key_expr, zenoh.handlers.Callback(on_reply, on_done, indirect=False),
                               payload=self._seal(key_expr, payload), timeout=timeout,
-                              target=zenoh.QueryTarget.ALL)
+                              target=zenoh.QueryTarget.ALL, consolidation=_NO_CONSOLIDATION)
         except zenoh.ZError as exc:
             raise TransportError(f"query {key_expr} failed: {exc}") from exc
         try:

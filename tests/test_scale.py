@@ -63,12 +63,12 @@ def test_the_hop_table_matches_breadth_first_search_and_guides_the_walk(tmp_path
 @pytest.mark.parametrize("nodes", [20, 40])
 async def test_a_site_in_one_process_runs_on_one_session_and_hops_never_leave_it(tmp_path: Path, nodes: int) -> None:
     site = load_site(write_ring(tmp_path / "r.toml", nodes, jobs=3, tasks=3, policy="guided"))
-    before = Transport.sessions_open()
+    before, threads = Transport.sessions_open(), _os_threads()
     async with SiteRun(site, events_path=None, time_scale=0.05) as run:
         assert run.log is not None and run.distributor is not None
         assert Transport.sessions_open() == before + 1  # the router's session carries everything
-        # No thread per node, entity or query: Zenoh's few and asyncio's executor.
-        assert _os_threads() <= 12
+        # No thread per node, entity or query: the router's few and asyncio's executor.
+        assert _os_threads() - threads <= 10 < nodes
         ids = set(run.distributor.submit(site.jobs))
         assert await run.log.wait_finished(ids, timeout=60)
         await run.log.settle()

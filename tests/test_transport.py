@@ -287,3 +287,23 @@ async def test_a_site_spread_over_two_routers_reaches_across() -> None:
         await tb.close()
         await asyncio.to_thread(router_b.close)
         await asyncio.to_thread(router_a.close)
+
+
+async def test_gather_returns_every_reply_even_on_one_key(net: Net) -> None:
+    """Two hosts claiming one node answer on the same key: both answers must arrive (Zenoh's
+    default consolidation would keep one per key, and a twin would go unnoticed)."""
+    a, b = await net.open(), await net.open()
+
+    async def mine(_p: bytes, _k: str) -> bytes:
+        return b"A"
+
+    async def theirs(_p: bytes, _k: str) -> bytes:
+        return b"B"
+
+    a.serve(a.key("node", "R1", "owner"), mine)
+    b.serve(b.key("node", "R1", "owner"), theirs)
+    await _served(a, a.key("node", "R1", "owner"))
+    await asyncio.sleep(0.3)
+    for _ in range(10):
+        got = sorted(p for _k, p in await b.gather(b.key("node", "R1", "owner"), timeout=1.0))
+        assert got == [b"A", b"B"]
