@@ -253,7 +253,12 @@ def seconds_per_task(records: Sequence[dict[str, Any]], jobs: set[str], tasks: i
 
 def steady_rate(records: Sequence[dict[str, Any]], jobs: set[str]) -> float:
     """Task completions per second over the middle 80% of completions."""
-    ends = sorted(r["ts"] for r in records if r["kind"] == "task_end" and r.get("job") in jobs and r.get("ok"))
+    return rate_of([r["ts"] for r in records if r["kind"] == "task_end" and r.get("job") in jobs and r.get("ok")])
+
+
+def rate_of(stamps: Sequence[float]) -> float:
+    """Events per second over the middle 80% of ``stamps``."""
+    ends = sorted(stamps)
     if len(ends) < 5:
         return 0.0
     lo, hi = ends[len(ends) // 10], ends[(9 * len(ends)) // 10]
@@ -441,10 +446,11 @@ def _cpu_self() -> float:
 async def bench_sweep(robot_counts: Sequence[int], task_seconds: Sequence[float], *, nodes: int = 100,
                       processes: int = 2, policy: str | None = None,
                       out: TextIO = sys.stdout) -> list[dict[str, Any]]:
-    """Per robot count R and task length d (real seconds): R jobs of R tasks on a site of
+    """Per robot count R and task length d (real seconds): 3R jobs of R tasks on a site of
     ``nodes`` nodes, an offered load of R/d tasks/s. The central server runs in its own
-    process (its CPU is measured there); the agents' hosts run in ``processes`` worker
-    processes and this process keeps J_Dist, the event log and the router."""
+    process (its CPU is measured there) and its robots in ``processes`` others; the agents'
+    hosts run in ``processes`` worker processes and this process keeps J_Dist, the event log
+    and the router (its CPU is J_Dist's share)."""
     rows = []
     for r in robot_counts:
         for d in task_seconds:
@@ -458,7 +464,7 @@ async def bench_sweep(robot_counts: Sequence[int], task_seconds: Sequence[float]
             rows.append(row)
             print(f"  robots {r:3d}, tasks of {d * 1e3:.0f} ms (offered {row['offered_tasks_per_s']:.0f}/s): "
                   f"central {row['central_tasks_per_s']:.0f}/s, its server {row['central_server_cpu_pct']:.0f}% "
-                  f"of a core; agents {row['agents_tasks_per_s']:.0f}/s, J_Dist's process "
+                  f"of a core ({row['central_server_cpu_ms_per_task']:.3f} ms CPU a task); agents {row['agents_tasks_per_s']:.0f}/s, J_Dist's process "
                   f"{row['agents_jdist_process_cpu_pct']:.0f}%", file=out, flush=True)
     return rows
 
@@ -467,16 +473,16 @@ async def _sweep_point(site: Site, central_site: Site, r: int, d: float, process
     from .central import CentralRun
     from .runner import SiteRun
 
-    timeout = 120.0 + 6.0 * 2 * r * d
-    jobs = pipeline_jobs(r, r, f"{r}d{d:g}")
-    async with bounded(CentralRun(central_site, server_process=True), "the central run", sys.stderr) as central:
+    timeout = 120.0 + 6.0 * 4 * r * d
+    jobs = pipeline_jobs(r, 3 * r, f"{r}d{d:g}")
+    async with bounded(CentralRun(central_site, robot_processes=processes), "the central run", sys.stderr) as central:
         s0 = await central.server_stats()
         w0 = time.monotonic()
         ids = await central.submit(jobs)
         ok_c = await central.wait_finished(ids, timeout)
         w1 = time.monotonic()
-        s1 = await central.server_stats()
-        c_rate = steady_rate(central.records, ids)
+        s1 = await central.server_stats(since=len(s0["done_ts"]))
+        c_rate = rate_of(s1["done_ts"])
     async with bounded(SiteRun(site, events_path=None, processes=processes), "the agents' site", sys.stderr) as agents:
         assert agents.log is not None and agents.distributor is not None  # set by __aenter__
         cpu0, w2 = _cpu_self(), time.monotonic()
@@ -489,6 +495,9 @@ async def _sweep_point(site: Site, central_site: Site, r: int, d: float, process
             "central_tasks_per_s": round(c_rate, 1), "agents_tasks_per_s": round(a_rate, 1),
             "central_server_cpu_pct": round(100 * (s1["cpu_s"] - s0["cpu_s"]) / (w1 - w0), 1),
             "central_server_requests": s1["requests"] - s0["requests"],
+            "central_server_cpu_ms_per_task": round(1e3 * (s1["cpu_s"] - s0["cpu_s"]) / max(1, r * 3 * r), 4),
+            "central_server_core_saturates_at_tasks_per_s": round(r * 3 * r / (s1["cpu_s"] - s0["cpu_s"]))
+            if s1["cpu_s"] > s0["cpu_s"] else None,
             "agents_jdist_process_cpu_pct": round(100 * (cpu1 - cpu0) / (w3 - w2), 1),
             "central_finished": ok_c, "agents_finished": ok_a}
 
@@ -597,8 +606,8 @@ def add_parser(bsub: Any) -> None:
                    help="agents' hosts in N worker processes (messages are then counted only here)")
     p.add_argument("--sweep", action="store_true",
                    help="also grow robots and the task rate to find where the server saturates a core")
-    p.add_argument("--sweep-robots", type=_counts, default=[10, 20, 40], metavar="10,20,40")
-    p.add_argument("--sweep-task-seconds", type=_floats, default=[0.1, 0.03, 0.01], metavar="0.1,0.03,0.01")
+    p.add_argument("--sweep-robots", type=_counts, default=[10, 40], metavar="10,40")
+    p.add_argument("--sweep-task-seconds", type=_floats, default=[0.05, 0.01, 0.002], metavar="0.05,0.01,0.002")
     p.add_argument("--json", type=Path, metavar="FILE", help="write the rows (a JSON list)")
     p.add_argument("--plot", type=Path, metavar="FILE.png", help="draw Fig. 3")
 

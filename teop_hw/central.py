@@ -244,6 +244,8 @@ class CentralServer:
         self._changed = asyncio.Event()
         self._tasks: set[asyncio.Task] = set()
         self._cpu0 = _cpu_s()
+        self.seen: set[str] = set()  # robots that asked
+        self.done_ts: list[float] = []  # when each done report arrived (the sweep's throughput)
 
     @property
     def finished(self) -> dict[str, str]:
@@ -300,8 +302,9 @@ class CentralServer:
             if op == "stats":
                 s = self.stats
                 return json.dumps({"requests": s.requests, "go_sent": s.go_sent, "grants": self.scheduler.grants,
-                                   "cpu_s": round(_cpu_s() - self._cpu0, 4),
-                                   "busy_s": round(s.busy_s, 4)}).encode()
+                                   "cpu_s": round(_cpu_s() - self._cpu0, 4), "busy_s": round(s.busy_s, 4),
+                                   "robots": sorted(self.seen), "finished": sorted(self.finished),
+                                   "done_ts": self.done_ts[int(req.get("since", 0)):]}).encode()
             if op == "submit":
                 jobs = [Job(str(j["id"]), tuple(tuple(str(t) for t in s) for s in j["sequences"]))
                         for j in req["jobs"]]
@@ -310,9 +313,11 @@ class CentralServer:
             node = self.site.nodes.get(robot)
             if node is None or node.kind is not NodeKind.ROBOT:
                 raise ValueError(f"not a robot of this site: {robot!r}")
+            self.seen.add(robot)
             if op == "ready":
                 grants = self.scheduler.ready(robot)
             elif op == "done":
+                self.done_ts.append(time.time())
                 grants = self.scheduler.done(robot, str(req.get("job")), str(req.get("task")),
                                              bool(req.get("ok")), str(req.get("reason", "")))
             else:
@@ -433,10 +438,12 @@ class CentralRun:
     """A central site on this machine: a loopback router, the server (here or in its own
     process) and one client session per robot."""
 
-    def __init__(self, site: Site, *, time_scale: float = 1.0, server_process: bool = False) -> None:
+    def __init__(self, site: Site, *, time_scale: float = 1.0, server_process: bool = False,
+                 robot_processes: int = 0) -> None:
         self.site = site
         self.time_scale = time_scale
-        self.server_process = server_process
+        self.server_process = server_process or robot_processes > 0
+        self.robot_processes = robot_processes
         self.records: list[Record] = []
         self.endpoint = ""
         self.server: CentralServer | None = None
@@ -445,6 +452,7 @@ class CentralRun:
         self._router: Any = None
         self._transports: list[Transport] = []
         self._proc: Any = None
+        self._robot_procs: list[Any] = []
         self._want: dict[str, int] = {}  # job -> tasks (to follow a server in its own process)
 
     async def __aenter__(self) -> "CentralRun":
@@ -480,6 +488,18 @@ class CentralRun:
         else:
             self.server = CentralServer(self.site, await self._open(), sink=self.records.append)
             await self.server.start()
+        if self.robot_processes > 0:
+            import subprocess
+
+            ids = [n.id for n in self.site.robot_nodes]
+            for part in (ids[i::self.robot_processes] for i in range(self.robot_processes)):
+                cmd = [sys.executable, "-m", "teop_hw.central", str(self.site.path), "--connect", self.endpoint,
+                       "--time-scale", repr(self.time_scale)]
+                for rid in part:
+                    cmd += ["--robot", rid]
+                self._robot_procs.append(subprocess.Popen(cmd, stdin=subprocess.DEVNULL))
+            await self._wait_server(robots=len(ids))
+            return
         for node in self.site.robot_nodes:
             assert node.robot is not None  # robot nodes always have a driver spec
             driver = make_driver(node.robot.driver, node.id, node.robot.options)
@@ -488,16 +508,18 @@ class CentralRun:
             self.robots.append(robot)
             await robot.start()
 
-    async def _wait_server(self, timeout: float = 30.0) -> None:
+    async def _wait_server(self, timeout: float = 30.0, robots: int = 0) -> None:
+        """Until the server answers (and ``robots`` robots have asked it for work)."""
         end = time.monotonic() + timeout
         while time.monotonic() < end:
-            if self._proc.poll() is not None:
-                raise RunError(f"the central server exited with status {self._proc.returncode}")
+            for proc in [self._proc, *self._robot_procs]:
+                if proc.poll() is not None:
+                    raise RunError(f"a central process exited with status {proc.returncode} at start-up")
             answer = await self.client.ask(server_key(self.client), b'{"op": "stats"}', timeout=1.0)
-            if answer.ok:
+            if answer.ok and len(json.loads(answer.payload)["robots"]) >= robots:
                 return
             await asyncio.sleep(0.1)
-        raise RunError(f"the central server did not answer within {timeout:.0f} s")
+        raise RunError(f"the central server (and its robots) not up within {timeout:.0f} s")
 
     @property
     def client(self) -> Transport:
@@ -514,31 +536,32 @@ class CentralRun:
         return set(json.loads(reply)["accepted"])
 
     async def wait_finished(self, jobs: set[str], timeout: float) -> bool:
-        """Until every job ended (in-process server), or every task of them ran (own process)."""
+        """Until every job ended (asking the server when it runs in its own process)."""
         if self.server is not None:
             return await self.server.wait_finished(jobs, timeout)
         end = time.monotonic() + timeout
-        want = sum(self._want.get(j, 0) for j in jobs)
         while time.monotonic() < end:
-            if sum(1 for r in self.records if r["kind"] == "task_end" and r["job"] in jobs) >= want:
+            if jobs <= set((await self.server_stats())["finished"]):
                 return True
-            await asyncio.sleep(0.05)
+            await asyncio.sleep(0.2)
         return False
 
-    async def server_stats(self) -> dict[str, Any]:
-        reply = await self.client.request(server_key(self.client), b'{"op": "stats"}', timeout=ASK_TIMEOUT_S)
-        return dict(json.loads(reply))
+    async def server_stats(self, since: int = 0) -> dict[str, Any]:
+        """The server's counters, CPU, finished jobs and done reports from number ``since``."""
+        req = json.dumps({"op": "stats", "since": since}).encode()
+        return dict(json.loads(await self.client.request(server_key(self.client), req, timeout=ASK_TIMEOUT_S)))
 
     async def close(self) -> None:
         await asyncio.gather(*(r.stop() for r in self.robots), return_exceptions=True)
         if self.server is not None:
             await self.server.stop()
-        if self._proc is not None and self._proc.poll() is None:
-            self._proc.send_signal(signal.SIGTERM)
-            try:
-                await asyncio.to_thread(self._proc.wait, 10)
-            except Exception:
-                self._proc.kill()
+        for proc in [*self._robot_procs, self._proc]:
+            if proc is not None and proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+                try:
+                    await asyncio.to_thread(proc.wait, 10)
+                except Exception:
+                    proc.kill()
         await asyncio.gather(*(t.close() for t in self._transports), return_exceptions=True)
         self._transports = []
         if self._router is not None:
@@ -547,34 +570,52 @@ class CentralRun:
             self._router = None
 
 
-async def _serve(site: Site, connect: Sequence[str]) -> None:
+async def _serve(site: Site, connect: Sequence[str], robots: Sequence[str], time_scale: float) -> None:
+    """The server, or (``robots``) those robots' clients, until SIGTERM."""
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         with contextlib.suppress(NotImplementedError, RuntimeError):
             loop.add_signal_handler(sig, stop.set)
-    t = await Transport.open(site.prefix, connect=connect)
-    server = CentralServer(site, t)
+    transports: list[Transport] = []
+    server: CentralServer | None = None
+    clients: list[CentralRobot] = []
     try:
-        await server.start()
+        if not robots:
+            transports.append(await Transport.open(site.prefix, connect=connect))
+            server = CentralServer(site, transports[0])
+            await server.start()
+        for rid in robots:
+            node = site.nodes.get(rid)
+            if node is None or node.robot is None:
+                raise RunError(f"{rid} is not a robot of site {site.name}")
+            transports.append(await Transport.open(site.prefix, connect=connect))
+            clients.append(CentralRobot(site, rid, transports[-1],
+                                        make_driver(node.robot.driver, rid, node.robot.options), time_scale=time_scale))
+            await clients[-1].start()
         await stop.wait()
     finally:
-        await server.stop()
-        await t.close()
+        await asyncio.gather(*(c.stop() for c in clients), return_exceptions=True)
+        if server is not None:
+            await server.stop()
+        await asyncio.gather(*(t.close() for t in transports), return_exceptions=True)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     from .config import load_site
 
     p = argparse.ArgumentParser(prog="python -m teop_hw.central",
-                                description="the central server of the Fig. 3 baseline, on its own")
+                                description="the central server of the Fig. 3 baseline on its own, or "
+                                            "(--robot) some of its robots")
     p.add_argument("site")
     p.add_argument("--connect", action="append", required=True)
+    p.add_argument("--robot", action="append", default=[], help="run this robot's client (repeat)")
+    p.add_argument("--time-scale", type=float, default=1.0)
     args = p.parse_args(argv)
     try:
-        asyncio.run(_serve(load_site(args.site), args.connect))
+        asyncio.run(_serve(load_site(args.site), args.connect, args.robot, args.time_scale))
     except (TeopError, TransportError) as exc:
-        print(f"central server: {exc}", file=sys.stderr)
+        print(f"central: {exc}", file=sys.stderr)
         return 1
     return 0
 
