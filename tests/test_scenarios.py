@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 
+from sim_backend.layout import LAYOUTS, inside
 from teop_hw.config import load_site, read_toml, site_from_dict
 from teop_hw.runner import run_site
 
@@ -59,7 +60,7 @@ async def test_a_robot_low_on_battery_leaves_charges_and_comes_back(tmp_path):
     for n in data["nodes"]:
         n["neighbours"] = [x for x in n["neighbours"] if x not in ("R2", "R3", "R4")]
         if n["id"] == "R1":
-            n["options"] = {"slot": 4, "bay_count": 1, "battery_mv": 7400, "drain_mv_per_s": 40}
+            n["options"] = {**n["options"], "battery_mv": 7400, "drain_mv_per_s": 40}
             n["battery_threshold_mv"] = 6800
             n["rejoin_mv"] = 6900
     data["jobs"] = [{"id": "order", "count": 2, "sequences": [["T1", "T2", "T3", "T4", "T5"]]}]
@@ -72,7 +73,7 @@ async def test_a_robot_low_on_battery_leaves_charges_and_comes_back(tmp_path):
     left_ts = next(r["ts"] for r in res.records if r["kind"] == "robot_left")
     second = [r for r in kinds(res.records, "task_start") if r["job"] == "order-2"]
     assert second and second[0]["ts"] > left_ts  # the second job waited for the charge
-    assert res.world["robots"]["R1"]["pose"][1] < 55
+    assert inside(LAYOUTS[site.world.layout]().bay, *res.world["robots"]["R1"]["pose"][:2])
 
 
 def test_teop_edit_against_a_running_site(tmp_path):
