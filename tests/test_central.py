@@ -129,3 +129,16 @@ class _Null:
 
     def flush(self) -> None:
         pass
+
+
+async def test_sweep_runs_the_server_and_its_robots_in_their_own_processes() -> None:
+    from teop_hw.bench_central import bench_sweep
+
+    rows = await bench_sweep([2], [0.02], nodes=12, processes=1, policy="guided", out=_Null())
+    (row,) = rows
+    assert row["central_finished"] and row["agents_finished"]
+    assert row["offered_tasks_per_s"] == 100.0
+    # 2 robots of 20 ms tasks cannot finish more than 100 tasks a second, nor none
+    assert 0 < row["central_tasks_per_s"] <= 100 * 1.1 and 0 < row["agents_tasks_per_s"] <= 100 * 1.1
+    assert row["central_server_requests"] >= 3 * 2 * 2  # a done report for every task at the least
+    assert row["central_server_cpu_ms_per_task"] > 0
