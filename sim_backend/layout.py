@@ -15,6 +15,9 @@
     0 +---------------------------------------------------------------+ x
       0          170 200                         315 325             400
 
+:func:`drive_through_testbed` (layout ``drive-through``, used by configs/paper-warehouse.toml)
+is the same warehouse with a drive-through bay whose slots are all equally near the exit.
+
 Zones are the shared resources; ``handoff`` zones are where one task ends and the next
 begins (the next task releases them once the robot has left, at a blue marker). The lane
 along the bay is split: ``bay_lane`` (east of x = 255, where T4 ends at the yellow start
@@ -97,7 +100,85 @@ def paper_testbed() -> Layout:
     )
 
 
-LAYOUTS = {"paper-testbed": paper_testbed}
+def drive_through_testbed() -> Layout:
+    """The test bed with a drive-through bay: every slot is as near the exit as the others.
+
+    The loop runs anticlockwise: bay -> T1 (north to the wall, right, along the exit lane's
+    line to the blue foot mark) -> T2 along the line to the rack -> T3 west along the wall
+    on its left (the NXT's side sensor is on the left) to packaging -> T4 left onto the
+    return line, south to the bay entrance (yellow) -> T5 round the corner, along the bay
+    lane and north into the robot's own column. The slots sit on a diagonal (x + y the
+    same for each), each in a column of its own: a robot drives in from the lane below and
+    out to the exit lane above, so the way out and the way in are the same length from
+    every slot and no robot drives through another's column. Hand-off zones are small and
+    their blue release marks sit just past their edges; at the foot of the line, the rack
+    and the bay entrance the line curves the way the next task leaves, so the robot drives
+    straight off the spot instead of turning on it first (a spot is free about half a
+    second after the next task starts; the packaging spot, left by a turn, in two)::
+
+          y
+        300 +------------------------------------------+
+            | packaging     wall_zone          rack     |
+        232 | r---------------b--------G-----.          |   T3 follows the wall west
+        205 | |   =========================  |          |
+            | |                              | line_zone
+            | | return_line  wall y=140      |          |
+        119 | |       ==================     |          |
+            | |    ------- exit lane ----b--'  spot_line (foot of the line)
+            | Y bay_lane    1                           |
+            | b bay_corner     2   a column per slot    |
+            | |                   3                     |
+            | '--b------b---b---b-4-- bay_entry         |
+          0 +------------------------------------------+ x
+            0 30       75  95 115 135  150  175      200
+    """
+    w, h = 200.0, 300.0
+    cols = (75.0, 95.0, 115.0, 135.0)  # slot 1 .. 4, west to east
+    diag = 169.0                        # x + y of every slot
+    foot_x, up_x, top_y, lane_y = 150.0, 175.0, 232.0, 12.0
+    walls = (((0, 0), (w, 0)), ((w, 0), (w, h)), ((w, h), (0, h)), ((0, h), (0, 0)),
+             ((65, 140), (145, 140)),   # the wall ahead of the bay
+             ((42, 205), (150, 205)))   # the wall T3 follows (on its left, as the NXT's side sensor)
+    to_rack = tuple([(65.0, 119.0)] + _arc(up_x - 20, 139, 20, -90, 0) + _arc(up_x - 20, top_y - 20, 20, 0, 90)
+                    + [(140.0, top_y)])
+    return_line = tuple([(30.0, 226.0)] + _arc(50, 32, 20, 180, 270) + [(175.0, lane_y)])
+    markers: list[tuple[Colour, Rect]] = [
+        (Colour.BLUE, (foot_x + 4, 112, foot_x + 9, 126)),  # the foot of the line: T1 ends here
+        (Colour.BLUE, (166, 118, 169, 127)),   # T2 has left spot_line
+        (Colour.GREEN, (132, 222, 140, 242)),  # the smart rack (its item lies west of the robot)
+        (Colour.BLUE, (120, 207, 127, 298)),   # T3 has left the rack
+        (Colour.RED, (19, 215, 25, 298)),      # the packaging zone
+        (Colour.BLUE, (20, 210, 40, 216)),     # T4 has left the packaging zone
+        (Colour.YELLOW, (20, 62, 40, 70)),     # entrance of the bay (the start location)
+        (Colour.BLUE, (20, 46, 40, 52)),       # T5 has left bay_lane
+    ]
+    slots = tuple((x, diag - x, 90.0) for x in cols)
+    for x, y, _ in slots:
+        markers.append((Colour.BLUE, (x + 5, 2, x + 9, 22)))           # turn here for this column
+        markers.append((Colour.YELLOW, (x - 8, y + 5, x + 8, y + 11)))  # the slot itself
+    zones: dict[str, Rect] = {
+        "bay_exit": (60, 100, 140, 139),
+        "spot_line": (140, 100, 160, 135),
+        "line_zone": (160, 100, 200, 215),
+        "rack": (135, 215, 200, 300),
+        "wall_zone": (45, 206, 135, 300),
+        "packaging_zone": (0, 222, 45, 300),
+        "return_line": (0, 85, 45, 222),
+        "bay_lane": (0, 58, 45, 85),
+        "bay_corner": (0, 24, 52, 58),
+        "bay_entry": (0, 0, 200, 24),
+    }
+    bay: Rect = (60, 26, 145, 104)
+    return Layout(
+        name="drive-through", width_cm=w, height_cm=h, walls=walls,
+        lines=(to_rack, return_line), line_width_cm=2.0, markers=tuple(markers), zones=zones,
+        handoff_zones=frozenset({"spot_line", "rack", "packaging_zone", "bay_lane"}),
+        bay=bay, slots=slots, rack_cm=(134.0, top_y), packaging=(0, 212, 45, 300), charger=bay,
+        colours=frozenset({Colour.BLACK, Colour.WHITE} | {c for c, _ in markers}),
+    )
+
+
+LAYOUTS = {"paper-testbed": paper_testbed, "drive-through": drive_through_testbed}
 
 
 def inside(rect: Rect, x: float, y: float) -> bool:

@@ -7,7 +7,7 @@ import asyncio
 import pytest
 
 from drivers.base import Colour
-from sim_backend.layout import paper_testbed
+from sim_backend.layout import LAYOUTS, inside, paper_testbed
 from sim_backend.render import render_png, render_text
 from sim_backend.robot import SimRobot
 from sim_backend.world import ROBOT_LENGTH_CM, World
@@ -65,8 +65,8 @@ async def test_wall_approach_stops_within_2_cm_of_its_set_distance(target):
 
 
 async def test_an_item_gripped_in_the_rack_arrives_in_the_packaging_zone(site):
-    world = World(paper_testbed(), seed=3, items=1)
-    robot = await _robot(world, slot=4, bay_count=1)
+    world = World(LAYOUTS[site.world.layout](), seed=3, items=1)
+    robot = await _robot(world, slot=1, bay_count=1)
     released = []
 
     async def release(resources):
@@ -83,9 +83,43 @@ async def test_an_item_gripped_in_the_rack_arrives_in_the_packaging_zone(site):
     assert not world.breaches
 
 
+async def test_every_slot_of_the_drive_through_bay_is_as_near_the_exit_as_the_others(site):
+    """T1 (slot to the foot of the line) and T5 (bay entrance to the slot) take the same time
+    from every slot, each robot parks in its own slot, and no slot lies in a shared zone."""
+    layout = LAYOUTS[site.world.layout]()
+    program = {t: [s.to_json() for s in site.tasks[t].program] for t in ("T1", "T2", "T3", "T4", "T5")}
+    out, back = [], []
+    for slot in range(1, len(layout.slots) + 1):
+        x, y, _ = layout.slots[slot - 1]
+        assert not [z for z, rect in layout.zones.items() if inside(rect, x, y)]
+        world = World(layout)
+        robot = await _robot(world, slot=slot, bay_count=slot)
+        released: list[str] = []
+
+        async def release(resources, released=released):
+            released.extend(resources)
+
+        t0 = world.sim_time_s
+        await _run(world, robot, program["T1"])
+        out.append(world.sim_time_s - t0)
+        assert world.zone_of("R1") == ["spot_line"]
+        for task in ("T2", "T3", "T4"):
+            await _run(world, robot, program[task], release=release)
+        assert world.zone_of("R1") == ["bay_lane"]
+        t0 = world.sim_time_s
+        await _run(world, robot, program["T5"], release=release)
+        back.append(world.sim_time_s - t0)
+        px, py, heading = world.robots["R1"].pose
+        assert abs(px - x) < 4 and abs(py - y) < 4 and abs(heading - 90) < 6, (slot, px, py, heading)
+        assert released == ["spot_line", "rack", "packaging_zone", "bay_lane", "bay_corner", "bay_entry"]
+        assert world.items_in_packaging() == 1 and not world.breaches
+    assert max(out) - min(out) < 0.4, out
+    assert max(back) - min(back) < 0.4, back
+
+
 async def test_the_same_seed_gives_the_same_run(site):
     async def once(seed):
-        world = World(paper_testbed(), seed=seed, noise=0.8)
+        world = World(LAYOUTS[site.world.layout](), seed=seed, noise=0.8)
         robot = await _robot(world, slot=3)
         await _run(world, robot, [s.to_json() for s in site.tasks["T1"].program])
         return world.tick, world.robots["R1"].pose, world.robots["R1"].battery_mv
@@ -154,6 +188,9 @@ async def test_paper_warehouse_with_two_robots_packs_every_item(site, tmp_path):
     assert {r["robot"] for r in kinds(res.records, "task_start")} == {"R1", "R2"}
     released = kinds(res.records, "resource_released")
     assert {tuple(r["resources"]) for r in released} == {("spot_line",), ("rack",), ("packaging_zone",),
-                                                          ("bay_lane",), ("bay_entry",)}
-    for robot in res.world["robots"].values():  # every robot parked back in the bay
-        assert robot["zones"] == [] and robot["pose"][1] < 55
+                                                          ("bay_lane",), ("bay_corner", "bay_entry")}
+    layout = LAYOUTS[site.world.layout]()
+    for name, robot in res.world["robots"].items():  # every robot parked back in its own slot
+        slot = layout.slots[site.nodes[name].robot.options["slot"] - 1]
+        assert robot["zones"] == [] and inside(layout.bay, *robot["pose"][:2])
+        assert abs(robot["pose"][0] - slot[0]) < 4 and abs(robot["pose"][1] - slot[1]) < 4
