@@ -5,6 +5,8 @@ Four figures, each the round trip the sender waits for:
 * ``zenoh_raw_2proc``: a plain Zenoh query from a router session in this process to a
   queryable in a child process that replies from its callback (no asyncio, no teop code);
 * ``ask_2proc``: the same queryable asked through :meth:`Transport.ask` (the loop bridge);
+* ``ask_served_2proc``: a queryable served through :meth:`Transport.serve` on the child's
+  loop (both bridges, as between two hosts, but no agent);
 * ``hop_2proc``: a real hand-over (:func:`teop_hw.migration.hand_over`) of an agent to a
   host in a worker process, acknowledged once the host owns it (decode once, checks, hop
   filter);
@@ -94,7 +96,7 @@ async def _hops(run: SiteRun, samples: int, visits: int) -> list[float]:
         out.append(time.perf_counter() - t0)
         if not res.ok:
             raise RuntimeError(f"hand-over {i} to X1: {res.delivery.value} {res.reason}")
-        await asyncio.sleep(0.002)  # the host drops the copy before the next sample
+        await asyncio.sleep(0.01)  # the host has dropped the copy before the next sample
     return out
 
 
@@ -121,18 +123,50 @@ def _raw_gets(session: Any, key: str, samples: int, payload: bytes) -> list[floa
     return out
 
 
-def _echo_child(endpoint: str, key: str) -> subprocess.Popen:
-    code = ("import sys, zenoh\n"
-            "from teop_hw.transport import open_session\n"
-            "s = open_session(mode='client', connect=[sys.argv[1]])\n"
-            "def on_query(q):\n"
-            "    q.reply(q.key_expr, q.payload.to_bytes() if q.payload is not None else b'')\n"
-            "    q.drop()\n"
-            "qb = s.declare_queryable(sys.argv[2], zenoh.handlers.Callback(on_query, indirect=False))\n"
-            "print('ready', flush=True)\n"
-            "sys.stdin.read()\n")
-    return subprocess.Popen([sys.executable, "-c", code, endpoint, key], stdin=subprocess.PIPE,
+def _echo_child(endpoint: str, key: str, *, loop: bool) -> subprocess.Popen:
+    """A process answering queries on ``key`` with their payload: from Zenoh's callback
+    (raw), or through a :class:`Transport` on an asyncio loop, as a host answers."""
+    raw = ("import sys, zenoh\n"
+           "from teop_hw.transport import open_session\n"
+           "s = open_session(mode='client', connect=[sys.argv[1]])\n"
+           "def on_query(q):\n"
+           "    q.reply(q.key_expr, q.payload.to_bytes() if q.payload is not None else b'')\n"
+           "    q.drop()\n"
+           "qb = s.declare_queryable(sys.argv[2], zenoh.handlers.Callback(on_query, indirect=False))\n"
+           "print('ready', flush=True)\n"
+           "sys.stdin.read()\n")
+    served = ("import asyncio, sys\n"
+              "from teop_hw.transport import Transport\n"
+              "async def main():\n"
+              "    t = await Transport.open('bench', connect=[sys.argv[1]])\n"
+              "    async def echo(data, _key):\n"
+              "        return data\n"
+              "    t.serve(sys.argv[2], echo)\n"
+              "    print('ready', flush=True)\n"
+              "    await asyncio.to_thread(sys.stdin.read)\n"
+              "    await t.close()\n"
+              "asyncio.run(main())\n")
+    return subprocess.Popen([sys.executable, "-c", served if loop else raw, endpoint, key], stdin=subprocess.PIPE,
                             stdout=subprocess.PIPE, text=True)
+
+
+async def _against_echo(endpoint: str, router: Any, raw_t: Transport, key: str, samples: int, payload: bytes, *,
+                        loop: bool) -> tuple[list[float], list[float]]:
+    """(raw Zenoh round trips, Transport.ask round trips) to an echo process (no raw ones
+    to one that answers through its loop)."""
+    child = _echo_child(endpoint, key, loop=loop)
+    try:
+        assert child.stdout is not None
+        if (await asyncio.to_thread(child.stdout.readline)).strip() != "ready":
+            raise RuntimeError("the echo process did not start")
+        await asyncio.sleep(0.3)  # its queryable reaches the router
+        await _asks(raw_t, key, 20, payload)  # warm-up
+        raw = [] if loop else await asyncio.to_thread(_raw_gets, router, key, samples, payload)
+        return raw, await _asks(raw_t, key, samples, payload)
+    finally:
+        if child.stdin is not None:
+            child.stdin.close()
+        await asyncio.to_thread(child.wait, 5)
 
 
 async def bench_hop(*, samples: int = 300, visits: int = 16, out: TextIO = sys.stdout) -> dict[str, Any]:
@@ -148,19 +182,12 @@ async def bench_hop(*, samples: int = 300, visits: int = 16, out: TextIO = sys.s
         router = await asyncio.to_thread(open_session, mode="router", listen=[endpoint])
         raw_t = Transport(site.prefix, router, asyncio.get_running_loop())
         key = raw_t.key(ECHO_KEY)
-        child = _echo_child(endpoint, key)
         try:
-            assert child.stdout is not None
-            if (await asyncio.to_thread(child.stdout.readline)).strip() != "ready":
-                raise RuntimeError("the echo process did not start")
-            await asyncio.sleep(0.3)  # its queryable reaches the router
-            await _asks(raw_t, key, 20, payload)  # warm-up
-            rows["zenoh_raw_2proc"] = _stats(await asyncio.to_thread(_raw_gets, router, key, samples, payload))
-            rows["ask_2proc"] = _stats(await _asks(raw_t, key, samples, payload))
+            raw, asked = await _against_echo(endpoint, router, raw_t, key, samples, payload, loop=False)
+            rows["zenoh_raw_2proc"], rows["ask_2proc"] = _stats(raw), _stats(asked)
+            _raw, asked = await _against_echo(endpoint, router, raw_t, key, samples, payload, loop=True)
+            rows["ask_served_2proc"] = _stats(asked)
         finally:
-            if child.stdin is not None:
-                child.stdin.close()
-            await asyncio.to_thread(child.wait, 5)
             await raw_t.close()
 
         # The same topology for the hop: the router in this process, the host a client in another.
@@ -185,7 +212,7 @@ async def bench_hop(*, samples: int = 300, visits: int = 16, out: TextIO = sys.s
 
     raw = rows["zenoh_raw_2proc"]["p50_ms"]
     rows["hop_2proc_over_raw"] = round(rows["hop_2proc"]["p50_ms"] / raw, 2) if raw else None
-    for name in ("zenoh_raw_2proc", "ask_2proc", "hop_2proc", "ask_1proc", "hop_1proc"):
+    for name in ("zenoh_raw_2proc", "ask_2proc", "ask_served_2proc", "hop_2proc", "ask_1proc", "hop_1proc"):
         r = rows[name]
         print(f"{name:16} p50 {r['p50_ms']:7.3f} ms  p90 {r['p90_ms']:7.3f} ms  min {r['min_ms']:7.3f} ms  "
               f"(n={r['n']})", file=out, flush=True)
