@@ -157,3 +157,19 @@ async def test_a_robot_that_joins_says_at_once_that_it_takes_work():
         assert beacons and beacons[0].accepting and beacons[0].state is None
         assert "R2" in run.host("X1").board.matches(FREE)
         await t.close()
+
+
+@pytest.mark.slow
+async def test_bench_hop_measures_a_hand_over_next_to_zenohs_round_trip():
+    import io
+
+    from teop_hw.bench_hop import bench_hop
+
+    out = io.StringIO()
+    rows = await bench_hop(samples=15, visits=4, out=out)
+    for name in ("zenoh_raw_2proc", "ask_2proc", "ask_served_2proc", "hop_2proc", "ask_1proc", "hop_1proc"):
+        assert rows[name]["n"] == 15 and 0 < rows[name]["min_ms"] <= rows[name]["p50_ms"] <= rows[name]["p90_ms"]
+        assert name in out.getvalue()
+    # a hand-over does what a bare query does, and more: never less than the raw round trip's minimum
+    assert rows["hop_2proc"]["p50_ms"] >= rows["zenoh_raw_2proc"]["min_ms"]
+    assert rows["hop_2proc_over_raw"] == round(rows["hop_2proc"]["p50_ms"] / rows["zenoh_raw_2proc"]["p50_ms"], 2)
