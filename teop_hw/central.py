@@ -17,8 +17,11 @@ its first task to its last, as with the agents, and a new sequence is admitted o
 the head of one FIFO queue, as J_Dist admits jobs.
 
 The baseline has no fault tolerance (nor had the paper's): a robot that stops answering
-fails its job. ``python -m teop_hw.central SITE.toml --connect EP`` runs the server alone
-in its own process (the saturation sweep measures its CPU there).
+fails its job. The paper's robots messaged the server when a task was to start and when it
+ended; here the report of an end is also the request for the next task (fewer messages, a
+stronger baseline). ``python -m teop_hw.central SITE.toml --connect EP`` runs the server
+alone in its own process, ``... --robot R1 --robot R2`` some robots' clients (the
+saturation sweep measures the server's CPU there).
 """
 
 from __future__ import annotations
