@@ -87,6 +87,7 @@ class JobDistributor:
         from .recovery import Recovery
 
         self.recovery = Recovery(self)
+        self._unproven: set[str] = set()  # robot tokens seen, awaiting a signed lease renewal after them
 
     # -- the book's state, under the names callers use ---------------------------------------------
     @property
@@ -264,6 +265,24 @@ class JobDistributor:
     # -- pool -------------------------------------------------------------------------------------
     def _on_robot_token(self, key: str, alive: bool) -> None:
         robot = key.rsplit("/", 1)[-1]
+        node = self.site.nodes.get(robot)
+        if node is None or node.robot is None:  # a token anyone could declare: never in the pool
+            self.events.emit("message_rejected", node=DISTRIBUTOR, key=key[:200], signer="",
+                             reason=f"liveliness token for {robot[:40]!r}, not a robot of this site")
+            return
+        if alive and self.transport.guarded and robot not in self.pool:
+            self._unproven.add(robot)  # a token carries no signature: a signed lease renewal sent
+            return                     # after it, saying the robot is in the pool, must prove it
+        self._unproven.discard(robot)
+        self._pool_changed(robot, alive)
+
+    def lease_proved(self, robot: str, in_pool: bool) -> None:
+        """A signed lease renewal from ``robot``: a token waiting for that proof joins the pool."""
+        if robot in self._unproven and in_pool:
+            self._unproven.discard(robot)
+            self._pool_changed(robot, True)
+
+    def _pool_changed(self, robot: str, alive: bool) -> None:
         if alive:
             self._spawn(self.learn_edits(robot))
             self.book.robot_joined(robot)

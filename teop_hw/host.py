@@ -466,6 +466,8 @@ class Host:
         self.transport.declare_token(self._pool_token)
         self.events.emit("robot_joined", robot=self.node_id, reason=reason)
         self._beacon()  # accepting now: agents stop passing this robot by
+        if self.transport.guarded:  # on a signed site the pool token counts once a signed lease backs it
+            self._spawn(self._renew_lease())
 
     def _leave(self, reason: str) -> None:
         if not self.in_pool:

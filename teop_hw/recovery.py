@@ -89,6 +89,7 @@ class Recovery:
         robot = self._robot(d.robot)
         resident = tuple(d.resident) if d.resident is not None else None
         self.seen[robot] = time.monotonic()
+        self.jd.lease_proved(robot, d.in_pool)
         lost = robot in self.lost
         if lost:
             self.lost.discard(robot)

@@ -292,6 +292,11 @@ class Transport:
         return {"handles": w.handles, "served": len(w.served), "subscribers": len(w.subs),
                 "watches": len(w.watches), "local_asks": w.local_asks, "remote_asks": w.remote_asks}
 
+    @property
+    def guarded(self) -> bool:
+        """Whether a guard seals and checks this handle's messages (a secured site)."""
+        return self._guard is not None
+
     def key(self, *parts: str) -> str:
         return "/".join((self.prefix, *parts))
 
