@@ -704,13 +704,17 @@ async def open_embedded(site: Site, *, events_path: Path | None, time_scale: flo
     Control goes through the run's Zenoh router exactly as an attached console's would;
     records come from the run's own event log (all of them, in its order), liveliness,
     beacons and telemetry from the bus as for an attached console."""
+    from .keys import embedded_security
     from .runner import SiteRun
     from .transport import Transport
 
-    async with SiteRun(site, events_path=events_path, time_scale=time_scale, port=port) as run:
+    security = embedded_security(site)  # a secured site: the console is one more guarded session
+    async with SiteRun(site, events_path=events_path, time_scale=time_scale, port=port,
+                       security=security) as run:
         assert run.log is not None and run.distributor is not None
         stream = SiteStream(SiteState.for_site(site, time_scale))
-        transport = await Transport.open(site.prefix, connect=[run.endpoint])
+        transport = (await security.open_transport("operator", connect=[run.endpoint]) if security is not None
+                     else await Transport.open(site.prefix, connect=[run.endpoint]))
         tasks: list[asyncio.Task] = []
         script: Any = None
         try:
@@ -721,8 +725,8 @@ async def open_embedded(site: Site, *, events_path: Path | None, time_scale: flo
             run.log.on_event(stream.push)
             _listen(transport, stream, events=False)
             control = SiteControl(site, transport, stream, start_host=run.start_host)
-            tasks.append(asyncio.ensure_future(publish_telemetry(
-                transport, lambda: _local_hosts(run), run.world)))
+            tasks.append(asyncio.ensure_future(publish_telemetry(  # a site session speaks for its robots
+                run.distributor.transport, lambda: _local_hosts(run), run.world)))
             await _catch_up(control)
             if site.script:  # the site's [[script]] runs as under `teop run`
                 from .runner import Script
@@ -745,9 +749,9 @@ async def open_embedded(site: Site, *, events_path: Path | None, time_scale: flo
 async def open_remote(site: Site, connect: Sequence[str], *, time_scale: float = 1.0
                       ) -> AsyncIterator[SiteControl]:
     """Attach to a site running elsewhere (``teop jdist`` / ``teop host`` processes)."""
-    from .transport import Transport
+    from .keys import open_site_transport
 
-    transport = await Transport.open(site.prefix, connect=list(connect))
+    transport = await open_site_transport(site, "operator", connect=list(connect))
     stream = SiteStream(SiteState.for_site(site, time_scale))
     try:
         _listen(transport, stream)
