@@ -258,7 +258,7 @@ def _policies(text: str) -> list[str]:
     return pols
 
 
-def add_parser(bsub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
+def add_parser(bsub: Any) -> None:
     """``teop bench scale`` (registered by :mod:`teop_hw.cli`)."""
     b = bsub.add_parser("scale", help="generated rings of growing size, both walks (issue 12's table)",
                         description="Generate a ring with chords per size (10%% robots, 10%% resource nodes, "

@@ -186,7 +186,23 @@ def build_parser() -> argparse.ArgumentParser:
     bi.add_argument("--seconds", type=_ranged("bench_seconds"), default=10.0)
     bi.add_argument("--relays", type=_ranged("relays"), default=6)
     bi.add_argument("--json", type=Path, metavar="FILE")
+    from . import bench_central, bench_paper  # their own subcommands: central, fig9, pipelines, all
 
+    bench_central.add_parser(bsub)
+    from .bench_dist import add_parser as bench_dist_parser
+
+    bench_dist_parser(bsub)
+    bench_paper.add_parsers(bsub)
+
+    from .bench_scale import add_parser as bench_scale_parser
+
+    bench_scale_parser(bsub)
+    from .bench_hop import add_parser as bench_hop_parser
+
+    bench_hop_parser(bsub)
+    from .gen import add_parser as gen_parser
+
+    gen_parser(sub)
     h = sub.add_parser("host", help="run the hosts of some nodes (a lab PC's daemon)",
                        description="Run the agent platform of the given nodes of SITE, connected to "
                                    "a Zenoh router, until interrupted or told to shut down.",
@@ -265,6 +281,10 @@ def build_parser() -> argparse.ArgumentParser:
     dr.add_argument("--node", action="append", default=[], metavar="ID", help="only this node's robot (repeatable)")
     dr.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                     help="the Zenoh endpoint of the distributor to try")
+    dr.add_argument("--keys", type=Path, metavar="DIR", help="check a key directory (teop keys): chain, expiry, keys")
+    from .keys import add_parser as keys_parser
+
+    keys_parser(sub)
     return p
 
 
@@ -314,6 +334,10 @@ def _dispatch(args: argparse.Namespace) -> int:
         draw_log(args.log, args.out, by=args.by, clock=args.clock, title=args.title)
         print(f"{args.out}: Gantt chart of {', '.join(map(str, args.log))}")
         return 0
+    if args.cmd == "gen":
+        from .gen import main as gen_main
+
+        return gen_main(args)
     if args.cmd == "host":
         from .runner import serve_hosts
 
@@ -350,6 +374,10 @@ def _dispatch(args: argparse.Namespace) -> int:
         from .doctor import doctor
 
         return asyncio.run(doctor(args))
+    if args.cmd == "keys":
+        from .keys import main as keys_main
+
+        return keys_main(args)
     if args.cmd == "edit":
         return asyncio.run(_edit(load_site(args.site), args))
     if args.cmd == "fleet":
@@ -483,6 +511,26 @@ async def _run(site, args: argparse.Namespace, console: bool = False) -> int:
 
 
 async def _bench(args: argparse.Namespace) -> int:
+    if args.bench == "hop":
+        from .bench_hop import run_cli as run_hop
+
+        return await run_hop(args)
+    if args.bench == "scale":
+        from .bench_scale import main as bench_scale_main
+
+        return await bench_scale_main(args)
+    if args.bench == "distributor":
+        from .bench_dist import run_cli as run_dist
+
+        return run_dist(args)
+    if args.bench == "central":
+        from .bench_central import run_cli
+
+        return await run_cli(args)
+    if args.bench in ("fig9", "pipelines", "all"):
+        from .bench_paper import run_cli as run_paper
+
+        return await run_paper(args)
     from .bench import bench_idle, bench_pipeline, bench_sequence, write_json
     from .config import load_site
 
@@ -510,7 +558,6 @@ async def _edit(site, args: argparse.Namespace) -> int:
     import tomllib
 
     from .sequence import MalformedEdit, check_edit
-    from .transport import Transport
 
     edit: dict[str, Any] = {"kind": args.kind, "task": args.task}
     if args.after is not None:
@@ -534,7 +581,9 @@ async def _edit(site, args: argparse.Namespace) -> int:
         name = exc.field.split(".")[0].split("[")[0]
         field = flags.get(name, name) + exc.field[len(name):] if exc.field else "edit"
         raise ConfigError("<command line>", field, exc.reason) from None
-    transport = await Transport.open(site.prefix, connect=args.connect)
+    from .keys import open_site_transport
+
+    transport = await open_site_transport(site, "operator", connect=args.connect)
     try:
         reply = await transport.request(transport.key("jdist", "edit"), json.dumps(edit).encode(),
                                         timeout=5.0)

@@ -16,6 +16,7 @@ import json
 import random
 import sys
 from pathlib import Path
+from typing import Any
 
 from .errors import ConfigError
 
@@ -81,7 +82,7 @@ def write_ring(path: Path, nodes: int, **kw: object) -> Path:
     return path
 
 
-def add_parser(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
+def add_parser(sub: Any) -> None:
     """``teop gen ring ...`` (registered by :mod:`teop_hw.cli`)."""
     g = sub.add_parser("gen", help="generate a site file (a ring with chords for scale runs)")
     gsub = g.add_subparsers(dest="gen", required=True, metavar="KIND")
