@@ -275,6 +275,8 @@ def add_parsers(bsub: Any) -> None:
         if name == "all":
             p.add_argument("--out", type=Path, required=True, metavar="DIR")
             p.add_argument("--quick", action="store_true", help="smaller runs (a minute or two)")
+            p.add_argument("--sweep", action="store_true",
+                           help="also the central server's saturation sweep (teop bench central --sweep)")
         else:
             p.add_argument("--json", type=Path, metavar="FILE")
             p.add_argument("--plot", type=Path, metavar="FILE.png")
@@ -285,7 +287,7 @@ async def run_cli(args: Any, out: TextIO = sys.stdout) -> int:
 
     if args.bench == "all":
         return await bench_all(args.out, nodes=args.nodes, time_scale=args.time_scale, policy=args.policy,
-                               quick=args.quick, out=out)
+                               quick=args.quick, sweep=args.sweep, out=out)
     if args.bench == "fig9":
         recs: dict[str, Any] = {}
         data = await bench_fig9(nodes=args.nodes, time_scale=args.time_scale, policy=args.policy, out=out,
@@ -359,7 +361,7 @@ def _table(head: Sequence[str], rows: Sequence[Sequence[Any]]) -> list[str]:
 
 
 async def bench_all(out_dir: Path, *, nodes: int = 100, time_scale: float = 0.05, policy: str | None = None,
-                    quick: bool = False, out: TextIO = sys.stdout) -> int:
+                    quick: bool = False, sweep: bool = False, out: TextIO = sys.stdout) -> int:
     """Every paper experiment; ``out_dir/report.md`` with tables and PNGs, JSON beside them."""
     from .bench import bench_pipeline, write_json
     from .bench_central import PAPER_FIG3, bench_central, plot_central
@@ -369,7 +371,7 @@ async def bench_all(out_dir: Path, *, nodes: int = 100, time_scale: float = 0.05
     started = time.strftime("%Y-%m-%d %H:%M:%S")
     t0 = time.monotonic()
     cmd = f"teop bench all --out {out_dir} --nodes {nodes} --time-scale {time_scale}" + \
-        (f" --policy {policy}" if policy else "") + (" --quick" if quick else "")
+        (f" --policy {policy}" if policy else "") + (" --quick" if quick else "") + (" --sweep" if sweep else "")
     md = ["# teop-hw against the paper's experiments", "",
           f"`{cmd}`, started {started}. Every figure is measured in this run on this machine "
           "(under whatever else it was running); re-run the command to re-measure. Site seconds "
@@ -405,6 +407,22 @@ async def bench_all(out_dir: Path, *, nodes: int = 100, time_scale: float = 0.05
                   for r in cen["rows"]])
     md += [f"Verdict: {cen['verdict']}. Checks: agents {_fmt(cen['agents_check'])}, central "
            f"{_fmt(cen['central_check'])}.", "", "![central](central.png)", ""]
+    if sweep:
+        from .bench_central import bench_sweep, plot_sweep
+
+        print("== central sweep", file=out, flush=True)
+        rows = await bench_sweep([10, 40], [0.05, 0.01, 0.002], nodes=nodes, policy=policy, out=out)
+        write_json(out_dir / "sweep.json", rows)
+        plot_sweep(rows, out_dir / "sweep.png")
+        md += ["### Where the central server saturates", "",
+               "3R jobs of R tasks on R robots, tasks of d real seconds (offered R/d tasks/s); the server "
+               "in its own process, its robots in two others; the agents' hosts in two worker processes.", ""]
+        md += _table(["robots", "task ms", "offered/s", "central/s", "server % core", "server ms CPU/task",
+                      "agents/s", "J_Dist process % core"],
+                     [(r["robots"], r["task_s"] * 1e3, r["offered_tasks_per_s"], r["central_tasks_per_s"],
+                       r["central_server_cpu_pct"], r["central_server_cpu_ms_per_task"], r["agents_tasks_per_s"],
+                       r["agents_jdist_process_cpu_pct"]) for r in rows])
+        md += ["![sweep](sweep.png)", ""]
 
     print("== fig9 (Section 7.2, Fig. 9)", file=out, flush=True)
     recs: dict[str, Any] = {}
@@ -418,7 +436,11 @@ async def bench_all(out_dir: Path, *, nodes: int = 100, time_scale: float = 0.05
                    j.get("agents_overlap"), j.get("central_overlap"), j.get("ideal_overlap")) for j in f9["jobs"]])
     md += [f"Makespan: agents {f9['makespan_s']['agents']} s, central {f9['makespan_s']['central']} s, ideal "
            f"{f9['makespan_s']['ideal']} s. Overlap: the share of the shorter sequence of a mixed job that ran "
-           "while the other did (1 = fully parallel).", "", "![fig9](fig9.png)", ""]
+           "while the other did (1 = fully parallel); median over J2..J5: "
+           + ", ".join(f"{k} {_fmt(v)}" for k, v in f9["mixed_overlap_median"].items())
+           + ". J_Dist holds a resource from the release of the agent that needs it until that agent is "
+           "back, so a mixed job's second sequence (T4, T5) waits for the previous job's T4 and T5 agents; "
+           "the central scheduler grants psi4 at the moment a robot asks for it.", "", "![fig9](fig9.png)", ""]
 
     print("== pipelines (Section 5.5)", file=out, flush=True)
     pl = await bench_pipelines(nodes=nodes, time_scale=time_scale, policy=policy, out=out)
