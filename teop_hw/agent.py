@@ -120,7 +120,7 @@ class MobileAgent:
             id=self.id, site=self.site, job=self.job, seq=self.seq, tasks=[t.wire() for t in self.tasks],
             serves=protocol.state_wire(self.serves), sets=protocol.state_wire(self.sets), epoch=self.epoch,
             mode=cast(Any, self.mode), hop_seq=self.hop_seq, hops=self.hops, visits=self.visits, misses=self.misses,
-            outcome=self.outcome, plan=self.plan, plan_version=self.plan_version, inc=self.inc,
+            outcome=protocol.clip(self.outcome), plan=self.plan, plan_version=self.plan_version, inc=self.inc,
             rerun=self.rerun, grant=self.grant)
 
     def to_bytes(self) -> bytes:

@@ -119,8 +119,11 @@ ACK = b"ack"
 
 # -- shared pieces --------------------------------------------------------------------------------
 
+MAX_TEXT = 4096
+"""Longest free text in a message (a reason); :func:`clip` makes what we send fit."""
+MAX_GRANT = 65536
 _Str = Annotated[str, msgspec.Meta(max_length=256)]
-_Text = Annotated[str, msgspec.Meta(max_length=4096)]
+_Text = Annotated[str, msgspec.Meta(max_length=MAX_TEXT)]
 _Int = Annotated[int, msgspec.Meta(ge=-(2**62), le=2**62)]
 _Strs = Annotated[list[_Str], msgspec.Meta(max_length=MAX_ITEMS)]
 AgentKey = tuple[_Str, _Str, _Int]
@@ -172,7 +175,7 @@ class AgentWire(_Wire, tag="agent", tag_field="type"):
     plan_version: _Int = 0
     inc: _Str = ""
     rerun: bool = False
-    grant: Annotated[str, msgspec.Meta(max_length=8192)] = ""
+    grant: Annotated[str, msgspec.Meta(max_length=MAX_GRANT)] = ""
     """The distributor's word on this agent (its signature, see :mod:`teop_hw.security`):
     every host passes it on unchanged."""
     v: Literal[1] = 1
@@ -212,7 +215,7 @@ class SequenceWire(_Wire, tag="sequence", tag_field="type"):
     released_ts: float
     missed: _Strs = msgspec.field(default_factory=list)
     retries: _Int = 0
-    grant: Annotated[str, msgspec.Meta(max_length=8192)] = ""
+    grant: Annotated[str, msgspec.Meta(max_length=MAX_GRANT)] = ""
     v: Literal[1] = 1
 
 
@@ -396,6 +399,15 @@ def decode_inbox(payload: bytes) -> AgentWire | SequenceWire:
     return decode(payload, AgentWire, what="agent")  # an agent saved before "type" existed
 
 
+def clip(outcome: dict[str, Any] | None) -> dict[str, Any] | None:
+    """An outcome as it may travel: a reason longer than a message takes is cut, never refused
+    (a driver's long error text must not keep an agent from going home)."""
+    if outcome is None or not any(isinstance(v, str) and len(v) > MAX_TEXT for v in outcome.values()):
+        return outcome
+    return {k: v[:MAX_TEXT - 3] + "..." if isinstance(v, str) and len(v) > MAX_TEXT else v
+            for k, v in outcome.items()}
+
+
 def state_of(wire: StateWire | None) -> Any:
     """The :class:`~teop_hw.model.RobotState` of a wire state."""
     from .model import FREE, RobotState
@@ -466,6 +478,6 @@ __all__ = [
     "ACK", "AgentKey", "AgentWire", "Beacon", "Claim", "ClaimVerdict", "ControlState", "Custody",
     "Doubt", "EditWire", "EventAck", "EventBatch", "Freed", "Inbox", "Lease", "LeaseGrant",
     "OperatorOrder", "OrderApplied", "Owner", "Release", "RobotOrder", "SequenceWire", "StateWire", "Submission",
-    "StdbWire", "TaskWire", "decode", "decode_inbox", "decode_reply", "encode", "program_of",
+    "StdbWire", "TaskWire", "clip", "decode", "decode_inbox", "decode_reply", "encode", "program_of",
     "program_raw", "state_of", "state_wire",
 ]

@@ -88,6 +88,14 @@ def test_a_malformed_agent_is_refused_with_a_reason(change, reason):
         MobileAgent.from_bytes(json.dumps(d).encode(), site=SITE)
 
 
+def test_a_long_reason_is_cut_so_the_agent_still_goes_home():
+    agent = _agent(outcome={"ok": False, "reason": "x" * 100_000, "robot": "R1"})
+    back = MobileAgent.from_bytes(agent.to_bytes(), site=SITE)
+    assert back.outcome is not None and back.outcome["reason"].endswith("...")
+    assert len(back.outcome["reason"]) == wire.MAX_TEXT and back.outcome["robot"] == "R1"
+    assert agent.outcome is not None and len(agent.outcome["reason"]) == 100_000  # the agent's own copy kept
+
+
 def test_size_and_depth_limits_are_typed_errors():
     with pytest.raises(AgentRejected, match="bytes"):
         wire.decode_inbox(b" " * (wire.MAX_MESSAGE_BYTES + 1))
