@@ -438,6 +438,24 @@ def _figures(records: Sequence[dict[str, Any]], ids: set[str], n: int, jobs: int
 # -- the saturation sweep ----------------------------------------------------------------------------
 
 
+def _children_cpu() -> float:
+    """CPU seconds used so far by this process's live child processes (from /proc; 0 elsewhere)."""
+    import os
+
+    total, me = 0, str(os.getpid())
+    tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+    for entry in Path("/proc").iterdir() if Path("/proc").is_dir() else ():
+        if not entry.name.isdigit():
+            continue
+        try:
+            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        if len(fields) > 12 and fields[1] == me:  # fields after the name: state, ppid, ...
+            total += int(fields[11]) + int(fields[12])  # utime, stime
+    return total / tick
+
+
 def _cpu_self() -> float:
     r = resource.getrusage(resource.RUSAGE_SELF)
     return r.ru_utime + r.ru_stime
@@ -464,8 +482,10 @@ async def bench_sweep(robot_counts: Sequence[int], task_seconds: Sequence[float]
             rows.append(row)
             print(f"  robots {r:3d}, tasks of {d * 1e3:.0f} ms (offered {row['offered_tasks_per_s']:.0f}/s): "
                   f"central {row['central_tasks_per_s']:.0f}/s, its server {row['central_server_cpu_pct']:.0f}% "
-                  f"of a core ({row['central_server_cpu_ms_per_task']:.3f} ms CPU a task); agents {row['agents_tasks_per_s']:.0f}/s, J_Dist's process "
-                  f"{row['agents_jdist_process_cpu_pct']:.0f}%", file=out, flush=True)
+                  f"of a core ({row['central_server_cpu_ms_per_task']:.3f} ms CPU a task), its robots' processes "
+                  f"{row['central_robot_processes_cpu_pct']:.0f}%; agents {row['agents_tasks_per_s']:.0f}/s, "
+                  f"J_Dist's process {row['agents_jdist_process_cpu_pct']:.0f}%, hosts' processes "
+                  f"{row['agents_host_processes_cpu_pct']:.0f}%", file=out, flush=True)
     return rows
 
 
@@ -477,18 +497,19 @@ async def _sweep_point(site: Site, central_site: Site, r: int, d: float, process
     jobs = pipeline_jobs(r, 3 * r, f"{r}d{d:g}")
     async with bounded(CentralRun(central_site, robot_processes=processes), "the central run", sys.stderr) as central:
         s0 = await central.server_stats()
-        w0 = time.monotonic()
+        w0, k0 = time.monotonic(), _children_cpu()
         ids = await central.submit(jobs)
         ok_c = await central.wait_finished(ids, timeout)
         w1 = time.monotonic()
+        k1 = _children_cpu()
         s1 = await central.server_stats(since=len(s0["done_ts"]))
         c_rate = rate_of(s1["done_ts"])
     async with bounded(SiteRun(site, events_path=None, processes=processes), "the agents' site", sys.stderr) as agents:
         assert agents.log is not None and agents.distributor is not None  # set by __aenter__
-        cpu0, w2 = _cpu_self(), time.monotonic()
+        cpu0, w2, h0 = _cpu_self(), time.monotonic(), _children_cpu()
         aids = set(agents.distributor.submit(jobs))
         ok_a = await agents.log.wait_finished(aids, timeout=timeout)
-        cpu1, w3 = _cpu_self(), time.monotonic()
+        cpu1, w3, h1 = _cpu_self(), time.monotonic(), _children_cpu()
         await agents.log.settle(quiet_s=0.1, max_s=1.0)
         a_rate = steady_rate(agents.log.records, aids)
     return {"robots": r, "task_s": d, "offered_tasks_per_s": round(r / d, 1),
@@ -499,6 +520,9 @@ async def _sweep_point(site: Site, central_site: Site, r: int, d: float, process
             "central_server_core_saturates_at_tasks_per_s": round(r * 3 * r / (s1["cpu_s"] - s0["cpu_s"]))
             if s1["cpu_s"] > s0["cpu_s"] else None,
             "agents_jdist_process_cpu_pct": round(100 * (cpu1 - cpu0) / (w3 - w2), 1),
+            "agents_host_processes_cpu_pct": round(100 * (h1 - h0) / (w3 - w2), 1),
+            "central_robot_processes_cpu_pct":
+                round(100 * ((k1 - k0) - (s1["cpu_s"] - s0["cpu_s"])) / (w1 - w0), 1),
             "central_finished": ok_c, "agents_finished": ok_a}
 
 

@@ -418,10 +418,12 @@ async def bench_all(out_dir: Path, *, nodes: int = 100, time_scale: float = 0.05
                "3R jobs of R tasks on R robots, tasks of d real seconds (offered R/d tasks/s); the server "
                "in its own process, its robots in two others; the agents' hosts in two worker processes.", ""]
         md += _table(["robots", "task ms", "offered/s", "central/s", "server % core", "server ms CPU/task",
-                      "agents/s", "J_Dist process % core"],
+                      "robots' processes %", "agents/s", "J_Dist process %", "hosts' processes %"],
                      [(r["robots"], r["task_s"] * 1e3, r["offered_tasks_per_s"], r["central_tasks_per_s"],
-                       r["central_server_cpu_pct"], r["central_server_cpu_ms_per_task"], r["agents_tasks_per_s"],
-                       r["agents_jdist_process_cpu_pct"]) for r in rows])
+                       r["central_server_cpu_pct"], r["central_server_cpu_ms_per_task"],
+                       r["central_robot_processes_cpu_pct"], r["agents_tasks_per_s"],
+                       r["agents_jdist_process_cpu_pct"], r["agents_host_processes_cpu_pct"]) for r in rows])
+        md += ["Percentages are of one core (200% = both cores of a 2-core machine).", ""]
         md += ["![sweep](sweep.png)", ""]
 
     print("== fig9 (Section 7.2, Fig. 9)", file=out, flush=True)

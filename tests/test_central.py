@@ -142,3 +142,5 @@ async def test_sweep_runs_the_server_and_its_robots_in_their_own_processes() -> 
     assert 0 < row["central_tasks_per_s"] <= 100 * 1.1 and 0 < row["agents_tasks_per_s"] <= 100 * 1.1
     assert row["central_server_requests"] >= 3 * 2 * 2  # a done report for every task at the least
     assert row["central_server_cpu_ms_per_task"] > 0
+    assert row["central_robot_processes_cpu_pct"] > 0  # the robots ran in a process of their own
+    assert row["agents_host_processes_cpu_pct"] == 0  # processes=1: the agents' hosts ran in this one
