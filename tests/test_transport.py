@@ -307,3 +307,21 @@ async def test_gather_returns_every_reply_even_on_one_key(net: Net) -> None:
     for _ in range(10):
         got = sorted(p for _k, p in await b.gather(b.key("node", "R1", "owner"), timeout=1.0))
         assert got == [b"A", b"B"]
+
+
+def test_session_config_shared_memory_limits_and_extra_settings() -> None:
+    import json
+
+    from teop_hw.errors import TransportError
+    from teop_hw.transport import sessions_for, zenoh_config
+
+    cfg = zenoh_config(mode="router", listen=["tcp/127.0.0.1:0"])
+    assert json.loads(cfg.get_json("transport/shared_memory/enabled")) is False  # off unless asked
+    cfg = zenoh_config(mode="router", shm=True, max_sessions=sessions_for(3000),
+                       extra={"transport/unicast/max_links": "2"})
+    assert json.loads(cfg.get_json("transport/shared_memory/enabled")) is True
+    assert json.loads(cfg.get_json("transport/unicast/max_sessions")) == 2 * 3000 + 64
+    assert json.loads(cfg.get_json("transport/unicast/max_links")) == 2
+    assert sessions_for(10) == 1000  # never below Zenoh's own default
+    with pytest.raises(TransportError, match="transport/unicast/max_links"):
+        zenoh_config(mode="client", extra={"transport/unicast/max_links": "not json"})
