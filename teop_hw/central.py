@@ -452,6 +452,7 @@ class CentralRun:
         self.server: CentralServer | None = None
         self.robots: list[CentralRobot] = []
         self._client: Transport | None = None
+        self._base: Transport | None = None
         self._router: Any = None
         self._transports: list[Transport] = []
         self._proc: Any = None
@@ -470,7 +471,12 @@ class CentralRun:
         await self.close()
 
     async def _open(self) -> Transport:
-        t = await Transport.open(self.site.prefix, connect=[self.endpoint])
+        """A handle on this process's one session, as the runner gives its hosts (a query
+        between two handles of it is answered in-process, on both sides of a comparison)."""
+        if self._base is None:
+            self._base = await Transport.open(self.site.prefix, connect=[self.endpoint])
+            self._transports.append(self._base)
+        t = self._base.share()
         self._transports.append(t)
         return t
 
@@ -565,8 +571,9 @@ class CentralRun:
                     await asyncio.to_thread(proc.wait, 10)
                 except Exception:
                     proc.kill()
-        await asyncio.gather(*(t.close() for t in self._transports), return_exceptions=True)
+        await asyncio.gather(*(t.close() for t in reversed(self._transports)), return_exceptions=True)
         self._transports = []
+        self._base = None
         if self._router is not None:
             with contextlib.suppress(Exception):
                 await asyncio.to_thread(self._router.close)
@@ -584,15 +591,15 @@ async def _serve(site: Site, connect: Sequence[str], robots: Sequence[str], time
     server: CentralServer | None = None
     clients: list[CentralRobot] = []
     try:
+        transports.append(await Transport.open(site.prefix, connect=connect))  # one session a process
         if not robots:
-            transports.append(await Transport.open(site.prefix, connect=connect))
             server = CentralServer(site, transports[0])
             await server.start()
         for rid in robots:
             node = site.nodes.get(rid)
             if node is None or node.robot is None:
                 raise RunError(f"{rid} is not a robot of site {site.name}")
-            transports.append(await Transport.open(site.prefix, connect=connect))
+            transports.append(transports[0].share())
             clients.append(CentralRobot(site, rid, transports[-1],
                                         make_driver(node.robot.driver, rid, node.robot.options), time_scale=time_scale))
             await clients[-1].start()
@@ -601,7 +608,7 @@ async def _serve(site: Site, connect: Sequence[str], robots: Sequence[str], time
         await asyncio.gather(*(c.stop() for c in clients), return_exceptions=True)
         if server is not None:
             await server.stop()
-        await asyncio.gather(*(t.close() for t in transports), return_exceptions=True)
+        await asyncio.gather(*(t.close() for t in reversed(transports)), return_exceptions=True)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
