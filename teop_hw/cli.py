@@ -229,6 +229,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="keep the distributor's state in this SQLite file: a restart with the "
                         "same file (after a crash or a stop) carries on with every job")
 
+    rt = sub.add_parser("router", help="run one more Zenoh router of a site (a router per PC or subnet)",
+                        description="A Zenoh router for SITE's hosts on this PC or subnet, linked to the "
+                                    "site's other routers (e.g. teop jdist --listen's) with --connect.",
+                        epilog=EPILOG)
+    rt.add_argument("site", type=Path, metavar="SITE.toml")
+    rt.add_argument("--listen", action="append", required=True, metavar="ENDPOINT", type=_listen_endpoint)
+    rt.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", type=_endpoint,
+                    help="another router of the site (repeatable)")
+
     s = sub.add_parser("submit", help="submit jobs to a running J_Dist", epilog=EPILOG)
     s.add_argument("jobs", type=Path, metavar="JOBS.toml")
     s.add_argument("--site", type=Path, required=True, metavar="SITE.toml",
@@ -356,6 +365,10 @@ def _dispatch(args: argparse.Namespace) -> int:
         return asyncio.run(run_jdist(load_site(args.site), listen=args.listen, connect=args.connect,
                                      events=args.events, state=args.state,
                                      submit_site_jobs=args.submit_site_jobs))
+    if args.cmd == "router":
+        from .daemons import run_router
+
+        return asyncio.run(run_router(load_site(args.site), listen=args.listen, connect=args.connect))
     if args.cmd == "submit":
         from .daemons import submit
 

@@ -18,7 +18,7 @@ from .errors import ConfigError, RunError, TeopError
 from .keys import open_site_transport
 from .migration import Delivery, hand_over
 from .model import Site
-from .transport import Transport, sessions_for
+from .transport import Transport, open_session, sessions_for
 
 GRACE_S = 3.0  # after start, how long hosts get to come up before unhosted nodes are named
 RECALL_WAIT_S = 30.0
@@ -103,6 +103,39 @@ async def run_jdist(site: Site, *, listen: Sequence[str], connect: Sequence[str]
         await transport.close()
         if store is not None:
             store.close()
+    return 0
+
+
+async def run_router(site: Site, *, listen: Sequence[str], connect: Sequence[str]) -> int:
+    """``teop router``: one more Zenoh router for a site that outgrew one machine (a router
+    per PC or subnet, linked to the others with ``--connect``). Hosts connect to their
+    nearest router, so no single process carries every session; queries, publications and
+    liveliness tokens cross router to router. TLS and access control as the site file says."""
+    from .keys import plain_note, site_security, zenoh_tls
+    from .security import SitePlan
+
+    if not listen:
+        raise ConfigError("<command line>", "--listen", "a router listens on at least one endpoint")
+    spec = site_security(site)
+    extra: dict[str, str] = {}
+    if spec.on and spec.tls:
+        assert spec.keys is not None
+        extra = zenoh_tls(spec.keys, acl=spec.acl, plan=SitePlan.of(site), pcs=spec.pcs)
+    else:
+        note = plain_note([*listen, *connect])
+        if note:
+            _say(note)
+    session = await asyncio.to_thread(open_session, mode="router", listen=listen, connect=connect, extra=extra,
+                                      max_sessions=sessions_for(len(site.nodes)))
+    stop = asyncio.Event()
+    _stop_on_signals(stop)
+    linked = f", linked to {', '.join(connect)}" if connect else ""
+    _say(f"router for {site.name} ({site.prefix}) up on {', '.join(listen)}{linked}; Ctrl-C to stop")
+    try:
+        await stop.wait()
+    finally:
+        with contextlib.suppress(Exception):
+            await asyncio.to_thread(session.close)
     return 0
 
 
@@ -248,4 +281,4 @@ async def control(site: Site, order: dict[str, Any], *, connect: Sequence[str], 
     return 0
 
 
-__all__ = ["control", "run_jdist", "submit"]
+__all__ = ["control", "run_jdist", "run_router", "submit"]

@@ -98,3 +98,71 @@ def test_bench_scale_rows_over_worker_processes(tmp_path: Path) -> None:
     assert (tmp_path / "ring-30-guided.jsonl").is_file()
     table = markdown(data)
     assert table.count("\n") == 3 and "| 30 | guided | 2 | ok |" in table
+
+
+def test_a_site_over_two_routers_runs_its_jobs(tmp_path: Path) -> None:
+    """`teop jdist --listen A`, `teop router --listen B --connect A`, one `teop host` on each
+    router: agents cross from router to router, every job ends and the check is clean."""
+    import json
+    import signal
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    from teop_hw.checker import check_records
+    from teop_hw.events import read_log
+
+    def port() -> int:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            return s.getsockname()[1]
+
+    site_path = write_ring(tmp_path / "ring.toml", 20, jobs=3, tasks=3, duration_s=0.05, policy="guided")
+    site = load_site(site_path)
+    a, b = f"tcp/127.0.0.1:{port()}", f"tcp/127.0.0.1:{port()}"
+    events = tmp_path / "events.jsonl"
+    teop = [sys.executable, "-m", "teop_hw"]
+    ids = list(site.nodes)
+    procs: list[subprocess.Popen] = []
+
+    def start(*args: str, name: str) -> subprocess.Popen:
+        err = open(tmp_path / f"{name}.stderr", "w")
+        p = subprocess.Popen([*teop, *args], stdin=subprocess.DEVNULL, stdout=err, stderr=err)
+        procs.append(p)
+        return p
+
+    try:
+        start("jdist", str(site_path), "--listen", a, "--events", str(events), "--submit-site-jobs", name="jdist")
+        start("router", str(site_path), "--listen", b, "--connect", a, name="router")
+        start("host", str(site_path), "--connect", a, *[x for n in ids[:10] for x in ("--node", n)], name="host-a")
+        start("host", str(site_path), "--connect", b, *[x for n in ids[10:] for x in ("--node", n)], name="host-b")
+        deadline = time.monotonic() + 90
+        done: set[str] = set()
+        while len(done) < 3 and time.monotonic() < deadline:
+            assert all(p.poll() is None for p in procs), "a process exited early"
+            time.sleep(0.2)
+            if events.is_file():
+                for line in events.read_text().splitlines():
+                    rec = json.loads(line) if line.strip() else {}
+                    if rec.get("kind") in ("job_done", "job_failed"):
+                        done.add(rec["job"])
+        assert len(done) == 3, f"jobs ended: {sorted(done)}"
+    finally:
+        for p in reversed(procs):
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in reversed(procs):
+            try:
+                p.wait(20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+    records, bad = read_log(events)
+    assert not bad and check_records(records).ok
+    assert [r["job"] for r in records if r["kind"] == "job_done"] and not any(
+        r["kind"] == "job_failed" for r in records)
+    crossing = [r for r in records if r["kind"] == "agent_hop" and r.get("src") in ids and r.get("dst") in ids
+                and (r["src"] in ids[:10]) != (r["dst"] in ids[:10])]
+    assert crossing, "no agent crossed from one router's hosts to the other's"
+    assert "linked to" in (tmp_path / "router.stderr").read_text()
