@@ -132,9 +132,23 @@ def test_a_site_over_two_routers_runs_its_jobs(tmp_path: Path) -> None:
         procs.append(p)
         return p
 
+    def listening(endpoint: str, timeout: float = 30.0) -> None:
+        host, _, p = endpoint.removeprefix("tcp/").rpartition(":")
+        end = time.monotonic() + timeout
+        while True:
+            assert all(pr.poll() is None for pr in procs), "a process exited early"
+            try:
+                socket.create_connection((host, int(p)), timeout=0.5).close()
+                return
+            except OSError:
+                assert time.monotonic() < end, f"nothing listens on {endpoint}"
+                time.sleep(0.1)
+
     try:
         start("jdist", str(site_path), "--listen", a, "--events", str(events), "--submit-site-jobs", name="jdist")
+        listening(a)
         start("router", str(site_path), "--listen", b, "--connect", a, name="router")
+        listening(b)
         start("host", str(site_path), "--connect", a, *[x for n in ids[:10] for x in ("--node", n)], name="host-a")
         start("host", str(site_path), "--connect", b, *[x for n in ids[10:] for x in ("--node", n)], name="host-b")
         deadline = time.monotonic() + 90
