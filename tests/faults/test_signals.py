@@ -13,6 +13,11 @@ JOBS = [f"J-{i}" for i in range(1, 9)]
 BOUND_S = 20.0
 
 
+def errors(stderr: str) -> list[str]:
+    """stderr's lines but the loud plain-TCP note a site without TLS gets beyond loopback."""
+    return [ln for ln in stderr.splitlines() if ln.strip() and not ln.startswith("WARNING: ")]
+
+
 def _nth_start(fs, n: int, robot: str | None = None) -> Record:
     seen: list[Record] = []
 
@@ -31,7 +36,7 @@ def test_a_node_hosted_twice_is_refused_with_one_line(make_site, where):
     second = fs.start_host(["R1"], name="host-R1-again", member="pc2" if where == "netns" else None)
     rc = second.wait(15)
     assert rc is not None, "a second `teop host --node R1` is still running after 15 s: R1 is hosted twice"
-    lines = [ln for ln in second.stderr.splitlines() if ln.strip()]
+    lines = errors(second.stderr)
     assert rc != 0 and len(lines) == 1 and "R1" in lines[0] and "Traceback" not in second.stderr, \
         f"want one line naming R1 and a non-zero exit, got rc={rc}:\n{second.stderr}"
     assert fs.hosts["R1"].alive, "the first host of R1 stopped"
@@ -58,7 +63,7 @@ def test_two_hosts_of_one_node_started_at_once_leave_one(make_site):
     assert len(running) == 1, f"{len(running)} hosts of R2 run side by side" if running else "both hosts exited"
     refused = b if running[0] is a else a
     fs.hosts["R2"] = running[0]
-    lines = [ln for ln in refused.stderr.splitlines() if ln.strip()]
+    lines = errors(refused.stderr)
     assert refused.returncode != 0 and len(lines) == 1 and "R2" in lines[0], \
         f"want one line naming R2 and a non-zero exit, got rc={refused.returncode}:\n{refused.stderr}"
     jobs = [f"J-{i}" for i in range(1, 5)]

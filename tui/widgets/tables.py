@@ -26,6 +26,8 @@ class LiveTable(DataTable):
             self.add_column(col, key=col)
 
     def set_rows(self, rows: list[Row]) -> None:
+        if len(self.ordered_columns) < len(self.COLUMNS):
+            return  # not mounted yet (a refresh on a busy machine can come first): the next one fills it
         keys = [k for k, _ in rows]
         current = [str(r.value) for r in self.rows]
         if keys == current:
