@@ -361,8 +361,13 @@ def _table(head: Sequence[str], rows: Sequence[Sequence[Any]]) -> list[str]:
 
 
 async def bench_all(out_dir: Path, *, nodes: int = 100, time_scale: float = 0.05, policy: str | None = None,
-                    quick: bool = False, sweep: bool = False, out: TextIO = sys.stdout) -> int:
-    """Every paper experiment; ``out_dir/report.md`` with tables and PNGs, JSON beside them."""
+                    quick: bool = False, sweep: bool = False, out: TextIO = sys.stdout,
+                    pipeline_task_s: float | None = None, central_tasks: Sequence[int] | None = None,
+                    central_jobs: int = 10, pipeline_robots: Sequence[int] = (1, 2, 3, 4)) -> int:
+    """Every paper experiment; ``out_dir/report.md`` with tables and PNGs, JSON beside them.
+
+    ``pipeline_task_s``, ``pipeline_robots``, ``central_tasks`` and ``central_jobs`` shrink the
+    runs (tests)."""
     from .bench import bench_pipeline, write_json
     from .bench_central import PAPER_FIG3, bench_central, plot_central
     from .gantt import PAPER_SPEEDUP, plot_pipeline
@@ -378,7 +383,8 @@ async def bench_all(out_dir: Path, *, nodes: int = 100, time_scale: float = 0.05
           "are wall-clock seconds divided by the time scale, comparable with the paper's 2 s tasks.", ""]
 
     print("== pipeline (Section 7.2, Fig. 6)", file=out, flush=True)
-    pipe = await bench_pipeline([1, 2, 3, 4], jobs=4, tasks=4, task_seconds=0.2 if quick else 0.5,
+    pipe = await bench_pipeline(list(pipeline_robots), jobs=4, tasks=4,
+                                task_seconds=pipeline_task_s or (0.2 if quick else 0.5),
                                 events_dir=None, out=out)
     write_json(out_dir / "pipeline.json", pipe)
     plot_pipeline(pipe, out_dir / "pipeline.png")
@@ -391,8 +397,8 @@ async def bench_all(out_dir: Path, *, nodes: int = 100, time_scale: float = 0.05
     md += ["![pipeline](pipeline.png)", ""]
 
     print("== central (Section 7.1.1, Fig. 3)", file=out, flush=True)
-    cen = await bench_central([5, 10, 20] if quick else [5, 10, 20, 30, 50], nodes=nodes, time_scale=time_scale,
-                              policy=policy, out=out)
+    cen = await bench_central(central_tasks or ([5, 10, 20] if quick else [5, 10, 20, 30, 50]), nodes=nodes,
+                              jobs=central_jobs, time_scale=time_scale, policy=policy, out=out)
     write_json(out_dir / "central.json", cen["rows"])
     write_json(out_dir / "central.full.json", cen)
     plot_central(cen, out_dir / "central.png")

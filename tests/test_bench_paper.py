@@ -89,3 +89,20 @@ def test_shared_pipelines_use_one_common_resource() -> None:
     for _, kind in sorted(shared, key=lambda x: (x[0], x[1] == "task_start")):
         depth += 1 if kind == "task_start" else -1
         assert depth <= 1  # never two tasks on the shared resource at once
+
+
+async def test_bench_all_writes_a_report_with_the_papers_figures(tmp_path) -> None:
+    from teop_hw.bench_paper import bench_all
+
+    rc = await bench_all(tmp_path, nodes=20, time_scale=0.02, policy="guided", quick=True, out=_Null(),
+                         pipeline_task_s=0.05, pipeline_robots=[1, 2], central_tasks=[2, 4], central_jobs=3)
+    assert rc == 0
+    report = (tmp_path / "report.md").read_text()
+    for png in ("pipeline.png", "central.png", "fig9.png", "pipelines.png"):
+        assert (tmp_path / png).stat().st_size > 1000 and f"]({png})" in report
+    assert "| 2 | " in report and "1.750" in report  # the paper's 1.75 speedup next to ours
+    assert "sub-optimal parallel" in report and "m * t" in report
+    import json
+
+    rows = json.loads((tmp_path / "central.json").read_text())
+    assert [r["tasks_per_job"] for r in rows] == [2, 4]
