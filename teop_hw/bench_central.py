@@ -356,6 +356,9 @@ async def bench_central(tasks_per_job: Sequence[int], *, nodes: int = 100, jobs:
                            "central_s_per_task_runs": [_r(x) for x in res["c_spt"]],
                            "nominal_s_per_task": TASK_SECONDS}
                     a_spt, c_spt = row["agents_s_per_task"], row["central_s_per_task"]
+                    for side, spt in (("agents", a_spt), ("central", c_spt)):  # wall-clock ms a task costs
+                        row[f"{side}_overhead_ms_per_task"] = (
+                            round((spt - TASK_SECONDS) * time_scale * 1e3, 2) if spt else None)
                     row["agents_over_central"] = _r(a_spt / c_spt) if a_spt and c_spt else None
                     rows.append(row)
                 agents_records = list(agents.log.records) if agents.log else []
