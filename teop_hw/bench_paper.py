@@ -351,7 +351,7 @@ def _fmt(x: Any, nd: int = 3) -> str:
     if x is None:
         return "-"
     if isinstance(x, float):
-        return f"{x:.{nd}f}"
+        return f"{x:.{nd}f}".rstrip("0").rstrip(".") if x == x else "-"
     return str(x)
 
 

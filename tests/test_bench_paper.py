@@ -100,7 +100,7 @@ async def test_bench_all_writes_a_report_with_the_papers_figures(tmp_path) -> No
     report = (tmp_path / "report.md").read_text()
     for png in ("pipeline.png", "central.png", "fig9.png", "pipelines.png"):
         assert (tmp_path / png).stat().st_size > 1000 and f"]({png})" in report
-    assert "| 2 | " in report and "1.750" in report  # the paper's 1.75 speedup next to ours
+    assert "| 2 | " in report and "| 1.75 |" in report  # the paper's 1.75 speedup next to ours
     assert "sub-optimal parallel" in report and "m * t" in report
     import json
 
