@@ -630,7 +630,8 @@ def add_parser(bsub: Any) -> None:
     p.add_argument("--policy", choices=("conscientious", "guided"), default=None,
                    help="the agents' walk (default: the site default)")
     p.add_argument("--processes", type=_ranged("processes"), default=1, metavar="N",
-                   help="agents' hosts in N worker processes (messages are then counted only here)")
+                   help="agents' hosts in N worker processes (messages are then counted only here); "
+                        "in the sweep, the processes of the agents' hosts and of the central robots (at least 2)")
     p.add_argument("--sweep", action="store_true",
                    help="also grow robots and the task rate to find where the server saturates a core")
     p.add_argument("--sweep-robots", type=_counts, default=[10, 40], metavar="10,40")
