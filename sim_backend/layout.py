@@ -132,19 +132,19 @@ def drive_through_testbed() -> Layout:
           0 +------------------------------------------+ x
             0 30       75  95 115 135  150  175      200
     """
-    w, h = 200.0, 300.0
+    w, h = 215.0, 300.0
     cols = (75.0, 95.0, 115.0, 135.0)  # slot 1 .. 4, west to east
     diag = 169.0                        # x + y of every slot
-    foot_x, up_x, top_y, lane_y = 150.0, 175.0, 232.0, 12.0
+    foot_x, up_x, top_y, lane_y = 150.0, 195.0, 232.0, 12.0
     walls = (((0, 0), (w, 0)), ((w, 0), (w, h)), ((w, h), (0, h)), ((0, h), (0, 0)),
              ((65, 140), (145, 140)),   # the wall ahead of the bay
              ((42, 205), (150, 205)))   # the wall T3 follows (on its left, as the NXT's side sensor)
-    to_rack = tuple([(65.0, 119.0)] + _arc(up_x - 20, 139, 20, -90, 0) + _arc(up_x - 20, top_y - 20, 20, 0, 90)
+    to_rack = tuple([(65.0, 119.0)] + _arc(up_x - 30, 149, 30, -90, 0) + _arc(up_x - 30, top_y - 30, 30, 0, 90)
                     + [(140.0, top_y)])
     return_line = tuple([(30.0, 226.0)] + _arc(50, 32, 20, 180, 270) + [(175.0, lane_y)])
     markers: list[tuple[Colour, Rect]] = [
         (Colour.BLUE, (foot_x + 4, 112, foot_x + 9, 126)),  # the foot of the line: T1 ends here
-        (Colour.BLUE, (166, 118, 169, 127)),   # T2 has left spot_line
+        (Colour.BLUE, (foot_x + 13, 112, foot_x + 16, 126)),  # T2 has left spot_line
         (Colour.GREEN, (132, 222, 140, 242)),  # the smart rack (its item lies west of the robot)
         (Colour.BLUE, (120, 207, 127, 298)),   # T3 has left the rack
         (Colour.RED, (19, 215, 25, 298)),      # the packaging zone
@@ -153,14 +153,15 @@ def drive_through_testbed() -> Layout:
         (Colour.BLUE, (20, 46, 40, 52)),       # T5 has left bay_lane
     ]
     slots = tuple((x, diag - x, 90.0) for x in cols)
+    columns = tuple(((x, 24.0), (x, y + 11)) for x, y, _ in slots)  # out of reach of the lane's sensors
     for x, y, _ in slots:
         markers.append((Colour.BLUE, (x + 5, 2, x + 9, 22)))           # turn here for this column
         markers.append((Colour.YELLOW, (x - 8, y + 5, x + 8, y + 11)))  # the slot itself
     zones: dict[str, Rect] = {
         "bay_exit": (60, 100, 140, 139),
-        "spot_line": (140, 100, 160, 135),
-        "line_zone": (160, 100, 200, 215),
-        "rack": (135, 215, 200, 300),
+        "spot_line": (140, 100, 157, 135),
+        "line_zone": (157, 100, 215, 215),
+        "rack": (135, 215, 215, 300),
         "wall_zone": (45, 206, 135, 300),
         "packaging_zone": (0, 222, 45, 300),
         "return_line": (0, 85, 45, 222),
@@ -171,7 +172,7 @@ def drive_through_testbed() -> Layout:
     bay: Rect = (60, 26, 145, 104)
     return Layout(
         name="drive-through", width_cm=w, height_cm=h, walls=walls,
-        lines=(to_rack, return_line), line_width_cm=2.0, markers=tuple(markers), zones=zones,
+        lines=(to_rack, return_line) + columns, line_width_cm=2.0, markers=tuple(markers), zones=zones,
         handoff_zones=frozenset({"spot_line", "rack", "packaging_zone", "bay_lane"}),
         bay=bay, slots=slots, rack_cm=(134.0, top_y), packaging=(0, 212, 45, 300), charger=bay,
         colours=frozenset({Colour.BLACK, Colour.WHITE} | {c for c, _ in markers}),
