@@ -91,7 +91,7 @@ class MigrationTable(msgspec.Struct, forbid_unknown_fields=True):
     safety_delay_s: Annotated[float, LIMITS["safety_delay_s"].meta()] = MigrationSpec.safety_delay_s
     backoff_base_s: Annotated[float, LIMITS["backoff_base_s"].meta()] = MigrationSpec.backoff_base_s
     backoff_max_s: Annotated[float, LIMITS["backoff_max_s"].meta()] = MigrationSpec.backoff_max_s
-    policy: str = "conscientious"
+    policy: str = "guided"
 
 
 class WorldTable(msgspec.Struct, forbid_unknown_fields=True):

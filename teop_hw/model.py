@@ -130,10 +130,11 @@ class MigrationSpec:
     re-issues that robot's agents (Chubby's lock-delay)."""
     backoff_base_s: float = 0.02
     backoff_max_s: float = 1.0
-    policy: str = "conscientious"
-    """``conscientious`` (the paper: least recently visited neighbour first) or ``guided``
-    (towards the nearest robot whose beacon shows the state the agent serves; an agent
-    with no such robot anywhere waits for one instead of walking)."""
+    policy: str = "guided"
+    """``guided`` (the default: towards the nearest robot whose beacon shows the state the
+    agent serves, in O(distance) hops at any size; an agent with no such robot anywhere
+    waits for one instead of walking) or ``conscientious`` (the paper's walk, least recently
+    visited neighbour first: the baseline)."""
 
 
 @dataclass(frozen=True)

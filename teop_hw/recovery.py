@@ -116,6 +116,15 @@ class Recovery:
         js, agent = found
         if js.finished or agent.seq != d.seq:
             return wire.encode(wire.ClaimVerdict(ok=False, stale=True))
+        # One copy runs on one robot: a second copy of it (a re-send after a restart, a hand-over
+        # in doubt) claimed by another robot while the first robot is not lost is refused.
+        holder = js.robot_of.get(agent.seq)
+        twin = next((r for r, res in self.resident.items() if res == (aid, inc, epoch) and r != robot), None)
+        for other in (holder, twin):
+            if other is not None and other != robot and other not in self.lost:
+                self.jd.events.emit("agent_rejected", agent=aid, node=robot,
+                                    reason=f"claimed by {robot} while {other} holds its sequence")
+                return wire.encode(wire.ClaimVerdict(ok=False, stale=True))
         self.seen[robot] = time.monotonic()
         self.resident[robot] = (aid, inc, epoch)
         self.jd.book.claimed(js, agent, robot)

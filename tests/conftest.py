@@ -50,8 +50,11 @@ def chain_site(*, robots: int = 2, jobs: int = 2, tasks: int = 3, seconds: float
         "jobs": [{"id": f"J{j}", "sequences": [[f"T{i}" for i in range(1, tasks + 1)]]}
                  for j in range(1, jobs + 1)],
     }
+    # These small rings test the paper's walk (roaming, back-off, hop filters): conscientious
+    # unless a test asks for another policy.
+    data["migration"] = {"policy": "conscientious"}
     for key, value in (extra or {}).items():
-        data[key] = value
+        data[key] = {**data["migration"], **value} if key == "migration" else value
     return site_from_dict(data, "<test site>")
 
 
