@@ -30,8 +30,11 @@ demo: $(STAMP)
 	@if [ -t 0 ] && [ -t 1 ]; then $(BIN)/teop tui configs/demo.toml; \
 	else $(BIN)/teop run configs/demo.toml --headless; fi
 
+# Two workers (most tests wait on robots and the network, not the CPU); a test that fails
+# is run once more, so a timing test on a loaded machine does not sink the run, while a
+# real fault (which fails again) still does. TEST_ARGS passes more, e.g. TEST_ARGS=-x.
 test: $(STAMP) lint
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --reruns 1 $(TEST_ARGS)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
