@@ -87,12 +87,12 @@ def add_parser(sub: Any) -> None:
     g = sub.add_parser("gen", help="generate a site file (a ring with chords for scale runs)")
     gsub = g.add_subparsers(dest="gen", required=True, metavar="KIND")
     r = gsub.add_parser("ring", help="a ring with chords like configs/emulation-100.toml",
-                        description="A ring of N nodes (i -> i+1, i+7), 10%% robots, 10%% resource "
+                        description="A ring of N nodes (i -> i+1, i+7), 10% robots, 10% resource "
                                     "nodes, the rest relays; 10 jobs of 10 soft 2 s tasks.")
     r.add_argument("--nodes", type=int, required=True, metavar="N", help="a multiple of 10")
     r.add_argument("--seed", type=int, default=0, metavar="S",
                    help="0: robots at N000, N010, ... (the 100-node layout); else random offsets")
-    r.add_argument("--jobs", type=int, default=10)
+    r.add_argument("--jobs", type=int, default=10, help="jobs in the site file (default 10)")
     r.add_argument("--tasks", type=int, default=10, help="tasks per job (and tasks and resources)")
     r.add_argument("--duration", type=float, default=2.0, metavar="S", help="nominal seconds per task")
     r.add_argument("--policy", choices=("conscientious", "guided"),
