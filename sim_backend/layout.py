@@ -110,9 +110,10 @@ def drive_through_testbed() -> Layout:
     lane and north into the robot's own column. The slots sit on a diagonal (x + y the
     same for each), each in a column of its own: a robot drives in from the lane below and
     out to the exit lane above, so the way out and the way in are the same length from
-    every slot and no robot drives through another's column. Hand-off zones are small and
-    their blue release marks sit just past their edges; at the foot of the line, the rack
-    and the bay entrance the line curves the way the next task leaves, so the robot drives
+    every slot and no robot drives through another's column; a short line up each column
+    squares a parking robot up. Hand-off zones are small and their blue release marks sit
+    just past their edges (never on a curve); at the foot of the line, the rack and the bay
+    entrance the line already runs the way the next task leaves, so the robot drives
     straight off the spot instead of turning on it first (a spot is free about half a
     second after the next task starts; the packaging spot, left by a turn, in two)::
 
@@ -130,7 +131,7 @@ def drive_through_testbed() -> Layout:
             | |                   3                     |
             | '--b------b---b---b-4-- bay_entry         |
           0 +------------------------------------------+ x
-            0 30       75  95 115 135  150  175      200
+            0 30       75  95 115 135  150      195   215
     """
     w, h = 215.0, 300.0
     cols = (75.0, 95.0, 115.0, 135.0)  # slot 1 .. 4, west to east
