@@ -119,7 +119,7 @@ async def bench_pipeline(robot_counts: Sequence[int], *, jobs: int, tasks: int, 
             "results": results}
 
 
-def idle_site(relays: int) -> Site:
+def idle_site(relays: int, policy: str = "conscientious") -> Site:
     robots = ["R1", "R2", "R3", "R4"]
     rel = [f"X{i}" for i in range(1, relays + 1)]
     ring = robots + rel
@@ -132,6 +132,7 @@ def idle_site(relays: int) -> Site:
         nodes.append(node)
     return site_from_dict({
         "site": {"name": "bench-idle"},
+        "migration": {"policy": policy},  # conscientious: the agents roam (guided ones wait)
         "distributor": {"neighbours": ["R1"]},
         "resources": [{"id": "psi"}],
         "tasks": [{"id": "T", "resources": ["psi"], "duration_s": 1, "program": [{"op": "sort"}]}],
@@ -140,9 +141,9 @@ def idle_site(relays: int) -> Site:
 
 
 async def bench_idle(*, agents: int, seconds: float, relays: int = 6, warmup_s: float = 3.0,
-                     out: TextIO = sys.stdout) -> dict[str, Any]:
+                     policy: str = "conscientious", out: TextIO = sys.stdout) -> dict[str, Any]:
     """Release ``agents`` agents that serve a state no robot is in; measure this process's CPU."""
-    site = idle_site(relays)
+    site = idle_site(relays, policy)
     async with SiteRun(site, events_path=None) as run:
         assert run.log is not None and run.distributor is not None  # SiteRun.__aenter__ sets both
         t = run.distributor.transport
@@ -160,10 +161,11 @@ async def bench_idle(*, agents: int, seconds: float, relays: int = 6, warmup_s: 
         cpu1, wall1 = _cpu(), time.monotonic()
         hops1 = run.log.counts["agent_hop"]
     pct = 100.0 * (cpu1 - cpu0) / (wall1 - wall0)
-    row = {"bench": "idle", "agents": agents, "nodes": len(site.nodes), "seconds": round(wall1 - wall0, 3),
+    row = {"bench": "idle", "agents": agents, "policy": policy, "nodes": len(site.nodes),
+           "seconds": round(wall1 - wall0, 3),
            "cpu_percent_of_one_core": round(pct, 2),
            "hops_per_second": round((hops1 - hops0) / (wall1 - wall0), 2)}
-    print(f"{agents} idle agents on {len(site.nodes)} nodes: {pct:.1f}% of one core, "
+    print(f"{agents} idle agents ({policy}) on {len(site.nodes)} nodes: {pct:.1f}% of one core, "
           f"{row['hops_per_second']} hops/s", file=out, flush=True)
     return row
 

@@ -185,6 +185,8 @@ def build_parser() -> argparse.ArgumentParser:
     bi.add_argument("--agents", type=_count, default=20)
     bi.add_argument("--seconds", type=_ranged("bench_seconds"), default=10.0)
     bi.add_argument("--relays", type=_ranged("relays"), default=6)
+    bi.add_argument("--policy", choices=("conscientious", "guided"), default="conscientious",
+                    help="the walk (default conscientious: agents roam; guided ones wait where they are)")
     bi.add_argument("--json", type=Path, metavar="FILE")
     from . import bench_central, bench_paper  # their own subcommands: central, fig9, pipelines, all
 
@@ -560,7 +562,7 @@ async def _bench(args: argparse.Namespace) -> int:
 
             plot_pipeline(data, args.plot)
     else:
-        data = await bench_idle(agents=args.agents, seconds=args.seconds, relays=args.relays)
+        data = await bench_idle(agents=args.agents, seconds=args.seconds, relays=args.relays, policy=args.policy)
         ok = True
     if args.json:
         write_json(args.json, data)
