@@ -140,6 +140,9 @@ def open_session(*, mode: str, connect: Sequence[str] = (), listen: Sequence[str
     except zenoh.ZError as exc:
         where = ", ".join(list(listen) + list(connect)) or "no endpoint"
         reason = str(exc).split(" at /")[0].strip()  # drop Zenoh's Rust source location
+        if reason.startswith("Unable to connect to any of"):  # Zenoh's words for "nobody listens"
+            reason = ("nothing listens there (is `teop jdist`, `teop router` or `teop run --port` running "
+                      "on that PC, and does the address reach it?)")
         raise TransportError(f"cannot open a Zenoh {mode} session on {where}: {reason}") from exc
 
 

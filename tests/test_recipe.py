@@ -109,4 +109,5 @@ def test_no_distributor_is_said_at_once(tmp_path: Path) -> None:
     out = submit(free_port(), 30)
     assert out.returncode == 1 and time.monotonic() - t0 < 25
     assert "cannot open a Zenoh client session on tcp/127.0.0.1:" in out.stderr and "Traceback" not in out.stderr
+    assert "nothing listens there (is `teop jdist`" in out.stderr
     assert out.stderr.strip().count("\n") == 0
