@@ -430,9 +430,8 @@ class EventLog:
         if source is not None and not self.follow and self._started:
             key = self._transport.key("log", source)
             try:
-                for line in lines:  # followers (submit --wait, consoles) come and go: none, no cost
-                    if not self._transport.publish(key, line.encode(), only_if_heard=True):
-                        break
+                for line in lines:
+                    self._transport.publish(key, line.encode())
             except TransportError as exc:  # followers miss it; the file has it
                 log.debug("event log: cannot re-publish: %s", exc)
         for rec in fresh:

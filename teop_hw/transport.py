@@ -534,19 +534,14 @@ class Transport:
             replies.append((key, payload))
 
     # -- pub/sub --------------------------------------------------------------------------------
-    def publish(self, key: str, payload: bytes, *, only_if_heard: bool = False) -> bool:
-        """Put ``payload`` on ``key``; with ``only_if_heard``, only when a subscriber matches
-        (Zenoh's matching status: nobody listening costs no sealing, no routing). True if sent."""
+    def publish(self, key: str, payload: bytes) -> None:
         w = self._wire
         pub = w.publishers.get(key)
         try:
             if pub is None:
                 pub = w.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
                 w.publishers[key] = pub
-            if only_if_heard and not pub.matching_status:
-                return False
             pub.put(self._seal(key, payload))
-            return True
         except zenoh.ZError as exc:
             raise TransportError(f"cannot publish on {key}: {exc}") from exc
 
