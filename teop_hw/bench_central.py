@@ -187,11 +187,9 @@ class WireCounter:
             counter._add(key_expr, "reply", len(replies))
             return replies
 
-        def counted_publish(t: Transport, key: str, payload: bytes, **kw: Any) -> bool:
-            sent = publish(t, key, payload, **kw)
-            if sent:  # a put nobody listened to (only_if_heard) never went out
-                counter._add(key, "put")
-            return sent
+        def counted_publish(t: Transport, key: str, payload: bytes, **kw: Any) -> None:
+            publish(t, key, payload, **kw)
+            counter._add(key, "put")
 
         def counted_subscribe(t: Transport, key_expr: str, callback: Callable[[str, bytes], None]) -> None:
             def on_sample(key: str, payload: bytes) -> None:
