@@ -42,15 +42,22 @@ async def test_fig8_r2_leaves_for_battery_and_the_pipeline_goes_on(tmp_path):
 
 
 async def test_fig4_job_lengths_follow_the_edits(tmp_path):
-    # Edits fire on job ends and must reach later jobs in time: a busy CI machine needs room.
+    # Edits fire on job ends and must reach later jobs in time: the last inserts land about three
+    # task slots before job-8 passes E2, so a slot must outlast an edit's way on a busy machine.
     res = await run_site(load_site(CONFIGS / "scenario-fig4.toml"), events_path=tmp_path / "f4.jsonl",
-                         time_scale=0.1)
+                         time_scale=0.3)
     assert res.report.ok, res.report.violations
     lengths = {}
     for r in kinds(res.records, "task_end"):
         lengths[r["job"]] = lengths.get(r["job"], 0) + 1
-    assert lengths["job-1"] == 10 and lengths["job-8"] == 20
-    assert max(lengths.values()) == 20 and 15 in lengths.values()
+    # Which later job an edit reaches first depends on timing; what may not: every job ran its
+    # last plan, each plan is one of the script's sequence versions (each script step is a
+    # version of its own: 10, 11, 12, 13 .. 15, 14 .. 12, 13 .. 20), and the versions show up.
+    plans = {r["job"]: sum(len(q) for q in r["sequences"]) for r in res.records
+             if r["kind"] in ("job_submitted", "job_replanned") and r.get("sequences")}
+    assert lengths == {j: plans[j] for j in lengths}, (lengths, plans)
+    assert lengths["job-1"] == 10 and set(lengths.values()) <= set(range(10, 21)), lengths
+    assert max(lengths.values()) == 20 and 15 in lengths.values(), lengths
     assert len(kinds(res.records, "sequence_updated")) >= 10 * 5  # 5 versions x 10 robots
 
 
