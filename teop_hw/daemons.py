@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
-from .diagnose import hosted_nodes, stall_reason
+from .diagnose import hosted_nodes, stall_reason, unhosted
 from .errors import ConfigError, RunError, TeopError
 from .keys import open_site_transport
 from .migration import Delivery, hand_over
@@ -145,10 +145,8 @@ async def _report_hosting(site: Site, dist: Any, stop: asyncio.Event) -> None:
     if stop.is_set():
         return
     up = dist.nodes.names() & set(site.nodes)
-    missing = sorted(set(site.nodes) - up)
-    _say(f"jdist: {len(up)} of {len(site.nodes)} nodes hosted"
-         + (f"; nobody hosts {', '.join(missing[:20])}{' ...' if len(missing) > 20 else ''}"
-            " (start `teop host SITE --node ID --connect ...` for them)" if missing else ""))
+    missing = unhosted(site, up)
+    _say(f"jdist: {len(up)} of {len(site.nodes)} nodes hosted" + (f"; {missing}" if missing else ""))
 
 
 async def _ask_jdist(transport: Transport, site: Site, what: str, payload: dict[str, Any],

@@ -7,14 +7,15 @@ from __future__ import annotations
 
 import contextlib
 import os
-import socket
 import subprocess
-import sys
 import time
 from pathlib import Path
 from typing import Iterator
 
 import pytest
+
+from tests.faults.harness import free_port
+from tests.faults.harness import teop_argv as teop
 
 ROOT = Path(__file__).resolve().parents[1]
 SITE = str(ROOT / "configs" / "paper-warehouse-timed.toml")
@@ -23,19 +24,7 @@ JOBS = str(ROOT / "configs" / "jobs-sample.toml")
 pytestmark = pytest.mark.slow
 # The recipe's commands, with the robots' clock sped up for CI (run by hand without it: same result).
 SCALE = ("--time-scale", "0.2")
-
-
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}  # the processes run this tree, whatever cwd they have
-
-
-def teop(*args: str) -> list[str]:
-    return [sys.executable, "-m", "teop_hw", *args]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @contextlib.contextmanager
