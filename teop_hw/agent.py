@@ -157,7 +157,7 @@ class StateBoard(Protocol):
 
     def booked_for(self, job: str | None, seq: int | None) -> set[str]: ...
 
-    async def wait_for(self, serves: RobotState, timeout: float) -> bool: ...
+    async def wait_for(self, serves: RobotState, timeout: float, *, booked: bool = False) -> bool: ...
 
 
 @dataclass(frozen=True)
@@ -268,7 +268,8 @@ async def run_agent(agent: MobileAgent, host: AgentPlatform, policy: MigrationPo
                 if await _leave(agent, host, policy, toward=booked):
                     return
                 continue
-            await host.board.wait_for(agent.serves, policy.spec.backoff_max_s)
+            # Not at that robot yet: woken also when a robot takes this job, to go and wait there.
+            await host.board.wait_for(agent.serves, policy.spec.backoff_max_s, booked=not booked)
             continue
         dwell = 0.0 if matches or host.closing else policy.dwell_s(agent)
         if dwell > 0 and await host.board.wait_for(agent.serves, dwell):

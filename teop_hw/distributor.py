@@ -23,6 +23,7 @@ import time
 from typing import Any, Iterator, Mapping, Sequence
 
 from . import protocol as wire
+from . import walk
 from .agent import MobileAgent
 from .config import jobs_from_json
 from .errors import AgentRejected, ConfigError, RunError, TeopError
@@ -133,7 +134,17 @@ class JobDistributor:
         self.events.emit(kind, **fields)
 
     def send(self, agent: MobileAgent, entries: Sequence[str] | None) -> None:
-        self.dispatch(agent, entries)
+        self.dispatch(agent, entries if entries is not None else self._entries_toward(agent))
+
+    def _entries_toward(self, agent: MobileAgent) -> Sequence[str] | None:
+        """Guided: the neighbour nearest the robot already booked for the agent's sequence
+        first (the agent would walk there anyway); None when no robot is booked yet."""
+        js = self.book.jobs.get(agent.job)
+        robot = js.robot_of.get(agent.seq) if js is not None else None
+        if robot is None or self.site.migration.policy != "guided":
+            return None
+        table = walk.hop_table(self.site)
+        return sorted(self.site.distributor_neighbours, key=lambda n: table.hops(n, robot))
 
     def cancelled(self, job_id: str) -> None:
         self._cancelled.add(job_id)

@@ -44,17 +44,30 @@ class StateBoard:
 
     def __init__(self) -> None:
         self._states: dict[str, tuple[RobotState, bool, bool]] = {}
-        self._waiters: list[tuple[RobotState, asyncio.Future]] = []
+        self._working: dict[str, tuple[str, int | None]] = {}  # robot -> the job and sequence it runs now
+        self._waiters: dict[RobotState, list[asyncio.Future]] = {}
+        self._booked: dict[tuple[str, int | None], list[asyncio.Future]] = {}  # woken when a robot takes a job
 
-    def update(self, robot: str, state: RobotState, busy: bool, accepting: bool = True) -> None:
+    def update(self, robot: str, state: RobotState, busy: bool, accepting: bool = True,
+               working: RobotState | None = None) -> None:
         self._states[robot] = (state, busy, accepting)
+        if working is not None and working.job is not None:
+            self._working[robot] = (working.job, working.seq)
+        else:
+            self._working.pop(robot, None)
+        for job, seq in ((state.job, state.seq), (working.job, working.seq) if working else (None, None)):
+            if job is not None:
+                for fut in self._booked.get((job, seq), ()):
+                    if not fut.done():
+                        fut.set_result(True)
         if self._serves(state, busy, accepting, state):
-            for serves, fut in list(self._waiters):
-                if serves == state and not fut.done():
+            for fut in self._waiters.get(state, ()):
+                if not fut.done():
                     fut.set_result(True)
 
     def forget(self, robot: str) -> None:
         self._states.pop(robot, None)
+        self._working.pop(robot, None)
 
     @staticmethod
     def _serves(state: RobotState, busy: bool, accepting: bool, serves: RobotState) -> bool:
@@ -67,21 +80,89 @@ class StateBoard:
         """Robots now working on (or waiting in) that job's sequence."""
         if job is None:
             return set()
-        return {r for r, (s, _, _) in self._states.items() if s.job == job and s.seq == seq}
+        return ({r for r, (s, _, _) in self._states.items() if s.job == job and s.seq == seq}
+                | {r for r, js in self._working.items() if js == (job, seq)})
 
-    async def wait_for(self, serves: RobotState, timeout: float) -> bool:
-        """True as soon as some robot is free in ``serves``; False after ``timeout``."""
-        if self.matches(serves):
+    async def wait_for(self, serves: RobotState, timeout: float, *, booked: bool = False) -> bool:
+        """True as soon as some robot is free in ``serves`` (or, with ``booked``, as soon as a
+        robot takes that job's sequence); False after ``timeout``."""
+        if self.matches(serves) or (booked and self.booked_for(serves.job, serves.seq)):
             return True
         fut = asyncio.get_running_loop().create_future()
-        item = (serves, fut)
-        self._waiters.append(item)
+        lists = [self._waiters.setdefault(serves, [])]
+        if booked and serves.job is not None:
+            lists.append(self._booked.setdefault((serves.job, serves.seq), []))
+        for waiting in lists:
+            waiting.append(fut)
         try:
             return await asyncio.wait_for(fut, timeout)
         except asyncio.TimeoutError:
             return False
         finally:
-            self._waiters.remove(item)
+            self._unwait(serves, fut)
+
+    def _unwait(self, serves: RobotState, fut: asyncio.Future) -> None:
+        _discard(self._waiters, serves, fut)
+        if serves.job is not None:
+            _discard(self._booked, (serves.job, serves.seq), fut)
+
+
+def _discard(table: dict[Any, list[asyncio.Future]], key: Any, fut: asyncio.Future) -> None:
+    waiting = table.get(key)
+    if waiting and fut in waiting:
+        waiting.remove(fut)
+        if not waiting:
+            del table[key]
+
+
+class BeaconBoard(StateBoard):
+    """The one board of a process's hosts on a site: every beacon is opened and decoded
+    once per process, not once per host, and the hosts here set their own robots' states
+    directly (their echoes are ignored)."""
+
+    NAME = "beacon-board"
+
+    def __init__(self, transport: Transport) -> None:
+        super().__init__()
+        self._transport = transport
+        self._local: set[str] = set()  # robot nodes hosted in this process
+        self._users: set[str] = set()
+        self._ready: asyncio.Future | None = None
+
+    @classmethod
+    def of(cls, transport: Transport) -> "BeaconBoard":
+        return transport.session_local(cls.NAME, lambda: cls(transport.share()))
+
+    async def join(self, node_id: str, *, robot: bool) -> None:
+        """``node_id``'s host uses this board from now on (it has heard every beacon so far)."""
+        self._users.add(node_id)
+        if robot:
+            self._local.add(node_id)
+        if self._ready is None:
+            self._ready = asyncio.ensure_future(self._start())
+        await asyncio.shield(self._ready)
+
+    async def _start(self) -> None:
+        t = self._transport
+        t.subscribe(t.key(wire.BEACONS), self._on_beacon)
+        for _key, payload in await t.gather(t.key(wire.BEACONS), timeout=0.5):
+            self._on_beacon("", payload)
+
+    async def leave(self, node_id: str) -> None:
+        self._users.discard(node_id)
+        if not self._users and self._ready is not None:  # the last host here: the board goes with it
+            self._transport.drop_session_local(self.NAME)
+            await self._transport.close()
+
+    def _on_beacon(self, _key: str, payload: bytes) -> None:
+        try:
+            b = wire.decode(payload, wire.Beacon, what="beacon")
+        except AgentRejected as exc:
+            log.debug("ignoring a beacon: %s", exc)
+            return
+        if b.robot not in self._local:  # a local robot's state is set directly, never from an echo
+            self.update(b.robot, wire.state_of(b.state), b.busy, b.accepting,
+                        wire.state_of(b.working) if b.working else None)
 
 
 class LeaseGate:
@@ -123,7 +204,7 @@ class Host:
         self.driver = driver
         self.time_scale = time_scale
         self.events = EventSink(transport, node.id)
-        self.board = StateBoard()
+        self.board: StateBoard = BeaconBoard.of(transport)
         # a site's [migration] visit_memory once the schema has it; else the documented default
         self.policy = MigrationPolicy(site.migration, memory=int(getattr(site.migration, "visit_memory",
                                                                          VISIT_MEMORY)))
@@ -190,14 +271,13 @@ class Host:
             # a J_Dist restarted without its state learns the site's edits from the robots
             t.serve(t.key("node", self.node_id, "stdb"), self._on_stdb)
             t.serve(t.key(wire.node_control(self.node_id)), self._on_control)
-        t.subscribe(t.key(wire.BEACONS), self._on_beacon)
         t.subscribe(t.key(wire.CONTROL_STATE), self._on_control_state)
         t.serve(t.key(wire.node_inbox(self.node_id)), self._on_inbox)
         t.serve(t.key(wire.node_custody(self.node_id)), self._on_custody)
         for n in self.node.neighbours:
             self.peers.watch(t, t.key(wire.alive_node(n)))
-        for _key, payload in await t.gather(t.key(wire.BEACONS), timeout=0.5):
-            self._on_beacon("", payload)
+        self.board = board = BeaconBoard.of(t)  # a board closed since __init__ is replaced
+        await board.join(self.node_id, robot=self.is_robot)
         await self._fetch_control_state()
         t.declare_token(t.key(wire.alive_node(self.node_id)))
         if self.driver is not None:
@@ -246,6 +326,8 @@ class Host:
                 log.warning("closing robot %s: %s", self.node_id, exc)
         await self.events.flush(1.0)  # what this node logged reaches the log before it goes
         self.events.close()
+        if isinstance(self.board, BeaconBoard):
+            await self.board.leave(self.node_id)
         self.stopped.set()
 
     async def shutdown(self, grace_s: float = 60.0) -> None:
@@ -281,13 +363,19 @@ class Host:
             self.events.emit("host_error", node=self.node_id, reason=f"{type(exc).__name__}: {exc}")
 
     # -- beacons and control -------------------------------------------------------------------------
+    def _working(self) -> RobotState | None:
+        a = self.resident
+        return RobotState(a.job, a.seq, a.tasks[0].task) if a is not None and a.tasks else None
+
     def _beacon_bytes(self) -> bytes:
+        working = self._working()
         return wire.encode(wire.Beacon(self.node_id, wire.state_wire(self.state), self.resident is not None,
-                                       self.accepting))
+                                       self.accepting, wire.state_wire(working) if working else None))
 
     def _beacon(self) -> None:
         self._beaconed_accepting = self.accepting
-        self.board.update(self.node_id, self.state, self.resident is not None, self._beaconed_accepting)
+        self.board.update(self.node_id, self.state, self.resident is not None, self._beaconed_accepting,
+                          self._working())
         self.transport.publish(self.transport.key(wire.state(self.node_id)), self._beacon_bytes())
 
     async def _on_state_query(self, _payload: bytes, _key: str) -> bytes:
@@ -295,15 +383,6 @@ class Host:
 
     async def _on_stdb(self, _payload: bytes, _key: str) -> bytes:
         return wire.encode(wire.stdb_wire(self.stdb))
-
-    def _on_beacon(self, _key: str, payload: bytes) -> None:
-        try:
-            b = wire.decode(payload, wire.Beacon, what="beacon")
-        except AgentRejected as exc:
-            log.debug("ignoring a beacon: %s", exc)
-            return
-        if b.robot != self.node_id:  # our own state is set locally, never from an echo
-            self.board.update(b.robot, wire.state_of(b.state), b.busy, b.accepting)
 
     async def _fetch_control_state(self) -> None:
         t = self.transport

@@ -230,6 +230,7 @@ class Beacon(_Wire):
     state: StateWire | None
     busy: bool
     accepting: bool = True
+    working: StateWire | None = None  # the job, sequence and task the resident agent runs
 
 
 class ControlState(_Wire):

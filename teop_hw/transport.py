@@ -42,13 +42,14 @@ import enum
 import json
 import logging
 from dataclasses import dataclass
-from typing import Any, Awaitable, Callable, Mapping, Protocol, Sequence
+from typing import Any, Awaitable, Callable, Mapping, Protocol, Sequence, TypeVar, cast
 
 import zenoh
 
 from .errors import AgentRejected, MessageRejected, MigrationError, TransportError
 
 log = logging.getLogger(__name__)
+_T = TypeVar("_T")
 
 LEASE_MS = 3000  # a crashed host's liveliness token vanishes within ~3 s (default is 10 s)
 
@@ -192,6 +193,7 @@ class _Wire:
         self.publishers: dict[str, zenoh.Publisher] = {}
         self.local_asks = 0
         self.remote_asks = 0
+        self.shared: dict[tuple[str, str], Any] = {}  # (prefix, name) -> one object per process and site
         _Wire.live += 1
 
     def post(self, fn: Callable[..., Any], *args: Any) -> None:
@@ -283,6 +285,18 @@ class Transport:
                   guard if guard is not None or not inherit else self._guard,
                   on_reject if on_reject is not None or not inherit else self._on_reject)
         return t
+
+    def session_local(self, name: str, factory: Callable[[], _T]) -> _T:
+        """The one object named ``name`` that every handle of this session and prefix shares
+        (made by ``factory`` on first use): what a process needs once, not once per host."""
+        key = (self.prefix, name)
+        obj = self._wire.shared.get(key)
+        if obj is None:
+            obj = self._wire.shared[key] = factory()
+        return cast(_T, obj)
+
+    def drop_session_local(self, name: str) -> None:
+        self._wire.shared.pop((self.prefix, name), None)
 
     @staticmethod
     def sessions_open() -> int:

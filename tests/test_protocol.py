@@ -155,7 +155,11 @@ def test_a_custom_memory_bounds_the_walk_too():
 def test_messages_round_trip_with_todays_field_names():
     cases = [
         (wire.Beacon("R1", wire.StateWire("J1", 0, "T2"), True, False),
-         {"robot": "R1", "state": {"job": "J1", "seq": 0, "task": "T2"}, "busy": True, "accepting": False}),
+         {"robot": "R1", "state": {"job": "J1", "seq": 0, "task": "T2"}, "busy": True, "accepting": False,
+          "working": None}),
+        (wire.Beacon("R1", None, True, True, wire.StateWire("J1", 0, "T1")),
+         {"robot": "R1", "state": None, "busy": True, "accepting": True,
+          "working": {"job": "J1", "seq": 0, "task": "T1"}}),
         (wire.Claim("R1", ("a", "i", 2), "J1", 0), {"robot": "R1", "agent": ["a", "i", 2], "job": "J1", "seq": 0}),
         (wire.Lease("R1", None, None, True), {"robot": "R1", "state": None, "resident": None, "in_pool": True}),
         (wire.ControlState(3, "inc", ["J1"], ["a"], [("a", "inc", 2)]),
