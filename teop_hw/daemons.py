@@ -15,6 +15,7 @@ from typing import Any, Sequence
 
 from .diagnose import hosted_nodes, stall_reason, unhosted
 from .errors import ConfigError, RunError, TeopError
+from .events import records_of
 from .keys import open_site_transport
 from .migration import Delivery, hand_over
 from .model import Site
@@ -174,7 +175,7 @@ async def submit(site: Site, jobs_path: Path, *, connect: Sequence[str], wait: b
         seen: list[dict[str, Any]] = []
         if wait:
             transport.subscribe(transport.key("log", "**"),  # records the site's log accepted
-                                lambda _k, p: seen.append(_record(p)))
+                                lambda _k, p: seen.extend(records_of(p)))
         await asyncio.sleep(0.2)  # the session reaches the router before the first query
         reply = await _ask_jdist(transport, site, "submit", {"source": str(jobs_path), "jobs": tables}, 10.0)
         accepted = json.loads(reply)["accepted"]
@@ -184,14 +185,6 @@ async def submit(site: Site, jobs_path: Path, *, connect: Sequence[str], wait: b
         return await _follow(transport, site, accepted, seen, timeout_s)
     finally:
         await transport.close()
-
-
-def _record(payload: bytes) -> dict[str, Any]:
-    try:
-        rec = json.loads(payload)
-        return rec if isinstance(rec, dict) else {}
-    except (ValueError, RecursionError):
-        return {}
 
 
 async def _follow(transport: Transport, site: Site, jobs: list[str], seen: list[dict[str, Any]],

@@ -12,7 +12,8 @@ process, ``seq`` counts its records from 1. The sink keeps a record until a batc
 it is acknowledged and retries unacknowledged batches with back-off (a site may run
 without an EventLog for a while); the log drops any id it has already written, so a retry
 after a lost acknowledgement is harmless. Followers (``EventLog(..., follow=True)``, the
-operator console) subscribe to ``<prefix>/log/**``: one record a message, deduped by id.
+operator console) subscribe to ``<prefix>/log/**``: the records of one accepted batch a
+message, one JSON object a line (:func:`records_of`), deduped by id.
 
 The file is opened for appending (an existing log is never truncated; the ids already in
 it are not written again), begins with a ``log_started`` record, is flushed before every
@@ -52,6 +53,8 @@ from collections import Counter, deque
 from pathlib import Path
 from typing import Any, Callable, TextIO
 
+import msgspec
+
 from . import __version__
 from .errors import ConfigError, TransportError
 from .transport import Transport
@@ -63,13 +66,33 @@ _sinks = itertools.count()
 
 CAPACITY = 100_000  # records a sink keeps while no log acknowledges
 BATCH_MAX = 500  # records per hand-over query
-FLUSH_DELAY_S = 0.005  # gathers a hand-over's records into one batch sent after it, not during it
+FLUSH_DELAY_S = 0.02  # gathers a host's records into one batch: a query per host per 20 ms at most
 ACK_TIMEOUT_S = 2.0
 BACKOFF_S = (0.05, 1.0)  # first and longest pause between retries while no log answers
 
 
+_ENCODER = msgspec.json.Encoder(enc_hook=str)  # what JSON cannot say is written as its str()
+_DECODER = msgspec.json.Decoder()
+
+
 def _encode(record: dict[str, Any]) -> str:
-    return json.dumps(record, separators=(",", ":"), default=str)
+    return _ENCODER.encode(record).decode()
+
+
+def records_of(payload: bytes) -> list[dict[str, Any]]:
+    """The records of one ``log/**`` message (one JSON object a line); lines that are not
+    records are skipped."""
+    out = []
+    for line in payload.split(b"\n"):
+        if not line.strip():
+            continue
+        try:
+            rec = _DECODER.decode(line)
+        except (ValueError, RecursionError):
+            continue
+        if isinstance(rec, dict):
+            out.append(rec)
+    return out
 
 
 def parse_id(rid: Any) -> tuple[str, int] | None:
@@ -235,8 +258,8 @@ class EventSink:
     async def _send(self, batch: list[dict[str, Any]]) -> bool:
         self.attempts += 1
         try:
-            payload = json.dumps({"stream": self.stream, "source": self.source, "low": self._low(batch),
-                                  "records": batch}, separators=(",", ":"), default=str).encode()
+            payload = _ENCODER.encode({"stream": self.stream, "source": self.source, "low": self._low(batch),
+                                       "records": batch})
             await self._transport.request(self._key, payload, timeout=self.ack_timeout_s)
         except TransportError as exc:  # refused, no log yet, no answer: keep and retry
             log.debug("event sink %s: %d records not acknowledged: %s", self.source, len(batch), exc)
@@ -383,7 +406,7 @@ class EventLog:
         if self._closed:
             raise TransportError("the event log is closed")
         try:
-            msg = json.loads(payload)
+            msg = _DECODER.decode(payload)
             stream, source, batch = str(msg["stream"]), str(msg.get("source", "")), msg["records"]
             low = int(msg.get("low", 0))
             if not isinstance(batch, list):
@@ -403,22 +426,21 @@ class EventLog:
             fresh.append(rec)
         self._accept(fresh, source or stream.split("/", 1)[0])
         seen.raise_floor(low)
-        return json.dumps({"acked": len(batch), "new": len(fresh)}).encode()
+        return _ENCODER.encode({"acked": len(batch), "new": len(fresh)})
 
     def _on_follow(self, _key: str, payload: bytes) -> None:
-        try:
-            rec = json.loads(payload)
-        except (ValueError, RecursionError):
-            return
-        parsed = parse_id(rec.get("id")) if isinstance(rec, dict) else None
-        if parsed is None or not _is_event(rec):
-            return
-        seen = self._seen.setdefault(parsed[0], _Seen())
-        if parsed[1] in seen:
-            self.duplicates += 1
-            return
-        seen.add(parsed[1])
-        self._accept([rec], None)
+        fresh = []
+        for rec in records_of(payload):
+            parsed = parse_id(rec.get("id"))
+            if parsed is None or not _is_event(rec):
+                continue
+            seen = self._seen.setdefault(parsed[0], _Seen())
+            if parsed[1] in seen:
+                self.duplicates += 1
+                continue
+            seen.add(parsed[1])
+            fresh.append(rec)
+        self._accept(fresh, None)
 
     def _accept(self, fresh: list[dict[str, Any]], source: str | None) -> None:
         """Write, count, tell listeners and (serving) re-publish records seen for the first time."""
@@ -429,9 +451,8 @@ class EventLog:
             self._file.write("\n".join(lines) + "\n")  # one write, flushed before the ack
         if source is not None and not self.follow and self._started:
             key = self._transport.key("log", source)
-            try:
-                for line in lines:
-                    self._transport.publish(key, line.encode())
+            try:  # the batch as one message: a put per batch, not per record
+                self._transport.publish(key, "\n".join(lines).encode())
             except TransportError as exc:  # followers miss it; the file has it
                 log.debug("event log: cannot re-publish: %s", exc)
         for rec in fresh:

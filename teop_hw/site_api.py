@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any, AsyncIterator, Callable, Iterable, Sequence
 
 from .errors import ConfigError, MigrationError, RunError, TeopError, TransportError
+from .events import records_of
 from .model import DISTRIBUTOR, NodeKind, Site
 from .sequence import Edit
 
@@ -596,12 +597,9 @@ def _listen(transport: Any, stream: SiteStream, *, events: bool = True) -> None:
     liveliness, beacons and telemetry."""
 
     def on_event(_key: str, payload: bytes) -> None:
-        try:
-            rec = json.loads(payload)
-        except ValueError:
-            return
-        if isinstance(rec, dict) and "kind" in rec:
-            stream.push(rec)
+        for rec in records_of(payload):  # one batch of the log's a message
+            if "kind" in rec:
+                stream.push(rec)
 
     def on_node(key: str, alive: bool) -> None:
         stream.push({"ts": time.time(), "kind": "live_node", "node": key.rsplit("/", 1)[-1], "alive": alive})

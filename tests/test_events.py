@@ -22,7 +22,7 @@ from typing import Any, AsyncIterator
 import pytest
 
 from teop_hw.errors import ConfigError, MigrationError
-from teop_hw.events import EventLog, EventSink, read_log
+from teop_hw.events import EventLog, EventSink, read_log, records_of
 from teop_hw.transport import Transport, open_session
 
 from .conftest import ROOT
@@ -361,3 +361,23 @@ async def test_kill_9_of_the_log_process_loses_no_acknowledged_record(site, tmp_
     assert not problems
     assert [r["n"] for r in records if r["kind"] == "task_end"] == list(range(200))
     assert records[0]["kind"] == "log_started" and records[-1]["kind"] != "log_closed"
+
+
+async def test_a_batch_is_re_published_as_one_message_and_followers_take_every_record(site, tmp_path):
+    follower_t = await site.session()
+    messages: list[bytes] = []
+    follower_t.subscribe(follower_t.key("log", "**"), lambda _k, b: messages.append(b))
+    follower = EventLog(await site.session(), None, follow=True)
+    follower.start()
+    log = EventLog(await site.session(), None)
+    log.start()
+    await asyncio.sleep(0.3)  # the subscribers reach the router
+    sink = EventSink(await site.session(), "R1")
+    for i in range(40):
+        sink.emit("robot_joined", robot="R1", reason=f"r{i}")
+    sink.emit("job_done", job="J1")
+    assert await sink.flush(5.0)
+    assert await follower.wait_finished({"J1"}, timeout=5.0)
+    assert [r["reason"] for r in follower.records if r["kind"] == "robot_joined"] == [f"r{i}" for i in range(40)]
+    assert len(messages) < 10  # 41 records, a handful of puts
+    assert sum(len(records_of(m)) for m in messages) == 41

@@ -12,6 +12,7 @@ import time
 from typing import Any
 
 from teop_hw.checker import check_file
+from teop_hw.events import records_of
 from teop_hw.model import Job
 from teop_hw.runner import SiteRun
 from teop_hw.security import SiteSecurity
@@ -49,7 +50,7 @@ async def test_every_attack_of_the_issue_is_refused_logged_and_the_jobs_finish(t
         naive = await Transport.open(p, connect=[run.endpoint])  # a follower without a guard
         followed: list[dict[str, Any]] = []
         naive_saw: list[bytes] = []
-        follower.subscribe(f"{p}/log/**", lambda _k, b: followed.append(json.loads(b)))
+        follower.subscribe(f"{p}/log/**", lambda _k, b: followed.extend(records_of(b)))
         naive.subscribe(f"{p}/log/**", lambda _k, b: naive_saw.append(b))
         await asyncio.sleep(0.3)  # the sessions reach the router
 
@@ -134,7 +135,7 @@ async def test_every_attack_of_the_issue_is_refused_logged_and_the_jobs_finish(t
     assert report.ok, report.violations
     # The guarded follower saw only the log's own records; the naive one took the forgery.
     assert not [r for r in followed if r.get("id") == "jdist/evil.0/1"]
-    assert [b for b in naive_saw if b == forged_done]
+    assert [b for b in naive_saw if forged_done in b.split(b"\n")]
     print()
     print(f"{'attack':<48} {'attacker':<14} {'result':<22} reason")
     for name, who, result, reason in rows:
