@@ -105,6 +105,7 @@ class WorldTable(msgspec.Struct, forbid_unknown_fields=True):
 
 class DistributorTable(msgspec.Struct, forbid_unknown_fields=True):
     neighbours: Ids
+    on_task_failure: str = "hold"
 
 
 class ResourceTable(msgspec.Struct, forbid_unknown_fields=True):
@@ -381,7 +382,10 @@ def site_from_dict(data: Mapping[str, Any], path: str | Path = "<site>") -> Site
 
     nodes = _nodes(top, file, resources)
     dist = _Reader(file, top.get("distributor", dict), "distributor")
-    entries = dist.check_ids("neighbours", dist.shape(DistributorTable).neighbours, allow_empty=False)
+    dist_t = dist.shape(DistributorTable)
+    entries = dist.check_ids("neighbours", dist_t.neighbours, allow_empty=False)
+    if dist_t.on_task_failure not in ("hold", "release"):
+        dist.fail("on_task_failure", f"unknown choice {show_id(dist_t.on_task_failure)} (hold or release)")
     for i, nid in enumerate(entries):
         if nid not in nodes:
             dist.fail(f"neighbours[{i}]", f"unknown node {show_id(nid)}")
@@ -395,7 +399,7 @@ def site_from_dict(data: Mapping[str, Any], path: str | Path = "<site>") -> Site
     jobs = jobs_from_tables(top.tables("jobs"), file, tasks)
     script, deferred = _script(top, file, tasks, nodes, resources, jobs)
     return Site(name, prefix, Path(path), resources, tasks, nodes, tuple(jobs), tuple(entries),
-                site_t.time_scale, migration, world, script, deferred)
+                site_t.time_scale, migration, world, script, deferred, dist_t.on_task_failure)
 
 
 _WHEN_KEYS = ("kind", "job", "task", "robot", "agent")

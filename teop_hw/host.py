@@ -809,6 +809,9 @@ class Host:
             outcome["now"] = list(now)
             self.state = RobotState(agent.job, agent.seq, nxt) if nxt else FREE
         else:
+            if not outcome.get("ok") and not outcome.get("fenced") and self.site.on_task_failure == "hold":
+                # Out of service now, before any agent books it: J_Dist holds its zone until cleared.
+                self.draining = f"task {outcome.get('task')} failed: {outcome.get('reason')}"
             self.state = FREE
         if self.state.free:
             self._progress.pop(key, None)

@@ -165,6 +165,10 @@ class Site:
     script: tuple[ScriptStep, ...] = ()
     deferred: tuple[str, ...] = ()
     """Robot nodes whose hosts start later (by a script step ``start``)."""
+    on_task_failure: str = "hold"
+    """``hold``: a task that failed on a live robot keeps its resources and takes the robot
+    out of the pool until an operator clears it (``teop fleet clear``); ``release``: give
+    them back at once."""
 
     @property
     def robot_nodes(self) -> list[NodeSpec]:
