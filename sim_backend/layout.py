@@ -115,11 +115,13 @@ def drive_through_testbed() -> Layout:
     just past their edges (never on a curve); at the foot of the line, the rack and the bay
     entrance the line already runs the way the next task leaves, so the robot drives
     straight off the spot instead of turning on it first (a spot is free about half a
-    second after the next task starts; the packaging spot, left by a turn, in two)::
+    second after the next task starts; the packaging spot, left by a turn, in two). The
+    ``detour`` of Fig. 7 (T2A) lies north of the rack spot, inside the rack's zone (T2A
+    holds both) and out of the way of T3, which leaves the rack along the wall::
 
           y
         300 +------------------------------------------+
-            | packaging     wall_zone          rack     |
+            | packaging     wall_zone     detour rack   |
         232 | r---------------b--------G-----.          |   T3 follows the wall west
         205 | |   =========================  |          |
             | |                              | line_zone
@@ -163,6 +165,7 @@ def drive_through_testbed() -> Layout:
         "spot_line": (140, 100, 157, 135),
         "line_zone": (157, 100, 215, 215),
         "rack": (135, 215, 215, 300),
+        "detour": (135, 248, 170, 300),  # the detour T2A of Fig. 7: north off the rack spot and back
         "wall_zone": (45, 206, 135, 300),
         "packaging_zone": (0, 222, 45, 300),
         "return_line": (0, 85, 45, 222),

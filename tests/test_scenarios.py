@@ -28,8 +28,8 @@ async def test_fig7_t2a_runs_in_jobs_2_and_4_only(tmp_path):
 
 
 async def test_fig8_r2_leaves_for_battery_and_the_pipeline_goes_on(tmp_path):
-    res = await run_site(load_site(CONFIGS / "scenario-fig8.toml"), events_path=tmp_path / "f8.jsonl",
-                         time_scale=0.01)
+    site = load_site(CONFIGS / "scenario-fig8.toml")
+    res = await run_site(site, events_path=tmp_path / "f8.jsonl", time_scale=0.01)
     assert res.report.ok, res.report.violations
     assert len(res.done) == 6 and not res.failed and not res.world["breaches"]
     left = [r for r in kinds(res.records, "robot_left") if r["robot"] == "R2"]
@@ -37,7 +37,10 @@ async def test_fig8_r2_leaves_for_battery_and_the_pipeline_goes_on(tmp_path):
     r2 = [r for r in kinds(res.records, "task_start") if r["robot"] == "R2"]
     assert len({r["job"] for r in r2}) == 1  # its one job, then none
     assert all(r["ts"] < left[0]["ts"] for r in r2)
-    assert res.world["robots"]["R2"]["pose"][1] < 55  # parked in the bay
+    layout = LAYOUTS[site.world.layout]()
+    slot = layout.slots[site.nodes["R2"].robot.options["slot"] - 1]
+    x, y, _ = res.world["robots"]["R2"]["pose"]
+    assert inside(layout.bay, x, y) and abs(x - slot[0]) < 4 and abs(y - slot[1]) < 4  # parked in its slot
     assert {r["robot"] for r in kinds(res.records, "task_start") if r["ts"] > left[0]["ts"]} == {"R1", "R3"}
 
 

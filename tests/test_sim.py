@@ -12,7 +12,7 @@ from sim_backend.render import render_png, render_text
 from sim_backend.robot import SimRobot
 from sim_backend.world import ROBOT_LENGTH_CM, World
 from teop_hw.checker import check_records
-from teop_hw.config import load_site, restrict_robots
+from teop_hw.config import load_site, read_toml, restrict_robots, site_from_dict
 from teop_hw.programs import parse_program, run_program
 from teop_hw.runner import run_site
 
@@ -115,6 +115,71 @@ async def test_every_slot_of_the_drive_through_bay_is_as_near_the_exit_as_the_ot
         assert world.items_in_packaging() == 1 and not world.breaches
     assert max(out) - min(out) < 0.4, out
     assert max(back) - min(back) < 0.4, back
+
+
+WAREHOUSES = ("demo.toml", "scenario-fig7.toml", "scenario-fig8.toml", "lab-nxt.toml")
+
+
+@pytest.mark.parametrize("config", WAREHOUSES)
+def test_every_shipped_warehouse_is_the_paper_warehouse_floor_and_tasks(site, config):
+    """One warehouse everywhere: the demo, the Fig. 7/8 scenarios and the NXT lab (whose floor
+    is built as the simulated one) run T1..T5 of configs/paper-warehouse.toml on its floor."""
+    other = load_site(CONFIGS / config)
+    if other.world is not None:
+        assert other.world.layout == site.world.layout == "drive-through"
+    for tid in ("T1", "T2", "T3", "T4", "T5"):
+        assert other.tasks[tid] == site.tasks[tid], tid
+    assert {r: site.resources[r] for r in other.resources if r in site.resources} == dict(site.resources)
+    layout = LAYOUTS[site.world.layout]()
+    for node in other.robot_nodes:  # robot k parks in slot k: T5 counts k column markers
+        assert node.robot is not None
+        slot = node.robot.options.get("slot", node.robot.options["bay_count"])
+        assert node.robot.options["bay_count"] == slot and 1 <= slot <= len(layout.slots)
+
+
+async def test_the_fig7_detour_goes_north_of_the_rack_and_back_to_the_item():
+    """T2A of Fig. 7 starts and ends at the rack spot: it drives into the drive-through floor's
+    detour zone and nowhere else but the rack, and T3 then grips the item as usual."""
+    fig7 = load_site(CONFIGS / "scenario-fig7.toml")
+    world = World(LAYOUTS[fig7.world.layout](), seed=7, items=1)
+    robot = await _robot(world, slot=1, bay_count=1)
+    program = {t: [s.to_json() for s in fig7.tasks[t].program] for t in ("T1", "T2", "T2A", "T3")}
+
+    async def release(resources):
+        pass
+
+    for task in ("T1", "T2"):
+        await _run(world, robot, program[task], release=release)
+    start = world.robots["R1"].pose
+    zones: set[str] = set()
+    world.step_hooks.append(lambda: zones.update(world.zone_of("R1")))
+    await _run(world, robot, program["T2A"], release=release)
+    world.step_hooks.clear()
+    assert zones == {"rack", "detour"} == set(fig7.tasks["T2A"].resources), zones
+    end = world.robots["R1"].pose
+    assert abs(end[0] - start[0]) < 2 and abs(end[1] - start[1]) < 2 and abs(end[2] - start[2]) < 4
+    await _run(world, robot, program["T3"], release=release)
+    assert world.items_in_packaging() == 1 and not world.breaches
+
+
+@pytest.mark.slow
+async def test_the_nxt_labs_sim_twin_runs_its_jobs_on_emulated_bricks(tmp_path):
+    """configs/lab-nxt.toml with a [world] of its floor and each brick emulated (slot k for
+    robot k): its own programs, speeds and speed_scale finish every job clean."""
+    data = read_toml(CONFIGS / "lab-nxt.toml")
+    data["world"] = {"layout": "drive-through", "seed": 3, "items": 2}
+    for node in data["nodes"]:
+        if node.get("driver") == "nxt":
+            opts = node["options"]
+            node["options"] = {"emulate": True, "slot": opts["bay_count"], "latency_ms": 30.0,
+                               "bay_count": opts["bay_count"], "speed_scale": opts["speed_scale"]}
+    data["jobs"] = [{"id": "order", "count": 2, "sequences": [["T1", "T2", "T3", "T4", "T5"]]}]
+    twin = restrict_robots(site_from_dict(data, "<lab-nxt twin>"), 2)
+    res = await run_site(twin, events_path=tmp_path / "lab.jsonl", time_scale=0.1, timeout_s=300)
+    assert sorted(res.done) == sorted(res.jobs) and not res.failed, res.failed
+    assert res.report.ok, res.report.violations
+    assert res.world["items_packed"] == 2 and res.world["breaches"] == []
+    assert {r["robot"] for r in kinds(res.records, "task_start")} == {"R1", "R2"}
 
 
 async def test_the_same_seed_gives_the_same_run(site):
