@@ -21,6 +21,9 @@ never evidence) and proves, from ``task_start``/``task_end`` intervals, the jobs
 8. ledger custody: a resource is released to a second agent only after its holder returned
    (``agent_returned``), released it mid-task (``resource_released``) or was fenced
    (``agent_fenced``); and a task uses only resources the ledger had released to its agent.
+   Resources held after a failed task (``resources_held``) stay with that agent, whatever
+   its return says, until ``resources_cleared`` for its robot: no other agent is released
+   them or starts a task on them meanwhile.
 
 Open intervals: a ``task_start`` without a ``task_end`` counts as running to the end of the
 log for (1) and (2), unless a ``robot_lost`` of its robot or an ``agent_fenced`` of its agent
@@ -60,6 +63,8 @@ _SCHEMA: dict[str, dict[str, str]] = {
     "resource_released": {"agent": "id", "resources": "ids"},
     "agent_fenced": {"agent": "id", "job": "?id", "resources": "?ids", "epoch": "?int"},
     "robot_lost": {"robot": "id", "agent": "?id"},
+    "resources_held": {"robot": "id", "job": "id", "agent": "id", "resources": "ids"},
+    "resources_cleared": {"robot": "id", "resources": "ids"},
     "job_done": {"job": "id"},
     "job_failed": {"job": "id"},
     "collision": {"robots": "ids"},
@@ -195,6 +200,8 @@ class _Checker:
         self.done_tasks: dict[tuple[str, int], set[str]] = defaultdict(set)
         self.dropouts: dict[str, list[float]] = defaultdict(list)  # robot -> lost/fenced at
         self.last_robot_of_agent: dict[str, str] = {}
+        self.kept: dict[str, tuple[str, str, int]] = {}  # resource -> robot, agent, line (held after a failure)
+        self.out_of_service: dict[str, int] = {}  # robot -> line of its resources_held, till cleared
 
     # -- the sweep ---------------------------------------------------------------------------------
     def run(self, records: Iterable[dict[str, Any]]) -> Report:
@@ -281,6 +288,15 @@ class _Checker:
                                f"sequence {bseq} of {bjob} (since line {bline}), which has not ended")
         if booked is None or booked[:2] != (job, seq):
             self.bound[robot] = (job, seq, line)
+        if robot in self.out_of_service:
+            self.report.add(8, f"line {line}: {robot} starts {task} of {job} while out of service "
+                               f"after its task failed (line {self.out_of_service[robot]}), before it was cleared")
+        for r in iv.resources:
+            kept = self.kept.get(r)
+            if kept is not None and kept[1] != iv.agent:
+                self.report.add(8, f"line {line}: {robot} starts {task} of {job} using {r}, which "
+                                   f"{kept[0]} holds since its task failed (line {kept[2]}) and "
+                                   "nobody cleared")
 
     def _on_task_end(self, rec: dict[str, Any], ts: float, line: int) -> None:
         robot, job, task = rec["robot"], rec["job"], rec["task"]
@@ -315,6 +331,11 @@ class _Checker:
         agent, epoch = rec["agent"], rec.get("epoch")
         self.ledger_seen = True
         for r in rec["resources"]:
+            kept = self.kept.get(r)
+            if kept is not None and kept[1] != agent:
+                self.report.add(8, f"line {line}: {r} released to {agent} while {kept[0]} holds it "
+                                   f"since its task failed (line {kept[2]}) and nobody cleared it")
+                self.holder.pop(r, None)  # one line for it, not a second one below
             held = self.holder.get(r)
             if held is not None:
                 hagent, hepoch, hline = held
@@ -331,9 +352,11 @@ class _Checker:
             self.custody[(agent, r)].append([ts, None, epoch])
         self.agents_out[agent] = line
 
-    def _free(self, agent: str, resources: Iterable[str] | None, ts: float) -> None:
+    def _free(self, agent: str, resources: Iterable[str] | None, ts: float, *, kept_too: bool = False) -> None:
         wanted = set(resources) if resources is not None else None
         for r, (hagent, _, _) in list(self.holder.items()):
+            if not kept_too and self.kept.get(r, ("", ""))[1] == agent:
+                continue  # held after a failed task: only resources_cleared gives it back
             if hagent == agent and (wanted is None or r in wanted):
                 del self.holder[r]
                 self._close_custody(agent, r, ts)
@@ -367,6 +390,30 @@ class _Checker:
             self.dropouts[robot].append(ts)
             if rec.get("job") and self.bound.get(robot, ("",))[0] == rec["job"]:
                 del self.bound[robot]
+
+    def _on_resources_held(self, rec: dict[str, Any], ts: float, line: int) -> None:
+        robot, agent = rec["robot"], rec["agent"]
+        self.out_of_service.setdefault(robot, line)
+        for r in rec["resources"]:
+            held = self.holder.get(r)
+            if self.ledger_seen and (held is None or held[0] != agent):
+                self.report.add(8, f"line {line}: {robot} keeps {r} for {agent} after its task failed, "
+                                   "but the ledger had not released it to that agent")
+                continue
+            self.kept[r] = (robot, agent, line)
+
+    def _on_resources_cleared(self, rec: dict[str, Any], ts: float, line: int) -> None:
+        robot = rec["robot"]
+        if self.out_of_service.pop(robot, None) is None:
+            self.report.add(8, f"line {line}: {robot} cleared, but no failed task held it out of service")
+        for r in rec["resources"]:
+            kept = self.kept.get(r)
+            if kept is None or kept[0] != robot:
+                self.report.add(8, f"line {line}: {r} cleared for {robot}, which did not hold it "
+                                   "after a failed task")
+                continue
+            del self.kept[r]
+            self._free(kept[1], [r], ts, kept_too=True)
 
     def _on_robot_lost(self, rec: dict[str, Any], ts: float, line: int) -> None:
         robot = rec["robot"]
@@ -410,6 +457,9 @@ class _Checker:
                           "ended it (counted as running to the end of the log)")
         for agent, line in self.agents_out.items():
             report.add(5, f"line {line}: agent {agent} was released and never came back to relinquish")
+        for r, (robot, agent, line) in sorted(self.kept.items()):
+            report.notes.append(f"line {line}: {r} is still held for {robot} after its task failed "
+                                f"({agent}); an operator clears it with `teop fleet clear {robot}`")
         ivs = self.intervals
         report.jobs = len(self.plans)
         report.tasks_run = sum(1 for iv in ivs if iv.ok is not None)

@@ -264,10 +264,10 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--site", type=Path, required=True, metavar="SITE.toml")
     e.add_argument("--connect", action="append", required=True, metavar="ENDPOINT", type=_endpoint)
 
-    f = sub.add_parser("fleet", help="take a robot out of the pool after its job, or back in",
-                       epilog=EPILOG)
-    f.add_argument("action", choices=["drain", "resume"])
-    f.add_argument("robot", metavar="ROBOT")
+    f = sub.add_parser("fleet", help="take a robot out of the pool after its job, or back in; clear a "
+                       "robot held out of service after a failed task; status", epilog=EPILOG)
+    f.add_argument("action", choices=["drain", "resume", "clear", "status"])
+    f.add_argument("robot", metavar="ROBOT", nargs="?", help="the robot (not for status)")
     f.add_argument("--site", type=Path, required=True, metavar="SITE.toml")
     f.add_argument("--connect", action="append", required=True, metavar="ENDPOINT", type=_endpoint)
 
@@ -304,6 +304,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=[logging.WARNING, logging.INFO, logging.DEBUG][min(args.verbose, 2)],
                         format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    import os
+    if os.environ.get("TEOP_UVLOOP"):
+        import uvloop
+        asyncio.set_event_loop_policy(uvloop.EventLoopPolicy())
     try:
         return _dispatch(args)
     except TeopError as exc:
@@ -396,14 +400,9 @@ def _dispatch(args: argparse.Namespace) -> int:
     if args.cmd == "edit":
         return asyncio.run(_edit(load_site(args.site), args))
     if args.cmd == "fleet":
-        site = load_site(args.site)
-        if args.robot not in site.nodes or site.nodes[args.robot].robot is None:
-            from .model import show_id
+        from .fleet import main as fleet_main
 
-            raise ConfigError(str(args.site), "nodes", f"no robot node {show_id(args.robot)}")
-        from .daemons import control
-
-        return asyncio.run(control(site, {"op": args.action, "robot": args.robot}, connect=args.connect))
+        return fleet_main(load_site(args.site), args)
     raise AssertionError(args.cmd)
 
 

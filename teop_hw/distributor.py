@@ -38,6 +38,9 @@ from .transport import Transport
 
 log = logging.getLogger(__name__)
 
+STATUS_WAITING = 100
+"""Waiting agents a status lists (the first in release order; ``waiting_count`` says how many)."""
+
 _JobState, _SeqPlan = JobState, SeqPlan  # the names the state store and older callers use
 
 
@@ -80,6 +83,8 @@ class JobDistributor:
         self._cancelled: set[str] = set()
         self._recalled: set[str] = set()
         self._fenced: dict[tuple[str, str], int] = {}
+        self._cancel_waits: dict[str, set[str]] = {}
+        """Robot -> compacted cancelled jobs it may still be booked for (their cancel stays till it is not)."""
         self._control_version = 0
         self._sending: set[str] = set()
         self.store: Any = None  # a StateStore when run with --state
@@ -88,6 +93,8 @@ class JobDistributor:
         from .recovery import Recovery
 
         self.recovery = Recovery(self)
+        self.book.take_out = self._take_out
+        self.book.forget = self._forget_orders
         self._unproven: set[str] = set()  # robot tokens seen, awaiting a signed lease renewal after them
 
     # -- the book's state, under the names callers use ---------------------------------------------
@@ -220,6 +227,38 @@ class JobDistributor:
         self._fenced[(aid, self.inc)] = max(epoch, self._fenced.get((aid, self.inc), 0))
         self._orders_changed()
 
+    def _forget_orders(self, js: JobState) -> None:
+        """An ended job left memory: prune the standing orders only it needed.
+
+        Safe because every agent of a compacted job came home or was written off (fenced):
+        no current copy is out, so its recalls can match nothing, and J_Dist refuses any claim
+        for it. A cancel stays while a robot may still be booked for the job (waiting for an
+        agent that will never come: the cancel is what frees it) until a lease renewal shows
+        that robot in another state. Fences stay: a stale copy of that epoch may still be
+        somewhere (a partitioned host, a robot lost mid-task) and must never act."""
+        job = js.job.id
+        self._recalled.difference_update(js.agents)
+        if job not in self._cancelled:
+            return
+        booked = set(js.robot_of.values())
+        if not booked:
+            self._cancelled.discard(job)
+        for robot in booked:
+            self._cancel_waits.setdefault(robot, set()).add(job)
+
+    def robot_state_seen(self, robot: str, job: str | None) -> None:
+        """A lease renewal showed ``robot`` in a state of ``job`` (None: free): cancels of
+        compacted jobs it is no longer booked for can go."""
+        waits = self._cancel_waits.get(robot)
+        if not waits:
+            return
+        for j in [j for j in waits if j != job]:
+            waits.discard(j)
+            if not any(j in w for w in self._cancel_waits.values()):
+                self._cancelled.discard(j)
+        if not waits:
+            del self._cancel_waits[robot]
+
     async def _on_control_state(self, _payload: bytes, _key: str) -> bytes:
         return wire.encode(self.control_state())
 
@@ -237,23 +276,17 @@ class JobDistributor:
         """Apply one operator order (also from scripts and the console); the reply says what
         was applied. Raises AgentRejected with the reason when it cannot be applied."""
         op = str(d.get("op"))
-        if op in ("drain", "resume", "threshold"):
+        if op in ("drain", "resume", "threshold", "clear"):
             name = d.get("robot")
             node = self.site.nodes.get(name) if isinstance(name, str) else None
             if node is None or node.robot is None:
                 raise AgentRejected(f"{op}: {str(name)[:40]!r} is not a robot of site {self.site.name}")
             robot = node.id
-            t = self.transport
-            res = await hand_over(t, t.key(wire.node_control(robot)), json.dumps(d).encode(),
-                                  timeout=self.site.migration.ack_timeout_s,
-                                  alive=lambda: robot in self.nodes, give_up_s=5.0)
-            if res.delivery is Delivery.ACKED:
-                reply = json.loads(res.reply)
-                self.events.emit("operator_order", op=op, robot=robot, applied=reply.get("applied"))
-                return dict(reply)
-            if res.delivery is Delivery.REFUSED:
-                raise AgentRejected(f"{op} {robot}: {res.reason}")
-            raise AgentRejected(f"{op} {robot}: its host is not running ({res.reason})")
+            if op == "clear":
+                return await self._clear(robot, str(d.get("by") or "operator")[:80])
+            reply = await self._robot_order(robot, d)
+            self.events.emit("operator_order", op=op, robot=robot, applied=reply.get("applied"))
+            return reply
         if op == "cancel":
             name = d.get("job")
             state = self.book.state_of(name) if isinstance(name, str) else None
@@ -271,7 +304,53 @@ class JobDistributor:
                     if self.paused else "distributor resumed"}
         if op == "status":
             return self.status()
-        raise AgentRejected(f"unknown order {op[:40]!r} (drain, resume, threshold, cancel, pause, unpause, status)")
+        raise AgentRejected(f"unknown order {op[:40]!r} "
+                            "(drain, resume, threshold, clear, cancel, pause, unpause, status)")
+
+    async def _robot_order(self, robot: str, d: dict[str, Any]) -> dict[str, Any]:
+        """Forward an order to the robot's host; its reply, or AgentRejected with the reason."""
+        op = str(d.get("op"))
+        t = self.transport
+        res = await hand_over(t, t.key(wire.node_control(robot)), json.dumps(d).encode(),
+                              timeout=self.site.migration.ack_timeout_s,
+                              alive=lambda: robot in self.nodes, give_up_s=5.0)
+        if res.delivery is Delivery.ACKED:
+            return dict(json.loads(res.reply))
+        if res.delivery is Delivery.REFUSED:
+            raise AgentRejected(f"{op} {robot}: {res.reason}")
+        raise AgentRejected(f"{op} {robot}: its host is not running ({res.reason})")
+
+    # -- robots held out of service after a failed task ---------------------------------------------
+    def _take_out(self, robot: str, reason: str) -> None:
+        """A task failed on ``robot`` and its zone is held: drain it (its host also drains
+        itself; this reaches one that did not, and claims from it are refused meanwhile)."""
+        self._spawn(self._drain_held(robot, reason))
+
+    async def _drain_held(self, robot: str, reason: str) -> None:
+        try:
+            reply = await self._robot_order(robot, {"op": "drain", "robot": robot, "reason": reason})
+        except AgentRejected as exc:
+            log.info("robot %s held out of service, not drained: %s", robot, exc)
+            return
+        self.events.emit("operator_order", op="drain", robot=robot, applied=reply.get("applied"), by=DISTRIBUTOR,
+                         reason=reason)
+
+    async def _clear(self, robot: str, by: str) -> dict[str, Any]:
+        """``teop fleet clear``: the operator has seen to the robot; release what its failed
+        task held and put it back in the pool."""
+        holds = self.book.holds.get(robot)
+        if not holds:
+            raise AgentRejected(f"clear: {robot} holds nothing (no failed task keeps it out of service)")
+        released = self.book.clear(robot, by)
+        self.persist()
+        try:
+            reply = await self._robot_order(robot, {"op": "resume", "robot": robot})
+            back = str(reply.get("applied", f"{robot} is in the pool"))
+        except AgentRejected as exc:
+            back = f"not resumed ({exc}); it joins the pool when its host starts"
+        self.events.emit("operator_order", op="clear", robot=robot, applied=back, by=by, resources=released)
+        return {"applied": f"{robot} cleared: released {', '.join(released) or 'nothing'}; {back}",
+                "released": released}
 
     # -- pool -------------------------------------------------------------------------------------
     def _on_robot_token(self, key: str, alive: bool) -> None:
@@ -296,6 +375,9 @@ class JobDistributor:
     def _pool_changed(self, robot: str, alive: bool) -> None:
         if alive:
             self._spawn(self.learn_edits(robot))
+            holds = self.book.holds.get(robot)
+            if holds:  # back (a restarted host) while its failed task's zone is held: out again
+                self._take_out(robot, holds[-1].reason)
             self.book.robot_joined(robot)
         else:
             self.book.robot_left(robot)
@@ -338,7 +420,9 @@ class JobDistributor:
         return {
             "robots": sorted(book.robots),
             "held": self.ledger.snapshot(),
-            "waiting": book.waiting(),
+            "on_hold": {robot: [h.to_json() for h in hs] for robot, hs in sorted(book.holds.items())},
+            "waiting": book.waiting(STATUS_WAITING),
+            "waiting_count": len(book.queues),
             "active_sequences": sorted(f"{j}.{s}" for j, s in book.active),
             "stdb_version": self.db.version,
             "jobs": jobs,

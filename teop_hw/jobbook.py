@@ -10,7 +10,9 @@ the release queues (:mod:`ledger`), and decides:
   the plan (the robot decided its next task from its own database; its order is the order);
 * edits: every edit is checked against every job in flight before it is applied, then each
   plan is replanned (a sequence not started yet is packed again from its new plan);
-* faults: a job fails once, with a reason; a lost robot's work is re-issued or written off.
+* faults: a job fails once, with a reason; a lost robot's work is re-issued or written off;
+  a task that failed on a live robot keeps its resources held and the robot out of service
+  until an operator clears it (``on_task_failure = "hold"``, :meth:`JobBook.clear`).
 
 What it decides reaches the world only through :class:`Effects` (events, agents sent,
 recalls, fences, cancels, a new database version), which :class:`~teop_hw.distributor.
@@ -30,7 +32,7 @@ started sequence therefore has a robot, and the earliest unfinished job always p
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Iterable, Iterator, Mapping, Protocol, Sequence
+from typing import Any, Callable, Iterable, Iterator, Mapping, Protocol, Sequence
 
 from .agent import RETURNING, ROAMING, MobileAgent
 from .errors import AgentRejected, ConfigError
@@ -70,6 +72,27 @@ class SeqPlan:
 
     def left(self) -> list[str]:
         return [t for t in self.tasks if t not in self.done]
+
+
+@dataclass
+class Hold:
+    """What a task that failed on a live robot keeps held: the robot may still stand in
+    the zone, so nobody else gets it until an operator clears the robot."""
+
+    robot: str
+    job: str
+    agent: str
+    resources: list[str]
+    reason: str
+
+    def to_json(self) -> dict[str, Any]:
+        return {"robot": self.robot, "job": self.job, "agent": self.agent,
+                "resources": list(self.resources), "reason": self.reason}
+
+    @classmethod
+    def from_json(cls, d: Mapping[str, Any]) -> "Hold":
+        return cls(str(d["robot"]), str(d["job"]), str(d["agent"]), [str(r) for r in d["resources"]],
+                   str(d["reason"]))
 
 
 @dataclass
@@ -141,6 +164,12 @@ class JobBook:
         """Jobs changed since the state store last saved them."""
         self._arrival = 0
         self._arrived: dict[str, int] = {}
+        self.holds: dict[str, list[Hold]] = {}
+        """Robot -> what its failed tasks keep held until :meth:`clear` (out of service meanwhile)."""
+        self.take_out: Callable[[str, str], None] = lambda robot, reason: None
+        """Called when a robot must leave the pool (a failed task holds its zone): the distributor drains it."""
+        self.forget: Callable[[JobState], None] = lambda js: None
+        """Called when an ended job leaves memory: standing orders only it needed can go."""
 
     # -- queries ----------------------------------------------------------------------------------
     def state_of(self, job_id: str) -> str | None:
@@ -166,8 +195,12 @@ class JobBook:
             for aid in sorted(js.out):
                 yield js, js.agents[aid]
 
-    def waiting(self) -> list[str]:
-        return self.queues.waiting()
+    def waiting(self, limit: int | None = None) -> list[str]:
+        return self.queues.waiting(limit)
+
+    def in_service(self) -> int:
+        """Robots in the pool that may take work (not held out of service after a failed task)."""
+        return len(self.robots) - sum(1 for r in self.holds if r in self.robots)
 
     def stakes(self) -> set[str]:
         """Robots booked for a sequence in progress."""
@@ -301,7 +334,7 @@ class JobBook:
         if self.paused:
             return []
         released, started = [], []
-        for aid in self.queues.ready(len(self.robots) - len(self.active)):
+        for aid in self.queues.ready(self.in_service() - len(self.active)):
             js = self.jobs[aid.split(":", 1)[0]]
             agent = js.agents[aid]
             head = self._head(agent)
@@ -357,8 +390,22 @@ class JobBook:
         self.dirty.add(js.job.id)
         outcome = agent.outcome or {}
         ok = bool(outcome.get("ok"))
-        freed = self.ledger.release(agent.id, mine.resources)
-        self.queues.freed(freed)
+        robot = str(outcome.get("robot") or "")
+        hold: Hold | None = None
+        if not ok and robot and not outcome.get("cancelled") and not outcome.get("fenced") \
+                and self.site.on_task_failure == "hold":
+            # The robot failed mid-task and may still stand in the zone: the zone stays its own.
+            task = str(outcome.get("task") or agent.task_ids[0])
+            hold = Hold(robot, agent.job, agent.id,
+                        [r for r in mine.resources if self.ledger.holder(r) == agent.id],
+                        f"task {task} of {agent.job} failed: {outcome.get('reason') or 'no reason given'}")
+            self.holds.setdefault(robot, []).append(hold)
+            self.fx.emit("resources_held", robot=robot, job=agent.job, agent=agent.id,
+                         resources=hold.resources, reason=hold.reason)
+            freed = []
+        else:
+            freed = self.ledger.release(agent.id, mine.resources)
+            self.queues.freed(freed)
         self.fx.emit("agent_returned", agent=agent.id, job=agent.job, resources=freed, ok=ok, hops=agent.hops)
         sp = js.seqs[agent.seq]
         if outcome.get("robot"):
@@ -382,7 +429,23 @@ class JobBook:
             self.active.discard((agent.job, agent.seq))
             self._restart_sequence(js, agent.seq)
         self._check_finished(js)
+        if hold is not None:
+            self.take_out(robot, hold.reason)
         self.try_release()
+
+    def clear(self, robot: str, by: str) -> list[str]:
+        """An operator cleared ``robot`` after a failed task: what its failed tasks held goes
+        back and it counts for admission again. Returns the resources released; KeyError if
+        it held nothing."""
+        holds = self.holds.pop(robot)
+        released: list[str] = []
+        for h in holds:
+            released += self.ledger.release(h.agent, h.resources)
+        self.queues.freed(released)
+        self.fx.emit("resources_cleared", robot=robot, resources=released, by=by,
+                     jobs=sorted({h.job for h in holds}))
+        self.try_release()
+        return released
 
     def resource_released(self, agent_id: str, epoch: int, inc: str, robot: str, wanted: Sequence[str]) -> None:
         """A resident agent relinquishes hand-off resources its robot has left (mid-task)."""
@@ -591,6 +654,7 @@ class JobBook:
         for aid in js.pending:
             self.queues.remove(aid)
             self._arrived.pop(aid, None)
+        self.forget(js)
 
     def fail_job(self, job_id: str, reason: str) -> bool:
         """Give up on a job (operator or run timeout); its agents are recalled."""
@@ -865,4 +929,4 @@ class JobBook:
             self.fx.emit("job_replanned", job=js.job.id, sequences=js.plans(), version=self.db.version)
 
 
-__all__ = ["Effects", "JobBook", "JobState", "SeqPlan", "task_from_edit"]
+__all__ = ["Effects", "Hold", "JobBook", "JobState", "SeqPlan", "task_from_edit"]

@@ -78,6 +78,7 @@ class ReleaseQueues:
         self._items: dict[str, _Entry] = {}
         self._queue: dict[str, list[tuple[Key, str]]] = {}  # resource -> sorted waiting agents
         self._admission: list[tuple[Key, str]] = []  # sorted agents that would book a robot
+        self._order: list[tuple[Key, str]] = []  # every waiting agent, sorted: status reads its head
         self._candidates: set[str] = set()
         self._admission_changed = False
         self._last_slots = 0
@@ -94,9 +95,10 @@ class ReleaseQueues:
         e = self._items.get(agent_id)
         return None if e is None else (e.key, e.resources, e.head)
 
-    def waiting(self) -> list[str]:
-        """Every waiting agent, in release priority order."""
-        return [aid for _, aid in sorted((e.key, aid) for aid, e in self._items.items())]
+    def waiting(self, limit: int | None = None) -> list[str]:
+        """Waiting agents in release priority order (the first ``limit``: no sort of the backlog)."""
+        head = self._order if limit is None else self._order[:max(limit, 0)]
+        return [aid for _, aid in head]
 
     def queue(self, resource: str) -> list[str]:
         return [aid for _, aid in self._queue.get(resource, [])]
@@ -107,6 +109,7 @@ class ReleaseQueues:
             raise RuntimeError(f"agent {agent_id} already waits")
         e = _Entry(key, tuple(sorted(set(resources))), head)
         self._items[agent_id] = e
+        insort(self._order, (key, agent_id))
         for r in e.resources:
             insort(self._queue.setdefault(r, []), (key, agent_id))
         if head:
@@ -122,6 +125,7 @@ class ReleaseQueues:
             return
         self._candidates.discard(agent_id)
         item = (e.key, agent_id)
+        del self._order[bisect_left(self._order, item)]
         for r in e.resources:
             q = self._queue[r]
             i = bisect_left(q, item)

@@ -90,6 +90,7 @@ class Recovery:
         resident = tuple(d.resident) if d.resident is not None else None
         self.seen[robot] = time.monotonic()
         self.jd.lease_proved(robot, d.in_pool)
+        self.jd.robot_state_seen(robot, d.state.job if d.state is not None else None)
         lost = robot in self.lost
         if lost:
             self.lost.discard(robot)
@@ -110,6 +111,10 @@ class Recovery:
         aid, inc, epoch = d.agent
         if robot in self.lost:
             return wire.encode(wire.ClaimVerdict(ok=False, lost=True))
+        if robot in self.jd.book.holds:
+            # Out of service after a failed task until an operator clears it: no task, and the
+            # agent, not stale, moves on to another robot.
+            return wire.encode(wire.ClaimVerdict(ok=False))
         found = self._current(aid, inc, epoch)
         if found is None:
             return wire.encode(wire.ClaimVerdict(ok=False, stale=True))

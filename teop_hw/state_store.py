@@ -8,6 +8,8 @@ the process). A decision is saved before the message that announces it leaves, s
 restart never forgets an agent it had sent. Only rows that changed are written, and only
 the jobs the decision touched are looked at (the job book marks them), so a save costs the
 same with 50 or 5,000 jobs queued. An ended job's row shrinks to its id and outcome.
+Resources held after a failed task (and which robot is out of service for it) are kept
+until an operator clears them, across restarts.
 """
 
 from __future__ import annotations
@@ -100,6 +102,8 @@ class StateStore:
             "cancelled": sorted(jd._cancelled), "recalled": sorted(jd._recalled),
             "fenced": [[a, i, e] for (a, i), e in jd._fenced.items()],
             "control_version": jd._control_version, "sends": jd._sends,
+            "holds": [h.to_json() for _, hs in sorted(jd.book.holds.items()) for h in hs],
+            "cancel_waits": {r: sorted(js) for r, js in sorted(jd._cancel_waits.items())},
         }
 
     @staticmethod
@@ -118,7 +122,7 @@ class StateStore:
     # -- reading ------------------------------------------------------------------------------
     def load(self, jd: "JobDistributor") -> bool:
         """Restore ``jd`` from the file; False if the file holds no state yet."""
-        from .jobbook import JobState, SeqPlan
+        from .jobbook import Hold, JobState, SeqPlan
         from .ledger import ReleaseQueues, ResourceLedger
 
         try:
@@ -146,6 +150,13 @@ class StateStore:
             jd._cancelled = set(meta["cancelled"])
             jd._recalled = set(meta["recalled"])
             jd._fenced = {(str(a), str(i)): int(e) for a, i, e in meta["fenced"]}
+            book.holds = {}
+            for h in meta.get("holds", []):
+                hold = Hold.from_json(h)
+                if any(book.ledger.holder(r) != hold.agent for r in hold.resources):
+                    raise ValueError(f"held resources of {hold.robot} are not in the ledger")
+                book.holds.setdefault(hold.robot, []).append(hold)
+            jd._cancel_waits = {str(r): {str(j) for j in js} for r, js in meta.get("cancel_waits", {}).items()}
             jd._control_version = int(meta["control_version"]) + 1
             jd._sends = int(meta.get("sends", 0))
             jobs = [json.loads(v) for k, v in rows.items() if k.startswith("job:")]

@@ -20,10 +20,10 @@ from teop_hw.sequence import Edit, EditError, apply_edits, next_task
 TASKS = {"T1": ["a"], "T2": ["b"], "T3": ["a", "c"], "T4": ["d"], "T5": ["e"], "X": ["x"]}
 
 
-def _site(robots: int = 2):
+def _site(robots: int = 2, on_failure: str = "hold"):
     return site_from_dict({
         "site": {"name": "book"},
-        "distributor": {"neighbours": ["R1"]},
+        "distributor": {"neighbours": ["R1"], "on_task_failure": on_failure},
         "resources": [{"id": r} for r in sorted({r for rs in TASKS.values() for r in rs})],
         "tasks": [{"id": t, "resources": rs, "duration_s": 1, "program": [{"op": "sort"}]}
                   for t, rs in TASKS.items()],
@@ -35,9 +35,11 @@ def _site(robots: int = 2):
 class World:
     """Effects of the book plus robots that run what it sends (the hosts' rules, in short)."""
 
-    def __init__(self, robots: int = 2) -> None:
-        self.site = _site(robots)
+    def __init__(self, robots: int = 2, on_failure: str = "hold") -> None:
+        self.site = _site(robots, on_failure)
         self.book = JobBook(self.site, self, "inc1")
+        self.taken_out: list[str] = []
+        self.book.take_out = lambda robot, reason: self.taken_out.append(robot)
         self.records: list[dict[str, Any]] = []
         self.out: dict[str, MobileAgent] = {}  # copies travelling, by agent id
         self.recalled: set[str] = set()
@@ -106,14 +108,21 @@ class World:
                 self.recalled.discard(aid)
                 self._home(agent, {"ok": False, "reason": "recalled", "cancelled": True})
                 return True
-            robot = next((r for r in sorted(self.state) if self.state[r] == agent.serves), None)
+            # a robot held out of service after a failed task is drained: it takes no agent
+            robot = next((r for r in sorted(self.state) if self.state[r] == agent.serves
+                          and r not in self.book.holds), None)
             if robot is None:
                 continue
             key = (robot, agent.job, agent.seq)
             if fail:
                 self.state[robot] = FREE
                 self.progress.pop(key, None)
-                self._home(agent, {"ok": False, "robot": robot, "reason": "driver error"})
+                self._home(agent, {"ok": False, "robot": robot, "task": agent.task_ids[0],
+                                   "reason": "driver error"})
+                if self.site.on_task_failure == "hold":
+                    assert robot in self.book.holds and self.taken_out[-1] == robot
+                else:
+                    assert not self.book.holds
                 return True
             self.ran.setdefault((agent.job, agent.seq), []).extend(agent.task_ids)
             prog = self.progress.get(key)
@@ -142,12 +151,34 @@ class World:
         self.progress.pop((robot, str(st_.job), int(st_.seq or 0)), None)
         self.book.robot_lost(robot, None)
 
+    def clear(self, i: int) -> None:
+        """An operator clears a robot held out of service after a failed task."""
+        held = sorted(self.book.holds)
+        if held:
+            robot = held[i % len(held)]
+            holds = self.book.holds[robot]
+            keep = {r for h in holds for r in h.resources}
+            assert sorted(self.book.clear(robot, "test")) == sorted(keep)
+            assert robot not in self.book.holds
+            agents = {h.agent for h in holds}  # given back (and maybe released to the next agent)
+            assert not [r for r, a in self.book.ledger.snapshot().items() if a in agents]
+
     def check(self) -> None:
-        """One holder per resource, held only by agents out; every end recorded once."""
+        """One holder per resource: an agent out, or a failed task's agent until its robot is
+        cleared (and then nobody else: no copy out needs what a hold keeps); every end once."""
         held = self.book.ledger.snapshot()
+        kept = {r: h for hs in self.book.holds.values() for h in hs for r in h.resources}
         for r, aid in held.items():
+            if r in kept:
+                assert kept[r].agent == aid, (r, aid, kept[r])
+                continue
             js = self.book.jobs[aid.split(":", 1)[0]]
             assert aid in js.out and r in js.agents[aid].resources
+        assert set(kept) <= set(held)
+        for a in self.out:
+            if a not in self.recalled:
+                assert not set(self.out[a].resources) & set(kept), (a, kept)
+        assert self.book.in_service() == len(self.book.robots - set(self.book.holds))
         ends = [r["job"] for r in self.records if r["kind"] in ("job_done", "job_failed")]
         assert len(ends) == len(set(ends))
         for a, b in [(a, b) for a in self.out for b in self.out if a < b]:
@@ -170,13 +201,14 @@ actions = st.lists(st.one_of(
     st.tuples(st.just("cancel"), st.integers(0, 20)),
     st.tuples(st.just("edit"), edits),
     st.tuples(st.just("lose"), st.integers(0, 2)),
+    st.tuples(st.just("clear"), st.integers(0, 2)),
 ), max_size=25)
 
 
 @settings(max_examples=500, deadline=None)
-@given(st.integers(1, 3), actions)
-def test_random_runs_keep_the_books_straight(robots, program):
-    w = World(robots)
+@given(st.integers(1, 3), actions, st.sampled_from(["hold", "hold", "release"]))
+def test_random_runs_keep_the_books_straight(robots, program, on_failure):
+    w = World(robots, on_failure)
     submitted: list[str] = []
     edits_at: dict[str, int] = {}
     for act in program:
@@ -203,10 +235,14 @@ def test_random_runs_keep_the_books_straight(robots, program):
                 pass
         elif act[0] == "lose":
             w.lose(f"R{act[1] % robots + 1}")
+        elif act[0] == "clear":
+            w.clear(act[1])
         w.check()
-    for _ in range(500):  # drain: every job ends
+    for _ in range(500):  # drain: every job ends (the operator clears robots held out of service)
         if not w.step():
-            break
+            if not w.book.holds:
+                break
+            w.clear(0)
         w.check()
     assert not w.out and not w.book.queues, (w.out, w.book.waiting())
     ends = {r["job"]: r["kind"] for r in w.records if r["kind"] in ("job_done", "job_failed")}
