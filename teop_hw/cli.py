@@ -304,10 +304,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=[logging.WARNING, logging.INFO, logging.DEBUG][min(args.verbose, 2)],
                         format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
-    import os
-    if os.environ.get("TEOP_UVLOOP"):
-        import uvloop
-        asyncio.set_event_loop_policy(uvloop.EventLoopPolicy())
     try:
         return _dispatch(args)
     except TeopError as exc:
