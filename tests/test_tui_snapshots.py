@@ -28,7 +28,7 @@ def demo_log() -> list[dict]:
                      "sequences": [TASKS]})
     res = {"T1": ["bay_exit", "spot_line"], "T2": ["spot_line", "line_zone", "rack"],
            "T3": ["rack", "wall_zone", "packaging_zone"], "T4": ["packaging_zone", "return_line", "bay_lane"],
-           "T5": ["bay_lane", "bay_entry"]}
+           "T5": ["bay_lane", "bay_corner", "bay_entry"]}
     now = T0 + 47.0
     for j in range(1, 5):
         robot = f"R{j}"
@@ -52,8 +52,8 @@ def demo_log() -> list[dict]:
                          "resources": res[task], "ok": True})
     recs.append({"ts": T0 + 30.0, "kind": "sequence_edit", "version": 1, "edit": {"kind": "move", "task": "T5"},
                  "text": "move T5 after T4"})
-    poses = {"R1": [320.0, 150.0, 270.0], "R2": [280.0, 250.0, 0.0], "R3": [200.0, 180.0, 90.0],
-             "R4": [120.0, 100.0, 0.0]}
+    poses = {"R1": [30.0, 150.0, 270.0], "R2": [90.0, 232.0, 180.0], "R3": [195.0, 180.0, 90.0],
+             "R4": [100.0, 119.0, 0.0]}  # return line, wall zone, line zone, exit lane of the drive-through floor
     recs.append({"ts": now, "kind": "live_telemetry", "sim_time_s": 188.0, "items_packed": 1,
                  "robots": {r: {"pose": p, "battery_mv": 8100 - 120 * i, "threshold_mv": 7400, "link": "ok",
                                 "carrying": r == "R2"} for i, (r, p) in enumerate(poses.items())}})
