@@ -23,7 +23,7 @@ never evidence) and proves, from ``task_start``/``task_end`` intervals, the jobs
    (``agent_fenced``); and a task uses only resources the ledger had released to its agent.
    Resources held after a failed task (``resources_held``) stay with that agent, whatever
    its return says, until ``resources_cleared`` for its robot: no other agent is released
-   them or starts a task on them meanwhile.
+   them or starts a task on them meanwhile, and that robot starts no task.
 
 Open intervals: a ``task_start`` without a ``task_end`` counts as running to the end of the
 log for (1) and (2), unless a ``robot_lost`` of its robot or an ``agent_fenced`` of its agent

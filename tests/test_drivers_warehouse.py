@@ -4,6 +4,7 @@ world, a pulled link in the middle of a task, and a multi-process site on emulat
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import signal
 import socket
 import subprocess
@@ -55,6 +56,8 @@ async def test_pulling_a_bricks_link_mid_task():
     site = restrict_robots(emulated_site(PAPER, driver="nxt", jobs=2,
                                          extra={"speed_scale": 0.6, "link_timeout_s": 0.5,
                                                 "reconnect_max_s": 0.2}), 1)
+    # About the link, not the hold after a failure: the one robot goes on with the next job.
+    site = dataclasses.replace(site, on_task_failure="release")
     seen: dict[str, object] = {}
 
     before = BRICKS.get("R1")

@@ -104,6 +104,9 @@ def test_queues_release_exactly_what_a_full_scan_would(program):
             assert all(holders[r] == aid for r in res)
         assert sum(len(r) for r in out.values()) == len(holders)
         assert sorted(q.waiting()) == sorted(waiting)
+        # in release priority order, and its head is the head of that order
+        assert q.waiting() == [aid for _, aid in sorted((v[0], aid) for aid, v in waiting.items())]
+        assert q.waiting(3) == q.waiting()[:3]
 
 
 def test_ledger_refuses_a_second_holder():
