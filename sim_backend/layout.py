@@ -15,8 +15,11 @@
     0 +---------------------------------------------------------------+ x
       0          170 200                         315 325             400
 
-:func:`drive_through_testbed` (layout ``drive-through``, used by configs/paper-warehouse.toml)
-is the same warehouse with a drive-through bay whose slots are all equally near the exit.
+:func:`drive_through_testbed` (layout ``drive-through``) is the same warehouse with a
+drive-through bay whose slots are all equally near the exit: every shipped site with a
+``[world]`` (the paper warehouse, the demo, Fig. 7 and 8) and the NXT lab's floor use it.
+The bay above (layout ``paper-testbed``, the default of a ``[world]`` without ``layout``)
+stays for the world's own unit tests and the ``sim`` robot's self-test.
 
 Zones are the shared resources; ``handoff`` zones are where one task ends and the next
 begins (the next task releases them once the robot has left, at a blue marker). The lane
