@@ -168,7 +168,7 @@ def drive_through_testbed() -> Layout:
         "spot_line": (140, 100, 157, 135),
         "line_zone": (157, 100, 215, 215),
         "rack": (135, 215, 215, 300),
-        "detour": (135, 248, 170, 300),  # the detour T2A of Fig. 7: north off the rack spot and back
+        "detour": (135, 248, 170, 290),  # the detour T2A of Fig. 7: north off the rack spot and back
         "wall_zone": (45, 206, 135, 300),
         "packaging_zone": (0, 222, 45, 300),
         "return_line": (0, 85, 45, 222),
