@@ -165,6 +165,33 @@ class BeaconBoard(StateBoard):
                         wire.state_of(b.working) if b.working else None)
 
 
+class ProcessSink:
+    """The event sink the hosts of one process share on an unsigned site (source ``hosts``);
+    it closes with the last of them."""
+
+    NAME = "event-sink"
+
+    def __init__(self, transport: Transport) -> None:
+        self._transport = transport
+        self.sink = EventSink(transport, "hosts")
+        self._users: set[str] = set()
+
+    @classmethod
+    def of(cls, transport: Transport) -> "ProcessSink":
+        return transport.session_local(cls.NAME, lambda: cls(transport.share()))
+
+    def join(self, node_id: str) -> EventSink:
+        self._users.add(node_id)
+        return self.sink
+
+    async def leave(self, node_id: str) -> None:
+        self._users.discard(node_id)
+        if not self._users:
+            self._transport.drop_session_local(self.NAME)
+            self.sink.close()
+            await self._transport.close()
+
+
 class LeaseGate:
     """The driver as programs see it: every call waits for a valid lease first.
 
@@ -203,7 +230,10 @@ class Host:
         self.transport = transport
         self.driver = driver
         self.time_scale = time_scale
-        self.events = EventSink(transport, node.id)
+        # Unsigned: one sink for the process's hosts (a batch per process, not per host); a
+        # signed record must come from its own node's key, so signed sites keep one each.
+        self._shared_sink = None if transport.guarded else ProcessSink.of(transport)
+        self.events = self._shared_sink.join(node.id) if self._shared_sink else EventSink(transport, node.id)
         self.board: StateBoard = BeaconBoard.of(transport)
         # a site's [migration] visit_memory once the schema has it; else the documented default
         self.policy = MigrationPolicy(site.migration, memory=int(getattr(site.migration, "visit_memory",
@@ -325,7 +355,10 @@ class Host:
             except Exception as exc:
                 log.warning("closing robot %s: %s", self.node_id, exc)
         await self.events.flush(1.0)  # what this node logged reaches the log before it goes
-        self.events.close()
+        if self._shared_sink is not None:
+            await self._shared_sink.leave(self.node_id)
+        else:
+            self.events.close()
         if isinstance(self.board, BeaconBoard):
             await self.board.leave(self.node_id)
         self.stopped.set()

@@ -1,4 +1,5 @@
-"""The beacon board: one per process and site, and what wakes an agent waiting on it."""
+"""What the hosts of one process share (the beacon board, the event sink), and what wakes an
+agent waiting on the board."""
 
 from __future__ import annotations
 
@@ -39,6 +40,7 @@ def test_agents_wait_at_the_booked_robot_and_leave_the_distributor_toward_it(tmp
         async with SiteRun(site, events_path=None, time_scale=0.05) as r:
             boards = {id(r.host(n).board) for n in site.nodes}
             assert len(boards) == 1  # one board for the process's hosts, not one per host
+            assert len({id(r.host(n).events) for n in site.nodes}) == 1  # and one event sink
             ids = set(r.distributor.submit(pipeline_jobs(3, 2, "b")))
             assert await r.log.wait_finished(ids, timeout=60)
             await r.log.settle(quiet_s=0.1, max_s=1.0)
@@ -69,3 +71,22 @@ def test_agents_wait_at_the_booked_robot_and_leave_the_distributor_toward_it(tmp
                 toward += 1
     assert early >= 2  # Jb.1's T2 and T3 go out with its T1
     assert toward >= 1  # Jb.2's agents wait for Jb.1's resources, so at least one left late
+
+
+def test_the_hosts_records_reach_the_log_once_through_one_stream_per_process(tmp_path: Path) -> None:
+    site = build_site(emulation_site_dict(30, 3), tmp_path)
+
+    async def run() -> list[dict]:
+        async with SiteRun(site, events_path=None, time_scale=0.05) as r:
+            ids = set(r.distributor.submit(pipeline_jobs(3, 3, "s")))
+            assert await r.log.wait_finished(ids, timeout=60)
+            await r.log.settle(quiet_s=0.1, max_s=1.0)
+            return list(r.log.records)
+
+    recs = asyncio.run(run())
+    hosts = [r for r in recs if r["kind"] in ("task_start", "task_end") or
+             (r["kind"] == "agent_hop" and r["src"] != "jdist")]
+    assert len([r for r in hosts if r["kind"] == "task_end"]) == 9
+    assert {r["id"].rsplit("/", 2)[0] for r in hosts} == {"hosts"}  # one stream for the process
+    ids = [r["id"] for r in recs]
+    assert len(ids) == len(set(ids))  # and every record once
