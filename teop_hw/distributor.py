@@ -423,6 +423,7 @@ class JobDistributor:
             "on_hold": {robot: [h.to_json() for h in hs] for robot, hs in sorted(book.holds.items())},
             "waiting": book.waiting(STATUS_WAITING),
             "waiting_count": len(book.queues),
+            "waiting_for_held": book.queues.parked_count(),
             "active_sequences": sorted(f"{j}.{s}" for j, s in book.active),
             "stdb_version": self.db.version,
             "jobs": jobs,

@@ -11,6 +11,11 @@ their queues (it never overtakes an earlier agent that needs one of them), and, 
 a robot, fewer earlier agents wait for admission than there are free admission slots
 (slots are handed out in the same first-come order; a blocked head keeps its slot).
 
+Frozen resources. A resource kept after a task failed on its robot (held until an operator
+clears the robot) is *frozen*: agents that need it step out of every queue (*parked*) until
+it thaws, so they neither block the agents behind them on their other resources nor keep an
+admission slot; when it thaws they go back in at their old place.
+
 Per-event cost. An event can only unblock the heads it touches: a freed resource, the
 agent behind one that left a queue, or the first ``slots`` entries of the admission queue
 when slots grow or its order changes. Only those are examined (:meth:`ReleaseQueues.ready`),
@@ -79,6 +84,8 @@ class ReleaseQueues:
         self._queue: dict[str, list[tuple[Key, str]]] = {}  # resource -> sorted waiting agents
         self._admission: list[tuple[Key, str]] = []  # sorted agents that would book a robot
         self._order: list[tuple[Key, str]] = []  # every waiting agent, sorted: status reads its head
+        self._frozen: dict[str, int] = {}  # resource -> holds that keep it (a failed task's, till cleared)
+        self._parked: set[str] = set()  # waiting agents that need a frozen resource: in no queue
         self._candidates: set[str] = set()
         self._admission_changed = False
         self._last_slots = 0
@@ -103,6 +110,13 @@ class ReleaseQueues:
     def queue(self, resource: str) -> list[str]:
         return [aid for _, aid in self._queue.get(resource, [])]
 
+    def parked(self) -> set[str]:
+        """Waiting agents that need a frozen resource (they wait outside the queues)."""
+        return set(self._parked)
+
+    def parked_count(self) -> int:
+        return len(self._parked)
+
     # -- changes ----------------------------------------------------------------------------------
     def add(self, agent_id: str, key: Key, resources: Iterable[str], head: bool) -> None:
         if agent_id in self._items:
@@ -110,10 +124,17 @@ class ReleaseQueues:
         e = _Entry(key, tuple(sorted(set(resources))), head)
         self._items[agent_id] = e
         insort(self._order, (key, agent_id))
+        if any(r in self._frozen for r in e.resources):
+            self._parked.add(agent_id)
+            return
+        self._link(agent_id, e)
+
+    def _link(self, agent_id: str, e: _Entry) -> None:
+        item = (e.key, agent_id)
         for r in e.resources:
-            insort(self._queue.setdefault(r, []), (key, agent_id))
-        if head:
-            insort(self._admission, (key, agent_id))
+            insort(self._queue.setdefault(r, []), item)
+        if e.head:
+            insort(self._admission, item)
             self._admission_changed = True
         self._candidates.add(agent_id)
 
@@ -123,9 +144,15 @@ class ReleaseQueues:
         e = self._items.pop(agent_id, None)
         if e is None:
             return
+        del self._order[bisect_left(self._order, (e.key, agent_id))]
+        if agent_id in self._parked:
+            self._parked.discard(agent_id)
+            return
+        self._unlink(agent_id, e)
+
+    def _unlink(self, agent_id: str, e: _Entry) -> None:
         self._candidates.discard(agent_id)
         item = (e.key, agent_id)
-        del self._order[bisect_left(self._order, item)]
         for r in e.resources:
             q = self._queue[r]
             i = bisect_left(q, item)
@@ -146,6 +173,30 @@ class ReleaseQueues:
             return
         self.remove(agent_id)
         self.add(agent_id, key, resources, head)
+
+    def freeze(self, resources: Iterable[str]) -> None:
+        """These resources stay held until :meth:`thaw` (a failed task's, until an operator
+        clears its robot): who waits for them is parked. Costs the length of their queues."""
+        for r in resources:
+            self._frozen[r] = self._frozen.get(r, 0) + 1
+            for _, aid in list(self._queue.get(r, [])):
+                self._unlink(aid, self._items[aid])
+                self._parked.add(aid)
+
+    def thaw(self, resources: Iterable[str]) -> None:
+        """The holds on these resources were cleared: parked agents that need no frozen
+        resource any more go back in their queues, at their old place."""
+        for r in resources:
+            n = self._frozen.get(r, 0) - 1
+            if n > 0:
+                self._frozen[r] = n
+            else:
+                self._frozen.pop(r, None)
+        for aid in sorted(self._parked):
+            e = self._items[aid]
+            if not any(r in self._frozen for r in e.resources):
+                self._parked.discard(aid)
+                self._link(aid, e)
 
     def freed(self, resources: Iterable[str]) -> None:
         """Resources came back to the ledger: the head of each of their queues may go."""

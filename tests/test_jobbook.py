@@ -179,6 +179,9 @@ class World:
             if a not in self.recalled:
                 assert not set(self.out[a].resources) & set(kept), (a, kept)
         assert self.book.in_service() == len(self.book.robots - set(self.book.holds))
+        # who needs a held resource waits aside (in no queue, no admission slot)
+        pending = {a: js.agents[a] for js in self.book.jobs.values() for a in js.pending}
+        assert self.book.queues.parked() == {a for a, ag in pending.items() if set(ag.resources) & set(kept)}
         ends = [r["job"] for r in self.records if r["kind"] in ("job_done", "job_failed")]
         assert len(ends) == len(set(ends))
         for a, b in [(a, b) for a in self.out for b in self.out if a < b]:
@@ -261,6 +264,22 @@ def test_random_runs_keep_the_books_straight(robots, program, on_failure):
             js_plans = [list(p) for p in w.plans_at_end[jid]]
             original = next(r["sequences"] for r in w.records if r["kind"] == "job_submitted" and r["job"] == jid)
             assert js_plans == [apply_edits(p, job_edits[len(job_edits):]) for p in original]
+
+
+def test_a_zone_held_after_a_failure_blocks_only_who_needs_it():
+    w = World(robots=2)
+    w.book.submit([Job("J0", (("T2",),))])
+    assert w.step(fail=True)
+    robot = w.taken_out[0]
+    assert w.book.ledger.holder("b") == "J0:0:T2" and w.book.in_service() == 1
+    # J1 needs b and comes first; J2 needs none of it: with one robot in service J2 still goes
+    w.book.submit([Job("J1", (("T2",),)), Job("J2", (("T4",),))])
+    assert set(w.out) == {"J2:0:T4"} and w.book.waiting() == ["J1:0:T2"]
+    assert w.book.queues.parked() == {"J1:0:T2"}
+    assert w.step()
+    assert w.book.clear(robot, "operator") == ["b"]
+    assert set(w.out) == {"J1:0:T2"}  # first in line for b, and the robot counts again
+    assert [r["robot"] for r in w.records if r["kind"] == "resources_cleared"] == [robot]
 
 
 def test_a_job_naming_a_deleted_task_is_refused_not_rewritten():

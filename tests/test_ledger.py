@@ -41,6 +41,8 @@ ops = st.lists(st.one_of(
     st.tuples(st.just("robots"), st.integers(0, 3)),
     st.tuples(st.just("end"), st.integers(0, 1000)),
     st.tuples(st.just("release_one"), st.integers(0, 1000), st.sampled_from(RESOURCES)),
+    st.tuples(st.just("hold"), st.integers(0, 1000)),
+    st.tuples(st.just("clear"), st.integers(0, 1000)),
 ), max_size=60)
 
 
@@ -51,12 +53,16 @@ ops = st.lists(st.one_of(
 # a slot comes free: the first head waiting for admission goes, not a later one
 @example([("robots", 1), ("add", 1, {"a"}, True), ("add", 2, {"b"}, True), ("add", 3, {"c"}, True),
           ("end", 0), ("return", 0)])
+# a head that needs a resource held after a failure waits aside: the next head takes the slot
+@example([("add", 1, {"a"}, False), ("hold", 0), ("add", 2, {"a", "b"}, True), ("add", 3, {"b"}, True),
+          ("clear", 0)])
 # an earlier agent moved behind a later one (an edit): the later one goes first
 @example([("add", 1, {"a"}, False), ("add", 2, {"a", "b"}, False), ("rekey", 0, 5), ("return", 0)])
 def test_queues_release_exactly_what_a_full_scan_would(program):
     q = ReleaseQueues()
     waiting: dict[str, tuple] = {}  # the reference's view: id -> (key, resources, head)
     out: dict[str, set[str]] = {}  # released agents -> resources they still hold
+    kept: dict[str, set[str]] = {}  # agents whose task failed -> what stays held (frozen) till cleared
     started: list[str] = []  # heads released (each holds an admission slot)
     robots, n = 1, 0
     for op in program:
@@ -89,8 +95,23 @@ def test_queues_release_exactly_what_a_full_scan_would(program):
             robots = op[1]
         elif kind == "end" and started:
             started.pop(op[1] % len(started))
+        elif kind == "hold" and out:
+            aid = sorted(out)[op[1] % len(out)]
+            kept[aid] = out.pop(aid)
+            q.freeze(kept[aid])
+            if aid in started:  # its job failed: the sequence's slot is free again
+                started.remove(aid)
+        elif kind == "clear" and kept:
+            aid = sorted(kept)[op[1] % len(kept)]
+            res = kept.pop(aid)
+            q.thaw(res)
+            q.freed(q.ledger.release(aid, sorted(res)))
         slots = robots - len(started)
-        expected = scan(waiting, set(q.ledger.held()), slots)
+        frozen = {r for res in kept.values() for r in res}
+        aside = {aid for aid, w in waiting.items() if set(w[1]) & frozen}
+        assert q.parked() == aside
+        # the reference: agents that need a frozen resource are not in the line at all
+        expected = scan({a: w for a, w in waiting.items() if a not in aside}, set(q.ledger.held()), slots)
         got = q.ready(slots)
         assert got == expected
         for aid in got:
@@ -100,9 +121,9 @@ def test_queues_release_exactly_what_a_full_scan_would(program):
                 started.append(aid)
         # one holder per resource, and it is the agent the queues released for it
         holders = q.ledger.snapshot()
-        for aid, res in out.items():
+        for aid, res in [*out.items(), *kept.items()]:
             assert all(holders[r] == aid for r in res)
-        assert sum(len(r) for r in out.values()) == len(holders)
+        assert sum(len(r) for r in out.values()) + len(frozen) == len(holders)
         assert sorted(q.waiting()) == sorted(waiting)
         # in release priority order, and its head is the head of that order
         assert q.waiting() == [aid for _, aid in sorted((v[0], aid) for aid, v in waiting.items())]
