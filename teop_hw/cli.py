@@ -202,6 +202,9 @@ def build_parser() -> argparse.ArgumentParser:
     from .bench_hop import add_parser as bench_hop_parser
 
     bench_hop_parser(bsub)
+    from .bench_throughput import add_parser as bench_throughput_parser
+
+    bench_throughput_parser(bsub)
     from .gen import add_parser as gen_parser
 
     gen_parser(sub)
@@ -525,6 +528,10 @@ async def _bench(args: argparse.Namespace) -> int:
         from .bench_hop import run_cli as run_hop
 
         return await run_hop(args)
+    if args.bench == "throughput":
+        from .bench_throughput import run_cli as run_throughput
+
+        return await run_throughput(args)
     if args.bench == "scale":
         from .bench_scale import main as bench_scale_main
 
