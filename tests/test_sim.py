@@ -164,22 +164,27 @@ async def test_the_fig7_detour_goes_north_of_the_rack_and_back_to_the_item():
 
 @pytest.mark.slow
 async def test_the_nxt_labs_sim_twin_runs_its_jobs_on_emulated_bricks(tmp_path):
-    """configs/lab-nxt.toml with a [world] of its floor and each brick emulated (slot k for
-    robot k): its own programs, speeds and speed_scale finish every job clean."""
+    """configs/lab-nxt.toml with a [world] of its floor and its bricks emulated (slot k for
+    robot k): its own programs, speeds and speed_scale finish a job clean. One brick: a pipeline
+    of four runs the same tasks in tests/test_drivers_warehouse.py (a brick starved of CPU loses
+    its line, so the twin stays small)."""
     data = read_toml(CONFIGS / "lab-nxt.toml")
-    data["world"] = {"layout": "drive-through", "seed": 3, "items": 2}
+    data["world"] = {"layout": "drive-through", "seed": 3, "items": 1}
     for node in data["nodes"]:
         if node.get("driver") == "nxt":
             opts = node["options"]
             node["options"] = {"emulate": True, "slot": opts["bay_count"], "latency_ms": 30.0,
                                "bay_count": opts["bay_count"], "speed_scale": opts["speed_scale"]}
-    data["jobs"] = [{"id": "order", "count": 2, "sequences": [["T1", "T2", "T3", "T4", "T5"]]}]
-    twin = restrict_robots(site_from_dict(data, "<lab-nxt twin>"), 2)
-    res = await run_site(twin, events_path=tmp_path / "lab.jsonl", time_scale=0.1, timeout_s=300)
-    assert sorted(res.done) == sorted(res.jobs) and not res.failed, res.failed
+    data["jobs"] = [{"id": "order", "count": 1, "sequences": [["T1", "T2", "T3", "T4", "T5"]]}]
+    twin = restrict_robots(site_from_dict(data, "<lab-nxt twin>"), 1)
+    assert {n.robot.driver for n in twin.robot_nodes if n.robot} == {"nxt"}
+    res = await run_site(twin, events_path=tmp_path / "lab.jsonl", time_scale=0.2, timeout_s=300)
+    assert res.done == res.jobs and not res.failed, res.failed
     assert res.report.ok, res.report.violations
-    assert res.world["items_packed"] == 2 and res.world["breaches"] == []
-    assert {r["robot"] for r in kinds(res.records, "task_start")} == {"R1", "R2"}
+    assert res.world["items_packed"] == 1 and res.world["breaches"] == []
+    slot = LAYOUTS["drive-through"]().slots[0]
+    x, y, _ = res.world["robots"]["R1"]["pose"]
+    assert abs(x - slot[0]) < 4 and abs(y - slot[1]) < 4  # parked back in slot 1
 
 
 async def test_the_same_seed_gives_the_same_run(site):
