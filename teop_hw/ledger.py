@@ -12,9 +12,11 @@ a robot, fewer earlier agents wait for admission than there are free admission s
 (slots are handed out in the same first-come order; a blocked head keeps its slot).
 
 Frozen resources. A resource kept after a task failed on its robot (held until an operator
-clears the robot) is *frozen*: agents that need it step out of every queue (*parked*) until
-it thaws, so they neither block the agents behind them on their other resources nor keep an
-admission slot; when it thaws they go back in at their old place.
+clears the robot) is *frozen*. A head that needs one cannot go before an operator acts, so
+it gives up its place in the admission queue (*parked*) and the heads behind it take the
+slots; it keeps its place in every resource queue, so nobody overtakes it on a resource (a
+later agent of its own job taking one first could wait for it forever). When the resource
+thaws it takes its old admission place again.
 
 Per-event cost. An event can only unblock the heads it touches: a freed resource, the
 agent behind one that left a queue, or the first ``slots`` entries of the admission queue
@@ -85,7 +87,7 @@ class ReleaseQueues:
         self._admission: list[tuple[Key, str]] = []  # sorted agents that would book a robot
         self._order: list[tuple[Key, str]] = []  # every waiting agent, sorted: status reads its head
         self._frozen: dict[str, int] = {}  # resource -> holds that keep it (a failed task's, till cleared)
-        self._parked: set[str] = set()  # waiting agents that need a frozen resource: in no queue
+        self._parked: set[str] = set()  # heads that need a frozen resource: out of the admission queue
         self._candidates: set[str] = set()
         self._admission_changed = False
         self._last_slots = 0
@@ -111,7 +113,7 @@ class ReleaseQueues:
         return [aid for _, aid in self._queue.get(resource, [])]
 
     def parked(self) -> set[str]:
-        """Waiting agents that need a frozen resource (they wait outside the queues)."""
+        """Heads that need a frozen resource (they wait outside the admission queue)."""
         return set(self._parked)
 
     def parked_count(self) -> int:
@@ -123,20 +125,20 @@ class ReleaseQueues:
             raise RuntimeError(f"agent {agent_id} already waits")
         e = _Entry(key, tuple(sorted(set(resources))), head)
         self._items[agent_id] = e
-        insort(self._order, (key, agent_id))
-        if any(r in self._frozen for r in e.resources):
-            self._parked.add(agent_id)
-            return
-        self._link(agent_id, e)
-
-    def _link(self, agent_id: str, e: _Entry) -> None:
-        item = (e.key, agent_id)
+        item = (key, agent_id)
+        insort(self._order, item)
         for r in e.resources:
             insort(self._queue.setdefault(r, []), item)
-        if e.head:
-            insort(self._admission, item)
-            self._admission_changed = True
+        if head:
+            if self._needs_frozen(e):
+                self._parked.add(agent_id)
+            else:
+                insort(self._admission, item)
+                self._admission_changed = True
         self._candidates.add(agent_id)
+
+    def _needs_frozen(self, e: _Entry) -> bool:
+        return any(r in self._frozen for r in e.resources)
 
     def remove(self, agent_id: str) -> None:
         """Take a waiting agent out (released, discarded or re-packed); who stood behind it
@@ -144,15 +146,9 @@ class ReleaseQueues:
         e = self._items.pop(agent_id, None)
         if e is None:
             return
-        del self._order[bisect_left(self._order, (e.key, agent_id))]
-        if agent_id in self._parked:
-            self._parked.discard(agent_id)
-            return
-        self._unlink(agent_id, e)
-
-    def _unlink(self, agent_id: str, e: _Entry) -> None:
         self._candidates.discard(agent_id)
         item = (e.key, agent_id)
+        del self._order[bisect_left(self._order, item)]
         for r in e.resources:
             q = self._queue[r]
             i = bisect_left(q, item)
@@ -161,7 +157,9 @@ class ReleaseQueues:
                 self._candidates.add(q[0][1])
             if not q:
                 del self._queue[r]
-        if e.head:
+        if agent_id in self._parked:
+            self._parked.discard(agent_id)
+        elif e.head:
             del self._admission[bisect_left(self._admission, item)]
             self._admission_changed = True
 
@@ -176,16 +174,20 @@ class ReleaseQueues:
 
     def freeze(self, resources: Iterable[str]) -> None:
         """These resources stay held until :meth:`thaw` (a failed task's, until an operator
-        clears its robot): who waits for them is parked. Costs the length of their queues."""
+        clears its robot): heads that need one give up their admission place (they keep
+        their place in every resource queue). Costs the length of those queues."""
         for r in resources:
             self._frozen[r] = self._frozen.get(r, 0) + 1
-            for _, aid in list(self._queue.get(r, [])):
-                self._unlink(aid, self._items[aid])
-                self._parked.add(aid)
+            for item in list(self._queue.get(r, [])):
+                aid = item[1]
+                if self._items[aid].head and aid not in self._parked:
+                    del self._admission[bisect_left(self._admission, item)]
+                    self._parked.add(aid)
+                    self._admission_changed = True
 
     def thaw(self, resources: Iterable[str]) -> None:
-        """The holds on these resources were cleared: parked agents that need no frozen
-        resource any more go back in their queues, at their old place."""
+        """The holds on these resources were cleared: parked heads that need no frozen
+        resource any more take their old place in the admission queue again."""
         for r in resources:
             n = self._frozen.get(r, 0) - 1
             if n > 0:
@@ -194,9 +196,11 @@ class ReleaseQueues:
                 self._frozen.pop(r, None)
         for aid in sorted(self._parked):
             e = self._items[aid]
-            if not any(r in self._frozen for r in e.resources):
+            if not self._needs_frozen(e):
                 self._parked.discard(aid)
-                self._link(aid, e)
+                insort(self._admission, (e.key, aid))
+                self._admission_changed = True
+                self._candidates.add(aid)
 
     def freed(self, resources: Iterable[str]) -> None:
         """Resources came back to the ledger: the head of each of their queues may go."""

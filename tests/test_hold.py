@@ -344,3 +344,74 @@ def test_the_checker_refuses_a_task_on_a_robot_out_of_service_and_a_clear_of_not
     forged = check_records(_log(*FAILED[:4], {**FAILED[4], "resources": ["c"]}, *FAILED[5:]))
     assert any("R1 keeps c for bad:0:T2 after its task failed, but the ledger had not released it" in v
                for v in forged.violations), forged.violations
+
+
+# -- the pymunk warehouse: the breach this prevents ---------------------------------------------------
+
+PAPER = ROOT / "configs" / "paper-warehouse.toml"
+TO_GREEN = '{ op = "follow_line", until = "green", speed_pct = 100 }'
+
+
+def _warehouse(tmp_path: Path, on_failure: str):
+    """The paper warehouse on 2 robots, where T2 gives up 2 s into its way along the line to
+    the rack (a motion that could not finish): the robot stops inside line_zone."""
+    from teop_hw.config import restrict_robots
+
+    text = PAPER.read_text()
+    assert text.count(TO_GREEN) == 1 and text.count('neighbours = ["gateway"]') == 1
+    text = text.replace(TO_GREEN, TO_GREEN[:-2] + ", timeout_s = 2 }")
+    text = text.replace('neighbours = ["gateway"]', f'neighbours = ["gateway"]\non_task_failure = "{on_failure}"')
+    path = tmp_path / "warehouse.toml"
+    path.write_text(text)
+    return restrict_robots(load_site(path), 2)
+
+
+@pytest.mark.slow
+async def test_in_the_warehouse_the_next_robot_waits_for_the_failed_one_to_be_cleared(tmp_path):
+    site = _warehouse(tmp_path, "hold")
+    async with SiteRun(site, events_path=None, time_scale=0.2) as run:
+        jd, world = run.distributor, run.world
+        assert jd is not None and run.log is not None and world is not None
+        jd.submit(site.jobs[:2])
+        held = await _first(run, "resources_held", timeout=60)
+        robot = held["robot"]
+        other = next(r for r in ("R1", "R2") if r != robot)
+        assert set(held["resources"]) == {"line_zone", "rack"}  # spot_line was left behind mid-task
+        assert "line_zone" in world.zone_of(robot)  # it stopped inside the zone it keeps
+        await _first(run, "task_end", robot=other, task="T1", ok=True, timeout=60)
+        t = world.sim_time_s
+        while world.sim_time_s < t + 5.0:  # unheld, the next robot would be in line_zone in 0.5 s
+            await asyncio.sleep(0.05)
+        assert not [r for r in run.log.records if r["kind"] == "task_start" and r["task"] == "T2"
+                    and r["robot"] == other]
+        assert world.breaches == []
+        # The operator fixes T2's program (the agent waiting for it takes the new one), carries
+        # the robot back to its bay slot and clears it.
+        program = [s.to_json() for s in site.tasks["T2"].program]
+        program[-1].pop("timeout_s")
+        jd.edit(Edit("replace", "T2", program=tuple(program)))
+        slot = int(site.nodes[robot].robot.options["slot"])  # type: ignore[union-attr]
+        world.place(robot, *world.layout.slots[slot - 1])
+        reply = await jd.order({"op": "clear", "robot": robot, "by": "test"})
+        assert sorted(reply["released"]) == ["line_zone", "rack"]
+        assert await run.log.wait_finished({site.jobs[1].id}, timeout=120)
+        await _home(run)
+        records = list(run.log.records)
+        breaches = list(world.breaches)
+    assert run.log.finished[site.jobs[1].id]["kind"] == "job_done"
+    assert breaches == []
+    report = check_records(records)
+    assert report.ok, report.violations
+
+
+@pytest.mark.slow
+async def test_in_the_warehouse_release_sends_the_next_robot_into_the_failed_one(tmp_path):
+    """What the hold prevents (the breach seen before it existed): the zone goes back with the
+    failed task and the next robot drives into the one standing there."""
+    site = _warehouse(tmp_path, "release")
+    async with SiteRun(site, events_path=None, time_scale=0.2) as run:
+        assert run.log is not None and run.world is not None
+        run.distributor.submit(site.jobs[:2])  # type: ignore[union-attr]
+        assert await run.log.wait_finished({j.id for j in site.jobs[:2]}, timeout=120)
+        breaches = list(run.world.breaches)
+    assert any(b["kind"] == "zone_shared" and b["zone"] == "line_zone" for b in breaches), breaches

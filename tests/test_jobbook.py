@@ -7,7 +7,7 @@ from __future__ import annotations
 from typing import Any, Sequence
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from teop_hw.agent import RETURNING, MobileAgent
@@ -17,14 +17,15 @@ from teop_hw.jobbook import JobBook
 from teop_hw.model import FREE, Job, RobotState
 from teop_hw.sequence import Edit, EditError, apply_edits, next_task
 
-TASKS = {"T1": ["a"], "T2": ["b"], "T3": ["a", "c"], "T4": ["d"], "T5": ["e"], "X": ["x"]}
+TASKS = {"T1": ["a"], "T2": ["b"], "T3": ["a", "c"], "T4": ["d"], "T5": ["e", "c"], "X": ["x"]}
+HANDOFF = {"c"}  # a spot T3 and T5 pass on in job order (they are not merged when consecutive)
 
 
 def _site(robots: int = 2, on_failure: str = "hold"):
     return site_from_dict({
         "site": {"name": "book"},
         "distributor": {"neighbours": ["R1"], "on_task_failure": on_failure},
-        "resources": [{"id": r} for r in sorted({r for rs in TASKS.values() for r in rs})],
+        "resources": [{"id": r, "handoff": r in HANDOFF} for r in sorted({r for rs in TASKS.values() for r in rs})],
         "tasks": [{"id": t, "resources": rs, "duration_s": 1, "program": [{"op": "sort"}]}
                   for t, rs in TASKS.items()],
         "nodes": [{"id": f"R{i}", "kind": "robot", "driver": "timed", "neighbours": ["Y"]}
@@ -179,9 +180,10 @@ class World:
             if a not in self.recalled:
                 assert not set(self.out[a].resources) & set(kept), (a, kept)
         assert self.book.in_service() == len(self.book.robots - set(self.book.holds))
-        # who needs a held resource waits aside (in no queue, no admission slot)
-        pending = {a: js.agents[a] for js in self.book.jobs.values() for a in js.pending}
-        assert self.book.queues.parked() == {a for a, ag in pending.items() if set(ag.resources) & set(kept)}
+        # a head that needs a held resource takes no admission slot (it keeps its resource queues)
+        pending = {a: self.book.queues.entry(a) for js in self.book.jobs.values() for a in js.pending}
+        assert self.book.queues.parked() == {a for a, e in pending.items()
+                                             if e is not None and e[2] and set(e[1]) & set(kept)}
         ends = [r["job"] for r in self.records if r["kind"] in ("job_done", "job_failed")]
         assert len(ends) == len(set(ends))
         for a, b in [(a, b) for a in self.out for b in self.out if a < b]:
@@ -210,6 +212,9 @@ actions = st.lists(st.one_of(
 
 @settings(max_examples=500, deadline=None)
 @given(st.integers(1, 3), actions, st.sampled_from(["hold", "hold", "release"]))
+# T1 fails and keeps a; J1's T3 needs a and c: its T5 (c, e) must not take the hand-off spot c
+# first (it would wait for T3, and T3 for c, for ever: seen in the warehouse)
+@example(2, [("submit", [("T1", "T2", "T4")]), ("fail",), ("submit", [("T3", "T5", "T4")])], "hold")
 def test_random_runs_keep_the_books_straight(robots, program, on_failure):
     w = World(robots, on_failure)
     submitted: list[str] = []

@@ -12,8 +12,9 @@ from teop_hw.ledger import ReleaseQueues, ResourceLedger
 RESOURCES = ["a", "b", "c", "d"]
 
 
-def scan(waiting: dict[str, tuple], held: set[str], slots: int) -> list[str]:
-    """The old rule, the whole waiting list scanned in priority order (the reference)."""
+def scan(waiting: dict[str, tuple], held: set[str], slots: int, frozen: frozenset[str] = frozenset()) -> list[str]:
+    """The old rule, the whole waiting list scanned in priority order (the reference). A head
+    that needs a frozen resource (kept after a failed task) takes no admission slot."""
     blocked: set[str] = set()
     held = set(held)
     out = []
@@ -21,7 +22,7 @@ def scan(waiting: dict[str, tuple], held: set[str], slots: int) -> list[str]:
         _, needs, head = waiting[aid]
         needs = set(needs)
         ok = not (needs & held) and not (needs & blocked)
-        if head:
+        if head and not needs & frozen:
             ok = ok and slots > 0
             slots -= 1
         if not ok:
@@ -53,7 +54,7 @@ ops = st.lists(st.one_of(
 # a slot comes free: the first head waiting for admission goes, not a later one
 @example([("robots", 1), ("add", 1, {"a"}, True), ("add", 2, {"b"}, True), ("add", 3, {"c"}, True),
           ("end", 0), ("return", 0)])
-# a head that needs a resource held after a failure waits aside: the next head takes the slot
+# a head that needs a resource held after a failure takes no slot: the next head has it
 @example([("add", 1, {"a"}, False), ("hold", 0), ("add", 2, {"a", "b"}, True), ("add", 3, {"b"}, True),
           ("clear", 0)])
 # an earlier agent moved behind a later one (an edit): the later one goes first
@@ -108,10 +109,8 @@ def test_queues_release_exactly_what_a_full_scan_would(program):
             q.freed(q.ledger.release(aid, sorted(res)))
         slots = robots - len(started)
         frozen = {r for res in kept.values() for r in res}
-        aside = {aid for aid, w in waiting.items() if set(w[1]) & frozen}
-        assert q.parked() == aside
-        # the reference: agents that need a frozen resource are not in the line at all
-        expected = scan({a: w for a, w in waiting.items() if a not in aside}, set(q.ledger.held()), slots)
+        assert q.parked() == {aid for aid, w in waiting.items() if w[2] and set(w[1]) & frozen}
+        expected = scan(waiting, set(q.ledger.held()), slots, frozenset(frozen))
         got = q.ready(slots)
         assert got == expected
         for aid in got:
