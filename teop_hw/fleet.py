@@ -88,9 +88,7 @@ def status_lines(status: dict[str, Any]) -> list[str]:
     count = int(status.get("waiting_count", len(status.get("waiting") or [])))
     if count:
         first = list(status.get("waiting") or [])[:5]
-        aside = int(status.get("waiting_for_held") or 0)
-        lines.append(f"waiting: {count} agent(s), first {', '.join(first)}"
-                     + (f" ({aside} of them for a resource held out of service)" if aside else ""))
+        lines.append(f"waiting: {count} agent(s), first {', '.join(first)}")
     jobs = status.get("jobs") or {}
     running = sorted(j for j, s in jobs.items() if s == "running")
     lines.append(f"jobs: {len(running)} running, {sum(1 for s in jobs.values() if s == 'done')} done, "

@@ -400,7 +400,6 @@ class JobBook:
                         [r for r in mine.resources if self.ledger.holder(r) == agent.id],
                         f"task {task} of {agent.job} failed: {outcome.get('reason') or 'no reason given'}")
             self.holds.setdefault(robot, []).append(hold)
-            self.queues.freeze(hold.resources)  # who needs them waits aside: the rest go on
             self.fx.emit("resources_held", robot=robot, job=agent.job, agent=agent.id,
                          resources=hold.resources, reason=hold.reason)
             freed = []
@@ -441,7 +440,6 @@ class JobBook:
         holds = self.holds.pop(robot)
         released: list[str] = []
         for h in holds:
-            self.queues.thaw(h.resources)
             released += self.ledger.release(h.agent, h.resources)
         self.queues.freed(released)
         self.fx.emit("resources_cleared", robot=robot, resources=released, by=by,

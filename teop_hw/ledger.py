@@ -11,12 +11,11 @@ their queues (it never overtakes an earlier agent that needs one of them), and, 
 a robot, fewer earlier agents wait for admission than there are free admission slots
 (slots are handed out in the same first-come order; a blocked head keeps its slot).
 
-Frozen resources. A resource kept after a task failed on its robot (held until an operator
-clears the robot) is *frozen*. A head that needs one cannot go before an operator acts, so
-it gives up its place in the admission queue (*parked*) and the heads behind it take the
-slots; it keeps its place in every resource queue, so nobody overtakes it on a resource (a
-later agent of its own job taking one first could wait for it forever). When the resource
-thaws it takes its old admission place again.
+Resources kept after a task failed on its robot (until an operator clears it) are ordinary
+holds here, on purpose: who waits for one keeps its place in every queue and a head keeps its
+admission slot. Letting later agents overtake it is not safe: a later agent of its own job
+could take a hand-off spot first and wait for it for ever, and a later head admitted in its
+place could leave it no slot at all once the robot that held the zone does not come back.
 
 Per-event cost. An event can only unblock the heads it touches: a freed resource, the
 agent behind one that left a queue, or the first ``slots`` entries of the admission queue
@@ -86,8 +85,6 @@ class ReleaseQueues:
         self._queue: dict[str, list[tuple[Key, str]]] = {}  # resource -> sorted waiting agents
         self._admission: list[tuple[Key, str]] = []  # sorted agents that would book a robot
         self._order: list[tuple[Key, str]] = []  # every waiting agent, sorted: status reads its head
-        self._frozen: dict[str, int] = {}  # resource -> holds that keep it (a failed task's, till cleared)
-        self._parked: set[str] = set()  # heads that need a frozen resource: out of the admission queue
         self._candidates: set[str] = set()
         self._admission_changed = False
         self._last_slots = 0
@@ -112,33 +109,19 @@ class ReleaseQueues:
     def queue(self, resource: str) -> list[str]:
         return [aid for _, aid in self._queue.get(resource, [])]
 
-    def parked(self) -> set[str]:
-        """Heads that need a frozen resource (they wait outside the admission queue)."""
-        return set(self._parked)
-
-    def parked_count(self) -> int:
-        return len(self._parked)
-
     # -- changes ----------------------------------------------------------------------------------
     def add(self, agent_id: str, key: Key, resources: Iterable[str], head: bool) -> None:
         if agent_id in self._items:
             raise RuntimeError(f"agent {agent_id} already waits")
         e = _Entry(key, tuple(sorted(set(resources))), head)
         self._items[agent_id] = e
-        item = (key, agent_id)
-        insort(self._order, item)
+        insort(self._order, (key, agent_id))
         for r in e.resources:
-            insort(self._queue.setdefault(r, []), item)
+            insort(self._queue.setdefault(r, []), (key, agent_id))
         if head:
-            if self._needs_frozen(e):
-                self._parked.add(agent_id)
-            else:
-                insort(self._admission, item)
-                self._admission_changed = True
+            insort(self._admission, (key, agent_id))
+            self._admission_changed = True
         self._candidates.add(agent_id)
-
-    def _needs_frozen(self, e: _Entry) -> bool:
-        return any(r in self._frozen for r in e.resources)
 
     def remove(self, agent_id: str) -> None:
         """Take a waiting agent out (released, discarded or re-packed); who stood behind it
@@ -157,9 +140,7 @@ class ReleaseQueues:
                 self._candidates.add(q[0][1])
             if not q:
                 del self._queue[r]
-        if agent_id in self._parked:
-            self._parked.discard(agent_id)
-        elif e.head:
+        if e.head:
             del self._admission[bisect_left(self._admission, item)]
             self._admission_changed = True
 
@@ -171,36 +152,6 @@ class ReleaseQueues:
             return
         self.remove(agent_id)
         self.add(agent_id, key, resources, head)
-
-    def freeze(self, resources: Iterable[str]) -> None:
-        """These resources stay held until :meth:`thaw` (a failed task's, until an operator
-        clears its robot): heads that need one give up their admission place (they keep
-        their place in every resource queue). Costs the length of those queues."""
-        for r in resources:
-            self._frozen[r] = self._frozen.get(r, 0) + 1
-            for item in list(self._queue.get(r, [])):
-                aid = item[1]
-                if self._items[aid].head and aid not in self._parked:
-                    del self._admission[bisect_left(self._admission, item)]
-                    self._parked.add(aid)
-                    self._admission_changed = True
-
-    def thaw(self, resources: Iterable[str]) -> None:
-        """The holds on these resources were cleared: parked heads that need no frozen
-        resource any more take their old place in the admission queue again."""
-        for r in resources:
-            n = self._frozen.get(r, 0) - 1
-            if n > 0:
-                self._frozen[r] = n
-            else:
-                self._frozen.pop(r, None)
-        for aid in sorted(self._parked):
-            e = self._items[aid]
-            if not self._needs_frozen(e):
-                self._parked.discard(aid)
-                insort(self._admission, (e.key, aid))
-                self._admission_changed = True
-                self._candidates.add(aid)
 
     def freed(self, resources: Iterable[str]) -> None:
         """Resources came back to the ledger: the head of each of their queues may go."""

@@ -156,7 +156,6 @@ class StateStore:
                 if any(book.ledger.holder(r) != hold.agent for r in hold.resources):
                     raise ValueError(f"held resources of {hold.robot} are not in the ledger")
                 book.holds.setdefault(hold.robot, []).append(hold)
-                book.queues.freeze(hold.resources)
             jd._cancel_waits = {str(r): {str(j) for j in js} for r, js in meta.get("cancel_waits", {}).items()}
             jd._control_version = int(meta["control_version"]) + 1
             jd._sends = int(meta.get("sends", 0))

@@ -180,10 +180,6 @@ class World:
             if a not in self.recalled:
                 assert not set(self.out[a].resources) & set(kept), (a, kept)
         assert self.book.in_service() == len(self.book.robots - set(self.book.holds))
-        # a head that needs a held resource takes no admission slot (it keeps its resource queues)
-        pending = {a: self.book.queues.entry(a) for js in self.book.jobs.values() for a in js.pending}
-        assert self.book.queues.parked() == {a for a, e in pending.items()
-                                             if e is not None and e[2] and set(e[1]) & set(kept)}
         ends = [r["job"] for r in self.records if r["kind"] in ("job_done", "job_failed")]
         assert len(ends) == len(set(ends))
         for a, b in [(a, b) for a in self.out for b in self.out if a < b]:
@@ -213,7 +209,8 @@ actions = st.lists(st.one_of(
 @settings(max_examples=500, deadline=None)
 @given(st.integers(1, 3), actions, st.sampled_from(["hold", "hold", "release"]))
 # T1 fails and keeps a; J1's T3 needs a and c: its T5 (c, e) must not take the hand-off spot c
-# first (it would wait for T3, and T3 for c, for ever: seen in the warehouse)
+# first (it would wait for T3, and T3 for c, for ever: seen in the warehouse when agents that
+# needed a held resource stepped out of the queues)
 @example(2, [("submit", [("T1", "T2", "T4")]), ("fail",), ("submit", [("T3", "T5", "T4")])], "hold")
 def test_random_runs_keep_the_books_straight(robots, program, on_failure):
     w = World(robots, on_failure)
@@ -271,19 +268,19 @@ def test_random_runs_keep_the_books_straight(robots, program, on_failure):
             assert js_plans == [apply_edits(p, job_edits[len(job_edits):]) for p in original]
 
 
-def test_a_zone_held_after_a_failure_blocks_only_who_needs_it():
-    w = World(robots=2)
+def test_a_zone_held_after_a_failure_keeps_its_place_in_line():
+    w = World(robots=3)
     w.book.submit([Job("J0", (("T2",),))])
     assert w.step(fail=True)
     robot = w.taken_out[0]
-    assert w.book.ledger.holder("b") == "J0:0:T2" and w.book.in_service() == 1
-    # J1 needs b and comes first; J2 needs none of it: with one robot in service J2 still goes
-    w.book.submit([Job("J1", (("T2",),)), Job("J2", (("T4",),))])
-    assert set(w.out) == {"J2:0:T4"} and w.book.waiting() == ["J1:0:T2"]
-    assert w.book.queues.parked() == {"J1:0:T2"}
-    assert w.step()
+    assert w.book.ledger.holder("b") == "J0:0:T2" and w.book.in_service() == 2
+    # J1 needs b and comes first: it keeps one of the two slots, J2 takes the other, J3 waits
+    w.book.submit([Job("J1", (("T2",),)), Job("J2", (("T4",),)), Job("J3", (("T5",),))])
+    assert set(w.out) == {"J2:0:T4"} and w.book.waiting() == ["J1:0:T2", "J3:0:T5"]
+    assert w.step()  # J2 ran: its slot goes to J3, J1 still waits for b
+    assert set(w.out) == {"J3:0:T5"} and w.book.waiting() == ["J1:0:T2"]
     assert w.book.clear(robot, "operator") == ["b"]
-    assert set(w.out) == {"J1:0:T2"}  # first in line for b, and the robot counts again
+    assert set(w.out) == {"J1:0:T2", "J3:0:T5"}  # b to the first in line; the robot counts again
     assert [r["robot"] for r in w.records if r["kind"] == "resources_cleared"] == [robot]
 
 

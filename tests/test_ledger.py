@@ -12,9 +12,8 @@ from teop_hw.ledger import ReleaseQueues, ResourceLedger
 RESOURCES = ["a", "b", "c", "d"]
 
 
-def scan(waiting: dict[str, tuple], held: set[str], slots: int, frozen: frozenset[str] = frozenset()) -> list[str]:
-    """The old rule, the whole waiting list scanned in priority order (the reference). A head
-    that needs a frozen resource (kept after a failed task) takes no admission slot."""
+def scan(waiting: dict[str, tuple], held: set[str], slots: int) -> list[str]:
+    """The old rule, the whole waiting list scanned in priority order (the reference)."""
     blocked: set[str] = set()
     held = set(held)
     out = []
@@ -22,7 +21,7 @@ def scan(waiting: dict[str, tuple], held: set[str], slots: int, frozen: frozense
         _, needs, head = waiting[aid]
         needs = set(needs)
         ok = not (needs & held) and not (needs & blocked)
-        if head and not needs & frozen:
+        if head:
             ok = ok and slots > 0
             slots -= 1
         if not ok:
@@ -54,16 +53,16 @@ ops = st.lists(st.one_of(
 # a slot comes free: the first head waiting for admission goes, not a later one
 @example([("robots", 1), ("add", 1, {"a"}, True), ("add", 2, {"b"}, True), ("add", 3, {"c"}, True),
           ("end", 0), ("return", 0)])
-# a head that needs a resource held after a failure takes no slot: the next head has it
-@example([("add", 1, {"a"}, False), ("hold", 0), ("add", 2, {"a", "b"}, True), ("add", 3, {"b"}, True),
-          ("clear", 0)])
+# a head that needs a resource held after a failure keeps its slot and its place for b
+@example([("robots", 1), ("add", 1, {"a"}, False), ("hold", 0), ("add", 2, {"a", "b"}, True),
+          ("add", 3, {"b"}, True), ("add", 4, {"b"}, False), ("clear", 0)])
 # an earlier agent moved behind a later one (an edit): the later one goes first
 @example([("add", 1, {"a"}, False), ("add", 2, {"a", "b"}, False), ("rekey", 0, 5), ("return", 0)])
 def test_queues_release_exactly_what_a_full_scan_would(program):
     q = ReleaseQueues()
     waiting: dict[str, tuple] = {}  # the reference's view: id -> (key, resources, head)
     out: dict[str, set[str]] = {}  # released agents -> resources they still hold
-    kept: dict[str, set[str]] = {}  # agents whose task failed -> what stays held (frozen) till cleared
+    kept: dict[str, set[str]] = {}  # agents whose task failed -> what stays held till an operator clears it
     started: list[str] = []  # heads released (each holds an admission slot)
     robots, n = 1, 0
     for op in program:
@@ -98,19 +97,14 @@ def test_queues_release_exactly_what_a_full_scan_would(program):
             started.pop(op[1] % len(started))
         elif kind == "hold" and out:
             aid = sorted(out)[op[1] % len(out)]
-            kept[aid] = out.pop(aid)
-            q.freeze(kept[aid])
+            kept[aid] = out.pop(aid)  # no return: nothing goes back to the ledger
             if aid in started:  # its job failed: the sequence's slot is free again
                 started.remove(aid)
         elif kind == "clear" and kept:
             aid = sorted(kept)[op[1] % len(kept)]
-            res = kept.pop(aid)
-            q.thaw(res)
-            q.freed(q.ledger.release(aid, sorted(res)))
+            q.freed(q.ledger.release(aid, sorted(kept.pop(aid))))
         slots = robots - len(started)
-        frozen = {r for res in kept.values() for r in res}
-        assert q.parked() == {aid for aid, w in waiting.items() if w[2] and set(w[1]) & frozen}
-        expected = scan(waiting, set(q.ledger.held()), slots, frozenset(frozen))
+        expected = scan(waiting, set(q.ledger.held()), slots)
         got = q.ready(slots)
         assert got == expected
         for aid in got:
@@ -122,7 +116,7 @@ def test_queues_release_exactly_what_a_full_scan_would(program):
         holders = q.ledger.snapshot()
         for aid, res in [*out.items(), *kept.items()]:
             assert all(holders[r] == aid for r in res)
-        assert sum(len(r) for r in out.values()) + len(frozen) == len(holders)
+        assert sum(len(r) for r in [*out.values(), *kept.values()]) == len(holders)
         assert sorted(q.waiting()) == sorted(waiting)
         # in release priority order, and its head is the head of that order
         assert q.waiting() == [aid for _, aid in sorted((v[0], aid) for aid, v in waiting.items())]
