@@ -12,6 +12,7 @@ from typing import Any
 
 import pytest
 
+from teop_hw import protocol as wire
 from teop_hw.checker import check_file, check_records
 from teop_hw.config import load_site, site_from_dict
 from teop_hw.distributor import STATUS_WAITING, JobDistributor
@@ -162,6 +163,15 @@ async def test_a_failed_task_holds_its_zone_and_robot_until_the_operator_clears_
         assert status["on_hold"][robot][0]["resources"] == ["b"]
         assert robot not in jd.pool
         assert not [r for r in run.log.records if r["kind"] == "task_start" and r["job"] == "next"]
+
+        # a claim from the held robot (a host that did not drain) is refused, not stale: the
+        # agent moves on; the same claim from another robot is only stale
+        t = jd.transport
+        for who, stale in ((robot, False), (free["robot"], True)):
+            claim = wire.Claim(who, ("next:0:T4", jd.inc, 0), "next", 0)
+            verdict = wire.decode_reply(await t.request(t.key(wire.JDIST_CLAIM), wire.encode(claim), timeout=5.0),
+                                        wire.ClaimVerdict, what="claim verdict")
+            assert not verdict.ok and verdict.stale is stale and not verdict.lost
 
         code, out, err = await _teop("fleet", "status", "--site", str(path), "--connect", run.endpoint)
         assert code == 0, err
