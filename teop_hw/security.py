@@ -90,7 +90,8 @@ ROLES = ("distributor", "log", "host", "operator")
 DISTRIBUTOR_KINDS = frozenset({
     "job_submitted", "agent_released", "agent_returned", "agent_fenced", "job_done", "job_failed",
     "resource_released", "robot_lost", "task_skipped", "job_replanned", "sequence_edit",
-    "sequence_released", "sequence_done", "node_down", "operator_order"})
+    "sequence_released", "sequence_done", "node_down", "operator_order", "resources_held",
+    "resources_cleared"})
 """Records only the distributor writes: the job results and the ledger the checker relies on."""
 LOG_SOURCES = frozenset({"world", "log"})  # what the log's own session may write besides its name
 _HOST_QUERIES = frozenset({"inbox", "release", "claim", "lease", "doubt", "freed", "stdb"})
