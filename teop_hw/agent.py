@@ -93,6 +93,8 @@ class MobileAgent:
     """Re-issued after a robot was lost mid-task: its task runs again, logged as a rerun."""
     grant: str = ""
     """The distributor's word on this agent (see :mod:`teop_hw.security`); hosts pass it on."""
+    booked_for: str = ""
+    """``ROBOT@TOKEN`` when J_Dist released it to the robot booked for its sequence (no claim there)."""
 
     @property
     def resources(self) -> list[str]:
@@ -121,7 +123,7 @@ class MobileAgent:
             serves=protocol.state_wire(self.serves), sets=protocol.state_wire(self.sets), epoch=self.epoch,
             mode=cast(Any, self.mode), hop_seq=self.hop_seq, hops=self.hops, visits=self.visits, misses=self.misses,
             outcome=protocol.clip(self.outcome), plan=self.plan, plan_version=self.plan_version, inc=self.inc,
-            rerun=self.rerun, grant=self.grant)
+            rerun=self.rerun, grant=self.grant, booked_for=self.booked_for)
 
     def to_bytes(self) -> bytes:
         return protocol.encode(self.wire())
@@ -138,7 +140,7 @@ class MobileAgent:
         return cls(w.id, site, w.job, w.seq, [AgentTask.from_wire(t) for t in w.tasks],
                    protocol.state_of(w.serves), protocol.state_of(w.sets), w.epoch, w.mode, w.hop_seq,
                    w.hops, visits, w.misses, dict(w.outcome) if w.outcome is not None else None,
-                   list(w.plan), w.plan_version, w.inc, w.rerun, w.grant)
+                   list(w.plan), w.plan_version, w.inc, w.rerun, w.grant, w.booked_for)
 
     @classmethod
     def from_bytes(cls, raw: bytes, *, site: str) -> "MobileAgent":

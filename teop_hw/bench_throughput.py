@@ -150,7 +150,7 @@ async def bench_throughput(*, nodes: int = 100, jobs: int = 200, tasks: int = 10
               f"{c['first_hop_to_start']}); CPU {row['cpu_s']:.1f} s in {row['wall_s']:.1f} s; check "
               f"{row['check'] if row['check'] != 'ok' else 'ok'}", file=out, flush=True)
     rates = sorted(r["jobs_per_s"] for r in rows)
-    summary = {"min": rates[0], "median": statistics.median(rates), "max": rates[-1]}
+    summary = {"min": rates[0], "median": round(statistics.median(rates), 2), "max": rates[-1]}
     print(f"  jobs/s over the middle 80% of completions: min {summary['min']}, median {summary['median']}, "
           f"max {summary['max']}; load average {os.getloadavg()[0]:.2f}", file=out, flush=True)
     return {"bench": "throughput", "nodes": nodes, "jobs": jobs, "tasks": tasks, "task_s": task_s,

@@ -266,6 +266,11 @@ class Host:
         self._lease_held_since: float | None = None  # wall clock when the robot stopped
         self.robot = LeaseGate(driver, self) if driver is not None else None
         self._beaconed_accepting: bool | None = None  # what the last beacon said
+        self._booking_token = ""  # from the last lease granted; a booking under another is claimed
+        self._booking_inc = ""  # and the distributor incarnation that granted it
+        self._returns_open = 0  # returns to the distributor not yet answered
+        self._returns_answered = asyncio.Event()  # set while none is open
+        self._returns_answered.set()
 
     @property
     def is_robot(self) -> bool:
@@ -485,6 +490,14 @@ class Host:
             self._join("operator")
             self._beacon()
             applied = f"{self.node_id} is in the pool"
+        elif op == "revoke":
+            if order.agent is None:
+                raise AgentRejected("revoke: which agent (id, incarnation, epoch)")
+            aid, inc, epoch = order.agent
+            if (aid, inc, epoch) in self._present:
+                return wire.encode({"present": True})
+            self._fence_agent(aid, inc, epoch + 1)  # J_Dist re-issues it: this copy never starts here
+            return wire.encode({"present": False, "fenced": True})
         elif op == "threshold":
             mv = order.mv
             if mv is None or not 0 <= mv <= 20000:
@@ -505,12 +518,15 @@ class Host:
         sent = time.monotonic()
         answer = await t.ask(t.key(wire.JDIST_LEASE), payload, timeout=min(spec.ack_timeout_s, spec.lease_s / 2))
         if not answer.ok:
+            self._booking_token = ""  # the distributor may be restarting: claim until it answers
             return False
         try:
             grant = wire.decode_reply(answer.payload, wire.LeaseGrant, what="lease grant")
         except TransportError as exc:
             log.warning("robot %s: %s", self.node_id, exc)
+            self._booking_token = ""
             return False
+        self._booking_token, self._booking_inc = grant.token, grant.inc
         if grant.lost:
             # The distributor gave up on this robot while it was cut off: whatever it held was
             # re-issued. Drop it, forget the job it was booked for, and start again free.
@@ -755,6 +771,13 @@ class Host:
             return False  # cut off from the site or from its robot: no task until it is back
         self.resident = agent  # reserved now: no other agent books the robot while we ask
         self._resident_fenced = None
+        if self._returns_open and self._booked_here(agent, returns_open_ok=True):
+            # The last agent's return is on its way: its answer comes sooner than a claim's would.
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(self._returns_answered.wait(), self.site.migration.ack_timeout_s)
+        if self._booked_here(agent):
+            self._beacon()
+            return True
         t = self.transport
         claim = wire.encode(wire.Claim(self.node_id, agent.key, agent.job, agent.seq))
         answer = await t.ask(t.key(wire.JDIST_CLAIM), claim, timeout=self.site.migration.ack_timeout_s)
@@ -773,6 +796,14 @@ class Host:
             return False
         self._beacon()
         return True
+
+    def _booked_here(self, agent: MobileAgent, *, returns_open_ok: bool = False) -> bool:
+        """J_Dist released this copy to this robot under the current lease, and every return of
+        this robot is answered, so J_Dist knows of no other copy that may run here unclaimed."""
+        return (not agent.serves.free and not self.transport.guarded
+                and (returns_open_ok or self._returns_open == 0)
+                and bool(self._booking_token) and agent.booked_for == f"{self.node_id}@{self._booking_token}"
+                and agent.inc == self._booking_inc and time.monotonic() < self.lease_until)
 
     async def commence_execution(self, agent: MobileAgent) -> dict[str, Any]:
         assert self.robot is not None and self.resident is agent
@@ -920,7 +951,14 @@ class Host:
     async def return_home(self, agent: MobileAgent) -> None:
         agent.hop_seq += 1
         agent.hops += 1
-        res = await self._to_distributor(wire.JDIST_RETURN, agent.to_bytes(), f"agent {agent.id}")
+        self._returns_open += 1
+        self._returns_answered.clear()
+        try:
+            res = await self._to_distributor(wire.JDIST_RETURN, agent.to_bytes(), f"agent {agent.id}")
+        finally:
+            self._returns_open -= 1
+            if not self._returns_open:
+                self._returns_answered.set()
         if res.delivery is Delivery.REFUSED:
             # The distributor will never take it (e.g. stale epoch): drop it loudly.
             self.events.emit("agent_rejected", node=DISTRIBUTOR, agent=agent.id, reason=res.reason)

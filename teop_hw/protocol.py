@@ -178,6 +178,9 @@ class AgentWire(_Wire, tag="agent", tag_field="type"):
     grant: Annotated[str, msgspec.Meta(max_length=MAX_GRANT)] = ""
     """The distributor's word on this agent (its signature, see :mod:`teop_hw.security`):
     every host passes it on unchanged."""
+    booked_for: _Str = ""
+    """``ROBOT@TOKEN``: J_Dist released this copy to the robot already booked for its sequence,
+    under that robot's current lease token; the robot starts it without a claim (unsigned sites)."""
     v: Literal[1] = 1
 
 
@@ -268,6 +271,7 @@ class LeaseGrant(_Wire):
     lost: bool = False
     inc: _Str = ""
     control_version: _Int = -1
+    token: _Str = ""  # the robot's booking token: new at every J_Dist start and every loss of the robot
 
 
 class Release(_Wire):
@@ -299,6 +303,7 @@ class RobotOrder(msgspec.Struct):
     op: _Str
     robot: _Str | None = None
     mv: float | None = None
+    agent: tuple[_Str, _Str, _Int] | None = None  # revoke: the copy J_Dist booked for this robot
 
 
 class OrderApplied(_Wire):

@@ -18,12 +18,23 @@ Timing argument (the README's "Leases and fencing" says the same):
 Agents lost while roaming (with a relay host, or in doubt after a hand-over) are found by
 a custody audit: every live host says which agents it holds; an agent out in the ledger
 that no host holds twice in a row is re-issued with the same state it served.
+
+Bookings (unsigned sites): an agent released for a sequence whose robot is already booked
+carries ``booked_for = ROBOT@TOKEN`` and that robot starts it without a claim round trip,
+if its lease is valid, its token is that one and no return of its own is still unanswered.
+So the distributor knows of at most one copy that may run there unclaimed (the first
+booked one of the sequence, once the previous agent is home), and treats it as running
+when the robot is lost, as it treats a claimed one. The token changes at every start of
+the distributor and every loss of the robot (a robot learns it with each lease), so no
+booking outlives the lease it was made under; a booked copy that no host holds is
+re-issued only after its robot has fenced it (``revoke``) or been declared lost.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
+import secrets
 import time
 from typing import TYPE_CHECKING, Any
 
@@ -50,6 +61,9 @@ class Recovery:
         self._tasks: set[asyncio.Task] = set()
         self._audit_due: float | None = None
         self._down_at: dict[str, float] = {}  # node -> monotonic time its token last vanished
+        self._tokens: dict[str, str] = {}  # robot -> booking token (new per start and per loss)
+        self.booked: dict[tuple[str, str, int], str] = {}  # copy released booked -> robot
+        self.claims = 0  # claims answered (bookings spare them)
 
     # -- life cycle -----------------------------------------------------------------------------
     def start(self) -> None:
@@ -60,6 +74,9 @@ class Recovery:
         t.serve(t.key(wire.JDIST_DOUBT), self._on_doubt)
         self.jd.nodes.listen(self._on_node)
         self._spawn(self._watchdog())
+        for _js, agent in self.jd.book.out_agents():  # restarted with saved state: its bookings stand
+            if agent.booked_for:
+                self.booked[agent.key] = agent.booked_for.split("@", 1)[0]
         if any(js.out for js in self.jd.book.jobs.values()):
             # Restarted with saved state: agents are somewhere; look once hosts had time to renew.
             self.schedule_audit(self.spec.lease_s + self.spec.safety_delay_s)
@@ -77,7 +94,18 @@ class Recovery:
     def spec(self):
         return self.jd.site.migration
 
-    # -- the robots' side: leases and claims ------------------------------------------------------
+    # -- the robots' side: leases, claims and bookings ------------------------------------------
+    def token_of(self, robot: str) -> str:
+        token = self._tokens.get(robot)
+        if token is None:
+            token = self._tokens[robot] = secrets.token_hex(6)
+        return token
+
+    def book_for(self, agent: MobileAgent, robot: str) -> None:
+        """Release ``agent`` to ``robot``, booked for its sequence: no claim there."""
+        agent.booked_for = f"{robot}@{self.token_of(robot)}"
+        self.booked[agent.key] = robot
+
     def _robot(self, robot: str) -> str:
         node = self.jd.site.nodes.get(robot)
         if node is None or node.robot is None:
@@ -102,13 +130,15 @@ class Recovery:
         elif resident is None:
             self.resident.pop(robot, None)
         return wire.encode(wire.LeaseGrant(ok=True, lost=lost, inc=self.jd.inc,
-                                           control_version=self.jd._control_version))
+                                           control_version=self.jd._control_version,
+                                           token=self.token_of(robot)))
 
     async def _on_claim(self, payload: bytes, _key: str) -> bytes:
         """A robot asks, before a task starts, whether its agent is the current copy."""
         d = wire.decode(payload, wire.Claim, what="claim")
         robot = self._robot(d.robot)
         aid, inc, epoch = d.agent
+        self.claims += 1
         if robot in self.lost:
             return wire.encode(wire.ClaimVerdict(ok=False, lost=True))
         if robot in self.jd.book.holds:
@@ -140,6 +170,8 @@ class Recovery:
         """An agent came home: the robot it ran on holds nothing of it any more."""
         for robot in [r for r, res in self.resident.items() if res[0] == aid]:
             del self.resident[robot]
+        for key in [k for k in self.booked if k[0] == aid]:
+            del self.booked[key]
 
     async def _on_doubt(self, payload: bytes, _key: str) -> bytes:
         d = wire.decode(payload, wire.Doubt, what="doubt report")
@@ -181,11 +213,31 @@ class Recovery:
         job book re-issues or writes off what it held)."""
         jd = self.jd
         self.lost.add(robot)
+        self._tokens.pop(robot, None)  # its bookings die with this lease
         res = self.resident.pop(robot, None)
+        booked = self._booked_on(robot)
+        if res is None and booked:
+            res = booked[0]  # it may have started unclaimed: the first booked copy counts as running
         jd.events.emit("robot_lost", robot=robot, reason=reason,
                        agent=res[0] if res else None)
         jd.book.robot_lost(robot, res)
         jd.persist()
+
+    def _booked_on(self, robot: str) -> list[tuple[str, str, int]]:
+        """The copies booked for ``robot`` still out, first in its sequence's plan first (and
+        forgotten: the robot's bookings end with it)."""
+        keys = [k for k, r in self.booked.items() if r == robot]
+        for k in keys:
+            del self.booked[k]
+        found = [(k, self._current(*k)) for k in keys]
+
+        def place(item: "tuple[tuple[str, str, int], tuple[JobState, MobileAgent] | None]") -> tuple[int, float]:
+            _k, cur = item
+            assert cur is not None
+            js, agent = cur
+            return (js.order, js.seqs[agent.seq].pos.get(agent.task_ids[0], 1e9))
+
+        return [k for k, _cur in sorted(((k, c) for k, c in found if c is not None), key=place)]
 
     def schedule_audit(self, delay_s: float) -> None:
         due = time.monotonic() + delay_s
@@ -229,6 +281,22 @@ class Recovery:
             log.exception("custody audit failed")
             self.jd.events.emit("host_error", node="jdist", reason=f"custody audit: {type(exc).__name__}: {exc}")
 
+    async def _unbooked(self, agent: MobileAgent) -> bool:
+        """A missing copy may be re-issued: it was not booked, or its robot is lost, or its
+        robot has fenced it just now (``revoke``: it never starts it unclaimed after that)."""
+        robot = self.booked.get(agent.key)
+        if robot is None or robot in self.lost:
+            return True
+        try:
+            reply = await self.jd._robot_order(robot, {"op": "revoke", "robot": robot, "agent": list(agent.key)})
+        except AgentRejected as exc:  # its host does not answer: its lease will tell
+            log.info("revoke of %s at %s: %s", agent.id, robot, exc)
+            return False
+        if reply.get("present"):
+            return False
+        self.booked.pop(agent.key, None)
+        return True
+
     async def _audit(self, rounds: int = 12) -> None:
         """Re-issue agents that no live host holds in two audits in a row (hand-overs in
         flight land in between); go on while some agent is only seen in transit."""
@@ -238,6 +306,7 @@ class Recovery:
             if missing:
                 self.jd.events.emit("custody_audit", missing=sorted(a.id for _, a in missing.values()))
             lost = [missing[k] for k in missing.keys() & before]
+            lost = [(js, a) for js, a in lost if await self._unbooked(a)]
             for js, agent in lost:
                 why = ("lost in transit or with a host that stopped "
                        f"(nodes down: {', '.join(sorted(set(self._down_at) - self.jd.nodes.names())) or 'none'})")

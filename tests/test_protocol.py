@@ -50,7 +50,7 @@ def test_agent_wire_keeps_todays_field_names():
     d = json.loads(agent.to_bytes())
     assert set(d) == {"v", "type", "id", "site", "job", "seq", "tasks", "serves", "sets", "epoch", "mode",
                       "hop_seq", "hops", "visits", "misses", "outcome", "plan", "plan_version", "inc",
-                      "rerun", "grant"}
+                      "rerun", "grant", "booked_for"}
     assert d["type"] == "agent" and d["v"] == 1 and d["sets"] is None
     assert d["serves"] == {"job": "J1", "seq": 0, "task": "T2"}
     assert d["tasks"] == [{"task": "T2", "resources": ["psi2"],
