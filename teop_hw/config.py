@@ -422,6 +422,8 @@ EVENT_FIELDS: dict[str, frozenset[str]] = {
     "job_replanned": frozenset({"job"}),
     "task_skipped": frozenset({"job", "task"}),
     "resource_released": frozenset({"agent", "job", "robot"}),
+    "resources_held": frozenset({"robot", "job", "agent"}),
+    "resources_cleared": frozenset({"robot"}),
     "agent_rejected": frozenset(),
     "collision": frozenset(),
     "zone_shared": frozenset(),

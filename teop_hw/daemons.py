@@ -214,6 +214,10 @@ async def _follow(transport: Transport, site: Site, jobs: list[str], seen: list[
                 detail = rec.get("reason") or ""
                 what = rec.get("robot") or rec.get("node") or rec.get("agent")
                 print(f"{kind.replace('_', ' ')}: {what}{f' ({detail})' if detail else ''}", flush=True)
+            elif kind in ("resources_held", "resources_cleared"):
+                from .runner import news
+
+                print(news(rec), flush=True)
         shown = len(seen)
         now = time.monotonic()
         if timeout_s is not None and now - start > timeout_s:

@@ -394,6 +394,11 @@ def news(rec: dict[str, Any]) -> str | None:
         return f"{kind.replace('_', ' ')}: {what}{detail}{why}"
     if kind == "job_failed":
         return f"job {rec.get('job')} failed{why}"
+    if kind == "resources_held":
+        return (f"robot {what} holds {', '.join(rec.get('resources') or [])} after a failed task{why}; "
+                f"jobs that need them wait: make it safe, then `teop fleet clear {what}`")
+    if kind == "resources_cleared":
+        return f"robot {what} cleared by {rec.get('by') or 'an operator'}: {', '.join(rec.get('resources') or [])} free again"
     return None
 
 

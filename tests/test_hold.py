@@ -425,3 +425,13 @@ async def test_in_the_warehouse_release_sends_the_next_robot_into_the_failed_one
         assert await run.log.wait_finished({j.id for j in site.jobs[:2]}, timeout=120)
         breaches = list(run.world.breaches)
     assert any(b["kind"] == "zone_shared" and b["zone"] == "line_zone" for b in breaches), breaches
+
+
+def test_teop_run_and_submit_wait_tell_the_operator_what_is_held_and_how_to_clear_it():
+    from teop_hw.runner import news
+
+    held = news({"kind": "resources_held", "robot": "R2", "job": "J1", "agent": "J1:0:T2",
+                 "resources": ["zone_a"], "reason": "task T2 failed: stalled"})
+    assert held is not None and "R2 holds zone_a" in held and "teop fleet clear R2" in held
+    cleared = news({"kind": "resources_cleared", "robot": "R2", "resources": ["zone_a"], "by": "ann@lab1"})
+    assert cleared == "robot R2 cleared by ann@lab1: zone_a free again"
