@@ -28,6 +28,8 @@ Kinds and their fields (README "Event log" has the full table)::
     task_end        robot, job, task, agent, resources, seq, ok
     agent_returned  agent, job, resources, ok
     agent_fenced    agent, job, epoch, resources, reason
+    resources_held  robot, job, agent, resources, reason (a failed task's zone kept)
+    resources_cleared robot, resources, by (an operator's teop fleet clear)
     job_done        job
     job_failed      job, reason
     robot_joined / robot_left / robot_lost      robot, reason
