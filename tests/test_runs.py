@@ -252,3 +252,15 @@ def test_progress_prints_what_an_operator_must_see():
     assert "edit applied: insert E1 after T1 (sequence version 1)" in text
     assert "robot left: R2 (battery)" in text and "job J9 failed (robot R3 lost)" in text
     assert "robot joined" not in text and "tasks 1/3" in text
+
+
+def test_the_daemons_and_benches_run_on_uvloop():
+    import uvloop
+
+    from teop_hw.cli import _run_daemon
+
+    async def loop_type() -> type:
+        return type(asyncio.get_running_loop())
+
+    assert issubclass(_run_daemon(loop_type()), uvloop.Loop)
+    assert not isinstance(asyncio.new_event_loop(), uvloop.Loop)  # the console's loop is asyncio's
