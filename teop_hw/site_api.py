@@ -41,7 +41,7 @@ Record = dict[str, Any]
 LIVE_KINDS = frozenset({"live_node", "live_pool", "live_state", "live_telemetry", "live_status"})
 """Records made from liveliness, beacons, telemetry and status replies (never logged)."""
 
-CONTROL_OPS = ("drain", "resume", "cancel", "threshold", "pause", "unpause")
+CONTROL_OPS = ("drain", "resume", "clear", "cancel", "threshold", "pause", "unpause")
 TELEMETRY_PERIOD_S = 0.2
 
 
@@ -557,6 +557,12 @@ class SiteControl:
 
     async def resume(self, robot: str) -> str:
         return await self.control("resume", robot=self._robot("resume", robot))
+
+    async def clear(self, robot: str) -> str:
+        """Release what a robot holds after a failed task and resume it (``teop fleet clear``)."""
+        from .fleet import operator_name
+
+        return await self.control("clear", robot=self._robot("clear", robot), by=f"{operator_name()} (console)")
 
     async def cancel(self, job: str) -> str:
         return await self.control("cancel", job=job)

@@ -131,8 +131,8 @@ async def test_every_action_is_in_the_command_palette(tmp_path) -> None:
         async with app.run_test(size=SIZE):
             titles = {c.title for c in app.get_system_commands(app.screen)}
         keys = {b.key for b in app.BINDINGS if b.show}
-    assert {"Submit jobs", "Edit the task sequence", "Drain robot", "Resume robot", "Battery threshold",
-            "Start robot host", "Cancel job", "Pause / resume distributor"} <= titles
+    assert {"Submit jobs", "Edit the task sequence", "Drain robot", "Resume robot", "Clear robot",
+            "Battery threshold", "Start robot host", "Cancel job", "Pause / resume distributor"} <= titles
     assert {"s", "e", "d", "r", "b", "j", "c", "p", "q"} <= keys
 
 
@@ -260,3 +260,31 @@ async def test_keys_are_answered_fast_while_4_robots_run_20_jobs(tmp_path) -> No
             print(app.latency_report())
     assert len(lat) == 24
     assert lat[len(lat) // 2] < 100.0, app.latency_report()
+
+
+async def test_a_robot_held_after_a_failed_task_is_cleared_from_the_console(tmp_path) -> None:
+    from teop_hw.config import load_site
+    from teop_hw.model import Job
+    from tests.test_hold import BAD, _site_file
+
+    site = load_site(_site_file(tmp_path))
+    async with open_embedded(site, events_path=tmp_path / "e.jsonl") as (control, run):
+        app = TeopApp(control)
+        async with app.run_test(size=SIZE) as pilot:
+            run.distributor.submit([BAD])
+            assert await until(pilot, lambda: bool(kinds(run.log.records, "resources_held")))
+            robot = kinds(run.log.records, "resources_held")[0]["robot"]
+            run.distributor.submit([Job("next", (("T4",),))])  # T4 needs the held zone: it waits
+            table = app.screen.query_one("#robots", RobotsTable)
+            assert await until(pilot, lambda: robot in [str(r.value) for r in table.rows])
+            table.move_cursor(row=[str(r.value) for r in table.rows].index(robot))
+            assert app.selected_robot() == robot
+            await pilot.press("x")
+            assert await until(pilot, lambda: isinstance(app.screen, ConfirmScreen))
+            await pilot.press("y")
+            assert await until(pilot, lambda: app.outcomes != [])
+            assert app.outcomes[-1][1], app.outcomes[-1]
+            assert await until(pilot, lambda: "next" in run.log.finished)
+    (cleared,) = kinds(run.log.records, "resources_cleared")
+    assert cleared["robot"] == robot and cleared["by"].endswith("(console)")
+    assert run.log.finished["next"]["kind"] == "job_done"

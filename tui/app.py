@@ -43,6 +43,7 @@ class TeopApp(App[None]):
         Binding("e", "edit", "Edit"),
         Binding("d", "drain", "Drain"),
         Binding("r", "resume", "Resume"),
+        Binding("x", "clear_robot", "Clear", show=False),
         Binding("b", "threshold", "Battery"),
         Binding("j", "start_robot", "Join"),
         Binding("c", "cancel_job", "Cancel"),
@@ -219,6 +220,12 @@ class TeopApp(App[None]):
         robot = self.selected_robot()
         self._act("resume", lambda: self.control.resume(robot))
 
+    def action_clear_robot(self) -> None:
+        robot = self.selected_robot()
+        self._confirm(f"Clear {robot}? Its zone is given to the next robot: only once {robot} is out of it "
+                      "and safe. It then rejoins the pool.",
+                      lambda: self._act("clear", lambda: self.control.clear(robot)))
+
     def action_threshold(self) -> None:
         robot = self.selected_robot()
         current = self.state.robots.get(robot)
@@ -298,6 +305,8 @@ class TeopApp(App[None]):
             ("Edit the task sequence", "insert, delete, move or replace a task on the fly (e)", self.action_edit),
             ("Drain robot", "the selected robot leaves the pool after its job (d)", self.action_drain),
             ("Resume robot", "the selected robot comes back into the pool (r)", self.action_resume),
+            ("Clear robot", "release what the selected robot holds after a failed task; it rejoins (x)",
+             self.action_clear_robot),
             ("Battery threshold", "set a robot's battery threshold in mV (b)", self.action_threshold),
             ("Start robot host", "a robot joins: start its host (j)", self.action_start_robot),
             ("Cancel job", "give up on a job, its agents are recalled (c)", self.action_cancel_job),
