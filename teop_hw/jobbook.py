@@ -701,7 +701,8 @@ class JobBook:
             self.reissue(js, running, f"robot {robot} lost during {task}", serves_free=True, rerun=True)
             return
         pos = js.seqs[s].pos
-        waiting = [a for a in mine if a.serves.job == js.job.id and a.serves.seq == s]
+        # A recalled agent (its task was deleted) serves a state no robot will reach again.
+        waiting = [a for a in mine if a.serves.job == js.job.id and a.serves.seq == s and a.id not in js.recalled]
         if not waiting:
             return
         nxt = min(waiting, key=lambda a: pos.get(str(a.serves.task), 1e9))

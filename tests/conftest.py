@@ -6,9 +6,16 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from hypothesis import settings
 
 from teop_hw.config import site_from_dict
 from teop_hw.model import Site
+
+# The same examples every run (the suite must not pass or fail by luck); `--hypothesis-profile
+# explore` draws new ones, as to look for bugs.
+settings.register_profile("ci", derandomize=True, database=None)
+settings.register_profile("explore")
+settings.load_profile("ci")
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIGS = ROOT / "configs"

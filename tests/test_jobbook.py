@@ -212,7 +212,31 @@ actions = st.lists(st.one_of(
 # first (it would wait for T3, and T3 for c, for ever: seen in the warehouse when agents that
 # needed a held resource stepped out of the queues)
 @example(2, [("submit", [("T1", "T2", "T4")]), ("fail",), ("submit", [("T3", "T5", "T4")])], "hold")
+# the robot waits for T1 after T3 was deleted and T3's agent, recalled, is still out when the
+# robot is lost: T1's agent, not T3's, must book the next robot (found by this test in CI)
+@example(1, [("submit", [("T2", "T3", "T1")]), ("step", 1), ("edit", Edit("delete", "T3")), ("lose", 0)], "hold")
 def test_random_runs_keep_the_books_straight(robots, program, on_failure):
+    play(robots, program, on_failure)
+
+
+# Known liveness bugs of on-the-fly edits, found by the test above with new random draws
+# (`--hypothesis-profile explore`): an edit that puts a task before an agent that already
+# holds what that task needs leaves both waiting for ever with one robot. strict: the day it
+# is fixed this fails, and the marker goes.
+@pytest.mark.xfail(strict=True, reason="an edit can order a task before the agent holding its resource")
+@pytest.mark.parametrize("program", [
+    # T5's agent holds the hand-off spot c when T3 (a, c) is moved before it
+    [("submit", [("T2", "T5", "T3")]), ("edit", Edit("move", "T3", after="T2"))],
+    # J1's X agent holds x when X is inserted into the older J0, whose robot then waits for it
+    [("submit", [("T1", "T4", "T5")]), ("edit", Edit("insert", "X", after="T2")),
+     ("submit", [("T2", "T3", "T4")]), ("edit", Edit("insert", "X", after="T1"))],
+])
+def test_known_edit_deadlocks_with_one_robot(program):
+    play(1, program, "hold")
+
+
+def play(robots, program, on_failure):
+    """Run ``program`` on a World, drain it, and check what every run must keep."""
     w = World(robots, on_failure)
     submitted: list[str] = []
     edits_at: dict[str, int] = {}
