@@ -59,6 +59,9 @@ async def test_every_attack_of_the_issue_is_refused_logged_and_the_jobs_finish(t
             assert refused(answer), (name, who, answer)
             reason = answer.reason.rsplit("rejected: ", 1)[-1][:90]
             rows.append((name, who, "refused", reason))
+            # A guard logs at most 10 refusals a second (the flood below tests that); paced
+            # under it, every refusal here must reach the log with its reason.
+            await asyncio.sleep(0.15)
 
         try:
             # Before submission: a forged J4 agent with hop number 10^12 (duplicate-filter poisoning).
