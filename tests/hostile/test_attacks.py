@@ -100,6 +100,9 @@ async def test_every_attack_of_the_issue_is_refused_logged_and_the_jobs_finish(t
                 t.publish(f"{p}/log/jdist", forged_done)
             rows.append(("standing orders (cancel all) on control/state", "both", "dropped", "see log"))
             rows.append(("job_done on log/jdist (submit --wait)", "both", "dropped", "see log"))
+            # Those two go through other sessions than the flood's: let them be refused and
+            # logged before the flood spends the guards' report budget (10 a second).
+            await asyncio.sleep(1.0)
             # A flood from both: the site keeps going.
             flood_end = time.monotonic() + 1.0
             sent = 0
