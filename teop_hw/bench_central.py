@@ -256,13 +256,17 @@ def steady_rate(records: Sequence[dict[str, Any]], jobs: set[str]) -> float:
     return rate_of([r["ts"] for r in records if r["kind"] == "task_end" and r.get("job") in jobs and r.get("ok")])
 
 
+def middle_80(stamps: Sequence[float]) -> tuple[float, float, int]:
+    """The first and last of the middle 80% of ``stamps`` and how many fall between them."""
+    ends = sorted(stamps)
+    return ends[len(ends) // 10], ends[(9 * len(ends)) // 10], (9 * len(ends)) // 10 - len(ends) // 10
+
+
 def rate_of(stamps: Sequence[float]) -> float:
     """Events per second over the middle 80% of ``stamps``."""
-    ends = sorted(stamps)
-    if len(ends) < 5:
+    if len(stamps) < 5:
         return 0.0
-    lo, hi = ends[len(ends) // 10], ends[(9 * len(ends)) // 10]
-    n = (9 * len(ends)) // 10 - len(ends) // 10
+    lo, hi, n = middle_80(stamps)
     return n / (hi - lo) if hi > lo else 0.0
 
 

@@ -24,7 +24,7 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any, Sequence, TextIO
 
-from .bench_central import rate_of
+from .bench_central import middle_80, rate_of
 
 CHAIN = ("end_to_returned", "returned_to_released", "released_to_first_hop", "first_hop_to_start", "gap")
 
@@ -38,7 +38,8 @@ def window(records: Sequence[dict[str, Any]]) -> tuple[float, float]:
     ends = sorted(r["ts"] for r in records if r["kind"] == "job_done")
     if len(ends) < 5:
         return (ends[0], ends[-1]) if ends else (0.0, 0.0)
-    return ends[len(ends) // 10], ends[(9 * len(ends)) // 10]
+    lo, hi, _n = middle_80(ends)
+    return lo, hi
 
 
 def utilisation(records: Sequence[dict[str, Any]], lo: float, hi: float) -> tuple[dict[str, float], dict[str, float]]:

@@ -141,31 +141,17 @@ class JobDistributor:
         self.events.emit(kind, **fields)
 
     def send(self, agent: MobileAgent, entries: Sequence[str] | None) -> None:
+        js = self.book.jobs.get(agent.job)
+        robot = js.robot_of.get(agent.seq) if js is not None and not agent.serves.free else None
         agent.booked_for = ""
-        robot = self._booked_robot(agent)
-        if robot is not None and not self.transport.guarded:  # a signed agent's fields are J_Dist's word
-            self.recovery.book_for(agent, robot)
-        self.dispatch(agent, entries if entries is not None else self._entries_toward(agent))
-
-    def _booked_robot(self, agent: MobileAgent) -> str | None:
-        """The robot booked for the agent's sequence, if it may start the agent unclaimed."""
-        if agent.serves.free:
-            return None
-        js = self.book.jobs.get(agent.job)
-        robot = js.robot_of.get(agent.seq) if js is not None else None
-        if robot is None or robot in self.recovery.lost or robot in self.book.holds:
-            return None
-        return robot
-
-    def _entries_toward(self, agent: MobileAgent) -> Sequence[str] | None:
-        """Guided: the neighbour nearest the robot already booked for the agent's sequence
-        first (the agent would walk there anyway); None when no robot is booked yet."""
-        js = self.book.jobs.get(agent.job)
-        robot = js.robot_of.get(agent.seq) if js is not None else None
-        if robot is None or self.site.migration.policy != "guided":
-            return None
-        table = walk.hop_table(self.site)
-        return sorted(self.site.distributor_neighbours, key=lambda n: table.hops(n, robot))
+        if (robot is not None and robot not in self.recovery.lost and robot not in self.book.holds
+                and not self.transport.guarded):  # a signed agent's fields are J_Dist's word
+            self.recovery.book_for(agent, robot)  # it may start there without a claim
+        if entries is None and robot is not None and self.site.migration.policy == "guided":
+            # the neighbour nearest the robot booked for its sequence first: it walks there anyway
+            table = walk.hop_table(self.site)
+            entries = sorted(self.site.distributor_neighbours, key=lambda n: table.hops(n, robot))
+        self.dispatch(agent, entries)
 
     def cancelled(self, job_id: str) -> None:
         self._cancelled.add(job_id)

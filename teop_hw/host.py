@@ -115,7 +115,32 @@ def _discard(table: dict[Any, list[asyncio.Future]], key: Any, fut: asyncio.Futu
             del table[key]
 
 
-class BeaconBoard(StateBoard):
+class _HostsShare:
+    """What the hosts of one process share on a site: one per session, on a handle of its
+    own, closed with the last host that leaves."""
+
+    NAME = ""
+
+    def __init__(self, transport: Transport) -> None:
+        self._transport = transport
+        self._users: set[str] = set()
+
+    @classmethod
+    def of(cls, transport: Transport) -> Any:
+        return transport.session_local(cls.NAME, lambda: cls(transport.share()))
+
+    async def leave(self, node_id: str) -> None:
+        self._users.discard(node_id)
+        if not self._users:
+            self._transport.drop_session_local(self.NAME, self)
+            self._close()
+            await self._transport.close()
+
+    def _close(self) -> None:
+        pass
+
+
+class BeaconBoard(StateBoard, _HostsShare):
     """The one board of a process's hosts on a site: every beacon is opened and decoded
     once per process, not once per host, and the hosts here set their own robots' states
     directly (their echoes are ignored)."""
@@ -123,15 +148,10 @@ class BeaconBoard(StateBoard):
     NAME = "beacon-board"
 
     def __init__(self, transport: Transport) -> None:
-        super().__init__()
-        self._transport = transport
+        StateBoard.__init__(self)
+        _HostsShare.__init__(self, transport)
         self._local: set[str] = set()  # robot nodes hosted in this process
-        self._users: set[str] = set()
         self._ready: asyncio.Future | None = None
-
-    @classmethod
-    def of(cls, transport: Transport) -> "BeaconBoard":
-        return transport.session_local(cls.NAME, lambda: cls(transport.share()))
 
     async def join(self, node_id: str, *, robot: bool) -> None:
         """``node_id``'s host uses this board from now on (it has heard every beacon so far)."""
@@ -148,12 +168,6 @@ class BeaconBoard(StateBoard):
         for _key, payload in await t.gather(t.key(wire.BEACONS), timeout=0.5):
             self._on_beacon("", payload)
 
-    async def leave(self, node_id: str) -> None:
-        self._users.discard(node_id)
-        if not self._users and self._ready is not None:  # the last host here: the board goes with it
-            self._transport.drop_session_local(self.NAME)
-            await self._transport.close()
-
     def _on_beacon(self, _key: str, payload: bytes) -> None:
         try:
             b = wire.decode(payload, wire.Beacon, what="beacon")
@@ -165,31 +179,21 @@ class BeaconBoard(StateBoard):
                         wire.state_of(b.working) if b.working else None)
 
 
-class ProcessSink:
-    """The event sink the hosts of one process share on an unsigned site (source ``hosts``);
-    it closes with the last of them."""
+class ProcessSink(_HostsShare):
+    """The event sink the hosts of one process share on an unsigned site (source ``hosts``)."""
 
     NAME = "event-sink"
 
     def __init__(self, transport: Transport) -> None:
-        self._transport = transport
+        super().__init__(transport)
         self.sink = EventSink(transport, "hosts")
-        self._users: set[str] = set()
-
-    @classmethod
-    def of(cls, transport: Transport) -> "ProcessSink":
-        return transport.session_local(cls.NAME, lambda: cls(transport.share()))
 
     def join(self, node_id: str) -> EventSink:
         self._users.add(node_id)
         return self.sink
 
-    async def leave(self, node_id: str) -> None:
-        self._users.discard(node_id)
-        if not self._users:
-            self._transport.drop_session_local(self.NAME)
-            self.sink.close()
-            await self._transport.close()
+    def _close(self) -> None:
+        self.sink.close()
 
 
 class LeaseGate:

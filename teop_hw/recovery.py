@@ -229,15 +229,9 @@ class Recovery:
         keys = [k for k, r in self.booked.items() if r == robot]
         for k in keys:
             del self.booked[k]
-        found = [(k, self._current(*k)) for k in keys]
-
-        def place(item: "tuple[tuple[str, str, int], tuple[JobState, MobileAgent] | None]") -> tuple[int, float]:
-            _k, cur = item
-            assert cur is not None
-            js, agent = cur
-            return (js.order, js.seqs[agent.seq].pos.get(agent.task_ids[0], 1e9))
-
-        return [k for k, _cur in sorted(((k, c) for k, c in found if c is not None), key=place)]
+        out = [(k, cur) for k in keys if (cur := self._current(*k)) is not None]
+        out.sort(key=lambda kc: (kc[1][0].order, kc[1][0].seqs[kc[1][1].seq].pos.get(kc[1][1].task_ids[0], 1e9)))
+        return [k for k, _cur in out]
 
     def schedule_audit(self, delay_s: float) -> None:
         due = time.monotonic() + delay_s

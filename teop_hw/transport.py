@@ -295,8 +295,10 @@ class Transport:
             obj = self._wire.shared[key] = factory()
         return cast(_T, obj)
 
-    def drop_session_local(self, name: str) -> None:
-        self._wire.shared.pop((self.prefix, name), None)
+    def drop_session_local(self, name: str, obj: Any) -> None:
+        """Forget ``obj`` as the session's ``name`` (a newer one made since stays)."""
+        if self._wire.shared.get((self.prefix, name)) is obj:
+            del self._wire.shared[(self.prefix, name)]
 
     @staticmethod
     def sessions_open() -> int:
