@@ -24,6 +24,11 @@ never evidence) and proves, from ``task_start``/``task_end`` intervals, the jobs
    Resources held after a failed task (``resources_held``) stay with that agent, whatever
    its return says, until ``resources_cleared`` for its robot: no other agent is released
    them or starts a task on them meanwhile, and that robot starts no task.
+9. ground held: a robot lost during a task (``robot_lost`` while its ``task_start`` is open,
+   less the hand-off spots it released and the data locks the record names) or with its
+   next agent booked (``resources_held`` with ``cause: "lost"``) may still stand in those
+   zones: no other robot starts a task on them until ``resources_cleared`` for that robot,
+   or it ended the task itself (its ``task_end``, after ``robot_resumed``).
 
 Open intervals: a ``task_start`` without a ``task_end`` counts as running to the end of the
 log for (1) and (2), unless a ``robot_lost`` of its robot or an ``agent_fenced`` of its agent
@@ -47,8 +52,9 @@ from .errors import ConfigError
 from .events import read_log_lines
 
 NAMES = {0: "log", 1: "mutual exclusion", 2: "one task per robot", 3: "order", 4: "exactly once",
-         5: "nothing lost", 6: "physical safety", 7: "job binding", 8: "ledger custody"}
-INVARIANTS = 8
+         5: "nothing lost", 6: "physical safety", 7: "job binding", 8: "ledger custody",
+         9: "ground held"}
+INVARIANTS = 9
 
 # Field types a record of each kind must have ("?" marks an optional field).
 _SCHEMA: dict[str, dict[str, str]] = {
@@ -62,7 +68,8 @@ _SCHEMA: dict[str, dict[str, str]] = {
     "agent_returned": {"agent": "id", "resources": "?ids"},
     "resource_released": {"agent": "id", "resources": "ids"},
     "agent_fenced": {"agent": "id", "job": "?id", "resources": "?ids", "epoch": "?int"},
-    "robot_lost": {"robot": "id", "agent": "?id"},
+    "robot_lost": {"robot": "id", "agent": "?id", "data_locks": "?ids"},
+    "robot_resumed": {"robot": "id", "agent": "?id"},
     "resources_held": {"robot": "id", "job": "id", "agent": "id", "resources": "ids"},
     "resources_cleared": {"robot": "id", "resources": "ids"},
     "job_done": {"job": "id"},
@@ -202,6 +209,7 @@ class _Checker:
         self.last_robot_of_agent: dict[str, str] = {}
         self.kept: dict[str, tuple[str, str, int]] = {}  # resource -> robot, agent, line (held after a failure)
         self.out_of_service: dict[str, int] = {}  # robot -> line of its resources_held, till cleared
+        self.ground: dict[str, tuple[str, int]] = {}  # resource -> lost robot that may stand in it, line
 
     # -- the sweep ---------------------------------------------------------------------------------
     def run(self, records: Iterable[dict[str, Any]]) -> Report:
@@ -292,6 +300,10 @@ class _Checker:
             self.report.add(8, f"line {line}: {robot} starts {task} of {job} while out of service "
                                f"after its task failed (line {self.out_of_service[robot]}), before it was cleared")
         for r in iv.resources:
+            ground = self.ground.get(r)
+            if ground is not None and ground[0] != robot:
+                self.report.add(9, f"line {line}: {robot} starts {task} of {job} in {r}, where {ground[0]}, "
+                                   f"lost at line {ground[1]}, may still stand (not cleared, its task not ended)")
             kept = self.kept.get(r)
             if kept is not None and kept[1] != iv.agent:
                 self.report.add(8, f"line {line}: {robot} starts {task} of {job} using {r}, which "
@@ -310,6 +322,7 @@ class _Checker:
                                    "without a task_start")
                 return
         iv.end, iv.ok = ts, rec["ok"]  # a late task_end says when the robot really stopped
+        self._leave_ground(robot, iv.resources)
         if rec["ok"]:
             self.done_tasks[(job, seq)].add(task)
             self._maybe_unbind(robot, job, seq, task)
@@ -370,8 +383,15 @@ class _Checker:
         self._free(rec["agent"], None, ts)  # a returned agent relinquishes everything it held
         self.agents_out.pop(rec["agent"], None)
 
+    def _leave_ground(self, robot: str, resources: Iterable[str] | None) -> None:
+        for r in list(self.ground) if resources is None else resources:
+            if self.ground.get(r, ("",))[0] == robot:
+                del self.ground[r]
+
     def _on_resource_released(self, rec: dict[str, Any], ts: float, line: int) -> None:
         agent = rec["agent"]
+        if agent in self.last_robot_of_agent:  # the robot left the spot before it was lost
+            self._leave_ground(self.last_robot_of_agent[agent], rec["resources"])
         for r in rec["resources"]:
             self.cut.setdefault((agent, r), ts)
         self._free(agent, rec["resources"], ts)
@@ -394,6 +414,9 @@ class _Checker:
     def _on_resources_held(self, rec: dict[str, Any], ts: float, line: int) -> None:
         robot, agent = rec["robot"], rec["agent"]
         self.out_of_service.setdefault(robot, line)
+        if rec.get("cause") == "lost":
+            for r in rec["resources"]:
+                self.ground[r] = (robot, line)
         for r in rec["resources"]:
             held = self.holder.get(r)
             if self.ledger_seen and (held is None or held[0] != agent):
@@ -402,8 +425,19 @@ class _Checker:
                 continue
             self.kept[r] = (robot, agent, line)
 
+    def _on_robot_resumed(self, rec: dict[str, Any], ts: float, line: int) -> None:
+        """Back before anyone cleared it: in service again; what it holds stays its agent's
+        (returned as usual) and its ground is its own until its task ends."""
+        robot = rec["robot"]
+        if self.out_of_service.pop(robot, None) is None:
+            self.report.add(8, f"line {line}: {robot} resumed, but nothing held it out of service")
+        for r, kept in list(self.kept.items()):
+            if kept[0] == robot:
+                del self.kept[r]
+
     def _on_resources_cleared(self, rec: dict[str, Any], ts: float, line: int) -> None:
         robot = rec["robot"]
+        self._leave_ground(robot, None)
         if self.out_of_service.pop(robot, None) is None:
             self.report.add(8, f"line {line}: {robot} cleared, but no failed task held it out of service")
         for r in rec["resources"]:
@@ -417,9 +451,13 @@ class _Checker:
 
     def _on_robot_lost(self, rec: dict[str, Any], ts: float, line: int) -> None:
         robot = rec["robot"]
+        data = set(rec.get("data_locks") or ())
         for key, iv in list(self.open.items()):
             if iv.robot == robot:
                 self._interrupt(key, iv, ts)
+                for r in iv.resources:
+                    if r not in data and (iv.agent, r) not in self.cut:
+                        self.ground[r] = (robot, line)
         self.dropouts[robot].append(ts)
         self.bound.pop(robot, None)
 
@@ -457,6 +495,10 @@ class _Checker:
                           "ended it (counted as running to the end of the log)")
         for agent, line in self.agents_out.items():
             report.add(5, f"line {line}: agent {agent} was released and never came back to relinquish")
+        for r, (robot, line) in sorted(self.ground.items()):
+            if r not in self.kept:
+                report.notes.append(f"line {line}: {robot} was lost and may still stand in {r}; an operator "
+                                    f"clears it with `teop fleet clear {robot}`")
         for r, (robot, agent, line) in sorted(self.kept.items()):
             report.notes.append(f"line {line}: {r} is still held for {robot} after its task failed "
                                 f"({agent}); an operator clears it with `teop fleet clear {robot}`")

@@ -271,6 +271,10 @@ def build_parser() -> argparse.ArgumentParser:
                        "robot held out of service after a failed task; status", epilog=EPILOG)
     f.add_argument("action", choices=["drain", "resume", "clear", "status"])
     f.add_argument("robot", metavar="ROBOT", nargs="?", help="the robot (not for status)")
+    f.add_argument("--then", choices=["fail", "rerun", "restart"], default="fail",
+                   help="clear, for a robot lost during a task: fail its job (default, the safe one), "
+                        "re-run the task on another robot (idempotent tasks only), or restart: this robot, "
+                        "put back at the task's start, runs it again")
     f.add_argument("--site", type=Path, required=True, metavar="SITE.toml")
     f.add_argument("--connect", action="append", required=True, metavar="ENDPOINT", type=_endpoint)
 

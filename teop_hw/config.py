@@ -112,6 +112,7 @@ class ResourceTable(msgspec.Struct, forbid_unknown_fields=True):
     id: Id
     description: Text = ""
     handoff: bool = False
+    physical: bool = True
 
 
 class TaskTable(msgspec.Struct, forbid_unknown_fields=True):
@@ -355,7 +356,7 @@ def site_from_dict(data: Mapping[str, Any], path: str | Path = "<site>") -> Site
             r.fail("id", f"duplicate resource id {show_id(rid)}")
         r.where = f"resources.{rid}"
         rt = r.shape(ResourceTable)
-        resources[rid] = Resource(rid, rt.description, rt.handoff)
+        resources[rid] = Resource(rid, rt.description, rt.handoff, rt.physical)
 
     tasks: dict[str, Task] = {}
     for t in top.tables("tasks"):

@@ -22,6 +22,8 @@ import secrets
 import time
 from typing import Any, Iterator, Mapping, Sequence
 
+import msgspec
+
 from . import protocol as wire
 from . import walk
 from .agent import MobileAgent
@@ -87,6 +89,8 @@ class JobDistributor:
         """Robot -> compacted cancelled jobs it may still be booked for (their cancel stays till it is not)."""
         self._control_version = 0
         self._sending: set[str] = set()
+        self._parked: dict[str, dict[str, tuple[MobileAgent, int]]] = {}
+        """Robot -> agents held here for its booked sequence while its host is down (no walk)."""
         self.store: Any = None  # a StateStore when run with --state
         self.restored = False
         """True once state was loaded from --state."""
@@ -143,6 +147,15 @@ class JobDistributor:
     def send(self, agent: MobileAgent, entries: Sequence[str] | None) -> None:
         js = self.book.jobs.get(agent.job)
         robot = js.robot_of.get(agent.seq) if js is not None and not agent.serves.free else None
+        if robot is not None and robot not in self.nodes and (
+                robot not in self.recovery.lost or robot in self.book.holds):
+            # Its robot's host is gone (crashed, frozen, cut off): a walk would find nobody to
+            # serve, so the agent waits here until the host is back, the loss is decided, or
+            # (a lost robot holding its ground) an operator clears it.
+            self._parked.setdefault(robot, {})[agent.id] = (agent, agent.epoch)
+            self.events.emit("agent_parked", agent=agent.id, job=agent.job, robot=robot,
+                             reason=f"the host of {robot}, booked for this sequence, is down")
+            return
         agent.booked_for = ""
         if (robot is not None and robot not in self.recovery.lost and robot not in self.book.holds
                 and not self.transport.guarded):  # a signed agent's fields are J_Dist's word
@@ -152,6 +165,20 @@ class JobDistributor:
             table = walk.hop_table(self.site)
             entries = sorted(self.site.distributor_neighbours, key=lambda n: table.hops(n, robot))
         self.dispatch(agent, entries)
+
+    def parked_agents(self) -> set[str]:
+        """Agents released and kept here (their copy out is this one: no host holds it)."""
+        return {aid for agents in self._parked.values() for aid, (a, epoch) in agents.items() if a.epoch == epoch}
+
+    def unpark(self, robot: str) -> None:
+        """Send on what waited for ``robot``'s host (parked again if it still must wait)."""
+        for agent, epoch in self._parked.pop(robot, {}).values():
+            if agent.epoch == epoch and self.book.current(*agent.key) is not None:  # not re-issued, not ended
+                self.send(agent, None)
+
+    def _on_node(self, node: str, alive: bool) -> None:
+        if alive and node in self._parked:
+            self.unpark(node)
 
     def cancelled(self, job_id: str) -> None:
         self._cancelled.add(job_id)
@@ -177,6 +204,7 @@ class JobDistributor:
         t.serve(t.key(wire.JDIST_FREED), self._on_freed)
         t.watch_tokens(t.key(wire.ALIVE_ROBOTS), self._on_robot_token)
         self.nodes.watch(t, t.key(wire.ALIVE_NODES))
+        self.nodes.listen(self._on_node)
         t.declare_token(t.key(wire.ALIVE_JDIST))
 
     async def learn_edits(self, robot: str, timeout: float = 1.0) -> int:
@@ -283,7 +311,7 @@ class JobDistributor:
                 raise AgentRejected(f"{op}: {str(name)[:40]!r} is not a robot of site {self.site.name}")
             robot = node.id
             if op == "clear":
-                return await self._clear(robot, str(d.get("by") or "operator")[:80])
+                return await self._clear(robot, str(d.get("by") or "operator")[:80], str(d.get("then") or "fail"))
             reply = await self._robot_order(robot, d)
             self.events.emit("operator_order", op=op, robot=robot, applied=reply.get("applied"))
             return reply
@@ -321,6 +349,10 @@ class JobDistributor:
         raise AgentRejected(f"{op} {robot}: its host is not running ({res.reason})")
 
     # -- robots held out of service after a failed task ---------------------------------------------
+    def take_out_held(self, robot: str, reason: str) -> None:
+        """A lost robot's host is back without what its hold keeps (restarted): out of service."""
+        self._take_out(robot, reason)
+
     def _take_out(self, robot: str, reason: str) -> None:
         """A task failed on ``robot`` and its zone is held: drain it (its host also drains
         itself; this reaches one that did not, and claims from it are refused meanwhile)."""
@@ -335,22 +367,40 @@ class JobDistributor:
         self.events.emit("operator_order", op="drain", robot=robot, applied=reply.get("applied"), by=DISTRIBUTOR,
                          reason=reason)
 
-    async def _clear(self, robot: str, by: str) -> dict[str, Any]:
-        """``teop fleet clear``: the operator has seen to the robot; release what its failed
-        task held and put it back in the pool."""
+    async def _clear(self, robot: str, by: str, then: str = "fail") -> dict[str, Any]:
+        """``teop fleet clear``: the operator has seen to the robot; release what it held and
+        put it back in the pool. For a robot lost mid-task ``then`` decides its task's fate."""
         holds = self.book.holds.get(robot)
         if not holds:
-            raise AgentRejected(f"clear: {robot} holds nothing (no failed task keeps it out of service)")
-        released = self.book.clear(robot, by)
+            raise AgentRejected(f"clear: {robot} holds nothing (no failed task or loss keeps it out of service)")
+        try:
+            self.book.check_clear(robot, then)
+        except EditError as exc:
+            raise AgentRejected(str(exc)) from None
+        lost = self.book.lost_task(robot)
+        if then == "restart" and lost is not None:
+            # The robot, put back at the task's start, must be in that state before the agent goes.
+            if robot not in self.nodes:
+                raise AgentRejected(f"clear {robot} --then restart: its host is not running; start it "
+                                    "first (it stays out of service), then clear")
+            state = msgspec.to_builtins(wire.state_wire(lost[1].serves))
+            await self._robot_order(robot, {"op": "restart", "robot": robot, "state": state})
+            self.recovery.lost.discard(robot)
+        released = self.book.clear(robot, by, then)
+        self.unpark(robot)
         self.persist()
         try:
             reply = await self._robot_order(robot, {"op": "resume", "robot": robot})
             back = str(reply.get("applied", f"{robot} is in the pool"))
         except AgentRejected as exc:
             back = f"not resumed ({exc}); it joins the pool when its host starts"
-        self.events.emit("operator_order", op="clear", robot=robot, applied=back, by=by, resources=released)
-        return {"applied": f"{robot} cleared: released {', '.join(released) or 'nothing'}; {back}",
-                "released": released}
+        self.events.emit("operator_order", op="clear", robot=robot, applied=back, by=by, resources=released,
+                         then=then if lost is not None else None)
+        fate = {"fail": "its job failed", "rerun": "its task runs again on another robot",
+                "restart": f"{robot} runs its task again from the start"}[then] if lost is not None else ""
+        return {"applied": f"{robot} cleared: released {', '.join(released) or 'nothing'}; "
+                           f"{fate + '; ' if fate else ''}{back}",
+                "released": released, "then": then if lost is not None else None}
 
     # -- pool -------------------------------------------------------------------------------------
     def _on_robot_token(self, key: str, alive: bool) -> None:
@@ -375,9 +425,9 @@ class JobDistributor:
     def _pool_changed(self, robot: str, alive: bool) -> None:
         if alive:
             self._spawn(self.learn_edits(robot))
-            holds = self.book.holds.get(robot)
+            holds = [h for h in self.book.holds.get(robot, ()) if h.cause == "failed"]
             if holds:  # back (a restarted host) while its failed task's zone is held: out again
-                self._take_out(robot, holds[-1].reason)
+                self._take_out(robot, holds[-1].reason)  # (a lost one's lease renewal decides)
             self.book.robot_joined(robot)
         else:
             self.book.robot_left(robot)

@@ -47,6 +47,7 @@ def main(site: Site, args: argparse.Namespace) -> int:
     order: dict[str, Any] = {"op": args.action, "robot": robot}
     if args.action == "clear":
         order["by"] = operator_name()
+        order["then"] = getattr(args, "then", "fail")
     return asyncio.run(control(site, order, connect=args.connect))
 
 

@@ -164,9 +164,17 @@ class BeaconBoard(StateBoard, _HostsShare):
 
     async def _start(self) -> None:
         t = self._transport
+        t.watch_tokens(t.key(wire.ALIVE_NODES), self._on_node_token)
         t.subscribe(t.key(wire.BEACONS), self._on_beacon)
         for _key, payload in await t.gather(t.key(wire.BEACONS), timeout=0.5):
             self._on_beacon("", payload)
+
+    def _on_node_token(self, key: str, alive: bool) -> None:
+        """A host gone (crashed, frozen, cut off) serves no agent: agents stop heading for its
+        robot and wait (backing off) instead of walking to it and back, until it beacons again."""
+        robot = key.rsplit("/", 1)[-1]
+        if not alive and robot not in self._local:
+            self.forget(robot)
 
     def _on_beacon(self, _key: str, payload: bytes) -> None:
         try:
@@ -270,6 +278,7 @@ class Host:
         self._lease_held_since: float | None = None  # wall clock when the robot stopped
         self.robot = LeaseGate(driver, self) if driver is not None else None
         self._beaconed_accepting: bool | None = None  # what the last beacon said
+        self._held_reason = ""  # J_Dist holds this robot's ground after it was lost: why
         self._booking_token = ""  # from the last lease granted; a booking under another is claimed
         self._booking_inc = ""  # and the distributor incarnation that granted it
         self._returns_open = 0  # returns to the distributor not yet answered
@@ -494,6 +503,14 @@ class Host:
             self._join("operator")
             self._beacon()
             applied = f"{self.node_id} is in the pool"
+        elif op == "restart":
+            # Cleared after a loss, put back at its task's start by the operator: it runs it again.
+            if order.state is None or self.resident is not None:
+                raise AgentRejected("restart: the state the robot was put back in, on a robot without a task")
+            self.state = wire.state_of(order.state)
+            self._resident_fenced = None
+            self._beacon()
+            applied = f"{self.node_id} stands at the start of {self.state.task} of {self.state.job}"
         elif op == "revoke":
             if order.agent is None:
                 raise AgentRejected("revoke: which agent (id, incarnation, epoch)")
@@ -531,6 +548,13 @@ class Host:
             self._booking_token = ""
             return False
         self._booking_token, self._booking_inc = grant.token, grant.inc
+        if grant.resumed:
+            log.warning("robot %s: back after J_Dist declared it lost; nobody had cleared it, so it "
+                        "carries on with %s", self.node_id, self.resident.id if self.resident else "its job")
+        if grant.held and grant.held != self._held_reason:
+            log.warning("robot %s stays out of service: %s; make it safe, then `teop fleet clear %s`",
+                        self.node_id, grant.held, self.node_id)
+        self._held_reason = grant.held
         if grant.lost:
             # The distributor gave up on this robot while it was cut off: whatever it held was
             # re-issued. Drop it, forget the job it was booked for, and start again free.

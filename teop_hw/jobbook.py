@@ -31,6 +31,7 @@ started sequence therefore has a robot, and the earliest unfinished job always p
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, Iterator, Mapping, Protocol, Sequence
 
@@ -76,23 +77,36 @@ class SeqPlan:
 
 @dataclass
 class Hold:
-    """What a task that failed on a live robot keeps held: the robot may still stand in
-    the zone, so nobody else gets it until an operator clears the robot."""
+    """What a robot may still stand in, kept held until it is safe: after a task failed on a
+    live robot (``cause = "failed"``), or after the robot was lost during a task or with its
+    next agent booked (``cause = "lost"``). Nobody else gets those resources and the robot is
+    out of service until an operator clears it, or (lost only) it comes back and carries on."""
 
     robot: str
     job: str
     agent: str
     resources: list[str]
     reason: str
+    cause: str = "failed"
+    task: str = ""
+    since: float = 0.0  # Unix seconds
+    started: bool = True  # lost: False when its booked copy may not have started
 
     def to_json(self) -> dict[str, Any]:
         return {"robot": self.robot, "job": self.job, "agent": self.agent,
-                "resources": list(self.resources), "reason": self.reason}
+                "resources": list(self.resources), "reason": self.reason, "cause": self.cause,
+                "task": self.task, "since": self.since, "started": self.started}
 
     @classmethod
     def from_json(cls, d: Mapping[str, Any]) -> "Hold":
         return cls(str(d["robot"]), str(d["job"]), str(d["agent"]), [str(r) for r in d["resources"]],
-                   str(d["reason"]))
+                   str(d["reason"]), str(d.get("cause", "failed")), str(d.get("task", "")),
+                   float(d.get("since", 0.0)), bool(d.get("started", True)))
+
+
+CLEAR_THEN = ("fail", "rerun", "restart")
+"""What ``clear`` does with the task a lost robot held: fail its job (the safe default),
+re-run it on another robot (idempotent tasks), or have this robot run it again from its start."""
 
 
 @dataclass
@@ -398,10 +412,11 @@ class JobBook:
             task = str(outcome.get("task") or agent.task_ids[0])
             hold = Hold(robot, agent.job, agent.id,
                         [r for r in mine.resources if self.ledger.holder(r) == agent.id],
-                        f"task {task} of {agent.job} failed: {outcome.get('reason') or 'no reason given'}")
+                        f"task {task} of {agent.job} failed: {outcome.get('reason') or 'no reason given'}",
+                        cause="failed", task=task, since=time.time())
             self.holds.setdefault(robot, []).append(hold)
             self.fx.emit("resources_held", robot=robot, job=agent.job, agent=agent.id,
-                         resources=hold.resources, reason=hold.reason)
+                         resources=hold.resources, reason=hold.reason, cause="failed", task=task)
             freed = []
         else:
             freed = self.ledger.release(agent.id, mine.resources)
@@ -433,19 +448,75 @@ class JobBook:
             self.take_out(robot, hold.reason)
         self.try_release()
 
-    def clear(self, robot: str, by: str) -> list[str]:
-        """An operator cleared ``robot`` after a failed task: what its failed tasks held goes
-        back and it counts for admission again. Returns the resources released; KeyError if
-        it held nothing."""
-        holds = self.holds.pop(robot)
+    def clear(self, robot: str, by: str, then: str = "fail") -> list[str]:
+        """An operator cleared ``robot`` (it is safe: out of the zone, or put back): what it
+        held goes back and it counts for admission again. For a robot lost mid-task ``then``
+        says what becomes of that task (:data:`CLEAR_THEN`). Returns the resources released;
+        KeyError if it held nothing, EditError (nothing changed) if ``then`` cannot apply."""
+        holds = self.check_clear(robot, then)
+        lost = [h for h in holds if h.cause == "lost" and self._held_current(h) is not None]
+        del self.holds[robot]
+        # Cleared first: the hold ends before its agent is fenced, written off or re-issued.
+        self.fx.emit("resources_cleared", robot=robot, resources=[r for h in holds for r in h.resources], by=by,
+                     jobs=sorted({h.job for h in holds}), then=then if lost else None)
         released: list[str] = []
         for h in holds:
-            released += self.ledger.release(h.agent, h.resources)
+            cur = self._held_current(h) if h.cause == "lost" else None
+            if cur is None:
+                released += self.ledger.release(h.agent, h.resources)
+                continue
+            js, agent = cur
+            seq = agent.seq
+            if then == "fail" or js.finished:
+                reason = (f"robot {robot} was lost during task {h.task} of this job; the operator cleared it "
+                          "and chose to fail the job")
+                released += [r for r in agent.resources if self.ledger.holder(r) == agent.id]
+                self.write_off(js, agent, reason)
+                if not js.finished:
+                    self._fail(js, reason)
+            elif then == "rerun":
+                js.robot_of.pop(seq, None)
+                self.reissue(js, agent, f"robot {robot} lost during {h.task}; cleared by {by}: re-run elsewhere",
+                             serves_free=True, rerun=True)
+            else:  # restart: this robot, put back at the task's start, runs it again
+                js.robot_of[seq] = robot
+                self.reissue(js, agent, f"robot {robot} lost during {h.task}; cleared by {by}: "
+                             "it runs the task again from its start", rerun=True)
         self.queues.freed(released)
-        self.fx.emit("resources_cleared", robot=robot, resources=released, by=by,
-                     jobs=sorted({h.job for h in holds}))
         self.try_release()
         return released
+
+    def check_clear(self, robot: str, then: str) -> list[Hold]:
+        """The holds ``clear(robot, by, then)`` would end; KeyError/EditError as clear raises."""
+        holds = self.holds[robot]
+        if then not in CLEAR_THEN:
+            raise EditError(f"clear {robot}: then must be one of {', '.join(CLEAR_THEN)}, not {then!r}")
+        for h in holds:
+            cur = self._held_current(h) if h.cause == "lost" else None
+            if then == "rerun" and cur is not None and not all(
+                    self.tasks[t].idempotent if t in self.tasks else False for t in cur[1].task_ids):
+                raise EditError(f"clear {robot} --then rerun: task {h.task} of {h.job} is not idempotent "
+                                "(declare idempotent = true to allow a re-run, or use --then fail or restart)")
+        return holds
+
+    def lost_task(self, robot: str) -> tuple[JobState, MobileAgent] | None:
+        """The job and agent a lost robot's hold keeps (still out), if any."""
+        for h in self.holds.get(robot, ()):
+            cur = self._held_current(h) if h.cause == "lost" else None
+            if cur is not None:
+                return cur
+        return None
+
+    def _held_current(self, h: Hold) -> tuple[JobState, MobileAgent] | None:
+        """The job and agent a hold keeps, if that agent is still out as it was held."""
+        js = self.jobs.get(h.job)
+        if js is None or h.agent not in js.out:
+            return None
+        return js, js.agents[h.agent]
+
+    def held_agents(self) -> set[str]:
+        """Agents kept by a hold: they cannot come home and are never re-issued by an audit."""
+        return {h.agent for hs in self.holds.values() for h in hs}
 
     def resource_released(self, agent_id: str, epoch: int, inc: str, robot: str, wanted: Sequence[str]) -> None:
         """A resident agent relinquishes hand-off resources its robot has left (mid-task)."""
@@ -670,16 +741,74 @@ class JobBook:
         js.robot_of[agent.seq] = robot
         self.dirty.add(js.job.id)
 
-    def robot_lost(self, robot: str, resident: tuple[str, str, int] | None) -> None:
-        """The robot has stood still for at least the safety delay: take its work back."""
+    def robot_lost(self, robot: str, resident: tuple[str, str, int] | None, *,
+                   started: bool = True, since: float | None = None) -> Hold | None:
+        """The robot has stood still for at least the safety delay. If its agent (``resident``;
+        ``started`` False for a booked copy that may not have started) holds a physical
+        resource, the robot may still stand there: the agent keeps everything it holds, the
+        job waits, and the robot is out of service until it comes back (:meth:`robot_back`)
+        or an operator clears it. Otherwise its work is taken back."""
+        hold = None
         for j, s in sorted(self.active, key=lambda k: (self.jobs[k[0]].order if k[0] in self.jobs else -1, k[1])):
             js = self.jobs.get(j)
             if js is None or js.finished or js.seqs[s].finished or js.robot_of.get(s) != robot:
+                continue
+            if hold is None and (hold := self._hold_ground(js, s, robot, resident, started, since)) is not None:
                 continue
             del js.robot_of[s]
             self.dirty.add(j)
             self._rebook(js, s, robot, resident)
         self.try_release()
+        return hold
+
+    def _hold_ground(self, js: JobState, s: int, robot: str, res: tuple[str, str, int] | None,
+                     started: bool, since: float | None) -> Hold | None:
+        cur = self.current(*res) if res is not None else None
+        if cur is None or cur[0] is not js or cur[1].seq != s:
+            return None
+        agent = cur[1]
+        mine = [r for r in agent.resources if self.ledger.holder(r) == agent.id]
+        if not any(self.site.resources[r].physical for r in mine if r in self.site.resources):
+            return None  # data locks only: nothing of it stands on the floor
+        task = agent.task_ids[0]
+        where = ", ".join(mine)
+        reason = (f"robot {robot} was lost during task {task} of {js.job.id} and may still stand in {where}"
+                  if started else
+                  f"robot {robot} was lost with task {task} of {js.job.id} booked (it may have started it, "
+                  f"or not) and may stand in {where}")
+        hold = Hold(robot, js.job.id, agent.id, mine, reason, cause="lost", task=task,
+                    since=time.time() if since is None else since, started=started)
+        self.holds.setdefault(robot, []).append(hold)
+        self.dirty.add(js.job.id)
+        self.fx.emit("resources_held", robot=robot, job=js.job.id, agent=agent.id, resources=mine,
+                     reason=reason, cause="lost", task=task, started=started)
+        return hold
+
+    def robot_back(self, robot: str, resident: tuple[str, str, int] | None, state: RobotState) -> bool:
+        """A robot declared lost renews its lease again. If nobody cleared it and it still has
+        what its hold keeps (the same agent resident, or it stands where its booked copy starts),
+        it carries on: the hold ends (the agent still holds its resources until it comes
+        home) and True. Else its holds stay until an operator clears it."""
+        holds = [h for h in self.holds.get(robot, ()) if h.cause == "lost"]
+        if not holds or len(holds) != len(self.holds[robot]):
+            return False
+        for h in holds:
+            cur = self._held_current(h)
+            if cur is None:
+                return False
+            js, agent = cur
+            if resident is not None:
+                if resident != agent.key:
+                    return False
+            elif h.started or state != agent.serves:
+                return False  # a host restarted from scratch: it cannot say where the robot is
+        del self.holds[robot]
+        for h in holds:
+            self.fx.emit("robot_resumed", robot=robot, job=h.job, agent=h.agent, task=h.task,
+                         resources=h.resources)
+            self.dirty.add(h.job)
+        self.try_release()
+        return True
 
     def _rebook(self, js: JobState, s: int, robot: str, res: tuple[str, str, int] | None) -> None:
         """Sequence ``s`` of ``js`` lost its robot: the work left books another robot from S1*.

@@ -34,11 +34,15 @@ class NodeKind(enum.StrEnum):
 class Resource:
     """A shared resource. A ``handoff`` resource is a spot where one task of a sequence
     ends and the next begins: it passes from the one to the other (never merging them into
-    one agent), and the next task releases it once the robot has left."""
+    one agent), and the next task releases it once the robot has left. A ``physical``
+    resource is a place on the floor (a zone, a station): a robot lost while it holds one
+    may still stand there, so it stays held until the robot comes back or is cleared; a
+    data lock (``physical = false``) goes back when its robot is lost."""
 
     id: str
     description: str = ""
     handoff: bool = False
+    physical: bool = True
 
 
 @dataclass(frozen=True)

@@ -272,6 +272,8 @@ class LeaseGrant(_Wire):
     inc: _Str = ""
     control_version: _Int = -1
     token: _Str = ""  # the robot's booking token: new at every J_Dist start and every loss of the robot
+    held: _Text = ""  # lost mid-task and not cleared: why the robot stays out of service
+    resumed: bool = False  # lost mid-task and back before anyone cleared it: its task goes on
 
 
 class Release(_Wire):
@@ -304,6 +306,7 @@ class RobotOrder(msgspec.Struct):
     robot: _Str | None = None
     mv: float | None = None
     agent: tuple[_Str, _Str, _Int] | None = None  # revoke: the copy J_Dist booked for this robot
+    state: StateWire | None = None  # restart: the state the operator put the robot back in
 
 
 class OrderApplied(_Wire):

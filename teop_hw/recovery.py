@@ -120,18 +120,33 @@ class Recovery:
         self.jd.lease_proved(robot, d.in_pool)
         self.jd.robot_state_seen(robot, d.state.job if d.state is not None else None)
         lost = robot in self.lost
+        held, resumed = "", False
         if lost:
             self.lost.discard(robot)
-            self.resident.pop(robot, None)
-            self.jd.events.emit("robot_reconnected", robot=robot,
-                                reason="declared lost earlier; its stale agents were dropped")
+            state = wire.state_of(d.state)
+            if self.jd.book.robot_back(robot, resident, state):
+                # Back before anyone cleared it, with its agent: the task goes on where it stopped.
+                resumed, lost = True, False
+                if resident is not None:
+                    self.resident[robot] = resident
+            else:
+                self.resident.pop(robot, None)
+                kept = self.jd.book.holds.get(robot)
+                if kept:
+                    held = kept[-1].reason
+                    self.jd.take_out_held(robot, held)
+                self.jd.events.emit("robot_reconnected", robot=robot, held=bool(kept),
+                                    reason="declared lost earlier; " + (
+                                        "its zone stays held until an operator clears it" if kept else
+                                        "its stale agents were dropped"))
+            self.jd.persist()
         elif resident is not None and self._current(*resident) is not None:
             self.resident[robot] = resident
         elif resident is None:
             self.resident.pop(robot, None)
         return wire.encode(wire.LeaseGrant(ok=True, lost=lost, inc=self.jd.inc,
                                            control_version=self.jd._control_version,
-                                           token=self.token_of(robot)))
+                                           token=self.token_of(robot), held=held, resumed=resumed))
 
     async def _on_claim(self, payload: bytes, _key: str) -> bytes:
         """A robot asks, before a task starts, whether its agent is the current copy."""
@@ -209,18 +224,23 @@ class Recovery:
                 self._spawn(self._audit_logged())
 
     def robot_lost(self, robot: str, reason: str) -> None:
-        """The robot has stood still for at least the safety delay: take its work back (the
-        job book re-issues or writes off what it held)."""
+        """The robot has stood still for at least the safety delay. What its agent holds on
+        the floor stays held (it may stand there); the job book takes back the rest."""
         jd = self.jd
         self.lost.add(robot)
         self._tokens.pop(robot, None)  # its bookings die with this lease
         res = self.resident.pop(robot, None)
+        started = res is not None
         booked = self._booked_on(robot)
         if res is None and booked:
             res = booked[0]  # it may have started unclaimed: the first booked copy counts as running
-        jd.events.emit("robot_lost", robot=robot, reason=reason,
-                       agent=res[0] if res else None)
-        jd.book.robot_lost(robot, res)
+        cur = self._current(*res) if res is not None else None
+        data = sorted(r for r in cur[1].resources if not jd.site.resources[r].physical) if cur else []
+        quiet_s = time.monotonic() - self.seen.get(robot, self.started)
+        jd.events.emit("robot_lost", robot=robot, reason=reason, agent=res[0] if res else None,
+                       **({"started": started, "data_locks": data} if cur else {}))
+        jd.book.robot_lost(robot, res, started=started, since=time.time() - quiet_s)
+        jd.unpark(robot)
         jd.persist()
 
     def _booked_on(self, robot: str) -> list[tuple[str, str, int]]:
@@ -258,10 +278,12 @@ class Recovery:
 
     def _unaccounted(self, held: set[tuple[str, str, int]]) -> list[tuple["JobState", MobileAgent]]:
         running = set(self.resident.values())
+        kept = self.jd.book.held_agents() | self.jd.parked_agents()  # with a lost robot, or parked here
         out = []
         for js, agent in self.jd.book.out_agents():  # a failed job's agents still hold resources till home
             key = (agent.id, agent.inc, agent.epoch)
-            if key in held or key in running or agent.id in self.jd._sending or agent.id in js.returned:
+            if key in held or key in running or agent.id in self.jd._sending or agent.id in js.returned \
+                    or agent.id in kept:
                 continue
             out.append((js, agent))
         return out

@@ -558,11 +558,13 @@ class SiteControl:
     async def resume(self, robot: str) -> str:
         return await self.control("resume", robot=self._robot("resume", robot))
 
-    async def clear(self, robot: str) -> str:
-        """Release what a robot holds after a failed task and resume it (``teop fleet clear``)."""
+    async def clear(self, robot: str, then: str = "fail") -> str:
+        """Release what a robot holds after a failed task or a loss and resume it (``teop fleet
+        clear``); ``then`` decides the fate of a lost robot's task (fail, rerun, restart)."""
         from .fleet import operator_name
 
-        return await self.control("clear", robot=self._robot("clear", robot), by=f"{operator_name()} (console)")
+        return await self.control("clear", robot=self._robot("clear", robot), by=f"{operator_name()} (console)",
+                                  then=then)
 
     async def cancel(self, job: str) -> str:
         return await self.control("cancel", job=job)

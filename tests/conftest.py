@@ -36,8 +36,9 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 
 
 def chain_site(*, robots: int = 2, jobs: int = 2, tasks: int = 3, seconds: float = 0.05,
-               relays: int = 1, extra: dict[str, Any] | None = None) -> Site:
-    """Robots and relays on a ring; tasks T1..Tn on resources psi1..psin; jobs J1..Jm."""
+               relays: int = 1, extra: dict[str, Any] | None = None, physical: bool = True) -> Site:
+    """Robots and relays on a ring; tasks T1..Tn on resources psi1..psin; jobs J1..Jm
+    (``physical=False``: the psi are data locks, given back when their robot is lost)."""
     ring = [f"R{i}" for i in range(1, robots + 1)] + [f"X{i}" for i in range(1, relays + 1)]
     nodes = []
     for i, nid in enumerate(ring):
@@ -50,7 +51,7 @@ def chain_site(*, robots: int = 2, jobs: int = 2, tasks: int = 3, seconds: float
     data: dict[str, Any] = {
         "site": {"name": "t"},
         "distributor": {"neighbours": [ring[0]]},
-        "resources": [{"id": f"psi{i}"} for i in range(1, tasks + 1)],
+        "resources": [{"id": f"psi{i}", "physical": physical} for i in range(1, tasks + 1)],
         "tasks": [{"id": f"T{i}", "resources": [f"psi{i}"], "duration_s": seconds,
                    "program": [{"op": "sort"}]} for i in range(1, tasks + 1)],
         "nodes": nodes,

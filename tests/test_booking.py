@@ -79,8 +79,9 @@ def test_a_booking_holds_only_under_the_robot_s_current_token_and_a_revoke_fence
 
 def test_a_robot_lost_between_tasks_counts_its_first_booked_copy_as_running() -> None:
     """Seam: R is between tasks (nothing claimed) with the next agent booked for it. It may
-    have started that agent unclaimed, so losing R fails the job (T2 is not idempotent)."""
-    site = chain_site(robots=2, jobs=1, tasks=2, seconds=2.0)
+    have started that agent unclaimed, so losing R fails the job (T2 is not idempotent; its
+    resources are data locks, so nothing is held for it)."""
+    site = chain_site(robots=2, jobs=1, tasks=2, seconds=2.0, physical=False)
 
     async def run() -> list[dict]:
         async with SiteRun(site, events_path=None, time_scale=1.0) as r:

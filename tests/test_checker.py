@@ -275,7 +275,8 @@ def test_mid_task_release_and_fencing_hand_a_resource_on():
     log.release("J3:0:T1", ["psi1"], ts=2.3)
     log.add("task_start", ts=2.4, robot="R3", job="J3", task="T1", agent="J3:0:T1", resources=["psi1"],
             seq=0, epoch=0)
-    log.add("robot_lost", ts=5.0, robot="R3", reason="no lease renewal", agent="J3:0:T1")
+    # psi1 is a data lock (physical = false): nobody stands in it, so it goes on at once
+    log.add("robot_lost", ts=5.0, robot="R3", reason="no lease renewal", agent="J3:0:T1", data_locks=["psi1"])
     log.add("agent_fenced", ts=5.0, agent="J3:0:T1", job="J3", epoch=0, resources=["psi1"], reason="lost")
     log.release("J3:0:T1", ["psi1"], epoch=1, ts=5.01, reissued=True, rerun=True)
     log.add("task_start", ts=5.2, robot="R1", job="J3", task="T1", agent="J3:0:T1", resources=["psi1"],
@@ -349,7 +350,8 @@ def test_a_task_interrupted_by_a_lost_robot_is_closed_and_re_run_elsewhere():
     log.release("J1:0:T2", ["psi2"], ts=2.05)
     log.add("task_start", ts=2.1, robot="R1", job="J1", task="T2", agent="J1:0:T2", resources=["psi2"],
             seq=0, epoch=0)
-    log.add("robot_lost", ts=6.0, robot="R1", reason="no lease renewal for 4.0 s", agent="J1:0:T2")
+    log.add("robot_lost", ts=6.0, robot="R1", reason="no lease renewal for 4.0 s", agent="J1:0:T2",
+            data_locks=["psi2"])
     log.add("agent_fenced", ts=6.0, agent="J1:0:T2", job="J1", epoch=0, resources=["psi2"], reason="lost")
     log.release("J1:0:T2", ["psi2"], epoch=1, ts=6.01)
     log.task("R2", "J1", "T2", ["psi2"], 6.1, 7.0, epoch=1, rerun=True, release=False)

@@ -243,7 +243,8 @@ async def test_the_hold_survives_a_restart_with_state_and_the_status_stays_bound
         assert StateStore(state).load(again)
     robot = held["robot"]
     assert again.status()["on_hold"] == status["on_hold"] == {robot: [
-        {"robot": robot, "job": "bad", "agent": "bad:0:T2", "resources": ["b"], "reason": held["reason"]}]}
+        {"robot": robot, "job": "bad", "agent": "bad:0:T2", "resources": ["b"], "reason": held["reason"],
+         "cause": "failed", "task": "T2", "since": status["on_hold"][robot][0]["since"], "started": True}]}
     assert again.ledger.holder("b") == "bad:0:T2"
     again.book.robots = {"R1", "R2", "R3"}
     assert again.book.in_service() == 2  # the held robot does not count for admission

@@ -23,8 +23,9 @@ from .conftest import chain_site, kinds
 FAST = {"migration": {"ack_timeout_s": 0.5, "lease_s": 1.0, "safety_delay_s": 0.5}}
 
 
-def _site(*, idempotent: bool, robots: int = 3, jobs: int = 4) -> Site:
-    site = chain_site(robots=robots, jobs=jobs, tasks=3, seconds=0.4, extra=FAST)
+def _site(*, idempotent: bool, robots: int = 3, jobs: int = 4, physical: bool = False) -> Site:
+    """Data locks by default (a lost robot's work is taken back at once); zones with ``physical``."""
+    site = chain_site(robots=robots, jobs=jobs, tasks=3, seconds=0.4, extra=FAST, physical=physical)
     return dataclasses.replace(site, tasks={k: dataclasses.replace(t, idempotent=idempotent)
                                             for k, t in site.tasks.items()})
 
