@@ -745,9 +745,11 @@ class JobBook:
                    started: bool = True, since: float | None = None) -> Hold | None:
         """The robot has stood still for at least the safety delay. If its agent (``resident``;
         ``started`` False for a booked copy that may not have started) holds a physical
-        resource, the robot may still stand there: the agent keeps everything it holds, the
-        job waits, and the robot is out of service until it comes back (:meth:`robot_back`)
-        or an operator clears it. Otherwise its work is taken back."""
+        resource (the robot may still stand there) or runs a task that must not run twice,
+        the agent keeps everything it holds, the job waits, and the robot is out of service
+        until it comes back (:meth:`robot_back`) or an operator clears it: a freeze of any
+        length fails no job by itself. Otherwise (data locks, an idempotent task) the task is
+        re-run on another robot at once."""
         hold = None
         for j, s in sorted(self.active, key=lambda k: (self.jobs[k[0]].order if k[0] in self.jobs else -1, k[1])):
             js = self.jobs.get(j)
@@ -768,8 +770,10 @@ class JobBook:
             return None
         agent = cur[1]
         mine = [r for r in agent.resources if self.ledger.holder(r) == agent.id]
-        if not any(self.site.resources[r].physical for r in mine if r in self.site.resources):
-            return None  # data locks only: nothing of it stands on the floor
+        physical = any(self.site.resources[r].physical for r in mine if r in self.site.resources)
+        idempotent = all(self.tasks[t].idempotent if t in self.tasks else False for t in agent.task_ids)
+        if not physical and idempotent:
+            return None  # data locks only and a task that may run again: re-run it elsewhere now
         task = agent.task_ids[0]
         where = ", ".join(mine)
         reason = (f"robot {robot} was lost during task {task} of {js.job.id} and may still stand in {where}"

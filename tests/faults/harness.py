@@ -462,6 +462,13 @@ class FaultSite:
                 accepted = [j.strip() for j in line.split(":", 1)[1].split(",") if j.strip()]
         return SubmitResult(rc, out, proc.stderr, time.monotonic() - t0, accepted)
 
+    def clear(self, robot: str, then: str = "fail", *, timeout_s: float = 30.0) -> subprocess.CompletedProcess[str]:
+        """The operator: ``teop fleet clear ROBOT --then THEN`` (after making the robot safe)."""
+        self.faults.append((time.time(), f"clear {robot} --then {then}"))
+        argv = self._prefix("jdist") + teop_argv("fleet", "clear", robot, "--site", str(self.site_file),
+                                                 "--connect", self.endpoint, "--then", then)
+        return subprocess.run(argv, capture_output=True, text=True, timeout=timeout_s, cwd=ROOT)
+
     # -- events ----------------------------------------------------------------------------------------
     def wait_event(self, pred: Callable[[Record], bool], timeout: float, *, what: str = "an event") -> Record:
         """The first record (seen so far or arriving within ``timeout``) that ``pred`` accepts."""
@@ -648,12 +655,15 @@ def starts_of(records: Iterable[Record], job: str, task: str) -> list[Record]:
 
 def decision_after(records: Iterable[Record], t_fault: float, job: str) -> Record | None:
     """The first decision about ``job`` after a fault at ``t_fault``: its ``job_failed``, the
-    re-run's ``task_start`` (``rerun: true``), or an ``agent_fenced`` record of its agent."""
+    re-run's ``task_start`` (``rerun: true``), an ``agent_fenced`` record of its agent, or
+    its lost robot's ground held (``resources_held`` with ``cause: "lost"``)."""
     for rec in sorted(records, key=lambda r: float(r.get("ts", 0))):
         if float(rec.get("ts", 0)) < t_fault:
             continue
         kind = rec.get("kind")
         if kind == "job_failed" and rec.get("job") == job:
+            return rec
+        if kind == "resources_held" and rec.get("job") == job and rec.get("cause") == "lost":
             return rec
         if kind == "task_start" and rec.get("job") == job and rec.get("rerun"):
             return rec

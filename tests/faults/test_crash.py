@@ -1,7 +1,8 @@
 """Hosts and the distributor killed with ``kill -9`` (and restarted), links cut for good.
 
-A robot host killed mid-task: the other jobs finish, the interrupted job is re-run (its
-tasks are idempotent) or failed with a reason, and the time from the kill to that decision
+A robot host killed mid-task: the other jobs finish; the interrupted job is re-run at once
+(its tasks are idempotent and hold only data locks) or its robot holds its ground until the
+operator clears it and chooses (here: fail the job); the time from the kill to that decision
 is measured against the goal: lease + safety delay + under 1 s.
 """
 
@@ -52,6 +53,21 @@ def _decision(what: str, fs: FaultSite, t_fault: float, job: str) -> tuple[Recor
     return rec, goal
 
 
+def held_then_cleared(fs: FaultSite, robot: str, job: str, t_fault: float, then: str = "fail") -> Record:
+    """Wait for J_Dist to hold ``robot``'s ground for ``job``; check that nobody starts a task on
+    it meanwhile (a moment past the decision), then clear it as the operator would."""
+    held = fs.wait_event(lambda r: r.get("kind") == "resources_held" and r.get("robot") == robot
+                         and r.get("job") == job and r.get("cause") == "lost", 30, what=f"{robot}'s ground held")
+    time.sleep(1.0)  # the other jobs go on; none of them may enter the held zone
+    zones = set(held["resources"])
+    intruders = [r for r in fs.records() if r.get("kind") == "task_start" and r.get("robot") != robot
+                 and float(r["ts"]) > t_fault and zones & set(r.get("resources") or ())]
+    assert not intruders, f"tasks started in {sorted(zones)} while {robot} may stand there: {intruders}"
+    out = fs.clear(robot, then)
+    assert out.returncode == 0, f"teop fleet clear {robot} --then {then}: {out.stdout}{out.stderr}"
+    return held
+
+
 def _assert_decided(what: str, decision: tuple[Record | None, float], t_fault: float, job: str) -> None:
     rec, goal = decision
     assert rec is not None, f"{what}: no decision about {job} (job_failed, a re-run or agent_fenced) in the log"
@@ -69,6 +85,8 @@ def test_robot_host_killed_mid_task(make_site, where, site_file):
     sub = fs.submit(fs.jobs_file(len(JOBS)), timeout_s=BOUND_S)
     hit = _mid_task(fs, task="T2", robots={"R1"})  # R1 takes the first job
     t_kill = Nemesis(fs).kill9(fs.hosts[hit["robot"]])
+    if not idempotent:
+        held_then_cleared(fs, hit["robot"], hit["job"], t_kill, "fail")
     res = fs.submit_result(sub, BOUND_S + 5)
     job = hit["job"]
     what = f"kill -9 {hit['robot']} during {hit['task']} of {job}"
@@ -130,6 +148,7 @@ def test_robot_link_down_for_good(make_site):
     sub = fs.submit(fs.jobs_file(len(JOBS)), timeout_s=BOUND_S)
     hit = _mid_task(fs, task="T2", robots={"R1"})
     t_cut = Nemesis(fs).link_down(hit["robot"])
+    held_then_cleared(fs, hit["robot"], hit["job"], t_cut, "fail")  # the cable stays out: the operator decides
     res = fs.submit_result(sub, BOUND_S + 5)
     job = hit["job"]
     what = f"link of {hit['robot']} down during {hit['task']} of {job}"
@@ -143,21 +162,21 @@ def test_robot_link_down_for_good(make_site):
 @pytest.mark.slow
 @pytest.mark.parametrize("down_s", [1.5, 6.0], ids=["within-lease", "past-lease"])
 def test_robot_link_down_and_up_again(make_site, down_s):
-    """A robot's cable out mid-task and back in: within the lease nothing changes (every job
-    done, nothing re-run); past lease + safety delay the robot was given up (its job failed
-    or re-run) and, back on the network, must not carry on with what it no longer owns."""
+    """A robot's cable out mid-task and back in: within the lease nothing changes; past lease
+    + safety delay the robot was declared lost and held its ground, and, back on the network
+    before anyone cleared it, carries on: every job done, nothing re-run, the checker clean."""
     fs = make_site(CONFIGS / "fault-chain4.toml", where="netns").start()
     nem = Nemesis(fs)
     sub = fs.submit(fs.jobs_file(len(JOBS)), timeout_s=BOUND_S)
-    hit = _mid_task(fs, task="T2", robots={"R1"})
+    _mid_task(fs, task="T2", robots={"R1"})
     nem.link_down("R1")
     time.sleep(down_s)
     nem.link_up("R1")
     v = judge(fs, JOBS, fs.submit_result(sub, BOUND_S + 5))
-    job = hit["job"]
-    assert [j for j in JOBS if j != job and j not in v.done] == [], f"jobs not on R1 failed: {v.failed}"
+    assert v.done == JOBS, f"R1 came back after {down_s} s; no job may fail: {v.failed}"
+    reruns = [r for r in v.records if r["kind"] == "task_start" and r.get("rerun")]
+    assert not reruns, f"R1 came back and carried on, yet tasks were re-run: {reruns}"
     m = fs.site.migration
-    if down_s < m.lease_s:
-        assert v.done == JOBS, f"R1 was away {down_s} s, less than its {m.lease_s} s lease: {v.failed}"
-        reruns = [r for r in v.records if r["kind"] == "task_start" and r.get("rerun")]
-        assert not reruns, f"nothing was lost, yet tasks were re-run: {reruns}"
+    if down_s > m.lease_s + m.safety_delay_s:
+        assert [r for r in v.records if r["kind"] == "robot_resumed" and r["robot"] == "R1"], \
+            "R1 was away past lease + safety: it must have been declared lost and resumed"

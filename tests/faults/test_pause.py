@@ -70,20 +70,40 @@ def test_relay_host_paused_right_after_the_first_release(make_site, where_):
     assert v.done == jobs, f"no host was lost, yet jobs failed: {v.failed}"
 
 
-@pytest.mark.slow
-def test_robot_host_frozen_mid_task_past_its_lease(make_site):
-    """R1 frozen during T2 for longer than lease + safety delay, then thawed: J_Dist gave it
-    up and re-issued its agent (the tasks are idempotent), so R1, back, must not finish the
-    task as if it still held the resources: the checker stays clean, every job is done."""
-    fs = make_site(CONFIGS / "fault-chain4-idempotent.toml").start(own=["X1", "R1"])
+@pytest.mark.parametrize("frozen_s", [pytest.param(4.0, marks=pytest.mark.slow), 8.0,
+                                      pytest.param(20.0, marks=pytest.mark.slow)], ids=["4s", "8s", "20s"])
+def test_robot_host_frozen_mid_task_holds_its_ground_and_carries_on(make_site, frozen_s):
+    """R1 frozen (SIGSTOP) during T2 for 4, 8 or 20 s, past lease + safety delay, then thawed:
+    J_Dist declares it lost but keeps its zone held (it still stands there), R1 comes back
+    before anyone cleared it and finishes T2 itself: every job done, none failed, nothing
+    re-run, no task started in R1's zone while it stood there, and R1 moves again within 1 s
+    of waking."""
+    fs = make_site(CONFIGS / "fault-chain4.toml").start(own=["X1", "R1"])
     jobs = [f"J-{i}" for i in range(1, 9)]
     m = fs.site.migration
-    sub = fs.submit(fs.jobs_file(len(jobs)), timeout_s=25)
+    sub = fs.submit(fs.jobs_file(len(jobs)), timeout_s=25 + frozen_s)
     hit = fs.wait_event(lambda r: r.get("kind") == "task_start" and r.get("robot") == "R1"
                         and r.get("task") == "T2", 20, what="T2 starting on R1")
     time.sleep(0.1)
-    Nemesis(fs).pause(fs.hosts["R1"], m.lease_s + m.safety_delay_s + 2.0)
-    v = judge(fs, jobs, fs.submit_result(sub, 30))
-    assert v.done == jobs, f"R1 came back; every job can be done: {v.failed}"
-    reruns = [r for r in v.records if r["kind"] == "task_start" and r["job"] == hit["job"] and r.get("rerun")]
-    assert reruns, f"{hit['job']} was not re-run while R1 was frozen past its lease"
+    nem = Nemesis(fs)
+    t_stop = nem.stop(fs.hosts["R1"])
+    time.sleep(frozen_s)
+    t_cont = nem.cont(fs.hosts["R1"])
+    v = judge(fs, jobs, fs.submit_result(sub, 30 + frozen_s))
+    assert v.done == jobs, f"R1 came back; no job may fail: {v.failed}"
+    _assert_nothing_ran_twice(v.records)
+    assert not [r for r in v.records if r["kind"] == "task_start" and r.get("rerun")]
+    if frozen_s > m.lease_s + m.safety_delay_s:
+        (held,) = [r for r in v.records if r["kind"] == "resources_held" and r.get("cause") == "lost"]
+        assert held["robot"] == "R1" and held["job"] == hit["job"]
+        (back,) = [r for r in v.records if r["kind"] == "robot_resumed"]
+        zones = set(held["resources"])
+        intruders = [r for r in v.records if r["kind"] == "task_start" and r["robot"] != "R1"
+                     and t_stop < float(r["ts"]) < float(back["ts"]) and zones & set(r["resources"])]
+        assert not intruders, f"a task started in {sorted(zones)} while R1 stood there: {intruders}"
+        end = next(r for r in v.records if r["kind"] == "task_end" and r["robot"] == "R1"
+                   and r["job"] == hit["job"] and r["task"] == "T2")
+        assert end["ok"] and float(end["ts"]) > t_cont, end
+        print(f"\nfrozen {frozen_s:g} s: lost after {float(held['ts']) - t_stop:.2f} s, resumed "
+              f"{float(back['ts']) - t_cont:.2f} s after SIGCONT")
+        assert float(back["ts"]) - t_cont < 1.0, "R1 must move again within 1 s of waking"
