@@ -383,8 +383,10 @@ class JobDistributor:
             if robot not in self.nodes:
                 raise AgentRejected(f"clear {robot} --then restart: its host is not running; start it "
                                     "first (it stays out of service), then clear")
-            state = msgspec.to_builtins(wire.state_wire(lost[1].serves))
-            await self._robot_order(robot, {"op": "restart", "robot": robot, "state": state})
+            js, agent = lost
+            state = msgspec.to_builtins(wire.state_wire(agent.serves))
+            await self._robot_order(robot, {"op": "restart", "robot": robot, "state": state,
+                                            "done": sorted(js.seqs[agent.seq].done)})
             self.recovery.lost.discard(robot)
         released = self.book.clear(robot, by, then)
         self.unpark(robot)

@@ -508,6 +508,9 @@ class Host:
             if order.state is None or self.resident is not None:
                 raise AgentRejected("restart: the state the robot was put back in, on a robot without a task")
             self.state = wire.state_of(order.state)
+            # A host restarted from scratch has forgotten what this job's sequence ran already.
+            self._progress[(self.state.job, self.state.seq)] = {"now": [], "done": set(order.done or ()),
+                                                                "version": -1}
             self._resident_fenced = None
             self._beacon()
             applied = f"{self.node_id} stands at the start of {self.state.task} of {self.state.job}"

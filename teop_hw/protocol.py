@@ -307,6 +307,7 @@ class RobotOrder(msgspec.Struct):
     mv: float | None = None
     agent: tuple[_Str, _Str, _Int] | None = None  # revoke: the copy J_Dist booked for this robot
     state: StateWire | None = None  # restart: the state the operator put the robot back in
+    done: Annotated[list[_Str], msgspec.Meta(max_length=1024)] | None = None  # restart: its sequence's tasks done
 
 
 class OrderApplied(_Wire):

@@ -33,7 +33,7 @@ def make_site(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Callab
     made: list[FaultSite] = []
 
     def make(site_file: Path, *, where: str = "loopback", state: bool = False,
-             extra: tuple[str, ...] = ()) -> FaultSite:
+             extra: tuple[str, ...] = (), time_scale: float | None = None) -> FaultSite:
         ns = None
         if where == "netns":
             reason = netns_unavailable()
@@ -41,7 +41,8 @@ def make_site(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Callab
                 pytest.skip(f"network namespaces unavailable: {reason}")
             ns = Netns(["jdist", *load_site(site_file).nodes, *extra]).setup()
         try:
-            fs = FaultSite(site_file, tmp_path / f"site{len(made) + 1}", netns=ns, state=state)
+            fs = FaultSite(site_file, tmp_path / f"site{len(made) + 1}", netns=ns, state=state,
+                           time_scale=time_scale)
         except BaseException:
             if ns is not None:
                 ns.teardown()

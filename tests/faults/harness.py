@@ -303,7 +303,7 @@ class FaultSite:
     """``teop jdist`` + ``teop host`` processes of one site, a watcher and ``teop submit``."""
 
     def __init__(self, site_file: Path, workdir: Path, *, netns: Netns | None = None,
-                 state: bool = False) -> None:
+                 state: bool = False, time_scale: float | None = None) -> None:
         from teop_hw.config import load_site
 
         self.site_file = Path(site_file)
@@ -311,6 +311,7 @@ class FaultSite:
         self.workdir = workdir
         self.workdir.mkdir(parents=True, exist_ok=True)
         self.netns = netns
+        self.time_scale = time_scale  # the hosts' --time-scale (timed tasks run that much faster)
         self.events = workdir / "events.jsonl"
         self.watch_file = workdir / "watch.jsonl"
         self.state_file: Path | None = workdir / "jdist.state" if state else None
@@ -361,6 +362,8 @@ class FaultSite:
 
     def host_argv(self, nodes: Sequence[str]) -> list[str]:
         argv = teop_argv("host", str(self.site_file), "--connect", self.endpoint)
+        if self.time_scale is not None:
+            argv += ["--time-scale", f"{self.time_scale:g}"]
         for n in nodes:
             argv += ["--node", n]
         return argv
@@ -647,6 +650,21 @@ def judge(site: FaultSite, jobs: Sequence[str], sub: SubmitResult, *, jdist_rc_o
     if jdist_rc_ok:
         assert rc in (0, 130), f"teop jdist exited {rc} on SIGINT\n{site.procs['jdist'].diagnostics()}"
     return Verdict(records, ends, done, failed, out.stdout, out.returncode)
+
+
+def held_then_cleared(fs: FaultSite, robot: str, job: str, t_fault: float, then: str = "fail") -> Record:
+    """Wait for J_Dist to hold ``robot``'s ground for ``job``; check that nobody starts a task on
+    it meanwhile (a moment past the decision), then clear it as the operator would."""
+    held = fs.wait_event(lambda r: r.get("kind") == "resources_held" and r.get("robot") == robot
+                         and r.get("job") == job and r.get("cause") == "lost", 30, what=f"{robot}'s ground held")
+    time.sleep(1.0)  # the other jobs go on; none of them may enter the held zone
+    zones = set(held["resources"])
+    intruders = [r for r in fs.records() if r.get("kind") == "task_start" and r.get("robot") != robot
+                 and float(r["ts"]) > t_fault and zones & set(r.get("resources") or ())]
+    assert not intruders, f"tasks started in {sorted(zones)} while {robot} may stand there: {intruders}"
+    out = fs.clear(robot, then)
+    assert out.returncode == 0, f"teop fleet clear {robot} --then {then}: {out.stdout}{out.stderr}"
+    return held
 
 
 def starts_of(records: Iterable[Record], job: str, task: str) -> list[Record]:

@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-from .harness import CONFIGS, FaultSite, Nemesis, Record, decision_after, judge
+from .harness import CONFIGS, FaultSite, Nemesis, Record, decision_after, held_then_cleared, judge
 
 JOBS = [f"J-{i}" for i in range(1, 9)]
 BOUND_S = 20.0  # 8 jobs of 1.2 s on 4 robots take ~3 s; the rest is room for recovery
@@ -51,21 +51,6 @@ def _decision(what: str, fs: FaultSite, t_fault: float, job: str) -> tuple[Recor
     print(f"\n{what}: {took:.2f} s from the fault to the decision ({rec['kind'] if rec else 'none'}); "
           f"goal lease {m.lease_s:g} + safety {m.safety_delay_s:g} + 1 = {goal:g} s")
     return rec, goal
-
-
-def held_then_cleared(fs: FaultSite, robot: str, job: str, t_fault: float, then: str = "fail") -> Record:
-    """Wait for J_Dist to hold ``robot``'s ground for ``job``; check that nobody starts a task on
-    it meanwhile (a moment past the decision), then clear it as the operator would."""
-    held = fs.wait_event(lambda r: r.get("kind") == "resources_held" and r.get("robot") == robot
-                         and r.get("job") == job and r.get("cause") == "lost", 30, what=f"{robot}'s ground held")
-    time.sleep(1.0)  # the other jobs go on; none of them may enter the held zone
-    zones = set(held["resources"])
-    intruders = [r for r in fs.records() if r.get("kind") == "task_start" and r.get("robot") != robot
-                 and float(r["ts"]) > t_fault and zones & set(r.get("resources") or ())]
-    assert not intruders, f"tasks started in {sorted(zones)} while {robot} may stand there: {intruders}"
-    out = fs.clear(robot, then)
-    assert out.returncode == 0, f"teop fleet clear {robot} --then {then}: {out.stdout}{out.stderr}"
-    return held
 
 
 def _assert_decided(what: str, decision: tuple[Record | None, float], t_fault: float, job: str) -> None:
