@@ -54,8 +54,10 @@ async def run_jdist(site: Site, *, listen: Sequence[str], connect: Sequence[str]
                                           max_sessions=sessions_for(len(site.nodes)) if listen else None)
     stop = asyncio.Event()
     _stop_on_signals(stop)
-    log = EventLog(transport, events)  # without a file it still takes the hosts' records for followers
     dist = JobDistributor(site, transport)
+    dist.alarm.say = lambda text: _say(f"jdist: {text}")
+    # without a file it still takes the hosts' records for followers; a full disk is told once
+    log = EventLog(transport, events, alarm=dist.alarm)
     try:
         if store is not None and store.load(dist):
             running = dist.unfinished()
@@ -81,8 +83,10 @@ async def run_jdist(site: Site, *, listen: Sequence[str], connect: Sequence[str]
         if store is not None:
             dist.events.emit("distributor_stopped", running=running, kept=True,
                              reason=f"stopped; {len(running)} running jobs kept in {state}")
-            dist.persist()
-            _say(f"jdist: stopped; {len(running)} running jobs kept in {state} for the next start")
+            if dist.persist():
+                _say(f"jdist: stopped; {len(running)} running jobs kept in {state} for the next start")
+            else:
+                _say(f"jdist: stopped; {dist.unsaved}: {state} keeps the decisions saved before that")
         else:
             for job in running:
                 dist.fail_job(job, "the distributor was stopped (run it with --state to keep jobs)")

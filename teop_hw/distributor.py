@@ -16,6 +16,7 @@ J_Dist), the standing orders it publishes and mu_seq, the sequence agent.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import logging
 import secrets
@@ -26,8 +27,8 @@ from . import protocol as wire
 from . import walk
 from .agent import MobileAgent
 from .config import jobs_from_json
-from .errors import AgentRejected, ConfigError, RunError, TeopError
-from .events import EventSink
+from .errors import AgentRejected, ConfigError, RunError, StorageError, TeopError
+from .events import DiskAlarm, EventSink
 from .jobbook import JobBook, JobState, SeqPlan
 from .ledger import ReleaseQueues, ResourceLedger
 from .migration import Delivery, Liveness, hand_over
@@ -37,6 +38,9 @@ from .sequence import Edit, EditError, SequenceAgent, StateTransitionDB
 from .transport import Transport
 
 log = logging.getLogger(__name__)
+
+SAVE_RETRY_S = 0.5
+"""How often J_Dist tries again to save a decision a full disk refused."""
 
 STATUS_WAITING = 100
 """Waiting agents a status lists (the first in release order; ``waiting_count`` says how many)."""
@@ -87,7 +91,15 @@ class JobDistributor:
         """Robot -> compacted cancelled jobs it may still be booked for (their cancel stays till it is not)."""
         self._control_version = 0
         self._sending: set[str] = set()
-        self.store: Any = None  # a StateStore when run with --state
+        self._store: Any = None
+        self.alarm = DiskAlarm(emit=self.events.emit)
+        """Says once that the disk of --state (or --events) is full and once that it has room."""
+        self.unsaved: StorageError | None = None
+        """Why the last decision is not on disk yet (its sends and records wait for the save)."""
+        self._saved = asyncio.Event()
+        self._saved.set()
+        self._staged: list[tuple[MobileAgent | SequenceAgent, Sequence[str] | None]] = []
+        self._save_due = False
         self.restored = False
         """True once state was loaded from --state."""
         from .recovery import Recovery
@@ -96,6 +108,18 @@ class JobDistributor:
         self.book.take_out = self._take_out
         self.book.forget = self._forget_orders
         self._unproven: set[str] = set()  # robot tokens seen, awaiting a signed lease renewal after them
+
+    @property
+    def store(self) -> Any:
+        """A StateStore when run with --state: then nothing of a decision leaves J_Dist (an
+        agent, a record) before the decision is saved."""
+        return self._store
+
+    @store.setter
+    def store(self, store: Any) -> None:
+        self._store = store
+        if store is not None:
+            self.events.hold(self._save_soon)
 
     # -- the book's state, under the names callers use ---------------------------------------------
     @property
@@ -270,12 +294,20 @@ class JobDistributor:
                 raise TypeError("not an object")
         except (ValueError, TypeError, RecursionError):
             raise AgentRejected("malformed control message") from None
-        return json.dumps(await self.order(d)).encode()
+        reply = await self.order(d)
+        if self.unsaved is not None:
+            raise AgentRejected(f"{self.unsaved}: order applied, it takes effect once it is saved")
+        return json.dumps(reply).encode()
 
     async def order(self, d: dict[str, Any]) -> dict[str, Any]:
         """Apply one operator order (also from scripts and the console); the reply says what
         was applied. Raises AgentRejected with the reason when it cannot be applied."""
         op = str(d.get("op"))
+        if op != "status":
+            try:
+                self.saved_or_raise()
+            except StorageError as exc:
+                raise AgentRejected(f"{exc}: order not applied") from None
         if op in ("drain", "resume", "threshold", "clear"):
             name = d.get("robot")
             node = self.site.nodes.get(name) if isinstance(name, str) else None
@@ -387,9 +419,20 @@ class JobDistributor:
     def submit(self, jobs: Sequence[Job] | Any, source: str = "<submit>") -> list[str]:
         """Accept jobs (already validated); they may arrive at any time. Edits made so far
         apply to them from the start; a job naming a task an edit deleted is refused
-        (ConfigError), and so is the whole batch with it."""
-        accepted = self.book.submit(list(jobs), source)
-        self.persist()
+        (ConfigError), and so is the whole batch with it.
+
+        The jobs are accepted only once saved (with --state): a save that fails takes them
+        back and raises StorageError, so nothing of them runs."""
+        self.saved_or_raise()
+        order = self.book.next_order
+        accepted = self.book.submit(list(jobs), source, release=False)
+        if not self.persist():
+            self.book.withdraw(accepted, order)
+            self.events.discard_held()  # their job_submitted records: they were not taken
+            assert self.unsaved is not None
+            raise self.unsaved
+        self.book.try_release()
+        self.persist()  # if this save fails, the releases wait for it; the jobs are on disk
         return accepted
 
     async def _on_submit(self, payload: bytes, _key: str) -> bytes:
@@ -398,6 +441,8 @@ class JobDistributor:
             source = str(data.get("source", "<submit>"))
             jobs = jobs_from_json(data.get("jobs"), source, self.site, taken=self._jobs)
             accepted = self.submit(jobs, source)
+        except StorageError as exc:
+            raise ValueError(f"{exc}: nothing accepted") from None
         except (ValueError, AttributeError) as exc:
             raise ValueError(f"malformed submission: {exc}") from None
         except ConfigError as exc:
@@ -456,17 +501,70 @@ class JobDistributor:
 
     def dispatch(self, agent: MobileAgent | SequenceAgent, entries: Sequence[str] | None = None) -> None:
         """Send an agent out; from now until a neighbour acks it J_Dist has it in custody.
-        The one place an agent leaves J_Dist."""
+        The one place an agent leaves J_Dist: with --state, once its release is saved."""
         self._sending.add(agent.id)
-        self._spawn(self._send(agent, entries))
+        if self.store is None:
+            self._spawn(self._send(agent, entries))
+            return
+        self._staged.append((agent, entries))
+        self._save_soon()
 
-    def persist(self) -> None:
+    def persist(self) -> bool:
         """One transaction per decision when run with --state (no-op otherwise). Called
-        before the loop runs again, so a decision is saved before its sends leave."""
-        if self.store is not None:
-            self.store.save(self)
-        else:
+        before the loop runs again, so a decision is saved before its sends and records
+        leave. False when the save failed (a full disk): they wait, and J_Dist tries again
+        until it can save, saying once that the disk is full and once that it has room."""
+        if self.store is None:
             self.book.dirty.clear()
+            return True
+        try:
+            self.store.save(self)
+        except StorageError as exc:
+            if self.unsaved is None:
+                self._saved.clear()
+                self._spawn(self._save_until_room())
+            self.unsaved = exc
+            self.alarm.failed("state", exc, "decisions wait until they are saved; nothing new is "
+                                            "accepted until there is room")
+            return False
+        if self.unsaved is not None:
+            self.unsaved = None
+            self._saved.set()
+            self.alarm.cleared("state")
+        self.events.release()
+        staged, self._staged = self._staged, []
+        for agent, entries in staged:
+            self._spawn(self._send(agent, entries))
+        return True
+
+    def saved_or_raise(self) -> None:
+        """StorageError if a decision still waits for the disk (and saving it fails again):
+        asked for something new, J_Dist takes nothing it could not save."""
+        if self.unsaved is not None and not self.persist():
+            raise self.unsaved
+
+    async def until_saved(self) -> None:
+        """Wait until every decision so far is on disk (at once without --state)."""
+        await self._saved.wait()
+
+    def _save_soon(self) -> None:
+        """A record or a send waits for its decision's save: save on the next loop turn at
+        the latest (a decision's own persist() comes first)."""
+        if self._save_due:
+            return
+        self._save_due = True
+        with contextlib.suppress(RuntimeError):  # no loop: the next persist() sends them
+            asyncio.get_running_loop().call_soon(self._save_now)
+
+    def _save_now(self) -> None:
+        self._save_due = False
+        if self.unsaved is None:
+            self.persist()
+
+    async def _save_until_room(self) -> None:
+        while self.unsaved is not None:
+            await asyncio.sleep(SAVE_RETRY_S)
+            self.persist()
 
     async def _send(self, agent: MobileAgent | SequenceAgent, entries: Sequence[str] | None = None) -> None:
         """Hand a released agent to one of J_Dist's neighbours; it is never dropped: a
@@ -514,21 +612,24 @@ class JobDistributor:
         agent = MobileAgent.from_wire(w, site=self.site.prefix)
         if self.book.agent_returned(agent):
             self.recovery.returned(agent.id)
-            self.persist()
+        if not self.persist():
+            await self.until_saved()  # acknowledged once saved: the host keeps it meanwhile
         return wire.ACK
 
     async def _on_freed(self, payload: bytes, _key: str) -> bytes:
         """A robot ended its part of a job because an edit left it nothing to do."""
         d = wire.decode(payload, wire.Freed, what="report that a robot is free")
         self.book.freed(d.job, d.seq, d.robot)
-        self.persist()
+        if not self.persist():
+            await self.until_saved()
         return wire.ACK
 
     async def _on_release(self, payload: bytes, _key: str) -> bytes:
         """A resident agent relinquishes hand-off resources its robot has left (mid-task)."""
         d = wire.decode(payload, wire.Release, what="release")
         self.book.resource_released(d.agent, d.epoch, d.inc or self.inc, d.robot, d.resources)
-        self.persist()
+        if not self.persist():
+            await self.until_saved()
         return wire.ACK
 
     def relinquish(self, agent: MobileAgent) -> None:
@@ -545,9 +646,14 @@ class JobDistributor:
         except (ValueError, KeyError, TypeError) as exc:
             raise ValueError(f"malformed edit: {exc}") from None
         try:
+            self.saved_or_raise()
             version = self.edit(edit)
+        except StorageError as exc:
+            raise ValueError(f"{exc}: edit not applied") from None
         except EditError as exc:
             raise ValueError(str(exc)) from None
+        if self.unsaved is not None:
+            raise ValueError(f"{self.unsaved}: edit applied, it takes effect once it is saved")
         return json.dumps({"version": version}).encode()
 
     def edit(self, *edits: Edit) -> int:

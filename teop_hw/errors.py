@@ -9,6 +9,7 @@
     ├── AgentRejected            a received agent is forged, malformed or stale
     ├── MessageRejected          a received message failed the transport's guard (reason)
     ├── Fenced                   this robot's copy of an agent was re-issued elsewhere
+    ├── StorageError             a file the site keeps (--state, --events) cannot be written
     └── RunError                 a run could not complete (hosts missing, timeout)
 
 Library errors (zenoh, serial, bleak, nxt) are translated into these at the driver and
@@ -74,6 +75,19 @@ class MessageRejected(TeopError):
 class Fenced(TeopError):
     """The distributor re-issued this agent with a higher epoch (its robot's lease ran out):
     the local copy is stale and must stop acting."""
+
+
+class StorageError(TeopError):
+    """A file the site keeps cannot be written (disk full, read-only, I/O error): names the
+    disk (its mount point), the file and the reason; nothing of the write was kept."""
+
+    def __init__(self, path: str, disk: str, reason: str) -> None:
+        self.path, self.disk, self.reason = str(path), str(disk), reason
+        super().__init__(f"{reason} on {self.disk} ({self.path})")
+
+    @property
+    def full(self) -> bool:
+        return self.reason == "no space left"
 
 
 class RunError(TeopError):

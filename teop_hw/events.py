@@ -38,12 +38,19 @@ Kinds and their fields (README "Event log" has the full table)::
     message_rejected node, key, reason, signer, suppressed (teop_hw.security refused a message)
     records_dropped source, count (a sink's buffer overflowed; the oldest records went)
     log_started     site, version, pid        log_closed   records
+    log_repaired    path, cut_bytes, text (a line torn by a crash was cut off at start-up)
+    disk_full / disk_ok   disk, path, what, reason (a file the site keeps could not / can again be written)
+
+A disk that fills up loses nothing: a batch is written whole or not at all (a partial write
+is cut back), and is acknowledged only once written, so the sinks keep their records and
+send them again once there is room.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import errno
 import itertools
 import json
 import logging
@@ -53,12 +60,12 @@ import random
 import time
 from collections import Counter, deque
 from pathlib import Path
-from typing import Any, Callable, TextIO
+from typing import Any, Callable
 
 import msgspec
 
 from . import __version__
-from .errors import ConfigError, TransportError
+from .errors import ConfigError, StorageError, TransportError
 from .transport import Transport
 
 log = logging.getLogger(__name__)
@@ -79,6 +86,68 @@ _DECODER = msgspec.json.Decoder()
 
 def _encode(record: dict[str, Any]) -> str:
     return _ENCODER.encode(record).decode()
+
+
+def disk_of(path: str | Path) -> str:
+    """The mount point of the file system ``path`` is on (the disk a user knows it by)."""
+    p = os.path.abspath(path)
+    while not os.path.ismount(p):
+        parent = os.path.dirname(p)
+        if parent == p:
+            break
+        p = parent
+    return p
+
+
+def storage_error(path: str | Path, exc: BaseException) -> StorageError:
+    """A failed write of ``path`` (an OSError, or SQLite's "database or disk is full") as
+    one StorageError naming the disk, the file and the reason."""
+    code = getattr(exc, "errno", None)
+    if code in (errno.ENOSPC, errno.EDQUOT) or getattr(exc, "sqlite_errorcode", None) == 13 \
+            or "disk is full" in str(exc):  # 13: SQLITE_FULL
+        reason = "no space left"
+    elif code == errno.EROFS or getattr(exc, "sqlite_errorcode", None) == 8:  # 8: SQLITE_READONLY
+        reason = "read-only file system"
+    else:
+        reason = f"cannot write ({getattr(exc, 'strerror', None) or exc})"
+    return StorageError(str(path), disk_of(path), reason)
+
+
+class DiskAlarm:
+    """Says once that a disk cannot take a file's writes and once that it has room again: a
+    console line (``say``) and a ``disk_full`` / ``disk_ok`` record (``emit``, which reaches
+    the log when the log can write). One alarm per disk, however many files fail on it."""
+
+    def __init__(self, say: Callable[[str], None] | None = None,
+                 emit: Callable[..., Any] | None = None) -> None:
+        self.say = say or log.warning
+        self.emit = emit
+        self.failing: dict[str, tuple[StorageError, float]] = {}  # what -> error, since (monotonic)
+        self.alarms = 0
+
+    def failed(self, what: str, exc: StorageError, meanwhile: str) -> None:
+        if what in self.failing:
+            return
+        told = any(e.disk == exc.disk for e, _ in self.failing.values())
+        self.failing[what] = (exc, time.monotonic())
+        if told:
+            return
+        self.alarms += 1
+        self.say(f"{exc}: {meanwhile}")
+        if self.emit is not None:
+            self.emit("disk_full", disk=exc.disk, path=exc.path, what=what, reason=exc.reason)
+
+    def cleared(self, what: str) -> None:
+        entry = self.failing.pop(what, None)
+        if entry is None:
+            return
+        exc, since = entry
+        if any(e.disk == exc.disk for e, _ in self.failing.values()):
+            return
+        took = time.monotonic() - since
+        self.say(f"{exc.disk} takes writes again after {took:.1f} s: {exc.path} is up to date")
+        if self.emit is not None:
+            self.emit("disk_ok", disk=exc.disk, path=exc.path, what=what, after_s=round(took, 3))
 
 
 def records_of(payload: bytes) -> list[dict[str, Any]]:
@@ -169,14 +238,55 @@ class EventSink:
         self._pump: asyncio.Task | None = None
         self._hurry = asyncio.Event()  # cuts a back-off short (flush)
         self._closed = False
+        self._held: list[dict[str, Any]] | None = None  # hold(): records of a decision not yet saved
+        self._on_held: Callable[[], None] | None = None
 
     @property
     def pending(self) -> int:
-        """Records not yet acknowledged by a log."""
-        return len(self._buf) + len(self._inflight)
+        """Records not yet acknowledged by a log (held ones too)."""
+        return len(self._buf) + len(self._inflight) + len(self._held or ())
+
+    # -- holding: records of a decision go out only once it is saved --------------------------
+    def hold(self, on_held: Callable[[], None] | None = None) -> None:
+        """From now on records wait (stamped, without an id) until :meth:`release` sends them
+        or :meth:`discard_held` drops them (a decision taken back). ``on_held`` is called
+        when a record starts waiting, so the owner saves soon."""
+        if self._held is None:
+            self._held = []
+        self._on_held = on_held
+
+    @property
+    def held(self) -> int:
+        return len(self._held or ())
+
+    def release(self) -> None:
+        """The held records get their ids, in order, and go (the sink keeps holding)."""
+        if not self._held:
+            return
+        held, self._held = self._held, []
+        for record in held:
+            self._seq += 1
+            record["id"] = f"{self.stream}/{self._seq}"
+            self._buf.append(record)
+        if len(self._buf) + len(self._inflight) > self.capacity:
+            self._trim()
+        self._wake(now=len(self._buf) >= self.batch_max)
+
+    def discard_held(self) -> int:
+        """Drop the held records (their decision did not happen); returns how many."""
+        n = len(self._held or ())
+        if self._held:
+            self._held = []
+        return n
 
     def emit(self, kind: str, **fields: Any) -> dict[str, Any]:
         """Record an event now; returns the record. Call it on the event loop's thread."""
+        if self._held is not None:
+            record = {"ts": time.time(), "kind": kind, **fields}
+            self._held.append(record)
+            if len(self._held) == 1 and self._on_held is not None:
+                self._on_held()
+            return record
         self._seq += 1
         record = {"ts": time.time(), "kind": kind, **fields, "id": f"{self.stream}/{self._seq}"}
         self._buf.append(record)
@@ -272,9 +382,10 @@ class EventSink:
         return True
 
     async def flush(self, timeout: float) -> bool:
-        """Hand every buffered record over; True once all are acknowledged within ``timeout``."""
+        """Hand every buffered record over; True once all are acknowledged within ``timeout``
+        (records held for a save that has not happened stay held)."""
         end = time.monotonic() + timeout
-        while self.pending or self._dropped:
+        while self._buf or self._inflight or self._dropped:  # held records wait for their save
             if self._closed:
                 return False
             self._wake(now=True)
@@ -304,11 +415,15 @@ class EventLog:
     """
 
     def __init__(self, transport: Transport, path: str | Path | None, *, follow: bool = False,
-                 site: str | None = None) -> None:
+                 site: str | None = None, alarm: DiskAlarm | None = None) -> None:
         self.path = Path(path) if path else None
         self.follow = follow
         self.site = site or transport.prefix
-        self._file: TextIO | None = None
+        self._fd: int | None = None
+        self.alarm = alarm or DiskAlarm()
+        self._backlog: list[dict[str, Any]] = []  # the log's own records a full disk refused
+        self._repaired: dict[str, Any] | None = None
+        self.refused = 0  # batches refused because the file could not take them
         self._transport = transport
         self.counts: Counter[str] = Counter()
         self.finished: dict[str, dict[str, Any]] = {}
@@ -339,14 +454,16 @@ class EventLog:
             else:
                 self._transport.serve(self._transport.key("events", "inbox"), self._inbox)
         except TransportError:
-            if self._file:
-                self._file.close()
-                self._file = None
+            if self._fd is not None:
+                os.close(self._fd)
+                self._fd = None
             raise
         self._started = True
         if self.path:
             self.note("log_started", site=self.site, version=__version__, pid=os.getpid(),
                       path=str(self.path))
+            if self._repaired:
+                self.note("log_repaired", path=str(self.path), **self._repaired)
 
     def _open_file(self, path: Path) -> None:
         where = str(path)
@@ -354,18 +471,57 @@ class EventLog:
             raise ConfigError(where, "--events", "is a directory, not an event log file")
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            tail = b""
             if path.is_file() and path.stat().st_size:
+                self._cut_torn_tail(path)
                 self._seed(path)
-                with path.open("rb") as fh:
-                    fh.seek(-1, os.SEEK_END)
-                    tail = fh.read(1)
-            self._file = path.open("a", encoding="utf-8", buffering=1)  # line buffered
-            if tail and tail != b"\n":
-                self._file.write("\n")  # a line cut off by a crash stays alone on its line
+            # O_APPEND and one os.write a batch: a batch lands whole at the end, or is cut back
+            self._fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
         except OSError as exc:
             raise ConfigError(where, "--events", f"cannot write the event log: "
                                                  f"{exc.strerror or exc}") from exc
+
+    def _cut_torn_tail(self, path: Path) -> None:
+        """A last line without its newline was torn by a crash of the writer (its batch was
+        never acknowledged, so its sink sends it again): cut it off, and say so in the log."""
+        size = path.stat().st_size
+        with path.open("r+b") as fh:
+            fh.seek(max(0, size - 1))
+            if fh.read(1) == b"\n":
+                return
+            keep, chunk = 0, 65536
+            end = size
+            while end > 0:  # the last newline, read backwards a chunk at a time
+                start = max(0, end - chunk)
+                fh.seek(start)
+                at = fh.read(end - start).rfind(b"\n")
+                if at >= 0:
+                    keep = start + at + 1
+                    break
+                end = start
+            fh.seek(keep)
+            torn = fh.read(200)
+            fh.truncate(keep)
+        self._repaired = {"cut_bytes": size - keep, "text": torn.decode("utf-8", "replace")}
+        log.warning("event log %s: cut off a torn last line (%d bytes) left by a crash", path, size - keep)
+
+    def _write(self, records: list[dict[str, Any]]) -> list[str]:
+        """Append ``records`` whole or not at all; the lines written. Raises StorageError
+        (the file is cut back to where it was) when the disk cannot take them."""
+        lines = [_encode(rec) for rec in records]
+        if self._fd is None or not lines:
+            return lines
+        data = ("\n".join(lines) + "\n").encode()
+        start = os.lseek(self._fd, 0, os.SEEK_END)
+        try:
+            view = memoryview(data)
+            while view:  # a short write (the disk filling up) goes on until done or refused
+                view = view[_write_fd(self._fd, view):]
+        except OSError as exc:
+            with contextlib.suppress(OSError):
+                os.ftruncate(self._fd, start)  # never a torn line: what went in comes out
+            assert self.path is not None
+            raise storage_error(self.path, exc) from None
+        return lines
 
     def _seed(self, path: Path) -> None:
         """Ids already in an existing log are never written again (a restart after a crash)."""
@@ -383,14 +539,13 @@ class EventLog:
         """Write ``log_closed`` and close the file; later batches are refused (sinks keep them)."""
         if self._closed:
             return
-        if self._file and self._started:
-            with contextlib.suppress(OSError, ValueError):
-                self.note("log_closed", records=len(self.records), duplicates=self.duplicates)
+        if self._fd is not None and self._started:
+            self.note("log_closed", records=len(self.records), duplicates=self.duplicates)
         self._closed = True
-        if self._file:
+        if self._fd is not None:
             with contextlib.suppress(OSError):
-                self._file.close()
-            self._file = None
+                os.close(self._fd)
+            self._fd = None
 
     # -- records ---------------------------------------------------------------------------------
     def note(self, kind: str, **fields: Any) -> None:
@@ -399,7 +554,10 @@ class EventLog:
             return
         self._seq += 1
         record = {"ts": time.time(), "kind": kind, **fields, "id": f"{self.stream}/{self._seq}"}
-        self._accept([record], "log")
+        try:
+            self._accept([record], "log")
+        except StorageError:
+            self._backlog.append(record)  # written before the next batch that fits
 
     def on_event(self, listener: Callable[[dict[str, Any]], None]) -> None:
         self._listeners.append(listener)
@@ -417,16 +575,23 @@ class EventLog:
             raise ValueError(f"malformed event batch: {exc}") from None
         seen = self._seen.setdefault(stream, _Seen())
         fresh: list[dict[str, Any]] = []
+        seqs: set[int] = set()
         for rec in batch:
             parsed = parse_id(rec.get("id")) if isinstance(rec, dict) else None
             if parsed is None or parsed[0] != stream or not _is_event(rec):
                 continue  # not a record of this stream: never written
-            if parsed[1] in seen:
+            if parsed[1] in seen or parsed[1] in seqs:
                 self.duplicates += 1
                 continue
-            seen.add(parsed[1])
+            seqs.add(parsed[1])
             fresh.append(rec)
-        self._accept(fresh, source or stream.split("/", 1)[0])
+        try:
+            self._accept(fresh, source or stream.split("/", 1)[0])
+        except StorageError as exc:  # not acknowledged: the sink keeps the batch and retries
+            self.refused += 1
+            raise TransportError(f"event log: {exc}") from None
+        for n in seqs:  # only what is in the file counts as seen
+            seen.add(n)
         seen.raise_floor(low)
         return _ENCODER.encode({"acked": len(batch), "new": len(fresh)})
 
@@ -442,15 +607,31 @@ class EventLog:
                 continue
             seen.add(parsed[1])
             fresh.append(rec)
-        self._accept(fresh, None)
+        try:
+            self._accept(fresh, None)
+        except StorageError as exc:  # a follower's copy: the site's own log has these records
+            log.debug("event log (following): %s", exc)
 
     def _accept(self, fresh: list[dict[str, Any]], source: str | None) -> None:
-        """Write, count, tell listeners and (serving) re-publish records seen for the first time."""
+        """Write, count, tell listeners and (serving) re-publish records seen for the first
+        time. Raises StorageError, with nothing written, when the file cannot take them."""
         if not fresh:
             return
-        lines = [_encode(rec) for rec in fresh]
-        if self._file:
-            self._file.write("\n".join(lines) + "\n")  # one write, flushed before the ack
+        backlog = self._backlog  # the log's own records a full disk refused go first
+        try:
+            lines = self._write(backlog + fresh)  # one write, in the file before the ack
+        except StorageError as exc:
+            self.alarm.failed("events", exc, "the hosts keep their records until the event log "
+                                             "can take them")
+            raise
+        self.alarm.cleared("events")
+        if backlog:
+            self._backlog = []
+            self._told(backlog, lines[:len(backlog)], "log")
+        self._told(fresh, lines[len(backlog):], source)
+
+    def _told(self, fresh: list[dict[str, Any]], lines: list[str], source: str | None) -> None:
+        """Records written: re-publish them, count them and tell the listeners."""
         if source is not None and not self.follow and self._started:
             key = self._transport.key("log", source)
             try:  # the batch as one message: a put per batch, not per record
@@ -491,6 +672,11 @@ class EventLog:
         end = time.monotonic() + max_s
         while time.monotonic() < end and time.monotonic() - self.last_ts < quiet_s:
             await asyncio.sleep(quiet_s / 4)
+
+
+def _write_fd(fd: int, data: memoryview) -> int:
+    """The one place the log's bytes reach the file (a short count when the disk fills up)."""
+    return os.write(fd, data)
 
 
 def _is_event(rec: dict[str, Any]) -> bool:

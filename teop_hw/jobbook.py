@@ -262,8 +262,9 @@ class JobBook:
                                       f"task {gone[0]} was deleted by an edit (sequence version "
                                       f"{self.db.version}); leave it out or insert it again")
 
-    def submit(self, jobs: Iterable[Job], source: str = "<submit>") -> list[str]:
-        """Accept jobs (already validated); edits made so far apply to them from the start."""
+    def submit(self, jobs: Iterable[Job], source: str = "<submit>", *, release: bool = True) -> list[str]:
+        """Accept jobs (already validated); edits made so far apply to them from the start.
+        ``release=False``: queue their agents only (J_Dist saves them before any goes)."""
         jobs = list(jobs)
         self.check_submission(jobs, source)
         edits = [e for _, e in self.db.edits]
@@ -281,8 +282,21 @@ class JobBook:
                                   version=self.db.version):
                 self._queue(js, agent)
             accepted.append(job.id)
-        self.try_release()
+        if release:
+            self.try_release()
         return accepted
+
+    def withdraw(self, job_ids: Iterable[str], next_order: int) -> None:
+        """Take back jobs just submitted with ``release=False`` (their save failed): as if
+        they had never come."""
+        for jid in job_ids:
+            js = self.jobs.pop(jid, None)
+            if js is None:
+                continue
+            for aid in list(js.pending):
+                self._unqueue(js, aid)
+            self.dirty.discard(jid)
+        self.next_order = next_order
 
     def _key(self, js: JobState, agent: MobileAgent) -> Key:
         return (js.order, agent.seq, js.seqs[agent.seq].pos.get(agent.task_ids[0], 0.0), self._arrived[agent.id])

@@ -160,11 +160,27 @@ class Recovery:
                 self.jd.events.emit("agent_rejected", agent=aid, node=robot,
                                     reason=f"claimed by {robot} while {other} holds its sequence")
                 return wire.encode(wire.ClaimVerdict(ok=False, stale=True))
+        if self.jd.unsaved is not None and not self.jd.persist():
+            return wire.encode(wire.ClaimVerdict(ok=False))  # the disk is full: no task starts unsaved
         self.seen[robot] = time.monotonic()
+        was = self.resident.get(robot), js.robot_of.get(agent.seq)
         self.resident[robot] = (aid, inc, epoch)
         self.jd.book.claimed(js, agent, robot)
-        self.jd.persist()
+        if not self.jd.persist():  # not saved: the claim did not happen (the agent asks again)
+            self._undo_claim(robot, js, agent.seq, *was)
+            return wire.encode(wire.ClaimVerdict(ok=False))
         return wire.encode(wire.ClaimVerdict(ok=True))
+
+    def _undo_claim(self, robot: str, js: "JobState", seq: int, resident: "tuple[str, str, int] | None",
+                    holder: str | None) -> None:
+        if resident is None:
+            self.resident.pop(robot, None)
+        else:
+            self.resident[robot] = resident
+        if holder is None:
+            js.robot_of.pop(seq, None)
+        else:
+            js.robot_of[seq] = holder
 
     def returned(self, aid: str) -> None:
         """An agent came home: the robot it ran on holds nothing of it any more."""

@@ -10,10 +10,14 @@ the jobs the decision touched are looked at (the job book marks them), so a save
 same with 50 or 5,000 jobs queued. An ended job's row shrinks to its id and outcome.
 Resources held after a failed task (and which robot is out of service for it) are kept
 until an operator clears them, across restarts.
+
+A save that fails (a full disk, a read-only one) raises StorageError and keeps nothing of
+the decision on disk; what it would have written stays marked, so the next save writes it.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sqlite3
 import time
@@ -22,6 +26,7 @@ from typing import TYPE_CHECKING, Any
 
 from .agent import MobileAgent
 from .errors import RunError
+from .events import storage_error
 from .model import Job, Step, Task
 from .sequence import StateTransitionDB
 
@@ -59,6 +64,7 @@ class StateStore:
             raise RunError(f"--state {self.path}: cannot open the state file: {exc}") from exc
         self._written: dict[str, str] = {}
         self.saves = 0
+        self.failures = 0
 
     def close(self) -> None:
         try:
@@ -79,16 +85,21 @@ class StateStore:
             elif jid in book.ended:
                 rows[f"job:{jid}"] = json.dumps({"id": jid, "ended": True, "failed": book.ended[jid]},
                                                 separators=(",", ":"))
-        book.dirty.clear()
         changed = [(k, v) for k, v in rows.items() if self._written.get(k) != v]
         if not changed:
+            book.dirty.clear()
             return
         try:
             self._db.execute("BEGIN IMMEDIATE")
             self._db.executemany("INSERT OR REPLACE INTO state (key, value) VALUES (?, ?)", changed)
             self._db.execute("COMMIT")
-        except sqlite3.Error as exc:
-            raise RunError(f"--state {self.path}: cannot save the distributor's state: {exc}") from exc
+        except (sqlite3.Error, OSError) as exc:
+            if self._db.in_transaction:
+                with contextlib.suppress(sqlite3.Error):
+                    self._db.execute("ROLLBACK")  # nothing of this decision stays on disk
+            self.failures += 1
+            raise storage_error(self.path, exc) from None
+        book.dirty.clear()  # only now: a failed save leaves them marked for the next one
         self._written.update(changed)
         self.saves += 1
 

@@ -294,7 +294,7 @@ async def test_followers_see_each_accepted_record_once_and_serve_nothing(site, t
     assert [r["id"] for r in follower.records] == [r["id"] for r in log.records]
 
 
-async def test_existing_log_is_appended_never_truncated(site, tmp_path):
+async def test_existing_log_is_appended_and_a_torn_tail_cut(site, tmp_path):
     path = tmp_path / "ev.jsonl"
     path.write_text('{"ts": 1.0, "kind": "job_submitted", "job": "old", "tasks": ["T1"]}\n'
                     '{"ts": 2.0, "kind": "task_sta')  # an earlier writer killed mid-line
@@ -305,8 +305,11 @@ async def test_existing_log_is_appended_never_truncated(site, tmp_path):
     text = path.read_text()
     assert text.startswith('{"ts": 1.0, "kind": "job_submitted", "job": "old"')
     lines = text.splitlines()
-    assert lines[1] == '{"ts": 2.0, "kind": "task_sta'  # kept, alone on its line
-    assert [json.loads(x)["kind"] for x in lines[2:]] == ["log_started", "script_error", "log_closed"]
+    # The torn line (never acknowledged, so its sink sends it again) is cut off, and the log says so.
+    recs = [json.loads(x) for x in lines[1:]]
+    assert [r["kind"] for r in recs] == ["log_started", "log_repaired", "script_error", "log_closed"]
+    assert recs[1]["cut_bytes"] == len('{"ts": 2.0, "kind": "task_sta')
+    assert recs[1]["text"] == '{"ts": 2.0, "kind": "task_sta'
 
 
 @pytest.mark.parametrize("case", ["directory", "under a file"])
