@@ -296,6 +296,8 @@ def build_parser() -> argparse.ArgumentParser:
     dr.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                     help="the Zenoh endpoint of the distributor to try")
     dr.add_argument("--keys", type=Path, metavar="DIR", help="check a key directory (teop keys): chain, expiry, keys")
+    dr.add_argument("--events", type=Path, metavar="FILE", help="J_Dist's event log: is there room on its disk")
+    dr.add_argument("--state", type=Path, metavar="FILE", help="J_Dist's state file: is there room on its disk")
     from .keys import add_parser as keys_parser
 
     keys_parser(sub)

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from .diagnose import hosted_nodes, stall_reason, unhosted
+from .doctor import free_space
 from .errors import ConfigError, RunError, TeopError
 from .events import records_of
 from .keys import open_site_transport
@@ -48,6 +49,9 @@ async def run_jdist(site: Site, *, listen: Sequence[str], connect: Sequence[str]
 
     if not listen and not connect:
         raise ConfigError("<command line>", "--listen/--connect", "give at least one endpoint")
+    for finding in free_space({flag: p for flag, p in (("--events", events), ("--state", state)) if p}):
+        if finding.status != "ok":  # teop doctor says the same; a full disk stalls the site
+            _say(f"jdist: {finding.status}: {finding.what}")
     store = StateStore(state) if state else None
     mode = "router" if listen else "client"
     transport = await open_site_transport(site, "jdist", mode=mode, listen=listen, connect=connect,

@@ -120,6 +120,11 @@ class JobDistributor:
         self._store = store
         if store is not None:
             self.events.hold(self._save_soon)
+        else:
+            self.events.stop_holding()
+            staged, self._staged = self._staged, []
+            for agent, entries in staged:
+                self._spawn(self._send(agent, entries))
 
     # -- the book's state, under the names callers use ---------------------------------------------
     @property
@@ -424,11 +429,12 @@ class JobDistributor:
         The jobs are accepted only once saved (with --state): a save that fails takes them
         back and raises StorageError, so nothing of them runs."""
         self.saved_or_raise()
-        order = self.book.next_order
+        order, mark = self.book.next_order, self.events.held
         accepted = self.book.submit(list(jobs), source, release=False)
+        theirs = self.events.held
         if not self.persist():
             self.book.withdraw(accepted, order)
-            self.events.discard_held()  # their job_submitted records: they were not taken
+            self.events.discard_held(mark, theirs)  # their job_submitted records: they were not taken
             assert self.unsaved is not None
             raise self.unsaved
         self.book.try_release()

@@ -5,7 +5,9 @@ LEGO NXT (vendor 0x0694, product 0x0002; udev rule ``configs/99-lego-nxt.rules``
 permission on serial ports, that the ``teop host`` systemd unit is installed, and, given
 a site or endpoints, that each robot's device exists and the distributor's Zenoh endpoint
 answers, and the site's keys (``teop keys``: chain, expiry, key match; ``--keys DIR``), with
-a warning when a non-loopback endpoint runs without TLS. Each finding is one line: ``ok``, ``warn`` or ``FAIL`` and, unless ok, the fix.
+a warning when a non-loopback endpoint runs without TLS, and the free space on the disks
+of J_Dist's ``--events`` and ``--state`` files. Each finding is one line: ``ok``, ``warn``
+or ``FAIL`` and, unless ok, the fix.
 Exit status 0 when nothing failed.
 """
 
@@ -25,6 +27,8 @@ from typing import Any, Iterable, TextIO
 LEGO_VENDOR, NXT_PRODUCT = "0694", "0002"
 RULES = "99-lego-nxt.rules"
 UNIT = "teop-host@.service"
+LOW_FREE_B = 100 * 2**20  # a busy site writes ~10 MB of event log a day: warn below 100 MB
+NO_FREE_B = 2**20  # below 1 MB the site stalls within minutes
 LIBRARIES = {"nxt": ("nxt", "nxt-python", "nxt"), "ble": ("bleak", "bleak", "ble"),
              "serial": ("serial", "pyserial", "")}
 
@@ -131,6 +135,56 @@ def _group_of(path: Path) -> str:
         return "dialout"
 
 
+def _mount_of(path: Path) -> Path:
+    p = path
+    while not os.path.ismount(p) and p.parent != p:
+        p = p.parent
+    return p
+
+
+def _size(n: float) -> str:
+    for unit in ("B", "KB", "MB", "GB"):
+        if n < 1024 or unit == "GB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    return f"{n:.1f} TB"
+
+
+def free_space(files: dict[str, Path]) -> list[Finding]:
+    """The free space on the disk of each file J_Dist keeps (``{"--events": path, ...}``):
+    a full disk stalls the site until there is room (nothing is lost, nothing new accepted)."""
+    out = []
+    for flag, path in files.items():
+        path = Path(os.path.abspath(path))
+        where = next((p for p in (path, *path.parents) if p.exists()), Path("/"))
+        if where == path and path.is_dir():
+            out.append(Finding("FAIL", f"{flag} {path} is a directory", f"give a file name: {flag} {path}/NAME"))
+            continue
+        folder = where if where.is_dir() else where.parent
+        disk = _mount_of(folder)
+        try:
+            st = os.statvfs(folder)
+        except OSError as exc:
+            out.append(Finding("FAIL", f"{flag} {path}: cannot look at its disk ({exc.strerror or exc})"))
+            continue
+        free = st.f_bavail * st.f_frsize
+        total = st.f_blocks * st.f_frsize
+        said = f"{flag} {path}: {_size(free)} free of {_size(total)} on {disk}"
+        if not os.access(folder, os.W_OK) or (where == path and not os.access(path, os.W_OK)):
+            out.append(Finding("FAIL", f"{said}, but this user may not write there",
+                               f"choose a writable place for {flag}, or give this user the right to write {folder}"))
+        elif free < NO_FREE_B:
+            out.append(Finding("FAIL", f"{said}: the site will stall within minutes",
+                               f"free space on {disk} (old event logs: gzip them), or put {flag} on a larger disk"))
+        elif free < LOW_FREE_B:
+            out.append(Finding("warn", f"{said}: low (a busy site writes ~10 MB of event log a day)",
+                               f"free space on {disk}, or put {flag} on a larger disk; a full disk stalls "
+                               "the site until there is room"))
+        else:
+            out.append(Finding("ok", said))
+    return out
+
+
 def zenoh_reachable(endpoints: Iterable[str], timeout_s: float = 2.0) -> list[Finding]:
     """A TCP connection to each ``tcp/HOST:PORT`` endpoint (where the distributor listens)."""
     out = []
@@ -204,6 +258,9 @@ async def doctor(args: argparse.Namespace, out: TextIO = sys.stdout, d: Doctor |
     findings += d.unit()
     findings += await asyncio.to_thread(zenoh_reachable, endpoints)
     findings += _keys(args, site if args.site else None, endpoints)
+    kept = {flag: getattr(args, attr) for flag, attr in (("--events", "events"), ("--state", "state"))
+            if getattr(args, attr, None)}
+    findings += free_space(kept)
     for f in findings:
         print(f.line(), file=out)
     failed = sum(1 for f in findings if f.status == "FAIL")

@@ -39,7 +39,7 @@ Kinds and their fields (README "Event log" has the full table)::
     records_dropped source, count (a sink's buffer overflowed; the oldest records went)
     log_started     site, version, pid        log_closed   records
     log_repaired    path, cut_bytes, text (a line torn by a crash was cut off at start-up)
-    disk_full / disk_ok   disk, path, what, reason (a file the site keeps could not / can again be written)
+    disk_full / disk_ok   disk, path, what, reason, at / after_s (a file the site keeps could not / can again be written)
 
 A disk that fills up loses nothing: a batch is written whole or not at all (a partial write
 is cut back), and is acknowledged only once written, so the sinks keep their records and
@@ -123,6 +123,8 @@ class DiskAlarm:
         self.say = say or log.warning
         self.emit = emit
         self.failing: dict[str, tuple[StorageError, float]] = {}  # what -> error, since (monotonic)
+        self._hit: dict[str, dict[str, str]] = {}  # disk -> {what: path} that failed since it was told
+        self._since: dict[str, float] = {}  # disk -> when it was told full
         self.alarms = 0
 
     def failed(self, what: str, exc: StorageError, meanwhile: str) -> None:
@@ -130,22 +132,27 @@ class DiskAlarm:
             return
         told = any(e.disk == exc.disk for e, _ in self.failing.values())
         self.failing[what] = (exc, time.monotonic())
+        self._hit.setdefault(exc.disk, {})[what] = exc.path
+        self._since.setdefault(exc.disk, time.monotonic())
         if told:
             return
         self.alarms += 1
         self.say(f"{exc}: {meanwhile}")
         if self.emit is not None:
-            self.emit("disk_full", disk=exc.disk, path=exc.path, what=what, reason=exc.reason)
+            self.emit("disk_full", disk=exc.disk, path=exc.path, what=what, reason=exc.reason,
+                      at=time.time())
 
     def cleared(self, what: str) -> None:
         entry = self.failing.pop(what, None)
         if entry is None:
             return
-        exc, since = entry
+        exc, _ = entry
         if any(e.disk == exc.disk for e, _ in self.failing.values()):
             return
-        took = time.monotonic() - since
-        self.say(f"{exc.disk} takes writes again after {took:.1f} s: {exc.path} is up to date")
+        took = time.monotonic() - self._since.pop(exc.disk, time.monotonic())
+        paths = sorted(self._hit.pop(exc.disk, {what: exc.path}).values())
+        self.say(f"{exc.disk} takes writes again after {took:.1f} s: {' and '.join(paths)} "
+                 f"{'are' if len(paths) > 1 else 'is'} up to date")
         if self.emit is not None:
             self.emit("disk_ok", disk=exc.disk, path=exc.path, what=what, after_s=round(took, 3))
 
@@ -248,7 +255,7 @@ class EventSink:
 
     # -- holding: records of a decision go out only once it is saved --------------------------
     def hold(self, on_held: Callable[[], None] | None = None) -> None:
-        """From now on records wait (stamped, without an id) until :meth:`release` sends them
+        """From now on records wait (without an id) until :meth:`release` stamps and sends them
         or :meth:`discard_held` drops them (a decision taken back). ``on_held`` is called
         when a record starts waiting, so the owner saves soon."""
         if self._held is None:
@@ -264,20 +271,29 @@ class EventSink:
         if not self._held:
             return
         held, self._held = self._held, []
+        now = time.time()
         for record in held:
             self._seq += 1
+            record["ts"] = now  # the decision took effect now, once saved
             record["id"] = f"{self.stream}/{self._seq}"
             self._buf.append(record)
         if len(self._buf) + len(self._inflight) > self.capacity:
             self._trim()
         self._wake(now=len(self._buf) >= self.batch_max)
 
-    def discard_held(self) -> int:
-        """Drop the held records (their decision did not happen); returns how many."""
-        n = len(self._held or ())
-        if self._held:
-            self._held = []
-        return n
+    def stop_holding(self) -> None:
+        """Records go at once again (the held ones first)."""
+        self.release()
+        self._held = None
+        self._on_held = None
+
+    def discard_held(self, start: int = 0, end: int | None = None) -> int:
+        """Drop the held records ``[start:end]`` (their decision did not happen); how many."""
+        if not self._held:
+            return 0
+        gone = len(self._held[start:end])
+        del self._held[start:end]
+        return gone
 
     def emit(self, kind: str, **fields: Any) -> dict[str, Any]:
         """Record an event now; returns the record. Call it on the event loop's thread."""

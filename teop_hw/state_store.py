@@ -35,6 +35,7 @@ if TYPE_CHECKING:
     from .jobbook import JobState
 
 SCHEMA = 1
+WAL_PAGES = 100
 
 
 def _task_json(t: Task) -> dict[str, Any]:
@@ -59,6 +60,10 @@ class StateStore:
             self._db = sqlite3.connect(str(self.path), isolation_level=None)
             self._db.execute("PRAGMA journal_mode=WAL")
             self._db.execute("PRAGMA synchronous=NORMAL")
+            # The WAL is copied back every ~400 KB (SQLite's default lets it grow to 4 MB): a
+            # few KB of state should not need megabytes of a lab PC's SD card.
+            self._db.execute(f"PRAGMA wal_autocheckpoint={WAL_PAGES}")
+            self._db.execute(f"PRAGMA journal_size_limit={WAL_PAGES * 4096}")
             self._db.execute("CREATE TABLE IF NOT EXISTS state (key TEXT PRIMARY KEY, value TEXT NOT NULL)")
         except (sqlite3.Error, OSError) as exc:
             raise RunError(f"--state {self.path}: cannot open the state file: {exc}") from exc
