@@ -33,6 +33,7 @@ re-issued only after its robot has fenced it (``revoke``) or been declared lost.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import secrets
 import time
@@ -161,7 +162,12 @@ class Recovery:
                                     reason=f"claimed by {robot} while {other} holds its sequence")
                 return wire.encode(wire.ClaimVerdict(ok=False, stale=True))
         if self.jd.unsaved is not None and not self.jd.persist():
-            return wire.encode(wire.ClaimVerdict(ok=False))  # the disk is full: no task starts unsaved
+            # The disk is full: no task starts unsaved. Refused once the robot's ask has timed
+            # out (its host then backs off instead of walking the agent on at once); the agent
+            # asks again, and is judged afresh then.
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(self.jd.until_saved(), self.spec.ack_timeout_s + 0.2)
+            return wire.encode(wire.ClaimVerdict(ok=False))
         self.seen[robot] = time.monotonic()
         was = self.resident.get(robot), js.robot_of.get(agent.seq)
         self.resident[robot] = (aid, inc, epoch)
