@@ -524,7 +524,7 @@ class JobDistributor:
             self.book.dirty.clear()
             return True
         try:
-            self.store.save(self)
+            self.store.save(self, force=self.unsaved is not None)
         except StorageError as exc:
             if self.unsaved is None:
                 self._saved.clear()

@@ -68,6 +68,7 @@ class StateStore:
         except (sqlite3.Error, OSError) as exc:
             raise RunError(f"--state {self.path}: cannot open the state file: {exc}") from exc
         self._written: dict[str, str] = {}
+        self._core: str | None = None  # the site-wide row last written, but for its time
         self.saves = 0
         self.failures = 0
 
@@ -78,9 +79,13 @@ class StateStore:
             pass
 
     # -- writing ------------------------------------------------------------------------------
-    def save(self, jd: "JobDistributor") -> None:
+    def save(self, jd: "JobDistributor", *, force: bool = False) -> None:
+        """Write what changed, in one transaction (``force``: the site-wide row even if not,
+        to learn whether the disk takes a write again). StorageError when it cannot."""
         book = jd.book
-        rows = {"meta": json.dumps(self._meta(jd), separators=(",", ":"))}
+        meta = self._meta(jd)
+        core = json.dumps(meta, separators=(",", ":"))
+        rows: dict[str, str] = {}
         # The jobs this decision touched, and those in progress (their agents move on their own).
         touched = set(book.dirty) | {j for j, _ in book.active}
         for jid in touched:
@@ -91,6 +96,9 @@ class StateStore:
                 rows[f"job:{jid}"] = json.dumps({"id": jid, "ended": True, "failed": book.ended[jid]},
                                                 separators=(",", ":"))
         changed = [(k, v) for k, v in rows.items() if self._written.get(k) != v]
+        if changed or force or core != self._core:  # a save that changes nothing writes nothing
+            meta["saved"] = time.time()
+            changed.append(("meta", json.dumps(meta, separators=(",", ":"))))
         if not changed:
             book.dirty.clear()
             return
@@ -106,12 +114,13 @@ class StateStore:
             raise storage_error(self.path, exc) from None
         book.dirty.clear()  # only now: a failed save leaves them marked for the next one
         self._written.update(changed)
+        self._core = core
         self.saves += 1
 
     @staticmethod
     def _meta(jd: "JobDistributor") -> dict[str, Any]:
         return {
-            "schema": SCHEMA, "site": jd.site.prefix, "inc": jd.inc, "saved": time.time(),
+            "schema": SCHEMA, "site": jd.site.prefix, "inc": jd.inc,
             "db": jd.db.to_json(), "tasks": [_task_json(t) for t in jd.tasks.values()],
             "ledger": jd.ledger.snapshot(), "active": sorted([j, s] for j, s in jd.book.active),
             "next_order": jd.book.next_order, "paused": jd.paused,

@@ -15,6 +15,7 @@ import errno
 import json
 import os
 import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Any, Iterator
@@ -249,3 +250,22 @@ async def test_nothing_of_a_decision_leaves_before_it_is_saved(tmp_path, small_d
     first_release = min(r["ts"] for r in recs if r["kind"] == "agent_released")
     # The releases are logged when they took effect (once saved), the disk_full when it was hit.
     assert full["at"] < t_room - 1.0 < first_release
+
+
+def test_doctor_says_how_much_room_the_event_log_and_the_state_have(tmp_path, small_disk):
+    from teop_hw.doctor import free_space
+
+    (roomy,) = free_space({"--events": tmp_path / "logs" / "ev.jsonl"})  # a folder still to be made
+    assert roomy.status in ("ok", "warn") and str(tmp_path / "logs" / "ev.jsonl") in roomy.what
+    (small,) = free_space({"--state": small_disk / "jdist.state"})
+    assert small.status == "warn" and f"on {small_disk}" in small.what and "low" in small.what, small
+    fill(small_disk / "filler")
+    (full,) = free_space({"--events": small_disk / "ev.jsonl"})
+    assert full.status == "FAIL" and "0 B free of 2.0 MB" in full.what and full.fix, full
+    (folder,) = free_space({"--events": tmp_path})
+    assert folder.status == "FAIL" and "is a directory" in folder.what
+    out = subprocess.run([sys.executable, "-m", "teop_hw", "doctor", "--events", str(small_disk / "ev.jsonl"),
+                          "--state", str(small_disk / "jdist.state")], cwd=ROOT, capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 1 and "Traceback" not in out.stderr, out.stderr
+    assert out.stdout.count(f"on {small_disk}: the site will stall") == 2, out.stdout
