@@ -26,7 +26,7 @@ import teop_hw.events as events_mod
 from teop_hw.checker import check_file
 from teop_hw.config import load_site
 from teop_hw.distributor import JobDistributor
-from teop_hw.errors import StorageError
+from teop_hw.errors import AgentRejected, StorageError
 from teop_hw.events import DiskAlarm, EventLog, EventSink, read_log_lines
 from teop_hw.model import Job
 from teop_hw.runner import SiteRun
@@ -198,6 +198,11 @@ async def test_a_submission_that_cannot_be_saved_is_refused_and_never_runs(tmp_p
         assert len(said) == 1 and "nothing new is accepted" in said[0]
         with pytest.raises(StorageError):  # still full: the next one is refused before it is applied
             jd.submit(_jobs("c", 1))
+        with pytest.raises(AgentRejected) as refused:  # an operator's order likewise
+            await jd.order({"op": "pause"})
+        assert str(refused.value).endswith(f"({small_disk / 'jdist.state'}): order not applied")
+        assert not jd.paused
+        assert jd.status()["jobs"] == {"a1": "done", "a2": "done"}  # asking how it is still works
         (small_disk / "filler").unlink()
         await _until(lambda: jd.unsaved is None, 5)  # J_Dist retries by itself
         assert len(said) == 2 and "takes writes again" in said[1]
