@@ -300,7 +300,7 @@ class JobDistributor:
         except (ValueError, TypeError, RecursionError):
             raise AgentRejected("malformed control message") from None
         reply = await self.order(d)
-        if self.unsaved is not None:
+        if self.unsaved is not None and d.get("op") != "status":
             raise AgentRejected(f"{self.unsaved}: order applied, it takes effect once it is saved")
         return json.dumps(reply).encode()
 
