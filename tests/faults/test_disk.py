@@ -21,7 +21,7 @@ import pytest
 from teop_hw.events import read_log_lines
 
 from ..test_full_disk import fill, mount_tmpfs
-from .harness import CONFIGS, ROOT, EventTail, FaultSite, judge, teop_argv
+from .harness import CONFIGS, ROOT, EventTail, FaultSite, Nemesis, judge, teop_argv
 
 
 @pytest.fixture
@@ -87,5 +87,36 @@ def test_full_disk_refuses_what_it_cannot_save_and_loses_no_record(make_site, sm
     print("jdist said:\n" + "\n".join(line for line in err.splitlines() if "jdist:" in line))
     assert "Traceback" not in err, err[-3000:]
     assert err.count("no space left on") == 1 and err.count("takes writes again") == 1, err[-3000:]
+    for name, proc in fs.procs.items():
+        assert "Traceback" not in proc.stderr, f"{name} printed a traceback:\n{proc.stderr[-3000:]}"
+
+
+def test_distributor_killed_while_the_disk_is_full_restarts_from_what_it_saved(make_site, small_disk):
+    """Nothing J_Dist could not save left it, so a ``kill -9`` while the disk is full and a
+    restart (with room) from the same state file carries on: every accepted job done once."""
+    fs = _on_disk(make_site(CONFIGS / "fault-chain4.toml", state=True), small_disk).start(own=["X1"])
+    nem = Nemesis(fs)
+    jd = fs.procs["jdist"]
+    jobs = [f"A-{i}" for i in range(1, 13)]
+    a = fs.submit(fs.jobs_file(len(jobs), name="A"), timeout_s=120)
+    fs.wait_event(lambda r: r.get("kind") == "task_end", 30, what="the first task_end")
+    fill(small_disk / "filler")
+    end = time.monotonic() + 20
+    while "no space left on" not in jd.stderr:  # J_Dist has hit the full disk
+        assert time.monotonic() < end, f"J_Dist never met the full disk:\n{jd.diagnostics()}"
+        time.sleep(0.05)
+    time.sleep(1.0)
+    nem.kill9(jd)
+    (small_disk / "filler").unlink()
+    nem.restart(jd)
+    res = fs.submit_result(a, 120)
+    v = judge(fs, jobs, res)
+    assert sorted(v.done) == sorted(jobs), f"accepted jobs not done after the restart: {v.failed}"
+    records, problems = read_log_lines(fs.events)
+    assert not problems, problems[:5]
+    for job in jobs:
+        for task in ("T1", "T2", "T3"):
+            runs = [r for r in records if r["kind"] == "task_start" and r["job"] == job and r["task"] == task]
+            assert len(runs) == 1 or all(r.get("rerun") for r in runs[1:]), f"{task} of {job} ran {len(runs)} times"
     for name, proc in fs.procs.items():
         assert "Traceback" not in proc.stderr, f"{name} printed a traceback:\n{proc.stderr[-3000:]}"
