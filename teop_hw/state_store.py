@@ -10,10 +10,14 @@ the jobs the decision touched are looked at (the job book marks them), so a save
 same with 50 or 5,000 jobs queued. An ended job's row shrinks to its id and outcome.
 Resources held after a failed task (and which robot is out of service for it) are kept
 until an operator clears them, across restarts.
+
+A save that fails (a full disk, a read-only one) raises StorageError and keeps nothing of
+the decision on disk; what it would have written stays marked, so the next save writes it.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sqlite3
 import time
@@ -22,6 +26,7 @@ from typing import TYPE_CHECKING, Any
 
 from .agent import MobileAgent
 from .errors import RunError
+from .events import storage_error
 from .model import Job, Step, Task
 from .sequence import StateTransitionDB
 
@@ -30,6 +35,7 @@ if TYPE_CHECKING:
     from .jobbook import JobState
 
 SCHEMA = 1
+WAL_PAGES = 100
 
 
 def _task_json(t: Task) -> dict[str, Any]:
@@ -54,11 +60,17 @@ class StateStore:
             self._db = sqlite3.connect(str(self.path), isolation_level=None)
             self._db.execute("PRAGMA journal_mode=WAL")
             self._db.execute("PRAGMA synchronous=NORMAL")
+            # The WAL is copied back every ~400 KB (SQLite's default lets it grow to 4 MB): a
+            # few KB of state should not need megabytes of a lab PC's SD card.
+            self._db.execute(f"PRAGMA wal_autocheckpoint={WAL_PAGES}")
+            self._db.execute(f"PRAGMA journal_size_limit={WAL_PAGES * 4096}")
             self._db.execute("CREATE TABLE IF NOT EXISTS state (key TEXT PRIMARY KEY, value TEXT NOT NULL)")
         except (sqlite3.Error, OSError) as exc:
             raise RunError(f"--state {self.path}: cannot open the state file: {exc}") from exc
         self._written: dict[str, str] = {}
+        self._core: str | None = None  # the site-wide row last written, but for its time
         self.saves = 0
+        self.failures = 0
 
     def close(self) -> None:
         try:
@@ -67,9 +79,13 @@ class StateStore:
             pass
 
     # -- writing ------------------------------------------------------------------------------
-    def save(self, jd: "JobDistributor") -> None:
+    def save(self, jd: "JobDistributor", *, force: bool = False) -> None:
+        """Write what changed, in one transaction (``force``: the site-wide row even if not,
+        to learn whether the disk takes a write again). StorageError when it cannot."""
         book = jd.book
-        rows = {"meta": json.dumps(self._meta(jd), separators=(",", ":"))}
+        meta = self._meta(jd)
+        core = json.dumps(meta, separators=(",", ":"))
+        rows: dict[str, str] = {}
         # The jobs this decision touched, and those in progress (their agents move on their own).
         touched = set(book.dirty) | {j for j, _ in book.active}
         for jid in touched:
@@ -79,23 +95,32 @@ class StateStore:
             elif jid in book.ended:
                 rows[f"job:{jid}"] = json.dumps({"id": jid, "ended": True, "failed": book.ended[jid]},
                                                 separators=(",", ":"))
-        book.dirty.clear()
         changed = [(k, v) for k, v in rows.items() if self._written.get(k) != v]
+        if changed or force or core != self._core:  # a save that changes nothing writes nothing
+            meta["saved"] = time.time()
+            changed.append(("meta", json.dumps(meta, separators=(",", ":"))))
         if not changed:
+            book.dirty.clear()
             return
         try:
             self._db.execute("BEGIN IMMEDIATE")
             self._db.executemany("INSERT OR REPLACE INTO state (key, value) VALUES (?, ?)", changed)
             self._db.execute("COMMIT")
-        except sqlite3.Error as exc:
-            raise RunError(f"--state {self.path}: cannot save the distributor's state: {exc}") from exc
+        except (sqlite3.Error, OSError) as exc:
+            if self._db.in_transaction:
+                with contextlib.suppress(sqlite3.Error):
+                    self._db.execute("ROLLBACK")  # nothing of this decision stays on disk
+            self.failures += 1
+            raise storage_error(self.path, exc) from None
+        book.dirty.clear()  # only now: a failed save leaves them marked for the next one
         self._written.update(changed)
+        self._core = core
         self.saves += 1
 
     @staticmethod
     def _meta(jd: "JobDistributor") -> dict[str, Any]:
         return {
-            "schema": SCHEMA, "site": jd.site.prefix, "inc": jd.inc, "saved": time.time(),
+            "schema": SCHEMA, "site": jd.site.prefix, "inc": jd.inc,
             "db": jd.db.to_json(), "tasks": [_task_json(t) for t in jd.tasks.values()],
             "ledger": jd.ledger.snapshot(), "active": sorted([j, s] for j, s in jd.book.active),
             "next_order": jd.book.next_order, "paused": jd.paused,

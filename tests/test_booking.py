@@ -79,8 +79,8 @@ def test_a_booking_holds_only_under_the_robot_s_current_token_and_a_revoke_fence
 
 def test_a_robot_lost_between_tasks_counts_its_first_booked_copy_as_running() -> None:
     """Seam: R is between tasks (nothing claimed) with the next agent booked for it. It may
-    have started that agent unclaimed, so losing R fails the job (T2 is not idempotent; its
-    resources are data locks, so nothing is held for it)."""
+    have started that agent unclaimed, so losing R counts it as running: T2 is not idempotent,
+    so what it holds stays held until the operator clears R and fails the job."""
     site = chain_site(robots=2, jobs=1, tasks=2, seconds=2.0, physical=False)
 
     async def run() -> list[dict]:
@@ -98,11 +98,15 @@ def test_a_robot_lost_between_tasks_counts_its_first_booked_copy_as_running() ->
             jd.recovery.resident.pop(robot, None)  # as if T1 had come home and T2 not yet claimed
             jd.recovery.book_for(t2, robot)
             jd.recovery.robot_lost(robot, "test")
+            assert robot in jd.book.holds and not js.failed
+            await jd.order({"op": "clear", "robot": robot, "then": "fail"})
             assert await r.log.wait_finished({"J1"}, timeout=10)
             return list(r.log.records)
 
     recs = asyncio.run(run())
     (failed,) = kinds(recs, "job_failed")
-    assert "during task T2" in failed["reason"] and "not idempotent" in failed["reason"]
+    assert "during task T2" in failed["reason"] and "chose to fail" in failed["reason"]
+    (held,) = kinds(recs, "resources_held")
+    assert held["agent"] == "J1:0:T2" and held["started"] is False
     (lost,) = kinds(recs, "robot_lost")
     assert lost["agent"] == "J1:0:T2"

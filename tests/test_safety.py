@@ -49,13 +49,16 @@ async def _crash(run: SiteRun, robot: str) -> None:
             await transport.close()
 
 
-async def _crash_mid_t2(site: Site) -> tuple[list[dict], float, str]:
+async def _crash_mid_t2(site: Site, *, clear: str | None = None) -> tuple[list[dict], float, str]:
     async with SiteRun(site, events_path=None) as run:
         run.distributor.submit(site.jobs)
         # R1 is the distributor's entry: crash another robot while it runs T2
         start = await _first(run, lambda r: r["kind"] == "task_start" and r["task"] == "T2"
                              and r["robot"] != "R1")
         await _crash(run, start["robot"])
+        if clear is not None:  # the job waits for the operator: clear the robot, choose
+            await _first(run, lambda r: r["kind"] == "resources_held", timeout=10)
+            await run.distributor.order({"op": "clear", "robot": start["robot"], "then": clear})
         assert await run.log.wait_finished({j.id for j in site.jobs}, timeout=30)
         await run.log.settle()
         lost = next(r for r in run.log.records if r["kind"] == "robot_lost")
@@ -79,8 +82,10 @@ async def test_a_robot_lost_mid_task_reruns_an_idempotent_task_on_another_robot(
 
 
 async def test_a_robot_lost_mid_task_fails_only_its_job_when_the_task_is_not_idempotent():
+    """Data locks, but a task that must not run twice: it is held for the robot (it may come
+    back) until the operator clears it; --then fail fails only that job."""
     site = _site(idempotent=False)
-    records, _, victim = await _crash_mid_t2(site)
+    records, _, victim = await _crash_mid_t2(site, clear="fail")
     failed = kinds(records, "job_failed")
     assert len(failed) == 1 and f"robot {victim} was lost during task T2" in failed[0]["reason"]
     assert len(kinds(records, "job_done")) == len(site.jobs) - 1
