@@ -28,7 +28,7 @@ never evidence) and proves, from ``task_start``/``task_end`` intervals, the jobs
    less the hand-off spots it released and the data locks the record names) or with its
    next agent booked (``resources_held`` with ``cause: "lost"``) may still stand in those
    zones: no other robot starts a task on them until ``resources_cleared`` for that robot,
-   or it ended the task itself (its ``task_end``, after ``robot_resumed``).
+   or it ended the task itself (its ``task_end`` after the loss, or its agent's ``agent_returned``).
 
 Open intervals: a ``task_start`` without a ``task_end`` counts as running to the end of the
 log for (1) and (2), unless a ``robot_lost`` of its robot or an ``agent_fenced`` of its agent
@@ -209,7 +209,7 @@ class _Checker:
         self.last_robot_of_agent: dict[str, str] = {}
         self.kept: dict[str, tuple[str, str, int]] = {}  # resource -> robot, agent, line (held after a failure)
         self.out_of_service: dict[str, int] = {}  # robot -> line of its resources_held, till cleared
-        self.ground: dict[str, tuple[str, int]] = {}  # resource -> lost robot that may stand in it, line
+        self.ground: dict[str, tuple[str, int, str]] = {}  # resource -> lost robot that may stand in it, line, agent
 
     # -- the sweep ---------------------------------------------------------------------------------
     def run(self, records: Iterable[dict[str, Any]]) -> Report:
@@ -380,6 +380,9 @@ class _Checker:
             spans[-1][1] = ts
 
     def _on_agent_returned(self, rec: dict[str, Any], ts: float, line: int) -> None:
+        for r, ground in list(self.ground.items()):
+            if ground[2] == rec["agent"]:  # it came home: its robot ended the task itself
+                del self.ground[r]
         self._free(rec["agent"], None, ts)  # a returned agent relinquishes everything it held
         self.agents_out.pop(rec["agent"], None)
 
@@ -416,7 +419,7 @@ class _Checker:
         self.out_of_service.setdefault(robot, line)
         if rec.get("cause") == "lost":
             for r in rec["resources"]:
-                self.ground[r] = (robot, line)
+                self.ground[r] = (robot, line, agent)
         for r in rec["resources"]:
             held = self.holder.get(r)
             if self.ledger_seen and (held is None or held[0] != agent):
@@ -457,7 +460,7 @@ class _Checker:
                 self._interrupt(key, iv, ts)
                 for r in iv.resources:
                     if r not in data and (iv.agent, r) not in self.cut:
-                        self.ground[r] = (robot, line)
+                        self.ground[r] = (robot, line, iv.agent)
         self.dropouts[robot].append(ts)
         self.bound.pop(robot, None)
 
@@ -495,7 +498,7 @@ class _Checker:
                           "ended it (counted as running to the end of the log)")
         for agent, line in self.agents_out.items():
             report.add(5, f"line {line}: agent {agent} was released and never came back to relinquish")
-        for r, (robot, line) in sorted(self.ground.items()):
+        for r, (robot, line, _agent) in sorted(self.ground.items()):
             if r not in self.kept:
                 report.notes.append(f"line {line}: {robot} was lost and may still stand in {r}; an operator "
                                     f"clears it with `teop fleet clear {robot}`")

@@ -151,6 +151,8 @@ class BeaconBoard(StateBoard, _HostsShare):
         StateBoard.__init__(self)
         _HostsShare.__init__(self, transport)
         self._local: set[str] = set()  # robot nodes hosted in this process
+        self._dormant: dict[str, tuple[tuple[RobotState, bool, bool], tuple[str, int | None] | None]] = {}
+        """Robots whose host's token vanished: their last state, restored when it comes back."""
         self._ready: asyncio.Future | None = None
 
     async def join(self, node_id: str, *, robot: bool) -> None:
@@ -171,10 +173,21 @@ class BeaconBoard(StateBoard, _HostsShare):
 
     def _on_node_token(self, key: str, alive: bool) -> None:
         """A host gone (crashed, frozen, cut off) serves no agent: agents stop heading for its
-        robot and wait (backing off) instead of walking to it and back, until it beacons again."""
+        robot and wait (backing off) instead of walking to it and back. Its last state comes
+        back with its token (an idle robot does not beacon again; this host's own session may
+        be the one that was cut off), and its next beacon corrects it."""
         robot = key.rsplit("/", 1)[-1]
-        if not alive and robot not in self._local:
+        if robot in self._local:
+            return
+        if not alive:
+            last = self._states.get(robot)
+            if last is not None:
+                self._dormant[robot] = (last, self._working.get(robot))
             self.forget(robot)
+        elif robot not in self._states and robot in self._dormant:
+            (state, busy, accepting), working = self._dormant.pop(robot)
+            self.update(robot, state, busy, accepting,
+                        RobotState(working[0], working[1], None) if working else None)
 
     def _on_beacon(self, _key: str, payload: bytes) -> None:
         try:
@@ -183,6 +196,7 @@ class BeaconBoard(StateBoard, _HostsShare):
             log.debug("ignoring a beacon: %s", exc)
             return
         if b.robot not in self._local:  # a local robot's state is set directly, never from an echo
+            self._dormant.pop(b.robot, None)
             self.update(b.robot, wire.state_of(b.state), b.busy, b.accepting,
                         wire.state_of(b.working) if b.working else None)
 

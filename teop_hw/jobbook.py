@@ -413,6 +413,7 @@ class JobBook:
     def relinquish(self, agent: MobileAgent) -> None:
         js = self.jobs[agent.job]
         mine = js.agents[agent.id]
+        self._came_home(agent.id)
         js.out.discard(agent.id)
         js.returned.add(agent.id)
         self.dirty.add(js.job.id)
@@ -520,6 +521,21 @@ class JobBook:
             if cur is not None:
                 return cur
         return None
+
+    def _came_home(self, aid: str) -> None:
+        """The agent a lost robot's hold keeps came home: the robot ended its task itself."""
+        for robot, holds in list(self.holds.items()):
+            mine = [h for h in holds if h.cause == "lost" and h.agent == aid]
+            if not mine:
+                continue
+            rest = [h for h in holds if h not in mine]
+            if rest:
+                self.holds[robot] = rest
+            else:
+                del self.holds[robot]
+            for h in mine:
+                self.fx.emit("robot_resumed", robot=robot, job=h.job, agent=h.agent, task=h.task,
+                             resources=h.resources, reason="its agent came home: the robot ended the task itself")
 
     def _held_current(self, h: Hold) -> tuple[JobState, MobileAgent] | None:
         """The job and agent a hold keeps, if that agent is still out as it was held."""
@@ -803,10 +819,11 @@ class JobBook:
         return hold
 
     def robot_back(self, robot: str, resident: tuple[str, str, int] | None, state: RobotState) -> bool:
-        """A robot declared lost renews its lease again. If nobody cleared it and it still has
-        what its hold keeps (the same agent resident, or it stands where its booked copy starts),
-        it carries on: the hold ends (the agent still holds its resources until it comes
-        home) and True. Else its holds stay until an operator clears it."""
+        """A robot declared lost renews its lease again. If nobody cleared it and its host still
+        knows what its hold keeps (the same agent resident, or it stands in that job's
+        sequence: the task not started yet, or done with its agent on the way home), it
+        carries on: the hold ends (the agent still holds its resources until it comes home)
+        and True. Else its holds stay until an operator clears it."""
         holds = [h for h in self.holds.get(robot, ()) if h.cause == "lost"]
         if not holds or len(holds) != len(self.holds[robot]):
             return False
@@ -818,8 +835,11 @@ class JobBook:
             if resident is not None:
                 if resident != agent.key:
                     return False
-            elif h.started or state != agent.serves:
-                return False  # a host restarted from scratch: it cannot say where the robot is
+            elif state.job != h.job or state.seq != agent.seq:
+                # A host restarted from scratch cannot say where the robot is. (One that kept its
+                # memory knows the job: the task is still to start, or done with its agent on the
+                # way home, whose return relinquishes as usual.)
+                return False
         del self.holds[robot]
         for h in holds:
             self.fx.emit("robot_resumed", robot=robot, job=h.job, agent=h.agent, task=h.task,

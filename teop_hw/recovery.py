@@ -125,8 +125,10 @@ class Recovery:
         if lost:
             self.lost.discard(robot)
             state = wire.state_of(d.state)
-            if self.jd.book.robot_back(robot, resident, state):
-                # Back before anyone cleared it, with its agent: the task goes on where it stopped.
+            if self.jd.book.robot_back(robot, resident, state) or (
+                    not self.jd.book.holds.get(robot) and robot in self.jd.book.stakes()):
+                # Back before anyone cleared it, with its agent (or its agent came home, and it is
+                # still booked for that sequence): the job goes on where it stopped.
                 resumed, lost = True, False
                 if resident is not None:
                     self.resident[robot] = resident

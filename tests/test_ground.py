@@ -241,3 +241,31 @@ def test_the_checker_holds_a_booked_copys_zone_after_resources_held_lost():
     log.add("task_start", ts=5.0, robot="R2", job="J2", task="T2", agent="J2:0:T2", resources=["zone"],
             seq=0, epoch=0)
     assert [x for x in _violations(log.recs) if x.startswith("invariant 9")]
+
+
+def test_the_checker_ends_the_ground_when_the_lost_robots_agent_comes_home():
+    """The robot ended its task while cut off (its task_end is dated before the loss): its
+    agent's return, after it came back, gives the zone back."""
+    log = Log()
+    log.job("J1", ["T1"])
+    log.job("J2", ["T1"])
+    log.release("J1:0:T1", ["zone"], ts=0.9)
+    log.add("task_start", ts=1.0, robot="R1", job="J1", task="T1", agent="J1:0:T1", resources=["zone"],
+            seq=0, epoch=0)
+    log.add("task_end", ts=1.5, robot="R1", job="J1", task="T1", agent="J1:0:T1", resources=["zone"],
+            seq=0, epoch=0, ok=True)
+    log.add("robot_lost", ts=5.0, robot="R1", reason="no lease renewal", agent="J1:0:T1")
+    log.add("resources_held", ts=5.0, robot="R1", job="J1", agent="J1:0:T1", resources=["zone"],
+            reason="lost", cause="lost")
+    log.add("robot_resumed", ts=8.0, robot="R1", job="J1", agent="J1:0:T1")
+    early = [dict(r) for r in log.recs]
+    log.ret("J1:0:T1", ["zone"], ts=8.1)
+    log.add("job_done", ts=8.2, job="J1")
+    for recs, t in ((log.recs, 8.3), (early, 7.0)):
+        recs = [dict(r) for r in recs]
+        recs.append({"ts": t - 0.1, "kind": "agent_released", "agent": "J2:0:T1", "job": "J2", "tasks": [],
+                     "resources": ["zone"], "epoch": 0})
+        recs.append({"ts": t, "kind": "task_start", "robot": "R2", "job": "J2", "task": "T1", "agent": "J2:0:T1",
+                     "resources": ["zone"], "seq": 0, "epoch": 0})
+        nine = [x for x in _violations(recs) if x.startswith("invariant 9")]
+        assert bool(nine) == (t < 8.1), (t, nine)
