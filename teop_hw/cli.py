@@ -273,6 +273,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("robot", metavar="ROBOT", nargs="?", help="the robot (not for status)")
     f.add_argument("--site", type=Path, required=True, metavar="SITE.toml")
     f.add_argument("--connect", action="append", required=True, metavar="ENDPOINT", type=_endpoint)
+    f.add_argument("--json", action="store_true", help="status: the distributor's status as JSON")
 
     ca = sub.add_parser("cancel", help="cancel a running job (its agents are recalled)", epilog=EPILOG)
     ca.add_argument("job", metavar="JOB")

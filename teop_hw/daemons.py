@@ -16,12 +16,14 @@ from typing import Any, Sequence
 from .diagnose import hosted_nodes, stall_reason, unhosted
 from .errors import ConfigError, RunError, TeopError
 from .events import records_of
+from .fleet import ClearCommand, clearer, hold_text
 from .keys import open_site_transport
 from .migration import Delivery, hand_over
 from .model import Site
 from .transport import Transport, open_session, sessions_for
 
 GRACE_S = 3.0  # after start, how long hosts get to come up before unhosted nodes are named
+HOSTING_POLL_S = 0.5  # then how often the hosted set is looked at (a change is said once)
 RECALL_WAIT_S = 30.0
 STALL_S = 5.0  # submit --wait explains a site where none of its jobs moved this long
 STUCK_S = 60.0  # ... and gives up when the reason stays this long
@@ -140,14 +142,24 @@ async def run_router(site: Site, *, listen: Sequence[str], connect: Sequence[str
     return 0
 
 
-async def _report_hosting(site: Site, dist: Any, stop: asyncio.Event) -> None:
-    """Say once which nodes are hosted after a grace period, then every change."""
-    await asyncio.sleep(GRACE_S)
-    if stop.is_set():
-        return
-    up = dist.nodes.names() & set(site.nodes)
+def hosting_line(site: Site, up: set[str]) -> str:
+    """``3 of 7 nodes hosted; nobody hosts ...`` or ``all 7 nodes hosted``."""
     missing = unhosted(site, up)
-    _say(f"jdist: {len(up)} of {len(site.nodes)} nodes hosted" + (f"; {missing}" if missing else ""))
+    if not missing:
+        return f"all {len(site.nodes)} nodes hosted"
+    return f"{len(up)} of {len(site.nodes)} nodes hosted; {missing}"
+
+
+async def _report_hosting(site: Site, dist: Any, stop: asyncio.Event) -> None:
+    """Say which nodes are hosted after a grace period, then again at every change."""
+    await asyncio.sleep(GRACE_S)
+    said: set[str] | None = None
+    while not stop.is_set():
+        up = dist.nodes.names() & set(site.nodes)
+        if up != said:
+            _say(f"jdist: {hosting_line(site, up)}")
+            said = up
+        await asyncio.sleep(HOSTING_POLL_S)
 
 
 async def _ask_jdist(transport: Transport, site: Site, what: str, payload: dict[str, Any],
@@ -182,13 +194,21 @@ async def submit(site: Site, jobs_path: Path, *, connect: Sequence[str], wait: b
         print(f"accepted: {', '.join(accepted)}", flush=True)
         if not wait:
             return 0
-        return await _follow(transport, site, accepted, seen, timeout_s)
+        return await _follow(transport, site, accepted, seen, timeout_s, clear=clearer(site, connect))
     finally:
         await transport.close()
 
 
+def holds_reason(site: Site, status: dict[str, Any], clear: ClearCommand | None) -> str | None:
+    """What the held zones wait for: each robot held after a failed task or lost during one,
+    and the command that clears it."""
+    parts = [hold_text(robot, h, clear, site=site, hint=False)
+             for robot, holds in sorted((status.get("on_hold") or {}).items()) for h in holds]
+    return "; ".join(parts) or None
+
+
 async def _follow(transport: Transport, site: Site, jobs: list[str], seen: list[dict[str, Any]],
-                  timeout_s: float | None) -> int:
+                  timeout_s: float | None, clear: ClearCommand | None = None) -> int:
     """Print faults and job ends as they come; the distributor's status settles the rest."""
     left = set(jobs)
     failed: dict[str, str] = {}
@@ -210,14 +230,15 @@ async def _follow(transport: Transport, site: Site, jobs: list[str], seen: list[
                 left.discard(rec["job"])
                 failed[rec["job"]] = str(rec.get("reason"))
                 print(f"job {rec['job']} failed: {rec.get('reason')}", flush=True)
-            elif kind in ("robot_lost", "node_down", "agent_fenced", "robot_left"):
-                detail = rec.get("reason") or ""
+            elif kind in ("robot_lost", "node_down", "agent_fenced", "robot_left", "robot_reconnected",
+                          "robot_resumed", "link_lost", "link_restored"):
+                detail = rec.get("reason") or (f"down {rec['down_s']:g} s" if rec.get("down_s") is not None else "")
                 what = rec.get("robot") or rec.get("node") or rec.get("agent")
                 print(f"{kind.replace('_', ' ')}: {what}{f' ({detail})' if detail else ''}", flush=True)
             elif kind in ("resources_held", "resources_cleared"):
                 from .runner import news
 
-                print(news(rec), flush=True)
+                print(news(rec, clear=clear), flush=True)
         shown = len(seen)
         now = time.monotonic()
         if timeout_s is not None and now - start > timeout_s:
@@ -225,7 +246,8 @@ async def _follow(transport: Transport, site: Site, jobs: list[str], seen: list[
             print(f"timed out after {timeout_s:g} s; still running: {', '.join(sorted(left))}{why}", flush=True)
             return 1
         if now - moved > STALL_S and now - last_poll > 2.0:  # nothing moves: say why, give up if it stays
-            why = stall_reason(site, await hosted_nodes(transport, site), status) or ""
+            why = "; ".join(p for p in (holds_reason(site, status, clear),
+                                        stall_reason(site, await hosted_nodes(transport, site), status)) if p)
             if why and why != said:
                 print(f"waiting: {len(jobs) - len(left)} of {len(jobs)} jobs ended, nothing moved for "
                       f"{now - moved:.0f} s: {why}", flush=True)

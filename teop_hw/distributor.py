@@ -96,6 +96,8 @@ class JobDistributor:
         self.book.take_out = self._take_out
         self.book.forget = self._forget_orders
         self._unproven: set[str] = set()  # robot tokens seen, awaiting a signed lease renewal after them
+        self.condition: dict[str, tuple[float, wire.Lease]] = {}
+        """Robot -> (Unix time, its last lease renewal): how it said it is (link, battery, why out)."""
 
     # -- the book's state, under the names callers use ---------------------------------------------
     @property
@@ -430,7 +432,43 @@ class JobDistributor:
             "reasons": reasons,
             "paused": self.paused,
             "lost_robots": sorted(self.recovery.lost),
+            "fleet": self.fleet(),
         }
+
+    def fleet(self) -> dict[str, dict[str, Any]]:
+        """Every robot of the site as the operator needs it: in the pool or not and why,
+        its host, link and battery as its last lease renewal said (``report_age_s`` ago)."""
+        out: dict[str, dict[str, Any]] = {}
+        now = time.time()
+        for node in self.site.robot_nodes:
+            robot = node.id
+            seen, lease = self.condition.get(robot, (None, None))
+            holds = self.book.holds.get(robot) or []
+            in_pool = robot in self.book.robots
+            if robot in self.recovery.lost:
+                why = "lost: no lease renewal (the robot stopped where it was)"
+            elif holds:
+                h = holds[-1].to_json()
+                why = (f"lost during task {h['task']}" if h.get("cause") == "lost" and h.get("task")
+                       else str(h.get("reason") or "held after a failed task"))
+            elif robot not in self.nodes:
+                why = "its host is not running"
+            elif lease is not None and lease.out:
+                why = _out_words(lease, in_pool)
+            else:
+                why = "" if in_pool else "not in the pool"
+            out[robot] = {
+                "pool": in_pool and not holds and robot not in self.recovery.lost,
+                "why": why,
+                "host": robot in self.nodes,
+                "lost": robot in self.recovery.lost,
+                "held": [h.to_json() for h in holds],
+                "link": lease.link or None if lease is not None else None,
+                "battery_mv": lease.battery_mv if lease is not None else None,
+                "threshold_mv": lease.threshold_mv if lease is not None else None,
+                "report_age_s": round(now - seen, 1) if seen is not None else None,
+            }
+        return out
 
     def fail_job(self, job_id: str, reason: str) -> None:
         """Give up on a job (operator or run timeout); its agents are recalled."""
@@ -609,6 +647,20 @@ class JobDistributor:
                                   targets=missed, released_ts=seq_agent.released_ts,
                                   retries=seq_agent.retries + 1)
             self.dispatch(again, missed)
+
+
+def _out_words(lease: wire.Lease, in_pool: bool) -> str:
+    """A host's draining reason in the operator's words."""
+    why = lease.out
+    if why == "battery":
+        mv, lim = lease.battery_mv, lease.threshold_mv
+        why = "battery low" + (f": {mv:.0f} mV, below its threshold {lim:.0f} mV" if mv and lim else "")
+        why += "; rejoins once charged"
+    elif why == "operator":
+        why = "drained by the operator (`teop fleet resume` brings it back)"
+    elif why == "shutdown":
+        why = "its host is stopping"
+    return f"leaves the pool after its job: {why}" if in_pool else why
 
 
 __all__ = ["JobDistributor", "ReleaseQueues", "ResourceLedger", "carry", "group_shared", "pack_job",

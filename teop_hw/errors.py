@@ -51,6 +51,10 @@ class TransportError(TeopError):
     """Zenoh could not open a session, declare an entity or deliver a message."""
 
 
+class NothingListens(TransportError):
+    """No router answers on the endpoints a client session was given (it may come up later)."""
+
+
 class MigrationError(TransportError):
     """An agent hand-over to ``dst`` was refused or not acknowledged."""
 

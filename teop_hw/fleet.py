@@ -1,11 +1,15 @@
 """``teop fleet``: the operator's orders for one robot (drain, resume, clear) and the fleet's
-status as the distributor sees it (the pool, robots held out of service after a failed task
-and what they hold, what waits).
+status as the distributor sees it (every robot: in the pool or out and why, its link and
+battery; robots held out of service after a failed task or lost during one, and what they
+hold; what waits).
 
-``clear`` is the answer to a failed task: with ``[distributor] on_task_failure = "hold"`` a
-robot whose task failed keeps its zone and leaves the pool, so no other robot is sent into
-it; once an operator has seen to the robot, ``teop fleet clear ROBOT`` releases what it
-held and puts it back in the pool.
+``clear`` is the answer to a hold: with ``[distributor] on_task_failure = "hold"`` a robot
+whose task failed keeps its zone and leaves the pool, so no other robot is sent into it (and
+a robot lost during a task keeps its zones the same way); once an operator has seen to the
+robot, ``teop fleet clear ROBOT`` releases what it held and puts it back in the pool.
+
+Every line that names a hold names the complete command that clears it (``--site`` and
+``--connect`` as the reader would type them): :func:`clear_command`, :func:`hold_text`.
 """
 
 from __future__ import annotations
@@ -14,13 +18,22 @@ import argparse
 import asyncio
 import getpass
 import json
+import shlex
 import socket
-from typing import Any, Sequence
+import time
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
 
 from .errors import ConfigError
 from .model import Site, show_id
 
 ACTIONS = ("drain", "resume", "clear", "status")
+THEN = ("fail", "rerun", "restart")
+"""What ``clear --then`` does with the held task: fail its job (the default, the safe one),
+re-run it on another robot (idempotent tasks), or run it again on this robot from its start."""
+
+ClearCommand = Callable[[str], str]
+"""Robot id -> the complete shell command that clears it."""
 
 
 def operator_name() -> str:
@@ -33,55 +46,98 @@ def operator_name() -> str:
     return f"{user}@{host}" if user else host
 
 
-def main(site: Site, args: argparse.Namespace) -> int:
-    """``teop fleet ACTION [ROBOT]``: one order, printed as the distributor applied it."""
-    from .daemons import control
-
-    if args.action == "status":
-        return asyncio.run(show_status(site, connect=args.connect))
-    robot = args.robot
-    if robot is None:
-        raise ConfigError("<command line>", "ROBOT", f"teop fleet {args.action} needs the robot's id")
-    if robot not in site.nodes or site.nodes[robot].robot is None:
-        raise ConfigError(str(args.site), "nodes", f"no robot node {show_id(robot)}")
-    order: dict[str, Any] = {"op": args.action, "robot": robot}
-    if args.action == "clear":
-        order["by"] = operator_name()
-    return asyncio.run(control(site, order, connect=args.connect))
+def clear_command(robot: str, site_path: str | Path | None, connect: Sequence[str], then: str | None = None) -> str:
+    """``teop fleet clear ROBOT --site SITE --connect EP`` ready to paste into a shell."""
+    words = ["teop", "fleet", "clear", robot, "--site", str(site_path or "SITE.toml")]
+    for ep in connect or ["ENDPOINT"]:
+        words += ["--connect", ep]
+    if then:
+        words += ["--then", then]
+    return " ".join(shlex.quote(w) for w in words)
 
 
-async def show_status(site: Site, *, connect: Sequence[str], timeout_s: float = 10.0) -> int:
-    from .daemons import _ask_jdist
-    from .keys import open_site_transport
+def clearer(site: Site, connect: Sequence[str]) -> ClearCommand:
+    """The clear command for robots of ``site`` reached through ``connect``."""
+    return lambda robot: clear_command(robot, site.path, connect)
 
-    transport = await open_site_transport(site, "operator", connect=connect)
+
+def _clock(ts: Any, now: float | None = None) -> str:
+    """``since 22:41:07 (35 s ago)`` for a Unix time, "" when unknown."""
     try:
-        await asyncio.sleep(0.2)  # let the session find the distributor's queryable
-        status = json.loads(await _ask_jdist(transport, site, "control", {"op": "status"}, timeout_s))
-    finally:
-        await transport.close()
-    for line in status_lines(status):
-        print(line, flush=True)
-    return 0
+        t = float(ts)
+    except (TypeError, ValueError):
+        return ""
+    ago = (time.time() if now is None else now) - t
+    return f" since {time.strftime('%H:%M:%S', time.localtime(t))}" + (f" ({ago:.0f} s ago)" if ago >= 0 else "")
 
 
-def status_lines(status: dict[str, Any]) -> list[str]:
+def put_back(hold: Mapping[str, Any], site: Site | None = None) -> str:
+    """Where the operator puts the robot before clearing, and what each ``--then`` does."""
+    task = str(hold.get("task") or "")
+    first = f"the start of {task} (where its previous task left it)" if task else "the start of its task"
+    return (f"make it safe: carry it out of the zone to its bay slot, then clear (its job fails; "
+            f"`--then rerun` re-runs the task on another robot if it is idempotent), or put it back at "
+            f"{first} and clear with `--then restart`")
+
+
+def hold_text(robot: str, hold: Mapping[str, Any], command: ClearCommand | None = None, *,
+              now: float | None = None, site: Site | None = None, hint: bool = True) -> str:
+    """One hold for an operator: who, what it holds, where it was, since when, how to clear it."""
+    res = ", ".join(str(r) for r in hold.get("resources") or []) or "nothing"
+    cause = hold.get("cause")
+    task, job = hold.get("task"), hold.get("job")
+    where = f" task {task}" if task else ""
+    where += f" of job {job}" if job else ""
+    if cause == "lost":
+        what = f"lost during{where or ' a task'}"
+    elif cause == "failed" or hold.get("reason") is None:
+        what = f"failed{where or ' a task'}"
+    else:
+        what = str(hold.get("reason"))
+    reason = str(hold.get("reason") or "")
+    detail = f": {reason}" if reason and reason != what else ""
+    text = f"{robot} holds {res}; {what}{_clock(hold.get('since'), now)}{detail}"
+    if hint:
+        text += f"; {put_back(hold, site)}"
+    if command is not None:
+        text += f"; clear it with: {command(robot)}"
+    return text
+
+
+def robot_line(robot: str, info: Mapping[str, Any]) -> str:
+    """``R2: out (battery low: 6900 mV, below ...); link ok; battery 6900 mV``."""
+    pool = "in the pool" if info.get("pool") else "out of the pool"
+    why = str(info.get("why") or "")
+    parts = [f"{robot}: {pool}" + (f" ({why})" if why else "")]
+    link = info.get("link")
+    parts.append(f"link {link}" if link else ("link unknown" if info.get("host") else "no host"))
+    mv = info.get("battery_mv")
+    parts.append(f"battery {float(mv):.0f} mV" if isinstance(mv, (int, float)) else "battery unknown")
+    age = info.get("report_age_s")
+    if isinstance(age, (int, float)) and age > 5:
+        parts.append(f"last heard {age:.0f} s ago")
+    return "; ".join(parts)
+
+
+def status_lines(status: dict[str, Any], command: ClearCommand | None = None, *, site: Site | None = None,
+                 now: float | None = None) -> list[str]:
     """The distributor's status for an operator: one line a fact."""
     on_hold: dict[str, list[dict[str, Any]]] = status.get("on_hold") or {}
     robots = list(status.get("robots") or [])
+    fleet: dict[str, dict[str, Any]] = status.get("fleet") or {}
     pool = [r for r in robots if r not in on_hold]
     lines = [f"pool: {', '.join(pool) or 'empty'}"
              + (" (distributor paused: no new agent is released)" if status.get("paused") else "")]
+    for robot, info in sorted(fleet.items()):
+        lines.append("robot " + robot_line(robot, info))
     lost = status.get("lost_robots") or []
     if lost:
-        lines.append(f"lost: {', '.join(lost)} (no lease renewal; their work was taken back)")
+        lines.append(f"lost: {', '.join(lost)} (no lease renewal; they stopped where they were)")
     kept: set[str] = set()
     for robot, holds in sorted(on_hold.items()):
         for h in holds:
-            res = list(h.get("resources") or [])
-            kept.update(res)
-            lines.append(f"out of service: {robot} holds {', '.join(res) or 'nothing'} since {h.get('reason')} "
-                         f"(clear it with: teop fleet clear {robot})")
+            kept.update(str(r) for r in h.get("resources") or [])
+            lines.append("out of service: " + hold_text(robot, h, command, now=now, site=site))
     held = {r: a for r, a in (status.get("held") or {}).items() if r not in kept}
     if held:
         lines.append("held by agents out: " + ", ".join(f"{r} ({a})" for r, a in sorted(held.items())))
@@ -96,4 +152,46 @@ def status_lines(status: dict[str, Any]) -> list[str]:
     return lines
 
 
-__all__ = ["ACTIONS", "main", "operator_name", "show_status", "status_lines"]
+def main(site: Site, args: argparse.Namespace) -> int:
+    """``teop fleet ACTION [ROBOT]``: one order, printed as the distributor applied it."""
+    from .daemons import control
+
+    if args.action == "status":
+        return asyncio.run(show_status(site, connect=args.connect, as_json=bool(getattr(args, "json", False))))
+    robot = args.robot
+    if robot is None:
+        raise ConfigError("<command line>", "ROBOT", f"teop fleet {args.action} needs the robot's id")
+    if robot not in site.nodes or site.nodes[robot].robot is None:
+        raise ConfigError(str(args.site), "nodes", f"no robot node {show_id(robot)}")
+    order: dict[str, Any] = {"op": args.action, "robot": robot}
+    if args.action == "clear":
+        order["by"] = operator_name()
+        if getattr(args, "then", None):
+            order["then"] = args.then
+    return asyncio.run(control(site, order, connect=args.connect))
+
+
+async def show_status(site: Site, *, connect: Sequence[str], timeout_s: float = 10.0, as_json: bool = False) -> int:
+    from .daemons import _ask_jdist
+    from .keys import open_site_transport
+
+    transport = await open_site_transport(site, "operator", connect=connect)
+    try:
+        await asyncio.sleep(0.2)  # let the session find the distributor's queryable
+        status = json.loads(await _ask_jdist(transport, site, "control", {"op": "status"}, timeout_s))
+    finally:
+        await transport.close()
+    if as_json:
+        # each hold carries the command that clears it, as the text shows it
+        for robot, holds in (status.get("on_hold") or {}).items():
+            for h in holds:
+                h["clear"] = clear_command(robot, site.path, connect)
+        print(json.dumps(status, indent=2, sort_keys=True), flush=True)
+        return 0
+    for line in status_lines(status, clearer(site, connect), site=site):
+        print(line, flush=True)
+    return 0
+
+
+__all__ = ["ACTIONS", "THEN", "clear_command", "clearer", "hold_text", "main", "operator_name", "put_back",
+           "robot_line", "show_status", "status_lines"]

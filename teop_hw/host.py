@@ -15,7 +15,7 @@ import logging
 import secrets
 import time
 from collections import deque
-from typing import Any, Sequence, cast
+from typing import Any, Callable, Sequence, cast
 
 from drivers.base import LinkState, RobotDriver
 
@@ -31,6 +31,7 @@ from .sequence import SequenceAgent, StateTransitionDB, apply_edits, next_task
 from .transport import LEASE_MS, Outcome, Transport
 
 FLOOR_MV = 5500.0  # below this a robot cannot drive (the sim's motors stop there too)
+LINK_POLL_S = 0.2  # how often a host looks at its driver's link (a cheap read, no I/O)
 
 log = logging.getLogger(__name__)
 
@@ -275,6 +276,7 @@ class Host:
         self._returns_open = 0  # returns to the distributor not yet answered
         self._returns_answered = asyncio.Event()  # set while none is open
         self._returns_answered.set()
+        self.say: Callable[[str], None] | None = None  # `teop host` prints link news with it
 
     @property
     def is_robot(self) -> bool:
@@ -326,6 +328,7 @@ class Host:
             if not self.in_pool:
                 self._beacon()
             self._spawn(self._watch_battery())
+            self._spawn(self._watch_link())
             self._spawn(self._lease_loop())
 
     async def _claim_node(self) -> None:
@@ -518,7 +521,7 @@ class Host:
         spec = self.site.migration
         res = self.resident
         payload = wire.encode(wire.Lease(self.node_id, wire.state_wire(self.state),
-                                         res.key if res else None, self.in_pool))
+                                         res.key if res else None, self.in_pool, **self._condition()))
         sent = time.monotonic()
         answer = await t.ask(t.key(wire.JDIST_LEASE), payload, timeout=min(spec.ack_timeout_s, spec.lease_s / 2))
         if not answer.ok:
@@ -573,6 +576,70 @@ class Host:
             raise Fenced(self._resident_fenced)
         self._lease_held_since = None
         self.events.emit("lease_renewed", robot=self.node_id)
+
+    def _condition(self) -> dict[str, Any]:
+        """How the robot is, as its lease tells the distributor (for the operator's status)."""
+        mv = self.driver.battery_reading_mv() if self.driver is not None else None
+        link = ""
+        with contextlib.suppress(Exception):  # a driver bug must not stop the lease
+            link = str(self.driver.link_state()) if self.driver is not None else ""
+        return {"out": self.draining or ("" if self.in_pool else "not in the pool"), "link": link,
+                "battery_mv": self._last_mv if mv is None else float(mv),
+                "threshold_mv": self.threshold_mv() or None}
+
+    async def describe(self) -> str:
+        """One line for the operator: the device this robot's driver reached, its name,
+        firmware and battery."""
+        assert self.driver is not None
+        info: dict[str, Any] = {}
+        with contextlib.suppress(Exception):  # a robot that cannot say is still hosted
+            info = dict(await self.driver.info())
+        device = str(info.get("link") or "")
+        find = getattr(self.driver, "_device", None)
+        if not device and callable(find):
+            device = str(find())
+        mv = self.driver.battery_reading_mv()
+        if mv is None:
+            with contextlib.suppress(Exception):
+                mv = float(await self.driver.battery_mv())
+        parts = [f"{k} {info[k]}" for k in ("name", "firmware", "address") if info.get(k) not in (None, "")]
+        parts.append(f"battery {mv:.0f} mV" if mv is not None else "battery unknown")
+        return (f"{self.node_id}: {info.get('driver') or type(self.driver).__name__} robot"
+                + (f" on {device}" if device else "") + ": " + ", ".join(parts))
+
+    async def _watch_link(self) -> None:
+        """Log (``link_lost`` / ``link_restored``) and say each loss and recovery of the
+        robot's link; the driver reconnects by itself, this only tells."""
+        assert self.driver is not None
+        seen, lost_at = self.driver.link_state(), time.monotonic()
+        while True:
+            await asyncio.sleep(LINK_POLL_S)
+            now = self.driver.link_state()
+            if now == seen or now == LinkState.DISCONNECTED:  # disconnected: closing, not a fault
+                seen = now
+                continue
+            res = self.resident
+            where = {"job": res.job, "task": res.tasks[0].task} if res is not None and res.tasks else {}
+            if now == LinkState.LOST:
+                lost_at = time.monotonic()
+                reason = str(getattr(self.driver, "link_reason", "") or "the robot stopped answering")
+                self.events.emit("link_lost", robot=self.node_id, reason=reason, **where)
+                wait = getattr(getattr(self.driver, "opts", None), "link_timeout_s", None)
+                self._tell(f"{self.node_id}: link to the robot lost ({reason}); reconnecting"
+                           + (f"; a task under way fails if it is not back within {wait:g} s" if wait else ""))
+            elif seen == LinkState.LOST:
+                down = time.monotonic() - lost_at
+                mv = self.driver.battery_reading_mv()
+                self.events.emit("link_restored", robot=self.node_id, down_s=round(down, 3), **where)
+                self._tell(f"{self.node_id}: link to the robot restored after {down:.1f} s"
+                           + (f" (battery {mv:.0f} mV)" if mv is not None else ""))
+            seen = now
+            if self.accepting != self._beaconed_accepting:
+                self._beacon()  # whether it takes work changed with its link
+
+    def _tell(self, text: str) -> None:
+        if self.say is not None:
+            self.say(text)
 
     # -- the robot pool: joining, draining, battery --------------------------------------------------
     async def _fetch_db(self) -> None:

@@ -264,6 +264,11 @@ class Lease(_Wire):
     state: StateWire | None
     resident: AgentKey | None
     in_pool: bool
+    # How the robot is, for the operator's status (J_Dist decides nothing on them):
+    out: _Str = ""  # why it is out of the pool, or leaves it after its job ("" when it takes work)
+    link: _Str = ""  # its driver link: ok, degraded, lost, disconnected
+    battery_mv: float | None = None
+    threshold_mv: float | None = None
 
 
 class LeaseGrant(_Wire):

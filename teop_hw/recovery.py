@@ -118,6 +118,7 @@ class Recovery:
         resident = tuple(d.resident) if d.resident is not None else None
         self.seen[robot] = time.monotonic()
         self.jd.lease_proved(robot, d.in_pool)
+        self.jd.condition[robot] = (time.time(), d)  # how it is, for the operator's status
         self.jd.robot_state_seen(robot, d.state.job if d.state is not None else None)
         lost = robot in self.lost
         if lost:

@@ -30,13 +30,15 @@ from drivers import make_driver, needs_world
 
 from .checker import Report, check_records
 from .distributor import JobDistributor
-from .errors import ConfigError, RunError, TeopError
+from .errors import ConfigError, NothingListens, RunError, TeopError
 from .events import EventLog, EventSink
+from .fleet import ClearCommand, clearer, hold_text
 from .host import Host
 from .model import Job, NodeKind, Site
 from .transport import Transport, open_session, sessions_for
 
 START_AT_ONCE = 64  # hosts starting concurrently (each waits ~1 s to claim its node)
+ROUTER_RETRY_S = (0.5, 5.0)  # `teop host` waiting for its router: first and longest pause between tries
 
 
 def free_port() -> int:
@@ -155,17 +157,34 @@ async def serve_hosts(site: Site, node_ids: Sequence[str], connect: Sequence[str
                     task.cancel()
             drain.cancel()
 
+    hosts: list[tuple[Host, Transport]] = []
+    drain: asyncio.Future = loop.create_future()
     for sig in (signal.SIGINT, signal.SIGTERM):
         with contextlib.suppress(NotImplementedError, RuntimeError):
             loop.add_signal_handler(sig, on_signal)
-    hosts = await start_hosts(site, node_ids, connect, time_scale=time_scale)
+    delay = ROUTER_RETRY_S[0]
+    while True:  # a host started before its router (`teop jdist --listen`) waits for it
+        try:
+            hosts = await start_hosts(site, node_ids, connect, time_scale=time_scale)
+            break
+        except NothingListens:
+            _say(f"teop host: no router answers on {', '.join(connect)} yet (is `teop jdist` running?); "
+                 f"trying again in {delay:g} s")
+        with contextlib.suppress(asyncio.TimeoutError):
+            await asyncio.wait_for(stop.wait(), delay)
+            return
+        delay = min(ROUTER_RETRY_S[1], delay * 2)
     robots = [h.node_id for h, _ in hosts if h.is_robot]
     names = [h.node_id for h, _ in hosts]
     shown = ", ".join(names) if len(names) <= 12 else f"{len(names)} nodes ({', '.join(names[:10])}, ...)"
     print(f"teop host: hosting {shown} of site {site.prefix} "
           f"({len(robots)} robots) via {', '.join(connect)}; Ctrl-C drains, twice stops",
           file=sys.stderr, flush=True)
-    drain: asyncio.Future = loop.create_future()
+    for h, _ in hosts:
+        if h.is_robot:
+            _say(f"teop host: {await h.describe()}")
+            h.say = lambda text: _say(f"teop host: {text}")
+    leases = asyncio.ensure_future(_report_leases(site, [h for h, _ in hosts if h.is_robot]))
     from .site_api import publish_telemetry
 
     # batteries, thresholds and links for consoles attached to this site
@@ -179,7 +198,28 @@ async def serve_hosts(site: Site, node_ids: Sequence[str], connect: Sequence[str
             await drain
     finally:
         telemetry.cancel()
+        leases.cancel()
         await stop_hosts(hosts)
+
+
+def _say(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
+
+
+async def _report_leases(site: Site, robots: Sequence[Host], period_s: float = 0.5) -> None:
+    """Say when the robots wait for the Job Distributor (no lease granted) and when it answers."""
+    granted: bool | None = None
+    while robots:
+        now = any(time.monotonic() < h.lease_until for h in robots)
+        if now != granted:
+            if not now:
+                _say(f"teop host: waiting for the Job Distributor of site {site.prefix} (no answer to the lease "
+                     f"renewal; asking every {site.migration.lease_s / 4:g} s); the robots take no work and "
+                     "stand still meanwhile")
+            elif granted is not None:
+                _say("teop host: the Job Distributor answers; the robots have their lease again")
+            granted = now
+        await asyncio.sleep(period_s)
 
 
 def split_nodes(site: Site, parts: int) -> list[list[str]]:
@@ -379,8 +419,9 @@ class SiteRun:
             self._base = None
 
 
-def news(rec: dict[str, Any]) -> str | None:
-    """One line for a record an operator wants to see as it happens (edits, robots leaving...)."""
+def news(rec: dict[str, Any], clear: ClearCommand | None = None) -> str | None:
+    """One line for a record an operator wants to see as it happens (edits, robots leaving...);
+    a hold names the command that clears it (``clear``: robot -> command)."""
     kind = rec.get("kind")
     what = rec.get("robot") or rec.get("node") or rec.get("agent") or ""
     why = f" ({rec['reason']})" if rec.get("reason") else ""
@@ -389,14 +430,15 @@ def news(rec: dict[str, Any]) -> str | None:
     if kind == "robot_joined" and rec.get("reason") == "started":
         return None  # every robot joins at start: only a re-join is news
     if kind in ("robot_left", "robot_joined", "robot_lost", "node_down", "agent_fenced", "host_draining",
-                "distributor_paused", "operator_order", "agent_in_doubt", "task_skipped"):
+                "distributor_paused", "operator_order", "agent_in_doubt", "task_skipped", "link_lost",
+                "link_restored", "robot_reconnected", "robot_resumed"):
         detail = f" {rec['task']} of {rec.get('job')}" if kind == "task_skipped" else ""
         return f"{kind.replace('_', ' ')}: {what}{detail}{why}"
     if kind == "job_failed":
         return f"job {rec.get('job')} failed{why}"
     if kind == "resources_held":
-        return (f"robot {what} holds {', '.join(rec.get('resources') or [])} after a failed task{why}; "
-                f"jobs that need them wait: make it safe, then `teop fleet clear {what}`")
+        hold = {**rec, "since": rec.get("since", rec.get("ts"))}
+        return f"robot {hold_text(str(what), hold, clear or (lambda r: f'teop fleet clear {r}'))}"
     if kind == "resources_cleared":
         return f"robot {what} cleared by {rec.get('by') or 'an operator'}: {', '.join(rec.get('resources') or [])} free again"
     return None
@@ -405,7 +447,7 @@ def news(rec: dict[str, Any]) -> str | None:
 class Progress:
     """Live one-line progress on stderr (overwritten on a terminal, every 5 s otherwise)."""
 
-    def __init__(self, total_jobs: int, total_tasks: int, stream=sys.stderr) -> None:
+    def __init__(self, total_jobs: int, total_tasks: int, stream=sys.stderr, clear: ClearCommand | None = None) -> None:
         self.total_jobs, self.total_tasks = total_jobs, total_tasks
         self.stream = stream
         self.tty = stream.isatty()
@@ -414,6 +456,7 @@ class Progress:
         self._seen = 0  # records already looked at for the news lines
         self._wall0 = time.time()
         self._planned: dict[str, int] = {}  # tasks per job in its latest plan (edits change it)
+        self.clear = clear
 
     def show(self, log: EventLog, *, final: bool = False) -> None:
         now = time.monotonic()
@@ -425,7 +468,7 @@ class Progress:
             if rec.get("kind") in ("job_submitted", "job_replanned") and rec.get("job"):
                 seqs = rec.get("sequences") or [rec.get("tasks") or []]
                 self._planned[str(rec["job"])] = sum(len(q) for q in seqs)
-            text = news(rec)
+            text = news(rec, self.clear)
             if text:
                 at = float(rec.get("ts", time.time())) - self._wall0
                 self.stream.write(("\r\033[K" if self.tty else "") + f"[{at:7.1f}s] {text}\n")
@@ -461,7 +504,8 @@ async def run_site(site: Site, *, events_path: Path | None, time_scale: float = 
         if progress:
             print(f"zenoh endpoint {run.endpoint} (for teop edit / teop fleet --connect)",
                   file=sys.stderr, flush=True)
-        bar = Progress(len(jobs), sum(len(j.tasks) for j in jobs)) if progress else None
+        bar = Progress(len(jobs), sum(len(j.tasks) for j in jobs), clear=clearer(site, [run.endpoint])) \
+            if progress else None
         script = Script(run) if site.script else None
         ids = set(run.distributor.submit(jobs))
         deadline = time.monotonic() + timeout_s

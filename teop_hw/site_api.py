@@ -32,6 +32,7 @@ from typing import Any, AsyncIterator, Callable, Iterable, Sequence
 
 from .errors import ConfigError, MigrationError, RunError, TeopError, TransportError
 from .events import records_of
+from .fleet import clear_command, operator_name
 from .model import DISTRIBUTOR, NodeKind, Site
 from .sequence import Edit
 
@@ -77,6 +78,8 @@ class RobotView:
     tasks_done: int = 0
     stdb_version: int = 0
     deferred: bool = False
+    lost: bool = False  # declared lost by J_Dist (no lease renewal), until it renews again
+    link_since: float | None = None  # when its link was last lost or restored
 
 
 @dataclass
@@ -157,6 +160,8 @@ class SiteState:
     items_packed: int | None = None
     nominal: dict[str, float] = field(default_factory=dict)  # task -> nominal seconds
     records: int = 0
+    holds: dict[str, list[Record]] = field(default_factory=dict)
+    """Robot -> what it holds out of service (a failed task, or lost during one), as J_Dist's status."""
 
     @classmethod
     def for_site(cls, site: Site, time_scale: float = 1.0) -> "SiteState":
@@ -331,6 +336,33 @@ class SiteState:
         r = self.robot(str(rec["robot"]))
         r.stdb_version = max(r.stdb_version, int(rec.get("version", 0)))
 
+    def _on_resources_held(self, rec: Record, ts: float) -> None:
+        robot = str(rec["robot"])
+        hold = {k: rec.get(k) for k in ("robot", "job", "agent", "resources", "reason", "cause", "task")}
+        hold["since"] = rec.get("since", ts)
+        self.holds.setdefault(robot, []).append(hold)
+        self.robot(robot).in_pool = False
+
+    def _on_resources_cleared(self, rec: Record, ts: float) -> None:
+        self.holds.pop(str(rec["robot"]), None)
+
+    def _on_robot_lost(self, rec: Record, ts: float) -> None:
+        r = self.robot(str(rec["robot"]))
+        r.lost, r.in_pool = True, False
+
+    def _on_robot_reconnected(self, rec: Record, ts: float) -> None:
+        self.robot(str(rec["robot"])).lost = False
+
+    _on_robot_resumed = _on_robot_reconnected
+
+    def _on_link_lost(self, rec: Record, ts: float) -> None:
+        r = self.robot(str(rec["robot"]))
+        r.link, r.link_since = "lost", ts
+
+    def _on_link_restored(self, rec: Record, ts: float) -> None:
+        r = self.robot(str(rec["robot"]))
+        r.link, r.link_since = "ok", ts
+
     def _on_distributor_paused(self, rec: Record, ts: float) -> None:
         self.paused = True
 
@@ -391,6 +423,20 @@ class SiteState:
             self.robot(rid).in_pool = True
         if "held" in st:
             self.held = {str(k): str(v) for k, v in st["held"].items()}
+        if "on_hold" in st:
+            self.holds = {str(k): [dict(h) for h in v] for k, v in (st.get("on_hold") or {}).items() if v}
+        if "lost_robots" in st:
+            lost = set(st.get("lost_robots") or [])
+            for rid, r in self.robots.items():
+                r.lost = rid in lost
+        for rid, info in (st.get("fleet") or {}).items():
+            r = self.robot(str(rid))
+            if not info.get("pool") and info.get("why"):
+                r.left_reason = str(info["why"])
+            if info.get("link"):
+                r.link = str(info["link"])
+            if info.get("battery_mv") is not None:
+                r.battery_mv = float(info["battery_mv"])
         for jid, status in st.get("jobs", {}).items():
             job = self._job(str(jid))
             if status in ("done", "failed") and job.status not in ("done", "failed"):
@@ -486,8 +532,11 @@ class SiteControl:
     read_only = False
 
     def __init__(self, site: Site, transport: Any, stream: SiteStream, *,
-                 start_host: Callable[[str], Any] | None = None, timeout_s: float = 5.0) -> None:
+                 start_host: Callable[[str], Any] | None = None, timeout_s: float = 5.0,
+                 endpoints: Sequence[str] = ()) -> None:
         self.site = site
+        self.endpoints = list(endpoints)
+        """The Zenoh endpoints this site is reached on (what `teop fleet --connect` takes)."""
         self.transport = transport
         self.events = stream
         self._start_host = start_host
@@ -558,11 +607,15 @@ class SiteControl:
     async def resume(self, robot: str) -> str:
         return await self.control("resume", robot=self._robot("resume", robot))
 
-    async def clear(self, robot: str) -> str:
-        """Release what a robot holds after a failed task and resume it (``teop fleet clear``)."""
-        from .fleet import operator_name
+    async def clear(self, robot: str, then: str | None = None) -> str:
+        """Release what a robot holds (a failed task, or lost during one) and resume it
+        (``teop fleet clear``); ``then`` says what happens to the held task (fail, rerun, restart)."""
+        return await self.control("clear", robot=self._robot("clear", robot), by=f"{operator_name()} (console)",
+                                  then=then)
 
-        return await self.control("clear", robot=self._robot("clear", robot), by=f"{operator_name()} (console)")
+    def clear_command(self, robot: str) -> str:
+        """The shell command that clears ``robot`` from another terminal."""
+        return clear_command(robot, self.site.path, self.endpoints)
 
     async def cancel(self, job: str) -> str:
         return await self.control("cancel", job=job)
@@ -728,7 +781,7 @@ async def open_embedded(site: Site, *, events_path: Path | None, time_scale: flo
                 stream.push(rec)
             run.log.on_event(stream.push)
             _listen(transport, stream, events=False)
-            control = SiteControl(site, transport, stream, start_host=run.start_host)
+            control = SiteControl(site, transport, stream, start_host=run.start_host, endpoints=[run.endpoint])
             tasks.append(asyncio.ensure_future(publish_telemetry(  # a site session speaks for its robots
                 run.distributor.transport, lambda: _local_hosts(run), run.world)))
             await _catch_up(control)
@@ -759,7 +812,7 @@ async def open_remote(site: Site, connect: Sequence[str], *, time_scale: float =
     stream = SiteStream(SiteState.for_site(site, time_scale))
     try:
         _listen(transport, stream)
-        control = SiteControl(site, transport, stream)
+        control = SiteControl(site, transport, stream, endpoints=list(connect))
         await asyncio.sleep(0.2)  # let the session reach the router before asking
         await _catch_up(control)
         yield control

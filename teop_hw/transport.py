@@ -46,7 +46,7 @@ from typing import Any, Awaitable, Callable, Mapping, Protocol, Sequence, TypeVa
 
 import zenoh
 
-from .errors import AgentRejected, MessageRejected, MigrationError, TransportError
+from .errors import AgentRejected, MessageRejected, MigrationError, NothingListens, TransportError
 
 log = logging.getLogger(__name__)
 _T = TypeVar("_T")
@@ -142,8 +142,9 @@ def open_session(*, mode: str, connect: Sequence[str] = (), listen: Sequence[str
         where = ", ".join(list(listen) + list(connect)) or "no endpoint"
         reason = str(exc).split(" at /")[0].strip()  # drop Zenoh's Rust source location
         if reason.startswith("Unable to connect to any of"):  # Zenoh's words for "nobody listens"
-            reason = ("nothing listens there (is `teop jdist`, `teop router` or `teop run --port` running "
-                      "on that PC, and does the address reach it?)")
+            raise NothingListens(f"cannot open a Zenoh {mode} session on {where}: nothing listens there (is "
+                                 "`teop jdist`, `teop router` or `teop run --port` running on that PC, and "
+                                 "does the address reach it?)") from exc
         raise TransportError(f"cannot open a Zenoh {mode} session on {where}: {reason}") from exc
 
 

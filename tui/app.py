@@ -20,13 +20,14 @@ from textual.screen import Screen
 from textual.widgets import Input, TabbedContent
 
 from teop_hw.errors import TeopError
+from teop_hw.fleet import hold_text
 from teop_hw.sequence import Edit
 from teop_hw.site_api import ControlError, Record, SiteControl, SiteState
 
 from .screens import ConfirmScreen, EditScreen, FieldsScreen, MainScreen, SubmitScreen
 from .screens.forms import Field
 from .screens.main import StatusLine
-from .widgets import EventLogView, GanttChart, JobsTable, RobotsTable
+from .widgets import EventLogView, GanttChart, HoldsNote, JobsTable, RobotsTable
 from .widgets.tables import LiveTable
 
 REFRESH_S = 0.25
@@ -67,11 +68,12 @@ class TeopApp(App[None]):
         self._ticks = 0
         self.outcomes: list[tuple[str, bool]] = []  # (message, ok) of every action, newest last
         self.key_latency_ms: deque[float] = deque(maxlen=500)
-        self.sub_title = f"{self.site.name} · {control.mode}"
+        self.sub_title = f"{self.site.name} · {control.mode}" + (
+            f" · zenoh {', '.join(control.endpoints)}" if control.endpoints else "")  # for teop fleet --connect
 
     # -- life cycle -------------------------------------------------------------------------------------
     def on_mount(self) -> None:
-        self.push_screen(MainScreen(self.site))
+        self.push_screen(MainScreen(self.site, None if self.control.read_only else self.control.clear_command))
         self._follow()
         self.set_interval(REFRESH_S, self.refresh_views)
         self.call_after_refresh(self.refresh_views)
@@ -114,9 +116,9 @@ class TeopApp(App[None]):
             return
         status.refresh_from(state, now, self.control.mode)
         self._ticks += 1
-        for widget in screen.query("RobotsTable, AgentsTable, JobsTable, ResourcesTable, GanttChart, FloorMap"):
+        for widget in screen.query("RobotsTable, AgentsTable, JobsTable, ResourcesTable, GanttChart, FloorMap, HoldsNote"):
             # Hidden tables are kept nearly current (every 2 s) so that showing a tab is only a paint.
-            hidden_table = isinstance(widget, LiveTable) and self._ticks % 8 == 0
+            hidden_table = (isinstance(widget, LiveTable) and self._ticks % 8 == 0) or isinstance(widget, HoldsNote)
             if widget.parent is not None and (_shown(widget) or hidden_table):
                 widget.refresh_from(state, now)  # type: ignore[attr-defined]
         if self._new:
@@ -222,8 +224,11 @@ class TeopApp(App[None]):
 
     def action_clear_robot(self) -> None:
         robot = self.selected_robot()
-        self._confirm(f"Clear {robot}? Its zone is given to the next robot: only once {robot} is out of it "
-                      "and safe. It then rejoins the pool.",
+        held = self.state.holds.get(robot) or []
+        what = f" ({hold_text(robot, held[-1], hint=False)})" if held else ""
+        self._confirm(f"Clear {robot}{what}? Its zone is given to the next robot: only once {robot} is out of it "
+                      "and safe. It then rejoins the pool and its held task's job fails (to re-run the task "
+                      f"instead: {self.control.clear_command(robot)} --then rerun or --then restart).",
                       lambda: self._act("clear", lambda: self.control.clear(robot)))
 
     def action_threshold(self) -> None:

@@ -3,7 +3,7 @@ and the event log on their own tabs. Narrow terminals get the same tabs, fewer p
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Callable
 
 from textual import on
 from textual.app import ComposeResult
@@ -16,7 +16,7 @@ from textual.widgets import Footer, Header, Input, Label, TabbedContent, TabPane
 from teop_hw.model import Site
 from teop_hw.site_api import SiteState
 
-from ..widgets import AgentsTable, EventLogView, FloorMap, GanttChart, JobsTable, ResourcesTable, RobotsTable
+from ..widgets import AgentsTable, EventLogView, FloorMap, GanttChart, HoldsNote, JobsTable, ResourcesTable, RobotsTable
 
 
 class StatusLine(Widget):
@@ -59,9 +59,10 @@ class StatusLine(Widget):
 class MainScreen(Screen):
     HORIZONTAL_BREAKPOINTS = [(0, "-narrow"), (120, "-wide")]
 
-    def __init__(self, site: Site, **kwargs: Any) -> None:
+    def __init__(self, site: Site, clear_command: Callable[[str], str] | None = None, **kwargs: Any) -> None:
         super().__init__(**kwargs)
         self.site = site
+        self.clear_command = clear_command  # robot -> the shell command that clears it (live sites)
 
     def compose(self) -> ComposeResult:
         yield Header(show_clock=False)
@@ -75,6 +76,7 @@ class MainScreen(Screen):
                     with Vertical(id="robots-pane", classes="pane"):
                         yield Label("Robots", classes="pane-title")
                         yield RobotsTable(id="robots")
+                        yield HoldsNote(self.clear_command, id="holds")
                         yield Label("Agents", classes="pane-title", id="agents-title")
                         yield AgentsTable(id="agents")
                 with VerticalScroll(id="gantt-pane", classes="pane"):
@@ -84,6 +86,7 @@ class MainScreen(Screen):
                 yield JobsTable(id="jobs")
             with TabPane("Resources", id="resources-tab"):
                 yield ResourcesTable(list(self.site.resources), id="resources")
+                yield HoldsNote(self.clear_command, id="holds-full")
             with TabPane("Agents", id="agents-tab"):
                 yield AgentsTable(id="agents-full")
             with TabPane("Floor", id="floor-tab"):

@@ -3,7 +3,7 @@
 from .floor import FloorMap
 from .gantt import GanttChart
 from .log import EventLogView
-from .tables import AgentsTable, JobsTable, ResourcesTable, RobotsTable
+from .tables import AgentsTable, HoldsNote, JobsTable, ResourcesTable, RobotsTable
 
-__all__ = ["AgentsTable", "EventLogView", "FloorMap", "GanttChart", "JobsTable", "ResourcesTable",
+__all__ = ["AgentsTable", "EventLogView", "FloorMap", "GanttChart", "HoldsNote", "JobsTable", "ResourcesTable",
            "RobotsTable"]

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 from rich.text import Text
-from textual.widgets import DataTable
+from textual.widgets import DataTable, Static
 
-from teop_hw.site_api import SiteState
+from teop_hw.fleet import hold_text
+from teop_hw.site_api import RobotView, SiteState
 
 from .colours import bar, job_colour
 
@@ -71,16 +72,30 @@ class RobotsTable(LiveTable):
                 batt_frac = (r.battery_mv - lo * 0.9) / max(1.0, 8400.0 - lo * 0.9)
             low = r.battery_mv is not None and r.threshold_mv is not None and r.battery_mv < r.threshold_mv
             batt = Text(bar(batt_frac, 8), style="red" if low else "green") if batt_frac is not None else Text("—")
-            pool = ("in" if r.in_pool else f"out ({r.left_reason})" if r.left_reason
-                    else "not started" if not r.host_up and r.deferred else "down" if not r.host_up else "out")
+            pool = pool_text(r, state.holds.get(rid) or [])
             task = Text(r.task or "", style=job_colour(jobs, r.task_job or "") if r.task else "")
             rows.append((rid, (
                 Text(rid, style="bold"), r.state, r.job or "", task, prog, batt,
                 f"{r.battery_mv:.0f}" if r.battery_mv is not None else "—",
                 f"{r.threshold_mv:.0f}" if r.threshold_mv else "—",
-                r.driver, r.link or ("up" if r.host_up else "—"),
-                Text(pool, style="green" if r.in_pool else "yellow"))))
+                r.driver, Text(r.link or ("up" if r.host_up else "—"), style="red" if r.link == "lost" else ""),
+                Text(pool, style="green" if pool == "in" else "red" if pool.startswith("held") else "yellow"))))
         self.set_rows(rows)
+
+
+def pool_text(r: RobotView, holds: Sequence[dict[str, Any]]) -> str:
+    """In the pool, or out and why: held (lost during / failed a task), lost, drained, battery."""
+    if holds:
+        h = holds[-1]
+        task = f" {h['task']}" if h.get("task") else ""
+        return f"held: lost during{task or ' a task'}" if h.get("cause") == "lost" else f"held: failed{task or ' task'}"
+    if r.lost:
+        return "out: lost"
+    if r.in_pool:
+        return "in"
+    if r.left_reason:
+        return f"out ({r.left_reason})"
+    return "not started" if not r.host_up and r.deferred else "down" if not r.host_up else "out"
 
 
 class AgentsTable(LiveTable):
@@ -120,9 +135,35 @@ class ResourcesTable(LiveTable):
 
     def refresh_from(self, state: SiteState, now: float) -> None:
         rows: list[Row] = []
+        held_by = {str(z): (robot, h) for robot, hs in state.holds.items() for h in hs for z in h.get("resources") or []}
         for res in sorted(set(self.resources) | set(state.held)):
             holder = state.held.get(res)
             agent = state.agents.get(holder or "")
-            robot = agent.at if agent is not None and agent.resident else ""
-            rows.append((res, (res, holder or Text("free", style="green"), agent.job if agent else "", robot)))
+            robot: str | Text = agent.at if agent is not None and agent.resident else ""
+            job = agent.job if agent else ""
+            if res in held_by:  # out of service there: who, and why
+                rid, h = held_by[res]
+                robot = Text(f"{rid} ({pool_text(state.robot(rid), [h]).removeprefix('held: ')})", style="bold red")
+                job = str(h.get("job") or job)
+            rows.append((res, (res, holder or Text("free", style="green"), job, robot)))
         self.set_rows(rows)
+
+
+class HoldsNote(Static):
+    """Each robot held out of service: what it holds, where it was, since when, and the
+    complete command that clears it (hidden while nothing is held)."""
+
+    def __init__(self, command: Callable[[str], str] | None = None, **kwargs: Any) -> None:
+        super().__init__("", **kwargs)
+        self.command = command
+        self._shown = ""
+        self.display = False
+
+    def refresh_from(self, state: SiteState, now: float) -> None:
+        lines = [hold_text(robot, h, self.command, now=now) + ("; or select it and press x" if self.command else "")
+                 for robot, hs in sorted(state.holds.items()) for h in hs]
+        text = "\n".join(lines)
+        if text != self._shown:
+            self._shown = text
+            self.update(Text(text, style="bold red"))
+            self.display = bool(text)
