@@ -19,7 +19,9 @@ more (nxt-python's I2C write, status poll and read), so line following runs at a
 from __future__ import annotations
 
 import asyncio
+import os
 import termios
+import tty
 from typing import Any, Mapping
 
 import nxt.backend.devfile
@@ -48,6 +50,18 @@ _INPUT = {1: nxt.sensor.Port.S1, 2: nxt.sensor.Port.S2, 3: nxt.sensor.Port.S3, 4
 
 class _SideUltrasonic(nxt.sensor.generic.Ultrasonic):
     """An ultrasonic answering at another I2C address (chained on a shared port)."""
+
+
+class _DevFileSock(nxt.backend.devfile.DevFileSock):
+    """nxt-python's device-file socket (``DevFileSock.connect``), opened with ``O_NOCTTY``: a
+    host with no controlling terminal (a service, ``setsid``) would otherwise take the rfcomm
+    tty as its own and be killed by SIGHUP when the Bluetooth link drops."""
+
+    def connect(self) -> nxt.brick.Brick:
+        fd = os.open(self._filename, os.O_RDWR | os.O_NOCTTY)
+        self._device = os.fdopen(fd, "r+b", buffering=0)
+        tty.setraw(fd)
+        return nxt.brick.Brick(self)
 
 
 class NxtRobot(LinkedDriver):
@@ -83,7 +97,7 @@ class NxtRobot(LinkedDriver):
     def _open_blocking(self) -> None:
         o = self.opts
         if o.backend == "devfile" or self.emulation is not None:
-            sock = nxt.backend.devfile.DevFileSock(self._device())
+            sock = _DevFileSock(self._device())
             try:
                 brick = sock.connect()
             except termios.error as exc:  # nxt-python's tty.setraw on something that is no tty

@@ -202,7 +202,7 @@ async def submit(site: Site, jobs_path: Path, *, connect: Sequence[str], wait: b
 def holds_reason(site: Site, status: dict[str, Any], clear: ClearCommand | None) -> str | None:
     """What the held zones wait for: each robot held after a failed task or lost during one,
     and the command that clears it."""
-    parts = [hold_text(robot, h, clear, site=site, hint=False)
+    parts = [hold_text(robot, h, clear, hint=False)
              for robot, holds in sorted((status.get("on_hold") or {}).items()) for h in holds]
     return "; ".join(parts) or None
 

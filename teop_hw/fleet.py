@@ -62,45 +62,41 @@ def clearer(site: Site, connect: Sequence[str]) -> ClearCommand:
 
 
 def _clock(ts: Any, now: float | None = None) -> str:
-    """``since 22:41:07 (35 s ago)`` for a Unix time, "" when unknown."""
+    """``22:41:07, 35 s ago`` for a Unix time, "" when unknown."""
     try:
         t = float(ts)
     except (TypeError, ValueError):
         return ""
     ago = (time.time() if now is None else now) - t
-    return f" since {time.strftime('%H:%M:%S', time.localtime(t))}" + (f" ({ago:.0f} s ago)" if ago >= 0 else "")
+    return time.strftime("%H:%M:%S", time.localtime(t)) + (f", {ago:.0f} s ago" if ago >= 0 else "")
 
 
-def put_back(hold: Mapping[str, Any], site: Site | None = None) -> str:
-    """Where the operator puts the robot before clearing, and what each ``--then`` does."""
-    task = str(hold.get("task") or "")
-    first = f"the start of {task} (where its previous task left it)" if task else "the start of its task"
-    return (f"make it safe: carry it out of the zone to its bay slot, then clear (its job fails; "
-            f"`--then rerun` re-runs the task on another robot if it is idempotent), or put it back at "
-            f"{first} and clear with `--then restart`")
+def then_hint(robot: str, hold: Mapping[str, Any]) -> str:
+    """What the operator does with the robot before clearing, and what ``--then`` does to the job."""
+    task = str(hold.get("task") or "its task")
+    return (f"(carry {robot} out to its bay slot first: its job then fails; add `--then rerun` to run {task} "
+            f"again on another robot if it is idempotent, or put {robot} back at the start of {task} and add "
+            "`--then restart`)")
 
 
 def hold_text(robot: str, hold: Mapping[str, Any], command: ClearCommand | None = None, *,
-              now: float | None = None, site: Site | None = None, hint: bool = True) -> str:
-    """One hold for an operator: who, what it holds, where it was, since when, how to clear it."""
+              now: float | None = None, hint: bool = True) -> str:
+    """One hold for an operator: who, what it holds, where it was and since when, and the
+    complete command that clears it."""
     res = ", ".join(str(r) for r in hold.get("resources") or []) or "nothing"
-    cause = hold.get("cause")
     task, job = hold.get("task"), hold.get("job")
-    where = f" task {task}" if task else ""
-    where += f" of job {job}" if job else ""
-    if cause == "lost":
-        what = f"lost during{where or ' a task'}"
-    elif cause == "failed" or hold.get("reason") is None:
-        what = f"failed{where or ' a task'}"
-    else:
-        what = str(hold.get("reason"))
     reason = str(hold.get("reason") or "")
-    detail = f": {reason}" if reason and reason != what else ""
-    text = f"{robot} holds {res}; {what}{_clock(hold.get('since'), now)}{detail}"
-    if hint:
-        text += f"; {put_back(hold, site)}"
+    if hold.get("cause") == "lost":
+        where = (f" task {task}" if task else " a task") + (f" of job {job}" if job else "")
+        what, detail = f"it was lost during{where}", reason
+    else:
+        what, detail = reason or (f"task {task} of job {job} failed" if task else "a failed task"), ""
+    when = _clock(hold.get("since"), now)
+    text = f"{robot} holds {res} since {what}" + (f" ({when})" if when else "") + (f": {detail}" if detail else "")
     if command is not None:
-        text += f"; clear it with: {command(robot)}"
+        text += f"; make it safe, then clear it: {command(robot)}"
+        if hint and hold.get("cause") == "lost":
+            text += " " + then_hint(robot, hold)
     return text
 
 
@@ -119,7 +115,7 @@ def robot_line(robot: str, info: Mapping[str, Any]) -> str:
     return "; ".join(parts)
 
 
-def status_lines(status: dict[str, Any], command: ClearCommand | None = None, *, site: Site | None = None,
+def status_lines(status: dict[str, Any], command: ClearCommand | None = None, *,
                  now: float | None = None) -> list[str]:
     """The distributor's status for an operator: one line a fact."""
     on_hold: dict[str, list[dict[str, Any]]] = status.get("on_hold") or {}
@@ -137,7 +133,7 @@ def status_lines(status: dict[str, Any], command: ClearCommand | None = None, *,
     for robot, holds in sorted(on_hold.items()):
         for h in holds:
             kept.update(str(r) for r in h.get("resources") or [])
-            lines.append("out of service: " + hold_text(robot, h, command, now=now, site=site))
+            lines.append("out of service: " + hold_text(robot, h, command, now=now))
     held = {r: a for r, a in (status.get("held") or {}).items() if r not in kept}
     if held:
         lines.append("held by agents out: " + ", ".join(f"{r} ({a})" for r, a in sorted(held.items())))
@@ -188,10 +184,10 @@ async def show_status(site: Site, *, connect: Sequence[str], timeout_s: float = 
                 h["clear"] = clear_command(robot, site.path, connect)
         print(json.dumps(status, indent=2, sort_keys=True), flush=True)
         return 0
-    for line in status_lines(status, clearer(site, connect), site=site):
+    for line in status_lines(status, clearer(site, connect)):
         print(line, flush=True)
     return 0
 
 
-__all__ = ["ACTIONS", "THEN", "clear_command", "clearer", "hold_text", "main", "operator_name", "put_back",
-           "robot_line", "show_status", "status_lines"]
+__all__ = ["ACTIONS", "THEN", "clear_command", "clearer", "hold_text", "main", "operator_name", "robot_line",
+           "then_hint", "show_status", "status_lines"]

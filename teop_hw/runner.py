@@ -213,7 +213,7 @@ async def _report_leases(site: Site, robots: Sequence[Host], period_s: float = 0
         now = any(time.monotonic() < h.lease_until for h in robots)
         if now != granted:
             if not now:
-                _say(f"teop host: waiting for the Job Distributor of site {site.prefix} (no answer to the lease "
+                _say(f"teop host: waiting for the Job Distributor of site {site.name} ({site.prefix}; no answer to the lease "
                      f"renewal; asking every {site.migration.lease_s / 4:g} s); the robots take no work and "
                      "stand still meanwhile")
             elif granted is not None:

@@ -17,6 +17,7 @@ from teop_hw.checker import check_file, check_records
 from teop_hw.config import load_site, site_from_dict
 from teop_hw.distributor import STATUS_WAITING, JobDistributor
 from teop_hw.errors import ConfigError
+from teop_hw.fleet import clear_command
 from teop_hw.model import Job
 from teop_hw.runner import SiteRun
 from teop_hw.sequence import Edit
@@ -177,6 +178,10 @@ async def test_a_failed_task_holds_its_zone_and_robot_until_the_operator_clears_
         assert code == 0, err
         assert f"out of service: {robot} holds b since task T2 of bad failed" in out
         assert f"teop fleet clear {robot}" in out and "waiting: 1 agent(s), first next:0:T4" in out
+        # the command as printed runs: the site file and the endpoint are filled in
+        assert f"clear it: {clear_command(robot, path, [run.endpoint])}" in out
+        assert f"robot {robot}: out of the pool (task T2 of bad failed" in out
+        assert all(f"robot {r}: in the pool; link ok; battery " in out for r in ("R1", "R2", "R3") if r != robot)
 
         code, out, err = await _teop("fleet", "clear", robot, "--site", str(path), "--connect", run.endpoint)
         assert code == 0, err
@@ -433,5 +438,11 @@ def test_teop_run_and_submit_wait_tell_the_operator_what_is_held_and_how_to_clea
     held = news({"kind": "resources_held", "robot": "R2", "job": "J1", "agent": "J1:0:T2",
                  "resources": ["zone_a"], "reason": "task T2 failed: stalled"})
     assert held is not None and "R2 holds zone_a" in held and "teop fleet clear R2" in held
+    full = news({"kind": "resources_held", "robot": "R2", "job": "J1", "agent": "J1:0:T2", "resources": ["zone_a"],
+                 "reason": "no lease renewal for 4.0 s", "cause": "lost", "task": "T2", "ts": 1.8e9},
+                clear=lambda r: clear_command(r, "configs/x.toml", ["tcp/10.0.0.1:7447"]))
+    assert full is not None and "R2 holds zone_a since it was lost during task T2 of job J1" in full
+    assert "clear it: teop fleet clear R2 --site configs/x.toml --connect tcp/10.0.0.1:7447" in full
+    assert "--then restart" in full and "--then rerun" in full
     cleared = news({"kind": "resources_cleared", "robot": "R2", "resources": ["zone_a"], "by": "ann@lab1"})
     assert cleared == "robot R2 cleared by ann@lab1: zone_a free again"

@@ -1,0 +1,268 @@
+"""What an operator is told, tried as a lab user would (issue 17, item 3): every robot's pool
+state and why (a battery-drained robot included), link and battery in `teop fleet status`
+(text and `--json`); a robot's link lost and restored in the `teop host` window and in the
+event log; a host started before its router waits for it and says so; `teop jdist` says
+again which nodes nobody hosts when that changes, and when all are hosted.
+
+The link and start-up drills run real processes: an emulated NXT brick
+(``python -m sim_backend.nxt_brick``) on a pty, ``teop router``, ``teop jdist`` and
+``teop host`` (see tests/faults/harness.py)."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import pytest
+
+from teop_hw.config import load_site
+from teop_hw.fleet import clear_command, hold_text, robot_line, status_lines
+from teop_hw.runner import SiteRun
+from tests.faults.harness import Proc, free_port, read_jsonl, teop_argv
+
+from .conftest import ROOT
+
+SITE = """\
+[site]
+name = "ops"
+
+[distributor]
+neighbours = ["R1"]
+
+[migration]
+ack_timeout_s = 0.5
+lease_s = 1.0
+safety_delay_s = 0.5
+
+[[resources]]
+id = "a"
+
+[[tasks]]
+id = "T1"
+resources = ["a"]
+duration_s = 0.05
+program = [{ op = "sort" }]
+
+[[nodes]]
+id = "R1"
+kind = "robot"
+driver = "timed"
+neighbours = ["R2"]
+
+[[nodes]]
+id = "R2"
+kind = "robot"
+driver = "timed"
+options = { battery_mv = 6900 }
+neighbours = ["R3"]
+
+[[nodes]]
+id = "R3"
+kind = "robot"
+driver = "timed"
+neighbours = ["R1"]
+"""
+
+
+async def _teop(*args: str) -> tuple[int, str, str]:
+    proc = await asyncio.create_subprocess_exec(sys.executable, "-m", "teop_hw", *args, cwd=ROOT,
+                                                stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
+    out, err = await asyncio.wait_for(proc.communicate(), 90)
+    assert proc.returncode is not None
+    return proc.returncode, out.decode(), err.decode()
+
+
+async def _until(cond: Callable[[], Any], timeout: float = 15.0) -> Any:
+    end = time.monotonic() + timeout
+    while not (value := cond()):
+        assert time.monotonic() < end, "timed out"
+        await asyncio.sleep(0.05)
+    return value
+
+
+async def test_fleet_status_names_every_robot_with_why_link_and_battery(tmp_path: Path) -> None:
+    path = tmp_path / "site.toml"
+    path.write_text(SITE)
+    site = load_site(path)
+    async with SiteRun(site, events_path=tmp_path / "e.jsonl") as run:
+        jd = run.distributor
+        assert jd is not None
+        # R2's battery (6900 mV) is below the threshold an operator sets: it leaves the pool by itself
+        await _until(lambda: "R2" in jd.pool)
+        await jd.order({"op": "threshold", "robot": "R2", "mv": 7000})
+        await _until(lambda: "R2" not in jd.pool and "battery" in jd.fleet()["R2"]["why"])
+        await jd.order({"op": "drain", "robot": "R3"})
+        await _until(lambda: "R3" not in jd.pool and jd.fleet()["R3"]["why"].startswith("drained"))
+        code, out, err = await _teop("fleet", "status", "--site", str(path), "--connect", run.endpoint)
+        assert code == 0, err
+        lines = out.splitlines()
+        assert lines[0] == "pool: R1"
+        assert "robot R1: in the pool; link ok; battery 8000 mV" in lines
+        assert ("robot R2: out of the pool (battery low: 6900 mV, below its threshold 7000 mV; rejoins once "
+                "charged); link ok; battery 6900 mV") in lines
+        assert any(line.startswith("robot R3: out of the pool (drained by the operator") for line in lines), out
+
+        code, out, err = await _teop("fleet", "status", "--json", "--site", str(path), "--connect", run.endpoint)
+        assert code == 0, err
+        status = json.loads(out)
+        assert status["robots"] == ["R1"]
+        fleet = status["fleet"]
+        assert set(fleet) == {"R1", "R2", "R3"}
+        assert fleet["R2"]["pool"] is False and fleet["R2"]["battery_mv"] == 6900
+        assert fleet["R2"]["threshold_mv"] == 7000 and fleet["R2"]["link"] == "ok" and fleet["R2"]["host"]
+        assert fleet["R1"]["pool"] is True and fleet["R1"]["why"] == ""
+    # the hold lines the text and the console share (a lost robot, as the distributor will say it)
+    hold = {"robot": "R2", "job": "c-2", "agent": "c-2:0:T2", "resources": ["line_zone", "rack"],
+            "reason": "no lease renewal for 4.0 s", "cause": "lost", "task": "T2", "since": 1_800_000_000.0}
+    cmd = clear_command("R2", path, ["tcp/10.0.0.5:7447"])
+    text = hold_text("R2", hold, lambda r: clear_command(r, path, ["tcp/10.0.0.5:7447"]), now=1_800_000_035.0)
+    assert text.startswith("R2 holds line_zone, rack since it was lost during task T2 of job c-2 (")
+    assert "35 s ago): no lease renewal for 4.0 s; make it safe, then clear it: " + cmd in text
+    assert cmd == f"teop fleet clear R2 --site {path} --connect tcp/10.0.0.5:7447"
+    shown = status_lines({"robots": ["R1"], "on_hold": {"R2": [hold]}, "held": {"line_zone": "c-2:0:T2"},
+                          "fleet": {"R2": {"pool": False, "why": "lost during task T2", "host": False}}},
+                         lambda r: clear_command(r, path, ["tcp/10.0.0.5:7447"]))
+    assert "robot R2: out of the pool (lost during task T2); no host; battery unknown" in shown
+    assert any(line.startswith("out of service: R2 holds line_zone, rack") and cmd in line for line in shown)
+    assert not any(line.startswith("held by agents out") for line in shown)  # the hold says it already
+    assert robot_line("R4", {"pool": True, "link": "degraded", "battery_mv": 7512.4}) == \
+        "R4: in the pool; link degraded; battery 7512 mV"
+
+
+# -- real processes: a brick that goes away and comes back, a host started before its router ---------
+LINK_SITE = """\
+[site]
+name = "ops-link"
+
+[distributor]
+neighbours = ["R1"]
+
+[migration]
+ack_timeout_s = 0.5
+lease_s = 1.0
+safety_delay_s = 0.5
+
+[[resources]]
+id = "a"
+
+[[tasks]]
+id = "T1"
+resources = ["a"]
+duration_s = 0.5
+program = [{ op = "claw", open = true }]
+
+[[nodes]]
+id = "R1"
+kind = "robot"
+driver = "nxt"
+options = { device = "DEVICE", call_timeout_s = 0.5, link_timeout_s = 1.0, reconnect_max_s = 0.2 }
+neighbours = ["X1"]
+
+[[nodes]]
+id = "X1"
+kind = "relay"
+neighbours = ["R1"]
+"""
+
+
+def _wait(proc: Proc, text: str, timeout: float, what: str = "") -> str:
+    end = time.monotonic() + timeout
+    while text not in proc.stderr:
+        assert proc.alive, f"{proc.name} exited ({proc.returncode}):\n{proc.stderr}"
+        assert time.monotonic() < end, f"no {text!r} from {proc.name} {what}:\n{proc.stderr}"
+        time.sleep(0.05)
+    return proc.stderr
+
+
+def _event(path: Path, kind: str, timeout: float) -> dict[str, Any]:
+    end = time.monotonic() + timeout
+    while True:
+        found = [r for r in read_jsonl(path) if r.get("kind") == kind]
+        if found:
+            return found[-1]
+        assert time.monotonic() < end, f"no {kind} in {path}"
+        time.sleep(0.1)
+
+
+@pytest.mark.slow
+def test_a_host_waits_for_its_router_and_tells_of_its_brick_and_link(tmp_path: Path) -> None:
+    link = tmp_path / "nxt1"
+    site = tmp_path / "site.toml"
+    site.write_text(LINK_SITE.replace("DEVICE", str(link)))
+    events = tmp_path / "events.jsonl"
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    brick_argv = [sys.executable, "-m", "sim_backend.nxt_brick", "--link", str(link), "--name", "NXT-R1",
+                  "--latency-ms", "5", "--sleep-after-s", "0"]
+    brick = Proc("brick", brick_argv, tmp_path)
+    host = Proc("host-R1", teop_argv("host", str(site), "--node", "R1", "--connect", ep), tmp_path)
+    relay = Proc("host-X1", teop_argv("host", str(site), "--node", "X1", "--connect", ep), tmp_path)
+    router = Proc("router", teop_argv("router", str(site), "--listen", ep), tmp_path)
+    jdist = Proc("jdist", teop_argv("jdist", str(site), "--connect", ep, "--events", str(events)), tmp_path)
+    procs = [brick, host, relay, router, jdist]
+    try:
+        brick.start()
+        _until_file(link)
+        # the host comes first: nothing listens yet; it says so and tries again, with back-off
+        host.start()
+        _wait(host, f"teop host: no router answers on {ep} yet", 20)
+        _wait(host, "trying again in 1 s", 20)
+        router.start()
+        # connected: it names its brick (device, name, firmware, battery), then waits for J_Dist
+        err = _wait(host, "teop host: R1: nxt robot on ", 30, "(the device line)")
+        line = next(x for x in err.splitlines() if "teop host: R1: nxt robot on " in x)
+        assert str(link) in line and "name NXT-R1" in line and "firmware " in line and " mV" in line, line
+        _wait(host, "waiting for the Job Distributor of site ops-link", 15)
+        jdist.start()
+        _wait(host, "the Job Distributor answers", 30)
+        # J_Dist names the node nobody hosts, then says so again once it is hosted
+        _wait(jdist, "jdist: 1 of 2 nodes hosted; nobody hosts X1", 30)
+        relay.start()
+        _wait(jdist, "jdist: all 2 nodes hosted", 30)
+        assert "Traceback" not in host.stderr + jdist.stderr
+
+        # the brick goes away (killed): the host window, the log and the fleet status say so
+        brick.kill9()
+        _wait(host, "R1: link to the robot lost", 15)
+        lost = _event(events, "link_lost", 15)
+        assert lost["robot"] == "R1" and lost["reason"]
+        out = _fleet_status(site, ep)
+        assert "robot R1:" in out and "link lost" in out, out
+        # back at the same device path: the driver reconnects, and that is said and logged too
+        brick.start()
+        _wait(host, "R1: link to the robot restored after ", 20)
+        restored = _event(events, "link_restored", 15)
+        assert restored["robot"] == "R1" and restored["down_s"] > 0 and restored["ts"] > lost["ts"]
+        end = time.monotonic() + 10
+        while "link ok" not in (out := _fleet_status(site, ep)):
+            assert time.monotonic() < end, out
+            time.sleep(0.3)
+        assert "robot R1: in the pool; link ok; battery " in out, out
+        assert "Traceback" not in host.stderr + jdist.stderr
+    except AssertionError:
+        for p in procs:
+            print(p.diagnostics())
+        raise
+    finally:
+        for p in (relay, host, jdist, router, brick):
+            p.stop(grace_s=5.0)
+            if p.alive:
+                p.stop(grace_s=5.0)  # a host drains on the first signal, stops on the second
+
+
+def _until_file(path: Path, timeout: float = 10.0) -> None:
+    end = time.monotonic() + timeout
+    while not path.exists():
+        assert time.monotonic() < end, f"{path} never appeared"
+        time.sleep(0.05)
+
+
+def _fleet_status(site: Path, ep: str) -> str:
+    out = subprocess.run(teop_argv("fleet", "status", "--site", str(site), "--connect", ep), cwd=ROOT,
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stdout + out.stderr
+    return out.stdout
