@@ -266,3 +266,47 @@ def _fleet_status(site: Path, ep: str) -> str:
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stdout + out.stderr
     return out.stdout
+
+
+# -- a stall says who it waits for: teop submit --wait and teop run ---------------------------------
+async def test_submit_wait_names_the_held_robot_and_the_command_that_clears_it(tmp_path: Path) -> None:
+    from tests.test_hold import BAD, _site_file
+
+    path = _site_file(tmp_path)
+    site = load_site(path)
+    jobs = tmp_path / "next.toml"
+    jobs.write_text('[[jobs]]\nid = "next"\nsequences = [["T4"]]\n')  # T4 needs b, which the failed T2 keeps
+    async with SiteRun(site, events_path=tmp_path / "e.jsonl") as run:
+        assert run.distributor is not None and run.log is not None
+        run.distributor.submit([BAD])
+        await _until(lambda: [r for r in run.log.records if r["kind"] == "resources_held"])
+        robot = next(r for r in run.log.records if r["kind"] == "resources_held")["robot"]
+        code, js, err = await _teop("fleet", "status", "--json", "--site", str(path), "--connect", run.endpoint)
+        assert code == 0, err
+        status = json.loads(js)
+        assert status["on_hold"][robot][0]["clear"] == clear_command(robot, path, [run.endpoint])
+        assert status["fleet"][robot]["pool"] is False and "task T2 of bad failed" in status["fleet"][robot]["why"]
+        code, out, err = await _teop("submit", str(jobs), "--site", str(path), "--connect", run.endpoint,
+                                     "--wait", "--timeout", "14")
+    command = clear_command(robot, path, [run.endpoint])
+    assert code == 1, out + err
+    waiting = [line for line in out.splitlines() if line.startswith("waiting:")]
+    assert waiting, out
+    assert f"{robot} holds b since task T2 of bad failed" in waiting[0] and command in waiting[0], waiting
+    assert "timed out after 14 s; still running: next" in out
+
+
+def test_teop_run_prints_the_hold_with_the_complete_clear_command(tmp_path: Path) -> None:
+    from tests.test_hold import _site_file
+
+    path = _site_file(tmp_path)
+    path.write_text(path.read_text() + '\n[[jobs]]\nid = "bad"\nsequences = [["T1", "T2", "T3"]]\n')
+    out = subprocess.run(teop_argv("run", str(path), "--headless", "--events", str(tmp_path / "e.jsonl")),
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 1, out.stdout + out.stderr  # the job failed: T2 fails on every robot
+    endpoint = out.stderr.split("zenoh endpoint ", 1)[1].split()[0]
+    held = [line for line in out.stderr.splitlines() if " holds b since task T2 of bad failed" in line]
+    assert held, out.stderr
+    robot = held[0].split("] robot ", 1)[1].split()[0]
+    assert held[0].endswith(f"make it safe, then clear it: {clear_command(robot, path, [endpoint])}"), held[0]
+    assert "Traceback" not in out.stderr

@@ -12,7 +12,7 @@ from teop_hw.site_api import open_embedded
 from tests.conftest import chain_site, kinds
 from tui.app import TeopApp
 from tui.screens import ConfirmScreen, EditScreen, FieldsScreen, SubmitScreen
-from tui.widgets import RobotsTable
+from tui.widgets import HoldsNote, ResourcesTable, RobotsTable
 
 SIZE = (140, 44)
 
@@ -277,6 +277,17 @@ async def test_a_robot_held_after_a_failed_task_is_cleared_from_the_console(tmp_
             run.distributor.submit([Job("next", (("T4",),))])  # T4 needs the held zone: it waits
             table = app.screen.query_one("#robots", RobotsTable)
             assert await until(pilot, lambda: robot in [str(r.value) for r in table.rows])
+            # the header shows the endpoint; the robots pane says who holds what and how to clear it
+            assert f"zenoh {run.endpoint}" in app.sub_title
+            note = app.screen.query_one("#holds", HoldsNote)
+            command = f"teop fleet clear {robot} --site {site.path} --connect {run.endpoint}"
+            assert await until(pilot, lambda: note.display and command in str(note.render()))
+            assert f"{robot} holds b since task T2 of bad failed" in str(note.render())
+            assert await until(pilot, lambda: str(table.get_cell(robot, "pool")).startswith("held"))
+            await pilot.press("3")  # the resources tab: b held by the agent, the robot out of service there
+            resources = app.screen.query_one("#resources", ResourcesTable)
+            assert await until(pilot, lambda: str(resources.get_cell("b", "robot")).startswith(f"{robot} (failed"))
+            await pilot.press("1")
             table.move_cursor(row=[str(r.value) for r in table.rows].index(robot))
             assert app.selected_robot() == robot
             await pilot.press("x")
@@ -285,6 +296,8 @@ async def test_a_robot_held_after_a_failed_task_is_cleared_from_the_console(tmp_
             assert await until(pilot, lambda: app.outcomes != [])
             assert app.outcomes[-1][1], app.outcomes[-1]
             assert await until(pilot, lambda: "next" in run.log.finished)
+            assert await until(pilot, lambda: not note.display)  # nothing held any more
+            assert await until(pilot, lambda: str(table.get_cell(robot, "pool")) == "in")
     (cleared,) = kinds(run.log.records, "resources_cleared")
     assert cleared["robot"] == robot and cleared["by"].endswith("(console)")
     assert run.log.finished["next"]["kind"] == "job_done"
