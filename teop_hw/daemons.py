@@ -23,7 +23,8 @@ from .model import Site
 from .transport import Transport, open_session, sessions_for
 
 GRACE_S = 3.0  # after start, how long hosts get to come up before unhosted nodes are named
-HOSTING_POLL_S = 0.5  # then how often the hosted set is looked at (a change is said once)
+HOSTING_POLL_S = 0.25  # then how often the hosted set is looked at (a change is said once)
+HOSTING_SETTLE_S = 1.0  # ... and how long it holds still before it is said
 RECALL_WAIT_S = 30.0
 STALL_S = 5.0  # submit --wait explains a site where none of its jobs moved this long
 STUCK_S = 60.0  # ... and gives up when the reason stays this long
@@ -151,12 +152,16 @@ def hosting_line(site: Site, up: set[str]) -> str:
 
 
 async def _report_hosting(site: Site, dist: Any, stop: asyncio.Event) -> None:
-    """Say which nodes are hosted after a grace period, then again at every change."""
+    """Say which nodes are hosted after a grace period, then again at every change (once the
+    set has held still for a moment, so hosts coming up one by one make one line, not seven)."""
+    last, since = dist.nodes.names() & set(site.nodes), time.monotonic()
     await asyncio.sleep(GRACE_S)
     said: set[str] | None = None
     while not stop.is_set():
         up = dist.nodes.names() & set(site.nodes)
-        if up != said:
+        if up != last:
+            last, since = up, time.monotonic()
+        if up != said and time.monotonic() - since >= HOSTING_SETTLE_S:
             _say(f"jdist: {hosting_line(site, up)}")
             said = up
         await asyncio.sleep(HOSTING_POLL_S)

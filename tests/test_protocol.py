@@ -161,7 +161,11 @@ def test_messages_round_trip_with_todays_field_names():
          {"robot": "R1", "state": None, "busy": True, "accepting": True,
           "working": {"job": "J1", "seq": 0, "task": "T1"}}),
         (wire.Claim("R1", ("a", "i", 2), "J1", 0), {"robot": "R1", "agent": ["a", "i", 2], "job": "J1", "seq": 0}),
-        (wire.Lease("R1", None, None, True), {"robot": "R1", "state": None, "resident": None, "in_pool": True}),
+        (wire.Lease("R1", None, None, True), {"robot": "R1", "state": None, "resident": None, "in_pool": True,
+                                              "out": "", "link": "", "battery_mv": None, "threshold_mv": None}),
+        (wire.Lease("R2", None, None, False, "battery", "ok", 6900.0, 7000.0),  # how it is, for the status
+         {"robot": "R2", "state": None, "resident": None, "in_pool": False, "out": "battery", "link": "ok",
+          "battery_mv": 6900.0, "threshold_mv": 7000.0}),
         (wire.ControlState(3, "inc", ["J1"], ["a"], [("a", "inc", 2)]),
          {"version": 3, "inc": "inc", "cancelled": ["J1"], "recalled": ["a"], "fenced": [["a", "inc", 2]]}),
         (wire.Release("a", 1, "R1", ["spot"], "inc"),

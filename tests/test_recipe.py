@@ -73,7 +73,8 @@ def test_recipe_as_written(tmp_path: Path) -> None:
         out = submit(port, 120)
         assert out.returncode == 0, out.stdout + out.stderr
         assert "accepted:" in out.stdout and "all 4 jobs done" in out.stdout
-    assert "nobody hosts" not in (tmp_path / "jdist.out").read_text()
+    said = [line for line in (tmp_path / "jdist.out").read_text().splitlines() if "nodes hosted" in line]
+    assert said and said[-1] == "jdist: all 7 nodes hosted", said  # whatever it said while hosts came up
     chk = subprocess.run(teop("check", str(events)), capture_output=True, text=True, timeout=60, env=ENV)
     assert chk.returncode == 0, chk.stdout + chk.stderr
 
