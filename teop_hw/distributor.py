@@ -445,12 +445,12 @@ class JobDistributor:
             seen, lease = self.condition.get(robot, (None, None))
             holds = self.book.holds.get(robot) or []
             in_pool = robot in self.book.robots
-            if robot in self.recovery.lost:
-                why = "lost: no lease renewal (the robot stopped where it was)"
-            elif holds:
+            if holds:  # out of service where it stands, until an operator clears it
                 h = holds[-1].to_json()
-                why = (f"lost during task {h['task']}" if h.get("cause") == "lost" and h.get("task")
-                       else str(h.get("reason") or "held after a failed task"))
+                why = (f"held: lost during task {h.get('task') or '?'} of job {h.get('job')}" if h.get("cause") == "lost"
+                       else f"held: {h.get('reason') or 'a failed task'}")
+            elif robot in self.recovery.lost:
+                why = "lost: no lease renewal, it stopped where it was"
             elif robot not in self.nodes:
                 why = "its host is not running"
             elif lease is not None and lease.out:

@@ -101,18 +101,22 @@ def hold_text(robot: str, hold: Mapping[str, Any], command: ClearCommand | None 
 
 
 def robot_line(robot: str, info: Mapping[str, Any]) -> str:
-    """``R2: out (battery low: 6900 mV, below ...); link ok; battery 6900 mV``."""
+    """``R2: out of the pool (battery low: ...); link ok; battery 6900 mV``; a robot whose host
+    is gone shows what it said last, and when."""
     pool = "in the pool" if info.get("pool") else "out of the pool"
     why = str(info.get("why") or "")
-    parts = [f"{robot}: {pool}" + (f" ({why})" if why else "")]
+    head = f"{robot}: {pool}" + (f" ({why})" if why else "")
     link = info.get("link")
-    parts.append(f"link {link}" if link else ("link unknown" if info.get("host") else "no host"))
     mv = info.get("battery_mv")
-    parts.append(f"battery {float(mv):.0f} mV" if isinstance(mv, (int, float)) else "battery unknown")
+    now = [f"link {link}" if link else "link unknown",
+           f"battery {float(mv):.0f} mV" if isinstance(mv, (int, float)) else "battery unknown"]
     age = info.get("report_age_s")
+    if not info.get("host", True):
+        heard = f"; last heard {age:.0f} s ago ({', '.join(now)})" if isinstance(age, (int, float)) else ""
+        return f"{head}; no host{heard}"
     if isinstance(age, (int, float)) and age > 5:
-        parts.append(f"last heard {age:.0f} s ago")
-    return "; ".join(parts)
+        now.append(f"last heard {age:.0f} s ago")
+    return "; ".join([head, *now])
 
 
 def status_lines(status: dict[str, Any], command: ClearCommand | None = None, *,

@@ -180,7 +180,7 @@ async def test_a_failed_task_holds_its_zone_and_robot_until_the_operator_clears_
         assert f"teop fleet clear {robot}" in out and "waiting: 1 agent(s), first next:0:T4" in out
         # the command as printed runs: the site file and the endpoint are filled in
         assert f"clear it: {clear_command(robot, path, [run.endpoint])}" in out
-        assert f"robot {robot}: out of the pool (task T2 of bad failed" in out
+        assert f"robot {robot}: out of the pool (held: task T2 of bad failed" in out
         assert all(f"robot {r}: in the pool; link ok; battery " in out for r in ("R1", "R2", "R3") if r != robot)
 
         code, out, err = await _teop("fleet", "clear", robot, "--site", str(path), "--connect", run.endpoint)

@@ -127,11 +127,14 @@ async def test_fleet_status_names_every_robot_with_why_link_and_battery(tmp_path
     shown = status_lines({"robots": ["R1"], "on_hold": {"R2": [hold]}, "held": {"line_zone": "c-2:0:T2"},
                           "fleet": {"R2": {"pool": False, "why": "lost during task T2", "host": False}}},
                          lambda r: clear_command(r, path, ["tcp/10.0.0.5:7447"]))
-    assert "robot R2: out of the pool (lost during task T2); no host; battery unknown" in shown
+    assert "robot R2: out of the pool (lost during task T2); no host" in shown
     assert any(line.startswith("out of service: R2 holds line_zone, rack") and cmd in line for line in shown)
     assert not any(line.startswith("held by agents out") for line in shown)  # the hold says it already
     assert robot_line("R4", {"pool": True, "link": "degraded", "battery_mv": 7512.4}) == \
         "R4: in the pool; link degraded; battery 7512 mV"
+    assert robot_line("R5", {"pool": False, "why": "its host is not running", "host": False, "link": "ok",
+                             "battery_mv": 7000, "report_age_s": 12.3}) == \
+        "R5: out of the pool (its host is not running); no host; last heard 12 s ago (link ok, battery 7000 mV)"
 
 
 # -- real processes: a brick that goes away and comes back, a host started before its router ---------
