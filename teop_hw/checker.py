@@ -67,6 +67,8 @@ _SCHEMA: dict[str, dict[str, str]] = {
     "resources_cleared": {"robot": "id", "resources": "ids"},
     "job_done": {"job": "id"},
     "job_failed": {"job": "id"},
+    "link_lost": {"robot": "id", "job": "?id", "task": "?id"},
+    "link_restored": {"robot": "id", "job": "?id", "task": "?id"},
     "collision": {"robots": "ids"},
     "zone_shared": {"robots": "ids", "zone": "id"},
 }

@@ -313,3 +313,24 @@ def test_teop_run_prints_the_hold_with_the_complete_clear_command(tmp_path: Path
     robot = held[0].split("] robot ", 1)[1].split()[0]
     assert held[0].endswith(f"make it safe, then clear it: {clear_command(robot, path, [endpoint])}"), held[0]
     assert "Traceback" not in out.stderr
+
+
+def test_the_checker_knows_the_link_records() -> None:
+    from teop_hw.checker import check_records
+
+    base = [{"ts": 1.0, "kind": "job_submitted", "job": "J", "tasks": ["T1"]},
+            {"ts": 1.1, "kind": "agent_released", "agent": "J:0:T1", "job": "J", "resources": ["a"]},
+            {"ts": 1.2, "kind": "task_start", "robot": "R1", "job": "J", "task": "T1", "agent": "J:0:T1",
+             "resources": ["a"]},
+            {"ts": 1.3, "kind": "link_lost", "robot": "R1", "job": "J", "task": "T1", "reason": "no reply"},
+            {"ts": 1.5, "kind": "link_restored", "robot": "R1", "job": "J", "task": "T1", "down_s": 0.2},
+            {"ts": 1.6, "kind": "task_end", "robot": "R1", "job": "J", "task": "T1", "agent": "J:0:T1",
+             "resources": ["a"], "ok": True},
+            {"ts": 1.7, "kind": "agent_returned", "agent": "J:0:T1", "resources": ["a"]},
+            {"ts": 1.8, "kind": "job_done", "job": "J"}]
+    report = check_records(base)
+    assert report.ok, report.violations
+    bad = [dict(r) for r in base]
+    bad[3] = {"ts": 1.3, "kind": "link_lost", "robot": 7}
+    report = check_records(bad)
+    assert not report.ok and any("link_lost" in v and "robot" in v for v in report.violations), report.violations
