@@ -18,6 +18,7 @@ from collections import deque
 from typing import Any, Callable, Sequence, cast
 
 from drivers.base import LinkState, RobotDriver
+from drivers.link import LinkedDriver
 
 from . import protocol as wire
 from . import walk
@@ -328,7 +329,8 @@ class Host:
             if not self.in_pool:
                 self._beacon()
             self._spawn(self._watch_battery())
-            self._spawn(self._watch_link())
+            if isinstance(self.driver, LinkedDriver):  # a real link can drop (sim and timed robots have none)
+                self._spawn(self._watch_link())
             self._spawn(self._lease_loop())
 
     async def _claim_node(self) -> None:
