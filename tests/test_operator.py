@@ -229,17 +229,24 @@ def test_a_host_waits_for_its_router_and_tells_of_its_brick_and_link(tmp_path: P
         assert "Traceback" not in host.stderr + jdist.stderr
 
         # the brick goes away (killed): the host window, the log and the fleet status say so
+        t_kill = time.time()
         brick.kill9()
         _wait(host, "R1: link to the robot lost", 15)
         lost = _event(events, "link_lost", 15)
         assert lost["robot"] == "R1" and lost["reason"]
+        # the battery poll (every 0.25 s) hits the dead link; a reply is awaited call_timeout_s = 0.5 s
+        print(f"link_lost logged {lost['ts'] - t_kill:.2f} s after the brick was killed")
+        assert lost["ts"] - t_kill < 3.0
         out = _fleet_status(site, ep)
         assert "robot R1:" in out and "link lost" in out, out
         # back at the same device path: the driver reconnects, and that is said and logged too
+        t_back = time.time()
         brick.start()
         _wait(host, "R1: link to the robot restored after ", 20)
         restored = _event(events, "link_restored", 15)
         assert restored["robot"] == "R1" and restored["down_s"] > 0 and restored["ts"] > lost["ts"]
+        print(f"link_restored logged {restored['ts'] - t_back:.2f} s after the brick was started again")
+        assert restored["ts"] - t_back < 5.0  # the emulator's start-up, then a reconnect every 0.2 s
         end = time.monotonic() + 10
         while "link ok" not in (out := _fleet_status(site, ep)):
             assert time.monotonic() < end, out
