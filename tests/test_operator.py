@@ -20,12 +20,17 @@ from typing import Any, Callable
 
 import pytest
 
+from teop_hw.checker import check_records
 from teop_hw.config import load_site
 from teop_hw.fleet import clear_command, hold_text, robot_line, status_lines
 from teop_hw.runner import SiteRun
+from teop_hw.site_api import open_replay
 from tests.faults.harness import Proc, free_port, read_jsonl, teop_argv
+from tests.test_hold import BAD, _site_file
+from tui.app import TeopApp
+from tui.widgets import HoldsNote, ResourcesTable, RobotsTable
 
-from .conftest import ROOT
+from .conftest import ROOT, chain_site
 
 SITE = """\
 [site]
@@ -280,8 +285,6 @@ def _fleet_status(site: Path, ep: str) -> str:
 
 # -- a stall says who it waits for: teop submit --wait and teop run ---------------------------------
 async def test_submit_wait_names_the_held_robot_and_the_command_that_clears_it(tmp_path: Path) -> None:
-    from tests.test_hold import BAD, _site_file
-
     path = _site_file(tmp_path)
     site = load_site(path)
     jobs = tmp_path / "next.toml"
@@ -307,8 +310,6 @@ async def test_submit_wait_names_the_held_robot_and_the_command_that_clears_it(t
 
 
 def test_teop_run_prints_the_hold_with_the_complete_clear_command(tmp_path: Path) -> None:
-    from tests.test_hold import _site_file
-
     path = _site_file(tmp_path)
     path.write_text(path.read_text() + '\n[[jobs]]\nid = "bad"\nsequences = [["T1", "T2", "T3"]]\n')
     out = subprocess.run(teop_argv("run", str(path), "--headless", "--events", str(tmp_path / "e.jsonl")),
@@ -323,8 +324,6 @@ def test_teop_run_prints_the_hold_with_the_complete_clear_command(tmp_path: Path
 
 
 def test_the_checker_knows_the_link_records() -> None:
-    from teop_hw.checker import check_records
-
     base = [{"ts": 1.0, "kind": "job_submitted", "job": "J", "tasks": ["T1"]},
             {"ts": 1.1, "kind": "agent_released", "agent": "J:0:T1", "job": "J", "resources": ["a"]},
             {"ts": 1.2, "kind": "task_start", "robot": "R1", "job": "J", "task": "T1", "agent": "J:0:T1",
@@ -341,3 +340,44 @@ def test_the_checker_knows_the_link_records() -> None:
     bad[3] = {"ts": 1.3, "kind": "link_lost", "robot": 7}
     report = check_records(bad)
     assert not report.ok and any("link_lost" in v and "robot" in v for v in report.violations), report.violations
+
+
+async def test_the_console_shows_a_robot_lost_in_its_zone_and_its_link(tmp_path: Path) -> None:
+    """A log where R2 is lost during T2 and keeps its zones (the hold the distributor keeps for a
+    lost robot), its link lost and back: the robots pane and the resources tab say so; R2
+    coming back (``robot_resumed``) and being cleared ends it."""
+    site = chain_site(robots=3, jobs=1, tasks=3)
+    t0 = 1_800_000_000.0
+    log = [{"ts": t0, "kind": "job_submitted", "job": "J1", "tasks": ["T1", "T2", "T3"]},
+           {"ts": t0 + 0.1, "kind": "agent_released", "agent": "J1:0:T2", "job": "J1", "tasks": ["T2"],
+            "resources": ["psi2"]},
+           {"ts": t0 + 0.2, "kind": "task_start", "robot": "R2", "job": "J1", "task": "T2", "agent": "J1:0:T2",
+            "resources": ["psi2"]},
+           {"ts": t0 + 0.3, "kind": "link_lost", "robot": "R3", "reason": "battery: no reply within 0.5 s"},
+           {"ts": t0 + 4.0, "kind": "robot_lost", "robot": "R2", "agent": "J1:0:T2", "reason": "no lease renewal"},
+           {"ts": t0 + 4.0, "kind": "resources_held", "robot": "R2", "job": "J1", "agent": "J1:0:T2",
+            "resources": ["psi2"], "reason": "no lease renewal for 4.0 s", "cause": "lost", "task": "T2",
+            "since": t0 + 4.0}]
+    events = tmp_path / "e.jsonl"
+    events.write_text("".join(json.dumps(r) + "\n" for r in log))
+    app = TeopApp(open_replay(site, events))
+    async with app.run_test(size=(160, 48)) as pilot:
+        await pilot.pause(0.5)
+        robots = app.screen.query_one("#robots", RobotsTable)
+        assert str(robots.get_cell("R2", "pool")) == "held: lost during T2"
+        assert str(robots.get_cell("R3", "link")) == "lost"
+        note = app.screen.query_one("#holds", HoldsNote)
+        assert note.display
+        assert "R2 holds psi2 since it was lost during task T2 of job J1" in str(note.render())
+        assert "zenoh" not in app.sub_title  # a replay has no endpoint to give
+        await pilot.press("3")
+        await pilot.pause(0.5)
+        res = app.screen.query_one("#resources", ResourcesTable)
+        assert str(res.get_cell("psi2", "robot")) == "R2 (lost during T2)"
+    # it comes back by itself, then is cleared: the pane is back to normal
+    state = app.state
+    state.apply({"ts": t0 + 6.0, "kind": "robot_resumed", "robot": "R2", "agent": "J1:0:T2"})
+    state.apply({"ts": t0 + 6.1, "kind": "link_restored", "robot": "R3", "down_s": 5.8})
+    assert not state.robots["R2"].lost and state.robots["R3"].link == "ok"
+    state.apply({"ts": t0 + 7.0, "kind": "resources_cleared", "robot": "R2", "resources": ["psi2"], "by": "ann"})
+    assert state.holds == {}
