@@ -63,13 +63,13 @@ def test_demo_console_in_a_real_terminal(tmp_path: Path) -> None:
         # Robots with batteries, agents resident on robots and Gantt boxes, within seconds.
         assert pane.wait_for(r"R1 .*\d{4}.*R4 .*\d{4}", timeout=15) is not None, pane.screen()
         assert pane.wait_for(r"resident", timeout=10) is not None, pane.screen()
-        # the header names the embedded site's Zenoh endpoint (for teop fleet / teop edit --connect)
-        assert pane.wait_for(r"zenoh tcp/127\.0\.0\.1:\d+", timeout=5) is not None, pane.screen()
         assert pane.wait_for(r"│R1 +[·\s]*T1", timeout=10) is not None, pane.screen()  # a Gantt row
         assert re.search(r"R\d[→↗↑↖←↙↓↘]", pane.screen()), "no robot on the floor"
         shown_s = time.monotonic() - t0
         print(f"robots, batteries, agents, floor and Gantt on screen {shown_s:.2f} s after start")
         assert shown_s < 10.0  # 5 s is the target on an idle machine; CI shares 2 cores
+        # the header names the embedded site's Zenoh endpoint (for teop fleet / teop edit --connect)
+        assert pane.wait_for(r"zenoh tcp/127\.0\.0\.1:\d+", timeout=5) is not None, pane.screen()
         pane.keys("s")
         assert pane.wait_for("Submit jobs", timeout=5) is not None, pane.screen()
         for keys in ("rush", "Tab", "T1 T2 T3 T4 T5", "Enter"):  # as a person types: focus moves first
