@@ -38,6 +38,7 @@ from .model import Job, NodeKind, Site
 from .transport import Transport, open_session, sessions_for
 
 START_AT_ONCE = 64  # hosts starting concurrently (each waits ~1 s to claim its node)
+DESCRIBE_AT_MOST = 12  # `teop host` prints a line per robot's device up to this many robots
 ROUTER_RETRY_S = (0.5, 5.0)  # `teop host` waiting for its router: first and longest pause between tries
 
 
@@ -182,8 +183,11 @@ async def serve_hosts(site: Site, node_ids: Sequence[str], connect: Sequence[str
           file=sys.stderr, flush=True)
     for h, _ in hosts:
         if h.is_robot:
-            _say(f"teop host: {await h.describe()}")
+            if len(robots) <= DESCRIBE_AT_MOST:
+                _say(f"teop host: {await h.describe()}")
             h.say = lambda text: _say(f"teop host: {text}")
+    if len(robots) > DESCRIBE_AT_MOST:
+        _say(f"teop host: {len(robots)} robots connected (`teop fleet status` shows each one's link and battery)")
     leases = asyncio.ensure_future(_report_leases(site, [h for h, _ in hosts if h.is_robot]))
     from .site_api import publish_telemetry
 
