@@ -68,6 +68,8 @@ def test_demo_console_in_a_real_terminal(tmp_path: Path) -> None:
         shown_s = time.monotonic() - t0
         print(f"robots, batteries, agents, floor and Gantt on screen {shown_s:.2f} s after start")
         assert shown_s < 10.0  # 5 s is the target on an idle machine; CI shares 2 cores
+        # the header names the embedded site's Zenoh endpoint (for teop fleet / teop edit --connect)
+        assert pane.wait_for(r"zenoh tcp/127\.0\.0\.1:\d+", timeout=5) is not None, pane.screen()
         pane.keys("s")
         assert pane.wait_for("Submit jobs", timeout=5) is not None, pane.screen()
         for keys in ("rush", "Tab", "T1 T2 T3 T4 T5", "Enter"):  # as a person types: focus moves first
