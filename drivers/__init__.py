@@ -21,6 +21,7 @@ from .options import (
     SerialOptions,
     SimOptions,
     TimedOptions,
+    WorldOptions,
     parse,
 )
 
@@ -42,6 +43,7 @@ REGISTRY: dict[str, DriverEntry] = {
     "nxt": DriverEntry("drivers.nxt", "NxtRobot", NxtOptions, extra="nxt"),
     "serial": DriverEntry("drivers.serial_robot", "SerialRobot", SerialOptions),
     "ble": DriverEntry("drivers.ble_robot", "BleRobot", BleOptions, extra="ble"),
+    "world": DriverEntry("drivers.world_robot", "WorldRobot", WorldOptions),
 }
 DRIVERS = tuple(REGISTRY)
 NEEDS_WORLD = frozenset(name for name, e in REGISTRY.items() if e.in_world)

@@ -44,6 +44,21 @@ class SimOptions(Options):
     drain_mv_per_s: Annotated[float, msgspec.Meta(ge=0, le=10000)] = 4.0
 
 
+class WorldOptions(Options):
+    """A robot of a world server (``teop world``), driven over its socket (``teop host --world``)."""
+
+    socket: str
+    """The world server's Unix socket path."""
+    slot: Slot
+    battery_mv: Millivolts = 8000
+    drain_mv_per_s: Annotated[float, msgspec.Meta(ge=0, le=10000)] = 4.0
+    deadman_s: Annotated[float, msgspec.Meta(ge=0.05, le=10)] = 0.5
+    """The robot stops on its own this long (world time) after the last wheel command."""
+    call_timeout_s: Seconds = 2.0
+    link_timeout_s: Seconds = 3.0
+    reconnect_max_s: Seconds = 2.0
+
+
 class LinkOptions(Options):
     """How a driver over a real link times out, notices trouble and reconnects."""
 

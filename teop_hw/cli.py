@@ -205,6 +205,9 @@ def build_parser() -> argparse.ArgumentParser:
     from .bench_throughput import add_parser as bench_throughput_parser
 
     bench_throughput_parser(bsub)
+    from .bench_drills import add_parser as bench_drills_parser
+
+    bench_drills_parser(bsub)
     from .gen import add_parser as gen_parser
 
     gen_parser(sub)
@@ -218,6 +221,21 @@ def build_parser() -> argparse.ArgumentParser:
     h.add_argument("--connect", action="append", required=True, metavar="ENDPOINT", type=_endpoint,
                    help="Zenoh endpoint, e.g. tcp/192.0.2.10:7447")
     h.add_argument("--time-scale", type=_ranged("time_scale"), default=1.0, metavar="X")
+    h.add_argument("--world", type=Path, metavar="SOCKET",
+                   help="drive the site's simulated robots through the world server on this socket (teop world)")
+
+    w = sub.add_parser("world", help="serve the site's physics world to robot hosts (teop host --world)",
+                       description="Run the pymunk world of SITE (its [world]) with its safety check in a "
+                                   "process of its own, serving robot hosts on a Unix socket; its records "
+                                   "(collision, zone_shared, poses) go to J_Dist's event log. With --carry, "
+                                   "order a running one to set a robot down in its bay slot.", epilog=EPILOG)
+    w.add_argument("site", type=Path, metavar="SITE.toml")
+    w.add_argument("--socket", type=Path, metavar="PATH", help="Unix socket (default: one per site under $XDG_RUNTIME_DIR or /tmp)")
+    w.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", type=_endpoint,
+                   help="J_Dist's Zenoh endpoint: the world's records go to its event log")
+    w.add_argument("--time-scale", type=_ranged("time_scale"), default=1.0, metavar="X")
+    w.add_argument("--carry", metavar="ROBOT", help="order the running world: carry ROBOT to its bay slot (an operator's hands)")
+    w.add_argument("--slot", type=int, metavar="N", help="with --carry: this bay slot instead of the robot's own")
 
     j = sub.add_parser("jdist", help="run the Job Distributor daemon",
                        description="Run J_Dist for SITE. With --listen its session is the Zenoh "
@@ -373,9 +391,23 @@ def _dispatch(args: argparse.Namespace) -> int:
                 from .model import show_id
 
                 raise ConfigError(str(args.site), "nodes", f"no node {show_id(nid)} in this site")
+        if args.world:
+            from .config import world_robots
+
+            site = world_robots(site, args.world)
         _run_daemon(serve_hosts(site, args.node, args.connect,
                                 time_scale=site.time_scale * args.time_scale))
         return 0
+    if args.cmd == "world":
+        from sim_backend.world_server import default_socket, serve_world, world_order
+
+        site = load_site(args.site)
+        sock = args.socket or default_socket(site)
+        if args.carry:
+            done = asyncio.run(world_order(sock, "carry", robot=args.carry, slot=args.slot, by="teop world --carry"))
+            print(f"{args.carry} set down in bay slot {done['slot']} (was in {', '.join(done['from_zones']) or 'no zone'})")
+            return 0
+        return _run_daemon(serve_world(site, sock, time_scale=site.time_scale * args.time_scale, connect=args.connect))
     if args.cmd == "jdist":
         from .daemons import run_jdist
 
@@ -536,6 +568,10 @@ async def _run(site, args: argparse.Namespace, console: bool = False) -> int:
 
 
 async def _bench(args: argparse.Namespace) -> int:
+    if args.bench == "drills":
+        from .bench_drills import run_cli as run_drills
+
+        return await run_drills(args)
     if args.bench == "hop":
         from .bench_hop import run_cli as run_hop
 

@@ -558,6 +558,20 @@ def restrict_robots(site: Site, count: int) -> Site:
     return dataclasses.replace(site, nodes=nodes, distributor_neighbours=entries)
 
 
+WORLD_KEEP = ("slot", "bay_count", "battery_mv", "drain_mv_per_s")
+
+
+def world_robots(site: Site, socket: str | Path) -> Site:
+    """The site with each robot that lives in its simulated world driven through the world
+    server on ``socket`` instead (``teop host --world``: the ``world`` driver)."""
+    nodes = dict(site.nodes)
+    for n in site.robot_nodes:
+        if n.robot is not None and _lives_in_world(n.robot.driver, n.robot.options):
+            options = {k: v for k, v in n.robot.options.items() if k in WORLD_KEEP}
+            nodes[n.id] = dataclasses.replace(n, robot=RobotSpec("world", {**options, "socket": str(socket)}))
+    return dataclasses.replace(site, nodes=nodes)
+
+
 def _check_programs(file: str, tasks: Mapping[str, Task], nodes: Mapping[str, NodeSpec],
                     world: WorldSpec | None) -> None:
     """Conditions a program waits for must be reachable; robot options it names must exist."""
