@@ -52,8 +52,9 @@ class WorldOptions(Options):
     slot: Slot
     battery_mv: Millivolts = 8000
     drain_mv_per_s: Annotated[float, msgspec.Meta(ge=0, le=10000)] = 4.0
-    deadman_s: Annotated[float, msgspec.Meta(ge=0.05, le=10)] = 0.5
-    """The robot stops on its own this long (world time) after the last wheel command."""
+    deadman_s: Annotated[float, msgspec.Meta(ge=0.02, le=10)] = 0.1
+    """The robot stops on its own this long (world time) after the last wheel command: five
+    control periods, 3 cm at full speed, so a frozen host's robot stays on its line."""
     call_timeout_s: Seconds = 2.0
     link_timeout_s: Seconds = 3.0
     reconnect_max_s: Seconds = 2.0

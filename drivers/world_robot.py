@@ -15,6 +15,7 @@ import asyncio
 import contextlib
 import json
 import math
+import time
 from typing import Any, Mapping
 
 from teop_hw.errors import DriverError
@@ -24,6 +25,23 @@ from .options import WorldOptions
 
 MAX_LINE = 1 << 16
 HOLD_CHUNK_S = 0.5  # a long hold is waited for in pieces, each under the call timeout
+
+
+async def _within(fut: "asyncio.Future[dict[str, Any]]", timeout: float) -> dict[str, Any]:
+    """``fut``'s result within ``timeout`` seconds of this process running: time this process
+    stood frozen (SIGSTOP, a swapping PC) is not counted, so a host that wakes up reads the
+    answer waiting in its socket instead of calling its link lost."""
+    step = 0.1
+    spent = 0.0
+    while True:
+        t0 = time.monotonic()
+        try:
+            return await asyncio.wait_for(asyncio.shield(fut), max(0.001, min(step, timeout - spent)))
+        except asyncio.TimeoutError:
+            spent += min(time.monotonic() - t0, 2 * step)
+            if spent >= timeout:
+                fut.cancel()
+                raise
 
 
 class _LinkDown(Exception):
@@ -125,7 +143,7 @@ class WorldRobot(RobotDriver):
         self._waiting[rid] = fut
         try:
             self._send({"id": rid, "op": op, **fields})
-            reply = await asyncio.wait_for(fut, timeout or self.opts.call_timeout_s)
+            reply = await _within(fut, timeout or self.opts.call_timeout_s)
         except asyncio.TimeoutError:
             raise _LinkDown(f"{op}: no answer within {timeout or self.opts.call_timeout_s:g} s") from None
         finally:

@@ -58,6 +58,11 @@ from .backing import HostWait
 from .layout import LAYOUTS
 from .world import World
 
+HOST_TURN_S = 1.0
+"""Longest real time the world waits for a robot's host to send its next command after a
+control tick was answered: a busy PC costs its robot no world time, a frozen one stalls the
+world this long once (then its robot's deadman stops it)."""
+COMMANDS = frozenset({"wheels", "stop", "claw", "ticks"})
 FLAT_MV = 5000.0
 """A flat battery: below the 5.5 V the motors need (``World._speed_factor``)."""
 MAX_LINE = 1 << 16
@@ -80,7 +85,7 @@ class _Robot:
         self.conn: "_Conn | None" = None
         self.deadman_tick: int | None = None
         self.unplugged_until = 0.0  # monotonic
-        self.wait = HostWait()
+        self.wait = HostWait(HOST_TURN_S)
 
 
 class _Conn:
@@ -200,8 +205,6 @@ class WorldServer:
                     break
                 if not line:
                     break
-                if conn.robot is not None:
-                    conn.robot.wait.heard()
                 try:
                     req = json.loads(line)
                     if not isinstance(req, dict):
@@ -209,6 +212,8 @@ class WorldServer:
                 except ValueError:
                     conn.send({"id": None, "ok": False, "error": "not a JSON object line"})
                     continue
+                if conn.robot is not None and req.get("op") in COMMANDS:
+                    conn.robot.wait.heard()
                 if req.get("op") == "ticks":  # answered later: the connection keeps serving meanwhile
                     task = asyncio.ensure_future(self._ticks(conn, req))
                     conn.tasks.add(task)
@@ -230,8 +235,6 @@ class WorldServer:
             conn.send({"id": rid, "ok": False, "error": result})
         else:
             conn.send({"id": rid, "ok": True, **result})
-        if conn.robot is not None:
-            conn.robot.wait.replied()  # the world may wait a moment for this host's next command
 
     async def _ticks(self, conn: _Conn, req: Mapping[str, Any]) -> None:
         try:
@@ -244,6 +247,7 @@ class WorldServer:
             self._answer(conn, req, "not attached")
             return
         self._answer(conn, req, self._sense(conn.robot.name))
+        conn.robot.wait.replied()  # the host's turn: the world waits a moment for its next command
 
     def _sense(self, name: str) -> dict[str, Any]:
         w = self.world
