@@ -568,8 +568,16 @@ async def run_cli(args: Any, out: TextIO = sys.stdout) -> int:
             with args.json.open("a", encoding="utf-8") as fh:
                 fh.write(json.dumps(row) + "\n")
 
-    rows = await asyncio.to_thread(run_drills, site, args.faults, args.stages, jobs=args.jobs, keep=args.keep,
-                                   time_scale=args.time_scale, then=args.then, on_row=on_row)
+    def stop(*_: Any) -> None:
+        raise KeyboardInterrupt  # a drill's processes and namespaces are removed on the way out
+
+    # On this thread: Ctrl-C or SIGTERM unwinds the drill running now (nothing else runs here).
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        rows = run_drills(site, args.faults, args.stages, jobs=args.jobs, keep=args.keep,
+                          time_scale=args.time_scale, then=args.then, on_row=on_row)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     return 0 if rows and all(r.get("check_ok") and not r.get("error") for r in rows) else 1
 
 
