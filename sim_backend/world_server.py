@@ -294,7 +294,8 @@ class WorldServer:
                                  drain_mv_per_s=float(req.get("drain_mv_per_s", 4.0)))
         self.slots.setdefault(name, slot)
         robot.conn, conn.robot = conn, robot
-        self.world.holds.append(robot.wait)
+        if robot.wait not in self.world.holds:
+            self.world.holds.append(robot.wait)
         self.note("world_link", robot=name, state="attached", zones=self.world.zone_of(name))
         return {"dt": self.world.dt, "control_every": self.world.control_every, "t": self.world.sim_time_s,
                 "time_scale": self.time_scale, "pose": list(self.world.robots[name].pose)}

@@ -20,6 +20,7 @@ import pytest
 from drivers import make_driver
 from drivers.base import LinkState
 from sim_backend.world_server import FLAT_MV, WorldClient, WorldServer
+from teop_hw.cli import _run_daemon
 from teop_hw.config import load_site, world_robots
 from teop_hw.errors import DriverError, RunError
 from teop_hw.events import EventLog
@@ -162,6 +163,38 @@ def test_one_robot_one_driver_and_a_frozen_host_does_not_stop_the_world(sock: Pa
             await srv.close()
 
     asyncio.run(main())
+
+
+def test_a_host_frozen_past_its_call_timeout_reads_the_answer_waiting_for_it(sock: Path, tmp_path: Path) -> None:
+    """The world server in a process of its own; this process (the host) stands frozen for
+    longer than the call timeout with a control tick outstanding: on waking it takes the
+    answer from its socket, its link never counted as lost."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen([sys.executable, "-m", "teop_hw", "world", str(SITE), "--socket", str(sock),
+                             "--time-scale", "0.1"], cwd=ROOT, env=env, stderr=subprocess.DEVNULL)
+
+    async def main() -> None:
+        end = time.monotonic() + 30
+        while not sock.exists():
+            assert time.monotonic() < end and proc.poll() is None, "teop world did not listen"
+            await asyncio.sleep(0.05)
+        r1 = _robot(sock, "R1", 1, call_timeout_s=0.5)
+        await r1.connect()
+        try:
+            asyncio.get_running_loop().call_later(0.01, time.sleep, 1.5)  # SIGSTOP-like: the loop stands
+            t = r1.clock_s()
+            await r1.control_tick()
+            await _ticks(r1, 5)
+            assert r1.clock_s() > t
+            assert r1.link_state() is LinkState.OK and r1.reconnects == 0, r1.link_reason
+        finally:
+            await r1.close()
+
+    try:
+        _run_daemon(main())  # on uvloop, as teop host runs
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.wait(15)
 
 
 def test_the_device_link_pulled_and_plugged_back(sock: Path) -> None:
