@@ -22,7 +22,7 @@ from drivers.base import LinkState
 from sim_backend.world_server import FLAT_MV, WorldClient, WorldServer
 from teop_hw.cli import _run_daemon
 from teop_hw.config import load_site, world_robots
-from teop_hw.errors import DriverError, RunError
+from teop_hw.errors import ConfigError, DriverError, RunError
 from teop_hw.events import EventLog
 from teop_hw.runner import free_port
 from teop_hw.transport import Transport, open_session
@@ -319,3 +319,14 @@ def test_teop_world_cli_serves_and_carries(tmp_path: Path) -> None:
         proc.send_signal(signal.SIGINT)
         assert proc.wait(15) == 0
     assert not sock.exists()
+
+
+def test_a_world_robot_without_its_socket_is_one_line_naming_the_option(tmp_path: Path) -> None:
+    text = SITE.read_text().replace('driver = "sim"\noptions = { slot = 1, bay_count = 1, battery_mv = 8000 }',
+                                    'driver = "world"\noptions = { slot = 1, bay_count = 1 }')
+    assert 'driver = "world"' in text
+    path = tmp_path / "site.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError) as info:
+        load_site(path)
+    assert str(info.value).startswith(f"{path}: nodes.R1.options.socket") and "required" in str(info.value)
