@@ -277,6 +277,7 @@ class Drill:
     procs: dict[str, Proc] = field(default_factory=dict)
     netns: Netns | None = None
     actions: list[dict[str, Any]] = field(default_factory=list)
+    moved_s: float | None = None
 
     def __post_init__(self) -> None:
         self.events = self.workdir / "events.jsonl"
@@ -418,7 +419,24 @@ class Drill:
             over = t
         self._note(f"fault {f.name}", robot=robot)
         self.say(f"  {f.name} of {robot}'s host at its {self.stage}")
+        if f.kind in ("pause", "cut", "device"):
+            threading.Thread(target=self._watch_moving, args=(robot, over), daemon=True).start()
         return t, over
+
+    def _watch_moving(self, robot: str, over: float, within_s: float = 10.0) -> None:
+        """``moved_s``: from the end of the fault to the robot moving again in the world
+        (None if it did not within ``within_s``: its task may have needed no more driving)."""
+        time.sleep(max(0.0, over - time.time()))
+        try:
+            first = asyncio.run(world_order(self.socket, "status"))["robots"][robot]["pose"]
+            while time.time() < over + within_s:
+                pose = asyncio.run(world_order(self.socket, "status"))["robots"][robot]["pose"]
+                if abs(pose[0] - first[0]) + abs(pose[1] - first[1]) > 0.5:
+                    self.moved_s = round(time.time() - over, 3)
+                    return
+                time.sleep(0.05)
+        except (TeopError, KeyError):  # the world stopped with the drill
+            return
 
     def _later(self, seconds: float, fn: Callable[[], Any]) -> None:
         def run() -> None:
@@ -487,7 +505,7 @@ class Drill:
                 "jobs_done": sum(1 for r in records if r.get("kind") == "job_done"),
                 "jobs_failed": sum(1 for r in records if r.get("kind") == "job_failed"),
                 "decision_s": round(float(decision["ts"]) - t_fault, 3) if decision else None,
-                "check_ok": check_ok, "log": str(self.events), "robot": robot,
+                "check_ok": check_ok, "log": str(self.events), "robot": robot, "moved_s": self.moved_s,
                 "decision": decision.get("kind") if decision else None,
                 "operator": [a["what"] for a in self.actions if a["what"] in ("carried", "teop fleet clear")]}
 

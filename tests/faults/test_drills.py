@@ -88,6 +88,7 @@ def test_a_two_second_freeze_mid_task_is_physically_safe_and_fails_no_job(drills
     end = next(r for r in records if r["kind"] == "task_end" and r["robot"] == robot and r["task"] == "T2"
                and r["job"] == "drill-2")
     assert end["ok"] is True
+    assert row["moved_s"] is not None and row["moved_s"] < 3.0, "the robot did not move again soon after waking"
 
 
 def test_a_killed_host_is_decided_on_within_the_lease_and_every_job_ends(drills: dict[str, Any]) -> None:
