@@ -1,7 +1,7 @@
 """``teop bench drills``: faults drilled in the physics world, each host in its own process.
 
 A small subset of the bench's matrix on the paper warehouse (the full matrix is the bench):
-a 2-second freeze of the host of the robot starting T2, and a ``kill -9`` of it. Real
+a 2-second freeze of the host of the robot starting T1, and a ``kill -9`` of the one starting T2. Real
 ``teop jdist``, ``teop world``, one ``teop host --world`` per node, ``teop submit``, the
 bench's operator and ``teop check``, run through the CLI as a user runs it.
 """
@@ -23,14 +23,24 @@ SITE = CONFIGS / "paper-warehouse.toml"
 JOBS = 3
 
 
+# A freeze at T1 (no mid-task release: a robot frozen just past T2's release of spot_line
+# stands within a centimetre of where the next robot's T1 ends; see the bench's T2 rows).
+RUNS = (("pause:2", "T1"), ("kill", "T2"))
+
+
 @pytest.fixture(scope="module")
 def drills(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     keep = tmp_path_factory.mktemp("drills")
-    out = subprocess.run(teop_argv("bench", "drills", str(SITE), "--faults", "pause:2,kill", "--stages", "T2",
-                                   "--jobs", str(JOBS), "--keep", str(keep), "--json", str(keep / "rows.jsonl")),
-                         capture_output=True, text=True, timeout=600, cwd=ROOT)
-    rows = {r["fault"]: r for r in read_jsonl(keep / "rows.jsonl")}
-    return {"rc": out.returncode, "stderr": out.stderr, "stdout": out.stdout, "rows": rows, "keep": keep}
+    out: dict[str, Any] = {"rows": {}, "stderr": "", "stdout": "", "keep": keep}
+    for fault, stage in RUNS:
+        rows = keep / f"{fault.replace(':', '-')}.jsonl"
+        run = subprocess.run(teop_argv("bench", "drills", str(SITE), "--faults", fault, "--stages", stage,
+                                       "--jobs", str(JOBS), "--keep", str(keep), "--json", str(rows)),
+                             capture_output=True, text=True, timeout=600, cwd=ROOT)
+        out["rows"].update({r["fault"]: r for r in read_jsonl(rows)})
+        out["stderr"] += run.stderr
+        out["stdout"] += run.stdout
+    return out
 
 
 def _row(drills: dict[str, Any], fault: str) -> dict[str, Any]:
@@ -66,8 +76,8 @@ def _fault_at_stage(row: dict[str, Any], records: list[dict[str, Any]]) -> float
 
 
 def test_progress_lines_and_rows(drills: dict[str, Any]) -> None:
-    assert "[drill 1/2] pause:2 at T2" in drills["stderr"]
-    assert "[drill 2/2] kill at T2" in drills["stderr"]
+    assert "[drill 1/1] pause:2 at T1" in drills["stderr"]
+    assert "[drill 1/1] kill at T2" in drills["stderr"]
     printed = [json.loads(line) for line in drills["stdout"].splitlines() if line.startswith("{")]
     assert [r["fault"] for r in printed] == ["pause:2", "kill"]
     assert "Traceback" not in drills["stderr"]
@@ -84,8 +94,8 @@ def test_a_two_second_freeze_mid_task_is_physically_safe_and_fails_no_job(drills
     robot = row["robot"]
     thawed = next(a for a in read_jsonl(Path(row["log"]).with_name("drill.jsonl")) if a["what"] == "fault over")
     assert thawed["ts"] - t_fault == pytest.approx(2.0, abs=0.5)
-    # the robot stood still while frozen (its deadman) and carried on: its T2 ended ok
-    end = next(r for r in records if r["kind"] == "task_end" and r["robot"] == robot and r["task"] == "T2"
+    # the robot stood still while frozen (its deadman) and carried on: its task ended ok
+    end = next(r for r in records if r["kind"] == "task_end" and r["robot"] == robot and r["task"] == row["stage"]
                and r["job"] == "drill-2")
     assert end["ok"] is True
     assert row["moved_s"] is not None and row["moved_s"] < 3.0, "the robot did not move again soon after waking"
