@@ -49,7 +49,7 @@ import time
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-from teop_hw.errors import RunError, TransportError
+from teop_hw.errors import ConfigError, RunError, TransportError
 from teop_hw.events import EventSink
 from teop_hw.keys import open_site_transport
 from teop_hw.model import Site
@@ -71,7 +71,7 @@ MAX_LINE = 1 << 16
 def build_world(site: Site) -> World:
     """The site's world as ``teop run`` builds it (``teop_hw.runner.build_world``)."""
     if site.world is None:
-        raise RunError(f"{site.path}: the site has no [world] to serve")
+        raise ConfigError(str(site.path), "world", "the site has no [world] to serve")
     w = site.world
     return World(LAYOUTS[w.layout](), seed=w.seed, noise=w.noise, physics_hz=w.physics_hz,
                  items=w.items, charger=w.charger)

@@ -546,6 +546,13 @@ def run_drills(site: Site, faults: Sequence[Fault], stages: Sequence[str], *, jo
     return rows
 
 
+def _faults_arg(text: str) -> list[Fault]:
+    try:
+        return parse_faults(text)
+    except ConfigError as exc:  # argparse's own one line and exit 2
+        raise argparse.ArgumentTypeError(exc.reason) from None
+
+
 def add_parser(bsub: Any) -> None:
     """``teop bench drills`` (registered by cli.py)."""
     p = bsub.add_parser("drills", help="drill every fault in the physics world, one process per host",
@@ -553,7 +560,7 @@ def add_parser(bsub: Any) -> None:
                                     "and stage, hurt the host of the robot starting that task, play the operator "
                                     "and write one JSON row per drill.")
     p.add_argument("site", type=Path, metavar="SITE.toml")
-    p.add_argument("--faults", type=parse_faults, default=list(parse_faults(",".join(FAULTS))),
+    p.add_argument("--faults", type=_faults_arg, default=list(parse_faults(",".join(FAULTS))),
                    metavar="LIST", help=f"comma separated (default {','.join(FAULTS)})")
     p.add_argument("--stages", type=lambda s: [x.strip() for x in s.split(",") if x.strip()], default=list(STAGES),
                    metavar="LIST", help=f"tasks at whose start the fault comes (default {','.join(STAGES)})")

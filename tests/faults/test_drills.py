@@ -120,3 +120,22 @@ def test_a_killed_hosts_robot_holds_its_ground_until_the_operator_clears_it(dril
     assert row["collisions"] == 0 and row["zone_shared"] == 0, row
     assert row["operator"] == ["carried", "teop fleet clear"], "the operator did not carry and clear the robot"
     assert row["check_ok"] is True
+
+
+@pytest.mark.parametrize(("args", "rc", "words"), [
+    (["--faults", "bogus"], 2, "unknown fault 'bogus'"),
+    (["--faults", "pause"], 2, "pause needs its seconds"),
+    (["--stages", "T9"], 2, "--stages: no task 'T9'"),
+    (["--jobs", "0"], 2, "--jobs: must be 1..1000"),
+])
+def test_bad_drill_arguments_are_one_line(args: list[str], rc: int, words: str) -> None:
+    out = subprocess.run(teop_argv("bench", "drills", str(SITE), *args), capture_output=True, text=True,
+                         timeout=60, cwd=ROOT)
+    assert out.returncode == rc and words in out.stderr and "Traceback" not in out.stderr, out.stderr
+
+
+def test_a_site_without_a_world_cannot_be_drilled() -> None:
+    out = subprocess.run(teop_argv("bench", "drills", str(CONFIGS / "paper-warehouse-timed.toml")),
+                         capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert out.returncode == 2 and "world: drills run in the physics world" in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
