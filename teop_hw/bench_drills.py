@@ -346,7 +346,7 @@ class Drill:
             eye_out.close()
         ids = jobs_file(self.site, self.jobs, self.workdir / "jobs.toml")
         target_job = ids[min(1, len(ids) - 1)]
-        budget = 120.0 + 3.0 * sum(self.site.tasks[t].duration_s for t in self.site.tasks) * self.jobs * self.time_scale \
+        budget = 60.0 + 2.0 * sum(self.site.tasks[t].duration_s for t in self.site.tasks) * self.jobs * self.time_scale \
             + self.fault.seconds
         sub = self._start("submit", teop("submit", str(self.workdir / "jobs.toml"), "--site", site_file, "--connect",
                                          self.endpoint, "--wait", "--timeout", f"{budget:.0f}"), "jdist")
@@ -574,10 +574,12 @@ def add_parser(bsub: Any) -> None:
     p.add_argument("--status-of", metavar="ENDPOINT", help=argparse.SUPPRESS)  # the bench's status eye
 
 
-async def run_cli(args: Any, out: TextIO = sys.stdout) -> int:
+def main(args: Any, out: TextIO = sys.stdout) -> int:
+    """``teop bench drills`` (cli.py calls it outside any event loop: the drills run on this
+    thread, the operator's orders each on a loop of their own)."""
     site = load_site(args.site)
     if args.status_of:
-        await _watch_status(site, [args.status_of], 0.25)
+        asyncio.run(_watch_status(site, [args.status_of], 0.25))
         return 0
     if not 1 <= args.jobs <= 1000:
         raise ConfigError("<command line>", "--jobs", "must be 1..1000")
@@ -606,4 +608,4 @@ async def run_cli(args: Any, out: TextIO = sys.stdout) -> int:
     return 0 if rows and all(r.get("check_ok") and not r.get("error") for r in rows) else 1
 
 
-__all__ = ["FAULTS", "Fault", "add_parser", "parse_faults", "run_cli", "run_drills"]
+__all__ = ["FAULTS", "Fault", "add_parser", "main", "parse_faults", "run_drills"]

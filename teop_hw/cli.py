@@ -368,6 +368,10 @@ def _dispatch(args: argparse.Namespace) -> int:
         if args.snapshot and site.world is None:
             raise ConfigError(str(args.site), "world", "--snapshot needs a simulated [world]")
         return _run_daemon(_run(site, args))
+    if args.cmd == "bench" and args.bench == "drills":
+        from .bench_drills import main as drills_main
+
+        return drills_main(args)
     if args.cmd == "bench":
         return _run_daemon(_bench(args))
     if args.cmd == "tui":
@@ -568,10 +572,6 @@ async def _run(site, args: argparse.Namespace, console: bool = False) -> int:
 
 
 async def _bench(args: argparse.Namespace) -> int:
-    if args.bench == "drills":
-        from .bench_drills import run_cli as run_drills
-
-        return await run_drills(args)
     if args.bench == "hop":
         from .bench_hop import run_cli as run_hop
 
