@@ -419,12 +419,12 @@ class Drill:
             over = t
         self._note(f"fault {f.name}", robot=robot)
         self.say(f"  {f.name} of {robot}'s host at its {self.stage}")
-        if f.kind in ("pause", "cut", "device"):
+        if f.kind in ("pause", "cut"):  # a host that comes back by itself
             threading.Thread(target=self._watch_moving, args=(robot, over), daemon=True).start()
         return t, over
 
     def _watch_moving(self, robot: str, over: float, within_s: float = 10.0) -> None:
-        """``moved_s``: from the end of the fault to the robot moving again in the world
+        """``moved_s``: from the end of a pause or cut to the robot moving again in the world
         (None if it did not within ``within_s``: its task may have needed no more driving)."""
         time.sleep(max(0.0, over - time.time()))
         try:

@@ -1,7 +1,8 @@
 """``teop bench drills``: faults drilled in the physics world, each host in its own process.
 
 A small subset of the bench's matrix on the paper warehouse (the full matrix is the bench):
-a 2-second freeze of the host of the robot starting T1, and a ``kill -9`` of the one starting T2. Real
+a 2-second freeze of the host of the robot starting T1, a ``kill -9`` of the one starting T2,
+and the device link of the one starting T1 pulled for 6 s (the operator carries and clears it). Real
 ``teop jdist``, ``teop world``, one ``teop host --world`` per node, ``teop submit``, the
 bench's operator and ``teop check``, run through the CLI as a user runs it.
 """
@@ -25,7 +26,7 @@ JOBS = 3
 
 # A freeze at T1 (no mid-task release: a robot frozen just past T2's release of spot_line
 # stands within a centimetre of where the next robot's T1 ends; see the bench's T2 rows).
-RUNS = (("pause:2", "T1"), ("kill", "T2"))
+RUNS = (("pause:2", "T1"), ("kill", "T2"), ("device", "T1"))
 
 
 @pytest.fixture(scope="module")
@@ -78,8 +79,9 @@ def _fault_at_stage(row: dict[str, Any], records: list[dict[str, Any]]) -> float
 def test_progress_lines_and_rows(drills: dict[str, Any]) -> None:
     assert "[drill 1/1] pause:2 at T1" in drills["stderr"]
     assert "[drill 1/1] kill at T2" in drills["stderr"]
+    assert "[drill 1/1] device at T1" in drills["stderr"]
     printed = [json.loads(line) for line in drills["stdout"].splitlines() if line.startswith("{")]
-    assert [r["fault"] for r in printed] == ["pause:2", "kill"]
+    assert [r["fault"] for r in printed] == ["pause:2", "kill", "device"]
     assert "Traceback" not in drills["stderr"]
 
 
@@ -111,6 +113,24 @@ def test_a_killed_host_is_decided_on_within_the_lease_and_every_job_ends(drills:
     assert row["jobs_done"] + row["jobs_failed"] == JOBS, "a job did not end"
     assert any(r["kind"] == "world_link" and r["robot"] == row["robot"] and r["state"] == "detached"
                for r in records), "the world did not see the killed host's link go"
+
+
+def test_a_pulled_device_fails_the_task_and_the_operator_carries_and_clears_the_robot(drills: dict[str, Any]) -> None:
+    row = _row(drills, "device")
+    records = _consistent(row)
+    _fault_at_stage(row, records)
+    robot = row["robot"]
+    assert row["collisions"] == 0 and row["zone_shared"] == 0 and row["check_ok"] is True
+    assert row["decision"] == "resources_held"  # the task failed when the link was not back within 3 s
+    assert row["decision_s"] is not None and 2.5 <= row["decision_s"] <= 3.0 + 2.0
+    assert row["operator"] == ["carried", "teop fleet clear"]
+    kinds = [(r["kind"], r.get("robot")) for r in records]
+    assert ("device_unplugged", robot) in kinds and ("device_plugged", robot) in kinds
+    carried = kinds.index(("robot_carried", robot))
+    assert carried < kinds.index(("resources_cleared", robot)), "cleared before the robot was carried away"
+    carry = records[carried]
+    assert carry["slot"] == int(load_site(SITE).nodes[robot].robot.options["slot"])  # type: ignore[union-attr]
+    assert row["jobs_done"] == JOBS - 1 and row["jobs_failed"] == 1
 
 
 @pytest.mark.xfail(strict=True, reason="a lost robot's zones are given back at once until J_Dist holds them "
