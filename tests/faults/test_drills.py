@@ -133,8 +133,6 @@ def test_a_pulled_device_fails_the_task_and_the_operator_carries_and_clears_the_
     assert row["jobs_done"] == JOBS - 1 and row["jobs_failed"] == 1
 
 
-@pytest.mark.xfail(strict=True, reason="a lost robot's zones are given back at once until J_Dist holds them "
-                                       "(issue 17, item 1); the drill then shows no collision")
 def test_a_killed_hosts_robot_holds_its_ground_until_the_operator_clears_it(drills: dict[str, Any]) -> None:
     row = _row(drills, "kill")
     assert row["collisions"] == 0 and row["zone_shared"] == 0, row
