@@ -333,6 +333,7 @@ class JobBook:
         """Release every agent that may go now; each leaves through ``fx.send``."""
         if self.paused:
             return []
+        self._wound()
         released, started = [], []
         for aid in self.queues.ready(self.in_service() - len(self.active)):
             js = self.jobs[aid.split(":", 1)[0]]
@@ -589,6 +590,53 @@ class JobBook:
                                     serves=RobotState(js.job.id, s, rest[0]), sets=agent.sets,
                                     plan=list(sp.tasks), plan_version=self.db.version)
                 self._queue(js, spare)
+
+    def _wound(self) -> None:
+        """Wound-wait: no agent out that has not started holds a resource an agent with an
+        earlier priority waits for. An edit (or a replan) can put a task before an agent that
+        already holds what the task needs while that agent waits for the task (its robot
+        reaches its state only after it, or its job is admitted only after the older one):
+        both would wait for ever. The younger holder is recalled and an agent for its tasks
+        queued again, behind the older one. A recall is a request: a copy that has already
+        started (a booked one may start unclaimed) runs to its end and comes home done, and
+        the copy queued again is dropped then (:meth:`relinquish`). A holder that has given
+        back a hand-off spot has surely started and is left alone, so the two copies are
+        never out at once. An admitted sequence's agent is not recalled for an agent whose
+        sequence is not admitted: it does not wait for it, and queued behind it would wait
+        for an admission its own sequence's slot holds up. Cost: the resources held, each
+        looked up once."""
+        held = {h.agent for hs in self.holds.values() for h in hs}
+        for r, aid in sorted(self.ledger.snapshot().items()):
+            js = self.jobs.get(aid.split(":", 1)[0])
+            if js is None or js.finished or aid not in js.out or aid in js.recalled or aid in held:
+                continue
+            agent = js.agents[aid]
+            # S1*: it waits for no agent, only a robot that admission keeps for it.
+            if agent.serves.free or any(self.ledger.holder(x) != aid for x in agent.resources):
+                continue
+            key = (js.order, agent.seq, js.seqs[agent.seq].pos.get(agent.task_ids[0], 0.0), 0)
+            admitted = (agent.job, agent.seq) in self.active
+            for wid in self.queues.ahead_of(r, key):
+                wjs = self.jobs[wid.split(":", 1)[0]]
+                if not admitted or (wid.split(":", 1)[0], wjs.agents[wid].seq) in self.active:
+                    self._requeue(js, agent, f"{wid} comes first and needs {r}")
+                    break
+
+    def _requeue(self, js: JobState, agent: MobileAgent, reason: str) -> None:
+        """Recall ``agent`` (it holds what an older agent needs) and queue its tasks again."""
+        sp = js.seqs[agent.seq]
+        js.recalled.add(agent.id)
+        self.fx.recall(agent.id)
+        rest = [t for t in agent.task_ids if t in sp.tasks and t not in sp.done]
+        self.fx.emit("agent_recalled", agent=agent.id, job=agent.job, resources=agent.resources,
+                     reason=reason, requeued=rest)
+        if rest:
+            self._queue(js, MobileAgent(id=f"{js.job.id}:{agent.seq}:{rest[0]}", site=agent.site, job=js.job.id,
+                                        seq=agent.seq, tasks=[carry(self.tasks, t.task) if t.task in self.tasks
+                                                              else t for t in agent.tasks if t.task in rest],
+                                        serves=RobotState(js.job.id, agent.seq, rest[0]), sets=agent.sets,
+                                        plan=list(sp.tasks), plan_version=self.db.version))
+        self.dirty.add(js.job.id)
 
     def _unstrand(self, js: JobState, s: int) -> None:
         """An agent carrying several tasks (case C) serves the state of its first one, and a

@@ -17,6 +17,13 @@ admission slot. Letting later agents overtake it is not safe: a later agent of i
 could take a hand-off spot first and wait for it for ever, and a later head admitted in its
 place could leave it no slot at all once the robot that held the zone does not come back.
 
+Wound-wait. An edit (or a replan after one) can put a waiting agent before an agent that
+already holds what it needs, and the holder may be waiting for it: "move T3 after T2" while
+T5's agent holds the hand-off spot T3 needs, or X inserted into an older job while a younger
+job's X agent holds x. The job book then recalls the younger holder (if it has not started)
+and queues it again behind the older one; :meth:`ReleaseQueues.ahead_of` names who stands
+before a given priority in a resource's queue.
+
 Per-event cost. An event can only unblock the heads it touches: a freed resource, the
 agent behind one that left a queue, or the first ``slots`` entries of the admission queue
 when slots grow or its order changes. Only those are examined (:meth:`ReleaseQueues.ready`),
@@ -27,7 +34,8 @@ from __future__ import annotations
 
 from bisect import bisect_left, insort
 from dataclasses import dataclass
-from typing import Iterable
+from itertools import islice
+from typing import Iterable, Iterator
 
 Key = tuple[int, int, float, int]
 """Release priority: (job order, sequence, position of the agent's first task, arrival)."""
@@ -108,6 +116,12 @@ class ReleaseQueues:
 
     def queue(self, resource: str) -> list[str]:
         return [aid for _, aid in self._queue.get(resource, [])]
+
+    def ahead_of(self, resource: str, key: Key) -> Iterator[str]:
+        """Agents waiting for ``resource`` whose priority comes before ``key``, first first
+        (lazily: the caller usually needs the first one)."""
+        q = self._queue.get(resource, [])
+        return (aid for _, aid in islice(q, bisect_left(q, (key, ""))))
 
     # -- changes ----------------------------------------------------------------------------------
     def add(self, agent_id: str, key: Key, resources: Iterable[str], head: bool) -> None:

@@ -44,6 +44,8 @@ class World:
         self.records: list[dict[str, Any]] = []
         self.out: dict[str, MobileAgent] = {}  # copies travelling, by agent id
         self.recalled: set[str] = set()
+        self.resident: dict[str, str] = {}  # agent started on a robot and not ended yet -> robot
+        self.homing: dict[str, tuple[MobileAgent, dict[str, Any]]] = {}  # ended, its return in flight
         self.cancelled_jobs: set[str] = set()
         self.state = {f"R{i}": FREE for i in range(1, robots + 1)}
         self.progress: dict[tuple[str, str, int], dict[str, Any]] = {}
@@ -89,7 +91,7 @@ class World:
                     self.book.freed(str(st_.job), int(st_.seq or 0), robot)
 
     def busy(self, robot: str) -> bool:
-        return False
+        return robot in self.resident.values()
 
     # -- the robots -------------------------------------------------------------------------------
     def _home(self, agent: MobileAgent, outcome: dict[str, Any]) -> None:
@@ -98,22 +100,47 @@ class World:
         assert self.book.agent_returned(agent)
         assert not self.book.agent_returned(agent)  # a retried hand-over is acked, nothing more
 
-    def step(self, fail: bool = False) -> bool:
-        """One agent does what it came for (or comes back recalled); False: nothing can."""
-        for robot, st_ in self.state.items():  # a host drops a cancelled job's state
-            if st_.job in self.cancelled_jobs:
-                self.state[robot] = FREE
+    def _robot_for(self, agent: MobileAgent) -> str | None:
+        # a robot held out of service after a failed task is drained: it takes no agent
+        return next((r for r in sorted(self.state) if self.state[r] == agent.serves
+                     and r not in self.book.holds and not self.busy(r)), None)
+
+    def start(self) -> bool:
+        """An agent starts its task and stays resident (a booked copy starts without asking
+        J_Dist): a recall or a cancel that comes now is too late for it; it runs to its end."""
         for aid in sorted(self.out):
             agent = self.out[aid]
-            if aid in self.recalled or agent.job in self.cancelled_jobs:
+            if aid in self.resident or aid in self.recalled or agent.job in self.cancelled_jobs:
+                continue
+            robot = self._robot_for(agent)
+            if robot is not None:
+                self.resident[aid] = robot
+                return True
+        return False
+
+    def step(self, fail: bool = False, home: bool = True) -> bool:
+        """One agent does what it came for (or comes back recalled); False: nothing can. A
+        return in flight lands first; ``home=False``: the agent ends its task, and its return
+        is still on the way when what comes next happens (J_Dist does not know yet)."""
+        if self.homing:
+            agent, outcome = self.homing.pop(next(iter(self.homing)))
+            agent.mode, agent.outcome = RETURNING, outcome
+            assert self.book.agent_returned(agent)
+            return True
+        for robot, st_ in self.state.items():  # a host drops a cancelled job's state
+            if st_.job in self.cancelled_jobs and not self.busy(robot):
+                self.state[robot] = FREE
+        for aid in sorted(self.out, key=lambda a: (a not in self.resident, a)):  # the started end first
+            agent = self.out[aid]
+            robot = self.resident.pop(aid, None)
+            if robot is None and (aid in self.recalled or agent.job in self.cancelled_jobs):
                 self.recalled.discard(aid)
                 self._home(agent, {"ok": False, "reason": "recalled", "cancelled": True})
                 return True
-            # a robot held out of service after a failed task is drained: it takes no agent
-            robot = next((r for r in sorted(self.state) if self.state[r] == agent.serves
-                          and r not in self.book.holds), None)
+            robot = robot or self._robot_for(agent)
             if robot is None:
                 continue
+            self.recalled.discard(aid)  # a resident agent runs on: the recall came too late
             key = (robot, agent.job, agent.seq)
             if fail:
                 self.state[robot] = FREE
@@ -137,8 +164,11 @@ class World:
             self.state[robot] = RobotState(agent.job, agent.seq, nxt) if nxt else FREE
             if nxt is None:
                 del self.progress[key]
-            self._home(agent, {"ok": True, "robot": robot, "next": nxt, "now": list(now),
-                               "stdb_version": self.book.db.version})
+            outcome = {"ok": True, "robot": robot, "next": nxt, "now": list(now), "stdb_version": self.book.db.version}
+            if home:
+                self._home(agent, outcome)
+            else:
+                self.homing[aid] = (self.out.pop(aid), outcome)
             return True
         return False
 
@@ -146,7 +176,7 @@ class World:
         """A robot booked between two tasks is declared lost (lease gone) and comes back
         empty: its sequence's work books another robot from S1*."""
         st_ = self.state[robot]
-        if st_.free:
+        if st_.free or self.busy(robot) or any(o.get("robot") == robot for _, o in self.homing.values()):
             return
         self.state[robot] = FREE
         self.progress.pop((robot, str(st_.job), int(st_.seq or 0)), None)
@@ -198,6 +228,8 @@ edits = st.one_of(
 actions = st.lists(st.one_of(
     st.tuples(st.just("submit"), plans),
     st.tuples(st.just("step"), st.integers(1, 4)),
+    st.tuples(st.just("start")),
+    st.tuples(st.just("finish")),
     st.tuples(st.just("fail")),
     st.tuples(st.just("cancel"), st.integers(0, 20)),
     st.tuples(st.just("edit"), edits),
@@ -219,23 +251,40 @@ def test_random_runs_keep_the_books_straight(robots, program, on_failure):
     play(robots, program, on_failure)
 
 
-# Known liveness bugs of on-the-fly edits, found by the test above with new random draws
-# (`--hypothesis-profile explore`): an edit that puts a task before an agent that already
-# holds what that task needs leaves both waiting for ever with one robot. strict: the day it
-# is fixed this fails, and the marker goes.
-@pytest.mark.xfail(strict=True, reason="an edit can order a task before the agent holding its resource")
-@pytest.mark.parametrize("program", [
+# Edits that put a task before an agent already holding what the task needs (found by the
+# test above with new random draws, `--hypothesis-profile explore`): with one robot both waited
+# for ever, until wound-wait recalled the younger holder and queued it again behind.
+@pytest.mark.parametrize("program, wounded, first, ran", [
     # T5's agent holds the hand-off spot c when T3 (a, c) is moved before it
-    [("submit", [("T2", "T5", "T3")]), ("edit", Edit("move", "T3", after="T2"))],
+    ([("submit", [("T2", "T5", "T3")]), ("edit", Edit("move", "T3", after="T2"))],
+     "J0:0:T5", "J0:0:T3", {("J0", 0): ["T2", "T3", "T5"]}),
     # J1's X agent holds x when X is inserted into the older J0, whose robot then waits for it
-    [("submit", [("T1", "T4", "T5")]), ("edit", Edit("insert", "X", after="T2")),
-     ("submit", [("T2", "T3", "T4")]), ("edit", Edit("insert", "X", after="T1"))],
+    ([("submit", [("T1", "T4", "T5")]), ("edit", Edit("insert", "X", after="T2")),
+      ("submit", [("T2", "T3", "T4")]), ("edit", Edit("insert", "X", after="T1"))],
+     "J1:0:X", "J0:0:X", {("J0", 0): ["T1", "X", "T4", "T5"], ("J1", 0): ["T2", "X", "T3", "T4"]}),
 ])
-def test_known_edit_deadlocks_with_one_robot(program):
-    play(1, program, "hold")
+def test_an_edit_before_an_agent_holding_its_resource_recalls_that_agent(program, wounded, first, ran):
+    w = play(1, program, "hold")
+    recalls = [r for r in w.records if r["kind"] == "agent_recalled"]
+    assert [(r["agent"], r["reason"].split()[0]) for r in recalls] == [(wounded, first)]
+    assert w.ran == ran
+    back = next(r for r in w.records if r["kind"] == "agent_returned" and r["agent"] == wounded)
+    assert not back["ok"] and back["resources"]  # it came home unstarted and gave its resources back
 
 
-def play(robots, program, on_failure):
+def test_a_recalled_agent_that_had_started_runs_on_and_its_second_copy_is_dropped():
+    # T2 has ended (its return still on the way) and T5's agent started on the robot (a booked
+    # copy starts without a claim) when T3 is moved before T5: the recall is too late, T5 runs
+    # to its end, then T3; the copy of T5 queued again is dropped, nothing runs twice
+    w = play(1, [("submit", [("T2", "T5", "T3")]), ("finish",), ("start",),
+                 ("edit", Edit("move", "T3", after="T2"))], "hold")
+    assert [r["agent"] for r in w.records if r["kind"] == "agent_recalled"] == ["J0:0:T5"]
+    assert w.ran == {("J0", 0): ["T2", "T5", "T3"]}
+    assert w.plans_at_end["J0"] == [["T2", "T5", "T3"]]  # the robot's order is the order
+    assert not any(r["kind"] == "agent_released" and r["agent"].startswith("J0:0:T5#") for r in w.records)
+
+
+def play(robots, program, on_failure) -> World:
     """Run ``program`` on a World, drain it, and check what every run must keep."""
     w = World(robots, on_failure)
     submitted: list[str] = []
@@ -253,6 +302,10 @@ def play(robots, program, on_failure):
         elif act[0] == "step":
             for _ in range(act[1]):
                 w.step()
+        elif act[0] == "start":
+            w.start()
+        elif act[0] == "finish":
+            w.step(home=False)
         elif act[0] == "fail":
             w.step(fail=True)
         elif act[0] == "cancel" and submitted:
@@ -273,7 +326,7 @@ def play(robots, program, on_failure):
                 break
             w.clear(0)
         w.check()
-    assert not w.out and not w.book.queues, (w.out, w.book.waiting())
+    assert not w.out and not w.homing and not w.book.queues, (w.out, w.book.waiting())
     ends = {r["job"]: r["kind"] for r in w.records if r["kind"] in ("job_done", "job_failed")}
     assert sorted(ends) == sorted(submitted)  # every job ended, once
     assert not w.book.jobs and set(w.book.ended) == set(submitted)  # all compacted
@@ -290,6 +343,7 @@ def play(robots, program, on_failure):
             js_plans = [list(p) for p in w.plans_at_end[jid]]
             original = next(r["sequences"] for r in w.records if r["kind"] == "job_submitted" and r["job"] == jid)
             assert js_plans == [apply_edits(p, job_edits[len(job_edits):]) for p in original]
+    return w
 
 
 def test_a_zone_held_after_a_failure_keeps_its_place_in_line():
