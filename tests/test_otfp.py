@@ -394,3 +394,40 @@ async def test_ended_jobs_are_compacted_and_survive_a_restart_from_the_state_fil
     assert again.status()["reasons"]["J3"] == "cancelled by the operator"
     with pytest.raises(ConfigError, match="already submitted"):
         again.submit([Job("J1", (_plan(),))])
+
+
+def _wound_site():
+    """The job book's deadlock site: T3 and T5 both begin at hand-off spot c (issue 17)."""
+    tasks = {"T2": (["b"], 1.0), "T5": (["e", "c"], 0.15), "T3": (["a", "c"], 0.15)}
+    return site_from_dict({
+        "site": {"name": "wound"}, "distributor": {"neighbours": ["R1"]},
+        "resources": [{"id": r, "handoff": r == "c"} for r in ("a", "b", "c", "e")],
+        "tasks": [{"id": t, "resources": rs, "duration_s": d, "program": [{"op": "sort"}]}
+                  for t, (rs, d) in tasks.items()],
+        "nodes": [{"id": "R1", "kind": "robot", "driver": "timed", "neighbours": ["X1"]},
+                  {"id": "X1", "kind": "relay", "neighbours": ["R1"]}],
+    }, "<wound site>")
+
+
+async def test_moving_a_task_before_the_agent_holding_its_spot_recalls_that_agent_and_every_task_runs():
+    # J1 = T2, T5, T3 on one robot: T5's agent goes out at once and holds c. "move T3 after T2"
+    # while T2 runs puts T3 (a, c) before it: without wound-wait the robot waited for T3's
+    # agent and T3's agent for c for ever. T5's agent is called back and queued again.
+    site = _wound_site()
+    async with SiteRun(site, events_path=None) as run:
+        run.distributor.submit([Job("J1", (("T2", "T5", "T3"),))])
+        await _wait(run, "agent_released", agent="J1:0:T5")
+        await _wait(run, "task_start", job="J1", task="T2")
+        t = run.distributor.transport  # over the wire, as `teop edit move T3 --after T2` sends it
+        reply = json.loads(await t.request(t.key("jdist", "edit"),
+                                           json.dumps({"kind": "move", "task": "T3", "after": "T2"}).encode(),
+                                           timeout=5.0))
+        assert reply["version"] == 1, reply
+        recalled = await _wait(run, "agent_recalled", agent="J1:0:T5")
+        records = await _finish(run, ["J1"])
+    assert "J1:0:T3" in recalled["reason"] and "c" in recalled["reason"]
+    assert _ran(records, "J1") == ["T2", "T3", "T5"]
+    back = next(r for r in kinds(records, "agent_returned") if r["agent"] == "J1:0:T5")
+    assert not back["ok"] and sorted(back["resources"]) == ["c", "e"]  # home unstarted, c given back
+    got_c = [r["agent"] for r in kinds(records, "agent_released") if "c" in r["resources"]]
+    assert got_c == ["J1:0:T5", "J1:0:T3", "J1:0:T5#2"]
