@@ -284,6 +284,32 @@ def test_a_recalled_agent_that_had_started_runs_on_and_its_second_copy_is_droppe
     assert not any(r["kind"] == "agent_released" and r["agent"].startswith("J0:0:T5#") for r in w.records)
 
 
+def test_a_recalled_agent_re_run_after_its_robot_was_lost_hands_the_new_robot_to_its_second_copy():
+    # as above, but R1 is lost during T5 and T5 is re-run elsewhere (an idempotent task, or the
+    # operator's `clear --then rerun`): the re-issued copy is recalled by id and never runs, so
+    # the copy queued again books the next robot and re-runs T5; then T3 runs there
+    w = World(robots=2)
+    w.book.submit([Job("J0", (("T2", "T5", "T3"),))])
+    assert w.step(home=False) and w.start()
+    robot = w.resident["J0:0:T5"]
+    w.book.edit(Edit("move", "T3", after="T2"))
+    assert w.step()  # T2 home: the robot's order (T2, T5, T3) is the order
+    del w.resident["J0:0:T5"]  # lost mid-task: this run of T5 never ends
+    w.state[robot] = FREE
+    w.progress.clear()
+    js = w.book.jobs["J0"]
+    del js.robot_of[0]
+    w.book.reissue(js, js.agents["J0:0:T5"], f"robot {robot} lost during T5", serves_free=True, rerun=True)
+    w.state.pop(robot)  # it is out of the pool
+    w.book.robot_left(robot)
+    while w.step():
+        w.check()
+    assert w.ran[("J0", 0)] == ["T2", "T5", "T3"]  # T5's first run ended with its robot
+    reruns = [r["agent"] for r in w.records if r["kind"] == "agent_released" and r.get("rerun")]
+    assert reruns == ["J0:0:T5#2"]
+    assert w.book.state_of("J0") == "done" and not w.out and w.book.ledger.snapshot() == {}
+
+
 def play(robots, program, on_failure) -> World:
     """Run ``program`` on a World, drain it, and check what every run must keep."""
     w = World(robots, on_failure)
