@@ -605,22 +605,28 @@ class JobBook:
         sequence is not admitted: it does not wait for it, and queued behind it would wait
         for an admission its own sequence's slot holds up. Cost: the resources held, each
         looked up once."""
-        held = {h.agent for hs in self.holds.values() for h in hs}
-        for r, aid in sorted(self.ledger.snapshot().items()):
+        wounded: dict[str, tuple[JobState, MobileAgent, str]] = {}
+        for r, aid in self.ledger.items():
+            first = self.queues.first(r)
+            if first is None or aid in wounded:
+                continue
             js = self.jobs.get(aid.split(":", 1)[0])
-            if js is None or js.finished or aid not in js.out or aid in js.recalled or aid in held:
+            if js is None or js.finished or aid not in js.out or aid in js.recalled:
                 continue
             agent = js.agents[aid]
-            # S1*: it waits for no agent, only a robot that admission keeps for it.
-            if agent.serves.free or any(self.ledger.holder(x) != aid for x in agent.resources):
-                continue
             key = (js.order, agent.seq, js.seqs[agent.seq].pos.get(agent.task_ids[0], 0.0), 0)
+            # S1*: it waits for no agent, only a robot that admission keeps for it.
+            if first >= key or agent.serves.free or any(self.ledger.holder(x) != aid for x in agent.resources) \
+                    or any(h.agent == aid for hs in self.holds.values() for h in hs):
+                continue
             admitted = (agent.job, agent.seq) in self.active
             for wid in self.queues.ahead_of(r, key):
-                wjs = self.jobs[wid.split(":", 1)[0]]
-                if not admitted or (wid.split(":", 1)[0], wjs.agents[wid].seq) in self.active:
-                    self._requeue(js, agent, f"{wid} comes first and needs {r}")
+                if not admitted or (wid.split(":", 1)[0], self.jobs[wid.split(":", 1)[0]].agents[wid].seq) \
+                        in self.active:
+                    wounded[aid] = (js, agent, f"{wid} comes first and needs {r}")
                     break
+        for js, agent, reason in wounded.values():
+            self._requeue(js, agent, reason)
 
     def _requeue(self, js: JobState, agent: MobileAgent, reason: str) -> None:
         """Recall ``agent`` (it holds what an older agent needs) and queue its tasks again."""

@@ -76,6 +76,10 @@ class ResourceLedger:
     def snapshot(self) -> dict[str, str]:
         return dict(self._holder)
 
+    def items(self) -> list[tuple[str, str]]:
+        """(resource, holder) pairs, in the order they were taken."""
+        return list(self._holder.items())
+
 
 @dataclass
 class _Entry:
@@ -116,6 +120,11 @@ class ReleaseQueues:
 
     def queue(self, resource: str) -> list[str]:
         return [aid for _, aid in self._queue.get(resource, [])]
+
+    def first(self, resource: str) -> Key | None:
+        """The priority of the first agent waiting for ``resource`` (None: nobody waits)."""
+        q = self._queue.get(resource)
+        return q[0][0] if q else None
 
     def ahead_of(self, resource: str, key: Key) -> Iterator[str]:
         """Agents waiting for ``resource`` whose priority comes before ``key``, first first
