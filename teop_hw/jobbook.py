@@ -27,6 +27,9 @@ avoids that with admission control: a sequence's first agent (the one that books
 is released only while the number of sequences in progress is below the number of robots
 in the pool, and admission slots are handed out in the same first-come order. Every
 started sequence therefore has a robot, and the earliest unfinished job always progresses.
+Edits can break the one order (a task moved or inserted before an agent that already holds
+what it needs, and may wait for it): wound-wait recalls that younger holder and queues it
+again behind (:meth:`JobBook._wound`).
 """
 
 from __future__ import annotations

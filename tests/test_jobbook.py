@@ -46,6 +46,7 @@ class World:
         self.recalled: set[str] = set()
         self.resident: dict[str, str] = {}  # agent started on a robot and not ended yet -> robot
         self.homing: dict[str, tuple[MobileAgent, dict[str, Any]]] = {}  # ended, its return in flight
+        self.gone: set[str] = set()  # robots that left the pool (they may join again)
         self.cancelled_jobs: set[str] = set()
         self.state = {f"R{i}": FREE for i in range(1, robots + 1)}
         self.progress: dict[tuple[str, str, int], dict[str, Any]] = {}
@@ -175,12 +176,29 @@ class World:
     def lose(self, robot: str) -> None:
         """A robot booked between two tasks is declared lost (lease gone) and comes back
         empty: its sequence's work books another robot from S1*."""
-        st_ = self.state[robot]
+        st_ = self.state.get(robot, FREE)
         if st_.free or self.busy(robot) or any(o.get("robot") == robot for _, o in self.homing.values()):
             return
         self.state[robot] = FREE
         self.progress.pop((robot, str(st_.job), int(st_.seq or 0)), None)
         self.book.robot_lost(robot, None)
+
+    def leave(self, i: int) -> None:
+        """A free robot leaves the pool (drained, battery)."""
+        free = [r for r in sorted(self.state) if self.state[r].free and not self.busy(r) and r not in self.book.holds]
+        if free:
+            r = free[i % len(free)]
+            del self.state[r]
+            self.gone.add(r)
+            self.book.robot_left(r)
+
+    def join(self) -> None:
+        """A robot that left comes back to the pool (charged, undrained)."""
+        if self.gone:
+            r = sorted(self.gone)[0]
+            self.gone.discard(r)
+            self.state[r] = FREE
+            self.book.robot_joined(r)
 
     def clear(self, i: int) -> None:
         """An operator clears a robot held out of service after a failed task."""
@@ -230,6 +248,8 @@ actions = st.lists(st.one_of(
     st.tuples(st.just("step"), st.integers(1, 4)),
     st.tuples(st.just("start")),
     st.tuples(st.just("finish")),
+    st.tuples(st.just("leave"), st.integers(0, 2)),
+    st.tuples(st.just("join")),
     st.tuples(st.just("fail")),
     st.tuples(st.just("cancel"), st.integers(0, 20)),
     st.tuples(st.just("edit"), edits),
@@ -332,6 +352,10 @@ def play(robots, program, on_failure) -> World:
             w.start()
         elif act[0] == "finish":
             w.step(home=False)
+        elif act[0] == "leave":
+            w.leave(act[1])
+        elif act[0] == "join":
+            w.join()
         elif act[0] == "fail":
             w.step(fail=True)
         elif act[0] == "cancel" and submitted:
@@ -346,6 +370,8 @@ def play(robots, program, on_failure) -> World:
         elif act[0] == "clear":
             w.clear(act[1])
         w.check()
+    while w.gone:
+        w.join()
     for _ in range(500):  # drain: every job ends (the operator clears robots held out of service)
         if not w.step():
             if not w.book.holds:
