@@ -431,3 +431,24 @@ async def test_moving_a_task_before_the_agent_holding_its_spot_recalls_that_agen
     assert not back["ok"] and sorted(back["resources"]) == ["c", "e"]  # home unstarted, c given back
     got_c = [r["agent"] for r in kinds(records, "agent_released") if "c" in r["resources"]]
     assert got_c == ["J1:0:T5", "J1:0:T3", "J1:0:T5#2"]
+
+
+async def test_an_insert_into_an_older_job_recalls_the_younger_jobs_agent_holding_its_resource():
+    # One robot, J0 = T1, T4 running; J1 = T2, X, T3 waits for the robot, but its X agent is out
+    # already and holds psiX. Inserting X after T1 puts J0's new X agent first in line for psiX:
+    # without wound-wait J0's robot waited for it, and J1's X agent for J1's turn, for ever.
+    site = _site(tasks=4, seconds=0.5)
+    async with SiteRun(site, events_path=None) as run:
+        jd = run.distributor
+        jd.edit(Edit("insert", "X", after="T2", **X))
+        jd.submit([Job("J0", (("T1", "T4"),)), Job("J1", (("T2", "T3"),))])
+        await _wait(run, "agent_released", agent="J1:0:X")
+        await _wait(run, "task_start", job="J0", task="T1")
+        jd.edit(Edit("insert", "X", after="T1"))
+        recalled = await _wait(run, "agent_recalled", agent="J1:0:X")
+        records = await _finish(run, ["J0", "J1"])
+    assert recalled["reason"] == "J0:0:X comes first and needs psiX"
+    assert _ran(records, "J0") == ["T1", "X", "T4"]
+    assert _ran(records, "J1") == ["T2", "X", "T3"]
+    starts = {(r["job"], r["task"]): r["agent"] for r in kinds(records, "task_start")}
+    assert starts[("J1", "X")] == "J1:0:X#2"  # the copy queued again ran it
