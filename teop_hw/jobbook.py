@@ -785,11 +785,14 @@ class JobBook:
                 serves_free: bool = False, rerun: bool = False) -> None:
         """Fence the copy out there (epoch + 1 from now on) and send a fresh one."""
         again = js.seqs[agent.seq].agent_of.get(agent.task_ids[0])
-        if serves_free and agent.id in js.recalled and again is not None and again in js.pending and again != agent.id:
+        if agent.id in js.recalled and again is not None and again in js.pending and again != agent.id:
             # Recalled by wound-wait (it may have started) and queued again: the fresh copy is
-            # recalled too, so the copy queued again books the next robot in its place.
+            # recalled too, so the copy queued again runs the task in its place (books the next
+            # robot, says it is a re-run); this one only comes home with the resources.
             spare = js.agents[again]
-            spare.serves, spare.rerun, serves_free, rerun = FREE, rerun, False, False
+            spare.serves = FREE if serves_free else spare.serves
+            spare.rerun = spare.rerun or rerun
+            serves_free = rerun = False
             self._sync(js)
         old = agent.epoch
         self.fx.emit("agent_fenced", agent=agent.id, job=agent.job, epoch=old,

@@ -304,10 +304,12 @@ def test_a_recalled_agent_that_had_started_runs_on_and_its_second_copy_is_droppe
     assert not any(r["kind"] == "agent_released" and r["agent"].startswith("J0:0:T5#") for r in w.records)
 
 
-def test_a_recalled_agent_re_run_after_its_robot_was_lost_hands_the_new_robot_to_its_second_copy():
-    # as above, but R1 is lost during T5 and T5 is re-run elsewhere (an idempotent task, or the
-    # operator's `clear --then rerun`): the re-issued copy is recalled by id and never runs, so
-    # the copy queued again books the next robot and re-runs T5; then T3 runs there
+@pytest.mark.parametrize("elsewhere", [True, False])
+def test_a_recalled_agent_re_run_after_its_robot_was_lost_hands_the_task_to_its_second_copy(elsewhere):
+    # as above, but R1 is lost during T5 and T5 runs again: on another robot (an idempotent
+    # task, or the operator's `clear --then rerun`) or on R1 put back at T5's start (`--then
+    # restart`). The re-issued copy is recalled by id and never runs, so the copy queued again
+    # re-runs T5 (booking the next robot, or on R1), logged as a re-run; then T3 runs there
     w = World(robots=2)
     w.book.submit([Job("J0", (("T2", "T5", "T3"),))])
     assert w.step(home=False) and w.start()
@@ -315,18 +317,22 @@ def test_a_recalled_agent_re_run_after_its_robot_was_lost_hands_the_new_robot_to
     w.book.edit(Edit("move", "T3", after="T2"))
     assert w.step()  # T2 home: the robot's order (T2, T5, T3) is the order
     del w.resident["J0:0:T5"]  # lost mid-task: this run of T5 never ends
-    w.state[robot] = FREE
-    w.progress.clear()
     js = w.book.jobs["J0"]
-    del js.robot_of[0]
-    w.book.reissue(js, js.agents["J0:0:T5"], f"robot {robot} lost during T5", serves_free=True, rerun=True)
-    w.state.pop(robot)  # it is out of the pool
-    w.book.robot_left(robot)
+    if elsewhere:
+        w.state[robot] = FREE
+        w.progress.clear()
+        del js.robot_of[0]
+    w.book.reissue(js, js.agents["J0:0:T5"], f"robot {robot} lost during T5", serves_free=elsewhere, rerun=True)
+    if elsewhere:
+        w.state.pop(robot)  # it is out of the pool
+        w.book.robot_left(robot)
     while w.step():
         w.check()
     assert w.ran[("J0", 0)] == ["T2", "T5", "T3"]  # T5's first run ended with its robot
-    reruns = [r["agent"] for r in w.records if r["kind"] == "agent_released" and r.get("rerun")]
-    assert reruns == ["J0:0:T5#2"]
+    reruns = [(r["agent"], r["serves"]) for r in w.records if r["kind"] == "agent_released" and r.get("rerun")]
+    assert reruns == [("J0:0:T5#2", "S1*" if elsewhere else "S^T5@J0.0")]
+    starts = [r for r in w.records if r["kind"] == "agent_returned" and r["ok"]]
+    assert [r["agent"] for r in starts] == ["J0:0:T2", "J0:0:T5#2", "J0:0:T3"]
     assert w.book.state_of("J0") == "done" and not w.out and w.book.ledger.snapshot() == {}
 
 
