@@ -27,6 +27,9 @@ avoids that with admission control: a sequence's first agent (the one that books
 is released only while the number of sequences in progress is below the number of robots
 in the pool, and admission slots are handed out in the same first-come order. Every
 started sequence therefore has a robot, and the earliest unfinished job always progresses.
+Edits can break the one order (a task moved or inserted before an agent that already holds
+what it needs, and may wait for it): wound-wait recalls that younger holder and queues it
+again behind (:meth:`JobBook._wound`).
 """
 
 from __future__ import annotations
@@ -361,6 +364,7 @@ class JobBook:
         """Release every agent that may go now; each leaves through ``fx.send``."""
         if self.paused:
             return []
+        self._wound()
         released, started = [], []
         for aid in self.queues.ready(self.in_service() - len(self.active)):
             js = self.jobs[aid.split(":", 1)[0]]
@@ -691,6 +695,59 @@ class JobBook:
                                     plan=list(sp.tasks), plan_version=self.db.version)
                 self._queue(js, spare)
 
+    def _wound(self) -> None:
+        """Wound-wait: no agent out that has not started holds a resource an agent with an
+        earlier priority waits for. An edit (or a replan) can put a task before an agent that
+        already holds what the task needs while that agent waits for the task (its robot
+        reaches its state only after it, or its job is admitted only after the older one):
+        both would wait for ever. The younger holder is recalled and an agent for its tasks
+        queued again, behind the older one. A recall is a request: a copy that has already
+        started (a booked one may start unclaimed) runs to its end and comes home done, and
+        the copy queued again is dropped then (:meth:`relinquish`). A holder that has given
+        back a hand-off spot has surely started and is left alone, so the two copies are
+        never out at once. An admitted sequence's agent is not recalled for an agent whose
+        sequence is not admitted: it does not wait for it, and queued behind it would wait
+        for an admission its own sequence's slot holds up. Cost: the resources held, each
+        looked up once."""
+        wounded: dict[str, tuple[JobState, MobileAgent, str]] = {}
+        for r, aid in self.ledger.items():
+            first = self.queues.first(r)
+            if first is None or aid in wounded:
+                continue
+            js = self.jobs.get(aid.split(":", 1)[0])
+            if js is None or js.finished or aid not in js.out or aid in js.recalled:
+                continue
+            agent = js.agents[aid]
+            key = (js.order, agent.seq, js.seqs[agent.seq].pos.get(agent.task_ids[0], 0.0), 0)
+            # S1*: it waits for no agent, only a robot that admission keeps for it.
+            if first >= key or agent.serves.free or any(self.ledger.holder(x) != aid for x in agent.resources) \
+                    or any(h.agent == aid for hs in self.holds.values() for h in hs):
+                continue
+            admitted = (agent.job, agent.seq) in self.active
+            for wid in self.queues.ahead_of(r, key):
+                if not admitted or (wid.split(":", 1)[0], self.jobs[wid.split(":", 1)[0]].agents[wid].seq) \
+                        in self.active:
+                    wounded[aid] = (js, agent, f"{wid} comes first and needs {r}")
+                    break
+        for js, agent, reason in wounded.values():
+            self._requeue(js, agent, reason)
+
+    def _requeue(self, js: JobState, agent: MobileAgent, reason: str) -> None:
+        """Recall ``agent`` (it holds what an older agent needs) and queue its tasks again."""
+        sp = js.seqs[agent.seq]
+        js.recalled.add(agent.id)
+        self.fx.recall(agent.id)
+        rest = [t for t in agent.task_ids if t in sp.tasks and t not in sp.done]
+        self.fx.emit("agent_recalled", agent=agent.id, job=agent.job, resources=agent.resources,
+                     reason=reason, requeued=rest)
+        if rest:
+            self._queue(js, MobileAgent(id=f"{js.job.id}:{agent.seq}:{rest[0]}", site=agent.site, job=js.job.id,
+                                        seq=agent.seq, tasks=[carry(self.tasks, t.task) if t.task in self.tasks
+                                                              else t for t in agent.tasks if t.task in rest],
+                                        serves=RobotState(js.job.id, agent.seq, rest[0]), sets=agent.sets,
+                                        plan=list(sp.tasks), plan_version=self.db.version))
+        self.dirty.add(js.job.id)
+
     def _unstrand(self, js: JobState, s: int) -> None:
         """An agent carrying several tasks (case C) serves the state of its first one, and a
         robot runs them back to back: if the plan no longer has them as one run in that order
@@ -894,6 +951,16 @@ class JobBook:
     def reissue(self, js: JobState, agent: MobileAgent, reason: str, *,
                 serves_free: bool = False, rerun: bool = False) -> None:
         """Fence the copy out there (epoch + 1 from now on) and send a fresh one."""
+        again = js.seqs[agent.seq].agent_of.get(agent.task_ids[0])
+        if agent.id in js.recalled and again is not None and again in js.pending and again != agent.id:
+            # Recalled by wound-wait (it may have started) and queued again: the fresh copy is
+            # recalled too, so the copy queued again runs the task in its place (books the next
+            # robot, says it is a re-run); this one only comes home with the resources.
+            spare = js.agents[again]
+            spare.serves = FREE if serves_free else spare.serves
+            spare.rerun = spare.rerun or rerun
+            serves_free = rerun = False
+            self._sync(js)
         old = agent.epoch
         self.fx.emit("agent_fenced", agent=agent.id, job=agent.job, epoch=old,
                      resources=agent.resources, reason=reason)
