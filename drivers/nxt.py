@@ -2,24 +2,33 @@
 
 Options (typed in :class:`drivers.options.NxtOptions`): ``backend`` = devfile (``device =
 "/dev/rfcomm0"``, the Bluetooth serial port bound with ``rfcomm``), usb or bluetooth;
-``name`` / ``host`` pick one brick. Wheel motors B and C, the claw on A; the front
-ultrasonic on port 1 (I2C address 0x02) and a side range sensor chained on the same port
-at 0x04; the NXT 2.0 colour sensor on 2 for the floor markers; two light sensors on 3 and
-4 for the line. Each is a port option; ``None`` leaves the capability out.
+``name`` / ``host`` pick one brick. The default port map is what one LEGO NXT 2.0 retail
+set (8547) builds (docs/nxt-build.md): wheel motors B and C, the claw on A; the colour
+sensor on port 3 for the line's edge and the floor markers; the ultrasonic (I2C address
+0x02) on port 4 ahead; a touch sensor on port 1. A second ultrasonic for the side, or two
+light sensors for the line, are options on ports of their own; ``None`` leaves a
+capability out.
 
 Every call runs on the robot's own worker thread with a timeout. Motor commands go
-without a reply request (a fire-and-forget telegram: no round trip). Each wheel command
-carries a tacho limit worth ``deadman_s`` of travel, so the brick itself stops the wheels
-if the commands stop coming (a lost link). A reply costs one Bluetooth round trip (tens
-of ms): reading the colour sensor and both line sensors takes three, the ultrasonic three
-more (nxt-python's I2C write, status poll and read), so line following runs at about
-1 / (3 x round trip) and wall following at 1 / (6 x round trip).
+without a reply request (a fire-and-forget telegram: no round trip). The self-stop: each
+wheel command first resets the motor's tacho count and target (UPDATE_RESET_COUNT, 0x21,
+firmware 1.28+), then sets its power with a tacho limit worth ``deadman_s`` of travel;
+the firmware *adds* a limit to the motor's target (``d_output.c`` dOutputSetTachoLimit),
+so without the reset the targets of a long drive pile up and a lost link drives on for
+minutes. A firmware without 0x21 is refused at connect. The brick switches itself off
+after its sleep setting unless it hears KEEP_ALIVE (``c_ui.c``): the keep-alive loop sends
+it at a quarter of that setting. The battery is read at most every ``BATTERY_POLL_S``,
+with the wheels idle where possible, and reported as the median of the last readings.
+A reply costs one Bluetooth round trip (tens of ms); ``teop robot check`` measures the
+control loops' rates on the link.
 """
 
 from __future__ import annotations
 
 import asyncio
+import statistics
 import termios
+from collections import deque
 from typing import Any, Mapping
 
 import nxt.backend.devfile
@@ -30,8 +39,10 @@ import nxt.motor
 import nxt.sensor
 import nxt.sensor.analog
 import nxt.sensor.generic
+import nxt.telegram
 from nxt.motor import Mode, RegulationMode, RunState
 from nxt.sensor import Type
+from nxt.telegram import Opcode
 
 from teop_hw.errors import DriverError
 
@@ -39,7 +50,15 @@ from .base import Colour, LinkState
 from .link import Emulation, LinkedDriver
 from .options import NxtOptions
 
-BATTERY_POLL_S = 20.0
+BATTERY_POLL_S = 3.0
+"""Shortest time between two battery readings (clock seconds)."""
+BATTERY_MAX_AGE_S = 10.0
+"""A reading older than this is taken even with the wheels turning (under load it reads low)."""
+BATTERY_WINDOW = 5
+"""The median of this many readings is what :meth:`NxtRobot.battery_mv` reports."""
+KEEP_ALIVE_MAX_S = 60.0
+FIRST_FIRMWARE = (1, 28)
+"""UPDATE_RESET_COUNT (0x21), which the self-stop needs, came with firmware 1.28."""
 COLOURS = {1: Colour.BLACK, 2: Colour.BLUE, 3: Colour.GREEN, 4: Colour.YELLOW, 5: Colour.RED,
            6: Colour.WHITE}
 _MOTOR = {"A": nxt.motor.Port.A, "B": nxt.motor.Port.B, "C": nxt.motor.Port.C}
@@ -62,6 +81,10 @@ class NxtRobot(LinkedDriver):
         self.sleep_timeout_s = 0.0
         self._zeroed = False
         self._keepalive: Any = None
+        self._battery_readings: deque[float] = deque(maxlen=BATTERY_WINDOW)
+        self._battery_at: float | None = None
+        self._wheels_idle = True
+        self.keep_alives = 0
 
     # -- link ------------------------------------------------------------------------------------
     async def _start_emulation(self) -> Emulation:
@@ -117,8 +140,12 @@ class NxtRobot(LinkedDriver):
         if o.host and address.upper() != o.host.upper():
             raise DriverError(self.robot_id, f"the brick at {self._device()} is {address}, not {o.host}")
         (pmaj, pmin), (fmaj, fmin) = brick.get_firmware_version()
+        if (fmaj, fmin) < FIRST_FIRMWARE:
+            raise DriverError(self.robot_id, f"the brick at {self._device()} runs firmware {fmaj}.{fmin:02d}, "
+                                             f"which cannot reset a motor's tacho target (UPDATE_RESET_COUNT): "
+                                             f"install LEGO firmware 1.28 or later (1.29 is the last)")
         self.sleep_timeout_s = brick.keep_alive() / 1000.0
-        self.last_battery_mv = float(brick.get_battery_level())
+        self._battery_reading(float(brick.get_battery_level()))
         self._info = {"driver": "nxt", "name": name, "address": address, "firmware": f"{fmaj}.{fmin:02d}",
                       "protocol": f"{pmaj}.{pmin}", "free_flash_bytes": flash,
                       "link": f"{o.backend} {self._device()}".strip(),
@@ -168,6 +195,7 @@ class NxtRobot(LinkedDriver):
 
     def _stop_blocking(self) -> None:
         brick = self._need()
+        self._wheels_idle = True
         for m in self._motors.values():
             brick.set_output_state(m.port, 0, Mode.ON | Mode.BRAKE | Mode.REGULATED, RegulationMode.SPEED,
                                    0, RunState.RUNNING, 0)
@@ -192,12 +220,22 @@ class NxtRobot(LinkedDriver):
     # Blocking helpers: each looks its brick and sensor up on the worker thread, so a call
     # queued before a reconnect uses the new connection.
     def _out(self, role: str, power: int, limit: int, brake_hold: bool = False) -> None:
+        brick = self._need()
         if brake_hold:
-            self._need().set_output_state(self._port(role), 0, Mode.ON | Mode.BRAKE | Mode.REGULATED,
-                                          RegulationMode.SPEED, 0, RunState.RUNNING, 0)
-        else:
-            self._need().set_output_state(self._port(role), power, Mode.ON | Mode.BRAKE,
-                                          RegulationMode.IDLE, 0, RunState.RUNNING, limit)
+            brick.set_output_state(self._port(role), 0, Mode.ON | Mode.BRAKE | Mode.REGULATED,
+                                   RegulationMode.SPEED, 0, RunState.RUNNING, 0)
+            return
+        # The target counts from here: the firmware adds the new limit to what is left.
+        self._reset_count(brick, self._port(role))
+        brick.set_output_state(self._port(role), power, Mode.ON | Mode.BRAKE,
+                               RegulationMode.IDLE, 0, RunState.RUNNING, limit)
+
+    @staticmethod
+    def _reset_count(brick: nxt.brick.Brick, port: nxt.motor.Port) -> None:
+        """UPDATE_RESET_COUNT without a reply (nxt-python has the opcode, not the call)."""
+        tgram = nxt.telegram.Telegram(Opcode.DIRECT_UPDATE_RESET_COUNT, reply_req=False)
+        tgram.add_u8(port.value)
+        brick._cmd_noreply(tgram)
 
     def _out_state(self, role: str) -> tuple[Any, ...]:
         return self._need().get_output_state(self._port(role))
@@ -220,6 +258,9 @@ class NxtRobot(LinkedDriver):
     def _battery(self) -> int:
         return int(self._need().get_battery_level())
 
+    def _keep_alive_blocking(self) -> int:
+        return int(self._need().keep_alive())
+
     def _require(self, role: str, what: str) -> None:
         if not self._has(role):
             raise self._unsupported(what)
@@ -227,7 +268,7 @@ class NxtRobot(LinkedDriver):
     # -- the interface ---------------------------------------------------------------------------
     async def connect(self) -> None:
         await super().connect()
-        if self._keepalive is None and self.sleep_timeout_s > 0:
+        if self._keepalive is None:
             self._keepalive = asyncio.ensure_future(self._keep_alive())
 
     async def close(self) -> None:
@@ -237,18 +278,24 @@ class NxtRobot(LinkedDriver):
         await super().close()
         self._zeroed = False
 
+    def _keep_alive_every_s(self) -> float:
+        """A quarter of the brick's sleep setting (at most a minute), on this robot's clock."""
+        clock_s = min(KEEP_ALIVE_MAX_S, self.sleep_timeout_s / 4) if self.sleep_timeout_s > 0 else KEEP_ALIVE_MAX_S
+        return max(0.05, clock_s * self.clock.real_per_clock_s)
+
     async def _keep_alive(self) -> None:
-        """Reset the brick's sleep timer when nothing else has for half its interval, and
-        read the battery every ``BATTERY_POLL_S`` (for the host's battery decisions)."""
-        interval = max(0.05, min(BATTERY_POLL_S, self.sleep_timeout_s / 2) * self.clock.real_per_clock_s)
+        """Send KEEP_ALIVE, the one command that resets the brick's sleep timer (``c_cmd.c``
+        RC_KEEP_ALIVE; ``c_ui.c`` cUiCtrl switches the brick off when it runs out)."""
         while True:
-            await asyncio.sleep(interval)
+            await asyncio.sleep(self._keep_alive_every_s())
             if self.link_state() not in (LinkState.OK, LinkState.DEGRADED):
                 continue
             try:
-                await self.battery_mv()  # any command resets the brick's sleep timer
+                ms = await self._io("keep alive", self._keep_alive_blocking)
             except DriverError:  # the reconnect loop deals with the link
-                pass
+                continue
+            self.keep_alives += 1
+            self.sleep_timeout_s = ms / 1000.0  # the setting may have been changed on the brick
 
     async def _io(self, what: str, fn: Any, *args: Any) -> Any:
         return await self._call(what, fn, *args)
@@ -258,9 +305,19 @@ class NxtRobot(LinkedDriver):
         return dict(self._info)
 
     async def battery_mv(self) -> int:
-        mv = int(await self._io("battery", self._battery))
-        self.last_battery_mv = float(mv)
-        return mv
+        """The median of the last readings; a new one at most every ``BATTERY_POLL_S``,
+        deferred while the wheels turn (a motor's current pulls the reading down) unless
+        the last is older than ``BATTERY_MAX_AGE_S``."""
+        age = None if self._battery_at is None else self.clock.now() - self._battery_at
+        if age is None or age >= BATTERY_MAX_AGE_S or age >= BATTERY_POLL_S and self._wheels_idle:
+            self._battery_reading(float(await self._io("battery", self._battery)))
+        assert self.last_battery_mv is not None
+        return round(self.last_battery_mv)
+
+    def _battery_reading(self, mv: float) -> None:
+        self._battery_readings.append(mv)
+        self._battery_at = self.clock.now()
+        self.last_battery_mv = float(statistics.median(self._battery_readings))
 
     async def set_wheel_speeds(self, left_pct: float, right_pct: float) -> None:
         self._require("left", "drive its wheels")
@@ -269,6 +326,7 @@ class NxtRobot(LinkedDriver):
 
     def _wheels_blocking(self, left_pct: float, right_pct: float) -> None:
         sign = -1 if self.opts.reverse_wheels else 1
+        self._wheels_idle = left_pct == 0 and right_pct == 0
         for role, pct in (("left", left_pct), ("right", right_pct)):
             power = int(round(max(-100.0, min(100.0, pct)) * self.opts.speed_scale)) * sign
             if power == 0:

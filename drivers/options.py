@@ -91,21 +91,31 @@ class NxtOptions(LinkOptions):
     reverse_wheels: bool = False
     claw_power: Pct = 40
     claw_deg: Annotated[int, msgspec.Meta(ge=10, le=720)] = 90
-    ultrasonic_port: NxtInput | None = 1
-    side_ultrasonic_port: NxtInput | None = 1
-    side_ultrasonic_address: I2cAddress = 0x04
-    """Two range sensors share port 1 as chained I2C devices at distinct addresses."""
+    # The default port map is one LEGO NXT 2.0 retail set (8547): touch sensors on 1 (and 2),
+    # the colour sensor on 3, the ultrasonic on 4 (docs/nxt-build.md).
+    ultrasonic_port: NxtInput | None = 4
+    side_ultrasonic_port: NxtInput | None = None
+    """A second range sensor for the side (wall following): a second LEGO ultrasonic on a
+    port of its own (the warehouse build puts it on 2), or a sensor behind a multiplexer."""
+    side_ultrasonic_address: I2cAddress = 0x02
+    """Its I2C address: a LEGO ultrasonic answers at 0x02 only; another address needs a
+    sensor that can be set to it (and may then share the front one's port)."""
     side: Side = "left"
-    colour_port: NxtInput | None = 2
-    light_left_port: NxtInput | None = 3
-    light_right_port: NxtInput | None = 4
-    touch_port: NxtInput | None = None
+    colour_port: NxtInput | None = 3
+    """The NXT 2.0 colour sensor, looking down: the floor markers and, without light
+    sensors, the line (the robot follows the line's edge)."""
+    light_left_port: NxtInput | None = None
+    light_right_port: NxtInput | None = None
+    """Two NXT 1.0 light sensors either side of the line (not in the NXT 2.0 set)."""
+    touch_port: NxtInput | None = 1
     light_black_pct: Pct = 20.0
     """Calibration: what the light sensors read (PCT_FULL_SCALE) on the black line..."""
     light_white_pct: Pct = 60.0
     """... and on the white floor; both map onto 0..100 reflect."""
     max_wheel_dps: Annotated[float, msgspec.Meta(gt=0, le=2000)] = 614.0
     """Wheel motor speed at 100 % (deg/s), to size the self-stop tacho limit."""
+    jitter_ms: Annotated[float, msgspec.Meta(ge=0, le=2000)] = 10.0
+    """Mean random extra on each round trip of the emulated brick (Bluetooth is not steady)."""
 
     def problem(self) -> tuple[str, str] | None:
         if p := super().problem():
@@ -131,7 +141,11 @@ class NxtOptions(LinkOptions):
             analog.setdefault(port, field)
         if (self.ultrasonic_port is not None and self.ultrasonic_port == self.side_ultrasonic_port
                 and self.side_ultrasonic_address == 0x02):
-            return "side_ultrasonic_address", "two range sensors on one port need distinct I2C addresses (0x02 is the front one's)"
+            return "side_ultrasonic_address", ("two range sensors on one port need distinct I2C addresses (a LEGO "
+                                               "ultrasonic is always 0x02: give the second its own port)")
+        if (self.light_left_port is None) != (self.light_right_port is None):
+            field = "light_right_port" if self.light_right_port is None else "light_left_port"
+            return field, "line following needs both light sensors (or neither: the colour sensor follows the edge)"
         if self.light_white_pct <= self.light_black_pct:
             return "light_white_pct", "must be above light_black_pct"
         return None

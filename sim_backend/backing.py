@@ -211,6 +211,8 @@ class BenchBacking(Backing):
         self.claw_open = False
         self.left_pct = self.right_pct = 0.0
         self.tacho = [0.0, 0.0]
+        self.stalled = [False, False]
+        """A wheel held still (blocked by an obstacle): its motor is powered, its tacho stays."""
         self._hooks: list[Callable[[], None]] = []
         self._task: asyncio.Task[None] | None = None
 
@@ -229,8 +231,9 @@ class BenchBacking(Backing):
 
     def _step(self) -> None:
         f = max(0.0, min(1.1, self.battery / NOMINAL_MV)) if self.battery > 5500 else 0.0
-        self.tacho[0] += self.left_pct / 100.0 * WHEEL_DPS_AT_100 * f * self.dt
-        self.tacho[1] += self.right_pct / 100.0 * WHEEL_DPS_AT_100 * f * self.dt
+        for i, pct in enumerate((self.left_pct, self.right_pct)):
+            if not self.stalled[i]:
+                self.tacho[i] += pct / 100.0 * WHEEL_DPS_AT_100 * f * self.dt
         load = (abs(self.left_pct) + abs(self.right_pct)) / 200.0
         self.battery = max(0.0, self.battery - (self.drain * load + 0.05) * self.dt)
         for hook in list(self._hooks):

@@ -14,8 +14,9 @@ import pytest
 
 from drivers import LinkState, make_driver
 from drivers.base import Colour
+from drivers.options import NxtOptions
 from sim_backend.backing import BenchBacking
-from sim_backend.nxt_brick import NO_REPLY, EmulatedNxtBrick
+from sim_backend.nxt_brick import BATTERY_COUNT_TO_MV, NO_REPLY, EmulatedNxtBrick
 from teop_hw.errors import DriverError, UnsupportedError
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -23,9 +24,20 @@ ROOT = Path(__file__).resolve().parent.parent
 FAST = {"call_timeout_s": 0.5, "link_timeout_s": 1.0, "reconnect_max_s": 0.2}
 
 
+WAREHOUSE = {"side_ultrasonic_port": 2}
+"""The warehouse build: the NXT 2.0 set plus a second ultrasonic on port 2 (docs/nxt-build.md)."""
+
+
+def _mv(mv: float) -> int:
+    """What the brick reports for ``mv``: its AD steps of 13.848 mV (c_ui.c)."""
+    return round(round(mv / BATTERY_COUNT_TO_MV) * BATTERY_COUNT_TO_MV)
+
+
 async def _brick(tmp_path: Path, **kw) -> tuple[EmulatedNxtBrick, BenchBacking]:
     backing = BenchBacking(distance_cm=kw.pop("distance_cm", 42.0), colour=kw.pop("colour", Colour.WHITE))
-    brick = EmulatedNxtBrick(backing, link=str(tmp_path / "rfcomm0"), latency_ms=kw.pop("latency_ms", 5.0), **kw)
+    build = NxtOptions(device="-", **kw.pop("build", {}))
+    brick = EmulatedNxtBrick(backing, link=str(tmp_path / "rfcomm0"), latency_ms=kw.pop("latency_ms", 5.0),
+                             build=build, **kw)
     await brick.start()
     return brick, backing
 
@@ -37,26 +49,26 @@ async def _until(pred, timeout: float = 5.0) -> None:
         await asyncio.sleep(0.02)
 
 
-async def test_info_battery_and_every_sensor(tmp_path):
-    brick, backing = await _brick(tmp_path, distance_cm=37.0, colour=Colour.GREEN)
-    robot = make_driver("nxt", "R1", {"device": brick.device, **FAST})
+async def test_info_battery_and_every_sensor_of_the_warehouse_build(tmp_path):
+    brick, backing = await _brick(tmp_path, distance_cm=37.0, colour=Colour.GREEN, build=WAREHOUSE)
+    robot = make_driver("nxt", "R1", {"device": brick.device, **WAREHOUSE, **FAST})
     await robot.connect()
     try:
         info = await robot.info()
         assert info["firmware"] == "1.29" and info["name"] == "NXT" and info["address"].startswith("00:16:53")
-        backing.battery = 7421.0
-        assert await robot.battery_mv() == 7421
+        assert await robot.battery_mv() == _mv(8000)
         assert await robot.distance_cm() == 37.0
         assert await robot.side_distance_cm("left") == 30.0
         with pytest.raises(UnsupportedError):
             await robot.side_distance_cm("right")
         assert await robot.floor_colour() is Colour.GREEN
-        left, right = await robot.line_reflect_pct()
-        assert left == pytest.approx(38.0, abs=1.0) and right == pytest.approx(38.0, abs=1.0)
         with pytest.raises(UnsupportedError):
-            await robot.touch_pressed()  # no touch sensor in the default build
+            await robot.line_reflect_pct()  # no light sensors in the NXT 2.0 set
+        assert await robot.touch_pressed() is False
+        backing.touch = True
+        assert await robot.touch_pressed() is True
         assert robot.link_state() is LinkState.OK
-        # The ultrasonic went over low-speed I2C: write, status poll, read.
+        # The ultrasonics went over low-speed I2C: write, status poll, read.
         assert {0x0F, 0x0E, 0x10} <= set(brick.opcodes)
     finally:
         await robot.close()
@@ -64,24 +76,38 @@ async def test_info_battery_and_every_sensor(tmp_path):
     assert robot.link_state() is LinkState.DISCONNECTED
 
 
-async def test_touch_and_a_build_without_light_sensors(tmp_path):
+async def test_a_build_with_two_light_sensors_reads_the_line(tmp_path):
     backing = BenchBacking()
-    opts = {"touch_port": 4, "light_left_port": None, "light_right_port": None}
-    from drivers.options import NxtOptions
-
+    opts = {"touch_port": None, "light_left_port": 1, "light_right_port": 2}
     brick = EmulatedNxtBrick(backing, build=NxtOptions(device="-", **opts), latency_ms=2.0)
     await brick.start()
     robot = make_driver("nxt", "R1", {"device": brick.device, **opts, **FAST})
     await robot.connect()
     try:
-        assert await robot.touch_pressed() is False
-        backing.touch = True
-        assert await robot.touch_pressed() is True
+        left, right = await robot.line_reflect_pct()
+        assert left == pytest.approx(72.0, abs=3.0) and right == pytest.approx(72.0, abs=3.0)  # white floor
+        backing.colour = Colour.BLACK
+        left, right = await robot.line_reflect_pct()
+        assert left < 12 and right < 12
         with pytest.raises(UnsupportedError):
-            await robot.line_reflect_pct()
+            await robot.touch_pressed()
     finally:
         await robot.close()
         await brick.stop()
+
+
+async def test_the_default_build_is_refused_nothing_and_a_chained_lego_ultrasonic_is(tmp_path):
+    """The LEGO ultrasonic answers at 0x02 only (one connector, a fixed address): a second one
+    "chained" at another address is absent, and connecting says so in one line."""
+    brick, _ = await _brick(tmp_path)
+    robot = make_driver("nxt", "R1", {"device": brick.device, **FAST})
+    await robot.connect()  # the defaults: what one NXT 2.0 set builds
+    await robot.close()
+    chained = make_driver("nxt", "R1", {"device": brick.device, "side_ultrasonic_port": 4,
+                                        "side_ultrasonic_address": 4, **FAST})
+    with pytest.raises(DriverError, match="robot R1: cannot connect: .*timeout"):
+        await chained.connect()
+    await brick.stop()
 
 
 async def test_motors_count_tacho_without_replies_and_the_claw_moves(tmp_path):
@@ -106,7 +132,7 @@ async def test_motors_count_tacho_without_replies_and_the_claw_moves(tmp_path):
         await robot.set_claw(open_claw=False)
         assert not backing.claw_open
         await robot.close()
-        await robot.connect()  # a new session resets the tacho counts
+        await robot.connect()  # a new session resets the rotation counts
         assert await robot.wheel_odometry_deg() == (0.0, 0.0)
         assert backing.tacho[0] > 40
     finally:
@@ -162,7 +188,7 @@ async def test_a_short_drop_is_ridden_out(tmp_path):
     try:
         brick.pull()
         asyncio.get_running_loop().call_later(0.3, brick.restore)
-        assert await robot.battery_mv() == 8000  # waited for the link, then retried
+        assert await robot.distance_cm() == 42.0  # waited for the link, then retried
         assert robot.reconnects == 1
     finally:
         await robot.close()
@@ -177,7 +203,7 @@ async def test_silent_brick_times_out_with_the_robot_named(tmp_path):
         brick.muted = True
         t0 = time.monotonic()
         with pytest.raises(DriverError) as err:
-            await robot.battery_mv()
+            await robot.distance_cm()
         assert time.monotonic() - t0 < 4.0
         assert err.value.robot == "R7"
         assert robot.link_state() is LinkState.LOST
@@ -194,35 +220,43 @@ async def test_garbage_on_the_wire_resynchronises(tmp_path):
     await robot.connect()
     try:
         brick.pty.write(b"\x05\x00\xff\xee\x01\x02\x03")  # a bogus frame from the brick's side
-        assert await robot.battery_mv() == 8000
         assert await robot.distance_cm() == 42.0
+        assert await robot.motor_tacho_deg("left") == 0.0
         # And garbage towards the brick is skipped by its framing.
         assert brick.garbage_bytes == 0
         brick._on_bytes(b"\xff\xff\x00\x01")
         assert brick.garbage_bytes > 0
-        assert await robot.battery_mv() == 8000
+        assert await robot.distance_cm() == 42.0
+    finally:
+        await robot.close()
+        await brick.stop()
+
+
+async def _idle_host_keeps_the_brick_awake(tmp_path: Path, sleep_s: float, idle_s: float) -> None:
+    brick, _ = await _brick(tmp_path, sleep_after_s=sleep_s)
+    robot = make_driver("nxt", "R1", {"device": brick.device, **FAST})
+    await robot.connect()
+    try:
+        assert (await robot.info())["sleep_timeout_s"] == sleep_s
+        await asyncio.sleep(idle_s)
+        assert not brick.asleep and robot.link_state() is LinkState.OK
+        # KEEP_ALIVE (0x0D) at a quarter of the setting kept it up, nothing else did.
+        assert list(brick.opcodes).count(0x0D) >= idle_s / sleep_s * 4 - 2
+        assert robot.battery_reading_mv() == _mv(8000)
     finally:
         await robot.close()
         await brick.stop()
 
 
 async def test_keep_alive_keeps_an_idle_brick_awake(tmp_path):
-    brick, _ = await _brick(tmp_path, sleep_after_s=0.6)
-    robot = make_driver("nxt", "R1", {"device": brick.device, **FAST})
-    await robot.connect()
-    try:
-        polls = list(brick.opcodes).count(0x0B)
-        await asyncio.sleep(1.5)
-        assert not brick.asleep
-        assert list(brick.opcodes).count(0x0B) > polls  # the battery poll reset its sleep timer
-        assert robot.battery_reading_mv() == 8000
-    finally:
-        await robot.close()
-        await brick.stop()
-    idle, _ = await _brick(tmp_path, sleep_after_s=0.3)
-    await asyncio.sleep(0.6)
-    assert idle.asleep  # without keep-alives the brick switches itself off
-    await idle.stop()
+    """Six sleep periods of a 2 s setting (a short setting: the brick's timer is the same)."""
+    await _idle_host_keeps_the_brick_awake(tmp_path, sleep_s=2.0, idle_s=12.0)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(200)
+async def test_an_idle_host_keeps_a_brick_with_a_20s_sleep_setting_awake_for_two_minutes(tmp_path):
+    await _idle_host_keeps_the_brick_awake(tmp_path, sleep_s=20.0, idle_s=120.0)
 
 
 async def test_wrong_brick_name_is_refused(tmp_path):
@@ -257,7 +291,7 @@ def test_robot_check_against_the_emulated_brick(tmp_path):
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=10)
     assert out.returncode == 0, out.stdout + out.stderr
-    assert "firmware: 1.29" in out.stdout and "battery: 8000 mV" in out.stdout
+    assert "firmware: 1.29" in out.stdout and f"battery: {_mv(8000)} mV" in out.stdout
     for motor in ("left", "right", "claw"):
         assert f"motor {motor}: pulsed, tacho moved" in out.stdout
     assert out.stdout.rstrip().endswith("ok")
@@ -289,7 +323,7 @@ async def test_killing_the_emulator_process_mid_task_and_starting_it_again(tmp_p
         assert robot.link_state() is LinkState.LOST
         proc = _emulator(link)
         await _until(lambda: robot.link_state() is LinkState.OK, timeout=10.0)
-        assert await robot.battery_mv() == 8000
+        assert await robot.distance_cm() == 42.0
     finally:
         await robot.close()
         proc.send_signal(signal.SIGTERM)
@@ -302,11 +336,11 @@ async def test_slow_replies_mark_the_link_degraded_then_ok_again(tmp_path):
     await robot.connect()
     try:
         for _ in range(5):
-            await robot.battery_mv()
+            await robot.distance_cm()
         assert robot.link_state() is LinkState.DEGRADED
         brick.latency_s = 0.002
         for _ in range(8):
-            await robot.battery_mv()
+            await robot.distance_cm()
         assert robot.link_state() is LinkState.OK
     finally:
         await robot.close()
