@@ -22,6 +22,12 @@ from teop_hw.config import read_toml, restrict_robots, site_from_dict
 from teop_hw.model import Site
 
 _KEEP = ("slot", "bay_count", "battery_mv", "drain_mv_per_s")
+BUILDS: dict[str, dict[str, Any]] = {"nxt": {"touch_port": None, "light_left_port": 1, "light_right_port": 2,
+                                             "side_ultrasonic_port": 4, "side_ultrasonic_address": 0x04}}
+"""The sensing the warehouse programs are tuned for: the colour sensor for the markers, two
+light sensors for the line, a range sensor ahead and one to the left. Five sensors on four
+ports: the side one is declared at I2C address 0x04 behind the front one, which no LEGO
+part can do (docs/nxt-build.md says which builds are real)."""
 
 
 def emulated_site(path: str | Path, *, driver: str = "nxt", latency_ms: float = 30.0,
@@ -32,7 +38,8 @@ def emulated_site(path: str | Path, *, driver: str = "nxt", latency_ms: float = 
         if node.get("driver") == "sim":
             options = {k: v for k, v in node.get("options", {}).items() if k in _KEEP}
             node["driver"] = driver
-            node["options"] = {**options, "emulate": True, "latency_ms": latency_ms, **(extra or {})}
+            node["options"] = {**options, **BUILDS.get(driver, {}), "emulate": True, "latency_ms": latency_ms,
+                               **(extra or {})}
     if jobs is not None:
         for job in data.get("jobs", []):
             if "count" in job:

@@ -190,9 +190,11 @@ class EmulatedNxtBrick:
         if b.ultrasonic_port is not None:
             self.inputs[b.ultrasonic_port - 1].kind = "i2c"
             self.inputs[b.ultrasonic_port - 1].i2c[US_ADDRESS] = "front"
-        if b.side_ultrasonic_port is not None:  # a second LEGO ultrasonic: its own port, address 0x02
+        if b.side_ultrasonic_port is not None:
+            # A second LEGO ultrasonic sits on its own port at 0x02; a build that declares
+            # another address has a range sensor that can be set to one (not a LEGO part).
             self.inputs[b.side_ultrasonic_port - 1].kind = "i2c"
-            self.inputs[b.side_ultrasonic_port - 1].i2c[US_ADDRESS] = b.side
+            self.inputs[b.side_ultrasonic_port - 1].i2c[b.side_ultrasonic_address] = b.side
 
     @property
     def device(self) -> str:

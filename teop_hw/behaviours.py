@@ -3,6 +3,12 @@
 As the paper's PCs drove their NXT robots over Bluetooth, the host samples the sensors once
 a control period (``driver.control_tick()``) and sets the wheel speeds. Every behaviour has
 a timeout in robot time and fails with a DriverError naming the robot and what was missing.
+
+A robot with two line sensors follows the line between them; one with only its colour
+sensor (an NXT 2.0 set) follows the line's left-hand edge: on black it steers left, on the
+floor right (sweeping back, further each time, when the line is not found), on a marker
+straight on, one sensor reading a period. That edge follower is slower and less sure than
+a pair of sensors: in the simulated warehouse it runs T1 to T3 but loses the return line.
 """
 
 from __future__ import annotations
@@ -11,7 +17,14 @@ import math
 
 from drivers.base import Colour, RobotDriver
 
-from .errors import DriverError
+from .errors import DriverError, UnsupportedError
+
+EDGE_TURN = 0.5
+"""How hard an edge follower steers back towards the edge (a share of the speed)."""
+EDGE_SIDE = 1.0
+"""+1: follow the line's left-hand edge (off black to the left); -1: its right-hand edge."""
+EDGE_SEARCH_S = 0.8
+"""Longest spell on the floor before an edge follower searches the other way (doubling)."""
 
 
 class _Clock:
@@ -39,6 +52,21 @@ class _ColourCounter:
         return self.seen >= self.count
 
 
+async def _line_pair(driver: RobotDriver) -> bool:
+    """Whether the robot has two line sensors (else its colour sensor finds the line)."""
+    try:
+        await driver.line_reflect_pct()
+    except UnsupportedError:
+        return False
+    return True
+
+
+async def _on_line(driver: RobotDriver, pair: bool) -> bool:
+    if pair:
+        return min(await driver.line_reflect_pct()) < 20.0
+    return await driver.floor_colour() is Colour.BLACK
+
+
 def _cm_per_deg(driver: RobotDriver) -> float:
     return math.pi * driver.wheel_diameter_cm / 360.0
 
@@ -55,11 +83,12 @@ async def drive(driver: RobotDriver, *, until: str, distance_cm: float | None = 
     speed = -speed_pct if reverse else speed_pct
     counter = _ColourCounter(colour, count, await driver.floor_colour()) if colour is not None and until == "colour" else None
     start = await driver.wheel_odometry_deg() if until == "cm" else (0.0, 0.0)
+    pair = await _line_pair(driver) if until == "line" else False
     try:
         while True:
             if distance_cm is not None and until == "distance" and await driver.distance_cm() <= distance_cm:
                 return
-            if until == "line" and min(await driver.line_reflect_pct()) < 20.0:
+            if until == "line" and await _on_line(driver, pair):
                 return
             if counter and counter.update(await driver.floor_colour()):
                 return
@@ -82,6 +111,7 @@ async def turn(driver: RobotDriver, *, direction: str, angle_deg: float | None =
     clock = _Clock(driver, timeout_s, f"turn {direction}")
     sign = 1.0 if direction == "left" else -1.0
     start = await driver.wheel_odometry_deg()
+    pair = await _line_pair(driver) if until_line else False
     target_deg = 0.0
     if angle_deg is not None:
         wheel_cm = math.radians(angle_deg) * driver.track_cm / 2
@@ -96,7 +126,7 @@ async def turn(driver: RobotDriver, *, direction: str, angle_deg: float | None =
                     return
                 speed = max(6.0, min(speed_pct, left * 0.35))
             else:
-                if turned > 20 and min(await driver.line_reflect_pct()) < 20.0:
+                if turned > 20 and await _on_line(driver, pair):
                     return
                 speed = speed_pct
             await driver.set_wheel_speeds(-sign * speed, sign * speed)
@@ -110,11 +140,23 @@ async def follow_line(driver: RobotDriver, *, colour: Colour, count: int = 1, sp
     """Follow a black line between the two line sensors until ``colour`` is seen ``count`` times."""
     clock = _Clock(driver, timeout_s, f"follow line until {colour}")
     counter = _ColourCounter(colour, count, await driver.floor_colour())
+    pair = await _line_pair(driver)
+    off_s, budget_s, way = 0.0, EDGE_SEARCH_S, 1.0
     try:
-        while not counter.update(await driver.floor_colour()):
-            left, right = await driver.line_reflect_pct()
-            err = (right - left) / 64.0  # > 0: the line is under the left sensor
-            turn_ = max(-1.0, min(1.0, gain * err))
+        while not counter.update(seen := await driver.floor_colour()):
+            if pair:
+                left, right = await driver.line_reflect_pct()
+                err = (right - left) / 64.0  # > 0: the line is under the left sensor
+                turn_ = max(-1.0, min(1.0, gain * err))
+            elif seen is Colour.BLACK:  # the edge: off black one way ...
+                turn_, off_s, budget_s, way = EDGE_SIDE * EDGE_TURN, 0.0, EDGE_SEARCH_S, 1.0
+            elif seen is Colour.WHITE:  # ... off the floor the other, unless the line is not there
+                off_s += driver.control_period_s
+                if off_s > budget_s:  # on the line's other side: sweep back, further each time
+                    off_s, budget_s, way = 0.0, budget_s * 2, -way
+                turn_ = -EDGE_SIDE * EDGE_TURN * way
+            else:
+                turn_ = 0.0  # a marker: straight on
             await driver.set_wheel_speeds(speed_pct * (1 - turn_), speed_pct * (1 + turn_))
             await clock.tick()
     finally:

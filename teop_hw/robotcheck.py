@@ -16,6 +16,7 @@ import argparse
 import asyncio
 import statistics
 import sys
+import time
 from typing import Any, Awaitable, Callable, TextIO
 
 from .errors import ConfigError, DriverError, UnsupportedError
@@ -92,6 +93,7 @@ async def check_driver(driver: Any, out: TextIO = sys.stdout, *, motors: bool = 
     await c.probe("wheel tachos", driver.wheel_odometry_deg, "deg")
     if motors:
         await _pulse_motors(driver, c)
+    await _loop_rates(driver, c, motors=motors)
     latencies = list(getattr(driver, "latencies_ms", []))
     if latencies:
         latencies.sort()
@@ -100,6 +102,41 @@ async def check_driver(driver: Any, out: TextIO = sys.stdout, *, motors: bool = 
                f"over {len(latencies)} replies")
     c.line(f"  link: {driver.link_state()}")
     return c.failed
+
+
+LOOP_PERIODS = 10
+
+
+async def _loop_rates(driver: Any, c: Check, *, motors: bool) -> None:
+    """How fast the closed loops can run on this link: one period's reads (and, unless
+    ``--no-motors``, its wheel command, standing still) timed over ``LOOP_PERIODS``."""
+    side = getattr(getattr(driver, "opts", None), "side", "left")
+    line = [driver.floor_colour, driver.line_reflect_pct]
+    loops = {"line following": line,
+             "wall following": [driver.floor_colour, driver.wheel_odometry_deg,
+                                lambda: driver.side_distance_cm(side)]}
+    rates = []
+    for name, reads in loops.items():
+        try:
+            for read in list(reads):
+                try:
+                    await read()
+                except UnsupportedError:
+                    if read != driver.line_reflect_pct:
+                        raise
+                    reads.remove(read)  # one colour sensor: the edge follower reads only it
+            t0 = time.perf_counter()
+            for _ in range(LOOP_PERIODS):
+                for read in reads:
+                    await read()
+                if motors:
+                    await driver.set_wheel_speeds(0.0, 0.0)
+            rates.append(f"{name} {LOOP_PERIODS / (time.perf_counter() - t0):.1f} Hz")
+        except UnsupportedError:
+            rates.append(f"{name} not fitted")
+        except DriverError as exc:
+            c.fail(f"loop rate ({name})", exc.reason)
+    c.line(f"  loop rate: {', '.join(rates)} (the most a control loop gets on this link)")
 
 
 async def _pulse_motors(driver: Any, c: Check) -> None:

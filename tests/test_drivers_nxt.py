@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -294,6 +295,9 @@ def test_robot_check_against_the_emulated_brick(tmp_path):
     assert "firmware: 1.29" in out.stdout and f"battery: {_mv(8000)} mV" in out.stdout
     for motor in ("left", "right", "claw"):
         assert f"motor {motor}: pulsed, tacho moved" in out.stdout
+    # The stock build's line follower reads one sensor a period: at most one per 30 ms round trip.
+    rate = re.search(r"loop rate: line following ([0-9.]+) Hz, wall following not fitted", out.stdout)
+    assert rate and 5.0 < float(rate[1]) < 1000 / 30, out.stdout
     assert out.stdout.rstrip().endswith("ok")
 
 
