@@ -114,7 +114,7 @@ class NxtOptions(LinkOptions):
     """... and on the white floor; both map onto 0..100 reflect."""
     max_wheel_dps: Annotated[float, msgspec.Meta(gt=0, le=2000)] = 614.0
     """Wheel motor speed at 100 % (deg/s), to size the self-stop tacho limit."""
-    jitter_ms: Annotated[float, msgspec.Meta(ge=0, le=2000)] = 10.0
+    jitter_ms: Annotated[float, msgspec.Meta(ge=0, le=2000)] = 0.0
     """Mean random extra on each round trip of the emulated brick (Bluetooth is not steady)."""
 
     def problem(self) -> tuple[str, str] | None:

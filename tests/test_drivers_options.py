@@ -13,7 +13,8 @@ from teop_hw.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parent.parent
 LAB = (ROOT / "configs" / "lab-nxt.toml").read_text()
-R1 = 'options = { backend = "devfile", device = "/dev/rfcomm0", name = "NXT-R1", bay_count = 1, speed_scale = 0.6 }'
+R1 = ('options = { backend = "devfile", device = "/dev/rfcomm0", name = "NXT-R1", bay_count = 1, speed_scale = 0.6, '
+      'side_ultrasonic_port = 2 }')
 
 
 def _lab(tmp_path: Path, options: str) -> Path:
@@ -39,9 +40,11 @@ def test_the_lab_site_loads_with_four_nxt_robots():
     ('options = { device = "/dev/rfcomm0", bay_count = 1, claw_motor = "B" }', "nodes.R1.options.claw_motor",
      ["already the left_motor"]),
     ('options = { device = "/dev/rfcomm0", bay_count = 1, touch_port = 3 }', "nodes.R1.options.touch_port",
-     ["port 3 is already the light_left_port"]),
-    ('options = { device = "/dev/rfcomm0", bay_count = 1, side_ultrasonic_address = 2 }',
-     "nodes.R1.options.side_ultrasonic_address", ["distinct I2C addresses"]),
+     ["port 3 is already the colour_port"]),
+    ('options = { device = "/dev/rfcomm0", bay_count = 1, side_ultrasonic_port = 4 }',
+     "nodes.R1.options.side_ultrasonic_address", ["distinct I2C addresses", "its own port"]),
+    ('options = { device = "/dev/rfcomm0", bay_count = 1, touch_port = 2, light_left_port = 1 }',
+     "nodes.R1.options.light_right_port", ["both light sensors"]),
     ('options = { backend = "devfile", bay_count = 1 }', "nodes.R1.options.device", ["/dev/rfcomm0"]),
     ('options = { device = "/dev/rfcomm0", bay_count = 1, call_timeout_s = "soon" }',
      "nodes.R1.options.call_timeout_s", ["expected `float`, got `str`"]),

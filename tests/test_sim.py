@@ -7,6 +7,7 @@ import asyncio
 import pytest
 
 from drivers.base import Colour
+from sim_backend.emulated_site import BUILDS
 from sim_backend.layout import LAYOUTS, inside, paper_testbed
 from sim_backend.render import render_png, render_text
 from sim_backend.robot import SimRobot
@@ -174,7 +175,8 @@ async def test_the_nxt_labs_sim_twin_runs_its_jobs_on_emulated_bricks(tmp_path):
         if node.get("driver") == "nxt":
             opts = node["options"]
             node["options"] = {"emulate": True, "slot": opts["bay_count"], "latency_ms": 30.0,
-                               "bay_count": opts["bay_count"], "speed_scale": opts["speed_scale"]}
+                               "bay_count": opts["bay_count"], "speed_scale": opts["speed_scale"],
+                               **BUILDS["nxt"]}  # the sensing the programs are tuned for
     data["jobs"] = [{"id": "order", "count": 1, "sequences": [["T1", "T2", "T3", "T4", "T5"]]}]
     twin = restrict_robots(site_from_dict(data, "<lab-nxt twin>"), 1)
     assert {n.robot.driver for n in twin.robot_nodes if n.robot} == {"nxt"}
