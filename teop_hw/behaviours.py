@@ -7,8 +7,8 @@ a timeout in robot time and fails with a DriverError naming the robot and what w
 A robot with two line sensors follows the line between them; one with only its colour
 sensor (an NXT 2.0 set) follows the line's left-hand edge: on black it steers left, on the
 floor right (sweeping back, further each time, when the line is not found), on a marker
-straight on, one sensor reading a period. That edge follower is slower and less sure than
-a pair of sensors: in the simulated warehouse it runs T1 to T3 but loses the return line.
+straight on, one sensor reading a period. That edge follower is less sure than a pair of
+sensors: in the simulated warehouse it does not yet hold every line (docs/nxt-build.md).
 """
 
 from __future__ import annotations
@@ -19,11 +19,11 @@ from drivers.base import Colour, RobotDriver
 
 from .errors import DriverError, UnsupportedError
 
-EDGE_TURN = 0.5
+EDGE_TURN = 0.25
 """How hard an edge follower steers back towards the edge (a share of the speed)."""
 EDGE_SIDE = 1.0
 """+1: follow the line's left-hand edge (off black to the left); -1: its right-hand edge."""
-EDGE_SEARCH_S = 0.8
+EDGE_SEARCH_S = 1.5
 """Longest spell on the floor before an edge follower searches the other way (doubling)."""
 
 
