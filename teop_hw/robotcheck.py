@@ -109,7 +109,10 @@ LOOP_PERIODS = 10
 
 async def _loop_rates(driver: Any, c: Check, *, motors: bool) -> None:
     """How fast the closed loops can run on this link: one period's reads (and, unless
-    ``--no-motors``, its wheel command, standing still) timed over ``LOOP_PERIODS``."""
+    ``--no-motors``, its wheel command, standing still) timed over ``LOOP_PERIODS``.
+    Only for a robot behind a link (a simulated one answers at once)."""
+    if not hasattr(driver, "latencies_ms"):
+        return
     side = getattr(getattr(driver, "opts", None), "side", "left")
     line = [driver.floor_colour, driver.line_reflect_pct]
     loops = {"line following": line,
