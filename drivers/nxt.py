@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import asyncio
 import statistics
+import struct
 import termios
 from collections import deque
 from typing import Any, Mapping
@@ -196,9 +197,7 @@ class NxtRobot(LinkedDriver):
     def _stop_blocking(self) -> None:
         brick = self._need()
         self._wheels_idle = True
-        for m in self._motors.values():
-            brick.set_output_state(m.port, 0, Mode.ON | Mode.BRAKE | Mode.REGULATED, RegulationMode.SPEED,
-                                   0, RunState.RUNNING, 0)
+        self._send(brick, [t for role in self._motors for t in self._out_telegrams(role, 0, 0, True)])
 
     def _need(self) -> nxt.brick.Brick:
         if self._brick is None:
@@ -220,22 +219,44 @@ class NxtRobot(LinkedDriver):
     # Blocking helpers: each looks its brick and sensor up on the worker thread, so a call
     # queued before a reconnect uses the new connection.
     def _out(self, role: str, power: int, limit: int, brake_hold: bool = False) -> None:
-        brick = self._need()
+        self._send(self._need(), self._out_telegrams(role, power, limit, brake_hold))
+
+    def _out_telegrams(self, role: str, power: int, limit: int, brake_hold: bool = False) -> list[bytes]:
+        port = self._port(role)
         if brake_hold:
-            brick.set_output_state(self._port(role), 0, Mode.ON | Mode.BRAKE | Mode.REGULATED,
-                                   RegulationMode.SPEED, 0, RunState.RUNNING, 0)
-            return
+            return [self._set_output(port, 0, Mode.ON | Mode.BRAKE | Mode.REGULATED, RegulationMode.SPEED, 0)]
         # The target counts from here: the firmware adds the new limit to what is left.
-        self._reset_count(brick, self._port(role))
-        brick.set_output_state(self._port(role), power, Mode.ON | Mode.BRAKE,
-                               RegulationMode.IDLE, 0, RunState.RUNNING, limit)
+        return [self._reset_count(port), self._set_output(port, power, Mode.ON | Mode.BRAKE, RegulationMode.IDLE, limit)]
 
     @staticmethod
-    def _reset_count(brick: nxt.brick.Brick, port: nxt.motor.Port) -> None:
+    def _set_output(port: nxt.motor.Port, power: int, mode: Mode, regulation: RegulationMode, limit: int) -> bytes:
+        """SET_OUTPUT_STATE without a reply, as nxt-python's Brick.set_output_state builds it."""
+        tgram = nxt.telegram.Telegram(Opcode.DIRECT_SET_OUT_STATE, reply_req=False)
+        for add, value in ((tgram.add_u8, port.value), (tgram.add_s8, power), (tgram.add_u8, mode.value),
+                           (tgram.add_u8, regulation.value), (tgram.add_s8, 0), (tgram.add_u8, RunState.RUNNING.value)):
+            add(value)
+        tgram.add_u32(limit)
+        return tgram.to_bytes()
+
+    @staticmethod
+    def _reset_count(port: nxt.motor.Port) -> bytes:
         """UPDATE_RESET_COUNT without a reply (nxt-python has the opcode, not the call)."""
         tgram = nxt.telegram.Telegram(Opcode.DIRECT_UPDATE_RESET_COUNT, reply_req=False)
         tgram.add_u8(port.value)
-        brick._cmd_noreply(tgram)
+        return tgram.to_bytes()
+
+    @staticmethod
+    def _send(brick: nxt.brick.Brick, telegrams: list[bytes]) -> None:
+        """No-reply telegrams in one write where the link allows (the brick gets them together:
+        a wheel is never left between its reset and its new command)."""
+        sock = brick._sock
+        if isinstance(sock, nxt.backend.devfile.DevFileSock) and sock._device is not None:
+            with brick._lock:
+                sock._device.write(b"".join(struct.pack("<H", len(t)) + t for t in telegrams))
+            return
+        for t in telegrams:
+            with brick._lock:
+                sock.send(t)
 
     def _out_state(self, role: str) -> tuple[Any, ...]:
         return self._need().get_output_state(self._port(role))
@@ -327,14 +348,16 @@ class NxtRobot(LinkedDriver):
     def _wheels_blocking(self, left_pct: float, right_pct: float) -> None:
         sign = -1 if self.opts.reverse_wheels else 1
         self._wheels_idle = left_pct == 0 and right_pct == 0
+        telegrams: list[bytes] = []
         for role, pct in (("left", left_pct), ("right", right_pct)):
             power = int(round(max(-100.0, min(100.0, pct)) * self.opts.speed_scale)) * sign
             if power == 0:
-                self._out(role, 0, 0, brake_hold=True)
+                telegrams += self._out_telegrams(role, 0, 0, brake_hold=True)
                 continue
             # The self-stop: the brick halts the wheel after deadman_s of travel without a new command.
             limit = max(10, round(abs(power) / 100.0 * self.opts.max_wheel_dps * self.opts.deadman_s))
-            self._out(role, power, limit)
+            telegrams += self._out_telegrams(role, power, limit)
+        self._send(self._need(), telegrams)  # both wheels at once
 
     async def stop(self) -> None:
         if self.link_state() is LinkState.LOST:

@@ -165,7 +165,7 @@ class EmulatedNxtBrick:
         self._claw = "ABC".index(self.build.claw_motor) if self.build.claw_motor else None
         self._plug_sensors()
         self._buf = bytearray()
-        self._queue: deque[tuple[float, bytes]] = deque()
+        self._queue: deque[tuple[float, float, bytes]] = deque()
         self._wake: asyncio.Event | None = None
         self._server: asyncio.Task[None] | None = None
         self._last_due = self._last_reply = 0.0
@@ -242,6 +242,7 @@ class EmulatedNxtBrick:
         if self.muted or self.asleep:
             return
         self._buf += data
+        trip = self._round_trip_s()  # telegrams that came in one burst travelled together
         while len(self._buf) >= 2:
             (n,) = struct.unpack_from("<H", self._buf)
             if not 2 <= n <= MAX_FRAME or self._buf[2:3] and self._buf[2] & 0x7F not in (DIRECT, SYSTEM):
@@ -253,7 +254,7 @@ class EmulatedNxtBrick:
             frame = bytes(self._buf[2:2 + n])
             del self._buf[:2 + n]
             self.backing.heard()
-            self._queue.append((self._fw_clock.now(), frame))
+            self._queue.append((self._fw_clock.now(), trip, frame))
             assert self._wake is not None
             self._wake.set()
 
@@ -267,8 +268,7 @@ class EmulatedNxtBrick:
             while not self._queue:
                 self._wake.clear()
                 await self._wake.wait()
-            arrived, frame = self._queue.popleft()
-            trip = self._round_trip_s()
+            arrived, trip, frame = self._queue.popleft()
             # The link is a FIFO: a frame is handled half a trip after it left, never before
             # the one ahead of it; its reply arrives the other half later.
             handled = max(arrived + trip / 2, self._last_due)

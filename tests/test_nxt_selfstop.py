@@ -154,7 +154,7 @@ def _drive(sock: DevFileSock, brick, *, reset: bool, seconds: float) -> None:
     end = time.monotonic() + seconds
     while time.monotonic() < end:
         if reset:
-            NxtRobot._reset_count(brick, Port.B)
+            NxtRobot._send(brick, [NxtRobot._reset_count(Port.B)])
         brick.set_output_state(Port.B, int(SPEED_PCT), Mode.ON | Mode.BRAKE, RegulationMode.IDLE, 0,
                                RunState.RUNNING, limit)
         time.sleep(0.05)
