@@ -133,6 +133,7 @@ class BleRobot(LineRobot):
                 self.garbage_lines += 1
             elif msg.kind == "!" and msg.words[0] == "HELLO":
                 self.resets += 1
+                self._heard_hello()
                 for fut in self._waiting.values():
                     if not fut.done():
                         fut.set_exception(BoardReset("the robot reset (HELLO mid-session)"))

@@ -5,6 +5,11 @@ trip: the snapshot is reused for half a control period. Motor commands go with s
 number 0 (no reply) and carry the deadman time: the firmware stops the wheels when no
 command came for that long. A ``!HELLO`` in the middle of a session is a board reset: the
 link counts as lost, and the reconnect handshakes again and stops the motors.
+
+The board counts its wheels from zero at boot (an Arduino also reboots when its USB port is
+reopened), so the host keeps the odometry: when the handshake says the board restarted (its
+uptime went back, or a HELLO came), the last counts seen are added to an offset and the
+robot's odometry carries on where it was, not from 0 in the middle of a task.
 """
 
 from __future__ import annotations
@@ -45,6 +50,17 @@ class LineRobot(LinkedDriver):
         self._caps = ""
         self._info: dict[str, Any] = {}
         self.garbage_lines = self.stale_replies = self.resets = 0
+        self.board_restarts = 0
+        """Handshakes that found the board rebooted since the one before (odometry kept)."""
+        self._odo_offset = (0.0, 0.0)
+        self._odo_last = (0.0, 0.0)
+        self._uptime_ref: tuple[float, float] | None = None  # (board uptime s, our clock) at a handshake
+        self._hello_heard = False
+        self._handshaken = False
+
+    def _heard_hello(self) -> None:
+        """A HELLO came: the board booted (at an open, or a reset mid-session)."""
+        self._hello_heard = True
 
     def _next_seq(self) -> int:
         return next(self._seq)
@@ -56,8 +72,31 @@ class LineRobot(LinkedDriver):
         if not words[1].isdigit() or int(words[1]) != PROTOCOL_MAJOR:
             raise DriverError(self.robot_id, f"robot speaks protocol {words[1]}, this host {PROTOCOL_MAJOR}")
         self._caps = words[4]
+        uptime_s = int(words[5]) / 1000.0 if len(words) > 5 and words[5].isdigit() else None
+        if self._handshaken and self._restarted(uptime_s):
+            # The board counts from 0 again: what it had counted so far goes into the offset.
+            self._odo_offset = (self._odo_offset[0] + self._odo_last[0], self._odo_offset[1] + self._odo_last[1])
+            self._odo_last = (0.0, 0.0)
+            self._snap = None
+            self.board_restarts += 1
+        self._hello_heard = False
+        self._handshaken = True
+        self._uptime_ref = (uptime_s, self.clock.now()) if uptime_s is not None else None
         self._info = {"driver": self.driver_name, "protocol": words[1], "firmware": words[2],
-                      "name": words[3], "capabilities": words[4]}
+                      "name": words[3], "capabilities": words[4],
+                      **({"uptime_s": round(uptime_s, 1)} if uptime_s is not None else {}),
+                      "board_restarts": self.board_restarts}
+
+    def _restarted(self, uptime_s: float | None) -> bool:
+        """Whether the board rebooted since the last handshake: a HELLO came, or its uptime is
+        less than the last one plus the time since (2 % and 1 s of slack for its clock)."""
+        if self._hello_heard:
+            return True
+        if uptime_s is None or self._uptime_ref is None:
+            return False
+        then, at = self._uptime_ref
+        elapsed = max(0.0, self.clock.now() - at)
+        return uptime_s + 1.0 + 0.02 * elapsed < then + elapsed
 
     async def _request(self, what: str, cmd: str, *args: str, reply: bool = True) -> tuple[str, ...]:
         raise NotImplementedError
@@ -76,6 +115,7 @@ class LineRobot(LinkedDriver):
         except ValueError as exc:
             raise DriverError(self.robot_id, str(exc)) from None
         self._snap_at = now
+        self._odo_last = (self._snap.tacho_left, self._snap.tacho_right)
         self.last_battery_mv = float(self._snap.battery_mv)
         return self._snap
 
@@ -92,10 +132,10 @@ class LineRobot(LinkedDriver):
 
     async def set_wheel_speeds(self, left_pct: float, right_pct: float) -> None:
         self._need("W")
-        sign = -1 if self.opts.reverse_wheels else 1
+        sl, sr = self.opts.wheel_signs()
         k = self.opts.speed_scale
-        left = round(max(-100.0, min(100.0, left_pct)) * k) * sign
-        right = round(max(-100.0, min(100.0, right_pct)) * k) * sign
+        left = round(max(-100.0, min(100.0, left_pct)) * k) * sl
+        right = round(max(-100.0, min(100.0, right_pct)) * k) * sr
         deadman_ms = round(self.opts.deadman_s * 1000)  # on the robot's own clock
         await self._request("set wheel speeds", "M", str(left), str(right), str(deadman_ms), reply=False)
         self._snap = None
@@ -135,8 +175,8 @@ class LineRobot(LinkedDriver):
     async def wheel_odometry_deg(self) -> tuple[float, float]:
         self._need("O")
         snap = await self._snapshot()
-        sign = -1.0 if self.opts.reverse_wheels else 1.0
-        return sign * snap.tacho_left, sign * snap.tacho_right
+        sl, sr = self.opts.wheel_signs()
+        return sl * (snap.tacho_left + self._odo_offset[0]), sr * (snap.tacho_right + self._odo_offset[1])
 
     def motor_roles(self) -> list[str]:
         return ["left", "right"] if "W" in self._caps else []

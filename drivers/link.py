@@ -96,6 +96,8 @@ class LinkedDriver(RobotDriver, abc.ABC):
         self._last_tick: float | None = None
         self._closing = False
         self.control_period_s = opts.control_period_s
+        self.wheel_diameter_cm = opts.wheel_diameter_cm  # per robot, for the behaviours' odometry
+        self.track_cm = opts.track_cm
 
     # -- what a concrete driver supplies ---------------------------------------------------------
     @abc.abstractmethod

@@ -195,6 +195,9 @@ class NxtRobot(LinkedDriver):
         if brake_hold:
             self._need().set_output_state(self._port(role), 0, Mode.ON | Mode.BRAKE | Mode.REGULATED,
                                           RegulationMode.SPEED, 0, RunState.RUNNING, 0)
+        elif self.opts.regulation == "speed" and role != "claw":  # the firmware holds the wheel's speed
+            self._need().set_output_state(self._port(role), power, Mode.ON | Mode.BRAKE | Mode.REGULATED,
+                                          RegulationMode.SPEED, 0, RunState.RUNNING, limit)
         else:
             self._need().set_output_state(self._port(role), power, Mode.ON | Mode.BRAKE,
                                           RegulationMode.IDLE, 0, RunState.RUNNING, limit)
@@ -268,9 +271,9 @@ class NxtRobot(LinkedDriver):
         await self._io("set wheel speeds", self._wheels_blocking, left_pct, right_pct)
 
     def _wheels_blocking(self, left_pct: float, right_pct: float) -> None:
-        sign = -1 if self.opts.reverse_wheels else 1
+        signs = dict(zip(("left", "right"), self.opts.wheel_signs()))
         for role, pct in (("left", left_pct), ("right", right_pct)):
-            power = int(round(max(-100.0, min(100.0, pct)) * self.opts.speed_scale)) * sign
+            power = int(round(max(-100.0, min(100.0, pct)) * self.opts.speed_scale)) * signs[role]
             if power == 0:
                 self._out(role, 0, 0, brake_hold=True)
                 continue
@@ -330,10 +333,10 @@ class NxtRobot(LinkedDriver):
     async def wheel_odometry_deg(self) -> tuple[float, float]:
         self._require("left", "count wheel rotations")
         self._require("right", "count wheel rotations")
-        sign = -1.0 if self.opts.reverse_wheels else 1.0
+        sl, sr = self.opts.wheel_signs()
         left = await self._io("tacho", self._rotation, "left")
         right = await self._io("tacho", self._rotation, "right")
-        return sign * left, sign * right
+        return sl * left, sr * right
 
     def motor_roles(self) -> list[str]:
         """The motors this robot has (``left``, ``right``, ``claw``)."""

@@ -68,6 +68,21 @@ class LinkOptions(Options):
     """Shortest period of the closed loops (a loop slower than it runs flat out)."""
     speed_scale: Annotated[float, msgspec.Meta(ge=0.1, le=1)] = 1.0
     """What a program's 100 % means on this robot: a slower link wants slower wheels."""
+    wheel_diameter_cm: Annotated[float, msgspec.Meta(gt=1, le=50)] = 5.6
+    """The drive wheels' diameter (5.6 cm: the NXT 2.0 set's 56 x 26 tyre), for odometry."""
+    track_cm: Annotated[float, msgspec.Meta(gt=2, le=100)] = 11.0
+    """Distance between the two drive wheels' contact points, for turns on the spot."""
+    reverse_wheels: bool = False
+    """Both wheel motors are mounted the other way round (forward is negative power)."""
+    reverse_left: bool = False
+    """Only the left wheel motor is mounted the other way round (a mirrored build)."""
+    reverse_right: bool = False
+    """Only the right wheel motor is mounted the other way round."""
+
+    def wheel_signs(self) -> tuple[int, int]:
+        """The sign each wheel's power and tacho take on this build (left, right)."""
+        both = -1 if self.reverse_wheels else 1
+        return both * (-1 if self.reverse_left else 1), both * (-1 if self.reverse_right else 1)
 
     def problem(self) -> tuple[str, str] | None:
         if self.emulate and self.slot is None:
@@ -88,7 +103,9 @@ class NxtOptions(LinkOptions):
     left_motor: Literal["A", "B", "C"] = "B"
     right_motor: Literal["A", "B", "C"] = "C"
     claw_motor: Literal["A", "B", "C"] | None = "A"
-    reverse_wheels: bool = False
+    regulation: Literal["off", "speed"] = "off"
+    """Wheel motor regulation by the brick's firmware: off (raw power) or speed (each wheel
+    holds its speed under load and on a low battery; the firmware's REGULATION_MODE_MOTOR_SPEED)."""
     claw_power: Pct = 40
     claw_deg: Annotated[int, msgspec.Meta(ge=10, le=720)] = 90
     ultrasonic_port: NxtInput | None = 1
@@ -112,6 +129,9 @@ class NxtOptions(LinkOptions):
             return p
         if self.backend == "devfile" and not self.device and not self.emulate:
             return "device", "the devfile backend needs the device file (device = \"/dev/rfcomm0\")"
+        if self.backend == "bluetooth" and not self.host and not self.emulate:
+            return "host", ("the bluetooth backend needs the brick's address (host = \"00:16:53:XX:XX:XX\"): "
+                            "finding it by name is a ~10 s inquiry, longer than the connect timeout")
         motors: dict[str, str] = {}
         for field in ("left_motor", "right_motor", "claw_motor"):
             port = getattr(self, field)
@@ -140,8 +160,6 @@ class NxtOptions(LinkOptions):
 class LineOptions(LinkOptions):
     """Robots speaking the teop line protocol (firmware/PROTOCOL.md)."""
 
-    reverse_wheels: bool = False
-
 
 class SerialOptions(LineOptions):
     device: str | None = None
@@ -163,6 +181,9 @@ class BleOptions(LineOptions):
     name: str | None = None
     """Scan for a peripheral advertising this name (when there is no address)."""
     scan_timeout_s: Seconds = 5.0
+    connect_timeout_s: Seconds = 20.0
+    """Longest wait for the connection and service discovery (BlueZ needs 5-10 s; bleak's
+    default is 30 s)."""
 
     def problem(self) -> tuple[str, str] | None:
         if p := super().problem():

@@ -50,6 +50,7 @@ class SerialRobot(LineRobot):
         while time.monotonic() < deadline:
             msg = next((m for m in map(parse, self._lines.feed(port.read(256))) if m and m.kind == "!"), None)
             if msg is not None and msg.words[0] == "HELLO":
+                self._heard_hello()
                 break
         port.reset_input_buffer()
         for attempt in range(3):
@@ -93,6 +94,7 @@ class SerialRobot(LineRobot):
                     self.garbage_lines += 1
                 elif msg.kind == "!" and msg.words[0] == "HELLO":
                     self.resets += 1
+                    self._heard_hello()
                     raise BoardReset("the robot reset (HELLO mid-session)")
                 elif msg.kind == "=" and msg.seq == seq:
                     if msg.words[:1] == ("OK",):

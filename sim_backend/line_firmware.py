@@ -15,7 +15,7 @@ from drivers.lineproto import LineAssembler, Message, Snapshot, frame, parse
 
 from .backing import Backing
 
-FIRMWARE = "0.3"
+FIRMWARE = "0.4"
 CAPABILITIES = "WCDLFIO"  # wheels, claw, distance, left range, floor colour, IR pair, odometry
 
 
@@ -30,16 +30,23 @@ class LineFirmware:
         self.garbage = self.requests = self.deadman_stops = 0
         self._deadman_at: float | None = None
         self._zero = (0.0, 0.0)
+        self._boot = self.clock.now()
         self.muted = False
         self._tasks: set[asyncio.Task[None]] = set()
         backing.on_step(self._step)
 
     def hello(self) -> None:
-        """Boot: wheels stopped, odometry from zero, HELLO to whoever listens."""
+        """Boot (the sketch's setup()): wheels stopped, odometry and millis() from zero, HELLO."""
         self.backing.set_wheels(0.0, 0.0)
         self._deadman_at = None
         self._zero = self.backing.wheel_tacho_deg()
-        self.send(frame("!", None, ["HELLO", "teop", "1", FIRMWARE, self.name, self.capabilities]))
+        self._boot = self.clock.now()
+        self.send(frame("!", None, ["HELLO", *self._version()]))
+
+    def _version(self) -> list[str]:
+        # teop_robot.ino versionWords(): the last word is millis() since boot.
+        uptime_ms = max(0, int((self.clock.now() - self._boot) * 1000))
+        return ["teop", "1", FIRMWARE, self.name, self.capabilities, str(uptime_ms)]
 
     def feed(self, data: bytes) -> None:
         arrived = self.clock.now()
@@ -67,7 +74,7 @@ class LineFirmware:
         cmd, args = (words[0], words[1:]) if words else ("", ())
         try:
             if cmd == "V":
-                return ["OK", "teop", "1", FIRMWARE, self.name, self.capabilities]
+                return ["OK", *self._version()]
             if cmd == "M" and len(args) == 3:
                 left, right, ms = (int(a) for a in args)
                 if not (-100 <= left <= 100 and -100 <= right <= 100 and 0 < ms <= 10000):

@@ -1,4 +1,4 @@
-// teop_robot.ino -- reference firmware for an Arduino (Uno / Nano) differential-drive robot
+// teop_robot.ino -- reference firmware for an Arduino Nano (ATmega328P) differential-drive robot
 // speaking the teop line protocol, version 1 (firmware/PROTOCOL.md) over USB serial or an
 // HC-05 module on the hardware serial pins.
 //
@@ -6,15 +6,23 @@
 //   L298N / TB6612 motor driver: ENA/ENB PWM, IN1..IN4 direction      -> wheels
 //   two quadrature-less wheel encoders on interrupt pins 2 and 3     -> odometry (degrees)
 //   HC-SR04 ultrasonic ahead (TRIG/ECHO) and one on the left          -> ranges in cm
-//   two TCRT5000 IR reflectance sensors on A0 / A1                    -> the line pair
-//   TCS3200 colour sensor (S2/S3/OUT) looking down                    -> marker colour
-//   SG90 servo on pin 10                                              -> the claw
-//   battery through a 1:2 divider on A2                               -> millivolts
-// Flash with the Arduino IDE or `arduino-cli compile --fqbn arduino:avr:uno firmware/teop_robot`.
+//   two TCRT5000 IR reflectance sensors on A0 / A7                    -> the line pair
+//   TCS3200 colour sensor (S0/S1/S2/S3/OUT) looking down              -> marker colour
+//   SG90 servo on pin 10 (Timer1's OC1B, 50 Hz)                       -> the claw
+//   battery through a 1:2 divider on A6                               -> millivolts
+// Every pin of an Uno is taken by the list above; the Nano's analog-only A6 / A7 carry the
+// battery and the right IR sensor, which frees A1 / A2 for the TCS3200's S0 / S1.
+// Flash with the Arduino IDE or `arduino-cli compile --fqbn arduino:avr:nano firmware/teop_robot`;
+// `make test` compiles it for the ATmega328P with Debian's gcc-avr and arduino-core-avr
+// (tests/test_firmware_build.py).
 
-#include <Servo.h>
+#include <Arduino.h>
 
-static const char FIRMWARE[] = "0.3";
+#if NUM_ANALOG_INPUTS < 8
+#error "this pin table needs the Nano's A6 and A7 (an Uno has no free pin for the TCS3200's S0/S1)"
+#endif
+
+static const char FIRMWARE[] = "0.4";
 static const char NAME[] = "ardu";
 static const char CAPS[] = "WCDLFIO";
 
@@ -24,16 +32,16 @@ const uint8_t PIN_ENB = 6, PIN_IN3 = 9, PIN_IN4 = 11;   // right wheel
 const uint8_t PIN_ENC_L = 2, PIN_ENC_R = 3;             // encoder interrupts
 const uint8_t PIN_TRIG_F = 12, PIN_ECHO_F = 13;         // ultrasonic ahead
 const uint8_t PIN_TRIG_L = 12, PIN_ECHO_L = A4;         // ultrasonic left: one trigger pin, read in turn
-const uint8_t PIN_IR_L = A0, PIN_IR_R = A1;             // line pair
-const uint8_t PIN_BATT = A2;
+const uint8_t PIN_IR_L = A0, PIN_IR_R = A7;             // line pair (A7: analog input only)
+const uint8_t PIN_BATT = A6;                            // analog input only
+const uint8_t PIN_CS_S0 = A1, PIN_CS_S1 = A2;           // TCS3200 output frequency scaling
 const uint8_t PIN_CS_S2 = A5, PIN_CS_S3 = 4, PIN_CS_OUT = A3;     // TCS3200 filter select and output
-const uint8_t PIN_CLAW = 10;
+const uint8_t PIN_CLAW = 10;                            // OC1B: Timer1 makes the servo pulse
 
 const float DEG_PER_TICK = 360.0 / 20.0;   // a 20-slot encoder disc on the wheel shaft
 const uint16_t IR_BLACK = 850, IR_WHITE = 120;  // raw ADC on the line and on the floor: calibrate
 const uint8_t MAX_LINE = 96;
 
-Servo claw;
 volatile long ticksL = 0, ticksR = 0;
 int8_t dirL = 0, dirR = 0;             // sign of the commanded power: the encoders cannot tell
 unsigned long deadmanAt = 0;           // millis() when the wheels stop by themselves (0: off)
@@ -69,6 +77,19 @@ void reply(uint8_t seq, const char *words) {
 }
 
 // --- actuators and sensors ---------------------------------------------------------------------
+// The claw servo on Timer1 (no Servo library: the sketch builds with the bare Arduino core):
+// fast PWM with TOP = ICR1, prescaler 8 at 16 MHz is 0.5 us a tick, 40000 ticks = 20 ms.
+void clawBegin() {
+  pinMode(PIN_CLAW, OUTPUT);
+  TCCR1A = _BV(COM1B1) | _BV(WGM11);
+  TCCR1B = _BV(WGM13) | _BV(WGM12) | _BV(CS11);
+  ICR1 = 39999;
+}
+
+void clawAngle(uint8_t deg) {  // 0..180 degrees: a 544..2400 us pulse, as the Servo library maps it
+  OCR1B = (uint16_t)map(deg, 0, 180, 544, 2400) * 2;
+}
+
 void wheel(uint8_t en, uint8_t a, uint8_t b, int pct) {
   digitalWrite(a, pct > 0 ? HIGH : LOW);
   digitalWrite(b, pct < 0 ? HIGH : LOW);
@@ -120,10 +141,16 @@ char floorColour() {
 long batteryMv() { return analogRead(PIN_BATT) * 5000L / 1023L * 2L; }
 
 // --- requests -------------------------------------------------------------------------------
+// The version words, ending in millis() since boot: the host tells a reboot (counts from 0
+// again) by an uptime less than the last one plus the time since.
+void versionWords(char *out, size_t n, const char *head) {
+  snprintf(out, n, "%s teop 1 %s %s %s %lu", head, FIRMWARE, NAME, CAPS, millis());
+}
+
 void handle(uint8_t seq, char *cmd, char *args) {
   char out[MAX_LINE];
   if (!strcmp(cmd, "V")) {
-    snprintf(out, sizeof out, "OK teop 1 %s %s %s", FIRMWARE, NAME, CAPS);
+    versionWords(out, sizeof out, "OK");
     reply(seq, out);
   } else if (!strcmp(cmd, "M")) {
     int l, r;
@@ -140,7 +167,7 @@ void handle(uint8_t seq, char *cmd, char *args) {
     reply(seq, "OK");
   } else if (!strcmp(cmd, "C")) {
     if (args[0] != '0' && args[0] != '1') return reply(seq, "ER args");
-    claw.write(args[0] == '1' ? 150 : 40);
+    clawAngle(args[0] == '1' ? 150 : 40);
     delay(300);  // let the servo get there: the reply says the motion is done
     reply(seq, "OK");
   } else if (!strcmp(cmd, "B")) {
@@ -181,15 +208,20 @@ void setup() {
   Serial.begin(115200);
   pinMode(PIN_IN1, OUTPUT); pinMode(PIN_IN2, OUTPUT); pinMode(PIN_IN3, OUTPUT); pinMode(PIN_IN4, OUTPUT);
   pinMode(PIN_TRIG_F, OUTPUT); pinMode(PIN_ECHO_F, INPUT); pinMode(PIN_ECHO_L, INPUT);
+  pinMode(PIN_CS_S0, OUTPUT); pinMode(PIN_CS_S1, OUTPUT);
   pinMode(PIN_CS_S2, OUTPUT); pinMode(PIN_CS_S3, OUTPUT); pinMode(PIN_CS_OUT, INPUT);
+  // TCS3200 scaling S0 low, S1 high: 2 % (at most 12 kHz), what the periods in floorColour()
+  // assume; left floating the module may sit in power-down (both low) and never answer.
+  digitalWrite(PIN_CS_S0, LOW);
+  digitalWrite(PIN_CS_S1, HIGH);
   pinMode(PIN_ENC_L, INPUT_PULLUP); pinMode(PIN_ENC_R, INPUT_PULLUP);
   attachInterrupt(digitalPinToInterrupt(PIN_ENC_L), onTickL, RISING);
   attachInterrupt(digitalPinToInterrupt(PIN_ENC_R), onTickR, RISING);
-  claw.attach(PIN_CLAW);
-  claw.write(40);
+  clawBegin();
+  clawAngle(40);
   setWheels(0, 0);
   char hello[MAX_LINE];
-  snprintf(hello, sizeof hello, "!HELLO teop 1 %s %s %s", FIRMWARE, NAME, CAPS);
+  versionWords(hello, sizeof hello, "!HELLO");
   sendLine(hello);  // the host knows we (re)booted
 }
 
@@ -210,6 +242,8 @@ void loop() {
       skipping = false;
     } else if (skipping) {
       continue;
+    } else if (c == '\r' && lineLen < MAX_LINE) {
+      line[lineLen++] = c;  // kept only as the line's last byte (PROTOCOL.md: a \r before \n is ignored)
     } else if (lineLen >= MAX_LINE || c < 32 || c > 126) {
       skipping = true;  // too long or not ASCII: drop the rest of this line
       lineLen = 0;
