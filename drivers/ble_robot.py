@@ -1,7 +1,8 @@
 """The BLE driver (bleak): the teop line protocol over the Nordic UART Service.
 
-Requests are written to the RX characteristic (write without response) in chunks of the
-negotiated MTU less the 3-byte ATT header; replies arrive as TX notifications, which may
+Requests are written to the RX characteristic (write without response) in chunks of its
+``max_write_without_response_size`` (the negotiated MTU less the 3-byte ATT header; BlueZ
+reports ``mtu_size`` 23 whatever was negotiated, so that is not used); replies arrive as TX notifications, which may
 split a line anywhere, and are assembled. The peripheral is found by ``address`` or by
 scanning for its advertised ``name``. A disconnect (the peripheral out of range or
 reset) marks the link lost; the reconnect loop connects again with back-off. bleak is
@@ -45,6 +46,8 @@ class BleRobot(LineRobot):
         self._lines = LineAssembler()
         self._waiting: dict[int, asyncio.Future[tuple[str, ...]]] = {}
         self.mtu = 23
+        self.write_size = self.mtu - ATT_HEADER
+        """The longest write without response the link takes (bleak's max_write_without_response_size)."""
 
     async def _start_emulation(self) -> Emulation:
         from sim_backend.ble_robot import EmulatedBleakClient, EmulatedBleakScanner, start_world_ble_robot
@@ -96,7 +99,7 @@ class BleRobot(LineRobot):
         return isinstance(exc, (BleakError, OSError, EOFError, TimeoutError))
 
     def _open_timeout(self) -> float:
-        return self.opts.scan_timeout_s + self.opts.call_timeout_s * 4
+        return self.opts.scan_timeout_s + self.opts.connect_timeout_s + self.opts.call_timeout_s * 4
 
     async def _connect_ble(self) -> None:
         target: Any = self._target()
@@ -107,12 +110,17 @@ class BleRobot(LineRobot):
             if target is None:
                 raise ConnectionError(f"no BLE robot advertising {self.opts.name!r}")
         kwargs = {"backend": self.backend} if self.backend else {}
+        # BlueZ takes 5-10 s for discovery, connection and service discovery together.
         client = BleakClient(target, disconnected_callback=self._on_disconnect,
-                             timeout=self.opts.call_timeout_s * 2, **kwargs)
+                             timeout=self.opts.connect_timeout_s, **kwargs)
         await client.connect()
         self._client = client
         self._lines = LineAssembler()
-        self.mtu = client.mtu_size
+        rx = client.services.get_characteristic(NUS_RX)
+        if rx is None:
+            raise ConnectionError(f"{target} has no Nordic UART Service RX characteristic")
+        self.write_size = max(1, rx.max_write_without_response_size)
+        self.mtu = self.write_size + ATT_HEADER
         await client.start_notify(NUS_TX, self._on_notify)
         for attempt in range(3):
             try:
@@ -160,7 +168,7 @@ class BleRobot(LineRobot):
             fut = asyncio.get_running_loop().create_future()
             self._waiting[seq] = fut
         data = frame("@", seq, [cmd, *args])
-        chunk = max(1, self.mtu - ATT_HEADER)
+        chunk = self.write_size
         try:
             for i in range(0, len(data), chunk):
                 await client.write_gatt_char(NUS_RX, data[i:i + chunk], response=False)

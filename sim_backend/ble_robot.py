@@ -2,9 +2,12 @@
 
 :class:`EmulatedBleakClient` is a real bleak client backend (``BleakClient(address,
 backend=EmulatedBleakClient)``) and :class:`EmulatedBleakScanner` a scanner backend, so
-the BLE driver runs bleak's own client code. Writes longer than the MTU's payload are
-refused, as a real stack refuses them; notifications are cut at the same size, so lines
-arrive in pieces. :meth:`EmulatedBleRobot.drop` is the peripheral going out of range.
+the BLE driver runs bleak's own client code. As BlueZ does, ``mtu_size`` says 23 whatever
+the link negotiated, while each characteristic's ``max_write_without_response_size`` is the
+negotiated MTU less 3 (bleak's bluezdbus/manager.py ``get_max_write_without_response_size``).
+Writes longer than that are refused, as a real stack refuses them; notifications are cut at
+the same size, so lines arrive in pieces. Connecting takes ``connect_s`` (BlueZ's discovery,
+connection and service discovery: seconds) and fails past the client's timeout. :meth:`EmulatedBleRobot.drop` is the peripheral going out of range.
 """
 
 from __future__ import annotations
@@ -32,8 +35,9 @@ RADIO: dict[str, "EmulatedBleRobot"] = {}
 
 class EmulatedBleRobot:
     def __init__(self, backing: Backing, *, address: str, name: str = "teop-ble",
-                 latency_ms: float = 15.0, mtu: int = 23) -> None:
+                 latency_ms: float = 15.0, mtu: int = 23, connect_s: float = 0.0) -> None:
         self.backing, self.address, self.name, self.mtu = backing, address.upper(), name, mtu
+        self.connect_s = connect_s
         self.clock = backing.clock
         self.firmware = LineFirmware(backing, self._notify, name=name, latency_ms=latency_ms)
         self.client: EmulatedBleakClient | None = None
@@ -95,12 +99,13 @@ class EmulatedBleakClient(BaseBleakClient):
     def __init__(self, address_or_ble_device: BLEDevice | str, **kwargs: Any) -> None:
         super().__init__(address_or_ble_device, disconnected_callback=kwargs.get("disconnected_callback"),
                          timeout=kwargs.get("timeout", 10.0))
+        self.timeout_s = float(kwargs.get("timeout", 10.0))
         self.peer: EmulatedBleRobot | None = None
         self.notify: NotifyCallback | None = None
 
     @property
     def mtu_size(self) -> int:
-        return self.peer.mtu if self.peer else 23
+        return 23  # BlueZ: the minimum, unless the MTU is acquired (bleak's mtu_size warning)
 
     @property
     def is_connected(self) -> bool:
@@ -110,7 +115,10 @@ class EmulatedBleakClient(BaseBleakClient):
         peer = RADIO.get(str(self.address).upper())
         if peer is None or not peer.advertising:
             raise BleakDeviceNotFoundError(str(self.address), f"device {self.address} was not found")
-        await asyncio.sleep(0)
+        if peer.connect_s > self.timeout_s:  # BlueZ gives up; bleak raises TimeoutError
+            await asyncio.sleep(self.timeout_s)
+            raise TimeoutError(f"connecting to {self.address} took longer than {self.timeout_s:g} s")
+        await asyncio.sleep(peer.connect_s)
         if peer.client is not None:
             raise BleakError(f"{self.address} is connected to another central")
         peer.client = self

@@ -112,3 +112,58 @@ async def test_reset_mid_session_reconnects():
     finally:
         await robot.close()
         await emu.stop()
+
+
+async def test_writes_use_the_characteristics_size_not_bluezs_mtu_size():
+    """BlueZ says mtu_size 23 whatever was negotiated; max_write_without_response_size knows."""
+    emu, backing = await _peripheral(address="C0:FF:EE:00:01:04", mtu=185)
+    robot = _driver(address=emu.address)
+    writes: list[int] = []
+    feed = emu.firmware.feed
+    emu.firmware.feed = lambda data: (writes.append(len(data)), feed(data))[1]  # type: ignore[method-assign]
+    await robot.connect()
+    try:
+        assert robot._client is not None and robot._client.mtu_size == 23
+        assert robot.write_size == 182
+        writes.clear()
+        await robot.set_wheel_speeds(100, -100)  # 21 bytes: one write, not two
+        await asyncio.sleep(0.05)
+        assert writes == [len(b"@0 M 100 -100 500*CC\n")]
+        assert backing.left_pct == 100 and backing.right_pct == -100
+    finally:
+        await robot.close()
+        await emu.stop()
+
+
+async def test_connect_waits_for_a_slow_bluez_connection_up_to_connect_timeout():
+    emu, _ = await _peripheral(address="C0:FF:EE:00:01:05", connect_s=0.6)
+    slow = _driver(address=emu.address, connect_timeout_s=0.3)
+    with pytest.raises(DriverError, match="robot B1: cannot connect: .*longer than 0.3 s"):
+        await slow.connect()
+    robot = _driver(address=emu.address, connect_timeout_s=2.0)
+    await robot.connect()
+    try:
+        assert (await robot.info())["name"] == "teop-t1"
+    finally:
+        await robot.close()
+        await emu.stop()
+
+
+async def test_odometry_survives_a_board_reset():
+    """The board counts from 0 after a reboot; the host adds what it had counted."""
+    emu, backing = await _peripheral(address="C0:FF:EE:00:01:06")
+    robot = _driver(address=emu.address)
+    await robot.connect()
+    try:
+        backing.tacho = [400.0, 380.0]
+        robot._snap = None
+        assert await robot.wheel_odometry_deg() == (400.0, 380.0)
+        emu.reset()  # boots: its counts restart at 0
+        await _until(lambda: robot.link_state() is LinkState.OK and robot.resets == 1)
+        backing.tacho = [450.0, 420.0]  # then the wheels turn 50 / 40 degrees more
+        robot._snap = None
+        assert await robot.wheel_odometry_deg() == (450.0, 420.0)
+        assert (await robot.info())["board_restarts"] == 1
+    finally:
+        await robot.close()
+        await emu.stop()

@@ -56,7 +56,7 @@ async def test_handshake_sensors_motors_claw(tmp_path):
     await robot.connect()
     try:
         info = await robot.info()
-        assert info["protocol"] == "1" and info["firmware"] == "0.3" and "W" in info["capabilities"]
+        assert info["protocol"] == "1" and info["firmware"] == "0.4" and "W" in info["capabilities"]
         backing.battery = 7654
         assert await robot.battery_mv() == 7654
         assert await robot.distance_cm() == 25.0
@@ -147,6 +147,95 @@ async def test_cable_pulled_mid_task_then_replugged(tmp_path):
         await emu.stop()
 
 
+async def test_odometry_carries_on_after_the_replug_reset_the_board(tmp_path):
+    """Reopening an Arduino's port reboots it (counts from 0); the host keeps the offset. Its
+    HELLO comes before pyserial's open flushes the input, so the handshake's uptime tells."""
+    emu, backing = await _robot(tmp_path)
+    robot = make_driver("serial", "A1", {"device": emu.device, **FAST, "link_timeout_s": 0.5})
+    await asyncio.sleep(1.3)  # the board has been up a while (beyond the 1 s slack)
+    await robot.connect()
+    try:
+        backing.tacho = [720.0, 700.0]
+        assert await robot.wheel_odometry_deg() == (720.0, 700.0)
+        emu.pull()
+        with pytest.raises(DriverError):
+            for _ in range(20):
+                await robot.distance_cm()
+                await asyncio.sleep(0.05)
+        emu.restore()  # the board boots: HELLO, its counts from 0
+        await _until(lambda: robot.link_state() is LinkState.OK)
+        backing.tacho = [760.0, 730.0]  # 40 / 30 degrees more since the reboot
+        robot._snap = None
+        assert await robot.wheel_odometry_deg() == (760.0, 730.0)
+        assert robot.board_restarts == 1
+    finally:
+        await robot.close()
+        await emu.stop()
+
+
+async def test_a_reboot_whose_hello_was_lost_is_told_by_the_uptime(tmp_path):
+    """An HC-05 link: the board rebooted while the link was down, its HELLO went nowhere, and
+    reopening the port does not reset it; the handshake's uptime says it restarted."""
+    emu, backing = await _robot(tmp_path)
+    robot = make_driver("serial", "A1", {"device": emu.device, **FAST, "link_timeout_s": 0.5})
+    await asyncio.sleep(1.3)  # the board has been up a while (beyond the 1 s slack)
+    await robot.connect()
+    try:
+        backing.tacho = [300.0, 300.0]
+        assert await robot.wheel_odometry_deg() == (300.0, 300.0)
+        emu.pty.pull()
+        emu.firmware.hello()  # reboots into the void
+        with pytest.raises(DriverError):
+            for _ in range(20):
+                await robot.distance_cm()
+                await asyncio.sleep(0.05)
+        emu.pty.open()  # no HELLO on this open
+        await _until(lambda: robot.link_state() is LinkState.OK)
+        backing.tacho = [310.0, 320.0]
+        robot._snap = None
+        assert await robot.wheel_odometry_deg() == (310.0, 320.0)
+        assert robot.board_restarts == 1
+    finally:
+        await robot.close()
+        await emu.stop()
+
+
+async def test_a_reconnect_without_a_reboot_keeps_the_counts_as_they_are(tmp_path):
+    emu, backing = await _robot(tmp_path)
+    robot = make_driver("serial", "A1", {"device": emu.device, **FAST, "link_timeout_s": 0.5})
+    await robot.connect()
+    try:
+        backing.tacho = [300.0, 300.0]
+        assert await robot.wheel_odometry_deg() == (300.0, 300.0)
+        emu.pty.pull()  # the link drops, the board runs on (an HC-05 out of range)
+        with pytest.raises(DriverError):
+            for _ in range(20):
+                await robot.distance_cm()
+                await asyncio.sleep(0.05)
+        emu.pty.open()
+        await _until(lambda: robot.link_state() is LinkState.OK)
+        robot._snap = None
+        assert await robot.wheel_odometry_deg() == (300.0, 300.0)
+        assert robot.board_restarts == 0
+    finally:
+        await robot.close()
+        await emu.stop()
+
+
+async def test_a_cr_before_the_newline_is_ignored_by_the_emulated_firmware():
+    """PROTOCOL.md: a \\r before the \\n is ignored (the sketch's loop() keeps it only there)."""
+    from drivers.lineproto import frame
+    from sim_backend.line_firmware import LineFirmware
+
+    backing = BenchBacking()
+    fw = LineFirmware(backing, lambda _: None, latency_ms=1.0)
+    line = frame("@", 0, ["M", "10", "10", "500"])
+    fw.feed(line[:-1] + b"\r\n")
+    await _until(lambda: backing.left_pct == 10)
+    fw.feed(line[:5] + b"\r" + line[5:])  # a CR inside a line is garbage
+    assert fw.garbage == 1
+
+
 async def test_refused_command_is_a_driver_error_not_a_lost_link(tmp_path):
     emu, _ = await _robot(tmp_path)
     robot = make_driver("serial", "A1", {"device": emu.device, **FAST})
@@ -173,5 +262,5 @@ def test_robot_check_against_the_emulated_serial_robot(tmp_path):
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=10)
     assert out.returncode == 0, out.stdout + out.stderr
-    assert "battery: 8000 mV" in out.stdout and "firmware: 0.3" in out.stdout
+    assert "battery: 8000 mV" in out.stdout and "firmware: 0.4" in out.stdout
     assert "motor left: pulsed, tacho moved" in out.stdout and "motor right: pulsed" in out.stdout
