@@ -338,6 +338,38 @@ class NxtRobot(LinkedDriver):
         right = await self._io("tacho", self._rotation, "right")
         return sl * left, sr * right
 
+    async def light_readings(self) -> dict[str, tuple[int, int, int]]:
+        """(raw, normalized, scaled) of each light sensor as the brick reports them, without
+        this driver's calibration (for ``teop robot calibrate``)."""
+        self._require("light_left", "see lines")
+        out = {}
+        for role in ("light_left", "light_right"):
+            if self._has(role):
+                out[role.removeprefix("light_")] = await self._io("line sensor", self._reading, role)
+        return out
+
+    def _reading(self, role: str) -> tuple[int, int, int]:
+        self._need()
+        v = self._sensors[role].get_valid_input_values()
+        return int(v.raw_value), int(v.normalized_value), int(v.scaled_value)
+
+    async def rename(self, name: str) -> str:
+        """Set the brick's name (SET_BRICK_NAME); returns the name it reports afterwards."""
+        await self._io("rename", lambda: self._need().set_brick_name(name))
+        # The brick answers before it renames its Bluetooth module (c_comm.c SETBRICKNAME),
+        # which pauses a Bluetooth stream for a moment: ask again until it says the new name.
+        got = ""
+        for _ in range(10):
+            await self.clock.sleep(0.2)
+            try:
+                got = await self._io("device info", lambda: self._need().get_device_info()[0])
+            except DriverError:
+                continue
+            if got == name:
+                break
+        self._info["name"] = got
+        return str(got)
+
     def motor_roles(self) -> list[str]:
         """The motors this robot has (``left``, ``right``, ``claw``)."""
         return [r for r in ("left", "right", "claw") if self._has(r)]

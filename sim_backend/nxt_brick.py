@@ -385,6 +385,13 @@ class EmulatedNxtBrick:
     def versions(self, body: bytes) -> tuple[int, bytes]:
         return OK, bytes((124, 1, self.firmware[1], self.firmware[0]))
 
+    def set_brick_name(self, body: bytes) -> tuple[int, bytes]:
+        # c_comm.c cCommInterprete SETBRICKNAME -> cCommInsertBtName: the bytes up to the first
+        # NUL, at most SIZE_OF_BT_NAME - 1 = 15 of them; the reply (SUCCESS) goes before the
+        # Bluetooth module is renamed.
+        self.name = body.split(b"\0", 1)[0][:15].decode("ascii", "replace")
+        return OK, b""
+
     def device_info(self, body: bytes) -> tuple[int, bytes]:
         name = self.name.encode()[:14].ljust(15, b"\0")
         return OK, name + self.address + b"\0" + bytes(4) + struct.pack("<I", 60000)
@@ -406,6 +413,7 @@ _HANDLERS: dict[int, Callable[[EmulatedNxtBrick, bytes], tuple[int, bytes]]] = {
     0x10: EmulatedNxtBrick.ls_read,
     0x11: EmulatedNxtBrick.no_program,
     0x88: EmulatedNxtBrick.versions,
+    0x98: EmulatedNxtBrick.set_brick_name,
     0x9B: EmulatedNxtBrick.device_info,
 }
 

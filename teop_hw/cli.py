@@ -283,11 +283,29 @@ def build_parser() -> argparse.ArgumentParser:
     rsub = rb.add_subparsers(dest="robot_cmd", required=True, metavar="ACTION")
     rc = rsub.add_parser("check", help="hardware self-test: connect, battery, sensors, motors",
                          epilog=EPILOG)
-    rc.add_argument("--driver", required=True, help="driver name")
-    rc.add_argument("--device", help="device (port, address or path) for the driver")
-    rc.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
-                    help="extra driver option (repeatable)")
     rc.add_argument("--no-motors", action="store_true", help="do not pulse the motors")
+    rn = rsub.add_parser("rename", help="set an NXT brick's name (what the site's name option checks)",
+                         epilog=EPILOG)
+    rn.add_argument("name", metavar="NAME", help="the new name (1 to 14 letters, digits, - _ .)")
+    ca_ = rsub.add_parser("calibrate", help="read the light sensors over black and white into the site file",
+                          epilog=EPILOG)
+    ca_.add_argument("--samples", type=int, default=10, help="readings per surface (median)")
+    ca_.add_argument("--dry-run", action="store_true", help="print the values, do not write the site file")
+    jg = rsub.add_parser("jog", help="drive a robot with the arrow keys (it stops when they are let go)",
+                         epilog=EPILOG)
+    jg.add_argument("--speed", type=float, default=40.0, help="wheel speed in %% (+ and - change it)")
+    for tp in (rc, rn, ca_, jg):
+        tp.add_argument("--driver", help="driver name (or the node's, with --site and --node)")
+        tp.add_argument("--device", help="device (port, address or path) for the driver")
+        tp.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                        help="extra driver option (repeatable)")
+        tp.add_argument("--site", type=Path, metavar="SITE.toml", help="take the driver and options of a node")
+        tp.add_argument("--node", metavar="ID", help="that node (with --site)")
+    sc = rsub.add_parser("scan", help="list the rfcomm bindings, NXT bricks on USB, serial ports and BLE robots",
+                         epilog=EPILOG)
+    sc.add_argument("--ble-seconds", type=float, default=5.0, help="how long to listen for BLE advertisers")
+    sc.add_argument("--no-ble", action="store_true", help="do not scan for BLE robots")
+    sc.add_argument("--probe", action="store_true", help="open each binding and port and print who answers")
 
     dr = sub.add_parser("doctor", help="check this PC for what running a robot needs, and say how to fix it",
                         epilog=EPILOG)
@@ -399,7 +417,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         return asyncio.run(control(load_site(args.site), {"op": "cancel", "job": args.job},
                                    connect=args.connect))
     if args.cmd == "robot":
-        return asyncio.run(_robot_check(args))
+        return asyncio.run(_robot_tool(args))
     if args.cmd == "doctor":
         from .doctor import doctor
 
@@ -624,7 +642,9 @@ async def _edit(site, args: argparse.Namespace) -> int:
     return 0
 
 
-async def _robot_check(args: argparse.Namespace) -> int:
-    from .robotcheck import robot_check
+async def _robot_tool(args: argparse.Namespace) -> int:
+    from . import robotcheck, robotjog, robotscan
 
-    return await robot_check(args)
+    tools = {"check": robotcheck.robot_check, "rename": robotcheck.robot_rename,
+             "calibrate": robotcheck.robot_calibrate, "jog": robotjog.robot_jog, "scan": robotscan.robot_scan}
+    return await tools[args.robot_cmd](args)
