@@ -7,6 +7,13 @@ paper's warehouse runs end to end through the real library code paths::
 
     python -m sim_backend.emulated_site configs/paper-warehouse.toml --driver nxt \\
         --robots 1,2,3,4 --time-scale 0.1
+
+A lab's site for real robots runs as it is: each robot of the chosen driver keeps its own
+options (its build, calibration, name) with its device swapped for an emulated one in its bay
+slot (``slot``, else ``bay_count``, else its place among the robots), and a site without a
+``[world]`` gets the drive-through test bed its robots' floor is laid out as::
+
+    python -m sim_backend.emulated_site configs/lab-nxt.toml --driver nxt --robots 4
 """
 
 from __future__ import annotations
@@ -19,20 +26,35 @@ from pathlib import Path
 from typing import Any
 
 from teop_hw.config import read_toml, restrict_robots, site_from_dict
+from teop_hw.errors import TeopError
 from teop_hw.model import Site
 
 _KEEP = ("slot", "bay_count", "battery_mv", "drain_mv_per_s")
+_DEVICE = ("device", "address", "host", "backend")
+"""A real robot's link options: the emulation replaces them."""
+REAL = ("nxt", "serial", "ble")
 
 
 def emulated_site(path: str | Path, *, driver: str = "nxt", latency_ms: float = 30.0,
-                  jobs: int | None = None, extra: dict[str, Any] | None = None) -> Site:
-    """The site at ``path`` with each sim robot on ``driver`` against an emulated device."""
+                  jobs: int | None = None, extra: dict[str, Any] | None = None,
+                  layout: str = "drive-through") -> Site:
+    """The site at ``path`` with each sim robot, and each real robot, on ``driver`` against
+    an emulated device (a site without a ``[world]`` gets ``layout``)."""
     data = read_toml(path)
-    for node in data.get("nodes", []):
-        if node.get("driver") == "sim":
-            options = {k: v for k, v in node.get("options", {}).items() if k in _KEEP}
-            node["driver"] = driver
-            node["options"] = {**options, "emulate": True, "latency_ms": latency_ms, **(extra or {})}
+    robots = [n for n in data.get("nodes", []) if isinstance(n, dict) and n.get("kind") == "robot"]
+    for k, node in enumerate(robots, start=1):
+        own = node.get("options", {}) if isinstance(node.get("options"), dict) else {}
+        if node.get("driver") == driver and driver in REAL:  # a lab robot: its build stays
+            options = {key: v for key, v in own.items() if key not in _DEVICE}
+        elif node.get("driver") == "sim" or node.get("driver") in REAL:
+            options = {key: v for key, v in own.items() if key in _KEEP}
+        else:
+            continue
+        options.setdefault("slot", own.get("bay_count", k))
+        node["driver"] = driver
+        node["options"] = {**options, "emulate": True, "latency_ms": latency_ms, **(extra or {})}
+    if robots and "world" not in data:
+        data["world"] = {"layout": layout, "seed": 7}
     if jobs is not None:
         for job in data.get("jobs", []):
             if "count" in job:
@@ -82,7 +104,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--events-dir", default=None)
     p.add_argument("--json", default=None, help="write the rows here")
     args = p.parse_args(argv)
-    rows = asyncio.run(_measure(args))
+    try:
+        rows = asyncio.run(_measure(args))
+    except TeopError as exc:  # a bad site or a robot that does not answer: one line, no traceback
+        print(f"{p.prog}: error: {exc}", file=sys.stderr)
+        return 2
     print("robots  makespan  speedup  done  check  breaches")
     for r in rows:
         print(f"{r['robots']:>6}  {r['makespan_s']:>8}  {r.get('speedup', '-'):>7}  "

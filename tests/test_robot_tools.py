@@ -271,3 +271,24 @@ def test_jog_without_a_terminal_is_refused_in_one_line() -> None:
     out = subprocess.run([sys.executable, "-m", "teop_hw", "robot", "jog", "--driver", "nxt", "--device", "/dev/null"],
                          cwd=ROOT, capture_output=True, text=True, timeout=30, stdin=subprocess.DEVNULL)
     assert out.returncode == 2 and "needs a terminal" in out.stderr and "Traceback" not in out.stderr
+
+
+# -- the lab's site on emulated bricks, as shipped -----------------------------------------------------
+@pytest.mark.slow
+def test_the_lab_site_runs_on_emulated_bricks_as_shipped(tmp_path: Path) -> None:
+    out = subprocess.run([sys.executable, "-m", "sim_backend.emulated_site", str(LAB), "--driver", "nxt",
+                          "--robots", "2", "--jobs", "2", "--time-scale", "0.2", "--json", str(tmp_path / "r.json")],
+                         cwd=ROOT, capture_output=True, text=True, timeout=400)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "Traceback" not in out.stderr
+    assert re.search(r"^\s+2\s+[\d.]+\s+\S+\s+2/2\s+ok\s+0$", out.stdout, re.M), out.stdout
+
+
+def test_emulated_site_errors_are_one_line(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text(LAB.read_text().replace('bay_count = 1,', 'bay_count = "one",'))
+    out = subprocess.run([sys.executable, "-m", "sim_backend.emulated_site", str(bad), "--robots", "4"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2, out.stdout + out.stderr
+    assert "Traceback" not in out.stderr and len(out.stderr.strip().splitlines()) == 1, out.stderr
+    assert "bay_count" in out.stderr
