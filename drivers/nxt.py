@@ -35,6 +35,7 @@ from nxt.sensor import Type
 
 from teop_hw.errors import DriverError
 
+from . import nxt_rfcomm
 from .base import Colour, LinkState
 from .link import Emulation, LinkedDriver
 from .options import NxtOptions
@@ -100,6 +101,8 @@ class NxtRobot(LinkedDriver):
             except termios.error as exc:
                 sock.close()
                 raise OSError(f"{self._device()} is not a serial device ({exc.args[-1]})") from exc
+        elif o.backend == "bluetooth":  # the stdlib's RFCOMM socket: nxt-python's own needs PyBluez
+            brick = nxt_rfcomm.RfcommSock(o.host or "", o.call_timeout_s).connect()
         else:
             brick = nxt.locator.find(backends=[o.backend], name=o.name, host=o.host, config=None)
         self._brick = brick

@@ -16,11 +16,14 @@ import asyncio
 import grp
 import importlib.util
 import os
+import shutil
 import socket
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, TextIO
+from typing import Any, Callable, Iterable, TextIO
+
+from drivers import nxt_rfcomm
 
 LEGO_VENDOR, NXT_PRODUCT = "0694", "0002"
 RULES = "99-lego-nxt.rules"
@@ -67,11 +70,38 @@ class Doctor:
         out = [Finding("ok", f"Bluetooth adapter {', '.join(adapters)}")]
         bound = sorted(p.name for p in self.dev.glob("rfcomm*"))
         if bound:
-            out.append(Finding("ok", f"rfcomm bound: {', '.join(bound)}"))
+            shown = [f"{b} ({a})" if (a := _read(self.sys / "class" / "tty" / b / "address")) else b for b in bound]
+            out.append(Finding("ok", f"rfcomm bound: {', '.join(shown)}"))
+            wants = self.etc / "systemd" / "system" / "multi-user.target.wants"
+            if not any(wants.glob("teop-rfcomm@*.service")):
+                out.append(Finding("warn", "the rfcomm binding is not made at boot (BlueZ 5 no longer reads rfcomm.conf)",
+                                   "sudo cp configs/teop-rfcomm@.service /etc/systemd/system/; echo "
+                                   "NXT_ADDRESS=00:16:53:XX:XX:XX | sudo tee /etc/teop/rfcomm-0.env; "
+                                   "sudo systemctl enable --now teop-rfcomm@0"))
         else:
             out.append(Finding("warn", "no rfcomm binding (the NXT's Bluetooth serial port)",
                                "pair the brick (bluetoothctl: pair 00:16:53:XX:XX:XX, PIN 1234), then "
                                "`sudo rfcomm bind 0 00:16:53:XX:XX:XX` gives /dev/rfcomm0"))
+        return out
+
+    which: Callable[[str], str | None] = staticmethod(shutil.which)
+    rfcomm_unavailable: Callable[[], str | None] = staticmethod(nxt_rfcomm.unavailable)
+
+    def bluetooth_backend(self, needed: bool) -> list[Finding]:
+        """The NXT over a direct RFCOMM socket (``backend = "bluetooth"``, no PyBluez) and the
+        ``rfcomm`` tool the devfile backend's binding is made with."""
+        out = []
+        why = self.rfcomm_unavailable()
+        if why is None:
+            out.append(Finding("ok", "RFCOMM sockets work (backend = \"bluetooth\" needs no PyBluez)"))
+        else:
+            out.append(Finding("FAIL" if needed else "warn", f"backend = \"bluetooth\" cannot work: {why}",
+                               "use backend = \"devfile\" with device = \"/dev/rfcomm0\" (README: Real robots, "
+                               "step 3), or run teop on a python3 built with Bluetooth (Debian's, Fedora's)"))
+        if self.which("rfcomm") is None:
+            out.append(Finding("warn", "the rfcomm tool is not installed (it binds /dev/rfcommN to a brick)",
+                               "Debian/Ubuntu: sudo apt install bluez; Fedora: sudo dnf install bluez-deprecated; "
+                               "Arch: bluez-deprecated-tools"))
         return out
 
     def nxt_usb(self) -> list[Finding]:
@@ -122,6 +152,13 @@ class Doctor:
         return [Finding("warn", f"systemd unit {UNIT} is not installed (teop host will not start at boot)",
                         f"sudo cp configs/{UNIT} /etc/systemd/system/ && sudo systemctl daemon-reload && "
                         "sudo systemctl enable --now teop-host@R1 (your robot's node id)")]
+
+
+def _read(path: Path) -> str:
+    try:
+        return path.read_text().strip().upper()
+    except OSError:
+        return ""
 
 
 def _group_of(path: Path) -> str:
@@ -199,6 +236,9 @@ async def doctor(args: argparse.Namespace, out: TextIO = sys.stdout, d: Doctor |
         endpoints += list(getattr(site, "endpoints", ()) or ())
     findings += d.libraries(drivers)
     findings += d.bluetooth()
+    findings += d.bluetooth_backend(needed=site is not None and any(
+        n.robot.options.get("backend") == "bluetooth" and not n.robot.options.get("emulate")
+        for n in site.robot_nodes if n.robot is not None and (not args.node or n.id in args.node)))
     findings += d.nxt_usb()
     findings += d.serial_ports(devices)
     findings += d.unit()

@@ -99,3 +99,42 @@ def test_teop_doctor_runs_without_a_traceback():
                          text=True, timeout=60)
     assert out.returncode in (0, 1)
     assert "Traceback" not in out.stderr and "failed," in out.stdout
+
+
+def test_rfcomm_bindings_show_their_brick_and_whether_they_survive_a_reboot(tmp_path):
+    d = _tree(tmp_path)
+    (tmp_path / "dev" / "rfcomm0").write_text("")
+    (tmp_path / "sys" / "class" / "tty" / "rfcomm0").mkdir(parents=True)
+    (tmp_path / "sys" / "class" / "tty" / "rfcomm0" / "address").write_text("00:16:53:0e:40:01\n")
+    text = "\n".join(f.line() for f in d.bluetooth())
+    assert "rfcomm bound: rfcomm0 (00:16:53:0E:40:01)" in text
+    assert "not made at boot" in text and "teop-rfcomm@.service" in text
+    wants = tmp_path / "etc" / "systemd" / "system" / "multi-user.target.wants"
+    wants.mkdir(parents=True)
+    (wants / "teop-rfcomm@0.service").write_text("")
+    assert "not made at boot" not in "\n".join(f.line() for f in d.bluetooth())
+
+
+def test_the_bluetooth_backend_check(tmp_path):
+    d = _tree(tmp_path)
+    d.rfcomm_unavailable = lambda: "this Python has no AF_BLUETOOTH sockets"  # type: ignore[method-assign]
+    d.which = lambda name: None  # type: ignore[method-assign]
+    needed = d.bluetooth_backend(needed=True)
+    assert needed[0].status == "FAIL" and "devfile" in needed[0].fix
+    assert any("rfcomm tool is not installed" in f.what for f in needed)
+    assert d.bluetooth_backend(needed=False)[0].status == "warn"
+    d.rfcomm_unavailable = lambda: None  # type: ignore[method-assign]
+    d.which = lambda name: "/usr/bin/rfcomm"  # type: ignore[method-assign]
+    assert [f.status for f in d.bluetooth_backend(needed=True)] == ["ok"]
+
+
+async def test_doctor_fails_a_site_robot_on_the_bluetooth_backend_it_cannot_open(tmp_path):
+    site = tmp_path / "lab.toml"
+    site.write_text((ROOT / "configs" / "lab-nxt.toml").read_text().replace(
+        'backend = "devfile", device = "/dev/rfcomm0", name = "NXT-R1"',
+        'backend = "bluetooth", host = "00:16:53:0E:40:01", name = "NXT-R1"'))
+    d = _tree(tmp_path)
+    d.rfcomm_unavailable = lambda: "this Python has no AF_BLUETOOTH sockets"  # type: ignore[method-assign]
+    out = io.StringIO()
+    assert await doctor(argparse.Namespace(site=site, node=["R1"], connect=[]), out, d) == 1
+    assert 'FAIL backend = "bluetooth" cannot work' in out.getvalue()
