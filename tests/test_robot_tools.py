@@ -292,3 +292,16 @@ def test_emulated_site_errors_are_one_line(tmp_path: Path) -> None:
     assert out.returncode == 2, out.stdout + out.stderr
     assert "Traceback" not in out.stderr and len(out.stderr.strip().splitlines()) == 1, out.stderr
     assert "bay_count" in out.stderr
+
+
+# -- the units ---------------------------------------------------------------------------------------
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="needs systemd-analyze")
+@pytest.mark.parametrize("unit,instance", [("teop-host@.service", "R1"), ("teop-rfcomm@.service", "0")])
+def test_the_systemd_units_parse(tmp_path: Path, unit: str, instance: str) -> None:
+    """systemd-analyze verify: no unknown key or bad value (a missing binary on this PC is fine)."""
+    copy = tmp_path / unit.replace("@.", f"@{instance}.")
+    copy.write_text((CONFIGS / unit).read_text())
+    res = subprocess.run(["systemd-analyze", "verify", str(copy)], capture_output=True, text=True, timeout=60)
+    bad = [ln for ln in (res.stdout + res.stderr).splitlines()
+           if not re.search(r"is not executable|Unit \S+ not found|Failed to create \S+/start", ln) and ln.strip()]
+    assert not bad, bad
