@@ -99,3 +99,16 @@ def test_the_sketch_speaks_the_protocol_version_the_host_expects() -> None:
     from sim_backend.line_firmware import FIRMWARE
 
     assert f'FIRMWARE[] = "{FIRMWARE}"' in text
+
+
+def test_the_ble_sketch_compiles_for_an_esp32() -> None:
+    """firmware/teop_robot_ble: compiled where arduino-cli has the ESP32 core (esp32:esp32)."""
+    cli = shutil.which("arduino-cli")
+    if cli is None:
+        pytest.skip("no arduino-cli with the ESP32 core here (arduino-cli core install esp32:esp32); "
+                    "Debian packages no ESP32 toolchain")
+    cores = _cc([cli, "core", "list"])
+    if "esp32:esp32" not in cores.stdout:
+        pytest.skip("arduino-cli has no ESP32 core (arduino-cli core install esp32:esp32)")
+    res = _cc([cli, "compile", "--fqbn", "esp32:esp32:esp32", str(ROOT / "firmware" / "teop_robot_ble")])
+    assert res.returncode == 0, res.stdout + res.stderr
