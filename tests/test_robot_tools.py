@@ -4,6 +4,8 @@ calibrate its light sensors into the site file, scan for robots, jog one with th
 from __future__ import annotations
 
 import argparse
+import asyncio
+import os
 import re
 import shutil
 import signal
@@ -21,6 +23,7 @@ from sim_backend.backing import BenchBacking
 from sim_backend.ble_robot import EmulatedBleakScanner, EmulatedBleRobot
 from sim_backend.nxt_brick import EmulatedNxtBrick
 from sim_backend.serial_robot import EmulatedSerialRobot
+from teop_hw import behaviours
 from teop_hw.errors import ConfigError
 from teop_hw.robotcheck import robot_calibrate
 from teop_hw.robotjog import parse_keys
@@ -305,3 +308,98 @@ def test_the_systemd_units_parse(tmp_path: Path, unit: str, instance: str) -> No
     bad = [ln for ln in (res.stdout + res.stderr).splitlines()
            if not re.search(r"is not executable|Unit \S+ not found|Failed to create \S+/start", ln) and ln.strip()]
     assert not bad, bad
+
+
+# -- per-robot build options ---------------------------------------------------------------------------
+async def test_wheel_diameter_and_track_are_the_robots_own(tmp_path: Path) -> None:
+    """Driving 20 cm turns wheels of twice the diameter half as far; a 90 degree turn on a
+    wider track turns them further."""
+    turned = {}
+    for name, opts in (("small", {"wheel_diameter_cm": 5.6}), ("big", {"wheel_diameter_cm": 11.2}),
+                       ("wide", {"wheel_diameter_cm": 5.6, "track_cm": 22.0})):
+        backing = BenchBacking()
+        emu = EmulatedSerialRobot(backing, link=str(tmp_path / f"tty{name}"), latency_ms=1.0)
+        await emu.start()
+        robot = make_driver("serial", "A1", {"device": emu.device, "reset_wait_s": 0.05, **opts})
+        await robot.connect()
+        try:
+            if name == "wide":
+                await behaviours.turn(robot, direction="left", angle_deg=90, speed_pct=40)
+                turned[name] = (abs(backing.tacho[0]) + abs(backing.tacho[1])) / 2
+            else:
+                await behaviours.drive(robot, until="cm", cm=20, speed_pct=60)
+                turned[name] = sum(backing.tacho) / 2
+        finally:
+            await robot.close()
+            await emu.stop()
+    assert turned["small"] == pytest.approx(20 / (3.14159 * 5.6) * 360, rel=0.1)
+    assert turned["big"] == pytest.approx(turned["small"] / 2, rel=0.15)
+    assert turned["wide"] == pytest.approx(90 / 360 * 3.14159 * 22.0 / (3.14159 * 5.6) * 360, rel=0.1)
+
+
+async def test_one_wheel_reversed(tmp_path: Path) -> None:
+    backing = BenchBacking()
+    emu = EmulatedSerialRobot(backing, link=str(tmp_path / "tty"), latency_ms=1.0)
+    await emu.start()
+    robot = make_driver("serial", "A1", {"device": emu.device, "reset_wait_s": 0.05, "reverse_left": True})
+    await robot.connect()
+    try:
+        await robot.set_wheel_speeds(30, 30)
+        await asyncio.sleep(0.05)
+        assert (backing.left_pct, backing.right_pct) == (-30, 30)  # the left motor is mounted mirrored
+        await robot.stop()
+        backing.tacho = [-100.0, 100.0]
+        robot._snap = None
+        assert await robot.wheel_odometry_deg() == (100.0, 100.0)  # both wheels went forward
+    finally:
+        await robot.close()
+        await emu.stop()
+
+
+async def test_nxt_speed_regulation(tmp_path: Path) -> None:
+    brick = EmulatedNxtBrick(BenchBacking(), link=str(tmp_path / "rfcomm0"), latency_ms=1.0)
+    await brick.start()
+    try:
+        for regulation, mode_bit, reg in (("off", 0, 0), ("speed", 0x04, 0x01)):
+            robot = make_driver("nxt", "R1", {"device": brick.device, "regulation": regulation, "reverse_right": True})
+            await robot.connect()
+            try:
+                await robot.set_wheel_speeds(50, 50)
+                await asyncio.sleep(0.05)
+                left, right = brick.motors[1], brick.motors[2]  # B and C
+                assert (left.mode & 0x04, left.regulation) == (mode_bit, reg)
+                assert left.power == 50 and right.power == -50
+            finally:
+                await robot.close()
+    finally:
+        await brick.stop()
+
+
+@pytest.mark.skipif(shutil.which("tmux") is None, reason="needs tmux")
+async def test_a_killed_jog_leaves_the_robot_stopped_by_its_self_stop(tmp_path: Path) -> None:
+    from tests.test_tui_tmux import Pane
+
+    link = tmp_path / "nxt0"
+    proc = _emulator(link)
+    cmd = f"cd {ROOT} && exec {sys.executable} -m teop_hw robot jog --driver nxt --device {link} --speed 50"
+    pane = Pane(tmp_path, cmd, size=(150, 20))
+    try:
+        assert pane.wait_for(r"stopped at 50 %", timeout=20) is not None, pane.screen()
+        for _ in range(10):
+            pane.keys("Up")
+            await asyncio.sleep(0.05)
+        assert pane.wait_for(r"↑ forward", timeout=3) is not None, pane.screen()
+        jog_pid = int(pane.run("display", "-p", "-t", "t", "#{pane_pid}"))
+        os.kill(jog_pid, signal.SIGKILL)  # mid-drive: no stop is ever sent
+        await asyncio.sleep(1.0)  # the self-stop (deadman_s = 0.5 s of travel) has run out
+        robot = make_driver("nxt", "R1", {"device": str(link), "call_timeout_s": 0.5})
+        await robot.connect()
+        try:
+            first = await robot.wheel_odometry_deg()
+            await asyncio.sleep(0.5)
+            assert await robot.wheel_odometry_deg() == first  # the wheels stand still
+        finally:
+            await robot.close()
+    finally:
+        pane.close()
+        _stop(proc)
