@@ -1,5 +1,6 @@
 """The reference Arduino sketch speaks the protocol the drivers speak: compiled for this
-machine against a small Arduino stub (g++), fed request lines, its replies parsed."""
+machine against a small Arduino stub (g++), fed request lines, its replies parsed. (Where
+simavr is installed, tests/test_firmware_build.py runs the AVR build itself.)"""
 
 from __future__ import annotations
 
@@ -33,12 +34,23 @@ ARDUINO_H = r"""
 #define A3 17
 #define A4 18
 #define A5 19
+#define A6 20
+#define A7 21
+#define NUM_ANALOG_INPUTS 8
+#define _BV(b) (1 << (b))
+#define COM1B1 5
+#define WGM11 1
+#define WGM12 3
+#define WGM13 4
+#define CS11 1
+extern unsigned char TCCR1A, TCCR1B;
+extern unsigned int ICR1, OCR1B;
 extern unsigned long fake_ms;
 extern int pwm[32];
 inline void pinMode(int, int) {}
 inline void digitalWrite(int, int) {}
 inline void analogWrite(int pin, int v) { pwm[pin] = v; }
-inline int analogRead(int pin) { return pin == A2 ? 819 : 120; }  // 8000 mV; white floor
+inline int analogRead(int pin) { return pin == A6 ? 819 : 120; }  // 8000 mV; white floor
 inline unsigned long pulseIn(int pin, int, unsigned long) { return pin == A3 ? 100 : 42 * 58; }
 inline unsigned long millis() { return fake_ms; }
 inline void delay(unsigned long ms) { fake_ms += ms; }
@@ -59,12 +71,12 @@ struct FakeSerial {
 extern FakeSerial Serial;
 """
 
-SERVO_H = "#pragma once\nstruct Servo { void attach(int) {} void write(int) {} };\n"
-
 MAIN = r"""
 #include "Arduino.h"
 unsigned long fake_ms = 0;
 int pwm[32];
+unsigned char TCCR1A, TCCR1B;
+unsigned int ICR1, OCR1B;
 FakeSerial Serial;
 void setup();
 void loop();
@@ -87,7 +99,6 @@ def firmware(tmp_path_factory) -> Path:
         pytest.skip("needs g++ to build the sketch for this machine")
     d = tmp_path_factory.mktemp("fw")
     (d / "Arduino.h").write_text(ARDUINO_H)
-    (d / "Servo.h").write_text(SERVO_H)
     (d / "main.cpp").write_text(MAIN)
     (d / "sketch.cpp").write_text('#include "Arduino.h"\n' + SKETCH.read_text())
     exe = d / "robot"
@@ -113,6 +124,12 @@ def test_hello_handshake_sensors_and_refusals(firmware):
     assert abs(snap.battery_mv - 8000) < 10 and snap.reflect_left == 100  # ADC 819 through a 1:2 divider
     assert b.words[0] == "OK" and abs(int(b.words[1]) - 8000) < 10
     assert q.words == ("ER", "unknown") and m.words == ("ER", "range")
+
+
+def test_a_cr_before_the_newline_is_ignored(firmware):
+    line = frame("@", 9, ["B"])
+    msgs = _talk(firmware, line[:-1] + b"\r\n" + line[:3] + b"\r" + line[3:] + frame("@", 10, ["B"]))
+    assert [m.seq for m in msgs if m is not None and m.kind == "="] == [9, 10]
 
 
 def test_garbage_is_dropped_and_seq_zero_gets_no_reply(firmware):
