@@ -298,6 +298,8 @@ async def robot_calibrate(args: argparse.Namespace, out: TextIO = sys.stdout,
     """``teop robot calibrate``: the light sensors over the black line and over the white floor,
     read as the brick reports them (PCT_FULL_SCALE, none of the driver's calibration), written
     into the node's ``light_black_pct`` / ``light_white_pct`` in the site file."""
+    if not 1 <= args.samples <= 1000:
+        raise ConfigError("<command line>", "--samples", f"{args.samples}: 1 to 1000 readings")
     t = target(args)
     if t.driver != "nxt":
         raise ConfigError("<command line>", "--driver", f"calibrate reads NXT light sensors (not {t.driver!r}); "

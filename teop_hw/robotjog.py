@@ -126,6 +126,8 @@ class Jog:
 
 async def robot_jog(args: argparse.Namespace, out: TextIO = sys.stdout) -> int:
     """``teop robot jog``: 0 after q, 1 if the robot cannot be reached."""
+    if not 10 <= args.speed <= 100:
+        raise ConfigError("<command line>", "--speed", f"{args.speed:g}: 10 to 100 %")
     if not os.isatty(sys.stdin.fileno()):
         raise ConfigError("<command line>", "jog", "needs a terminal (it reads the arrow keys)")
     t = target(args)

@@ -78,7 +78,9 @@ def test_robot_tool_arguments_are_refused_in_one_line() -> None:
                         (["robot", "check", "--site", str(LAB), "--node", "R1", "--driver", "serial"], "is a 'nxt' robot"),
                         (["robot", "rename", "a b", "--driver", "nxt", "--device", "/dev/null"], "1 to 14 letters"),
                         (["robot", "rename", "X", "--driver", "serial", "--device", "/dev/null"], "only an NXT brick"),
-                        (["robot", "calibrate", "--driver", "nxt", "--device", "/dev/null"], "writes into a site file")):
+                        (["robot", "calibrate", "--driver", "nxt", "--device", "/dev/null"], "writes into a site file"),
+                        (["robot", "calibrate", "--samples", "0"], "1 to 1000 readings"),
+                        (["robot", "jog", "--speed", "500"], "10 to 100 %")):
         out = _teop(*args)
         assert out.returncode == 2, (args, out.stdout, out.stderr)
         assert words in out.stderr and len(out.stderr.strip().splitlines()) == 1, out.stderr
