@@ -42,7 +42,9 @@ class SerialRobot(LineRobot):
         return self.opts.reset_wait_s + self.opts.call_timeout_s * 4
 
     def _open_blocking(self) -> None:
-        port = serial.Serial(self._device(), self.opts.baud, timeout=0.05, write_timeout=self.opts.call_timeout_s)
+        # exclusive: a second opener (a probe, another host) is refused instead of stealing bytes.
+        port = serial.Serial(self._device(), self.opts.baud, timeout=0.05, write_timeout=self.opts.call_timeout_s,
+                             exclusive=True)
         self._port = port
         self._lines = LineAssembler()
         # An Arduino reboots when the port opens: its HELLO says it is up (an HC-05 sends none).

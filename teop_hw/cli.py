@@ -305,7 +305,8 @@ def build_parser() -> argparse.ArgumentParser:
                          epilog=EPILOG)
     sc.add_argument("--ble-seconds", type=float, default=5.0, help="how long to listen for BLE advertisers")
     sc.add_argument("--no-ble", action="store_true", help="do not scan for BLE robots")
-    sc.add_argument("--probe", action="store_true", help="open each binding and port and print who answers")
+    sc.add_argument("--probe", action="store_true", help="open each binding and port and print who answers "
+                    "(not while a teop host drives them: an NXT's link has one reader)")
 
     dr = sub.add_parser("doctor", help="check this PC for what running a robot needs, and say how to fix it",
                         epilog=EPILOG)

@@ -236,6 +236,20 @@ async def test_a_cr_before_the_newline_is_ignored_by_the_emulated_firmware():
     assert fw.garbage == 1
 
 
+async def test_a_second_opener_is_refused_and_the_first_keeps_its_link(tmp_path):
+    emu, _ = await _robot(tmp_path)
+    robot = make_driver("serial", "A1", {"device": emu.device, **FAST})
+    probe = make_driver("serial", "scan", {"device": emu.device, **FAST})
+    await robot.connect()
+    try:
+        with pytest.raises(DriverError, match="cannot connect: .*lock"):
+            await probe.connect()
+        assert await robot.distance_cm() == 42.0
+    finally:
+        await robot.close()
+        await emu.stop()
+
+
 async def test_refused_command_is_a_driver_error_not_a_lost_link(tmp_path):
     emu, _ = await _robot(tmp_path)
     robot = make_driver("serial", "A1", {"device": emu.device, **FAST})
