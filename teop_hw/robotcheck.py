@@ -204,15 +204,16 @@ def target(args: argparse.Namespace, *, drop: tuple[str, ...] = ()) -> Target:
 
 
 @contextlib.asynccontextmanager
-async def connected(t: Target, robot_id: str = "check") -> AsyncIterator[Any]:
-    """The target's driver, connected (and its simulated world running, if it lives in one);
-    DriverError if it does not answer, ConfigError for a bad option."""
+async def connected(t: Target, robot_id: str = "check", *, time_scale: float = 0.1) -> AsyncIterator[Any]:
+    """The target's driver, connected (and its simulated world running, if it lives in one,
+    ``time_scale`` real seconds per simulated second); DriverError if it does not answer,
+    ConfigError for a bad option."""
     world = world_task = None
     if needs_world(t.driver, t.options):  # a simulated or emulated robot lives on a test bed
         spec = t.world or WorldSpec()
         world = World(LAYOUTS[spec.layout](), seed=spec.seed, noise=spec.noise, physics_hz=spec.physics_hz,
                       items=spec.items, charger=spec.charger)
-        world_task = asyncio.ensure_future(world.run(0.1))
+        world_task = asyncio.ensure_future(world.run(time_scale))
     try:
         try:
             driver = make_driver(t.driver, t.node or robot_id, t.options, world=world, strict=False)

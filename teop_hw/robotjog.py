@@ -136,7 +136,7 @@ async def robot_jog(args: argparse.Namespace, out: TextIO = sys.stdout) -> int:
     saved = termios.tcgetattr(fd)
     loop = asyncio.get_running_loop()
     try:
-        async with connected(t, "jog") as driver:
+        async with connected(t, "jog", time_scale=1.0) as driver:  # a simulated robot in real time
             deadman = float(getattr(getattr(driver, "opts", None), "deadman_s", 0.5))
             # Each command renews the robot's self-stop: send them faster than it runs out.
             jog = Jog(driver, out, speed=args.speed, period_s=min(0.2, deadman / 2))
