@@ -405,3 +405,12 @@ async def test_a_killed_jog_leaves_the_robot_stopped_by_its_self_stop(tmp_path: 
     finally:
         pane.close()
         _stop(proc)
+
+
+def test_teop_robot_scan_on_this_machine_runs_without_a_traceback() -> None:
+    out = _teop("robot", "scan", "--ble-seconds", "0.5")
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "Traceback" not in out.stdout + out.stderr
+    for source in ("rfcomm bindings", "NXT bricks on USB", "serial ports", "BLE robots"):
+        assert source in out.stdout
+    assert re.search(r"^\d+ found$", out.stdout, re.M)
