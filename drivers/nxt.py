@@ -49,6 +49,7 @@ from nxt.telegram import Opcode
 
 from teop_hw.errors import DriverError
 
+from . import nxt_rfcomm
 from .base import Colour, LinkState
 from .link import Emulation, LinkedDriver
 from .options import NxtOptions
@@ -138,6 +139,8 @@ class NxtRobot(LinkedDriver):
             except termios.error as exc:
                 sock.close()
                 raise OSError(f"{self._device()} is not a serial device ({exc.args[-1]})") from exc
+        elif o.backend == "bluetooth":  # the stdlib's RFCOMM socket: nxt-python's own needs PyBluez
+            brick = nxt_rfcomm.RfcommSock(o.host or "", o.call_timeout_s).connect()
         else:
             brick = nxt.locator.find(backends=[o.backend], name=o.name, host=o.host, config=None)
         self._brick = brick
@@ -240,6 +243,9 @@ class NxtRobot(LinkedDriver):
         if brake_hold:
             return [self._set_output(port, 0, Mode.ON | Mode.BRAKE | Mode.REGULATED, RegulationMode.SPEED, 0)]
         # The target counts from here: the firmware adds the new limit to what is left.
+        if self.opts.regulation == "speed" and role != "claw":  # the firmware holds the wheel's speed
+            return [self._reset_count(port), self._set_output(port, power, Mode.ON | Mode.BRAKE | Mode.REGULATED,
+                                                              RegulationMode.SPEED, limit)]
         return [self._reset_count(port), self._set_output(port, power, Mode.ON | Mode.BRAKE, RegulationMode.IDLE, limit)]
 
     @staticmethod
@@ -360,11 +366,11 @@ class NxtRobot(LinkedDriver):
         await self._io("set wheel speeds", self._wheels_blocking, left_pct, right_pct)
 
     def _wheels_blocking(self, left_pct: float, right_pct: float) -> None:
-        sign = -1 if self.opts.reverse_wheels else 1
+        signs = dict(zip(("left", "right"), self.opts.wheel_signs()))
         self._wheels_idle = left_pct == 0 and right_pct == 0
         telegrams: list[bytes] = []
         for role, pct in (("left", left_pct), ("right", right_pct)):
-            power = int(round(max(-100.0, min(100.0, pct)) * self.opts.speed_scale)) * sign
+            power = int(round(max(-100.0, min(100.0, pct)) * self.opts.speed_scale)) * signs[role]
             if power == 0:
                 telegrams += self._out_telegrams(role, 0, 0, brake_hold=True)
                 continue
@@ -425,10 +431,42 @@ class NxtRobot(LinkedDriver):
     async def wheel_odometry_deg(self) -> tuple[float, float]:
         self._require("left", "count wheel rotations")
         self._require("right", "count wheel rotations")
-        sign = -1.0 if self.opts.reverse_wheels else 1.0
+        sl, sr = self.opts.wheel_signs()
         left = await self._io("tacho", self._rotation, "left")
         right = await self._io("tacho", self._rotation, "right")
-        return sign * left, sign * right
+        return sl * left, sr * right
+
+    async def light_readings(self) -> dict[str, tuple[int, int, int]]:
+        """(raw, normalized, scaled) of each light sensor as the brick reports them, without
+        this driver's calibration (for ``teop robot calibrate``)."""
+        self._require("light_left", "see lines")
+        out = {}
+        for role in ("light_left", "light_right"):
+            if self._has(role):
+                out[role.removeprefix("light_")] = await self._io("line sensor", self._reading, role)
+        return out
+
+    def _reading(self, role: str) -> tuple[int, int, int]:
+        self._need()
+        v = self._sensors[role].get_valid_input_values()
+        return int(v.raw_value), int(v.normalized_value), int(v.scaled_value)
+
+    async def rename(self, name: str) -> str:
+        """Set the brick's name (SET_BRICK_NAME); returns the name it reports afterwards."""
+        await self._io("rename", lambda: self._need().set_brick_name(name))
+        # The brick answers before it renames its Bluetooth module (c_comm.c SETBRICKNAME),
+        # which pauses a Bluetooth stream for a moment: ask again until it says the new name.
+        got = ""
+        for _ in range(10):
+            await self.clock.sleep(0.2)
+            try:
+                got = await self._io("device info", lambda: self._need().get_device_info()[0])
+            except DriverError:
+                continue
+            if got == name:
+                break
+        self._info["name"] = got
+        return str(got)
 
     def motor_roles(self) -> list[str]:
         """The motors this robot has (``left``, ``right``, ``claw``)."""

@@ -42,7 +42,9 @@ class SerialRobot(LineRobot):
         return self.opts.reset_wait_s + self.opts.call_timeout_s * 4
 
     def _open_blocking(self) -> None:
-        port = serial.Serial(self._device(), self.opts.baud, timeout=0.05, write_timeout=self.opts.call_timeout_s)
+        # exclusive: a second opener (a probe, another host) is refused instead of stealing bytes.
+        port = serial.Serial(self._device(), self.opts.baud, timeout=0.05, write_timeout=self.opts.call_timeout_s,
+                             exclusive=True)
         self._port = port
         self._lines = LineAssembler()
         # An Arduino reboots when the port opens: its HELLO says it is up (an HC-05 sends none).
@@ -50,6 +52,7 @@ class SerialRobot(LineRobot):
         while time.monotonic() < deadline:
             msg = next((m for m in map(parse, self._lines.feed(port.read(256))) if m and m.kind == "!"), None)
             if msg is not None and msg.words[0] == "HELLO":
+                self._heard_hello()
                 break
         port.reset_input_buffer()
         for attempt in range(3):
@@ -93,6 +96,7 @@ class SerialRobot(LineRobot):
                     self.garbage_lines += 1
                 elif msg.kind == "!" and msg.words[0] == "HELLO":
                     self.resets += 1
+                    self._heard_hello()
                     raise BoardReset("the robot reset (HELLO mid-session)")
                 elif msg.kind == "=" and msg.seq == seq:
                     if msg.words[:1] == ("OK",):
