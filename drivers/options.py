@@ -231,8 +231,10 @@ _MISSING = re.compile(r"missing required field `(?P<field>[^`]+)`")
 
 def parse(model: type[M], options: Mapping[str, Any] | None, *, strict: bool = True) -> M:
     """``options`` as ``model``; raises :class:`OptionError` naming the field."""
+    # A site file has no null: "none" says a port or motor is not fitted (touch_port = "none").
+    options = {k: (None if v == "none" and k.endswith(("_port", "_motor")) else v) for k, v in (options or {}).items()}
     try:
-        parsed = msgspec.convert(dict(options or {}), model, strict=strict)
+        parsed = msgspec.convert(options, model, strict=strict)
     except msgspec.ValidationError as exc:
         text = str(exc)
         if m := _UNKNOWN.search(text):

@@ -47,7 +47,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 from drivers.base import Colour
-from drivers.options import NxtOptions
+from drivers.options import NxtOptions, parse
 
 from .backing import Backing, BenchBacking, WorldBacking
 from .layout import REFLECT
@@ -766,7 +766,7 @@ async def _trace(brick: EmulatedNxtBrick, path: str, every_s: float = 0.02) -> N
 
 async def _main(args: argparse.Namespace) -> None:
     backing = BenchBacking(distance_cm=args.distance_cm)
-    build = NxtOptions(device="-", **json.loads(args.build)) if args.build else None
+    build = parse(NxtOptions, {"device": "-", **json.loads(args.build)}) if args.build else None
     brick = EmulatedNxtBrick(backing, build=build, name=args.name, latency_ms=args.latency_ms,
                              jitter_ms=args.jitter_ms, link=args.link, sleep_after_s=args.sleep_after_s or None,
                              firmware=tuple(int(x) for x in args.firmware.split(".")))  # type: ignore[arg-type]

@@ -14,7 +14,8 @@ from teop_hw.errors import ConfigError
 ROOT = Path(__file__).resolve().parent.parent
 LAB = (ROOT / "configs" / "lab-nxt.toml").read_text()
 R1 = ('options = { backend = "devfile", device = "/dev/rfcomm0", name = "NXT-R1", bay_count = 1, speed_scale = 0.6, '
-      'side_ultrasonic_port = 2 }')
+      'touch_port = "none", light_left_port = 1, light_right_port = 2, side_ultrasonic_port = 4, '
+      'side_ultrasonic_address = 4 }')
 
 
 def _lab(tmp_path: Path, options: str) -> Path:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import json
 import os
 import re
 import shutil
@@ -19,6 +20,7 @@ import pytest
 
 from drivers import make_driver
 from drivers.base import Colour
+from drivers.options import NxtOptions, parse
 from sim_backend.backing import BenchBacking
 from sim_backend.ble_robot import EmulatedBleakScanner, EmulatedBleRobot
 from sim_backend.nxt_brick import EmulatedNxtBrick
@@ -39,6 +41,13 @@ def _teop(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
                           timeout=timeout)
 
 
+def _lab_build(node: str = "R1") -> str:
+    """The port map of the lab site's node, as the emulator's --build (the brick the site describes)."""
+    nodes = tomllib.loads(LAB.read_text())["nodes"]
+    opts = next(n for n in nodes if n["id"] == node).get("options", {})
+    return json.dumps({k: v for k, v in opts.items() if k.endswith(("_port", "_address"))})
+
+
 def _emulator(link: Path, *extra: str) -> subprocess.Popen[str]:
     proc = subprocess.Popen([sys.executable, "-m", "sim_backend.nxt_brick", "--link", str(link), "--latency-ms", "10",
                              *extra], cwd=ROOT, stdout=subprocess.PIPE, text=True)
@@ -55,7 +64,7 @@ def _stop(proc: subprocess.Popen[str]) -> None:
 # -- check --site --node, rename ---------------------------------------------------------------------
 def test_check_uses_the_nodes_options_and_rename_makes_the_brick_fit(tmp_path: Path) -> None:
     link = tmp_path / "nxt0"
-    proc = _emulator(link)  # a brick fresh from the box is called "NXT"
+    proc = _emulator(link, "--build", _lab_build())  # a brick fresh from the box is called "NXT"
     try:
         out = _teop("robot", "check", "--site", str(LAB), "--node", "R1", "--device", str(link), "--no-motors")
         assert out.returncode == 1, out.stdout
@@ -93,7 +102,8 @@ async def test_calibrate_reads_the_bricks_own_values_into_the_site_file(tmp_path
     shutil.copy(LAB, site)
     before = site.read_text()
     backing = BenchBacking(colour=Colour.WHITE)
-    brick = EmulatedNxtBrick(backing, name="NXT-R1", link=str(tmp_path / "rfcomm0"), latency_ms=2.0)
+    brick = EmulatedNxtBrick(backing, name="NXT-R1", link=str(tmp_path / "rfcomm0"), latency_ms=2.0,
+                             build=parse(NxtOptions, {"device": "-", **json.loads(_lab_build())}))
     await brick.start()
     out = tmp_path / "out.txt"
     try:
@@ -115,7 +125,8 @@ async def test_calibrate_reads_the_bricks_own_values_into_the_site_file(tmp_path
         assert len(changed) == 1 and 'name = "NXT-R1"' in changed[0][1] and "light_white_pct" in changed[0][1]
         assert len(before.splitlines()) == len(site.read_text().splitlines())
         # A driver with the written values sees the line as 0 and the floor as 100.
-        robot = make_driver("nxt", "R1", {"device": str(tmp_path / "rfcomm0"), "call_timeout_s": 0.5,
+        robot = make_driver("nxt", "R1", {**json.loads(_lab_build()), "device": str(tmp_path / "rfcomm0"),
+                                          "call_timeout_s": 0.5,
                                           **{k: options[k] for k in ("light_black_pct", "light_white_pct")}})
         await robot.connect()
         try:
@@ -133,7 +144,8 @@ async def test_calibrate_refuses_surfaces_it_cannot_tell_apart(tmp_path: Path) -
     site = tmp_path / "lab.toml"
     shutil.copy(LAB, site)
     backing = BenchBacking(colour=Colour.WHITE)
-    brick = EmulatedNxtBrick(backing, name="NXT-R1", link=str(tmp_path / "rfcomm0"), latency_ms=2.0)
+    brick = EmulatedNxtBrick(backing, name="NXT-R1", link=str(tmp_path / "rfcomm0"), latency_ms=2.0,
+                             build=parse(NxtOptions, {"device": "-", **json.loads(_lab_build())}))
     await brick.start()
     try:
         args = argparse.Namespace(driver="nxt", device=str(tmp_path / "rfcomm0"), option=[], site=site, node="R1",
@@ -369,8 +381,8 @@ async def test_nxt_speed_regulation(tmp_path: Path) -> None:
                 await robot.set_wheel_speeds(50, 50)
                 await asyncio.sleep(0.05)
                 left, right = brick.motors[1], brick.motors[2]  # B and C
-                assert (left.mode & 0x04, left.regulation) == (mode_bit, reg)
-                assert left.power == 50 and right.power == -50
+                assert (left.mode & 0x04, left.reg_mode) == (mode_bit, reg)
+                assert left.speed == 50 and right.speed == -50
             finally:
                 await robot.close()
     finally:
