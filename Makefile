@@ -24,6 +24,22 @@ $(STAMP): $(BIN)/python pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[dev,nxt,ble]'
 	@touch $(STAMP)
 
+# The AVR toolchain, the Arduino core and simavr (Debian) compile and run the robot sketch in
+# the tests (tests/test_firmware_build.py); where apt-get cannot install them (not root, no
+# network) those tests skip and say which tool is missing.
+AVR_STAMP := $(VENV)/.avr-tools
+AVR_PKGS  := gcc-avr avr-libc arduino-core-avr simavr libsimavr-dev
+
+$(AVR_STAMP): $(BIN)/python
+	@if command -v avr-gcc >/dev/null && command -v simavr >/dev/null; then :; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+		echo "installing the AVR toolchain for the sketch's build test: $(AVR_PKGS)"; \
+		(timeout 300 apt-get update -qq && DEBIAN_FRONTEND=noninteractive timeout 300 \
+			apt-get install -y -qq --no-install-recommends $(AVR_PKGS) >/dev/null) \
+			|| echo "could not install $(AVR_PKGS): the sketch's build tests will skip"; \
+	else echo "not root or no apt-get: the sketch's build tests will skip ($(AVR_PKGS))"; fi
+	@touch $(AVR_STAMP)
+
 # In a terminal the operator console opens (q quits and prints the run's summary);
 # elsewhere (CI, a pipe) the same site runs headless and prints the same summary.
 demo: $(STAMP)
@@ -33,7 +49,7 @@ demo: $(STAMP)
 # Two workers (most tests wait on robots and the network, not the CPU); a test that fails
 # is run once more, so a timing test on a loaded machine does not sink the run, while a
 # real fault (which fails again) still does. TEST_ARGS passes more, e.g. TEST_ARGS=-x.
-test: $(STAMP) lint
+test: $(STAMP) $(AVR_STAMP) lint
 	$(BIN)/python -m pytest -q -n 2 --reruns 1 -rfER $(TEST_ARGS)
 
 lint: $(STAMP)
