@@ -211,6 +211,7 @@ class _Checker:
         self.last_robot_of_agent: dict[str, str] = {}
         self.kept: dict[str, tuple[str, str, int]] = {}  # resource -> robot, agent, line (held after a failure)
         self.out_of_service: dict[str, int] = {}  # robot -> line of its resources_held, till cleared
+        self.held_cause: dict[int, str] = {}  # line of a resources_held -> its cause
         self.ground: dict[str, tuple[str, int, str]] = {}  # resource -> lost robot that may stand in it, line, agent
 
     # -- the sweep ---------------------------------------------------------------------------------
@@ -395,10 +396,14 @@ class _Checker:
 
     def _on_resource_released(self, rec: dict[str, Any], ts: float, line: int) -> None:
         agent = rec["agent"]
-        if agent in self.last_robot_of_agent:  # the robot left the spot before it was lost
-            self._leave_ground(self.last_robot_of_agent[agent], rec["resources"])
+        for r in rec["resources"]:  # its robot has left that spot (before it was lost, or says so after)
+            if self.ground.get(r, ("", 0, ""))[2] == agent:
+                del self.ground[r]
         for r in rec["resources"]:
             self.cut.setdefault((agent, r), ts)
+            kept = self.kept.get(r)
+            if kept is not None and kept[1] == agent and self.held_cause.get(kept[2]) == "lost":
+                del self.kept[r]  # the lost robot says it has left that spot: its agent lets it go
         self._free(agent, rec["resources"], ts)
 
     def _on_agent_fenced(self, rec: dict[str, Any], ts: float, line: int) -> None:
@@ -419,6 +424,7 @@ class _Checker:
     def _on_resources_held(self, rec: dict[str, Any], ts: float, line: int) -> None:
         robot, agent = rec["robot"], rec["agent"]
         self.out_of_service.setdefault(robot, line)
+        self.held_cause[line] = str(rec.get("cause") or "failed")
         if rec.get("cause") == "lost":
             for r in rec["resources"]:
                 self.ground[r] = (robot, line, agent)

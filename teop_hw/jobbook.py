@@ -562,6 +562,9 @@ class JobBook:
             raise AgentRejected(f"agent {agent_id!r} is not out")
         freed = [r for r in wanted if self.ledger.release_one(agent_id, r)]
         if freed:
+            for h in (h for hs in self.holds.values() for h in hs if h.cause == "lost" and h.agent == agent_id):
+                # Its robot, lost and back (or its message late), says it has left these: not its ground now.
+                h.resources = [r for r in h.resources if r not in freed]
             self.queues.freed(freed)
             self.fx.emit("resource_released", agent=agent_id, job=job, robot=robot, resources=freed)
             self.dirty.add(job)

@@ -269,3 +269,25 @@ def test_the_checker_ends_the_ground_when_the_lost_robots_agent_comes_home():
                      "resources": ["zone"], "seq": 0, "epoch": 0})
         nine = [x for x in _violations(recs) if x.startswith("invariant 9")]
         assert bool(nine) == (t < 8.1), (t, nine)
+
+
+def test_a_lost_robot_that_says_it_left_a_hand_off_spot_lets_it_go():
+    """Seen in the drills (cut:6 at T5): a robot cut off right after it drove past a release
+    mark; its release reaches J_Dist once the link is back, before its lease renewal. The spot
+    goes to the next robot; the zones it still stands in stay held."""
+    log = Log()
+    log.job("J1", ["T5"])
+    log.job("J2", ["T4"])
+    log.release("J1:0:T5", ["lane", "corner"], ts=0.9)
+    log.add("robot_lost", ts=5.0, robot="R1", reason="no lease renewal", agent="J1:0:T5", started=False)
+    log.add("resources_held", ts=5.0, robot="R1", job="J1", agent="J1:0:T5", resources=["lane", "corner"],
+            reason="lost", cause="lost", started=False)
+    log.add("resource_released", ts=6.0, agent="J1:0:T5", job="J1", robot="R1", resources=["lane"])
+    for zone, bad in (("lane", False), ("corner", True)):
+        recs = [dict(r) for r in log.recs] + [
+            {"ts": 6.1, "kind": "agent_released", "agent": "J2:0:T4", "job": "J2", "tasks": [], "resources": [zone],
+             "epoch": 0},
+            {"ts": 6.2, "kind": "task_start", "robot": "R2", "job": "J2", "task": "T4", "agent": "J2:0:T4",
+             "resources": [zone], "seq": 0, "epoch": 0}]
+        held = [x for x in _violations(recs) if x.startswith(("invariant 8", "invariant 9"))]
+        assert bool(held) == bad, (zone, held)
