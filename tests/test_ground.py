@@ -19,6 +19,7 @@ from teop_hw.runner import SiteRun
 
 from .conftest import chain_site, kinds
 from .test_checker import Log, _violations
+from .test_safety import _crash, _first
 
 FAST = {"migration": {"ack_timeout_s": 0.5, "lease_s": 1.0, "safety_delay_s": 0.5}}
 
@@ -27,25 +28,6 @@ def _site(*, idempotent: bool, robots: int = 3, jobs: int = 4, seconds: float = 
     site = chain_site(robots=robots, jobs=jobs, tasks=3, seconds=seconds, extra=FAST)  # psi are zones
     return dataclasses.replace(site, tasks={k: dataclasses.replace(t, idempotent=idempotent)
                                             for k, t in site.tasks.items()})
-
-
-async def _first(run: SiteRun, pred, timeout: float = 10.0) -> dict:
-    end = asyncio.get_running_loop().time() + timeout
-    while asyncio.get_running_loop().time() < end:
-        for r in list(run.log.records):
-            if pred(r):
-                return r
-        await asyncio.sleep(0.01)
-    raise AssertionError("no such record")
-
-
-async def _crash(run: SiteRun, robot: str) -> None:
-    """The robot's PC dies: its host stops mid-task without a word (no drain, no return)."""
-    for host, transport in run._hosts:
-        if host.node_id == robot:
-            for task in list(host._tasks):
-                task.cancel()
-            await transport.close()
 
 
 async def _order(run: SiteRun, **d) -> dict:
