@@ -58,7 +58,8 @@ def test_agents_wait_at_the_booked_robot_and_leave_the_distributor_toward_it(tmp
         for task in ("T2", "T3"):
             aid = starts[(job, task)]["agent"]
             hops = [r for r in recs if r["kind"] == "agent_hop" and r["agent"] == aid]
-            arrived = [h["ts"] for h in hops if h["dst"] == robot and h["ts"] <= starts[(job, task)]["ts"]]
+            # a hop is recorded by its sender once acked, which can be after the robot started it
+            arrived = [h["ts"] for h in hops if h["dst"] == robot and h["ts"] <= ends[(job, task)]["ts"]]
             assert arrived, (job, task, hops)
             if released[aid] < starts[(job, "T1")]["ts"]:  # out before the robot was known
                 assert min(arrived) < ends[(job, "T1")]["ts"], (job, task, hops)
