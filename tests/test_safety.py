@@ -19,6 +19,7 @@ from teop_hw.runner import SiteRun
 from teop_hw.state_store import StateStore
 
 from .conftest import chain_site, kinds
+from .waits import until
 
 FAST = {"migration": {"ack_timeout_s": 0.5, "lease_s": 1.0, "safety_delay_s": 0.5}}
 
@@ -123,9 +124,7 @@ async def test_operator_orders_are_answered_once_applied_or_refused():
             return json.loads(await t.request(t.key("jdist", "control"), json.dumps(d).encode(), timeout=5.0))
 
         assert (await order(op="drain", robot="R2"))["applied"] == "R2 left the pool"
-        assert "R2" not in run.distributor.pool or await asyncio.sleep(0.3) is None
-        await asyncio.sleep(0.3)
-        assert run.distributor.pool == {"R1"}
+        await until(lambda: run.distributor.pool == {"R1"}, 5.0, "R2 out of the pool")
         assert (await order(op="resume", robot="R2"))["applied"] == "R2 is in the pool"
         assert (await order(op="threshold", robot="R1", mv=7000))["applied"] == "R1 battery threshold 7000 mV"
         assert run.host("R1").battery_threshold_mv == 7000
