@@ -117,6 +117,14 @@ class RobotDriver(abc.ABC):
         """Wait for the next control period (a simulated robot waits for its world's tick)."""
         await asyncio.sleep(self.control_period_s)
 
+    def speed_factor(self) -> float:
+        """What a program's 100 % is multiplied by on this robot right now (1: as written)."""
+        return 1.0
+
+    def loop_rate_hz(self) -> float:
+        """Median rate the closed loops ran at so far (0 where nobody measured it)."""
+        return 0.0
+
     async def floor_colour(self) -> Colour:
         """The colour under the floor-facing colour sensor."""
         raise self._unsupported("see colours")

@@ -133,7 +133,7 @@ class LineRobot(LinkedDriver):
     async def set_wheel_speeds(self, left_pct: float, right_pct: float) -> None:
         self._need("W")
         sl, sr = self.opts.wheel_signs()
-        k = self.opts.speed_scale
+        k = self.speed_factor()
         left = round(max(-100.0, min(100.0, left_pct)) * k) * sl
         right = round(max(-100.0, min(100.0, right_pct)) * k) * sr
         deadman_ms = round(self.opts.deadman_s * 1000)  # on the robot's own clock

@@ -18,6 +18,7 @@ from __future__ import annotations
 import abc
 import asyncio
 import collections
+import itertools
 import math
 import statistics
 import time
@@ -66,6 +67,12 @@ class Emulation(Protocol):
     def clock(self) -> Clock: ...
 
     async def stop(self) -> None: ...
+
+
+AUTO_PERIODS = 16
+"""How many of the latest control periods an "auto" speed is read from."""
+AUTO_FIRST = 0.3
+"""An "auto" speed before three periods were measured (a behaviour's first looks)."""
 
 
 class LinkedDriver(RobotDriver, abc.ABC):
@@ -301,6 +308,19 @@ class LinkedDriver(RobotDriver, abc.ABC):
         await self.stop()
         self._last_tick = None
         await self.clock.sleep(seconds)
+
+    def speed_factor(self) -> float:
+        """What a program's 100 % is multiplied by: ``speed_scale``, or for "auto" the recent
+        loop rate over ``full_speed_hz``. A slow quarter of the last periods is what the rate is read
+        from (their 75th percentile): one late look lets the robot drift as far as a slow loop."""
+        scale = self.opts.speed_scale
+        if scale != "auto":
+            return scale
+        recent = sorted(itertools.islice(reversed(self.loop_periods_s), AUTO_PERIODS))
+        if len(recent) < 3:
+            return AUTO_FIRST  # no loop measured yet: start slow, the next periods tell
+        period = recent[(3 * len(recent)) // 4]
+        return max(0.1, min(1.0, 1.0 / (period * self.opts.full_speed_hz))) if period > 0 else 1.0
 
     def loop_rate_hz(self) -> float:
         """Median control-loop rate of the closed loops run so far (0 if none ran)."""

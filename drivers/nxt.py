@@ -96,6 +96,10 @@ class NxtRobot(LinkedDriver):
         self._info: dict[str, Any] = {}
         self.sleep_timeout_s = 0.0
         self._zeroed = False
+        self._rotation_last: dict[str, int] = {}
+        self._rotation_offset: dict[str, int] = {}  # counts a brick had before it last booted
+        self.brick_restarts = 0
+        """Reconnects that found the brick booted since (its counts from 0; odometry kept)."""
         self._keepalive: Any = None
         self._battery_readings: deque[float] = deque(maxlen=BATTERY_WINDOW)
         self._battery_at: float | None = None
@@ -168,12 +172,21 @@ class NxtRobot(LinkedDriver):
                       "protocol": f"{pmaj}.{pmin}", "free_flash_bytes": flash,
                       "link": f"{o.backend} {self._device()}".strip(),
                       "sleep_timeout_s": self.sleep_timeout_s}
+        booted = self._zeroed and self._booted_since(brick)
+        if booted:  # it counts from 0 again: what it had counted goes into the offset
+            self.brick_restarts += 1
+            for role, last in self._rotation_last.items():
+                self._rotation_offset[role] = self._rotation_offset.get(role, 0) + last
+            self._rotation_last = {}
+        self._info["brick_restarts"] = self.brick_restarts
         self._motors = {}
         for role, port in (("left", o.left_motor), ("right", o.right_motor), ("claw", o.claw_motor)):
             if port is not None:
                 self._motors[role] = brick.get_motor(_MOTOR[port])
                 if not self._zeroed:  # odometry from zero per session; a reconnect keeps counting
                     brick.reset_motor_position(_MOTOR[port], False)
+        if not self._zeroed:
+            self._rotation_last, self._rotation_offset = {}, {}
         self._zeroed = True
         self._sensors = {}
         if o.colour_port is not None:
@@ -278,11 +291,27 @@ class NxtRobot(LinkedDriver):
             with brick._lock:
                 sock.send(t)
 
+    def _booted_since(self, brick: nxt.brick.Brick) -> bool:
+        """Whether the brick started again since this driver set it up: its input types are in
+        RAM (c_input.c cInputInit sets every one to NO_SENSOR at boot), so a port this driver
+        gave a type that reads NO_SENSOR again means a boot. A build with no sensor falls back
+        on the counts: every wheel's back at exactly 0 although it had turned."""
+        o = self.opts
+        ports = [p for p in (o.colour_port, o.light_left_port, o.light_right_port, o.touch_port,
+                             o.ultrasonic_port, o.side_ultrasonic_port) if p is not None]
+        if ports:
+            return brick.get_input_values(_INPUT[ports[0]])[3] == Type.NO_SENSOR
+        counts = {role: int(brick.get_output_state(_MOTOR[port])[9]) for role, port in
+                  (("left", o.left_motor), ("right", o.right_motor)) if port is not None}
+        return any(self._rotation_last.get(r, 0) for r in counts) and not any(counts.values())
+
     def _out_state(self, role: str) -> tuple[Any, ...]:
         return self._need().get_output_state(self._port(role))
 
     def _rotation(self, role: str) -> int:
-        return int(self._out_state(role)[9])
+        raw = int(self._out_state(role)[9])  # RotationCount, since this session zeroed it or the brick booted
+        self._rotation_last[role] = raw
+        return raw + self._rotation_offset.get(role, 0)
 
     def _scaled(self, role: str) -> int:
         self._need()
@@ -363,14 +392,17 @@ class NxtRobot(LinkedDriver):
     async def set_wheel_speeds(self, left_pct: float, right_pct: float) -> None:
         self._require("left", "drive its wheels")
         self._require("right", "drive its wheels")
-        await self._io("set wheel speeds", self._wheels_blocking, left_pct, right_pct)
+        k = self.speed_factor()
+        left, right = (max(-100.0, min(100.0, pct)) * k for pct in (left_pct, right_pct))
+        await self._io("set wheel speeds", self._wheels_blocking, left, right)
 
     def _wheels_blocking(self, left_pct: float, right_pct: float) -> None:
+        """Both wheels at these powers (already scaled by :meth:`speed_factor`)."""
         signs = dict(zip(("left", "right"), self.opts.wheel_signs()))
         self._wheels_idle = left_pct == 0 and right_pct == 0
         telegrams: list[bytes] = []
         for role, pct in (("left", left_pct), ("right", right_pct)):
-            power = int(round(max(-100.0, min(100.0, pct)) * self.opts.speed_scale)) * signs[role]
+            power = int(round(pct)) * signs[role]
             if power == 0:
                 telegrams += self._out_telegrams(role, 0, 0, brake_hold=True)
                 continue

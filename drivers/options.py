@@ -82,8 +82,16 @@ class LinkOptions(Options):
     drain_mv_per_s: Annotated[float, msgspec.Meta(ge=0, le=10000)] = 4.0
     control_period_s: Annotated[float, msgspec.Meta(ge=0.005, le=1)] = 0.05
     """Shortest period of the closed loops (a loop slower than it runs flat out)."""
-    speed_scale: Annotated[float, msgspec.Meta(ge=0.1, le=1)] = 1.0
-    """What a program's 100 % means on this robot: a slower link wants slower wheels."""
+    speed_scale: Annotated[float, msgspec.Meta(ge=0.1, le=1)] | Literal["auto"] = 1.0
+    """What a program's 100 % means on this robot: a slower link wants slower wheels. "auto":
+    the control loop's measured rate over ``full_speed_hz``, taken again at every wheel command,
+    so a wheel travels no further between two looks at its sensors than the programs allow (a
+    loaded PC or a jittery link slows the robot instead of losing the line)."""
+    full_speed_hz: Annotated[float, msgspec.Meta(gt=1, le=1000)] = 16.0
+    """With ``speed_scale = "auto"``: the loop rate the programs need at their full speed (the
+    75th percentile of the last periods; slower, the wheels slow in proportion). 16 Hz: the
+    paper warehouse's lines hold at 0.6 of full speed with loops at 8-11 Hz, and are lost at
+    0.6 with 6-7 Hz (emulated bricks, 30 ms Bluetooth with and without 10 ms jitter)."""
     wheel_diameter_cm: Annotated[float, msgspec.Meta(gt=1, le=50)] = 5.6
     """The drive wheels' diameter (5.6 cm: the NXT 2.0 set's 56 x 26 tyre), for odometry."""
     track_cm: Annotated[float, msgspec.Meta(gt=2, le=100)] = 11.0

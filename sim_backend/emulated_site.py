@@ -75,7 +75,8 @@ async def _measure(args: argparse.Namespace) -> list[dict[str, Any]]:
     out = []
     for k in args.robots:
         site = emulated_site(args.site, driver=args.driver, latency_ms=args.latency_ms, jobs=args.jobs,
-                             extra={"speed_scale": args.speed_scale})
+                             extra={"speed_scale": args.speed_scale,
+                                    **({"jitter_ms": args.jitter_ms} if args.jitter_ms else {})})
         site = restrict_robots(site, k)
         events = Path(args.events_dir) / f"{args.driver}-robots-{k}.jsonl" if args.events_dir else None
         if events:
@@ -87,7 +88,7 @@ async def _measure(args: argparse.Namespace) -> list[dict[str, Any]]:
                "makespan_s": round(makespan(res.records), 2), "wall_s": round(res.wall_s, 1),
                "check": "ok" if res.report.ok else res.report.violations,
                "breaches": world.get("breaches"), "items_packed": world.get("items_packed"),
-               "events": str(events) if events else None, "poses": {n: r["pose"] for n, r in world.get("robots", {}).items()}}
+               "loop_hz": res.loop_hz, "events": str(events) if events else None, "poses": {n: r["pose"] for n, r in world.get("robots", {}).items()}}
         out.append(row)
         print(json.dumps(row), flush=True)
     base = out[0]["makespan_s"] if out and out[0]["robots"] == 1 else None
@@ -97,6 +98,15 @@ async def _measure(args: argparse.Namespace) -> list[dict[str, Any]]:
     return out
 
 
+def _speed_scale(text: str) -> float | str:
+    if text == "auto":
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is neither a number nor auto") from None
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m sim_backend.emulated_site", description=__doc__.split("\n")[0])
     p.add_argument("site")
@@ -104,8 +114,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--robots", type=lambda s: [int(x) for x in s.split(",")], default=[1, 2, 3, 4])
     p.add_argument("--time-scale", type=float, default=0.1)
     p.add_argument("--latency-ms", type=float, default=30.0)
-    p.add_argument("--speed-scale", type=float, default=0.6,
-                   help="what the programs' 100 %% means on these robots (0.6: slowed for Bluetooth)")
+    p.add_argument("--speed-scale", type=_speed_scale, default="auto",
+                   help="what the programs' 100 %% means on these robots: a number from 0.1 to 1, or "
+                        "auto (default: from each robot's measured loop rate)")
+    p.add_argument("--jitter-ms", type=float, default=0.0, help="mean random extra on each round trip")
     p.add_argument("--jobs", type=int, default=None, help="override the job count")
     p.add_argument("--events-dir", default=None)
     p.add_argument("--json", default=None, help="write the rows here")
@@ -115,10 +127,12 @@ def main(argv: list[str] | None = None) -> int:
     except TeopError as exc:  # a bad site or a robot that does not answer: one line, no traceback
         print(f"{p.prog}: error: {exc}", file=sys.stderr)
         return 2
-    print("robots  makespan  speedup  done  check  breaches")
+    print("robots  makespan  speedup  done  check  breaches  loop Hz (median per robot)")
     for r in rows:
+        hz = " ".join(f"{n} {v:g}" for n, v in sorted(r["loop_hz"].items()))
         print(f"{r['robots']:>6}  {r['makespan_s']:>8}  {r.get('speedup', '-'):>7}  "
-              f"{r['done']}/{r['jobs']}  {r['check'] if r['check'] == 'ok' else 'FAIL'}  {len(r['breaches'] or [])}")
+              f"{r['done']}/{r['jobs']}  {r['check'] if r['check'] == 'ok' else 'FAIL'}  "
+              f"{len(r['breaches'] or []):>8}  {hz}")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))
     ok = all(r["check"] == "ok" and not r["breaches"] and r["done"] == r["jobs"] for r in rows)

@@ -175,6 +175,8 @@ class EmulatedNxtBrick:
         self._now = 0.0
         self.muted = False
         self.asleep = False
+        self.boots = 0
+        """Times the brick started again after its first start (woken from sleep, power-cycled)."""
         self.frames = self.garbage_bytes = 0
         self.opcodes: deque[int] = deque(maxlen=5000)
         self.claw_open = False
@@ -227,11 +229,32 @@ class EmulatedNxtBrick:
         self._queue.clear()
 
     def restore(self) -> str:
-        """The brick is back in range at the same device path (or a person switched it on)."""
+        """The brick is back in range at the same device path (or a person switched it on:
+        one that slept was off, and boots)."""
         if self.asleep:
-            self.press_button()
-        self.asleep = False
+            self._boot()
         return self.pty.open()
+
+    def power_cycle(self) -> str:
+        """Somebody switches the brick off and on again (or swaps its batteries): the link drops
+        and the brick boots, back at the same device path (an rfcomm binding keeps it)."""
+        self.pull()
+        self._boot()
+        return self.pty.open()
+
+    def _boot(self) -> None:
+        """The brick starts: c_output.c cOutputInit (and dOutputInit) start every output from
+        zero (Mode, Speed, TachoCnt, RunState, TachoLimit and the counts, as RAM is at power-up),
+        c_input.c cInputInit every input as NO_SENSOR with InvalidData set; the sleep timer
+        starts again. The tachos count on from where the wheels (and the claw) stand."""
+        for port, old in enumerate(self.motors):
+            self.motors[port] = Motor(pos=old.pos)
+            self.motors[port].last_pos = self._pos(port)
+        self.inputs = [InputPort(kind=inp.kind, i2c=inp.i2c) for inp in self.inputs]
+        self.asleep = False
+        self.boots += 1
+        self.press_button()
+        self._drive_wheels()
 
     def press_button(self) -> None:
         """A press of a brick button (c_ui.c cUiReadButtons: it resets the sleep timer)."""

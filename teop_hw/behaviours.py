@@ -33,7 +33,8 @@ class _Clock:
 
     async def tick(self) -> None:
         await self.driver.control_tick()
-        self.left -= self.driver.control_period_s
+        # a timeout counts seconds at the program's speeds: a robot slowed for its link gets longer
+        self.left -= self.driver.control_period_s * self.driver.speed_factor()
         if self.left < 0:
             await self.driver.stop()
             raise DriverError(self.driver.robot_id, f"{self.what}: timed out")

@@ -72,6 +72,8 @@ class RunResult:
     report: Report | None = None
     world: dict[str, Any] | None = None
     script_errors: list[str] = field(default_factory=list)
+    loop_hz: dict[str, float] = field(default_factory=dict)
+    """Each in-process robot's median control-loop rate (robots whose driver measures it)."""
 
     @property
     def makespan_s(self) -> float:
@@ -531,6 +533,8 @@ async def run_site(site: Site, *, events_path: Path | None, time_scale: float = 
             bar.show(run.log, final=True)
         records = list(run.log.records)
         finished = dict(run.log.finished)
+        loop_hz = {h.node_id: round(h.driver.loop_rate_hz(), 1) for h, _ in run._hosts
+                   if h.driver is not None and h.driver.loop_rate_hz() > 0}
         world = None
         if run.world is not None:
             world = {"sim_time_s": round(run.world.sim_time_s, 2),
@@ -545,7 +549,7 @@ async def run_site(site: Site, *, events_path: Path | None, time_scale: float = 
     failed = {j: r.get("reason", "") for j, r in finished.items() if r["kind"] == "job_failed"}
     return RunResult(site.name, events_path, sorted(ids), sorted(done), failed, wall,
                      _cpu_s() - cpu0, _peak_rss_mb(), workers_mb, records, check_records(records),
-                     world, script_errors)
+                     world, script_errors, loop_hz)
 
 
 class Script:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import re
 import signal
@@ -357,3 +358,75 @@ async def test_a_device_that_is_no_tty_is_one_line(tmp_path):
     robot = make_driver("nxt", "R1", {"device": str(plain), **FAST})
     with pytest.raises(DriverError, match="robot R1: cannot connect: .* is not a serial device"):
         await robot.connect()
+
+
+async def test_an_auto_speed_follows_the_loops_measured_rate(tmp_path):
+    """speed_scale = "auto": the wheel power a program's 100 % becomes is the loop rate over
+    full_speed_hz (16), so a slow link slows the robot; a fixed scale stays what it says."""
+    powers = {}
+    # fast: a 10 Hz loop over a 5 ms link, full speed from 5 Hz (room for a loaded machine)
+    fast = {"control_period_s": 0.1, "full_speed_hz": 5.0}
+    for name, latency_ms, opts in (("fast", 5.0, {"speed_scale": "auto", **fast}),
+                                   ("slow", 150.0, {"speed_scale": "auto"}), ("fixed", 150.0, {"speed_scale": 0.6})):
+        (tmp_path / name).mkdir()
+        brick, backing = await _brick(tmp_path / name, latency_ms=latency_ms)
+        robot = make_driver("nxt", "R1", {"device": brick.device, **opts})
+        await robot.connect()
+        try:
+            await robot.set_wheel_speeds(100, 100)
+            await asyncio.sleep(latency_ms / 1000 + 0.05)
+            powers[name, "first"] = backing.left_pct  # no loop measured yet
+            for _ in range(12):  # a closed loop: one look at the floor a period
+                await robot.control_tick()
+                await robot.floor_colour()
+            await robot.set_wheel_speeds(100, 100)
+            await asyncio.sleep(latency_ms / 1000 + 0.05)
+            powers[name] = backing.left_pct
+            hz = robot.loop_rate_hz()
+        finally:
+            await robot.close()
+            await brick.stop()
+        if name == "slow":  # one 150 ms round trip a period: under 6.7 Hz, so under 6.7/16 of full speed
+            assert hz < 6.7 and 5 < powers[name] < 100 * 6.7 / 16 + 1, (hz, powers)
+    assert powers["fast", "first"] == powers["slow", "first"] == 30  # a slow start until measured
+    assert powers["fast"] == 100  # 10 Hz: above its 5 Hz, full speed
+    assert powers["fixed", "first"] == powers["fixed"] == 60
+
+
+async def test_odometry_carries_on_across_a_power_cycle_and_a_dropped_link(tmp_path):
+    """The brick counts from 0 after it boots (c_output.c cOutputInit) and forgets its sensor
+    types (c_input.c cInputInit): the driver sees the boot on reconnect and keeps the odometry;
+    a link that only dropped keeps counting on the brick and is not counted twice."""
+    brick, backing = await _brick(tmp_path)
+    robot = make_driver("nxt", "R1", {"device": brick.device, "deadman_s": 5.0, **FAST})
+    await robot.connect()
+    try:
+        async def drive_to(deg: float) -> tuple[float, float]:
+            await robot.set_wheel_speeds(50, 50)
+            await _until(lambda: backing.tacho[0] >= deg, timeout=5.0)
+            await robot.stop()
+            await asyncio.sleep(0.1)
+            return await robot.wheel_odometry_deg()
+
+        first = await drive_to(200)
+        assert first[0] == pytest.approx(backing.tacho[0], abs=2)
+        brick.power_cycle()
+        with contextlib.suppress(DriverError):  # a call finds the link gone (or rides it out)
+            await robot.distance_cm()
+        await _until(lambda: robot.reconnects == 1 and robot.link_state() is LinkState.OK)
+        assert brick.boots == 1 and robot.brick_restarts == 1
+        after = await robot.wheel_odometry_deg()
+        assert after[0] == pytest.approx(first[0], abs=2)  # not back at 0
+        second = await drive_to(backing.tacho[0] + 150)
+        assert second[0] == pytest.approx(backing.tacho[0], abs=2)
+        brick.pull()  # the link only: the brick keeps its counts
+        with contextlib.suppress(DriverError):
+            await robot.distance_cm()
+        brick.restore()
+        await _until(lambda: robot.reconnects == 2 and robot.link_state() is LinkState.OK)
+        assert robot.brick_restarts == 1 and brick.boots == 1
+        assert (await robot.wheel_odometry_deg())[0] == pytest.approx(second[0], abs=2)
+        assert (await robot.info())["brick_restarts"] == 1
+    finally:
+        await robot.close()
+        await brick.stop()

@@ -30,8 +30,10 @@ def _clean(res) -> None:
     assert res.world is not None and res.world["breaches"] == []
 
 
-async def test_paper_warehouse_on_four_emulated_nxt_bricks():
-    site = emulated_site(PAPER, driver="nxt", jobs=4, extra={"speed_scale": 0.6})
+async def test_paper_warehouse_on_four_emulated_nxt_bricks_with_a_jittery_link():
+    """10 ms of random extra on every round trip (which lost lines at a fixed speed_scale 0.6):
+    with speed_scale "auto" the bricks slow to their measured loop rates and every job ends."""
+    site = emulated_site(PAPER, driver="nxt", jobs=4, extra={"speed_scale": "auto", "jitter_ms": 10.0})
     assert {n.robot.driver for n in site.robot_nodes} == {"nxt"}
     res = await run_site(site, events_path=None, time_scale=0.2, timeout_s=400)
     assert sorted(res.done) == sorted(res.jobs) and not res.failed, res.failed
@@ -40,6 +42,7 @@ async def test_paper_warehouse_on_four_emulated_nxt_bricks():
     ran = {r["robot"] for r in res.records if r["kind"] == "task_end" and r["ok"]}
     assert len(ran) >= 2  # the pipeline used several bricks
     assert 0 < makespan(res.records) < 400
+    assert set(res.loop_hz) >= ran and all(2 < hz < 25 for hz in res.loop_hz.values()), res.loop_hz
 
 
 async def test_paper_warehouse_jobs_on_emulated_serial_and_ble_robots():
