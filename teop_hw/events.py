@@ -36,6 +36,7 @@ Kinds and their fields (README "Event log" has the full table)::
     sequence_updated            robot, version
     agent_rejected  node, reason
     message_rejected node, key, reason, signer, suppressed (teop_hw.security refused a message)
+    message_refused signer, key, reason, suppressed (the log refused a batch: too many streams ...)
     records_dropped source, count (a sink's buffer overflowed; the oldest records went)
     log_started     site, version, pid        log_closed   records
     log_repaired    path, cut_bytes, text (a line torn by a crash was cut off at start-up)
@@ -58,7 +59,7 @@ import math
 import os
 import random
 import time
-from collections import Counter, deque
+from collections import Counter, OrderedDict, deque
 from pathlib import Path
 from typing import Any, Callable
 
@@ -78,6 +79,17 @@ BATCH_MAX = 500  # records per hand-over query
 FLUSH_DELAY_S = 0.02  # gathers a host's records into one batch: a query per host per 20 ms at most
 ACK_TIMEOUT_S = 2.0
 BACKOFF_S = (0.05, 1.0)  # first and longest pause between retries while no log answers
+STREAMS_MAX = 8192
+"""Streams a log remembers at once (a sink's stream is ``<source>/<boot>.<n>``: one per sink per
+process start), so a stolen key that opens a stream a batch cannot grow the log's memory."""
+STREAMS_PER_SOURCE = 256  # of those, one source's (one key cannot crowd out the others)
+STREAM_IDLE_S = 300.0
+"""A stream silent this long may be forgotten to make room: its sink long since had every record
+acknowledged (a sink retries within ``BACKOFF_S[1]``). With none idle a new stream is refused
+(its sink keeps its records and retries)."""
+SEEN_ABOVE_MAX = 10_000  # ids a stream may leave unwritten below its highest (a sink leaves none)
+STREAM_NAME_MAX = 200
+REFUSALS_PER_S = 1.0  # message_refused records the log writes a second at most (the rest counted)
 
 
 _ENCODER = msgspec.json.Encoder(enc_hook=str)  # what JSON cannot say is written as its str()
@@ -157,6 +169,46 @@ class DiskAlarm:
             self.emit("disk_ok", disk=exc.disk, path=exc.path, what=what, after_s=round(took, 3))
 
 
+# -- who writes which record ----------------------------------------------------------------
+WORLD, JDIST, LOG = "world", "jdist", "log"
+WRITERS: dict[str, str] = {
+    **dict.fromkeys(("collision", "zone_shared", "world_poses", "world_link", "world_summary", "robot_carried",
+                     "device_unplugged", "device_plugged", "battery_set"), WORLD),
+    **dict.fromkeys(("job_submitted", "agent_released", "agent_returned", "agent_fenced", "job_done", "job_failed",
+                     "resource_released", "robot_lost", "task_skipped", "job_replanned", "sequence_edit",
+                     "sequence_released", "sequence_done", "node_down", "operator_order", "resources_held",
+                     "resources_cleared"), JDIST),
+    **dict.fromkeys(("log_started", "log_closed", "log_repaired", "script_error", "script_applied"), LOG),
+}
+"""Reserved record kinds and the one source that writes them (a record's id begins with its
+source): the world's physical evidence (the simulated world: ``teop world`` or ``teop run``'s),
+J_Dist's ledger and job results, the event log's own notes. Any other kind a host writes for its
+own nodes. The guard (:mod:`teop_hw.security`) refuses a batch that breaks this table; the
+checker reads it to judge a log it did not see written."""
+
+REFUSED = "message_refused"
+"""The kind of a refusal logged by whoever refused (fields ``signer``, ``key``, ``reason``)."""
+
+
+def writer_of(kind: str) -> str | None:
+    """The source that alone may write ``kind`` records (None: any host, for its own nodes)."""
+    return WRITERS.get(kind)
+
+
+def source_of(rec: dict[str, Any]) -> str | None:
+    """The source a record's id names (``"R1/ab12cd34.0/17"`` -> ``"R1"``); None without an id."""
+    parsed = parse_id(rec.get("id"))
+    return parsed[0].split("/", 1)[0] if parsed else None
+
+
+def misattributed(rec: dict[str, Any]) -> str | None:
+    """Why ``rec`` cannot be what it says (a reserved kind from another source), or None."""
+    writer, source = writer_of(str(rec.get("kind"))), source_of(rec)
+    if writer is None or source is None or source == writer:
+        return None
+    return f"a {rec['kind']} record written by {source!r}: only {writer!r} writes them"
+
+
 def records_of(payload: bytes) -> list[dict[str, Any]]:
     """The records of one ``log/**`` message (one JSON object a line); lines that are not
     records are skipped."""
@@ -178,7 +230,7 @@ def parse_id(rid: Any) -> tuple[str, int] | None:
     if not isinstance(rid, str):
         return None
     stream, _, seq = rid.rpartition("/")
-    if not stream or not seq.isdigit():
+    if not stream or not (seq.isascii() and seq.isdigit()) or len(seq) > 18:  # no sink counts to 10^18
         return None
     return stream, int(seq)
 
@@ -207,10 +259,84 @@ class _Seen:
             self.above = {s for s in self.above if s > self.floor}
         self._compact()
 
+    def left_above(self, seqs: set[int], low: int) -> int:
+        """How many ids above the floor it would keep once ``seqs`` are added and ``low`` raises it."""
+        floor = max(self.floor, low - 1)
+        above = {s for s in self.above if s > floor} | {s for s in seqs if s > floor}
+        while floor + 1 in above:
+            floor += 1
+            above.discard(floor)
+        return len(above)
+
     def _compact(self) -> None:
         while self.floor + 1 in self.above:
             self.floor += 1
             self.above.discard(self.floor)
+
+
+class _Streams:
+    """The streams a log has written, each with its :class:`_Seen` (bounded, see
+    :data:`STREAMS_MAX`): least recently used first, per source."""
+
+    def __init__(self, total: int = STREAMS_MAX, per_source: int = STREAMS_PER_SOURCE,
+                 idle_s: float = STREAM_IDLE_S, clock: Callable[[], float] = time.monotonic) -> None:
+        self.total, self.per_source, self.idle_s, self._clock = total, per_source, idle_s, clock
+        self._by_source: dict[str, OrderedDict[str, tuple[_Seen, float]]] = {}
+        self.count = 0
+        self.evicted = 0
+
+    def __len__(self) -> int:
+        return self.count
+
+    def get(self, stream: str) -> _Seen | None:
+        streams = self._by_source.get(stream.split("/", 1)[0])
+        hit = streams.get(stream) if streams is not None else None
+        if hit is None:
+            return None
+        assert streams is not None
+        streams[stream] = (hit[0], self._clock())
+        streams.move_to_end(stream)
+        return hit[0]
+
+    def admit(self, stream: str, *, force: bool = False) -> _Seen | str:
+        """The stream's record of ids, made room for if new; or why it cannot be (``force``:
+        the least recently used goes even if not idle, for a follower or a log read at start)."""
+        seen = self.get(stream)
+        if seen is not None:
+            return seen
+        if len(stream) > STREAM_NAME_MAX:
+            return f"a stream name of {len(stream)} characters (at most {STREAM_NAME_MAX})"
+        source = stream.split("/", 1)[0]
+        mine = self._by_source.get(source)
+        if mine is not None and len(mine) >= self.per_source and not self._evict(source, force):
+            return (f"{source[:40]!r} writes {len(mine)} streams, none silent for {self.idle_s:g} s "
+                    f"(at most {self.per_source} a source)")
+        if self.count >= self.total and not self._evict(None, force):
+            return f"the log remembers {self.count} streams, none silent for {self.idle_s:g} s"
+        seen = _Seen()
+        self._by_source.setdefault(source, OrderedDict())[stream] = (seen, self._clock())
+        self.count += 1
+        return seen
+
+    def _evict(self, source: str | None, force: bool) -> bool:
+        """Forget the least recently used stream (of ``source``, or of all) if idle enough."""
+        pools = [source] if source is not None else list(self._by_source)
+        oldest: tuple[float, str, str] | None = None
+        for src in pools:
+            streams = self._by_source.get(src)
+            if streams:
+                name, (_, used) = next(iter(streams.items()))
+                if oldest is None or used < oldest[0]:
+                    oldest = (used, src, name)
+        if oldest is None or (not force and self._clock() - oldest[0] < self.idle_s):
+            return False
+        streams = self._by_source[oldest[1]]
+        del streams[oldest[2]]
+        if not streams:
+            del self._by_source[oldest[1]]
+        self.count -= 1
+        self.evicted += 1
+        return True
 
 
 class EventSink:
@@ -440,19 +566,26 @@ class EventLog:
         self._backlog: list[dict[str, Any]] = []  # the log's own records a full disk refused
         self._repaired: dict[str, Any] | None = None
         self.refused = 0  # batches refused because the file could not take them
+        self.refused_batches = 0  # batches refused by the bounds (streams, ids)
         self._transport = transport
         self.counts: Counter[str] = Counter()
         self.finished: dict[str, dict[str, Any]] = {}
         self.records: list[dict[str, Any]] = []
         self._listeners: list[Callable[[dict[str, Any]], None]] = []
         self._changed = asyncio.Event()
-        self._seen: dict[str, _Seen] = {}
+        self._seen = _Streams(STREAMS_MAX, STREAMS_PER_SOURCE, STREAM_IDLE_S)
+        self._refusals = (REFUSALS_PER_S, time.monotonic(), 0)  # tokens, at, suppressed
         self.duplicates = 0
         self.last_ts = 0.0
         self.stream = f"log/{BOOT}.{next(_sinks)}"
         self._seq = 0
         self._started = False
         self._closed = False
+
+    @property
+    def streams(self) -> int:
+        """Streams whose written ids the log remembers now (at most :data:`STREAMS_MAX`)."""
+        return len(self._seen)
 
     # -- lifecycle ------------------------------------------------------------------------------
     def start(self) -> None:
@@ -549,7 +682,9 @@ class EventLog:
                 end = line.find(b'"', at + 6)
                 parsed = parse_id(line[at + 6:end].decode("utf-8", "replace"))
                 if parsed:
-                    self._seen.setdefault(parsed[0], _Seen()).add(parsed[1])
+                    seen = self._seen.admit(parsed[0], force=True)
+                    if isinstance(seen, _Seen):
+                        seen.add(parsed[1])
 
     def close(self) -> None:
         """Write ``log_closed`` and close the file; later batches are refused (sinks keep them)."""
@@ -587,9 +722,11 @@ class EventLog:
             low = int(msg.get("low", 0))
             if not isinstance(batch, list):
                 raise TypeError("records is not a list")
-        except (ValueError, KeyError, TypeError, AttributeError, RecursionError) as exc:
+        except (ValueError, KeyError, TypeError, AttributeError, RecursionError, OverflowError) as exc:
             raise ValueError(f"malformed event batch: {exc}") from None
-        seen = self._seen.setdefault(stream, _Seen())
+        seen = self._seen.admit(stream)
+        if isinstance(seen, str):
+            raise self._refuse(source or stream.split("/", 1)[0], _key, f"new stream {stream[:60]!r} refused: {seen}")
         fresh: list[dict[str, Any]] = []
         seqs: set[int] = set()
         for rec in batch:
@@ -601,6 +738,9 @@ class EventLog:
                 continue
             seqs.add(parsed[1])
             fresh.append(rec)
+        if len(seen.above) + len(seqs) > SEEN_ABOVE_MAX and seen.left_above(seqs, low) > SEEN_ABOVE_MAX:
+            raise self._refuse(source or stream.split("/", 1)[0], _key,
+                               f"stream {stream[:60]!r} leaves over {SEEN_ABOVE_MAX} ids unwritten below its highest")
         try:
             self._accept(fresh, source or stream.split("/", 1)[0])
         except StorageError as exc:  # not acknowledged: the sink keeps the batch and retries
@@ -611,13 +751,29 @@ class EventLog:
         seen.raise_floor(low)
         return _ENCODER.encode({"acked": len(batch), "new": len(fresh)})
 
+    def _refuse(self, source: str, key: str, reason: str) -> TransportError:
+        """A batch refused: logged as ``message_refused`` (``signer`` is the batch's source, which
+        the guard has checked on a signed site), at most :data:`REFUSALS_PER_S` a second."""
+        tokens, at, suppressed = self._refusals
+        now = time.monotonic()
+        tokens = min(REFUSALS_PER_S, tokens + (now - at) * REFUSALS_PER_S)
+        if tokens >= 1:
+            self.note(REFUSED, signer=source[:64], key=key[-120:], reason=reason[:300], suppressed=suppressed)
+            tokens, suppressed = tokens - 1, 0
+        else:
+            suppressed += 1
+        self._refusals = (tokens, now, suppressed)
+        self.refused_batches += 1
+        return TransportError(f"event log: {reason}")
+
     def _on_follow(self, _key: str, payload: bytes) -> None:
         fresh = []
         for rec in records_of(payload):
             parsed = parse_id(rec.get("id"))
             if parsed is None or not _is_event(rec):
                 continue
-            seen = self._seen.setdefault(parsed[0], _Seen())
+            seen = self._seen.admit(parsed[0], force=True)  # a follower's dedupe: the oldest goes
+            assert isinstance(seen, _Seen)
             if parsed[1] in seen:
                 self.duplicates += 1
                 continue

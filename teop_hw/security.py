@@ -28,14 +28,14 @@ may only *send to it* (query) when their role allows::
     jdist/submit|edit|control             distributor   operators (console, CLI)
     jdist/status|control-state            distributor   anyone with a credential
     control/**                            distributor   nobody (publications)
-    events/inbox                          log           hosts, the distributor, the log (world
-                                                        records), operators (their rejections)
+    events/inbox                          log           hosts, the distributor, the log, the world,
+                                                        operators (their rejections)
     log/**                                log           nobody (publications)
     node/N/inbox                          host of N     the distributor, hosts of N's neighbours
     node/N/custody|control|stdb           host of N     the distributor
     node/N/owner                          host of N     host of N (twin detection)
     state/N                               host of N     anyone with a credential (queries)
-    telemetry/**                          any host      nobody (publications)
+    telemetry/**                          any host      nobody (publications: a host's own robots)
 
 A guard tells queries from replies by ownership: on a key it owns, what comes in is a query;
 on any other key, what comes in must come from that key's owner. On top, the payloads that
@@ -45,7 +45,10 @@ their programs, and each task must be the site's definition or the grant marks i
 edit; mu_seq copies carry a grant over their database; a return, release, claim or lease
 names a robot the signer hosts (a return or release of an agent another robot claimed is
 refused); an event batch comes from the signer's own stream, holds only event records, and
-only the distributor writes job and ledger records (``job_done``, ``agent_released`` ...).
+a reserved kind only from its writer (``teop_hw.events.WRITERS``): job and ledger records
+(``job_done``, ``agent_released`` ...) from the distributor, physical evidence (``collision``,
+``zone_shared``) from the world (a ``world`` key, or the log's under ``teop run``); a beacon or
+telemetry never carries a record's ``kind``/``ts``/``id``, and a host's names only its robots.
 The distributor's guard adds the grants when it sends; hosts pass them on.
 
 Bounds: payload size, JSON nesting depth (checked before anyone parses), a token bucket per
@@ -77,6 +80,7 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec, ed25519
 
 from .errors import MessageRejected
+from .events import JDIST, LOG, REFUSED, WORLD, WRITERS, writer_of
 
 log = logging.getLogger(__name__)
 
@@ -86,14 +90,14 @@ SIG_LEN = {ALG_ED25519: 64, ALG_HMAC: 32}
 _HEAD = 3 + 1 + 2  # magic, alg, credential length
 _TAIL = 8 + 8 + 8  # incarnation, seq, ts_ms
 
-ROLES = ("distributor", "log", "host", "operator")
-DISTRIBUTOR_KINDS = frozenset({
-    "job_submitted", "agent_released", "agent_returned", "agent_fenced", "job_done", "job_failed",
-    "resource_released", "robot_lost", "task_skipped", "job_replanned", "sequence_edit",
-    "sequence_released", "sequence_done", "node_down", "operator_order", "resources_held",
-    "resources_cleared"})
+ROLES = ("distributor", "log", "host", "operator", "world")
+DISTRIBUTOR_KINDS = frozenset(k for k, w in WRITERS.items() if w == JDIST)
 """Records only the distributor writes: the job results and the ledger the checker relies on."""
-LOG_SOURCES = frozenset({"world", "log"})  # what the log's own session may write besides its name
+_ROLE_SOURCES = {"distributor": frozenset({JDIST}), "log": frozenset({LOG, WORLD}), "world": frozenset({WORLD})}
+"""Reserved sources (``teop_hw.events.WRITERS``) and the roles that may write as them: the log's
+session writes its notes and, under ``teop run``, the simulated world's records."""
+_WORLD_ALSO = frozenset({"records_dropped", "message_rejected", REFUSED})  # a world sink's own reports
+_RECORD_KEYS = ("kind", "ts", "id")  # a record's own fields: no beacon or telemetry may carry them
 _HOST_QUERIES = frozenset({"inbox", "release", "claim", "lease", "doubt", "freed", "stdb"})
 _OPERATOR_QUERIES = frozenset({"submit", "edit", "control"})
 _OPEN_QUERIES = frozenset({"status", "control-state"})
@@ -586,11 +590,11 @@ class SiteGuard:
         if head == "control":
             return _Rule(("role", "distributor"), frozenset())
         if head == "events" and p[1:] == ["inbox"]:
-            return _Rule(("role", "log"), frozenset({"host", "distributor", "log", "operator"}), check="events")
+            return _Rule(("role", "log"), frozenset({"host", "distributor", "log", "operator", "world"}), check="events")
         if head == "log":
             return _Rule(("role", "log"), frozenset())
         if head == "telemetry":
-            return _Rule(("any", ""), frozenset())
+            return _Rule(("any", ""), frozenset(), check="telemetry")
         if head == "node" and len(p) == 3:
             node, what = p[1], p[2]
             owner = ("host", "") if node == "*" else ("node", node)
@@ -639,17 +643,16 @@ class SiteGuard:
     def _check_payload(self, key: str, rule: _Rule, cred: Credential, body: bytes) -> None:
         check = rule.check
         mine = self._owns(self.me, rule.owner)
-        if not mine and check not in ("beacon", "custody"):
+        if not mine and check not in ("beacon", "custody", "telemetry"):
             return  # replies of the owner need no more
         try:
             d = json.loads(body)
         except (ValueError, RecursionError):
-            if mine and check in ("inbox", "jdist-inbox", "events"):
+            if mine and check in ("inbox", "jdist-inbox", "events") or check in ("beacon", "telemetry"):
                 raise MessageRejected("not JSON") from None
             return  # a malformed request: the handler refuses it itself
-        if check == "beacon":
-            if isinstance(d, dict) and "robot" in d and d["robot"] not in cred.nodes:
-                raise MessageRejected(f"{cred.label()} sent the state of {str(d['robot'])[:40]!r}")
+        if check in ("beacon", "telemetry"):
+            self._check_live(cred, "a beacon" if check == "beacon" else "telemetry", d)
             return
         if check == "custody":
             if not mine and isinstance(d, dict) and d.get("node") not in cred.nodes:
@@ -684,26 +687,56 @@ class SiteGuard:
         if not isinstance(d, dict) or not isinstance(d.get("records"), list):
             raise MessageRejected("not an event batch")
         source, stream = d.get("source"), d.get("stream")
-        allowed = cred.nodes | {cred.name} | (LOG_SOURCES if "log" in cred.roles else frozenset())
-        if "distributor" in cred.roles:
-            allowed = allowed | {"jdist"}
+        # A reserved source (the world, J_Dist, the log) goes by role, never by a PC's or node's name.
+        allowed = (cred.nodes | {cred.name}) - {WORLD, JDIST, LOG}
+        for role in cred.roles & _ROLE_SOURCES.keys():
+            allowed = allowed | _ROLE_SOURCES[role]
         if not isinstance(source, str) or source not in allowed or not isinstance(stream, str) or not stream.startswith(f"{source}/"):
             raise MessageRejected(f"{cred.label()} may not write records of {str(source)[:40]!r}")
         distributor = "distributor" in cred.roles
         for rec in d["records"]:
             if not isinstance(rec, dict) or not _is_event(rec):
                 raise MessageRejected("a record that is not an event (needs a numeric ts and a string kind)")
-            if not distributor and rec["kind"] in DISTRIBUTOR_KINDS:
-                raise MessageRejected(f"{cred.label()} may not write {rec['kind'][:40]} records")
+            kind = rec["kind"]
+            writer = writer_of(kind)
+            if writer is not None and writer != source:
+                raise MessageRejected(f"{cred.label()} may not write {kind[:40]} records as {source[:40]!r} "
+                                      f"(only {writer!r} writes them)")
+            if source == WORLD and writer != WORLD and kind not in _WORLD_ALSO:
+                raise MessageRejected(f"{cred.label()} wrote a {kind[:40]} record as the world "
+                                      "(the world writes only its own records)")
             if "operator" in cred.roles and not distributor and not (
-                    rec["kind"] == "message_rejected" or rec["kind"].startswith("operator")):
-                raise MessageRejected(f"{cred.label()} may not write {rec['kind'][:40]} records")
-            if not distributor and "host" in cred.roles:
+                    kind in ("message_rejected", REFUSED) or kind.startswith("operator")):
+                raise MessageRejected(f"{cred.label()} may not write {kind[:40]} records")
+            if not distributor and "host" in cred.roles and source != WORLD:
                 for fld in ("robot", "node"):
                     who = rec.get(fld)
                     if who is not None and who not in cred.nodes and who != "jdist":
-                        raise MessageRejected(f"{cred.label()} wrote a {rec['kind'][:40]} record "
+                        raise MessageRejected(f"{cred.label()} wrote a {kind[:40]} record "
                                               f"for {str(who)[:40]!r}")
+
+    def _check_live(self, cred: Credential, what: str, d: Any) -> None:
+        """A beacon or telemetry: never a record's fields, and a host's only of its own robots."""
+        if not isinstance(d, dict):
+            raise MessageRejected(f"{cred.label()} sent {what} that is not an object")
+        field_ = next((k for k in _RECORD_KEYS if k in d), None)
+        if field_ is not None:
+            raise MessageRejected(f"{cred.label()} sent {what} with {field_!r} (a record's own field)")
+        if what == "a beacon":
+            if "robot" in d and d["robot"] not in cred.nodes:
+                raise MessageRejected(f"{cred.label()} sent the state of {str(d['robot'])[:40]!r}")
+            return
+        if cred.roles & {"distributor", "log", "world"}:
+            return  # the site's own run (teop run, the console's embedded site) speaks for every robot
+        robots = d.get("robots", {})
+        if not isinstance(robots, dict):
+            raise MessageRejected(f"{cred.label()} sent {what} whose robots are not a table")
+        other = next((r for r in robots if r not in cred.nodes), None)
+        if other is not None:
+            raise MessageRejected(f"{cred.label()} sent {what} of {str(other)[:40]!r}")
+        world = next((k for k in ("sim_time_s", "items_packed") if k in d), None)
+        if world is not None:
+            raise MessageRejected(f"{cred.label()} sent the world's {world} in {what}")
 
     def _check_agent(self, cred: Credential, d: Any, *, returning: bool) -> None:
         if not isinstance(d, dict):
@@ -878,7 +911,7 @@ class SiteSecurity:
         """A fresh CA (or secret) and a key for every node, the distributor, the log and the
         operators: the embedded site and tests, where every session runs on this machine."""
         names: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
-            "jdist": (("distributor", "log"), ()), "log": (("log",), ())}
+            "jdist": (("distributor", "log"), ()), "log": (("log",), ()), "world": (("world",), ())}
         for n in site.nodes:
             names[n] = (("host",), (n,))
         for op in operators:
@@ -905,6 +938,8 @@ class SiteSecurity:
         if signer is None and name in ROLES + ("operator",):
             # "operator" (the CLI, the console): this PC's key if it has that role.
             signer = next((s for s in self.signers.values() if name in s.credential.roles), None)
+        if signer is None and name == WORLD:  # the world beside J_Dist: the log's key writes its records
+            signer = next((s for s in self.signers.values() if "log" in s.credential.roles), None)
         if signer is None:
             raise MessageRejected(f"no key for {name!r} on this machine (teop keys issue {name})")
         return signer

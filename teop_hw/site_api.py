@@ -651,6 +651,12 @@ def _reason(text: str) -> str:
     return text.removeprefix("refused: ").strip() or "refused"
 
 
+def _live(d: dict[str, Any], kind: str, **fields: Any) -> Record:
+    """A beacon or telemetry as a live record: its kind, time and id are ours, never the payload's
+    (a beacon saying ``kind: job_done`` is still a beacon)."""
+    return {**{k: v for k, v in d.items() if k != "id"}, **fields, "ts": time.time(), "kind": kind}
+
+
 def _listen(transport: Any, stream: SiteStream, *, events: bool = True) -> None:
     """Feed ``stream`` from a site's bus: events (unless the run's own log feeds them),
     liveliness, beacons and telemetry."""
@@ -669,7 +675,7 @@ def _listen(transport: Any, stream: SiteStream, *, events: bool = True) -> None:
     def on_beacon(_key: str, payload: bytes) -> None:
         try:
             d = json.loads(payload)
-            stream.push({"ts": time.time(), "kind": "live_state", **d, "robot": str(d["robot"])})
+            stream.push(_live(d, "live_state", robot=str(d["robot"])))
         except (ValueError, KeyError, TypeError):
             return
 
@@ -679,7 +685,7 @@ def _listen(transport: Any, stream: SiteStream, *, events: bool = True) -> None:
         except ValueError:
             return
         if isinstance(d, dict):
-            stream.push({"ts": time.time(), "kind": "live_telemetry", **d})
+            stream.push(_live(d, "live_telemetry"))
 
     t = transport
     if events:
@@ -698,7 +704,7 @@ async def _catch_up(control: SiteControl) -> None:
         for _key, payload in await t.gather(t.key("state", "*"), timeout=1.0):
             with contextlib.suppress(ValueError, KeyError, TypeError):
                 d = json.loads(payload)
-                control.events.push({"ts": time.time(), "kind": "live_state", **d, "robot": str(d["robot"])})
+                control.events.push(_live(d, "live_state", robot=str(d["robot"])))
     with contextlib.suppress(ControlError):
         control.events.push({"ts": time.time(), "kind": "live_status", "status": await control.status()})
 
