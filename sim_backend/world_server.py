@@ -29,7 +29,9 @@ robot to its bay slot), ``unplug`` robot seconds (its device link pulled: the co
 drops and ``attach`` is refused meanwhile), ``battery`` robot mv (a battery going flat),
 ``status``.
 
-The world's records go to the site's event log through J_Dist (``--connect``): ``collision``
+The world's records go to the site's event log through J_Dist (``--connect``), on a signed site
+under the world's own key (role ``world``; J_Dist's on J_Dist's PC), the only one whose
+records of these kinds the log takes (``teop_hw.events.WRITERS``): ``collision``
 and ``zone_shared`` (what ``teop check`` judges), ``world_link`` (a robot's device link
 attached/detached), ``robot_carried``, ``device_unplugged``/``device_plugged``,
 ``battery_set``, ``world_poses`` (every robot's pose and zones, every ``poses_every_s`` of
@@ -103,12 +105,14 @@ class WorldServer:
     """The world, its socket and its records (see the module docstring)."""
 
     def __init__(self, site: Site, socket_path: str | Path, *, time_scale: float = 1.0,
-                 connect: Sequence[str] = (), poses_every_s: float = 5.0, world: World | None = None) -> None:
+                 connect: Sequence[str] = (), poses_every_s: float = 5.0, world: World | None = None,
+                 security: Any = None) -> None:
         self.site = site
         self.world = world or build_world(site)
         self.socket_path = Path(socket_path)
         self.time_scale = time_scale
         self.connect = list(connect)
+        self.security = security  # a SiteSecurity (else the site file's [security]): signed with the world's key
         self.poses_every_s = poses_every_s
         self.robots: dict[str, _Robot] = {}
         self.slots: dict[str, int] = {}  # each robot's own bay slot (from its attach)
@@ -137,7 +141,7 @@ class WorldServer:
     # -- life ------------------------------------------------------------------------------------
     async def start(self) -> None:
         if self.connect:
-            self._transport = await _open_with_retry(self.site, self.connect)
+            self._transport = await _open_with_retry(self.site, self.connect, security=self.security)
             self.sink = EventSink(self._transport, "world")
         self.socket_path.parent.mkdir(parents=True, exist_ok=True)
         with contextlib.suppress(FileNotFoundError):
@@ -379,13 +383,13 @@ class WorldServer:
         return {"battery_mv": mv}
 
 
-async def _open_with_retry(site: Site, connect: Sequence[str], timeout_s: float = 30.0) -> Any:
+async def _open_with_retry(site: Site, connect: Sequence[str], timeout_s: float = 30.0, security: Any = None) -> Any:
     """J_Dist (the site's router) may come up after the world: wait for it, saying so once."""
     end = time.monotonic() + timeout_s
     said = False
     while True:
         try:
-            return await open_site_transport(site, "world", connect=connect)
+            return await open_site_transport(site, "world", connect=connect, security=security)
         except TransportError:
             if time.monotonic() > end:
                 raise

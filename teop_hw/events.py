@@ -183,8 +183,8 @@ WRITERS: dict[str, str] = {
 """Reserved record kinds and the one source that writes them (a record's id begins with its
 source): the world's physical evidence (the simulated world: ``teop world`` or ``teop run``'s),
 J_Dist's ledger and job results, the event log's own notes. Any other kind a host writes for its
-own nodes. The guard (:mod:`teop_hw.security`) refuses a batch that breaks this table; the
-checker reads it to judge a log it did not see written."""
+own nodes. The guard (:mod:`teop_hw.security`) refuses a batch that breaks this table (a log
+file keeps the evidence: each record's id names the source that wrote it)."""
 
 REFUSED = "message_refused"
 """The kind of a refusal logged by whoever refused (fields ``signer``, ``key``, ``reason``)."""
@@ -193,20 +193,6 @@ REFUSED = "message_refused"
 def writer_of(kind: str) -> str | None:
     """The source that alone may write ``kind`` records (None: any host, for its own nodes)."""
     return WRITERS.get(kind)
-
-
-def source_of(rec: dict[str, Any]) -> str | None:
-    """The source a record's id names (``"R1/ab12cd34.0/17"`` -> ``"R1"``); None without an id."""
-    parsed = parse_id(rec.get("id"))
-    return parsed[0].split("/", 1)[0] if parsed else None
-
-
-def misattributed(rec: dict[str, Any]) -> str | None:
-    """Why ``rec`` cannot be what it says (a reserved kind from another source), or None."""
-    writer, source = writer_of(str(rec.get("kind"))), source_of(rec)
-    if writer is None or source is None or source == writer:
-        return None
-    return f"a {rec['kind']} record written by {source!r}: only {writer!r} writes them"
 
 
 def records_of(payload: bytes) -> list[dict[str, Any]]:

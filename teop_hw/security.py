@@ -80,7 +80,7 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec, ed25519
 
 from .errors import MessageRejected
-from .events import JDIST, LOG, REFUSED, WORLD, WRITERS, writer_of
+from .events import JDIST, LOG, REFUSED, WORLD, WRITERS, EventSink, writer_of
 
 log = logging.getLogger(__name__)
 
@@ -952,8 +952,6 @@ class SiteSecurity:
         """``base.share()`` with ``name``'s guard, whose rejections go to the event log."""
         import asyncio
 
-        from .events import EventSink
-
         guard = self.guard(name)
         handle = base.share(guard=guard)
         self._report_to(guard, EventSink(handle, self._source(guard, name)), asyncio.get_running_loop(), name)
@@ -970,7 +968,6 @@ class SiteSecurity:
         """``Transport.open(prefix, **kw)`` with ``name``'s guard, whose rejections are logged."""
         import asyncio
 
-        from .events import EventSink
         from .transport import Transport
 
         guard = self.guard(name)

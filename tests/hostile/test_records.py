@@ -13,13 +13,16 @@ import time
 from pathlib import Path
 from typing import Any
 
+from drivers import make_driver
+from sim_backend.world_server import WorldServer
 from teop_hw import events
 from teop_hw.checker import check_file
 from teop_hw.config import load_site
-from teop_hw.runner import SiteRun
+from teop_hw.events import EventLog
+from teop_hw.runner import SiteRun, free_port
 from teop_hw.security import SiteSecurity
 from teop_hw.site_api import open_embedded
-from teop_hw.transport import Transport
+from teop_hw.transport import Transport, open_session
 
 from ..conftest import chain_site, kinds
 from .conftest import attackers, refused
@@ -93,7 +96,7 @@ async def test_forged_evidence_and_a_flood_of_streams_are_refused_logged_and_the
     assert not [r for r in records if r["kind"] == "task_start" and r["id"].startswith("world/")]
     assert kinds(records, "world_poses"), "the world's key could not write its own records"
     assert {r["robot"] for r in kinds(records, "task_start")} >= {"R1"}  # R1's real work is logged
-    rejected = kinds(records, "message_rejected")
+    rejected = [r for r in _refusals(records) if "new stream" not in r["reason"]]
     reasons = " | ".join(r["reason"] for r in rejected)
     for text in ("may not write collision records as 'R1' (only 'world' writes them)",
                  "may not write zone_shared records as 'R1'", "may not write records of 'world'",
@@ -109,7 +112,7 @@ async def test_forged_evidence_and_a_flood_of_streams_are_refused_logged_and_the
     print(f"\nattack 15: {STREAMS} new streams in {flood_s:.1f} s: {accepted} accepted, {STREAMS - accepted} refused; "
           f"the log remembers {after} streams (before the flood {before}); "
           f"{len(flood)} message_refused records (+{sum(r['suppressed'] for r in flood)} counted)")
-    print(f"attack 7: {len(rejected)} message_rejected records; jobs done {len(kinds(records, 'job_done'))}/4, check clean")
+    print(f"attack 7: {len(rejected)} refusals logged; jobs done {len(kinds(records, 'job_done'))}/4, check clean")
 
 
 def _signed(tmp_path: Path) -> Any:
@@ -157,7 +160,7 @@ async def test_telemetry_and_beacons_cannot_set_a_record_kind_or_speak_for_other
             for t in (anon, thief):
                 await t.close()
     assert len(kinds(records, "job_done")) == len(site.jobs)
-    reasons = " | ".join(r["reason"] for r in kinds(records, "message_rejected") if r["signer"] == "R1")
+    reasons = " | ".join(r["reason"] for r in _refusals(records) if r["signer"] == "R1")
     for text in ("telemetry with 'kind'", "telemetry of 'R2'", "the world's sim_time_s",
                  "a beacon with 'kind'", "a beacon with 'id'"):
         assert text in reasons, text
@@ -245,3 +248,45 @@ async def test_a_stream_cannot_make_the_log_remember_unbounded_gaps(tmp_path, mo
     assert not [r for r in written if r.get("id", "").startswith("RX/gaps/")]
     assert len([r for r in written if r.get("id", "").startswith("RX/run/")]) == 500
 
+
+
+async def test_the_worlds_own_key_writes_the_physical_records_of_a_signed_site(tmp_path):
+    """``teop world`` on a signed site: its collision, links and summary reach the log under the
+    world's key (the one source the log takes them from), as the unsigned world's do."""
+    site = load_site(ROOT / "configs" / "paper-warehouse.toml")
+    sec = SiteSecurity.ephemeral(site)
+    path = tmp_path / "ev.jsonl"
+    sock = tmp_path / "w.sock"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = await asyncio.to_thread(open_session, mode="router", listen=[endpoint])
+    base = Transport(site.prefix, router, asyncio.get_running_loop())
+    log = EventLog(sec.share(base, "log"), path)
+    log.start()
+    srv = WorldServer(site, sock, time_scale=0.05, poses_every_s=0, connect=[endpoint], security=sec)
+    await srv.start()
+    r1 = make_driver("world", "R1", {"socket": str(sock), "slot": 1})
+    r2 = make_driver("world", "R2", {"socket": str(sock), "slot": 2})
+    try:
+        await r1.connect()
+        await r2.connect()
+        x, y, h = srv.world.robots["R2"].pose
+        srv.world.place("R1", x, y - 14.0, h)  # nose to tail: the next step they touch
+        for _ in range(10):
+            await r1.set_wheel_speeds(60, 60)
+            await r1.control_tick()
+        await r1.close()
+        await r2.close()
+        await srv.close()  # flushes, with the world's summary
+        await log.settle()
+    finally:
+        await r1.close()
+        await r2.close()
+        await srv.close()
+        log.close()
+        await base.close()
+    records = [json.loads(line) for line in path.read_text().splitlines()]
+    collision = next(r for r in records if r["kind"] == "collision")
+    assert sorted(collision["robots"]) == ["R1", "R2"] and collision["id"].startswith("world/")
+    assert [r["kind"] for r in records].count("world_link") == 4
+    assert any(r["kind"] == "world_summary" for r in records)
+    assert not _refusals(records)
