@@ -186,6 +186,11 @@ J_Dist's ledger and job results, the event log's own notes. Any other kind a hos
 own nodes. The guard (:mod:`teop_hw.security`) refuses a batch that breaks this table (a log
 file keeps the evidence: each record's id names the source that wrote it)."""
 
+LIVE = "live_"
+"""The prefix of the kinds a console makes from liveliness, beacons, telemetry and status replies:
+never in a log (the log writes no such record, the guard refuses a batch with one), so no host can
+hand a console a forged ``live_status``."""
+
 REFUSED = "message_refused"
 """The kind of a refusal logged by whoever refused (fields ``signer``, ``key``, ``reason``)."""
 
@@ -552,7 +557,7 @@ class EventLog:
         self._backlog: list[dict[str, Any]] = []  # the log's own records a full disk refused
         self._repaired: dict[str, Any] | None = None
         self.refused = 0  # batches refused because the file could not take them
-        self.refused_batches = 0  # batches refused by the bounds (streams, ids)
+        self.refusals = 0  # batches (or records) the log would not write: its bounds, a console's kinds
         self._transport = transport
         self.counts: Counter[str] = Counter()
         self.finished: dict[str, dict[str, Any]] = {}
@@ -715,10 +720,14 @@ class EventLog:
             raise self._refuse(source or stream.split("/", 1)[0], _key, f"new stream {stream[:60]!r} refused: {seen}")
         fresh: list[dict[str, Any]] = []
         seqs: set[int] = set()
+        live = 0
         for rec in batch:
             parsed = parse_id(rec.get("id")) if isinstance(rec, dict) else None
             if parsed is None or parsed[0] != stream or not _is_event(rec):
                 continue  # not a record of this stream: never written
+            if rec["kind"].startswith(LIVE):
+                live += 1  # a console's own kind: never written, and acknowledged (no sink retries it forever)
+                continue
             if parsed[1] in seen or parsed[1] in seqs:
                 self.duplicates += 1
                 continue
@@ -735,6 +744,9 @@ class EventLog:
         for n in seqs:  # only what is in the file counts as seen
             seen.add(n)
         seen.raise_floor(low)
+        if live:
+            self._refuse(source or stream.split("/", 1)[0], _key,
+                         f"{live} record(s) of stream {stream[:60]!r} with a console's own kind ({LIVE}*): not written")
         return _ENCODER.encode({"acked": len(batch), "new": len(fresh)})
 
     def _refuse(self, source: str, key: str, reason: str) -> TransportError:
@@ -749,7 +761,7 @@ class EventLog:
         else:
             suppressed += 1
         self._refusals = (tokens, now, suppressed)
-        self.refused_batches += 1
+        self.refusals += 1
         return TransportError(f"event log: {reason}")
 
     def _on_follow(self, _key: str, payload: bytes) -> None:

@@ -80,7 +80,7 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec, ed25519
 
 from .errors import MessageRejected
-from .events import JDIST, LOG, REFUSED, WORLD, WRITERS, EventSink, writer_of
+from .events import JDIST, LIVE, LOG, REFUSED, WORLD, WRITERS, EventSink, writer_of
 
 log = logging.getLogger(__name__)
 
@@ -698,6 +698,8 @@ class SiteGuard:
             if not isinstance(rec, dict) or not _is_event(rec):
                 raise MessageRejected("a record that is not an event (needs a numeric ts and a string kind)")
             kind = rec["kind"]
+            if kind.startswith(LIVE):
+                raise MessageRejected(f"{cred.label()} wrote a {kind[:40]} record (a console's own kind, never logged)")
             writer = writer_of(kind)
             if writer is not None and writer != source:
                 raise MessageRejected(f"{cred.label()} may not write {kind[:40]} records as {source[:40]!r} "

@@ -60,7 +60,8 @@ async def test_forged_evidence_and_a_flood_of_streams_are_refused_logged_and_the
             shared = {"ts": now, "kind": "zone_shared", "robots": ["R2", "R3"], "zone": "psi2"}
             tries = [("R1", "e7.0", collision), ("R1", "e7.1", shared), ("world", "e7.2", collision),
                      ("R1", "e7.3", {"ts": now, "kind": "agent_returned", "agent": "J1:0:T1", "job": "J1"}),
-                     ("R1", "e7.4", {"ts": now, "kind": "log_started", "site": p})]
+                     ("R1", "e7.4", {"ts": now, "kind": "log_started", "site": p}),
+                     ("R1", "e7.5", {"ts": now, "kind": "live_status", "status": {"jobs": {"J1": "done"}}})]
             for source, stream, rec in tries:
                 answer = await thief.ask(inbox, _batch(source, stream, rec), timeout=2.0)
                 assert refused(answer), (source, rec["kind"], answer)
@@ -101,7 +102,8 @@ async def test_forged_evidence_and_a_flood_of_streams_are_refused_logged_and_the
     for text in ("may not write collision records as 'R1' (only 'world' writes them)",
                  "may not write zone_shared records as 'R1'", "may not write records of 'world'",
                  "may not write agent_returned records as 'R1' (only 'jdist' writes them)",
-                 "may not write log_started records", "the world writes only its own records"):
+                 "may not write log_started records", "the world writes only its own records",
+                 "live_status record (a console's own kind, never logged)"):
         assert text in reasons, text
     assert {r["signer"] for r in rejected} >= {"R1", "world"}
     flood = [r for r in kinds(records, "message_refused") if "new stream" in r["reason"]]
@@ -290,3 +292,24 @@ async def test_the_worlds_own_key_writes_the_physical_records_of_a_signed_site(t
     assert [r["kind"] for r in records].count("world_link") == 4
     assert any(r["kind"] == "world_summary" for r in records)
     assert not _refusals(records)
+
+
+async def test_the_log_never_writes_a_consoles_own_kind(tmp_path):
+    """A ``live_status`` in the log would reach every console as J_Dist's status: even on a
+    site without keys the log writes none (the rest of the batch is written and acknowledged)."""
+    site = chain_site(robots=1, jobs=0)
+    async with SiteRun(site, events_path=tmp_path / "ev.jsonl") as run:
+        assert run.log is not None
+        t = await Transport.open(site.prefix, connect=[run.endpoint])
+        try:
+            forged = {"ts": time.time(), "kind": "live_status", "status": {"jobs": {"J1": "done"}}}
+            noise = {"ts": time.time(), "kind": "noise"}
+            answer = await t.ask(f"{site.prefix}/events/inbox", _batch("R1", "x.0", noise, forged), timeout=2.0)
+            await run.log.settle(quiet_s=0.2)
+            written = list(run.log.records)
+        finally:
+            await t.close()
+    assert answer.ok
+    assert [r["kind"] for r in written if r.get("id", "").startswith("R1/")] == ["noise"]
+    refusal = kinds(written, "message_refused")
+    assert refusal and "a console's own kind" in refusal[0]["reason"] and refusal[0]["signer"] == "R1"
