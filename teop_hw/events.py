@@ -771,7 +771,8 @@ class EventLog:
             if parsed is None or not _is_event(rec):
                 continue
             seen = self._seen.admit(parsed[0], force=True)  # a follower's dedupe: the oldest goes
-            assert isinstance(seen, _Seen)
+            if isinstance(seen, str):
+                continue  # no stream of the log's has such a name
             if parsed[1] in seen:
                 self.duplicates += 1
                 continue

@@ -313,3 +313,29 @@ async def test_the_log_never_writes_a_consoles_own_kind(tmp_path):
     assert [r["kind"] for r in written if r.get("id", "").startswith("R1/")] == ["noise"]
     refusal = kinds(written, "message_refused")
     assert refusal and "a console's own kind" in refusal[0]["reason"] and refusal[0]["signer"] == "R1"
+
+
+async def test_a_follower_remembers_a_bounded_number_of_streams(tmp_path, monkeypatch):
+    """A console following the log dedupes by stream too: past ``STREAMS_MAX`` it forgets the
+    least recently used stream and still shows every record."""
+    monkeypatch.setattr(events, "STREAMS_MAX", 20)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = await asyncio.to_thread(open_session, mode="router", listen=[endpoint])
+    base = Transport("teop/follow", router, asyncio.get_running_loop())
+    pub = await Transport.open("teop/follow", connect=[endpoint])
+    ft = await Transport.open("teop/follow", connect=[endpoint])
+    follower = EventLog(ft, None, follow=True)
+    try:
+        follower.start()
+        await asyncio.sleep(0.3)
+        for i in range(200):
+            pub.publish("teop/follow/log/R1", json.dumps({"ts": time.time(), "kind": "noise",
+                                                          "id": f"R1/s{i}.0/1"}).encode())
+        deadline = time.monotonic() + 10
+        while len(follower.records) < 200 and time.monotonic() < deadline:
+            await asyncio.sleep(0.05)
+        assert len(follower.records) == 200 and follower.streams <= 20
+    finally:
+        await pub.close()
+        await ft.close()
+        await base.close()
