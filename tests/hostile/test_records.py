@@ -18,6 +18,7 @@ from sim_backend.world_server import WorldServer
 from teop_hw import events
 from teop_hw.checker import check_file
 from teop_hw.config import load_site
+from teop_hw.errors import MessageRejected
 from teop_hw.events import EventLog
 from teop_hw.runner import SiteRun, free_port
 from teop_hw.security import SiteSecurity
@@ -339,3 +340,26 @@ async def test_a_follower_remembers_a_bounded_number_of_streams(tmp_path, monkey
         await pub.close()
         await ft.close()
         await base.close()
+
+
+def test_a_hosts_own_telemetry_and_beacon_pass_and_another_robots_do_not():
+    """What ``teop host`` publishes for its own robots is taken; the same for another PC's robot,
+    or with a record's field, is refused with the reason."""
+    site = chain_site(robots=2, jobs=0)
+    sec = SiteSecurity.ephemeral(site)
+    r1, console = sec.guard("R1"), sec.guard("operator")
+    p = site.prefix
+
+    def opened(key: str, d: dict[str, Any]) -> str:
+        try:
+            console.open(f"{p}/{key}", r1.seal(f"{p}/{key}", json.dumps(d).encode()))
+        except MessageRejected as exc:
+            return exc.reason
+        return "ok"
+
+    assert opened("telemetry/robots", {"robots": {"R1": {"driver": "TimedRobot", "battery_mv": 7900}}}) == "ok"
+    assert opened("state/R1", {"robot": "R1", "state": None, "busy": False, "accepting": True}) == "ok"
+    assert "telemetry of 'R2'" in opened("telemetry/robots", {"robots": {"R2": {"battery_mv": 1}}})
+    assert "with 'ts'" in opened("telemetry/robots", {"robots": {}, "ts": 1.0})
+    assert "the state of 'R2'" in opened("state/R1", {"robot": "R2", "state": None, "busy": False})
+    assert "may not speak for node R2" in opened("state/R2", {"robot": "R2", "state": None, "busy": False})
