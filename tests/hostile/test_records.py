@@ -13,11 +13,13 @@ import time
 from pathlib import Path
 from typing import Any
 
+import pytest
+
 from drivers import make_driver
 from sim_backend.world_server import WorldServer
 from teop_hw import events
 from teop_hw.checker import check_file
-from teop_hw.config import load_site
+from teop_hw.config import load_site, restrict_robots
 from teop_hw.errors import MessageRejected
 from teop_hw.events import EventLog
 from teop_hw.runner import SiteRun, free_port
@@ -363,3 +365,38 @@ def test_a_hosts_own_telemetry_and_beacon_pass_and_another_robots_do_not():
     assert "with 'ts'" in opened("telemetry/robots", {"robots": {}, "ts": 1.0})
     assert "the state of 'R2'" in opened("state/R1", {"robot": "R2", "state": None, "busy": False})
     assert "may not speak for node R2" in opened("state/R2", {"robot": "R2", "state": None, "busy": False})
+
+
+@pytest.mark.slow
+async def test_in_the_physical_warehouse_forged_evidence_is_refused_and_the_physics_stays_clean(tmp_path):
+    """Attack 7 on a signed site that runs in the pymunk world: R1's key writes a collision and
+    a zone_shared; the log has only what the world saw (nothing), the world recorded no breach,
+    the jobs end and the check is clean."""
+    site = restrict_robots(load_site(ROOT / "configs" / "paper-warehouse.toml"), 2)
+    sec = SiteSecurity.ephemeral(site)
+    path = tmp_path / "ev.jsonl"
+    jobs = {j.id for j in site.jobs[:2]}
+    async with SiteRun(site, events_path=path, time_scale=0.02, security=sec) as run:
+        assert run.log is not None and run.distributor is not None and run.world is not None
+        anon, thief = await attackers(sec, run.endpoint)
+        try:
+            await asyncio.sleep(0.3)
+            run.distributor.submit(site.jobs[:2])
+            inbox = f"{site.prefix}/events/inbox"
+            for i, (source, kind) in enumerate((("R1", "collision"), ("R1", "zone_shared"), ("world", "zone_shared"))):
+                rec = {"ts": time.time(), "kind": kind, "robots": ["R1", "R2"], "zone": "rack", "sim_time_s": 1.0}
+                assert refused(await thief.ask(inbox, _batch(source, f"w7.{i}", rec), timeout=2.0))
+                await asyncio.sleep(0.15)
+            assert await run.log.wait_finished(jobs, timeout=240)
+            await run.log.settle(quiet_s=0.3)
+            breaches = list(run.world.breaches)
+        finally:
+            for t in (anon, thief):
+                await t.close()
+    records = [json.loads(line) for line in path.read_text().splitlines()]
+    assert breaches == [] and not kinds(records, "collision") and not kinds(records, "zone_shared")
+    assert {r["job"] for r in kinds(records, "job_done")} == jobs
+    reasons = " | ".join(r["reason"] for r in _refusals(records) if r["signer"] == "R1")
+    assert "may not write collision records as 'R1'" in reasons and "may not write records of 'world'" in reasons
+    report = check_file(path)
+    assert report.ok, report.violations
