@@ -34,7 +34,9 @@ Open intervals: a ``task_start`` without a ``task_end`` counts as running to the
 log for (1) and (2), unless a ``robot_lost`` of its robot or an ``agent_fenced`` of its agent
 closes it earlier (a ``task_end`` arriving later still overrides that). A
 ``resource_released`` record ends that resource's interval early. Records repeated with the
-same ``id`` (a retried hand-over) count once.
+same ``id`` (a retried hand-over) count once. A record of a reserved kind (``teop_hw.events.WRITERS``:
+the world's ``collision``/``zone_shared``, J_Dist's ledger and job results) whose id says a host
+wrote it is a problem line, never evidence.
 
 Timestamps of different PCs are compared directly, so clocks must agree (NTP);
 ``tolerance_s`` forgives that much skew.
@@ -49,7 +51,7 @@ from pathlib import Path
 from typing import Any, Iterable, Iterator
 
 from .errors import ConfigError
-from .events import read_log_lines
+from .events import JDIST, LOG, WORLD, parse_id, read_log_lines, writer_of
 
 NAMES = {0: "log", 1: "mutual exclusion", 2: "one task per robot", 3: "order", 4: "exactly once",
          5: "nothing lost", 6: "physical safety", 7: "job binding", 8: "ledger custody",
@@ -117,6 +119,23 @@ def _schema_problem(rec: dict[str, Any]) -> str | None:
             and rec.get("tasks") is None:
         return "lacks 'sequences' (or 'tasks')"
     return None
+
+
+def _host_sources(recs: list[dict[str, Any]]) -> set[str]:
+    """The sources of this log that are hosts: its robots and the nodes agents hopped through."""
+    nodes = {str(r.get("robot")) for r in recs if r["kind"] == "task_start"}
+    nodes |= {str(r.get(f)) for r in recs if r["kind"] == "agent_hop" for f in ("src", "dst")}
+    return (nodes | {"hosts"}) - {WORLD, JDIST, LOG}  # "hosts": an unsigned process's shared sink
+
+
+def _misfiled(rec: dict[str, Any], hosts: set[str]) -> str | None:
+    """A reserved kind (``teop_hw.events.WRITERS``: the world's evidence, J_Dist's ledger) whose
+    id says a host wrote it: not evidence, whatever it claims."""
+    writer, parsed = writer_of(rec["kind"]), parse_id(rec.get("id"))
+    source = parsed[0].split("/", 1)[0] if parsed else None
+    if writer is None or source not in hosts:
+        return None
+    return f"written by host {source!r} (only {writer!r} writes them): not counted"
 
 
 def _short(value: Any) -> str:
@@ -221,8 +240,9 @@ class _Checker:
         recs.sort(key=lambda r: r["ts"])  # stable: equal stamps keep their arrival order
         report.events = len(recs)
         self.last_ts = max((float(r["ts"]) for r in recs), default=0.0)
+        hosts = _host_sources(recs)
         for rec in recs:
-            problem = _schema_problem(rec)
+            problem = _schema_problem(rec) or _misfiled(rec, hosts)
             if problem:
                 report.add(0, f"line {rec.get('_line', 0)}: {rec['kind']} record {problem}")
                 continue

@@ -18,7 +18,7 @@ import pytest
 from drivers import make_driver
 from sim_backend.world_server import WorldServer
 from teop_hw import events
-from teop_hw.checker import check_file
+from teop_hw.checker import check_file, check_records
 from teop_hw.config import load_site, restrict_robots
 from teop_hw.errors import MessageRejected
 from teop_hw.events import EventLog
@@ -114,6 +114,17 @@ async def test_forged_evidence_and_a_flood_of_streams_are_refused_logged_and_the
     assert sum(1 + r["suppressed"] for r in flood) <= STREAMS - accepted
     report = check_file(path)
     assert report.ok, report.violations
+    # The same evidence planted in the file (as a log without a guard would take it): the checker
+    # counts none of it, and says so; J4's job_done written by R1 does not end J4.
+    end = records[-1]["ts"]
+    planted = [r for r in records if not (r["kind"] == "job_done" and r["job"] == "J4")] + [
+        {"ts": end, "kind": "collision", "robots": ["R1", "R2"], "zone": "psi1", "id": "R1/plant.0/1"},
+        {"ts": end, "kind": "zone_shared", "robots": ["R2", "R3"], "zone": "psi2", "id": "R2/plant.0/1"},
+        {"ts": end, "kind": "job_done", "job": "J4", "id": "R1/plant.0/2"}]
+    forged = check_records(planted).violations
+    assert len([v for v in forged if "written by host" in v]) == 3, forged
+    assert not [v for v in forged if "physical safety" in v], forged
+    assert [v for v in forged if "nothing lost" in v and "J4" in v], forged
     print(f"\nattack 15: {STREAMS} new streams in {flood_s:.1f} s: {accepted} accepted, {STREAMS - accepted} refused; "
           f"the log remembers {after} streams (before the flood {before}); "
           f"{len(flood)} message_refused records (+{sum(r['suppressed'] for r in flood)} counted)")
