@@ -12,6 +12,7 @@ from typing import Any, Callable, NoReturn, Sequence
 
 from . import __version__
 from .errors import ConfigError, MigrationError, TeopError
+from .keys import allow_insecure
 
 EPILOG = "Exit status: 0 ok, 1 failure (or violations), 2 bad input, 130 interrupted."
 
@@ -343,6 +344,10 @@ def build_parser() -> argparse.ArgumentParser:
     from .keys import add_parser as keys_parser
 
     keys_parser(sub)
+    for cmd in ("tui", "host", "world", "jdist", "router", "submit", "edit", "fleet", "cancel"):
+        sub.choices[cmd].add_argument("--insecure", action="store_true",
+                                      help="allow plain TCP (or no access control) beyond this machine: anyone "
+                                           "on the network can steer the robots (said at every start)")
     return p
 
 
@@ -363,6 +368,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=[logging.WARNING, logging.INFO, logging.DEBUG][min(args.verbose, 2)],
                         format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    allow_insecure(bool(getattr(args, "insecure", False)))
     try:
         return _dispatch(args)
     except TeopError as exc:

@@ -123,20 +123,19 @@ async def run_router(site: Site, *, listen: Sequence[str], connect: Sequence[str
     per PC or subnet, linked to the others with ``--connect``). Hosts connect to their
     nearest router, so no single process carries every session; queries, publications and
     liveliness tokens cross router to router. TLS and access control as the site file says."""
-    from .keys import plain_note, site_security, zenoh_tls
+    from .keys import refuse_open, site_security, zenoh_tls
     from .security import SitePlan
 
     if not listen:
         raise ConfigError("<command line>", "--listen", "a router listens on at least one endpoint")
     spec = site_security(site)
+    note = refuse_open(spec, [*listen, *connect], listening=True)
+    if note:
+        _say(note)
     extra: dict[str, str] = {}
     if spec.on and spec.tls:
         assert spec.keys is not None
-        extra = zenoh_tls(spec.keys, acl=spec.acl, plan=SitePlan.of(site), pcs=spec.pcs)
-    else:
-        note = plain_note([*listen, *connect])
-        if note:
-            _say(note)
+        extra = zenoh_tls(spec.keys, acl=spec.acl, plan=SitePlan.of(site), pcs=spec.pcs, routers=spec.routers)
     session = await asyncio.to_thread(open_session, mode="router", listen=listen, connect=connect, extra=extra,
                                       max_sessions=sessions_for(len(site.nodes)))
     stop = asyncio.Event()

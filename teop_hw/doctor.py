@@ -20,12 +20,15 @@ import importlib.util
 import os
 import shutil
 import socket
+import ssl
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, TextIO
 
 from drivers import nxt_rfcomm
+
+from .keys import check_keys, plain_note, site_security
 
 LEGO_VENDOR, NXT_PRODUCT = "0694", "0002"
 RULES = "99-lego-nxt.rules"
@@ -222,14 +225,18 @@ def free_space(files: dict[str, Path]) -> list[Finding]:
     return out
 
 
-def zenoh_reachable(endpoints: Iterable[str], timeout_s: float = 2.0) -> list[Finding]:
-    """A TCP connection to each ``tcp/HOST:PORT`` endpoint (where the distributor listens)."""
+def zenoh_reachable(endpoints: Iterable[str], timeout_s: float = 2.0, keys: Path | None = None) -> list[Finding]:
+    """A TCP connection to each ``tcp/HOST:PORT`` endpoint (where the distributor listens); a
+    TLS handshake with this PC's certificate (``keys``) to each ``tls/HOST:PORT``."""
     out = []
     for ep in endpoints:
         proto, _, addr = ep.partition("/")
         host, _, port = addr.rpartition(":")
+        if proto == "tls" and host and port.isdigit():
+            out.append(tls_reachable(ep, host.strip("[]"), int(port), keys, timeout_s))
+            continue
         if proto != "tcp" or not host or not port.isdigit():
-            out.append(Finding("warn", f"{ep}: only tcp/HOST:PORT endpoints are checked"))
+            out.append(Finding("warn", f"{ep}: only tcp/HOST:PORT and tls/HOST:PORT endpoints are checked"))
             continue
         try:
             with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
@@ -243,15 +250,45 @@ def zenoh_reachable(endpoints: Iterable[str], timeout_s: float = 2.0) -> list[Fi
     return out
 
 
+def tls_reachable(ep: str, host: str, port: int, keys: Path | None, timeout_s: float) -> Finding:
+    """The handshake a host makes (teop_hw.keys.zenoh_tls): this PC's certificate, the site CA,
+    the router's certificate naming the address; the router's name said."""
+    if keys is None:
+        return Finding("FAIL", f"{ep}: a TLS endpoint is checked with this PC's keys",
+                       "give --keys DIR (this PC's key directory) or --site SITE.toml with [security] keys")
+    ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_CLIENT)
+    ctx.minimum_version = ssl.TLSVersion.TLSv1_3  # what Zenoh's rustls speaks
+    try:
+        ctx.load_verify_locations(str(keys / "ca.crt"))
+        ctx.load_cert_chain(str(keys / "tls.crt"), str(keys / "tls.key"))
+    except (OSError, ssl.SSLError) as exc:
+        return Finding("FAIL", f"{ep}: cannot load this PC's certificate from {keys} ({exc})",
+                       f"teop doctor --keys {keys}")
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s) as raw, \
+                ctx.wrap_socket(raw, server_hostname=host) as tls:
+            cert = tls.getpeercert() or {}
+    except ssl.SSLCertVerificationError as exc:
+        return Finding("FAIL", f"Zenoh TLS endpoint {ep}: its certificate is refused ({exc.verify_message})",
+                       f"a router of this site listens there? its certificate must name {host} "
+                       f"(teop keys issue jdist --dir CA-DIR --renew --host {host})")
+    except (OSError, ssl.SSLError) as exc:
+        return Finding("FAIL", f"Zenoh TLS endpoint {ep} does not answer a TLS handshake "
+                               f"({getattr(exc, 'strerror', None) or exc})",
+                       f"start the distributor there (teop jdist SITE.toml --listen {ep}); check the address, "
+                       f"the firewall (TCP {port}) and that this PC's keys are of the same site")
+    subject: Any = cert.get("subject", ())
+    cn = next((str(v) for rdn in subject for k, v in rdn if k == "commonName"), "?")
+    return Finding("ok", f"Zenoh TLS endpoint {ep} answers as {cn}, certified by the site CA in {keys}")
+
+
 def _keys(args: argparse.Namespace, site: Any, endpoints: list[str]) -> list[Finding]:
     """The site's keys (``[security] keys``, or ``--keys DIR``), and a loud note for plain TCP."""
-    from .keys import check_keys, plain_note, site_security
-
     out: list[Finding] = []
     spec = site_security(site) if site is not None else None
     keys_dir = getattr(args, "keys", None) or (spec.keys if spec is not None and spec.on else None)
     if keys_dir is not None:
-        out += check_keys(keys_dir)
+        out += check_keys(keys_dir, spec.mode if spec is not None and spec.on else None)
     if spec is not None and not spec.tls:
         note = plain_note(endpoints)
         if note:
@@ -296,7 +333,9 @@ async def doctor(args: argparse.Namespace, out: TextIO = sys.stdout, d: Doctor |
     findings += d.nxt_usb()
     findings += d.serial_ports(devices)
     findings += d.unit()
-    findings += await asyncio.to_thread(zenoh_reachable, endpoints)
+    spec = site_security(site) if site is not None else None
+    keys_dir = getattr(args, "keys", None) or (spec.keys if spec is not None and spec.on else None)
+    findings += await asyncio.to_thread(zenoh_reachable, endpoints, 2.0, keys_dir)
     findings += _keys(args, site if args.site else None, endpoints)
     kept = {flag: getattr(args, attr) for flag, attr in (("--events", "events"), ("--state", "state"))
             if getattr(args, attr, None)}

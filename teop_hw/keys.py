@@ -6,11 +6,20 @@ Layout (``teop keys init DIR`` then ``teop keys issue NAME --dir DIR`` per PC)::
     DIR/NAME/   ca.crt                     copy this directory to the PC named NAME
                 tls.key  tls.crt           Zenoh TLS (ECDSA P-256, CN=NAME, signed by the CA)
                 sign.key cred              Ed25519 signing key and its credential (teop_hw.security)
-                site.secret                the minimal mode's HMAC secret (mode = "hmac")
+                revoked                    the site's deny list, signed by the CA (teop keys revoke)
+                site.secret                only with ``issue --hmac``: mode = "hmac"'s shared secret
 
-``init`` also issues ``jdist`` (roles distributor and log). A PC's credential names the
-nodes it hosts (``--nodes R1,R2``, default its own name) and its roles (``--role``:
-host, operator, distributor, log). Private keys are written mode 0600.
+``init`` also issues ``jdist`` (roles distributor and log; its certificate names ``--host``
+addresses and 127.0.0.1, where its router listens). A PC's credential names the nodes it
+hosts (``--nodes R1,R2``, default its own name) and its roles (``--role``: host, operator,
+distributor, log); its certificate names only the PC (and ``--host`` addresses), never
+``localhost``, so no PC can pose as J_Dist's router. Certificates and credentials last
+``DAYS`` (90 days) and are renewed by ``issue NAME --renew``; ``issue`` refuses a name it
+has issued unless ``--replace`` (which revokes the old keys) or ``--renew``. Private keys
+are written mode 0600.
+
+HMAC mode is one trust domain: every holder of ``site.secret`` can sign as anybody, J_Dist
+included, so it is copied only to the PCs issued with ``--hmac``.
 
 The site file points at a PC's directory (outside the site file, so secrets stay out of the
 repository)::
@@ -19,11 +28,17 @@ repository)::
     mode = "sign"           # "off" (default), "sign" (Ed25519 under the site CA) or "hmac"
     keys = "/etc/teop/keys/pc1"
     tls = true              # Zenoh over TLS with mutual authentication, endpoints tls/HOST:PORT
-    acl = true              # Zenoh access control by certificate name (with tls, on the router)
     pcs = { pc1 = ["R1", "R2"] }   # for the access control, when a PC is not named after its node
+    routers = ["jdist"]     # certificate names that may act as a router of the site (default jdist)
 
 ``TEOP_KEYS=DIR`` in a process's environment overrides ``keys``, so every PC can load the
-same site file. ``teop doctor --keys DIR`` checks a CA directory or a PC's: chain, expiry, key match.
+same site file. ``teop doctor --keys DIR`` checks a CA directory or a PC's: chain, expiry, key
+match, file modes, the deny list and ``site.secret``.
+
+Off loopback a session runs over TLS with the access control (on every router: the
+listener's ACL by certificate name; on every client: its router pinned to ``routers``), or
+not at all: a plain or ACL-less endpoint that reaches beyond this machine is refused unless
+the command says ``--insecure`` (then every start says so).
 """
 
 from __future__ import annotations
@@ -45,7 +60,7 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec, ed25519
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from .errors import ConfigError
+from .errors import ConfigError, MessageRejected
 from .security import (
     ROLES,
     CertificateAuthority,
@@ -58,7 +73,10 @@ from .security import (
     Trust,
 )
 
-WARN_DAYS = 30
+WARN_DAYS = 14
+DAYS = 90.0  # a PC's certificate and credential: short-lived, renewed by `teop keys issue NAME --renew`
+CA_DAYS = 3650.0
+DENY = "revoked"  # the signed deny list, in the CA directory and each PC's
 KEYS_ENV = "TEOP_KEYS"  # overrides [security] keys: this PC's key directory
 MODES = ("off", "sign", "hmac")
 
@@ -114,8 +132,10 @@ def _now() -> dt.datetime:
 # -- teop keys init / issue --------------------------------------------------------------------------------
 
 
-def init(directory: str | Path, prefix: str, *, days: float = 3650.0) -> Path:
-    """Make the site CA in ``directory`` and issue the distributor's keys. Refuses to overwrite."""
+def init(directory: str | Path, prefix: str, *, days: float = CA_DAYS, hosts: Sequence[str] = ()) -> Path:
+    """Make the site CA in ``directory`` and issue the distributor's keys. Refuses to overwrite.
+
+    ``hosts``: the addresses (or DNS names) J_Dist's router is reached on; 127.0.0.1 always."""
     d = Path(directory)
     if (d / "ca.key").exists():
         raise ConfigError(str(d / "ca.key"), "", "a site CA is already there (remove it to start over)")
@@ -133,28 +153,48 @@ def init(directory: str | Path, prefix: str, *, days: float = 3650.0) -> Path:
     _write(d / "ca.crt", cert.public_bytes(serialization.Encoding.PEM))
     _write(d / "site.secret", os.urandom(32).hex().encode() + b"\n", secret=True)
     (d / "site.json").write_text(json.dumps({"prefix": prefix}) + "\n")
-    issue(d, "jdist", roles=("distributor", "log"), days=min(days, 825.0))
+    _sign_deny(d, [])
+    # J_Dist's router is reached on loopback by the hosts of its own PC (the recipe's X1)
+    issue(d, "jdist", roles=("distributor", "log"), days=min(days, DAYS), hosts=["127.0.0.1", *hosts])
     return d
 
 
 def issue(directory: str | Path, name: str, *, roles: Sequence[str] = ("host",), nodes: Sequence[str] = (),
-          hosts: Sequence[str] = (), days: float = 825.0) -> Path:
-    """Issue PC ``name``'s TLS certificate, signing key and credential into ``directory/name``."""
+          hosts: Sequence[str] = (), days: float = DAYS, replace: bool = False, renew: bool = False,
+          hmac: bool = False) -> Path:
+    """Issue PC ``name``'s TLS certificate, signing key and credential into ``directory/name``.
+
+    A name already issued needs ``replace`` (the old keys are revoked: a stolen copy stops
+    working once the PCs load the new deny list) or ``renew`` (same roles, nodes and
+    addresses, fresh keys; the old ones run out at their date). ``hmac``: copy the site
+    secret too (mode = "hmac"; whoever holds it can sign as anybody)."""
     d = Path(directory)
     bad = [r for r in roles if r not in ROLES]
     if bad:
         raise ConfigError("<command line>", "--role", f"unknown role {bad[0]!r} (one of {', '.join(ROLES)})")
-    if not name or "/" in name or name.startswith("."):
+    if not name or "/" in name or name.startswith(".") or name == DENY:
         raise ConfigError("<command line>", "NAME", f"{name!r} is no name for a PC (letters, digits, - and _)")
     ca_key = _load_key(d / "ca.key", "CA key")
     ca_cert = _load_cert(d / "ca.crt")
     prefix = _prefix(d)
     out = d / name
+    old = _issued(out)
+    if old is not None and not (replace or renew):
+        raise ConfigError("<command line>", "NAME", f"{name} is already issued ({out}): --renew for fresh keys "
+                                                   "with the same roles and nodes, --replace to revoke the old ones")
+    if renew:
+        if old is None:
+            raise ConfigError("<command line>", "--renew", f"{name} was never issued here ({out})")
+        roles, nodes = old["roles"], old["nodes"]
+        hosts = hosts or old.get("hosts", [])
+        hmac = hmac or (out / "site.secret").is_file()
+    if replace and old is not None:
+        revoke(d, name, replaced=True)
     if "host" in roles and not nodes:
         nodes = (name,)
     tls_key = ec.generate_private_key(ec.SECP256R1())
-    sans: list[x509.GeneralName] = [x509.DNSName(name), x509.DNSName("localhost"),
-                                    x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]
+    # Only the PC's own names: a `localhost` in every certificate let any PC pose as J_Dist's router
+    sans: list[x509.GeneralName] = [x509.DNSName(name)]
     for h in hosts:
         try:
             sans.append(x509.IPAddress(ipaddress.ip_address(h)))
@@ -177,10 +217,93 @@ def issue(directory: str | Path, name: str, *, roles: Sequence[str] = ("host",),
     _write(out / "sign.key", _pem_key(sign_key), secret=True)
     _write(out / "cred", cred.raw)
     _write(out / "ca.crt", (d / "ca.crt").read_bytes())
-    _write(out / "site.secret", (d / "site.secret").read_bytes(), secret=True)
+    if hmac:
+        _write(out / "site.secret", (d / "site.secret").read_bytes(), secret=True)
+    else:
+        (out / "site.secret").unlink(missing_ok=True)
+    entries = deny_list(d)["revoked"]
+    if any(e.get("name") == name and e.get("name_revoked") for e in entries):  # issued again after a revoke
+        _sign_deny(d, [dict(e, name_revoked=False) if e.get("name") == name else e for e in entries])
+    deny = d / DENY
+    if deny.is_file():
+        _write(out / DENY, deny.read_bytes())
     (out / "site.json").write_text(json.dumps({"prefix": prefix, "name": name, "roles": sorted(roles),
-                                               "nodes": sorted(nodes)}) + "\n")
+                                               "nodes": sorted(nodes), "hosts": list(hosts)}) + "\n")
     return out
+
+
+def _issued(pc: Path) -> dict[str, Any] | None:
+    """What ``issue`` wrote for a PC (None if nothing usable is there)."""
+    try:
+        meta = json.loads((pc / "site.json").read_text())
+        return meta if isinstance(meta, dict) and (pc / "cred").is_file() else None
+    except (OSError, ValueError):
+        return None
+
+
+# -- the deny list ------------------------------------------------------------------------------------------
+
+
+def _sign_deny(d: Path, entries: list[dict[str, Any]]) -> None:
+    body = json.dumps({"site": _prefix(d), "at": int(_now().timestamp()), "revoked": entries},
+                      separators=(",", ":"), sort_keys=True)
+    ca_key = _load_key(d / "ca.key", "CA key")
+    sig = ca_key.sign(body.encode(), ec.ECDSA(hashes.SHA256()))
+    _write(d / DENY, json.dumps({"body": body, "sig": sig.hex()}).encode() + b"\n")
+
+
+def revoke(directory: str | Path, name: str, *, replaced: bool = False) -> Path:
+    """Put PC ``name``'s signing key and certificate on the site's signed deny list
+    (``DIR/revoked``; copy it to every PC's key directory, or issue again: new directories
+    carry it). Without ``replaced`` the name itself is dropped from the access control."""
+    d = Path(directory)
+    pc = d / name
+    meta = _issued(pc)
+    if meta is None:
+        raise ConfigError(str(pc), "", f"{name} was never issued here (teop keys issue {name} --dir {d})")
+    ca_pem = _load_cert(d / "ca.crt").public_key().public_bytes(
+        serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo)
+    cred = _credential(Trust(_prefix(d), ca_public_pem=ca_pem), pc / "cred")
+    serial = _load_cert(pc / "tls.crt").serial_number
+    entries = [e for e in deny_list(d)["revoked"] if e.get("pk") != cred.public_key.hex()]
+    entries.append({"name": name, "pk": cred.public_key.hex(), "serial": f"{serial:x}",
+                    "at": int(_now().timestamp()), "name_revoked": not replaced})
+    _sign_deny(d, entries)
+    if not replaced:  # nothing left to renew or to copy by mistake
+        for f in ("sign.key", "tls.key", "cred", "site.secret"):
+            (pc / f).unlink(missing_ok=True)
+    return d / DENY
+
+
+def deny_list(directory: str | Path) -> dict[str, Any]:
+    """The deny list in ``directory`` (a CA directory or a PC's), its CA signature checked;
+    an empty one when there is none. ConfigError when it is forged or unreadable."""
+    d = Path(directory)
+    path = d / DENY
+    if not path.is_file():
+        return {"revoked": []}
+    try:
+        outer = json.loads(path.read_text())
+        body, sig = outer["body"].encode(), bytes.fromhex(outer["sig"])
+        ca_pub = _load_cert(d / "ca.crt").public_key()
+        assert isinstance(ca_pub, ec.EllipticCurvePublicKey)
+        ca_pub.verify(sig, body, ec.ECDSA(hashes.SHA256()))
+        inner = json.loads(body)
+        if not isinstance(inner.get("revoked"), list):
+            raise ValueError("no list")
+        return dict(inner)
+    except InvalidSignature as exc:
+        raise ConfigError(str(path), "sig", "not signed by this site's CA (copy DIR/revoked from the admin PC)") from exc
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise ConfigError(str(path), "", f"unreadable deny list ({type(exc).__name__})") from exc
+
+
+def revoked_keys(directory: str | Path) -> frozenset[bytes]:
+    return frozenset(bytes.fromhex(str(e["pk"])) for e in deny_list(directory)["revoked"] if "pk" in e)
+
+
+def revoked_names(directory: str | Path) -> frozenset[str]:
+    return frozenset(str(e["name"]) for e in deny_list(directory)["revoked"] if e.get("name_revoked"))
 
 
 def _prefix(d: Path) -> str:
@@ -204,6 +327,8 @@ class SecuritySpec:
     limits: Limits = Limits()
     pcs: Mapping[str, tuple[str, ...]] | None = None
     """PC name -> the nodes it hosts, for the access control (default: each PC is named after its node)."""
+    routers: tuple[str, ...] = ("jdist",)
+    """Certificate names a client accepts as its router, and that route for the others."""
 
     @property
     def on(self) -> bool:
@@ -217,7 +342,7 @@ def parse_security(table: Any, file: str, base: Path | None = None) -> SecurityS
     """Validate a ``[security]`` table; ConfigError names the field."""
     if not isinstance(table, Mapping):
         raise ConfigError(file, "security", "must be a table")
-    known = {"mode", "keys", "tls", "acl", "pcs", *_LIMIT_FIELDS}
+    known = {"mode", "keys", "tls", "acl", "pcs", "routers", *_LIMIT_FIELDS}
     for k in table:
         if k not in known:
             raise ConfigError(file, f"security.{k}", f"unknown field (known: {', '.join(sorted(known))})")
@@ -243,6 +368,9 @@ def parse_security(table: Any, file: str, base: Path | None = None) -> SecurityS
     if pcs is not None and (not isinstance(pcs, Mapping) or not all(
             isinstance(v, list) and all(isinstance(n, str) for n in v) for v in pcs.values())):
         raise ConfigError(file, "security.pcs", "must map PC names to lists of node ids")
+    routers = table.get("routers", ["jdist"])
+    if not isinstance(routers, list) or not routers or not all(isinstance(n, str) and n for n in routers):
+        raise ConfigError(file, "security.routers", "must be a list of certificate names (e.g. [\"jdist\"])")
     path = Path(keys).expanduser() if keys else None
     if path is not None and not path.is_absolute() and base is not None:
         path = base / path
@@ -250,7 +378,7 @@ def parse_security(table: Any, file: str, base: Path | None = None) -> SecurityS
     if tls and mode == "off":
         raise ConfigError(file, "security.tls", "TLS needs this PC's keys: set security.keys")
     return SecuritySpec(mode, path, tls, bool(table.get("acl", True)), Limits(**limits),
-                        {str(k): tuple(v) for k, v in pcs.items()} if pcs else None)
+                        {str(k): tuple(v) for k, v in pcs.items()} if pcs else None, tuple(routers))
 
 
 def site_security(site: Any) -> SecuritySpec:
@@ -289,28 +417,78 @@ def embedded_security(site: Any, *, processes: int = 1) -> SiteSecurity | None:
     return SiteSecurity.ephemeral(site, mode=spec.mode, limits=spec.limits)
 
 
+_insecure = False  # set once per process by the command line's --insecure
+
+
+def allow_insecure(on: bool = True) -> None:
+    """``--insecure``: let this process's endpoints reach the network without TLS or the ACL."""
+    global _insecure
+    _insecure = on
+
+
+def refuse_open(spec: SecuritySpec, endpoints: Sequence[str], *, listening: bool) -> str | None:
+    """Raise ConfigError when ``endpoints`` reach beyond this machine without TLS and the
+    access control (and no ``--insecure``); the line to print on start when ``--insecure``."""
+    tls = spec.on and spec.tls
+    open_eps = [ep for ep in non_loopback(endpoints) if not (tls and ep.startswith(("tls/", "quic/")))]
+    why = "without TLS"
+    if not open_eps and tls and listening and not spec.acl:
+        open_eps, why = [ep for ep in non_loopback(endpoints)], "without the access control (security.acl = false)"
+    if not open_eps:
+        return None
+    if not _insecure:
+        raise ConfigError("<command line>", "--listen" if listening else "--connect",
+                          f"{', '.join(open_eps)} reaches the network {why}: anyone who reaches it can steer "
+                          "the robots; set [security] mode = \"sign\", keys and tls = true (README: Several PCs, "
+                          "secured), or pass --insecure on a network you trust")
+    return f"INSECURE: {', '.join(open_eps)} reaches the network {why} (--insecure): anyone who reaches it can " \
+           "steer this site's robots"
+
+
 async def open_site_transport(site: Any, name: str, *, connect: Sequence[str] = (), listen: Sequence[str] = (),
                               **kw: Any) -> Any:
     """``Transport.open`` as the site file says: signed and over TLS when ``[security]`` asks,
-    else plain, with a loud note on stderr when plain TCP reaches beyond this machine.
+    else plain; off loopback without TLS refused (``--insecure``: said on stderr).
 
     ``name`` is the session's identity (``jdist``, a node id, ``operator``)."""
     from .transport import Transport
 
     spec = site_security(site)
+    note = refuse_open(spec, [*connect, *listen], listening=bool(listen))
+    if note:
+        print(note, file=sys.stderr, flush=True)
     security = kw.pop("security", None) or site_guard(site, spec)
     if security is None:
-        note = plain_note([*connect, *listen])
-        if note:
-            print(note, file=sys.stderr, flush=True)
         return await Transport.open(site.prefix, connect=connect, listen=listen, **kw)
+    _have_key(security, spec, name, site)
     extra = dict(kw.pop("extra", None) or {})
     if spec.tls:
         assert spec.keys is not None
-        extra.update(zenoh_tls(spec.keys, acl=spec.acl and bool(listen), plan=security.plan, pcs=spec.pcs))
-    elif plain_note([*connect, *listen]):
-        print(plain_note([*connect, *listen]), file=sys.stderr, flush=True)
+        extra.update(zenoh_tls(spec.keys, acl=spec.acl, plan=security.plan, pcs=spec.pcs, routers=spec.routers,
+                               listening=bool(listen)))
     return await security.open_transport(name, connect=connect, listen=listen, extra=extra, **kw)
+
+
+def _have_key(security: SiteSecurity, spec: SecuritySpec, name: str, site: Any) -> None:
+    """A wrong PC's keys: say which PC ``name`` belongs to and how to issue its keys."""
+    if not name:
+        return
+    try:
+        security.signer_for(name)
+    except MessageRejected:
+        here = ", ".join(sorted(security.signers)) or "?"
+        pc = next((k for k, v in (spec.pcs or {}).items() if name in v), None)
+        if name in ROLES + ("operator",):
+            how = f"teop keys issue {name} --dir CA-DIR --role {name}"
+            whose = f"keys with role {name}"
+        else:
+            pc = pc or name
+            nodes = ",".join((spec.pcs or {}).get(pc, (name,)))
+            how = f"teop keys issue {pc} --dir CA-DIR --nodes {nodes}"
+            whose = f"{pc}'s keys"
+        raise ConfigError(str(spec.keys), "", f"these are {here}'s keys, which do not cover {name}: use {whose} "
+                                              f"(TEOP_KEYS=keys/{pc or name} or [security] keys), or issue them: "
+                                              f"{how}") from None
 
 
 def load_pc(directory: str | Path, plan: SitePlan, *, mode: str = "sign", limits: Limits = Limits()) -> SiteSecurity:
@@ -324,12 +502,15 @@ def load_pc(directory: str | Path, plan: SitePlan, *, mode: str = "sign", limits
         raise ConfigError(str(meta_path), "", "missing or unreadable: is this a PC's directory "
                                               "made by `teop keys issue`?") from exc
     if mode == "hmac":
+        if not (d / "site.secret").is_file():
+            raise ConfigError(str(d / "site.secret"), "", f"missing: mode = \"hmac\" needs the site secret "
+                                                          f"(teop keys issue {name} --dir CA-DIR --renew --hmac)")
         secret = bytes.fromhex(_read(d / "site.secret", "site secret").decode().strip())
         signer: Any = HmacSigner(name, plan.prefix, roles, nodes, secret)
         return SiteSecurity(plan, Trust(plan.prefix, secret=secret), {name: signer}, limits)
     ca_pub = _load_cert(d / "ca.crt").public_key().public_bytes(
         serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo)
-    trust = Trust(plan.prefix, ca_public_pem=ca_pub)
+    trust = Trust(plan.prefix, ca_public_pem=ca_pub, revoked=revoked_keys(d))
     cred = _credential(trust, d / "cred")
     key = _load_key(d / "sign.key", "signing key")
     if not isinstance(key, ed25519.Ed25519PrivateKey):
@@ -338,8 +519,6 @@ def load_pc(directory: str | Path, plan: SitePlan, *, mode: str = "sign", limits
 
 
 def _credential(trust: Trust, path: Path) -> Credential:
-    from .errors import MessageRejected
-
     try:
         return trust.credential(trust.alg, _read(path, "credential"))
     except MessageRejected as exc:
@@ -347,9 +526,11 @@ def _credential(trust: Trust, path: Path) -> Credential:
 
 
 def zenoh_tls(directory: str | Path, *, acl: bool = True, plan: SitePlan | None = None,
-              pcs: Mapping[str, Iterable[str]] | None = None) -> dict[str, str]:
+              pcs: Mapping[str, Iterable[str]] | None = None, routers: Sequence[str] = ("jdist",),
+              listening: bool = True) -> dict[str, str]:
     """Zenoh config insertions (path -> JSON5) for TLS with mutual authentication, and, with
-    ``acl`` and a plan, access control by certificate name (liveliness tokens included)."""
+    ``acl`` and a plan, access control by certificate name: a listener's (the router's) by
+    :func:`access_control`, a client's pinned to the ``routers``' certificate names."""
     d = Path(directory).resolve()
     tls = "transport/link/tls/"
     extra = {
@@ -359,34 +540,64 @@ def zenoh_tls(directory: str | Path, *, acl: bool = True, plan: SitePlan | None 
         tls + "connect_private_key": json.dumps(str(d / "tls.key")),
         tls + "connect_certificate": json.dumps(str(d / "tls.crt")),
         tls + "enable_mtls": "true",
-        tls + "verify_name_on_connect": "false",  # the CA and the certificate's name decide, not the address
+        # the router's certificate must name the address connected to (no PC's names localhost)
+        tls + "verify_name_on_connect": "true",
     }
     if acl and plan is not None:
-        extra["access_control"] = json.dumps(access_control(plan, pcs))
+        gone = revoked_names(d)
+        rules = (access_control(plan, pcs, routers=routers, revoked=gone) if listening
+                 else router_pin(plan, [r for r in routers if r not in gone]))
+        extra["access_control"] = json.dumps(rules)
     return extra
 
 
-def access_control(plan: SitePlan, names: Mapping[str, Iterable[str]] | None = None) -> dict[str, Any]:
-    """Zenoh's access control for a site: a node's certificate (CN = its PC's name, or the node
-    id) may declare only its own liveliness tokens and queryables; jdist holds the rest.
+_ALL = ["put", "delete", "query", "reply", "declare_subscriber", "declare_queryable", "liveliness_token",
+        "liveliness_query", "declare_liveliness_subscriber"]
+
+
+def router_pin(plan: SitePlan, routers: Sequence[str]) -> dict[str, Any]:
+    """A client's access control: it talks to routers whose certificate names ``routers``
+    (J_Dist's), nothing else, so a PC's certificate listening as a router gets nothing."""
+    rule = {"id": "router", "messages": _ALL, "flows": ["ingress", "egress"], "permission": "allow",
+            "key_exprs": [f"{plan.prefix}/**"]}
+    return {"enabled": True, "default_permission": "deny", "rules": [rule],
+            "subjects": [{"id": "routers", "cert_common_names": list(routers)}],
+            "policies": [{"rules": ["router"], "subjects": ["routers"]}]}
+
+
+def node_keys(prefix: str, node: str) -> list[str]:
+    """The exact keys a node's host declares (tokens, queryables) and replies on."""
+    from . import protocol as wire
+
+    return [f"{prefix}/{k}" for k in (wire.alive_node(node), wire.alive_robot(node), wire.node_inbox(node),
+                                      wire.node_custody(node), wire.node_control(node), wire.node_owner(node),
+                                      f"node/{node}/stdb", wire.state(node))]
+
+
+def access_control(plan: SitePlan, names: Mapping[str, Iterable[str]] | None = None, *,
+                   routers: Sequence[str] = ("jdist",), revoked: Iterable[str] = ()) -> dict[str, Any]:
+    """Zenoh's access control for a site's router: a PC's certificate (CN = its PC's name, or
+    the node id) may declare liveliness tokens and queryables, and reply, only on its own
+    nodes' exact keys (:func:`node_keys`); the routers (J_Dist) hold the rest: ``alive/jdist``
+    and J_Dist's queryables are theirs alone. A name on the deny list gets nothing.
 
     Router-side rules: they stop a session without the site's certificate from declaring a
     token, a queryable or a subscription of the site at all (TLS stops it connecting first)."""
     p = plan.prefix
+    gone = set(revoked)
     node_rules = []
-    subjects = [{"id": "jdist", "cert_common_names": ["jdist"]}]
-    policies: list[dict[str, Any]] = [{"rules": ["all"], "subjects": ["jdist"]}]
+    kept = [r for r in routers if r not in gone]
+    subjects: list[dict[str, Any]] = [{"id": "routers", "cert_common_names": kept}] if kept else []
+    policies: list[dict[str, Any]] = [{"rules": ["all"], "subjects": ["routers"]}] if kept else []
     by_pc: dict[str, list[str]] = {str(k): list(v) for k, v in (names or {}).items()}
     for node in sorted(plan.neighbours):
         pc = next((k for k, v in by_pc.items() if node in v), node)
+        if pc in gone or pc in kept:
+            continue
         rid = f"node-{node}"
+        # replies carry the served (exact) key: teop_hw.transport answers on its queryable's key
         node_rules.append({"id": rid, "messages": ["liveliness_token", "declare_queryable", "reply"],
-                           "flows": ["ingress"], "permission": "allow",
-                           "key_exprs": [f"{p}/alive/node/{node}", f"{p}/alive/robot/{node}",
-                                         f"{p}/node/{node}/**", f"{p}/state/{node}",
-                                         # replies to wildcard queries carry the query's key (the
-                                         # guard checks that they speak for the signer's own node)
-                                         f"{p}/node/*/custody", f"{p}/state/*"]})
+                           "flows": ["ingress"], "permission": "allow", "key_exprs": node_keys(p, node)})
         if not any(s["id"] == pc for s in subjects):
             subjects.append({"id": pc, "cert_common_names": [pc]})
             policies.append({"rules": ["member", "hear"], "subjects": [pc]})
@@ -395,31 +606,37 @@ def access_control(plan: SitePlan, names: Mapping[str, Iterable[str]] | None = N
     member = {"id": "member", "messages": ["put", "delete", "query", "declare_subscriber", "liveliness_query",
                                            "declare_liveliness_subscriber"],
               "flows": ["ingress"], "permission": "allow", "key_exprs": [f"{p}/**"]}
-    hear = {"id": "hear", "messages": ["put", "delete", "query", "reply", "declare_subscriber",
-                                       "declare_queryable", "liveliness_token", "liveliness_query",
-                                       "declare_liveliness_subscriber"],
-            "flows": ["egress"], "permission": "allow", "key_exprs": [f"{p}/**"]}
+    hear = {"id": "hear", "messages": _ALL, "flows": ["egress"], "permission": "allow", "key_exprs": [f"{p}/**"]}
     everything = dict(hear, id="all", flows=["ingress", "egress"])
-    subjects.append({"id": "operator", "cert_common_names": ["operator"]})
-    policies.append({"rules": ["member", "hear"], "subjects": ["operator"]})
+    if "operator" not in gone:
+        subjects.append({"id": "operator", "cert_common_names": ["operator"]})
+        policies.append({"rules": ["member", "hear"], "subjects": ["operator"]})
     return {"enabled": True, "default_permission": "deny", "rules": [everything, member, hear, *node_rules],
             "subjects": subjects, "policies": policies}
 
 
-def non_loopback_without_tls(endpoints: Iterable[str]) -> list[str]:
-    """Endpoints that reach beyond this machine over plain TCP/UDP (for the loud note)."""
+def non_loopback(endpoints: Iterable[str]) -> list[str]:
+    """Endpoints that reach beyond this machine (a wildcard listen address does too)."""
     out = []
     for ep in endpoints:
         proto, _, addr = ep.partition("/")
         host = addr.rpartition(":")[0].strip("[]")
-        if proto in ("tcp", "udp", "quic", "ws") and host not in ("localhost", ""):
-            try:
-                if ipaddress.ip_address(host).is_loopback:
-                    continue
-            except ValueError:
-                pass
-            out.append(ep)
+        if proto in ("unixsock-stream", "unixpipe", "vsock"):
+            continue
+        if host == "localhost":
+            continue
+        try:
+            if ipaddress.ip_address(host).is_loopback:
+                continue
+        except ValueError:
+            pass
+        out.append(ep)
     return out
+
+
+def non_loopback_without_tls(endpoints: Iterable[str]) -> list[str]:
+    """Endpoints that reach beyond this machine over plain TCP/UDP."""
+    return [ep for ep in non_loopback(endpoints) if not ep.startswith("tls/")]
 
 
 def plain_note(endpoints: Iterable[str]) -> str | None:
@@ -435,8 +652,9 @@ def plain_note(endpoints: Iterable[str]) -> str | None:
 # -- teop doctor --keys -----------------------------------------------------------------------------------------
 
 
-def check_keys(directory: str | Path) -> list[Any]:
-    """Findings (teop_hw.doctor.Finding) for a CA directory or a PC's: chain, expiry, key match."""
+def check_keys(directory: str | Path, mode: str | None = None) -> list[Any]:
+    """Findings (teop_hw.doctor.Finding) for a CA directory or a PC's: chain, expiry, key match,
+    file modes, the deny list, and ``site.secret`` where ``mode`` (the site's, when known) needs it."""
     from .doctor import Finding
 
     d = Path(directory)
@@ -462,9 +680,36 @@ def check_keys(directory: str | Path) -> list[Any]:
     pcs = [d] if (d / "tls.crt").is_file() else sorted(p for p in d.iterdir() if (p / "tls.crt").is_file())
     if not pcs:
         out.append(Finding("warn", f"no PC keys under {d}", f"teop keys issue NAME --dir {d}"))
+    try:
+        deny = deny_list(d)
+    except ConfigError as exc:
+        out.append(Finding("FAIL", str(exc), "copy the CA directory's revoked file here again"))
+        deny = {"revoked": []}
+    gone = {str(e.get("pk")) for e in deny["revoked"]}
+    if (d / DENY).is_file():
+        out.append(Finding("ok", f"deny list {d / DENY}: {len(gone)} revoked keys, signed by the site CA"))
     for pc in pcs:
-        out += _check_pc(pc, ca)
+        out += _check_pc(pc, ca, gone)
+        out += _secret(pc, mode)
     return out
+
+
+def _secret(pc: Path, mode: str | None) -> list[Any]:
+    """``site.secret`` lets its holder sign as anybody: only where mode = "hmac" needs it."""
+    from .doctor import Finding
+
+    path = pc / "site.secret"
+    if not path.is_file():
+        if mode == "hmac":
+            return [Finding("FAIL", f"{pc.name}: no {path}, and the site runs mode = \"hmac\"",
+                            f"teop keys issue {pc.name} --dir CA-DIR --renew --hmac")]
+        return []
+    if mode == "hmac":
+        return [*_mode(path), Finding("ok", f"{pc.name}: site.secret for mode = \"hmac\" (one trust domain: its "
+                                            "holder can sign as any PC, J_Dist included)")]
+    return [*_mode(path), Finding("FAIL" if mode == "sign" else "warn",
+                                  f"{pc.name}: holds {path}, which signs as anybody (J_Dist included) in mode "
+                                  "\"hmac\"; a signed site does not need it", f"rm {path}")]
 
 
 def _public(obj: Any) -> bytes:
@@ -491,7 +736,7 @@ def _mode(path: Path) -> list[Any]:
     return []
 
 
-def _check_pc(pc: Path, ca: x509.Certificate) -> list[Any]:
+def _check_pc(pc: Path, ca: x509.Certificate, revoked: set[str] | None = None) -> list[Any]:
     from .doctor import Finding
 
     out: list[Finding] = []
@@ -526,6 +771,9 @@ def _check_pc(pc: Path, ca: x509.Certificate) -> list[Any]:
         pub = sign_key.public_key().public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
         if pub != cred.public_key:
             out.append(Finding("FAIL", f"{name}: sign.key does not match its credential", fix))
+        elif cred.public_key.hex() in (revoked or set()):
+            out.append(Finding("FAIL", f"{name}: its keys are on the site's deny list (revoked)",
+                               f"teop keys issue {name} --dir CA-DIR --replace, and copy the new directory"))
         else:
             out.append(Finding("ok", f"{name}: signing key matches its credential ({cred.label()}, "
                                      f"nodes {', '.join(sorted(cred.nodes)) or '-'}, site {cred.site})"))
@@ -538,7 +786,7 @@ def _check_pc(pc: Path, ca: x509.Certificate) -> list[Any]:
 
 
 def add_parser(sub: Any) -> None:
-    """``teop keys init|issue``: the registration cli.py calls."""
+    """``teop keys init|issue|revoke``: the registration cli.py calls."""
     p = sub.add_parser("keys", help="make the site CA and the per-PC certificates and signing keys")
     ks = p.add_subparsers(dest="keys_cmd", required=True)
     pi = ks.add_parser("init", help="make a site CA (and the distributor's keys) in DIR")
@@ -546,17 +794,38 @@ def add_parser(sub: Any) -> None:
     g = pi.add_mutually_exclusive_group(required=True)
     g.add_argument("--site", help="the site file (its prefix binds the keys to the site)")
     g.add_argument("--prefix", help="the site's key prefix (instead of --site)")
-    pi.add_argument("--days", type=float, default=3650.0)
+    pi.add_argument("--host", action="append", default=[],
+                    help="an address or DNS name J_Dist's PC is reached on (hosts check its certificate names it)")
+    pi.add_argument("--days", type=float, default=CA_DAYS, help=f"the CA's lifetime (default {CA_DAYS:g} days)")
     pp = ks.add_parser("issue", help="issue a PC's certificate, signing key and credential")
     pp.add_argument("name", help="the PC's name (its certificate's CN); a host PC hosts node NAME by default")
     pp.add_argument("--dir", required=True, help="the CA directory (teop keys init)")
     pp.add_argument("--role", action="append", choices=ROLES, help="repeat for several (default host)")
     pp.add_argument("--nodes", default="", help="comma-separated nodes this PC hosts (default: NAME)")
     pp.add_argument("--host", action="append", default=[], help="an address or DNS name of the PC (SAN)")
-    pp.add_argument("--days", type=float, default=825.0)
+    pp.add_argument("--days", type=float, default=DAYS, help=f"lifetime (default {DAYS:g} days; renew with --renew)")
+    how = pp.add_mutually_exclusive_group()
+    how.add_argument("--renew", action="store_true", help="fresh keys for a PC issued before, same roles and nodes")
+    how.add_argument("--replace", action="store_true", help="issue again and revoke the old keys (a stolen copy)")
+    pp.add_argument("--hmac", action="store_true",
+                    help="also copy site.secret (mode = \"hmac\" only: its holder can sign as anybody, J_Dist too)")
+    pr = ks.add_parser("revoke", help="put a PC's keys on the site's signed deny list (DIR/revoked)")
+    pr.add_argument("name")
+    pr.add_argument("--dir", required=True, help="the CA directory (teop keys init)")
+
+
+def _use(pc: Path) -> str:
+    """How a PC loads its keys: the same words as the README's recipe."""
+    return (f"copy {pc} to the PC named {pc.name}, and there start teop with TEOP_KEYS=<that directory> "
+            f"(or set [security] keys = \"<that directory>\" in its site file)")
 
 
 def main(args: argparse.Namespace, out: TextIO = sys.stdout) -> int:
+    if args.keys_cmd == "revoke":
+        deny = revoke(args.dir, args.name)
+        print(f"{args.name} revoked in {deny}: copy it into every PC's key directory (beside ca.crt) and "
+              "restart their teop (a new `teop keys issue` directory carries it too)", file=out)
+        return 0
     if not 0 < args.days <= 36500:
         raise ConfigError("<command line>", "--days", "must be a number of days from 0 to 36500")
     if args.keys_cmd == "init":
@@ -565,16 +834,20 @@ def main(args: argparse.Namespace, out: TextIO = sys.stdout) -> int:
             from .config import load_site
 
             prefix = load_site(args.site).prefix
-        d = init(args.dir, prefix, days=args.days)
+        d = init(args.dir, prefix, days=args.days, hosts=args.host)
         print(f"site CA for {prefix} in {d} (keep {d / 'ca.key'} on this PC only); distributor keys in "
-              f"{d / 'jdist'}", file=out)
+              f"{d / 'jdist'}: {_use(d / 'jdist')}", file=out)
         return 0
     nodes = [n for n in args.nodes.split(",") if n]
-    pc = issue(args.dir, args.name, roles=args.role or ["host"], nodes=nodes, hosts=args.host, days=args.days)
-    print(f"keys for {args.name} in {pc}: copy that directory to the PC and set [security] keys = "
-          f"\"{pc}\" there", file=out)
+    pc = issue(args.dir, args.name, roles=args.role or ["host"], nodes=nodes, hosts=args.host, days=args.days,
+               replace=args.replace, renew=args.renew, hmac=args.hmac)
+    said = " (the old keys are on the deny list: copy " + str(Path(args.dir) / DENY) + " to every PC)" \
+        if args.replace else ""
+    print(f"keys for {args.name} in {pc}, valid {args.days:g} days (renew: teop keys issue {args.name} --dir "
+          f"{args.dir} --renew){said}: {_use(pc)}", file=out)
     return 0
 
 
-__all__ = ["SecuritySpec", "embedded_security", "open_site_transport", "site_guard", "site_security", "access_control", "check_keys", "init", "issue", "load_pc", "parse_security",
-           "plain_note", "zenoh_tls"]
+__all__ = ["SecuritySpec", "embedded_security", "open_site_transport", "site_guard", "site_security", "access_control",
+           "allow_insecure", "check_keys", "deny_list", "init", "issue", "load_pc", "parse_security", "plain_note",
+           "refuse_open", "revoke", "router_pin", "zenoh_tls"]

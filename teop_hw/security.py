@@ -235,7 +235,7 @@ class Trust:
     Credentials are verified once and cached (bounded, failures too)."""
 
     def __init__(self, site: str, *, ca_public_pem: bytes | None = None, secret: bytes | None = None,
-                 cache: int = 4096) -> None:
+                 cache: int = 4096, revoked: frozenset[bytes] = frozenset()) -> None:
         if (ca_public_pem is None) == (secret is None):
             raise ValueError("give the CA's public key or the site secret")
         self.site = site
@@ -245,6 +245,7 @@ class Trust:
         self._size = cache
         self._good: OrderedDict[tuple[bytes, bytes, bytes], None] = OrderedDict()
         self._lock = threading.Lock()
+        self.revoked = revoked  # public keys on the site's signed deny list (teop_hw.keys.revoke)
 
     @property
     def alg(self) -> int:
@@ -267,6 +268,8 @@ class Trust:
             raise MessageRejected(hit)
         if hit.not_after and hit.not_after < time.time():
             raise MessageRejected(f"credential of {hit.name} expired")
+        if hit.public_key in self.revoked:
+            raise MessageRejected(f"credential of {hit.name} revoked")
         return hit
 
     def _check(self, alg: int, raw: bytes) -> Credential | str:

@@ -389,8 +389,8 @@ class Transport:
                     self._refuse(query, asked, "rejected: " + why)
                     return
                 ok, body = await self._run(handler, key, payload, asked)
-                if ok:
-                    query.reply(asked, self._seal(asked, body))
+                if ok:  # on the served key when it is exact: the router's ACL grants a PC its own keys only
+                    query.reply(key if "*" not in key else asked, self._seal(asked, body))
                 else:
                     self._refuse(query, asked, body.decode("utf-8", "replace"))
             except zenoh.ZError as exc:

@@ -90,14 +90,20 @@ def test_cli_keys_init_and_issue(tmp_path):
         _keys_cli(["keys", "issue", "x", "--dir", str(d), "--days", "-1"], out)
 
 
-def test_a_pcs_keys_sign_what_another_pcs_keys_verify(keydir):
+def test_a_pcs_keys_sign_what_another_pcs_keys_verify(keydir, tmp_path):
     plan = SitePlan.of(chain_site(robots=2, jobs=1, tasks=2))
     r1 = load_pc(keydir / "R1", plan).guard("R1")
     jd = load_pc(keydir / "jdist", plan).guard("jdist")
     key = f"{plan.prefix}/jdist/lease"
     assert jd.open(key, r1.seal(key, b'{"robot":"R1"}')) == b'{"robot":"R1"}'
-    h1 = load_pc(keydir / "R1", plan, mode="hmac").guard("R1")
-    hj = load_pc(keydir / "jdist", plan, mode="hmac").guard("jdist")
+    with pytest.raises(ConfigError, match="--hmac"):  # the secret goes only where HMAC mode needs it
+        load_pc(keydir / "R1", plan, mode="hmac")
+    hk = tmp_path / "hk"
+    init(hk, "teop/t")
+    issue(hk, "R1", hmac=True)
+    issue(hk, "jdist", renew=True, hmac=True)
+    h1 = load_pc(hk / "R1", plan, mode="hmac").guard("R1")
+    hj = load_pc(hk / "jdist", plan, mode="hmac").guard("jdist")
     assert hj.open(key, h1.seal(key, b'{"robot":"R1"}'))
 
 
