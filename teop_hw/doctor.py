@@ -28,7 +28,7 @@ from typing import Any, Callable, Iterable, TextIO
 
 from drivers import nxt_rfcomm
 
-from .keys import check_keys, plain_note, site_security
+from .keys import KEYS_ENV, check_keys, plain_note, site_security
 
 LEGO_VENDOR, NXT_PRODUCT = "0694", "0002"
 RULES = "99-lego-nxt.rules"
@@ -282,11 +282,22 @@ def tls_reachable(ep: str, host: str, port: int, keys: Path | None, timeout_s: f
     return Finding("ok", f"Zenoh TLS endpoint {ep} answers as {cn}, certified by the site CA in {keys}")
 
 
+def keys_of(args: argparse.Namespace, site: Any) -> Path | None:
+    """This PC's key directory: ``--keys``, else the site's (``[security] keys`` or TEOP_KEYS), else TEOP_KEYS."""
+    spec = site_security(site) if site is not None else None
+    if getattr(args, "keys", None):
+        return Path(args.keys)
+    if spec is not None and spec.on:
+        return spec.keys
+    here = os.environ.get(KEYS_ENV)
+    return Path(here).expanduser() if here else None
+
+
 def _keys(args: argparse.Namespace, site: Any, endpoints: list[str]) -> list[Finding]:
-    """The site's keys (``[security] keys``, or ``--keys DIR``), and a loud note for plain TCP."""
+    """The site's keys (``[security] keys``, TEOP_KEYS or ``--keys DIR``), and a loud note for plain TCP."""
     out: list[Finding] = []
     spec = site_security(site) if site is not None else None
-    keys_dir = getattr(args, "keys", None) or (spec.keys if spec is not None and spec.on else None)
+    keys_dir = keys_of(args, site)
     if keys_dir is not None:
         out += check_keys(keys_dir, spec.mode if spec is not None and spec.on else None)
     if spec is not None and not spec.tls:
@@ -333,9 +344,7 @@ async def doctor(args: argparse.Namespace, out: TextIO = sys.stdout, d: Doctor |
     findings += d.nxt_usb()
     findings += d.serial_ports(devices)
     findings += d.unit()
-    spec = site_security(site) if site is not None else None
-    keys_dir = getattr(args, "keys", None) or (spec.keys if spec is not None and spec.on else None)
-    findings += await asyncio.to_thread(zenoh_reachable, endpoints, 2.0, keys_dir)
+    findings += await asyncio.to_thread(zenoh_reachable, endpoints, 2.0, keys_of(args, site))
     findings += _keys(args, site if args.site else None, endpoints)
     kept = {flag: getattr(args, attr) for flag, attr in (("--events", "events"), ("--state", "state"))
             if getattr(args, attr, None)}

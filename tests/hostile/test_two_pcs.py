@@ -1,15 +1,20 @@
-"""The README's secured two-PC recipe, run as written across two network namespaces (the
-distributor's PC and the robots' PC), with a third namespace on the same network holding no
-keys: the jobs finish and check clean; the rogue PC cannot connect, and over plain TCP finds
-nobody to talk to."""
+"""The README's "Several PCs, secured" recipe, run as printed: its commands are read from the
+README (the shell block of that section), ``<jdist-pc>`` becomes the distributor namespace's
+address, and each command runs in the namespace of the PC its comment names (the admin PC:
+the test's own). A third namespace on the same network holds no keys: it cannot connect,
+and over plain TCP finds nobody to talk to. The README's ``[security]`` table is valid TOML
+and is the shipped site's."""
 
 from __future__ import annotations
 
 import json
 import os
+import re
+import shlex
 import subprocess
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -18,102 +23,97 @@ from teop_hw.checker import check_file
 
 from ..conftest import ROOT
 from ..faults.harness import Netns, netns_unavailable
-from .test_daemons_tls import JOBS
 
 pytestmark = pytest.mark.slow
 
-SITE = """
-[site]
-name = "lab"
-[security]
-mode = "sign"
-keys = "/etc/teop/keys"   # each PC: its own key directory (TEOP_KEYS overrides)
-tls = true
-pcs = { pcj = ["X1"], pc1 = ["R1", "R2"] }
-[[resources]]
-id = "psi1"
-[[resources]]
-id = "psi2"
-[[tasks]]
-id = "T1"
-resources = ["psi1"]
-duration_s = 0.1
-program = [{op = "sort"}]
-[[tasks]]
-id = "T2"
-resources = ["psi2"]
-duration_s = 0.1
-program = [{op = "sort"}]
-[[nodes]]
-id = "R1"
-kind = "robot"
-driver = "timed"
-neighbours = ["R2"]
-[[nodes]]
-id = "R2"
-kind = "robot"
-driver = "timed"
-neighbours = ["X1"]
-[[nodes]]
-id = "X1"
-kind = "relay"
-neighbours = ["R1"]
-[distributor]
-neighbours = ["X1"]
-"""
+SECTION = "### Several PCs, secured"
+DAEMONS = ("jdist", "host", "router", "world")
+
+
+def recipe() -> list[tuple[str, str]]:
+    """(PC, command line) of the README's secured recipe, in order; PC "admin", "jdist" or "pc1"."""
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    body = text[text.index(SECTION):]
+    block = body[body.index("```sh\n") + 6:body.index("```\n", body.index("```sh\n"))]
+    pc, out = "admin", []
+    for line in block.splitlines():
+        if line.startswith("#"):
+            said = line.lower()
+            pc = "admin" if "admin" in said else "jdist" if "distributor" in said else "pc1" if "robots" in said else pc
+            continue
+        for cmd in line.split(";"):
+            cmd = cmd.split("  #")[0].strip()
+            if cmd:
+                out.append((pc, cmd))
+    return out
+
+
+def readme_security() -> dict:
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    body = text[text.index(SECTION):]
+    start = body.index("```toml\n") + 8
+    return tomllib.loads(body[start:body.index("```\n", start)])
+
+
+def test_the_readmes_security_table_is_valid_toml_and_the_shipped_sites():
+    shipped = tomllib.loads((ROOT / "configs" / "secured-site.toml").read_text())
+    assert readme_security()["security"] == shipped["security"]
+    cmds = recipe()
+    assert [pc for pc, _ in cmds][:4] == ["admin"] * 4 and {pc for pc, _ in cmds} == {"admin", "jdist", "pc1"}
+    assert any("teop jdist configs/secured-site.toml" in c for _, c in cmds)
+    assert any("teop submit configs/secured-jobs.toml" in c for _, c in cmds)
 
 
 def test_the_secured_two_pc_recipe_across_network_namespaces(tmp_path):
     why = netns_unavailable()
     if why:
         pytest.skip(f"network namespaces unavailable: {why}")
-    (tmp_path / "site.toml").write_text(SITE)
-    (tmp_path / "jobs.toml").write_text(JOBS)
-    env = dict(os.environ, PYTHONUNBUFFERED="1", PYTHONPATH=str(ROOT))
-
-    def teop(*args: str, keys: str | None = None, ns: str | None = None) -> list[str]:
-        pre = ["ip", "netns", "exec", net.ns[ns]] if ns else []
-        return [*pre, "env", f"TEOP_KEYS={keys}" if keys else "TEOP_KEYS=", sys.executable, "-m", "teop_hw", *args]
-
-    def run(cmd: list[str], timeout: float = 60) -> subprocess.CompletedProcess[str]:
-        return subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=timeout)
-
-    # once, on the admin PC
-    for cmd in (["keys", "init", "keys", "--site", "site.toml"], ["keys", "issue", "pcj", "--dir", "keys", "--nodes", "X1"],
-                ["keys", "issue", "pc1", "--dir", "keys", "--nodes", "R1,R2"],
-                ["keys", "issue", "operator", "--dir", "keys", "--role", "operator"]):
-        done = run(teop(*cmd))
-        assert done.returncode == 0, done.stderr
+    (tmp_path / "configs").symlink_to(ROOT / "configs")
+    base = dict(os.environ, PYTHONUNBUFFERED="1", PYTHONPATH=str(ROOT))
+    base.pop("TEOP_KEYS", None)
     net = Netns(["jdist", "pc1", "rogue"]).setup()
     procs: list[subprocess.Popen] = []
+    ran: dict[str, subprocess.CompletedProcess[str]] = {}
+
+    def argv(pc: str, line: str) -> tuple[list[str], dict[str, str]]:
+        words = shlex.split(line.replace("<jdist-pc>", net.addr["jdist"]))
+        env = dict(base)
+        while re.fullmatch(r"[A-Z_]+=.*", words[0]):
+            k, _, v = words.pop(0).partition("=")
+            env[k] = v
+        assert words[0] == "teop", line
+        pre = [] if pc == "admin" else ["ip", "netns", "exec", net.ns[pc]]
+        return [*pre, sys.executable, "-m", "teop_hw", *words[1:]], env
+
     try:
-        ep = f"tls/{net.addr['jdist']}:7447"
-
-        def start(cmd: list[str], name: str) -> subprocess.Popen:
-            err = (tmp_path / f"{name}.stderr").open("wb")
-            procs.append(subprocess.Popen(cmd, cwd=tmp_path, env=env, stdin=subprocess.DEVNULL,
-                                          stdout=subprocess.DEVNULL, stderr=err, start_new_session=True))
-            return procs[-1]
-
-        start(teop("jdist", "site.toml", "--listen", "tls/0.0.0.0:7447", "--events", "site.jsonl",
-                   keys="keys/jdist", ns="jdist"), "jdist")
-        time.sleep(1.5)
-        start(teop("host", "site.toml", "--node", "X1", "--connect", "tls/127.0.0.1:7447", keys="keys/pcj",
-                   ns="jdist"), "host-x1")
-        start(teop("host", "site.toml", "--node", "R1", "--node", "R2", "--connect", ep, keys="keys/pc1",
-                   ns="pc1"), "host-pc1")
-        time.sleep(2.0)
-        submit = run(teop("submit", "jobs.toml", "--site", "site.toml", "--connect", ep, "--wait", "--timeout", "60",
-                          keys="keys/operator", ns="pc1"), timeout=90)
-        assert submit.returncode == 0, submit.stdout + submit.stderr
-        # The rogue PC on the same network, without keys: no TLS session, and no plain TCP listener.
+        for i, (pc, line) in enumerate(recipe()):
+            cmd, env = argv(pc, line)
+            if cmd[cmd.index("teop_hw") + 1] in DAEMONS:
+                err = (tmp_path / f"{i}.stderr").open("wb")
+                procs.append(subprocess.Popen(cmd, cwd=tmp_path, env=env, stdin=subprocess.DEVNULL,
+                                              stdout=subprocess.DEVNULL, stderr=err, start_new_session=True))
+                time.sleep(2.0)  # the router first; a host waits for it anyway
+                assert procs[-1].poll() is None, (line, (tmp_path / f"{i}.stderr").read_text())
+            else:
+                done = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+                ran[line] = done
+                if " doctor " not in f" {line} ":  # doctor also judges this machine's Bluetooth, USB, ...
+                    assert done.returncode == 0, (line, done.stdout + done.stderr)
+        connect = next(out for line, out in ran.items() if "doctor --connect" in line)
+        assert f"ok   Zenoh TLS endpoint tls/{net.addr['jdist']}:7447 answers as jdist" in connect.stdout, connect.stdout
+        keys = next(out for line, out in ran.items() if "doctor --keys" in line)
+        assert "jdist: signing key matches its credential" in keys.stdout, keys.stdout
+        assert "FAIL" not in "\n".join(ln for ln in keys.stdout.splitlines() if "jdist" in ln or "revoked" in ln)
+        # The rogue PC on the same network, without keys: no TLS session, and plain TCP is refused.
         plain = tmp_path / "plain.toml"
-        plain.write_text(SITE.split("[security]")[0] + SITE.split("pcs = { pcj = [\"X1\"], pc1 = [\"R1\", \"R2\"] }")[1])
-        for target in (ep, f"tcp/{net.addr['jdist']}:7447"):
-            rogue = run(teop("cancel", "order-1", "--site", str(plain), "--connect", target, ns="rogue"))
+        text = (ROOT / "configs" / "secured-site.toml").read_text()
+        plain.write_text(text[:text.index("[security]")] + text[text.index("[distributor]"):])
+        ep = f"tls/{net.addr['jdist']}:7447"
+        for target, extra in ((ep, []), (f"tcp/{net.addr['jdist']}:7447", ["--insecure"])):
+            rogue = subprocess.run(["ip", "netns", "exec", net.ns["rogue"], sys.executable, "-m", "teop_hw", "cancel",
+                                    "order-1", "--site", str(plain), "--connect", target, *extra], cwd=tmp_path,
+                                   env=base, capture_output=True, text=True, timeout=60)
             assert rogue.returncode != 0 and "Traceback" not in rogue.stderr, rogue.stderr
-        doctor = run(teop("doctor", "--keys", "keys/pc1"))
-        assert "pc1: signing key matches its credential" in doctor.stdout, doctor.stdout
     finally:
         for p in reversed(procs):
             if p.poll() is None:
