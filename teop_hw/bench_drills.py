@@ -276,6 +276,7 @@ class Drill:
     say: Callable[[str], None] = print
     procs: dict[str, Proc] = field(default_factory=dict)
     netns: Netns | None = None
+    insecure: list[str] = field(default_factory=list)  # ["--insecure"] across a cut drill's namespaces
     actions: list[dict[str, Any]] = field(default_factory=list)
     moved_s: float | None = None
 
@@ -308,6 +309,8 @@ class Drill:
                 port = s.getsockname()[1]
             endpoint = f"tcp/127.0.0.1:{port}"
         self.endpoint = endpoint
+        # the drill's namespaces are this machine's own network: plain TCP there is said, not refused
+        self.insecure = ["--insecure"] if self.netns is not None else []
         try:
             return self._run(nodes)
         finally:
@@ -329,19 +332,21 @@ class Drill:
     def _run(self, nodes: list[str]) -> dict[str, Any]:
         site_file = str(self.site.path)
         scale = repr(self.time_scale)
-        jd = self._start("jdist", teop("jdist", site_file, "--listen", self.endpoint, "--events", str(self.events)), "jdist")
+        jd = self._start("jdist", teop("jdist", site_file, "--listen", self.endpoint, "--events", str(self.events),
+                                       *self.insecure), "jdist")
         self._until(lambda: self.events.exists() or not jd.alive, 30.0, "J_Dist to start")
         self._start("world", teop("world", site_file, "--socket", str(self.socket), "--connect", self.endpoint,
-                                  "--time-scale", scale), "jdist")
+                                  "--time-scale", scale, *self.insecure), "jdist")
         self._until(self.socket.exists, 30.0, "the world server to listen")
         for n in nodes:
             self._start(f"host-{n}", teop("host", site_file, "--node", n, "--connect", self.endpoint,
-                                          "--time-scale", scale, "--world", str(self.socket)), n)
+                                          "--time-scale", scale, "--world", str(self.socket), *self.insecure), n)
         robots = [n.id for n in self.site.robot_nodes]
         self._until(lambda: robots and set(robots) <= self._joined(), 60.0 + 5 * len(nodes), "every robot to join")
         eye_out = (self.workdir / "status.jsonl").open("ab")
         try:
-            self._start("eye", teop("bench", "drills", site_file, "--status-of", self.endpoint), "jdist", stdout=eye_out)
+            self._start("eye", teop("bench", "drills", site_file, "--status-of", self.endpoint, *self.insecure), "jdist",
+                        stdout=eye_out)
         finally:
             eye_out.close()
         ids = jobs_file(self.site, self.jobs, self.workdir / "jobs.toml")
@@ -349,7 +354,7 @@ class Drill:
         budget = 60.0 + 2.0 * sum(self.site.tasks[t].duration_s for t in self.site.tasks) * self.jobs * self.time_scale \
             + self.fault.seconds
         sub = self._start("submit", teop("submit", str(self.workdir / "jobs.toml"), "--site", site_file, "--connect",
-                                         self.endpoint, "--wait", "--timeout", f"{budget:.0f}"), "jdist")
+                                         self.endpoint, "--wait", "--timeout", f"{budget:.0f}", *self.insecure), "jdist")
         self.say(f"  {self.fault.name} at {self.stage}: {len(nodes)} hosts up, {self.jobs} jobs submitted; "
                  f"waiting for {target_job}'s {self.stage}")
         start = self._until(lambda: self._first("task_start", job=target_job, task=self.stage), budget,
@@ -476,7 +481,7 @@ class Drill:
             self._note("carried", robot=robot, slot=done.get("slot"), from_zones=done.get("from_zones"))
         except TeopError as exc:
             self._note("carry failed", robot=robot, reason=str(exc))
-        argv = teop("fleet", "clear", robot, "--site", str(self.site.path), "--connect", self.endpoint)
+        argv = teop("fleet", "clear", robot, "--site", str(self.site.path), "--connect", self.endpoint, *self.insecure)
         if self.then != "fail":
             argv += ["--then", self.then]
         out = subprocess.run(self._prefix("jdist") + argv, capture_output=True, text=True, timeout=60)
@@ -572,6 +577,7 @@ def add_parser(bsub: Any) -> None:
     p.add_argument("--keep", type=Path, metavar="DIR", help="keep each drill's logs under DIR")
     p.add_argument("--json", type=Path, metavar="FILE", help="write the rows here (JSON lines)")
     p.add_argument("--status-of", metavar="ENDPOINT", help=argparse.SUPPRESS)  # the bench's status eye
+    p.add_argument("--insecure", action="store_true", help=argparse.SUPPRESS)  # the eye in a cut drill's namespace
 
 
 def main(args: Any, out: TextIO = sys.stdout) -> int:

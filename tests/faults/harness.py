@@ -321,6 +321,8 @@ class FaultSite:
         else:
             self.port = free_port()
             self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        # the namespaces' network is this machine's own: plain TCP there is said, not refused
+        self.insecure = ["--insecure"] if netns is not None else []
         self.procs: dict[str, Proc] = {}
         self.hosts: dict[str, Proc] = {}  # node id -> the process hosting it
         self.submits: list[Proc] = []
@@ -333,7 +335,7 @@ class FaultSite:
 
     def jdist_argv(self) -> list[str]:
         argv = teop_argv("jdist", str(self.site_file), "--listen", self.endpoint,
-                         "--events", str(self.events))
+                         "--events", str(self.events), *self.insecure)
         if self.state_file is not None:
             argv += ["--state", str(self.state_file)]
         return argv
@@ -361,7 +363,7 @@ class FaultSite:
         return self
 
     def host_argv(self, nodes: Sequence[str]) -> list[str]:
-        argv = teop_argv("host", str(self.site_file), "--connect", self.endpoint)
+        argv = teop_argv("host", str(self.site_file), "--connect", self.endpoint, *self.insecure)
         if self.time_scale is not None:
             argv += ["--time-scale", f"{self.time_scale:g}"]
         for n in nodes:
@@ -444,7 +446,7 @@ class FaultSite:
     def submit(self, jobs: Path, *, timeout_s: float) -> Proc:
         """``teop submit JOBS --wait`` in the background (with ``--timeout`` where the CLI has it)."""
         argv = teop_argv("submit", str(jobs), "--site", str(self.site_file), "--connect", self.endpoint,
-                         "--wait")
+                         "--wait", *self.insecure)
         if "--timeout" in cli_help("submit"):
             argv += ["--timeout", f"{timeout_s:g}"]
         proc = Proc(f"submit{len(self.submits) + 1}", argv, self.workdir, prefix=self._prefix("jdist"))
@@ -469,7 +471,7 @@ class FaultSite:
         """The operator: ``teop fleet clear ROBOT --then THEN`` (after making the robot safe)."""
         self.faults.append((time.time(), f"clear {robot} --then {then}"))
         argv = self._prefix("jdist") + teop_argv("fleet", "clear", robot, "--site", str(self.site_file),
-                                                 "--connect", self.endpoint, "--then", then)
+                                                 "--connect", self.endpoint, "--then", then, *self.insecure)
         return subprocess.run(argv, capture_output=True, text=True, timeout=timeout_s, cwd=ROOT)
 
     # -- events ----------------------------------------------------------------------------------------

@@ -15,7 +15,7 @@ BOUND_S = 20.0
 
 def errors(stderr: str) -> list[str]:
     """stderr's lines but the loud plain-TCP note a site without TLS gets beyond loopback."""
-    return [ln for ln in stderr.splitlines() if ln.strip() and not ln.startswith("WARNING: ")]
+    return [ln for ln in stderr.splitlines() if ln.strip() and not ln.startswith(("WARNING: ", "INSECURE: "))]
 
 
 def _nth_start(fs, n: int, robot: str | None = None) -> Record:
