@@ -61,7 +61,7 @@ def test_the_readmes_security_table_is_valid_toml_and_the_shipped_sites():
     cmds = recipe()
     assert [pc for pc, _ in cmds][:4] == ["admin"] * 4 and {pc for pc, _ in cmds} == {"admin", "jdist", "pc1"}
     assert any("teop jdist configs/secured-site.toml" in c for _, c in cmds)
-    assert any("teop submit configs/secured-jobs.toml" in c for _, c in cmds)
+    assert any("teop submit configs/jobs-secured.toml" in c for _, c in cmds)
 
 
 def test_the_secured_two_pc_recipe_across_network_namespaces(tmp_path):
