@@ -33,7 +33,20 @@ from teop_hw.checker import check_file
 from teop_hw.cli import main as teop_main
 from teop_hw.config import load_site
 from teop_hw.errors import ConfigError, MessageRejected, TransportError
-from teop_hw.keys import access_control, add_parser, check_keys, deny_list, init, issue, load_pc, revoke, zenoh_tls
+from teop_hw.keys import (
+    access_control,
+    add_parser,
+    allow_insecure,
+    check_keys,
+    deny_list,
+    init,
+    issue,
+    load_pc,
+    parse_security,
+    refuse_open,
+    revoke,
+    zenoh_tls,
+)
 from teop_hw.keys import main as keys_main
 from teop_hw.runner import free_port
 from teop_hw.security import SitePlan
@@ -412,3 +425,22 @@ def _args(*argv: str) -> Any:
     sub = p.add_subparsers(dest="cmd")
     add_parser(sub)
     return p.parse_args(["keys", *argv])
+
+
+def test_the_access_control_cannot_be_turned_off_beyond_loopback(tmp_path):
+    spec = parse_security({"mode": "sign", "keys": str(tmp_path), "tls": True, "acl": False}, "site.toml")
+    assert refuse_open(spec, ["tls/127.0.0.1:7447"], listening=True) is None  # this machine only
+    with pytest.raises(ConfigError, match="without the access control"):
+        refuse_open(spec, ["tls/0.0.0.0:7447"], listening=True)
+    on = parse_security({"mode": "sign", "keys": str(tmp_path), "tls": True}, "site.toml")
+    assert refuse_open(on, ["tls/0.0.0.0:7447", "tls/192.0.2.1:7447"], listening=True) is None
+    with pytest.raises(ConfigError, match="tcp/192.0.2.1:7447 reaches the network without TLS"):
+        refuse_open(on, ["tcp/192.0.2.1:7447"], listening=False)  # tls = true, but a plain endpoint
+    with pytest.raises(ConfigError, match="security.routers"):
+        parse_security({"mode": "sign", "keys": "k", "routers": "jdist"}, "site.toml")
+    allow_insecure(True)
+    try:
+        note = refuse_open(spec, ["tls/0.0.0.0:7447"], listening=True)
+        assert note is not None and note.startswith("INSECURE: tls/0.0.0.0:7447")
+    finally:
+        allow_insecure(False)
