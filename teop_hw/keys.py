@@ -132,7 +132,8 @@ def _now() -> dt.datetime:
 # -- teop keys init / issue --------------------------------------------------------------------------------
 
 
-def init(directory: str | Path, prefix: str, *, days: float = CA_DAYS, hosts: Sequence[str] = ()) -> Path:
+def init(directory: str | Path, prefix: str, *, days: float = CA_DAYS, hosts: Sequence[str] = (),
+         hmac: bool = False) -> Path:
     """Make the site CA in ``directory`` and issue the distributor's keys. Refuses to overwrite.
 
     ``hosts``: the addresses (or DNS names) J_Dist's router is reached on; 127.0.0.1 always."""
@@ -155,7 +156,7 @@ def init(directory: str | Path, prefix: str, *, days: float = CA_DAYS, hosts: Se
     (d / "site.json").write_text(json.dumps({"prefix": prefix}) + "\n")
     _sign_deny(d, [])
     # J_Dist's router is reached on loopback by the hosts of its own PC (the recipe's X1)
-    issue(d, "jdist", roles=("distributor", "log"), days=min(days, DAYS), hosts=["127.0.0.1", *hosts])
+    issue(d, "jdist", roles=("distributor", "log"), days=min(days, DAYS), hosts=["127.0.0.1", *hosts], hmac=hmac)
     return d
 
 
@@ -797,6 +798,7 @@ def add_parser(sub: Any) -> None:
     pi.add_argument("--host", action="append", default=[],
                     help="an address or DNS name J_Dist's PC is reached on (hosts check its certificate names it)")
     pi.add_argument("--days", type=float, default=CA_DAYS, help=f"the CA's lifetime (default {CA_DAYS:g} days)")
+    pi.add_argument("--hmac", action="store_true", help="give J_Dist's directory site.secret too (mode = \"hmac\")")
     pp = ks.add_parser("issue", help="issue a PC's certificate, signing key and credential")
     pp.add_argument("name", help="the PC's name (its certificate's CN); a host PC hosts node NAME by default")
     pp.add_argument("--dir", required=True, help="the CA directory (teop keys init)")
@@ -834,7 +836,7 @@ def main(args: argparse.Namespace, out: TextIO = sys.stdout) -> int:
             from .config import load_site
 
             prefix = load_site(args.site).prefix
-        d = init(args.dir, prefix, days=args.days, hosts=args.host)
+        d = init(args.dir, prefix, days=args.days, hosts=args.host, hmac=args.hmac)
         print(f"site CA for {prefix} in {d} (keep {d / 'ca.key'} on this PC only); distributor keys in "
               f"{d / 'jdist'}: {_use(d / 'jdist')}", file=out)
         return 0

@@ -383,6 +383,9 @@ def test_site_secret_only_with_hmac_and_doctor_says_what_it_means(tmp_path):
     said = {f.status: f.what for f in check_keys(shared, "hmac") if "site.secret" in f.what}
     assert "ok" in said and "one trust domain" in said["ok"]
     assert any(f.status == "FAIL" and "hmac" in f.what for f in check_keys(plain, "hmac"))
+    hm = tmp_path / "hm"
+    keys_main(_args("init", str(hm), "--prefix", PREFIX, "--hmac"), io.StringIO())
+    assert (hm / "jdist" / "site.secret").stat().st_mode & 0o077 == 0
 
 
 def test_the_wrong_pcs_keys_name_the_pc_the_node_belongs_to(tmp_path):
