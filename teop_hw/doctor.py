@@ -4,7 +4,9 @@ Checks the driver libraries, the Bluetooth adapter and rfcomm bindings, USB acce
 LEGO NXT (vendor 0x0694, product 0x0002; udev rule ``configs/99-lego-nxt.rules``),
 permission on serial ports, that the ``teop host`` systemd unit is installed, and, given
 a site or endpoints, that each robot's device exists and the distributor's Zenoh endpoint
-answers, and the site's keys (``teop keys``: chain, expiry, key match; ``--keys DIR``), with
+answers (a ``tls/`` one: the handshake a host makes, with this PC's certificate), and the
+site's keys (``teop keys``: chain, expiry, key match, deny list, ``site.secret``; ``--keys DIR``
+or ``TEOP_KEYS``), with
 a warning when a non-loopback endpoint runs without TLS, and the free space on the disks
 of J_Dist's ``--events`` and ``--state`` files. Each finding is one line: ``ok``, ``warn``
 or ``FAIL`` and, unless ok, the fix.
