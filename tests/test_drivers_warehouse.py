@@ -30,6 +30,7 @@ def _clean(res) -> None:
     assert res.world is not None and res.world["breaches"] == []
 
 
+@pytest.mark.timeout(400)  # slowed wheels take longer on a loaded machine (40-60 s on a quiet one)
 async def test_paper_warehouse_on_four_emulated_nxt_bricks_with_a_jittery_link():
     """10 ms of random extra on every round trip (which lost lines at a fixed speed_scale 0.6):
     with speed_scale "auto" the bricks slow to their measured loop rates and every job ends."""
