@@ -609,9 +609,10 @@ def access_control(plan: SitePlan, names: Mapping[str, Iterable[str]] | None = N
               "flows": ["ingress"], "permission": "allow", "key_exprs": [f"{p}/**"]}
     hear = {"id": "hear", "messages": _ALL, "flows": ["egress"], "permission": "allow", "key_exprs": [f"{p}/**"]}
     everything = dict(hear, id="all", flows=["ingress", "egress"])
-    if "operator" not in gone:
-        subjects.append({"id": "operator", "cert_common_names": ["operator"]})
-        policies.append({"rules": ["member", "hear"], "subjects": ["operator"]})
+    for name in ("operator", "world"):  # they send and hear; they declare nothing of their own
+        if name not in gone and not any(s["id"] == name for s in subjects):
+            subjects.append({"id": name, "cert_common_names": [name]})
+            policies.append({"rules": ["member", "hear"], "subjects": [name]})
     return {"enabled": True, "default_permission": "deny", "rules": [everything, member, hear, *node_rules],
             "subjects": subjects, "policies": policies}
 

@@ -286,7 +286,10 @@ def test_the_acl_grants_each_pc_its_own_exact_keys_and_the_routers_the_rest(tmp_
     assert granted and not [k for k in granted if "*" in k]
     assert f"{plan.prefix}/alive/robot/R1" in granted and f"{plan.prefix}/alive/jdist" not in granted
     assert not [k for k in granted if "/jdist/" in k]
-    assert {s["id"]: s["cert_common_names"] for s in acl["subjects"]}["routers"] == ["jdist"]
+    subjects = {s["id"]: s["cert_common_names"] for s in acl["subjects"]}
+    assert subjects["routers"] == ["jdist"] and subjects["world"] == ["world"]  # teop world's key too
+    mine = {p["subjects"][0]: p["rules"] for p in acl["policies"]}
+    assert mine["world"] == ["member", "hear"]  # it logs and hears, and declares nothing
     ca = tmp_path / "ca"
     init(ca, plan.prefix)
     issue(ca, "pc1", nodes=["R1"])
