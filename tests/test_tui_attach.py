@@ -12,7 +12,9 @@ from pathlib import Path
 from teop_hw.config import load_site
 from teop_hw.runner import free_port
 from teop_hw.site_api import SiteState, open_embedded, open_remote
+from tests import waits
 from tests.conftest import chain_site
+from tests.waits import listening
 from tui.app import TeopApp
 
 SITE = """
@@ -92,7 +94,7 @@ async def test_console_attached_to_separate_jdist_and_host_processes(tmp_path: P
                              stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=logs[0])
     hosts = None
     try:
-        await asyncio.sleep(1.0)
+        await waits.until(lambda: listening(endpoint), 60.0, "teop jdist listening", every=0.1)
         hosts = subprocess.Popen([*teop, "host", str(path), "--node", "R1", "--node", "R2", "--node", "X1",
                                   "--connect", endpoint], stdin=subprocess.DEVNULL,
                                  stdout=subprocess.DEVNULL, stderr=logs[1])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import socket
 import time
 from collections.abc import Callable
 from typing import Any
@@ -16,3 +17,13 @@ async def until(cond: Callable[[], Any], timeout: float = 10.0, what: str = "con
         assert time.monotonic() < end, f"{what} not reached in {timeout:g} s"
         await asyncio.sleep(every)
     return value
+
+
+def listening(endpoint: str) -> bool:
+    """Whether a ``tcp/HOST:PORT`` endpoint accepts a connection now (a daemon's router is up)."""
+    host, _, port = endpoint.partition("/")[2].rpartition(":")
+    try:
+        socket.create_connection((host, int(port)), timeout=0.5).close()
+    except OSError:
+        return False
+    return True
