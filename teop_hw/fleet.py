@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 from .errors import ConfigError
+from .keys import non_loopback_without_tls
 from .model import Site, show_id
 
 ACTIONS = ("drain", "resume", "clear", "status")
@@ -53,6 +54,8 @@ def clear_command(robot: str, site_path: str | Path | None, connect: Sequence[st
         words += ["--connect", ep]
     if then:
         words += ["--then", then]
+    if non_loopback_without_tls(connect or []):  # the command would be refused without it
+        words.append("--insecure")
     return " ".join(shlex.quote(w) for w in words)
 
 

@@ -128,7 +128,9 @@ async def test_fleet_status_names_every_robot_with_why_link_and_battery(tmp_path
     text = hold_text("R2", hold, lambda r: clear_command(r, path, ["tcp/10.0.0.5:7447"]), now=1_800_000_035.0)
     assert text.startswith("R2 holds line_zone, rack since it was lost during task T2 of job c-2 (")
     assert "35 s ago): no lease renewal for 4.0 s; make it safe, then clear it: " + cmd in text
-    assert cmd == f"teop fleet clear R2 --site {path} --connect tcp/10.0.0.5:7447"
+    # plain TCP beyond loopback: the pasted command says --insecure, as the daemons were started
+    assert cmd == f"teop fleet clear R2 --site {path} --connect tcp/10.0.0.5:7447 --insecure"
+    assert clear_command("R2", path, ["tls/10.0.0.5:7447"]) == f"teop fleet clear R2 --site {path} --connect tls/10.0.0.5:7447"
     shown = status_lines({"robots": ["R1"], "on_hold": {"R2": [hold]}, "held": {"line_zone": "c-2:0:T2"},
                           "fleet": {"R2": {"pool": False, "why": "lost during task T2", "host": False}}},
                          lambda r: clear_command(r, path, ["tcp/10.0.0.5:7447"]))
