@@ -71,6 +71,9 @@ class AgentRejected(TeopError):
 class MessageRejected(TeopError):
     """An incoming message failed the transport's guard (unsigned, forged, replayed ...)."""
 
+    verified = False
+    """True once the sender's signature checked out: only then is a refusal worth signing."""
+
     def __init__(self, reason: str) -> None:
         self.reason = reason
         super().__init__(f"message rejected: {reason}")

@@ -112,6 +112,12 @@ class Limits:
     burst: float = 5000.0
     reports_per_s: float = 10.0
     peers: int = 4096
+    signer_windows: int = 64  # replay windows one signer keeps (LRU; a flood of incarnations evicts its own)
+    fresh_per_s: float = 20.0  # new incarnations of one signer a second, checked before any signature
+    fresh_burst: float = 64.0
+    credentials_per_s: float = 50.0  # credentials never seen before, checked by the CA a second
+    unsigned_replies_per_s: float = 100.0  # refusals of unsigned input answered (the rest dropped)
+    start_grace_s: float = 0.25  # a message dated this much before the receiver started still counts
     max_hops: int = 10_000_000  # an agent's hop number: beyond this it is a poisoning attempt
 
 
@@ -235,7 +241,7 @@ class Trust:
     Credentials are verified once and cached (bounded, failures too)."""
 
     def __init__(self, site: str, *, ca_public_pem: bytes | None = None, secret: bytes | None = None,
-                 cache: int = 4096) -> None:
+                 cache: int = 4096, new_per_s: float = Limits.credentials_per_s) -> None:
         if (ca_public_pem is None) == (secret is None):
             raise ValueError("give the CA's public key or the site secret")
         self.site = site
@@ -245,6 +251,8 @@ class Trust:
         self._size = cache
         self._good: OrderedDict[tuple[bytes, bytes, bytes], None] = OrderedDict()
         self._lock = threading.Lock()
+        self._new_per_s = new_per_s
+        self._new = _Bucket(4 * new_per_s, time.monotonic())  # CA checks of unknown credentials
 
     @property
     def alg(self) -> int:
@@ -258,6 +266,10 @@ class Trust:
             if hit is not None:
                 self._cache.move_to_end((alg, raw))
         if hit is None:
+            with self._lock:  # random credential bytes cost an ECDSA check each: bounded a second
+                fresh = self._new.take(self._new_per_s, 4 * self._new_per_s, time.monotonic())
+            if not fresh:
+                raise MessageRejected("rate limit: too many unknown credentials")
             hit = self._check(alg, raw)
             with self._lock:
                 self._cache[(alg, raw)] = hit
@@ -268,6 +280,22 @@ class Trust:
         if hit.not_after and hit.not_after < time.time():
             raise MessageRejected(f"credential of {hit.name} expired")
         return hit
+
+    def claimed(self, alg: int, raw: bytes) -> tuple[str, int]:
+        """The name and node count a credential claims, without checking it (a known one's
+        from the cache; a known bad one is refused here, at no cost)."""
+        with self._lock:
+            hit = self._cache.get((alg, raw))
+        if isinstance(hit, str):
+            raise MessageRejected(hit)
+        if hit is not None:
+            return hit.name, max(1, len(hit.nodes))
+        try:
+            body = raw if alg == ALG_HMAC else raw[2:2 + int.from_bytes(raw[:2], "big")]
+            name = json.loads(body).get("n", "")
+            return (name[:64] if isinstance(name, str) else ""), 1
+        except (ValueError, AttributeError, RecursionError, UnicodeDecodeError):
+            return "", 1
 
     def _check(self, alg: int, raw: bytes) -> Credential | str:
         try:
@@ -376,26 +404,55 @@ class _Bucket:
         self.tokens = burst
         self.at = now
 
+    def take(self, rate: float, burst: float, now: float) -> bool:
+        """One token if there is one (refilled at ``rate`` a second up to ``burst``)."""
+        self.tokens = min(burst, self.tokens + (now - self.at) * rate)
+        self.at = now
+        if self.tokens < 1:
+            return False
+        self.tokens -= 1
+        return True
+
 
 class _Window:
-    """The counters seen from one (sender, incarnation): a floor plus those above it."""
+    """The counters seen from one (sender, incarnation): a floor plus those above it; the
+    newest timestamp among them; and the sender's allowance before its signature is checked
+    (someone copying a known incarnation with forged signatures spends this one, no other)."""
 
-    __slots__ = ("top", "seen")
+    __slots__ = ("top", "seen", "last_ts", "bucket")
 
-    def __init__(self) -> None:
+    def __init__(self, burst: float, now: float) -> None:
         self.top = -1
         self.seen: set[int] = set()
+        self.last_ts = 0.0
+        self.bucket = _Bucket(burst, now)
 
     def fresh(self, seq: int, width: int) -> bool:
         return seq > self.top - width and seq not in self.seen
 
-    def add(self, seq: int, width: int) -> None:
+    def add(self, seq: int, width: int, ts: float) -> None:
         self.seen.add(seq)
         if seq > self.top:
             self.top = seq
+        if ts > self.last_ts:
+            self.last_ts = ts
         if len(self.seen) > 2 * width:
             floor = self.top - width
             self.seen = {s for s in self.seen if s > floor}
+
+
+class _Peer:
+    """One signer's replay windows, least recently used first, and its floor: a message of an
+    incarnation with no window (never seen, or evicted) must be dated after it. The floor
+    starts at the receiver's start (what was sent before cannot be fresh here) and rises to
+    the newest timestamp of every window evicted, so an eviction never reopens a replay."""
+
+    __slots__ = ("windows", "floor", "fresh")
+
+    def __init__(self, floor: float, burst: float, now: float) -> None:
+        self.windows: OrderedDict[bytes, _Window] = OrderedDict()
+        self.floor = floor
+        self.fresh = _Bucket(burst, now)  # new incarnations, before their signature is checked
 
 
 # -- grants: the distributor's word on an agent -----------------------------------------------------
@@ -443,7 +500,14 @@ class SiteGuard:
         self._inc = os.urandom(8)
         self._seq = itertools.count(1)
         self._lock = threading.Lock()
-        self._windows: OrderedDict[tuple[str, bytes], _Window] = OrderedDict()
+        self._peers: OrderedDict[str, _Peer] = OrderedDict()  # replay windows by signer, LRU
+        self._window_count = 0
+        self.started = clock()
+        """Messages dated before this are refused from any incarnation this guard has not seen."""
+        # For signers with no record here (or forgotten with theirs), less a grace shorter than
+        # any restart (a process takes longer to start): guards of one process made a moment
+        # apart, and PCs' clocks a little apart, still talk at once.
+        self._floor = self.started - limits.start_grace_s
         self._buckets: OrderedDict[str, _Bucket] = OrderedDict()
         self._grants: OrderedDict[tuple, str] = OrderedDict() if grants is None else grants  # hosts pass on
         self._verified: OrderedDict[tuple[str, bytes], bool] = OrderedDict()
@@ -506,6 +570,9 @@ class SiteGuard:
             raise
 
     def _open(self, key: str, payload: bytes) -> tuple[bytes, Credential | None]:
+        """Cheapest checks first: the envelope, the clock, the replay window and the sender's
+        allowance cost no cryptography, so a flood of garbage or of forged signatures is refused
+        before any signature or credential is checked (see :meth:`_admit`)."""
         lim = self.limits
         if len(payload) > lim.max_payload + 4096:
             raise MessageRejected(f"payload of {len(payload)} bytes (at most {lim.max_payload})")
@@ -517,31 +584,79 @@ class SiteGuard:
         end = _HEAD + n + _TAIL
         if sig_len is None or len(payload) < end + sig_len:
             raise MessageRejected("malformed envelope")
-        cred = self.trust.credential(alg, payload[_HEAD:_HEAD + n])
+        raw = payload[_HEAD:_HEAD + n]
         inc = payload[_HEAD + n:_HEAD + n + 8]
         seq = int.from_bytes(payload[_HEAD + n + 8:_HEAD + n + 16], "big")
         ts = int.from_bytes(payload[_HEAD + n + 16:end], "big") / 1000
-        sig, body = payload[end:end + sig_len], payload[end + sig_len:]
         if abs(self._clock() - ts) > lim.skew_s:
             raise MessageRejected(f"stale or future timestamp ({self._clock() - ts:+.0f} s)")
-        rule = self._rule(key)
-        self._authorise(key, rule, cred, body)
-        wkey = (cred.name, inc)
-        with self._lock:
-            window = self._windows.get(wkey)
-            if window is not None and not window.fresh(seq, lim.replay_window):
-                raise MessageRejected("replayed message")
+        if alg != self.trust.alg:
+            raise MessageRejected("wrong signature scheme for this site")
+        name, scale = self.trust.claimed(alg, raw)
+        self._admit(name, inc, seq, ts, scale)
+        cred = self.trust.credential(alg, raw)
+        sig, body = payload[end:end + sig_len], payload[end + sig_len:]
         if not self.trust.verify(cred, payload[:end] + b"\x00" + key.encode() + b"\x00" + body, sig):
             raise MessageRejected("bad signature")
+        try:  # the sender is who it says: from here a refusal is signed, so it can trust it
+            return self._open_verified(key, cred, inc, seq, ts, body), cred
+        except MessageRejected as exc:
+            exc.verified = True
+            raise
+
+    def _admit(self, name: str, inc: bytes, seq: int, ts: float, scale: int) -> None:
+        """Before any signature is checked: a replayed counter, a message of an unknown
+        incarnation dated before this receiver started (or before one it forgot), and a
+        sender over its allowance are refused. The allowance is per (claimed signer,
+        incarnation), the sending guard's own (Zenoh does not say which session a query came
+        from); an incarnation not seen yet draws from its signer's small allowance for new ones,
+        which forged signatures under random incarnations use up without touching the real ones."""
+        lim = self.limits
+        now = time.monotonic()
         with self._lock:
-            window = self._windows.get(wkey)
-            if window is None:
-                window = self._windows[wkey] = _Window()
-                if len(self._windows) > lim.peers:
-                    self._windows.popitem(last=False)
+            peer = self._peers.get(name)
+            window = peer.windows.get(inc) if peer is not None else None
+            if window is not None:
+                if not window.fresh(seq, lim.replay_window):
+                    raise MessageRejected("replayed message")
+                if not window.bucket.take(lim.rate_per_s * scale, lim.burst * scale, now):
+                    raise MessageRejected(f"rate limit: {name[:40]} sends more than "
+                                          f"{lim.rate_per_s * scale:g} messages/s")
+                return
+            floor = peer.floor if peer is not None else self._floor
+            if ts <= floor:
+                raise MessageRejected(f"replayed message: an incarnation of {name[:40] or '?'} not seen here, "
+                                      f"dated {floor - ts:.1f} s before "
+                                      + ("this receiver started" if floor < self.started else "the last one it forgot"))
+            if peer is None:
+                bucket = self._fresh_bucket(name, now)
+            else:
+                bucket = peer.fresh
+            if not bucket.take(lim.fresh_per_s * scale, lim.fresh_burst * scale, now):
+                raise MessageRejected(f"rate limit: new incarnations of {name[:40] or '?'} over "
+                                      f"{lim.fresh_per_s * scale:g} a second")
+
+    def _fresh_bucket(self, name: str, now: float) -> _Bucket:
+        """The allowance of new incarnations of a signer with no window yet (bounded table)."""
+        b = self._buckets.get("fresh:" + name)
+        if b is None:
+            b = self._buckets["fresh:" + name] = _Bucket(self.limits.fresh_burst, now)
+            while len(self._buckets) > 2 * self.limits.peers:
+                self._buckets.popitem(last=False)
+        else:
+            self._buckets.move_to_end("fresh:" + name)
+        return b
+
+    def _open_verified(self, key: str, cred: Credential, inc: bytes, seq: int, ts: float,
+                       body: bytes) -> bytes:
+        lim = self.limits
+        rule = self._rule(key)
+        self._authorise(key, rule, cred, body)
+        with self._lock:
+            window = self._window(cred, inc, ts)
             if not window.fresh(seq, lim.replay_window):
                 raise MessageRejected("replayed message")
-            window.add(seq, lim.replay_window)
+            window.add(seq, lim.replay_window, ts)
             self._take_token(cred)
         if _JSON_START.match(body) and not json_depth_ok(body, lim.max_depth):
             raise MessageRejected(f"JSON nested deeper than {lim.max_depth}")
@@ -550,7 +665,44 @@ class SiteGuard:
                 self._check_payload(key, rule, cred, body)
             except (TypeError, ValueError, KeyError, AttributeError, OverflowError):
                 raise MessageRejected(f"malformed payload from {cred.label()}") from None
-        return body, cred
+        return body
+
+    def _window(self, cred: Credential, inc: bytes, ts: float) -> _Window:
+        """The replay window of a verified (signer, incarnation), made on first sight; the
+        least recently used are evicted, the signer's own first (a flood of new incarnations
+        of one key pushes out only that key's idle ones), then the idlest signer's."""
+        lim = self.limits
+        now = time.monotonic()
+        peer = self._peers.get(cred.name)
+        if peer is None:
+            peer = self._peers[cred.name] = _Peer(self._floor, lim.fresh_burst, now)
+            fresh = self._buckets.pop("fresh:" + cred.name, None)
+            if fresh is not None:
+                peer.fresh = fresh
+        self._peers.move_to_end(cred.name)
+        window = peer.windows.get(inc)
+        if window is not None:
+            peer.windows.move_to_end(inc)
+            return window
+        if ts <= peer.floor:  # checked before the signature too; this is the verified answer
+            raise MessageRejected("replayed message: dated before its signer's incarnations seen here")
+        scale = max(1, len(cred.nodes))
+        window = peer.windows[inc] = _Window(lim.burst * scale, now)
+        self._window_count += 1
+        if len(peer.windows) > lim.signer_windows:
+            self._evict(peer)
+        while self._window_count > lim.peers:
+            idlest_name, idlest = next(iter(self._peers.items()))
+            self._evict(idlest)
+            if not idlest.windows:
+                del self._peers[idlest_name]
+                self._floor = max(self._floor, idlest.floor)  # forgotten signers share one floor
+        return window
+
+    def _evict(self, peer: _Peer) -> None:
+        _inc, old = peer.windows.popitem(last=False)
+        self._window_count -= 1
+        peer.floor = max(peer.floor, old.last_ts)
 
     def _take_token(self, cred: Credential) -> None:
         # A PC that hosts many nodes speaks for all of them: its allowance grows with them.
@@ -560,13 +712,12 @@ class SiteGuard:
         b = self._buckets.get(cred.name)
         if b is None:
             b = self._buckets[cred.name] = _Bucket(burst, now)
-            if len(self._buckets) > self.limits.peers:
+            if len(self._buckets) > 2 * self.limits.peers:
                 self._buckets.popitem(last=False)
-        b.tokens = min(burst, b.tokens + (now - b.at) * rate)
-        b.at = now
-        if b.tokens < 1:
+        else:
+            self._buckets.move_to_end(cred.name)
+        if not b.take(rate, burst, now):
             raise MessageRejected(f"rate limit: {cred.name} sends more than {rate:g} messages/s")
-        b.tokens -= 1
 
     # -- authorisation ----------------------------------------------------------------------------------
     def _rule(self, key: str) -> _Rule:

@@ -41,6 +41,7 @@ import contextlib
 import enum
 import json
 import logging
+import time
 from dataclasses import dataclass
 from typing import Any, Awaitable, Callable, Mapping, Protocol, Sequence, TypeVar, cast
 
@@ -54,6 +55,8 @@ _T = TypeVar("_T")
 LEASE_MS = 3000  # a crashed host's liveliness token vanishes within ~3 s (default is 10 s)
 
 ReplyHandler = Callable[[bytes, str], Awaitable[bytes]]
+
+UNSIGNED_REPLIES_PER_S = 100.0  # refusals of unsigned input answered a second; the rest get none
 
 REFUSAL = "teop:"  # marks an error reply written by a handler (a real refusal)
 _REFUSAL_B = REFUSAL.encode()
@@ -195,7 +198,17 @@ class _Wire:
         self.local_asks = 0
         self.remote_asks = 0
         self.shared: dict[tuple[str, str], Any] = {}  # (prefix, name) -> one object per process and site
+        self._unsigned = (UNSIGNED_REPLIES_PER_S, time.monotonic())  # tokens, when
         _Wire.live += 1
+
+    def unsigned_reply(self) -> bool:
+        """Whether an unsigned refusal may be answered now (a budget a second, any thread)."""
+        tokens, at = self._unsigned
+        now = time.monotonic()
+        tokens = min(UNSIGNED_REPLIES_PER_S, tokens + (now - at) * UNSIGNED_REPLIES_PER_S)
+        ok = tokens >= 1
+        self._unsigned = (tokens - 1 if ok else tokens, now)
+        return ok
 
     def post(self, fn: Callable[..., Any], *args: Any) -> None:
         """Run ``fn(*args)`` on the loop thread (called from Zenoh's threads)."""
@@ -206,13 +219,25 @@ class _Wire:
         except RuntimeError:  # loop closed while Zenoh was still delivering
             pass
 
-    def fan_out(self, listeners: list[tuple["Transport", Listener]], key: str, raw: bytes) -> None:
+    @staticmethod
+    def opened(listeners: list[tuple["Transport", Listener]], key: str,
+               raw: bytes) -> list[tuple["Transport", Listener, bytes]]:
+        """Each listener's guard opens a publication on Zenoh's thread (a flood is refused
+        there, off the loop); what it refuses is reported on the loop."""
+        out = []
         for handle, callback in list(listeners):
             if handle._guard is None:
-                payload: bytes | None = raw
-            else:
-                payload, _ = handle._open_in(key, raw)
-            if payload is None:
+                out.append((handle, callback, raw))
+                continue
+            try:
+                out.append((handle, callback, handle._guard.open(key, raw)))
+            except MessageRejected as exc:
+                handle._post(handle._rejected, key, exc.reason)
+        return out
+
+    def fan_out(self, key: str, opened: list[tuple["Transport", Listener, bytes]]) -> None:
+        for handle, callback, payload in opened:
+            if handle._closed:
                 continue
             try:
                 callback(key, payload)
@@ -352,6 +377,21 @@ class Transport:
             except Exception:  # a reporting bug must not break delivery
                 log.exception("on_reject for %s failed", key)
 
+    def _refuse_now(self, query: zenoh.Query, key: str, exc: MessageRejected) -> None:
+        """A guard's refusal, answered from Zenoh's thread: signed only to a sender whose
+        signature checked out (no signing work for garbage); unsigned ones beyond the
+        guard's allowance are dropped unanswered (the querier hears that no one answers)."""
+        try:
+            if exc.verified:
+                self._refuse(query, key, "rejected: " + exc.reason)
+            elif self._wire.unsigned_reply():
+                query.reply_err(_REFUSAL_B + ("rejected: " + exc.reason).encode())
+        except zenoh.ZError as err:
+            log.debug("refusal on %s failed: %s", key, err)
+        finally:
+            with contextlib.suppress(Exception):
+                query.drop()
+
     def _refuse(self, query: zenoh.Query, key: str, text: str) -> None:
         """An error reply marked as a handler's refusal (sealed after the mark when guarded)."""
         body = text.encode()
@@ -380,14 +420,8 @@ class Transport:
         if key in w.served:
             raise TransportError(f"{key} is already served in this process")
 
-        async def answer(query: zenoh.Query) -> None:
+        async def answer(query: zenoh.Query, asked: str, payload: bytes) -> None:
             try:
-                raw = query.payload.to_bytes() if query.payload is not None else b""
-                asked = str(query.key_expr)
-                payload, why = self._open_in(asked, raw)
-                if payload is None:
-                    self._refuse(query, asked, "rejected: " + why)
-                    return
                 ok, body = await self._run(handler, key, payload, asked)
                 if ok:
                     query.reply(asked, self._seal(asked, body))
@@ -400,7 +434,20 @@ class Transport:
                     query.drop()
 
         def on_query(query: zenoh.Query) -> None:
-            self._post(lambda: self._spawn(answer(query)))
+            # The guard checks on Zenoh's thread, not the loop's: what it refuses (a flood of
+            # garbage or forgeries) never reaches the loop that answers leases.
+            raw = query.payload.to_bytes() if query.payload is not None else b""
+            asked = str(query.key_expr)
+            if self._guard is None:
+                payload = raw
+            else:
+                try:
+                    payload = self._guard.open(asked, raw)
+                except MessageRejected as exc:
+                    self._post(self._rejected, asked, exc.reason)
+                    self._refuse_now(query, asked, exc)
+                    return
+            self._post(lambda: self._spawn(answer(query, asked, payload)))
 
         try:
             w.queryables[key] = w.session.declare_queryable(key, _direct(on_query))
@@ -571,7 +618,10 @@ class Transport:
             listeners: list[tuple[Transport, Listener]] = []
 
             def on_sample(sample: zenoh.Sample) -> None:
-                w.post(w.fan_out, listeners, str(sample.key_expr), sample.payload.to_bytes())
+                key = str(sample.key_expr)
+                opened = w.opened(listeners, key, sample.payload.to_bytes())
+                if opened:
+                    w.post(w.fan_out, key, opened)
 
             try:
                 entry = w.subs[key_expr] = (w.session.declare_subscriber(key_expr, _direct(on_sample)), listeners)
