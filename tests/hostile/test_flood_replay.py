@@ -1,0 +1,269 @@
+"""Issue 19's attacks 9 and 10 against a signed multi-process site (``teop jdist``, one ``teop
+host`` for the robots' PC, ``teop submit``, each with its own key directory from ``teop keys``).
+
+9. A process with no key floods J_Dist's ``jdist/lease`` from its own Zenoh session: unsigned
+   queries, and envelopes under pc1's public credential with random incarnations and random
+   signatures. Every lease is renewed (no robot lost, no lease expired), the makespan stays
+   within 1.5x of a quiet run on the same site, the refusals are logged (rate-limited) and the
+   check is clean.
+10. A listen-only queryable on ``jdist/control`` copies the operator's signed pause. Replayed
+   as it is, after 4,100 fresh incarnations of a stolen key went through J_Dist's replay
+   windows, and again to a J_Dist restarted (``--state``) within the 120 s skew: refused and
+   logged each time; the site never pauses again and every job ends.
+
+Run with ``-s`` to see the figures."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import signal
+import time
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from teop_hw.checker import check_file
+from teop_hw.config import load_site
+from teop_hw.keys import init, issue, load_pc
+from teop_hw.security import SiteGuard, SitePlan
+from teop_hw.transport import Transport
+
+from ..faults.harness import CONFIGS, PYTHON, Proc, free_port, read_jsonl, teop_argv
+
+ROBOTS = ("R1", "R2", "R3", "R4")
+NODES = ("gateway", "rack_node", "packing_node", *ROBOTS)
+SCALE = 0.1  # the paper's 9-14 s tasks in about a second
+
+
+class SignedSite:
+    """The paper's warehouse (timed robots) with ``mode = "sign"``: J_Dist on loopback, one
+    host process (pc1) for every node, keys from ``teop keys``; no TLS, so a session without
+    keys reaches the router as the issue's attacker did."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.tmp = tmp
+        self.site_file = tmp / "site.toml"
+        self.site_file.write_text((CONFIGS / "paper-warehouse-timed.toml").read_text()
+                                  + '\n[security]\nmode = "sign"\nkeys = "keys/operator"\n')
+        self.site = load_site(self.site_file)
+        self.keys = tmp / "keys"
+        init(self.keys, self.site.prefix)
+        issue(self.keys, "pc1", nodes=list(NODES))
+        issue(self.keys, "operator", roles=["operator"])
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.events = tmp / "events.jsonl"
+        self.state = tmp / "jdist.state"
+        self.procs: list[Proc] = []
+        self.batches = 0
+
+    def _proc(self, name: str, keys: str, *args: str) -> Proc:
+        proc = Proc(name, teop_argv(*args), self.tmp, prefix=["env", f"TEOP_KEYS={self.keys / keys}"])
+        self.procs.append(proc)
+        return proc
+
+    def start(self) -> "SignedSite":
+        self.jdist = self._proc("jdist", "jdist", "jdist", str(self.site_file), "--listen", self.endpoint,
+                                "--events", str(self.events), "--state", str(self.state)).start()
+        self._up(self.jdist)
+        argv = ["host", str(self.site_file), "--connect", self.endpoint, "--time-scale", f"{SCALE:g}"]
+        for n in NODES:
+            argv += ["--node", n]
+        self.host = self._proc("host-pc1", "pc1", *argv).start()
+        self.wait(lambda r: r.get("kind") == "robot_joined" and r.get("robot") == "R4", 60, "robots in the pool")
+        return self
+
+    def restart_jdist(self) -> float:
+        """SIGINT, then the same command again (its state file keeps the jobs); the restart time."""
+        self.jdist.send(signal.SIGINT)
+        if self.jdist.wait(15) is None:
+            self.jdist.kill9()
+        self.jdist.start()
+        self._up(self.jdist)
+        return time.time()
+
+    @staticmethod
+    def _up(proc: Proc) -> None:
+        """J_Dist says "up on" once it serves."""
+        end = time.monotonic() + 30
+        while time.monotonic() < end and "up on" not in proc.stdout + proc.stderr:
+            assert proc.alive, f"{proc.name} exited with {proc.returncode}:\n{proc.diagnostics()}"
+            time.sleep(0.05)
+        assert "up on" in proc.stdout + proc.stderr, proc.diagnostics()
+
+    def records(self) -> list[dict[str, Any]]:
+        return read_jsonl(self.events)
+
+    def wait(self, pred: Any, timeout: float, what: str) -> dict[str, Any]:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            for rec in self.records():
+                if pred(rec):
+                    return rec
+            for p in self.procs:
+                if p.name in ("jdist", "host-pc1") and p.starts and not p.alive:
+                    raise AssertionError(f"{p.name} exited with {p.returncode}:\n{p.diagnostics()}")
+            time.sleep(0.1)
+        raise AssertionError(f"no {what} within {timeout:.0f} s\n" + "\n".join(p.diagnostics() for p in self.procs))
+
+    def batch(self, name: str, count: int = 4) -> float:
+        """``teop submit --wait`` of ``count`` paper jobs; their makespan from the log (first
+        task start to last job end)."""
+        self.batches += 1
+        jobs = self.tmp / f"jobs-{name}.toml"
+        jobs.write_text(f'[[jobs]]\nid = "{name}"\ncount = {count}\nsequences = [["T1", "T2", "T3", "T4"]]\n')
+        sub = self._proc(f"submit-{name}", "operator", "submit", str(jobs), "--site", str(self.site_file),
+                         "--connect", self.endpoint, "--wait", "--timeout", "150").start()
+        rc = sub.wait(180)
+        assert rc == 0, f"teop submit {name}: rc {rc}\n{sub.stdout}\n{sub.diagnostics()}"
+        recs = [r for r in self.records() if str(r.get("job", "")).startswith(f"{name}-")]
+        starts = [r["ts"] for r in recs if r["kind"] == "task_start"]
+        ends = [r["ts"] for r in recs if r["kind"] in ("job_done", "job_failed")]
+        assert len(ends) == count, (name, ends)
+        return max(ends) - min(starts)
+
+    def close(self) -> None:
+        for p in reversed(self.procs):
+            p.stop(3.0)
+
+
+def _judge(site: SignedSite) -> list[dict[str, Any]]:
+    """Every job done, nobody lost, the checker clean; the guards' refusals."""
+    site.jdist.send(signal.SIGINT)
+    site.jdist.wait(15)
+    records = site.records()
+    ends = {r["job"]: r["kind"] for r in records if r.get("kind") in ("job_done", "job_failed")}
+    assert ends and set(ends.values()) == {"job_done"}, ends
+    report = check_file(site.events)
+    assert report.ok, report.violations
+    return [r for r in records if r.get("kind") == "message_rejected"]
+
+
+def test_a_lease_flood_leaves_every_lease_renewed_and_the_makespan_within_1_5x(tmp_path):
+    site = SignedSite(tmp_path).start()
+    flood = None
+    try:
+        quiet = site.batch("quiet")
+        # Bounded: at most 175,000 queries (the issue's count) in at most 30 s, from its own session.
+        flood = Proc("flood", [PYTHON, "-m", "tests.hostile.flood", "--connect", site.endpoint,
+                               "--key", f"{site.site.prefix}/jdist/lease", "--seconds", "30", "--max", "175000",
+                               "--cred", str(site.keys / "pc1" / "cred")], tmp_path).start()
+        end = time.monotonic() + 20
+        while "ready" not in flood.stdout and time.monotonic() < end:
+            time.sleep(0.05)
+        assert "ready" in flood.stdout, flood.diagnostics()
+        t_flood = time.time()
+        time.sleep(1.0)  # the flood is on before the jobs go
+        flooded = site.batch("flooded")
+        flood.send(signal.SIGINT)
+        assert flood.wait(20) == 0, flood.diagnostics()
+        sent = json.loads(flood.stdout.strip().splitlines()[-1])
+    finally:
+        if flood is not None:
+            flood.stop(2.0)
+    rejected = _judge(site)
+    site.close()
+    records = site.records()
+    assert not [r for r in records if r.get("kind") in ("robot_lost", "lease_expired")], \
+        [r for r in records if r.get("kind") in ("robot_lost", "lease_expired")]
+    assert sent["unsigned"] > 1000 and sent["forged"] > 1000 and sent["ok"] == 0, sent
+    during = [r for r in rejected if r["ts"] >= t_flood and r["key"].endswith("jdist/lease")]
+    reasons = {r["reason"].split(" (")[0] for r in during}
+    assert "not signed" in reasons, reasons
+    assert any("new incarnations of pc1" in r or "bad signature" in r for r in reasons), reasons
+    # Rate-limited: a flood of tens of thousands leaves a few records a second, the rest counted.
+    assert len(during) <= 12 * (time.time() - t_flood), len(during)
+    assert sum(r["suppressed"] for r in during) > 1000
+    assert flooded <= 1.5 * quiet, (quiet, flooded)
+    print(f"\nattack 9: {sent['sent']} queries in {sent['seconds']} s ({sent['unsigned']} unsigned, "
+          f"{sent['forged']} under pc1's credential with random signatures), {sent['refused']} refusals "
+          f"answered, {sent['timeout']} timed out, {sent['ok']} accepted; makespan quiet {quiet:.2f} s, flooded {flooded:.2f} s "
+          f"({flooded / quiet:.2f}x); robots lost 0; {len(during)} message_rejected records "
+          f"(+{sum(r['suppressed'] for r in during)} suppressed); reasons {sorted(reasons)}")
+
+
+async def _copying_queryable(session: zenoh.Session, key: str, copies: list[bytes]) -> Any:
+    """A listen-only queryable: keeps what it gets and answers nothing."""
+    def on_query(query: zenoh.Query) -> None:
+        if query.payload is not None:
+            copies.append(query.payload.to_bytes())
+        query.drop()
+
+    return session.declare_queryable(key, zenoh.handlers.Callback(on_query, indirect=False))
+
+
+def test_a_copied_pause_is_refused_after_4100_incarnations_and_by_a_restarted_jdist(tmp_path):
+    site = SignedSite(tmp_path).start()
+    p = site.site.prefix
+    plan = SitePlan.of(site.site)
+    control = f"{p}/jdist/control"
+    rows: list[str] = []
+
+    async def attack() -> None:
+        operator = await load_pc(site.keys / "operator", plan).open_transport("operator", connect=[site.endpoint])
+        spy = await Transport.open(p, connect=[site.endpoint])  # no key
+        copies: list[bytes] = []
+        queryable = await _copying_queryable(spy._session, control, copies)
+        thief = load_pc(site.keys / "pc1", plan)
+        stolen = thief.signer_for("pc1")
+        try:
+            await asyncio.sleep(0.5)  # the queryable reaches the router
+            for op in ("pause", "unpause"):
+                answer = await operator.ask(control, json.dumps({"op": op}).encode(), timeout=5.0)
+                assert answer.ok, answer
+            pause = next(c for c in copies if b'"pause"' in c)
+
+            async def replay(what: str) -> None:
+                answer = await spy.ask(control, pause, timeout=5.0)
+                assert answer.outcome.value == "refused", (what, answer)
+                rows.append(f"{what}: refused ({answer.reason.rsplit('rejected: ', 1)[-1]})")
+                await asyncio.sleep(0.2)
+
+            await replay("copied pause, replayed")
+            # 4,100 fresh incarnations of the stolen key, each a valid signed status query.
+            status = f"{p}/jdist/status"
+            outcomes: dict[str, int] = {}
+            for _ in range(4100):
+                guard = SiteGuard(stolen, thief.trust, plan)
+                answer = await spy.ask(status, guard.seal(status, b""), timeout=5.0)
+                outcomes[answer.outcome.value] = outcomes.get(answer.outcome.value, 0) + 1
+            assert outcomes.get("acked", 0) >= 64, outcomes  # more than a signer's windows went through
+            rows.append(f"4100 fresh incarnations of pc1: {outcomes} (refusals of unverified input are "
+                        "answered at most 100 a second, the rest dropped)")
+            await asyncio.sleep(1.2)  # that allowance refills: the replay's refusal is answered
+            await replay("copied pause after 4100 incarnations")
+        finally:
+            queryable.undeclare()
+            await spy.close()
+            await operator.close()
+        site.stash = pause  # type: ignore[attr-defined]
+
+    try:
+        site.batch("before", 2)
+        asyncio.run(attack())
+        restarted = site.restart_jdist()
+
+        async def after_restart() -> None:
+            spy = await Transport.open(p, connect=[site.endpoint])
+            try:
+                await asyncio.sleep(0.5)
+                answer = await spy.ask(control, site.stash, timeout=5.0)  # type: ignore[attr-defined]
+                assert answer.outcome.value == "refused", answer
+                rows.append(f"copied pause to J_Dist restarted {time.time() - restarted:.1f} s ago: refused "
+                            f"({answer.reason.rsplit('rejected: ', 1)[-1]})")
+            finally:
+                await spy.close()
+
+        asyncio.run(after_restart())
+        time.sleep(0.3)
+        site.batch("after", 2)  # the site was not paused by the replay
+        rejected = _judge(site)
+    finally:
+        site.close()
+    records = site.records()
+    assert len([r for r in records if r.get("kind") == "distributor_paused"]) == 1
+    on_control = [r for r in rejected if r["key"].endswith("jdist/control")]
+    reasons = " | ".join(r["reason"] for r in on_control)
+    assert "replayed message" in reasons and "before this receiver started" in reasons, reasons
+    print("\nattack 10:\n  " + "\n  ".join(rows))
