@@ -507,7 +507,7 @@ class SiteGuard:
         # For signers with no record here (or forgotten with theirs), less a grace shorter than
         # any restart (a process takes longer to start): guards of one process made a moment
         # apart, and PCs' clocks a little apart, still talk at once.
-        self._floor = self.started - limits.start_grace_s
+        self._floor = self._start_floor = self.started - limits.start_grace_s
         self._buckets: OrderedDict[str, _Bucket] = OrderedDict()
         self._grants: OrderedDict[tuple, str] = OrderedDict() if grants is None else grants  # hosts pass on
         self._verified: OrderedDict[tuple[str, bytes], bool] = OrderedDict()
@@ -625,9 +625,10 @@ class SiteGuard:
                 return
             floor = peer.floor if peer is not None else self._floor
             if ts <= floor:
-                raise MessageRejected(f"replayed message: an incarnation of {name[:40] or '?'} not seen here, "
-                                      f"dated {floor - ts:.1f} s before "
-                                      + ("this receiver started" if floor < self.started else "the last one it forgot"))
+                since = "this receiver started" if floor == self._start_floor else "the last one it forgot"
+                raise MessageRejected(f"replayed message: an incarnation of {name[:40] or '?'} not seen here, dated "
+                                      f"{(self.started if floor == self._start_floor else floor) - ts:.1f} s "
+                                      f"before {since}")
             if peer is None:
                 bucket = self._fresh_bucket(name, now)
             else:
@@ -693,7 +694,8 @@ class SiteGuard:
             self._evict(peer)
         while self._window_count > lim.peers:
             idlest_name, idlest = next(iter(self._peers.items()))
-            self._evict(idlest)
+            if idlest.windows:
+                self._evict(idlest)
             if not idlest.windows:
                 del self._peers[idlest_name]
                 self._floor = max(self._floor, idlest.floor)  # forgotten signers share one floor

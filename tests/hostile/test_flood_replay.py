@@ -17,8 +17,10 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
 import signal
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -26,10 +28,12 @@ import zenoh
 
 from teop_hw.checker import check_file
 from teop_hw.config import load_site
+from teop_hw.errors import MessageRejected
 from teop_hw.keys import init, issue, load_pc
-from teop_hw.security import SiteGuard, SitePlan
-from teop_hw.transport import Transport
+from teop_hw.security import ALG_ED25519, MAGIC, Limits, SiteGuard, SitePlan, SiteSecurity
+from teop_hw.transport import Transport, zenoh_config
 
+from ..conftest import chain_site
 from ..faults.harness import CONFIGS, PYTHON, Proc, free_port, read_jsonl, teop_argv
 
 ROBOTS = ("R1", "R2", "R3", "R4")
@@ -267,3 +271,112 @@ def test_a_copied_pause_is_refused_after_4100_incarnations_and_by_a_restarted_jd
     reasons = " | ".join(r["reason"] for r in on_control)
     assert "replayed message" in reasons and "before this receiver started" in reasons, reasons
     print("\nattack 10:\n  " + "\n  ".join(rows))
+
+
+# -- the guard on its own: what the site tests above rely on ------------------------------------------
+
+P = "teop/t"  # chain_site's prefix
+LEASE = f"{P}/jdist/lease"
+CONTROL = f"{P}/jdist/control"
+STATUS = f"{P}/jdist/status"
+BODY = b'{"robot":"R1"}'
+
+
+def _reason(guard: SiteGuard, key: str, payload: bytes) -> str:
+    try:
+        guard.open(key, payload)
+    except MessageRejected as exc:
+        return exc.reason
+    raise AssertionError(f"accepted on {key}")
+
+
+def _forged(cred: bytes, body: bytes = BODY) -> bytes:
+    head = (MAGIC + bytes([ALG_ED25519]) + len(cred).to_bytes(2, "big") + cred + os.urandom(8)
+            + (1).to_bytes(8, "big") + int(time.time() * 1000).to_bytes(8, "big"))
+    return head + os.urandom(64) + body
+
+
+def test_forged_signatures_under_a_real_credential_are_refused_before_the_signature_check():
+    sec = SiteSecurity.ephemeral(chain_site(robots=3))
+    jd, r1 = sec.guard("jdist"), sec.guard("R1")
+    assert jd.open(LEASE, r1.seal(LEASE, BODY)) == BODY  # R1's real incarnation is known here
+    cred = sec.signer_for("R1").credential.raw
+    t0 = time.monotonic()
+    reasons: Counter[str] = Counter()
+    for i in range(3000):
+        reasons[_reason(jd, LEASE, _forged(cred)).split(" over ")[0]] += 1
+        if i % 500 == 0:  # the real sender keeps getting through, during the flood
+            assert jd.open(LEASE, r1.seal(LEASE, BODY)) == BODY
+    elapsed = time.monotonic() - t0
+    lim = Limits()
+    # Signatures checked: the burst of new incarnations and its refill, no more (R1 hosts one node).
+    assert reasons["bad signature"] <= lim.fresh_burst + lim.fresh_per_s * elapsed + 1, reasons
+    assert reasons["rate limit: new incarnations of R1"] >= 3000 - reasons["bad signature"], reasons
+    # Garbage where a credential goes: refused before the CA is asked.
+    junk = Counter(_reason(jd, LEASE, _forged(os.urandom(len(cred)))).split(" over ")[0] for _ in range(400))
+    assert junk["rate limit: new incarnations of ?"] >= 400 - lim.fresh_burst - 10, junk
+    # Credentials of made-up names (each its own allowance): the CA checks a bounded number a second.
+    made_up: Counter[str] = Counter()
+    for i in range(600):
+        body = json.dumps({"n": f"pc{i}", "s": P, "r": ["host"], "nd": ["R1"], "pk": "00" * 32, "na": 0}).encode()
+        made_up[_reason(jd, LEASE, _forged(len(body).to_bytes(2, "big") + body + os.urandom(64)))] += 1
+    assert made_up["rate limit: too many unknown credentials"] >= 600 - 4 * lim.credentials_per_s - 30, made_up
+
+
+def test_replay_windows_evict_the_idlest_and_never_reopen_a_replay():
+    site = chain_site(robots=3)
+    sec = SiteSecurity.ephemeral(site, limits=Limits(signer_windows=4, peers=6))
+    now = [time.time()]
+    jd = SiteGuard(sec.signer_for("jdist"), sec.trust, sec.plan, sec.limits, clock=lambda: now[0])
+    op = SiteGuard(sec.signer_for("operator"), sec.trust, sec.plan, clock=lambda: now[0])
+    pause = op.seal(CONTROL, b'{"op":"pause"}')
+    assert jd.open(CONTROL, pause)
+    now[0] += 0.01
+    # Fresh incarnations of a stolen key push out that key's own windows, not the operator's.
+    for _ in range(40):
+        jd.open(STATUS, sec.guard("R1").seal(STATUS, b""))
+    assert _reason(jd, CONTROL, pause) == "replayed message"
+    # Other signers fill the table: the idlest signer's window (the operator's) goes, its floor stays.
+    for name in ("R2", "R3", "log"):
+        now[0] += 0.01
+        jd.open(STATUS, SiteGuard(sec.signer_for(name), sec.trust, sec.plan, clock=lambda: now[0]).seal(STATUS, b""))
+    assert "before the last one it forgot" in _reason(jd, CONTROL, pause)
+    now[0] += 0.01
+    assert jd.open(CONTROL, op.seal(CONTROL, b'{"op":"unpause"}'))  # the operator, later, still gets in
+
+
+def test_a_message_dated_before_the_receiver_started_is_refused():
+    sec = SiteSecurity.ephemeral(chain_site(robots=3))
+    now = [time.time()]
+    r1 = SiteGuard(sec.signer_for("R1"), sec.trust, sec.plan, clock=lambda: now[0])
+    old = r1.seal(LEASE, BODY)
+    now[0] += 1.0  # J_Dist restarts a second later: well within the 120 s skew
+    jd = SiteGuard(sec.signer_for("jdist"), sec.trust, sec.plan, clock=lambda: now[0])
+    assert "dated 1.0 s before this receiver started" in _reason(jd, LEASE, old)
+    assert jd.open(LEASE, r1.seal(LEASE, BODY)) == BODY  # what R1 sends now counts
+
+
+async def test_refusals_of_unsigned_input_are_not_signed_and_a_verified_senders_are():
+    site = chain_site(robots=3)
+    sec = SiteSecurity.ephemeral(site)
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    server = await sec.open_transport("jdist", mode="router", listen=[ep])
+    client = await sec.open_transport("R1", connect=[ep])
+    raw = zenoh.open(zenoh_config(mode="client", connect=[ep]))
+    try:
+        async def lease(payload: bytes, _key: str) -> bytes:
+            return b"granted"
+
+        server.serve(LEASE, lease)
+        await asyncio.sleep(0.3)
+        got: list[bytes] = []
+        for reply in raw.get(LEASE, payload=BODY, timeout=2.0):
+            got.append(reply.err.payload.to_bytes() if reply.err is not None else b"ok")
+        assert got == [b"teop:rejected: not signed"]  # plain text: no signing work for garbage
+        assert (await client.ask(LEASE, BODY, timeout=2.0)).ok
+        refused = await client.ask(LEASE, b'{"robot":"R2"}', timeout=2.0)  # signed, so R1 can trust it
+        assert refused.outcome.value == "refused" and "does not host 'R2'" in refused.reason, refused
+    finally:
+        raw.close()
+        await client.close()
+        await server.close()
