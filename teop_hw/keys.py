@@ -210,7 +210,8 @@ class SecuritySpec:
         return self.mode != "off"
 
 
-_LIMIT_FIELDS = {"max_payload": int, "max_depth": int, "skew_s": float, "rate_per_s": float, "burst": float}
+_LIMIT_FIELDS = {"max_payload": int, "max_depth": int, "skew_s": float, "rate_per_s": float, "burst": float,
+                 "fresh_per_s": float, "fresh_burst": float, "signer_windows": int}
 
 
 def parse_security(table: Any, file: str, base: Path | None = None) -> SecuritySpec:

@@ -232,7 +232,7 @@ class _Wire:
             try:
                 out.append((handle, callback, handle._guard.open(key, raw)))
             except MessageRejected as exc:
-                handle._post(handle._rejected, key, exc.reason)
+                handle._rejected_off_loop(key, exc.reason)
         return out
 
     def fan_out(self, key: str, opened: list[tuple["Transport", Listener, bytes]]) -> None:
@@ -369,6 +369,13 @@ class Transport:
             self._rejected(key, exc.reason)
             return None, exc.reason
 
+    def _rejected_off_loop(self, key: str, reason: str) -> None:
+        """A rejection on Zenoh's thread: the loop hears of it only if someone listens (a flood
+        posts nothing; the guard's reporter logs at most a few a second)."""
+        log.debug("rejected a message on %s: %s", key, reason)
+        if self._on_reject is not None:
+            self._post(self._rejected, key, reason)
+
     def _rejected(self, key: str, reason: str) -> None:
         log.debug("rejected a message on %s: %s", key, reason)
         if self._on_reject is not None:
@@ -444,7 +451,7 @@ class Transport:
                 try:
                     payload = self._guard.open(asked, raw)
                 except MessageRejected as exc:
-                    self._post(self._rejected, asked, exc.reason)
+                    self._rejected_off_loop(asked, exc.reason)
                     self._refuse_now(query, asked, exc)
                     return
             self._post(lambda: self._spawn(answer(query, asked, payload)))
