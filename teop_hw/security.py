@@ -15,9 +15,11 @@ nodes it hosts, its public key, expiry) signed by the site CA (ECDSA P-256, made
 ``teop keys``); receivers need only the CA's public key and cache each credential once
 verified. ``alg`` 2 is the minimal mode: HMAC-SHA256 with one secret per site; whoever holds
 the secret may claim any name. A replay is refused: each sender has a random incarnation and
-a counter, receivers keep a window of the counters seen per (sender, incarnation), and a
-timestamp outside ``skew_s`` of the receiver's clock is refused (a receiver that restarted
-cannot be fed old traffic).
+a counter, receivers keep a window of the counters seen per (sender, incarnation), a
+timestamp outside ``skew_s`` of the receiver's clock is refused, and so is a message of an
+incarnation the receiver has no window for that is dated before the receiver started (a
+restarted receiver cannot be fed old traffic) or before the newest message of a window it
+evicted (windows go least recently used first, a signer's own before others').
 
 Authorisation. Every key has an owner, who alone may *speak on it* (reply, publish); others
 may only *send to it* (query) when their role allows::
@@ -50,7 +52,10 @@ The distributor's guard adds the grants when it sends; hosts pass them on.
 
 Bounds: payload size, JSON nesting depth (checked before anyone parses), a token bucket per
 signer (a flood from one peer is refused without starving the others), a bounded replay
-window and bounded caches everywhere.
+window and bounded caches everywhere. Cheap checks run first: the envelope, the clock, the
+replay window and an allowance per (claimed signer, incarnation), with a small one for
+incarnations not seen yet, all before any signature or credential is checked; refusals of
+input whose signature was not verified are not signed.
 
 Liveliness tokens carry no payload: they are protected by Zenoh's access control on a TLS
 site (:mod:`teop_hw.keys`), not here.
@@ -112,7 +117,9 @@ class Limits:
     burst: float = 5000.0
     reports_per_s: float = 10.0
     peers: int = 4096
-    signer_windows: int = 64  # replay windows one signer keeps (LRU; a flood of incarnations evicts its own)
+    # Replay windows one signer keeps, LRU: a flood of its new incarnations (at most fresh_per_s
+    # a second) evicts its own idle ones and not, within a lease period, its live ones.
+    signer_windows: int = 256
     fresh_per_s: float = 20.0  # new incarnations of one signer a second, checked before any signature
     fresh_burst: float = 64.0
     credentials_per_s: float = 50.0  # credentials never seen before, checked by the CA a second
@@ -485,8 +492,13 @@ class _Rule:
 _DENY = _Rule(("role", "-"), frozenset())
 
 
+_GRANTS_LOCK = threading.Lock()
+
+
 class SiteGuard:
-    """Seals and opens every message of one transport (see the module docstring)."""
+    """Seals and opens every message of one transport (see the module docstring).
+
+    Thread-safe: a transport opens what it receives on Zenoh's threads."""
 
     def __init__(self, signer: Signer, trust: Trust, plan: SitePlan, limits: Limits = Limits(), *,
                  clock: Callable[[], float] = time.time, grants: OrderedDict | None = None) -> None:
@@ -510,6 +522,8 @@ class SiteGuard:
         self._floor = self._start_floor = self.started - limits.start_grace_s
         self._buckets: OrderedDict[str, _Bucket] = OrderedDict()
         self._grants: OrderedDict[tuple, str] = OrderedDict() if grants is None else grants  # hosts pass on
+        # Guards open on Zenoh's threads: the grants they share take one lock for all of them.
+        self._grants_lock = self._lock if grants is None else _GRANTS_LOCK
         self._verified: OrderedDict[tuple[str, bytes], bool] = OrderedDict()
         self._claims: OrderedDict[tuple, set[str]] = OrderedDict()  # agent key -> claimants (distributor)
         self.rejected = 0
@@ -542,7 +556,7 @@ class SiteGuard:
             if granting:
                 d["grant"] = self.grant(d)
             else:
-                with self._lock:
+                with self._grants_lock:
                     grant = self._grants.get(_grant_key(d))
                 if grant is None:
                     return payload
@@ -882,7 +896,7 @@ class SiteGuard:
             self._remember(self._verified, (grant, digest), known)
         if not known:
             raise MessageRejected(f"agent {str(d.get('id'))[:40]!r}: grant does not match (forged or altered)")
-        self._remember(self._grants, _grant_key(d), grant)
+        self._remember(self._grants, _grant_key(d), grant, lock=self._grants_lock)
         if d.get("type") == "sequence":
             return
         edited = int(d.get("plan_version", 0) or 0) > 0
@@ -927,8 +941,9 @@ class SiteGuard:
             if len(holders) < 16:
                 holders.add(name)
 
-    def _remember(self, cache: OrderedDict, key: Any, value: Any, size: int = 20_000) -> None:
-        with self._lock:
+    def _remember(self, cache: OrderedDict, key: Any, value: Any, size: int = 20_000,
+                  lock: Any = None) -> None:
+        with lock or self._lock:
             cache[key] = value
             cache.move_to_end(key)
             if len(cache) > size:

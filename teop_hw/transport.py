@@ -29,7 +29,9 @@ an error reply, is never read as one. What to do with an unknown outcome is
 :mod:`teop_hw.migration`'s business.
 
 Callbacks arrive on Zenoh's threads; they are handed to the asyncio loop and never block
-(query callbacks are direct, ``indirect=False``: no Python thread per query). Shared memory
+(query callbacks are direct, ``indirect=False``: no Python thread per query). On a guarded
+handle the guard opens a query or publication there, before the loop sees it: what it
+refuses (a flood) costs the loop nothing, and leases are answered in time. Shared memory
 is off unless asked for (each session maps a 16 MiB pool once it sends 3 KB payloads).
 Zenoh errors are translated into :class:`TransportError` here.
 """

@@ -141,6 +141,8 @@ def _judge(site: SignedSite) -> list[dict[str, Any]]:
     assert ends and set(ends.values()) == {"job_done"}, ends
     report = check_file(site.events)
     assert report.ok, report.violations
+    lost = [r for r in records if r.get("kind") in ("robot_lost", "lease_expired")]
+    assert not lost, lost  # every lease renewed, all along
     return [r for r in records if r.get("kind") == "message_rejected"]
 
 
@@ -168,9 +170,6 @@ def test_a_lease_flood_leaves_every_lease_renewed_and_the_makespan_within_1_5x(t
             flood.stop(2.0)
     rejected = _judge(site)
     site.close()
-    records = site.records()
-    assert not [r for r in records if r.get("kind") in ("robot_lost", "lease_expired")], \
-        [r for r in records if r.get("kind") in ("robot_lost", "lease_expired")]
     assert sent["unsigned"] > 1000 and sent["forged"] > 1000 and sent["ok"] == 0, sent
     during = [r for r in rejected if r["ts"] >= t_flood and r["key"].endswith("jdist/lease")]
     reasons = {r["reason"].split(" (")[0] for r in during}
@@ -333,8 +332,9 @@ def test_replay_windows_evict_the_idlest_and_never_reopen_a_replay():
     assert jd.open(CONTROL, pause)
     now[0] += 0.01
     # Fresh incarnations of a stolen key push out that key's own windows, not the operator's.
-    for _ in range(40):
-        jd.open(STATUS, sec.guard("R1").seal(STATUS, b""))
+    for _ in range(40):  # (a millisecond apart: a new incarnation dated as an evicted one's last is refused)
+        now[0] += 0.002
+        jd.open(STATUS, SiteGuard(sec.signer_for("R1"), sec.trust, sec.plan, clock=lambda: now[0]).seal(STATUS, b""))
     assert _reason(jd, CONTROL, pause) == "replayed message"
     # Other signers fill the table: the idlest signer's window (the operator's) goes, its floor stays.
     for name in ("R2", "R3", "log"):
