@@ -211,7 +211,7 @@ class SecuritySpec:
 
 
 _LIMIT_FIELDS = {"max_payload": int, "max_depth": int, "skew_s": float, "rate_per_s": float, "burst": float,
-                 "fresh_per_s": float, "fresh_burst": float, "signer_windows": int}
+                 "fresh_per_s": float, "fresh_burst": float, "signer_windows": int, "start_grace_s": float}
 
 
 def parse_security(table: Any, file: str, base: Path | None = None) -> SecuritySpec:

@@ -24,12 +24,13 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
+import pytest
 import zenoh
 
 from teop_hw.checker import check_file
 from teop_hw.config import load_site
-from teop_hw.errors import MessageRejected
-from teop_hw.keys import init, issue, load_pc
+from teop_hw.errors import ConfigError, MessageRejected
+from teop_hw.keys import init, issue, load_pc, parse_security
 from teop_hw.security import ALG_ED25519, MAGIC, Limits, SiteGuard, SitePlan, SiteSecurity
 from teop_hw.transport import Transport, zenoh_config
 
@@ -380,3 +381,12 @@ async def test_refusals_of_unsigned_input_are_not_signed_and_a_verified_senders_
         raw.close()
         await client.close()
         await server.close()
+
+
+def test_the_flood_and_replay_bounds_are_set_in_the_security_table():
+    spec = parse_security({"keys": "/k", "fresh_per_s": 5, "fresh_burst": 10, "signer_windows": 32,
+                           "start_grace_s": 1.5}, "site.toml")
+    assert (spec.limits.fresh_per_s, spec.limits.fresh_burst, spec.limits.signer_windows,
+            spec.limits.start_grace_s) == (5.0, 10.0, 32, 1.5)
+    with pytest.raises(ConfigError, match="security.signer_windows"):
+        parse_security({"keys": "/k", "signer_windows": 0}, "site.toml")
