@@ -21,12 +21,15 @@ from .fleet import ClearCommand, clearer, hold_text
 from .keys import open_site_transport
 from .migration import Delivery, hand_over
 from .model import Site
+from .security import SiteGuard
+from .state_store import ClockMarks
 from .transport import Transport, open_session, sessions_for
 
 GRACE_S = 3.0  # after start, how long hosts get to come up before unhosted nodes are named
 HOSTING_POLL_S = 0.25  # then how often the hosted set is looked at (a change is said once)
 HOSTING_SETTLE_S = 1.0  # ... and how long it holds still before it is said
 RECALL_WAIT_S = 30.0
+CLOCKS_S = 2.0  # how often J_Dist writes the signers' clock offsets beside its --state file
 STALL_S = 5.0  # submit --wait explains a site where none of its jobs moved this long
 STUCK_S = 60.0  # ... and gives up when the reason stays this long
 GONE_S = 15.0  # submit --wait gives up when the distributor has not answered this long  # on stop without --state: how long recalled agents get to come home
@@ -65,6 +68,9 @@ async def run_jdist(site: Site, *, listen: Sequence[str], connect: Sequence[str]
     dist.alarm.say = lambda text: _say(f"jdist: {text}")
     # without a file it still takes the hosts' records for followers; a full disk is told once
     log = EventLog(transport, events, alarm=dist.alarm)
+    clocks: asyncio.Future | None = None
+    if state is not None and isinstance(transport.guard, SiteGuard):
+        transport.guard.restore_offsets(ClockMarks(state).load())  # before anything is served
     try:
         if store is not None and store.load(dist):
             running = dist.unfinished()
@@ -75,6 +81,8 @@ async def run_jdist(site: Site, *, listen: Sequence[str], connect: Sequence[str]
         where = ", ".join(list(listen) + list(connect))
         _say(f"jdist for {site.name} ({site.prefix}) up on {where}; Ctrl-C to stop")
         asyncio.ensure_future(_report_hosting(site, dist, stop))
+        if state is not None and isinstance(transport.guard, SiteGuard):
+            clocks = asyncio.ensure_future(_keep_clocks(transport.guard, ClockMarks(state), stop))
         if submit_site_jobs and not dist._jobs:
             want = {n.id for n in site.robot_nodes}
             while not want <= dist.pool and not stop.is_set():
@@ -107,6 +115,8 @@ async def run_jdist(site: Site, *, listen: Sequence[str], connect: Sequence[str]
                 _say(f"jdist: {len(dist.agents_out())} agents did not come back in {RECALL_WAIT_S:g} s: "
                      f"{', '.join(sorted(dist.agents_out())[:10])}")
         await asyncio.sleep(0.2)  # let the last records reach the log
+        if clocks is not None:
+            await clocks
     finally:
         await dist.stop()
         with contextlib.suppress(Exception):
@@ -157,6 +167,16 @@ def hosting_line(site: Site, up: set[str]) -> str:
     if not missing:
         return f"all {len(site.nodes)} nodes hosted"
     return f"{len(up)} of {len(site.nodes)} nodes hosted; {missing}"
+
+
+async def _keep_clocks(guard: SiteGuard, marks: ClockMarks, stop: asyncio.Event) -> None:
+    """The signers' clock offsets beside the state file every CLOCKS_S, and once at the stop."""
+    while True:
+        with contextlib.suppress(asyncio.TimeoutError):
+            await asyncio.wait_for(stop.wait(), CLOCKS_S)
+        await asyncio.to_thread(marks.save, guard.clock_offsets())
+        if stop.is_set():
+            return
 
 
 async def _report_hosting(site: Site, dist: Any, stop: asyncio.Event) -> None:

@@ -519,7 +519,10 @@ class SiteGuard:
         # For signers with no record here (or forgotten with theirs), less a grace shorter than
         # any restart (a process takes longer to start): guards of one process made a moment
         # apart, and PCs' clocks a little apart, still talk at once.
-        self._floor = self._start_floor = self.started - limits.start_grace_s
+        self._start_floor = self.started - limits.start_grace_s
+        self._forgot = 0.0  # the newest timestamp of the signers forgotten with all their windows
+        self._own_floors: dict[str, float] = {}  # signer -> our start, in its clock (restore_offsets)
+        self._offsets: dict[str, float] = {}  # signer -> its newest timestamp less our clock then
         self._buckets: OrderedDict[str, _Bucket] = OrderedDict()
         self._grants: OrderedDict[tuple, str] = OrderedDict() if grants is None else grants  # hosts pass on
         # Guards open on Zenoh's threads: the grants they share take one lock for all of them.
@@ -637,12 +640,16 @@ class SiteGuard:
                     raise MessageRejected(f"rate limit: {name[:40]} sends more than "
                                           f"{lim.rate_per_s * scale:g} messages/s")
                 return
-            floor = peer.floor if peer is not None else self._floor
+            floor = peer.floor if peer is not None else max(self._forgot, self._own_floors.get(name, self._start_floor))
             if ts <= floor:
-                since = "this receiver started" if floor == self._start_floor else "the last one it forgot"
+                if floor == self._start_floor:
+                    since, ago = "this receiver started", self.started - ts
+                elif peer is None and floor == self._own_floors.get(name):
+                    since, ago = "this receiver started (by its clock)", floor + self.limits.start_grace_s - ts
+                else:
+                    since, ago = "the last one it forgot", floor - ts
                 raise MessageRejected(f"replayed message: an incarnation of {name[:40] or '?'} not seen here, dated "
-                                      f"{(self.started if floor == self._start_floor else floor) - ts:.1f} s "
-                                      f"before {since}")
+                                      f"{ago:.1f} s before {since}")
             if peer is None:
                 bucket = self._fresh_bucket(name, now)
             else:
@@ -673,6 +680,9 @@ class SiteGuard:
                 raise MessageRejected("replayed message")
             window.add(seq, lim.replay_window, ts)
             self._take_token(cred)
+            self._offsets[cred.name] = ts - self._clock()
+            if len(self._offsets) > lim.peers:
+                self._offsets.pop(next(iter(self._offsets)))
         if _JSON_START.match(body) and not json_depth_ok(body, lim.max_depth):
             raise MessageRejected(f"JSON nested deeper than {lim.max_depth}")
         if rule.check and body:
@@ -690,7 +700,8 @@ class SiteGuard:
         now = time.monotonic()
         peer = self._peers.get(cred.name)
         if peer is None:
-            peer = self._peers[cred.name] = _Peer(self._floor, lim.fresh_burst, now)
+            floor = max(self._forgot, self._own_floors.pop(cred.name, self._start_floor))
+            peer = self._peers[cred.name] = _Peer(floor, lim.fresh_burst, now)
             fresh = self._buckets.pop("fresh:" + cred.name, None)
             if fresh is not None:
                 peer.fresh = fresh
@@ -712,8 +723,24 @@ class SiteGuard:
                 self._evict(idlest)
             if not idlest.windows:
                 del self._peers[idlest_name]
-                self._floor = max(self._floor, idlest.floor)  # forgotten signers share one floor
+                self._forgot = max(self._forgot, idlest.floor)  # forgotten signers share one floor
         return window
+
+    def clock_offsets(self) -> dict[str, float]:
+        """How far each signer's clock runs ahead of this receiver's (its newest timestamp less
+        this clock on receipt; network delay makes it a little low): what a restart needs."""
+        with self._lock:
+            return dict(self._offsets)
+
+    def restore_offsets(self, offsets: Mapping[str, Any]) -> None:
+        """After a restart: a signer's old incarnations are refused if dated before this start
+        *in that signer's clock* (its offset as the last run measured it), so a PC whose clock
+        lags is heard at once and what it sent before the restart still cannot be replayed."""
+        with self._lock:
+            for name, off in list(offsets.items())[: self.limits.peers]:
+                if (isinstance(name, str) and isinstance(off, (int, float)) and not isinstance(off, bool)
+                        and abs(off) <= self.limits.skew_s and name not in self._peers):
+                    self._own_floors[name] = self.started + float(off) - self.limits.start_grace_s
 
     def _evict(self, peer: _Peer) -> None:
         _inc, old = peer.windows.popitem(last=False)

@@ -212,4 +212,32 @@ class StateStore:
         return True
 
 
-__all__ = ["StateStore"]
+class ClockMarks:
+    """Beside the state file (``STATE.clocks``): how far each signer's clock runs ahead of
+    J_Dist's, as its guard last measured it (:meth:`teop_hw.security.SiteGuard.clock_offsets`).
+    A restarted J_Dist refuses what a signer sent before the restart by that signer's own
+    clock, so a PC whose clock lags is heard at once. A missing or unreadable file only means
+    J_Dist's own start is the floor (safe: old traffic stays refused)."""
+
+    def __init__(self, state_path: str | Path) -> None:
+        self.path = Path(str(state_path) + ".clocks")
+
+    def load(self) -> dict[str, float]:
+        try:
+            d = json.loads(self.path.read_text())
+            return {str(k): float(v) for k, v in d["offsets"].items()}
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
+            return {}
+
+    def save(self, offsets: dict[str, float]) -> bool:
+        """Written whole (a temporary file renamed); False when the disk refuses."""
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        try:
+            tmp.write_text(json.dumps({"saved": time.time(), "offsets": offsets}, separators=(",", ":")))
+            tmp.replace(self.path)
+        except OSError:
+            return False
+        return True
+
+
+__all__ = ["ClockMarks", "StateStore"]

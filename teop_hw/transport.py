@@ -340,6 +340,11 @@ class Transport:
                 "watches": len(w.watches), "local_asks": w.local_asks, "remote_asks": w.remote_asks}
 
     @property
+    def guard(self) -> Guard | None:
+        """The guard sealing and opening this handle's messages (None on an open site)."""
+        return self._guard
+
+    @property
     def guarded(self) -> bool:
         """Whether a guard seals and checks this handle's messages (a secured site)."""
         return self._guard is not None

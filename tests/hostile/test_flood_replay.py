@@ -32,6 +32,7 @@ from teop_hw.config import load_site
 from teop_hw.errors import ConfigError, MessageRejected
 from teop_hw.keys import init, issue, load_pc, parse_security
 from teop_hw.security import ALG_ED25519, MAGIC, Limits, SiteGuard, SitePlan, SiteSecurity
+from teop_hw.state_store import ClockMarks
 from teop_hw.transport import Transport, zenoh_config
 
 from ..conftest import chain_site
@@ -270,6 +271,8 @@ def test_a_copied_pause_is_refused_after_4100_incarnations_and_by_a_restarted_jd
     on_control = [r for r in rejected if r["key"].endswith("jdist/control")]
     reasons = " | ".join(r["reason"] for r in on_control)
     assert "replayed message" in reasons and "before this receiver started" in reasons, reasons
+    offsets = ClockMarks(site.state).load()  # what the restart read, as J_Dist wrote it again
+    assert {"pc1", "operator"} <= set(offsets) and all(abs(v) < 1.0 for v in offsets.values()), offsets
     print("\nattack 10:\n  " + "\n  ".join(rows))
 
 
@@ -390,3 +393,25 @@ def test_the_flood_and_replay_bounds_are_set_in_the_security_table():
             spec.limits.start_grace_s) == (5.0, 10.0, 32, 1.5)
     with pytest.raises(ConfigError, match="security.signer_windows"):
         parse_security({"keys": "/k", "signer_windows": 0}, "site.toml")
+
+
+def test_a_restarted_receiver_hears_a_lagging_clock_at_once_and_still_refuses_its_old_messages(tmp_path):
+    sec = SiteSecurity.ephemeral(chain_site(robots=3))
+    now = [time.time() - 60]
+    jd = SiteGuard(sec.signer_for("jdist"), sec.trust, sec.plan, clock=lambda: now[0])  # up a minute
+    now[0] += 60
+    r1 = SiteGuard(sec.signer_for("R1"), sec.trust, sec.plan, clock=lambda: now[0] - 5.0)  # 5 s behind
+    old = r1.seal(LEASE, BODY)
+    assert jd.open(LEASE, old) == BODY
+    marks = ClockMarks(tmp_path / "jdist.state")
+    assert marks.save(jd.clock_offsets())
+    assert -5.05 < marks.load()["R1"] <= -4.99
+    now[0] += 2.0  # J_Dist restarts
+    new = r1.seal(LEASE, BODY)  # sent after the restart, dated 3 s before it by J_Dist's clock
+    naive = SiteGuard(sec.signer_for("jdist"), sec.trust, sec.plan, clock=lambda: now[0])
+    assert "before this receiver started" in _reason(naive, LEASE, new)  # what the offsets are for
+    restarted = SiteGuard(sec.signer_for("jdist"), sec.trust, sec.plan, clock=lambda: now[0])
+    restarted.restore_offsets(marks.load())
+    assert "before this receiver started (by its clock)" in _reason(restarted, LEASE, old)
+    assert restarted.open(LEASE, new) == BODY
+    assert ClockMarks(tmp_path / "none.state").load() == {}
