@@ -118,6 +118,8 @@ async def run_jdist(site: Site, *, listen: Sequence[str], connect: Sequence[str]
         if clocks is not None:
             await clocks
     finally:
+        if clocks is not None:
+            clocks.cancel()  # done already unless the run ended by an error
         await dist.stop()
         with contextlib.suppress(Exception):
             await log.settle(quiet_s=0.1, max_s=1.0)

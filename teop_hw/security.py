@@ -123,7 +123,6 @@ class Limits:
     fresh_per_s: float = 20.0  # new incarnations of one signer a second, checked before any signature
     fresh_burst: float = 64.0
     credentials_per_s: float = 50.0  # credentials never seen before, checked by the CA a second
-    unsigned_replies_per_s: float = 100.0  # refusals of unsigned input answered (the rest dropped)
     start_grace_s: float = 0.25  # a message dated this much before the receiver started still counts
     max_hops: int = 10_000_000  # an agent's hop number: beyond this it is a poisoning attempt
 

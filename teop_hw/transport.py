@@ -394,7 +394,7 @@ class Transport:
     def _refuse_now(self, query: zenoh.Query, key: str, exc: MessageRejected) -> None:
         """A guard's refusal, answered from Zenoh's thread: signed only to a sender whose
         signature checked out (no signing work for garbage); unsigned ones beyond the
-        guard's allowance are dropped unanswered (the querier hears that no one answers)."""
+        session's allowance are dropped unanswered (the querier hears that no one answers)."""
         try:
             if exc.verified:
                 self._refuse(query, key, "rejected: " + exc.reason)
