@@ -79,7 +79,8 @@ def _pct(values: Sequence[float], q: float) -> float:
 
 
 async def bench_pipeline(robot_counts: Sequence[int], *, jobs: int, tasks: int, task_seconds: float,
-                         events_dir: Path | None, out: TextIO = sys.stdout) -> dict[str, Any]:
+                         events_dir: Path | None, out: TextIO | None = None) -> dict[str, Any]:
+    out = out or sys.stdout  # looked up now: a test's captured stdout, not the one at import
     results = []
     base = None
     counts = list(dict.fromkeys(robot_counts))

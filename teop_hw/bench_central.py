@@ -309,7 +309,7 @@ async def bench_central(tasks_per_job: Sequence[int], *, nodes: int = 100, jobs:
                         robots: int | None = None, time_scale: float = 0.05, repeats: int = 1,
                         policy: str | None = None, processes: int = 1,
                         out: TextIO = sys.stdout) -> dict[str, Any]:
-    """Both systems on one site, batch after batch; one row per tasks-per-job."""
+    """The three systems on one site, batch after batch; one row per tasks-per-job."""
     from .central import CentralRun
     from .runner import SiteRun
 
@@ -317,26 +317,33 @@ async def bench_central(tasks_per_job: Sequence[int], *, nodes: int = 100, jobs:
     with tempfile.TemporaryDirectory(prefix="teop-central-") as tmp:
         site = build_site(emulation_site_dict(nodes, max(counts), robots=robots, policy=policy), Path(tmp))
         central_site = dataclasses.replace(site, prefix=site.prefix + "-central")
+        batched_site = dataclasses.replace(site, prefix=site.prefix + "-central-batched")
         n_robots = len(site.robot_nodes)
         print(f"bench central: {len(site.nodes)} nodes, {n_robots} robots, {jobs} jobs per batch, "
               f"tasks of {TASK_SECONDS} s x time scale {time_scale}, policy {site.migration.policy}, "
               f"{repeats} repeat(s)", file=out, flush=True)
         rows = []
-        with WireCounter([site.prefix, central_site.prefix]) as wire:
+        with WireCounter([site.prefix, central_site.prefix, batched_site.prefix]) as wire:
             async with AsyncExitStack() as stack:
                 t0 = time.monotonic()
                 agents = await stack.enter_async_context(bounded(
                     SiteRun(site, events_path=None, time_scale=time_scale, processes=processes), "the agents' site", out))
                 central = await stack.enter_async_context(bounded(
                     CentralRun(central_site, time_scale=time_scale), "the central run", out))
-                print(f"  both systems up in {time.monotonic() - t0:.1f} s", file=out, flush=True)
+                batched = await stack.enter_async_context(bounded(
+                    CentralRun(batched_site, time_scale=time_scale, mode="batched"), "the batched central run", out))
+                print(f"  the three systems up in {time.monotonic() - t0:.1f} s", file=out, flush=True)
                 for n in counts:
                     res: dict[str, list[float]] = {k: [] for k in ("a_spt", "c_spt", "a_msg", "c_msg", "a_log",
-                                                                   "a_del", "c_del", "a_hops", "a_mk", "c_mk")}
+                                                                   "a_del", "c_del", "a_hops", "a_mk", "c_mk",
+                                                                   "b_spt", "b_msg", "b_mk")}
                     for rep in range(repeats):
                         tag = f"{n}r{rep}"
                         a = await _agents_batch(agents, wire, site.prefix, n, jobs, tag, time_scale)
                         c = await _central_batch(central, wire, central_site.prefix, n, jobs, tag, time_scale)
+                        b = await _central_batch(batched, wire, batched_site.prefix, n, jobs, tag, time_scale)
+                        for k, v in (("b_spt", b["spt"]), ("b_msg", b["msgs"]), ("b_mk", b["makespan"])):
+                            res[k].append(v)
                         for k, v in (("a_spt", a["spt"]), ("c_spt", c["spt"]), ("a_msg", a["msgs"]),
                                      ("c_msg", c["msgs"]), ("a_log", a["log"]), ("a_del", a["deliveries"]),
                                      ("c_del", c["deliveries"]), ("a_hops", a["hops"]), ("a_mk", a["makespan"]),
@@ -344,7 +351,8 @@ async def bench_central(tasks_per_job: Sequence[int], *, nodes: int = 100, jobs:
                             res[k].append(v)
                         print(f"  tasks/job {n:3d} run {rep + 1}: agents {a['spt']:.3f} s/task "
                               f"{a['msgs']:.1f} msgs/task ({a['hops']:.1f} hops/task), central "
-                              f"{c['spt']:.3f} s/task {c['msgs']:.1f} msgs/task", file=out, flush=True)
+                              f"{c['spt']:.3f} s/task {c['msgs']:.1f} msgs/task, batched central "
+                              f"{b['spt']:.3f} s/task {b['msgs']:.1f} msgs/task", file=out, flush=True)
                     row: dict[str, Any] = {"tasks_per_job": n,
                            "agents_s_per_task": _r(_median(res["a_spt"])),
                            "central_s_per_task": _r(_median(res["c_spt"])),
@@ -358,26 +366,37 @@ async def bench_central(tasks_per_job: Sequence[int], *, nodes: int = 100, jobs:
                            "central_makespan_s": _r(_median(res["c_mk"]), 3),
                            "agents_s_per_task_runs": [_r(x) for x in res["a_spt"]],
                            "central_s_per_task_runs": [_r(x) for x in res["c_spt"]],
+                           "central_batched_s_per_task": _r(_median(res["b_spt"])),
+                           "central_batched_msgs_per_task": _r(_median(res["b_msg"]), 2),
+                           "central_batched_makespan_s": _r(_median(res["b_mk"]), 3),
                            "nominal_s_per_task": TASK_SECONDS}
                     a_spt, c_spt = row["agents_s_per_task"], row["central_s_per_task"]
                     for side, spt in (("agents", a_spt), ("central", c_spt)):  # wall-clock ms a task costs
                         row[f"{side}_overhead_ms_per_task"] = (
                             round((spt - TASK_SECONDS) * time_scale * 1e3, 2) if spt else None)
                     row["agents_over_central"] = _r(a_spt / c_spt) if a_spt and c_spt else None
+                    b_spt = row["central_batched_s_per_task"]
+                    row["agents_over_central_batched"] = _r(a_spt / b_spt) if a_spt and b_spt else None
                     rows.append(row)
                 agents_records = list(agents.log.records) if agents.log else []
                 central_records = list(central.records)
+                batched_records = list(batched.records)
                 grants = list(central.server.grant_log) if central.server else []
+                b_grants = list(batched.server.grant_log) if batched.server else []
         a_check, c_check = check_records(agents_records), check_records(central_records)
+        b_check = check_records(batched_records)
     verdict = _verdict(rows)
     print(f"  check: agents {'ok' if a_check.ok else a_check.violations[:3]}, central "
-          f"{'ok' if c_check.ok else c_check.violations[:3]}; {verdict}", file=out, flush=True)
+          f"{'ok' if c_check.ok else c_check.violations[:3]}, batched central "
+          f"{'ok' if b_check.ok else b_check.violations[:3]}; {verdict}", file=out, flush=True)
     return {"bench": "central", "nodes": len(site.nodes), "robots": n_robots, "jobs_per_batch": jobs,
             "time_scale": time_scale, "repeats": repeats, "policy": site.migration.policy,
             "processes": processes, "rows": rows,
             "agents_check": "ok" if a_check.ok else a_check.violations[:20],
             "central_check": "ok" if c_check.ok else c_check.violations[:20],
-            "central_overlaps": grant_overlaps(grants), "verdict": verdict, "paper": PAPER_FIG3}
+            "central_batched_check": "ok" if b_check.ok else b_check.violations[:20],
+            "central_overlaps": grant_overlaps(grants), "central_batched_overlaps": grant_overlaps(b_grants),
+            "verdict": verdict, "paper": PAPER_FIG3}
 
 
 def _verdict(rows: Sequence[dict[str, Any]]) -> str:
@@ -387,9 +406,11 @@ def _verdict(rows: Sequence[dict[str, Any]]) -> str:
     worst = max(ratios, key=lambda x: x[1])
     within = all(x <= 1.10 for _, x in ratios)
     last = max(ratios)[1]
+    batched = [r["agents_over_central_batched"] for r in rows if r.get("agents_over_central_batched")]
     return (f"agents/central time per task {min(x for _, x in ratios):.3f}..{worst[1]:.3f} "
             f"(worst at {worst[0]} tasks/job); within 10% everywhere: {'yes' if within else 'no'}; "
-            f"ahead at {max(ratios)[0]} tasks/job: {'yes' if last < 1.0 else 'no'}")
+            f"ahead at {max(ratios)[0]} tasks/job: {'yes' if last < 1.0 else 'no'}"
+            + (f"; agents/batched central {min(batched):.3f}..{max(batched):.3f}" if batched else ""))
 
 
 def grant_overlaps(grants: Sequence[tuple[float, str, str, str]]) -> list[str]:
@@ -492,25 +513,47 @@ async def bench_sweep(robot_counts: Sequence[int], task_seconds: Sequence[float]
                   f"of a core ({row['central_server_cpu_ms_per_task']:.3f} ms CPU a task), its robots' processes "
                   f"{row['central_robot_processes_cpu_pct']:.0f}%; agents {row['agents_tasks_per_s']:.0f}/s, "
                   f"J_Dist's process {row['agents_jdist_process_cpu_pct']:.0f}%, hosts' processes "
-                  f"{row['agents_host_processes_cpu_pct']:.0f}%", file=out, flush=True)
+                  f"{row['agents_host_processes_cpu_pct']:.0f}%; batched central "
+                  f"{row['central_batched_tasks_per_s']:.0f}/s; tasks/s per core: agents "
+                  f"{row['agents_tasks_per_s_per_core']}, central {row['central_tasks_per_s_per_core']}, batched "
+                  f"{row['central_batched_tasks_per_s_per_core']}", file=out, flush=True)
     return rows
 
 
-async def _sweep_point(site: Site, central_site: Site, r: int, d: float, processes: int) -> dict[str, Any]:
+async def _central_point(central_site: Site, jobs: Sequence[Job], timeout: float, processes: int,
+                         mode: str) -> dict[str, Any]:
+    """One central design at one sweep point: tasks/s, its server's CPU and its robots' processes'."""
     from .central import CentralRun
+
+    async with bounded(CentralRun(central_site, robot_processes=processes, mode=mode),
+                       f"the {mode} central run", sys.stderr) as central:
+        s0 = await central.server_stats()
+        w0, k0 = time.monotonic(), _children_cpu()
+        ids = await central.submit(jobs)
+        ok = await central.wait_finished(ids, timeout)
+        w1 = time.monotonic()
+        k1 = _children_cpu()
+        s1 = await central.server_stats(since=len(s0["done_ts"]))
+    server_cpu = s1["cpu_s"] - s0["cpu_s"]
+    return {"rate": rate_of(s1["done_ts"]), "server_cpu_s": server_cpu, "robots_cpu_s": (k1 - k0) - server_cpu,
+            "wall_s": w1 - w0, "requests": s1["requests"] - s0["requests"], "finished": ok}
+
+
+def _per_core(rate: float, cpu_s: float, wall_s: float) -> float | None:
+    """Tasks per second per core busy: the rate over the cores the side's processes kept busy."""
+    cores = cpu_s / wall_s if wall_s > 0 else 0.0
+    return round(rate / cores, 1) if cores > 0 else None
+
+
+async def _sweep_point(site: Site, central_site: Site, r: int, d: float, processes: int) -> dict[str, Any]:
     from .runner import SiteRun
 
     timeout = 120.0 + 6.0 * 4 * r * d
     jobs = pipeline_jobs(r, 3 * r, f"{r}d{d:g}")
-    async with bounded(CentralRun(central_site, robot_processes=processes), "the central run", sys.stderr) as central:
-        s0 = await central.server_stats()
-        w0, k0 = time.monotonic(), _children_cpu()
-        ids = await central.submit(jobs)
-        ok_c = await central.wait_finished(ids, timeout)
-        w1 = time.monotonic()
-        k1 = _children_cpu()
-        s1 = await central.server_stats(since=len(s0["done_ts"]))
-        c_rate = rate_of(s1["done_ts"])
+    tasks = r * 3 * r
+    c = await _central_point(central_site, jobs, timeout, processes, "paper")
+    b = await _central_point(dataclasses.replace(central_site, prefix=central_site.prefix + "-batched"), jobs,
+                             timeout, processes, "batched")
     async with bounded(SiteRun(site, events_path=None, processes=processes), "the agents' site", sys.stderr) as agents:
         assert agents.log is not None and agents.distributor is not None  # set by __aenter__
         cpu0, w2, h0 = _cpu_self(), time.monotonic(), _children_cpu()
@@ -519,18 +562,27 @@ async def _sweep_point(site: Site, central_site: Site, r: int, d: float, process
         cpu1, w3, h1 = _cpu_self(), time.monotonic(), _children_cpu()
         await agents.log.settle(quiet_s=0.1, max_s=1.0)
         a_rate = steady_rate(agents.log.records, aids)
+    c_rate, b_rate = c["rate"], b["rate"]
     return {"robots": r, "task_s": d, "offered_tasks_per_s": round(r / d, 1),
             "central_tasks_per_s": round(c_rate, 1), "agents_tasks_per_s": round(a_rate, 1),
-            "central_server_cpu_pct": round(100 * (s1["cpu_s"] - s0["cpu_s"]) / (w1 - w0), 1),
-            "central_server_requests": s1["requests"] - s0["requests"],
-            "central_server_cpu_ms_per_task": round(1e3 * (s1["cpu_s"] - s0["cpu_s"]) / max(1, r * 3 * r), 4),
-            "central_server_core_saturates_at_tasks_per_s": round(r * 3 * r / (s1["cpu_s"] - s0["cpu_s"]))
-            if s1["cpu_s"] > s0["cpu_s"] else None,
+            "central_batched_tasks_per_s": round(b_rate, 1),
+            "central_server_cpu_pct": round(100 * c["server_cpu_s"] / c["wall_s"], 1),
+            "central_server_requests": c["requests"],
+            "central_server_cpu_ms_per_task": round(1e3 * c["server_cpu_s"] / max(1, tasks), 4),
+            "central_server_core_saturates_at_tasks_per_s": round(tasks / c["server_cpu_s"])
+            if c["server_cpu_s"] > 0 else None,
+            "central_batched_server_cpu_pct": round(100 * b["server_cpu_s"] / b["wall_s"], 1),
+            "central_batched_server_core_saturates_at_tasks_per_s": round(tasks / b["server_cpu_s"])
+            if b["server_cpu_s"] > 0 else None,
             "agents_jdist_process_cpu_pct": round(100 * (cpu1 - cpu0) / (w3 - w2), 1),
             "agents_host_processes_cpu_pct": round(100 * (h1 - h0) / (w3 - w2), 1),
-            "central_robot_processes_cpu_pct":
-                round(100 * ((k1 - k0) - (s1["cpu_s"] - s0["cpu_s"])) / (w1 - w0), 1),
-            "central_finished": ok_c, "agents_finished": ok_a}
+            "central_robot_processes_cpu_pct": round(100 * c["robots_cpu_s"] / c["wall_s"], 1),
+            # every process of a side, J_Dist's (with the router and the log) and the hosts' for the agents
+            "agents_tasks_per_s_per_core": _per_core(a_rate, (cpu1 - cpu0) + (h1 - h0), w3 - w2),
+            "central_tasks_per_s_per_core": _per_core(c_rate, c["server_cpu_s"] + c["robots_cpu_s"], c["wall_s"]),
+            "central_batched_tasks_per_s_per_core": _per_core(b_rate, b["server_cpu_s"] + b["robots_cpu_s"],
+                                                              b["wall_s"]),
+            "central_finished": c["finished"], "central_batched_finished": b["finished"], "agents_finished": ok_a}
 
 
 # -- the figure ----------------------------------------------------------------------------------------

@@ -6,6 +6,7 @@ Zenoh request/reply through :class:`teop_hw.transport.Transport`::
 
     <prefix>/central/server        queryable of the server: ``ready``, ``done``, ``submit``, ``stats``
     <prefix>/central/robot/<id>    queryable of a robot: ``go`` (run this task now)
+    <prefix>/central/go            the batched design's gos of one scheduling pass, one put
 
 A free robot asks ``ready``; a robot that finished a task reports ``done`` (and so asks for
 its next one). The server releases that task's resources, grants the resources of every
@@ -16,10 +17,18 @@ psi_i has been relinquished", Section 7.1.1). A robot is bound to a sequence of 
 its first task to its last, as with the agents, and a new sequence is admitted only at
 the head of one FIFO queue, as J_Dist admits jobs.
 
-The baseline has no fault tolerance (nor had the paper's): a robot that stops answering
-fails its job. The paper's robots messaged the server when a task was to start and when it
-ended; here the report of an end is also the request for the next task (fewer messages, a
-stronger baseline). ``python -m teop_hw.central SITE.toml --connect EP`` runs the server
+Two designs run side by side (``mode``):
+
+* ``paper``, Section 7.1.1 as written: a robot asks the server when a task is to begin
+  (``begin``: go or wait) and reports when it ended (``done``: acknowledged); the server tells
+  each robot a waited-for resource is free by a ``go`` query of its own.
+* ``batched``, the strongest central design we can write: the report of an end is also the
+  request for the next task (its go comes in the reply), and every other go of one
+  scheduling pass goes out as one put on ``<prefix>/central/go`` that the robots subscribe
+  to (no round trip per go).
+
+The baseline has no fault tolerance (nor had the paper's): a robot that stops answering a
+go query fails its job (``batched`` puts are not answered, so it cannot even tell). ``python -m teop_hw.central SITE.toml --connect EP`` runs the server
 alone in its own process, ``... --robot R1 --robot R2`` some robots' clients (the
 saturation sweep measures the server's CPU there).
 """
@@ -60,6 +69,14 @@ def server_key(t: Transport) -> str:
 
 def robot_key(t: Transport, robot: str) -> str:
     return t.key("central", "robot", robot)
+
+
+def go_key(t: Transport) -> str:
+    return t.key("central", "go")
+
+
+MODES = ("paper", "batched")
+"""Section 7.1.1's central server as written, and the strongest central design (see above)."""
 
 
 def _cpu_s() -> float:
@@ -238,9 +255,13 @@ class Scheduler:
 class CentralServer:
     """The scheduler behind ``<prefix>/central/server``; tells unblocked robots to go."""
 
-    def __init__(self, site: Site, transport: Transport, *, sink: Sink | None = None) -> None:
+    def __init__(self, site: Site, transport: Transport, *, sink: Sink | None = None, mode: str = "paper") -> None:
+        if mode not in MODES:
+            raise RunError(f"central: mode {mode!r} is not one of {', '.join(MODES)}")
         self.site = site
         self.t = transport
+        self.mode = mode
+        self._next: dict[str, dict[str, Any]] = {}  # paper: a robot's go decided at its done, told at its begin
         self.scheduler = Scheduler(site, sink=sink)
         self.scheduler.on_finish = lambda job: self._changed.set()
         self.stats = ServerStats()
@@ -283,12 +304,20 @@ class CentralServer:
         return True
 
     def _send(self, grants: list[Grant], asker: str | None) -> dict[str, Any] | None:
-        """Spawn a go for every grant but the asker's, which is returned (its reply)."""
+        """Tell every granted robot but the asker to go (``batched``: in one put), and return
+        the asker's order (its reply)."""
         mine = None
+        others: dict[str, dict[str, Any]] = {}
         for robot, order in grants:
             if robot == asker:
                 mine = order
             else:
+                others[robot] = order
+        if others and self.mode == "batched":
+            self.stats.go_sent += len(others)
+            self.t.publish(go_key(self.t), json.dumps({"orders": others}).encode())
+        else:
+            for robot, order in others.items():
                 task = asyncio.ensure_future(self._send_go(robot, order))
                 self._tasks.add(task)
                 task.add_done_callback(self._tasks.discard)
@@ -319,10 +348,19 @@ class CentralServer:
             self.seen.add(robot)
             if op == "ready":
                 grants = self.scheduler.ready(robot)
+            elif op == "begin" and self.mode == "paper":
+                # the robot asks to begin its next task: go if its resources were free at its done
+                held = self._next.pop(robot, None)
+                return json.dumps({"go": held} if held else {"wait": True}).encode()
             elif op == "done":
                 self.done_ts.append(time.time())
                 grants = self.scheduler.done(robot, str(req.get("job")), str(req.get("task")),
                                              bool(req.get("ok")), str(req.get("reason", "")))
+                if self.mode == "paper":  # a report, acknowledged; its next go waits for its begin
+                    order = self._send(grants, robot)
+                    if order:
+                        self._next[robot] = order
+                    return b'{"ok": true}'
             else:
                 raise ValueError(f"unknown op {op!r}")
             order = self._send(grants, robot)
@@ -374,7 +412,10 @@ class CentralRobot:
     """A robot client: programs on board, runs what the server says, reports back."""
 
     def __init__(self, site: Site, node_id: str, transport: Transport, driver: RobotDriver, *,
-                 time_scale: float, sink: Sink | None = None) -> None:
+                 time_scale: float, sink: Sink | None = None, mode: str = "paper") -> None:
+        if mode not in MODES:
+            raise RunError(f"central: mode {mode!r} is not one of {', '.join(MODES)}")
+        self.mode = mode
         self.site = site
         self.node_id = node_id
         self.t = transport
@@ -389,6 +430,8 @@ class CentralRobot:
     async def start(self) -> None:
         await self.driver.connect()
         self.t.serve(robot_key(self.t, self.node_id), self._on_go)
+        if self.mode == "batched":
+            self.t.subscribe(go_key(self.t), self._on_batch)
         self._loop = asyncio.ensure_future(self._run())
 
     async def stop(self) -> None:
@@ -408,6 +451,11 @@ class CentralRobot:
             raise ValueError("not a go order for a task of this site")
         self.orders.put_nowait(order)
         return b"{}"
+
+    def _on_batch(self, _key: str, payload: bytes) -> None:
+        order = (json.loads(payload).get("orders") or {}).get(self.node_id)
+        if isinstance(order, dict) and order.get("task") in self.site.tasks:
+            self.orders.put_nowait(order)
 
     async def _ask(self, req: dict[str, Any]) -> None:
         reply = json.loads(await self.t.request(server_key(self.t), json.dumps(req).encode(),
@@ -435,6 +483,8 @@ class CentralRobot:
             self.sink({"kind": "task_end", "ts": time.time(), "ok": ok, **base})
             await self._ask({"op": "done", "robot": self.node_id, "job": order["job"],
                              "task": task.id, "ok": ok, "reason": reason})
+            if self.mode == "paper":  # Section 7.1.1: it asks to begin its next task
+                await self._ask({"op": "begin", "robot": self.node_id})
 
 
 class CentralRun:
@@ -442,7 +492,10 @@ class CentralRun:
     process) and one client session per robot."""
 
     def __init__(self, site: Site, *, time_scale: float = 1.0, server_process: bool = False,
-                 robot_processes: int = 0) -> None:
+                 robot_processes: int = 0, mode: str = "paper") -> None:
+        if mode not in MODES:
+            raise RunError(f"central: mode {mode!r} is not one of {', '.join(MODES)}")
+        self.mode = mode
         self.site = site
         self.time_scale = time_scale
         self.server_process = server_process or robot_processes > 0
@@ -492,10 +545,11 @@ class CentralRun:
             if not self.site.path.is_file():
                 raise RunError("a central server in its own process needs the site file on disk")
             self._proc = subprocess.Popen([sys.executable, "-m", "teop_hw.central", str(self.site.path),
-                                           "--connect", self.endpoint], stdin=subprocess.DEVNULL)
+                                           "--connect", self.endpoint, "--mode", self.mode],
+                                          stdin=subprocess.DEVNULL)
             await self._wait_server()
         else:
-            self.server = CentralServer(self.site, await self._open(), sink=self.records.append)
+            self.server = CentralServer(self.site, await self._open(), sink=self.records.append, mode=self.mode)
             await self.server.start()
         if self.robot_processes > 0:
             import subprocess
@@ -503,7 +557,7 @@ class CentralRun:
             ids = [n.id for n in self.site.robot_nodes]
             for part in (ids[i::self.robot_processes] for i in range(self.robot_processes)):
                 cmd = [sys.executable, "-m", "teop_hw.central", str(self.site.path), "--connect", self.endpoint,
-                       "--time-scale", repr(self.time_scale)]
+                       "--time-scale", repr(self.time_scale), "--mode", self.mode]
                 for rid in part:
                     cmd += ["--robot", rid]
                 self._robot_procs.append(subprocess.Popen(cmd, stdin=subprocess.DEVNULL))
@@ -513,7 +567,7 @@ class CentralRun:
             assert node.robot is not None  # robot nodes always have a driver spec
             driver = make_driver(node.robot.driver, node.id, node.robot.options)
             robot = CentralRobot(self.site, node.id, await self._open(), driver,
-                                 time_scale=self.time_scale, sink=self.records.append)
+                                 time_scale=self.time_scale, sink=self.records.append, mode=self.mode)
             self.robots.append(robot)
             await robot.start()
 
@@ -580,7 +634,8 @@ class CentralRun:
             self._router = None
 
 
-async def _serve(site: Site, connect: Sequence[str], robots: Sequence[str], time_scale: float) -> None:
+async def _serve(site: Site, connect: Sequence[str], robots: Sequence[str], time_scale: float,
+                 mode: str = "paper") -> None:
     """The server, or (``robots``) those robots' clients, until SIGTERM."""
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
@@ -593,7 +648,7 @@ async def _serve(site: Site, connect: Sequence[str], robots: Sequence[str], time
     try:
         transports.append(await Transport.open(site.prefix, connect=connect))  # one session a process
         if not robots:
-            server = CentralServer(site, transports[0])
+            server = CentralServer(site, transports[0], mode=mode)
             await server.start()
         for rid in robots:
             node = site.nodes.get(rid)
@@ -601,7 +656,8 @@ async def _serve(site: Site, connect: Sequence[str], robots: Sequence[str], time
                 raise RunError(f"{rid} is not a robot of site {site.name}")
             transports.append(transports[0].share())
             clients.append(CentralRobot(site, rid, transports[-1],
-                                        make_driver(node.robot.driver, rid, node.robot.options), time_scale=time_scale))
+                                        make_driver(node.robot.driver, rid, node.robot.options), time_scale=time_scale,
+                                        mode=mode))
             await clients[-1].start()
         await stop.wait()
     finally:
@@ -621,9 +677,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--connect", action="append", required=True)
     p.add_argument("--robot", action="append", default=[], help="run this robot's client (repeat)")
     p.add_argument("--time-scale", type=float, default=1.0)
+    p.add_argument("--mode", choices=MODES, default="paper", help="the design (see the module's docstring)")
     args = p.parse_args(argv)
     try:
-        asyncio.run(_serve(load_site(args.site), args.connect, args.robot, args.time_scale))
+        asyncio.run(_serve(load_site(args.site), args.connect, args.robot, args.time_scale, args.mode))
     except (TeopError, TransportError) as exc:
         print(f"central: {exc}", file=sys.stderr)
         return 1

@@ -76,6 +76,27 @@ def _listen_endpoint(text: str) -> str:
     return _endpoint(text, listen=True)
 
 
+def _soak_parser(bsub: Any) -> None:
+    """``teop bench soak`` (teop_hw.bench_soak; its parser here so the CLI starts without Zenoh)."""
+    p = bsub.add_parser("soak", help="memory of J_Dist and the hosts as jobs finish (flat in history?)",
+                        description="Runs teop jdist --events and teop host processes for a generated ring, "
+                                    "submits N jobs in batches, samples every process's RSS as jobs finish "
+                                    "and prints the growth in KB per finished job after the warm-up.")
+    p.add_argument("--jobs", type=int, default=5000, metavar="N", help="jobs to run (default 5000)")
+    p.add_argument("--nodes", type=int, default=100, help="ring size, a multiple of 10 (default 100)")
+    p.add_argument("--tasks", type=int, default=10, help="tasks per job (default 10)")
+    p.add_argument("--task-seconds", type=float, default=0.001, metavar="S", help="per task (default 0.001)")
+    p.add_argument("--host-processes", type=int, default=1, metavar="P",
+                   help="teop host processes the nodes are split over (default 1)")
+    p.add_argument("--batch", type=int, default=200, help="jobs per submission (default 200)")
+    p.add_argument("--warmup", type=int, default=1000, metavar="J",
+                   help="finished jobs before the growth is measured (default 1000)")
+    p.add_argument("--samples", type=int, default=40, help="memory samples over the run (default 40)")
+    p.add_argument("--dir", type=Path, metavar="DIR", help="keep the site and the event log here")
+    p.add_argument("--no-check", action="store_true", help="skip the checker on the log (long soaks)")
+    p.add_argument("--json", type=Path, metavar="FILE", help="write the result (with every sample) as JSON")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(
         prog="teop", epilog=EPILOG,
@@ -208,6 +229,7 @@ def build_parser() -> argparse.ArgumentParser:
     from .bench_drills import add_parser as bench_drills_parser
 
     bench_drills_parser(bsub)
+    _soak_parser(bsub)
     from .gen import add_parser as gen_parser
 
     gen_parser(sub)
@@ -602,6 +624,10 @@ async def _bench(args: argparse.Namespace) -> int:
         from .bench_hop import run_cli as run_hop
 
         return await run_hop(args)
+    if args.bench == "soak":
+        from .bench_soak import run_cli as run_soak
+
+        return await run_soak(args)
     if args.bench == "throughput":
         from .bench_throughput import run_cli as run_throughput
 
@@ -634,14 +660,16 @@ async def _bench(args: argparse.Namespace) -> int:
                                     task_seconds=args.task_seconds, events_dir=args.events_dir)
         ok = all(r["check"] == "ok" and r["jobs_failed"] == 0 for r in data["results"])
         if args.plot:
-            from .gantt import plot_pipeline
+            from .gantt import pipeline_plot_note, plot_pipeline
 
             plot_pipeline(data, args.plot)
+            print(pipeline_plot_note(data, args.plot))
     else:
         data = await bench_idle(agents=args.agents, seconds=args.seconds, relays=args.relays, policy=args.policy)
         ok = True
     if args.json:
         write_json(args.json, data)
+        print(f"wrote {args.json}: the results as JSON")
     return 0 if ok else 1
 
 

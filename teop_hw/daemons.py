@@ -64,7 +64,7 @@ async def run_jdist(site: Site, *, listen: Sequence[str], connect: Sequence[str]
     dist = JobDistributor(site, transport)
     dist.alarm.say = lambda text: _say(f"jdist: {text}")
     # without a file it still takes the hosts' records for followers; a full disk is told once
-    log = EventLog(transport, events, alarm=dist.alarm)
+    log = EventLog(transport, events, alarm=dist.alarm, keep=False)  # memory flat however long it runs
     try:
         if store is not None and store.load(dist):
             running = dist.unfinished()

@@ -428,10 +428,13 @@ class EventLog:
 
     With ``follow=True`` it serves nothing and only watches the records another log
     accepted (``<prefix>/log/**``): ``teop submit --wait`` and the console use that.
+    With ``keep=False`` (a J_Dist that runs for months) ``records`` and ``finished`` stay
+    empty: the file (and the followers) have the records, only ``counts`` is kept.
     """
 
     def __init__(self, transport: Transport, path: str | Path | None, *, follow: bool = False,
-                 site: str | None = None, alarm: DiskAlarm | None = None) -> None:
+                 site: str | None = None, alarm: DiskAlarm | None = None, keep: bool = True) -> None:
+        self.keep = keep
         self.path = Path(path) if path else None
         self.follow = follow
         self.site = site or transport.prefix
@@ -654,11 +657,13 @@ class EventLog:
                 self._transport.publish(key, "\n".join(lines).encode())
             except TransportError as exc:  # followers miss it; the file has it
                 log.debug("event log: cannot re-publish: %s", exc)
+        keep = self.keep
         for rec in fresh:
-            self.records.append(rec)
+            if keep:
+                self.records.append(rec)
             kind = rec["kind"]
             self.counts[kind] += 1
-            if kind in ("job_done", "job_failed") and "job" in rec:
+            if keep and kind in ("job_done", "job_failed") and "job" in rec:
                 self.finished[str(rec["job"])] = rec
             for listener in self._listeners:
                 try:

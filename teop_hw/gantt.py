@@ -19,8 +19,29 @@ from .errors import ConfigError
 JOB_COLOURS = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2",
                "#7f7f7f", "#bcbd22", "#17becf"]
 
+
+def job_colours(n: int) -> list[str]:
+    """``n`` distinct colours: the ten above, then hues a golden angle apart at three lightnesses
+    (no two jobs of a chart share a colour, however many there are)."""
+    import colorsys
+
+    out = list(JOB_COLOURS[:n])
+    i = 0
+    while len(out) < n:
+        hue = (0.07 + i * 0.618034) % 1.0
+        light, sat = (0.35, 0.55, 0.72)[i % 3], (0.85, 0.65, 0.9)[(i // 3) % 3]
+        r, g, b = colorsys.hls_to_rgb(hue, light, sat)
+        colour = f"#{round(r * 255):02x}{round(g * 255):02x}{round(b * 255):02x}"
+        if colour not in out:
+            out.append(colour)
+        i += 1
+    return out
+
+
 PAPER_SPEEDUP = {1: 1.0, 2: 1.75, 3: 1.84, 4: 2.21}
 """Speedups the paper measured on its NXT robots for 1-4 robots (Section 7.2, Fig. 6)."""
+PAPER_SHAPE = (4, 4)
+"""The experiment those speedups are of: 4 jobs of 4 tasks (Fig. 6)."""
 
 
 @dataclass(frozen=True)
@@ -36,9 +57,10 @@ class Box:
 @dataclass(frozen=True)
 class Mark:
     at: float
-    kind: str  # "edit", "left", "joined"
+    kind: str  # "edit", "left", "joined", "failed" (a job cancelled or failed)
     text: str
     robot: str | None = None
+    job: str | None = None
 
 
 def _robot_clock(records: Sequence[dict[str, Any]]) -> bool:
@@ -90,9 +112,14 @@ def boxes_and_marks(records: Sequence[dict[str, Any]], clock: str = "auto"
             marks.append(Mark(at(rec), "left" if kind == "robot_left" else "joined",
                               f"{rec['robot']} {'leaves' if kind == 'robot_left' else 'joins'} "
                               f"({rec.get('reason', '')})", str(rec["robot"])))
+        elif kind == "job_failed" and rec.get("job") is not None:
+            reason = str(rec.get("reason") or "failed")
+            word = "cancelled" if "cancel" in reason else f"failed: {reason}"
+            marks.append(Mark(at(rec), "failed", f"{rec['job']} {word}", job=str(rec["job"])))
     t0 = min(b.start for b in boxes)
     boxes = [Box(b.robot, b.job, b.task, b.start - t0, b.end - t0, b.ok) for b in boxes]
-    marks = [Mark(m.at - t0, m.kind, m.text, m.robot) for m in marks if m.at >= t0 - 1e-6]
+    marks = [Mark(max(0.0, m.at - t0), m.kind, m.text, m.robot, m.job) for m in marks
+             if m.at >= t0 - 1e-6 or m.kind == "failed"]
     return boxes, marks, "robot clock (simulated s)" if robot_clock else "wall clock (s)"
 
 
@@ -110,12 +137,16 @@ class _Run:
     marks: list[Mark]
     axis: str
     jobs: list[str]
+    robots: list[str]
 
     @classmethod
     def of(cls, title: str, records: Sequence[dict[str, Any]], clock: str) -> "_Run":
         boxes, marks, axis = boxes_and_marks(records, clock)
         jobs = [str(r["job"]) for r in records if r.get("kind") == "job_submitted"]
-        return cls(title, boxes, marks, axis, list(dict.fromkeys(jobs + [b.job for b in boxes])))
+        # every robot of the pool has a row, an idle one too (it ran nothing: that is the finding)
+        pool = [str(r["robot"]) for r in records if r.get("kind") in ("robot_joined", "robot_left") and r.get("robot")]
+        return cls(title, boxes, marks, axis, list(dict.fromkeys(jobs + [b.job for b in boxes])),
+                   _ordered(pool + [b.robot for b in boxes]))
 
 
 def draw(records: Sequence[dict[str, Any]], out: str | Path, *, by: str = "both", clock: str = "auto",
@@ -132,6 +163,8 @@ def draw_runs(runs: Sequence[tuple[str, Sequence[dict[str, Any]]]], out: str | P
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    plt.rcParams["svg.fonttype"] = "none"  # an SVG's labels stay text (searchable, and tests read them)
     from matplotlib.patches import Patch
 
     out = Path(out)
@@ -139,14 +172,15 @@ def draw_runs(runs: Sequence[tuple[str, Sequence[dict[str, Any]]]], out: str | P
         raise ConfigError(str(out), "--out", "the figure is a .png or a .svg")
     parsed = [_Run.of(t, recs, clock) for t, recs in runs]
     jobs = list(dict.fromkeys(j for r in parsed for j in r.jobs))
-    colour = {j: JOB_COLOURS[i % len(JOB_COLOURS)] for i, j in enumerate(jobs)}
+    colour = dict(zip(jobs, job_colours(len(jobs))))
+    ended = {m.job: m.text for run in parsed for m in run.marks if m.kind == "failed"}
     kinds = ["robot", "job"] if by == "both" else [by]
     panels = [(run, kind) for run in parsed for kind in kinds]
 
     def rows_of(run: _Run, kind: str) -> list[str]:
         if kind == "robot":
-            return _ordered(b.robot for b in run.boxes)
-        return [j for j in run.jobs if any(b.job == j for b in run.boxes)]
+            return run.robots
+        return [j for j in run.jobs if any(b.job == j for b in run.boxes) or j in ended]
 
     heights = [max(2, len(rows_of(run, kind))) for run, kind in panels]
     fig, axes = plt.subplots(len(panels), 1, figsize=(13, 1.2 + 0.55 * sum(heights) + 0.8 * len(panels)),
@@ -164,8 +198,16 @@ def draw_runs(runs: Sequence[tuple[str, Sequence[dict[str, Any]]]], out: str | P
                 if width > span * 0.012 * len(label) / 2:
                     ax.text(b.start + width / 2, y, label, ha="center", va="center", fontsize=7,
                             color="white", fontweight="bold", clip_on=True)
+        for y, row in enumerate(rows):
+            if kind == "robot" and not any(b.robot == row for b in run.boxes):
+                ax.annotate("idle: ran no task", (0.0, y), fontsize=8, color="#555555", ha="left", va="center")
         for m in run.marks:
-            if m.kind == "edit":
+            if m.kind == "failed":
+                if kind == "job" and m.job in rows:
+                    y = rows.index(m.job)
+                    ax.plot([m.at], [y], marker="X", markersize=11, color="#b00000", zorder=5)
+                    ax.annotate(m.text + "  ", (m.at, y), fontsize=7, ha="right", va="center", color="#b00000")
+            elif m.kind == "edit":
                 ax.axvline(m.at, color="#7a1fa2", linestyle="--", linewidth=0.9)
                 if kind == kinds[0]:
                     ax.annotate(" " + m.text, (m.at, -0.82), fontsize=7, color="#7a1fa2", ha="left", va="top")
@@ -182,13 +224,14 @@ def draw_runs(runs: Sequence[tuple[str, Sequence[dict[str, Any]]]], out: str | P
         ax.grid(axis="x", linestyle=":", linewidth=0.5)
         if kind == kinds[0]:
             run_span = max(b.end for b in run.boxes)
-            robots = len({b.robot for b in run.boxes})
+            robots = len(run.robots)
             if run.title:
                 ax.set_title(run.title, fontsize=10, loc="left", fontweight="bold")
             ax.set_title(f"{len(run.boxes)} tasks, {len(run.jobs)} jobs, {robots} robot{'s' * (robots != 1)}, "
                          f"makespan {run_span:.1f} s", fontsize=9, loc="right")
     axes[-1, 0].set_xlabel(f"time, {parsed[0].axis}")
-    handles = [Patch(facecolor=colour[j], edgecolor="black", label=j) for j in jobs]
+    handles = [Patch(facecolor=colour[j], edgecolor="black",
+                     label=f"{j} ({ended[j].split(' ', 1)[1]})" if j in ended else j) for j in jobs]
     if any(not b.ok for run in parsed for b in run.boxes):
         handles.append(Patch(facecolor="white", edgecolor="black", hatch="///", label="failed / cut off"))
     fig.legend(handles=handles, loc="outside upper center", ncol=min(8, len(handles)), fontsize=8, frameon=False)
@@ -220,36 +263,67 @@ def draw_log(logs: str | Path | Sequence[str | Path], out: str | Path, *, by: st
     return draw_runs(runs, out, by=by, clock=clock)
 
 
+def paper_comparable(data: dict[str, Any]) -> bool:
+    """The paper's speedups are for its experiment's shape only: compare like with like."""
+    return (data.get("jobs"), data.get("tasks")) == PAPER_SHAPE
+
+
 def plot_pipeline(data: dict[str, Any], out: str | Path) -> Path:
-    """``teop bench pipeline --plot``: speedup against robots, the ideal and the paper's."""
+    """``teop bench pipeline --plot``: speedup against robots and this run's ideal bound; the
+    paper's points only for a run of the paper's shape (4 jobs x 4 tasks)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    plt.rcParams["svg.fonttype"] = "none"  # an SVG's labels stay text (searchable, and tests read them)
+
     out = Path(out)
+    if out.suffix.lower() not in (".png", ".svg"):
+        raise ConfigError(str(out), "--plot", "the figure is a .png or a .svg")
     rows = sorted(data["results"], key=lambda r: r["robots"])
     if not rows:
         raise ConfigError(str(out), "results", "no benchmark results to plot")
     k = [r["robots"] for r in rows]
     fig, ax = plt.subplots(figsize=(6.5, 4.2))
-    ax.plot(k, [r["ideal_speedup"] for r in rows], "k--", marker="o", label="ideal pipeline")
-    ax.plot(k, [r["speedup"] for r in rows], "-", marker="s", color="#1f77b4", label="measured (teop-hw)")
-    paper = [(n, PAPER_SPEEDUP[n]) for n in k if n in PAPER_SPEEDUP]
-    if paper:
-        ax.plot(*zip(*paper), ":", marker="^", color="#d62728", label="paper, NXT robots (Sec. 7.2)")
+    # the ideal as a wide pale band under the measured line: both show where they coincide
+    ax.plot(k, [r["ideal_speedup"] for r in rows], "-", color="#999999", linewidth=7, alpha=0.45,
+            solid_capstyle="round", zorder=1, label=f"ideal pipeline ({data.get('jobs')} jobs x {data.get('tasks')} tasks)")
+    ax.plot(k, [r["ideal_speedup"] for r in rows], "k--", linewidth=0.8, zorder=2)
+    ax.plot(k, [r["speedup"] for r in rows], "-", marker="s", color="#1f77b4", zorder=3, label="measured (teop-hw)")
+    if paper_comparable(data):
+        paper = [(n, PAPER_SPEEDUP[n]) for n in k if n in PAPER_SPEEDUP]
+        if paper:
+            ax.plot(*zip(*paper), ":", marker="^", color="#d62728", zorder=3,
+                    label="paper, NXT robots (Sec. 7.2, 4 jobs x 4 tasks)")
+    else:
+        fig.text(0.5, 0.005, f"the paper's points (4 jobs x 4 tasks) are not drawn: this run is "
+                             f"{data.get('jobs')} jobs x {data.get('tasks')} tasks", ha="center", va="bottom",
+                 fontsize=7, color="#555555")
     for r in rows:
         ax.annotate(f"{r['speedup']:.2f}", (r["robots"], r["speedup"]), textcoords="offset points",
                     xytext=(6, -12), fontsize=8, color="#1f77b4")
+        ax.annotate(f"{r['ideal_speedup']:.2f}", (r["robots"], r["ideal_speedup"]), textcoords="offset points",
+                    xytext=(-8, 8), fontsize=8, color="#555555", ha="right")
     ax.set_xticks(k)
     ax.set_xlabel("robots")
     ax.set_ylabel("speedup over one robot")
     ax.set_title(f"pipeline: {data.get('jobs')} jobs x {data.get('tasks')} tasks of "
                  f"{data.get('task_seconds')} s", fontsize=10)
     ax.grid(linestyle=":", linewidth=0.5)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
+    ax.legend(fontsize=8, loc="upper left")
+    ax.margins(y=0.12)
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=130)
     plt.close(fig)
     return out
+
+
+def pipeline_plot_note(data: dict[str, Any], out: str | Path) -> str:
+    """What ``--plot`` wrote, in one line."""
+    rows = sorted(data["results"], key=lambda r: r["robots"])
+    robots = ",".join(str(r["robots"]) for r in rows)
+    paper = ("with the paper's NXT points" if paper_comparable(data) else
+             "without the paper's points (they are for 4 jobs x 4 tasks)")
+    return f"wrote {out}: speedup of {robots} robots against the ideal pipeline, {paper}"

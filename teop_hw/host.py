@@ -269,7 +269,8 @@ class Host:
         self.state: RobotState = FREE
         self.resident: MobileAgent | None = None
         self._present: dict[tuple[str, str, int], MobileAgent] = {}
-        self._hops = HopFilter()
+        # a sender's retries come at most ack timeout + back-off apart, and stop once our token is gone
+        self._hops = HopFilter(window_s=4 * (site.migration.ack_timeout_s + 1.0) + LEASE_MS / 1000)
         self._fence: dict[tuple[str, str], int] = {}  # (agent, incarnation) -> lowest valid epoch
         self._recent: deque[tuple[str, str, int, str, float]] = deque(maxlen=512)
         self.peers = Liveness()

@@ -35,6 +35,7 @@ again behind (:meth:`JobBook._wound`).
 from __future__ import annotations
 
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, Iterator, Mapping, Protocol, Sequence
 
@@ -157,6 +158,25 @@ def task_from_edit(edit: Edit, base: Task | None, resources_known: Iterable[str]
                 base.description if base else "", base.idempotent if base else False)
 
 
+ENDED_MEMORY = 10_000
+"""Ended jobs whose id and outcome J_Dist keeps in memory (the newest): a job id is refused
+again and its outcome answered in ``status`` for this many; the event log (and ``--state``)
+keep every one."""
+
+
+class Ended(OrderedDict[str, "str | None"]):
+    """Ended jobs, id -> failure reason (None: done), bounded by count: the oldest go first."""
+
+    def __init__(self, limit: int = ENDED_MEMORY) -> None:
+        super().__init__()
+        self.limit = limit
+
+    def __setitem__(self, key: str, value: str | None) -> None:
+        super().__setitem__(key, value)
+        if len(self) > self.limit:
+            self.popitem(last=False)
+
+
 class JobBook:
     """Plans, agents, ledger and admission of one distributor; every decision synchronous."""
 
@@ -170,8 +190,9 @@ class JobBook:
         self.queues = ReleaseQueues(self.ledger)
         self.jobs: dict[str, JobState] = {}
         """Jobs not yet compacted: running, or ended with agents still out."""
-        self.ended: dict[str, str | None] = {}
-        """Jobs ended and compacted out of memory: id -> failure reason (None: done)."""
+        self.ended: Ended = Ended()
+        """Jobs ended and compacted out of memory: id -> failure reason (None: done), the newest
+        ENDED_MEMORY of them."""
         self.active: set[tuple[str, int]] = set()
         self.robots: set[str] = set()
         self.paused = False

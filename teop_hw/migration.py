@@ -136,23 +136,45 @@ class Liveness:
 class HopFilter:
     """The receiver's memory of hand-overs taken: (agent, incarnation, epoch) -> last hop id.
 
-    Bounded (least recently used entries forgotten first) so a long run does not grow it."""
+    Bounded by time and count so a long run does not grow it: an entry is forgotten once no
+    hand-over of it came for ``window_s`` (a sender retries an unknown outcome within its ack
+    timeout plus back-off, and only while this node's liveliness token stands, so a retry
+    never comes later than that), and never more than ``size`` entries (oldest first)."""
 
-    def __init__(self, size: int = 50_000) -> None:
-        self._last: OrderedDict[tuple, int] = OrderedDict()
+    def __init__(self, size: int = 50_000, window_s: float = 60.0) -> None:
+        self._last: OrderedDict[tuple, tuple[int, float]] = OrderedDict()
         self._size = size
+        self.window_s = window_s
+
+    def __len__(self) -> int:
+        return len(self._last)
 
     def taken(self, key: tuple, hop: int) -> bool:
         """True if a hand-over with this hop id (or a later one) was taken for ``key``."""
+        self._expire(time.monotonic())
         last = self._last.get(key)
-        return last is not None and hop <= last
+        if last is None or hop > last[0]:
+            return False
+        self._last[key] = (last[0], time.monotonic())  # a retry: keep it while retries come
+        self._last.move_to_end(key)
+        return True
 
     def take(self, key: tuple, hop: int) -> None:
         """Remember that the hand-over ``hop`` of ``key`` was taken."""
-        self._last[key] = hop
+        now = time.monotonic()
+        self._last[key] = (hop, now)
         self._last.move_to_end(key)
         if len(self._last) > self._size:
             self._last.popitem(last=False)
+        self._expire(now)
+
+    def _expire(self, now: float) -> None:
+        last, cut = self._last, now - self.window_s
+        while last:
+            key = next(iter(last))
+            if last[key][1] >= cut:
+                return
+            del last[key]
 
 
 __all__ = ["Delivery", "HandOver", "HopFilter", "Liveness", "hand_over"]

@@ -114,6 +114,9 @@ class StateStore:
             raise storage_error(self.path, exc) from None
         book.dirty.clear()  # only now: a failed save leaves them marked for the next one
         self._written.update(changed)
+        for key, _v in changed:  # an ended job's row is written once: not remembered (flat in history)
+            if key.startswith("job:") and key[4:] in book.ended:
+                del self._written[key]
         self._core = core
         self.saves += 1
 
@@ -185,7 +188,8 @@ class StateStore:
             jd._control_version = int(meta["control_version"]) + 1
             jd._sends = int(meta.get("sends", 0))
             jobs = [json.loads(v) for k, v in rows.items() if k.startswith("job:")]
-            book.jobs, book.ended = {}, {}
+            book.jobs = {}
+            book.ended.clear()
             for d in [d for d in jobs if d.get("ended")]:
                 book.ended[str(d["id"])] = d["failed"]
             for d in sorted((d for d in jobs if not d.get("ended")), key=lambda d: d["order"]):
@@ -207,7 +211,7 @@ class StateStore:
             book.next_order = max(book.next_order, int(meta.get("next_order", 0)))
         except (ValueError, KeyError, TypeError, RuntimeError) as exc:
             raise RunError(f"--state {self.path}: cannot restore from it: {exc}") from exc
-        self._written = dict(rows)
+        self._written = {k: v for k, v in rows.items() if not (k.startswith("job:") and k[4:] in book.ended)}
         jd.restored = True
         return True
 

@@ -10,7 +10,7 @@ import pytest
 
 from teop_hw.cli import main
 from teop_hw.errors import ConfigError
-from teop_hw.gantt import PAPER_SPEEDUP, boxes_and_marks, draw, plot_pipeline
+from teop_hw.gantt import PAPER_SPEEDUP, boxes_and_marks, draw, job_colours, plot_pipeline
 from tests.test_tui_snapshots import demo_log
 
 
@@ -104,3 +104,39 @@ def test_several_logs_make_one_figure_with_a_panel_each(tmp_path: Path) -> None:
     assert main(["gantt", *logs, "--out", str(tmp_path / "one.png"), "--by", "robot"]) == 0
     assert main(["gantt", logs[1], "--out", str(tmp_path / "two.png"), "--by", "robot"]) == 0
     assert _png_size(tmp_path / "one.png")[1] > _png_size(tmp_path / "two.png")[1]
+
+
+def test_every_job_has_its_own_colour_a_cancelled_job_is_marked_and_an_idle_robot_has_a_row(tmp_path: Path) -> None:
+    recs: list[dict] = [{"ts": 99.0, "kind": "robot_joined", "robot": r, "reason": "started"} for r in ("R1", "R2")]
+    for i in range(1, 13):  # twelve jobs on R1, R2 never runs a task
+        recs.append({"ts": 99.5, "kind": "job_submitted", "job": f"J{i}", "tasks": ["T1"]})
+        recs.append({"ts": 100.0 + i, "kind": "task_start", "robot": "R1", "job": f"J{i}", "task": "T1"})
+        recs.append({"ts": 100.5 + i, "kind": "task_end", "robot": "R1", "job": f"J{i}", "task": "T1", "ok": True})
+    recs.append({"ts": 113.0, "kind": "job_submitted", "job": "J13", "tasks": ["T1"]})
+    recs.append({"ts": 113.2, "kind": "job_failed", "job": "J13", "reason": "cancelled by the operator"})
+    svg = draw(recs, tmp_path / "g.svg").read_text()
+    colours = job_colours(13)
+    assert len(set(colours)) == 13
+    assert all(c in svg for c in colours[:12])  # each job's boxes in a colour of its own
+    assert "idle: ran no task" in svg and ">R2<" in svg.replace(" ", "")
+    assert "J13 cancelled" in svg and "J13 (cancelled)" in svg  # on its row and in the legend
+    boxes, marks, _ = boxes_and_marks(recs)
+    assert [m.job for m in marks if m.kind == "failed"] == ["J13"]
+
+
+def test_pipeline_plot_compares_like_with_like(tmp_path: Path) -> None:
+    rows = [{"robots": 1, "speedup": 1.0, "ideal_speedup": 1.0}, {"robots": 2, "speedup": 1.5, "ideal_speedup": 1.5}]
+    other = plot_pipeline({"jobs": 2, "tasks": 3, "task_seconds": 0.5, "results": rows}, tmp_path / "a.svg").read_text()
+    assert "paper, NXT" not in other and "are not drawn" in other
+    assert "ideal pipeline (2 jobs x 3 tasks)" in other and other.count("1.50") >= 2  # the ideal shows under the measured
+    paper = plot_pipeline({"jobs": 4, "tasks": 4, "task_seconds": 0.5, "results": rows}, tmp_path / "b.svg").read_text()
+    assert "paper, NXT robots" in paper
+
+
+def test_bench_pipeline_says_what_it_wrote(tmp_path: Path, capsys) -> None:
+    plot, data = tmp_path / "speedup.png", tmp_path / "p.json"
+    assert main(["bench", "pipeline", "--robots", "1,2", "--jobs", "2", "--tasks", "3", "--task-seconds", "0.05",
+                 "--plot", str(plot), "--json", str(data)]) == 0
+    out = capsys.readouterr().out
+    assert f"wrote {plot}: speedup of 1,2 robots" in out and "without the paper's points" in out
+    assert f"wrote {data}" in out and _png_size(plot)[0] > 500
