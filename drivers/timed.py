@@ -11,6 +11,7 @@ import asyncio
 import heapq
 import random
 import time
+from collections import deque
 from typing import Any, Mapping
 
 from teop_hw.errors import DriverError
@@ -31,7 +32,7 @@ class TimedRobot(RobotDriver):
         self._fail_op = options.get("fail_op")
         self._data: list[float] = []
         self._link = LinkState.DISCONNECTED
-        self.ops_done: list[str] = []
+        self.ops_done: deque[str] = deque(maxlen=1000)  # the latest ops (a robot runs for months)
 
     async def connect(self) -> None:
         rng = random.Random(str(self._seed))

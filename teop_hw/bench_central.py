@@ -506,7 +506,9 @@ async def bench_sweep(robot_counts: Sequence[int], task_seconds: Sequence[float]
                                   Path(tmp))
                 central_site = build_site(emulation_site_dict(nodes, r, name=f"bench-sweep-{r}-central", **kw),
                                           Path(tmp))
-                row = await _sweep_point(site, central_site, r, d, processes)
+                batched_site = build_site(emulation_site_dict(nodes, r, name=f"bench-sweep-{r}-batched", **kw),
+                                          Path(tmp))
+                row = await _sweep_point(site, central_site, batched_site, r, d, processes)
             rows.append(row)
             print(f"  robots {r:3d}, tasks of {d * 1e3:.0f} ms (offered {row['offered_tasks_per_s']:.0f}/s): "
                   f"central {row['central_tasks_per_s']:.0f}/s, its server {row['central_server_cpu_pct']:.0f}% "
@@ -545,15 +547,15 @@ def _per_core(rate: float, cpu_s: float, wall_s: float) -> float | None:
     return round(rate / cores, 1) if cores > 0 else None
 
 
-async def _sweep_point(site: Site, central_site: Site, r: int, d: float, processes: int) -> dict[str, Any]:
+async def _sweep_point(site: Site, central_site: Site, batched_site: Site, r: int, d: float,
+                       processes: int) -> dict[str, Any]:
     from .runner import SiteRun
 
     timeout = 120.0 + 6.0 * 4 * r * d
     jobs = pipeline_jobs(r, 3 * r, f"{r}d{d:g}")
     tasks = r * 3 * r
     c = await _central_point(central_site, jobs, timeout, processes, "paper")
-    b = await _central_point(dataclasses.replace(central_site, prefix=central_site.prefix + "-batched"), jobs,
-                             timeout, processes, "batched")
+    b = await _central_point(batched_site, jobs, timeout, processes, "batched")
     async with bounded(SiteRun(site, events_path=None, processes=processes), "the agents' site", sys.stderr) as agents:
         assert agents.log is not None and agents.distributor is not None  # set by __aenter__
         cpu0, w2, h0 = _cpu_self(), time.monotonic(), _children_cpu()
@@ -604,7 +606,10 @@ def plot_central(data: dict[str, Any], out: str | Path) -> Path:
     ax.plot(n, [r["agents_s_per_task"] for r in rows], "-", marker="s", color="#1f77b4",
             label="mobile agents (teop-hw)")
     ax.plot(n, [r["central_s_per_task"] for r in rows], "--", marker="o", color="#d62728",
-            label="central server")
+            label="central server (Sec. 7.1.1)")
+    if all(r.get("central_batched_s_per_task") for r in rows):
+        ax.plot(n, [r["central_batched_s_per_task"] for r in rows], "-.", marker="D", color="#2ca02c",
+                label="central server, batched (go in the reply)")
     ax.axhline(TASK_SECONDS, color="k", linestyle=":", linewidth=0.8, label="task length")
     ax.set_xlabel("tasks per job")
     ax.set_ylabel("average time per task (site s)")
@@ -615,6 +620,9 @@ def plot_central(data: dict[str, Any], out: str | Path) -> Path:
                  fontsize=10)
     bx.plot(n, [r["agents_msgs_per_task"] for r in rows], "-", marker="s", color="#1f77b4", label="agents")
     bx.plot(n, [r["central_msgs_per_task"] for r in rows], "--", marker="o", color="#d62728", label="central")
+    if all(r.get("central_batched_msgs_per_task") for r in rows):
+        bx.plot(n, [r["central_batched_msgs_per_task"] for r in rows], "-.", marker="D", color="#2ca02c",
+                label="central, batched")
     bx.set_xlabel("tasks per job")
     bx.set_ylabel("messages per task (queries, replies, puts)")
     bx.set_xticks(n)
@@ -638,7 +646,9 @@ def plot_sweep(rows: Sequence[dict[str, Any]], out: str | Path) -> Path:
     pts = sorted(rows, key=lambda r: r["offered_tasks_per_s"])
     x = [r["offered_tasks_per_s"] for r in pts]
     ax.plot(x, x, "k:", linewidth=0.8, label="offered")
-    ax.plot(x, [r["central_tasks_per_s"] for r in pts], "--o", color="#d62728", label="central server")
+    ax.plot(x, [r["central_tasks_per_s"] for r in pts], "--o", color="#d62728", label="central server (Sec. 7.1.1)")
+    if all(r.get("central_batched_tasks_per_s") for r in pts):
+        ax.plot(x, [r["central_batched_tasks_per_s"] for r in pts], "-.D", color="#2ca02c", label="central, batched")
     ax.plot(x, [r["agents_tasks_per_s"] for r in pts], "-s", color="#1f77b4", label="mobile agents")
     ax.set_xscale("log")
     ax.set_yscale("log")
@@ -705,12 +715,26 @@ async def run_cli(args: Any, out: TextIO = sys.stdout) -> int:
     if args.sweep:
         data["sweep"] = await bench_sweep(args.sweep_robots, args.sweep_task_seconds, nodes=args.nodes,
                                           policy=args.policy, processes=max(2, args.processes), out=out)
+    written = []
     if args.json:
         write_json(args.json, data["rows"])
         write_json(args.json.with_suffix(".full.json"), data)
+        written += [f"{args.json} (the rows)", f"{args.json.with_suffix('.full.json')} (everything)"]
+        if args.sweep:  # each side's tasks/s per core of all its processes, per sweep point
+            keys = ("robots", "task_s", "agents_tasks_per_s", "central_tasks_per_s", "central_batched_tasks_per_s",
+                    "agents_tasks_per_s_per_core", "central_tasks_per_s_per_core",
+                    "central_batched_tasks_per_s_per_core")
+            write_json(args.json.with_suffix(".sweep.json"), [{k: r.get(k) for k in keys} for r in data["sweep"]])
+            written.append(f"{args.json.with_suffix('.sweep.json')} (the sweep's tasks/s per core)")
     if args.plot:
         plot_central(data, args.plot)
+        written.append(f"{args.plot} (time and messages per task)")
         if args.sweep:
-            plot_sweep(data["sweep"], args.plot.with_name(args.plot.stem + "-sweep.png"))
-    ok = data["agents_check"] == "ok" and data["central_check"] == "ok" and not data["central_overlaps"]
+            sweep_png = args.plot.with_name(args.plot.stem + "-sweep.png")
+            plot_sweep(data["sweep"], sweep_png)
+            written.append(f"{sweep_png} (tasks/s against the offered load)")
+    for what in written:
+        print(f"  wrote {what}", file=out, flush=True)
+    ok = (data["agents_check"] == "ok" and data["central_check"] == "ok" and data["central_batched_check"] == "ok"
+          and not data["central_overlaps"] and not data["central_batched_overlaps"])
     return 0 if ok else 1

@@ -113,7 +113,8 @@ class _Counter:
 
 async def soak(*, jobs: int, nodes: int = 100, tasks: int = 10, task_s: float = 0.001, host_processes: int = 1,
                batch: int = 200, samples: int = 40, warmup: int = 1000, directory: Path,
-               check: bool = True, out: TextIO = sys.stdout) -> dict[str, Any]:
+               check: bool = True, out: TextIO | None = None) -> dict[str, Any]:
+    out = out or sys.stdout  # looked up now (a test's captured stdout)
     site_path = write_ring(directory / f"ring-{nodes}.toml", nodes, jobs=1, tasks=tasks, duration_s=task_s)
     site = load_site(site_path)
     events = directory / "events.jsonl"
@@ -219,7 +220,8 @@ def format_result(res: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-async def run_cli(args: argparse.Namespace, out: TextIO = sys.stdout) -> int:
+async def run_cli(args: argparse.Namespace, out: TextIO | None = None) -> int:
+    out = out or sys.stdout
     for flag, value, lo in (("--jobs", args.jobs, 1), ("--tasks", args.tasks, 1), ("--batch", args.batch, 1),
                             ("--host-processes", args.host_processes, 1), ("--samples", args.samples, 2),
                             ("--warmup", args.warmup, 0)):

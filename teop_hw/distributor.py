@@ -536,6 +536,10 @@ class JobDistributor:
             "paused": self.paused,
             "lost_robots": sorted(self.recovery.lost),
             "fleet": self.fleet(),
+            # what J_Dist remembers: flat in the jobs already finished (ended ids up to their limit)
+            "memory": {"jobs": len(book.jobs), "ended_ids": len(book.ended), "ended_limit": book.ended.limit,
+                       "waiting_agents": len(book.queues), "fences": len(self._fenced),
+                       "cancels": len(self._cancelled), "recalls": len(self._recalled)},
         }
 
     def fleet(self) -> dict[str, dict[str, Any]]:

@@ -106,7 +106,7 @@ def test_generated_site_round_trips_through_toml(tmp_path) -> None:
 
 async def test_bench_central_rows_and_counts() -> None:
     ask = Transport.ask
-    data = await bench_central([2, 4], nodes=12, jobs=3, time_scale=0.02, policy="guided", out=_Null())
+    data = await bench_central([2, 4], nodes=12, jobs=3, robots=2, time_scale=0.02, policy="guided", out=_Null())
     assert Transport.ask is ask  # the counter put the transport back
     rows: list[dict[str, Any]] = data["rows"]
     assert [r["tasks_per_job"] for r in rows] == [2, 4]
@@ -117,10 +117,13 @@ async def test_bench_central_rows_and_counts() -> None:
         assert r["agents_hops_per_task"] > 0
     totals = [r["central_msgs_per_task"] * r["tasks_per_job"] for r in rows]
     assert totals[1] > totals[0]  # more tasks, more messages
-    # a report and a done (each a query and a reply) for every task at the least
-    assert all(r["central_msgs_per_task"] >= 2.0 for r in rows)
-    assert data["agents_check"] == "ok" and data["central_check"] == "ok"
-    assert data["central_overlaps"] == []
+    # Section 7.1.1: a begin and a done (each a query and a reply) for every task at the least
+    assert all(r["central_msgs_per_task"] >= 3.5 for r in rows)  # (a batch's first go answers a ready)
+    for r in rows:  # the batched design in the same run: the go in the reply to the end, one put per pass
+        assert r["central_batched_s_per_task"] >= 2.0 * 0.98
+        assert 1.5 <= r["central_batched_msgs_per_task"] < r["central_msgs_per_task"]
+    assert data["agents_check"] == "ok" and data["central_check"] == "ok" and data["central_batched_check"] == "ok"
+    assert data["central_overlaps"] == [] and data["central_batched_overlaps"] == []
 
 
 class _Null:
@@ -144,3 +147,7 @@ async def test_sweep_runs_the_server_and_its_robots_in_their_own_processes() -> 
     assert row["central_server_cpu_ms_per_task"] > 0
     assert row["central_robot_processes_cpu_pct"] > 0  # the robots ran in a process of their own
     assert row["agents_host_processes_cpu_pct"] == 0  # processes=1: the agents' hosts ran in this one
+    assert row["central_batched_finished"] and 0 < row["central_batched_tasks_per_s"] <= 100 * 1.1
+    for side in ("agents", "central", "central_batched"):  # every process of the side counted
+        per_core = row[f"{side}_tasks_per_s_per_core"]
+        assert per_core is not None and per_core >= row[f"{side}_tasks_per_s"] / 4  # at most 4 cores busy
