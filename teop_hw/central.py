@@ -8,8 +8,8 @@ Zenoh request/reply through :class:`teop_hw.transport.Transport`::
     <prefix>/central/robot/<id>    queryable of a robot: ``go`` (run this task now)
     <prefix>/central/go            the batched design's gos of one scheduling pass, one put
 
-A free robot asks ``ready``; a robot that finished a task reports ``done`` (and so asks for
-its next one). The server releases that task's resources, grants the resources of every
+A free robot asks ``ready``; a robot that finished a task reports ``done`` (and, batched,
+so asks for its next one). The server releases that task's resources, grants the resources of every
 waiting robot whose next task is now free (strictly first come, first served per
 resource) and answers the asker with ``go`` or ``wait``; every other robot it unblocked is
 told ``go`` by a query of its own ("the server sends a message to R_{j+1} informing that
@@ -28,9 +28,10 @@ Two designs run side by side (``mode``):
   to (no round trip per go).
 
 The baseline has no fault tolerance (nor had the paper's): a robot that stops answering a
-go query fails its job (``batched`` puts are not answered, so it cannot even tell). ``python -m teop_hw.central SITE.toml --connect EP`` runs the server
-alone in its own process, ``... --robot R1 --robot R2`` some robots' clients (the
-saturation sweep measures the server's CPU there).
+go query fails its job (``batched`` puts are not answered, so it cannot even tell).
+``python -m teop_hw.central SITE.toml --connect EP [--mode M]`` runs the server alone in its
+own process, ``... --robot R1 --robot R2`` some robots' clients (the saturation sweep
+measures the server's CPU there).
 """
 
 from __future__ import annotations
@@ -453,7 +454,11 @@ class CentralRobot:
         return b"{}"
 
     def _on_batch(self, _key: str, payload: bytes) -> None:
-        order = (json.loads(payload).get("orders") or {}).get(self.node_id)
+        try:
+            orders = json.loads(payload).get("orders") or {}
+        except (ValueError, AttributeError):
+            return  # not the server's batch: nothing for this robot
+        order = orders.get(self.node_id) if isinstance(orders, dict) else None
         if isinstance(order, dict) and order.get("task") in self.site.tasks:
             self.orders.put_nowait(order)
 

@@ -136,6 +136,10 @@ class Bar:
     ok: bool | None = None
 
 
+SHOWN_ENDED = 500
+"""Ended jobs the console keeps (the newest, with their Gantt bars); older ones only count."""
+
+
 @dataclass
 class SiteState:
     """Everything a console shows, folded from records (see :meth:`apply`)."""
@@ -162,6 +166,30 @@ class SiteState:
     records: int = 0
     holds: dict[str, list[Record]] = field(default_factory=dict)
     """Robot -> what it holds out of service (a failed task, or lost during one), as J_Dist's status."""
+    forgotten: dict[str, int] = field(default_factory=lambda: {"done": 0, "failed": 0})
+    """Ended jobs no longer shown (beyond SHOWN_ENDED), by outcome: the counts stay right."""
+    _ended: deque[str] = field(default_factory=deque)  # shown ended jobs, oldest first
+
+    def job_counts(self) -> tuple[int, int, int]:
+        """(done, failed, total) over every job seen, shown or forgotten."""
+        done = sum(1 for j in self.jobs.values() if j.status == "done") + self.forgotten["done"]
+        failed = sum(1 for j in self.jobs.values() if j.status == "failed") + self.forgotten["failed"]
+        return done, failed, len(self.jobs) + self.forgotten["done"] + self.forgotten["failed"]
+
+    def _ended_job(self, job: JobView) -> None:
+        """A job ended: past SHOWN_ENDED ended jobs, the oldest go with their Gantt bars (the
+        console runs for months; the log has them), a quarter at a time."""
+        self._ended.append(job.id)
+        if len(self._ended) <= SHOWN_ENDED + SHOWN_ENDED // 4:
+            return
+        gone = set()
+        while len(self._ended) > SHOWN_ENDED:
+            jid = self._ended.popleft()
+            view = self.jobs.pop(jid, None)
+            if view is not None:
+                gone.add(jid)
+                self.forgotten["failed" if view.status == "failed" else "done"] += 1
+        self.bars = [b for b in self.bars if b.job not in gone]
 
     @classmethod
     def for_site(cls, site: Site, time_scale: float = 1.0) -> "SiteState":
@@ -299,13 +327,19 @@ class SiteState:
 
     def _on_job_done(self, rec: Record, ts: float) -> None:
         job = self._job(str(rec["job"]))
+        first = job.ended is None
         job.status, job.ended = "done", ts
+        if first:
+            self._ended_job(job)
 
     def _on_job_failed(self, rec: Record, ts: float) -> None:
         job = self._job(str(rec["job"]))
+        first = job.ended is None
         job.status, job.ended, job.reason = "failed", ts, str(rec.get("reason", ""))
         for aid in [a.id for a in self.agents.values() if a.job == job.id and not a.resident]:
             self.agents.pop(aid, None)
+        if first:
+            self._ended_job(job)
 
     def _on_task_skipped(self, rec: Record, ts: float) -> None:
         job = self._job(str(rec["job"]))

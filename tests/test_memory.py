@@ -109,3 +109,21 @@ def test_teop_bench_soak_samples_every_process_and_prints_kb_per_finished_job(tm
     assert all(s["rss_kb"]["jdist"] > 10_000 for s in data["samples"])  # a live process's RSS, in KiB
     assert all(g["kb_per_job"] is not None for g in data["growth"].values())
     assert (tmp_path / "run" / "events.jsonl").is_file()
+
+
+def test_the_console_keeps_the_newest_ended_jobs_and_counts_the_rest() -> None:
+    from teop_hw.site_api import SHOWN_ENDED, SiteState
+
+    state = SiteState("soak")
+    n = 3 * SHOWN_ENDED
+    for i in range(n):
+        job, ts = f"J{i}", float(i)
+        state.apply({"kind": "job_submitted", "ts": ts, "job": job, "tasks": ["T1"], "sequences": [["T1"]]})
+        state.apply({"kind": "task_start", "ts": ts, "robot": "R1", "job": job, "task": "T1", "agent": f"{job}:0"})
+        state.apply({"kind": "task_end", "ts": ts + 0.5, "robot": "R1", "job": job, "task": "T1", "ok": True})
+        state.apply({"kind": "job_failed" if i % 10 == 0 else "job_done", "ts": ts + 0.6, "job": job,
+                     "reason": "cancelled by the operator"})
+    state.apply({"kind": "job_submitted", "ts": n + 1.0, "job": "live", "tasks": ["T1"], "sequences": [["T1"]]})
+    assert SHOWN_ENDED < len(state.jobs) <= SHOWN_ENDED + SHOWN_ENDED // 4 + 1 and "live" in state.jobs
+    assert len(state.bars) <= SHOWN_ENDED + SHOWN_ENDED // 4 and f"J{n - 1}" in state.jobs
+    assert state.job_counts() == (n - n // 10, n // 10, n + 1)  # every job still counted

@@ -127,8 +127,8 @@ class TeopApp(App[None]):
         jobs = state.jobs.values()
         if jobs and not self._all_done_told and all(j.status in ("done", "failed") for j in jobs):
             self._all_done_told = True
-            failed = sum(1 for j in jobs if j.status == "failed")
-            self.notify(f"all {len(state.jobs)} jobs finished ({failed} failed); q quits", title="site idle")
+            _done, failed, total = state.job_counts()
+            self.notify(f"all {total} jobs finished ({failed} failed); q quits", title="site idle")
 
     def _main(self) -> MainScreen | None:
         for screen in self.screen_stack:

@@ -34,14 +34,12 @@ class StatusLine(Widget):
         return self._text
 
     def refresh_from(self, state: SiteState, now: float, mode: str) -> None:
-        jobs = state.jobs.values()
-        done = sum(1 for j in jobs if j.status == "done")
-        failed = sum(1 for j in jobs if j.status == "failed")
+        done, failed, total = state.job_counts()
         t = now - state.t0 if state.t0 else 0.0
         parts = [f"[b]{state.name}[/b] ({mode})", f"t {t:6.1f}s"]
         if state.sim_time_s is not None:
             parts.append(f"sim {state.sim_time_s:6.1f}s")
-        parts += [f"jobs {done}/{len(state.jobs)} done" + (f", [red]{failed} failed[/red]" if failed else ""),
+        parts += [f"jobs {done}/{total} done" + (f", [red]{failed} failed[/red]" if failed else ""),
                   f"agents {len(state.agents)} out, {state.agents_returned} back", f"hops {state.hops}",
                   f"stdb v{state.stdb_version}"]
         if state.items_packed is not None:
