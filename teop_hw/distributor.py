@@ -33,7 +33,7 @@ from .errors import AgentRejected, ConfigError, RunError, StorageError, TeopErro
 from .events import DiskAlarm, EventSink
 from .jobbook import JobBook, JobState, SeqPlan
 from .ledger import ReleaseQueues, ResourceLedger
-from .migration import Delivery, Liveness, hand_over
+from .migration import FENCE_MEMORY, Delivery, Liveness, hand_over
 from .model import DISTRIBUTOR, Job, Site, Task
 from .packing import carry, group_shared, pack_job, pack_sequence
 from .sequence import Edit, EditError, SequenceAgent, StateTransitionDB
@@ -284,6 +284,8 @@ class JobDistributor:
     def fence(self, aid: str, epoch: int) -> None:
         """Copies of ``aid`` below ``epoch`` are stale everywhere from now on."""
         self._fenced[(aid, self.inc)] = max(epoch, self._fenced.get((aid, self.inc), 0))
+        if len(self._fenced) > FENCE_MEMORY:  # bounded: the oldest fence goes first
+            del self._fenced[next(iter(self._fenced))]
         self._orders_changed()
 
     def _forget_orders(self, js: JobState) -> None:
@@ -293,8 +295,8 @@ class JobDistributor:
         no current copy is out, so its recalls can match nothing, and J_Dist refuses any claim
         for it. A cancel stays while a robot may still be booked for the job (waiting for an
         agent that will never come: the cancel is what frees it) until a lease renewal shows
-        that robot in another state. Fences stay: a stale copy of that epoch may still be
-        somewhere (a partitioned host, a robot lost mid-task) and must never act."""
+        that robot in another state. Fences stay (the newest FENCE_MEMORY): a stale copy of that
+        epoch may still be somewhere (a partitioned host, a robot lost mid-task) and must never act."""
         job = js.job.id
         self._recalled.difference_update(js.agents)
         if job not in self._cancelled:

@@ -25,7 +25,7 @@ from . import walk
 from .agent import ROAMING, VISIT_MEMORY, MigrationPolicy, MobileAgent, run_agent
 from .errors import AgentRejected, DriverError, Fenced, RunError, TeopError, TransportError
 from .events import EventSink
-from .migration import Delivery, HandOver, HopFilter, Liveness, hand_over
+from .migration import FENCE_MEMORY, Delivery, HandOver, HopFilter, Liveness, hand_over
 from .model import DISTRIBUTOR, FREE, NodeKind, NodeSpec, RobotState, Site
 from .programs import run_program
 from .sequence import SequenceAgent, StateTransitionDB, apply_edits, next_task
@@ -491,6 +491,8 @@ class Host:
         key = (aid, inc)
         if epoch > self._fence.get(key, 0):
             self._fence[key] = epoch
+            if len(self._fence) > FENCE_MEMORY:  # bounded: the oldest fence goes first
+                del self._fence[next(iter(self._fence))]
         res = self.resident
         if res is not None and res.id == aid and res.inc == inc and res.epoch < epoch:
             self._resident_fenced = f"agent {aid} was re-issued with epoch {epoch}"

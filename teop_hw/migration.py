@@ -133,6 +133,13 @@ class Liveness:
             pass
 
 
+FENCE_MEMORY = 10_000
+"""Fences (agent, incarnation -> lowest valid epoch) a node or J_Dist keeps, the newest: one
+is made only when J_Dist re-issues a lost agent, so this many re-issues later the oldest
+stale copy has long been refused or drained; the bound keeps a site that runs for years flat
+(and J_Dist's standing orders within a message's MAX_ITEMS, 10,000, which hosts decode)."""
+
+
 class HopFilter:
     """The receiver's memory of hand-overs taken: (agent, incarnation, epoch) -> last hop id.
 
@@ -177,4 +184,4 @@ class HopFilter:
             del last[key]
 
 
-__all__ = ["Delivery", "HandOver", "HopFilter", "Liveness", "hand_over"]
+__all__ = ["FENCE_MEMORY", "Delivery", "HandOver", "HopFilter", "Liveness", "hand_over"]
