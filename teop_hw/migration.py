@@ -146,29 +146,43 @@ class HopFilter:
     Bounded by time and count so a long run does not grow it: an entry is forgotten once no
     hand-over of it came for ``window_s`` (a sender retries an unknown outcome within its ack
     timeout plus back-off, and only while this node's liveliness token stands, so a retry
-    never comes later than that), and never more than ``size`` entries (oldest first)."""
+    never comes later than that), and never more than ``size`` entries (oldest first). Time
+    here is the filter's own clock, which a gap between calls advances by at most GAP_S: a
+    node paused or cut off for minutes still knows, when it resumes, the hand-overs it took
+    just before (the retries queued meanwhile are refused as retries, not taken again)."""
+
+    GAP_S = 1.0
 
     def __init__(self, size: int = 50_000, window_s: float = 60.0) -> None:
         self._last: OrderedDict[tuple, tuple[int, float]] = OrderedDict()
         self._size = size
         self.window_s = window_s
+        self._clock = 0.0
+        self._wall = time.monotonic()
 
     def __len__(self) -> int:
         return len(self._last)
 
+    def _now(self) -> float:
+        wall = time.monotonic()
+        self._clock += min(max(0.0, wall - self._wall), self.GAP_S)
+        self._wall = wall
+        return self._clock
+
     def taken(self, key: tuple, hop: int) -> bool:
         """True if a hand-over with this hop id (or a later one) was taken for ``key``."""
-        self._expire(time.monotonic())
+        now = self._now()
+        self._expire(now)
         last = self._last.get(key)
         if last is None or hop > last[0]:
             return False
-        self._last[key] = (last[0], time.monotonic())  # a retry: keep it while retries come
+        self._last[key] = (last[0], now)  # a retry: keep it while retries come
         self._last.move_to_end(key)
         return True
 
     def take(self, key: tuple, hop: int) -> None:
         """Remember that the hand-over ``hop`` of ``key`` was taken."""
-        now = time.monotonic()
+        now = self._now()
         self._last[key] = (hop, now)
         self._last.move_to_end(key)
         if len(self._last) > self._size:

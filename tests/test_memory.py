@@ -36,6 +36,19 @@ def test_the_hop_filter_forgets_a_hand_over_once_its_retry_window_passed() -> No
     assert hops.taken(("a9", "inc", 0), 3) and not hops.taken(("a1", "inc", 0), 3)
 
 
+def test_a_paused_node_still_knows_the_hand_overs_it_took_just_before() -> None:
+    hops = HopFilter(window_s=0.2)
+    hops.GAP_S = 0.05  # a gap between calls counts at most this much (the default is 1 s)
+    hops.take(("a", "inc", 0), 3)
+    time.sleep(0.4)  # paused (SIGSTOP, a cut link) for twice the window
+    assert hops.taken(("a", "inc", 0), 3)  # the retry queued meanwhile is known as a retry
+    end = time.monotonic() + 0.5
+    while time.monotonic() < end:  # traffic again: the window runs
+        hops.take(("b", "inc", 0), 1)
+        time.sleep(0.01)
+    assert not hops.taken(("a", "inc", 0), 3) and len(hops) == 1
+
+
 def test_the_hop_filter_is_bounded_by_count_too() -> None:
     hops = HopFilter(size=50, window_s=3600.0)
     for i in range(500):
