@@ -113,7 +113,7 @@ class _Counter:
 
 async def soak(*, jobs: int, nodes: int = 100, tasks: int = 10, task_s: float = 0.001, host_processes: int = 1,
                batch: int = 200, samples: int = 40, warmup: int = 1000, directory: Path,
-               check: bool = True, out: TextIO | None = None) -> dict[str, Any]:
+               check: bool = True, state: bool = False, out: TextIO | None = None) -> dict[str, Any]:
     out = out or sys.stdout  # looked up now (a test's captured stdout)
     site_path = write_ring(directory / f"ring-{nodes}.toml", nodes, jobs=1, tasks=tasks, duration_s=task_s)
     site = load_site(site_path)
@@ -122,7 +122,8 @@ async def soak(*, jobs: int, nodes: int = 100, tasks: int = 10, task_s: float = 
     py = [sys.executable, "-m", "teop_hw"]
     errors = (directory / "daemons.err").open("ab")  # what the daemons say, if one fails
     procs: dict[str, subprocess.Popen] = {
-        "jdist": subprocess.Popen(py + ["jdist", str(site_path), "--listen", endpoint, "--events", str(events)],
+        "jdist": subprocess.Popen(py + ["jdist", str(site_path), "--listen", endpoint, "--events", str(events)]
+                                  + (["--state", str(directory / "state.sqlite")] if state else []),
                                   stdin=subprocess.DEVNULL, stdout=errors, stderr=errors)}
     for i, part in enumerate(split_nodes(site, host_processes)):
         cmd = py + ["host", str(site_path), "--connect", endpoint]
@@ -197,7 +198,7 @@ async def soak(*, jobs: int, nodes: int = 100, tasks: int = 10, task_s: float = 
         errors.close()
     result: dict[str, Any] = {
         "bench": "soak", "jobs": jobs, "nodes": nodes, "tasks": tasks, "task_s": task_s,
-        "host_processes": host_processes, "warmup_jobs": warmup, "jobs_done": count.done,
+        "host_processes": host_processes, "state": state, "warmup_jobs": warmup, "jobs_done": count.done,
         "jobs_failed": count.failed, "failures": count.reasons, "wall_s": round(wall, 1),
         "jobs_per_s": round(count.finished / wall, 1) if wall > 0 else None,
         "events": str(events), "growth": growth(sampled, names, warmup), "samples": sampled}
@@ -210,7 +211,7 @@ async def soak(*, jobs: int, nodes: int = 100, tasks: int = 10, task_s: float = 
 def format_result(res: dict[str, Any]) -> str:
     lines = [f"soak: {res['jobs']} jobs of {res['tasks']} tasks of {res['task_s'] * 1e3:g} ms on a ring of "
              f"{res['nodes']} nodes: {res['jobs_done']} done, {res['jobs_failed']} failed in {res['wall_s']} s "
-             f"({res['jobs_per_s']} jobs/s)",
+             f"({res['jobs_per_s']} jobs/s)" + (", J_Dist with --state" if res.get("state") else ""),
              f"memory growth per finished job after the first {res['warmup_jobs']} (least squares over the samples):",
              f"  {'process':<10} {'RSS from':>10} {'RSS to':>10} {'KB/job':>8}"]
     for name, g in res["growth"].items():
@@ -235,7 +236,8 @@ async def run_cli(args: argparse.Namespace, out: TextIO | None = None) -> int:
         directory = args.dir or Path(tmp)
         res = await soak(jobs=args.jobs, nodes=args.nodes, tasks=args.tasks, task_s=args.task_seconds,
                          host_processes=args.host_processes, batch=args.batch, samples=args.samples,
-                         warmup=args.warmup, directory=directory, check=not args.no_check, out=out)
+                         warmup=args.warmup, directory=directory, check=not args.no_check,
+                         state=args.state, out=out)
         if args.dir is None:
             res["events"] = "(removed with the temporary directory; keep it with --dir)"
     print(format_result(res), file=out)

@@ -94,6 +94,7 @@ def _soak_parser(bsub: Any) -> None:
     p.add_argument("--samples", type=int, default=40, help="memory samples over the run (default 40)")
     p.add_argument("--dir", type=Path, metavar="DIR", help="keep the site and the event log here")
     p.add_argument("--no-check", action="store_true", help="skip the checker on the log (long soaks)")
+    p.add_argument("--state", action="store_true", help="run J_Dist with --state (its SQLite file in the directory)")
     p.add_argument("--json", type=Path, metavar="FILE", help="write the result (with every sample) as JSON")
 
 
