@@ -67,7 +67,7 @@ async def run_jdist(site: Site, *, listen: Sequence[str], connect: Sequence[str]
     dist = JobDistributor(site, transport)
     dist.alarm.say = lambda text: _say(f"jdist: {text}")
     # without a file it still takes the hosts' records for followers; a full disk is told once
-    log = EventLog(transport, events, alarm=dist.alarm)
+    log = EventLog(transport, events, alarm=dist.alarm, keep=False)  # memory flat however long it runs
     clocks: asyncio.Future | None = None
     if state is not None and isinstance(transport.guard, SiteGuard):
         transport.guard.restore_offsets(ClockMarks(state).load())  # before anything is served

@@ -25,7 +25,7 @@ from . import walk
 from .agent import ROAMING, VISIT_MEMORY, MigrationPolicy, MobileAgent, run_agent
 from .errors import AgentRejected, DriverError, Fenced, RunError, TeopError, TransportError
 from .events import EventSink
-from .migration import Delivery, HandOver, HopFilter, Liveness, hand_over
+from .migration import FENCE_MEMORY, Delivery, HandOver, HopFilter, Liveness, hand_over
 from .model import DISTRIBUTOR, FREE, NodeKind, NodeSpec, RobotState, Site
 from .programs import run_program
 from .sequence import SequenceAgent, StateTransitionDB, apply_edits, next_task
@@ -269,7 +269,8 @@ class Host:
         self.state: RobotState = FREE
         self.resident: MobileAgent | None = None
         self._present: dict[tuple[str, str, int], MobileAgent] = {}
-        self._hops = HopFilter()
+        # a sender's retries come at most ack timeout + back-off apart, and stop once our token is gone
+        self._hops = HopFilter(window_s=4 * (site.migration.ack_timeout_s + 1.0) + LEASE_MS / 1000)
         self._fence: dict[tuple[str, str], int] = {}  # (agent, incarnation) -> lowest valid epoch
         self._recent: deque[tuple[str, str, int, str, float]] = deque(maxlen=512)
         self.peers = Liveness()
@@ -490,6 +491,8 @@ class Host:
         key = (aid, inc)
         if epoch > self._fence.get(key, 0):
             self._fence[key] = epoch
+            if len(self._fence) > FENCE_MEMORY:  # bounded: the oldest fence goes first
+                del self._fence[next(iter(self._fence))]
         res = self.resident
         if res is not None and res.id == aid and res.inc == inc and res.epoch < epoch:
             self._resident_fenced = f"agent {aid} was re-issued with epoch {epoch}"
