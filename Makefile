@@ -21,7 +21,7 @@ $(BIN)/python:
 
 $(STAMP): $(BIN)/python pyproject.toml
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[dev,nxt,ble]'
+	$(BIN)/python -m pip install --quiet -e '.[dev,nxt,ble,web]'
 	@touch $(STAMP)
 
 # The AVR toolchain, the Arduino core and simavr (Debian) compile and run the robot sketch in
@@ -40,6 +40,20 @@ $(AVR_STAMP): $(BIN)/python
 	else echo "not root or no apt-get: the sketch's build tests will skip ($(AVR_PKGS))"; fi
 	@touch $(AVR_STAMP)
 
+# Debian's chromium for the console-in-a-browser test (tests/test_web.py; Playwright drives it,
+# no browser download); elsewhere that test skips and says so.
+WEB_STAMP := $(VENV)/.web-tools
+
+$(WEB_STAMP): $(BIN)/python
+	@if command -v chromium >/dev/null || command -v chromium-browser >/dev/null; then :; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+		echo "installing Debian's chromium for the browser test"; \
+		(timeout 300 apt-get update -qq && DEBIAN_FRONTEND=noninteractive timeout 600 \
+			apt-get install -y -qq --no-install-recommends chromium >/dev/null) \
+			|| echo "could not install chromium: the browser test will skip"; \
+	else echo "not root or no apt-get: the browser test will skip (chromium)"; fi
+	@touch $(WEB_STAMP)
+
 # In a terminal the operator console opens (q quits and prints the run's summary);
 # elsewhere (CI, a pipe) the same site runs headless and prints the same summary.
 demo: $(STAMP)
@@ -49,7 +63,7 @@ demo: $(STAMP)
 # Two workers (most tests wait on robots and the network, not the CPU); a test that fails
 # is run once more, so a timing test on a loaded machine does not sink the run, while a
 # real fault (which fails again) still does. TEST_ARGS passes more, e.g. TEST_ARGS=-x.
-test: $(STAMP) $(AVR_STAMP) lint
+test: $(STAMP) $(AVR_STAMP) $(WEB_STAMP) lint
 	$(BIN)/python -m pytest -q -n 2 --reruns 1 -rfER $(TEST_ARGS)
 
 lint: $(STAMP)

@@ -127,6 +127,13 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--time-scale", type=_ranged("time_scale"), default=1.0, metavar="X",
                    help="multiply every duration by X (0.1 runs ten times faster)")
     t.add_argument("--port", type=_ranged("port"), metavar="PORT", help="loopback port of the embedded site's router")
+    t.add_argument("--web", action="store_true",
+                   help="serve the console to browsers (textual-serve) instead of this terminal; Ctrl-C stops")
+    t.add_argument("--bind", default="127.0.0.1:8000", metavar="HOST:PORT",
+                   help="with --web: where to listen (default 127.0.0.1:8000; another address needs the "
+                        "site's [security] tls keys, served as HTTPS, or --insecure)")
+    t.add_argument("--insecure", action="store_true",
+                   help="with --web: allow a non-loopback --bind over plain HTTP")
 
     g = sub.add_parser("gantt", help="draw an event log as the paper's Gantt figures",
                        description="A row per robot and a row per job, a box per task coloured by job, "
@@ -503,13 +510,14 @@ def _tui(args: argparse.Namespace) -> int:
         raise ConfigError("<command line>", "SITE.toml", "give the site file (with --connect: --site SITE.toml)")
     site = load_site(path)
     scale = site.time_scale * args.time_scale
-    from tui.console import run_attached, run_replay
+    from tui.console import run_attached, run_replay, web_options
 
+    args.web = web_options(site, args.bind, insecure=args.insecure) if args.web else None
     if args.replay:
-        asyncio.run(run_replay(site, args.replay, time_scale=scale))
+        asyncio.run(run_replay(site, args.replay, time_scale=scale, web=args.web))
         return 0
     if args.connect:
-        asyncio.run(run_attached(site, args.connect, time_scale=scale))
+        asyncio.run(run_attached(site, args.connect, time_scale=scale, web=args.web))
         print(f"detached from {site.name} at {', '.join(args.connect)}")
         return 0
     args.processes, args.json, args.snapshot, args.headless = 1, None, None, False
@@ -529,7 +537,8 @@ async def _run(site, args: argparse.Namespace, console: bool = False) -> int:
     if console or (interactive and args.processes == 1 and not snapshot):
         from tui.console import run_embedded
 
-        res = await run_embedded(site, events_path=events, time_scale=scale, port=args.port)
+        res = await run_embedded(site, events_path=events, time_scale=scale, port=args.port,
+                                 web=getattr(args, "web", None))
     else:
         res = await run_site(site, events_path=events, time_scale=scale, processes=args.processes,
                              timeout_s=args.timeout, progress=True, snapshot=snapshot, port=args.port)

@@ -13,6 +13,9 @@ from teop_hw.model import Site
 from teop_hw.site_api import open_embedded, open_remote, open_replay
 
 from .app import TeopApp
+from .web import WebOptions, console_command, serve, web_options
+
+__all__ = ["run_attached", "run_embedded", "run_replay", "web_options", "world_summary"]
 
 QUIT_REASON = "the operator closed the console before it finished"
 SETTLE_S = 15.0  # at most this long for tasks still running at quit to end
@@ -34,15 +37,20 @@ def _cpu_s() -> float:
 
 
 async def run_embedded(site: Site, *, events_path: Path | None, time_scale: float,
-                       port: int | None = None) -> Any:
-    """Start the site here, run the console until the operator quits; returns the run's
-    :class:`~teop_hw.runner.RunResult` (jobs still open at quit fail with a reason)."""
+                       port: int | None = None, web: WebOptions | None = None) -> Any:
+    """Start the site here, run the console until the operator quits (with ``web``: serve it to
+    browsers until Ctrl-C); returns the run's :class:`~teop_hw.runner.RunResult` (jobs still
+    open at quit fail with a reason)."""
     from teop_hw.checker import check_records
     from teop_hw.runner import RunResult
 
     wall0, cpu0 = time.monotonic(), _cpu_s()
     async with open_embedded(site, events_path=events_path, time_scale=time_scale, port=port) as (control, run):
-        await TeopApp(control).run_async()
+        if web is None:
+            await TeopApp(control).run_async()
+        else:  # each browser tab is a console attached to this run's router
+            await serve(console_command(site, connect=control.endpoints,
+                                        time_scale=time_scale / (site.time_scale or 1.0)), site.name, web)
         unfinished = set(run.distributor.unfinished())
         for jid in unfinished:
             run.distributor.fail_job(jid, QUIT_REASON)
@@ -65,10 +73,19 @@ async def run_embedded(site: Site, *, events_path: Path | None, time_scale: floa
                      peak, [], records, check_records(records), world, [])
 
 
-async def run_attached(site: Site, connect: Sequence[str], *, time_scale: float) -> None:
+async def run_attached(site: Site, connect: Sequence[str], *, time_scale: float,
+                       web: WebOptions | None = None) -> None:
+    if web is not None:
+        await serve(console_command(site, connect=connect, time_scale=time_scale / (site.time_scale or 1.0)),
+                    site.name, web)
+        return
     async with open_remote(site, connect, time_scale=time_scale) as control:
         await TeopApp(control).run_async()
 
 
-async def run_replay(site: Site, log: Path, *, time_scale: float) -> None:
+async def run_replay(site: Site, log: Path, *, time_scale: float, web: WebOptions | None = None) -> None:
+    if web is not None:
+        await serve(console_command(site, replay=log, time_scale=time_scale / (site.time_scale or 1.0)),
+                    site.name, web)
+        return
     await TeopApp(open_replay(site, log, time_scale=time_scale)).run_async()

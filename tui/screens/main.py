@@ -58,6 +58,7 @@ class StatusLine(Widget):
 
 class MainScreen(Screen):
     HORIZONTAL_BREAKPOINTS = [(0, "-narrow"), (120, "-wide")]
+    AUTO_FOCUS = "#robots"  # arrow keys pick a robot from the first key, no Tab needed first
 
     def __init__(self, site: Site, clear_command: Callable[[str], str] | None = None, **kwargs: Any) -> None:
         super().__init__(**kwargs)

@@ -1,0 +1,217 @@
+"""The console in a browser: ``teop tui SITE --web`` run as a real process, opened in headless
+Chromium (Debian's package, driven by Playwright), operated with keys as an operator would.
+
+What the browser shows is read back by feeding the websocket's terminal bytes, as the page
+receives them, into a terminal emulator (pyte): the page draws them on a canvas (xterm.js),
+which has no text to query. The screenshot of the page is kept in build/test-artifacts/."""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import pytest
+
+from teop_hw.config import load_site
+from teop_hw.errors import ConfigError
+from teop_hw.runner import free_port
+from tui.web import web_options
+
+ROOT = Path(__file__).resolve().parent.parent
+ARTIFACTS = ROOT / "build" / "test-artifacts"
+CHROMIUM = next((p for p in (shutil.which("chromium"), shutil.which("chromium-browser")) if p), None)
+
+# In the page, before textual.js runs: every terminal frame the websocket brings, with when it
+# arrived and when the browser next painted (requestAnimationFrame after xterm.js took it), and
+# when each key went down, all on the page's clock.
+HOOK = """
+window.__teop = {frames: [], keys: [], size: null};
+const Orig = window.WebSocket;
+window.WebSocket = class extends Orig {
+  constructor(url, ...rest) {
+    super(url, ...rest);
+    const q = new URL(url).searchParams;
+    window.__teop.size = [+q.get("width"), +q.get("height")];
+    this.addEventListener("message", (e) => {
+      if (typeof e.data === "string") return;
+      const u = new Uint8Array(e.data);
+      let s = "";
+      for (let i = 0; i < u.length; i += 8192) s += String.fromCharCode.apply(null, u.subarray(i, i + 8192));
+      const rec = [performance.now(), btoa(s), 0];
+      window.__teop.frames.push(rec);
+      requestAnimationFrame(() => requestAnimationFrame(() => { rec[2] = performance.now(); }));
+    });
+  }
+};
+window.addEventListener("keydown", (e) => window.__teop.keys.push([performance.now(), e.key]), true);
+"""
+
+
+def _needs() -> str | None:
+    """Why the browser test cannot run here, or None."""
+    for mod in ("playwright", "pyte", "textual_serve"):
+        try:
+            __import__(mod)
+        except ImportError:
+            return f"needs the Python package {mod} (make test installs it)"
+    if CHROMIUM is None:
+        return "needs Debian's chromium (make test installs it with apt-get when root)"
+    return None
+
+
+class BrowserScreen:
+    """The terminal the page shows, rebuilt from the frames the page received."""
+
+    def __init__(self, page: Any) -> None:
+        import pyte
+
+        self.page = page
+        self.screen: Any = None
+        self.stream: Any = None
+        self.pyte = pyte
+        self.painted = 0.0  # page time of the paint after the last frame fed
+        self.arrived = 0.0  # page time the frame that satisfied the last wait arrived
+
+    async def _feed(self) -> None:
+        if self.screen is None:
+            size = await self.page.evaluate("window.__teop.size")
+            if not size:
+                return
+            self.screen = self.pyte.Screen(max(size[0], 80), max(size[1], 24))
+            self.stream = self.pyte.ByteStream(self.screen)
+
+    async def wait(self, cond: Callable[[str], bool], timeout: float = 30.0, after: float = 0.0) -> float:
+        """Wait until the screen's text satisfies ``cond``; returns the page time it was painted
+        (the first frame after page time ``after`` that made it true)."""
+        end = time.monotonic() + timeout
+        while True:
+            await self._feed()
+            if self.screen is not None:
+                # Only frames painted already: a frame still waiting for its paint stays for the next round.
+                frames = await self.page.evaluate(
+                    "(() => { const f = window.__teop.frames; let n = 0;"
+                    " while (n < f.length && f[n][2]) n++; return f.splice(0, n); })()")
+                for arrived, data, painted in frames:
+                    self.stream.feed(base64.b64decode(data))
+                    self.painted = painted
+                    if arrived >= after and cond(self.text):
+                        self.arrived = arrived
+                        return painted
+                if not frames and cond(self.text) and after == 0.0:
+                    return self.painted
+            if time.monotonic() > end:
+                raise AssertionError(f"the browser never showed it; the screen was:\n{self.text}")
+            await asyncio.sleep(0.02)
+
+    @property
+    def text(self) -> str:
+        return "\n".join(self.screen.display) if self.screen is not None else ""
+
+    def row(self, robot: str) -> str:
+        return next((ln for ln in self.text.splitlines() if re.search(rf"│\s*{robot}\s", ln)), "")
+
+
+def _robots_with_batteries(text: str) -> bool:
+    rows = {m.group(1): m.group(2) for m in re.finditer(r"│\s*(R[1-4])\s+S\S*.*?(\d{4})\s", text)}
+    return sorted(rows) == ["R1", "R2", "R3", "R4"]
+
+
+def _pct(values: list[float], q: float) -> float:
+    s = sorted(values)
+    return s[min(len(s) - 1, int(len(s) * q))]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+async def test_the_console_in_headless_chromium_drains_a_robot(tmp_path) -> None:
+    if (why := _needs()) is not None:
+        pytest.skip(why)
+    from playwright.async_api import async_playwright
+
+    port, events = free_port(), tmp_path / "events.jsonl"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    server = subprocess.Popen(
+        [sys.executable, "-m", "teop_hw", "tui", str(ROOT / "configs" / "demo.toml"), "--web",
+         "--bind", f"127.0.0.1:{port}", "--events", str(events), "--time-scale", "2"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path)
+    try:
+        assert server.stdout is not None
+        line = await asyncio.wait_for(asyncio.to_thread(server.stdout.readline), 60)
+        assert f"http://127.0.0.1:{port}" in line, line
+        async with async_playwright() as pw:
+            browser = await pw.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
+            page = await browser.new_page(viewport={"width": 1600, "height": 1000})
+            await page.add_init_script(HOOK)
+            await page.goto(f"http://127.0.0.1:{port}/", wait_until="domcontentloaded")
+            shown = BrowserScreen(page)
+            await shown.wait(_robots_with_batteries, timeout=60)
+            await page.locator(".textual-terminal").click()  # keys go to the terminal
+
+            # Key to screen: a tab key, until the browser painted that tab (Jobs, then Overview).
+            latencies: list[float] = []
+            to_page: list[float] = []
+            for i in range(20):
+                key, want = ("2", "Jobs") if i % 2 == 0 else ("1", "Overview")
+                await page.keyboard.press(key)
+                down = (await page.evaluate("window.__teop.keys"))[-1][0]
+                painted = await shown.wait(
+                    lambda t, want=want: ("│ Robots" in t) == (want == "Overview") and "job " in t.lower(),
+                    after=down, timeout=10)
+                latencies.append(painted - down)
+                to_page.append(shown.arrived - down)  # key -> the console's answer reached the page
+            p50, p90 = _pct(latencies, 0.5), _pct(latencies, 0.9)
+            print(f"browser key-to-screen over {len(latencies)} keys: p50 {p50:.0f} ms, p90 {p90:.0f} ms")
+            ARTIFACTS.mkdir(parents=True, exist_ok=True)
+            (ARTIFACTS / "web-latency.json").write_text(json.dumps(
+                {"keys": len(latencies), "p50_ms": round(p50, 1), "p90_ms": round(p90, 1),
+                 "samples_ms": [round(x, 1) for x in latencies],
+                 "to_page_ms": [round(x, 1) for x in to_page]}))
+
+            # The robots table has the focus from the start: arrow down to R2, drain it, confirm.
+            await page.keyboard.press("ArrowDown")
+            await page.keyboard.press("d")
+            await shown.wait(lambda t: "Drain R2?" in t, timeout=10)
+            await page.keyboard.press("y")
+            await shown.wait(lambda t: "R2 left the pool" in t, timeout=30)  # the site's acknowledgement
+            await shown.wait(lambda t: re.search(r"\bout\b", shown.row("R2")) is not None, timeout=10)
+            assert all(re.search(r"\bin\s*│", shown.row(r)) for r in ("R1", "R3", "R4")), shown.text
+            await page.screenshot(path=str(ARTIFACTS / "web-console.png"))
+            await browser.close()
+    finally:
+        server.send_signal(signal.SIGINT)
+        out, err = await asyncio.to_thread(server.communicate, timeout=60)
+    assert server.returncode == 0, err
+    assert "Traceback" not in err, err
+    records = [json.loads(ln) for ln in events.read_text().splitlines() if ln.strip()]
+    orders = [r for r in records if r.get("kind") == "operator_order" and r.get("op") == "drain"]
+    assert [(r["robot"], r.get("applied")) for r in orders] == [("R2", "R2 left the pool")], orders
+    assert any(r.get("kind") == "robot_left" and r.get("robot") == "R2" and r.get("reason") == "operator"
+               for r in records)
+    from teop_hw.checker import check_records
+    assert check_records(records).ok, check_records(records).violations
+
+
+def test_web_binds_loopback_only_unless_tls_or_insecure(tmp_path) -> None:
+    site = load_site(ROOT / "configs" / "demo.toml")
+    assert web_options(site, "127.0.0.1:8000").ssl is None
+    assert web_options(site, "[::1]:8000").host == "::1"
+    with pytest.raises(ConfigError, match="--bind.*reachable from the network.*--insecure"):
+        web_options(site, "0.0.0.0:8000")
+    assert web_options(site, "0.0.0.0:8000", insecure=True).ssl is None
+    with pytest.raises(ConfigError, match="--bind.*not HOST:PORT"):
+        web_options(site, "8000")
+    cli = subprocess.run([sys.executable, "-m", "teop_hw", "tui", str(ROOT / "configs" / "demo.toml"), "--web",
+                          "--bind", "10.1.2.3:8000"], capture_output=True, text=True, timeout=60,
+                         env=dict(os.environ, PYTHONPATH=str(ROOT)), cwd=tmp_path)
+    assert cli.returncode == 2 and "Traceback" not in cli.stderr
+    assert cli.stderr.strip().count("\n") == 0 and "--insecure" in cli.stderr, cli.stderr
