@@ -87,6 +87,8 @@ async def test_an_edit_reaches_every_robot_and_a_bad_one_shows_its_reason(tmp_pa
             assert not ok and "unknown task 'nope'" in message
             assert app.state.stdb_version == 0  # nothing changed
             assert any("nope" in n.message for n in app._notifications)
+            assert isinstance(app.screen, EditScreen) and "nope" in app.screen.errors()["task"]  # kept open
+            await pilot.press("escape")
             await pilot.press("e")
             assert await until(pilot, lambda: isinstance(app.screen, EditScreen))
             app.screen.query_one("#field-kind", Select).value = "move"
@@ -111,6 +113,8 @@ async def test_threshold_for_an_unknown_robot_is_refused_and_pause_resumes(tmp_p
             await pilot.press("enter")
             assert await until(pilot, lambda: app.outcomes != [])
             assert app.outcomes[-1] == ("threshold: unknown robot 'R9' (robots: R1, R2, R3)", False)
+            assert await until(pilot, lambda: "R9" in app.screen.errors().get("robot", ""))  # type: ignore[attr-defined]
+            await pilot.press("escape")
             await pilot.press("b")
             assert await until(pilot, lambda: isinstance(app.screen, FieldsScreen))
             app.screen.query_one("#field-mv", Input).value = "7400"
@@ -173,6 +177,7 @@ async def test_starting_a_robots_host_makes_it_join(tmp_path) -> None:
             await pilot.press("j", "enter")  # once more: its host already runs
             assert await until(pilot, lambda: len(app.outcomes) == 2)
             assert not app.outcomes[-1][1] and "already running" in app.outcomes[-1][0]
+            assert "already running" in app.screen.errors()["robot"]  # type: ignore[attr-defined]
 
 
 async def test_the_event_filter_and_escape_back_to_keys(tmp_path) -> None:
@@ -205,6 +210,9 @@ async def test_a_jobs_file_is_submitted_and_a_bad_one_names_file_and_field(tmp_p
                 app.screen.query_one("#field-file", Input).focus()
                 await pilot.press("enter")
                 assert await until(pilot, lambda n=n: len(app.outcomes) == n), app.outcomes
+                if not app.outcomes[-1][1]:  # a refused file stays in the form, beside its field
+                    assert "T9" in app.screen.errors()["file"]  # type: ignore[attr-defined]
+                    await pilot.press("escape")
             (first, ok1), (second, ok2) = app.outcomes
             assert not ok1 and str(bad) in first and "sequences[0][1]" in first and "T9" in first
             assert ok2 and second == "accepted: filed-1, filed-2"

@@ -183,9 +183,9 @@ async def test_the_console_in_headless_chromium_drains_a_robot(tmp_path) -> None
             await shown.wait(lambda t: "Drain R2?" in t, timeout=10)
             await page.keyboard.press("y")
             await shown.wait(lambda t: "R2 left the pool" in t, timeout=30)  # the site's acknowledgement
+            await page.screenshot(path=str(ARTIFACTS / "web-console.png"))  # with the acknowledgement shown
             await shown.wait(lambda t: re.search(r"\bout\b", shown.row("R2")) is not None, timeout=10)
             assert all(re.search(r"\bin\s*│", shown.row(r)) for r in ("R1", "R3", "R4")), shown.text
-            await page.screenshot(path=str(ARTIFACTS / "web-console.png"))
             await browser.close()
     finally:
         server.send_signal(signal.SIGINT)

@@ -25,7 +25,7 @@ from teop_hw.sequence import Edit
 from teop_hw.site_api import ControlError, Record, SiteControl, SiteState
 
 from .screens import ConfirmScreen, EditScreen, FieldsScreen, MainScreen, SubmitScreen
-from .screens.forms import Field
+from .screens.forms import Attempt, Field, FieldError
 from .screens.main import StatusLine
 from .widgets import EventLogView, GanttChart, HoldsNote, JobsTable, RobotsTable
 from .widgets.tables import LiveTable
@@ -178,40 +178,38 @@ class TeopApp(App[None]):
         self.push_screen(ConfirmScreen(question), lambda yes: then() if yes else None)
 
     # -- actions -------------------------------------------------------------------------------------------
+    def _attempt(self, what: str, call: Callable[[dict[str, str]], Awaitable[str]]) -> Attempt:
+        """A form's attempt: the outcome noted and notified; a refusal handed back to the form."""
+
+        async def attempt(values: dict[str, str]) -> Exception | None:
+            try:
+                message = await call(values)
+            except TeopError as exc:  # ControlError or anything else the site said no to, one line
+                self.outcomes.append((str(exc), False))
+                self.notify(str(exc), title=f"{what} refused", severity="error", timeout=8)
+                return exc
+            self.outcomes.append((message, True))
+            self.notify(message, title=what)
+            return None
+
+        return attempt
+
     def action_submit(self) -> None:
-        self.push_screen(SubmitScreen(sorted(self.site.tasks)), self._submit_form)
+        async def submit(values: dict[str, str]) -> str:
+            if values.get("file"):
+                return f"accepted: {', '.join(await self.control.submit_file(values['file']))}"
+            return f"accepted: {', '.join(await self.control.submit([job_table(values)]))}"
 
-    def _submit_form(self, values: dict[str, str] | None) -> None:
-        if not values:
-            return
-        if values.get("file"):
-            path = values["file"]
-
-            async def from_file() -> str:
-                return f"accepted: {', '.join(await self.control.submit_file(path))}"
-
-            self._act("submit", from_file)
-            return
-
-        async def from_form() -> str:
-            table = job_table(values)
-            return f"accepted: {', '.join(await self.control.submit([table]))}"
-
-        self._act("submit", from_form)
+        self.push_screen(SubmitScreen(sorted(self.site.tasks), attempt=self._attempt("submit", submit)))
 
     def action_edit(self) -> None:
-        self.push_screen(EditScreen(sorted(self.site.tasks)), self._edit_form)
-
-    def _edit_form(self, values: dict[str, str] | None) -> None:
-        if not values:
-            return
-
-        async def apply() -> str:
+        async def apply(values: dict[str, str]) -> str:
             edit = edit_from_form(values)
             version = await self.control.edit(edit)
             return f"{edit.describe()}: sequence version {version}"
 
-        self._act("edit", apply)
+        self.push_screen(EditScreen(sorted(self.site.tasks), sorted(self.site.resources),
+                                    attempt=self._attempt("edit", apply)))
 
     def action_drain(self) -> None:
         robot = self.selected_robot()
@@ -235,32 +233,25 @@ class TeopApp(App[None]):
         robot = self.selected_robot()
         current = self.state.robots.get(robot)
         mv = f"{current.threshold_mv:.0f}" if current and current.threshold_mv else ""
-        self.push_screen(FieldsScreen("Battery threshold", [Field("robot", "Robot", robot),
-                                                            Field("mv", "Threshold (mV)", mv, "7400")],
-                                      ok="Set", help="below it a robot starts no new job"), self._threshold_form)
 
-    def _threshold_form(self, values: dict[str, str] | None) -> None:
-        if not values:
-            return
-
-        async def apply() -> str:
+        async def apply(values: dict[str, str]) -> str:
             try:
                 mv = float(values["mv"])
             except ValueError:
-                raise ControlError("threshold", f"{values['mv']!r} is not a number of mV") from None
+                raise FieldError("threshold", "mv", f"{values['mv']!r} is not a number of mV") from None
             return await self.control.set_threshold(values["robot"], mv)
 
-        self._act("threshold", apply)
+        self.push_screen(FieldsScreen("Battery threshold", [Field("robot", "Robot", robot),
+                                                            Field("mv", "Threshold (mV)", mv, "e.g. 7400")],
+                                      ok="Set", help="below it a robot starts no new job",
+                                      attempt=self._attempt("threshold", apply)))
 
     def action_start_robot(self) -> None:
         waiting = [r.id for r in self.state.robots.values() if not r.host_up]
         robot = waiting[0] if waiting else self.selected_robot()
         self.push_screen(FieldsScreen("Start a robot's host (a robot joining)", [Field("robot", "Robot", robot)],
-                                      ok="Start"), self._start_form)
-
-    def _start_form(self, values: dict[str, str] | None) -> None:
-        if values:
-            self._act("start", lambda: self.control.start_host(values["robot"]))
+                                      ok="Start", attempt=self._attempt(
+                                          "start", lambda values: self.control.start_host(values["robot"]))))
 
     def action_cancel_job(self) -> None:
         self.push_screen(FieldsScreen("Cancel a job", [Field("job", "Job", self.selected_job())], ok="Cancel job"),
@@ -301,9 +292,6 @@ class TeopApp(App[None]):
         main = self._main()
         if main is not None:
             main.query_one(TabbedContent).active = tab
-            tables = main.query_one(f"#{tab}").query(LiveTable)
-            if tables:  # the arrow keys move in the tab's table at once
-                tables.first().focus()
             self.call_after_refresh(self.refresh_views)
 
     def get_system_commands(self, screen: Screen) -> Iterable[SystemCommand]:
@@ -340,15 +328,15 @@ def job_table(values: dict[str, str]) -> Record:
     """The ``[[jobs]]`` table the submit form describes."""
     jid = values.get("id", "").strip()
     if not jid:
-        raise ControlError("submit", "give the job an id")
+        raise FieldError("submit", "id", "give the job an id")
     seqs = [s.replace(",", " ").split() for s in values.get("sequences", "").split("|")]
     seqs = [s for s in seqs if s]
     if not seqs:
-        raise ControlError("submit", "give at least one sequence of task ids")
+        raise FieldError("submit", "sequences", "give at least one sequence of task ids")
     table: Record = {"id": jid, "sequences": seqs}
     count = values.get("count", "1").strip() or "1"
     if not count.isdigit() or int(count) < 1:
-        raise ControlError("submit", f"count {count!r} is not a whole number >= 1")
+        raise FieldError("submit", "count", f"count {count!r} is not a whole number >= 1")
     if int(count) > 1:
         table["count"] = int(count)
     return table
@@ -358,18 +346,18 @@ def edit_from_form(values: dict[str, str]) -> Edit:
     """The :class:`Edit` the edit form describes (malformed fields are one-line refusals)."""
     kind, task = values.get("kind", ""), values.get("task", "").strip()
     if not task:
-        raise ControlError(kind or "edit", "name the task")
+        raise FieldError(kind or "edit", "task", "name the task")
     program = None
     if values.get("program"):
         try:
             program = tuple(tomllib.loads(f"program = {values['program']}")["program"])
         except tomllib.TOMLDecodeError as exc:
-            raise ControlError(f"{kind} {task}", f"program: not a TOML array: {exc}") from None
+            raise FieldError(f"{kind} {task}", "program", f"program: not a TOML array: {exc}") from None
     resources = tuple(r.strip() for r in values.get("resources", "").split(",") if r.strip()) or None
     duration = None
     if values.get("duration"):
         try:
             duration = float(values["duration"])
         except ValueError:
-            raise ControlError(f"{kind} {task}", f"duration {values['duration']!r} is not a number") from None
+            raise FieldError(f"{kind} {task}", "duration", f"duration {values['duration']!r} is not a number") from None
     return Edit(kind, task, values.get("after") or None, program, resources, duration)

@@ -56,6 +56,11 @@ class StatusLine(Widget):
             self.refresh()  # one line, fixed height: a repaint, never a new layout
 
 
+FLOOR_LEGEND = ("· line   ▒ marker (its colour)   █ wall   R1↑ robot, heading   * carrying an item   "
+                "tinted: a zone held (its job's colour)")
+STATE_LEGEND = "state: S1* free, waiting for an agent · S^T2 serving task T2 (its agent is on board)"
+
+
 class MainScreen(Screen):
     HORIZONTAL_BREAKPOINTS = [(0, "-narrow"), (120, "-wide")]
     AUTO_FOCUS = "#robots"  # arrow keys pick a robot from the first key, no Tab needed first
@@ -74,9 +79,12 @@ class MainScreen(Screen):
                     with Vertical(id="floor-pane", classes="pane"):
                         yield Label("Floor", classes="pane-title")
                         yield FloorMap(self.site, id="floor")
+                        if self.site.world is not None:
+                            yield Label(FLOOR_LEGEND, classes="legend", id="floor-legend")
                     with Vertical(id="robots-pane", classes="pane"):
                         yield Label("Robots", classes="pane-title")
                         yield RobotsTable(id="robots")
+                        yield Label(STATE_LEGEND, classes="legend", id="state-legend")
                         yield HoldsNote(self.clear_command, id="holds")
                         yield Label("Agents", classes="pane-title", id="agents-title")
                         yield AgentsTable(id="agents")
@@ -92,6 +100,8 @@ class MainScreen(Screen):
                 yield AgentsTable(id="agents-full")
             with TabPane("Floor", id="floor-tab"):
                 yield FloorMap(self.site, id="floor-full")
+                if self.site.world is not None:
+                    yield Label(FLOOR_LEGEND, classes="legend")
             with TabPane("Events", id="events-tab"):
                 yield Input(placeholder="filter: words, or kind:task_start robot:R2 job:order-1 (hops hidden "
                                         "unless asked: kind:agent_hop)", id="filter")

@@ -34,7 +34,7 @@ def format_record(rec: Record, t0: float | None) -> Text:
     kind = str(rec.get("kind", ""))
     line = Text(no_wrap=True, overflow="ellipsis")
     line.append(f"{ts - (t0 or ts):8.2f}s ", "dim")
-    line.append(f"{kind:<17}", _KIND_STYLE.get(kind, ""))
+    line.append(f"{kind:<17} ", _KIND_STYLE.get(kind, ""))  # a space even after the longest kinds
     line.append(" ".join(f"{k}={_short(v)}" for k, v in rec.items() if k not in _SKIP))
     return line
 

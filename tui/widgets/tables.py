@@ -34,8 +34,8 @@ class LiveTable(DataTable):
         if keys == current:
             for key, cells in rows:
                 for col, value in zip(self.COLUMNS, cells):
-                    if self.get_cell(key, col) != value:
-                        self.update_cell(key, col, value)
+                    if self.get_cell(key, col) != value:  # the column widens as the text grows (10/10)
+                        self.update_cell(key, col, value, update_width=True)
             return
         selected = self.selected_key()
         self.clear()
