@@ -292,6 +292,22 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--site", type=Path, required=True, metavar="SITE.toml")
     e.add_argument("--connect", action="append", required=True, metavar="ENDPOINT", type=_endpoint)
 
+    ros = sub.add_parser("ros2", help="the site in ROS 2 tools (extra [ros2])").add_subparsers(dest="ros2_cmd",
+                                                                                            required=True)
+    rb = ros.add_parser("bridge", help="publish robots (diagnostics) and zones (RViz markers); drain/resume services",
+                        description="Attach to a running site and publish each robot's state as "
+                                    "diagnostic_msgs/DiagnosticArray, the zones and their holders as "
+                                    "visualization_msgs/MarkerArray, and serve std_srvs/Trigger "
+                                    "NS/ROBOT/drain and NS/ROBOT/resume (acknowledged by the site).",
+                        epilog=EPILOG)
+    rb.add_argument("site", type=Path, metavar="SITE.toml")
+    rb.add_argument("--connect", action="append", required=True, metavar="ENDPOINT", type=_endpoint,
+                    help="the site's Zenoh router (as teop tui --connect)")
+    rb.add_argument("--domain-id", type=int, metavar="N", help="ROS_DOMAIN_ID (default: the environment's)")
+    rb.add_argument("--frame", default="map", help="the markers' frame_id (default map)")
+    rb.add_argument("--every", type=float, default=0.5, metavar="S", help="publish every S seconds (default 0.5)")
+    rb.add_argument("--namespace", default="teop", metavar="NS", help="topics and services under NS (default teop)")
+
     f = sub.add_parser("fleet", help="take a robot out of the pool after its job, or back in; clear a "
                        "robot held out of service after a failed task; status", epilog=EPILOG)
     f.add_argument("action", choices=["drain", "resume", "clear", "status"])
@@ -409,6 +425,8 @@ def _dispatch(args: argparse.Namespace) -> int:
         return _run_daemon(_bench(args))
     if args.cmd == "tui":
         return _tui(args)
+    if args.cmd == "ros2":
+        return _ros2_bridge(args)
     if args.cmd == "gantt":
         from .gantt import draw_log
 
@@ -522,6 +540,19 @@ def _tui(args: argparse.Namespace) -> int:
         return 0
     args.processes, args.json, args.snapshot, args.headless = 1, None, None, False
     return asyncio.run(_run(site, args, console=True))
+
+
+def _ros2_bridge(args: argparse.Namespace) -> int:
+    from .config import load_site
+    from .ros2_bridge import BridgeOptions, run_bridge
+
+    if not 0.05 <= args.every <= 60:
+        raise ConfigError("<command line>", "--every", f"{args.every} is not between 0.05 and 60 seconds")
+    site = load_site(args.site)
+    opts = BridgeOptions(domain_id=args.domain_id, frame=args.frame, every_s=args.every, namespace=args.namespace)
+    asyncio.run(run_bridge(site, args.connect, opts, time_scale=site.time_scale))
+    print(f"bridge for {site.name} stopped")
+    return 0
 
 
 async def _run(site, args: argparse.Namespace, console: bool = False) -> int:
