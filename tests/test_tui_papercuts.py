@@ -116,6 +116,9 @@ async def test_the_screen_shows_whole_words_legends_and_where_to_connect(tmp_pat
             await pilot.pause(0.6)
             assert "10/10" in shown(app.screen.query_one("#jobs", JobsTable))
             await pilot.press("1")
+            assert app.focused is app.screen.query_one("#robots")  # back on the overview: arrows pick a robot
+            await pilot.press("up")
+            assert app.selected_robot() == "R1"
             # A confirmation is shown whole, however long.
             await pilot.press("d")
             assert await until(pilot, lambda: isinstance(app.screen, ConfirmScreen))

@@ -110,7 +110,10 @@ class BrowserScreen:
                 if not frames and cond(self.text) and after == 0.0:
                     return self.painted
             if time.monotonic() > end:
-                raise AssertionError(f"the browser never showed it; the screen was:\n{self.text}")
+                pending = await self.page.evaluate("[window.__teop.frames.length, "
+                                                   "window.__teop.frames.filter(f => f[2]).length]")
+                raise AssertionError(f"the browser never showed it (frames not read: {pending[0]}, of them painted: "
+                                     f"{pending[1]}); the screen was:\n{self.text}")
             await asyncio.sleep(0.02)
 
     @property
@@ -215,3 +218,50 @@ def test_web_binds_loopback_only_unless_tls_or_insecure(tmp_path) -> None:
                          env=dict(os.environ, PYTHONPATH=str(ROOT)), cwd=tmp_path)
     assert cli.returncode == 2 and "Traceback" not in cli.stderr
     assert cli.stderr.strip().count("\n") == 0 and "--insecure" in cli.stderr, cli.stderr
+
+
+async def test_another_address_is_https_with_the_sites_keys_and_asks_a_client_certificate(tmp_path) -> None:
+    import ssl
+
+    import aiohttp
+
+    from teop_hw.keys import init, issue
+    from tui.web import WebOptions, serve
+
+    keys = tmp_path / "keys"
+    init(keys, "teop/web")
+    issue(keys, "op", roles=["operator"], hosts=["127.0.0.1"])
+    issue(keys, "browser", roles=["operator"])
+    text = (ROOT / "configs" / "demo.toml").read_text()
+    site_file = tmp_path / "site.toml"
+    site_file.write_text(text + f'\n[security]\nmode = "sign"\nkeys = "{keys / "op"}"\ntls = true\n')
+    site = load_site(site_file)
+    opts = web_options(site, "0.0.0.0:8443")
+    assert opts.ssl is not None and opts.ssl.verify_mode == ssl.CERT_REQUIRED and opts.url.startswith("https://")
+    port = free_port()
+    stop = asyncio.Event()
+    server = asyncio.ensure_future(serve("true", site.name, WebOptions("127.0.0.1", port, opts.ssl), stop))
+    try:
+        client = ssl.create_default_context(cafile=str(keys / "ca.crt"))
+        client.check_hostname = False  # the name is the PC's; the chain is what is checked here
+        async with aiohttp.ClientSession() as http:
+            refused = ""
+            for _ in range(100):  # until it listens
+                try:
+                    async with http.get(f"https://127.0.0.1:{port}/", ssl=client) as resp:
+                        pytest.fail(f"served without a client certificate: {resp.status}")
+                except (aiohttp.ClientSSLError, ssl.SSLError) as exc:
+                    refused = repr(exc)  # refused in the handshake: no certificate from the site's CA
+                    break
+                except aiohttp.ClientConnectorError:
+                    await asyncio.sleep(0.05)  # not listening yet
+                except aiohttp.ClientError as exc:  # TLS 1.3: the refusal comes with the first read
+                    refused = repr(exc)
+                    break
+            assert refused, "never refused: the server never listened"
+            client.load_cert_chain(keys / "browser" / "tls.crt", keys / "browser" / "tls.key")
+            async with http.get(f"https://127.0.0.1:{port}/", ssl=client) as resp:
+                assert resp.status == 200 and "textual-terminal" in await resp.text()
+    finally:
+        stop.set()
+        await server
