@@ -120,6 +120,14 @@ class BrowserScreen:
     def text(self) -> str:
         return "\n".join(self.screen.display) if self.screen is not None else ""
 
+    def row_bg(self, robot: str) -> str:
+        """The background of the robot's name cell in the robots table (the cursor row's is its own)."""
+        for y, ln in enumerate(self.screen.display if self.screen is not None else []):
+            m = re.search(rf"│\s*({robot})\s", ln)
+            if m:
+                return str(self.screen.buffer[y][m.start(1)].bg)
+        return ""
+
     def row(self, robot: str) -> str:
         return next((ln for ln in self.text.splitlines() if re.search(rf"│\s*{robot}\s", ln)), "")
 
@@ -173,21 +181,48 @@ async def test_the_console_in_headless_chromium_drains_a_robot(tmp_path) -> None
                 latencies.append(painted - down)
                 to_page.append(shown.arrived - down)  # key -> the console's answer reached the page
             p50, p90 = _pct(latencies, 0.5), _pct(latencies, 0.9)
-            print(f"browser key-to-screen over {len(latencies)} keys: p50 {p50:.0f} ms, p90 {p90:.0f} ms")
+            print(f"browser key-to-screen, tab keys ({len(latencies)}): p50 {p50:.0f} ms, p90 {p90:.0f} ms")
+
+            # The lightest key: the cursor moving in the robots table (back on the overview, R1 selected).
+            await asyncio.sleep(1.0)  # the table takes the focus after the tab is painted: the cursor's focused colour
+            await shown.wait(lambda t: shown.row_bg("R1") != "", timeout=10)
+            await asyncio.sleep(0.5)
+            await shown.wait(lambda t: True, timeout=10)  # every frame so far read
+            cursor = shown.row_bg("R1")
+            assert cursor != shown.row_bg("R2"), (cursor, shown.text)
+            arrows: list[float] = []
+            for i in range(20):
+                key, want = ("ArrowDown", "R2") if i % 2 == 0 else ("ArrowUp", "R1")
+                await page.keyboard.press(key)
+                down = (await page.evaluate("window.__teop.keys"))[-1][0]
+                try:
+                    painted = await shown.wait(lambda t, want=want: shown.row_bg(want) == cursor, after=down,
+                                               timeout=10)
+                except AssertionError:
+                    raise AssertionError(f"arrow {i}: cursor {cursor}, rows "
+                                         f"{[shown.row_bg(r) for r in ('R1', 'R2', 'R3', 'R4')]}") from None
+                arrows.append(painted - down)
+            a50, a90 = _pct(arrows, 0.5), _pct(arrows, 0.9)
+            print(f"browser key-to-screen, arrow keys ({len(arrows)}): p50 {a50:.0f} ms, p90 {a90:.0f} ms")
             ARTIFACTS.mkdir(parents=True, exist_ok=True)
             (ARTIFACTS / "web-latency.json").write_text(json.dumps(
-                {"keys": len(latencies), "p50_ms": round(p50, 1), "p90_ms": round(p90, 1),
-                 "samples_ms": [round(x, 1) for x in latencies],
-                 "to_page_ms": [round(x, 1) for x in to_page]}))
+                {"tab_keys": {"keys": len(latencies), "p50_ms": round(p50, 1), "p90_ms": round(p90, 1),
+                              "samples_ms": [round(x, 1) for x in latencies],
+                              "to_page_ms": [round(x, 1) for x in to_page]},
+                 "arrow_keys": {"keys": len(arrows), "p50_ms": round(a50, 1), "p90_ms": round(a90, 1),
+                                "samples_ms": [round(x, 1) for x in arrows]},
+                 "load_average": os.getloadavg()}))
 
             # The robots table has the focus from the start: arrow down to R2, drain it, confirm.
             await page.keyboard.press("ArrowDown")
             await page.keyboard.press("d")
             await shown.wait(lambda t: "Drain R2?" in t, timeout=10)
             await page.keyboard.press("y")
-            await shown.wait(lambda t: "R2 left the pool" in t, timeout=30)  # the site's acknowledgement
+            # The site's acknowledgement: at once if R2 is free, else after the job it is booked for.
+            await shown.wait(lambda t: re.search(r"R2 (left the pool|leaves the pool after its job)", t) is not None,
+                             timeout=30)
             await page.screenshot(path=str(ARTIFACTS / "web-console.png"))  # with the acknowledgement shown
-            await shown.wait(lambda t: re.search(r"\bout\b", shown.row("R2")) is not None, timeout=10)
+            await shown.wait(lambda t: re.search(r"\bout \(operator\)", shown.row("R2")) is not None, timeout=90)
             assert all(re.search(r"\bin\s*│", shown.row(r)) for r in ("R1", "R3", "R4")), shown.text
             await browser.close()
     finally:
@@ -197,7 +232,8 @@ async def test_the_console_in_headless_chromium_drains_a_robot(tmp_path) -> None
     assert "Traceback" not in err, err
     records = [json.loads(ln) for ln in events.read_text().splitlines() if ln.strip()]
     orders = [r for r in records if r.get("kind") == "operator_order" and r.get("op") == "drain"]
-    assert [(r["robot"], r.get("applied")) for r in orders] == [("R2", "R2 left the pool")], orders
+    assert [r["robot"] for r in orders] == ["R2"], orders
+    assert re.fullmatch(r"R2 (left the pool|leaves the pool after its job.*)", str(orders[0].get("applied"))), orders
     assert any(r.get("kind") == "robot_left" and r.get("robot") == "R2" and r.get("reason") == "operator"
                for r in records)
     from teop_hw.checker import check_records
