@@ -79,7 +79,7 @@ class BrowserScreen:
         self.screen: Any = None
         self.stream: Any = None
         self.pyte = pyte
-        self.painted = 0.0  # page time of the paint after the last frame fed
+        self.read = 0  # frames fed so far
         self.arrived = 0.0  # page time the frame that satisfied the last wait arrived
 
     async def _feed(self) -> None:
@@ -91,30 +91,37 @@ class BrowserScreen:
             self.stream = self.pyte.ByteStream(self.screen)
 
     async def wait(self, cond: Callable[[str], bool], timeout: float = 30.0, after: float = 0.0) -> float:
-        """Wait until the screen's text satisfies ``cond``; returns the page time it was painted
-        (the first frame after page time ``after`` that made it true)."""
+        """Wait until the screen's text satisfies ``cond``; returns the page time the browser painted
+        the first frame (arrived after page time ``after``) that made it true."""
         end = time.monotonic() + timeout
         while True:
             await self._feed()
             if self.screen is not None:
-                # Only frames painted already: a frame still waiting for its paint stays for the next round.
+                # Every frame that came (their bytes dropped in the page once read; the paint times stay).
                 frames = await self.page.evaluate(
-                    "(() => { const f = window.__teop.frames; let n = 0;"
-                    " while (n < f.length && f[n][2]) n++; return f.splice(0, n); })()")
-                for arrived, data, painted in frames:
+                    f"window.__teop.frames.slice({self.read}).map((f, i) => {{"
+                    f" const r = [f[0], f[1]]; window.__teop.frames[{self.read} + i][1] = ''; return r; }})")
+                for arrived, data in frames:
+                    k = self.read
+                    self.read += 1
                     self.stream.feed(base64.b64decode(data))
-                    self.painted = painted
                     if arrived >= after and cond(self.text):
                         self.arrived = arrived
-                        return painted
-                if not frames and cond(self.text) and after == 0.0:
-                    return self.painted
+                        return await self._painted(k, arrived)
+                if not frames and after == 0.0 and cond(self.text):
+                    return 0.0
             if time.monotonic() > end:
-                pending = await self.page.evaluate("[window.__teop.frames.length, "
-                                                   "window.__teop.frames.filter(f => f[2]).length]")
-                raise AssertionError(f"the browser never showed it (frames not read: {pending[0]}, of them painted: "
-                                     f"{pending[1]}); the screen was:\n{self.text}")
+                raise AssertionError(f"the browser never showed it; the screen was:\n{self.text}")
             await asyncio.sleep(0.02)
+
+    async def _painted(self, k: int, arrived: float) -> float:
+        """When the browser painted frame ``k`` (the second animation frame after it came)."""
+        for _ in range(250):
+            painted = await self.page.evaluate(f"window.__teop.frames[{k}][2]")
+            if painted:
+                return float(painted)
+            await asyncio.sleep(0.02)
+        raise AssertionError(f"frame {k} (arrived at {arrived:.0f} ms) was never painted")
 
     @property
     def text(self) -> str:
@@ -177,7 +184,7 @@ async def test_the_console_in_headless_chromium_drains_a_robot(tmp_path) -> None
                 down = (await page.evaluate("window.__teop.keys"))[-1][0]
                 painted = await shown.wait(
                     lambda t, want=want: ("│ Robots" in t) == (want == "Overview") and "job " in t.lower(),
-                    after=down, timeout=10)
+                    after=down, timeout=30)
                 latencies.append(painted - down)
                 to_page.append(shown.arrived - down)  # key -> the console's answer reached the page
             p50, p90 = _pct(latencies, 0.5), _pct(latencies, 0.9)

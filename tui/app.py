@@ -293,8 +293,8 @@ class TeopApp(App[None]):
         if main is not None:
             main.query_one(TabbedContent).active = tab
             tables = main.query_one(f"#{tab}").query(LiveTable)
-            if tables and self.focused is not tables.first():  # arrow keys move in the tab's table at once;
-                self.call_after_refresh(tables.first().focus)  # after the tab is painted, so it shows first
+            if tables and self.focused is not tables.first():  # arrow keys move in the tab's table at once
+                tables.first().focus()
             self.call_after_refresh(self.refresh_views)
 
     def get_system_commands(self, screen: Screen) -> Iterable[SystemCommand]:
