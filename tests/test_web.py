@@ -144,6 +144,10 @@ def _robots_with_batteries(text: str) -> bool:
     return sorted(rows) == ["R1", "R2", "R3", "R4"]
 
 
+def records_of(events: Path) -> list[dict[str, Any]]:
+    return [json.loads(ln) for ln in events.read_text().splitlines() if ln.strip()]
+
+
 def _pct(values: list[float], q: float) -> float:
     s = sorted(values)
     return s[min(len(s) - 1, int(len(s) * q))]
@@ -235,9 +239,12 @@ async def test_the_console_in_headless_chromium_drains_a_robot(tmp_path) -> None
     finally:
         server.send_signal(signal.SIGINT)
         out, err = await asyncio.to_thread(server.communicate, timeout=60)
-    assert server.returncode == 0, err
+    # Ctrl-C ends the run as quitting the console does: jobs still open fail with that reason (exit 1).
+    assert server.returncode in (0, 1) and "site demo:" in out, (server.returncode, out, err)
+    failed = {str(r.get("reason")) for r in records_of(events) if r.get("kind") == "job_failed"}
+    assert failed <= {"the operator closed the console before it finished"}, failed
     assert "Traceback" not in err, err
-    records = [json.loads(ln) for ln in events.read_text().splitlines() if ln.strip()]
+    records = records_of(events)
     orders = [r for r in records if r.get("kind") == "operator_order" and r.get("op") == "drain"]
     assert [r["robot"] for r in orders] == ["R2"], orders
     assert re.fullmatch(r"R2 (left the pool|leaves the pool after its job.*)", str(orders[0].get("applied"))), orders
