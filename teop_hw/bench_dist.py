@@ -96,6 +96,7 @@ def measure(queued: int, *, events: int = 2000, robots: int = 4) -> dict[str, An
             raise RuntimeError("the bench's site stalled: no agent matches a robot")
         agent = sink.out.pop(aid)
         robot = next(r for r, s in state.items() if s == agent.serves)
+        book.claimed(book.jobs[agent.job], agent, robot)  # the robot's claim, as Recovery records it
         if "spot" in agent.resources and agent.task_ids[0] == "T2":  # the mid-task release
             t0 = time.perf_counter()
             book.resource_released(agent.id, agent.epoch, agent.inc, robot, ["spot"])

@@ -24,6 +24,9 @@ never evidence) and proves, from ``task_start``/``task_end`` intervals, the jobs
    Resources held after a failed task (``resources_held``) stay with that agent, whatever
    its return says, until ``resources_cleared`` for its robot: no other agent is released
    them or starts a task on them meanwhile, and that robot starts no task.
+   A ``resource_released`` or ``agent_returned`` counts only from the robot that ran that
+   agent's task (its ``robot`` field; a return naming none only while no task of it runs):
+   any other is flagged and frees nothing.
 9. ground held: a robot lost during a task (``robot_lost`` while its ``task_start`` is open,
    less the hand-off spots it released and the data locks the record names) or with its
    next agent booked (``resources_held`` with ``cause: "lost"``) may still stand in those
@@ -65,8 +68,8 @@ _SCHEMA: dict[str, dict[str, str]] = {
     "task_end": {"robot": "id", "job": "id", "task": "id", "ok": "bool", "agent": "?id",
                  "seq": "?int", "epoch": "?int", "resources": "?ids"},
     "agent_released": {"agent": "id", "job": "?id", "resources": "ids", "epoch": "?int"},
-    "agent_returned": {"agent": "id", "resources": "?ids"},
-    "resource_released": {"agent": "id", "resources": "ids"},
+    "agent_returned": {"agent": "id", "resources": "?ids", "robot": "?id"},
+    "resource_released": {"agent": "id", "resources": "ids", "robot": "?id"},
     "agent_fenced": {"agent": "id", "job": "?id", "resources": "?ids", "epoch": "?int"},
     "robot_lost": {"robot": "id", "agent": "?id", "data_locks": "?ids"},
     "robot_resumed": {"robot": "id", "agent": "?id"},
@@ -382,7 +385,29 @@ class _Checker:
         if spans and spans[-1][1] is None:
             spans[-1][1] = ts
 
+    def _not_its_runner(self, rec: dict[str, Any], line: int) -> bool:
+        """A release or return that a robot other than the one running the agent's task could
+        have produced (a stolen key's forgery, issue 19): flagged, and it frees nothing."""
+        agent, robot = rec["agent"], rec.get("robot")
+        ran_on = self.last_robot_of_agent.get(agent)
+        running = next((iv for iv in self.open.values() if iv.agent == agent), None)
+        what = rec["kind"]
+        if what == "resource_released" and robot is None:
+            self.report.add(8, f"line {line}: resource_released for {agent} names no robot")
+            return True
+        if robot is not None and (ran_on is None or robot != ran_on):
+            self.report.add(8, f"line {line}: {what} for {agent} names {robot}, but "
+                               + (f"its task ran on {ran_on}" if ran_on else "no task of it started"))
+            return True
+        if robot is None and running is not None:
+            self.report.add(8, f"line {line}: {what} for {agent} names no robot while its task runs "
+                               f"on {running.robot} (started at line {running.line})")
+            return True
+        return False
+
     def _on_agent_returned(self, rec: dict[str, Any], ts: float, line: int) -> None:
+        if self._not_its_runner(rec, line):
+            return
         for r, ground in list(self.ground.items()):
             if ground[2] == rec["agent"]:  # it came home: its robot ended the task itself
                 del self.ground[r]
@@ -396,6 +421,8 @@ class _Checker:
 
     def _on_resource_released(self, rec: dict[str, Any], ts: float, line: int) -> None:
         agent = rec["agent"]
+        if self._not_its_runner(rec, line):
+            return
         for r in rec["resources"]:  # its robot has left that spot (before it was lost, or says so after)
             if self.ground.get(r, ("", 0, ""))[2] == agent:
                 del self.ground[r]

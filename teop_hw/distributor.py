@@ -36,6 +36,7 @@ from .ledger import ReleaseQueues, ResourceLedger
 from .migration import Delivery, Liveness, hand_over
 from .model import DISTRIBUTOR, Job, Site, Task
 from .packing import carry, group_shared, pack_job, pack_sequence
+from .security import opened_by
 from .sequence import Edit, EditError, SequenceAgent, StateTransitionDB
 from .transport import Transport
 
@@ -46,6 +47,9 @@ SAVE_RETRY_S = 0.5
 
 STATUS_WAITING = 100
 """Waiting agents a status lists (the first in release order; ``waiting_count`` says how many)."""
+
+MESSAGE_REFUSED = "message_refused"
+"""The record of a robot-side message J_Dist's book refused: ``signer``, ``key``, ``reason``."""
 
 _JobState, _SeqPlan = JobState, SeqPlan  # the names the state store and older callers use
 
@@ -226,17 +230,33 @@ class JobDistributor:
         t.serve(t.key(wire.JDIST_CONTROL), self._on_control)
         t.serve(t.key(wire.JDIST_CONTROL_STATE), self._on_control_state)
         self.recovery.start()
-        t.serve(t.key(wire.JDIST_RETURN), self._on_return)
+        t.serve(t.key(wire.JDIST_RETURN), self.logged(self._on_return))
         t.serve(t.key(wire.JDIST_SUBMIT), self._on_submit)
         t.serve(t.key(wire.JDIST_STATUS), self._on_status)
-        t.serve(t.key(wire.JDIST_RELEASE), self._on_release)
+        t.serve(t.key(wire.JDIST_RELEASE), self.logged(self._on_release))
         t.serve(t.key(wire.JDIST_EDIT), self._on_edit)
         t.serve(t.key(wire.JDIST_STDB), self._on_stdb)
-        t.serve(t.key(wire.JDIST_FREED), self._on_freed)
+        t.serve(t.key(wire.JDIST_FREED), self.logged(self._on_freed))
         t.watch_tokens(t.key(wire.ALIVE_ROBOTS), self._on_robot_token)
         self.nodes.watch(t, t.key(wire.ALIVE_NODES))
         self.nodes.listen(self._on_node)
         t.declare_token(t.key(wire.ALIVE_JDIST))
+
+    def refused(self, key: str, reason: str) -> None:
+        """Log a robot-side message the book refused (who signed it, where, why)."""
+        who = opened_by()
+        self.events.emit(MESSAGE_REFUSED, signer=who.name if who is not None else "", key=key[-120:],
+                         reason=reason[:300])
+
+    def logged(self, handler: Any) -> Any:
+        """``handler`` whose refusals are also logged as :data:`MESSAGE_REFUSED` records."""
+        async def run(payload: bytes, key: str) -> bytes:
+            try:
+                return await handler(payload, key)
+            except AgentRejected as exc:
+                self.refused(key, str(exc))
+                raise
+        return run
 
     async def learn_edits(self, robot: str, timeout: float = 1.0) -> int:
         """Ask a robot that joined for its state transition database and adopt it if it is
@@ -706,7 +726,7 @@ class JobDistributor:
             self._sequence_back(wire.sequence_agent_of(w, site=self.site.prefix))
             return wire.ACK
         agent = MobileAgent.from_wire(w, site=self.site.prefix)
-        if self.book.agent_returned(agent):
+        if self.book.agent_returned(agent, self.recovery.runner(agent.key)):
             self.recovery.returned(agent.id)
         if not self.persist():
             await self.until_saved()  # acknowledged once saved: the host keeps it meanwhile
@@ -723,7 +743,9 @@ class JobDistributor:
     async def _on_release(self, payload: bytes, _key: str) -> bytes:
         """A resident agent relinquishes hand-off resources its robot has left (mid-task)."""
         d = wire.decode(payload, wire.Release, what="release")
-        self.book.resource_released(d.agent, d.epoch, d.inc or self.inc, d.robot, d.resources)
+        if not d.inc:  # a missing field is a refusal, never J_Dist's own value
+            raise AgentRejected(f"release of {d.agent[:40]!r} by {d.robot[:40]!r} names no incarnation (inc)")
+        self.book.resource_released(d.agent, d.epoch, d.inc, d.robot, d.resources)
         if not self.persist():
             await self.until_saved()
         return wire.ACK

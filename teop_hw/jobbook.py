@@ -394,9 +394,11 @@ class JobBook:
         return released
 
     # -- agents coming back -----------------------------------------------------------------------
-    def agent_returned(self, agent: MobileAgent) -> bool:
+    def agent_returned(self, agent: MobileAgent, runner: str | None = None) -> bool:
         """A returning agent reached J_Dist. True if it relinquished now, False for a retried
-        hand-over already taken; AgentRejected if it is not an agent J_Dist has out."""
+        hand-over already taken; AgentRejected if it is not an agent J_Dist has out, or its
+        outcome is not one the book's robot for it could have produced (``runner``: the robot
+        the distributor has running this copy, see :meth:`check_outcome`)."""
         js = self.jobs.get(agent.job)
         if js is None and agent.job in self.ended and agent.mode == RETURNING and agent.inc == self.inc:
             return False  # its job has ended and nothing of it is out: a retry, or a stale copy
@@ -411,8 +413,32 @@ class JobBook:
             return False  # a retried hand-over: already relinquished
         if agent.id not in js.out:
             raise AgentRejected(f"agent {agent.id!r} is not out")
+        self.check_outcome(js, agent, runner)
         self.relinquish(agent)
         return True
+
+    def check_outcome(self, js: JobState, agent: MobileAgent, runner: str | None) -> None:
+        """AgentRejected unless the book could have produced this return: an outcome naming a
+        robot (a task ran: done, failed, held) names the robot the book has for the agent's
+        sequence; one naming none is a recall J_Dist made, of a copy no robot runs. (The guard
+        makes sure the signer hosts the robot an outcome names.)"""
+        outcome = agent.outcome or {}
+        named = outcome.get("robot")
+        holder = js.robot_of.get(agent.seq)
+        if named is not None or outcome.get("ok"):
+            if not isinstance(named, str) or not named:
+                raise AgentRejected(f"agent {agent.id!r} returned done without naming its robot")
+            if named != holder or (runner is not None and named != runner):
+                raise AgentRejected(f"agent {agent.id!r} returned with an outcome on {named[:40]!r}; the book has "
+                                    f"{runner or holder or 'no robot'} running it")
+            return
+        if not outcome.get("cancelled"):
+            raise AgentRejected(f"agent {agent.id!r} returned with an outcome naming no robot that is no recall")
+        if agent.id not in js.recalled and js.failed is None:
+            raise AgentRejected(f"agent {agent.id!r} returned as recalled, but this distributor did not recall it")
+        if runner is not None:
+            raise AgentRejected(f"agent {agent.id!r} returned as recalled while it runs on {runner}; only "
+                                f"{runner} returns it")
 
     def relinquish(self, agent: MobileAgent) -> None:
         js = self.jobs[agent.job]
@@ -440,7 +466,8 @@ class JobBook:
         else:
             freed = self.ledger.release(agent.id, mine.resources)
             self.queues.freed(freed)
-        self.fx.emit("agent_returned", agent=agent.id, job=agent.job, resources=freed, ok=ok, hops=agent.hops)
+        self.fx.emit("agent_returned", agent=agent.id, job=agent.job, resources=freed, ok=ok, hops=agent.hops,
+                     **({"robot": robot} if robot else {}))
         sp = js.seqs[agent.seq]
         if outcome.get("robot"):
             js.robot_of[agent.seq] = str(outcome["robot"])
@@ -560,6 +587,10 @@ class JobBook:
             if (js is not None and agent_id in js.returned) or (js is None and job in self.ended):
                 return
             raise AgentRejected(f"agent {agent_id!r} is not out")
+        holder = js.robot_of.get(js.agents[agent_id].seq)
+        if holder != robot:
+            raise AgentRejected(f"{robot[:40]!r} released {', '.join(wanted)[:80]} for agent {agent_id!r}; the "
+                                f"book has {holder or 'no robot'} running it")
         freed = [r for r in wanted if self.ledger.release_one(agent_id, r)]
         if freed:
             for h in (h for hs in self.holds.values() for h in hs if h.cause == "lost" and h.agent == agent_id):
@@ -575,6 +606,10 @@ class JobBook:
         js = self.jobs.get(job)
         if js is None or js.finished or not 0 <= seq < len(js.seqs) or js.seqs[seq].finished:
             return
+        holder = js.robot_of.get(seq)
+        if holder != robot:
+            raise AgentRejected(f"{robot[:40]!r} reports sequence {seq} of {job} free; the book has "
+                                f"{holder or 'no robot'} on it")
         sp = js.seqs[seq]
         for t in sp.left():
             self._drop_task(js, seq, t, f"robot {robot} had finished this job's part when the edit came")

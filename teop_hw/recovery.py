@@ -70,8 +70,8 @@ class Recovery:
     def start(self) -> None:
         t = self.jd.transport
         self.started = time.monotonic()
-        t.serve(t.key(wire.JDIST_LEASE), self._on_lease)
-        t.serve(t.key(wire.JDIST_CLAIM), self._on_claim)
+        t.serve(t.key(wire.JDIST_LEASE), self.jd.logged(self._on_lease))
+        t.serve(t.key(wire.JDIST_CLAIM), self.jd.logged(self._on_claim))
         t.serve(t.key(wire.JDIST_DOUBT), self._on_doubt)
         self.jd.nodes.listen(self._on_node)
         self._spawn(self._watchdog())
@@ -144,8 +144,15 @@ class Recovery:
                                         "its zone stays held until an operator clears it" if kept else
                                         "its stale agents were dropped"))
             self.jd.persist()
-        elif resident is not None and self._current(*resident) is not None:
-            self.resident[robot] = resident
+        elif resident is not None and (cur := self._current(*resident)) is not None:
+            holder = cur[0].robot_of.get(cur[1].seq)
+            if holder == robot:
+                self.resident[robot] = resident
+            else:
+                # Only the robot the book has for that sequence runs its agent: a false name is
+                # ignored (logged), the real holder's claim and residency stand.
+                self.jd.refused(_key, f"lease of {robot} names {resident[0][:40]!r} as resident, whose "
+                                      f"sequence the book has on {holder or 'no robot'}")
         elif resident is None:
             self.resident.pop(robot, None)
         return wire.encode(wire.LeaseGrant(ok=True, lost=lost, inc=self.jd.inc,
@@ -205,6 +212,14 @@ class Recovery:
             js.robot_of.pop(seq, None)
         else:
             js.robot_of[seq] = holder
+
+    def runner(self, key: tuple[str, str, int]) -> str | None:
+        """The robot the book has running this copy (claimed, or held where it stood), if any.
+        (A booked copy of an unsigned site may not have started: a recall of it is no lie.)"""
+        robot = next((r for r, res in self.resident.items() if res == key), None)
+        if robot is None:
+            robot = next((h.robot for hs in self.jd.book.holds.values() for h in hs if h.agent == key[0]), None)
+        return robot
 
     def returned(self, aid: str) -> None:
         """An agent came home: the robot it ran on holds nothing of it any more."""

@@ -43,8 +43,8 @@ change the site are checked against the signer: an agent to a node's inbox must 
 *grant*, the distributor's signature over its identity, epoch, job, tasks and the hash of
 their programs, and each task must be the site's definition or the grant marks it as an
 edit; mu_seq copies carry a grant over their database; a return, release, claim or lease
-names a robot the signer hosts (a return or release of an agent another robot claimed is
-refused); an event batch comes from the signer's own stream, holds only event records, and
+names a robot the signer hosts (whether that robot holds the agent, zone or sequence it
+names, J_Dist checks against its own book); an event batch comes from the signer's own stream, holds only event records, and
 only the distributor writes job and ledger records (``job_done``, ``agent_released`` ...).
 The distributor's guard adds the grants when it sends; hosts pass them on.
 
@@ -59,6 +59,7 @@ site (:mod:`teop_hw.keys`), not here.
 from __future__ import annotations
 
 import base64
+import contextvars
 import hashlib
 import hmac
 import itertools
@@ -113,6 +114,17 @@ class Limits:
     reports_per_s: float = 10.0
     peers: int = 4096
     max_hops: int = 10_000_000  # an agent's hop number: beyond this it is a poisoning attempt
+
+
+_OPENED_BY: contextvars.ContextVar["Credential | None"] = contextvars.ContextVar("teop_opened_by", default=None)
+
+
+def opened_by() -> "Credential | None":
+    """Who signed the message this task is handling (None: unguarded, or from this process).
+
+    A guard sets it as it opens a query, in the task that then runs the handler, so a
+    handler can name the signer of what it refuses."""
+    return _OPENED_BY.get()
 
 
 # -- credentials ---------------------------------------------------------------------------------
@@ -447,7 +459,6 @@ class SiteGuard:
         self._buckets: OrderedDict[str, _Bucket] = OrderedDict()
         self._grants: OrderedDict[tuple, str] = OrderedDict() if grants is None else grants  # hosts pass on
         self._verified: OrderedDict[tuple[str, bytes], bool] = OrderedDict()
-        self._claims: OrderedDict[tuple, set[str]] = OrderedDict()  # agent key -> claimants (distributor)
         self.rejected = 0
         self.sealed = 0  # messages sent through this guard
         self.report: Callable[[dict[str, Any]], None] | None = None
@@ -497,6 +508,7 @@ class SiteGuard:
         signer: Credential | None = None
         try:
             body, signer = self._open(key, payload)
+            _OPENED_BY.set(signer)
             return body
         except MessageRejected as exc:
             self.rejected += 1
@@ -669,16 +681,8 @@ class SiteGuard:
             node = d.get(fld)
             if node not in cred.nodes:
                 raise MessageRejected(f"{cred.label()} does not host {str(node)[:40]!r} ({what})")
-            agent = d.get("agent")
-            if what == "claim" and isinstance(agent, list):
-                self._claim(_hashable(agent), cred.name)
-            elif what == "release":
-                akey = _hashable([d.get("agent"), d.get("inc"), d.get("epoch")])
-                with self._lock:
-                    holders = self._claims.get(akey)
-                if holders is not None and cred.name not in holders:
-                    raise MessageRejected(f"{cred.label()} released for agent {akey[0][:40]!r}, "
-                                          f"claimed by {', '.join(sorted(holders))}")
+            # Whether that robot holds the agent, the zone or the sequence it names is J_Dist's
+            # book's to say (issue 19): a guard cache any host can fill proves nothing.
 
     def _check_events(self, cred: Credential, d: Any) -> None:
         if not isinstance(d, dict) or not isinstance(d.get("records"), list):
@@ -745,14 +749,13 @@ class SiteGuard:
                                       "the site's definition and no edit names it")
         if returning:
             outcome = d.get("outcome")
-            if isinstance(outcome, dict) and outcome.get("ok"):
+            if isinstance(outcome, dict) and (outcome.get("ok") or "robot" in outcome):
+                # An outcome that names a robot comes from that robot's host; whether that robot
+                # is the one J_Dist's book has for the agent, J_Dist checks.
                 robot = outcome.get("robot")
-                with self._lock:
-                    holders = self._claims.get(_hashable([d.get("id"), d.get("inc", ""), d.get("epoch")]))
-                if robot not in cred.nodes or (holders is not None and cred.name not in holders):
-                    raise MessageRejected(f"{cred.label()} returned agent {str(d.get('id'))[:40]!r} as done "
-                                          f"on {str(robot)[:40]!r}"
-                                          + (f", claimed by {', '.join(sorted(holders))}" if holders else ""))
+                if robot not in cred.nodes:
+                    raise MessageRejected(f"{cred.label()} returned agent {str(d.get('id'))[:40]!r} with "
+                                          f"an outcome on {str(robot)[:40]!r}")
 
     def _verify_grant(self, grant: str, digest: bytes) -> bool:
         try:
@@ -762,17 +765,6 @@ class SiteGuard:
         except (ValueError, MessageRejected):
             return False
         return "distributor" in cred.roles and self.trust.verify(cred, _GRANT_TAG + digest, sig)
-
-    def _claim(self, akey: tuple, name: str) -> None:
-        """Who asked to run an agent (a set: a stolen key cannot disown the real robot)."""
-        with self._lock:
-            holders = self._claims.get(akey)
-            if holders is None:
-                holders = self._claims[akey] = set()
-                if len(self._claims) > 20_000:
-                    self._claims.popitem(last=False)
-            if len(holders) < 16:
-                holders.add(name)
 
     def _remember(self, cache: OrderedDict, key: Any, value: Any, size: int = 20_000) -> None:
         with self._lock:
@@ -786,10 +778,6 @@ def _grant_key(d: Mapping[str, Any]) -> tuple:
     if d.get("type") == "sequence":
         return ("sequence", str(d.get("id")))
     return ("agent", str(d.get("id")), str(d.get("inc", "")), str(d.get("epoch")))
-
-
-def _hashable(v: list[Any]) -> tuple:
-    return tuple(str(x) for x in v)
 
 
 def _is_event(rec: Mapping[str, Any]) -> bool:
@@ -945,4 +933,4 @@ class SiteSecurity:
 
 
 __all__ = ["SiteSecurity", "Credential", "CertificateAuthority", "EdSigner", "HmacSigner", "Limits", "RejectionReporter",
-           "SiteGuard", "SitePlan", "Trust", "agent_digest", "json_depth_ok", "DISTRIBUTOR_KINDS"]
+           "SiteGuard", "SitePlan", "Trust", "agent_digest", "json_depth_ok", "opened_by", "DISTRIBUTOR_KINDS"]

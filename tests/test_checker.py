@@ -567,3 +567,54 @@ _field_names = sorted({f for spec in _SCHEMA.values() for f in spec} | {"reason"
 def test_arbitrary_records_never_crash_the_checker(recs):
     report = check_records(recs)
     assert isinstance(report.ok, bool)
+
+
+def _forged_hand_off(forgery: dict[str, Any]) -> list[str]:
+    """J1's T1 runs on R2 holding bay; a planted record (``forgery``) frees bay while it runs,
+    and J2's agent then takes bay on R1 (issue 19's attacks 1-3, as their logs would read)."""
+    log = Log()
+    log.job("J1", ["T1"])
+    log.job("J2", ["T1"])
+    log.release("J1:0:T1", ["bay"], ts=0.9)
+    log.add("task_start", ts=1.0, robot="R2", job="J1", task="T1", agent="J1:0:T1", resources=["bay"],
+            seq=0, epoch=0)
+    log.add(ts=1.2, agent="J1:0:T1", job="J1", **forgery)
+    log.release("J2:0:T1", ["bay"], ts=1.3)
+    log.add("task_start", ts=1.4, robot="R1", job="J2", task="T1", agent="J2:0:T1", resources=["bay"],
+            seq=0, epoch=0)
+    log.add("task_end", ts=3.0, robot="R2", job="J1", task="T1", agent="J1:0:T1", resources=["bay"],
+            seq=0, epoch=0, ok=True)
+    log.ret("J1:0:T1", ["bay"], ts=3.01)
+    log.add("task_end", ts=3.2, robot="R1", job="J2", task="T1", agent="J2:0:T1", resources=["bay"],
+            seq=0, epoch=0, ok=True)
+    log.ret("J2:0:T1", ["bay"], ts=3.21)
+    log.add("job_done", ts=3.3, job="J1")
+    log.add("job_done", ts=3.4, job="J2")
+    return _violations(log.recs)
+
+
+@pytest.mark.parametrize("forgery, text", [
+    ({"kind": "resource_released", "robot": "R1", "resources": ["bay"]}, "names R1, but its task ran on R2"),
+    ({"kind": "resource_released", "resources": ["bay"]}, "names no robot"),
+    ({"kind": "agent_returned", "robot": "R1", "resources": ["bay"], "ok": False}, "names R1, but its task ran on R2"),
+    ({"kind": "agent_returned", "resources": ["bay"], "ok": False}, "names no robot while its task runs on R2"),
+])
+def test_a_release_or_return_not_from_the_agents_robot_is_flagged_and_frees_nothing(forgery, text):
+    found = _forged_hand_off(forgery)
+    assert any(v.startswith("invariant 8 (ledger custody)") and text in v for v in found), found
+    # it freed nothing: bay went to J2's agent while J1's still held it
+    assert any("bay released to J2:0:T1 while J1:0:T1" in v for v in found), found
+
+
+def test_the_same_release_and_return_from_the_agents_robot_are_clean():
+    log = Log()
+    log.job("J1", ["T1"])
+    log.release("J1:0:T1", ["bay", "psi1"], ts=0.9)
+    log.add("task_start", ts=1.0, robot="R2", job="J1", task="T1", agent="J1:0:T1", resources=["bay", "psi1"],
+            seq=0, epoch=0)
+    log.add("resource_released", ts=1.2, agent="J1:0:T1", job="J1", robot="R2", resources=["bay"])
+    log.add("task_end", ts=3.0, robot="R2", job="J1", task="T1", agent="J1:0:T1", resources=["bay", "psi1"],
+            seq=0, epoch=0, ok=True)
+    log.add("agent_returned", ts=3.01, agent="J1:0:T1", job="J1", resources=["psi1"], ok=True, robot="R2")
+    log.add("job_done", ts=3.3, job="J1")
+    assert _violations(log.recs) == []

@@ -116,6 +116,7 @@ class World:
             robot = self._robot_for(agent)
             if robot is not None:
                 self.resident[aid] = robot
+                self.book.claimed(self.book.jobs[agent.job], agent, robot)  # its claim, as Recovery does
                 return True
         return False
 
@@ -142,6 +143,7 @@ class World:
             if robot is None:
                 continue
             self.recalled.discard(aid)  # a resident agent runs on: the recall came too late
+            self.book.claimed(self.book.jobs[agent.job], agent, robot)  # its claim, as Recovery does
             key = (robot, agent.job, agent.seq)
             if fail:
                 self.state[robot] = FREE
@@ -456,6 +458,9 @@ def test_a_returning_agent_of_another_incarnation_or_epoch_is_refused():
     stale.inc, stale.epoch = "inc1", 5
     with pytest.raises(AgentRejected, match="stale"):
         w.book.agent_returned(stale)
+    with pytest.raises(AgentRejected, match="the book has no robot"):
+        w.book.agent_returned(agent)  # no robot claimed it: no robot ran it
+    w.book.claimed(w.book.jobs["J0"], agent, "R1")
     assert w.book.agent_returned(agent)
     assert not w.book.agent_returned(agent)  # compacted job: a retry is acked, nothing changes
     assert w.book.state_of("J0") == "done"

@@ -130,19 +130,26 @@ def test_a_task_other_than_the_sites_needs_an_edit(sec):
 
 
 def test_returns_releases_and_claims_name_the_signers_robot(sec):
+    """The guard checks that the robot a message names is the signer's; whether that robot
+    holds the agent is J_Dist's book's to say (tests/hostile/test_state_attacks.py)."""
     jd, r1, r2 = sec.guard("jdist"), sec.guard("R1"), sec.guard("R2")
     claim = json.dumps({"robot": "R2", "agent": ["J1:0:T1", "abcd", 0], "job": "J1", "seq": 0}).encode()
+    assert "does not host 'R2' (claim)" in _reason(jd, f"{P}/jdist/claim", r1.seal(f"{P}/jdist/claim", claim))
     jd.open(f"{P}/jdist/claim", r2.seal(f"{P}/jdist/claim", claim))
     granted = json.loads(r2.open(f"{P}/node/R2/inbox", jd.seal(f"{P}/node/R2/inbox", _agent())))
     back = dict(granted, mode="returning", outcome={"ok": True, "robot": "R2"})
     inbox = f"{P}/jdist/inbox"
-    # R1 returns R2's agent as done (on R1, or on R2): refused either way
-    for robot in ("R1", "R2"):
-        forged = dict(back, outcome={"ok": True, "robot": robot})
+    # R1 returns R2's agent with an outcome on R2 (done, failed, or held): refused
+    for outcome in ({"ok": True, "robot": "R2"}, {"ok": False, "robot": "R2"}, {"ok": True}):
+        forged = dict(back, outcome=outcome)
         assert "returned agent" in _reason(jd, inbox, r1.seal(inbox, json.dumps(forged).encode()))
     assert jd.open(inbox, r2.seal(inbox, json.dumps(back).encode()))
-    rel = json.dumps({"agent": "J1:0:T1", "epoch": 0, "inc": "abcd", "robot": "R1", "resources": ["psi1"]})
-    assert "claimed by R2" in _reason(jd, f"{P}/jdist/release", r1.seal(f"{P}/jdist/release", rel.encode()))
+    rel = json.dumps({"agent": "J1:0:T1", "epoch": 0, "inc": "abcd", "robot": "R2", "resources": ["psi1"]})
+    assert "does not host 'R2' (release)" in _reason(jd, f"{P}/jdist/release",
+                                                     r1.seal(f"{P}/jdist/release", rel.encode()))
+    # no cache of claims any host could fill decides: R1's release naming R1 passes the guard
+    mine = json.dumps({"agent": "J1:0:T1", "epoch": 0, "inc": "abcd", "robot": "R1", "resources": ["psi1"]})
+    assert jd.open(f"{P}/jdist/release", r1.seal(f"{P}/jdist/release", mine.encode()))
 
 
 def test_event_batches_come_from_their_source_and_hold_events(sec):
