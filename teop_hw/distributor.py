@@ -36,7 +36,7 @@ from .ledger import ReleaseQueues, ResourceLedger
 from .migration import Delivery, Liveness, hand_over
 from .model import DISTRIBUTOR, Job, Site, Task
 from .packing import carry, group_shared, pack_job, pack_sequence
-from .security import opened_by
+from .security import SiteGuard, opened_by
 from .sequence import Edit, EditError, SequenceAgent, StateTransitionDB
 from .transport import Transport
 
@@ -263,13 +263,26 @@ class JobDistributor:
         newer (a J_Dist restarted without its state, or edits made through another one), so
         jobs run the site's current sequence, not version 0 of it. Returns the version."""
         t = self.transport
+        key = t.key("node", robot, "stdb")
         try:
-            db = wire.stdb_of(wire.decode_reply(await t.request(t.key("node", robot, "stdb"), b"", timeout=timeout),
-                                                wire.StdbWire, what="state transition database"))
+            w = wire.decode_reply(await t.request(key, b"", timeout=timeout), wire.StdbWire,
+                                  what="state transition database")
+            db = wire.stdb_of(w)
         except TeopError as exc:
             log.info("state transition database of %s: %s", robot, exc)
             return self.db.version
         old = self.db.version
+        guard = t.guard
+        if db.version > old and isinstance(guard, SiteGuard) and not t.local(key) and \
+                not guard.vouches(_seq_granted(self.site.prefix, w.agent, db), w.grant):
+            # Only an operator's signed edit changes the sequence: a database no grant of a
+            # distributor covers is a robot's (or a thief's) word, not the site's.
+            self.events.emit(MESSAGE_REFUSED, signer=robot, key=key[-120:],
+                             reason=f"state transition database v{db.version} of {robot} carries no "
+                                    "grant of this site's distributor" if not w.grant else
+                                    f"state transition database v{db.version} of {robot}: its grant does "
+                                    "not match (forged or altered)")
+            return old
         if self.book.adopt(db):
             self.events.emit("sequence_adopted", version=db.version, robot=robot, previous=old,
                              reason=f"robot {robot} had a newer state transition database")
@@ -533,7 +546,14 @@ class JobDistributor:
         return json.dumps(self.status()).encode()
 
     async def _on_stdb(self, _payload: bytes, _key: str) -> bytes:
-        return wire.encode(wire.stdb_wire(self.db))
+        w = wire.stdb_wire(self.db)
+        guard = self.transport.guard
+        if not isinstance(guard, SiteGuard):
+            return wire.encode(w)
+        # Granted as a mu_seq copy is: a host that fetched it can show J_Dist's word for it later.
+        agent = f"stdb-v{self.db.version}"
+        grant = guard.grant(_seq_granted(self.site.prefix, agent, self.db))
+        return wire.encode(wire.StdbWire(w.version, w.edits, agent, grant))
 
     def status(self) -> dict[str, Any]:
         book = self.book
@@ -833,6 +853,11 @@ class JobDistributor:
                                   targets=missed, released_ts=seq_agent.released_ts,
                                   retries=seq_agent.retries + 1)
             self.dispatch(again, missed)
+
+
+def _seq_granted(prefix: str, agent: str, db: StateTransitionDB) -> dict[str, Any]:
+    """What J_Dist's grant over a database covers, as for a mu_seq copy carrying it."""
+    return {"type": "sequence", "site": prefix, "id": agent, "db": db.to_json()}
 
 
 def _out_words(lease: wire.Lease, in_pool: bool) -> str:

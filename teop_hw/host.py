@@ -281,6 +281,7 @@ class Host:
         self.stopped = asyncio.Event()
         self.closing = False
         self.stdb = StateTransitionDB()
+        self.stdb_grant = ("", "")  # (mu_seq copy, J_Dist's grant) the database came under
         self._progress: dict[tuple[str, int], dict[str, Any]] = {}
         self.in_pool = False
         self.draining: str | None = None  # why the robot leaves the pool after this job
@@ -452,7 +453,9 @@ class Host:
         return self._beacon_bytes()
 
     async def _on_stdb(self, _payload: bytes, _key: str) -> bytes:
-        return wire.encode(wire.stdb_wire(self.stdb))
+        agent, grant = self.stdb_grant
+        w = wire.stdb_wire(self.stdb)
+        return wire.encode(wire.StdbWire(w.version, w.edits, agent, grant))
 
     async def _fetch_control_state(self) -> None:
         t = self.transport
@@ -688,12 +691,14 @@ class Host:
     async def _fetch_db(self) -> None:
         t = self.transport
         try:
-            db = wire.stdb_of(wire.decode_reply(await t.request(t.key(wire.JDIST_STDB), b"", timeout=1.0),
-                                                wire.StdbWire, what="state transition database"))
+            w = wire.decode_reply(await t.request(t.key(wire.JDIST_STDB), b"", timeout=1.0),
+                                  wire.StdbWire, what="state transition database")
+            db = wire.stdb_of(w)
         except TransportError:
             return
         old = self.stdb.version
         if self.stdb.update(db.version, db.edits):
+            self.stdb_grant = (w.agent, w.grant)
             self.events.emit("sequence_updated", robot=self.node_id, version=db.version,
                              agent="fetched", since_release_ms=None)
             self._adopt(old)
@@ -824,6 +829,7 @@ class Host:
         if self.is_robot and old > sa.db.version:
             sa.updated = list(sa.targets)  # a newer version is out: this copy is redundant
         if self.is_robot and self.stdb.update(sa.db.version, sa.db.edits):
+            self.stdb_grant = (sa.id, sa.grant)
             self.events.emit("sequence_updated", robot=self.node_id, version=self.stdb.version,
                              agent=sa.id, since_release_ms=round((time.time() - sa.released_ts) * 1e3, 3))
             self._adopt(old)

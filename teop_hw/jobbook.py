@@ -583,11 +583,12 @@ class JobBook:
         """A resident agent relinquishes hand-off resources its robot has left (mid-task)."""
         job = agent_id.split(":", 1)[0]
         js = self.jobs.get(job)
+        holder = js.robot_of.get(js.agents[agent_id].seq) if js is not None and agent_id in js.agents else None
         if js is None or agent_id not in js.out or js.agents[agent_id].epoch != epoch or inc != self.inc:
-            if (js is not None and agent_id in js.returned) or (js is None and job in self.ended):
-                return
-            raise AgentRejected(f"agent {agent_id!r} is not out")
-        holder = js.robot_of.get(js.agents[agent_id].seq)
+            if (js is not None and agent_id in js.returned and holder == robot) or (js is None and job in self.ended):
+                return  # a retried release of its own robot (the job's ledger has nothing more of it)
+            raise AgentRejected(f"agent {agent_id!r} is not out" + (f" (and {robot[:40]!r} is not its robot)"
+                                                                     if holder != robot else ""))
         if holder != robot:
             raise AgentRejected(f"{robot[:40]!r} released {', '.join(wanted)[:80]} for agent {agent_id!r}; the "
                                 f"book has {holder or 'no robot'} running it")

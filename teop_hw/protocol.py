@@ -202,6 +202,10 @@ class StdbWire(_Wire):
 
     version: _Int
     edits: Annotated[list[tuple[_Int, EditWire]], msgspec.Meta(max_length=MAX_ITEMS)]
+    agent: _Str = ""
+    """The mu_seq copy (or J_Dist's answer, ``stdb-vN``) that brought this version."""
+    grant: Annotated[str, msgspec.Meta(max_length=MAX_GRANT)] = ""
+    """J_Dist's grant over that copy's database (signed sites): a host keeps it with the database."""
 
 
 class SequenceWire(_Wire, tag="sequence", tag_field="type"):
@@ -455,7 +459,7 @@ def sequence_agent_of(w: SequenceWire, *, site: str) -> Any:
     if w.site != site:
         raise AgentRejected(f"sequence agent belongs to site {w.site[:40]!r}, not {site!r}")
     return SequenceAgent(w.id, site, stdb_of(w.db, error=AgentRejected), list(w.targets), list(w.updated),
-                         dict(w.visits), w.hops, w.hop_seq, w.released_ts, list(w.missed), w.retries)
+                         dict(w.visits), w.hops, w.hop_seq, w.released_ts, list(w.missed), w.retries, w.grant)
 
 
 # -- programs: validated once per distinct program ------------------------------------------------

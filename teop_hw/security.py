@@ -757,6 +757,14 @@ class SiteGuard:
                     raise MessageRejected(f"{cred.label()} returned agent {str(d.get('id'))[:40]!r} with "
                                           f"an outcome on {str(robot)[:40]!r}")
 
+    def vouches(self, d: Mapping[str, Any], grant: str) -> bool:
+        """Whether ``grant`` is a distributor's grant over ``d`` (an agent or a mu_seq copy)."""
+        try:
+            digest = agent_digest(d)
+        except (KeyError, TypeError, ValueError):
+            return False
+        return bool(grant) and self._verify_grant(grant, digest)
+
     def _verify_grant(self, grant: str, digest: bytes) -> bool:
         try:
             cred_b64, sig_b64 = grant.split(".")

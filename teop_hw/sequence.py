@@ -228,6 +228,7 @@ class SequenceAgent:
     released_ts: float = 0.0
     missed: list[str] = field(default_factory=list)
     retries: int = 0
+    grant: str = ""  # J_Dist's grant as it came (a host keeps it with the database it brought)
 
     @property
     def key(self) -> tuple[str, int]:

@@ -312,6 +312,15 @@ class Transport:
         return {"handles": w.handles, "served": len(w.served), "subscribers": len(w.subs),
                 "watches": len(w.watches), "local_asks": w.local_asks, "remote_asks": w.remote_asks}
 
+    def local(self, key: str) -> bool:
+        """Whether a handler of this process answers ``key`` (its replies carry no envelope)."""
+        return key in self._wire.served
+
+    @property
+    def guard(self) -> Guard | None:
+        """The guard that seals and opens this handle's messages (None on an open site)."""
+        return self._guard
+
     @property
     def guarded(self) -> bool:
         """Whether a guard seals and checks this handle's messages (a secured site)."""
