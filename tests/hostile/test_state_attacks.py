@@ -11,6 +11,8 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import json
+import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Any, Awaitable, Callable
@@ -18,12 +20,13 @@ from typing import Any, Awaitable, Callable
 import pytest
 
 from teop_hw.checker import check_file
+from teop_hw.keys import init, issue
 from teop_hw.model import Site
-from teop_hw.runner import SiteRun
+from teop_hw.runner import SiteRun, free_port
 from teop_hw.security import Limits, SiteSecurity
 from teop_hw.transport import Transport
 
-from ..conftest import chain_site, kinds
+from ..conftest import ROOT, chain_site, kinds
 from .conftest import attackers, refused
 
 Attack = Callable[[SiteRun, SiteSecurity, Transport], Awaitable[dict[str, int]]]
@@ -374,3 +377,72 @@ async def test_a_database_under_j_dists_grant_is_adopted_from_a_robot(tmp_path):
         finally:
             for t in (_anon, r1):
                 await t.close()
+
+
+def test_a_restarted_teop_jdist_adopts_the_edit_the_hosts_keep_under_its_grant(tmp_path):
+    """Item 2 across processes: ``teop jdist`` and ``teop host`` with their own keys; an
+    operator's edit reaches the robots with J_Dist's grant, which their host keeps; a J_Dist
+    restarted without --state adopts it from them, checking that grant."""
+    from .test_daemons_tls import JOBS, SITE, _teop
+
+    keys = tmp_path / "ca"
+    init(keys, "teop/tlslab")
+    issue(keys, "pc1", nodes=["R1", "R2", "X1"])
+    issue(keys, "operator", roles=["operator"])
+    sites = {}
+    for pc in ("jdist", "pc1", "operator"):
+        sites[pc] = tmp_path / f"site-{pc}.toml"
+        sites[pc].write_text(SITE.format(keys=keys / pc))
+    (tmp_path / "jobs.toml").write_text(JOBS)
+    ep = f"tls/127.0.0.1:{free_port()}"
+    first, second = tmp_path / "ev1.jsonl", tmp_path / "ev2.jsonl"
+    procs: list[subprocess.Popen] = []
+
+    def wait_for(path: Path, pred: Callable[[dict[str, Any]], bool], what: str, timeout: float = 30.0) -> None:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if path.exists() and any(pred(json.loads(line)) for line in path.read_text().splitlines() if line.strip()):
+                return
+            time.sleep(0.1)
+        raise AssertionError(f"no {what} in {path.name}")
+
+    def stop(proc: subprocess.Popen) -> None:
+        if proc.poll() is None:
+            proc.send_signal(2)
+            try:
+                proc.wait(20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+    try:
+        procs.append(jdist := _teop("jdist", str(sites["jdist"]), "--listen", ep, "--events", str(first)))
+        time.sleep(1.5)
+        procs.append(_teop("host", str(sites["pc1"]), "--connect", ep, "--node", "R1", "--node", "R2",
+                           "--node", "X1"))
+        wait_for(first, lambda r: r["kind"] == "robot_joined" and r.get("robot") == "R2", "R2 joining")
+        ed = subprocess.run([sys.executable, "-m", "teop_hw", "edit", "insert", "X", "--after", "T1", "--program",
+                             '[{op = "sort"}]', "--resources", "psi2", "--duration", "0.1",
+                             "--site", str(sites["operator"]), "--connect", ep],
+                            cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert ed.returncode == 0, ed.stdout + ed.stderr
+        for robot in ("R1", "R2"):
+            wait_for(first, lambda r, robot=robot: r["kind"] == "sequence_updated" and r.get("robot") == robot
+                     and r.get("version") == 1, f"version 1 on {robot}")
+        stop(jdist)
+        procs.append(_teop("jdist", str(sites["jdist"]), "--listen", ep, "--events", str(second)))
+        wait_for(second, lambda r: r["kind"] == "sequence_adopted" and r.get("version") == 1,
+                 "the new J_Dist adopting version 1")
+        submit = subprocess.run([sys.executable, "-m", "teop_hw", "submit", str(tmp_path / "jobs.toml"),
+                                 "--site", str(sites["operator"]), "--connect", ep, "--wait", "--timeout", "40"],
+                                cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert submit.returncode == 0, submit.stdout + submit.stderr
+    finally:
+        for proc in reversed(procs):
+            stop(proc)
+    records = [json.loads(line) for line in second.read_text().splitlines()]
+    assert not kinds(records, "message_refused")
+    ran = [r["task"] for r in kinds(records, "task_start") if r["job"] == "order-1"]
+    assert ran == ["T1", "X", "T2"], ran  # the edit the robots kept is the sequence that ran
+    report = check_file(second)
+    assert report.ok, report.violations
