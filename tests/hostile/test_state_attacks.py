@@ -96,7 +96,7 @@ async def _under_attack(tmp_path: Path, name: str, attack: Attack, *, site: Site
     assert not kinds(records, "job_failed")
     assert report.ok, report.violations
     logged = [r for r in kinds(records, "message_refused") if r["signer"] == "R1"]
-    assert len(logged) >= counts["tried"], (len(logged), counts)
+    assert len(logged) >= counts.get("must_log", counts["tried"]) > 0, (len(logged), counts)
     assert all(r["key"] and r["reason"] for r in logged)
     return records
 
@@ -162,6 +162,7 @@ async def test_attack_1b_a_flood_of_claims_for_made_up_agents_proves_nothing(tmp
         for i in range(20_200, 20_500, 50):
             await asyncio.gather(*(thief.ask(key, claim(k), timeout=5.0) for k in range(i, i + 50)))
         flood_s = time.monotonic() - started
+        print(f"\n1b: 20,500 claims in {flood_s:.1f} s")
         assert not [r for r in run.log.records if r["kind"] == "task_end" and r["job"] == "J2"], \
             f"T2 ended during the {flood_s:.1f} s flood: the release would not test the claims"
         out = jd.book.jobs["J2"].agents[rec["agent"]]
@@ -277,7 +278,8 @@ async def test_attack_6_a_lease_naming_other_robots_agents_resident_harms_no_cla
         n = {"tried": 0, "refused": 0}
         named: set[tuple[str, str, int]] = set()
         # Every agent out, as soon as it is out (before its own robot claims it), named resident on R1.
-        while not {j.id for j in run.site.jobs} <= run.log.finished.keys():
+        end = time.monotonic() + 60.0  # the jobs stall for good if a false name sticks
+        while not {j.id for j in run.site.jobs} <= run.log.finished.keys() and time.monotonic() < end:
             for js in list(jd.book.jobs.values()):
                 for aid in sorted(js.out):
                     a = js.agents[aid]
@@ -288,10 +290,12 @@ async def test_attack_6_a_lease_naming_other_robots_agents_resident_harms_no_cla
                     lease = {"robot": "R1", "state": None, "resident": list(key), "in_pool": True}
                     answer = await thief.ask(f"{run.site.prefix}/jdist/lease", json.dumps(lease).encode(), timeout=3.0)
                     assert answer.ok  # R1's own lease is renewed; only the false name is refused
+                    if js.robot_of.get(a.seq) == "R1":
+                        continue  # R1's own robot took that sequence meanwhile: its name is true now
                     n["tried"] += 1
-                    await asyncio.sleep(0.05)
-                    n["refused"] += any(r["kind"] == "message_refused" and aid in r["reason"] and "resident" in r["reason"]
-                                        for r in run.log.records)
+                    n["refused"] += jd.recovery.resident.get("R1") != key  # the false name did not stick
+                    if jd.book.current(*key) is not None and js.robot_of.get(a.seq) is not None:
+                        n["must_log"] = n.get("must_log", 0) + 1  # still another robot's: a refusal to log
             await asyncio.sleep(0.02)
         return n
 
