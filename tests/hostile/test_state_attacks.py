@@ -134,7 +134,7 @@ async def test_attack_1b_a_flood_of_claims_for_made_up_agents_proves_nothing(tmp
     # 300 more go through the network to J_Dist, which answers each "stale" and keeps nothing.
     site = chain_site(robots=3, jobs=2, tasks=2, seconds=0.3, extra={
         "tasks": [{"id": "T1", "resources": ["psi1"], "duration_s": 0.3, "program": [{"op": "sort"}]},
-                  {"id": "T2", "resources": ["psi2"], "duration_s": 25.0, "program": [{"op": "sort"}]}],
+                  {"id": "T2", "resources": ["psi2"], "duration_s": 45.0, "program": [{"op": "sort"}]}],
         "jobs": [{"id": "J1", "sequences": [["T1"]]}, {"id": "J2", "sequences": [["T2"]]}]})
 
     async def attack(run: SiteRun, sec: SiteSecurity, thief: Transport) -> dict[str, int]:
@@ -331,6 +331,7 @@ async def test_attack_4_a_database_without_j_dists_grant_is_not_adopted(tmp_path
             return json.dumps(answer).encode()
 
         thief.serve(f"{p}/node/R1/stdb", stdb)
+        await asyncio.sleep(0.5)  # the queryable reaches the router
         jdist = sec.guard("jdist")
         real_grant = jdist.grant({"type": "sequence", "site": p, "id": "mu_seq-v1-1", "db": harmless})
         mine = thief.guard.grant({"type": "sequence", "site": p, "id": "mu_seq-v7-1", "db": forged_db})  # type: ignore[attr-defined]
@@ -344,8 +345,11 @@ async def test_attack_4_a_database_without_j_dists_grant_is_not_adopted(tmp_path
             before = len([r for r in run.log.records if r["kind"] == "message_refused"])
             n["tried"] += 1
             version = await jd.learn_edits("R1", timeout=3.0)
-            await asyncio.sleep(0.2)
-            logged = len([r for r in run.log.records if r["kind"] == "message_refused"]) > before
+            for _ in range(100):  # the record reaches the log
+                logged = len([r for r in run.log.records if r["kind"] == "message_refused"]) > before
+                if logged:
+                    break
+                await asyncio.sleep(0.02)
             n["refused"] += version == 0 and logged
         jd.submit(run.site.jobs)
         return n
