@@ -215,6 +215,7 @@ class _Checker:
         self.kept: dict[str, tuple[str, str, int]] = {}  # resource -> robot, agent, line (held after a failure)
         self.out_of_service: dict[str, int] = {}  # robot -> line of its resources_held, till cleared
         self.held_cause: dict[int, str] = {}  # line of a resources_held -> its cause
+        self.held_by: dict[str, str] = {}  # agent -> robot a resources_held names for it
         self.ground: dict[str, tuple[str, int, str]] = {}  # resource -> lost robot that may stand in it, line, agent
 
     # -- the sweep ---------------------------------------------------------------------------------
@@ -389,7 +390,9 @@ class _Checker:
         """A release or return that a robot other than the one running the agent's task could
         have produced (a stolen key's forgery, issue 19): flagged, and it frees nothing."""
         agent, robot = rec["agent"], rec.get("robot")
-        ran_on = self.last_robot_of_agent.get(agent)
+        # the robot of its last task_start, or (its task_start lost with a cut link) the robot
+        # J_Dist's resources_held says stands in its zones
+        ran_on = self.last_robot_of_agent.get(agent) or self.held_by.get(agent)
         running = next((iv for iv in self.open.values() if iv.agent == agent), None)
         what = rec["kind"]
         if what == "resource_released" and robot is None:
@@ -450,6 +453,7 @@ class _Checker:
 
     def _on_resources_held(self, rec: dict[str, Any], ts: float, line: int) -> None:
         robot, agent = rec["robot"], rec["agent"]
+        self.held_by.setdefault(agent, robot)
         self.out_of_service.setdefault(robot, line)
         self.held_cause[line] = str(rec.get("cause") or "failed")
         if rec.get("cause") == "lost":
