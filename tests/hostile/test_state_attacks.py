@@ -304,13 +304,6 @@ async def test_attack_6_a_lease_naming_other_robots_agents_resident_harms_no_cla
     assert not [r for r in kinds(records, "agent_rejected") if "claimed by" in r.get("reason", "")]
 
 
-def test_zz_print_the_table():
-    print()
-    print(f"{'attack':<40} {'tried':>6} {'refused':>8} {'jobs done':>10} {'check clean':>12}")
-    for name, tried, ref, done, clean in TABLE:
-        print(f"{name:<40} {tried:>6} {ref:>8} {done:>10} {str(clean):>12}")
-
-
 # -- 4: R1's host answers J_Dist's query for its database with a forged one -------------------------
 
 async def test_attack_4_a_database_without_j_dists_grant_is_not_adopted(tmp_path):
@@ -454,3 +447,10 @@ def test_a_restarted_teop_jdist_adopts_the_edit_the_hosts_keep_under_its_grant(t
     assert ran == ["T1", "X", "T2"], ran  # the edit the robots kept is the sequence that ran
     report = check_file(second)
     assert report.ok, report.violations
+
+
+def test_zz_print_the_table():
+    print()
+    print(f"{'attack':<40} {'tried':>6} {'refused':>8} {'jobs done':>10} {'check clean':>12}")
+    for name, tried, ref, done, clean in TABLE:
+        print(f"{name:<40} {tried:>6} {ref:>8} {done:>10} {str(clean):>12}")
