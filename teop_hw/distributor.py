@@ -36,6 +36,7 @@ from .ledger import ReleaseQueues, ResourceLedger
 from .migration import FENCE_MEMORY, Delivery, Liveness, hand_over
 from .model import DISTRIBUTOR, Job, Site, Task
 from .packing import carry, group_shared, pack_job, pack_sequence
+from .security import SiteGuard, opened_by
 from .sequence import Edit, EditError, SequenceAgent, StateTransitionDB
 from .transport import Transport
 
@@ -46,6 +47,9 @@ SAVE_RETRY_S = 0.5
 
 STATUS_WAITING = 100
 """Waiting agents a status lists (the first in release order; ``waiting_count`` says how many)."""
+
+MESSAGE_REFUSED = "message_refused"
+"""The record of a robot-side message J_Dist's book refused: ``signer``, ``key``, ``reason``."""
 
 _JobState, _SeqPlan = JobState, SeqPlan  # the names the state store and older callers use
 
@@ -226,30 +230,59 @@ class JobDistributor:
         t.serve(t.key(wire.JDIST_CONTROL), self._on_control)
         t.serve(t.key(wire.JDIST_CONTROL_STATE), self._on_control_state)
         self.recovery.start()
-        t.serve(t.key(wire.JDIST_RETURN), self._on_return)
+        t.serve(t.key(wire.JDIST_RETURN), self.logged(self._on_return))
         t.serve(t.key(wire.JDIST_SUBMIT), self._on_submit)
         t.serve(t.key(wire.JDIST_STATUS), self._on_status)
-        t.serve(t.key(wire.JDIST_RELEASE), self._on_release)
+        t.serve(t.key(wire.JDIST_RELEASE), self.logged(self._on_release))
         t.serve(t.key(wire.JDIST_EDIT), self._on_edit)
         t.serve(t.key(wire.JDIST_STDB), self._on_stdb)
-        t.serve(t.key(wire.JDIST_FREED), self._on_freed)
+        t.serve(t.key(wire.JDIST_FREED), self.logged(self._on_freed))
         t.watch_tokens(t.key(wire.ALIVE_ROBOTS), self._on_robot_token)
         self.nodes.watch(t, t.key(wire.ALIVE_NODES))
         self.nodes.listen(self._on_node)
         t.declare_token(t.key(wire.ALIVE_JDIST))
+
+    def refused(self, key: str, reason: str) -> None:
+        """Log a robot-side message the book refused (who signed it, where, why)."""
+        who = opened_by()
+        self.events.emit(MESSAGE_REFUSED, signer=who.name if who is not None else "", key=key[-120:],
+                         reason=reason[:300])
+
+    def logged(self, handler: Any) -> Any:
+        """``handler`` whose refusals are also logged as :data:`MESSAGE_REFUSED` records."""
+        async def run(payload: bytes, key: str) -> bytes:
+            try:
+                return await handler(payload, key)
+            except AgentRejected as exc:
+                self.refused(key, str(exc))
+                raise
+        return run
 
     async def learn_edits(self, robot: str, timeout: float = 1.0) -> int:
         """Ask a robot that joined for its state transition database and adopt it if it is
         newer (a J_Dist restarted without its state, or edits made through another one), so
         jobs run the site's current sequence, not version 0 of it. Returns the version."""
         t = self.transport
+        key = t.key("node", robot, "stdb")
         try:
-            db = wire.stdb_of(wire.decode_reply(await t.request(t.key("node", robot, "stdb"), b"", timeout=timeout),
-                                                wire.StdbWire, what="state transition database"))
+            w = wire.decode_reply(await t.request(key, b"", timeout=timeout), wire.StdbWire,
+                                  what="state transition database")
+            db = wire.stdb_of(w)
         except TeopError as exc:
             log.info("state transition database of %s: %s", robot, exc)
             return self.db.version
         old = self.db.version
+        guard = t.guard
+        if db.version > old and isinstance(guard, SiteGuard) and not t.local(key) and \
+                not guard.vouches(_seq_granted(self.site.prefix, w.agent, db), w.grant):
+            # Only an operator's signed edit changes the sequence: a database no grant of a
+            # distributor covers is a robot's (or a thief's) word, not the site's.
+            self.events.emit(MESSAGE_REFUSED, signer=robot, key=key[-120:],
+                             reason=f"state transition database v{db.version} of {robot} carries no "
+                                    "grant of this site's distributor" if not w.grant else
+                                    f"state transition database v{db.version} of {robot}: its grant does "
+                                    "not match (forged or altered)")
+            return old
         if self.book.adopt(db):
             self.events.emit("sequence_adopted", version=db.version, robot=robot, previous=old,
                              reason=f"robot {robot} had a newer state transition database")
@@ -515,7 +548,14 @@ class JobDistributor:
         return json.dumps(self.status()).encode()
 
     async def _on_stdb(self, _payload: bytes, _key: str) -> bytes:
-        return wire.encode(wire.stdb_wire(self.db))
+        w = wire.stdb_wire(self.db)
+        guard = self.transport.guard
+        if not isinstance(guard, SiteGuard):
+            return wire.encode(w)
+        # Granted as a mu_seq copy is: a host that fetched it can show J_Dist's word for it later.
+        agent = f"stdb-v{self.db.version}"
+        grant = guard.grant(_seq_granted(self.site.prefix, agent, self.db))
+        return wire.encode(wire.StdbWire(w.version, w.edits, agent, grant))
 
     def status(self) -> dict[str, Any]:
         book = self.book
@@ -712,7 +752,7 @@ class JobDistributor:
             self._sequence_back(wire.sequence_agent_of(w, site=self.site.prefix))
             return wire.ACK
         agent = MobileAgent.from_wire(w, site=self.site.prefix)
-        if self.book.agent_returned(agent):
+        if self.book.agent_returned(agent, self.recovery.runner(agent.key)):
             self.recovery.returned(agent.id)
         if not self.persist():
             await self.until_saved()  # acknowledged once saved: the host keeps it meanwhile
@@ -729,7 +769,9 @@ class JobDistributor:
     async def _on_release(self, payload: bytes, _key: str) -> bytes:
         """A resident agent relinquishes hand-off resources its robot has left (mid-task)."""
         d = wire.decode(payload, wire.Release, what="release")
-        self.book.resource_released(d.agent, d.epoch, d.inc or self.inc, d.robot, d.resources)
+        if not d.inc:  # a missing field is a refusal, never J_Dist's own value
+            raise AgentRejected(f"release of {d.agent[:40]!r} by {d.robot[:40]!r} names no incarnation (inc)")
+        self.book.resource_released(d.agent, d.epoch, d.inc, d.robot, d.resources)
         if not self.persist():
             await self.until_saved()
         return wire.ACK
@@ -817,6 +859,11 @@ class JobDistributor:
                                   targets=missed, released_ts=seq_agent.released_ts,
                                   retries=seq_agent.retries + 1)
             self.dispatch(again, missed)
+
+
+def _seq_granted(prefix: str, agent: str, db: StateTransitionDB) -> dict[str, Any]:
+    """What J_Dist's grant over a database covers, as for a mu_seq copy carrying it."""
+    return {"type": "sequence", "site": prefix, "id": agent, "db": db.to_json()}
 
 
 def _out_words(lease: wire.Lease, in_pool: bool) -> str:

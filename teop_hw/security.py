@@ -45,12 +45,13 @@ change the site are checked against the signer: an agent to a node's inbox must 
 *grant*, the distributor's signature over its identity, epoch, job, tasks and the hash of
 their programs, and each task must be the site's definition or the grant marks it as an
 edit; mu_seq copies carry a grant over their database; a return, release, claim or lease
-names a robot the signer hosts (a return or release of an agent another robot claimed is
-refused); an event batch comes from the signer's own stream, holds only event records, and
-a reserved kind only from its writer (``teop_hw.events.WRITERS``): job and ledger records
-(``job_done``, ``agent_released`` ...) from the distributor, physical evidence (``collision``,
-``zone_shared``) from the world (a ``world`` key, or the log's under ``teop run``); a beacon or
-telemetry never carries a record's ``kind``/``ts``/``id``, and a host's names only its robots.
+names a robot the signer hosts (whether that robot holds the agent, zone or sequence it
+names, J_Dist checks against its own book); an event batch comes from the signer's own
+stream, holds only event records, and a reserved kind only from its writer
+(``teop_hw.events.WRITERS``): job and ledger records (``job_done``, ``agent_released`` ...)
+from the distributor, physical evidence (``collision``, ``zone_shared``) from the world (a
+``world`` key, or the log's under ``teop run``); a beacon or telemetry never carries a
+record's ``kind``/``ts``/``id``, and a host's names only its robots.
 The distributor's guard adds the grants when it sends; hosts pass them on.
 
 Bounds: payload size, JSON nesting depth (checked before anyone parses), a token bucket per
@@ -67,6 +68,7 @@ site (:mod:`teop_hw.keys`), not here.
 from __future__ import annotations
 
 import base64
+import contextvars
 import hashlib
 import hmac
 import itertools
@@ -129,6 +131,17 @@ class Limits:
     credentials_per_s: float = 50.0  # credentials never seen before, checked by the CA a second
     start_grace_s: float = 0.25  # a message dated this much before the receiver started still counts
     max_hops: int = 10_000_000  # an agent's hop number: beyond this it is a poisoning attempt
+
+
+_OPENED_BY: contextvars.ContextVar["Credential | None"] = contextvars.ContextVar("teop_opened_by", default=None)
+
+
+def opened_by() -> "Credential | None":
+    """Who signed the message this task is handling (None: unguarded, or from this process).
+
+    A guard sets it as it opens a query, in the task that then runs the handler, so a
+    handler can name the signer of what it refuses."""
+    return _OPENED_BY.get()
 
 
 # -- credentials ---------------------------------------------------------------------------------
@@ -535,7 +548,6 @@ class SiteGuard:
         # Guards open on Zenoh's threads: the grants they share take one lock for all of them.
         self._grants_lock = self._lock if grants is None else _GRANTS_LOCK
         self._verified: OrderedDict[tuple[str, bytes], bool] = OrderedDict()
-        self._claims: OrderedDict[tuple, set[str]] = OrderedDict()  # agent key -> claimants (distributor)
         self.rejected = 0
         self.sealed = 0  # messages sent through this guard
         self.report: Callable[[dict[str, Any]], None] | None = None
@@ -585,6 +597,7 @@ class SiteGuard:
         signer: Credential | None = None
         try:
             body, signer = self._open(key, payload)
+            _OPENED_BY.set(signer)
             return body
         except MessageRejected as exc:
             self.rejected += 1
@@ -869,16 +882,8 @@ class SiteGuard:
             node = d.get(fld)
             if node not in cred.nodes:
                 raise MessageRejected(f"{cred.label()} does not host {str(node)[:40]!r} ({what})")
-            agent = d.get("agent")
-            if what == "claim" and isinstance(agent, list):
-                self._claim(_hashable(agent), cred.name)
-            elif what == "release":
-                akey = _hashable([d.get("agent"), d.get("inc"), d.get("epoch")])
-                with self._lock:
-                    holders = self._claims.get(akey)
-                if holders is not None and cred.name not in holders:
-                    raise MessageRejected(f"{cred.label()} released for agent {akey[0][:40]!r}, "
-                                          f"claimed by {', '.join(sorted(holders))}")
+            # Whether that robot holds the agent, the zone or the sequence it names is J_Dist's
+            # book's to say (issue 19): a guard cache any host can fill proves nothing.
 
     def _check_events(self, cred: Credential, d: Any) -> None:
         if not isinstance(d, dict) or not isinstance(d.get("records"), list):
@@ -977,14 +982,21 @@ class SiteGuard:
                                       "the site's definition and no edit names it")
         if returning:
             outcome = d.get("outcome")
-            if isinstance(outcome, dict) and outcome.get("ok"):
+            if isinstance(outcome, dict) and (outcome.get("ok") or "robot" in outcome):
+                # An outcome that names a robot comes from that robot's host; whether that robot
+                # is the one J_Dist's book has for the agent, J_Dist checks.
                 robot = outcome.get("robot")
-                with self._lock:
-                    holders = self._claims.get(_hashable([d.get("id"), d.get("inc", ""), d.get("epoch")]))
-                if robot not in cred.nodes or (holders is not None and cred.name not in holders):
-                    raise MessageRejected(f"{cred.label()} returned agent {str(d.get('id'))[:40]!r} as done "
-                                          f"on {str(robot)[:40]!r}"
-                                          + (f", claimed by {', '.join(sorted(holders))}" if holders else ""))
+                if robot not in cred.nodes:
+                    raise MessageRejected(f"{cred.label()} returned agent {str(d.get('id'))[:40]!r} with "
+                                          f"an outcome on {str(robot)[:40]!r}")
+
+    def vouches(self, d: Mapping[str, Any], grant: str) -> bool:
+        """Whether ``grant`` is a distributor's grant over ``d`` (an agent or a mu_seq copy)."""
+        try:
+            digest = agent_digest(d)
+        except (KeyError, TypeError, ValueError):
+            return False
+        return bool(grant) and self._verify_grant(grant, digest)
 
     def _verify_grant(self, grant: str, digest: bytes) -> bool:
         try:
@@ -994,17 +1006,6 @@ class SiteGuard:
         except (ValueError, MessageRejected):
             return False
         return "distributor" in cred.roles and self.trust.verify(cred, _GRANT_TAG + digest, sig)
-
-    def _claim(self, akey: tuple, name: str) -> None:
-        """Who asked to run an agent (a set: a stolen key cannot disown the real robot)."""
-        with self._lock:
-            holders = self._claims.get(akey)
-            if holders is None:
-                holders = self._claims[akey] = set()
-                if len(self._claims) > 20_000:
-                    self._claims.popitem(last=False)
-            if len(holders) < 16:
-                holders.add(name)
 
     def _remember(self, cache: OrderedDict, key: Any, value: Any, size: int = 20_000,
                   lock: Any = None) -> None:
@@ -1019,10 +1020,6 @@ def _grant_key(d: Mapping[str, Any]) -> tuple:
     if d.get("type") == "sequence":
         return ("sequence", str(d.get("id")))
     return ("agent", str(d.get("id")), str(d.get("inc", "")), str(d.get("epoch")))
-
-
-def _hashable(v: list[Any]) -> tuple:
-    return tuple(str(x) for x in v)
 
 
 def _is_event(rec: Mapping[str, Any]) -> bool:
@@ -1177,4 +1174,4 @@ class SiteSecurity:
 
 
 __all__ = ["SiteSecurity", "Credential", "CertificateAuthority", "EdSigner", "HmacSigner", "Limits", "RejectionReporter",
-           "SiteGuard", "SitePlan", "Trust", "agent_digest", "json_depth_ok", "DISTRIBUTOR_KINDS"]
+           "SiteGuard", "SitePlan", "Trust", "agent_digest", "json_depth_ok", "opened_by", "DISTRIBUTOR_KINDS"]
