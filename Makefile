@@ -49,7 +49,16 @@ demo: $(STAMP)
 # Two workers (most tests wait on robots and the network, not the CPU); a test that fails
 # is run once more, so a timing test on a loaded machine does not sink the run, while a
 # real fault (which fails again) still does. TEST_ARGS passes more, e.g. TEST_ARGS=-x.
-test: $(STAMP) $(AVR_STAMP) lint
+# The ROS 2 wheels (extra [ros2], ~180 MB) for the ROS 2 robot tests; where pip cannot get
+# them (no network) those tests skip and say so.
+ROS2_STAMP := $(VENV)/.ros2
+
+$(ROS2_STAMP): $(STAMP)
+	@$(BIN)/python -m pip install --quiet -e '.[ros2]' \
+		|| echo "could not install the ROS 2 wheels ('.[ros2]'): the ROS 2 tests will skip"
+	@touch $(ROS2_STAMP)
+
+test: $(STAMP) $(AVR_STAMP) $(ROS2_STAMP) lint
 	$(BIN)/python -m pytest -q -n 2 --reruns 1 -rfER $(TEST_ARGS)
 
 lint: $(STAMP)

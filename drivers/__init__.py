@@ -18,6 +18,7 @@ from .options import (
     NxtOptions,
     OptionError,
     Options,
+    Ros2Options,
     SerialOptions,
     SimOptions,
     TimedOptions,
@@ -44,6 +45,7 @@ REGISTRY: dict[str, DriverEntry] = {
     "serial": DriverEntry("drivers.serial_robot", "SerialRobot", SerialOptions),
     "ble": DriverEntry("drivers.ble_robot", "BleRobot", BleOptions, extra="ble"),
     "world": DriverEntry("drivers.world_robot", "WorldRobot", WorldOptions),
+    "ros2": DriverEntry("drivers.ros2", "Ros2Robot", Ros2Options, extra="ros2"),
 }
 DRIVERS = tuple(REGISTRY)
 NEEDS_WORLD = frozenset(name for name, e in REGISTRY.items() if e.in_world)

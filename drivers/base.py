@@ -56,6 +56,8 @@ class RobotDriver(abc.ABC):
 
     wheel_diameter_cm = 5.6
     track_cm = 11.0
+    bumper_cm = 0.0
+    """``goto`` waits while the range ahead is under this (0: no bumper)."""
 
     def __init__(self, robot_id: str) -> None:
         self.robot_id = robot_id
@@ -112,6 +114,10 @@ class RobotDriver(abc.ABC):
     async def wheel_odometry_deg(self) -> tuple[float, float]:
         """Accumulated rotation of the left and right wheel motors (tachometers), in degrees."""
         raise self._unsupported("count wheel rotations")
+
+    async def floor_pose(self) -> tuple[float, float, float]:
+        """Where the robot is on the site's floor: x, y (cm) and heading (deg, 0 = +x, anticlockwise)."""
+        raise self._unsupported("know its pose on the floor")
 
     async def control_tick(self) -> None:
         """Wait for the next control period (a simulated robot waits for its world's tick)."""

@@ -60,6 +60,50 @@ class WorldOptions(Options):
     reconnect_max_s: Seconds = 2.0
 
 
+class Ros2Options(Options):
+    """A ROS 2 robot reached over DDS (``driver = "ros2"``): the TurtleBot interface by default."""
+
+    namespace: str = ""
+    """Prefix of the robot's topics (``/tb3_1`` makes ``/tb3_1/cmd_vel``); empty: none."""
+    domain_id: Annotated[int, msgspec.Meta(ge=0, le=232)] | None = None
+    """ROS_DOMAIN_ID of the robot's DDS network (None: the environment's, else 0)."""
+    cmd_vel: str = "cmd_vel"
+    odom: str = "odom"
+    scan: str = "scan"
+    battery_state: str = "battery_state"
+    max_speed_m_s: Annotated[float, msgspec.Meta(gt=0, le=5)] = 0.22
+    """Linear speed at speed_pct 100 (a TurtleBot 3 Burger's maximum: 0.22 m/s)."""
+    track_m: Annotated[float, msgspec.Meta(gt=0, le=2)] = 0.11
+    """Distance between the wheels (turns are commanded as wheel speeds over it)."""
+    front_deg: Annotated[float, msgspec.Meta(ge=-180, le=180)] = 0.0
+    """Scan angle read as the range ahead (0: straight ahead, REP 103)."""
+    front_cone_deg: Annotated[float, msgspec.Meta(ge=0, le=90)] = 10.0
+    """Half-width of the cone ahead whose nearest return is the range ahead."""
+    left_deg: Annotated[float, msgspec.Meta(ge=-180, le=180)] = 90.0
+    right_deg: Annotated[float, msgspec.Meta(ge=-180, le=180)] = -90.0
+    bumper_cm: Annotated[float, msgspec.Meta(ge=0, le=200)] = 12.0
+    """``goto`` waits while something is this near ahead (in the direction it drives)."""
+    home_x: float = 0.0
+    """Where the robot's odometry starts (its bay slot), in the floor frame (cm, cm, deg)."""
+    home_y: float = 0.0
+    home_heading: Annotated[float, msgspec.Meta(ge=-360, le=360)] = 0.0
+    stream_hz: Annotated[float, msgspec.Meta(ge=1, le=200)] = 20.0
+    """cmd_vel is repeated at this rate while the robot moves (a command stream)."""
+    deadman_s: Annotated[float, msgspec.Meta(ge=0.02, le=10)] = 0.3
+    """The stream stops (zero velocity published) this long after the host's last command."""
+    stale_s: Annotated[float, msgspec.Meta(gt=0, le=60)] = 1.0
+    """Odometry older than this makes the link degraded; three times this, lost."""
+    connect_timeout_s: Seconds = 10.0
+    """How long connect waits for the first odometry."""
+
+    def problem(self) -> tuple[str, str] | None:
+        for name in ("namespace", "cmd_vel", "odom", "scan", "battery_state"):
+            value = getattr(self, name)
+            if value and not re.fullmatch(r"/?[A-Za-z_~][A-Za-z0-9_/]*", value):
+                return name, f"{value!r} is not a ROS topic name"
+        return None
+
+
 class LinkOptions(Options):
     """How a driver over a real link times out, notices trouble and reconnects."""
 

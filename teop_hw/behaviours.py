@@ -163,27 +163,85 @@ async def follow_line(driver: RobotDriver, *, colour: Colour, count: int = 1, sp
         await driver.stop()
 
 
-async def follow_wall(driver: RobotDriver, *, side: str, distance_cm: float, colour: Colour,
-                      count: int = 1, speed_pct: float = 35.0, timeout_s: float = 120.0) -> None:
-    """Keep ``distance_cm`` to the wall on ``side`` until ``colour`` is seen ``count`` times.
+async def follow_wall(driver: RobotDriver, *, side: str, distance_cm: float, colour: Colour | None,
+                      count: int = 1, cm: float | None = None, speed_pct: float = 35.0,
+                      timeout_s: float = 120.0) -> None:
+    """Keep ``distance_cm`` to the wall on ``side`` until ``colour`` is seen ``count`` times
+    (or, with no colour, ``cm`` have been travelled by the wheel odometry).
 
     The robot starts roughly parallel to the wall. Its heading relative to that start comes
     from the wheel odometry; the side range is corrected by it (an angled ray reads long),
     and the distance error sets a heading of at most 20 degrees towards or away from the
     wall, which a proportional loop then holds."""
-    clock = _Clock(driver, timeout_s, f"follow wall until {colour}")
-    counter = _ColourCounter(colour, count, await driver.floor_colour())
+    if colour is None and cm is None:
+        raise DriverError(driver.robot_id, "follow wall: no colour or cm given")
+    clock = _Clock(driver, timeout_s, f"follow wall until {colour or f'{cm:g} cm'}")
+    counter = _ColourCounter(colour, count, await driver.floor_colour()) if colour is not None else None
     sign = 1.0 if side == "left" else -1.0
     k = _cm_per_deg(driver) / driver.track_cm
     t0 = await driver.wheel_odometry_deg()
     try:
-        while not counter.update(await driver.floor_colour()):
+        while True:
             t = await driver.wheel_odometry_deg()
+            if counter is not None and counter.update(await driver.floor_colour()):
+                return
+            if counter is None and cm is not None and \
+                    abs((t[0] - t0[0]) + (t[1] - t0[1])) / 2 * _cm_per_deg(driver) >= cm:
+                return
             heading = ((t[1] - t0[1]) - (t[0] - t0[0])) * k  # radians, + is to the left
             d = (await driver.side_distance_cm(side)) * math.cos(heading)
             want = sign * max(-0.35, min(0.35, 0.03 * (d - distance_cm)))
             turn_ = max(-0.3, min(0.3, 1.5 * (want - heading)))
             await driver.set_wheel_speeds(speed_pct * (1 - turn_), speed_pct * (1 + turn_))
             await clock.tick()
+    finally:
+        await driver.stop()
+
+
+def _wrap(rad: float) -> float:
+    return math.atan2(math.sin(rad), math.cos(rad))
+
+
+async def goto(driver: RobotDriver, *, x_cm: float, y_cm: float, heading_deg: float | None = None,
+               speed_pct: float = 60.0, tolerance_cm: float = 1.5, timeout_s: float = 60.0) -> None:
+    """Drive to (``x_cm``, ``y_cm``) on the floor, then turn to ``heading_deg`` if given.
+
+    A proportional controller on the robot's pose (its odometry in the floor frame): turn on
+    the spot while the target is more than 45 degrees off the nose, else drive with the speed
+    falling off over the last 20 cm and the heading error steered out. The range ahead is the
+    bumper: while it reads under ``driver.bumper_cm`` (another robot in the way) the robot
+    waits where it is, and the step's timeout still runs."""
+    clock = _Clock(driver, timeout_s, f"goto ({x_cm:g}, {y_cm:g})")
+    bumper = float(getattr(driver, "bumper_cm", 0.0) or 0.0)
+    try:
+        while True:
+            x, y, h = await driver.floor_pose()
+            dx, dy = x_cm - x, y_cm - y
+            d = math.hypot(dx, dy)
+            err = _wrap(math.atan2(dy, dx) - math.radians(h))
+            if d <= tolerance_cm or (d <= 3 * tolerance_cm and abs(err) > math.pi / 2):
+                break  # there, or just past it (turning back would circle)
+            if abs(err) > math.pi / 4:
+                w = math.copysign(max(8.0, min(speed_pct, 40.0 * abs(err))), err)
+                v = 0.0
+            else:
+                v = max(8.0, min(speed_pct, 3.0 * d)) * math.cos(err)
+                w = max(-speed_pct, min(speed_pct, 60.0 * err))
+                if bumper and await driver.distance_cm() < bumper:
+                    v = w = 0.0  # something ahead: wait for it to go
+            if v == 0.0 and w == 0.0:
+                await driver.stop()
+            else:
+                await driver.set_wheel_speeds(v - w, v + w)
+            await clock.tick()
+        if heading_deg is not None:
+            while True:
+                _, _, h = await driver.floor_pose()
+                err = _wrap(math.radians(heading_deg - h))
+                if abs(err) <= math.radians(1.5):
+                    break
+                w = math.copysign(max(6.0, min(speed_pct, 40.0 * abs(err))), err)
+                await driver.set_wheel_speeds(-w, w)
+                await clock.tick()
     finally:
         await driver.stop()

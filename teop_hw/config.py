@@ -591,21 +591,22 @@ def _check_programs(file: str, tasks: Mapping[str, Task], nodes: Mapping[str, No
                     and colour not in colours:
                 raise ConfigError(file, f"tasks.{task.id}.program[{i}]",
                                   f"waits for {colour!r}, which the {world.layout} floor does not have")
-            count = args.get("count")
-            if isinstance(count, str):
-                for n in robots:
-                    assert n.robot is not None
-                    if count[1:] not in n.robot.options:
-                        raise ConfigError(file, f"tasks.{task.id}.program[{i}].count",
-                                          f"robot {n.id} has no option {show_id(count[1:])}")
+            for name in ("count", "x_cm", "y_cm", "heading_deg"):
+                ref = args.get(name)
+                if isinstance(ref, str):
+                    for n in robots:
+                        assert n.robot is not None
+                        if ref[1:] not in n.robot.options:
+                            raise ConfigError(file, f"tasks.{task.id}.program[{i}].{name}",
+                                              f"robot {n.id} has no option {show_id(ref[1:])}")
 
 
 _OPTIONAL = ("set_wheel_speeds", "set_claw", "distance_cm", "side_distance_cm", "wheel_odometry_deg",
-             "floor_colour", "line_reflect_pct", "touch_pressed", "compute")
+             "floor_colour", "line_reflect_pct", "touch_pressed", "compute", "floor_pose")
 _CAN = {"set_wheel_speeds": "drive its wheels", "set_claw": "move a claw", "distance_cm": "measure distance",
         "side_distance_cm": "measure distance to the side", "wheel_odometry_deg": "count wheel rotations",
         "floor_colour": "see colours", "line_reflect_pct": "see lines", "touch_pressed": "feel touch",
-        "compute": "compute"}
+        "compute": "compute", "floor_pose": "know its pose on the floor"}
 
 
 def driver_capabilities(driver: str) -> frozenset[str] | None:

@@ -18,8 +18,12 @@ drive          ``until`` = distance | colour | line | cm; ``distance_cm`` (stop 
 turn           ``direction`` = left | right; ``angle_deg`` or ``until_line = true``;
                ``speed_pct`` (25)
 follow_line    ``until`` (a colour), ``count`` (1), ``speed_pct`` (30), ``timeout_s``
-follow_wall    ``side`` = left | right, ``distance_cm``, ``until`` (a colour), ``count``,
-               ``speed_pct`` (35), ``timeout_s``
+follow_wall    ``side`` = left | right, ``distance_cm``, ``until`` (a colour) and ``count``,
+               or ``cm`` (travelled, by odometry); ``speed_pct`` (35), ``timeout_s``
+goto           ``x_cm``, ``y_cm`` (the site's floor frame), ``heading_deg`` (none),
+               ``speed_pct`` (60), ``tolerance_cm`` (1.5), ``timeout_s`` (60); each a number
+               or ``"$option"``; a robot that knows its pose (odometry) drives there,
+               waiting while its range ahead reads under its ``bumper_cm``
 claw           ``open`` (true or false)
 release        ``resources``: hand-off resources of this task the robot has now left
 =============  =====================================================================
@@ -72,6 +76,12 @@ def _count(v: Any) -> str | None:
     return LIMITS["step_count"].check(v)
 
 
+def _coord(v: Any) -> str | None:
+    if isinstance(v, str):
+        return _count(v) if v.startswith("$") else "must be a number or \"$option\" (a robot option's name)"
+    return None if abs(v) <= 100_000 else "must be within 100000 (cm or deg)"
+
+
 def _ids(v: Any) -> str | None:
     if not v or len(v) > 64:
         return "must be a non-empty list of at most 64 ids"
@@ -106,8 +116,12 @@ OPS: dict[str, dict[str, ArgSpec]] = {
                     "speed_pct": _SPEED, "timeout_s": _TIMEOUT},
     "follow_wall": {"side": ArgSpec(str, required=True, choices=("left", "right")),
                     "distance_cm": _arg(_NUMBER, "distance_cm", required=True),
-                    "until": ArgSpec(str, required=True, choices=COLOURS), "count": _COUNT,
-                    "speed_pct": _SPEED, "timeout_s": _TIMEOUT},
+                    "until": ArgSpec(str, choices=COLOURS), "count": _COUNT,
+                    "cm": _arg(_NUMBER, "cm"), "speed_pct": _SPEED, "timeout_s": _TIMEOUT},
+    "goto": {"x_cm": ArgSpec((int, float, str), required=True, check=_coord),
+             "y_cm": ArgSpec((int, float, str), required=True, check=_coord),
+             "heading_deg": ArgSpec((int, float, str), check=_coord),
+             "speed_pct": _SPEED, "tolerance_cm": _arg(_NUMBER, "distance_cm"), "timeout_s": _TIMEOUT},
     "claw": {"open": ArgSpec(bool, required=True)},
     "release": {"resources": ArgSpec(list, required=True, check=_ids)},
 }
@@ -132,7 +146,10 @@ def step_needs(step: Step) -> frozenset[str]:
     if op == "follow_line":
         return frozenset({"set_wheel_speeds", "floor_colour", "line_reflect_pct"})
     if op == "follow_wall":
-        return frozenset({"set_wheel_speeds", "floor_colour", "wheel_odometry_deg", "side_distance_cm"})
+        colour = {"floor_colour"} if step.arg("until") else set()
+        return frozenset({"set_wheel_speeds", "wheel_odometry_deg", "side_distance_cm", *colour})
+    if op == "goto":
+        return frozenset({"set_wheel_speeds", "floor_pose"})
     if op == "claw":
         return frozenset({"set_claw"})
     return frozenset()  # wait, release: every driver can
@@ -176,6 +193,8 @@ def parse_step(data: Any) -> tuple[Step | None, str, str]:
     need = _NEEDS.get((op, data.get("until")))
     if need and need not in data:
         return None, need, f"required by {op!r} until {data['until']!r}"
+    if op == "follow_wall" and ("until" in data) == ("cm" in data):
+        return None, "until", "follow_wall needs either until (a colour) or cm"
     if op == "turn" and ("angle_deg" in data) == bool(data.get("until_line")):
         return None, "angle_deg", "a turn needs either angle_deg or until_line = true"
     return Step.from_json(data), "", ""
@@ -248,9 +267,16 @@ async def run_program(
                                          timeout_s=a.get("timeout_s", 120))
         elif step.op == "follow_wall":
             await behaviours.follow_wall(driver, side=a["side"], distance_cm=a["distance_cm"],
-                                         colour=Colour(a["until"]), count=count,
-                                         speed_pct=a.get("speed_pct", 35),
+                                         colour=Colour(a["until"]) if "until" in a else None,
+                                         count=count, cm=a.get("cm"), speed_pct=a.get("speed_pct", 35),
                                          timeout_s=a.get("timeout_s", 120))
+        elif step.op == "goto":
+            heading = a.get("heading_deg")
+            await behaviours.goto(driver, x_cm=float(resolve(a["x_cm"], params, driver.robot_id)),
+                                  y_cm=float(resolve(a["y_cm"], params, driver.robot_id)),
+                                  heading_deg=None if heading is None else float(resolve(heading, params, driver.robot_id)),
+                                  speed_pct=a.get("speed_pct", 60), tolerance_cm=a.get("tolerance_cm", 1.5),
+                                  timeout_s=a.get("timeout_s", 60))
         elif step.op == "claw":
             await driver.set_claw(open_claw=a["open"])
         elif step.op == "release":
