@@ -163,13 +163,13 @@ class Ros2Robot(RobotDriver):
 
     def _stream(self) -> None:
         """The command stream: repeat the velocity until its deadline, then zero once."""
-        with self._lock:
+        with self._lock:  # published under the lock: a stop never overtakes a repeat
             moving, cmd, until = self._moving, self._cmd, self._cmd_until
             if moving and time.monotonic() >= until:
                 self._moving = False
                 cmd = (0.0, 0.0)
-        if moving:
-            self._publish(*cmd)
+            if moving:
+                self._publish(*cmd)
 
     def _spin(self) -> None:
         with contextlib.suppress(ExternalShutdownException, Exception):
@@ -231,11 +231,10 @@ class Ros2Robot(RobotDriver):
     async def close(self) -> None:
         if self._ctx is None:
             return
-        with self._lock:
+        with self._lock, contextlib.suppress(Exception):
             self._moving = False
-        with contextlib.suppress(Exception):
             self._publish(0.0, 0.0)
-            await asyncio.sleep(0.05)  # let DDS carry the zero before the participant goes
+        await asyncio.sleep(0.05)  # let DDS carry the zero before the participant goes
         self._connected = False
         await asyncio.to_thread(self._teardown)
 
@@ -283,29 +282,29 @@ class Ros2Robot(RobotDriver):
             self._cmd = (v, w)
             self._cmd_until = time.monotonic() + self.opts.deadman_s
             self._moving = bool(v or w)
-        self._publish(v, w)
+            self._publish(v, w)
 
     async def stop(self) -> None:
         with self._lock:
             self._moving = False
             self._cmd = (0.0, 0.0)
-        if self._pub is not None:
             self._publish(0.0, 0.0)
 
-    def _range(self, angle_deg: float, cone_deg: float) -> float:
-        with self._lock:
-            scan = self._scan
-        if scan is None:
-            raise DriverError(self.robot_id, f"no LaserScan on {_topic(self.opts.namespace, self.opts.scan)}")
+    async def _range(self, angle_deg: float, cone_deg: float) -> float:
+        deadline = time.monotonic() + 3 * self.opts.stale_s  # the first scan may follow the odometry
+        while (scan := self._scan) is None:
+            if time.monotonic() > deadline:
+                raise DriverError(self.robot_id, f"no LaserScan on {_topic(self.opts.namespace, self.opts.scan)}")
+            await asyncio.sleep(0.02)
         return scan_range_cm(scan, angle_deg, cone_deg)
 
     async def distance_cm(self) -> float:
         self._check_link("measure distance")
-        return self._range(self.opts.front_deg, self.opts.front_cone_deg)
+        return await self._range(self.opts.front_deg, self.opts.front_cone_deg)
 
     async def side_distance_cm(self, side: str) -> float:
         self._check_link(f"measure distance to the {side}")
-        return self._range(self.opts.left_deg if side == "left" else self.opts.right_deg, 0.0)
+        return await self._range(self.opts.left_deg if side == "left" else self.opts.right_deg, 0.0)
 
     async def wheel_odometry_deg(self) -> tuple[float, float]:
         self._check_link("count wheel rotations")

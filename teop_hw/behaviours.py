@@ -203,7 +203,7 @@ def _wrap(rad: float) -> float:
 
 
 async def goto(driver: RobotDriver, *, x_cm: float, y_cm: float, heading_deg: float | None = None,
-               speed_pct: float = 60.0, tolerance_cm: float = 1.5, timeout_s: float = 60.0) -> None:
+               speed_pct: float = 60.0, tolerance_cm: float = 1.0, timeout_s: float = 60.0) -> None:
     """Drive to (``x_cm``, ``y_cm``) on the floor, then turn to ``heading_deg`` if given.
 
     A proportional controller on the robot's pose (its odometry in the floor frame): turn on
@@ -235,13 +235,17 @@ async def goto(driver: RobotDriver, *, x_cm: float, y_cm: float, heading_deg: fl
                 await driver.set_wheel_speeds(v - w, v + w)
             await clock.tick()
         if heading_deg is not None:
-            while True:
+            settled = 0
+            while settled < 3:  # judged again once stopped: a late sample may hide an overshoot
                 _, _, h = await driver.floor_pose()
                 err = _wrap(math.radians(heading_deg - h))
                 if abs(err) <= math.radians(1.5):
-                    break
-                w = math.copysign(max(6.0, min(speed_pct, 40.0 * abs(err))), err)
-                await driver.set_wheel_speeds(-w, w)
+                    settled += 1
+                    await driver.stop()
+                else:
+                    settled = 0
+                    w = math.copysign(max(6.0, min(speed_pct, 40.0 * abs(err))), err)
+                    await driver.set_wheel_speeds(-w, w)
                 await clock.tick()
     finally:
         await driver.stop()

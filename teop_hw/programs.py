@@ -21,7 +21,7 @@ follow_line    ``until`` (a colour), ``count`` (1), ``speed_pct`` (30), ``timeou
 follow_wall    ``side`` = left | right, ``distance_cm``, ``until`` (a colour) and ``count``,
                or ``cm`` (travelled, by odometry); ``speed_pct`` (35), ``timeout_s``
 goto           ``x_cm``, ``y_cm`` (the site's floor frame), ``heading_deg`` (none),
-               ``speed_pct`` (60), ``tolerance_cm`` (1.5), ``timeout_s`` (60); each a number
+               ``speed_pct`` (60), ``tolerance_cm`` (1), ``timeout_s`` (60); each a number
                or ``"$option"``; a robot that knows its pose (odometry) drives there,
                waiting while its range ahead reads under its ``bumper_cm``
 claw           ``open`` (true or false)
@@ -275,7 +275,7 @@ async def run_program(
             await behaviours.goto(driver, x_cm=float(resolve(a["x_cm"], params, driver.robot_id)),
                                   y_cm=float(resolve(a["y_cm"], params, driver.robot_id)),
                                   heading_deg=None if heading is None else float(resolve(heading, params, driver.robot_id)),
-                                  speed_pct=a.get("speed_pct", 60), tolerance_cm=a.get("tolerance_cm", 1.5),
+                                  speed_pct=a.get("speed_pct", 60), tolerance_cm=a.get("tolerance_cm", 1.0),
                                   timeout_s=a.get("timeout_s", 60))
         elif step.op == "claw":
             await driver.set_claw(open_claw=a["open"])
