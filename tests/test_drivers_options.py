@@ -69,7 +69,7 @@ def test_an_emulated_robot_needs_the_world(tmp_path):
 
 
 def test_registry_is_the_one_place():
-    assert set(REGISTRY) == {"timed", "sim", "nxt", "serial", "ble", "world"}
+    assert set(REGISTRY) == {"timed", "sim", "nxt", "serial", "ble", "world", "ros2"}
     assert needs_world("sim", {}) and needs_world("nxt", {"emulate": True}) and not needs_world("nxt", {})
     assert check_options("serial", {"device": "/dev/ttyACM0", "baud": 9600}) is None
     assert check_options("serial", {"device": "/dev/ttyACM0", "baud": 1234})[0] == "baud"
