@@ -1,4 +1,5 @@
-"""A ROS 2 robot whose host is killed (kill -9) mid-task stops by its base's cmd_vel timeout.
+"""A ROS 2 robot whose host is killed (kill -9) mid-task stops by its base's cmd_vel timeout;
+one whose host loses its lease (J_Dist frozen) is stopped by its host with a zero Twist.
 
 Real processes: ``teop jdist``, ``teop host`` for the robot (the ros2 driver), the emulated
 robot (``python -m sim_backend.ros2_robot``), and this test's own rclpy node hearing
@@ -9,10 +10,13 @@ diff_drive_controller's ``cmd_vel_timeout``).
 
 from __future__ import annotations
 
+import signal
 import time
 from pathlib import Path
 
 import pytest
+
+from teop_hw.checker import check_records
 
 from .faults.harness import FaultSite
 from .ros2_support import Emulator, fresh_domain, listening, needs_ros2
@@ -84,6 +88,45 @@ def test_host_killed_mid_task_robot_stops_within_the_base_timeout(tmp_path: Path
         braked = timeouts[0]["ts"] - killed_wall
         print(f"the emulated base braked {braked:.3f} s after the kill (its cmd_vel timeout)")
         assert braked <= 1.0
+    finally:
+        fs.close()
+        emu.stop()
+
+
+def test_lease_lost_mid_task_host_publishes_zero_and_the_job_still_ends(tmp_path: Path) -> None:
+    """J_Dist frozen (SIGSTOP) mid-drive: the lease (1.5 s) runs out, the host's next call stops
+    the robot with a zero Twist; J_Dist back (SIGCONT): the lease renews, the drive carries on
+    and the job ends, the check clean."""
+    domain = fresh_domain()
+    site = tmp_path / "site.toml"
+    site.write_text(SITE.format(domain=domain).replace("[distributor]", "[migration]\nlease_s = 1.5\n\n[distributor]"))
+    emu = Emulator(site, "R1", domain, tmp_path)
+    fs = FaultSite(site, tmp_path / "run")
+    try:
+        with listening(domain, "/R1") as lis:
+            fs.start(own=["R1"], timeout=60)
+            sub = fs.submit(fs.jobs_file(1, ("K1",)), timeout_s=120)
+            fs.wait_event(lambda r: r.get("kind") == "task_start" and r.get("robot") == "R1", 60,
+                          what="R1 starting K1")
+            lis.wait(lambda v: v > 0.1, 10, "R1 driving")
+            frozen = time.monotonic()
+            fs.procs["jdist"].send(signal.SIGSTOP)
+            stopped = lis.wait(lambda v: abs(v) < 1e-3, 10, "R1 stopped by its host")
+            zeros = [c for c in lis.cmd if c[0] > frozen and c[1] == 0 and c[2] == 0]
+            time.sleep(0.5)
+            fs.procs["jdist"].send(signal.SIGCONT)
+            result = fs.submit_result(sub, 90)
+        print(f"R1 stopped {stopped - frozen:.2f} s after J_Dist froze (lease 1.5 s)")
+        assert zeros, "the host published no zero Twist"
+        assert zeros[0][0] < stopped + 0.2  # the zero stopped it ...
+        assert not [r for r in emu.lines() if r.get("kind") == "cmd_vel_timeout"]  # ... not the base's timeout
+        assert stopped - frozen <= 1.5 + 1.5
+        assert result.rc == 0, result.stderr
+        records = fs.records()
+        assert any(r["kind"] == "lease_expired" and r.get("robot") == "R1" for r in records + fs.watched())
+        assert any(r["kind"] == "job_done" for r in records)
+        report = check_records(records)
+        assert report.ok, report.violations
     finally:
         fs.close()
         emu.stop()
