@@ -74,6 +74,8 @@ SCAN_EVERY_S = 0.2  # LDS-01: 300 rpm
 BATTERY_EVERY_S = 1.0
 SCAN_RAYS = 360
 SCAN_MIN_M, SCAN_MAX_M = 0.02, 3.5  # the lidar sits at the robot's centre; LDS-01's far limit
+MAX_LAG_S = 0.1
+"""Longest the world catches up after this process was held up; beyond it the time is dropped."""
 
 
 class EmulatedBase:
@@ -232,6 +234,7 @@ class Emulator:
         self._every = {k: max(1, round(s / self.world.dt)) for k, s in
                        (("odom", ODOM_EVERY_S), ("scan", SCAN_EVERY_S), ("battery", BATTERY_EVERY_S))}
         self._thread = threading.Thread(target=self._spin, name="rclpy-emulator", daemon=True)
+        self.lag_dropped_s = 0.0
 
     def note(self, kind: str, **fields: Any) -> None:
         rec = {"ts": time.time(), "kind": kind, "source": "ros2-emulator", **fields}
@@ -264,9 +267,27 @@ class Emulator:
     def summary(self) -> dict[str, Any]:
         w = self.world
         return {"sim_time_s": round(w.sim_time_s, 2), "breaches": list(w.breaches),
+                "lag_dropped_s": round(self.lag_dropped_s, 3),
                 "robots": {n: {"pose": [round(v, 1) for v in r.pose], "battery_mv": round(r.battery_mv),
                                "zones": w.zone_of(n), "cmd_vel_timeouts": self.bases[n].timeouts}
                            for n, r in w.robots.items()}}
+
+    async def _run_world(self) -> None:
+        """The world paced to the wall clock; time this process lost (descheduled on a busy
+        machine) is dropped, not caught up in a burst: a real base's controller runs on the
+        wall clock, and a burst of world time would fire its cmd_vel timeout spuriously."""
+        w = self.world
+        w.time_scale = self.time_scale
+        step_s = w.dt * self.time_scale
+        due = time.monotonic()
+        while True:
+            w.step()
+            due += step_s
+            now = time.monotonic()
+            if now - due > MAX_LAG_S:
+                self.lag_dropped_s += now - due
+                due = now
+            await asyncio.sleep(max(0.0, due - now))
 
     async def run(self, stop: asyncio.Event) -> None:
         self._thread.start()
@@ -274,7 +295,7 @@ class Emulator:
             base.publish_odom()
             base.publish_scan()
             base.publish_battery()
-        world = asyncio.ensure_future(self.world.run(self.time_scale))
+        world = asyncio.ensure_future(self._run_world())
         print(json.dumps({"kind": "ready", "robots": sorted(self.bases), "pid": os.getpid()}), flush=True)
         try:
             await stop.wait()
@@ -326,22 +347,24 @@ def _site_for(path: str, domain: int) -> Site:
 
 
 def _start_emulator(site_file: str, robots: Sequence[str], *, domain: int, time_scale: float,
-                    events: Path, layout: str) -> subprocess.Popen[str]:
+                    events: Path, layout: str) -> subprocess.Popen[bytes]:
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen([sys.executable, "-m", "sim_backend.ros2_robot", site_file, "--robots", ",".join(robots),
-                             "--time-scale", str(time_scale), "--events", str(events), "--domain-id", str(domain),
-                             "--layout", layout],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-    assert proc.stdout is not None
-    line = proc.stdout.readline()  # the "ready" line, or nothing if it died
-    if '"ready"' not in line:
-        proc.kill()
-        err = proc.stderr.read() if proc.stderr else ""
-        raise RunError(f"the ROS 2 emulator did not start: {(err.strip().splitlines() or ['no output'])[-1]}")
+    out, err = events.with_suffix(".out"), events.with_suffix(".err")  # files: a full pipe would stall it
+    with out.open("wb") as fout, err.open("wb") as ferr:
+        proc = subprocess.Popen([sys.executable, "-m", "sim_backend.ros2_robot", site_file, "--robots", ",".join(robots),
+                                 "--time-scale", str(time_scale), "--events", str(events), "--domain-id", str(domain),
+                                 "--layout", layout], stdout=fout, stderr=ferr, env=env)
+    deadline = time.monotonic() + 60
+    while '"ready"' not in out.read_text(errors="replace"):
+        if proc.poll() is not None or time.monotonic() > deadline:
+            proc.kill()
+            lines = err.read_text(errors="replace").strip().splitlines() or ["no output"]
+            raise RunError(f"the ROS 2 emulator did not start: {lines[-1]}")
+        time.sleep(0.05)
     return proc
 
 
-def _stop(proc: subprocess.Popen[str]) -> None:
+def _stop(proc: subprocess.Popen[bytes]) -> None:
     if proc.poll() is None:
         proc.send_signal(signal.SIGINT)
         try:
