@@ -78,10 +78,11 @@ def test_driver_reads_the_robot_and_drives_by_scan_and_odometry(emulator: Emulat
 
 
 def test_goto_reaches_poses_on_the_floor(emulator: Emulator, domain: int) -> None:
-    """The goto accuracy: final position error over poses in the open floor east of the bay."""
+    """The goto accuracy: final position error over poses in the open floor east of the bay
+    (x 160..200, y 110..190: nothing in the way; goto has a bumper, not a path planner)."""
     rng = random.Random(5)
     n = int(os.environ.get("TEOP_GOTO_POSES", "8"))  # more for a measurement
-    targets = [(150.0, 120.0, 0.0)] + [(rng.uniform(150, 200), rng.uniform(110, 190), rng.choice([0.0, 90.0, 180.0, 270.0]))
+    targets = [(150.0, 120.0, 0.0)] + [(rng.uniform(160, 200), rng.uniform(110, 190), rng.choice([0.0, 90.0, 180.0, 270.0]))
                                        for _ in range(n - 1)]
 
     async def go() -> list[tuple[float, float]]:
