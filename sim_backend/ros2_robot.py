@@ -85,6 +85,9 @@ class EmulatedBase:
         self.world, self.name, self.body, self.opts, self.node = world, name, body, opts, node
         x, y, h = body.pose
         self.origin = (x, y, math.radians(h))  # the odom frame: where the robot started
+        self.group = len(world.robots)  # a shape filter group of its own: the scan skips its body
+        f = body.shape.filter
+        body.shape.filter = pymunk.ShapeFilter(group=self.group, categories=f.categories, mask=f.mask)
         ns = opts.namespace
 
         def topic(t: str) -> str:
@@ -166,14 +169,13 @@ class EmulatedBase:
         x, y = self.body.body.position
         a0 = self.body.body.angle
         far = SCAN_MAX_M * 100.0
-        filt = pymunk.ShapeFilter(mask=ROBOT_CAT | WALL_CAT)
-        space, own = self.world.space, self.body.shape
+        filt = pymunk.ShapeFilter(group=self.group, mask=ROBOT_CAT | WALL_CAT)  # its own group: never itself
+        space = self.world.space
         out = []
         for i in range(SCAN_RAYS):
             a = a0 + 2 * math.pi * i / SCAN_RAYS
-            end = (x + far * math.cos(a), y + far * math.sin(a))
-            hits = [h.alpha for h in space.segment_query((x, y), end, 0.0, filt) if h.shape is not own]
-            out.append(min(hits) * SCAN_MAX_M if hits else math.inf)  # REP 117: +inf, nothing in range
+            hit = space.segment_query_first((x, y), (x + far * math.cos(a), y + far * math.sin(a)), 0.0, filt)
+            out.append(math.inf if hit is None else hit.alpha * SCAN_MAX_M)  # REP 117: +inf, nothing in range
         return out
 
     def publish_battery(self) -> None:
@@ -391,11 +393,13 @@ async def bench(site_file: str, counts: Sequence[int], *, time_scale: float, out
         finally:
             _stop(proc)
         world = read_records(world_events)
+        summary: dict[str, Any] = next((r for r in reversed(world) if r["kind"] == "world_summary"), {})
         report = check_records(res.records + [r for r in world if r["kind"] in ("collision", "zone_shared")])
         breaches = [r for r in world if r["kind"] in ("collision", "zone_shared")]
         rows.append({"robots": k, "done": len(res.done), "jobs": len(res.jobs), "failed": res.failed,
                      "makespan_s": round(makespan(res.records), 2), "wall_s": round(res.wall_s, 1),
                      "check": "ok" if report.ok else report.violations, "breaches": breaches,
+                     "world_s": summary.get("sim_time_s"), "lag_dropped_s": summary.get("lag_dropped_s"),
                      "events": str(events), "world_events": str(world_events)})
         print(json.dumps({key: v for key, v in rows[-1].items() if key != "breaches"} | {"breaches": len(breaches)}),
               flush=True)
@@ -423,10 +427,11 @@ def main(argv: list[str] | None = None) -> int:
         except TeopError as exc:
             print(f"{prog}: error: {exc}", file=sys.stderr)
             return 2
-        print("robots  makespan_s  speedup  done  check  breaches")
+        print("robots  makespan_s  speedup  done  check  breaches  emulator_lag_s")
         for r in rows:
             print(f"{r['robots']:>6}  {r['makespan_s']:>10}  {r.get('speedup') or '-':>7}  "
-                  f"{r['done']}/{r['jobs']}  {'ok' if r['check'] == 'ok' else 'FAIL'}  {len(r['breaches'])}")
+                  f"{r['done']}/{r['jobs']}  {'ok' if r['check'] == 'ok' else 'FAIL'}  {len(r['breaches']):>8}  "
+                  f"{r.get('lag_dropped_s')}")
         if args.json:
             Path(args.json).write_text(json.dumps(rows, indent=1))
         return 0 if all(r["check"] == "ok" and not r["breaches"] and r["done"] == r["jobs"] for r in rows) else 1
