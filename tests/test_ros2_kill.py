@@ -78,7 +78,8 @@ def test_host_killed_mid_task_robot_stops_within_the_base_timeout(tmp_path: Path
         after_kill = stopped - killed
         print(f"R1 stopped {after_kill:.3f} s after its host was killed, "
               f"{stopped - last_cmd:.3f} s after the last cmd_vel")
-        assert not late and all(v for _t, v, _w in lis.cmd)  # the dead host sent nothing more, not even a zero
+        in_flight = [c for c in lis.cmd if c[0] > killed]  # sent before the kill, heard after it
+        assert not late and all(v for _t, v, _w in in_flight)  # the dead host sent nothing more, not even a zero
         # 0.5 s of the base's clock after the last command (sent before the kill), heard on a
         # 20 Hz odometry; a loaded 2-core machine adds its lag (measured quiet: README)
         assert after_kill <= 1.0
