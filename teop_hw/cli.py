@@ -155,8 +155,6 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--bind", default="127.0.0.1:8000", metavar="HOST:PORT",
                    help="with --web: where to listen (default 127.0.0.1:8000; another address needs the "
                         "site's [security] tls keys, served as HTTPS, or --insecure)")
-    t.add_argument("--insecure", action="store_true",
-                   help="with --web: allow a non-loopback --bind over plain HTTP")
 
     g = sub.add_parser("gantt", help="draw an event log as the paper's Gantt figures",
                        description="A row per robot and a row per job, a box per task coloured by job, "
@@ -393,7 +391,8 @@ def build_parser() -> argparse.ArgumentParser:
     for cmd in ("tui", "host", "world", "jdist", "router", "submit", "edit", "fleet", "cancel"):
         sub.choices[cmd].add_argument("--insecure", action="store_true",
                                       help="allow plain TCP (or no access control) beyond this machine: anyone "
-                                           "on the network can steer the robots (said at every start)")
+                                           "on the network can steer the robots (said at every start); with "
+                                           "tui --web, a non-loopback --bind over plain HTTP too")
     return p
 
 
