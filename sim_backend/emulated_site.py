@@ -57,6 +57,8 @@ def emulated_site(path: str | Path, *, driver: str = "nxt", latency_ms: float = 
         else:
             continue
         options.setdefault("slot", own.get("bay_count", k))
+        if node.get("driver") != driver:  # a sim robot: its speeds from its loop rate, unless told
+            options.setdefault("speed_scale", "auto")
         node["driver"] = driver
         node["options"] = {**options, "emulate": True, "latency_ms": latency_ms, **(extra or {})}
     if robots and "world" not in data:
@@ -74,9 +76,9 @@ async def _measure(args: argparse.Namespace) -> list[dict[str, Any]]:
 
     out = []
     for k in args.robots:
+        extra = {"speed_scale": args.speed_scale} if args.speed_scale is not None else {}
         site = emulated_site(args.site, driver=args.driver, latency_ms=args.latency_ms, jobs=args.jobs,
-                             extra={"speed_scale": args.speed_scale,
-                                    **({"jitter_ms": args.jitter_ms} if args.jitter_ms else {})})
+                             extra=extra | ({"jitter_ms": args.jitter_ms} if args.jitter_ms else {}))
         site = restrict_robots(site, k)
         events = Path(args.events_dir) / f"{args.driver}-robots-{k}.jsonl" if args.events_dir else None
         if events:
@@ -114,9 +116,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--robots", type=lambda s: [int(x) for x in s.split(",")], default=[1, 2, 3, 4])
     p.add_argument("--time-scale", type=float, default=0.1)
     p.add_argument("--latency-ms", type=float, default=30.0)
-    p.add_argument("--speed-scale", type=_speed_scale, default="auto",
+    p.add_argument("--speed-scale", type=_speed_scale, default=None,
                    help="what the programs' 100 %% means on these robots: a number from 0.1 to 1, or "
-                        "auto (default: from each robot's measured loop rate)")
+                        "auto, from each robot's measured loop rate (default: a lab robot's own, auto "
+                        "for a sim robot made an emulated one)")
     p.add_argument("--jitter-ms", type=float, default=0.0, help="mean random extra on each round trip")
     p.add_argument("--jobs", type=int, default=None, help="override the job count")
     p.add_argument("--events-dir", default=None)

@@ -298,7 +298,7 @@ def test_the_lab_site_runs_on_emulated_bricks_as_shipped(tmp_path: Path) -> None
                          cwd=ROOT, capture_output=True, text=True, timeout=400)
     assert out.returncode == 0, out.stdout + out.stderr
     assert "Traceback" not in out.stderr
-    assert re.search(r"^\s+2\s+[\d.]+\s+\S+\s+2/2\s+ok\s+0$", out.stdout, re.M), out.stdout
+    assert re.search(r"^\s+2\s+[\d.]+\s+\S+\s+2/2\s+ok\s+0\s+R1 [\d.]+ R2 [\d.]+$", out.stdout, re.M), out.stdout
 
 
 def test_emulated_site_errors_are_one_line(tmp_path: Path) -> None:
