@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any
 
@@ -27,12 +28,14 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    if config.getoption("--run-hardware"):
-        return
-    skip = pytest.mark.skip(reason="needs real hardware: pass --run-hardware")
+    hardware = pytest.mark.skip(reason="needs real hardware: pass --run-hardware")
+    # The issues' full lengths (a 20 s freeze, two minutes idle): make test keeps one length of each.
+    full = pytest.mark.skip(reason="a full-length variant: TEOP_FULL_LENGTH=1 runs it")
     for item in items:
-        if "hardware" in item.keywords:
-            item.add_marker(skip)
+        if "hardware" in item.keywords and not config.getoption("--run-hardware"):
+            item.add_marker(hardware)
+        if "full_length" in item.keywords and not os.environ.get("TEOP_FULL_LENGTH"):
+            item.add_marker(full)
 
 
 def chain_site(*, robots: int = 2, jobs: int = 2, tasks: int = 3, seconds: float = 0.05,

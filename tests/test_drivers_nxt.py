@@ -257,6 +257,7 @@ async def test_keep_alive_keeps_an_idle_brick_awake(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.timeout(200)
+@pytest.mark.full_length  # two minutes of real time; the 2 s / 12 s one below always runs
 async def test_an_idle_host_keeps_a_brick_with_a_20s_sleep_setting_awake_for_two_minutes(tmp_path):
     await _idle_host_keeps_the_brick_awake(tmp_path, sleep_s=20.0, idle_s=120.0)
 

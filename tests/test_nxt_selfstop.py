@@ -69,12 +69,19 @@ def _trace(path: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.endswith("}")]
 
 
+DRIVE_S = 60.0 if os.environ.get("TEOP_FULL_LENGTH") else 15.0
+"""How long the host drives before the kill: 15 s (some 300 wheel commands, whose tacho
+limits would add up without the reset) in make test, the minute of the issue with
+TEOP_FULL_LENGTH=1."""
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(240)
 def test_the_wheels_stop_within_half_a_second_of_travel_after_the_host_is_killed_after_a_minute(tmp_path):
-    """`teop run` drives a brick (a separate emulator process, wheels on the bench) for 60 s at
-    30 %, then is killed with SIGKILL: no stop command, no close. The brick itself stops the
-    wheels within the travel of half a second (the tacho limit counted from the last command)."""
+    """`teop run` drives a brick (a separate emulator process, wheels on the bench) for
+    DRIVE_S at 30 %, then is killed with SIGKILL: no stop command, no close. The brick itself
+    stops the wheels within the travel of half a second (the tacho limit counted from the last
+    command)."""
     link, trace = tmp_path / "nxt0", tmp_path / "trace.jsonl"
     brick = subprocess.Popen([sys.executable, "-m", "sim_backend.nxt_brick", "--link", str(link),
                               "--latency-ms", "30", "--jitter-ms", "10", "--trace", str(trace)],
@@ -91,7 +98,7 @@ def test_the_wheels_stop_within_half_a_second_of_travel_after_the_host_is_killed
             assert time.monotonic() < deadline, "the wheels never started"
             time.sleep(0.1)
         started = time.monotonic()
-        time.sleep(60.0)
+        time.sleep(DRIVE_S)
         assert host.poll() is None, "the host ended before it was killed"
         os.kill(host.pid, signal.SIGKILL)
         killed = time.monotonic()

@@ -123,7 +123,8 @@ def test_a_host_restarted_from_scratch_stays_held_and_restart_runs_the_task_agai
     assert [r["robot"] for r in again] == [R, R] and again[1].get("rerun") is True
 
 
-@pytest.mark.parametrize("frozen_s", [4.0, 8.0, pytest.param(20.0, marks=pytest.mark.slow)],
+@pytest.mark.parametrize("frozen_s", [pytest.param(4.0, marks=pytest.mark.full_length), 8.0,
+                                      pytest.param(20.0, marks=[pytest.mark.slow, pytest.mark.full_length])],
                          ids=["4s", "8s", "20s"])
 def test_sigstop_mid_task_fails_no_job_and_nobody_enters_the_zone(make_site, frozen_s):
     fs = _site(make_site)

@@ -40,7 +40,7 @@ def _assert_nothing_ran_twice(records):
     assert not twice, f"tasks started more than once after a pause (nothing was lost): {twice}"
 
 
-@pytest.mark.parametrize("past_s", [1.0, 3.0, pytest.param(10.0, marks=pytest.mark.slow)],
+@pytest.mark.parametrize("past_s", [1.0, 3.0, pytest.param(10.0, marks=[pytest.mark.slow, pytest.mark.full_length])],
                          ids=["1s", "3s", "10s"])
 def test_robot_host_paused_past_the_ack_timeout_runs_nothing_twice(make_site, past_s):
     fs = make_site(CONFIGS / "fault-chain2.toml").start()
@@ -70,8 +70,9 @@ def test_relay_host_paused_right_after_the_first_release(make_site, where_):
     assert v.done == jobs, f"no host was lost, yet jobs failed: {v.failed}"
 
 
-@pytest.mark.parametrize("frozen_s", [pytest.param(4.0, marks=pytest.mark.slow), 8.0,
-                                      pytest.param(20.0, marks=pytest.mark.slow)], ids=["4s", "8s", "20s"])
+@pytest.mark.parametrize("frozen_s", [pytest.param(4.0, marks=[pytest.mark.slow, pytest.mark.full_length]), 8.0,
+                                      pytest.param(20.0, marks=[pytest.mark.slow, pytest.mark.full_length])],
+                         ids=["4s", "8s", "20s"])
 def test_robot_host_frozen_mid_task_holds_its_ground_and_carries_on(make_site, frozen_s):
     """R1 frozen (SIGSTOP) during T2 for 4, 8 or 20 s, past lease + safety delay, then thawed:
     J_Dist declares it lost but keeps its zone held (it still stands there), R1 comes back
