@@ -272,8 +272,7 @@ class TeopApp(App[None]):
 
     def action_gantt_rows(self) -> None:
         main = self._main()
-        if main is not None:
-            gantt = main.query_one(GanttChart)
+        for gantt in main.query(GanttChart) if main is not None else []:  # none while the screen closes
             gantt.by = "job" if gantt.by == "robot" else "robot"
             self.refresh_views()
 

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 from typing import Any, Callable, Sequence
 
+from rich.cells import cell_len
 from rich.text import Text
 from textual.widgets import DataTable, Static
+from textual.widgets.data_table import ColumnKey
 
 from teop_hw.fleet import hold_text
 from teop_hw.site_api import RobotView, SiteState
@@ -34,8 +36,8 @@ class LiveTable(DataTable):
         if keys == current:
             for key, cells in rows:
                 for col, value in zip(self.COLUMNS, cells):
-                    if self.get_cell(key, col) != value:  # the column widens as the text grows (10/10)
-                        self.update_cell(key, col, value, update_width=True)
+                    if self.get_cell(key, col) != value:
+                        self.update_cell(key, col, value, update_width=self._wider(col, value))
             return
         selected = self.selected_key()
         self.clear()
@@ -43,6 +45,13 @@ class LiveTable(DataTable):
             self.add_row(*cells, key=key)
         if selected in keys:
             self.move_cursor(row=keys.index(selected), animate=False)
+
+    def _wider(self, col: str, value: Any) -> bool:
+        """Whether ``value`` needs its column widened (10/10): only then, because a width update
+        that may shrink re-measures every cell of the column, at every refresh of a busy site."""
+        column = self.columns.get(ColumnKey(col))
+        width = value.cell_len if isinstance(value, Text) else cell_len(str(value))
+        return column is None or width > column.content_width
 
     def selected_key(self) -> str | None:
         if not self.row_count:
