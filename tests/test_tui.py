@@ -141,7 +141,7 @@ async def test_every_action_is_in_the_command_palette(tmp_path) -> None:
 
 
 async def test_a_job_cancelled_after_confirming_fails_with_the_reason(tmp_path) -> None:
-    site = chain_site(robots=2, jobs=1, tasks=3, seconds=1.0)
+    site = chain_site(robots=2, jobs=1, tasks=3, seconds=4.0)  # still running when the loaded console confirms
     async with open_embedded(site, events_path=tmp_path / "e.jsonl") as (control, run):
         app = TeopApp(control)
         async with app.run_test(size=SIZE) as pilot:

@@ -17,6 +17,10 @@ from .colours import bar, job_colour
 Row = tuple[str, Sequence[Any]]
 
 
+def _width(value: Any) -> int:
+    return value.cell_len if isinstance(value, Text) else cell_len("" if value is None else str(value))
+
+
 class LiveTable(DataTable):
     """A DataTable refreshed from the state: rows are replaced in place, the cursor stays."""
 
@@ -34,10 +38,11 @@ class LiveTable(DataTable):
         keys = [k for k, _ in rows]
         current = [str(r.value) for r in self.rows]
         if keys == current:
+            resize = self._resized(rows)
             for key, cells in rows:
                 for col, value in zip(self.COLUMNS, cells):
                     if self.get_cell(key, col) != value:
-                        self.update_cell(key, col, value, update_width=self._wider(col, value))
+                        self.update_cell(key, col, value, update_width=col in resize)
             return
         selected = self.selected_key()
         self.clear()
@@ -46,12 +51,17 @@ class LiveTable(DataTable):
         if selected in keys:
             self.move_cursor(row=keys.index(selected), animate=False)
 
-    def _wider(self, col: str, value: Any) -> bool:
-        """Whether ``value`` needs its column widened (10/10): only then, because a width update
-        that may shrink re-measures every cell of the column, at every refresh of a busy site."""
-        column = self.columns.get(ColumnKey(col))
-        width = value.cell_len if isinstance(value, Text) else cell_len(str(value))
-        return column is None or width > column.content_width
+    def _resized(self, rows: list[Row]) -> set[str]:
+        """The columns whose width these rows change (10/10 grows one, a job ending shrinks
+        one): only their cells update the width, because a width update that may shrink
+        re-measures every cell of the column, and tables refresh many times a second."""
+        out = set()
+        for i, col in enumerate(self.COLUMNS):
+            column = self.columns.get(ColumnKey(col))
+            need = max([cell_len(col), *(_width(cells[i]) for _, cells in rows if i < len(cells))])
+            if column is None or need != column.content_width:
+                out.add(col)
+        return out
 
     def selected_key(self) -> str | None:
         if not self.row_count:
