@@ -115,9 +115,9 @@ def drive_through_testbed() -> Layout:
     out to the exit lane above, so the way out and the way in are the same length from
     every slot and no robot drives through another's column; a short line up each column
     squares a parking robot up. Hand-off zones are small and their blue release marks sit
-    a robot's length past their edges (never on a curve), so a robot that stops dead right
-    after a release (its host killed or frozen, its battery flat) stands clear of the next
-    robot, which stops at that zone's far side; at the foot of the line, the rack and the bay
+    far enough past their edges that a robot stopped dead right after a release (its host
+    killed or frozen, its battery flat) stands 3 cm or more clear of the next robot, which
+    stops at that zone's far side (tests/test_sim.py measures it for every hand-off); at the foot of the line, the rack and the bay
     entrance the line already runs the way the next task leaves, so the robot drives
     straight off the spot instead of turning on it first (a spot is free about half a
     second after the next task starts; the packaging spot, left by a turn, in two). The
@@ -152,11 +152,13 @@ def drive_through_testbed() -> Layout:
     return_line = tuple([(30.0, 226.0)] + _arc(50, 32, 20, 180, 270) + [(175.0, lane_y)])
     markers: list[tuple[Colour, Rect]] = [
         (Colour.BLUE, (foot_x + 4, 112, foot_x + 9, 126)),  # the foot of the line: T1 ends here
-        (Colour.BLUE, (foot_x + 19, 112, foot_x + 22, 126)),  # T2 has left spot_line (a robot's length clear)
+        # T2 has left spot_line: its body, stopped dead here, clears the next robot's at the foot
+        # by 3 cm or more (tests/test_sim.py measures every hand-off; at foot_x + 19 they touched)
+        (Colour.BLUE, (foot_x + 24, 112, foot_x + 27, 128)),
         (Colour.GREEN, (132, 222, 140, 242)),  # the smart rack (its item lies west of the robot)
         (Colour.BLUE, (113, 207, 120, 298)),   # T3 has left the rack (a robot's length clear)
         (Colour.RED, (19, 215, 25, 298)),      # the packaging zone
-        (Colour.BLUE, (20, 203, 40, 209)),     # T4 has left the packaging zone (a robot's length clear)
+        (Colour.BLUE, (20, 199, 40, 205)),     # T4 has left packaging: clear of the robot turning at red
         (Colour.YELLOW, (20, 62, 40, 70)),     # entrance of the bay (the start location)
         (Colour.BLUE, (20, 39, 40, 45)),       # T5 has left bay_lane (a robot's length clear)
     ]

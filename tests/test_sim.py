@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import math
 
 import pytest
 
@@ -11,7 +12,7 @@ from sim_backend.emulated_site import BUILDS
 from sim_backend.layout import LAYOUTS, inside, paper_testbed
 from sim_backend.render import render_png, render_text
 from sim_backend.robot import SimRobot
-from sim_backend.world import ROBOT_LENGTH_CM, World
+from sim_backend.world import ROBOT_LENGTH_CM, ROBOT_WIDTH_CM, World
 from teop_hw.checker import check_records
 from teop_hw.config import load_site, read_toml, restrict_robots, site_from_dict
 from teop_hw.programs import parse_program, run_program
@@ -117,6 +118,8 @@ async def test_every_slot_of_the_drive_through_bay_is_as_near_the_exit_as_the_ot
     assert max(out) - min(out) < 0.4, out
     assert max(back) - min(back) < 0.4, back
 
+
+HANDOFF_CLEAR_CM = 3.0  # a robot stopped dead after a release and the next one waiting never nearer
 
 WAREHOUSES = ("demo.toml", "scenario-fig7.toml", "scenario-fig8.toml", "lab-nxt.toml")
 
@@ -266,3 +269,57 @@ async def test_paper_warehouse_with_two_robots_packs_every_item(site, tmp_path):
         slot = layout.slots[site.nodes[name].robot.options["slot"] - 1]
         assert robot["zones"] == [] and inside(layout.bay, *robot["pose"][:2])
         assert abs(robot["pose"][0] - slot[0]) < 4 and abs(robot["pose"][1] - slot[1]) < 4
+
+
+def _footprint_gap_cm(a: tuple[float, float, float], b: tuple[float, float, float]) -> float:
+    """The shortest distance between two robots' bodies at poses ``a`` and ``b`` (0 if they touch)."""
+    import pymunk  # the world's own physics library measures the gap between the two boxes
+
+    space = pymunk.Space()
+    shapes = []
+    for x, y, heading in (a, b):
+        body = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
+        body.position, body.angle = (x, y), math.radians(heading)
+        shape = pymunk.Poly.create_box(body, (ROBOT_LENGTH_CM, ROBOT_WIDTH_CM))
+        space.add(body, shape)
+        shapes.append(shape)
+    a_box, b_box = shapes
+    corners = [[s.body.local_to_world(v) for v in s.get_vertices()] for s in shapes]
+    for box, other in ((a_box, corners[1]), (b_box, corners[0])):  # an edge through the other box: they overlap
+        if any(box.segment_query(p, q, 0.0) is not None for p, q in zip(other, other[1:] + other[:1])):
+            return 0.0
+    return max(0.0, min([b_box.point_query(v).distance for v in corners[0]]
+                        + [a_box.point_query(v).distance for v in corners[1]]))
+
+
+async def test_a_robot_that_stops_dead_at_any_release_stands_clear_of_the_next_robot(site):
+    """The hand-off rule's physical half: when a task releases a hand-off zone, the robot has
+    driven far enough off the spot that, stopped dead right there (its host killed or frozen,
+    its battery flat), it does not touch the next robot, which drives into the zone and stops
+    where the previous task ends. Measured on the real programs in the real world, for every
+    hand-off of the loop and every slot."""
+    layout = LAYOUTS[site.world.layout]()
+    tasks = ("T1", "T2", "T3", "T4", "T5")
+    program = {t: [s.to_json() for s in site.tasks[t].program] for t in tasks}
+    gaps: dict[str, float] = {}
+    for slot in range(1, len(layout.slots) + 1):
+        world = World(layout, items=1)
+        robot = await _robot(world, slot=slot, bay_count=slot)
+        waits: dict[str, tuple[float, float, float]] = {}  # zone -> where a robot waits in it
+        dead: dict[str, tuple[float, float, float]] = {}  # zone -> where the releasing robot stood
+
+        async def release(resources, dead=dead):
+            for zone in resources:
+                dead[zone] = world.robots["R1"].pose
+
+        for task in tasks:
+            await _run(world, robot, program[task], release=release)
+            for zone in world.zone_of("R1"):
+                if zone in layout.handoff_zones:
+                    waits[zone] = world.robots["R1"].pose
+        assert set(waits) == set(layout.handoff_zones) == set(dead) & set(layout.handoff_zones), (waits, dead)
+        for zone, pose in waits.items():
+            gap = _footprint_gap_cm(pose, dead[zone])
+            gaps[zone] = min(gap, gaps.get(zone, gap))
+    short = {z: round(g, 1) for z, g in gaps.items() if g < HANDOFF_CLEAR_CM}
+    assert not short, f"released with less than {HANDOFF_CLEAR_CM} cm to the next robot: {short} (all: {gaps})"

@@ -24,8 +24,8 @@ SITE = CONFIGS / "paper-warehouse.toml"
 JOBS = 3
 
 
-# A freeze at T1 (no mid-task release: a robot frozen just past T2's release of spot_line
-# stands within a centimetre of where the next robot's T1 ends; see the bench's T2 rows).
+# The kill at T2 lands before or after T2 releases spot_line as it happens: after it, the
+# robot stands where the layout's release mark put it, clear of the next robot's T1 end.
 RUNS = (("pause:2", "T1"), ("kill", "T2"), ("device", "T1"))
 
 
@@ -133,9 +133,6 @@ def test_a_pulled_device_fails_the_task_and_the_operator_carries_and_clears_the_
     assert row["jobs_done"] == JOBS - 1 and row["jobs_failed"] == 1
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "a known floor bug, found 2026-12-20 (1 run in 3): killed right after T1 hands off bay_exit, R2 stops at "
-    "the T1/T2 hand-off point, where the next robot's T1 ends, outside any zone it holds: R3 drives into it"))
 def test_a_killed_hosts_robot_holds_its_ground_until_the_operator_clears_it(drills: dict[str, Any]) -> None:
     row = _row(drills, "kill")
     assert row["collisions"] == 0 and row["zone_shared"] == 0, row
