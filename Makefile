@@ -6,12 +6,13 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test lint bench clean help
+.PHONY: demo test lint docs bench clean help
 
 help:
 	@echo "make demo    run the demo site (configs/demo.toml) in the operator console"
 	@echo "make test    run the whole test suite (after make lint)"
 	@echo "make lint    ruff and mypy"
+	@echo "make docs    the documentation site (MkDocs, --strict) in teop-runs/docs-site"
 	@echo "make bench   the pipeline benchmark of the paper (about 30 s)"
 	@echo "make clean   remove .venv and run logs"
 
@@ -21,7 +22,7 @@ $(BIN)/python:
 
 $(STAMP): $(BIN)/python pyproject.toml
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[dev,nxt,ble,web]'
+	$(BIN)/python -m pip install --quiet -e '.[dev,nxt,ble,web,docs]'
 	@touch $(STAMP)
 
 # The AVR toolchain, the Arduino core and simavr (Debian) compile and run the robot sketch in
@@ -73,12 +74,17 @@ $(ROS2_STAMP): $(STAMP)
 # the cores were 40 % busy); a test that fails
 # is run once more, so a timing test on a loaded machine does not sink the run, while a
 # real fault (which fails again) still does. TEST_ARGS passes more, e.g. TEST_ARGS=-x.
-test: $(STAMP) $(AVR_STAMP) $(ROS2_STAMP) $(WEB_STAMP) lint
+test: $(STAMP) $(AVR_STAMP) $(ROS2_STAMP) $(WEB_STAMP) lint docs
 	$(BIN)/python -m pytest -q -n 2 --reruns 1 -rfER $(TEST_ARGS)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/mypy
+
+# The docs site; --strict makes a broken link or anchor, or a field, range or event kind the
+# generated references cannot document (docs/gen/reference.py), an error.
+docs: $(STAMP)
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --quiet
 
 bench: $(STAMP)
 	$(BIN)/teop bench pipeline --robots 1,2,3,4 --jobs 4 --tasks 4 --task-seconds 0.5 \

@@ -978,18 +978,11 @@ def test_sim_robot_needs_a_world_and_a_free_slot(write):
                  "already R1")
 
 
-# -- the README's example site, the sample jobs file and the ranges table --------------------
+# -- the example site (docs/site-files.md shows it, generated) and the sample jobs file ------------
+# (that the docs show every range of LIMITS is tests/test_docs.py's)
 
-README = (ROOT / "README.md").read_text(encoding="utf-8")
 EXAMPLE = ROOT / "configs" / "readme-example.toml"
 SAMPLE_JOBS = ROOT / "configs" / "jobs-sample.toml"
-
-
-def test_readme_shows_the_shipped_example_site_as_it_is():
-    text = EXAMPLE.read_text(encoding="utf-8")
-    body = text[text.index("[site]"):]
-    start = README.index("```toml\n[site]\n") + len("```toml\n")
-    assert README[start:README.index("```\n", start)] == body
 
 
 def test_the_example_site_uses_every_section_a_site_may_have():
@@ -1009,15 +1002,6 @@ def test_sample_jobs_file_loads_against_the_sites_it_names(site):
     jobs = load_jobs(SAMPLE_JOBS, loaded, taken=[j.id for j in loaded.jobs])
     assert [j.id for j in jobs] == ["sample-order-1", "sample-order-2", "sample-restock", "sample-audit"]
     assert jobs[2].sequences == (("T1", "T2"), ("T3", "T4"))
-
-
-def test_readme_ranges_table_is_the_schema():
-    from teop_hw.model import LIMITS
-
-    rows = {line.split("|")[1].strip().strip("`"): line.split("|")[3].strip()
-            for line in README.splitlines() if line.startswith("| `") and line.count("|") == 4}
-    for name, limit in LIMITS.items():
-        assert rows.get(name) == limit.describe(), name
 
 
 @pytest.mark.timeout(120)

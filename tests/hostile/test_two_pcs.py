@@ -1,8 +1,8 @@
-"""The README's "Several PCs, secured" recipe, run as printed: its commands are read from the
-README (the shell block of that section), ``<jdist-pc>`` becomes the distributor namespace's
+"""The "Several PCs, secured" recipe of docs/security.md, run as printed: its commands are read from
+that page (the shell block of that section), ``<jdist-pc>`` becomes the distributor namespace's
 address, and each command runs in the namespace of the PC its comment names (the admin PC:
 the test's own). A third namespace on the same network holds no keys: it cannot connect,
-and over plain TCP finds nobody to talk to. The README's ``[security]`` table is valid TOML
+and over plain TCP finds nobody to talk to. The page's ``[security]`` table is valid TOML
 and is the shipped site's."""
 
 from __future__ import annotations
@@ -26,13 +26,14 @@ from ..faults.harness import Netns, netns_unavailable
 
 pytestmark = pytest.mark.slow
 
-SECTION = "### Several PCs, secured"
+SECTION = "## Several PCs, secured"
+PAGE = ROOT / "docs" / "security.md"
 DAEMONS = ("jdist", "host", "router", "world")
 
 
 def recipe() -> list[tuple[str, str]]:
-    """(PC, command line) of the README's secured recipe, in order; PC "admin", "jdist" or "pc1"."""
-    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    """(PC, command line) of the page's secured recipe, in order; PC "admin", "jdist" or "pc1"."""
+    text = PAGE.read_text(encoding="utf-8")
     body = text[text.index(SECTION):]
     block = body[body.index("```sh\n") + 6:body.index("```\n", body.index("```sh\n"))]
     pc, out = "admin", []
@@ -49,7 +50,7 @@ def recipe() -> list[tuple[str, str]]:
 
 
 def readme_security() -> dict:
-    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    text = PAGE.read_text(encoding="utf-8")
     body = text[text.index(SECTION):]
     start = body.index("```toml\n") + 8
     return tomllib.loads(body[start:body.index("```\n", start)])
