@@ -171,7 +171,7 @@ def test_the_event_reference_has_every_reserved_and_checked_kind():
 
 def test_every_marker_names_a_generator():
     for page in PAGES:
-        for name in re.findall(r"<!-- gen:(\w+)", page.read_text(encoding="utf-8")):
+        for name in re.findall(r"^<!-- gen:(\w+)", page.read_text(encoding="utf-8"), re.M):
             assert name in reference.GENERATORS, f"{page.name}: {name}"
     with pytest.raises(reference.DocsError, match="unknown generator"):
         reference.expand("<!-- gen:nothing -->", "x.md")

@@ -522,7 +522,7 @@ GENERATORS: dict[str, Callable[[str], str]] = {
     "include": include,
 }
 
-MARKER = re.compile(r"<!-- gen:(\w+)(?: ([^>]*?))? -->")
+MARKER = re.compile(r"^<!-- gen:(\w+)(?: ([^>]*?))? -->$", re.M)  # a marker is a line of its own
 
 
 def expand(markdown: str, where: str = "") -> str:
