@@ -332,6 +332,15 @@ class EventEntry:
     doc: str
 
 
+@dataclass(frozen=True)
+class _Fields:
+    """Until the catalogue lands: a kind's fields as the README's table said them, and the types the
+    checker requires of them."""
+
+    text: str
+    typed: str
+
+
 # Until the catalogue lands: the fields and meaning of each kind, as the README's table said them.
 _EVENT_DOCS: dict[str, tuple[str, str]] = {
     "job_submitted": ("`job`, `tasks` (task ids), `sequences` (lists of task ids)", "a job was accepted"),
@@ -432,7 +441,7 @@ def event_catalogue() -> list[EventEntry]:
         fields, doc = _EVENT_DOCS[kind]
         typed = ", ".join(f"`{n}`: {t.lstrip('?')}{' (optional)' if t.startswith('?') else ''}"
                           for n, t in schema.get(kind, {}).items())
-        out.append(EventEntry(kind, (writer,) if writer else (), (fields, typed), doc))
+        out.append(EventEntry(kind, (writer,) if writer else (), _Fields(fields, typed), doc))
     return out
 
 
@@ -445,16 +454,16 @@ def _fields_text(fields: Any) -> str:
         return fields
     if isinstance(fields, Mapping):
         return ", ".join(f"`{k}`" + (f" ({v})" if v else "") for k, v in fields.items())
-    if isinstance(fields, tuple) and len(fields) == 2 and all(isinstance(f, str) for f in fields):
-        text, typed = fields
-        return text + (f"; checked by `teop check`: {typed}" if typed else "")
+    if isinstance(fields, _Fields):
+        return fields.text + (f"; checked by `teop check`: {fields.typed}" if fields.typed else "")
     return ", ".join(f"`{getattr(f, 'name', f)}`" for f in fields)
 
 
 def events_table(_: str = "") -> str:
     rows = []
     for e in event_catalogue():
-        who = ", ".join(_WRITER_NAMES.get(w, w) for w in e.writers) or "any host, for its own nodes"
+        writers = (e.writers,) if isinstance(e.writers, str) else tuple(e.writers or ())
+        who = ", ".join(_WRITER_NAMES.get(w, str(w)) for w in writers) or "any host, for its own nodes"
         rows.append(f"| `{e.kind}` | {_cell(_fields_text(e.fields))} | {_cell(who)} | {_cell(e.doc)} |")
     return "\n".join(["| kind | fields | written by | meaning |", "| --- | --- | --- | --- |", *rows])
 
