@@ -19,6 +19,8 @@ theme:
     - navigation.top
     - search.highlight
     - content.code.copy
+extra_css:
+  - stylesheets/extra.css
 markdown_extensions:
   - admonition
   - attr_list

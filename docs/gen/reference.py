@@ -80,7 +80,7 @@ def cli_reference(_: str = "") -> str:
     for words, sub, help_ in _commands(build_parser()):
         sub.formatter_class = lambda prog: argparse.HelpFormatter(prog, width=100)
         title = " ".join(("teop", *words))
-        out += [f"{'#' * min(1 + len(words), 4)} {title}", ""]
+        out += [f"{'#' * min(2 + len(words), 5)} {title}", ""]  # under the page's "Command reference"
         desc = sub.description or help_
         if desc:
             out += [desc, ""]
