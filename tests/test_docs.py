@@ -14,6 +14,7 @@ from pathlib import Path
 import msgspec
 import pytest
 
+import drivers
 from teop_hw import checker, config, events
 from teop_hw.errors import ConfigError
 from teop_hw.keys import parse_security
@@ -175,3 +176,14 @@ def test_every_marker_names_a_generator():
             assert name in reference.GENERATORS, f"{page.name}: {name}"
     with pytest.raises(reference.DocsError, match="unknown generator"):
         reference.expand("<!-- gen:nothing -->", "x.md")
+
+
+def test_the_driver_options_reference_has_every_driver_and_option():
+    text = reference.driver_options()
+    sections = dict(re.findall(r'^### `driver = "(\w+)"`[^\n]*\n(.*?)(?=^### |\Z)', text, re.S | re.M))
+    assert set(sections) == set(drivers.REGISTRY)
+    for name, entry in drivers.REGISTRY.items():
+        for f in msgspec.structs.fields(entry.options):
+            assert f"| `{f.name}` |" in sections[name], f"{name}.{f.name}"
+    nxt = sections["nxt"]
+    assert "| `regulation` | one of `'off'`, `'speed'` | `off` | Wheel motor regulation" in nxt

@@ -25,6 +25,7 @@ from typing import Any, Callable, Iterable, Mapping
 
 import msgspec
 
+import drivers
 from teop_hw import checker, config, events, keys
 from teop_hw.cli import build_parser
 from teop_hw.model import LIMITS
@@ -204,6 +205,10 @@ def _type_name(tp: Any) -> tuple[str, str]:
             limit = (getattr(m, "extra", None) or {}).get("limit")
             if limit is not None:
                 rng = limit.describe()
+            elif any(getattr(m, b, None) is not None for b in ("ge", "gt", "le", "lt")):
+                lo = f">= {m.ge}" if m.ge is not None else f"> {m.gt}" if m.gt is not None else ""
+                hi = f"<= {m.le}" if m.le is not None else f"< {m.lt}" if m.lt is not None else ""
+                rng = " and ".join(x for x in (lo, hi) if x)
             elif getattr(m, "pattern", None):
                 rng = "an id" if m.pattern == config.ID_PATTERN else f"pattern `{m.pattern}`"
             elif getattr(m, "max_length", None) and not rng:
@@ -212,6 +217,8 @@ def _type_name(tp: Any) -> tuple[str, str]:
     if origin in (typing.Union, types.UnionType):
         parts = [_type_name(a) for a in typing.get_args(tp) if a is not type(None)]
         return " or ".join(p[0] for p in parts), next((p[1] for p in parts if p[1]), "")
+    if origin is typing.Literal:
+        return "one of " + ", ".join(f"`{a!r}`" if isinstance(a, str) else str(a) for a in typing.get_args(tp)), ""
     if origin in (list, tuple):
         inner = _type_name(typing.get_args(tp)[0])
         return f"list of {inner[0]}", inner[1]
@@ -269,6 +276,85 @@ def site_reference(_: str = "") -> str:
         out += [f"## `{table}`", "", "| field | type | default | meaning |", "| --- | --- | --- | --- |"]
         out += [f"| `{f.name}` | {_cell(f.type)} | {_cell(f.default)} | {_cell(f.meaning)} |"
                 for f in fields if f.table == table]
+        out.append("")
+    return "\n".join(out)
+
+
+# -- driver options ------------------------------------------------------------------------------------------
+
+
+def _attribute_docs(cls: type) -> dict[str, str]:
+    """The docstrings written under the fields of ``cls`` and its bases (the string after a field), read
+    from their source: what the field means, in the code's own words."""
+    docs: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        module = getattr(klass, "__module__", "")
+        if not module.startswith("drivers"):
+            continue
+        tree = ast.parse((ROOT / Path(*module.split("."))).with_suffix(".py").read_text(encoding="utf-8"))
+        node = next((n for n in ast.walk(tree) if isinstance(n, ast.ClassDef) and n.name == klass.__name__), None)
+        body = node.body if node else []
+        for field, doc in zip(body, body[1:]):
+            if (isinstance(field, ast.AnnAssign) and isinstance(field.target, ast.Name)
+                    and isinstance(doc, ast.Expr) and isinstance(doc.value, ast.Constant)
+                    and isinstance(doc.value.value, str)):
+                docs[field.target.id] = re.sub(r"\s+", " ", doc.value.value.strip())
+    return docs
+
+
+# What an option means where the options model has no docstring under it (the drivers' own words where
+# they say it elsewhere: a class docstring, the README's driver list)
+OPTION_DOCS: dict[str, str] = {
+    "bay_count": "a program parameter: `count = \"$bay_count\"` parks each robot in its own slot",
+    "data_size": "elements of the emulation tasks' data",
+    "seed": "the emulation tasks' random seed (default: the robot's id)",
+    "battery_mv": "the battery's level (a `timed` robot's stays fixed; an emulated or simulated one starts there)",
+    "fail_op": "an op that always fails on this robot: fault injection for drills and tests",
+    "slot": "the robot's bay slot in the world (1, 2, ...)",
+    "drain_mv_per_s": "how fast the battery drains while the robot works",
+    "call_timeout_s": "longest wait for one reply before the link counts as lost",
+    "link_timeout_s": "how long a call waits for a lost link to come back before the task fails",
+    "reconnect_max_s": "ceiling of the reconnect back-off (it starts at 0.1 s and doubles)",
+    "cmd_vel": "the velocity topic (geometry_msgs/Twist)",
+    "odom": "the odometry topic (nav_msgs/Odometry)",
+    "scan": "the laser scan topic (sensor_msgs/LaserScan)",
+    "battery_state": "the battery topic (sensor_msgs/BatteryState, V to mV)",
+    "left_deg": "scan angle read as the range to the left",
+    "right_deg": "scan angle read as the range to the right",
+    "home_y": "see `home_x`",
+    "home_heading": "see `home_x`",
+    "backend": "how the brick is reached: `devfile` (an rfcomm binding, recommended), `usb`, or `bluetooth` "
+               "(Python's own RFCOMM socket; needs `host`)",
+    "left_motor": "the left wheel's motor port",
+    "right_motor": "the right wheel's motor port",
+    "claw_motor": "the claw's motor port (none: no claw)",
+    "claw_power": "the claw motor's power, %",
+    "claw_deg": "how far the claw motor turns to open or close",
+    "ultrasonic_port": "the ultrasonic looking ahead (none: no range ahead)",
+    "side": "the side the side range sensor looks to",
+    "touch_port": "the touch sensor's input port",
+    "light_left_port": "see `light_right_port`",
+    "baud": "the serial port's speed",
+    "address": "the peripheral's Bluetooth address",
+    "scan_timeout_s": "how long to scan for the advertised `name`",
+}
+
+
+def driver_options(_: str = "") -> str:
+    """A table per driver of ``drivers.REGISTRY``: each option of its typed model, with its type and
+    range, default and (where the code says it) meaning."""
+    out: list[str] = []
+    for name, entry in drivers.REGISTRY.items():
+        docs = _attribute_docs(entry.options)
+        extra = f" (extra `[{entry.extra}]`)" if entry.extra else ""
+        out += [f"### `driver = \"{name}\"`{extra}", "", f"Options model: `{entry.options.__name__}`.", "",
+                "| option | type | default | meaning |", "| --- | --- | --- | --- |"]
+        for field, tp, default in _fields_of(entry.options):
+            tname, rng = _type_name(tp)
+            shown = ("required" if default is msgspec.NODEFAULT else "none" if default is None
+                     else f"`{str(default).lower() if isinstance(default, bool) else default}`")
+            out.append(f"| `{field}` | {_cell(tname + (f' ({rng})' if rng else ''))} | {_cell(shown)} | "
+                       f"{_cell(docs.get(field) or OPTION_DOCS.get(field, ''))} |")
         out.append("")
     return "\n".join(out)
 
@@ -528,6 +614,7 @@ GENERATORS: dict[str, Callable[[str], str]] = {
     "events": events_table,
     "invariants": invariants_table,
     "modules": module_map,
+    "drivers": driver_options,
     "include": include,
 }
 
