@@ -15,7 +15,7 @@ import msgspec
 import pytest
 
 import drivers
-from teop_hw import checker, config, events
+from teop_hw import checker, config, events, programs
 from teop_hw.errors import ConfigError
 from teop_hw.keys import parse_security
 from teop_hw.model import LIMITS
@@ -187,3 +187,13 @@ def test_the_driver_options_reference_has_every_driver_and_option():
             assert f"| `{f.name}` |" in sections[name], f"{name}.{f.name}"
     nxt = sections["nxt"]
     assert "| `regulation` | one of `'off'`, `'speed'` | `off` | Wheel motor regulation" in nxt
+
+
+def test_every_op_of_the_step_language_is_in_the_site_page():
+    page = (DOCS / "site-files.md").read_text(encoding="utf-8")
+    hand = page[page.index("## Task programs"):page.index("<!-- gen:steps -->")]
+    generated = reference.step_arguments()
+    for op, args in programs.OPS.items():
+        assert f"`{op}`" in hand, f"{op} has no words in docs/site-files.md's step table"
+        for arg in args:
+            assert f"| `{op}` | `{arg}` |" in generated, f"{op}.{arg}"

@@ -26,7 +26,7 @@ from typing import Any, Callable, Iterable, Mapping
 import msgspec
 
 import drivers
-from teop_hw import checker, config, events, keys
+from teop_hw import checker, config, events, keys, programs
 from teop_hw.cli import build_parser
 from teop_hw.model import LIMITS
 
@@ -359,6 +359,31 @@ def driver_options(_: str = "") -> str:
     return "\n".join(out)
 
 
+# -- the step language ---------------------------------------------------------------------------------------
+
+
+def step_arguments(_: str = "") -> str:
+    """Every op of ``teop_hw.programs.OPS`` and each argument the loader takes, with its type, choices or
+    range and whether it is required."""
+    names = {str: "string", bool: "boolean", list: "list", int: "integer", float: "number"}
+    rows = []
+    for op, args in programs.OPS.items():
+        if not args:
+            rows.append(f"| `{op}` | (none) | | |")
+        for arg, spec in args.items():
+            kinds = spec.kind if isinstance(spec.kind, tuple) else (spec.kind,)
+            option = str in kinds and len(kinds) > 1  # a number, or "$name" of a robot option
+            kind = " or ".join(dict.fromkeys("number" if k in (int, float) and int in kinds and float in kinds
+                                             else names.get(k, k.__name__) for k in kinds if not (option and k is str)))
+            if option:
+                kind += " or `\"$option\"` (a robot option)"
+            what = ", ".join(f"`{c}`" for c in spec.choices) if spec.choices else \
+                spec.limit.describe() if spec.limit else ""
+            rows.append(f"| `{op}` | `{arg}` | {_cell(kind + (f': {what}' if what else ''))} | "
+                        f"{'required' if spec.required else ''} |")
+    return "\n".join(["| op | argument | type and range | required |", "| --- | --- | --- | --- |", *rows])
+
+
 # -- number ranges -------------------------------------------------------------------------------------------
 
 LIMIT_WHERE: dict[str, str] = {
@@ -615,6 +640,7 @@ GENERATORS: dict[str, Callable[[str], str]] = {
     "invariants": invariants_table,
     "modules": module_map,
     "drivers": driver_options,
+    "steps": step_arguments,
     "include": include,
 }
 
