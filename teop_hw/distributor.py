@@ -197,8 +197,7 @@ class JobDistributor:
             self.recovery.book_for(agent, robot)  # it may start there without a claim
         if entries is None and robot is not None and self.site.migration.policy == "guided":
             # the neighbour nearest the robot booked for its sequence first: it walks there anyway
-            table = walk.hop_table(self.site)
-            entries = sorted(self.site.distributor_neighbours, key=lambda n: table.hops(n, robot))
+            entries = walk.by_distance(self.site, self.site.distributor_neighbours, {robot})
         self.dispatch(agent, entries)
 
     def parked_agents(self) -> set[str]:
@@ -819,7 +818,6 @@ class JobDistributor:
         if not robots:
             return
         entries = list(self.site.distributor_neighbours)
-        hops = self.site.hops
         copies = max(1, min(len(robots), 16))
         self._seq_pending[self.db.version] = set(robots)
         self._spawn(self._watch_sequence(self.db.version))
@@ -831,7 +829,7 @@ class JobDistributor:
             self.events.emit("sequence_released", agent=agent.id, version=self.db.version,
                              targets=agent.targets)
             # Enter the network at the neighbour nearest to this copy's robots.
-            entry = min(entries, key=lambda e: min(hops.get(e, {}).get(t, 10**6) for t in targets))
+            entry = walk.nearest(self.site, entries, set(targets))
             self.dispatch(agent, [entry] + [e for e in entries if e != entry])
 
     async def _watch_sequence(self, version: int, wait_s: float = 3.0) -> None:

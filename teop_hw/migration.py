@@ -23,7 +23,7 @@ import logging
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import Callable
+from typing import AbstractSet, Callable, Protocol
 
 from .transport import Outcome, Transport
 
@@ -89,6 +89,117 @@ async def hand_over(transport: Transport, key: str, payload: bytes, *, timeout: 
         log.debug("hand-over to %s: %s; retrying the same receiver", key, answer.reason)
         await asyncio.sleep(delay)
         delay = min(retry_max_s, delay * 2)
+
+
+class Hopper(Protocol):
+    """What :func:`send_agent` reads and writes of an agent (a mobile agent or mu_seq)."""
+
+    id: str
+    hop_seq: int
+    hops: int
+
+    def to_bytes(self) -> bytes: ...
+
+
+@dataclass(frozen=True)
+class Sent:
+    """Where :func:`send_agent` left the agent: ``dst`` took it (or is in doubt), or None
+    when every receiver it could try refused or was absent (the sender still owns it)."""
+
+    dst: str | None
+    result: HandOver | None = None
+
+    @property
+    def in_doubt(self) -> bool:
+        return self.result is not None and self.result.delivery is Delivery.IN_DOUBT
+
+
+TAKEN = frozenset({Delivery.ACKED, Delivery.IN_DOUBT})
+"""The outcomes that end a walk to neighbours: the agent is theirs (or may be)."""
+ANSWERED = TAKEN | {Delivery.REFUSED}
+"""The outcomes that end a send to the distributor, which never moves: a refusal is its word."""
+
+RETRY_S = (0.05, 2.0)  # back-off of a send that waits for an absent receiver: first and longest
+
+
+async def send_agent(transport: Transport, agent: Hopper, choose: Callable[[AbstractSet[str]], str | None],
+                     key_of: Callable[[str], str], *, timeout: float,
+                     alive_of: Callable[[str], Callable[[], bool]] | None = None,
+                     ends: AbstractSet[Delivery] = TAKEN, wait: bool = False, count_hop: bool = True,
+                     skipped: Callable[[str, HandOver], None] | None = None) -> Sent:
+    """Hand ``agent`` to the receiver ``choose(tried)`` names, the next one after each that
+    proves it did not take it (refused, or nobody there), until one takes it or none is left.
+
+    The hop bookkeeping is here: each receiver tried gets a new hop id (``hop_seq``) and
+    counts a hop, taken back when that receiver did not take the agent; a retry of the same
+    receiver (inside :func:`hand_over`, or after ``wait``) resends the same bytes. The
+    in-doubt rule too: a receiver that died with the outcome unknown ends the walk (its copy
+    may run; the caller reports the doubt). ``ends``: the outcomes that end the send (TAKEN,
+    or ANSWERED for the distributor); ``wait``: when no receiver is left, back off and start
+    again with all of them (the distributor restarts, never moves); ``count_hop``: False for
+    a message that is no hop of the agent's walk (mu_seq's report home)."""
+    sent: dict[str, bytes] = {}
+
+    def payload_of(dst: str) -> bytes:
+        if dst not in sent:
+            agent.hop_seq += 1
+            agent.hops += int(count_hop)
+            sent[dst] = agent.to_bytes()
+        return sent[dst]
+
+    def not_taken(dst: str, res: HandOver) -> None:
+        if not wait:  # a receiver given up on: its hop did not happen
+            agent.hops -= int(count_hop)
+            del sent[dst]
+        log.debug("hop of %s to %s: %s (%s)", agent.id, dst, res.delivery.value, res.reason)
+        if skipped is not None:
+            skipped(dst, res)
+
+    return await _deliver(transport, choose, key_of, payload_of, not_taken, timeout=timeout,
+                          alive_of=alive_of, ends=ends, wait=wait, what=f"agent {agent.id}")
+
+
+async def send_message(transport: Transport, key: str, payload: bytes, *, timeout: float,
+                       what: str) -> HandOver:
+    """Hand a message to the distributor, however long it is away (it restarts, never moves):
+    an unknown outcome is retried as is, an absent distributor waited for; its refusal ends it."""
+    sent = await _deliver(transport, only(key), lambda k: k, lambda _k: payload, lambda _k, _r: None,
+                          timeout=timeout, ends=ANSWERED, wait=True, what=what)
+    assert sent.result is not None  # with ``wait`` a send ends only with an answer
+    return sent.result
+
+
+async def _deliver(transport: Transport, choose: Callable[[AbstractSet[str]], str | None],
+                   key_of: Callable[[str], str], payload_of: Callable[[str], bytes],
+                   not_taken: Callable[[str, HandOver], None], *, timeout: float,
+                   alive_of: Callable[[str], Callable[[], bool]] | None = None,
+                   ends: AbstractSet[Delivery], wait: bool, what: str) -> Sent:
+    """The one retry loop around :func:`hand_over` (see :func:`send_agent`)."""
+    tried: set[str] = set()
+    delay, warned = RETRY_S[0], False
+    while True:
+        dst = choose(tried)
+        if dst is None:
+            if not wait or not tried:
+                return Sent(None)
+            if not warned:
+                log.warning("%s waits: %s is not reachable", what, ", ".join(sorted(tried)))
+                warned = True
+            await asyncio.sleep(delay)
+            delay = min(RETRY_S[1], delay * 2)
+            tried.clear()
+            continue
+        res = await hand_over(transport, key_of(dst), payload_of(dst), timeout=timeout,
+                              alive=alive_of(dst) if alive_of is not None else None)
+        if res.delivery in ends:
+            return Sent(dst, res)
+        tried.add(dst)
+        not_taken(dst, res)
+
+
+def only(dst: str) -> Callable[[AbstractSet[str]], str | None]:
+    """The ``choose`` of a send to one receiver."""
+    return lambda tried: None if dst in tried else dst
 
 
 class Liveness:
@@ -198,4 +309,5 @@ class HopFilter:
             del last[key]
 
 
-__all__ = ["FENCE_MEMORY", "Delivery", "HandOver", "HopFilter", "Liveness", "hand_over"]
+__all__ = ["ANSWERED", "FENCE_MEMORY", "TAKEN", "Delivery", "HandOver", "HopFilter", "Hopper", "Liveness", "Sent",
+           "hand_over", "only", "send_agent", "send_message"]

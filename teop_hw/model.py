@@ -10,9 +10,7 @@ import enum
 import json
 import math
 import re
-from collections import deque
 from dataclasses import dataclass, field
-from functools import cached_property
 from pathlib import Path
 from typing import Any, Mapping, TypeVar
 
@@ -177,22 +175,6 @@ class Site:
     @property
     def robot_nodes(self) -> list[NodeSpec]:
         return [n for n in self.nodes.values() if n.kind is NodeKind.ROBOT]
-
-    @cached_property
-    def hops(self) -> dict[str, dict[str, int]]:
-        """Hop counts between every pair of nodes of the topology (BFS, computed once)."""
-        out = {}
-        for src in self.nodes:
-            dist = {src: 0}
-            queue = deque([src])
-            while queue:
-                n = queue.popleft()
-                for m in self.nodes[n].neighbours:
-                    if m not in dist:
-                        dist[m] = dist[n] + 1
-                        queue.append(m)
-            out[src] = dist
-        return out
 
 
 # -- robot states -------------------------------------------------------------------------

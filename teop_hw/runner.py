@@ -156,8 +156,7 @@ async def serve_hosts(site: Site, node_ids: Sequence[str], connect: Sequence[str
         stop.set()
         if signals > 1:
             for h, _ in hosts:
-                for task in list(h._tasks):
-                    task.cancel()
+                h.abort()
             drain.cancel()
 
     hosts: list[tuple[Host, Transport]] = []

@@ -8,8 +8,11 @@ least recently. It is blind beyond one hop, so the hops to find a robot grow wit
 ``guided``: the beacons say which robots are in a state the agent serves (or busy with its
 job); the agent takes the neighbour nearest to one of them by hop count, least recently
 visited on ties, so it reaches the robot in as many hops as it is away, at any size.
-The hop counts come from :class:`HopTable`: distances from every node to every robot node,
-computed once per site by one breadth-first search per robot (R x N entries, not N x N).
+The hop counts come from :class:`HopTable`, the site's one hop table: distances from every
+node to every robot node, computed once per site by one breadth-first search per robot
+(R x N entries, not N x N). Every "which neighbour next" of the system is asked here:
+:func:`next_hop` (agents, mu_seq) and :func:`nearest` / :func:`by_distance` (the
+distributor's entry for a released agent).
 Beacons only decide where to walk; the agent still has to find the state at the robot.
 """
 
@@ -81,6 +84,23 @@ def hop_table(site: Site) -> HopTable:
     return table
 
 
+def distance(site: Site, targets: AbstractSet[str]) -> Callable[[str], int]:
+    """``distance(node)``: hops from ``node`` to the nearest of the robot nodes ``targets``."""
+    return hop_table(site).to(targets)
+
+
+def nearest(site: Site, nodes: Sequence[str], targets: AbstractSet[str]) -> str:
+    """Of ``nodes`` (not empty), the one nearest to any of ``targets``; the first on ties."""
+    to = distance(site, targets)
+    return min(nodes, key=to)
+
+
+def by_distance(site: Site, nodes: Sequence[str], targets: AbstractSet[str]) -> list[str]:
+    """``nodes`` nearest to ``targets`` first (stable: the given order on ties)."""
+    to = distance(site, targets)
+    return sorted(nodes, key=to)
+
+
 def next_hop(agent: Walker, neighbours: Sequence[str], *,
              exclude: AbstractSet[str] = frozenset(), prefer: AbstractSet[str] = frozenset(),
              distance: Callable[[str], int] | None = None) -> str | None:
@@ -103,4 +123,4 @@ def next_hop(agent: Walker, neighbours: Sequence[str], *,
     return min(candidates, key=lambda n: visits[n])
 
 
-__all__ = ["FAR", "HopTable", "hop_table", "next_hop"]
+__all__ = ["FAR", "HopTable", "by_distance", "distance", "hop_table", "nearest", "next_hop"]

@@ -112,7 +112,7 @@ async def test_duplicate_hand_over_is_acknowledged_but_not_run_twice():
         first = hops_from_x1[0]["ts"]
         # one copy walks a 2-node ring: hops alternate X1 -> R1 -> X1; two copies would double up
         assert len([r for r in hops_from_x1 if r["ts"] - first < 0.001]) == 1
-        present = sum(1 for h in ("R1", "X1") for k in run.host(h)._present if k[0] == ghost.id)
+        present = sum(1 for h in ("R1", "X1") for k in run.host(h).present if k[0] == ghost.id)
         assert present == 1
 
 

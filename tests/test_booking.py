@@ -56,19 +56,19 @@ def test_a_booking_holds_only_under_the_robot_s_current_token_and_a_revoke_fence
     async def run() -> None:
         async with SiteRun(site, events_path=None, time_scale=1.0) as r:
             jd, host = r.distributor, r.host("R1")
-            await host._renew_lease()
+            await host.renew_lease()
             agent = MobileAgent(id="J9:0:T2", site=site.prefix, job="J9", seq=0,
                                 tasks=[AgentTask("T2", ("psi2",), (Step("sort"),), 0.05)],
                                 serves=RobotState("J9", 0, "T2"), sets=RobotState(), inc=jd.inc)
             jd.recovery.book_for(agent, "R1")
-            assert host._booked_here(agent)
+            assert host.booked_here(agent)
             stale = dataclasses.replace(agent, booked_for="R1@" + "0" * 12)
-            assert not host._booked_here(stale)  # another lease's booking: claimed as usual
+            assert not host.booked_here(stale)  # another lease's booking: claimed as usual
             other = dataclasses.replace(agent, booked_for=agent.booked_for.replace("R1@", "R2@"))
-            assert not host._booked_here(other)
+            assert not host.booked_here(other)
             jd.recovery.robot_lost("R1", "test")  # the token dies with the lease
-            await host._renew_lease()
-            assert not host._booked_here(agent)
+            await host.renew_lease()
+            assert not host.booked_here(agent)
             # revoke: R1 does not hold the copy, so it fences it and says so
             reply = await jd._robot_order("R1", {"op": "revoke", "robot": "R1", "agent": list(agent.key)})
             assert reply == {"present": False, "fenced": True}

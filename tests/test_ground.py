@@ -109,11 +109,10 @@ async def test_a_robot_cut_off_past_its_lease_comes_back_and_carries_on():
         run.distributor.submit(site.jobs)
         start = await _first(run, lambda r: r["kind"] == "task_start" and r["task"] == "T2")
         host = run.host(start["robot"])
-        loop_task = next(t for t in host._tasks if t.get_coro().__name__ == "_lease_loop")  # type: ignore[union-attr]
-        loop_task.cancel()
+        host.cut_lease()
         held = await _first(run, lambda r: r["kind"] == "resources_held" and r.get("cause") == "lost", timeout=10)
         await asyncio.sleep(1.0)
-        host._spawn(host._lease_loop())  # the link is back
+        host.resume_lease()  # the link is back
         back = await _first(run, lambda r: r["kind"] == "robot_resumed", timeout=10)
         assert back["robot"] == start["robot"] and back["agent"] == held["agent"]
         assert await run.log.wait_finished({j.id for j in site.jobs}, timeout=40)

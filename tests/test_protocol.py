@@ -214,7 +214,7 @@ async def test_every_host_passes_the_grant_on_unchanged():
         seen: set[str] = set()
         for _ in range(100):  # it walks X1 -> R1 -> X1 ...: look at the copies the hosts hold
             for node in ("R1", "X1"):
-                seen |= {a.grant for k, a in run.host(node)._present.items() if k[0] == ghost.id and a.hops > 1}
+                seen |= {a.grant for k, a in run.host(node).present.items() if k[0] == ghost.id and a.hops > 1}
             if seen:
                 break
             await asyncio.sleep(0.02)

@@ -45,8 +45,7 @@ async def _crash(run: SiteRun, robot: str) -> None:
     """The robot's PC dies: its host stops mid-task without a word (no drain, no return)."""
     for host, transport in run._hosts:
         if host.node_id == robot:
-            for task in list(host._tasks):
-                task.cancel()
+            host.abort()
             await transport.close()
 
 
@@ -110,7 +109,7 @@ async def test_a_stale_copy_is_refused_by_hosts_and_by_the_claim_before_a_task()
             await t.request(t.key("node", "R2", "inbox"), stale.to_bytes(), timeout=2.0)
         # A host that never heard of the fence still cannot start it: the claim says stale.
         host = run.host("R2")
-        host._fence.clear()
+        host.orders.clear()  # forgotten, as by a host started from scratch
         assert not await host.try_book(stale)
         assert host.resident is None and host.fenced(stale)
 
@@ -151,7 +150,7 @@ async def test_a_late_joining_host_learns_standing_orders(tmp_path):
         run.distributor.recall("J1:0:T2")
         await run.stop_host("R2")
         host = await run.start_host("R2")
-        assert host._fence[("J1:0:T1", run.distributor.inc)] == 3
+        assert host.orders.lowest_epoch("J1:0:T1", run.distributor.inc) == 3
         assert host.recalled("J1:0:T2")
 
 
@@ -192,7 +191,7 @@ async def test_a_closing_host_refuses_a_retried_hand_over_too():
         for _ in range(2):
             with pytest.raises(MigrationError, match="shutting down"):
                 await t.request(t.key("node", "X1", "inbox"), agent.to_bytes(), timeout=2.0)
-        assert not run.host("X1")._present
+        assert not run.host("X1").present
 
 
 async def test_standing_orders_of_a_new_distributor_replace_the_old_ones():
@@ -204,8 +203,8 @@ async def test_standing_orders_of_a_new_distributor_replace_the_old_ones():
             return json.dumps({"version": version, "inc": inc, "cancelled": cancelled,
                                "recalled": [], "fenced": []}).encode()
 
-        host._on_control_state("", orders("old", 7, ["J1"]))
+        host.on_control_state("", orders("old", 7, ["J1"]))
         assert host.job_cancelled("J1")
         # restarted without --state: its versions start again and J1 is a new job
-        host._on_control_state("", orders("new", 0, []))
+        host.on_control_state("", orders("new", 0, []))
         assert not host.job_cancelled("J1")

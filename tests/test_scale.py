@@ -44,8 +44,14 @@ def test_the_hop_table_matches_breadth_first_search_and_guides_the_walk(tmp_path
     robots = sorted(table.robots)
     assert robots == sorted(n.id for n in site.robot_nodes)
     for node in list(site.nodes)[::7]:
+        dist, queue = {node: 0}, [node]  # the reference: a breadth-first search from this node
+        for n in queue:
+            for m in site.nodes[n].neighbours:
+                if m not in dist:
+                    dist[m] = dist[n] + 1
+                    queue.append(m)
         for robot in robots[::3]:
-            assert table.hops(node, robot) == site.hops[node][robot]
+            assert table.hops(node, robot) == dist[robot]
 
     class Agent:
         visits: dict[str, int] = {}
