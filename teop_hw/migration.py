@@ -132,25 +132,24 @@ async def send_agent(transport: Transport, agent: Hopper, choose: Callable[[Abst
 
     The hop bookkeeping is here: each receiver tried gets a new hop id (``hop_seq``) and
     counts a hop, taken back when that receiver did not take the agent; a retry of the same
-    receiver (inside :func:`hand_over`, or after ``wait``) resends the same bytes. The
-    in-doubt rule too: a receiver that died with the outcome unknown ends the walk (its copy
-    may run; the caller reports the doubt). ``ends``: the outcomes that end the send (TAKEN,
-    or ANSWERED for the distributor); ``wait``: when no receiver is left, back off and start
-    again with all of them (the distributor restarts, never moves); ``count_hop``: False for
-    a message that is no hop of the agent's walk (mu_seq's report home)."""
+    receiver (inside :func:`hand_over`, or in a later round after ``wait``) resends the same
+    bytes, the same hop id. The in-doubt rule too: a receiver that died with the outcome
+    unknown ends the walk (its copy may run; the caller reports the doubt). ``ends``: the
+    outcomes that end the send (TAKEN, or ANSWERED for the distributor); ``wait``: when no
+    receiver is left, back off and start again with all of them (the distributor restarts,
+    never moves); ``count_hop``: False for a message that is no hop of the agent's walk
+    (mu_seq's report home)."""
     sent: dict[str, bytes] = {}
 
     def payload_of(dst: str) -> bytes:
+        agent.hops += int(count_hop)  # counted while under way; taken back if not taken
         if dst not in sent:
             agent.hop_seq += 1
-            agent.hops += int(count_hop)
             sent[dst] = agent.to_bytes()
         return sent[dst]
 
     def not_taken(dst: str, res: HandOver) -> None:
-        if not wait:  # a receiver given up on: its hop did not happen
-            agent.hops -= int(count_hop)
-            del sent[dst]
+        agent.hops -= int(count_hop)  # that receiver did not take it: no hop happened
         log.debug("hop of %s to %s: %s (%s)", agent.id, dst, res.delivery.value, res.reason)
         if skipped is not None:
             skipped(dst, res)

@@ -26,7 +26,7 @@ from teop_hw.host_inbox import Inbox, StandingOrders
 from teop_hw.host_lease import LeaseGatedDriver, LeaseKeeper
 from teop_hw.host_pool import FLOOR_MV, RobotPool
 from teop_hw.host_runtime import Progress, RobotRuntime
-from teop_hw.migration import ANSWERED, FENCE_MEMORY, Delivery, HandOver, only, send_agent
+from teop_hw.migration import ANSWERED, FENCE_MEMORY, Delivery, only, send_agent
 from teop_hw.model import FREE, MigrationSpec, RobotState, Step
 from teop_hw.sequence import Edit, SequenceAgent, StateTransitionDB
 from teop_hw.transport import Outcome, Transport, open_session
@@ -254,6 +254,32 @@ async def test_send_agent_waits_for_an_absent_distributor_and_resends_the_same_h
     assert sent.result is not None and sent.result.delivery is Delivery.REFUSED  # its word ends it
 
 
+async def test_send_agent_in_rounds_counts_only_the_hop_that_was_taken(net: Net) -> None:
+    """Two entries, both away: rounds go on (as J_Dist releasing an agent never drops it)
+    until one comes up; each entry keeps its hop id across rounds, one hop is counted."""
+    a, b = await net.open(), await net.open()
+    rounds = asyncio.Event()
+    skipped: list[str] = []
+
+    def skip(dst: str, _res: object) -> None:
+        skipped.append(dst)
+        if len(skipped) >= 4:  # both were tried twice
+            rounds.set()
+
+    async def take(_payload: bytes, _key: str) -> bytes:
+        return wire.ACK
+
+    agent = _agent()
+    order = ["E1", "E2"]
+    sending = asyncio.ensure_future(send_agent(a, agent, lambda tried: next((n for n in order if n not in tried), None),
+                                               lambda n: a.key("e", n), timeout=2.0, wait=True, skipped=skip))
+    await asyncio.wait_for(rounds.wait(), 20)
+    b.serve(b.key("e", "E2"), take)
+    sent = await asyncio.wait_for(sending, 20)
+    assert sent.dst == "E2" and skipped[:4] == ["E1", "E2", "E1", "E2"]
+    assert agent.hops == 1 and agent.hop_seq == 2
+
+
 async def test_send_agent_stops_at_a_receiver_that_died_with_the_outcome_unknown(net: Net) -> None:
     a, b = await net.open(), await net.open()
     asks: list[bytes] = []
@@ -462,4 +488,3 @@ def test_one_hop_table_answers_every_which_neighbour_next() -> None:
     assert walk.by_distance(site, ["X2", "X1", "R2"], {"R3"}) == ["X1", "R2", "X2"]
     assert walk.nearest(site, ["X2", "X1"], {"R1", "R3"}) == "X2"  # ties: the first given
     assert walk.distance(site, {"nowhere"})("R1") == walk.FAR
-    _ = HandOver  # the outcome type send_agent returns (imported for the reader)
