@@ -54,36 +54,16 @@ from pathlib import Path
 from typing import Any, Iterable, Iterator
 
 from .errors import ConfigError
-from .events import JDIST, LOG, WORLD, parse_id, read_log_lines, writer_of
+from .event_catalogue import CATALOGUE, JDIST, LOG, WORLD, writer_of
+from .events import parse_id, read_log_lines
 
 NAMES = {0: "log", 1: "mutual exclusion", 2: "one task per robot", 3: "order", 4: "exactly once",
          5: "nothing lost", 6: "physical safety", 7: "job binding", 8: "ledger custody",
          9: "ground held"}
 INVARIANTS = 9
 
-# Field types a record of each kind must have ("?" marks an optional field).
-_SCHEMA: dict[str, dict[str, str]] = {
-    "job_submitted": {"job": "id", "tasks": "?ids", "sequences": "?seqs"},
-    "job_replanned": {"job": "id", "tasks": "?ids", "sequences": "?seqs"},
-    "task_start": {"robot": "id", "job": "id", "task": "id", "resources": "ids", "agent": "?id",
-                   "seq": "?int", "epoch": "?int", "rerun": "?bool"},
-    "task_end": {"robot": "id", "job": "id", "task": "id", "ok": "bool", "agent": "?id",
-                 "seq": "?int", "epoch": "?int", "resources": "?ids"},
-    "agent_released": {"agent": "id", "job": "?id", "resources": "ids", "epoch": "?int"},
-    "agent_returned": {"agent": "id", "resources": "?ids", "robot": "?id"},
-    "resource_released": {"agent": "id", "resources": "ids", "robot": "?id"},
-    "agent_fenced": {"agent": "id", "job": "?id", "resources": "?ids", "epoch": "?int"},
-    "robot_lost": {"robot": "id", "agent": "?id", "data_locks": "?ids"},
-    "robot_resumed": {"robot": "id", "agent": "?id"},
-    "resources_held": {"robot": "id", "job": "id", "agent": "id", "resources": "ids"},
-    "resources_cleared": {"robot": "id", "resources": "ids"},
-    "job_done": {"job": "id"},
-    "job_failed": {"job": "id"},
-    "link_lost": {"robot": "id", "job": "?id", "task": "?id"},
-    "link_restored": {"robot": "id", "job": "?id", "task": "?id"},
-    "collision": {"robots": "ids"},
-    "zone_shared": {"robots": "ids", "zone": "id"},
-}
+# Field types a record of each kind must have ("?" marks an optional field): the catalogue's.
+_SCHEMA: dict[str, dict[str, str]] = {k: {f: e.fields[f] for f in e.checked} for k, e in CATALOGUE.items() if e.checked}
 
 
 def _type_ok(value: Any, kind: str) -> bool:

@@ -67,6 +67,19 @@ import msgspec
 
 from . import __version__
 from .errors import ConfigError, StorageError, TransportError
+from .event_catalogue import CATALOGUE as CATALOGUE  # the record kinds, re-exported where readers look
+from .event_catalogue import (
+    DISK_FULL,
+    DISK_OK,
+    LIVE,
+    LOG_CLOSED,
+    LOG_REPAIRED,
+    LOG_STARTED,
+    MESSAGE_REFUSED,
+    RECORDS_DROPPED,
+)
+from .event_catalogue import WRITERS as WRITERS
+from .event_catalogue import writer_of as writer_of
 from .transport import Transport
 
 log = logging.getLogger(__name__)
@@ -151,7 +164,7 @@ class DiskAlarm:
         self.alarms += 1
         self.say(f"{exc}: {meanwhile}")
         if self.emit is not None:
-            self.emit("disk_full", disk=exc.disk, path=exc.path, what=what, reason=exc.reason,
+            self.emit(DISK_FULL, disk=exc.disk, path=exc.path, what=what, reason=exc.reason,
                       at=time.time())
 
     def cleared(self, what: str) -> None:
@@ -166,38 +179,12 @@ class DiskAlarm:
         self.say(f"{exc.disk} takes writes again after {took:.1f} s: {' and '.join(paths)} "
                  f"{'are' if len(paths) > 1 else 'is'} up to date")
         if self.emit is not None:
-            self.emit("disk_ok", disk=exc.disk, path=exc.path, what=what, after_s=round(took, 3))
+            self.emit(DISK_OK, disk=exc.disk, path=exc.path, what=what, after_s=round(took, 3))
 
 
-# -- who writes which record ----------------------------------------------------------------
-WORLD, JDIST, LOG = "world", "jdist", "log"
-WRITERS: dict[str, str] = {
-    **dict.fromkeys(("collision", "zone_shared", "world_poses", "world_link", "world_summary", "robot_carried",
-                     "device_unplugged", "device_plugged", "battery_set"), WORLD),
-    **dict.fromkeys(("job_submitted", "agent_released", "agent_returned", "agent_fenced", "job_done", "job_failed",
-                     "resource_released", "robot_lost", "task_skipped", "job_replanned", "sequence_edit",
-                     "sequence_released", "sequence_done", "node_down", "operator_order", "resources_held",
-                     "resources_cleared"), JDIST),
-    **dict.fromkeys(("log_started", "log_closed", "log_repaired", "script_error", "script_applied"), LOG),
-}
-"""Reserved record kinds and the one source that writes them (a record's id begins with its
-source): the world's physical evidence (the simulated world: ``teop world`` or ``teop run``'s),
-J_Dist's ledger and job results, the event log's own notes. Any other kind a host writes for its
-own nodes. The guard (:mod:`teop_hw.security`) refuses a batch that breaks this table (a log
-file keeps the evidence: each record's id names the source that wrote it)."""
-
-LIVE = "live_"
-"""The prefix of the kinds a console makes from liveliness, beacons, telemetry and status replies:
-never in a log (the log writes no such record, the guard refuses a batch with one), so no host can
-hand a console a forged ``live_status``."""
-
-REFUSED = "message_refused"
+# -- who writes which record: the catalogue (teop_hw.event_catalogue) ------------------------
+REFUSED = MESSAGE_REFUSED
 """The kind of a refusal logged by whoever refused (fields ``signer``, ``key``, ``reason``)."""
-
-
-def writer_of(kind: str) -> str | None:
-    """The source that alone may write ``kind`` records (None: any host, for its own nodes)."""
-    return WRITERS.get(kind)
 
 
 def records_of(payload: bytes) -> list[dict[str, Any]]:
@@ -433,8 +420,8 @@ class EventSink:
         while self._buf and len(self._buf) + len(self._inflight) > self.capacity:
             old = self._buf.popleft()
             # A lost records_dropped report carries its count over to the next one.
-            self._dropped += int(old.get("count", 0)) if old["kind"] == "records_dropped" else 1
-            if old["kind"] != "records_dropped":
+            self._dropped += int(old.get("count", 0)) if old["kind"] == RECORDS_DROPPED else 1
+            if old["kind"] != RECORDS_DROPPED:
                 self.dropped_total += 1
 
     def _wake(self, now: bool = False) -> None:
@@ -462,7 +449,7 @@ class EventSink:
         batch: list[dict[str, Any]] = []
         if self._dropped:
             self._seq += 1
-            batch.append({"ts": time.time(), "kind": "records_dropped", "source": self.source,
+            batch.append({"ts": time.time(), "kind": RECORDS_DROPPED, "source": self.source,
                           "count": self._dropped, "id": f"{self.stream}/{self._seq}"})
             log.warning("event sink %s: buffer full, %d oldest records dropped", self.source,
                         self._dropped)
@@ -495,7 +482,7 @@ class EventSink:
         head: list[dict[str, Any]] = []
         for rec in self._buf:  # in seq order but for records_dropped reports in front
             head.append(rec)
-            if rec["kind"] != "records_dropped":
+            if rec["kind"] != RECORDS_DROPPED:
                 break
         return min((int(r["id"].rpartition("/")[2]) for r in itertools.chain(batch, head)),
                    default=self._seq + 1)
@@ -603,10 +590,10 @@ class EventLog:
             raise
         self._started = True
         if self.path:
-            self.note("log_started", site=self.site, version=__version__, pid=os.getpid(),
+            self.note(LOG_STARTED, site=self.site, version=__version__, pid=os.getpid(),
                       path=str(self.path))
             if self._repaired:
-                self.note("log_repaired", path=str(self.path), **self._repaired)
+                self.note(LOG_REPAIRED, path=str(self.path), **self._repaired)
 
     def _open_file(self, path: Path) -> None:
         where = str(path)
@@ -685,7 +672,7 @@ class EventLog:
         if self._closed:
             return
         if self._fd is not None and self._started:
-            self.note("log_closed", records=len(self.records), duplicates=self.duplicates)
+            self.note(LOG_CLOSED, records=len(self.records), duplicates=self.duplicates)
         self._closed = True
         if self._fd is not None:
             with contextlib.suppress(OSError):

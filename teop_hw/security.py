@@ -87,7 +87,18 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec, ed25519
 
 from .errors import MessageRejected
-from .events import JDIST, LIVE, LOG, REFUSED, WORLD, WRITERS, EventSink, writer_of
+from .event_catalogue import (
+    JDIST,
+    LIVE,
+    LOG,
+    MESSAGE_REFUSED,
+    MESSAGE_REJECTED,
+    WORLD,
+    WRITERS,
+    also_written_by,
+    writer_of,
+)
+from .events import EventSink
 
 log = logging.getLogger(__name__)
 
@@ -103,7 +114,7 @@ DISTRIBUTOR_KINDS = frozenset(k for k, w in WRITERS.items() if w == JDIST)
 _ROLE_SOURCES = {"distributor": frozenset({JDIST}), "log": frozenset({LOG, WORLD}), "world": frozenset({WORLD})}
 """Reserved sources (``teop_hw.events.WRITERS``) and the roles that may write as them: the log's
 session writes its notes and, under ``teop run``, the simulated world's records."""
-_WORLD_ALSO = frozenset({"records_dropped", "message_rejected", REFUSED})  # a world sink's own reports
+_WORLD_ALSO = also_written_by(WORLD)  # a world sink's own reports (records_dropped, message_rejected ...)
 _RECORD_KEYS = ("kind", "ts", "id")  # a record's own fields: no beacon or telemetry may carry them
 _HOST_QUERIES = frozenset({"inbox", "release", "claim", "lease", "doubt", "freed", "stdb"})
 _OPERATOR_QUERIES = frozenset({"submit", "edit", "control"})
@@ -910,7 +921,7 @@ class SiteGuard:
                 raise MessageRejected(f"{cred.label()} wrote a {kind[:40]} record as the world "
                                       "(the world writes only its own records)")
             if "operator" in cred.roles and not distributor and not (
-                    kind in ("message_rejected", REFUSED) or kind.startswith("operator")):
+                    kind in (MESSAGE_REJECTED, MESSAGE_REFUSED) or kind.startswith("operator")):
                 raise MessageRejected(f"{cred.label()} may not write {kind[:40]} records")
             if not distributor and "host" in cred.roles and source != WORLD:
                 for fld in ("robot", "node"):
