@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 from typing import Any, Sequence, TextIO
 
+from . import protocol as wire
 from .agent import AgentTask, MobileAgent
 from .config import site_from_dict
 from .model import RobotState, Site, Step
@@ -153,7 +154,7 @@ async def bench_idle(*, agents: int, seconds: float, relays: int = 6, warmup_s: 
                                 tasks=[AgentTask("T", ("psi",), (Step("sort"),), 1.0)],
                                 serves=RobotState(f"ghost{i}", 0, "T"), sets=RobotState(),
                                 hop_seq=1, hops=1)
-            await t.request(t.key("node", site.distributor_neighbours[0], "inbox"), ghost.to_bytes(),
+            await t.request(t.key(wire.node_inbox(site.distributor_neighbours[0])), ghost.to_bytes(),
                             timeout=2.0)
         await asyncio.sleep(warmup_s)
         hops0 = run.log.counts["agent_hop"]

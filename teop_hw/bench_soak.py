@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 from typing import Any, Sequence, TextIO
 
+from . import protocol as wire
 from .bench import write_json
 from .checker import check_file
 from .config import load_site
@@ -140,7 +141,7 @@ async def soak(*, jobs: int, nodes: int = 100, tasks: int = 10, task_s: float = 
     try:
         await _listening(endpoint, procs["jdist"])  # the router listens before the client connects
         transport = await open_site_transport(site, "operator", connect=[endpoint])
-        transport.subscribe(transport.key("log", "**"), count)
+        transport.subscribe(transport.key(wire.LOG_ALL), count)
         robots = {n.id for n in site.robot_nodes}
         deadline = time.monotonic() + START_TIMEOUT_S
         while True:

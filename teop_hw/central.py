@@ -52,6 +52,7 @@ from typing import Any, Callable, Sequence
 from drivers import make_driver
 from drivers.base import RobotDriver
 
+from . import protocol as wire
 from .errors import DriverError, RunError, TeopError, TransportError
 from .model import Job, NodeKind, Site
 from .programs import run_program
@@ -65,15 +66,15 @@ ASK_TIMEOUT_S = 10.0
 
 
 def server_key(t: Transport) -> str:
-    return t.key("central", "server")
+    return t.key(wire.CENTRAL_SERVER)
 
 
 def robot_key(t: Transport, robot: str) -> str:
-    return t.key("central", "robot", robot)
+    return t.key(wire.central_robot(robot))
 
 
 def go_key(t: Transport) -> str:
-    return t.key("central", "go")
+    return t.key(wire.CENTRAL_GO)
 
 
 MODES = ("paper", "batched")

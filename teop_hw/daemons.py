@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
+from . import protocol as wire
 from .diagnose import hosted_nodes, stall_reason, unhosted
 from .doctor import free_space
 from .errors import ConfigError, RunError, TeopError
@@ -220,7 +221,7 @@ async def submit(site: Site, jobs_path: Path, *, connect: Sequence[str], wait: b
     try:
         seen: list[dict[str, Any]] = []
         if wait:
-            transport.subscribe(transport.key("log", "**"),  # records the site's log accepted
+            transport.subscribe(transport.key(wire.LOG_ALL),  # records the site's log accepted
                                 lambda _k, p: seen.extend(records_of(p)))
         await asyncio.sleep(0.2)  # the session reaches the router before the first query
         reply = await _ask_jdist(transport, site, "submit", {"source": str(jobs_path), "jobs": tables}, 10.0)

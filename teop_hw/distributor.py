@@ -263,7 +263,7 @@ class JobDistributor:
         newer (a J_Dist restarted without its state, or edits made through another one), so
         jobs run the site's current sequence, not version 0 of it. Returns the version."""
         t = self.transport
-        key = t.key("node", robot, "stdb")
+        key = t.key(wire.node_stdb(robot))
         try:
             w = wire.decode_reply(await t.request(key, b"", timeout=timeout), wire.StdbWire,
                                   what="state transition database")

@@ -66,6 +66,7 @@ from typing import Any, Callable
 import msgspec
 
 from . import __version__
+from . import protocol as wire
 from .errors import ConfigError, StorageError, TransportError
 from .event_catalogue import CATALOGUE as CATALOGUE  # the record kinds, re-exported where readers look
 from .event_catalogue import (
@@ -333,7 +334,7 @@ class EventSink:
         self._transport = transport
         self.source = source
         self.stream = f"{source}/{BOOT}.{next(_sinks)}"
-        self._key = transport.key("events", "inbox")
+        self._key = transport.key(wire.EVENTS_INBOX)
         self.capacity = max(1, capacity)
         self.batch_max = max(1, batch_max)
         self.ack_timeout_s = ack_timeout_s
@@ -580,9 +581,9 @@ class EventLog:
             self._open_file(self.path)
         try:
             if self.follow:
-                self._transport.subscribe(self._transport.key("log", "**"), self._on_follow)
+                self._transport.subscribe(self._transport.key(wire.LOG_ALL), self._on_follow)
             else:
-                self._transport.serve(self._transport.key("events", "inbox"), self._inbox)
+                self._transport.serve(self._transport.key(wire.EVENTS_INBOX), self._inbox)
         except TransportError:
             if self._fd is not None:
                 os.close(self._fd)
@@ -794,7 +795,7 @@ class EventLog:
     def _told(self, fresh: list[dict[str, Any]], lines: list[str], source: str | None) -> None:
         """Records written: re-publish them, count them and tell the listeners."""
         if source is not None and not self.follow and self._started:
-            key = self._transport.key("log", source)
+            key = self._transport.key(wire.log(source))
             try:  # the batch as one message: a put per batch, not per record
                 self._transport.publish(key, "\n".join(lines).encode())
             except TransportError as exc:  # followers miss it; the file has it

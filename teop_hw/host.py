@@ -336,7 +336,7 @@ class Host:
                 raise DriverError(self.node_id, f"connect failed: {exc}") from exc
             t.serve(t.key(wire.state(self.node_id)), self._on_state_query)
             # a J_Dist restarted without its state learns the site's edits from the robots
-            t.serve(t.key("node", self.node_id, "stdb"), self._on_stdb)
+            t.serve(t.key(wire.node_stdb(self.node_id)), self._on_stdb)
             t.serve(t.key(wire.node_control(self.node_id)), self._on_control)
         t.subscribe(t.key(wire.CONTROL_STATE), self._on_control_state)
         t.serve(t.key(wire.node_inbox(self.node_id)), self._on_inbox)

@@ -6,6 +6,7 @@ Keys are relative to the site prefix (``Transport.key(keys...)`` puts the prefix
     node/<id>/custody    queryable  which agents the node holds (recovery audit)   Custody
     node/<id>/control    queryable  operator orders for a robot                   RobotOrder -> OrderApplied
     node/<id>/owner      queryable  which host runs node <id> (start time, token)  Owner
+    node/<id>/stdb       queryable  the node's state transition database           StdbWire
     state/<robot>        put+query  a robot's beacon                             Beacon
     jdist/inbox          queryable  agents (and mu_seq reports) returning          Inbox
     jdist/claim          queryable  "is this copy current?" before a task          Claim -> ClaimVerdict
@@ -23,6 +24,7 @@ Keys are relative to the site prefix (``Transport.key(keys...)`` puts the prefix
     telemetry/robots     put        robot telemetry for attached consoles
     alive/node/<id>      token      a running host;  alive/robot/<id>: a robot in the pool
     alive/jdist          token      the running Job Distributor
+    central/server, central/robot/<id>, central/go   the central baseline (teop_hw.central)
 
 Messages are msgspec Structs with today's JSON field names. Where one key carries several
 kinds (a node's inbox: mobile agents and mu_seq) they are tagged by ``type``. Everything
@@ -73,6 +75,10 @@ def node_owner(node: str) -> str:
     return f"node/{_id(node)}/owner"
 
 
+def node_stdb(node: str) -> str:
+    return f"node/{_id(node)}/stdb"
+
+
 def state(robot: str) -> str:
     """A robot's beacon (published, and answered on query)."""
     return f"state/{_id(robot)}"
@@ -88,6 +94,11 @@ def alive_node(node: str) -> str:
 
 def alive_robot(robot: str) -> str:
     return f"alive/robot/{_id(robot)}"
+
+
+def central_robot(robot: str) -> str:
+    """The central baseline's order queue of one robot."""
+    return f"central/robot/{_id(robot)}"
 
 
 ALL_CUSTODY = "node/*/custody"
@@ -113,6 +124,8 @@ TELEMETRY_ALL = "telemetry/**"
 ALIVE_NODES = "alive/node/*"
 ALIVE_ROBOTS = "alive/robot/*"
 ALIVE_JDIST = "alive/jdist"
+CENTRAL_SERVER = "central/server"
+CENTRAL_GO = "central/go"
 
 ACK = b"ack"
 """The reply of a hand-over the receiver took (or had taken already)."""

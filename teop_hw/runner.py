@@ -28,6 +28,7 @@ import zenoh
 
 from drivers import make_driver, needs_world
 
+from . import protocol as wire
 from .checker import Report, check_records
 from .distributor import JobDistributor
 from .errors import ConfigError, NothingListens, RunError, TeopError
@@ -302,7 +303,7 @@ class SiteRun:
         log_t = await self._open("log")
         self.log = EventLog(log_t, self.events_path)
         self.log.start()
-        log_t.watch_tokens(log_t.key("alive", "node", "*"), self._on_node_token)
+        log_t.watch_tokens(log_t.key(wire.ALIVE_NODES), self._on_node_token)
         self.distributor = JobDistributor(self.site, await self._open("jdist"))
         await self.distributor.start()
         if self.world is not None:

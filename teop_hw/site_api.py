@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, AsyncIterator, Callable, Iterable, Sequence
 
+from . import protocol as wire
 from .errors import ConfigError, MigrationError, RunError, TeopError, TransportError
 from .events import records_of
 from .fleet import clear_command, operator_name
@@ -723,19 +724,19 @@ def _listen(transport: Any, stream: SiteStream, *, events: bool = True) -> None:
 
     t = transport
     if events:
-        t.subscribe(t.key("events", "**"), on_event)
-        t.subscribe(t.key("log", "**"), on_event)
-    t.subscribe(t.key("state", "*"), on_beacon)
-    t.subscribe(t.key("telemetry", "**"), on_telemetry)
-    t.watch_tokens(t.key("alive", "node", "*"), on_node)
-    t.watch_tokens(t.key("alive", "robot", "*"), on_pool)
+        t.subscribe(t.key(wire.EVENTS_ALL), on_event)
+        t.subscribe(t.key(wire.LOG_ALL), on_event)
+    t.subscribe(t.key(wire.BEACONS), on_beacon)
+    t.subscribe(t.key(wire.TELEMETRY_ALL), on_telemetry)
+    t.watch_tokens(t.key(wire.ALIVE_NODES), on_node)
+    t.watch_tokens(t.key(wire.ALIVE_ROBOTS), on_pool)
 
 
 async def _catch_up(control: SiteControl) -> None:
     """What a late subscriber cannot have seen: robot states and the distributor's status."""
     t = control.transport
     with contextlib.suppress(TeopError):
-        for _key, payload in await t.gather(t.key("state", "*"), timeout=1.0):
+        for _key, payload in await t.gather(t.key(wire.BEACONS), timeout=1.0):
             with contextlib.suppress(ValueError, KeyError, TypeError):
                 d = json.loads(payload)
                 control.events.push(_live(d, "live_state", robot=str(d["robot"])))
@@ -776,7 +777,7 @@ def robot_telemetry(hosts: Iterable[Any], world: Any = None) -> Record:
 async def publish_telemetry(transport: Any, hosts: Callable[[], Iterable[Any]], world: Any = None,
                             period_s: float = TELEMETRY_PERIOD_S) -> None:
     """Put :func:`robot_telemetry` on ``telemetry/robots`` every ``period_s`` until cancelled."""
-    key = transport.key("telemetry", "robots")
+    key = transport.key(wire.TELEMETRY_ROBOTS)
     while True:
         with contextlib.suppress(TeopError):
             transport.publish(key, json.dumps(robot_telemetry(hosts(), world)).encode())
