@@ -47,10 +47,10 @@ from sim_backend.world_server import FLAT_MV, world_order
 
 from .checker import check_file
 from .config import load_site
-from .daemons import _ask_jdist
 from .errors import ConfigError, RunError, TeopError
 from .keys import open_site_transport
 from .model import Site
+from .site_api import SiteControl
 
 FAULTS = ("kill", "pause:2", "pause:6", "pause:20", "cut:6", "device", "battery")
 STAGES = ("T1", "T2", "T3", "T4", "T5")
@@ -249,10 +249,11 @@ def jobs_file(site: Site, count: int, path: Path) -> list[str]:
 async def _watch_status(site: Site, connect: Sequence[str], period_s: float) -> None:
     transport = await open_site_transport(site, "operator", connect=connect)
     try:
-        await asyncio.sleep(0.2)
+        control = SiteControl.client(site, transport, endpoints=connect)
+        await control.reach()
         while True:
             try:
-                status = json.loads(await _ask_jdist(transport, site, "control", {"op": "status"}, 3.0))
+                status = await control.fleet_status(timeout_s=3.0)
                 print(json.dumps({"ts": time.time(), "on_hold": status.get("on_hold") or {},
                                   "lost_robots": status.get("lost_robots") or [],
                                   "pool": status.get("pool") or status.get("robots") or []}), flush=True)

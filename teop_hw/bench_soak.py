@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import signal
 import subprocess
 import sys
@@ -27,12 +26,12 @@ from . import protocol as wire
 from .bench import write_json
 from .checker import check_file
 from .config import load_site
-from .daemons import _ask_jdist
 from .errors import ConfigError, RunError
 from .events import records_of
 from .gen import write_ring
 from .keys import open_site_transport
 from .runner import free_port, split_nodes
+from .site_api import ControlError, SiteControl
 
 START_TIMEOUT_S = 60.0
 STALL_S = 60.0
@@ -142,6 +141,7 @@ async def soak(*, jobs: int, nodes: int = 100, tasks: int = 10, task_s: float = 
         await _listening(endpoint, procs["jdist"])  # the router listens before the client connects
         transport = await open_site_transport(site, "operator", connect=[endpoint])
         transport.subscribe(transport.key(wire.LOG_ALL), count)
+        control = SiteControl.client(site, transport, endpoints=[endpoint])
         robots = {n.id for n in site.robot_nodes}
         deadline = time.monotonic() + START_TIMEOUT_S
         while True:
@@ -149,11 +149,12 @@ async def soak(*, jobs: int, nodes: int = 100, tasks: int = 10, task_s: float = 
                 if p.poll() is not None:
                     raise RunError(f"soak: {name} exited with {p.returncode} before the jobs started")
             try:
-                status = json.loads(await _ask_jdist(transport, site, "status", {}, 5.0))
+                status = await control.status(timeout_s=5.0)
                 if robots <= set(status.get("robots") or ()):
                     break
-            except RunError:
-                pass
+            except ControlError as exc:
+                if exc.refused:
+                    raise
             if time.monotonic() > deadline:
                 raise RunError(f"soak: the robots did not all join in {START_TIMEOUT_S:g} s")
             await asyncio.sleep(0.3)
@@ -165,7 +166,7 @@ async def soak(*, jobs: int, nodes: int = 100, tasks: int = 10, task_s: float = 
             while submitted < jobs and submitted - count.finished < 2 * batch:
                 n = min(batch, jobs - submitted)
                 table = {"id": f"soak{submitted // batch:05d}", "count": n, "sequences": [sequence]}
-                await _ask_jdist(transport, site, "submit", {"source": "soak", "jobs": [table]}, 10.0)
+                await control.submit([table], source="soak", timeout_s=10.0)
                 submitted += n
             if count.finished >= next_sample:
                 sampled.append({"finished": count.finished, "t_s": round(time.monotonic() - t0, 2),

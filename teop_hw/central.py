@@ -53,9 +53,11 @@ from drivers import make_driver
 from drivers.base import RobotDriver
 
 from . import protocol as wire
+from .config import load_site
 from .errors import DriverError, RunError, TeopError, TransportError
 from .model import Job, NodeKind, Site
 from .programs import run_program
+from .runner import free_port
 from .transport import Transport, open_session
 
 log = logging.getLogger(__name__)
@@ -540,8 +542,6 @@ class CentralRun:
         return t
 
     async def _start(self) -> None:
-        from .runner import free_port
-
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
         self._router = await asyncio.to_thread(open_session, mode="router", listen=[self.endpoint])
         self._client = await self._open()
@@ -674,8 +674,6 @@ async def _serve(site: Site, connect: Sequence[str], robots: Sequence[str], time
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from .config import load_site
-
     p = argparse.ArgumentParser(prog="python -m teop_hw.central",
                                 description="the central server of the Fig. 3 baseline on its own, or "
                                             "(--robot) some of its robots")

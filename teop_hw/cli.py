@@ -526,7 +526,7 @@ def _dispatch(args: argparse.Namespace) -> int:
     if args.cmd == "edit":
         return asyncio.run(_edit(load_site(args.site), args))
     if args.cmd == "fleet":
-        from .fleet import main as fleet_main
+        from .daemons import fleet_main
 
         return fleet_main(load_site(args.site), args)
     raise AssertionError(args.cmd)

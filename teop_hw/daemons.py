@@ -4,6 +4,7 @@ was applied, never just "sent"."""
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import contextlib
 import json
@@ -14,16 +15,19 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from . import protocol as wire
+from .config import read_toml
 from .diagnose import hosted_nodes, stall_reason, unhosted
+from .distributor import JobDistributor
 from .doctor import free_space
 from .errors import ConfigError, RunError, TeopError
-from .events import records_of
-from .fleet import ClearCommand, clearer, hold_text
-from .keys import open_site_transport
-from .migration import Delivery, hand_over
-from .model import Site
-from .security import SiteGuard
-from .state_store import ClockMarks
+from .events import EventLog, records_of
+from .fleet import ClearCommand, clear_command, clearer, hold_text, operator_name, status_lines
+from .keys import open_site_transport, refuse_open, site_security, zenoh_tls
+from .model import Site, show_id
+from .runner import news
+from .security import SiteGuard, SitePlan
+from .site_api import ControlError, SiteControl
+from .state_store import ClockMarks, StateStore
 from .transport import Transport, open_session, sessions_for
 
 GRACE_S = 3.0  # after start, how long hosts get to come up before unhosted nodes are named
@@ -50,10 +54,6 @@ def _stop_on_signals(stop: asyncio.Event) -> None:
 async def run_jdist(site: Site, *, listen: Sequence[str], connect: Sequence[str], events: Path | None,
                     state: Path | None, submit_site_jobs: bool) -> int:
     """``teop jdist``: the distributor until SIGINT/SIGTERM, every job accounted for."""
-    from .distributor import JobDistributor
-    from .events import EventLog
-    from .state_store import StateStore
-
     if not listen and not connect:
         raise ConfigError("<command line>", "--listen/--connect", "give at least one endpoint")
     for finding in free_space({flag: p for flag, p in (("--events", events), ("--state", state)) if p}):
@@ -136,9 +136,6 @@ async def run_router(site: Site, *, listen: Sequence[str], connect: Sequence[str
     per PC or subnet, linked to the others with ``--connect``). Hosts connect to their
     nearest router, so no single process carries every session; queries, publications and
     liveliness tokens cross router to router. TLS and access control as the site file says."""
-    from .keys import refuse_open, site_security, zenoh_tls
-    from .security import SitePlan
-
     if not listen:
         raise ConfigError("<command line>", "--listen", "a router listens on at least one endpoint")
     spec = site_security(site)
@@ -197,39 +194,37 @@ async def _report_hosting(site: Site, dist: Any, stop: asyncio.Event) -> None:
         await asyncio.sleep(HOSTING_POLL_S)
 
 
-async def _ask_jdist(transport: Transport, site: Site, what: str, payload: dict[str, Any],
-                     timeout_s: float) -> bytes:
-    res = await hand_over(transport, transport.key("jdist", what), json.dumps(payload).encode(),
-                          timeout=min(5.0, timeout_s), give_up_s=timeout_s)
-    if res.ok:
-        return res.reply
-    if res.delivery is Delivery.REFUSED:
-        raise TeopError(f"{site.prefix}: {res.reason}")
-    if res.delivery is Delivery.NO_RECEIVER:
-        raise RunError(f"no Job Distributor answers on site {site.prefix} "
-                       "(is `teop jdist` running, and does --connect reach it?)")
-    raise RunError(f"the Job Distributor of {site.prefix} did not answer in {timeout_s:g} s")
+def _operator_error(site: Site, exc: ControlError) -> TeopError:
+    """A client's failed query as the command line says it: the distributor's refusal, or why it was not heard."""
+    return TeopError(f"{site.prefix}: {exc.reason}") if exc.refused else RunError(exc.reason)
+
+
+async def _operator(site: Site, connect: Sequence[str]) -> tuple[Transport, SiteControl]:
+    """An operator's session and its control, once the session sees the distributor (or gave up looking)."""
+    transport = await open_site_transport(site, "operator", connect=connect)
+    control = SiteControl.client(site, transport, endpoints=connect)
+    await control.reach()
+    return transport, control
 
 
 async def submit(site: Site, jobs_path: Path, *, connect: Sequence[str], wait: bool,
                  timeout_s: float | None) -> int:
     """``teop submit``: send a jobs file; with ``wait``, follow the jobs to their end."""
-    from .config import read_toml
-
     tables = read_toml(jobs_path).get("jobs", [])
-    transport = await open_site_transport(site, "operator", connect=connect)
+    transport, control = await _operator(site, connect)
     try:
         seen: list[dict[str, Any]] = []
         if wait:
             transport.subscribe(transport.key(wire.LOG_ALL),  # records the site's log accepted
                                 lambda _k, p: seen.extend(records_of(p)))
-        await asyncio.sleep(0.2)  # the session reaches the router before the first query
-        reply = await _ask_jdist(transport, site, "submit", {"source": str(jobs_path), "jobs": tables}, 10.0)
-        accepted = json.loads(reply)["accepted"]
+        try:
+            accepted = await control.submit(tables, source=str(jobs_path), timeout_s=10.0)
+        except ControlError as exc:
+            raise _operator_error(site, exc) from None
         print(f"accepted: {', '.join(accepted)}", flush=True)
         if not wait:
             return 0
-        return await _follow(transport, site, accepted, seen, timeout_s, clear=clearer(site, connect))
+        return await _follow(control, accepted, seen, timeout_s, clear=clearer(site, connect))
     finally:
         await transport.close()
 
@@ -242,9 +237,10 @@ def holds_reason(site: Site, status: dict[str, Any], clear: ClearCommand | None)
     return "; ".join(parts) or None
 
 
-async def _follow(transport: Transport, site: Site, jobs: list[str], seen: list[dict[str, Any]],
+async def _follow(control: SiteControl, jobs: list[str], seen: list[dict[str, Any]],
                   timeout_s: float | None, clear: ClearCommand | None = None) -> int:
     """Print faults and job ends as they come; the distributor's status settles the rest."""
+    transport, site = control.transport, control.site
     left = set(jobs)
     failed: dict[str, str] = {}
     start = time.monotonic()
@@ -271,8 +267,6 @@ async def _follow(transport: Transport, site: Site, jobs: list[str], seen: list[
                 what = rec.get("robot") or rec.get("node") or rec.get("agent")
                 print(f"{kind.replace('_', ' ')}: {what}{f' ({detail})' if detail else ''}", flush=True)
             elif kind in ("resources_held", "resources_cleared"):
-                from .runner import news
-
                 print(news(rec, clear=clear), flush=True)
         shown = len(seen)
         now = time.monotonic()
@@ -294,9 +288,10 @@ async def _follow(transport: Transport, site: Site, jobs: list[str], seen: list[
         if now - last_poll > 2.0:  # records can be missed; the distributor's book cannot
             last_poll = now
             try:
-                status = json.loads(await _ask_jdist(transport, site, "status", {}, 5.0))
+                status = await control.status(timeout_s=5.0)
                 unreachable_since = None
-            except TeopError as exc:
+            except ControlError as exc_:
+                exc = _operator_error(site, exc_)
                 unreachable_since = unreachable_since or now
                 if now - unreachable_since > GONE_S:
                     print(f"the Job Distributor is gone ({exc}); still running: {', '.join(sorted(left))}",
@@ -323,14 +318,53 @@ async def _follow(transport: Transport, site: Site, jobs: list[str], seen: list[
 
 async def control(site: Site, order: dict[str, Any], *, connect: Sequence[str], timeout_s: float = 10.0) -> int:
     """``teop fleet`` / ``teop cancel``: one order, printed as the distributor applied it."""
-    transport = await open_site_transport(site, "operator", connect=connect)
+    transport, client = await _operator(site, connect)
     try:
-        await asyncio.sleep(0.2)
-        reply = json.loads(await _ask_jdist(transport, site, "control", order, timeout_s))
+        applied = await client.control(timeout_s=timeout_s, **order)
+    except ControlError as exc:
+        raise _operator_error(site, exc) from None
     finally:
         await transport.close()
-    print(reply.get("applied", "applied"), flush=True)
+    print(applied, flush=True)
     return 0
 
 
-__all__ = ["control", "run_jdist", "run_router", "submit"]
+def fleet_main(site: Site, args: argparse.Namespace) -> int:
+    """``teop fleet ACTION [ROBOT]``: one order, printed as the distributor applied it."""
+    if args.action == "status":
+        return asyncio.run(show_status(site, connect=args.connect, as_json=bool(getattr(args, "json", False))))
+    robot = args.robot
+    if robot is None:
+        raise ConfigError("<command line>", "ROBOT", f"teop fleet {args.action} needs the robot's id")
+    if robot not in site.nodes or site.nodes[robot].robot is None:
+        raise ConfigError(str(args.site), "nodes", f"no robot node {show_id(robot)}")
+    order: dict[str, Any] = {"op": args.action, "robot": robot}
+    if args.action == "clear":
+        order["by"] = operator_name()
+        if getattr(args, "then", None):
+            order["then"] = args.then
+    return asyncio.run(control(site, order, connect=args.connect))
+
+
+async def show_status(site: Site, *, connect: Sequence[str], timeout_s: float = 10.0, as_json: bool = False) -> int:
+    """``teop fleet status``: every robot as the distributor sees it, and the holds with their clear commands."""
+    transport, client = await _operator(site, connect)
+    try:
+        status = await client.fleet_status(timeout_s=timeout_s)
+    except ControlError as exc:
+        raise _operator_error(site, exc) from None
+    finally:
+        await transport.close()
+    if as_json:
+        # each hold carries the command that clears it, as the text shows it
+        for robot, holds in (status.get("on_hold") or {}).items():
+            for h in holds:
+                h["clear"] = clear_command(robot, site.path, connect)
+        print(json.dumps(status, indent=2, sort_keys=True), flush=True)
+        return 0
+    for line in status_lines(status, clearer(site, connect)):
+        print(line, flush=True)
+    return 0
+
+
+__all__ = ["control", "fleet_main", "run_jdist", "run_router", "show_status", "submit"]

@@ -14,19 +14,15 @@ Every line that names a hold names the complete command that clears it (``--site
 
 from __future__ import annotations
 
-import argparse
-import asyncio
 import getpass
-import json
 import shlex
 import socket
 import time
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
-from .errors import ConfigError
 from .keys import non_loopback_without_tls
-from .model import Site, show_id
+from .model import Site
 
 ACTIONS = ("drain", "resume", "clear", "status")
 THEN = ("fail", "rerun", "restart")
@@ -155,46 +151,5 @@ def status_lines(status: dict[str, Any], command: ClearCommand | None = None, *,
     return lines
 
 
-def main(site: Site, args: argparse.Namespace) -> int:
-    """``teop fleet ACTION [ROBOT]``: one order, printed as the distributor applied it."""
-    from .daemons import control
-
-    if args.action == "status":
-        return asyncio.run(show_status(site, connect=args.connect, as_json=bool(getattr(args, "json", False))))
-    robot = args.robot
-    if robot is None:
-        raise ConfigError("<command line>", "ROBOT", f"teop fleet {args.action} needs the robot's id")
-    if robot not in site.nodes or site.nodes[robot].robot is None:
-        raise ConfigError(str(args.site), "nodes", f"no robot node {show_id(robot)}")
-    order: dict[str, Any] = {"op": args.action, "robot": robot}
-    if args.action == "clear":
-        order["by"] = operator_name()
-        if getattr(args, "then", None):
-            order["then"] = args.then
-    return asyncio.run(control(site, order, connect=args.connect))
-
-
-async def show_status(site: Site, *, connect: Sequence[str], timeout_s: float = 10.0, as_json: bool = False) -> int:
-    from .daemons import _ask_jdist
-    from .keys import open_site_transport
-
-    transport = await open_site_transport(site, "operator", connect=connect)
-    try:
-        await asyncio.sleep(0.2)  # let the session find the distributor's queryable
-        status = json.loads(await _ask_jdist(transport, site, "control", {"op": "status"}, timeout_s))
-    finally:
-        await transport.close()
-    if as_json:
-        # each hold carries the command that clears it, as the text shows it
-        for robot, holds in (status.get("on_hold") or {}).items():
-            for h in holds:
-                h["clear"] = clear_command(robot, site.path, connect)
-        print(json.dumps(status, indent=2, sort_keys=True), flush=True)
-        return 0
-    for line in status_lines(status, clearer(site, connect)):
-        print(line, flush=True)
-    return 0
-
-
-__all__ = ["ACTIONS", "THEN", "clear_command", "clearer", "hold_text", "main", "operator_name", "robot_line",
-           "then_hint", "show_status", "status_lines"]
+__all__ = ["ACTIONS", "THEN", "clear_command", "clearer", "hold_text", "operator_name", "robot_line",
+           "then_hint", "status_lines"]

@@ -42,8 +42,9 @@ from typing import Annotated, Any, Literal, TypeVar, Union
 import msgspec
 
 from .errors import AgentRejected, TeopError, TransportError
-from .model import LIMITS, MAX_ITEMS, MAX_MESSAGE_BYTES, Step
+from .model import FREE, LIMITS, MAX_ITEMS, MAX_MESSAGE_BYTES, RobotState, Step
 from .programs import parse_program
+from .sequence import Edit, SequenceAgent, StateTransitionDB
 
 _T = TypeVar("_T")
 
@@ -338,11 +339,15 @@ class OrderApplied(_Wire):
     state: _Str
 
 
-class OperatorOrder(msgspec.Struct):
+class OperatorOrder(msgspec.Struct, omit_defaults=True):
+    """An operator's order to J_Dist (``jdist/control``): fields it does not use are left out."""
+
     op: _Str
     robot: _Str | None = None
     job: _Str | None = None
     mv: float | None = None
+    by: _Text | None = None  # clear: who cleared the robot
+    then: _Str | None = None  # clear: what becomes of a lost robot's task (fail, rerun, restart)
 
 
 class Custody(_Wire):
@@ -360,6 +365,29 @@ class Submission(_Wire):
 
     jobs: Annotated[list[Any], msgspec.Meta(max_length=MAX_ITEMS)]
     source: _Str = "<submit>"
+
+
+class SubmitReply(_Wire):
+    """J_Dist's answer to a submission: the ids of the jobs it accepted."""
+
+    accepted: _Strs
+
+
+class EditReply(_Wire):
+    """J_Dist's answer to a sequence edit: the state transition database's new version."""
+
+    version: _Int
+
+
+Status = dict[_Str, Any]
+"""J_Dist's status (``jdist/status``, and the ``status`` order): read by the console and ``teop fleet``."""
+
+
+class ControlReply(msgspec.Struct):
+    """J_Dist's answer to an operator order: the one line saying what it applied (a ``status``
+    order answers with the whole status, other fields passed over here)."""
+
+    applied: _Text = ""
 
 
 class EventBatch(_Wire):
@@ -442,8 +470,6 @@ def clip(outcome: dict[str, Any] | None) -> dict[str, Any] | None:
 
 def state_of(wire: StateWire | None) -> Any:
     """The :class:`~teop_hw.model.RobotState` of a wire state."""
-    from .model import FREE, RobotState
-
     return FREE if wire is None else RobotState(wire.job, wire.seq, wire.task)
 
 
@@ -453,8 +479,6 @@ def state_wire(robot_state: Any) -> StateWire | None:
 
 def stdb_of(w: StdbWire, *, error: type[TeopError] = TransportError) -> Any:
     """The :class:`~teop_hw.sequence.StateTransitionDB` of a wire database (each edit checked)."""
-    from .sequence import Edit, StateTransitionDB
-
     try:
         return StateTransitionDB(w.version, [(v, Edit.from_json(msgspec.structs.asdict(e))) for v, e in w.edits])
     except ValueError as exc:  # MalformedEdit names the field
@@ -467,8 +491,6 @@ def stdb_wire(db: Any) -> StdbWire:
 
 def sequence_agent_of(w: SequenceWire, *, site: str) -> Any:
     """The :class:`~teop_hw.sequence.SequenceAgent` of a received mu_seq (AgentRejected if off)."""
-    from .sequence import SequenceAgent
-
     if w.site != site:
         raise AgentRejected(f"sequence agent belongs to site {w.site[:40]!r}, not {site!r}")
     return SequenceAgent(w.id, site, stdb_of(w.db, error=AgentRejected), list(w.targets), list(w.updated),
@@ -509,7 +531,8 @@ def program_raw(program: tuple[Step, ...]) -> bytes:
 __all__ = [
     "ACK", "AgentKey", "AgentWire", "Beacon", "Claim", "ClaimVerdict", "ControlState", "Custody",
     "Doubt", "EditWire", "EventAck", "EventBatch", "Freed", "Inbox", "Lease", "LeaseGrant",
-    "OperatorOrder", "OrderApplied", "Owner", "Release", "RobotOrder", "SequenceWire", "StateWire", "Submission",
+    "OperatorOrder", "OrderApplied", "ControlReply", "EditReply", "Status", "SubmitReply", "Owner", "Release",
+    "RobotOrder", "SequenceWire", "StateWire", "Submission",
     "StdbWire", "TaskWire", "clip", "decode", "decode_inbox", "decode_reply", "encode", "program_of",
     "program_raw", "state_of", "state_wire",
 ]

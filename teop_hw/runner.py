@@ -35,7 +35,10 @@ from .errors import ConfigError, NothingListens, RunError, TeopError
 from .events import EventLog, EventSink
 from .fleet import ClearCommand, clearer, hold_text
 from .host import Host
+from .keys import embedded_security, open_site_transport, site_guard
 from .model import Job, NodeKind, Site
+from .sequence import Edit
+from .telemetry import publish_telemetry
 from .transport import Transport, open_session, sessions_for
 
 START_AT_ONCE = 64  # hosts starting concurrently (each waits ~1 s to claim its node)
@@ -101,8 +104,6 @@ async def start_hosts(site: Site, node_ids: Sequence[str], connect: Sequence[str
     """Start these nodes' hosts (robots connect their drivers), each on its own handle of one
     session: ``transport``'s, or one opened on ``connect`` for them (it closes with the last)."""
     if transport is None:  # teop host: signed and over TLS when the site file's [security] says so
-        from .keys import open_site_transport, site_guard
-
         security = security or site_guard(site)
         base = await open_site_transport(site, node_ids[0] if node_ids else "", connect=connect, security=security)
     else:
@@ -192,8 +193,6 @@ async def serve_hosts(site: Site, node_ids: Sequence[str], connect: Sequence[str
     if len(robots) > DESCRIBE_AT_MOST:
         _say(f"teop host: {len(robots)} robots connected (`teop fleet status` shows each one's link and battery)")
     leases = asyncio.ensure_future(_report_leases(site, [h for h, _ in hosts if h.is_robot]))
-    from .site_api import publish_telemetry
-
     # batteries, thresholds and links for consoles attached to this site
     telemetry = asyncio.ensure_future(publish_telemetry(hosts[0][1], lambda: [h for h, _ in hosts]))
     try:
@@ -503,8 +502,6 @@ async def run_site(site: Site, *, events_path: Path | None, time_scale: float = 
     if timeout_s is None:
         timeout_s = 60.0 + 3.0 * nominal_work_s(site, jobs) * time_scale
     wall0, cpu0 = time.monotonic(), _cpu_s()
-    from .keys import embedded_security
-
     async with SiteRun(site, events_path=events_path, time_scale=time_scale, processes=processes,
                        snapshot=snapshot, port=port, security=embedded_security(site, processes=processes)) as run:
         assert run.log and run.distributor
@@ -590,8 +587,6 @@ class Script:
             self.log.note("script_error", reason=str(exc), action=steps[0].action)
 
     async def apply(self, steps) -> None:
-        from .sequence import Edit
-
         dist = self.dist
         step = steps[0]
         if step.action == "edit":

@@ -67,6 +67,7 @@ site (:mod:`teop_hw.keys`), not here.
 
 from __future__ import annotations
 
+import asyncio
 import base64
 import contextvars
 import hashlib
@@ -99,6 +100,7 @@ from .event_catalogue import (
     writer_of,
 )
 from .events import EventSink
+from .transport import Transport
 
 log = logging.getLogger(__name__)
 
@@ -1174,10 +1176,6 @@ class SiteSecurity:
 
     async def open_transport(self, name: str, **kw: Any) -> Any:
         """``Transport.open(prefix, **kw)`` with ``name``'s guard, whose rejections are logged."""
-        import asyncio
-
-        from .transport import Transport
-
         guard = self.guard(name)
         transport = await Transport.open(self.plan.prefix, guard=guard, **kw)
         self._report_to(guard, EventSink(transport, self._source(guard, name)), asyncio.get_running_loop(), name)

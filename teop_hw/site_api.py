@@ -23,19 +23,24 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import copy
-import json
 import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, AsyncIterator, Callable, Iterable, Sequence
+from typing import Any, AsyncIterator, Callable, Sequence
 
 from . import protocol as wire
-from .errors import ConfigError, MigrationError, RunError, TeopError, TransportError
-from .events import records_of
+from .config import load_jobs, read_toml
+from .errors import ConfigError, RunError, TeopError, TransportError
+from .events import read_log, records_of
 from .fleet import clear_command, operator_name
+from .keys import embedded_security, open_site_transport
+from .migration import Delivery, hand_over
 from .model import DISTRIBUTOR, NodeKind, Site
+from .runner import Script, SiteRun
 from .sequence import Edit
+from .telemetry import publish_telemetry
+from .transport import Transport
 
 Record = dict[str, Any]
 """One event-log record: ``ts`` (Unix seconds), ``kind`` and the kind's fields."""
@@ -44,15 +49,19 @@ LIVE_KINDS = frozenset({"live_node", "live_pool", "live_state", "live_telemetry"
 """Records made from liveliness, beacons, telemetry and status replies (never logged)."""
 
 CONTROL_OPS = ("drain", "resume", "clear", "cancel", "threshold", "pause", "unpause")
-TELEMETRY_PERIOD_S = 0.2
+ASK_S = 5.0  # one query's wait for J_Dist's answer (an unknown outcome is asked again up to the action's bound)
+REPLY_LIMIT = 256 << 20  # J_Dist's own answers (a long run's status names every job it ever had)
+REACH_S = 2.0  # how long a new session looks for J_Dist's liveliness token before its first query
 
 
 class ControlError(TeopError):
     """An operator action the site refused (or could not be asked); nothing changed."""
 
-    def __init__(self, action: str, reason: str) -> None:
+    def __init__(self, action: str, reason: str, *, refused: bool = True) -> None:
         reason = reason.removeprefix(f"{action}: ").removeprefix(f"{action.split()[0]}: ")
         self.action, self.reason = action, reason
+        self.refused = refused
+        """True: the distributor said no; False: it could not be asked, or did not answer."""
         super().__init__(f"{action}: {reason}")
 
 
@@ -577,25 +586,51 @@ class SiteControl:
         self._start_host = start_host
         self.timeout_s = timeout_s
 
+    @classmethod
+    def client(cls, site: Site, transport: Any, *, endpoints: Sequence[str] = ()) -> SiteControl:
+        """A control for a command-line client (``teop submit``, ``teop fleet``): no console reads its stream."""
+        return cls(site, transport, SiteStream(SiteState.for_site(site, 1.0)), endpoints=endpoints)
+
     @property
     def mode(self) -> str:
         return "embedded" if self._start_host is not None else "attached"
 
-    async def _ask(self, action: str, key: str, payload: Record) -> Record:
+    async def reach(self, timeout_s: float = REACH_S) -> bool:
+        """Wait (at most ``timeout_s``) until this session sees J_Dist's liveliness token: a
+        session just opened may not know the route to its queryables yet."""
+        deadline = time.monotonic() + timeout_s
         t = self.transport
+        while True:
+            with contextlib.suppress(TeopError):
+                if await t.alive(t.key(wire.ALIVE_JDIST), timeout=min(0.5, timeout_s)):
+                    return True
+            if time.monotonic() >= deadline:
+                return False
+            await asyncio.sleep(0.05)
+
+    async def _ask(self, action: str, key: str, payload: Any, *, timeout_s: float | None = None) -> bytes:
+        """One acknowledged query to J_Dist, the one retry rule of every operator client: an
+        unknown outcome is asked again of the same distributor until ``timeout_s`` (J_Dist
+        restarts but never moves, and its submit, edit and orders are safe to repeat)."""
+        t = self.transport
+        give_up = self.timeout_s if timeout_s is None else timeout_s
+        res = await hand_over(t, t.key(key), wire.encode(payload), timeout=min(ASK_S, give_up), give_up_s=give_up)
+        if res.ok:
+            return res.reply
+        if res.delivery is Delivery.REFUSED:
+            raise ControlError(action, _reason(res.reason))
+        if res.delivery is Delivery.NO_RECEIVER:
+            raise ControlError(action, f"no Job Distributor answers on site {self.site.prefix} "
+                                       "(is `teop jdist` running, and does --connect reach it?)", refused=False)
+        raise ControlError(action, f"the Job Distributor of {self.site.prefix} did not answer in {give_up:g} s",
+                           refused=False)
+
+    async def _reply(self, action: str, key: str, payload: Any, cls: Any, *, timeout_s: float | None = None) -> Any:
         try:
-            reply = await t.request(t.key(*key.split("/")), json.dumps(payload).encode(), timeout=self.timeout_s)
-        except MigrationError as exc:
-            raise ControlError(action, _reason(exc.reason)) from exc
+            return wire.decode(await self._ask(action, key, payload, timeout_s=timeout_s), cls,
+                               what=f"answer to {action}", error=TransportError, limit=REPLY_LIMIT)
         except TransportError as exc:
-            raise ControlError(action, str(exc)) from exc
-        try:
-            data = json.loads(reply)
-        except ValueError:
-            raise ControlError(action, "the distributor answered with something that is not JSON") from None
-        if not isinstance(data, dict):
-            raise ControlError(action, "unexpected answer from the distributor")
-        return data
+            raise ControlError(action, str(exc), refused=False) from None
 
     def _robot(self, action: str, robot: str) -> str:
         node = self.site.nodes.get(robot)
@@ -604,26 +639,27 @@ class SiteControl:
             raise ControlError(action, f"unknown robot {robot!r} (robots: {known})")
         return robot
 
-    async def control(self, op: str, **args: Any) -> str:
+    async def control(self, op: str, *, timeout_s: float | None = None, **args: Any) -> str:
         """One ``jdist/control`` operation; returns the distributor's one-line ``applied``."""
         if op not in CONTROL_OPS:
             raise ControlError(op, f"unknown operation (one of {', '.join(CONTROL_OPS)})")
-        reply = await self._ask(op, "jdist/control", {"op": op, **{k: v for k, v in args.items() if v is not None}})
-        applied = str(reply.get("applied", f"{op} applied"))
+        reply = await self._reply(op, wire.JDIST_CONTROL, wire.OperatorOrder(op, **args), wire.ControlReply,
+                                  timeout_s=timeout_s)
+        applied = reply.applied or f"{op} applied"
         if op in ("pause", "unpause"):
             self.events.push({"ts": time.time(), "kind": "live_status", "status": {"paused": op == "pause"}})
         return applied
 
-    async def submit(self, jobs: Sequence[Record], *, source: str = "console") -> list[str]:
+    async def submit(self, jobs: Sequence[Record], *, source: str = "console", timeout_s: float | None = None
+                     ) -> list[str]:
         """Submit job tables (as in a jobs file's ``[[jobs]]``); returns the accepted ids."""
         if not jobs:
             raise ControlError("submit", "no jobs to submit")
-        reply = await self._ask("submit", "jdist/submit", {"source": source, "jobs": list(jobs)})
-        return [str(j) for j in reply.get("accepted", [])]
+        reply = await self._reply("submit", wire.JDIST_SUBMIT, {"source": source, "jobs": list(jobs)},
+                                  wire.SubmitReply, timeout_s=timeout_s)
+        return list(reply.accepted)
 
     async def submit_file(self, path: str | Path) -> list[str]:
-        from .config import load_jobs, read_toml
-
         try:
             load_jobs(path, self.site)  # one-line errors naming the file, before anything is sent
             tables = read_toml(path).get("jobs", [])
@@ -633,8 +669,8 @@ class SiteControl:
 
     async def edit(self, edit: Edit) -> int:
         """Insert, delete, move or replace a task on the fly; returns the new sequence version."""
-        reply = await self._ask(edit.describe(), "jdist/edit", edit.to_json())
-        return int(reply.get("version", 0))
+        reply = await self._reply(edit.describe(), wire.JDIST_EDIT, edit.to_json(), wire.EditReply)
+        return int(reply.version)
 
     async def drain(self, robot: str) -> str:
         return await self.control("drain", robot=self._robot("drain", robot))
@@ -666,8 +702,13 @@ class SiteControl:
     async def unpause(self) -> str:
         return await self.control("unpause")
 
-    async def status(self) -> Record:
-        return await self._ask("status", "jdist/status", {})
+    async def status(self, *, timeout_s: float | None = None) -> Record:
+        return dict(await self._reply("status", wire.JDIST_STATUS, {}, wire.Status, timeout_s=timeout_s))
+
+    async def fleet_status(self, *, timeout_s: float | None = None) -> Record:
+        """The status as ``teop fleet status`` asks for it (the ``status`` order on ``jdist/control``)."""
+        return dict(await self._reply("status", wire.JDIST_CONTROL, wire.OperatorOrder("status"), wire.Status,
+                                      timeout_s=timeout_s))
 
     async def start_host(self, robot: str) -> str:
         """Start a robot's host (a robot joining); only a site run on this machine can."""
@@ -709,18 +750,17 @@ def _listen(transport: Any, stream: SiteStream, *, events: bool = True) -> None:
 
     def on_beacon(_key: str, payload: bytes) -> None:
         try:
-            d = json.loads(payload)
+            d = wire.decode(payload, Record, what="beacon")
             stream.push(_live(d, "live_state", robot=str(d["robot"])))
-        except (ValueError, KeyError, TypeError):
+        except (TeopError, KeyError, TypeError):
             return
 
     def on_telemetry(_key: str, payload: bytes) -> None:
         try:
-            d = json.loads(payload)
-        except ValueError:
+            d = wire.decode(payload, Record, what="telemetry")
+        except TeopError:
             return
-        if isinstance(d, dict):
-            stream.push(_live(d, "live_telemetry"))
+        stream.push(_live(d, "live_telemetry"))
 
     t = transport
     if events:
@@ -737,51 +777,11 @@ async def _catch_up(control: SiteControl) -> None:
     t = control.transport
     with contextlib.suppress(TeopError):
         for _key, payload in await t.gather(t.key(wire.BEACONS), timeout=1.0):
-            with contextlib.suppress(ValueError, KeyError, TypeError):
-                d = json.loads(payload)
+            with contextlib.suppress(TeopError, KeyError, TypeError):
+                d = wire.decode(payload, Record, what="beacon")
                 control.events.push(_live(d, "live_state", robot=str(d["robot"])))
     with contextlib.suppress(ControlError):
         control.events.push({"ts": time.time(), "kind": "live_status", "status": await control.status()})
-
-
-# -- telemetry of robots run on this machine -----------------------------------------------------------
-def robot_telemetry(hosts: Iterable[Any], world: Any = None) -> Record:
-    """Battery, threshold, driver, link and pose of the robots of in-process hosts."""
-    robots: dict[str, Record] = {}
-    for host in hosts:
-        driver = getattr(host, "driver", None)
-        if driver is None:
-            continue
-        t: Record = {"driver": type(driver).__name__}
-        with contextlib.suppress(Exception):
-            mv = driver.battery_reading_mv()
-            t["battery_mv"] = None if mv is None else round(float(mv))
-        with contextlib.suppress(Exception):
-            t["threshold_mv"] = round(float(host.threshold_mv())) or None
-        with contextlib.suppress(Exception):
-            t["link"] = str(getattr(driver.link_state(), "value", driver.link_state()))
-        robots[host.node_id] = t
-    out: Record = {"robots": robots}
-    if world is not None:
-        for rid, body in world.robots.items():
-            t = robots.setdefault(rid, {})
-            x, y, h = body.pose
-            t["pose"] = [round(x, 1), round(y, 1), round(h, 1)]
-            t["battery_mv"] = round(body.battery_mv)
-            t["carrying"] = body.item is not None
-        out["sim_time_s"] = round(world.sim_time_s, 2)
-        out["items_packed"] = world.items_in_packaging()
-    return out
-
-
-async def publish_telemetry(transport: Any, hosts: Callable[[], Iterable[Any]], world: Any = None,
-                            period_s: float = TELEMETRY_PERIOD_S) -> None:
-    """Put :func:`robot_telemetry` on ``telemetry/robots`` every ``period_s`` until cancelled."""
-    key = transport.key(wire.TELEMETRY_ROBOTS)
-    while True:
-        with contextlib.suppress(TeopError):
-            transport.publish(key, json.dumps(robot_telemetry(hosts(), world)).encode())
-        await asyncio.sleep(period_s)
 
 
 def _local_hosts(run: Any) -> list[Any]:
@@ -802,10 +802,6 @@ async def open_embedded(site: Site, *, events_path: Path | None, time_scale: flo
     Control goes through the run's Zenoh router exactly as an attached console's would;
     records come from the run's own event log (all of them, in its order), liveliness,
     beacons and telemetry from the bus as for an attached console."""
-    from .keys import embedded_security
-    from .runner import SiteRun
-    from .transport import Transport
-
     security = embedded_security(site)  # a secured site: the console is one more guarded session
     async with SiteRun(site, events_path=events_path, time_scale=time_scale, port=port,
                        security=security) as run:
@@ -827,8 +823,6 @@ async def open_embedded(site: Site, *, events_path: Path | None, time_scale: flo
                 run.distributor.transport, lambda: _local_hosts(run), run.world)))
             await _catch_up(control)
             if site.script:  # the site's [[script]] runs as under `teop run`
-                from .runner import Script
-
                 script = Script(run)
             if submit_site_jobs and site.jobs:
                 run.distributor.submit(site.jobs)
@@ -847,14 +841,12 @@ async def open_embedded(site: Site, *, events_path: Path | None, time_scale: flo
 async def open_remote(site: Site, connect: Sequence[str], *, time_scale: float = 1.0
                       ) -> AsyncIterator[SiteControl]:
     """Attach to a site running elsewhere (``teop jdist`` / ``teop host`` processes)."""
-    from .keys import open_site_transport
-
     transport = await open_site_transport(site, "operator", connect=list(connect))
     stream = SiteStream(SiteState.for_site(site, time_scale))
     try:
         _listen(transport, stream)
         control = SiteControl(site, transport, stream, endpoints=list(connect))
-        await asyncio.sleep(0.2)  # let the session reach the router before asking
+        await control.reach()
         await _catch_up(control)
         yield control
     finally:
@@ -875,7 +867,7 @@ class ReplayControl(SiteControl):
     def mode(self) -> str:
         return "replay"
 
-    async def _ask(self, action: str, key: str, payload: Record) -> Record:
+    async def _ask(self, action: str, key: str, payload: Any, *, timeout_s: float | None = None) -> bytes:
         raise ControlError(action, f"replay of {self.path} is read-only")
 
     async def start_host(self, robot: str) -> str:
@@ -884,8 +876,6 @@ class ReplayControl(SiteControl):
 
 def open_replay(site: Site, path: str | Path, *, time_scale: float = 1.0) -> ReplayControl:
     """A console over a finished log: the state at the log's end."""
-    from .events import read_log
-
     path = Path(path)
     if not path.is_file():
         raise ConfigError(str(path), "", "no such file")
