@@ -4,15 +4,16 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import logging
 import sys
 from pathlib import Path
 from typing import Any, Callable, NoReturn, Sequence
 
 from . import __version__
-from .errors import ConfigError, MigrationError, TeopError
+from .errors import ConfigError, TeopError
 from .keys import allow_insecure
+from .sequence import Edit
+from .site_api import ControlError, SiteControl
 
 EPILOG = "Exit status: 0 ok, 1 failure (or violations), 2 bad input, 130 interrupted."
 
@@ -749,14 +750,15 @@ async def _edit(site, args: argparse.Namespace) -> int:
     from .keys import open_site_transport
 
     transport = await open_site_transport(site, "operator", connect=args.connect)
+    control = SiteControl.client(site, transport, endpoints=args.connect)
     try:
-        reply = await transport.request(transport.key("jdist", "edit"), json.dumps(edit).encode(),
-                                        timeout=5.0)
-    except MigrationError as exc:
-        raise ConfigError("<command line>", args.kind, exc.reason.removeprefix("refused: ")) from None
+        await control.reach()
+        version = await control.edit(Edit.from_json(edit))
+    except ControlError as exc:
+        raise ConfigError("<command line>", args.kind, exc.reason) from None
     finally:
         await transport.close()
-    print(f"{args.kind} {args.task}: sequence version {json.loads(reply)['version']}")
+    print(f"{args.kind} {args.task}: sequence version {version}")
     return 0
 
 

@@ -67,7 +67,7 @@ import msgspec
 
 from . import __version__
 from . import protocol as wire
-from .errors import ConfigError, StorageError, TransportError
+from .errors import AgentRejected, ConfigError, StorageError, TransportError
 from .event_catalogue import CATALOGUE as CATALOGUE  # the record kinds, re-exported where readers look
 from .event_catalogue import (
     DISK_FULL,
@@ -491,8 +491,8 @@ class EventSink:
     async def _send(self, batch: list[dict[str, Any]]) -> bool:
         self.attempts += 1
         try:
-            payload = _ENCODER.encode({"stream": self.stream, "source": self.source, "low": self._low(batch),
-                                       "records": batch})
+            payload = _ENCODER.encode(wire.EventBatch(stream=self.stream, source=self.source, low=self._low(batch),
+                                                      records=batch))
             await self._transport.request(self._key, payload, timeout=self.ack_timeout_s)
         except TransportError as exc:  # refused, no log yet, no answer: keep and retry
             log.debug("event sink %s: %d records not acknowledged: %s", self.source, len(batch), exc)
@@ -699,13 +699,10 @@ class EventLog:
         if self._closed:
             raise TransportError("the event log is closed")
         try:
-            msg = _DECODER.decode(payload)
-            stream, source, batch = str(msg["stream"]), str(msg.get("source", "")), msg["records"]
-            low = int(msg.get("low", 0))
-            if not isinstance(batch, list):
-                raise TypeError("records is not a list")
-        except (ValueError, KeyError, TypeError, AttributeError, RecursionError, OverflowError) as exc:
-            raise ValueError(f"malformed event batch: {exc}") from None
+            msg = wire.decode(payload, wire.EventBatch, what="event batch", limit=wire.EVENT_BATCH_LIMIT)
+        except AgentRejected as exc:
+            raise ValueError(str(exc)) from None
+        stream, source, batch, low = msg.stream, msg.source, msg.records, msg.low
         seen = self._seen.admit(stream)
         if isinstance(seen, str):
             raise self._refuse(source or stream.split("/", 1)[0], _key, f"new stream {stream[:60]!r} refused: {seen}")
@@ -738,7 +735,7 @@ class EventLog:
         if live:
             self._refuse(source or stream.split("/", 1)[0], _key,
                          f"{live} record(s) of stream {stream[:60]!r} with a console's own kind ({LIVE}*): not written")
-        return _ENCODER.encode({"acked": len(batch), "new": len(fresh)})
+        return _ENCODER.encode(wire.EventAck(len(batch), len(fresh)))
 
     def _refuse(self, source: str, key: str, reason: str) -> TransportError:
         """A batch refused: logged as ``message_refused`` (``signer`` is the batch's source, which

@@ -390,13 +390,18 @@ class ControlReply(msgspec.Struct):
     applied: _Text = ""
 
 
-class EventBatch(_Wire):
-    """Records of one sink stream; ``low`` is its lowest unacknowledged sequence number."""
+class EventBatch(_Wire, kw_only=True):
+    """Records of one sink stream; ``low`` is its lowest unacknowledged sequence number. The
+    records stay plain objects (the log judges each one: a record that is not one is skipped)."""
 
-    stream: _Str
-    source: _Str
-    low: _Int
-    records: Annotated[list[dict[_Str, Any]], msgspec.Meta(max_length=100_000)]
+    stream: str
+    source: str = ""
+    low: int = 0
+    records: Annotated[list[Any], msgspec.Meta(max_length=100_000)]
+
+
+EVENT_BATCH_LIMIT = 256 << 20
+"""Bytes of one event batch the log reads at most (a batch holds up to 500 records of any size)."""
 
 
 class EventAck(_Wire):
