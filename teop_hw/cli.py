@@ -755,7 +755,7 @@ async def _edit(site, args: argparse.Namespace) -> int:
         await control.reach()
         version = await control.edit(Edit.from_json(edit))
     except ControlError as exc:
-        raise ConfigError("<command line>", args.kind, exc.reason) from None
+        raise ConfigError("<command line>", args.kind, exc.said) from None
     finally:
         await transport.close()
     print(f"{args.kind} {args.task}: sequence version {version}")

@@ -196,7 +196,7 @@ async def _report_hosting(site: Site, dist: Any, stop: asyncio.Event) -> None:
 
 def _operator_error(site: Site, exc: ControlError) -> TeopError:
     """A client's failed query as the command line says it: the distributor's refusal, or why it was not heard."""
-    return TeopError(f"{site.prefix}: {exc.reason}") if exc.refused else RunError(exc.reason)
+    return TeopError(f"{site.prefix}: {exc.said}") if exc.refused else RunError(exc.said)
 
 
 async def _operator(site: Site, connect: Sequence[str]) -> tuple[Transport, SiteControl]:

@@ -58,6 +58,8 @@ class ControlError(TeopError):
     """An operator action the site refused (or could not be asked); nothing changed."""
 
     def __init__(self, action: str, reason: str, *, refused: bool = True) -> None:
+        self.said = reason
+        """The reason as the distributor gave it (a command line prints it whole)."""
         reason = reason.removeprefix(f"{action}: ").removeprefix(f"{action.split()[0]}: ")
         self.action, self.reason = action, reason
         self.refused = refused
