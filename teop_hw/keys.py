@@ -571,9 +571,7 @@ def node_keys(prefix: str, node: str) -> list[str]:
     """The exact keys a node's host declares (tokens, queryables) and replies on."""
     from . import protocol as wire
 
-    return [f"{prefix}/{k}" for k in (wire.alive_node(node), wire.alive_robot(node), wire.node_inbox(node),
-                                      wire.node_custody(node), wire.node_control(node), wire.node_owner(node),
-                                      f"node/{node}/stdb", wire.state(node))]
+    return [f"{prefix}/{k}" for k in wire.node_keys(node)]  # the rows protocol.ACCESS gives the node's host
 
 
 def access_control(plan: SitePlan, names: Mapping[str, Iterable[str]] | None = None, *,

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import re
 from collections import OrderedDict
+from dataclasses import dataclass
 from typing import Annotated, Any, Literal, TypeVar, Union
 
 import msgspec
@@ -409,6 +410,96 @@ class EventAck(_Wire):
     new: _Int
 
 
+# -- who speaks and who sends on each key (the guard's rules and the router's ACL) ------------------
+
+
+@dataclass(frozen=True)
+class KeyAccess:
+    """Who owns a key (alone speaks on it: replies, publications, its queryable) and who may send to it.
+
+    ``pattern`` is a key relative to the site prefix: ``<node>`` is one node id (``*`` there means
+    "any host's"), a last ``**`` any rest. Owners: ``distributor``, ``log`` (roles), ``node`` (the
+    host of ``<node>``), ``host`` (any host), ``any`` (any host, the log or the distributor)."""
+
+    pattern: str
+    owner: str
+    senders: frozenset[str]
+    """Roles that may query it (``*``: anyone with a credential; none: publications only)."""
+    message: Any = None
+    """The Struct it carries (None: a liveliness token, or several kinds checked by the handler)."""
+    node_senders: str = ""
+    """``neighbours``: only hosts of a neighbour of ``<node>``; ``self``: only its own host."""
+    check: str = ""
+    """The guard's payload check for it (:mod:`teop_hw.security`)."""
+    any_node: bool = True
+    """Whether ``<node>`` may be ``*`` (a query of every host's)."""
+
+
+_HOSTS = frozenset({"host"})
+_OPERATORS = frozenset({"operator", "distributor"})
+_ANYONE = frozenset({"*"})
+_NOBODY: frozenset[str] = frozenset()
+
+ACCESS: tuple[KeyAccess, ...] = (
+    KeyAccess(JDIST_RETURN, "distributor", _HOSTS, Inbox, check="jdist-inbox"),
+    KeyAccess(JDIST_RELEASE, "distributor", _HOSTS, Release, check="jdist-release"),
+    KeyAccess(JDIST_CLAIM, "distributor", _HOSTS, Claim, check="jdist-claim"),
+    KeyAccess(JDIST_LEASE, "distributor", _HOSTS, Lease, check="jdist-lease"),
+    KeyAccess(JDIST_DOUBT, "distributor", _HOSTS, Doubt, check="jdist-doubt"),
+    KeyAccess(JDIST_FREED, "distributor", _HOSTS, Freed, check="jdist-freed"),
+    KeyAccess(JDIST_STDB, "distributor", _HOSTS, StdbWire, check="jdist-stdb"),
+    KeyAccess(JDIST_SUBMIT, "distributor", _OPERATORS, Submission),
+    KeyAccess(JDIST_EDIT, "distributor", _OPERATORS, EditWire),
+    KeyAccess(JDIST_CONTROL, "distributor", _OPERATORS, OperatorOrder),
+    KeyAccess(JDIST_STATUS, "distributor", _ANYONE, None),
+    KeyAccess(JDIST_CONTROL_STATE, "distributor", _ANYONE, ControlState),
+    KeyAccess("control/**", "distributor", _NOBODY, ControlState),
+    KeyAccess(EVENTS_INBOX, "log", frozenset({"host", "distributor", "log", "operator", "world"}), EventBatch,
+              check="events"),
+    KeyAccess(LOG_ALL, "log", _NOBODY),
+    KeyAccess(TELEMETRY_ALL, "any", _NOBODY, check="telemetry"),
+    KeyAccess("node/<node>/inbox", "node", frozenset({"distributor", "host"}), Inbox, node_senders="neighbours",
+              check="inbox", any_node=False),
+    KeyAccess("node/<node>/custody", "node", frozenset({"distributor"}), Custody, check="custody"),
+    KeyAccess("node/<node>/control", "node", frozenset({"distributor"}), RobotOrder),
+    KeyAccess("node/<node>/owner", "node", _HOSTS, None, node_senders="self", any_node=False),
+    KeyAccess("node/<node>/stdb", "node", frozenset({"distributor"}), StdbWire),
+    KeyAccess("state/<node>", "node", _ANYONE, Beacon, check="beacon"),
+)
+"""Every guarded key of a site. A key in no row is refused on a secured site (liveliness tokens
+carry no payload: the router's ACL, :func:`node_keys`, guards them)."""
+
+
+def access_of(key: str) -> tuple[KeyAccess, str] | None:
+    """The row for a key relative to the site prefix and the node it names ("" for none), or None."""
+    parts = key.split("/")
+    for row in ACCESS:
+        pat = row.pattern.split("/")
+        if pat[-1] == "**":
+            if parts[:len(pat) - 1] == pat[:-1]:
+                return row, ""
+            continue
+        if len(pat) != len(parts):
+            continue
+        node = ""
+        for want, got in zip(pat, parts):
+            if want == "<node>":
+                node = got
+            elif want != got:
+                break
+        else:
+            if node == "*" and not row.any_node:
+                return None
+            return row, node
+    return None
+
+
+def node_keys(node: str) -> list[str]:
+    """The exact keys the host of ``node`` declares (its tokens and queryables) and replies on."""
+    owned = [row.pattern.replace("<node>", _id(node)) for row in ACCESS if row.owner == "node"]
+    return [alive_node(node), alive_robot(node), *owned]
+
+
 # -- codec ----------------------------------------------------------------------------------------
 
 _decoders: dict[Any, msgspec.json.Decoder] = {}
@@ -534,7 +625,7 @@ def program_raw(program: tuple[Step, ...]) -> bytes:
 
 
 __all__ = [
-    "ACK", "AgentKey", "AgentWire", "Beacon", "Claim", "ClaimVerdict", "ControlState", "Custody",
+    "ACCESS", "ACK", "AgentKey", "KeyAccess", "access_of", "node_keys", "AgentWire", "Beacon", "Claim", "ClaimVerdict", "ControlState", "Custody",
     "Doubt", "EditWire", "EventAck", "EventBatch", "Freed", "Inbox", "Lease", "LeaseGrant",
     "OperatorOrder", "OrderApplied", "ControlReply", "EditReply", "Status", "SubmitReply", "Owner", "Release",
     "RobotOrder", "SequenceWire", "StateWire", "Submission",

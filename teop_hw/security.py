@@ -21,7 +21,8 @@ incarnation the receiver has no window for that is dated before the receiver sta
 restarted receiver cannot be fed old traffic) or before the newest message of a window it
 evicted (windows go least recently used first, a signer's own before others').
 
-Authorisation. Every key has an owner, who alone may *speak on it* (reply, publish); others
+Authorisation (the table is ``teop_hw.protocol.ACCESS``; the router ACL's node keys come from it too). Every
+key has an owner, who alone may *speak on it* (reply, publish); others
 may only *send to it* (query) when their role allows::
 
     key                                   owner         who may send to it
@@ -70,6 +71,7 @@ from __future__ import annotations
 import asyncio
 import base64
 import contextvars
+import functools
 import hashlib
 import hmac
 import itertools
@@ -87,6 +89,7 @@ from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec, ed25519
 
+from . import protocol as wire
 from .errors import MessageRejected
 from .event_catalogue import (
     JDIST,
@@ -118,9 +121,6 @@ _ROLE_SOURCES = {"distributor": frozenset({JDIST}), "log": frozenset({LOG, WORLD
 session writes its notes and, under ``teop run``, the simulated world's records."""
 _WORLD_ALSO = also_written_by(WORLD)  # a world sink's own reports (records_dropped, message_rejected ...)
 _RECORD_KEYS = ("kind", "ts", "id")  # a record's own fields: no beacon or telemetry may carry them
-_HOST_QUERIES = frozenset({"inbox", "release", "claim", "lease", "doubt", "freed", "stdb"})
-_OPERATOR_QUERIES = frozenset({"submit", "edit", "control"})
-_OPEN_QUERIES = frozenset({"status", "control-state"})
 _NODE_FIELD = {"release": "robot", "claim": "robot", "lease": "robot", "freed": "robot", "doubt": "reporter"}
 
 
@@ -525,6 +525,18 @@ class _Rule:
 _DENY = _Rule(("role", "-"), frozenset())
 
 
+@functools.lru_cache(maxsize=4096)
+def _rule_of(key: str) -> _Rule:
+    """The guard's rule for a key relative to the site prefix: its row of ``protocol.ACCESS``."""
+    found = wire.access_of(key)
+    if found is None:
+        return _DENY
+    row, node = found
+    owner = (("host", "") if node == "*" else ("node", node)) if row.owner == "node" else \
+        ("any", "") if row.owner == "any" else ("role", row.owner)
+    return _Rule(owner, row.senders, node_senders=row.node_senders, check=row.check)
+
+
 _GRANTS_LOCK = threading.Lock()
 
 
@@ -799,38 +811,7 @@ class SiteGuard:
     def _rule(self, key: str) -> _Rule:
         if not key.startswith(self._prefix):
             return _DENY
-        p = key[len(self._prefix):].split("/")
-        head = p[0]
-        if head == "jdist" and len(p) == 2:
-            owner = ("role", "distributor")
-            if p[1] in _HOST_QUERIES:
-                return _Rule(owner, frozenset({"host"}), check="jdist-" + p[1])
-            if p[1] in _OPERATOR_QUERIES:
-                return _Rule(owner, frozenset({"operator", "distributor"}))
-            if p[1] in _OPEN_QUERIES:
-                return _Rule(owner, frozenset({"*"}))
-            return _DENY
-        if head == "control":
-            return _Rule(("role", "distributor"), frozenset())
-        if head == "events" and p[1:] == ["inbox"]:
-            return _Rule(("role", "log"), frozenset({"host", "distributor", "log", "operator", "world"}), check="events")
-        if head == "log":
-            return _Rule(("role", "log"), frozenset())
-        if head == "telemetry":
-            return _Rule(("any", ""), frozenset(), check="telemetry")
-        if head == "node" and len(p) == 3:
-            node, what = p[1], p[2]
-            owner = ("host", "") if node == "*" else ("node", node)
-            if what == "inbox" and node != "*":
-                return _Rule(owner, frozenset({"distributor", "host"}), node_senders="neighbours", check="inbox")
-            if what in ("custody", "control", "stdb"):
-                return _Rule(owner, frozenset({"distributor"}), check="custody" if what == "custody" else "")
-            if what == "owner" and node != "*":
-                return _Rule(owner, frozenset({"host"}), node_senders="self")
-            return _DENY
-        if head == "state" and len(p) == 2:
-            return _Rule(("host", "") if p[1] == "*" else ("node", p[1]), frozenset({"*"}), check="beacon")
-        return _DENY
+        return _rule_of(key[len(self._prefix):])
 
     @staticmethod
     def _owns(cred: Credential, owner: tuple[str, str]) -> bool:

@@ -16,6 +16,7 @@ from teop_hw import event_catalogue as cat
 from teop_hw import events
 from teop_hw import protocol as wire
 from teop_hw.checker import check_records
+from teop_hw.keys import node_keys
 from teop_hw.security import DISTRIBUTOR_KINDS
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -142,3 +143,25 @@ def test_event_batch_and_ack_keep_their_bytes():
     assert enc.encode(wire.EventAck(3, 2)) == enc.encode({"acked": 3, "new": 2})
     old = wire.decode(b'{"stream": "R1/b.0", "records": [1, {"kind": "x"}]}', wire.EventBatch, what="event batch")
     assert (old.source, old.low, old.records) == ("", 0, [1, {"kind": "x"}])  # the log judges each record
+
+
+# -- one table of owners and senders -----------------------------------------------------------------------
+
+def test_every_queryable_key_has_an_access_row():
+    for name in ("JDIST_RETURN", "JDIST_CLAIM", "JDIST_LEASE", "JDIST_RELEASE", "JDIST_FREED", "JDIST_DOUBT",
+                 "JDIST_CONTROL", "JDIST_CONTROL_STATE", "JDIST_STDB", "JDIST_SUBMIT", "JDIST_STATUS", "JDIST_EDIT",
+                 "CONTROL_STATE", "EVENTS_INBOX", "TELEMETRY_ROBOTS"):
+        assert wire.access_of(getattr(wire, name)) is not None, name
+    for key in (wire.node_inbox("R1"), wire.node_custody("R1"), wire.node_control("R1"), wire.node_owner("R1"),
+                wire.node_stdb("R1"), wire.state("R1"), wire.log("R1")):
+        assert wire.access_of(key) is not None, key
+    row, node = wire.access_of("node/R1/inbox")
+    assert (row.owner, node, row.node_senders, row.message) == ("node", "R1", "neighbours", wire.Inbox)
+    assert wire.access_of("node/*/inbox") is None and wire.access_of("jdist/nope") is None
+    assert wire.access_of("alive/jdist") is None  # tokens: the router's ACL, not the guard
+
+
+def test_router_acl_node_keys_come_from_the_table():
+    owned = {wire.access_of(k[len("p/"):])[0].pattern for k in node_keys("p", "R1") if not k.startswith("p/alive/")}
+    assert owned == {r.pattern for r in wire.ACCESS if r.owner == "node"}
+    assert node_keys("p", "R1")[:2] == ["p/alive/node/R1", "p/alive/robot/R1"]
