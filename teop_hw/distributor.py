@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import logging
 import secrets
 import time
@@ -358,16 +357,11 @@ class JobDistributor:
 
     async def _on_control(self, payload: bytes, _key: str) -> bytes:
         """The operator's control plane: each order answered once applied, or refused."""
-        try:
-            d = json.loads(payload)
-            if not isinstance(d, dict):
-                raise TypeError("not an object")
-        except (ValueError, TypeError, RecursionError):
-            raise AgentRejected("malformed control message") from None
+        d = wire.order_of(wire.decode(payload, wire.OperatorOrder, what="control message"))
         reply = await self.order(d)
         if self.unsaved is not None and d.get("op") != "status":
             raise AgentRejected(f"{self.unsaved}: order applied, it takes effect once it is saved")
-        return json.dumps(reply).encode()
+        return wire.encode(reply)
 
     async def order(self, d: dict[str, Any]) -> dict[str, Any]:
         """Apply one operator order (also from scripts and the console); the reply says what
@@ -413,11 +407,11 @@ class JobDistributor:
         """Forward an order to the robot's host; its reply, or AgentRejected with the reason."""
         op = str(d.get("op"))
         t = self.transport
-        res = await hand_over(t, t.key(wire.node_control(robot)), json.dumps(d).encode(),
+        res = await hand_over(t, t.key(wire.node_control(robot)), wire.encode(d),
                               timeout=self.site.migration.ack_timeout_s,
                               alive=lambda: robot in self.nodes, give_up_s=5.0)
         if res.delivery is Delivery.ACKED:
-            return dict(json.loads(res.reply))
+            return dict(wire.decode_reply(res.reply, wire.RobotReply, what=f"answer of {robot} to {op}"))
         if res.delivery is Delivery.REFUSED:
             raise AgentRejected(f"{op} {robot}: {res.reason}")
         raise AgentRejected(f"{op} {robot}: its host is not running ({res.reason})")
@@ -532,9 +526,9 @@ class JobDistributor:
 
     async def _on_submit(self, payload: bytes, _key: str) -> bytes:
         try:
-            data = json.loads(payload)
-            source = str(data.get("source", "<submit>"))
-            jobs = jobs_from_json(data.get("jobs"), source, self.site, taken=self._jobs)
+            data = wire.decode(payload, wire.Submission, what="submission")
+            source = data.source
+            jobs = jobs_from_json(data.jobs, source, self.site, taken=self._jobs)
             accepted = self.submit(jobs, source)
         except StorageError as exc:
             raise ValueError(f"{exc}: nothing accepted") from None
@@ -542,10 +536,10 @@ class JobDistributor:
             raise ValueError(f"malformed submission: {exc}") from None
         except ConfigError as exc:
             raise ValueError(str(exc)) from None
-        return json.dumps({"accepted": accepted}).encode()
+        return wire.encode(wire.SubmitReply(accepted))
 
     async def _on_status(self, _payload: bytes, _key: str) -> bytes:
-        return json.dumps(self.status()).encode()
+        return wire.encode(self.status())
 
     async def _on_stdb(self, _payload: bytes, _key: str) -> bytes:
         w = wire.stdb_wire(self.db)
@@ -786,7 +780,7 @@ class JobDistributor:
     # -- on-the-fly programming -----------------------------------------------------------------
     async def _on_edit(self, payload: bytes, _key: str) -> bytes:
         try:
-            edit = Edit.from_json(json.loads(payload))
+            edit = Edit.from_json(wire.decode(payload, wire.Record, what="edit"))
         except (ValueError, KeyError, TypeError) as exc:
             raise ValueError(f"malformed edit: {exc}") from None
         try:
@@ -798,7 +792,7 @@ class JobDistributor:
             raise ValueError(str(exc)) from None
         if self.unsaved is not None:
             raise ValueError(f"{self.unsaved}: edit applied, it takes effect once it is saved")
-        return json.dumps({"version": version}).encode()
+        return wire.encode(wire.EditReply(version))
 
     def edit(self, *edits: Edit) -> int:
         """Apply edits to the sequence (Python API; ``teop edit`` calls it over Zenoh), as

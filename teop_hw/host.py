@@ -544,9 +544,9 @@ class Host:
                 raise AgentRejected("revoke: which agent (id, incarnation, epoch)")
             aid, inc, epoch = order.agent
             if (aid, inc, epoch) in self._present:
-                return wire.encode({"present": True})
+                return wire.encode(wire.RevokeReply(True))
             self._fence_agent(aid, inc, epoch + 1)  # J_Dist re-issues it: this copy never starts here
-            return wire.encode({"present": False, "fenced": True})
+            return wire.encode(wire.RevokeReply(False, fenced=True))
         elif op == "threshold":
             mv = order.mv
             if mv is None or not 0 <= mv <= 20000:

@@ -365,7 +365,7 @@ class Submission(_Wire):
     """Jobs for J_Dist (``teop submit``): the jobs are checked by :func:`teop_hw.config.jobs_from_json`."""
 
     jobs: Annotated[list[Any], msgspec.Meta(max_length=MAX_ITEMS)]
-    source: _Str = "<submit>"
+    source: _Text = "<submit>"
 
 
 class SubmitReply(_Wire):
@@ -380,7 +380,23 @@ class EditReply(_Wire):
     version: _Int
 
 
+Record = dict[_Str, Any]
+"""A JSON object whose fields its handler checks (an edit: :meth:`teop_hw.sequence.Edit.from_json`)."""
 Status = dict[_Str, Any]
+RobotReply = dict[_Str, Any]
+"""A host's answer to a :class:`RobotOrder` (as J_Dist reads it): :class:`OrderApplied`'s or :class:`RevokeReply`'s."""
+
+
+class RevokeReply(_Wire, omit_defaults=True):
+    """A host's answer to ``revoke``: whether it holds that copy (and runs it), or has fenced it now."""
+
+    present: bool
+    fenced: bool = False
+
+
+def order_of(order: OperatorOrder) -> dict[str, Any]:
+    """An operator order as J_Dist applies it: the fields it carries."""
+    return {k: v for k, v in msgspec.structs.asdict(order).items() if v is not None}
 """J_Dist's status (``jdist/status``, and the ``status`` order): read by the console and ``teop fleet``."""
 
 
@@ -627,7 +643,8 @@ def program_raw(program: tuple[Step, ...]) -> bytes:
 __all__ = [
     "ACCESS", "ACK", "AgentKey", "KeyAccess", "access_of", "node_keys", "AgentWire", "Beacon", "Claim", "ClaimVerdict", "ControlState", "Custody",
     "Doubt", "EditWire", "EventAck", "EventBatch", "Freed", "Inbox", "Lease", "LeaseGrant",
-    "OperatorOrder", "OrderApplied", "ControlReply", "EditReply", "Status", "SubmitReply", "Owner", "Release",
+    "OperatorOrder", "OrderApplied", "ControlReply", "EditReply", "RevokeReply", "Record", "RobotReply", "Status",
+    "SubmitReply", "order_of", "Owner", "Release",
     "RobotOrder", "SequenceWire", "StateWire", "Submission",
     "StdbWire", "TaskWire", "clip", "decode", "decode_inbox", "decode_reply", "encode", "program_of",
     "program_raw", "state_of", "state_wire",

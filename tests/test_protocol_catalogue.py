@@ -165,3 +165,15 @@ def test_router_acl_node_keys_come_from_the_table():
     owned = {wire.access_of(k[len("p/"):])[0].pattern for k in node_keys("p", "R1") if not k.startswith("p/alive/")}
     assert owned == {r.pattern for r in wire.ACCESS if r.owner == "node"}
     assert node_keys("p", "R1")[:2] == ["p/alive/node/R1", "p/alive/robot/R1"]
+
+
+def test_robot_order_replies_keep_their_json():
+    _same_json(wire.RevokeReply(True), {"present": True})
+    _same_json(wire.RevokeReply(False, fenced=True), {"present": False, "fenced": True})
+    assert wire.order_of(wire.decode(b'{"op": "cancel", "job": "j1"}', wire.OperatorOrder, what="order")) \
+        == {"op": "cancel", "job": "j1"}
+    sub = wire.decode(json.dumps({"source": "jobs.toml", "jobs": [{"id": "a"}]}).encode(), wire.Submission,
+                      what="submission")
+    assert (sub.source, sub.jobs) == ("jobs.toml", [{"id": "a"}])
+    with pytest.raises(wire.AgentRejected, match="malformed submission"):
+        wire.decode(b'{"jobs": [], "extra": 1}', wire.Submission, what="submission")
