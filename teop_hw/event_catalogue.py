@@ -58,6 +58,8 @@ SEQUENCE_ADOPTED = "sequence_adopted"
 AGENT_IN_DOUBT_REPORTED = "agent_in_doubt_reported"
 CUSTODY_AUDIT = "custody_audit"
 DISTRIBUTOR_STOPPED = "distributor_stopped"
+DISTRIBUTOR_PAUSED = "distributor_paused"
+DISTRIBUTOR_RESUMED = "distributor_resumed"
 # hosts and their robots
 AGENT_HOP = "agent_hop"
 AGENT_IN_DOUBT = "agent_in_doubt"
@@ -101,9 +103,12 @@ SCRIPT_APPLIED = "script_applied"
 LIVE = "live_"
 """The prefix of the kinds a console makes from liveliness, beacons, telemetry and status replies:
 never in a log (the log writes no such record, the guard refuses a batch with one)."""
-LIVE_STATUS = "live_status"
-LIVE_NODE = "live_node"
-LIVE_POOL = "live_pool"
+LIVE_STATUS = "live_status"  # a status reply of J_Dist
+LIVE_NODE = "live_node"  # a host's liveliness token came or went
+LIVE_POOL = "live_pool"  # a robot's pool token came or went
+LIVE_STATE = "live_state"  # a robot's beacon
+LIVE_TELEMETRY = "live_telemetry"  # robot telemetry
+LIVE_KINDS = frozenset({LIVE_NODE, LIVE_POOL, LIVE_STATE, LIVE_TELEMETRY, LIVE_STATUS})
 
 
 @dataclass(frozen=True)
@@ -194,6 +199,8 @@ _KINDS = (
        "the recovery audit found agents no node holds"),
     _k(DISTRIBUTOR_STOPPED, (HOST, JDIST), {"running": "int", "kept": "bool", "reason": "text"},
        "J_Dist stopped: jobs still running and whether its state was kept"),
+    _k(DISTRIBUTOR_PAUSED, (HOST, JDIST), {}, "an operator paused J_Dist: it releases no new agent"),
+    _k(DISTRIBUTOR_RESUMED, (HOST, JDIST), {}, "an operator resumed J_Dist"),
     _k(AGENT_HOP, (HOST, JDIST), {"agent": "id", "src": "id", "dst": "id"},
        "an agent went from one node to the next (jdist is the distributor)"),
     _k(AGENT_IN_DOUBT, (HOST, JDIST), {"agent": "id", "job": "id", "src": "id", "dst": "id", "epoch": "int",

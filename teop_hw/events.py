@@ -19,7 +19,7 @@ The file is opened for appending (an existing log is never truncated; the ids al
 it are not written again), begins with a ``log_started`` record, is flushed before every
 acknowledgement (``kill -9`` loses nothing already received) and ends with ``log_closed``.
 
-Kinds and their fields (README "Event log" has the full table)::
+Kinds and their fields (the full table, with who writes each: ``teop_hw.event_catalogue.CATALOGUE``)::
 
     job_submitted   job, tasks, sequences
     agent_released  agent, job, tasks, resources, serves, sets, epoch

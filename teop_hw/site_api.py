@@ -32,6 +32,7 @@ from typing import Any, AsyncIterator, Callable, Sequence
 from . import protocol as wire
 from .config import load_jobs, read_toml
 from .errors import ConfigError, RunError, TeopError, TransportError
+from .event_catalogue import LIVE_KINDS, LIVE_NODE, LIVE_POOL, LIVE_STATE, LIVE_STATUS, LIVE_TELEMETRY
 from .events import read_log, records_of
 from .fleet import clear_command, operator_name
 from .keys import embedded_security, open_site_transport
@@ -45,7 +46,6 @@ from .transport import Transport
 Record = dict[str, Any]
 """One event-log record: ``ts`` (Unix seconds), ``kind`` and the kind's fields."""
 
-LIVE_KINDS = frozenset({"live_node", "live_pool", "live_state", "live_telemetry", "live_status"})
 """Records made from liveliness, beacons, telemetry and status replies (never logged)."""
 
 CONTROL_OPS = ("drain", "resume", "clear", "cancel", "threshold", "pause", "unpause")
@@ -649,7 +649,7 @@ class SiteControl:
                                   timeout_s=timeout_s)
         applied = reply.applied or f"{op} applied"
         if op in ("pause", "unpause"):
-            self.events.push({"ts": time.time(), "kind": "live_status", "status": {"paused": op == "pause"}})
+            self.events.push({"ts": time.time(), "kind": LIVE_STATUS, "status": {"paused": op == "pause"}})
         return applied
 
     async def submit(self, jobs: Sequence[Record], *, source: str = "console", timeout_s: float | None = None
@@ -745,15 +745,15 @@ def _listen(transport: Any, stream: SiteStream, *, events: bool = True) -> None:
                 stream.push(rec)
 
     def on_node(key: str, alive: bool) -> None:
-        stream.push({"ts": time.time(), "kind": "live_node", "node": key.rsplit("/", 1)[-1], "alive": alive})
+        stream.push({"ts": time.time(), "kind": LIVE_NODE, "node": key.rsplit("/", 1)[-1], "alive": alive})
 
     def on_pool(key: str, alive: bool) -> None:
-        stream.push({"ts": time.time(), "kind": "live_pool", "robot": key.rsplit("/", 1)[-1], "alive": alive})
+        stream.push({"ts": time.time(), "kind": LIVE_POOL, "robot": key.rsplit("/", 1)[-1], "alive": alive})
 
     def on_beacon(_key: str, payload: bytes) -> None:
         try:
             d = wire.decode(payload, Record, what="beacon")
-            stream.push(_live(d, "live_state", robot=str(d["robot"])))
+            stream.push(_live(d, LIVE_STATE, robot=str(d["robot"])))
         except (TeopError, KeyError, TypeError):
             return
 
@@ -762,7 +762,7 @@ def _listen(transport: Any, stream: SiteStream, *, events: bool = True) -> None:
             d = wire.decode(payload, Record, what="telemetry")
         except TeopError:
             return
-        stream.push(_live(d, "live_telemetry"))
+        stream.push(_live(d, LIVE_TELEMETRY))
 
     t = transport
     if events:
@@ -781,9 +781,9 @@ async def _catch_up(control: SiteControl) -> None:
         for _key, payload in await t.gather(t.key(wire.BEACONS), timeout=1.0):
             with contextlib.suppress(TeopError, KeyError, TypeError):
                 d = wire.decode(payload, Record, what="beacon")
-                control.events.push(_live(d, "live_state", robot=str(d["robot"])))
+                control.events.push(_live(d, LIVE_STATE, robot=str(d["robot"])))
     with contextlib.suppress(ControlError):
-        control.events.push({"ts": time.time(), "kind": "live_status", "status": await control.status()})
+        control.events.push({"ts": time.time(), "kind": LIVE_STATUS, "status": await control.status()})
 
 
 def _local_hosts(run: Any) -> list[Any]:

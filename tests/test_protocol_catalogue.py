@@ -18,6 +18,7 @@ from teop_hw import protocol as wire
 from teop_hw.checker import check_records
 from teop_hw.keys import node_keys
 from teop_hw.security import DISTRIBUTOR_KINDS
+from teop_hw.site_api import SiteState
 
 ROOT = Path(__file__).resolve().parent.parent
 SOURCES = sorted([*ROOT.glob("teop_hw/*.py"), *ROOT.glob("sim_backend/*.py"), *ROOT.glob("drivers/*.py")])
@@ -35,6 +36,11 @@ def _written_kinds() -> dict[str, str]:
                 name = node.func.attr if isinstance(node.func, ast.Attribute) else getattr(node.func, "id", "")
                 if name in ("emit", "_emit", "note"):
                     arg = node.args[0]
+                    if isinstance(arg, ast.IfExp):  # emit("a" if x else "b")
+                        for branch in (arg.body, arg.orelse):
+                            if isinstance(branch, ast.Constant) and isinstance(branch.value, str):
+                                found.setdefault(branch.value, path.name)
+                        continue
                     kind = arg.value if isinstance(arg, ast.Constant) else constants.get(getattr(arg, "id", ""))
             elif isinstance(node, ast.Dict):
                 for k, v in zip(node.keys, node.values):
@@ -177,3 +183,9 @@ def test_robot_order_replies_keep_their_json():
     assert (sub.source, sub.jobs) == ("jobs.toml", [{"id": "a"}])
     with pytest.raises(wire.AgentRejected, match="malformed submission"):
         wire.decode(b'{"jobs": [], "extra": 1}', wire.Submission, what="submission")
+
+
+def test_the_console_folds_only_catalogued_kinds():
+    handled = {name[len("_on_"):] for name in vars(SiteState) if name.startswith("_on_")}
+    assert len(handled) > 10
+    assert handled <= set(cat.CATALOGUE) | cat.LIVE_KINDS, handled - set(cat.CATALOGUE) - cat.LIVE_KINDS
