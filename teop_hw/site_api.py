@@ -657,7 +657,7 @@ class SiteControl:
         """Submit job tables (as in a jobs file's ``[[jobs]]``); returns the accepted ids."""
         if not jobs:
             raise ControlError("submit", "no jobs to submit")
-        reply = await self._reply("submit", wire.JDIST_SUBMIT, {"source": source, "jobs": list(jobs)},
+        reply = await self._reply("submit", wire.JDIST_SUBMIT, wire.Submission(list(jobs), source),
                                   wire.SubmitReply, timeout_s=timeout_s)
         return list(reply.accepted)
 
