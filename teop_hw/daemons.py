@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
+from . import event_catalogue as ev
 from . import protocol as wire
 from .config import read_toml
 from .diagnose import hosted_nodes, stall_reason, unhosted
@@ -254,19 +255,19 @@ async def _follow(control: SiteControl, jobs: list[str], seen: list[dict[str, An
             kind = rec.get("kind")
             if rec.get("job") in left:
                 moved = time.monotonic()
-            if kind == "job_done" and rec.get("job") in left:
+            if kind == ev.JOB_DONE and rec.get("job") in left:
                 left.discard(rec["job"])
                 print(f"job {rec['job']} done", flush=True)
-            elif kind == "job_failed" and rec.get("job") in left:
+            elif kind == ev.JOB_FAILED and rec.get("job") in left:
                 left.discard(rec["job"])
                 failed[rec["job"]] = str(rec.get("reason"))
                 print(f"job {rec['job']} failed: {rec.get('reason')}", flush=True)
-            elif kind in ("robot_lost", "node_down", "agent_fenced", "robot_left", "robot_reconnected",
-                          "robot_resumed", "link_lost", "link_restored"):
+            elif kind in (ev.ROBOT_LOST, ev.NODE_DOWN, ev.AGENT_FENCED, ev.ROBOT_LEFT, ev.ROBOT_RECONNECTED,
+                          ev.ROBOT_RESUMED, ev.LINK_LOST, ev.LINK_RESTORED):
                 detail = rec.get("reason") or (f"down {rec['down_s']:g} s" if rec.get("down_s") is not None else "")
                 what = rec.get("robot") or rec.get("node") or rec.get("agent")
                 print(f"{kind.replace('_', ' ')}: {what}{f' ({detail})' if detail else ''}", flush=True)
-            elif kind in ("resources_held", "resources_cleared"):
+            elif kind in (ev.RESOURCES_HELD, ev.RESOURCES_CLEARED):
                 print(news(rec, clear=clear), flush=True)
         shown = len(seen)
         now = time.monotonic()

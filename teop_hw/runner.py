@@ -28,6 +28,7 @@ import zenoh
 
 from drivers import make_driver, needs_world
 
+from . import event_catalogue as ev
 from . import protocol as wire
 from .checker import Report, check_records
 from .distributor import JobDistributor
@@ -81,8 +82,8 @@ class RunResult:
 
     @property
     def makespan_s(self) -> float:
-        starts = [r["ts"] for r in self.records if r["kind"] == "task_start"]
-        ends = [r["ts"] for r in self.records if r["kind"] == "task_end"]
+        starts = [r["ts"] for r in self.records if r["kind"] == ev.TASK_START]
+        ends = [r["ts"] for r in self.records if r["kind"] == ev.TASK_END]
         return (max(ends) - min(starts)) if starts and ends else 0.0
 
 
@@ -431,21 +432,21 @@ def news(rec: dict[str, Any], clear: ClearCommand | None = None) -> str | None:
     kind = rec.get("kind")
     what = rec.get("robot") or rec.get("node") or rec.get("agent") or ""
     why = f" ({rec['reason']})" if rec.get("reason") else ""
-    if kind == "sequence_edit":
+    if kind == ev.SEQUENCE_EDIT:
         return f"edit applied: {rec.get('text') or rec.get('edit')} (sequence version {rec.get('version')})"
-    if kind == "robot_joined" and rec.get("reason") == "started":
+    if kind == ev.ROBOT_JOINED and rec.get("reason") == "started":
         return None  # every robot joins at start: only a re-join is news
-    if kind in ("robot_left", "robot_joined", "robot_lost", "node_down", "agent_fenced", "host_draining",
-                "distributor_paused", "operator_order", "agent_in_doubt", "task_skipped", "link_lost",
-                "link_restored", "robot_reconnected", "robot_resumed"):
-        detail = f" {rec['task']} of {rec.get('job')}" if kind == "task_skipped" else ""
+    if kind in (ev.ROBOT_LEFT, ev.ROBOT_JOINED, ev.ROBOT_LOST, ev.NODE_DOWN, ev.AGENT_FENCED, ev.HOST_DRAINING,
+                ev.DISTRIBUTOR_PAUSED, ev.OPERATOR_ORDER, ev.AGENT_IN_DOUBT, ev.TASK_SKIPPED, ev.LINK_LOST,
+                ev.LINK_RESTORED, ev.ROBOT_RECONNECTED, ev.ROBOT_RESUMED):
+        detail = f" {rec['task']} of {rec.get('job')}" if kind == ev.TASK_SKIPPED else ""
         return f"{kind.replace('_', ' ')}: {what}{detail}{why}"
-    if kind == "job_failed":
+    if kind == ev.JOB_FAILED:
         return f"job {rec.get('job')} failed{why}"
-    if kind == "resources_held":
+    if kind == ev.RESOURCES_HELD:
         hold = {**rec, "since": rec.get("since", rec.get("ts"))}
         return f"robot {hold_text(str(what), hold, clear or (lambda r: f'teop fleet clear {r}'))}"
-    if kind == "resources_cleared":
+    if kind == ev.RESOURCES_CLEARED:
         return f"robot {what} cleared by {rec.get('by') or 'an operator'}: {', '.join(rec.get('resources') or [])} free again"
     return None
 
@@ -471,7 +472,7 @@ class Progress:
         self._last = now
         records = log.records
         for rec in list(records)[self._seen:]:
-            if rec.get("kind") in ("job_submitted", "job_replanned") and rec.get("job"):
+            if rec.get("kind") in (ev.JOB_SUBMITTED, ev.JOB_REPLANNED) and rec.get("job"):
                 seqs = rec.get("sequences") or [rec.get("tasks") or []]
                 self._planned[str(rec["job"])] = sum(len(q) for q in seqs)
             text = news(rec, self.clear)
@@ -543,8 +544,8 @@ async def run_site(site: Site, *, events_path: Path | None, time_scale: float = 
                                 for n, r in run.world.robots.items()}}
     workers_mb = run.worker_peak_mb
     wall = time.monotonic() - wall0
-    done = [j for j, r in finished.items() if r["kind"] == "job_done"]
-    failed = {j: r.get("reason", "") for j, r in finished.items() if r["kind"] == "job_failed"}
+    done = [j for j, r in finished.items() if r["kind"] == ev.JOB_DONE]
+    failed = {j: r.get("reason", "") for j, r in finished.items() if r["kind"] == ev.JOB_FAILED}
     return RunResult(site.name, events_path, sorted(ids), sorted(done), failed, wall,
                      _cpu_s() - cpu0, _peak_rss_mb(), workers_mb, records, check_records(records),
                      world, script_errors, loop_hz)

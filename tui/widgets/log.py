@@ -7,18 +7,19 @@ from typing import Any, Iterable
 from rich.text import Text
 from textual.widgets import RichLog
 
+from teop_hw import event_catalogue as ev
 from teop_hw.site_api import LIVE_KINDS, Record
 
 _SKIP = ("ts", "kind", "_line")
-_KIND_STYLE = {"task_start": "cyan", "task_end": "green", "job_done": "bold green", "job_failed": "bold red",
-               "robot_left": "yellow", "robot_joined": "green", "sequence_edit": "magenta",
-               "agent_rejected": "red", "host_error": "bold red", "script_error": "red"}
+_KIND_STYLE = {ev.TASK_START: "cyan", ev.TASK_END: "green", ev.JOB_DONE: "bold green", ev.JOB_FAILED: "bold red",
+               ev.ROBOT_LEFT: "yellow", ev.ROBOT_JOINED: "green", ev.SEQUENCE_EDIT: "magenta",
+               ev.AGENT_REJECTED: "red", ev.HOST_ERROR: "bold red", ev.SCRIPT_ERROR: "red"}
 
 
 def matches(rec: Record, flt: str) -> bool:
     flt = flt.strip()
     if not flt:
-        return rec.get("kind") != "agent_hop"  # hops drown everything else unless asked for
+        return rec.get("kind") != ev.AGENT_HOP  # hops drown everything else unless asked for
     for term in flt.split():
         key, sep, value = term.partition(":")
         if sep:
