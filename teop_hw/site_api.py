@@ -10,8 +10,9 @@ Two things, the same whether the site runs in this process or on other PCs:
 * :class:`SiteControl`: the one control facade: submit, edit, drain, resume, cancel, set a
   battery threshold, pause/resume the distributor, status. Every action is an acknowledged
   query to the distributor (``jdist/submit``, ``jdist/edit``, ``jdist/control``,
-  ``jdist/status``); a refusal raises :class:`ControlError` with the distributor's one-line
-  reason and changes nothing.
+  ``jdist/status``), asked again after an unknown outcome until the action's bound (the one
+  retry rule of every operator client: the CLI's ``teop submit/fleet/cancel/edit`` use it too);
+  a refusal raises :class:`ControlError` with the distributor's one-line reason and changes nothing.
 
 Back ends: :func:`open_embedded` (a :class:`~teop_hw.runner.SiteRun` on this machine, its
 control and records reached through the same queries as a remote site), :func:`open_remote`
