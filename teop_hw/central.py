@@ -52,9 +52,12 @@ from typing import Any, Callable, Sequence
 from drivers import make_driver
 from drivers.base import RobotDriver
 
+from . import protocol as wire
+from .config import load_site
 from .errors import DriverError, RunError, TeopError, TransportError
 from .model import Job, NodeKind, Site
 from .programs import run_program
+from .runner import free_port
 from .transport import Transport, open_session
 
 log = logging.getLogger(__name__)
@@ -65,15 +68,15 @@ ASK_TIMEOUT_S = 10.0
 
 
 def server_key(t: Transport) -> str:
-    return t.key("central", "server")
+    return t.key(wire.CENTRAL_SERVER)
 
 
 def robot_key(t: Transport, robot: str) -> str:
-    return t.key("central", "robot", robot)
+    return t.key(wire.central_robot(robot))
 
 
 def go_key(t: Transport) -> str:
-    return t.key("central", "go")
+    return t.key(wire.CENTRAL_GO)
 
 
 MODES = ("paper", "batched")
@@ -539,8 +542,6 @@ class CentralRun:
         return t
 
     async def _start(self) -> None:
-        from .runner import free_port
-
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
         self._router = await asyncio.to_thread(open_session, mode="router", listen=[self.endpoint])
         self._client = await self._open()
@@ -673,8 +674,6 @@ async def _serve(site: Site, connect: Sequence[str], robots: Sequence[str], time
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from .config import load_site
-
     p = argparse.ArgumentParser(prog="python -m teop_hw.central",
                                 description="the central server of the Fig. 3 baseline on its own, or "
                                             "(--robot) some of its robots")

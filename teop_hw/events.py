@@ -19,7 +19,7 @@ The file is opened for appending (an existing log is never truncated; the ids al
 it are not written again), begins with a ``log_started`` record, is flushed before every
 acknowledgement (``kill -9`` loses nothing already received) and ends with ``log_closed``.
 
-Kinds and their fields (README "Event log" has the full table)::
+Kinds and their fields (the full table, with who writes each: ``teop_hw.event_catalogue.CATALOGUE``)::
 
     job_submitted   job, tasks, sequences
     agent_released  agent, job, tasks, resources, serves, sets, epoch
@@ -66,7 +66,21 @@ from typing import Any, Callable
 import msgspec
 
 from . import __version__
-from .errors import ConfigError, StorageError, TransportError
+from . import protocol as wire
+from .errors import AgentRejected, ConfigError, StorageError, TransportError
+from .event_catalogue import CATALOGUE as CATALOGUE  # the record kinds, re-exported where readers look
+from .event_catalogue import (
+    DISK_FULL,
+    DISK_OK,
+    LIVE,
+    LOG_CLOSED,
+    LOG_REPAIRED,
+    LOG_STARTED,
+    MESSAGE_REFUSED,
+    RECORDS_DROPPED,
+)
+from .event_catalogue import WRITERS as WRITERS
+from .event_catalogue import writer_of as writer_of
 from .transport import Transport
 
 log = logging.getLogger(__name__)
@@ -151,7 +165,7 @@ class DiskAlarm:
         self.alarms += 1
         self.say(f"{exc}: {meanwhile}")
         if self.emit is not None:
-            self.emit("disk_full", disk=exc.disk, path=exc.path, what=what, reason=exc.reason,
+            self.emit(DISK_FULL, disk=exc.disk, path=exc.path, what=what, reason=exc.reason,
                       at=time.time())
 
     def cleared(self, what: str) -> None:
@@ -166,38 +180,12 @@ class DiskAlarm:
         self.say(f"{exc.disk} takes writes again after {took:.1f} s: {' and '.join(paths)} "
                  f"{'are' if len(paths) > 1 else 'is'} up to date")
         if self.emit is not None:
-            self.emit("disk_ok", disk=exc.disk, path=exc.path, what=what, after_s=round(took, 3))
+            self.emit(DISK_OK, disk=exc.disk, path=exc.path, what=what, after_s=round(took, 3))
 
 
-# -- who writes which record ----------------------------------------------------------------
-WORLD, JDIST, LOG = "world", "jdist", "log"
-WRITERS: dict[str, str] = {
-    **dict.fromkeys(("collision", "zone_shared", "world_poses", "world_link", "world_summary", "robot_carried",
-                     "device_unplugged", "device_plugged", "battery_set"), WORLD),
-    **dict.fromkeys(("job_submitted", "agent_released", "agent_returned", "agent_fenced", "job_done", "job_failed",
-                     "resource_released", "robot_lost", "task_skipped", "job_replanned", "sequence_edit",
-                     "sequence_released", "sequence_done", "node_down", "operator_order", "resources_held",
-                     "resources_cleared"), JDIST),
-    **dict.fromkeys(("log_started", "log_closed", "log_repaired", "script_error", "script_applied"), LOG),
-}
-"""Reserved record kinds and the one source that writes them (a record's id begins with its
-source): the world's physical evidence (the simulated world: ``teop world`` or ``teop run``'s),
-J_Dist's ledger and job results, the event log's own notes. Any other kind a host writes for its
-own nodes. The guard (:mod:`teop_hw.security`) refuses a batch that breaks this table (a log
-file keeps the evidence: each record's id names the source that wrote it)."""
-
-LIVE = "live_"
-"""The prefix of the kinds a console makes from liveliness, beacons, telemetry and status replies:
-never in a log (the log writes no such record, the guard refuses a batch with one), so no host can
-hand a console a forged ``live_status``."""
-
-REFUSED = "message_refused"
+# -- who writes which record: the catalogue (teop_hw.event_catalogue) ------------------------
+REFUSED = MESSAGE_REFUSED
 """The kind of a refusal logged by whoever refused (fields ``signer``, ``key``, ``reason``)."""
-
-
-def writer_of(kind: str) -> str | None:
-    """The source that alone may write ``kind`` records (None: any host, for its own nodes)."""
-    return WRITERS.get(kind)
 
 
 def records_of(payload: bytes) -> list[dict[str, Any]]:
@@ -346,7 +334,7 @@ class EventSink:
         self._transport = transport
         self.source = source
         self.stream = f"{source}/{BOOT}.{next(_sinks)}"
-        self._key = transport.key("events", "inbox")
+        self._key = transport.key(wire.EVENTS_INBOX)
         self.capacity = max(1, capacity)
         self.batch_max = max(1, batch_max)
         self.ack_timeout_s = ack_timeout_s
@@ -433,8 +421,8 @@ class EventSink:
         while self._buf and len(self._buf) + len(self._inflight) > self.capacity:
             old = self._buf.popleft()
             # A lost records_dropped report carries its count over to the next one.
-            self._dropped += int(old.get("count", 0)) if old["kind"] == "records_dropped" else 1
-            if old["kind"] != "records_dropped":
+            self._dropped += int(old.get("count", 0)) if old["kind"] == RECORDS_DROPPED else 1
+            if old["kind"] != RECORDS_DROPPED:
                 self.dropped_total += 1
 
     def _wake(self, now: bool = False) -> None:
@@ -462,7 +450,7 @@ class EventSink:
         batch: list[dict[str, Any]] = []
         if self._dropped:
             self._seq += 1
-            batch.append({"ts": time.time(), "kind": "records_dropped", "source": self.source,
+            batch.append({"ts": time.time(), "kind": RECORDS_DROPPED, "source": self.source,
                           "count": self._dropped, "id": f"{self.stream}/{self._seq}"})
             log.warning("event sink %s: buffer full, %d oldest records dropped", self.source,
                         self._dropped)
@@ -495,7 +483,7 @@ class EventSink:
         head: list[dict[str, Any]] = []
         for rec in self._buf:  # in seq order but for records_dropped reports in front
             head.append(rec)
-            if rec["kind"] != "records_dropped":
+            if rec["kind"] != RECORDS_DROPPED:
                 break
         return min((int(r["id"].rpartition("/")[2]) for r in itertools.chain(batch, head)),
                    default=self._seq + 1)
@@ -503,8 +491,8 @@ class EventSink:
     async def _send(self, batch: list[dict[str, Any]]) -> bool:
         self.attempts += 1
         try:
-            payload = _ENCODER.encode({"stream": self.stream, "source": self.source, "low": self._low(batch),
-                                       "records": batch})
+            payload = _ENCODER.encode(wire.EventBatch(stream=self.stream, source=self.source, low=self._low(batch),
+                                                      records=batch))
             await self._transport.request(self._key, payload, timeout=self.ack_timeout_s)
         except TransportError as exc:  # refused, no log yet, no answer: keep and retry
             log.debug("event sink %s: %d records not acknowledged: %s", self.source, len(batch), exc)
@@ -593,9 +581,9 @@ class EventLog:
             self._open_file(self.path)
         try:
             if self.follow:
-                self._transport.subscribe(self._transport.key("log", "**"), self._on_follow)
+                self._transport.subscribe(self._transport.key(wire.LOG_ALL), self._on_follow)
             else:
-                self._transport.serve(self._transport.key("events", "inbox"), self._inbox)
+                self._transport.serve(self._transport.key(wire.EVENTS_INBOX), self._inbox)
         except TransportError:
             if self._fd is not None:
                 os.close(self._fd)
@@ -603,10 +591,10 @@ class EventLog:
             raise
         self._started = True
         if self.path:
-            self.note("log_started", site=self.site, version=__version__, pid=os.getpid(),
+            self.note(LOG_STARTED, site=self.site, version=__version__, pid=os.getpid(),
                       path=str(self.path))
             if self._repaired:
-                self.note("log_repaired", path=str(self.path), **self._repaired)
+                self.note(LOG_REPAIRED, path=str(self.path), **self._repaired)
 
     def _open_file(self, path: Path) -> None:
         where = str(path)
@@ -685,7 +673,7 @@ class EventLog:
         if self._closed:
             return
         if self._fd is not None and self._started:
-            self.note("log_closed", records=len(self.records), duplicates=self.duplicates)
+            self.note(LOG_CLOSED, records=len(self.records), duplicates=self.duplicates)
         self._closed = True
         if self._fd is not None:
             with contextlib.suppress(OSError):
@@ -711,13 +699,10 @@ class EventLog:
         if self._closed:
             raise TransportError("the event log is closed")
         try:
-            msg = _DECODER.decode(payload)
-            stream, source, batch = str(msg["stream"]), str(msg.get("source", "")), msg["records"]
-            low = int(msg.get("low", 0))
-            if not isinstance(batch, list):
-                raise TypeError("records is not a list")
-        except (ValueError, KeyError, TypeError, AttributeError, RecursionError, OverflowError) as exc:
-            raise ValueError(f"malformed event batch: {exc}") from None
+            msg = wire.decode(payload, wire.EventBatch, what="event batch", limit=wire.EVENT_BATCH_LIMIT)
+        except AgentRejected as exc:
+            raise ValueError(str(exc)) from None
+        stream, source, batch, low = msg.stream, msg.source, msg.records, msg.low
         seen = self._seen.admit(stream)
         if isinstance(seen, str):
             raise self._refuse(source or stream.split("/", 1)[0], _key, f"new stream {stream[:60]!r} refused: {seen}")
@@ -750,7 +735,7 @@ class EventLog:
         if live:
             self._refuse(source or stream.split("/", 1)[0], _key,
                          f"{live} record(s) of stream {stream[:60]!r} with a console's own kind ({LIVE}*): not written")
-        return _ENCODER.encode({"acked": len(batch), "new": len(fresh)})
+        return _ENCODER.encode(wire.EventAck(len(batch), len(fresh)))
 
     def _refuse(self, source: str, key: str, reason: str) -> TransportError:
         """A batch refused: logged as ``message_refused`` (``signer`` is the batch's source, which
@@ -807,7 +792,7 @@ class EventLog:
     def _told(self, fresh: list[dict[str, Any]], lines: list[str], source: str | None) -> None:
         """Records written: re-publish them, count them and tell the listeners."""
         if source is not None and not self.follow and self._started:
-            key = self._transport.key("log", source)
+            key = self._transport.key(wire.log(source))
             try:  # the batch as one message: a put per batch, not per record
                 self._transport.publish(key, "\n".join(lines).encode())
             except TransportError as exc:  # followers miss it; the file has it

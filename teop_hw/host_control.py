@@ -55,9 +55,9 @@ class RobotControl:
                 raise AgentRejected("revoke: which agent (id, incarnation, epoch)")
             aid, inc, epoch = order.agent
             if self.inbox.holds((aid, inc, epoch)):
-                return wire.encode({"present": True})
+                return wire.encode(wire.RevokeReply(True))
             self.orders.fence(aid, inc, epoch + 1)  # J_Dist re-issues it: this copy never starts here
-            return wire.encode({"present": False, "fenced": True})
+            return wire.encode(wire.RevokeReply(False, fenced=True))
         elif op == "threshold":
             mv = order.mv
             if mv is None or not 0 <= mv <= MAX_THRESHOLD_MV:

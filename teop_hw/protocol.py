@@ -6,6 +6,7 @@ Keys are relative to the site prefix (``Transport.key(keys...)`` puts the prefix
     node/<id>/custody    queryable  which agents the node holds (recovery audit)   Custody
     node/<id>/control    queryable  operator orders for a robot                   RobotOrder -> OrderApplied
     node/<id>/owner      queryable  which host runs node <id> (start time, token)  Owner
+    node/<id>/stdb       queryable  the node's state transition database           StdbWire
     state/<robot>        put+query  a robot's beacon                             Beacon
     jdist/inbox          queryable  agents (and mu_seq reports) returning          Inbox
     jdist/claim          queryable  "is this copy current?" before a task          Claim -> ClaimVerdict
@@ -23,6 +24,7 @@ Keys are relative to the site prefix (``Transport.key(keys...)`` puts the prefix
     telemetry/robots     put        robot telemetry for attached consoles
     alive/node/<id>      token      a running host;  alive/robot/<id>: a robot in the pool
     alive/jdist          token      the running Job Distributor
+    central/server, central/robot/<id>, central/go   the central baseline (teop_hw.central)
 
 Messages are msgspec Structs with today's JSON field names. Where one key carries several
 kinds (a node's inbox: mobile agents and mu_seq) they are tagged by ``type``. Everything
@@ -35,13 +37,15 @@ from __future__ import annotations
 
 import re
 from collections import OrderedDict
+from dataclasses import dataclass
 from typing import Annotated, Any, Literal, TypeVar, Union
 
 import msgspec
 
 from .errors import AgentRejected, TeopError, TransportError
-from .model import LIMITS, MAX_ITEMS, MAX_MESSAGE_BYTES, Step
+from .model import FREE, LIMITS, MAX_ITEMS, MAX_MESSAGE_BYTES, RobotState, Step
 from .programs import parse_program
+from .sequence import Edit, SequenceAgent, StateTransitionDB
 
 _T = TypeVar("_T")
 
@@ -73,6 +77,10 @@ def node_owner(node: str) -> str:
     return f"node/{_id(node)}/owner"
 
 
+def node_stdb(node: str) -> str:
+    return f"node/{_id(node)}/stdb"
+
+
 def state(robot: str) -> str:
     """A robot's beacon (published, and answered on query)."""
     return f"state/{_id(robot)}"
@@ -88,6 +96,11 @@ def alive_node(node: str) -> str:
 
 def alive_robot(robot: str) -> str:
     return f"alive/robot/{_id(robot)}"
+
+
+def central_robot(robot: str) -> str:
+    """The central baseline's order queue of one robot."""
+    return f"central/robot/{_id(robot)}"
 
 
 ALL_CUSTODY = "node/*/custody"
@@ -113,6 +126,8 @@ TELEMETRY_ALL = "telemetry/**"
 ALIVE_NODES = "alive/node/*"
 ALIVE_ROBOTS = "alive/robot/*"
 ALIVE_JDIST = "alive/jdist"
+CENTRAL_SERVER = "central/server"
+CENTRAL_GO = "central/go"
 
 ACK = b"ack"
 """The reply of a hand-over the receiver took (or had taken already)."""
@@ -325,11 +340,15 @@ class OrderApplied(_Wire):
     state: _Str
 
 
-class OperatorOrder(msgspec.Struct):
+class OperatorOrder(msgspec.Struct, omit_defaults=True):
+    """An operator's order to J_Dist (``jdist/control``): fields it does not use are left out."""
+
     op: _Str
     robot: _Str | None = None
     job: _Str | None = None
     mv: float | None = None
+    by: _Text | None = None  # clear: who cleared the robot
+    then: _Str | None = None  # clear: what becomes of a lost robot's task (fail, rerun, restart)
 
 
 class Custody(_Wire):
@@ -346,21 +365,155 @@ class Submission(_Wire):
     """Jobs for J_Dist (``teop submit``): the jobs are checked by :func:`teop_hw.config.jobs_from_json`."""
 
     jobs: Annotated[list[Any], msgspec.Meta(max_length=MAX_ITEMS)]
-    source: _Str = "<submit>"
+    source: _Text = "<submit>"
 
 
-class EventBatch(_Wire):
-    """Records of one sink stream; ``low`` is its lowest unacknowledged sequence number."""
+class SubmitReply(_Wire):
+    """J_Dist's answer to a submission: the ids of the jobs it accepted."""
 
-    stream: _Str
-    source: _Str
-    low: _Int
-    records: Annotated[list[dict[_Str, Any]], msgspec.Meta(max_length=100_000)]
+    accepted: _Strs
+
+
+class EditReply(_Wire):
+    """J_Dist's answer to a sequence edit: the state transition database's new version."""
+
+    version: _Int
+
+
+Record = dict[_Str, Any]
+"""A JSON object whose fields its handler checks (an edit: :meth:`teop_hw.sequence.Edit.from_json`)."""
+Status = dict[_Str, Any]
+RobotReply = dict[_Str, Any]
+"""A host's answer to a :class:`RobotOrder` (as J_Dist reads it): :class:`OrderApplied`'s or :class:`RevokeReply`'s."""
+
+
+class RevokeReply(_Wire, omit_defaults=True):
+    """A host's answer to ``revoke``: whether it holds that copy (and runs it), or has fenced it now."""
+
+    present: bool
+    fenced: bool = False
+
+
+def order_of(order: OperatorOrder) -> dict[str, Any]:
+    """An operator order as J_Dist applies it: the fields it carries."""
+    return {k: v for k, v in msgspec.structs.asdict(order).items() if v is not None}
+"""J_Dist's status (``jdist/status``, and the ``status`` order): read by the console and ``teop fleet``."""
+
+
+class ControlReply(msgspec.Struct):
+    """J_Dist's answer to an operator order: the one line saying what it applied (a ``status``
+    order answers with the whole status, other fields passed over here)."""
+
+    applied: _Text = ""
+
+
+class EventBatch(_Wire, kw_only=True):
+    """Records of one sink stream; ``low`` is its lowest unacknowledged sequence number. The
+    records stay plain objects (the log judges each one: a record that is not one is skipped)."""
+
+    stream: str
+    source: str = ""
+    low: int = 0
+    records: Annotated[list[Any], msgspec.Meta(max_length=100_000)]
+
+
+EVENT_BATCH_LIMIT = 256 << 20
+"""Bytes of one event batch the log reads at most (a batch holds up to 500 records of any size)."""
 
 
 class EventAck(_Wire):
     acked: _Int
     new: _Int
+
+
+# -- who speaks and who sends on each key (the guard's rules and the router's ACL) ------------------
+
+
+@dataclass(frozen=True)
+class KeyAccess:
+    """Who owns a key (alone speaks on it: replies, publications, its queryable) and who may send to it.
+
+    ``pattern`` is a key relative to the site prefix: ``<node>`` is one node id (``*`` there means
+    "any host's"), a last ``**`` any rest. Owners: ``distributor``, ``log`` (roles), ``node`` (the
+    host of ``<node>``), ``host`` (any host), ``any`` (any host, the log or the distributor)."""
+
+    pattern: str
+    owner: str
+    senders: frozenset[str]
+    """Roles that may query it (``*``: anyone with a credential; none: publications only)."""
+    message: Any = None
+    """The Struct it carries (None: a liveliness token, or several kinds checked by the handler)."""
+    node_senders: str = ""
+    """``neighbours``: only hosts of a neighbour of ``<node>``; ``self``: only its own host."""
+    check: str = ""
+    """The guard's payload check for it (:mod:`teop_hw.security`)."""
+    any_node: bool = True
+    """Whether ``<node>`` may be ``*`` (a query of every host's)."""
+
+
+_HOSTS = frozenset({"host"})
+_OPERATORS = frozenset({"operator", "distributor"})
+_ANYONE = frozenset({"*"})
+_NOBODY: frozenset[str] = frozenset()
+
+ACCESS: tuple[KeyAccess, ...] = (
+    KeyAccess(JDIST_RETURN, "distributor", _HOSTS, Inbox, check="jdist-inbox"),
+    KeyAccess(JDIST_RELEASE, "distributor", _HOSTS, Release, check="jdist-release"),
+    KeyAccess(JDIST_CLAIM, "distributor", _HOSTS, Claim, check="jdist-claim"),
+    KeyAccess(JDIST_LEASE, "distributor", _HOSTS, Lease, check="jdist-lease"),
+    KeyAccess(JDIST_DOUBT, "distributor", _HOSTS, Doubt, check="jdist-doubt"),
+    KeyAccess(JDIST_FREED, "distributor", _HOSTS, Freed, check="jdist-freed"),
+    KeyAccess(JDIST_STDB, "distributor", _HOSTS, StdbWire, check="jdist-stdb"),
+    KeyAccess(JDIST_SUBMIT, "distributor", _OPERATORS, Submission),
+    KeyAccess(JDIST_EDIT, "distributor", _OPERATORS, EditWire),
+    KeyAccess(JDIST_CONTROL, "distributor", _OPERATORS, OperatorOrder),
+    KeyAccess(JDIST_STATUS, "distributor", _ANYONE, None),
+    KeyAccess(JDIST_CONTROL_STATE, "distributor", _ANYONE, ControlState),
+    KeyAccess("control/**", "distributor", _NOBODY, ControlState),
+    KeyAccess(EVENTS_INBOX, "log", frozenset({"host", "distributor", "log", "operator", "world"}), EventBatch,
+              check="events"),
+    KeyAccess(LOG_ALL, "log", _NOBODY),
+    KeyAccess(TELEMETRY_ALL, "any", _NOBODY, check="telemetry"),
+    KeyAccess("node/<node>/inbox", "node", frozenset({"distributor", "host"}), Inbox, node_senders="neighbours",
+              check="inbox", any_node=False),
+    KeyAccess("node/<node>/custody", "node", frozenset({"distributor"}), Custody, check="custody"),
+    KeyAccess("node/<node>/control", "node", frozenset({"distributor"}), RobotOrder),
+    KeyAccess("node/<node>/owner", "node", _HOSTS, None, node_senders="self", any_node=False),
+    KeyAccess("node/<node>/stdb", "node", frozenset({"distributor"}), StdbWire),
+    KeyAccess("state/<node>", "node", _ANYONE, Beacon, check="beacon"),
+)
+"""Every guarded key of a site. A key in no row is refused on a secured site (liveliness tokens
+carry no payload: the router's ACL, :func:`node_keys`, guards them)."""
+
+
+def access_of(key: str) -> tuple[KeyAccess, str] | None:
+    """The row for a key relative to the site prefix and the node it names ("" for none), or None."""
+    parts = key.split("/")
+    for row in ACCESS:
+        pat = row.pattern.split("/")
+        if pat[-1] == "**":
+            if parts[:len(pat) - 1] == pat[:-1]:
+                return row, ""
+            continue
+        if len(pat) != len(parts):
+            continue
+        node = ""
+        for want, got in zip(pat, parts):
+            if want == "<node>":
+                node = got
+            elif want != got:
+                break
+        else:
+            if node == "*" and not row.any_node:
+                return None
+            return row, node
+    return None
+
+
+def node_keys(node: str) -> list[str]:
+    """The exact keys the host of ``node`` declares (its tokens and queryables) and replies on."""
+    owned = [row.pattern.replace("<node>", _id(node)) for row in ACCESS if row.owner == "node"]
+    return [alive_node(node), alive_robot(node), *owned]
 
 
 # -- codec ----------------------------------------------------------------------------------------
@@ -429,8 +582,6 @@ def clip(outcome: dict[str, Any] | None) -> dict[str, Any] | None:
 
 def state_of(wire: StateWire | None) -> Any:
     """The :class:`~teop_hw.model.RobotState` of a wire state."""
-    from .model import FREE, RobotState
-
     return FREE if wire is None else RobotState(wire.job, wire.seq, wire.task)
 
 
@@ -440,8 +591,6 @@ def state_wire(robot_state: Any) -> StateWire | None:
 
 def stdb_of(w: StdbWire, *, error: type[TeopError] = TransportError) -> Any:
     """The :class:`~teop_hw.sequence.StateTransitionDB` of a wire database (each edit checked)."""
-    from .sequence import Edit, StateTransitionDB
-
     try:
         return StateTransitionDB(w.version, [(v, Edit.from_json(msgspec.structs.asdict(e))) for v, e in w.edits])
     except ValueError as exc:  # MalformedEdit names the field
@@ -454,8 +603,6 @@ def stdb_wire(db: Any) -> StdbWire:
 
 def sequence_agent_of(w: SequenceWire, *, site: str) -> Any:
     """The :class:`~teop_hw.sequence.SequenceAgent` of a received mu_seq (AgentRejected if off)."""
-    from .sequence import SequenceAgent
-
     if w.site != site:
         raise AgentRejected(f"sequence agent belongs to site {w.site[:40]!r}, not {site!r}")
     return SequenceAgent(w.id, site, stdb_of(w.db, error=AgentRejected), list(w.targets), list(w.updated),
@@ -494,9 +641,11 @@ def program_raw(program: tuple[Step, ...]) -> bytes:
 
 
 __all__ = [
-    "ACK", "AgentKey", "AgentWire", "Beacon", "Claim", "ClaimVerdict", "ControlState", "Custody",
+    "ACCESS", "ACK", "AgentKey", "KeyAccess", "access_of", "node_keys", "AgentWire", "Beacon", "Claim", "ClaimVerdict", "ControlState", "Custody",
     "Doubt", "EditWire", "EventAck", "EventBatch", "Freed", "Inbox", "Lease", "LeaseGrant",
-    "OperatorOrder", "OrderApplied", "Owner", "Release", "RobotOrder", "SequenceWire", "StateWire", "Submission",
+    "OperatorOrder", "OrderApplied", "ControlReply", "EditReply", "RevokeReply", "Record", "RobotReply", "Status",
+    "SubmitReply", "order_of", "Owner", "Release",
+    "RobotOrder", "SequenceWire", "StateWire", "Submission",
     "StdbWire", "TaskWire", "clip", "decode", "decode_inbox", "decode_reply", "encode", "program_of",
     "program_raw", "state_of", "state_wire",
 ]

@@ -28,13 +28,18 @@ import zenoh
 
 from drivers import make_driver, needs_world
 
+from . import event_catalogue as ev
+from . import protocol as wire
 from .checker import Report, check_records
 from .distributor import JobDistributor
 from .errors import ConfigError, NothingListens, RunError, TeopError
 from .events import EventLog, EventSink
 from .fleet import ClearCommand, clearer, hold_text
 from .host import Host
+from .keys import embedded_security, open_site_transport, site_guard
 from .model import Job, NodeKind, Site
+from .sequence import Edit
+from .telemetry import publish_telemetry
 from .transport import Transport, open_session, sessions_for
 
 START_AT_ONCE = 64  # hosts starting concurrently (each waits ~1 s to claim its node)
@@ -77,8 +82,8 @@ class RunResult:
 
     @property
     def makespan_s(self) -> float:
-        starts = [r["ts"] for r in self.records if r["kind"] == "task_start"]
-        ends = [r["ts"] for r in self.records if r["kind"] == "task_end"]
+        starts = [r["ts"] for r in self.records if r["kind"] == ev.TASK_START]
+        ends = [r["ts"] for r in self.records if r["kind"] == ev.TASK_END]
         return (max(ends) - min(starts)) if starts and ends else 0.0
 
 
@@ -100,8 +105,6 @@ async def start_hosts(site: Site, node_ids: Sequence[str], connect: Sequence[str
     """Start these nodes' hosts (robots connect their drivers), each on its own handle of one
     session: ``transport``'s, or one opened on ``connect`` for them (it closes with the last)."""
     if transport is None:  # teop host: signed and over TLS when the site file's [security] says so
-        from .keys import open_site_transport, site_guard
-
         security = security or site_guard(site)
         base = await open_site_transport(site, node_ids[0] if node_ids else "", connect=connect, security=security)
     else:
@@ -190,8 +193,6 @@ async def serve_hosts(site: Site, node_ids: Sequence[str], connect: Sequence[str
     if len(robots) > DESCRIBE_AT_MOST:
         _say(f"teop host: {len(robots)} robots connected (`teop fleet status` shows each one's link and battery)")
     leases = asyncio.ensure_future(_report_leases(site, [h for h, _ in hosts if h.is_robot]))
-    from .site_api import publish_telemetry
-
     # batteries, thresholds and links for consoles attached to this site
     telemetry = asyncio.ensure_future(publish_telemetry(hosts[0][1], lambda: [h for h, _ in hosts]))
     try:
@@ -301,7 +302,7 @@ class SiteRun:
         log_t = await self._open("log")
         self.log = EventLog(log_t, self.events_path)
         self.log.start()
-        log_t.watch_tokens(log_t.key("alive", "node", "*"), self._on_node_token)
+        log_t.watch_tokens(log_t.key(wire.ALIVE_NODES), self._on_node_token)
         self.distributor = JobDistributor(self.site, await self._open("jdist"))
         await self.distributor.start()
         if self.world is not None:
@@ -430,21 +431,21 @@ def news(rec: dict[str, Any], clear: ClearCommand | None = None) -> str | None:
     kind = rec.get("kind")
     what = rec.get("robot") or rec.get("node") or rec.get("agent") or ""
     why = f" ({rec['reason']})" if rec.get("reason") else ""
-    if kind == "sequence_edit":
+    if kind == ev.SEQUENCE_EDIT:
         return f"edit applied: {rec.get('text') or rec.get('edit')} (sequence version {rec.get('version')})"
-    if kind == "robot_joined" and rec.get("reason") == "started":
+    if kind == ev.ROBOT_JOINED and rec.get("reason") == "started":
         return None  # every robot joins at start: only a re-join is news
-    if kind in ("robot_left", "robot_joined", "robot_lost", "node_down", "agent_fenced", "host_draining",
-                "distributor_paused", "operator_order", "agent_in_doubt", "task_skipped", "link_lost",
-                "link_restored", "robot_reconnected", "robot_resumed"):
-        detail = f" {rec['task']} of {rec.get('job')}" if kind == "task_skipped" else ""
+    if kind in (ev.ROBOT_LEFT, ev.ROBOT_JOINED, ev.ROBOT_LOST, ev.NODE_DOWN, ev.AGENT_FENCED, ev.HOST_DRAINING,
+                ev.DISTRIBUTOR_PAUSED, ev.OPERATOR_ORDER, ev.AGENT_IN_DOUBT, ev.TASK_SKIPPED, ev.LINK_LOST,
+                ev.LINK_RESTORED, ev.ROBOT_RECONNECTED, ev.ROBOT_RESUMED):
+        detail = f" {rec['task']} of {rec.get('job')}" if kind == ev.TASK_SKIPPED else ""
         return f"{kind.replace('_', ' ')}: {what}{detail}{why}"
-    if kind == "job_failed":
+    if kind == ev.JOB_FAILED:
         return f"job {rec.get('job')} failed{why}"
-    if kind == "resources_held":
+    if kind == ev.RESOURCES_HELD:
         hold = {**rec, "since": rec.get("since", rec.get("ts"))}
         return f"robot {hold_text(str(what), hold, clear or (lambda r: f'teop fleet clear {r}'))}"
-    if kind == "resources_cleared":
+    if kind == ev.RESOURCES_CLEARED:
         return f"robot {what} cleared by {rec.get('by') or 'an operator'}: {', '.join(rec.get('resources') or [])} free again"
     return None
 
@@ -470,7 +471,7 @@ class Progress:
         self._last = now
         records = log.records
         for rec in list(records)[self._seen:]:
-            if rec.get("kind") in ("job_submitted", "job_replanned") and rec.get("job"):
+            if rec.get("kind") in (ev.JOB_SUBMITTED, ev.JOB_REPLANNED) and rec.get("job"):
                 seqs = rec.get("sequences") or [rec.get("tasks") or []]
                 self._planned[str(rec["job"])] = sum(len(q) for q in seqs)
             text = news(rec, self.clear)
@@ -501,8 +502,6 @@ async def run_site(site: Site, *, events_path: Path | None, time_scale: float = 
     if timeout_s is None:
         timeout_s = 60.0 + 3.0 * nominal_work_s(site, jobs) * time_scale
     wall0, cpu0 = time.monotonic(), _cpu_s()
-    from .keys import embedded_security
-
     async with SiteRun(site, events_path=events_path, time_scale=time_scale, processes=processes,
                        snapshot=snapshot, port=port, security=embedded_security(site, processes=processes)) as run:
         assert run.log and run.distributor
@@ -544,8 +543,8 @@ async def run_site(site: Site, *, events_path: Path | None, time_scale: float = 
                                 for n, r in run.world.robots.items()}}
     workers_mb = run.worker_peak_mb
     wall = time.monotonic() - wall0
-    done = [j for j, r in finished.items() if r["kind"] == "job_done"]
-    failed = {j: r.get("reason", "") for j, r in finished.items() if r["kind"] == "job_failed"}
+    done = [j for j, r in finished.items() if r["kind"] == ev.JOB_DONE]
+    failed = {j: r.get("reason", "") for j, r in finished.items() if r["kind"] == ev.JOB_FAILED}
     return RunResult(site.name, events_path, sorted(ids), sorted(done), failed, wall,
                      _cpu_s() - cpu0, _peak_rss_mb(), workers_mb, records, check_records(records),
                      world, script_errors, loop_hz)
@@ -588,8 +587,6 @@ class Script:
             self.log.note("script_error", reason=str(exc), action=steps[0].action)
 
     async def apply(self, steps) -> None:
-        from .sequence import Edit
-
         dist = self.dist
         step = steps[0]
         if step.action == "edit":

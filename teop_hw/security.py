@@ -21,7 +21,8 @@ incarnation the receiver has no window for that is dated before the receiver sta
 restarted receiver cannot be fed old traffic) or before the newest message of a window it
 evicted (windows go least recently used first, a signer's own before others').
 
-Authorisation. Every key has an owner, who alone may *speak on it* (reply, publish); others
+Authorisation (the table is ``teop_hw.protocol.ACCESS``; the router ACL's node keys come from it too). Every
+key has an owner, who alone may *speak on it* (reply, publish); others
 may only *send to it* (query) when their role allows::
 
     key                                   owner         who may send to it
@@ -67,8 +68,10 @@ site (:mod:`teop_hw.keys`), not here.
 
 from __future__ import annotations
 
+import asyncio
 import base64
 import contextvars
+import functools
 import hashlib
 import hmac
 import itertools
@@ -86,8 +89,21 @@ from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec, ed25519
 
+from . import protocol as wire
 from .errors import MessageRejected
-from .events import JDIST, LIVE, LOG, REFUSED, WORLD, WRITERS, EventSink, writer_of
+from .event_catalogue import (
+    JDIST,
+    LIVE,
+    LOG,
+    MESSAGE_REFUSED,
+    MESSAGE_REJECTED,
+    WORLD,
+    WRITERS,
+    also_written_by,
+    writer_of,
+)
+from .events import EventSink
+from .transport import Transport
 
 log = logging.getLogger(__name__)
 
@@ -103,11 +119,8 @@ DISTRIBUTOR_KINDS = frozenset(k for k, w in WRITERS.items() if w == JDIST)
 _ROLE_SOURCES = {"distributor": frozenset({JDIST}), "log": frozenset({LOG, WORLD}), "world": frozenset({WORLD})}
 """Reserved sources (``teop_hw.events.WRITERS``) and the roles that may write as them: the log's
 session writes its notes and, under ``teop run``, the simulated world's records."""
-_WORLD_ALSO = frozenset({"records_dropped", "message_rejected", REFUSED})  # a world sink's own reports
+_WORLD_ALSO = also_written_by(WORLD)  # a world sink's own reports (records_dropped, message_rejected ...)
 _RECORD_KEYS = ("kind", "ts", "id")  # a record's own fields: no beacon or telemetry may carry them
-_HOST_QUERIES = frozenset({"inbox", "release", "claim", "lease", "doubt", "freed", "stdb"})
-_OPERATOR_QUERIES = frozenset({"submit", "edit", "control"})
-_OPEN_QUERIES = frozenset({"status", "control-state"})
 _NODE_FIELD = {"release": "robot", "claim": "robot", "lease": "robot", "freed": "robot", "doubt": "reporter"}
 
 
@@ -512,6 +525,18 @@ class _Rule:
 _DENY = _Rule(("role", "-"), frozenset())
 
 
+@functools.lru_cache(maxsize=4096)
+def _rule_of(key: str) -> _Rule:
+    """The guard's rule for a key relative to the site prefix: its row of ``protocol.ACCESS``."""
+    found = wire.access_of(key)
+    if found is None:
+        return _DENY
+    row, node = found
+    owner = (("host", "") if node == "*" else ("node", node)) if row.owner == "node" else \
+        ("any", "") if row.owner == "any" else ("role", row.owner)
+    return _Rule(owner, row.senders, node_senders=row.node_senders, check=row.check)
+
+
 _GRANTS_LOCK = threading.Lock()
 
 
@@ -786,38 +811,7 @@ class SiteGuard:
     def _rule(self, key: str) -> _Rule:
         if not key.startswith(self._prefix):
             return _DENY
-        p = key[len(self._prefix):].split("/")
-        head = p[0]
-        if head == "jdist" and len(p) == 2:
-            owner = ("role", "distributor")
-            if p[1] in _HOST_QUERIES:
-                return _Rule(owner, frozenset({"host"}), check="jdist-" + p[1])
-            if p[1] in _OPERATOR_QUERIES:
-                return _Rule(owner, frozenset({"operator", "distributor"}))
-            if p[1] in _OPEN_QUERIES:
-                return _Rule(owner, frozenset({"*"}))
-            return _DENY
-        if head == "control":
-            return _Rule(("role", "distributor"), frozenset())
-        if head == "events" and p[1:] == ["inbox"]:
-            return _Rule(("role", "log"), frozenset({"host", "distributor", "log", "operator", "world"}), check="events")
-        if head == "log":
-            return _Rule(("role", "log"), frozenset())
-        if head == "telemetry":
-            return _Rule(("any", ""), frozenset(), check="telemetry")
-        if head == "node" and len(p) == 3:
-            node, what = p[1], p[2]
-            owner = ("host", "") if node == "*" else ("node", node)
-            if what == "inbox" and node != "*":
-                return _Rule(owner, frozenset({"distributor", "host"}), node_senders="neighbours", check="inbox")
-            if what in ("custody", "control", "stdb"):
-                return _Rule(owner, frozenset({"distributor"}), check="custody" if what == "custody" else "")
-            if what == "owner" and node != "*":
-                return _Rule(owner, frozenset({"host"}), node_senders="self")
-            return _DENY
-        if head == "state" and len(p) == 2:
-            return _Rule(("host", "") if p[1] == "*" else ("node", p[1]), frozenset({"*"}), check="beacon")
-        return _DENY
+        return _rule_of(key[len(self._prefix):])
 
     @staticmethod
     def _owns(cred: Credential, owner: tuple[str, str]) -> bool:
@@ -910,7 +904,7 @@ class SiteGuard:
                 raise MessageRejected(f"{cred.label()} wrote a {kind[:40]} record as the world "
                                       "(the world writes only its own records)")
             if "operator" in cred.roles and not distributor and not (
-                    kind in ("message_rejected", REFUSED) or kind.startswith("operator")):
+                    kind in (MESSAGE_REJECTED, MESSAGE_REFUSED) or kind.startswith("operator")):
                 raise MessageRejected(f"{cred.label()} may not write {kind[:40]} records")
             if not distributor and "host" in cred.roles and source != WORLD:
                 for fld in ("robot", "node"):
@@ -1163,10 +1157,6 @@ class SiteSecurity:
 
     async def open_transport(self, name: str, **kw: Any) -> Any:
         """``Transport.open(prefix, **kw)`` with ``name``'s guard, whose rejections are logged."""
-        import asyncio
-
-        from .transport import Transport
-
         guard = self.guard(name)
         transport = await Transport.open(self.plan.prefix, guard=guard, **kw)
         self._report_to(guard, EventSink(transport, self._source(guard, name)), asyncio.get_running_loop(), name)

@@ -27,6 +27,7 @@ import msgspec
 
 import drivers
 from teop_hw import checker, config, events, keys, programs
+from teop_hw import event_catalogue as catalogue
 from teop_hw.cli import build_parser
 from teop_hw.model import LIMITS
 
@@ -433,148 +434,24 @@ def limits_table(_: str = "") -> str:
 # -- event kinds ----------------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class EventEntry:
-    """One kind of event record, as the catalogue ``teop_hw.events.CATALOGUE`` will hold it."""
-
-    kind: str
-    writers: tuple[str, ...]
-    fields: Any
-    doc: str
+def event_catalogue() -> list[events.EventKind]:
+    """Every event kind, from the one catalogue (``teop_hw.events.CATALOGUE``)."""
+    return sorted(events.CATALOGUE.values(), key=lambda e: e.kind)
 
 
-@dataclass(frozen=True)
-class _Fields:
-    """Until the catalogue lands: a kind's fields as the README's table said them, and the types the
-    checker requires of them."""
-
-    text: str
-    typed: str
+_WRITER_NAMES = {catalogue.JDIST: "J_Dist", catalogue.WORLD: "the world", catalogue.LOG: "the event log",
+                 catalogue.HOST: "any host, for its own nodes"}
 
 
-# Until the catalogue lands: the fields and meaning of each kind, as the README's table said them.
-_EVENT_DOCS: dict[str, tuple[str, str]] = {
-    "job_submitted": ("`job`, `tasks` (task ids), `sequences` (lists of task ids)", "a job was accepted"),
-    "agent_released": ("`agent`, `job`, `tasks`, `resources`, `serves`, `sets`, `epoch`",
-                       "J_Dist released an agent holding those resources"),
-    "agent_hop": ("`agent`, `src`, `dst` (`jdist` is the distributor)", "an agent moved from node to node"),
-    "task_start": ("`robot`, `job`, `task`, `agent`, `resources`, `seq` (and `rerun: true` on a re-run)",
-                   "a robot started a task"),
-    "task_end": ("`robot`, `job`, `task`, `agent`, `resources`, `seq`, `ok` (bool), `seconds` or `reason`",
-                 "a robot ended a task"),
-    "agent_returned": ("`agent`, `job`, `resources` (relinquished), `ok`, `hops`",
-                       "an agent came back to J_Dist and relinquished its resources"),
-    "job_done": ("`job`", "every task of the job ran"),
-    "job_failed": ("`job`, `reason`", "the job ended without all its tasks"),
-    "robot_joined": ("`robot`, `reason`", "a robot joined the pool"),
-    "robot_left": ("`robot`, `reason`", "a robot left the pool"),
-    "sequence_updated": ("`robot`, `version`", "a robot's state transition database took a new version"),
-    "agent_rejected": ("`node`, `reason`", "a forged or malformed agent was refused"),
-    "message_rejected": ("`node`, `key`, `reason`, `signer` (claimed, never trusted), `suppressed` (refusals not "
-                         "logged since the last record: at most 10 a second a session)",
-                         "a secured site's guard refused a message (unsigned, forged, replayed, not allowed for "
-                         "the signer's role, out of bounds)"),
-    "message_refused": ("`signer`, `key`, `reason` (`suppressed` where rate-limited)",
-                        "a message its receiver's own book or bounds refused: J_Dist's book (a release, return, "
-                        "`freed` or lease resident naming the wrong robot, a database without its grant), the "
-                        "log's bounds (a new stream past them)"),
-    "resource_released": ("`agent`, `job`, `robot`, `resources`",
-                          "hand-off spots left mid-task; `teop check` counts it, and an `agent_returned` naming a "
-                          "`robot`, only from the robot that ran that agent's task"),
-    "sequence_edit": ("`version`, the edit", "an on-the-fly edit made a new version"),
-    "sequence_released": ("`version`, the mu_seq copy and its target robots", "mu_seq was released"),
-    "sequence_done": ("`version`, the robots it updated", "mu_seq brought every robot to the version"),
-    "sequence_adopted": ("`version`, `robot`, `previous`",
-                         "a J_Dist restarted without `--state` adopted a robot's newer database"),
-    "job_replanned": ("`job`, `sequences`, `version`", "the job's plan after an edit"),
-    "task_skipped": ("`job`, `task`, `reason`", "a task deleted, or inserted behind the robot"),
-    "agent_recalled": ("`agent`, `job`, `resources`, `reason`, `requeued`",
-                       "wound-wait: an edit put an older agent before this one, which holds what it needs; its "
-                       "tasks are queued again"),
-    "collision": ("`robots`, `zone`, `sim_time_s`", "the simulation's physical check: two robots touched"),
-    "zone_shared": ("`robots`, `zone`, `sim_time_s`", "the simulation's physical check: two robots in one zone"),
-    "robot_lost": ("`robot`, `reason`, `agent`, `started` (false: the agent was booked and may not have started), "
-                   "`data_locks`", "its lease ran out: its open task's interval ends here, but not its ground"),
-    "robot_resumed": ("`robot`, `job`, `agent`, `task`, `resources`",
-                      "a lost robot came back before anyone cleared it and carries on with the same agent"),
-    "robot_reconnected": ("`robot`, `held`",
-                          "a lost robot's host came back; `held: true`: from scratch, so it stays out of service "
-                          "until cleared"),
-    "agent_parked": ("`agent`, `job`, `robot`, `reason`",
-                     "the host of the robot booked for its sequence is down: the agent waits at J_Dist instead of "
-                     "walking"),
-    "agent_fenced": ("`agent`, `job`, `epoch`, `resources`, `reason`",
-                     "the copy of that epoch may no longer act; its resources count as released here"),
-    "resources_held": ("`robot`, `job`, `agent`, `resources`, `reason`, `cause`, `task`",
-                       "`cause: \"failed\"`: a task failed on a live robot, its agent's resources stay held, the "
-                       "robot leaves the pool, its `agent_returned` relinquishes none of them; `cause: \"lost\"`: "
-                       "the robot was lost during the task, or with it booked (`started: false`), and may stand "
-                       "there"),
-    "resources_cleared": ("`robot`, `resources`, `by`, `jobs`, `then`",
-                          "an operator cleared the robot: what it held is released here; for a lost robot `then` "
-                          "is what became of its task: `fail`, `rerun`, `restart`"),
-    "link_lost": ("`robot`, `reason`, and `job`, `task` when a task was under way",
-                  "the host's link to its robot dropped (the driver reconnects by itself)"),
-    "link_restored": ("`robot`, `down_s`, and `job`, `task` when a task was under way",
-                      "the host's link to its robot came back"),
-    "records_dropped": ("`source`, `count`", "a buffer overflowed while no log answered"),
-    "log_started": ("`site`, `version`, `pid`", "the first record of a log file's run"),
-    "log_closed": ("`records`", "the last record of a log file's run"),
-    "log_repaired": ("`path`, `cut_bytes`, `text`", "a torn last line was cut off at start-up"),
-    "disk_full": ("`disk`, `path`, `what` (`state`, `events`), `reason`, `at`", "a disk J_Dist writes was full"),
-    "disk_ok": ("`after_s`", "that disk takes writes again"),
-    "node_down": ("`node`", "a node's host went away (its liveliness token is gone)"),
-    "operator_order": ("`op`, `robot`, `applied`, `by`", "J_Dist applied an operator's order (drain, resume, ...)"),
-    "script_applied": ("`action`, `applied`", "a `[[script]]` step was carried out"),
-    "script_error": ("`reason`, `action`", "a `[[script]]` step could not be carried out"),
-    "world_link": ("`robot`, `state` (`attached`, `detached`), `zones`", "a robot's device link to the world"),
-    "robot_carried": ("`robot`, `slot`, `by`, `from_zones`", "an operator carried a robot to its bay slot"),
-    "device_unplugged": ("`robot`, `seconds`", "a drill pulled a robot's device link"),
-    "device_plugged": ("`robot`", "the device link is back"),
-    "battery_set": ("`robot`, `battery_mv`", "a drill set a robot's battery"),
-    "world_poses": ("`sim_time_s`, the robots' poses", "every 5 world seconds"),
-    "world_summary": ("the world's totals", "at the world's end"),
-}
-
-
-def event_catalogue() -> list[EventEntry]:
-    """The event kinds the docs list. Today: the reserved kinds of ``teop_hw.events.WRITERS``, the kinds
-    ``teop_hw.checker`` reads and those documented above. Once ``teop_hw.events.CATALOGUE`` lands this
-    function's body becomes ``return sorted(events.CATALOGUE.values(), key=lambda e: e.kind)``."""
-    schema: Mapping[str, Mapping[str, str]] = checker._SCHEMA  # the checker's field types, until the catalogue
-    kinds = sorted({*events.WRITERS, *schema, *_EVENT_DOCS})
-    missing = [k for k in kinds if k not in _EVENT_DOCS]
-    if missing:
-        raise DocsError(f"docs/gen/reference.py _EVENT_DOCS: no fields or meaning for {', '.join(missing)}")
-    out = []
-    for kind in kinds:
-        writer = events.WRITERS.get(kind)
-        fields, doc = _EVENT_DOCS[kind]
-        typed = ", ".join(f"`{n}`: {t.lstrip('?')}{' (optional)' if t.startswith('?') else ''}"
-                          for n, t in schema.get(kind, {}).items())
-        out.append(EventEntry(kind, (writer,) if writer else (), _Fields(fields, typed), doc))
-    return out
-
-
-_WRITER_NAMES = {events.JDIST: "J_Dist", events.WORLD: "the world", events.LOG: "the event log"}
-
-
-def _fields_text(fields: Any) -> str:
-    """An entry's fields, whatever shape the catalogue gives them (text, names, or name -> type)."""
-    if isinstance(fields, str):
-        return fields
-    if isinstance(fields, Mapping):
-        return ", ".join(f"`{k}`" + (f" ({v})" if v else "") for k, v in fields.items())
-    if isinstance(fields, _Fields):
-        return fields.text + (f"; checked by `teop check`: {fields.typed}" if fields.typed else "")
-    return ", ".join(f"`{getattr(f, 'name', f)}`" for f in fields)
+def _fields_text(fields: Mapping[str, str]) -> str:
+    """A kind's fields and their types (``?``: may be absent), as the catalogue gives them."""
+    return ", ".join(f"`{k}` ({v.lstrip('?')}{', optional' if v.startswith('?') else ''})" for k, v in fields.items())
 
 
 def events_table(_: str = "") -> str:
     rows = []
     for e in event_catalogue():
-        writers = (e.writers,) if isinstance(e.writers, str) else tuple(e.writers or ())
-        who = ", ".join(_WRITER_NAMES.get(w, str(w)) for w in writers) or "any host, for its own nodes"
+        who = ", ".join(_WRITER_NAMES.get(w, str(w)) for w in e.writers)
         rows.append(f"| `{e.kind}` | {_cell(_fields_text(e.fields))} | {_cell(who)} | {_cell(e.doc)} |")
     return "\n".join(["| kind | fields | written by | meaning |", "| --- | --- | --- | --- |", *rows])
 
