@@ -308,7 +308,7 @@ async def test_a_robot_that_stops_dead_at_any_release_stands_clear_of_the_next_r
         waits: dict[str, tuple[float, float, float]] = {}  # zone -> where a robot waits in it
         dead: dict[str, tuple[float, float, float]] = {}  # zone -> where the releasing robot stood
 
-        async def release(resources, dead=dead):
+        async def release(resources, dead=dead, world=world):
             for zone in resources:
                 dead[zone] = world.robots["R1"].pose
 
