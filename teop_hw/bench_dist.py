@@ -52,13 +52,10 @@ class _Sink:
     def send(self, agent: MobileAgent, entries: Sequence[str] | None) -> None:
         self.out[agent.id] = agent
 
-    def recall(self, agent_id: str) -> None:
+    def orders_changed(self) -> None:
         pass
 
-    def fence(self, agent_id: str, epoch: int) -> None:
-        pass
-
-    def cancelled(self, job_id: str) -> None:
+    def take_out(self, robot: str, reason: str) -> None:
         pass
 
     def new_version(self, version: int) -> None:

@@ -98,7 +98,7 @@ async def run_row(site_path: Path, *, processes: int, time_scale: float, idle_s:
         limit = timeout_s or 60.0 + 3.0 * nominal_work_s(site, site.jobs) * time_scale
         t_jobs = time.monotonic()
         if not await run.log.wait_finished(ids, timeout=limit):
-            for jid in run.distributor.unfinished():
+            for jid in run.distributor.book.unfinished():
                 run.distributor.fail_job(jid, f"bench row timed out after {limit:.0f} s")
             await run.log.wait_finished(ids, timeout=5.0)
         row["jobs_s"] = round(time.monotonic() - t_jobs, 3)

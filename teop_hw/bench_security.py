@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any, Sequence, TextIO
 
 from .bench import handover_overheads, ideal_makespan_slots, pipeline_site
-from .distributor import pack_job
+from .packing import pack_job
 from .security import SiteSecurity
 
 
@@ -86,7 +86,7 @@ async def _pipeline_over_network(robots: int, jobs: int, tasks: int, task_second
             t = await Transport.open(site.prefix, connect=[ep])
             sessions.append(t)
             hosts += await start_hosts(site, [nid], [ep], time_scale=1.0, transport=t, security=sec)
-        while not {n.id for n in site.robot_nodes} <= dist.pool:
+        while not {n.id for n in site.robot_nodes} <= dist.book.robots:
             await asyncio.sleep(0.05)
         t0 = time.monotonic()
         ids = set(dist.submit(site.jobs))

@@ -73,8 +73,8 @@ async def run_jdist(site: Site, *, listen: Sequence[str], connect: Sequence[str]
         transport.guard.restore_offsets(ClockMarks(state).load())  # before anything is served
     try:
         if store is not None and store.load(dist):
-            running = dist.unfinished()
-            _say(f"jdist: restored {len(dist._jobs)} jobs ({len(running)} running) from {state}")
+            running = dist.book.unfinished()
+            _say(f"jdist: restored {len(dist.book.jobs) + len(dist.book.ended)} jobs ({len(running)} running) from {state}")
         dist.store = store
         log.start()
         await dist.start()
@@ -83,9 +83,9 @@ async def run_jdist(site: Site, *, listen: Sequence[str], connect: Sequence[str]
         asyncio.ensure_future(_report_hosting(site, dist, stop))
         if state is not None and isinstance(transport.guard, SiteGuard):
             clocks = asyncio.ensure_future(_keep_clocks(transport.guard, ClockMarks(state), stop))
-        if submit_site_jobs and not dist._jobs:
+        if submit_site_jobs and not any(dist.book.known_ids()):
             want = {n.id for n in site.robot_nodes}
-            while not want <= dist.pool and not stop.is_set():
+            while not want <= dist.book.robots and not stop.is_set():
                 await asyncio.sleep(0.1)
             dist.submit(site.jobs)
         await stop.wait()
@@ -94,7 +94,7 @@ async def run_jdist(site: Site, *, listen: Sequence[str], connect: Sequence[str]
         for sig in (signal.SIGINT, signal.SIGTERM):
             with contextlib.suppress(NotImplementedError, RuntimeError):
                 loop.add_signal_handler(sig, stop_now.set)
-        running = dist.unfinished()
+        running = dist.book.unfinished()
         if store is not None:
             dist.events.emit("distributor_stopped", running=running, kept=True,
                              reason=f"stopped; {len(running)} running jobs kept in {state}")
@@ -109,11 +109,11 @@ async def run_jdist(site: Site, *, listen: Sequence[str], connect: Sequence[str]
                  + (f": {', '.join(running)}" if running else ""))
             # Their agents come home (a task under way ends first), so the log is complete.
             end = time.monotonic() + RECALL_WAIT_S
-            while dist.agents_out() and time.monotonic() < end and not stop_now.is_set():
+            while dist.book.agents_out() and time.monotonic() < end and not stop_now.is_set():
                 await asyncio.sleep(0.05)
-            if dist.agents_out():
-                _say(f"jdist: {len(dist.agents_out())} agents did not come back in {RECALL_WAIT_S:g} s: "
-                     f"{', '.join(sorted(dist.agents_out())[:10])}")
+            if dist.book.agents_out():
+                _say(f"jdist: {len(dist.book.agents_out())} agents did not come back in {RECALL_WAIT_S:g} s: "
+                     f"{', '.join(sorted(dist.book.agents_out())[:10])}")
         await asyncio.sleep(0.2)  # let the last records reach the log
         if clocks is not None:
             await clocks

@@ -25,6 +25,7 @@ from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Callable
 
+from .standing_orders import FENCE_MEMORY
 from .transport import Outcome, Transport
 
 log = logging.getLogger(__name__)
@@ -131,13 +132,6 @@ class Liveness:
             await asyncio.wait_for(self._changed.wait(), timeout)
         except asyncio.TimeoutError:
             pass
-
-
-FENCE_MEMORY = 10_000
-"""Fences (agent, incarnation -> lowest valid epoch) a node or J_Dist keeps, the newest: one
-is made only when J_Dist re-issues a lost agent, so this many re-issues later the oldest
-stale copy has long been refused or drained; the bound keeps a site that runs for years flat
-(and J_Dist's standing orders within a message's MAX_ITEMS, 10,000, which hosts decode)."""
 
 
 class HopFilter:

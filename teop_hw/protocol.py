@@ -500,3 +500,32 @@ __all__ = [
     "StdbWire", "TaskWire", "clip", "decode", "decode_inbox", "decode_reply", "encode", "program_of",
     "program_raw", "state_of", "state_wire",
 ]
+
+
+# -- the task outcome an agent brings home ---------------------------------------------------------
+
+class TaskOutcome(msgspec.Struct):
+    """What a robot's task came to (``AgentWire.outcome``), in the key order hosts write it, so a
+    typed outcome encodes to the bytes of the dict it stands for. A field a host leaves out stays
+    out (UNSET): ``next`` absent (no robot plan) differs from ``next = null`` (the sequence ends)."""
+
+    ok: bool = False
+    fenced: bool | msgspec.UnsetType = msgspec.UNSET  # the lease ran out mid-task
+    robot: str | None | msgspec.UnsetType = msgspec.UNSET  # the robot that ran it (none: a recall)
+    task: str | None | msgspec.UnsetType = msgspec.UNSET  # the task that failed
+    reason: str | None | msgspec.UnsetType = msgspec.UNSET
+    cancelled: bool | msgspec.UnsetType = msgspec.UNSET  # came home recalled, nothing ran
+    next: str | None | msgspec.UnsetType = msgspec.UNSET  # the robot's next task (None: it is free)
+    stdb_version: int | msgspec.UnsetType = msgspec.UNSET  # the robot's database version then
+    now: list[str] | None | msgspec.UnsetType = msgspec.UNSET  # the robot's plan for the sequence then
+
+
+def outcome_of(d: dict[str, Any] | None) -> TaskOutcome:
+    """An agent's outcome dict, typed; AgentRejected (one line) if a field has the wrong type."""
+    try:
+        return msgspec.convert(d or {}, TaskOutcome)
+    except msgspec.ValidationError as exc:
+        raise AgentRejected(f"malformed agent outcome: {_one_line(exc)}") from None
+
+
+__all__ += ["TaskOutcome", "outcome_of"]

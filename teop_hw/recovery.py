@@ -37,23 +37,59 @@ import contextlib
 import logging
 import secrets
 import time
-from typing import TYPE_CHECKING, Any
+from typing import Any, Awaitable, Callable, Protocol
 
 from . import protocol as wire
 from .agent import MobileAgent
-from .errors import AgentRejected, TransportError
-
-if TYPE_CHECKING:
-    from .distributor import JobDistributor
-    from .jobbook import JobState
+from .errors import AgentRejected, StorageError, TransportError
+from .events import EventSink
+from .jobbook import JobBook, JobState
+from .migration import Liveness
+from .model import Site
+from .transport import Transport
 
 log = logging.getLogger(__name__)
 
 
-class Recovery:
-    """Robot leases, claims, custody audits and re-issue, for one :class:`JobDistributor`."""
+Handler = Callable[[bytes, str], Awaitable[bytes]]
 
-    def __init__(self, jd: "JobDistributor") -> None:
+
+class RecoveryHost(Protocol):
+    """What recovery needs of its distributor: the book it decides with, the network, the save
+    gate, and the few distributor moves a lease or a loss sets off."""
+
+    site: Site
+    transport: Transport
+    book: JobBook
+    events: EventSink
+    nodes: Liveness
+    condition: dict[str, tuple[float, wire.Lease]]
+    unsaved: StorageError | None
+    sending: set[str]  # agents handed to a neighbour, not yet acked
+
+    def logged(self, handler: Handler) -> Handler: ...
+
+    def refused(self, key: str, reason: str) -> None: ...
+
+    def persist(self) -> bool: ...
+
+    async def until_saved(self) -> None: ...
+
+    def lease_proved(self, robot: str, in_pool: bool) -> None: ...
+
+    def take_out(self, robot: str, reason: str) -> None: ...
+
+    def unpark(self, robot: str) -> None: ...
+
+    def parked_agents(self) -> set[str]: ...
+
+    async def robot_order(self, robot: str, d: dict[str, Any]) -> dict[str, Any]: ...
+
+
+class Recovery:
+    """Robot leases, claims, custody audits and re-issue, for one distributor (:class:`RecoveryHost`)."""
+
+    def __init__(self, jd: RecoveryHost) -> None:
         self.jd = jd
         self.seen: dict[str, float] = {}  # robot -> monotonic time of its last lease or claim
         self.resident: dict[str, tuple[str, str, int]] = {}  # robot -> agent running on it
@@ -120,7 +156,7 @@ class Recovery:
         self.seen[robot] = time.monotonic()
         self.jd.lease_proved(robot, d.in_pool)
         self.jd.condition[robot] = (time.time(), d)  # how it is, for the operator's status
-        self.jd.robot_state_seen(robot, d.state.job if d.state is not None else None)
+        self.jd.book.robot_seen(robot, d.state.job if d.state is not None else None)
         lost = robot in self.lost
         held, resumed = "", False
         if lost:
@@ -138,7 +174,7 @@ class Recovery:
                 kept = self.jd.book.holds.get(robot)
                 if kept:
                     held = kept[-1].reason
-                    self.jd.take_out_held(robot, held)
+                    self.jd.take_out(robot, held)
                 self.jd.events.emit("robot_reconnected", robot=robot, held=bool(kept),
                                     reason="declared lost earlier; " + (
                                         "its zone stays held until an operator clears it" if kept else
@@ -155,8 +191,8 @@ class Recovery:
                                       f"sequence the book has on {holder or 'no robot'}")
         elif resident is None:
             self.resident.pop(robot, None)
-        return wire.encode(wire.LeaseGrant(ok=True, lost=lost, inc=self.jd.inc,
-                                           control_version=self.jd._control_version,
+        return wire.encode(wire.LeaseGrant(ok=True, lost=lost, inc=self.jd.book.inc,
+                                           control_version=self.jd.book.orders.version,
                                            token=self.token_of(robot), held=held, resumed=resumed))
 
     async def _on_claim(self, payload: bytes, _key: str) -> bytes:
@@ -202,7 +238,7 @@ class Recovery:
             return wire.encode(wire.ClaimVerdict(ok=False))
         return wire.encode(wire.ClaimVerdict(ok=True))
 
-    def _undo_claim(self, robot: str, js: "JobState", seq: int, resident: "tuple[str, str, int] | None",
+    def _undo_claim(self, robot: str, js: JobState, seq: int, resident: "tuple[str, str, int] | None",
                     holder: str | None) -> None:
         if resident is None:
             self.resident.pop(robot, None)
@@ -234,7 +270,7 @@ class Recovery:
         self.schedule_audit(self.spec.safety_delay_s)
         return b"ack"
 
-    def _current(self, aid: str, inc: str, epoch: int) -> "tuple[JobState, MobileAgent] | None":
+    def _current(self, aid: str, inc: str, epoch: int) -> tuple[JobState, MobileAgent] | None:
         """The job and agent if (aid, inc, epoch) is the copy now out, else None."""
         return self.jd.book.current(aid, inc, epoch)
 
@@ -316,13 +352,13 @@ class Recovery:
                      if age < 2.0 and dst in self.jd.nodes and now - age > self._down_at.get(dst, -1e18) + 0.05}
         return held
 
-    def _unaccounted(self, held: set[tuple[str, str, int]]) -> list[tuple["JobState", MobileAgent]]:
+    def _unaccounted(self, held: set[tuple[str, str, int]]) -> list[tuple[JobState, MobileAgent]]:
         running = set(self.resident.values())
         kept = self.jd.book.held_agents() | self.jd.parked_agents()  # with a lost robot, or parked here
         out = []
         for js, agent in self.jd.book.out_agents():  # a failed job's agents still hold resources till home
             key = (agent.id, agent.inc, agent.epoch)
-            if key in held or key in running or agent.id in self.jd._sending or agent.id in js.returned \
+            if key in held or key in running or agent.id in self.jd.sending or agent.id in js.returned \
                     or agent.id in kept:
                 continue
             out.append((js, agent))
@@ -344,7 +380,7 @@ class Recovery:
         if robot is None or robot in self.lost:
             return True
         try:
-            reply = await self.jd._robot_order(robot, {"op": "revoke", "robot": robot, "agent": list(agent.key)})
+            reply = await self.jd.robot_order(robot, {"op": "revoke", "robot": robot, "agent": list(agent.key)})
         except AgentRejected as exc:  # its host does not answer: its lease will tell
             log.info("revoke of %s at %s: %s", agent.id, robot, exc)
             return False

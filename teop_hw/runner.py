@@ -377,7 +377,7 @@ class SiteRun:
         # Robots must also be in the distributor's pool before jobs are admitted.
         robots = {n.id for n in self.site.robot_nodes} - set(self.site.deferred)
         assert self.distributor is not None
-        while not robots <= self.distributor.pool:
+        while not robots <= self.distributor.book.robots:
             if time.monotonic() > end:
                 raise RunError("robots did not register with the distributor")
             await asyncio.sleep(0.02)
@@ -520,7 +520,7 @@ async def run_site(site: Site, *, events_path: Path | None, time_scale: float = 
                 bar.show(run.log)
             run.raise_if_world_died()
             if time.monotonic() > deadline:
-                for jid in run.distributor.unfinished():
+                for jid in run.distributor.book.unfinished():
                     run.distributor.fail_job(jid, f"run timed out after {timeout_s:.0f} s")
                 await run.log.wait_finished(ids, timeout=5.0)
                 break

@@ -22,17 +22,16 @@ import json
 import sqlite3
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 from .agent import MobileAgent
 from .errors import RunError
 from .events import storage_error
+from .jobbook import Hold, JobBook, JobState, SeqPlan
+from .ledger import ReleaseQueues, ResourceLedger
 from .model import Job, Step, Task
 from .sequence import StateTransitionDB
-
-if TYPE_CHECKING:
-    from .distributor import JobDistributor
-    from .jobbook import JobState
+from .standing_orders import StandingOrders
 
 SCHEMA = 1
 WAL_PAGES = 100
@@ -46,6 +45,15 @@ def _task_json(t: Task) -> dict[str, Any]:
 def _task_from(d: dict[str, Any]) -> Task:
     return Task(str(d["id"]), frozenset(d["resources"]), tuple(Step.from_json(s) for s in d["program"]),
                 float(d["duration_s"]), str(d.get("description", "")), bool(d.get("idempotent", False)))
+
+
+class Persisted(Protocol):
+    """What the store saves and restores: a distributor's job book (with its standing orders),
+    its hand-over count (which entry neighbour is next), and whether it was restored."""
+
+    book: JobBook
+    sends: int
+    restored: bool
 
 
 class StateStore:
@@ -79,7 +87,7 @@ class StateStore:
             pass
 
     # -- writing ------------------------------------------------------------------------------
-    def save(self, jd: "JobDistributor", *, force: bool = False) -> None:
+    def save(self, jd: Persisted, *, force: bool = False) -> None:
         """Write what changed, in one transaction (``force``: the site-wide row even if not,
         to learn whether the disk takes a write again). StorageError when it cannot."""
         book = jd.book
@@ -93,8 +101,10 @@ class StateStore:
             if js is not None:
                 rows[f"job:{jid}"] = json.dumps(self._job(js), separators=(",", ":"))
             elif jid in book.ended:
-                rows[f"job:{jid}"] = json.dumps({"id": jid, "ended": True, "failed": book.ended[jid]},
-                                                separators=(",", ":"))
+                ended = {"id": jid, "ended": True, "failed": book.ended[jid]}
+                if jid in book.ended.digests:
+                    ended["digest"] = book.ended.digests[jid]
+                rows[f"job:{jid}"] = json.dumps(ended, separators=(",", ":"))
         changed = [(k, v) for k, v in rows.items() if self._written.get(k) != v]
         if changed or force or core != self._core:  # a save that changes nothing writes nothing
             meta["saved"] = time.time()
@@ -121,21 +131,19 @@ class StateStore:
         self.saves += 1
 
     @staticmethod
-    def _meta(jd: "JobDistributor") -> dict[str, Any]:
+    def _meta(jd: Persisted) -> dict[str, Any]:
+        book = jd.book
         return {
-            "schema": SCHEMA, "site": jd.site.prefix, "inc": jd.inc,
-            "db": jd.db.to_json(), "tasks": [_task_json(t) for t in jd.tasks.values()],
-            "ledger": jd.ledger.snapshot(), "active": sorted([j, s] for j, s in jd.book.active),
-            "next_order": jd.book.next_order, "paused": jd.paused,
-            "cancelled": sorted(jd._cancelled), "recalled": sorted(jd._recalled),
-            "fenced": [[a, i, e] for (a, i), e in jd._fenced.items()],
-            "control_version": jd._control_version, "sends": jd._sends,
-            "holds": [h.to_json() for _, hs in sorted(jd.book.holds.items()) for h in hs],
-            "cancel_waits": {r: sorted(js) for r, js in sorted(jd._cancel_waits.items())},
+            "schema": SCHEMA, "site": book.site.prefix, "inc": book.inc,
+            "db": book.db.to_json(), "tasks": [_task_json(t) for t in book.tasks.values()],
+            "ledger": book.ledger.snapshot(), "active": sorted([j, s] for j, s in book.active),
+            "next_order": book.next_order, "paused": book.paused,
+            **book.orders.to_json(), "sends": jd.sends,
+            "holds": [h.to_json() for _, hs in sorted(book.holds.items()) for h in hs],
         }
 
     @staticmethod
-    def _job(js: "JobState") -> dict[str, Any]:
+    def _job(js: JobState) -> dict[str, Any]:
         return {
             "id": js.job.id, "sequences": [list(s) for s in js.job.sequences], "order": js.order,
             "seqs": [{"tasks": sp.tasks, "pos": sp.pos, "done": sorted(sp.done), "ran": sp.ran,
@@ -144,15 +152,12 @@ class StateStore:
                        if not js.finished or aid in js.out},  # a failed job's agents out come home
             "pending": sorted(js.pending), "out": sorted(js.out), "returned": sorted(js.returned),
             "recalled": sorted(js.recalled), "robot_of": {str(k): v for k, v in js.robot_of.items()},
-            "failed": js.failed, "finished": js.finished,
+            "failed": js.failed, "finished": js.finished, "digest": js.digest,
         }
 
     # -- reading ------------------------------------------------------------------------------
-    def load(self, jd: "JobDistributor") -> bool:
+    def load(self, jd: Persisted) -> bool:
         """Restore ``jd`` from the file; False if the file holds no state yet."""
-        from .jobbook import Hold, JobState, SeqPlan
-        from .ledger import ReleaseQueues, ResourceLedger
-
         try:
             rows = dict(self._db.execute("SELECT key, value FROM state").fetchall())
         except sqlite3.Error as exc:
@@ -164,9 +169,9 @@ class StateStore:
             meta = json.loads(rows["meta"])
             if meta.get("schema") != SCHEMA:
                 raise ValueError(f"schema {meta.get('schema')!r}, this teop-hw writes {SCHEMA}")
-            if meta["site"] != jd.site.prefix:
-                raise ValueError(f"it belongs to site {meta['site']!r}, not {jd.site.prefix!r}")
-            jd.inc = str(meta["inc"])
+            if meta["site"] != book.site.prefix:
+                raise ValueError(f"it belongs to site {meta['site']!r}, not {book.site.prefix!r}")
+            book.inc = str(meta["inc"])
             book.db = StateTransitionDB.from_json(meta["db"])
             book.tasks = {t["id"]: _task_from(t) for t in meta["tasks"]}
             book.ledger = ResourceLedger()
@@ -175,36 +180,33 @@ class StateStore:
                 book.ledger.acquire(holder, [r])
             book.active = {(str(j), int(s)) for j, s in meta["active"]}
             book.paused = bool(meta.get("paused", False))
-            jd._cancelled = set(meta["cancelled"])
-            jd._recalled = set(meta["recalled"])
-            jd._fenced = {(str(a), str(i)): int(e) for a, i, e in meta["fenced"]}
+            book.orders = StandingOrders.from_json(meta)
             book.holds = {}
             for h in meta.get("holds", []):
                 hold = Hold.from_json(h)
                 if any(book.ledger.holder(r) != hold.agent for r in hold.resources):
                     raise ValueError(f"held resources of {hold.robot} are not in the ledger")
                 book.holds.setdefault(hold.robot, []).append(hold)
-            jd._cancel_waits = {str(r): {str(j) for j in js} for r, js in meta.get("cancel_waits", {}).items()}
-            jd._control_version = int(meta["control_version"]) + 1
-            jd._sends = int(meta.get("sends", 0))
+            jd.sends = int(meta.get("sends", 0))
             jobs = [json.loads(v) for k, v in rows.items() if k.startswith("job:")]
             book.jobs = {}
             book.ended.clear()
             for d in [d for d in jobs if d.get("ended")]:
-                book.ended[str(d["id"])] = d["failed"]
+                self._ended(book, d)
             for d in sorted((d for d in jobs if not d.get("ended")), key=lambda d: d["order"]):
                 if d["finished"] and not d["out"]:  # ended, written before compaction
-                    book.ended[str(d["id"])] = d["failed"]
+                    self._ended(book, d)
                     continue
                 job = Job(d["id"], tuple(tuple(s) for s in d["sequences"]))
                 seqs = [SeqPlan(list(sp["tasks"]), {k: float(v) for k, v in sp["pos"].items()},
                                 set(sp["done"]), list(sp["ran"]), dict(sp["agent_of"]), bool(sp["finished"]))
                         for sp in d["seqs"]]
-                agents = {aid: MobileAgent.from_bytes(json.dumps(a).encode(), site=jd.site.prefix)
+                agents = {aid: MobileAgent.from_bytes(json.dumps(a).encode(), site=book.site.prefix)
                           for aid, a in d["agents"].items()}
                 js = JobState(job, int(d["order"]), seqs, agents, set(d["pending"]), set(d["out"]),
                               set(d["returned"]), set(d["recalled"]),
-                              {int(k): v for k, v in d["robot_of"].items()}, d["failed"], bool(d["finished"]))
+                              {int(k): v for k, v in d["robot_of"].items()}, d["failed"], bool(d["finished"]),
+                              str(d.get("digest", "")))
                 book.jobs[job.id] = js
                 book.restore_waiting(js)
                 book.next_order = max(book.next_order, js.order + 1)
@@ -214,6 +216,13 @@ class StateStore:
         self._written = {k: v for k, v in rows.items() if not (k.startswith("job:") and k[4:] in book.ended)}
         jd.restored = True
         return True
+
+    @staticmethod
+    def _ended(book: JobBook, d: dict[str, Any]) -> None:
+        jid = str(d["id"])
+        book.ended[jid] = d["failed"]
+        if d.get("digest"):
+            book.ended.digests[jid] = str(d["digest"])
 
 
 class ClockMarks:

@@ -59,7 +59,7 @@ def test_a_booking_holds_only_under_the_robot_s_current_token_and_a_revoke_fence
             await host._renew_lease()
             agent = MobileAgent(id="J9:0:T2", site=site.prefix, job="J9", seq=0,
                                 tasks=[AgentTask("T2", ("psi2",), (Step("sort"),), 0.05)],
-                                serves=RobotState("J9", 0, "T2"), sets=RobotState(), inc=jd.inc)
+                                serves=RobotState("J9", 0, "T2"), sets=RobotState(), inc=jd.book.inc)
             jd.recovery.book_for(agent, "R1")
             assert host._booked_here(agent)
             stale = dataclasses.replace(agent, booked_for="R1@" + "0" * 12)
@@ -70,7 +70,7 @@ def test_a_booking_holds_only_under_the_robot_s_current_token_and_a_revoke_fence
             await host._renew_lease()
             assert not host._booked_here(agent)
             # revoke: R1 does not hold the copy, so it fences it and says so
-            reply = await jd._robot_order("R1", {"op": "revoke", "robot": "R1", "agent": list(agent.key)})
+            reply = await jd.robot_order("R1", {"op": "revoke", "robot": "R1", "agent": list(agent.key)})
             assert reply == {"present": False, "fenced": True}
             assert host.fenced(agent)
 

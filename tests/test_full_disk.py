@@ -193,15 +193,15 @@ async def test_a_submission_that_cannot_be_saved_is_refused_and_never_runs(tmp_p
             jd.submit(_jobs("b", 30))
         msg = str(err.value)
         assert msg == f"no space left on {small_disk} ({small_disk / 'jdist.state'})", msg
-        assert not [j for j in jd._jobs if j.startswith("b")] and jd.book.next_order == orders
-        assert not jd.book.waiting() and not jd.agents_out()
+        assert not [j for j in jd.book.known_ids() if j.startswith("b")] and jd.book.next_order == orders
+        assert not jd.book.waiting() and not jd.book.agents_out()
         assert len(said) == 1 and "nothing new is accepted" in said[0]
         with pytest.raises(StorageError):  # still full: the next one is refused before it is applied
             jd.submit(_jobs("c", 1))
         with pytest.raises(AgentRejected) as refused:  # an operator's order likewise
             await jd.order({"op": "pause"})
         assert str(refused.value).endswith(f"({small_disk / 'jdist.state'}): order not applied")
-        assert not jd.paused
+        assert not jd.book.paused
         assert jd.status()["jobs"] == {"a1": "done", "a2": "done"}  # asking how it is still works
         (small_disk / "filler").unlink()
         await _until(lambda: jd.unsaved is None, 5)  # J_Dist retries by itself
@@ -211,7 +211,7 @@ async def test_a_submission_that_cannot_be_saved_is_refused_and_never_runs(tmp_p
         await run.log.settle()
         again = JobDistributor(site, jd.transport)  # what a restart would find
         assert StateStore(small_disk / "jdist.state").load(again)
-        assert not [j for j in again._jobs if j[0] in "bc"] and {"a1", "a2", "d1", "d2"} <= set(again._jobs)
+        assert not [j for j in again.book.known_ids() if j[0] in "bc"] and {"a1", "a2", "d1", "d2"} <= set(again.book.known_ids())
         jd.store = None
         store.close()
     recs, problems = read_log_lines(tmp_path / "ev.jsonl")
@@ -229,14 +229,14 @@ async def test_nothing_of_a_decision_leaves_before_it_is_saved(tmp_path, small_d
         assert jd is not None and run.log is not None
         jd.alarm.say = lambda _t: None
         store = jd.store = StateStore(small_disk / "jdist.state")
-        jd.paused = True
+        jd.book.pause(True)
         jd.submit(_jobs("a", 6))  # saved: accepted, waiting
         await run.log.settle()
         _fill_under(store, small_disk)
-        jd.paused = False  # the release decision, saved on the next loop turn: that fails
+        jd.book.pause(False)  # the release decision, saved on the next loop turn: that fails
         await asyncio.sleep(0.1)
         assert jd.unsaved is not None
-        released_in_memory = set(jd.agents_out())
+        released_in_memory = set(jd.book.agents_out())
         assert released_in_memory, "nothing was released: the test proves nothing"
         await asyncio.sleep(1.5)
         gone = [r for r in run.log.records if r["kind"] in ("agent_released", "agent_hop", "task_start")]

@@ -137,7 +137,7 @@ async def test_a_robot_lost_with_its_next_agent_booked_holds_what_that_agent_hol
         start = await _first(run, lambda r: r["kind"] == "task_start")
         robot = start["robot"]
         t2 = next(a for a in jd.book.jobs["J1"].agents.values() if a.task_ids == ["T2"])
-        assert t2.id in jd.book.jobs["J1"].out and jd.ledger.holder("psi2") == t2.id  # released ahead
+        assert t2.id in jd.book.jobs["J1"].out and jd.book.ledger.holder("psi2") == t2.id  # released ahead
         jd.recovery.resident.pop(robot, None)  # as if T1 had come home and T2 not yet claimed
         jd.recovery.book_for(t2, robot)
         jd.recovery.robot_lost(robot, "test")

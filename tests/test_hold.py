@@ -119,8 +119,8 @@ async def _home(run: SiteRun, timeout: float = 15.0) -> None:
     """Every agent is back (a failed job's recalled agents come home after its job_failed)."""
     assert run.distributor is not None and run.log is not None
     end = asyncio.get_running_loop().time() + timeout
-    while run.distributor.agents_out():
-        assert asyncio.get_running_loop().time() < end, run.distributor.agents_out()
+    while run.distributor.book.agents_out():
+        assert asyncio.get_running_loop().time() < end, run.distributor.book.agents_out()
         await asyncio.sleep(0.01)
     await run.log.settle()
 
@@ -162,14 +162,14 @@ async def test_a_failed_task_holds_its_zone_and_robot_until_the_operator_clears_
         status = jd.status()
         assert status["held"]["b"] == "bad:0:T2" and "next:0:T4" in status["waiting"]
         assert status["on_hold"][robot][0]["resources"] == ["b"]
-        assert robot not in jd.pool
+        assert robot not in jd.book.robots
         assert not [r for r in run.log.records if r["kind"] == "task_start" and r["job"] == "next"]
 
         # a claim from the held robot (a host that did not drain) is refused, not stale: the
         # agent moves on; the same claim from another robot is only stale
         t = jd.transport
         for who, stale in ((robot, False), (free["robot"], True)):
-            claim = wire.Claim(who, ("next:0:T4", jd.inc, 0), "next", 0)
+            claim = wire.Claim(who, ("next:0:T4", jd.book.inc, 0), "next", 0)
             verdict = wire.decode_reply(await t.request(t.key(wire.JDIST_CLAIM), wire.encode(claim), timeout=5.0),
                                         wire.ClaimVerdict, what="claim verdict")
             assert not verdict.ok and verdict.stale is stale and not verdict.lost
@@ -190,7 +190,7 @@ async def test_a_failed_task_holds_its_zone_and_robot_until_the_operator_clears_
         assert cleared["resources"] == ["b"] and cleared["by"] and cleared["jobs"] == ["bad"]
         assert await run.log.wait_finished({"next"}, timeout=15)
         rejoined = await _first(run, "robot_joined", robot=robot, reason="operator")
-        assert rejoined["ts"] >= cleared["ts"] and robot in jd.pool and not jd.status()["on_hold"]
+        assert rejoined["ts"] >= cleared["ts"] and robot in jd.book.robots and not jd.status()["on_hold"]
 
         # cleared already, or never held; an unknown robot: one line, as other fleet orders fail
         code, out, err = await _teop("fleet", "clear", robot, "--site", str(path), "--connect", run.endpoint)
@@ -237,7 +237,7 @@ async def test_the_hold_survives_a_restart_with_state_and_the_status_stays_bound
         held = await _first(run, "resources_held")
         assert await run.log.wait_finished({"bad"}, timeout=15)
         await _home(run)
-        jd.paused = True
+        jd.book.pause(True)
         jd.submit([Job(f"w{i}", (("T4",),)) for i in range(STATUS_WAITING + 20)])
         status = jd.status()
         assert status["waiting"] == jd.book.waiting()[:STATUS_WAITING]
@@ -250,13 +250,13 @@ async def test_the_hold_survives_a_restart_with_state_and_the_status_stays_bound
     assert again.status()["on_hold"] == status["on_hold"] == {robot: [
         {"robot": robot, "job": "bad", "agent": "bad:0:T2", "resources": ["b"], "reason": held["reason"],
          "cause": "failed", "task": "T2", "since": status["on_hold"][robot][0]["since"], "started": True}]}
-    assert again.ledger.holder("b") == "bad:0:T2"
+    assert again.book.ledger.holder("b") == "bad:0:T2"
     again.book.robots = {"R1", "R2", "R3"}
     assert again.book.in_service() == 2  # the held robot does not count for admission
-    again.paused = False
-    assert not [a for a in again.agents_out() if a.startswith("w")]  # T4 waits: b is held
+    again.book.pause(False)
+    assert not [a for a in again.book.agents_out() if a.startswith("w")]  # T4 waits: b is held
     assert again.book.clear(robot, "test") == ["b"]
-    assert again.agents_out() == {"w0:0:T4"}  # the first in line gets b, nobody else
+    assert again.book.agents_out() == {"w0:0:T4"}  # the first in line gets b, nobody else
 
 
 async def test_standing_orders_of_an_ended_job_are_pruned_but_fences_stay(tmp_path):
@@ -267,18 +267,18 @@ async def test_standing_orders_of_an_ended_job_are_pruned_but_fences_stay(tmp_pa
         jd.submit([Job("long", (("T1", "T3", "T5"),))])
         await _first(run, "task_start", job="long", task="T1")
         jd.edit(Edit("delete", "T5"))  # its agent is out already (roaming): recalled
-        assert "long:0:T5" in jd._recalled
-        jd.fence("long:0:T9", 1)  # a stale copy of an agent of this job (epoch 0) must stay refused
+        assert "long:0:T5" in jd.book.orders.recalled
+        jd.book.fence("long:0:T9", 1)  # a stale copy of an agent of this job (epoch 0) must stay refused
         jd.submit([BAD])
         assert await run.log.wait_finished({"long", "bad"}, timeout=15)
         # the failed job's robot renews its lease as free: nothing can carry the cancel any more
         for _ in range(300):
-            if "bad" not in jd._cancelled and not jd._recalled:
+            if "bad" not in jd.book.orders.cancelled and not jd.book.orders.recalled:
                 break
             await asyncio.sleep(0.01)
-        assert "bad" not in jd.control_state().cancelled and not jd._cancelled
-        assert not jd._recalled
-        assert ("long:0:T9", jd.inc, 1) in jd.control_state().fenced  # safety: a stale copy stays refused
+        assert "bad" not in jd.book.control_state().cancelled and not jd.book.orders.cancelled
+        assert not jd.book.orders.recalled
+        assert ("long:0:T9", jd.book.inc, 1) in jd.book.control_state().fenced  # safety: a stale copy stays refused
         assert not jd.book.jobs and set(jd.book.ended) == {"long", "bad"}
 
 

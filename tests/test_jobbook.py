@@ -40,7 +40,7 @@ class World:
         self.site = _site(robots, on_failure)
         self.book = JobBook(self.site, self, "inc1")
         self.taken_out: list[str] = []
-        self.book.take_out = lambda robot, reason: self.taken_out.append(robot)
+        self.orders_seen: set[str] = set()  # recalls published so far (a host acts on each once)
         self.records: list[dict[str, Any]] = []
         self.out: dict[str, MobileAgent] = {}  # copies travelling, by agent id
         self.recalled: set[str] = set()
@@ -67,14 +67,15 @@ class World:
         assert agent.id not in self.out or self.out[agent.id].epoch < agent.epoch
         self.out[agent.id] = MobileAgent.from_bytes(agent.to_bytes(), site=self.site.prefix)
 
-    def recall(self, agent_id: str) -> None:
-        self.recalled.add(agent_id)
+    def orders_changed(self) -> None:
+        # what a host takes from the published standing orders: new recalls and cancels
+        orders = self.book.orders
+        self.recalled |= orders.recalled - self.orders_seen
+        self.orders_seen = set(orders.recalled)
+        self.cancelled_jobs |= orders.cancelled
 
-    def fence(self, agent_id: str, epoch: int) -> None:
-        pass
-
-    def cancelled(self, job_id: str) -> None:
-        self.cancelled_jobs.add(job_id)
+    def take_out(self, robot: str, reason: str) -> None:
+        self.taken_out.append(robot)
 
     def new_version(self, version: int) -> None:
         for p in self.progress.values():  # mu_seq reaches every robot at once here

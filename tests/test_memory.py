@@ -10,7 +10,6 @@ from pathlib import Path
 
 import pytest
 
-from teop_hw import distributor
 from teop_hw.bench_soak import growth, slope
 from teop_hw.config import load_site
 from teop_hw.errors import ConfigError
@@ -79,7 +78,7 @@ async def test_a_daemons_log_keeps_no_record_in_memory_but_writes_and_counts_eve
         await asyncio.to_thread(router.close)
 
 
-async def test_jdist_remembers_the_finished_jobs_only_up_to_its_limit(tmp_path: Path, monkeypatch) -> None:
+async def test_jdist_remembers_the_finished_jobs_only_up_to_its_limit(tmp_path: Path) -> None:
     site = load_site(write_ring(tmp_path / "ring.toml", 10, jobs=1, tasks=2, duration_s=0.001))
     async with SiteRun(site, events_path=tmp_path / "ev.jsonl") as run:
         assert run.log is not None and run.distributor is not None
@@ -98,11 +97,11 @@ async def test_jdist_remembers_the_finished_jobs_only_up_to_its_limit(tmp_path: 
         assert status["plans"] == {} and status["active_sequences"] == []
         with pytest.raises(ConfigError, match="m3-19"):  # a recent id is still refused
             dist.submit([Job("m3-19", site.jobs[0].sequences)])
-        monkeypatch.setattr(distributor, "FENCE_MEMORY", 5)  # the default is 10,000: the same bound
+        dist.book.orders.limit = 5  # the default is 10,000: the same bound
         for i in range(8):
-            dist.fence(f"gone{i}:0", 1)
+            dist.book.fence(f"gone{i}:0", 1)
         assert dist.status()["memory"]["fences"] == 5
-        assert [a for a, _i, _e in dist.control_state().fenced] == [f"gone{i}:0" for i in range(3, 8)]
+        assert [a for a, _i, _e in dist.book.control_state().fenced] == [f"gone{i}:0" for i in range(3, 8)]
 
 
 def test_growth_is_the_least_squares_slope_after_the_warm_up() -> None:

@@ -98,11 +98,11 @@ async def test_fleet_status_names_every_robot_with_why_link_and_battery(tmp_path
         jd = run.distributor
         assert jd is not None
         # R2's battery (6900 mV) is below the threshold an operator sets: it leaves the pool by itself
-        await _until(lambda: "R2" in jd.pool)
+        await _until(lambda: "R2" in jd.book.robots)
         await jd.order({"op": "threshold", "robot": "R2", "mv": 7000})
-        await _until(lambda: "R2" not in jd.pool and "battery" in jd.fleet()["R2"]["why"])
+        await _until(lambda: "R2" not in jd.book.robots and "battery" in jd.fleet()["R2"]["why"])
         await jd.order({"op": "drain", "robot": "R3"})
-        await _until(lambda: "R3" not in jd.pool and jd.fleet()["R3"]["why"].startswith("drained"))
+        await _until(lambda: "R3" not in jd.book.robots and jd.fleet()["R3"]["why"].startswith("drained"))
         code, out, err = await _teop("fleet", "status", "--site", str(path), "--connect", run.endpoint)
         assert code == 0, err
         lines = out.splitlines()

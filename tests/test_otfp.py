@@ -134,7 +134,7 @@ async def test_bad_edits_are_refused_and_change_nothing():
             with pytest.raises(EditError, match=reason):
                 run.distributor.edit(edit)
             assert "\n" not in str(reason)
-        assert run.distributor.db.version == 0
+        assert run.distributor.book.db.version == 0
         records = await _finish(run, ["J1"])
     assert _ran(records, "J1") == ["T1", "T2", "T3"]
     assert not kinds(records, "sequence_updated")
@@ -157,7 +157,7 @@ async def test_a_robot_joining_mid_run_takes_work_at_once():
     site = _site(robots=2)
     site = site.__class__(**{**site.__dict__, "deferred": ("R2",)})
     async with SiteRun(site, events_path=None) as run:
-        assert run.distributor.pool == {"R1"}
+        assert run.distributor.book.robots == {"R1"}
         run.distributor.submit([Job(f"J{i}", (_plan(),)) for i in range(1, 4)])
         await _wait(run, "task_start", job="J1", task="T1")
         await run.start_host("R2")
@@ -181,7 +181,7 @@ async def test_an_operator_drain_takes_the_robot_out_after_its_job():
         assert reply["applied"].startswith(f"{robot} leaves the pool after its job")
         left = await _wait(run, "robot_left", robot=robot)
         records = await _finish(run, ["J1", "J2", "J3", "J4"])
-        assert run.distributor.pool == {"R1", "R2"} - {robot}
+        assert run.distributor.book.robots == {"R1", "R2"} - {robot}
     assert left["reason"] == "operator"
     mine = [r for r in kinds(records, "task_start") if r["robot"] == robot]
     assert [r["job"] for r in mine] == [start["job"]] * 3  # it finished its job, then took none
@@ -248,7 +248,7 @@ async def test_an_edit_that_would_start_a_task_away_from_its_hand_off_spot_is_re
             await t.request(t.key("jdist", "edit"), json.dumps({"kind": "move", "task": "T1", "after": "T3"}).encode(),
                             timeout=5.0)
         assert "\n" not in str(exc.value)
-        assert run.distributor.db.version == 0
+        assert run.distributor.book.db.version == 0
         records = await _finish(run, ["J1", "J2"])
     assert _ran(records, "J1") == _ran(records, "J2") == ["T1", "T2", "T3"]
 
@@ -276,7 +276,7 @@ async def test_a_jobs_file_naming_a_deleted_task_is_refused_with_its_field():
             await t.request(t.key("jdist", "submit"), json.dumps(
                 {"source": "jobs.toml", "jobs": [{"id": "J1", "sequences": [["T1", "T2", "T3"]]}]}).encode(),
                 timeout=5.0)
-        assert run.distributor.unfinished() == []
+        assert run.distributor.book.unfinished() == []
         assert run.distributor.submit([Job("J2", (("T1", "T3"),))]) == ["J2"]
         records = await _finish(run, ["J2"])
     assert _ran(records, "J2") == ["T1", "T3"]

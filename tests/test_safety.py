@@ -99,11 +99,11 @@ async def test_a_stale_copy_is_refused_by_hosts_and_by_the_claim_before_a_task()
     site = _site(idempotent=True, robots=2, jobs=1)
     async with SiteRun(site, events_path=None) as run:
         jd = run.distributor
-        jd.paused = True  # nothing is released: the agent below is the only one about
+        jd.book.pause(True)  # nothing is released: the agent below is the only one about
         jd.submit(site.jobs)
-        agent = next(iter(jd._jobs["J1"].agents.values()))
+        agent = next(iter(jd.book.jobs["J1"].agents.values()))
         stale = MobileAgent.from_bytes(agent.to_bytes(), site=site.prefix)
-        jd.fence(agent.id, 1)  # as if re-issued with epoch 1
+        jd.book.fence(agent.id, 1)  # as if re-issued with epoch 1
         await asyncio.sleep(0.3)  # the standing orders reach the hosts
         t = jd.transport
         with pytest.raises(MigrationError, match="stale"):
@@ -124,7 +124,7 @@ async def test_operator_orders_are_answered_once_applied_or_refused():
             return json.loads(await t.request(t.key("jdist", "control"), json.dumps(d).encode(), timeout=5.0))
 
         assert (await order(op="drain", robot="R2"))["applied"] == "R2 left the pool"
-        await until(lambda: run.distributor.pool == {"R1"}, 5.0, "R2 out of the pool")
+        await until(lambda: run.distributor.book.robots == {"R1"}, 5.0, "R2 out of the pool")
         assert (await order(op="resume", robot="R2"))["applied"] == "R2 is in the pool"
         assert (await order(op="threshold", robot="R1", mv=7000))["applied"] == "R1 battery threshold 7000 mV"
         assert run.host("R1").battery_threshold_mv == 7000
@@ -145,13 +145,13 @@ async def test_operator_orders_are_answered_once_applied_or_refused():
 async def test_a_late_joining_host_learns_standing_orders(tmp_path):
     site = _site(idempotent=True, robots=2, jobs=1)
     async with SiteRun(site, events_path=None) as run:
-        run.distributor.paused = True
+        run.distributor.book.pause(True)
         run.distributor.submit(site.jobs)
-        run.distributor.fence("J1:0:T1", 3)
-        run.distributor.recall("J1:0:T2")
+        run.distributor.book.fence("J1:0:T1", 3)
+        run.distributor.book.recall("J1:0:T2")
         await run.stop_host("R2")
         host = await run.start_host("R2")
-        assert host._fence[("J1:0:T1", run.distributor.inc)] == 3
+        assert host._fence[("J1:0:T1", run.distributor.book.inc)] == 3
         assert host.recalled("J1:0:T2")
 
 
@@ -164,14 +164,14 @@ async def test_the_saved_state_restores_the_job_book_ledger_and_orders(tmp_path)
         jd.submit(site.jobs)
         await _first(run, lambda r: r["kind"] == "task_start" and r["task"] == "T2")
         before = jd.status()
-        inc = jd.inc
+        inc = jd.book.inc
         jd.store.close()
         jd.store = None
         # a second distributor object (as after kill -9 and a restart) reads it back
         again = JobDistributor(site, jd.transport)
         assert StateStore(path).load(again)
         after = again.status()
-    assert again.inc == inc
+    assert again.book.inc == inc
     for key in ("held", "jobs", "plans", "active_sequences"):
         assert after[key] == before[key], key
     assert set(after["waiting"]) == set(before["waiting"])
@@ -183,9 +183,9 @@ async def test_a_closing_host_refuses_a_retried_hand_over_too():
     site = _site(idempotent=True, robots=2, jobs=1)
     async with SiteRun(site, events_path=None) as run:
         jd = run.distributor
-        jd.paused = True
+        jd.book.pause(True)
         jd.submit(site.jobs)
-        agent = next(iter(jd._jobs["J1"].agents.values()))
+        agent = next(iter(jd.book.jobs["J1"].agents.values()))
         agent.hop_seq = 5
         run.host("X1").closing = True
         t = jd.transport

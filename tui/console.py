@@ -51,7 +51,7 @@ async def run_embedded(site: Site, *, events_path: Path | None, time_scale: floa
         else:  # each browser tab is a console attached to this run's router
             await serve(console_command(site, connect=control.endpoints,
                                         time_scale=time_scale / (site.time_scale or 1.0)), site.name, web)
-        unfinished = set(run.distributor.unfinished())
+        unfinished = set(run.distributor.book.unfinished())
         for jid in unfinished:
             run.distributor.fail_job(jid, QUIT_REASON)
         await run.log.wait_finished(unfinished, timeout=5.0)  # their job_failed records reach the log

@@ -73,10 +73,10 @@ async def test_every_attack_of_the_issue_is_refused_logged_and_the_jobs_finish(t
                 await attempt("forged agent EVIL to R3", who, t, "node/R3/inbox", agent(p, "EVIL:0:EVIL", "EVIL", EVIL))
                 await attempt("forged agent EVIL to R2", who, t, "node/R2/inbox", agent(p, "EVIL:0:EVIL", "EVIL", EVIL))
                 await attempt("forged release", who, t, "jdist/release",
-                              json.dumps({"agent": "J1:0:T1", "epoch": 0, "inc": run.distributor.inc,
+                              json.dumps({"agent": "J1:0:T1", "epoch": 0, "inc": run.distributor.book.inc,
                                           "robot": "R2", "resources": ["psi1"]}).encode())
                 await attempt("forged return of T2", who, t, "jdist/inbox",
-                              agent(p, "J1:0:T2", "J1", T2, mode="returning", inc=run.distributor.inc,
+                              agent(p, "J1:0:T2", "J1", T2, mode="returning", inc=run.distributor.book.inc,
                                     outcome={"ok": True, "robot": "R1"}))
                 await attempt("mu_seq v999 delete T3", who, t, "node/R2/inbox", _mu_seq(p, 999))
                 await attempt("forged job_done event", who, t, "events/inbox",
@@ -91,7 +91,7 @@ async def test_every_attack_of_the_issue_is_refused_logged_and_the_jobs_finish(t
             assert first.ok
             await attempt("replayed message", "R1 key (copy)", anon, "jdist/status", sealed)
             # Publications nobody answers: standing orders and the log's own stream.
-            forged_orders = json.dumps({"version": 10**6, "inc": run.distributor.inc,
+            forged_orders = json.dumps({"version": 10**6, "inc": run.distributor.book.inc,
                                         "cancelled": ["J1", "J2", "J3", "J4"], "recalled": [], "fenced": []}).encode()
             forged_done = json.dumps({"ts": time.time(), "kind": "job_done", "job": "J3",
                                       "id": "jdist/evil.0/1"}).encode()

@@ -151,7 +151,7 @@ async def test_attack_1b_a_flood_of_claims_for_made_up_agents_proves_nothing(tmp
         key = f"{run.site.prefix}/jdist/claim"
 
         def claim(k: int) -> bytes:
-            return json.dumps({"robot": "R1", "agent": [f"FAKE{k}:0:T1", jd.inc, 0], "job": f"FAKE{k}",
+            return json.dumps({"robot": "R1", "agent": [f"FAKE{k}:0:T1", jd.book.inc, 0], "job": f"FAKE{k}",
                                "seq": 0}).encode()
 
         started = time.monotonic()

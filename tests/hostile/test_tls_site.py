@@ -42,7 +42,7 @@ async def test_a_tls_site_runs_and_keeps_out_who_has_no_certificate(tmp_path):
     hosts = []
     try:
         hosts = await start_hosts(site, nodes, [ep], time_scale=1.0, transport=pc, security=pc_sec)
-        while not {"R1", "R2"} <= dist.pool:
+        while not {"R1", "R2"} <= dist.book.robots:
             await asyncio.sleep(0.05)
         with pytest.raises(TransportError):  # no certificate: no session at all
             await Transport.open(site.prefix, connect=[ep], extra={

@@ -28,15 +28,15 @@ async def test_fake_tokens_never_enter_the_pool(tmp_path):
     async with SiteRun(site, events_path=tmp_path / "ev.jsonl", security=sec) as run:
         dist = run.distributor
         assert dist is not None and run.log is not None
-        assert await _settle(lambda: dist.pool == {"R1", "R2", "R3"})
+        assert await _settle(lambda: dist.book.robots == {"R1", "R2", "R3"})
         await run.stop_host("R3")
-        assert await _settle(lambda: "R3" not in dist.pool)
+        assert await _settle(lambda: "R3" not in dist.book.robots)
         anon, _thief = await attackers(sec, run.endpoint)
         p = site.prefix
         for fake in ("R3", "R9", "X1"):  # a site robot that is down, a stranger, a relay
             anon.declare_token(f"{p}/alive/robot/{fake}")
         await asyncio.sleep(1.5)  # longer than a lease renewal period of the real robots
-        assert dist.pool == {"R1", "R2"}, dist.pool
+        assert dist.book.robots == {"R1", "R2"}, dist.book.robots
         ids = set(dist.submit(site.jobs))
         assert await run.log.wait_finished(ids, timeout=30)
         await run.log.settle()
