@@ -180,15 +180,15 @@ class JobBook(FaultBook):
         self.dirty.add(js.job.id)
         outcome = wire.outcome_of(agent.outcome)
         ok = outcome.ok
-        robot = outcome.robot if isinstance(outcome.robot, str) else ""
+        robot = _text(outcome.robot)
         hold: Hold | None = None
         if not ok and robot and not outcome.cancelled and not outcome.fenced \
                 and self.site.on_task_failure == "hold":
             # The robot failed mid-task and may still stand in the zone: the zone stays its own.
-            task = outcome.task if isinstance(outcome.task, str) and outcome.task else agent.task_ids[0]
+            task = _text(outcome.task) or agent.task_ids[0]
             hold = Hold(robot, agent.job, agent.id,
                         [r for r in mine.resources if self.ledger.holder(r) == agent.id],
-                        f"task {task} of {agent.job} failed: {outcome.reason if isinstance(outcome.reason, str) and outcome.reason else 'no reason given'}",
+                        f"task {task} of {agent.job} failed: {_text(outcome.reason) or 'no reason given'}",
                         cause="failed", task=task, since=time.time())
             self.holds.setdefault(robot, []).append(hold)
             self.fx.emit("resources_held", robot=robot, job=agent.job, agent=agent.id,
@@ -216,7 +216,7 @@ class JobBook(FaultBook):
                             outcome.now if isinstance(outcome.now, list) else None,
                             outcome.stdb_version if isinstance(outcome.stdb_version, int) else 0)
         elif not outcome.cancelled and js.failed is None:
-            self._fail(js, outcome.reason if isinstance(outcome.reason, str) and outcome.reason else "task failed")
+            self._fail(js, _text(outcome.reason) or "task failed")
         elif agent.serves.free and not sp.done and not sp.finished and js.failed is None:
             # A recalled first agent never booked a robot: the sequence has not started.
             self.active.discard((agent.job, agent.seq))
@@ -334,6 +334,11 @@ class JobBook(FaultBook):
             self._check_finished(js)
         self.try_release()
         return True
+
+
+def _text(value: object) -> str:
+    """An outcome's text field, "" when it is left out (UNSET) or null."""
+    return value if isinstance(value, str) else ""
 
 
 __all__ = ["CLEAR_THEN", "ENDED_MEMORY", "Effects", "Ended", "Hold", "JobBook", "JobState", "SeqPlan",

@@ -5,8 +5,9 @@ from __future__ import annotations
 import pytest
 
 from teop_hw.config import site_from_dict
-from teop_hw.distributor import ResourceLedger, group_shared, pack_job
+from teop_hw.ledger import ResourceLedger
 from teop_hw.model import FREE, Job, RobotState
+from teop_hw.packing import group_shared, pack_job
 
 
 def _site(task_resources: dict[str, list[str]]):
