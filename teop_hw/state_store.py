@@ -80,6 +80,13 @@ class StateStore:
         self.saves = 0
         self.failures = 0
 
+    def checkpoint(self) -> None:
+        """Copy the write-ahead log back into the file and empty it (RunError if SQLite cannot)."""
+        try:
+            self._db.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+        except sqlite3.Error as exc:
+            raise RunError(f"--state {self.path}: cannot checkpoint the state file: {exc}") from exc
+
     def close(self) -> None:
         try:
             self._db.close()

@@ -166,7 +166,7 @@ def fill(path: Path) -> int:
 
 def _fill_under(store: StateStore, disk: Path) -> None:
     """The disk full, and SQLite's write-ahead log emptied first, so no save fits anywhere."""
-    store._db.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+    store.checkpoint()
     fill(disk / "filler")
 
 

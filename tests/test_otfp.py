@@ -290,9 +290,9 @@ async def test_a_new_distributor_learns_the_edits_from_the_robots():
         run.distributor.edit(Edit("insert", "X", after="T1", **X))
         await _wait(run, "sequence_updated", robot="R1", version=1)
         fresh = JobDistributor(site, run.distributor.transport)  # knows nothing, as after a restart
-        assert fresh.db.version == 0 and "X" not in fresh.tasks
+        assert fresh.book.db.version == 0 and "X" not in fresh.book.tasks
         assert await fresh.learn_edits("R1") == 1
-        assert fresh.tasks["X"].resources == frozenset({"psiX"})
+        assert fresh.book.tasks["X"].resources == frozenset({"psiX"})
         assert fresh.submit([Job("K", (_plan(),))]) == ["K"]
         assert sorted(t for a in fresh.book.jobs["K"].agents.values() for t in a.task_ids) == ["T1", "T2", "T3", "X"]
         assert fresh.book.jobs["K"].plans() == [["T1", "X", "T2", "T3"]]
