@@ -12,6 +12,7 @@ import pytest
 from teop_hw import protocol as wire
 from teop_hw.agent import MobileAgent
 from teop_hw.config import load_site
+from teop_hw.distributor import JobDistributor
 from teop_hw.edit_check import validate_edit
 from teop_hw.errors import AgentRejected, MigrationError
 from teop_hw.gen import write_ring
@@ -21,6 +22,7 @@ from teop_hw.packing import pack_job
 from teop_hw.runner import SiteRun
 from teop_hw.sequence import Edit, EditError
 from teop_hw.standing_orders import StandingOrders
+from teop_hw.state_store import StateStore
 from teop_hw.transport import Transport
 
 # The outcomes hosts write (host.py commence_execution / update_state, agent.py's recall), key
@@ -130,3 +132,22 @@ async def test_a_retried_submit_is_acked_and_a_different_one_under_its_id_refuse
             await client.close()
     submitted = [r["job"] for r in run.log.records if r["kind"] == "job_submitted"]
     assert submitted == ["x1", "x2"]  # each job once, however often it was sent
+
+
+async def test_a_restarted_distributor_still_knows_a_repeat_from_its_state_file(tmp_path: Path) -> None:
+    site = load_site(write_ring(tmp_path / "ring.toml", 10, jobs=1, tasks=2, duration_s=0.01))
+    running, ended = Job("r1", (("T1", "T2"),)), Job("e1", (("T1", "T2"),))
+    async with SiteRun(site, events_path=tmp_path / "ev.jsonl") as run:
+        assert run.log is not None and run.distributor is not None
+        jd = run.distributor
+        jd.store = StateStore(tmp_path / "jd.state")
+        assert jd.submit([ended]) == ["e1"]
+        assert await run.log.wait_finished({"e1"}, timeout=30)
+        jd.book.pause(True)  # r1 stays in the book, not yet released
+        assert jd.submit([running]) == ["r1"]
+        again = JobDistributor(site, jd.transport)
+        assert StateStore(tmp_path / "jd.state").load(again) and again.restored
+        assert "e1" in again.book.ended and "r1" in again.book.jobs
+        for job in (running, ended):
+            assert again.book.repeats(job)
+            assert not again.book.repeats(Job(job.id, (("T2", "T1"),)))
