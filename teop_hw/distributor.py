@@ -160,10 +160,12 @@ class JobDistributor(OperatorDesk, SequenceCourier):
         submission (a retry after an unknown outcome: acked, not refused as taken). A job id
         taken by a different submission is refused, as before."""
         try:
-            first = jobs_from_json(data, source, self.site)
+            jobs = jobs_from_json(data, source, self.site)
         except ConfigError:
-            first = []  # whatever is wrong, the parse below says it as it always has
-        repeats = {j.id for j in first if self.book.repeats(j)}
+            jobs = []  # whatever is wrong, the parse below says it as it always has
+        repeats = {j.id for j in jobs if self.book.repeats(j)}
+        if jobs and all(j.id in repeats or not self.book.known(j.id) for j in jobs):
+            return jobs, repeats
         taken = (jid for jid in self.book.known_ids() if jid not in repeats)
         return jobs_from_json(data, source, self.site, taken=taken), repeats
 
@@ -173,7 +175,8 @@ class JobDistributor(OperatorDesk, SequenceCourier):
             source = str(data.get("source", "<submit>"))
             jobs, repeats = self._parse_submission(data.get("jobs"), source)
             fresh = [j for j in jobs if j.id not in repeats]
-            taken = set(self.submit(fresh, source)) | repeats if fresh else repeats
+            # only a batch of repeats alone skips submit (each of them was saved when it was taken)
+            taken = set(self.submit(fresh, source)) | repeats if fresh or not repeats else repeats
             accepted = [j.id for j in jobs if j.id in taken]
         except StorageError as exc:
             raise ValueError(f"{exc}: nothing accepted") from None
