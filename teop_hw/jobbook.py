@@ -14,9 +14,15 @@ the release queues (:mod:`ledger`), and decides:
   a task that failed on a live robot keeps its resources held and the robot out of service
   until an operator clears it (``on_task_failure = "hold"``, :meth:`JobBook.clear`).
 
-What it decides reaches the world only through :class:`Effects` (events, agents sent,
-recalls, fences, cancels, a new database version), which :class:`~teop_hw.distributor.
-JobDistributor` wires to Zenoh. Tests drive it directly.
+It keeps the standing orders too (:mod:`standing_orders`: cancelled jobs, recalled agents,
+fences). What it decides reaches the world only through :class:`Effects` (events, agents
+sent, the standing orders published, a robot taken out, a new database version), which
+:class:`~teop_hw.distributor.JobDistributor` wires to Zenoh. Tests drive it directly.
+
+The book is built in layers, one module each: :mod:`jobbook_state` (what it knows and the
+primitives), :mod:`jobbook_plans` (release, plan surgery, wound-wait), :mod:`jobbook_faults`
+(holds, lost robots, re-issue) and this one (the fleet, submission, returns, edits; the edit
+checks themselves are the pure functions of :mod:`edit_check`).
 
 Deadlock. Circular wait cannot arise: jobs are DAGs (Kahn's algorithm at load) and all
 agents acquire resources in one global order (submission order). Hold-and-wait remains: a
@@ -29,7 +35,7 @@ in the pool, and admission slots are handed out in the same first-come order. Ev
 started sequence therefore has a robot, and the earliest unfinished job always progresses.
 Edits can break the one order (a task moved or inserted before an agent that already holds
 what it needs, and may wait for it): wound-wait recalls that younger holder and queues it
-again behind (:meth:`JobBook._wound`).
+again behind (:meth:`~teop_hw.jobbook_plans.PlanSurgery._wound`).
 """
 
 from __future__ import annotations
