@@ -150,16 +150,17 @@ class JobBook(FaultBook):
             return False  # a retried hand-over: already relinquished
         if agent.id not in js.out:
             raise AgentRejected(f"agent {agent.id!r} is not out")
-        self.check_outcome(js, agent, runner)
-        self.relinquish(agent)
+        outcome = wire.outcome_of(agent.outcome)  # typed once: a malformed one is refused here
+        self.check_outcome(js, agent, outcome, runner)
+        self.relinquish(agent, outcome)
         return True
 
-    def check_outcome(self, js: JobState, agent: MobileAgent, runner: str | None) -> None:
+    def check_outcome(self, js: JobState, agent: MobileAgent, outcome: wire.TaskOutcome,
+                      runner: str | None) -> None:
         """AgentRejected unless the book could have produced this return: an outcome naming a
         robot (a task ran: done, failed, held) names the robot the book has for the agent's
         sequence; one naming none is a recall J_Dist made, of a copy no robot runs. (The guard
         makes sure the signer hosts the robot an outcome names.)"""
-        outcome = wire.outcome_of(agent.outcome)
         named = outcome.robot if isinstance(outcome.robot, str) else None
         holder = js.robot_of.get(agent.seq)
         if named is not None or outcome.ok:
@@ -177,14 +178,15 @@ class JobBook(FaultBook):
             raise AgentRejected(f"agent {agent.id!r} returned as recalled while it runs on {runner}; only "
                                 f"{runner} returns it")
 
-    def relinquish(self, agent: MobileAgent) -> None:
+    def relinquish(self, agent: MobileAgent, outcome: wire.TaskOutcome) -> None:
+        """An agent the book has out is home with ``outcome`` (checked): its resources go back
+        (or stay held where its robot may stand) and the plan follows what the robot ran."""
         js = self.jobs[agent.job]
         mine = js.agents[agent.id]
         self._came_home(agent.id)
         js.out.discard(agent.id)
         js.returned.add(agent.id)
         self.dirty.add(js.job.id)
-        outcome = wire.outcome_of(agent.outcome)
         ok = outcome.ok
         robot = _text(outcome.robot)
         hold: Hold | None = None
