@@ -57,10 +57,18 @@ class HostClock(WorldClock):
 
 
 class HostWait:
-    """Tracks whether a device's host is between a reply and its next request."""
+    """Tracks whether a device's host is between a reply and its next request.
 
-    def __init__(self, cap_s: float = 0.02) -> None:
+    The world waits (in real time) up to ``cap_s`` for that request, and up to ``moving_cap_s``
+    while ``moving()`` says the robot's wheels turn: a host starved of CPU (a loaded test
+    machine) then costs its robot no world time, instead of the robot driving on blind and
+    losing its line; a host that stopped for good stalls the world that long once."""
+
+    def __init__(self, cap_s: float = 0.02, *, moving: Callable[[], bool] | None = None,
+                 moving_cap_s: float = 0.25) -> None:
         self.cap_s = cap_s
+        self.moving = moving
+        self.moving_cap_s = moving_cap_s
         self._since: float | None = None
 
     def replied(self) -> None:
@@ -70,7 +78,10 @@ class HostWait:
         self._since = None
 
     def __call__(self) -> bool:
-        return self._since is not None and time.monotonic() - self._since < self.cap_s
+        if self._since is None:
+            return False
+        waited = time.monotonic() - self._since
+        return waited < self.cap_s or (self.moving is not None and waited < self.moving_cap_s and self.moving())
 
 
 class BenchClock:
@@ -143,7 +154,7 @@ class WorldBacking(Backing):
         self.clock = WorldClock(world)
         self.dt = world.dt
         self._hooks: list[Callable[[], None]] = []
-        self.host_wait = HostWait()
+        self.host_wait = HostWait(moving=lambda: bool(self.body.left_pct or self.body.right_pct))
         world.holds.append(self.host_wait)
         self.host_clock = HostClock(world, self.host_wait.heard)
         """The clock to give the driver of this robot."""

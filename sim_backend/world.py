@@ -32,7 +32,9 @@ MAX_SPEED_CM_S = 30.0  # at 100 % and a nominal battery
 NOMINAL_MV = 8000.0
 US_MAX_CM = 255.0
 CLAW_REACH_CM = 11.0
-HOLD_MAX_S = 0.05  # longest real-time wait of the world for one emulated device's host
+HOLD_MAX_S = 0.05  # longest real-time wait of the world, per step, for an emulated device's host
+HOLD_SPIN_S, HOLD_POLL_S = 0.002, 0.001  # look again at once for 2 ms, then sleep between looks:
+# a longer spin would take the CPU from the very host it waits for
 
 
 @dataclass
@@ -128,8 +130,8 @@ class World:
             while True:
                 if self.holds:
                     held = time.monotonic()
-                    while any(hold() for hold in self.holds) and time.monotonic() - held < HOLD_MAX_S:
-                        await asyncio.sleep(0)
+                    while any(hold() for hold in self.holds) and (waited := time.monotonic() - held) < HOLD_MAX_S:
+                        await asyncio.sleep(0.0 if waited < HOLD_SPIN_S else HOLD_POLL_S)
                     start += time.monotonic() - held
                 self.step()
                 due = start + (self.tick - base_tick) * self.dt * time_scale

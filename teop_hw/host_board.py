@@ -8,12 +8,15 @@ import logging
 from typing import Any
 
 from . import protocol as wire
-from .errors import AgentRejected
+from .errors import AgentRejected, TeopError
 from .events import EventSink
 from .model import RobotState
 from .transport import Transport
 
 log = logging.getLogger(__name__)
+
+ASK_STATE_TIMEOUTS_S = (0.5, 1.0, 2.0, 4.0)
+"""How long each direct ask of a robot the board has no state for waits (then it waits for beacons)."""
 
 
 class StateBoard:
@@ -135,6 +138,8 @@ class BeaconBoard(StateBoard, _HostsShare):
         self._dormant: dict[str, tuple[tuple[RobotState, bool, bool], tuple[str, int | None] | None]] = {}
         """Robots whose host's token vanished: their last state, restored when it comes back."""
         self._ready: asyncio.Future | None = None
+        self._asking: dict[str, asyncio.Future] = {}
+        """Robots alive but not on the board (their beacons missed): asked for their state."""
 
     async def join(self, node_id: str, *, robot: bool) -> None:
         """``node_id``'s host uses this board from now on (it has heard every beacon so far)."""
@@ -152,6 +157,25 @@ class BeaconBoard(StateBoard, _HostsShare):
         for _key, payload in await t.gather(t.key(wire.BEACONS), timeout=0.5):
             self._on_beacon("", payload)
 
+    async def _ask_state(self, robot: str) -> None:
+        """An idle robot does not beacon again, so a beacon this board missed (its subscription
+        not yet at the router, a gather answered late on a loaded machine) would leave the robot
+        off the board for good and agents waiting for a robot it already is: ask it directly
+        (non-robot nodes have no state to answer; a few tries, then it is left to its beacons)."""
+        t = self._transport
+        try:
+            if self._ready is not None:
+                await asyncio.shield(self._ready)
+            for timeout in ASK_STATE_TIMEOUTS_S:
+                if robot in self._states or robot in self._dormant:
+                    return
+                for _key, payload in await t.gather(t.key(wire.state(robot)), timeout=timeout):
+                    self._on_beacon("", payload)
+        except TeopError as exc:
+            log.debug("asking %s for its state: %s", robot, exc)
+        finally:
+            self._asking.pop(robot, None)
+
     def _on_node_token(self, key: str, alive: bool) -> None:
         """A host gone (crashed, frozen, cut off) serves no agent: agents stop heading for its
         robot and wait (backing off) instead of walking to it and back. Its last state comes
@@ -160,6 +184,8 @@ class BeaconBoard(StateBoard, _HostsShare):
         robot = key.rsplit("/", 1)[-1]
         if robot in self._local:
             return
+        if alive and robot not in self._states and robot not in self._dormant and robot not in self._asking:
+            self._asking[robot] = asyncio.ensure_future(self._ask_state(robot))
         if not alive:
             last = self._states.get(robot)
             if last is not None:
@@ -180,6 +206,11 @@ class BeaconBoard(StateBoard, _HostsShare):
             self._dormant.pop(b.robot, None)
             self.update(b.robot, wire.state_of(b.state), b.busy, b.accepting,
                         wire.state_of(b.working) if b.working else None)
+
+    def _close(self) -> None:
+        for task in self._asking.values():
+            task.cancel()
+        self._asking.clear()
 
 
 class ProcessSink(_HostsShare):
