@@ -3,7 +3,9 @@
 :data:`REGISTRY` is the one place that knows the drivers: each entry names the module and
 class (imported only when that driver is picked, so a missing optional package such as
 nxt-python or bleak only matters to whoever picks it) and the typed options model that
-:func:`check_options` validates at site load. Adding a driver touches this file only.
+:func:`check_options` validates at site load. Adding a driver touches this file only (and,
+for one with an emulated device, ``teop_hw.robotfactory``, which injects the emulator:
+drivers never import ``sim_backend``).
 """
 
 from __future__ import annotations
@@ -12,7 +14,10 @@ import importlib
 from dataclasses import dataclass
 from typing import Any, Mapping
 
+from teop_hw.errors import DriverError
+
 from .base import Colour, LinkState, RobotDriver
+from .link import Emulator
 from .options import (
     BleOptions,
     NxtOptions,
@@ -40,7 +45,7 @@ class DriverEntry:
 
 REGISTRY: dict[str, DriverEntry] = {
     "timed": DriverEntry("drivers.timed", "TimedRobot", TimedOptions),
-    "sim": DriverEntry("sim_backend.robot", "SimRobot", SimOptions, in_world=True),
+    "sim": DriverEntry("", "SimRobot", SimOptions, in_world=True),  # sim_backend.robot, built by teop_hw.robotfactory
     "nxt": DriverEntry("drivers.nxt", "NxtRobot", NxtOptions, extra="nxt"),
     "serial": DriverEntry("drivers.serial_robot", "SerialRobot", SerialOptions),
     "ble": DriverEntry("drivers.ble_robot", "BleRobot", BleOptions, extra="ble"),
@@ -60,9 +65,13 @@ def needs_world(name: str, options: Mapping[str, Any] | None) -> bool:
 
 
 def make_driver(name: str, robot_id: str, options: Mapping[str, Any] | None = None, *,
-                world: Any = None, strict: bool = True) -> RobotDriver:
+                world: Any = None, strict: bool = True, emulator: Emulator | None = None,
+                **backends: Any) -> RobotDriver:
     """Build the driver called ``name`` for robot ``robot_id``.
 
+    ``emulator`` starts the emulated device of an ``emulate = true`` robot and ``backends``
+    are the driver's library back ends (bleak's ``backend``/``scanner_backend``): both are
+    injected by ``teop_hw.robotfactory``, which also builds the in-world ``sim`` robots.
     Raises ValueError for an unknown driver or a bad option (``strict=False`` converts
     option strings from a command line); DriverError if the driver's library is missing."""
     entry = REGISTRY.get(name)
@@ -71,19 +80,19 @@ def make_driver(name: str, robot_id: str, options: Mapping[str, Any] | None = No
     opts = parse(entry.options, options, strict=strict)
     if needs_world(name, options) and world is None:
         raise ValueError(f"{name} robots with these options live in a simulated world: the site needs a [world]")
+    if not entry.module:
+        raise ValueError(f"{name} robots are built by teop_hw.robotfactory.make_driver (they live in its world)")
     try:
         module = importlib.import_module(entry.module)
     except ImportError as exc:
-        from teop_hw.errors import DriverError
-
         hint = f": pip install 'teop-hw[{entry.extra}]'" if entry.extra else ""
         raise DriverError(robot_id, f"the {name} driver needs {exc.name}{hint}") from exc
     cls = getattr(module, entry.cls)
-    if entry.in_world:
-        return cls(robot_id, dict(options or {}), world)
     if name == "timed":
         return cls(robot_id, options)
-    return cls(robot_id, opts, world=world)
+    if emulator is not None:
+        return cls(robot_id, opts, world=world, emulator=emulator, **backends)
+    return cls(robot_id, opts, world=world, **backends)
 
 
 def check_options(name: str, options: Mapping[str, Any]) -> tuple[str, str] | None:

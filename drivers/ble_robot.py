@@ -10,7 +10,7 @@ asyncio-native, so this driver needs no worker thread: each call has a timeout i
 
 ``backend`` / ``scanner_backend`` (constructor arguments, not site options) swap bleak's
 platform backend, as ``BleakClient(..., backend=...)`` does: the emulated robot in
-``sim_backend.ble_robot`` plugs in there.
+``sim_backend.ble_robot`` plugs in there (``teop_hw.robotfactory`` passes it with ``emulator``).
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from bleak.exc import BleakError
 
 from .lineproto import LineAssembler, frame, parse
 from .linerobot import BoardReset, LineRobot, Refused
-from .link import Emulation
+from .link import Emulator
 from .options import BleOptions
 from .worker import Worker
 
@@ -38,9 +38,9 @@ class BleRobot(LineRobot):
     driver_name = "ble"
     opts: BleOptions
 
-    def __init__(self, robot_id: str, opts: BleOptions, *, world: Any = None,
+    def __init__(self, robot_id: str, opts: BleOptions, *, world: Any = None, emulator: Emulator | None = None,
                  backend: Any = None, scanner_backend: Any = None) -> None:
-        super().__init__(robot_id, opts, world=world)
+        super().__init__(robot_id, opts, world=world, emulator=emulator)
         self.backend, self.scanner_backend = backend, scanner_backend
         self._client: BleakClient | None = None
         self._lines = LineAssembler()
@@ -48,13 +48,6 @@ class BleRobot(LineRobot):
         self.mtu = 23
         self.write_size = self.mtu - ATT_HEADER
         """The longest write without response the link takes (bleak's max_write_without_response_size)."""
-
-    async def _start_emulation(self) -> Emulation:
-        from sim_backend.ble_robot import EmulatedBleakClient, EmulatedBleakScanner, start_world_ble_robot
-
-        robot = await start_world_ble_robot(self.world, self.robot_id, self.opts)
-        self.backend, self.scanner_backend = EmulatedBleakClient, EmulatedBleakScanner
-        return robot
 
     def _target(self) -> str:
         if self.emulation is not None:

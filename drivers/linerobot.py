@@ -21,7 +21,7 @@ from teop_hw.errors import DriverError
 
 from .base import Colour, LinkState
 from .lineproto import PROTOCOL_MAJOR, Snapshot
-from .link import LinkedDriver
+from .link import Emulator, LinkedDriver
 from .options import LineOptions
 
 
@@ -42,8 +42,9 @@ class LineRobot(LinkedDriver):
     opts: LineOptions
     driver_name = "line"
 
-    def __init__(self, robot_id: str, opts: LineOptions, *, world: Any = None) -> None:
-        super().__init__(robot_id, opts, world=world)
+    def __init__(self, robot_id: str, opts: LineOptions, *, world: Any = None,
+                 emulator: Emulator | None = None) -> None:
+        super().__init__(robot_id, opts, world=world, emulator=emulator)
         self._seq = itertools.cycle(range(1, 256))
         self._snap: Snapshot | None = None
         self._snap_at = -1e9

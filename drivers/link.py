@@ -22,7 +22,7 @@ import itertools
 import math
 import statistics
 import time
-from typing import Any, Callable, Protocol, TypeVar
+from typing import Any, Awaitable, Callable, Protocol, TypeVar
 
 from teop_hw.errors import DriverError
 
@@ -69,6 +69,12 @@ class Emulation(Protocol):
     async def stop(self) -> None: ...
 
 
+Emulator = Callable[[Any, str, Any], Awaitable[Emulation]]
+"""Starts a driver's emulated device: ``(world, robot_id, opts)``; injected by the layer that
+builds drivers (``teop_hw.robotfactory``), as bleak takes a backend, so drivers never import
+their emulators."""
+
+
 AUTO_PERIODS = 16
 """How many of the latest control periods an "auto" speed is read from."""
 AUTO_FIRST = 0.3
@@ -81,10 +87,12 @@ class LinkedDriver(RobotDriver, abc.ABC):
     clock_s: Callable[[], float] | None = None
     """Set for an emulated robot: simulated seconds, logged with its task events."""
 
-    def __init__(self, robot_id: str, opts: LinkOptions, *, world: Any = None) -> None:
+    def __init__(self, robot_id: str, opts: LinkOptions, *, world: Any = None,
+                 emulator: Emulator | None = None) -> None:
         super().__init__(robot_id)
         self.opts = opts
         self.world = world
+        self.emulator = emulator
         self.clock: Clock = RealClock()
         self.emulation: Emulation | None = None
         self._link = LinkState.DISCONNECTED
@@ -143,7 +151,9 @@ class LinkedDriver(RobotDriver, abc.ABC):
         return isinstance(exc, (OSError, EOFError, TimeoutError))
 
     async def _start_emulation(self) -> Emulation:
-        raise DriverError(self.robot_id, f"the {type(self).__name__} driver has no emulated device")
+        if self.emulator is None:
+            raise DriverError(self.robot_id, f"the {type(self).__name__} driver has no emulated device")
+        return await self.emulator(self.world, self.robot_id, self.opts)
 
     # -- connection ----------------------------------------------------------------------------
     def link_state(self) -> LinkState:

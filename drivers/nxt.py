@@ -51,7 +51,7 @@ from teop_hw.errors import DriverError
 
 from . import nxt_rfcomm
 from .base import Colour, LinkState
-from .link import Emulation, LinkedDriver
+from .link import Emulator, LinkedDriver
 from .options import NxtOptions
 
 BATTERY_POLL_S = 3.0
@@ -88,8 +88,9 @@ class _DevFileSock(nxt.backend.devfile.DevFileSock):
 class NxtRobot(LinkedDriver):
     opts: NxtOptions
 
-    def __init__(self, robot_id: str, opts: NxtOptions, *, world: Any = None) -> None:
-        super().__init__(robot_id, opts, world=world)
+    def __init__(self, robot_id: str, opts: NxtOptions, *, world: Any = None,
+                 emulator: Emulator | None = None) -> None:
+        super().__init__(robot_id, opts, world=world, emulator=emulator)
         self._brick: nxt.brick.Brick | None = None
         self._sensors: dict[str, Any] = {}
         self._motors: dict[str, nxt.motor.Motor] = {}
@@ -107,11 +108,6 @@ class NxtRobot(LinkedDriver):
         self.keep_alives = 0
 
     # -- link ------------------------------------------------------------------------------------
-    async def _start_emulation(self) -> Emulation:
-        from sim_backend.nxt_brick import start_world_brick
-
-        return await start_world_brick(self.world, self.robot_id, self.opts)
-
     def _is_link_error(self, exc: BaseException) -> bool:
         if isinstance(exc, (nxt.error.DirectProtocolError, nxt.error.SystemProtocolError)):
             return False  # the brick answered: it refused a command

@@ -17,7 +17,7 @@ import serial
 
 from .lineproto import LineAssembler, frame, parse
 from .linerobot import BoardReset, LineRobot, Refused
-from .link import Emulation
+from .link import Emulator
 from .options import SerialOptions
 
 
@@ -25,15 +25,11 @@ class SerialRobot(LineRobot):
     driver_name = "serial"
     opts: SerialOptions
 
-    def __init__(self, robot_id: str, opts: SerialOptions, *, world: Any = None) -> None:
-        super().__init__(robot_id, opts, world=world)
+    def __init__(self, robot_id: str, opts: SerialOptions, *, world: Any = None,
+                 emulator: Emulator | None = None) -> None:
+        super().__init__(robot_id, opts, world=world, emulator=emulator)
         self._port: serial.Serial | None = None
         self._lines = LineAssembler()
-
-    async def _start_emulation(self) -> Emulation:
-        from sim_backend.serial_robot import start_world_serial_robot
-
-        return await start_world_serial_robot(self.world, self.robot_id, self.opts)
 
     def _device(self) -> str:
         return self.emulation.device if self.emulation is not None else (self.opts.device or "")

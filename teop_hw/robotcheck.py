@@ -28,13 +28,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, AsyncIterator, Awaitable, Callable, TextIO
 
-from drivers import DRIVERS, NEEDS_WORLD, make_driver, needs_world
+from drivers import DRIVERS, NEEDS_WORLD, needs_world
 from sim_backend.layout import LAYOUTS
 from sim_backend.world import World
 
 from .config import load_site
 from .errors import ConfigError, DriverError, UnsupportedError
 from .model import WorldSpec
+from .robotfactory import make_driver
 from .siteedit import set_robot_options
 
 PULSE_PCT = 30.0

@@ -26,7 +26,7 @@ from typing import Any, Mapping, Sequence
 
 import zenoh
 
-from drivers import make_driver, needs_world
+from drivers import needs_world
 
 from .checker import Report, check_records
 from .distributor import JobDistributor
@@ -35,6 +35,7 @@ from .events import EventLog, EventSink
 from .fleet import ClearCommand, clearer, hold_text
 from .host import Host
 from .model import Job, NodeKind, Site
+from .robotfactory import make_driver
 from .transport import Transport, open_session, sessions_for
 
 START_AT_ONCE = 64  # hosts starting concurrently (each waits ~1 s to claim its node)

@@ -18,7 +18,6 @@ from nxt.motor import Port as MotorPort
 from nxt.motor import RegulationMode, RunState
 from nxt.sensor import Mode, Port, Type
 
-from drivers import make_driver
 from drivers.base import Colour
 from drivers.nxt import BATTERY_POLL_S
 from sim_backend.backing import BenchBacking
@@ -26,6 +25,7 @@ from sim_backend.layout import paper_testbed
 from sim_backend.nxt_brick import BATTERY_COUNT_TO_MV, SAG_MV_AT_FULL_POWER, EmulatedNxtBrick
 from sim_backend.world import World
 from teop_hw.errors import DriverError
+from teop_hw.robotfactory import make_driver
 
 FAST = {"call_timeout_s": 0.5, "link_timeout_s": 1.0, "reconnect_max_s": 0.2}
 

@@ -7,12 +7,12 @@ import asyncio
 
 import pytest
 
-from drivers import make_driver
 from drivers.base import Colour
 from sim_backend.layout import paper_testbed
 from sim_backend.world import World
 from teop_hw import behaviours
 from teop_hw.errors import UnsupportedError
+from teop_hw.robotfactory import make_driver
 
 
 @pytest.mark.parametrize("x, heading", [(200.0, 90.0), (198.0, 85.0)])
