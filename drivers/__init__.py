@@ -45,7 +45,8 @@ class DriverEntry:
 
 REGISTRY: dict[str, DriverEntry] = {
     "timed": DriverEntry("drivers.timed", "TimedRobot", TimedOptions),
-    "sim": DriverEntry("", "SimRobot", SimOptions, in_world=True),  # sim_backend.robot, built by teop_hw.robotfactory
+    # where the sim robot's class is (for config's capability check); teop_hw.robotfactory builds it
+    "sim": DriverEntry("sim_backend.robot", "SimRobot", SimOptions, in_world=True),
     "nxt": DriverEntry("drivers.nxt", "NxtRobot", NxtOptions, extra="nxt"),
     "serial": DriverEntry("drivers.serial_robot", "SerialRobot", SerialOptions),
     "ble": DriverEntry("drivers.ble_robot", "BleRobot", BleOptions, extra="ble"),
@@ -80,7 +81,7 @@ def make_driver(name: str, robot_id: str, options: Mapping[str, Any] | None = No
     opts = parse(entry.options, options, strict=strict)
     if needs_world(name, options) and world is None:
         raise ValueError(f"{name} robots with these options live in a simulated world: the site needs a [world]")
-    if not entry.module:
+    if entry.in_world:
         raise ValueError(f"{name} robots are built by teop_hw.robotfactory.make_driver (they live in its world)")
     try:
         module = importlib.import_module(entry.module)

@@ -28,6 +28,8 @@ from typing import Any
 from teop_hw.config import read_toml, restrict_robots, site_from_dict
 from teop_hw.errors import TeopError
 from teop_hw.model import Site
+from teop_hw.report import makespan
+from teop_hw.runner import run_site
 
 _KEEP = ("slot", "bay_count", "battery_mv", "drain_mv_per_s")
 BUILDS: dict[str, dict[str, Any]] = {"nxt": {"touch_port": None, "light_left_port": 1, "light_right_port": 2,
@@ -71,9 +73,6 @@ def emulated_site(path: str | Path, *, driver: str = "nxt", latency_ms: float = 
 
 
 async def _measure(args: argparse.Namespace) -> list[dict[str, Any]]:
-    from teop_hw.report import makespan
-    from teop_hw.runner import run_site
-
     out = []
     for k in args.robots:
         extra = {"speed_scale": args.speed_scale} if args.speed_scale is not None else {}

@@ -16,6 +16,7 @@ from .agent import AgentTask, MobileAgent
 from .config import site_from_dict
 from .model import RobotState, Site, Step
 from .runner import SiteRun, run_site
+from .sequence import Edit
 
 OPS = ("sort", "merge", "add", "sub", "div")
 
@@ -185,8 +186,6 @@ async def bench_sequence(site: Site, *, edits: int, interval_s: float, time_scal
                          processes: int = 1, out: TextIO = sys.stdout) -> dict[str, Any]:
     """Apply ``edits`` reorders while the site's jobs run; how long until every robot has
     each new version (``sequence_updated`` after ``sequence_released``)."""
-    from .sequence import Edit
-
     tasks = [t for t in site.jobs[0].sequences[0]] if site.jobs else []
     if len(tasks) < 3:
         raise ValueError("the site's first job needs at least 3 tasks to reorder")

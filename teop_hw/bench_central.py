@@ -35,16 +35,17 @@ import time
 from collections import Counter
 from contextlib import AsyncExitStack
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, AsyncIterator, Callable, Sequence, TextIO
+from typing import Any, AsyncIterator, Callable, Sequence, TextIO
 
+from . import cliargs
+from .bench import write_json
+from .central import CentralRun
 from .checker import check_records
 from .config import site_from_dict
 from .errors import ConfigError, RunError
 from .model import Job, Site
-
-if TYPE_CHECKING:  # the runner and Zenoh load only when a bench runs (cli.py imports this module)
-    from .central import CentralRun
-    from .runner import SiteRun
+from .runner import SiteRun
+from .transport import Outcome, Transport
 
 OPS = ("sort", "merge", "add", "sub", "div")
 TASK_SECONDS = 2.0  # the paper's emulated tasks (Section 7.1)
@@ -167,8 +168,6 @@ class WireCounter:
         self.counts[(prefix, kind, what)] += n
 
     def __enter__(self) -> "WireCounter":
-        from .transport import Outcome, Transport
-
         ask, gather, publish, subscribe = Transport.ask, Transport.gather, Transport.publish, Transport.subscribe
         self._saved = {"ask": ask, "gather": gather, "publish": publish, "subscribe": subscribe}
         counter = self
@@ -204,8 +203,6 @@ class WireCounter:
         return self
 
     def __exit__(self, *exc: Any) -> None:
-        from .transport import Transport
-
         for name, fn in self._saved.items():
             setattr(Transport, name, fn)
 
@@ -310,9 +307,6 @@ async def bench_central(tasks_per_job: Sequence[int], *, nodes: int = 100, jobs:
                         policy: str | None = None, processes: int = 1,
                         out: TextIO = sys.stdout) -> dict[str, Any]:
     """The three systems on one site, batch after batch; one row per tasks-per-job."""
-    from .central import CentralRun
-    from .runner import SiteRun
-
     counts = list(dict.fromkeys(tasks_per_job))
     with tempfile.TemporaryDirectory(prefix="teop-central-") as tmp:
         site = build_site(emulation_site_dict(nodes, max(counts), robots=robots, policy=policy), Path(tmp))
@@ -525,8 +519,6 @@ async def bench_sweep(robot_counts: Sequence[int], task_seconds: Sequence[float]
 async def _central_point(central_site: Site, jobs: Sequence[Job], timeout: float, processes: int,
                          mode: str) -> dict[str, Any]:
     """One central design at one sweep point: tasks/s, its server's CPU and its robots' processes'."""
-    from .central import CentralRun
-
     async with bounded(CentralRun(central_site, robot_processes=processes, mode=mode),
                        f"the {mode} central run", sys.stderr) as central:
         s0 = await central.server_stats()
@@ -549,8 +541,6 @@ def _per_core(rate: float, cpu_s: float, wall_s: float) -> float | None:
 
 async def _sweep_point(site: Site, central_site: Site, batched_site: Site, r: int, d: float,
                        processes: int) -> dict[str, Any]:
-    from .runner import SiteRun
-
     timeout = 120.0 + 6.0 * 4 * r * d
     jobs = pipeline_jobs(r, 3 * r, f"{r}d{d:g}")
     tasks = r * 3 * r
@@ -680,35 +670,31 @@ def _floats(text: str) -> list[float]:
 
 def add_parser(bsub: Any) -> None:
     """``teop bench central`` (registered by cli.py)."""
-    from .cli import _count, _counts, _ranged
-
     p = bsub.add_parser("central", help="Fig. 3: mobile agents against a central scheduler",
                         description="Runs the mobile-agent system and a central scheduler over Zenoh "
                                     "request/reply on the same generated site and jobs, batch after "
                                     "batch; per tasks-per-job the average time per task and the "
                                     "messages per task of both.")
-    p.add_argument("--tasks-per-job", type=_counts, default=[5, 10, 20, 30, 50], metavar="5,10,20,30,50")
-    p.add_argument("--nodes", type=_count, default=100)
-    p.add_argument("--robots", type=_count, default=None, help="robots (default: 10%% of the nodes)")
-    p.add_argument("--jobs", type=_count, default=10, help="jobs per batch (default 10)")
-    p.add_argument("--time-scale", type=_ranged("time_scale"), default=0.05, metavar="X")
-    p.add_argument("--repeats", type=_count, default=1, help="runs per point; the median is reported")
+    p.add_argument("--tasks-per-job", type=cliargs.counts, default=[5, 10, 20, 30, 50], metavar="5,10,20,30,50")
+    p.add_argument("--nodes", type=cliargs.count, default=100)
+    p.add_argument("--robots", type=cliargs.count, default=None, help="robots (default: 10%% of the nodes)")
+    p.add_argument("--jobs", type=cliargs.count, default=10, help="jobs per batch (default 10)")
+    p.add_argument("--time-scale", type=cliargs.ranged("time_scale"), default=0.05, metavar="X")
+    p.add_argument("--repeats", type=cliargs.count, default=1, help="runs per point; the median is reported")
     p.add_argument("--policy", choices=("conscientious", "guided"), default=None,
                    help="the agents' walk (default: the site default)")
-    p.add_argument("--processes", type=_ranged("processes"), default=1, metavar="N",
+    p.add_argument("--processes", type=cliargs.ranged("processes"), default=1, metavar="N",
                    help="agents' hosts in N worker processes (messages are then counted only here); "
                         "in the sweep, the processes of the agents' hosts and of the central robots (at least 2)")
     p.add_argument("--sweep", action="store_true",
                    help="also grow robots and the task rate to find where the server saturates a core")
-    p.add_argument("--sweep-robots", type=_counts, default=[10, 40], metavar="10,40")
+    p.add_argument("--sweep-robots", type=cliargs.counts, default=[10, 40], metavar="10,40")
     p.add_argument("--sweep-task-seconds", type=_floats, default=[0.05, 0.01, 0.002], metavar="0.05,0.01,0.002")
     p.add_argument("--json", type=Path, metavar="FILE", help="write the rows (a JSON list)")
     p.add_argument("--plot", type=Path, metavar="FILE.png", help="draw Fig. 3")
 
 
 async def run_cli(args: Any, out: TextIO = sys.stdout) -> int:
-    from .bench import write_json
-
     data = await bench_central(args.tasks_per_job, nodes=args.nodes, jobs=args.jobs, robots=args.robots,
                                time_scale=args.time_scale, repeats=args.repeats, policy=args.policy,
                                processes=args.processes, out=out)

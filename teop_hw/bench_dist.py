@@ -17,7 +17,9 @@ import time
 from pathlib import Path
 from typing import Any, Sequence, TextIO
 
+from . import cliargs
 from .agent import RETURNING, MobileAgent
+from .bench import write_json
 from .config import site_from_dict
 from .jobbook import JobBook
 from .model import FREE, Job, RobotState, Site
@@ -140,21 +142,17 @@ def bench_distributor(queued: Sequence[int], *, events: int = 2000, robots: int 
 
 def add_parser(bsub: Any) -> None:
     """``teop bench distributor`` (registered by cli.py)."""
-    from .cli import _count, _counts
-
     p = bsub.add_parser("distributor", help="the distributor's cost per event against its backlog",
                         description="Drives the job book and ledger without Zenoh: QUEUED jobs wait "
                                     "behind ROBOTS in progress; times each return and mid-task "
                                     "release (microseconds, p50/p99).")
-    p.add_argument("--queued", type=_counts, default=[50, 500, 5000], metavar="50,500,5000")
-    p.add_argument("--events", type=_count, default=2000, help="returns timed per backlog")
-    p.add_argument("--robots", type=_count, default=4)
+    p.add_argument("--queued", type=cliargs.counts, default=[50, 500, 5000], metavar="50,500,5000")
+    p.add_argument("--events", type=cliargs.count, default=2000, help="returns timed per backlog")
+    p.add_argument("--robots", type=cliargs.count, default=4)
     p.add_argument("--json", type=Path, metavar="FILE")
 
 
 def run_cli(args: Any, out: TextIO = sys.stdout) -> int:
-    from .bench import write_json
-
     data = bench_distributor(args.queued, events=args.events, robots=args.robots, out=out)
     if args.json:
         write_json(args.json, data)

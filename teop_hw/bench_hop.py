@@ -29,7 +29,9 @@ import time
 from pathlib import Path
 from typing import Any, Sequence, TextIO
 
+from . import cliargs
 from .agent import AgentTask, MobileAgent
+from .bench import write_json
 from .config import load_site
 from .migration import hand_over
 from .model import FREE, RobotState, Step
@@ -223,20 +225,16 @@ async def bench_hop(*, samples: int = 300, visits: int = 16, out: TextIO = sys.s
 
 def add_parser(bsub: Any) -> None:
     """``teop bench hop`` (registered by cli.py)."""
-    from .cli import _count
-
     p = bsub.add_parser("hop", help="one hand-over next to Zenoh's raw round trip",
                         description="Round trips of a plain Zenoh query to another process, of "
                                     "Transport.ask, and of a real agent hand-over to a host in another "
                                     "process and in this one (p50/p90, milliseconds).")
-    p.add_argument("--samples", type=_count, default=300)
-    p.add_argument("--visits", type=_count, default=16, help="nodes the agents handed over remember")
+    p.add_argument("--samples", type=cliargs.count, default=300)
+    p.add_argument("--visits", type=cliargs.count, default=16, help="nodes the agents handed over remember")
     p.add_argument("--json", type=Path, metavar="FILE")
 
 
 async def run_cli(args: Any, out: TextIO = sys.stdout) -> int:
-    from .bench import write_json
-
     data = await bench_hop(samples=args.samples, visits=args.visits, out=out)
     if args.json:
         write_json(args.json, data)

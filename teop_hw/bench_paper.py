@@ -23,10 +23,27 @@ import time
 from pathlib import Path
 from typing import Any, Sequence, TextIO
 
-from .bench_central import OPS, TASK_SECONDS, bounded, build_site, emulation_site_dict
+from . import cliargs
+from .bench import bench_pipeline, write_json
+from .bench_central import (
+    OPS,
+    PAPER_FIG3,
+    TASK_SECONDS,
+    bench_central,
+    bench_sweep,
+    bounded,
+    build_site,
+    emulation_site_dict,
+    grant_overlaps,
+    plot_central,
+    plot_sweep,
+)
+from .central import CentralRun, simulate
 from .checker import check_records
 from .errors import RunError
+from .gantt import PAPER_SPEEDUP, draw_runs, plot_pipeline
 from .model import Job, Site
+from .runner import SiteRun
 
 PAPER_FIG9 = ("Section 7.2 (Fig. 9): J1 and J6 purely sequential, J2..J5 two independent sequences "
               "each; 'the proposed system manages to execute the two sequences of tasks within a job "
@@ -85,8 +102,6 @@ async def run_both(site: Site, jobs: Sequence[Job], *, time_scale: float, label:
     ideal schedule (site seconds from the first start)."""
     import dataclasses
 
-    from .central import CentralRun, simulate
-    from .runner import SiteRun
 
     timeout = 60.0 + 3.0 * sum(site.tasks[t].duration_s for j in jobs for t in j.tasks) * time_scale
     t0 = time.monotonic()
@@ -161,7 +176,6 @@ def summarize(res: dict[str, Any], jobs: Sequence[Job]) -> dict[str, Any]:
         per_job.append(row)
     mk = {side: round(_makespan(spans), 3) for side, spans in sides.items()}
     a_check, c_check = check_records(res["agents"]), check_records(res["central"])
-    from .bench_central import grant_overlaps
 
     return {"jobs": per_job, "makespan_s": mk,
             "agents_of_ideal": round(mk["ideal"] / mk["agents"], 4) if mk["agents"] else None,
@@ -261,15 +275,13 @@ def _med(xs: Sequence[float | None]) -> float | None:
 
 def add_parsers(bsub: Any) -> None:
     """``teop bench fig9``, ``teop bench pipelines`` and ``teop bench all`` (registered by cli.py)."""
-    from .cli import _count, _ranged
-
     for name, helptext in (("fig9", "Fig. 9: jobs of sequential and independent tasks"),
                            ("pipelines", "Section 5.5: parallel tasks and pipelines sharing a resource"),
                            ("all", "every paper experiment, written up as DIR/report.md with PNGs")):
         p = bsub.add_parser(name, help=helptext, description=helptext + "; agents, central scheduler and "
                                                                         "the ideal schedule side by side.")
-        p.add_argument("--nodes", type=_count, default=100)
-        p.add_argument("--time-scale", type=_ranged("time_scale"), default=0.05, metavar="X")
+        p.add_argument("--nodes", type=cliargs.count, default=100)
+        p.add_argument("--time-scale", type=cliargs.ranged("time_scale"), default=0.05, metavar="X")
         p.add_argument("--policy", choices=("conscientious", "guided"), default=None,
                        help="the agents' walk (default: the site default)")
         if name == "all":
@@ -283,8 +295,6 @@ def add_parsers(bsub: Any) -> None:
 
 
 async def run_cli(args: Any, out: TextIO = sys.stdout) -> int:
-    from .bench import write_json
-
     if args.bench == "all":
         return await bench_all(args.out, nodes=args.nodes, time_scale=args.time_scale, policy=args.policy,
                                quick=args.quick, sweep=args.sweep, out=out)
@@ -311,8 +321,6 @@ def _ok(s: dict[str, Any]) -> bool:
 
 def plot_fig9(res: dict[str, Any], out: str | Path) -> Path:
     """Fig. 9 as Gantt charts by job: agents, central scheduler, ideal."""
-    from .gantt import draw_runs
-
     ideal = [dict(r, ts=r["ts"] * res["time_scale"]) for r in res["ideal"]]  # on the runs' wall-clock scale
     return draw_runs([("mobile agents", res["agents"]), ("central server", res["central"]),
                       ("greedy schedule, zero overhead", ideal)], out, by="robot", clock="wall")
@@ -368,10 +376,6 @@ async def bench_all(out_dir: Path, *, nodes: int = 100, time_scale: float = 0.05
 
     ``pipeline_task_s``, ``pipeline_robots``, ``central_tasks`` and ``central_jobs`` shrink the
     runs (tests)."""
-    from .bench import bench_pipeline, write_json
-    from .bench_central import PAPER_FIG3, bench_central, plot_central
-    from .gantt import PAPER_SPEEDUP, plot_pipeline
-
     out_dir.mkdir(parents=True, exist_ok=True)
     started = time.strftime("%Y-%m-%d %H:%M:%S")
     t0 = time.monotonic()
@@ -414,8 +418,6 @@ async def bench_all(out_dir: Path, *, nodes: int = 100, time_scale: float = 0.05
     md += [f"Verdict: {cen['verdict']}. Checks: agents {_fmt(cen['agents_check'])}, central "
            f"{_fmt(cen['central_check'])}.", "", "![central](central.png)", ""]
     if sweep:
-        from .bench_central import bench_sweep, plot_sweep
-
         print("== central sweep", file=out, flush=True)
         rows = await bench_sweep([10, 40], [0.05, 0.01, 0.002], nodes=nodes, policy=policy, out=out)
         write_json(out_dir / "sweep.json", rows)

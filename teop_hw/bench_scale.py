@@ -25,7 +25,12 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
+from .bench import handover_overheads
+from .checker import check_records
+from .config import load_site
 from .errors import ConfigError, RunError, TeopError
+from .gen import write_ring
+from .runner import SiteRun, _peak_rss_mb, nominal_work_s, split_nodes
 
 POLICIES = ("guided", "conscientious")
 ROW_TIMEOUT_S = 1800.0
@@ -67,11 +72,6 @@ def percentile(values: Sequence[float], q: float) -> float | None:
 async def run_row(site_path: Path, *, processes: int, time_scale: float, idle_s: float,
                   launched: float, events: Path | None, timeout_s: float | None) -> dict[str, Any]:
     """One site, started, left idle, then its jobs run to the end (in this process)."""
-    from .bench import handover_overheads
-    from .checker import check_records
-    from .config import load_site
-    from .runner import SiteRun, _peak_rss_mb, nominal_work_s, split_nodes
-
     site = load_site(site_path)
     row: dict[str, Any] = {"nodes": len(site.nodes), "robots": len(site.robot_nodes),
                            "policy": site.migration.policy, "processes": processes,
@@ -189,8 +189,6 @@ def bench_scale(sizes: Sequence[int], policies: Sequence[str], *, processes: int
                 seed: int = 0, jobs: int = 10, tasks: int = 10, idle_s: float = 3.0,
                 timeout_s: float | None = None, keep: Path | None = None, out=sys.stdout) -> dict[str, Any]:
     """Every size x policy as its own run; the rows and the command that re-measures them."""
-    from .gen import write_ring
-
     for pol in policies:
         if pol not in POLICIES:
             raise ConfigError("<command line>", "--policy", f"unknown policy {pol!r} ({', '.join(POLICIES)})")

@@ -24,8 +24,11 @@ from pathlib import Path
 from typing import Any, Sequence, TextIO
 
 from .bench import handover_overheads, ideal_makespan_slots, pipeline_site
-from .distributor import pack_job
+from .distributor import JobDistributor, pack_job
+from .events import EventLog
+from .runner import free_port, start_hosts, stop_hosts
 from .security import SiteSecurity
+from .transport import Transport
 
 
 def _pct(values: Sequence[float], q: float) -> float:
@@ -66,11 +69,6 @@ def guard_per_hop(hops: int = 5000, mode: str = "sign") -> dict[str, Any]:
 
 async def _pipeline_over_network(robots: int, jobs: int, tasks: int, task_seconds: float,
                                  signed: bool, mode: str = "sign") -> dict[str, Any]:
-    from .distributor import JobDistributor
-    from .events import EventLog
-    from .runner import free_port, start_hosts, stop_hosts
-    from .transport import Transport
-
     site = pipeline_site(robots, jobs, tasks, task_seconds)
     sec = SiteSecurity.ephemeral(site, mode=mode) if signed else None
     ep = f"tcp/127.0.0.1:{free_port()}"

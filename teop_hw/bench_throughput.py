@@ -24,7 +24,14 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any, Sequence, TextIO
 
+from . import cliargs
+from .bench import write_json
 from .bench_central import middle_80, rate_of
+from .checker import check_records
+from .config import load_site
+from .errors import ConfigError
+from .gen import write_ring
+from .runner import run_site
 
 CHAIN = ("end_to_returned", "returned_to_released", "released_to_first_hop", "first_hop_to_start", "gap")
 
@@ -105,11 +112,6 @@ def stage_chain(records: Sequence[dict[str, Any]]) -> dict[str, float | None]:
 
 async def run_row(*, nodes: int, jobs: int, tasks: int, task_s: float, processes: int, policy: str | None,
                   directory: Path) -> dict[str, Any]:
-    from .checker import check_records
-    from .config import load_site
-    from .gen import write_ring
-    from .runner import run_site
-
     path = write_ring(directory / f"ring-{nodes}.toml", nodes, jobs=jobs, tasks=tasks, duration_s=task_s,
                       policy=policy)
     site = load_site(path)
@@ -161,26 +163,21 @@ async def bench_throughput(*, nodes: int = 100, jobs: int = 200, tasks: int = 10
 
 def add_parser(bsub: Any) -> None:
     """``teop bench throughput`` (registered by cli.py)."""
-    from .cli import _count
-
     p = bsub.add_parser("throughput", help="jobs per second through a generated ring",
                         description="Runs a generated ring (teop gen ring) with many short jobs, as "
                                     "teop run does, and reports jobs/s over the middle 80%% of "
                                     "completions, what bounds it and where a stage's time goes.")
-    p.add_argument("--nodes", type=_count, default=100)
-    p.add_argument("--jobs", type=_count, default=200)
-    p.add_argument("--tasks", type=_count, default=10)
+    p.add_argument("--nodes", type=cliargs.count, default=100)
+    p.add_argument("--jobs", type=cliargs.count, default=200)
+    p.add_argument("--tasks", type=cliargs.count, default=10)
     p.add_argument("--task-ms", type=float, default=1.0, metavar="MS", help="nominal milliseconds per task")
-    p.add_argument("--processes", type=_count, default=4)
-    p.add_argument("--repeats", type=_count, default=3)
+    p.add_argument("--processes", type=cliargs.count, default=4)
+    p.add_argument("--repeats", type=cliargs.count, default=3)
     p.add_argument("--policy", choices=("conscientious", "guided"))
     p.add_argument("--json", type=Path, metavar="FILE")
 
 
 async def run_cli(args: argparse.Namespace, out: TextIO = sys.stdout) -> int:
-    from .bench import write_json
-    from .errors import ConfigError
-
     if not 0 < args.task_ms <= 60_000:
         raise ConfigError("<command line>", "--task-ms", f"between 0 and 60000, got {args.task_ms:g}")
     data = await bench_throughput(nodes=args.nodes, jobs=args.jobs, tasks=args.tasks, task_s=args.task_ms / 1e3,

@@ -34,6 +34,7 @@ import msgspec
 
 import drivers
 from drivers import DRIVERS, NEEDS_WORLD, check_fleet, check_options
+from sim_backend.layout import LAYOUTS
 
 from .errors import ConfigError
 from .model import (
@@ -62,6 +63,7 @@ from .model import (
     type_name,
 )
 from .programs import parse_program, step_needs
+from .security_spec import parse_security
 from .sequence import EDIT_KINDS, MalformedEdit, check_edit
 
 _ID = re.compile(ID_PATTERN)
@@ -327,8 +329,6 @@ def site_from_dict(data: Mapping[str, Any], path: str | Path = "<site>") -> Site
     top.allow("site", "migration", "distributor", "resources", "tasks", "nodes", "jobs", "world",
               "script", "security")
     if "security" in data:  # validated here; teop_hw.keys.site_security reads it for the sessions
-        from .keys import parse_security
-
         parse_security(data["security"], file)
     site_t = _Reader(file, top.get("site", dict), "site").shape(SiteTable)
     name = site_t.name
@@ -507,8 +507,6 @@ def _check_when(w: _Reader, when: Mapping[str, str], tasks: Mapping[str, Task],
 
 
 def _world(top: _Reader, file: str) -> WorldSpec:
-    from sim_backend.layout import LAYOUTS
-
     w = _Reader(file, top.get("world", dict), "world")
     wt = w.shape(WorldTable)
     if wt.layout not in LAYOUTS:
@@ -532,8 +530,6 @@ def _check_fleet(file: str, nodes: Mapping[str, NodeSpec], world: WorldSpec | No
     for driver, robots in by_driver.items():
         slots = None
         if world is not None and driver in NEEDS_WORLD:
-            from sim_backend.layout import LAYOUTS
-
             slots = len(LAYOUTS[world.layout]().slots)
         problem = check_fleet(driver, robots, slots)
         if problem:
@@ -578,8 +574,6 @@ def _check_programs(file: str, tasks: Mapping[str, Task], nodes: Mapping[str, No
     """Conditions a program waits for must be reachable; robot options it names must exist."""
     colours = None
     if world is not None:
-        from sim_backend.layout import LAYOUTS
-
         colours = {c.value for c in LAYOUTS[world.layout]().colours}
     robots = [n for n in nodes.values() if n.robot is not None]
     for task in tasks.values():

@@ -24,12 +24,13 @@ import shutil
 import socket
 import ssl
 import sys
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, TextIO
 
 from drivers import nxt_rfcomm
 
+from .config import load_site
+from .findings import Finding
 from .keys import KEYS_ENV, check_keys, plain_note, site_security
 
 LEGO_VENDOR, NXT_PRODUCT = "0694", "0002"
@@ -39,16 +40,6 @@ LOW_FREE_B = 100 * 2**20  # a busy site writes ~10 MB of event log a day: warn b
 NO_FREE_B = 2**20  # below 1 MB the site stalls within minutes
 LIBRARIES = {"nxt": ("nxt", "nxt-python", "nxt"), "ble": ("bleak", "bleak", "ble"),
              "serial": ("serial", "pyserial", "")}
-
-
-@dataclass(frozen=True)
-class Finding:
-    status: str  # "ok", "warn" or "FAIL"
-    what: str
-    fix: str = ""
-
-    def line(self) -> str:
-        return f"{self.status:<4} {self.what}" + (f"\n       fix: {self.fix}" if self.fix else "")
 
 
 class Doctor:
@@ -332,8 +323,6 @@ async def doctor(args: argparse.Namespace, out: TextIO = sys.stdout, d: Doctor |
     site: Any = None
     endpoints = list(args.connect)
     if args.site:
-        from .config import load_site
-
         site = load_site(args.site)
         drivers, devices, found = _site_devices(site, args.node)
         findings += found

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any, Iterable, Sequence
 
 from .errors import ConfigError
+from .events import read_log
 
 JOB_COLOURS = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2",
                "#7f7f7f", "#bcbd22", "#17becf"]
@@ -244,8 +245,6 @@ def draw_runs(runs: Sequence[tuple[str, Sequence[dict[str, Any]]]], out: str | P
 def draw_log(logs: str | Path | Sequence[str | Path], out: str | Path, *, by: str = "both",
              clock: str = "auto", title: str | None = None) -> Path:
     """``teop gantt``: read one or several log files and draw them (one-line errors name the file)."""
-    from .events import read_log
-
     paths = [Path(logs)] if isinstance(logs, (str, Path)) else [Path(p) for p in logs]
     runs = []
     for log in paths:

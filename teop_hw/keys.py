@@ -50,7 +50,6 @@ import ipaddress
 import json
 import os
 import sys
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence, TextIO
 
@@ -60,7 +59,10 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec, ed25519
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
+from . import protocol as wire
+from .config import load_site, read_toml
 from .errors import ConfigError, MessageRejected
+from .findings import Finding
 from .security import (
     ROLES,
     CertificateAuthority,
@@ -72,13 +74,14 @@ from .security import (
     SiteSecurity,
     Trust,
 )
+from .security_spec import SecuritySpec, parse_security
+from .transport import Transport
 
 WARN_DAYS = 14
 DAYS = 90.0  # a PC's certificate and credential: short-lived, renewed by `teop keys issue NAME --renew`
 CA_DAYS = 3650.0
 DENY = "revoked"  # the signed deny list, in the CA directory and each PC's
 KEYS_ENV = "TEOP_KEYS"  # overrides [security] keys: this PC's key directory
-MODES = ("off", "sign", "hmac")
 
 
 # -- files ---------------------------------------------------------------------------------------------
@@ -317,76 +320,8 @@ def _prefix(d: Path) -> str:
 # -- loading what one PC has ------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class SecuritySpec:
-    """The ``[security]`` table of a site file."""
-
-    mode: str = "off"
-    keys: Path | None = None
-    tls: bool = False
-    acl: bool = True
-    limits: Limits = Limits()
-    pcs: Mapping[str, tuple[str, ...]] | None = None
-    """PC name -> the nodes it hosts, for the access control (default: each PC is named after its node)."""
-    routers: tuple[str, ...] = ("jdist",)
-    """Certificate names a client accepts as its router, and that route for the others."""
-
-    @property
-    def on(self) -> bool:
-        return self.mode != "off"
-
-
-_LIMIT_FIELDS = {"max_payload": int, "max_depth": int, "skew_s": float, "rate_per_s": float, "burst": float,
-                 "fresh_per_s": float, "fresh_burst": float, "signer_windows": int, "start_grace_s": float}
-
-
-def parse_security(table: Any, file: str, base: Path | None = None) -> SecuritySpec:
-    """Validate a ``[security]`` table; ConfigError names the field."""
-    if not isinstance(table, Mapping):
-        raise ConfigError(file, "security", "must be a table")
-    known = {"mode", "keys", "tls", "acl", "pcs", "routers", *_LIMIT_FIELDS}
-    for k in table:
-        if k not in known:
-            raise ConfigError(file, f"security.{k}", f"unknown field (known: {', '.join(sorted(known))})")
-    mode = table.get("mode", "sign" if "keys" in table else "off")
-    if mode not in MODES:
-        raise ConfigError(file, "security.mode", f"must be one of {', '.join(MODES)}, not {str(mode)[:40]!r}")
-    keys = table.get("keys")
-    if keys is not None and not isinstance(keys, str):
-        raise ConfigError(file, "security.keys", "must be a path (a string)")
-    if mode != "off" and not keys:
-        raise ConfigError(file, "security.keys", f"mode {mode!r} needs this PC's key directory (teop keys issue)")
-    for flag in ("tls", "acl"):
-        if not isinstance(table.get(flag, False), bool):
-            raise ConfigError(file, f"security.{flag}", "must be true or false")
-    limits: dict[str, Any] = {}
-    for k, kind in _LIMIT_FIELDS.items():
-        if k in table:
-            v = table[k]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0 or v > 1e9:
-                raise ConfigError(file, f"security.{k}", "must be a positive number")
-            limits[k] = kind(v)
-    pcs = table.get("pcs")
-    if pcs is not None and (not isinstance(pcs, Mapping) or not all(
-            isinstance(v, list) and all(isinstance(n, str) for n in v) for v in pcs.values())):
-        raise ConfigError(file, "security.pcs", "must map PC names to lists of node ids")
-    routers = table.get("routers", ["jdist"])
-    if not isinstance(routers, list) or not routers or not all(isinstance(n, str) and n for n in routers):
-        raise ConfigError(file, "security.routers", "must be a list of certificate names (e.g. [\"jdist\"])")
-    path = Path(keys).expanduser() if keys else None
-    if path is not None and not path.is_absolute() and base is not None:
-        path = base / path
-    tls = bool(table.get("tls", False))
-    if tls and mode == "off":
-        raise ConfigError(file, "security.tls", "TLS needs this PC's keys: set security.keys")
-    return SecuritySpec(mode, path, tls, bool(table.get("acl", True)), Limits(**limits),
-                        {str(k): tuple(v) for k, v in pcs.items()} if pcs else None, tuple(routers))
-
-
 def site_security(site: Any) -> SecuritySpec:
     """The ``[security]`` table of ``site``'s file (mode "off" without one, or without a file)."""
-    from .config import read_toml
-
     path = Path(getattr(site, "path", "") or "")
     if not path.is_file():
         return SecuritySpec()
@@ -453,8 +388,6 @@ async def open_site_transport(site: Any, name: str, *, connect: Sequence[str] = 
     else plain; off loopback without TLS refused (``--insecure``: said on stderr).
 
     ``name`` is the session's identity (``jdist``, a node id, ``operator``)."""
-    from .transport import Transport
-
     spec = site_security(site)
     note = refuse_open(spec, [*connect, *listen], listening=bool(listen))
     if note:
@@ -569,8 +502,6 @@ def router_pin(plan: SitePlan, routers: Sequence[str]) -> dict[str, Any]:
 
 def node_keys(prefix: str, node: str) -> list[str]:
     """The exact keys a node's host declares (tokens, queryables) and replies on."""
-    from . import protocol as wire
-
     return [f"{prefix}/{k}" for k in (wire.alive_node(node), wire.alive_robot(node), wire.node_inbox(node),
                                       wire.node_custody(node), wire.node_control(node), wire.node_owner(node),
                                       f"node/{node}/stdb", wire.state(node))]
@@ -656,10 +587,8 @@ def plain_note(endpoints: Iterable[str]) -> str | None:
 
 
 def check_keys(directory: str | Path, mode: str | None = None) -> list[Any]:
-    """Findings (teop_hw.doctor.Finding) for a CA directory or a PC's: chain, expiry, key match,
+    """Findings (teop_hw.findings.Finding) for a CA directory or a PC's: chain, expiry, key match,
     file modes, the deny list, and ``site.secret`` where ``mode`` (the site's, when known) needs it."""
-    from .doctor import Finding
-
     d = Path(directory)
     out: list[Finding] = []
     ca_path = d / "ca.crt"
@@ -699,8 +628,6 @@ def check_keys(directory: str | Path, mode: str | None = None) -> list[Any]:
 
 def _secret(pc: Path, mode: str | None) -> list[Any]:
     """``site.secret`` lets its holder sign as anybody: only where mode = "hmac" needs it."""
-    from .doctor import Finding
-
     path = pc / "site.secret"
     if not path.is_file():
         if mode == "hmac":
@@ -721,8 +648,6 @@ def _public(obj: Any) -> bytes:
 
 
 def _expiry(what: str, path: Path, cert: x509.Certificate) -> list[Any]:
-    from .doctor import Finding
-
     left = (cert.not_valid_after_utc - _now()).total_seconds() / 86400
     if left < 0:
         return [Finding("FAIL", f"{what} {path} expired {-left:.0f} days ago", "issue it again (teop keys issue)")]
@@ -732,16 +657,12 @@ def _expiry(what: str, path: Path, cert: x509.Certificate) -> list[Any]:
 
 
 def _mode(path: Path) -> list[Any]:
-    from .doctor import Finding
-
     if path.stat().st_mode & 0o077:
         return [Finding("FAIL", f"{path} is readable by other users", f"chmod 600 {path}")]
     return []
 
 
 def _check_pc(pc: Path, ca: x509.Certificate, revoked: set[str] | None = None) -> list[Any]:
-    from .doctor import Finding
-
     out: list[Finding] = []
     name = pc.name
     fix = f"teop keys issue {name} --dir {pc.parent}"
@@ -835,8 +756,6 @@ def main(args: argparse.Namespace, out: TextIO = sys.stdout) -> int:
     if args.keys_cmd == "init":
         prefix = args.prefix
         if args.site:
-            from .config import load_site
-
             prefix = load_site(args.site).prefix
         d = init(args.dir, prefix, days=args.days, hosts=args.host, hmac=args.hmac)
         print(f"site CA for {prefix} in {d} (keep {d / 'ca.key'} on this PC only); distributor keys in "

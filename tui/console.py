@@ -9,7 +9,9 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
+from teop_hw.checker import check_records
 from teop_hw.model import Site
+from teop_hw.runner import RunResult
 from teop_hw.site_api import open_embedded, open_remote, open_replay
 
 from .app import TeopApp
@@ -41,9 +43,6 @@ async def run_embedded(site: Site, *, events_path: Path | None, time_scale: floa
     """Start the site here, run the console until the operator quits (with ``web``: serve it to
     browsers until Ctrl-C); returns the run's :class:`~teop_hw.runner.RunResult` (jobs still
     open at quit fail with a reason)."""
-    from teop_hw.checker import check_records
-    from teop_hw.runner import RunResult
-
     wall0, cpu0 = time.monotonic(), _cpu_s()
     async with open_embedded(site, events_path=events_path, time_scale=time_scale, port=port) as (control, run):
         if web is None:

@@ -15,6 +15,7 @@ from rich.text import Text
 from textual.strip import Strip
 from textual.widget import Widget
 
+from sim_backend.layout import LAYOUTS, dist_to_segment, floor_colour
 from teop_hw.model import NodeKind, Site
 from teop_hw.site_api import SiteState
 
@@ -55,8 +56,6 @@ class FloorMap(Widget):
         self.site = site
         self.layout_ = None
         if site.world is not None:
-            from sim_backend.layout import LAYOUTS
-
             self.layout_ = LAYOUTS[site.world.layout]()
         self._state: SiteState | None = None
         self._grids: dict[tuple[int, int], tuple[list[list[Cell]], float]] = {}
@@ -77,7 +76,6 @@ class FloorMap(Widget):
     def _grid(self, cols: int, rows: int) -> tuple[list[list[Cell]], float]:
         if (cols, rows) in self._grids:
             return self._grids[(cols, rows)]
-        from sim_backend.layout import dist_to_segment, floor_colour
 
         L = self.layout_
         assert L is not None
