@@ -23,10 +23,12 @@ load.
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import contextlib
 import dataclasses
 import json
+import os
 import resource
 import statistics
 import sys
@@ -462,8 +464,6 @@ def _figures(records: Sequence[dict[str, Any]], ids: set[str], n: int, jobs: int
 
 def _children_cpu() -> float:
     """CPU seconds used so far by this process's live child processes (from /proc; 0 elsewhere)."""
-    import os
-
     total, me = 0, str(os.getpid())
     tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
     for entry in Path("/proc").iterdir() if Path("/proc").is_dir() else ():
@@ -582,7 +582,7 @@ async def _sweep_point(site: Site, central_site: Site, batched_site: Site, r: in
 
 def plot_central(data: dict[str, Any], out: str | Path) -> Path:
     """Fig. 3: average time per task against tasks per job, both systems (and messages)."""
-    import matplotlib
+    import matplotlib  # here: ~0.5 s to import, only the plots need it
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -626,7 +626,7 @@ def plot_central(data: dict[str, Any], out: str | Path) -> Path:
 
 
 def plot_sweep(rows: Sequence[dict[str, Any]], out: str | Path) -> Path:
-    import matplotlib
+    import matplotlib  # here: ~0.5 s to import, only the plots need it
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -657,8 +657,6 @@ def plot_sweep(rows: Sequence[dict[str, Any]], out: str | Path) -> Path:
 
 
 def _floats(text: str) -> list[float]:
-    import argparse
-
     try:
         values = [float(x) for x in text.split(",") if x.strip()]
     except ValueError:

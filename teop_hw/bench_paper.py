@@ -16,6 +16,7 @@ robot bound to a sequence, exclusive resources) with zero overhead.
 
 from __future__ import annotations
 
+import dataclasses
 import statistics
 import sys
 import tempfile
@@ -100,9 +101,6 @@ async def run_both(site: Site, jobs: Sequence[Job], *, time_scale: float, label:
                    out: TextIO = sys.stdout) -> dict[str, Any]:
     """The jobs on the agents, then on the central scheduler; the records of both and the
     ideal schedule (site seconds from the first start)."""
-    import dataclasses
-
-
     timeout = 60.0 + 3.0 * sum(site.tasks[t].duration_s for j in jobs for t in j.tasks) * time_scale
     t0 = time.monotonic()
     async with bounded(SiteRun(site, events_path=None, time_scale=time_scale), "the agents' site", out) as run:
@@ -327,7 +325,7 @@ def plot_fig9(res: dict[str, Any], out: str | Path) -> Path:
 
 
 def plot_pipelines(data: dict[str, Any], out: str | Path) -> Path:
-    import matplotlib
+    import matplotlib  # here: ~0.5 s to import, only the plots need it
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

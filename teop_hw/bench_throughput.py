@@ -16,6 +16,7 @@ The run is what a user types (``teop gen ring --nodes 100 --jobs 200 --tasks 10 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import tempfile
@@ -135,8 +136,6 @@ async def run_row(*, nodes: int, jobs: int, tasks: int, task_s: float, processes
 async def bench_throughput(*, nodes: int = 100, jobs: int = 200, tasks: int = 10, task_s: float = 0.001,
                            processes: int = 4, repeats: int = 3, policy: str | None = None,
                            out: TextIO = sys.stdout) -> dict[str, Any]:
-    import os
-
     print(f"bench throughput: ring of {nodes} nodes, {jobs} jobs of {tasks} tasks of {task_s * 1e3:g} ms, "
           f"{processes} host process(es), {repeats} run(s)", file=out, flush=True)
     rows = []

@@ -426,7 +426,7 @@ def _run_daemon(coro: Any) -> Any:
     their CPU in the event loop's own machinery, which uvloop does in C (about 12% less CPU
     and 11% more jobs/s in ``teop bench throughput``). The console keeps asyncio's loop."""
     try:
-        import uvloop
+        import uvloop  # optional: not on Windows (pyproject)
     except ImportError:
         return asyncio.run(coro)
     with asyncio.Runner(loop_factory=uvloop.new_event_loop) as runner:

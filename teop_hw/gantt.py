@@ -10,6 +10,8 @@
 
 from __future__ import annotations
 
+import colorsys
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Sequence
@@ -24,8 +26,6 @@ JOB_COLOURS = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b",
 def job_colours(n: int) -> list[str]:
     """``n`` distinct colours: the ten above, then hues a golden angle apart at three lightnesses
     (no two jobs of a chart share a colour, however many there are)."""
-    import colorsys
-
     out = list(JOB_COLOURS[:n])
     i = 0
     while len(out) < n:
@@ -126,8 +126,6 @@ def boxes_and_marks(records: Sequence[dict[str, Any]], clock: str = "auto"
 
 def _ordered(items: Iterable[str]) -> list[str]:
     """Ids in natural order (R2 before R10, order-2 before order-10)."""
-    import re
-
     return sorted(set(items), key=lambda s: [int(p) if p.isdigit() else p for p in re.split(r"(\d+)", s)])
 
 
@@ -160,7 +158,7 @@ def draw_runs(runs: Sequence[tuple[str, Sequence[dict[str, Any]]]], out: str | P
               clock: str = "auto") -> Path:
     """One figure of the panels of several runs (e.g. Fig. 6(a)-(d): 1 to 4 robots), on one
     time scale so the makespans compare at a glance."""
-    import matplotlib
+    import matplotlib  # here: ~0.5 s to import, only the plots need it
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -270,7 +268,7 @@ def paper_comparable(data: dict[str, Any]) -> bool:
 def plot_pipeline(data: dict[str, Any], out: str | Path) -> Path:
     """``teop bench pipeline --plot``: speedup against robots and this run's ideal bound; the
     paper's points only for a run of the paper's shape (4 jobs x 4 tasks)."""
-    import matplotlib
+    import matplotlib  # here: ~0.5 s to import, only the plots need it
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
