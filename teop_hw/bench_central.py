@@ -37,7 +37,7 @@ import time
 from collections import Counter
 from contextlib import AsyncExitStack
 from pathlib import Path
-from typing import Any, AsyncIterator, Callable, Sequence, TextIO
+from typing import Any, AsyncIterator, Callable, Mapping, Sequence, TextIO
 
 from . import cliargs
 from .bench import write_json
@@ -349,31 +349,7 @@ async def bench_central(tasks_per_job: Sequence[int], *, nodes: int = 100, jobs:
                               f"{a['msgs']:.1f} msgs/task ({a['hops']:.1f} hops/task), central "
                               f"{c['spt']:.3f} s/task {c['msgs']:.1f} msgs/task, batched central "
                               f"{b['spt']:.3f} s/task {b['msgs']:.1f} msgs/task", file=out, flush=True)
-                    row: dict[str, Any] = {"tasks_per_job": n,
-                           "agents_s_per_task": _r(_median(res["a_spt"])),
-                           "central_s_per_task": _r(_median(res["c_spt"])),
-                           "agents_msgs_per_task": _r(_median(res["a_msg"]), 2),
-                           "central_msgs_per_task": _r(_median(res["c_msg"]), 2),
-                           "agents_log_msgs_per_task": _r(_median(res["a_log"]), 2),
-                           "agents_deliveries_per_task": _r(_median(res["a_del"]), 2),
-                           "central_deliveries_per_task": _r(_median(res["c_del"]), 2),
-                           "agents_hops_per_task": _r(_median(res["a_hops"]), 2),
-                           "agents_makespan_s": _r(_median(res["a_mk"]), 3),
-                           "central_makespan_s": _r(_median(res["c_mk"]), 3),
-                           "agents_s_per_task_runs": [_r(x) for x in res["a_spt"]],
-                           "central_s_per_task_runs": [_r(x) for x in res["c_spt"]],
-                           "central_batched_s_per_task": _r(_median(res["b_spt"])),
-                           "central_batched_msgs_per_task": _r(_median(res["b_msg"]), 2),
-                           "central_batched_makespan_s": _r(_median(res["b_mk"]), 3),
-                           "nominal_s_per_task": TASK_SECONDS}
-                    a_spt, c_spt = row["agents_s_per_task"], row["central_s_per_task"]
-                    for side, spt in (("agents", a_spt), ("central", c_spt)):  # wall-clock ms a task costs
-                        row[f"{side}_overhead_ms_per_task"] = (
-                            round((spt - TASK_SECONDS) * time_scale * 1e3, 2) if spt else None)
-                    row["agents_over_central"] = _r(a_spt / c_spt) if a_spt and c_spt else None
-                    b_spt = row["central_batched_s_per_task"]
-                    row["agents_over_central_batched"] = _r(a_spt / b_spt) if a_spt and b_spt else None
-                    rows.append(row)
+                    rows.append(_row(n, res, time_scale))
                 agents_records = list(agents.log.records) if agents.log else []
                 central_records = list(central.records)
                 batched_records = list(batched.records)
@@ -393,6 +369,35 @@ async def bench_central(tasks_per_job: Sequence[int], *, nodes: int = 100, jobs:
             "central_batched_check": "ok" if b_check.ok else b_check.violations[:20],
             "central_overlaps": grant_overlaps(grants), "central_batched_overlaps": grant_overlaps(b_grants),
             "verdict": verdict, "paper": PAPER_FIG3}
+
+
+def _row(n: int, res: Mapping[str, list[float]], time_scale: float) -> dict[str, Any]:
+    """One tasks-per-job point of the bench: the medians of its repeats, the overheads, the ratios."""
+    row: dict[str, Any] = {"tasks_per_job": n,
+           "agents_s_per_task": _r(_median(res["a_spt"])),
+           "central_s_per_task": _r(_median(res["c_spt"])),
+           "agents_msgs_per_task": _r(_median(res["a_msg"]), 2),
+           "central_msgs_per_task": _r(_median(res["c_msg"]), 2),
+           "agents_log_msgs_per_task": _r(_median(res["a_log"]), 2),
+           "agents_deliveries_per_task": _r(_median(res["a_del"]), 2),
+           "central_deliveries_per_task": _r(_median(res["c_del"]), 2),
+           "agents_hops_per_task": _r(_median(res["a_hops"]), 2),
+           "agents_makespan_s": _r(_median(res["a_mk"]), 3),
+           "central_makespan_s": _r(_median(res["c_mk"]), 3),
+           "agents_s_per_task_runs": [_r(x) for x in res["a_spt"]],
+           "central_s_per_task_runs": [_r(x) for x in res["c_spt"]],
+           "central_batched_s_per_task": _r(_median(res["b_spt"])),
+           "central_batched_msgs_per_task": _r(_median(res["b_msg"]), 2),
+           "central_batched_makespan_s": _r(_median(res["b_mk"]), 3),
+           "nominal_s_per_task": TASK_SECONDS}
+    a_spt, c_spt = row["agents_s_per_task"], row["central_s_per_task"]
+    for side, spt in (("agents", a_spt), ("central", c_spt)):  # wall-clock ms a task costs
+        row[f"{side}_overhead_ms_per_task"] = (
+            round((spt - TASK_SECONDS) * time_scale * 1e3, 2) if spt else None)
+    row["agents_over_central"] = _r(a_spt / c_spt) if a_spt and c_spt else None
+    b_spt = row["central_batched_s_per_task"]
+    row["agents_over_central_batched"] = _r(a_spt / b_spt) if a_spt and b_spt else None
+    return row
 
 
 def _verdict(rows: Sequence[dict[str, Any]]) -> str:

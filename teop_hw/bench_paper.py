@@ -366,6 +366,80 @@ def _table(head: Sequence[str], rows: Sequence[Sequence[Any]]) -> list[str]:
             *("| " + " | ".join(_fmt(c) for c in r) + " |" for r in rows), ""]
 
 
+def _pipeline_md(pipe: dict[str, Any]) -> list[str]:
+    """The report's pipeline section (Section 7.2, Fig. 6)."""
+    md = ["## Pipeline speedup (Section 7.2, Fig. 6)", "",
+          f"4 jobs of 4 tasks of {pipe['task_seconds']} s on timed robots; the paper's figures are its NXT "
+          "robots'.", ""]
+    md += _table(["robots", "makespan s", "speedup", "ideal", "of ideal", "paper", "hand-over p50 ms"],
+                 [(r["robots"], r["makespan_s"], r["speedup"], r["ideal_speedup"], r["ratio_to_ideal"],
+                   PAPER_SPEEDUP.get(r["robots"]), r["handover_overhead_ms"]["median"]) for r in pipe["results"]])
+    md += ["![pipeline](pipeline.png)", ""]
+    return md
+
+
+def _central_md(cen: dict[str, Any]) -> list[str]:
+    """The report's central-scheduler section (Section 7.1.1, Fig. 3)."""
+    md = ["## Mobile agents against a central scheduler (Section 7.1.1, Fig. 3)", "",
+          f"{cen['nodes']} nodes, {cen['robots']} robots, {cen['jobs_per_batch']} jobs per batch, tasks of "
+          f"{TASK_SECONDS} s, policy {cen['policy']}. Messages: queries, replies and puts counted at the "
+          "transport boundary, event log apart.", "", f"Paper: {PAPER_FIG3}", ""]
+    md += _table(["tasks/job", "agents s/task", "central s/task", "agents/central", "agents msgs/task",
+                  "central msgs/task", "agents hops/task"],
+                 [(r["tasks_per_job"], r["agents_s_per_task"], r["central_s_per_task"], r["agents_over_central"],
+                   r["agents_msgs_per_task"], r["central_msgs_per_task"], r["agents_hops_per_task"])
+                  for r in cen["rows"]])
+    md += [f"Verdict: {cen['verdict']}. Checks: agents {_fmt(cen['agents_check'])}, central "
+           f"{_fmt(cen['central_check'])}.", "", "![central](central.png)", ""]
+    return md
+
+
+def _sweep_md(rows: Sequence[dict[str, Any]]) -> list[str]:
+    """The report's central sweep: where the central server saturates."""
+    md = ["### Where the central server saturates", "",
+          "3R jobs of R tasks on R robots, tasks of d real seconds (offered R/d tasks/s); the server "
+          "in its own process, its robots in two others; the agents' hosts in two worker processes.", ""]
+    md += _table(["robots", "task ms", "offered/s", "central/s", "server % core", "server ms CPU/task",
+                  "robots' processes %", "agents/s", "J_Dist process %", "hosts' processes %"],
+                 [(r["robots"], r["task_s"] * 1e3, r["offered_tasks_per_s"], r["central_tasks_per_s"],
+                   r["central_server_cpu_pct"], r["central_server_cpu_ms_per_task"],
+                   r["central_robot_processes_cpu_pct"], r["agents_tasks_per_s"],
+                   r["agents_jdist_process_cpu_pct"], r["agents_host_processes_cpu_pct"]) for r in rows])
+    md += ["Percentages are of one core (200% = both cores of a 2-core machine).", ""]
+    md += ["![sweep](sweep.png)", ""]
+    return md
+
+
+def _fig9_md(f9: dict[str, Any]) -> list[str]:
+    """The report's Fig. 9 section (Section 7.2): sequential and independent tasks in one job."""
+    md = ["## Sequential and independent tasks in one job (Section 7.2, Fig. 9)", "", f"Paper: {PAPER_FIG9}", ""]
+    md += _table(["job", "sequences", "agents span s", "central span s", "ideal span s", "agents overlap",
+                  "central overlap", "ideal overlap"],
+                 [(j["job"], j["sequences"], j.get("agents_span_s"), j.get("central_span_s"), j.get("ideal_span_s"),
+                   j.get("agents_overlap"), j.get("central_overlap"), j.get("ideal_overlap")) for j in f9["jobs"]])
+    md += [f"Makespan: agents {f9['makespan_s']['agents']} s, central {f9['makespan_s']['central']} s, ideal "
+           f"{f9['makespan_s']['ideal']} s. Overlap: the share of the shorter sequence of a mixed job that ran "
+           "while the other did (1 = fully parallel); median over J2..J5: "
+           + ", ".join(f"{k} {_fmt(v)}" for k, v in f9["mixed_overlap_median"].items())
+           + ". J_Dist holds a resource from the release of the agent that needs it until that agent is "
+           "back, so a mixed job's second sequence (T4, T5) waits for the previous job's T4 and T5 agents; "
+           "the central scheduler grants psi4 at the moment a robot asks for it.", "", "![fig9](fig9.png)", ""]
+    return md
+
+
+def _pipelines_md(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
+    """The report's Section 5.5 table: parallel tasks (a) and pipelines sharing a resource (b)."""
+    md = ["## Parallel tasks and pipelines sharing a resource (Section 5.5)", "", f"Paper: {PAPER_PARALLEL}", ""]
+    md += _table(["case", "robots", "agents makespan s", "central makespan s", "ideal s", "paper / bound s",
+                  "agents of ideal"],
+                 [(f"(a) {a['jobs_n']} jobs x {a['tasks']} independent tasks", a["robots"], a["makespan_s"]["agents"],
+                   a["makespan_s"]["central"], a["makespan_s"]["ideal"], a["paper_m_times_t_s"], a["agents_of_ideal"]),
+                  (f"(b) {b['pipes']} pipelines x {b['stages']} stages, stage {b['shared_stage']} shared",
+                   b["robots"], b["makespan_s"]["agents"], b["makespan_s"]["central"], b["makespan_s"]["ideal"],
+                   b["shared_resource_bound_s"], b["agents_of_ideal"])])
+    return md
+
+
 async def bench_all(out_dir: Path, *, nodes: int = 100, time_scale: float = 0.05, policy: str | None = None,
                     quick: bool = False, sweep: bool = False, out: TextIO = sys.stdout,
                     pipeline_task_s: float | None = None, central_tasks: Sequence[int] | None = None,
@@ -390,13 +464,7 @@ async def bench_all(out_dir: Path, *, nodes: int = 100, time_scale: float = 0.05
                                 events_dir=None, out=out)
     write_json(out_dir / "pipeline.json", pipe)
     plot_pipeline(pipe, out_dir / "pipeline.png")
-    md += ["## Pipeline speedup (Section 7.2, Fig. 6)", "",
-           f"4 jobs of 4 tasks of {pipe['task_seconds']} s on timed robots; the paper's figures are its NXT "
-           "robots'.", ""]
-    md += _table(["robots", "makespan s", "speedup", "ideal", "of ideal", "paper", "hand-over p50 ms"],
-                 [(r["robots"], r["makespan_s"], r["speedup"], r["ideal_speedup"], r["ratio_to_ideal"],
-                   PAPER_SPEEDUP.get(r["robots"]), r["handover_overhead_ms"]["median"]) for r in pipe["results"]])
-    md += ["![pipeline](pipeline.png)", ""]
+    md += _pipeline_md(pipe)
 
     print("== central (Section 7.1.1, Fig. 3)", file=out, flush=True)
     cen = await bench_central(central_tasks or ([5, 10, 20] if quick else [5, 10, 20, 30, 50]), nodes=nodes,
@@ -404,65 +472,27 @@ async def bench_all(out_dir: Path, *, nodes: int = 100, time_scale: float = 0.05
     write_json(out_dir / "central.json", cen["rows"])
     write_json(out_dir / "central.full.json", cen)
     plot_central(cen, out_dir / "central.png")
-    md += ["## Mobile agents against a central scheduler (Section 7.1.1, Fig. 3)", "",
-           f"{cen['nodes']} nodes, {cen['robots']} robots, {cen['jobs_per_batch']} jobs per batch, tasks of "
-           f"{TASK_SECONDS} s, policy {cen['policy']}. Messages: queries, replies and puts counted at the "
-           "transport boundary, event log apart.", "", f"Paper: {PAPER_FIG3}", ""]
-    md += _table(["tasks/job", "agents s/task", "central s/task", "agents/central", "agents msgs/task",
-                  "central msgs/task", "agents hops/task"],
-                 [(r["tasks_per_job"], r["agents_s_per_task"], r["central_s_per_task"], r["agents_over_central"],
-                   r["agents_msgs_per_task"], r["central_msgs_per_task"], r["agents_hops_per_task"])
-                  for r in cen["rows"]])
-    md += [f"Verdict: {cen['verdict']}. Checks: agents {_fmt(cen['agents_check'])}, central "
-           f"{_fmt(cen['central_check'])}.", "", "![central](central.png)", ""]
+    md += _central_md(cen)
     if sweep:
         print("== central sweep", file=out, flush=True)
         rows = await bench_sweep([10, 40], [0.05, 0.01, 0.002], nodes=nodes, policy=policy, out=out)
         write_json(out_dir / "sweep.json", rows)
         plot_sweep(rows, out_dir / "sweep.png")
-        md += ["### Where the central server saturates", "",
-               "3R jobs of R tasks on R robots, tasks of d real seconds (offered R/d tasks/s); the server "
-               "in its own process, its robots in two others; the agents' hosts in two worker processes.", ""]
-        md += _table(["robots", "task ms", "offered/s", "central/s", "server % core", "server ms CPU/task",
-                      "robots' processes %", "agents/s", "J_Dist process %", "hosts' processes %"],
-                     [(r["robots"], r["task_s"] * 1e3, r["offered_tasks_per_s"], r["central_tasks_per_s"],
-                       r["central_server_cpu_pct"], r["central_server_cpu_ms_per_task"],
-                       r["central_robot_processes_cpu_pct"], r["agents_tasks_per_s"],
-                       r["agents_jdist_process_cpu_pct"], r["agents_host_processes_cpu_pct"]) for r in rows])
-        md += ["Percentages are of one core (200% = both cores of a 2-core machine).", ""]
-        md += ["![sweep](sweep.png)", ""]
+        md += _sweep_md(rows)
 
     print("== fig9 (Section 7.2, Fig. 9)", file=out, flush=True)
     recs: dict[str, Any] = {}
     f9 = await bench_fig9(nodes=nodes, time_scale=time_scale, policy=policy, out=out, records_out=recs)
     write_json(out_dir / "fig9.json", f9)
     plot_fig9(recs, out_dir / "fig9.png")
-    md += ["## Sequential and independent tasks in one job (Section 7.2, Fig. 9)", "", f"Paper: {PAPER_FIG9}", ""]
-    md += _table(["job", "sequences", "agents span s", "central span s", "ideal span s", "agents overlap",
-                  "central overlap", "ideal overlap"],
-                 [(j["job"], j["sequences"], j.get("agents_span_s"), j.get("central_span_s"), j.get("ideal_span_s"),
-                   j.get("agents_overlap"), j.get("central_overlap"), j.get("ideal_overlap")) for j in f9["jobs"]])
-    md += [f"Makespan: agents {f9['makespan_s']['agents']} s, central {f9['makespan_s']['central']} s, ideal "
-           f"{f9['makespan_s']['ideal']} s. Overlap: the share of the shorter sequence of a mixed job that ran "
-           "while the other did (1 = fully parallel); median over J2..J5: "
-           + ", ".join(f"{k} {_fmt(v)}" for k, v in f9["mixed_overlap_median"].items())
-           + ". J_Dist holds a resource from the release of the agent that needs it until that agent is "
-           "back, so a mixed job's second sequence (T4, T5) waits for the previous job's T4 and T5 agents; "
-           "the central scheduler grants psi4 at the moment a robot asks for it.", "", "![fig9](fig9.png)", ""]
+    md += _fig9_md(f9)
 
     print("== pipelines (Section 5.5)", file=out, flush=True)
     pl = await bench_pipelines(nodes=nodes, time_scale=time_scale, policy=policy, out=out)
     write_json(out_dir / "pipelines.json", pl)
     plot_pipelines(pl, out_dir / "pipelines.png")
     a, b = pl["parallel"], pl["shared"]
-    md += ["## Parallel tasks and pipelines sharing a resource (Section 5.5)", "", f"Paper: {PAPER_PARALLEL}", ""]
-    md += _table(["case", "robots", "agents makespan s", "central makespan s", "ideal s", "paper / bound s",
-                  "agents of ideal"],
-                 [(f"(a) {a['jobs_n']} jobs x {a['tasks']} independent tasks", a["robots"], a["makespan_s"]["agents"],
-                   a["makespan_s"]["central"], a["makespan_s"]["ideal"], a["paper_m_times_t_s"], a["agents_of_ideal"]),
-                  (f"(b) {b['pipes']} pipelines x {b['stages']} stages, stage {b['shared_stage']} shared",
-                   b["robots"], b["makespan_s"]["agents"], b["makespan_s"]["central"], b["makespan_s"]["ideal"],
-                   b["shared_resource_bound_s"], b["agents_of_ideal"])])
+    md += _pipelines_md(a, b)
     md += ["![pipelines](pipelines.png)", "",
            f"Total bench time {time.monotonic() - t0:.0f} s.", ""]
     (out_dir / "report.md").write_text("\n".join(md))

@@ -31,7 +31,9 @@ from .errors import ConfigError, RunError
 from .events import records_of
 from .gen import write_ring
 from .keys import open_site_transport
+from .model import Site
 from .runner import free_port, split_nodes
+from .transport import Transport
 
 START_TIMEOUT_S = 60.0
 STALL_S = 60.0
@@ -111,6 +113,55 @@ class _Counter:
         return self.done + self.failed
 
 
+def _start_daemons(site: Site, site_path: Path, endpoint: str, events: Path, errors: Any, *,
+                   host_processes: int, state: Path | None) -> dict[str, subprocess.Popen]:
+    """``teop jdist`` listening on ``endpoint`` and the ``teop host`` processes of the ring."""
+    py = [sys.executable, "-m", "teop_hw"]
+    procs: dict[str, subprocess.Popen] = {
+        "jdist": subprocess.Popen(py + ["jdist", str(site_path), "--listen", endpoint, "--events", str(events)]
+                                  + (["--state", str(state)] if state is not None else []),
+                                  stdin=subprocess.DEVNULL, stdout=errors, stderr=errors)}
+    for i, part in enumerate(split_nodes(site, host_processes)):
+        cmd = py + ["host", str(site_path), "--connect", endpoint]
+        for nid in part:
+            cmd += ["--node", nid]
+        procs[f"hosts{i + 1}" if host_processes > 1 else "hosts"] = subprocess.Popen(
+            cmd, stdin=subprocess.DEVNULL, stdout=errors, stderr=errors)
+    return procs
+
+
+async def _robots_joined(transport: Transport, site: Site, procs: dict[str, subprocess.Popen]) -> None:
+    """Until J_Dist's status lists every robot of the site (RunError if a daemon dies first)."""
+    robots = {n.id for n in site.robot_nodes}
+    deadline = time.monotonic() + START_TIMEOUT_S
+    while True:
+        for name, p in procs.items():
+            if p.poll() is not None:
+                raise RunError(f"soak: {name} exited with {p.returncode} before the jobs started")
+        try:
+            status = json.loads(await _ask_jdist(transport, site, "status", {}, 5.0))
+            if robots <= set(status.get("robots") or ()):
+                return
+        except RunError:
+            pass
+        if time.monotonic() > deadline:
+            raise RunError(f"soak: the robots did not all join in {START_TIMEOUT_S:g} s")
+        await asyncio.sleep(0.3)
+
+
+async def _stop_daemons(procs: dict[str, subprocess.Popen]) -> None:
+    """SIGINT to each, as an operator's Ctrl-C; killed if one is not gone in 30 s."""
+    for p in procs.values():
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+    for p in procs.values():
+        try:
+            await asyncio.to_thread(p.wait, 30.0)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
 async def soak(*, jobs: int, nodes: int = 100, tasks: int = 10, task_s: float = 0.001, host_processes: int = 1,
                batch: int = 200, samples: int = 40, warmup: int = 1000, directory: Path,
                check: bool = True, state: bool = False, out: TextIO | None = None) -> dict[str, Any]:
@@ -119,18 +170,9 @@ async def soak(*, jobs: int, nodes: int = 100, tasks: int = 10, task_s: float = 
     site = load_site(site_path)
     events = directory / "events.jsonl"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    py = [sys.executable, "-m", "teop_hw"]
     errors = (directory / "daemons.err").open("ab")  # what the daemons say, if one fails
-    procs: dict[str, subprocess.Popen] = {
-        "jdist": subprocess.Popen(py + ["jdist", str(site_path), "--listen", endpoint, "--events", str(events)]
-                                  + (["--state", str(directory / "state.sqlite")] if state else []),
-                                  stdin=subprocess.DEVNULL, stdout=errors, stderr=errors)}
-    for i, part in enumerate(split_nodes(site, host_processes)):
-        cmd = py + ["host", str(site_path), "--connect", endpoint]
-        for nid in part:
-            cmd += ["--node", nid]
-        procs[f"hosts{i + 1}" if host_processes > 1 else "hosts"] = subprocess.Popen(
-            cmd, stdin=subprocess.DEVNULL, stdout=errors, stderr=errors)
+    procs = _start_daemons(site, site_path, endpoint, events, errors, host_processes=host_processes,
+                           state=directory / "state.sqlite" if state else None)
     names = list(procs)
     count = _Counter()
     sampled: list[dict[str, Any]] = []
@@ -141,21 +183,7 @@ async def soak(*, jobs: int, nodes: int = 100, tasks: int = 10, task_s: float = 
         await _listening(endpoint, procs["jdist"])  # the router listens before the client connects
         transport = await open_site_transport(site, "operator", connect=[endpoint])
         transport.subscribe(transport.key("log", "**"), count)
-        robots = {n.id for n in site.robot_nodes}
-        deadline = time.monotonic() + START_TIMEOUT_S
-        while True:
-            for name, p in procs.items():
-                if p.poll() is not None:
-                    raise RunError(f"soak: {name} exited with {p.returncode} before the jobs started")
-            try:
-                status = json.loads(await _ask_jdist(transport, site, "status", {}, 5.0))
-                if robots <= set(status.get("robots") or ()):
-                    break
-            except RunError:
-                pass
-            if time.monotonic() > deadline:
-                raise RunError(f"soak: the robots did not all join in {START_TIMEOUT_S:g} s")
-            await asyncio.sleep(0.3)
+        await _robots_joined(transport, site, procs)
         sequence = [f"T{t}" for t in range(1, tasks + 1)]
         submitted = 0
         next_sample = 0
@@ -186,15 +214,7 @@ async def soak(*, jobs: int, nodes: int = 100, tasks: int = 10, task_s: float = 
     finally:
         if transport is not None:
             await transport.close()
-        for p in procs.values():
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
-        for p in procs.values():
-            try:
-                await asyncio.to_thread(p.wait, 30.0)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+        await _stop_daemons(procs)
         errors.close()
     result: dict[str, Any] = {
         "bench": "soak", "jobs": jobs, "nodes": nodes, "tasks": tasks, "task_s": task_s,

@@ -51,7 +51,7 @@ import math
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any, Iterable, Iterator, Mapping
 
 from .errors import ConfigError
 from .events import JDIST, LOG, WORLD, parse_id, read_log_lines, writer_of
@@ -569,97 +569,119 @@ class _Checker:
         report.tasks_run = sum(1 for iv in ivs if iv.ok is not None)
         report.robots = len({iv.robot for iv in ivs})
 
-        # 1. mutual exclusion per resource, 2. one task at a time per robot
-        by_resource: dict[str, list[Interval]] = defaultdict(list)
-        by_robot: dict[str, list[Interval]] = defaultdict(list)
-        for iv in ivs:
-            for r in iv.resources:
-                cut = self.cut.get((iv.agent, r))
-                if cut is not None and iv.start <= cut < iv.stop:
-                    by_resource[r].append(Interval(iv.robot, iv.job, iv.task, iv.agent, iv.resources,
-                                                   iv.start, cut, iv.ok, iv.rerun, iv.line, iv.seq))
-                else:
-                    by_resource[r].append(iv)
-            by_robot[iv.robot].append(iv)
-        for resource, rivs in by_resource.items():
-            for a, b in _overlaps(rivs, tol):
-                if a.robot != b.robot:
-                    report.add(1, f"{resource} held by {a.robot} ({a.task} of {a.job}, "
-                                  f"{_span(a)}) and {b.robot} ({b.task} of {b.job}, {_span(b)}) at once")
-        for robot, rivs in by_robot.items():
-            for a, b in _overlaps(rivs, tol):
-                report.add(2, f"{robot} runs {a.task} of {a.job} (line {a.line}) and {b.task} of "
-                              f"{b.job} (line {b.line}) at once")
-
-        # 4. exactly once (re-runs only after a failed or interrupted attempt)
-        runs: dict[tuple[str, int, str], list[Interval]] = defaultdict(list)
-        for iv in ivs:
-            runs[(iv.job, iv.seq, iv.task)].append(iv)
-        for (job, _seq, task), tries in runs.items():
-            tries.sort(key=lambda iv: iv.start)
-            if job not in self.plans:
-                report.add(4, f"task {task} ran for job {job}, which was never submitted")
-            elif task not in self.ever.get(job, set()):
-                report.add(4, f"task {task} ran for job {job}, which has no such task")
-            oks = [iv for iv in tries if iv.ok]
-            if len(oks) > 1:
-                report.add(4, f"task {task} of {job} ran {len(oks)} times")
-            for prev, iv in zip(tries, tries[1:]):
-                if not iv.rerun:
-                    report.add(4, f"task {task} of {job} started again at line {iv.line} "
-                                  "without being logged as a re-run")
-                elif prev.ok:
-                    report.add(4, f"task {task} of {job} re-run at line {iv.line} after it succeeded")
-                elif prev.never_ended or iv.start + tol < prev.stop:
-                    report.add(4, f"task {task} of {job} re-run at line {iv.line} while the attempt "
-                                  f"of line {prev.line} had not ended")
-
-        # 3. order along the last plan; 4. a done job ran every task of it
-        for job, seqs in self.plans.items():
-            done = self.ends.get(job, {}).get("kind") == "job_done"
-            for s, seq in enumerate(seqs):
-                for i, task in enumerate(seq):
-                    ok_runs = [iv for iv in runs.get((job, s, task), []) if iv.ok]
-                    if done and not ok_runs:
-                        report.add(4, f"job {job} is done but task {task} never ran to its end")
-                    if i == 0 or not ok_runs:
-                        continue
-                    before = seq[i - 1]
-                    prev_runs = [iv for iv in runs.get((job, s, before), []) if iv.ok]
-                    if not prev_runs:
-                        report.add(3, f"task {task} of {job} ran but its predecessor {before} did not")
-                        continue
-                    prev, cur = prev_runs[-1], ok_runs[0]
-                    if cur.start + tol < prev.stop:
-                        report.add(3, f"task {task} of {job} started at {cur.start:.3f} before "
-                                      f"{before} ended at {prev.stop:.3f}")
-                    if cur.robot != prev.robot and not any(
-                            prev.start <= t <= cur.start + tol for t in self.dropouts.get(prev.robot, [])):
-                        report.add(3, f"task {task} of {job} ran on {cur.robot} but {before} "
-                                      f"on {prev.robot}: a sequence stays on one robot")
-
-        # 8. every task used only resources its agent held in the ledger
+        _exclusion(report, ivs, self.cut, tol)
+        runs = _exactly_once(report, ivs, self.plans, self.ever, tol)
+        _order(report, self.plans, self.ends, runs, self.dropouts, tol)
         if self.ledger_seen:
-            for iv in ivs:
-                if not iv.agent:
-                    continue
-                for r in iv.resources:
-                    spans = self.custody.get((iv.agent, r), [])
-                    if not any(s - tol <= iv.start <= (self.last_ts if e is None else e) + tol
-                               and (ep is None or iv.epoch is None or ep == iv.epoch)
-                               for s, e, ep in spans):
-                        epoch = f" epoch {iv.epoch}" if iv.epoch is not None else ""
-                        report.add(8, f"line {iv.line}: {iv.robot} started {iv.task} of {iv.job} "
-                                      f"using {r}, which the ledger had not released to "
-                                      f"{iv.agent}{epoch}")
+            _ledger(report, ivs, self.custody, self.last_ts, tol)
+        _nothing_lost(report, self.plans, self.ends)
 
-        # 5. nothing lost
-        for job in self.plans:
-            if job not in self.ends:
-                report.add(5, f"job {job} was submitted and never ended (no job_done or job_failed)")
-        for job in self.ends:
-            if job not in self.plans:
-                report.add(5, f"job {job} ended but was never submitted")
+
+def _exclusion(report: Report, ivs: list[Interval], cuts: Mapping[tuple[str, str], float], tol: float) -> None:
+    """Invariants 1 (mutual exclusion per resource, up to a mid-task release) and 2 (one task at a time
+    per robot)."""
+    by_resource: dict[str, list[Interval]] = defaultdict(list)
+    by_robot: dict[str, list[Interval]] = defaultdict(list)
+    for iv in ivs:
+        for r in iv.resources:
+            cut = cuts.get((iv.agent, r))
+            if cut is not None and iv.start <= cut < iv.stop:
+                by_resource[r].append(Interval(iv.robot, iv.job, iv.task, iv.agent, iv.resources,
+                                               iv.start, cut, iv.ok, iv.rerun, iv.line, iv.seq))
+            else:
+                by_resource[r].append(iv)
+        by_robot[iv.robot].append(iv)
+    for resource, rivs in by_resource.items():
+        for a, b in _overlaps(rivs, tol):
+            if a.robot != b.robot:
+                report.add(1, f"{resource} held by {a.robot} ({a.task} of {a.job}, "
+                              f"{_span(a)}) and {b.robot} ({b.task} of {b.job}, {_span(b)}) at once")
+    for robot, rivs in by_robot.items():
+        for a, b in _overlaps(rivs, tol):
+            report.add(2, f"{robot} runs {a.task} of {a.job} (line {a.line}) and {b.task} of "
+                          f"{b.job} (line {b.line}) at once")
+
+
+def _exactly_once(report: Report, ivs: list[Interval], plans: Mapping[str, list[list[str]]],
+                  ever: Mapping[str, set[str]], tol: float) -> dict[tuple[str, int, str], list[Interval]]:
+    """Invariant 4: each task ran once (a re-run only after a failed or interrupted attempt); the runs by task."""
+    runs: dict[tuple[str, int, str], list[Interval]] = defaultdict(list)
+    for iv in ivs:
+        runs[(iv.job, iv.seq, iv.task)].append(iv)
+    for (job, _seq, task), tries in runs.items():
+        tries.sort(key=lambda iv: iv.start)
+        if job not in plans:
+            report.add(4, f"task {task} ran for job {job}, which was never submitted")
+        elif task not in ever.get(job, set()):
+            report.add(4, f"task {task} ran for job {job}, which has no such task")
+        oks = [iv for iv in tries if iv.ok]
+        if len(oks) > 1:
+            report.add(4, f"task {task} of {job} ran {len(oks)} times")
+        for prev, iv in zip(tries, tries[1:]):
+            if not iv.rerun:
+                report.add(4, f"task {task} of {job} started again at line {iv.line} "
+                              "without being logged as a re-run")
+            elif prev.ok:
+                report.add(4, f"task {task} of {job} re-run at line {iv.line} after it succeeded")
+            elif prev.never_ended or iv.start + tol < prev.stop:
+                report.add(4, f"task {task} of {job} re-run at line {iv.line} while the attempt "
+                              f"of line {prev.line} had not ended")
+    return runs
+
+
+def _order(report: Report, plans: Mapping[str, list[list[str]]], ends: Mapping[str, dict[str, Any]],
+           runs: Mapping[tuple[str, int, str], list[Interval]], dropouts: Mapping[str, list[float]],
+           tol: float) -> None:
+    """Invariants 3 (order along each job's last plan, a sequence on one robot) and 4 (a done job ran every task)."""
+    for job, seqs in plans.items():
+        done = ends.get(job, {}).get("kind") == "job_done"
+        for s, seq in enumerate(seqs):
+            for i, task in enumerate(seq):
+                ok_runs = [iv for iv in runs.get((job, s, task), []) if iv.ok]
+                if done and not ok_runs:
+                    report.add(4, f"job {job} is done but task {task} never ran to its end")
+                if i == 0 or not ok_runs:
+                    continue
+                before = seq[i - 1]
+                prev_runs = [iv for iv in runs.get((job, s, before), []) if iv.ok]
+                if not prev_runs:
+                    report.add(3, f"task {task} of {job} ran but its predecessor {before} did not")
+                    continue
+                prev, cur = prev_runs[-1], ok_runs[0]
+                if cur.start + tol < prev.stop:
+                    report.add(3, f"task {task} of {job} started at {cur.start:.3f} before "
+                                  f"{before} ended at {prev.stop:.3f}")
+                if cur.robot != prev.robot and not any(
+                        prev.start <= t <= cur.start + tol for t in dropouts.get(prev.robot, [])):
+                    report.add(3, f"task {task} of {job} ran on {cur.robot} but {before} "
+                                  f"on {prev.robot}: a sequence stays on one robot")
+
+
+def _ledger(report: Report, ivs: list[Interval], custody: Mapping[tuple[str, str], list[list[Any]]],
+            last_ts: float, tol: float) -> None:
+    """Invariant 8: every task used only resources the ledger had released to its agent (in its epoch)."""
+    for iv in ivs:
+        if not iv.agent:
+            continue
+        for r in iv.resources:
+            spans = custody.get((iv.agent, r), [])
+            if not any(s - tol <= iv.start <= (last_ts if e is None else e) + tol
+                       and (ep is None or iv.epoch is None or ep == iv.epoch)
+                       for s, e, ep in spans):
+                epoch = f" epoch {iv.epoch}" if iv.epoch is not None else ""
+                report.add(8, f"line {iv.line}: {iv.robot} started {iv.task} of {iv.job} "
+                              f"using {r}, which the ledger had not released to "
+                              f"{iv.agent}{epoch}")
+
+
+def _nothing_lost(report: Report, plans: Mapping[str, Any], ends: Mapping[str, Any]) -> None:
+    """Invariant 5: every submitted job ended, and only submitted jobs did."""
+    for job in plans:
+        if job not in ends:
+            report.add(5, f"job {job} was submitted and never ended (no job_done or job_failed)")
+    for job in ends:
+        if job not in plans:
+            report.add(5, f"job {job} ended but was never submitted")
 
 
 def _content(rec: dict[str, Any]) -> dict[str, Any]:

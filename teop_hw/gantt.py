@@ -154,6 +154,56 @@ def draw(records: Sequence[dict[str, Any]], out: str | Path, *, by: str = "both"
     return draw_runs([(title, records)], out, by=by, clock=clock)
 
 
+def _draw_panel(ax: Any, run: _Run, kind: str, rows: list[str], colour: dict[str, Any], span: float,
+                first: bool) -> None:
+    """One panel: a row per robot (or job) of ``rows``, a box per task; ``first``: the run's top panel."""
+    for y, row in enumerate(rows):
+        for b in (b for b in run.boxes if (b.robot if kind == "robot" else b.job) == row):
+            width = max(b.end - b.start, span * 0.002)
+            ax.broken_barh([(b.start, width)], (y - 0.38, 0.76), facecolors=colour[b.job],
+                           edgecolors="black", linewidth=0.6, hatch=None if b.ok else "///")
+            label = b.task if kind == "robot" else f"{b.task}·{b.robot}"
+            if width > span * 0.012 * len(label) / 2:
+                ax.text(b.start + width / 2, y, label, ha="center", va="center", fontsize=7,
+                        color="white", fontweight="bold", clip_on=True)
+    for y, row in enumerate(rows):
+        if kind == "robot" and not any(b.robot == row for b in run.boxes):
+            ax.annotate("idle: ran no task", (0.0, y), fontsize=8, color="#555555", ha="left", va="center")
+    _draw_marks(ax, run, kind, rows, first)
+    ax.set_yticks(range(len(rows)))
+    ax.set_yticklabels(rows)
+    ax.set_ylim(len(rows) - 0.5, -0.85)  # room above the first row for the edit labels
+    ax.set_ylabel(kind)
+    ax.grid(axis="x", linestyle=":", linewidth=0.5)
+    if first:
+        run_span = max(b.end for b in run.boxes)
+        robots = len(run.robots)
+        if run.title:
+            ax.set_title(run.title, fontsize=10, loc="left", fontweight="bold")
+        ax.set_title(f"{len(run.boxes)} tasks, {len(run.jobs)} jobs, {robots} robot{'s' * (robots != 1)}, "
+                     f"makespan {run_span:.1f} s", fontsize=9, loc="right")
+
+
+def _draw_marks(ax: Any, run: _Run, kind: str, rows: list[str], first: bool) -> None:
+    """A panel's marks: failed jobs, sequence edits, robots leaving and joining."""
+    for m in run.marks:
+        if m.kind == "failed":
+            if kind == "job" and m.job in rows:
+                y = rows.index(m.job)
+                ax.plot([m.at], [y], marker="X", markersize=11, color="#b00000", zorder=5)
+                ax.annotate(m.text + "  ", (m.at, y), fontsize=7, ha="right", va="center", color="#b00000")
+        elif m.kind == "edit":
+            ax.axvline(m.at, color="#7a1fa2", linestyle="--", linewidth=0.9)
+            if first:
+                ax.annotate(" " + m.text, (m.at, -0.82), fontsize=7, color="#7a1fa2", ha="left", va="top")
+        elif kind == "robot" and m.robot in rows:
+            y = rows.index(m.robot)
+            ax.plot([m.at], [y], marker="v" if m.kind == "left" else "^", markersize=10,
+                    color="#b00000" if m.kind == "left" else "#007a00", zorder=5)
+            ax.annotate(m.text, (m.at, y + 0.42), fontsize=7, ha="left", va="bottom",
+                        color="#b00000" if m.kind == "left" else "#007a00")
+
+
 def draw_runs(runs: Sequence[tuple[str, Sequence[dict[str, Any]]]], out: str | Path, *, by: str = "both",
               clock: str = "auto") -> Path:
     """One figure of the panels of several runs (e.g. Fig. 6(a)-(d): 1 to 4 robots), on one
@@ -187,47 +237,7 @@ def draw_runs(runs: Sequence[tuple[str, Sequence[dict[str, Any]]]], out: str | P
                              layout="constrained")
     span = max(b.end for run in parsed for b in run.boxes)
     for ax, (run, kind) in zip(axes[:, 0], panels):
-        rows = rows_of(run, kind)
-        for y, row in enumerate(rows):
-            for b in (b for b in run.boxes if (b.robot if kind == "robot" else b.job) == row):
-                width = max(b.end - b.start, span * 0.002)
-                ax.broken_barh([(b.start, width)], (y - 0.38, 0.76), facecolors=colour[b.job],
-                               edgecolors="black", linewidth=0.6, hatch=None if b.ok else "///")
-                label = b.task if kind == "robot" else f"{b.task}·{b.robot}"
-                if width > span * 0.012 * len(label) / 2:
-                    ax.text(b.start + width / 2, y, label, ha="center", va="center", fontsize=7,
-                            color="white", fontweight="bold", clip_on=True)
-        for y, row in enumerate(rows):
-            if kind == "robot" and not any(b.robot == row for b in run.boxes):
-                ax.annotate("idle: ran no task", (0.0, y), fontsize=8, color="#555555", ha="left", va="center")
-        for m in run.marks:
-            if m.kind == "failed":
-                if kind == "job" and m.job in rows:
-                    y = rows.index(m.job)
-                    ax.plot([m.at], [y], marker="X", markersize=11, color="#b00000", zorder=5)
-                    ax.annotate(m.text + "  ", (m.at, y), fontsize=7, ha="right", va="center", color="#b00000")
-            elif m.kind == "edit":
-                ax.axvline(m.at, color="#7a1fa2", linestyle="--", linewidth=0.9)
-                if kind == kinds[0]:
-                    ax.annotate(" " + m.text, (m.at, -0.82), fontsize=7, color="#7a1fa2", ha="left", va="top")
-            elif kind == "robot" and m.robot in rows:
-                y = rows.index(m.robot)
-                ax.plot([m.at], [y], marker="v" if m.kind == "left" else "^", markersize=10,
-                        color="#b00000" if m.kind == "left" else "#007a00", zorder=5)
-                ax.annotate(m.text, (m.at, y + 0.42), fontsize=7, ha="left", va="bottom",
-                            color="#b00000" if m.kind == "left" else "#007a00")
-        ax.set_yticks(range(len(rows)))
-        ax.set_yticklabels(rows)
-        ax.set_ylim(len(rows) - 0.5, -0.85)  # room above the first row for the edit labels
-        ax.set_ylabel(kind)
-        ax.grid(axis="x", linestyle=":", linewidth=0.5)
-        if kind == kinds[0]:
-            run_span = max(b.end for b in run.boxes)
-            robots = len(run.robots)
-            if run.title:
-                ax.set_title(run.title, fontsize=10, loc="left", fontweight="bold")
-            ax.set_title(f"{len(run.boxes)} tasks, {len(run.jobs)} jobs, {robots} robot{'s' * (robots != 1)}, "
-                         f"makespan {run_span:.1f} s", fontsize=9, loc="right")
+        _draw_panel(ax, run, kind, rows_of(run, kind), colour, span, kind == kinds[0])
     axes[-1, 0].set_xlabel(f"time, {parsed[0].axis}")
     handles = [Patch(facecolor=colour[j], edgecolor="black",
                      label=f"{j} ({ended[j].split(' ', 1)[1]})" if j in ended else j) for j in jobs]
