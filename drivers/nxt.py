@@ -69,6 +69,37 @@ _MOTOR = {"A": nxt.motor.Port.A, "B": nxt.motor.Port.B, "C": nxt.motor.Port.C}
 _INPUT = {1: nxt.sensor.Port.S1, 2: nxt.sensor.Port.S2, 3: nxt.sensor.Port.S3, 4: nxt.sensor.Port.S4}
 
 
+# -- the no-reply telegrams of the wheel commands (the self-stop's wire format) ---------------------
+def set_output_telegram(port: nxt.motor.Port, power: int, mode: Mode, regulation: RegulationMode, limit: int) -> bytes:
+    """SET_OUTPUT_STATE without a reply, as nxt-python's Brick.set_output_state builds it."""
+    tgram = nxt.telegram.Telegram(Opcode.DIRECT_SET_OUT_STATE, reply_req=False)
+    for add, value in ((tgram.add_u8, port.value), (tgram.add_s8, power), (tgram.add_u8, mode.value),
+                       (tgram.add_u8, regulation.value), (tgram.add_s8, 0), (tgram.add_u8, RunState.RUNNING.value)):
+        add(value)
+    tgram.add_u32(limit)
+    return tgram.to_bytes()
+
+
+def reset_count_telegram(port: nxt.motor.Port) -> bytes:
+    """UPDATE_RESET_COUNT without a reply (nxt-python has the opcode, not the call)."""
+    tgram = nxt.telegram.Telegram(Opcode.DIRECT_UPDATE_RESET_COUNT, reply_req=False)
+    tgram.add_u8(port.value)
+    return tgram.to_bytes()
+
+
+def send_no_reply(brick: nxt.brick.Brick, telegrams: list[bytes]) -> None:
+    """No-reply telegrams in one write where the link allows (the brick gets them together:
+    a wheel is never left between its reset and its new command)."""
+    sock = brick._sock
+    if isinstance(sock, nxt.backend.devfile.DevFileSock) and sock._device is not None:
+        with brick._lock:
+            sock._device.write(b"".join(struct.pack("<H", len(t)) + t for t in telegrams))
+        return
+    for t in telegrams:
+        with brick._lock:
+            sock.send(t)
+
+
 class _SideUltrasonic(nxt.sensor.generic.Ultrasonic):
     """An ultrasonic answering at another I2C address (chained on a shared port)."""
 
@@ -223,7 +254,7 @@ class NxtRobot(LinkedDriver):
     def _stop_blocking(self) -> None:
         brick = self._need()
         self._wheels_idle = True
-        self._send(brick, [t for role in self._motors for t in self._out_telegrams(role, 0, 0, True)])
+        send_no_reply(brick, [t for role in self._motors for t in self._out_telegrams(role, 0, 0, True)])
 
     def _need(self) -> nxt.brick.Brick:
         if self._brick is None:
@@ -245,47 +276,17 @@ class NxtRobot(LinkedDriver):
     # Blocking helpers: each looks its brick and sensor up on the worker thread, so a call
     # queued before a reconnect uses the new connection.
     def _out(self, role: str, power: int, limit: int, brake_hold: bool = False) -> None:
-        self._send(self._need(), self._out_telegrams(role, power, limit, brake_hold))
+        send_no_reply(self._need(), self._out_telegrams(role, power, limit, brake_hold))
 
     def _out_telegrams(self, role: str, power: int, limit: int, brake_hold: bool = False) -> list[bytes]:
         port = self._port(role)
         if brake_hold:
-            return [self._set_output(port, 0, Mode.ON | Mode.BRAKE | Mode.REGULATED, RegulationMode.SPEED, 0)]
+            return [set_output_telegram(port, 0, Mode.ON | Mode.BRAKE | Mode.REGULATED, RegulationMode.SPEED, 0)]
         # The target counts from here: the firmware adds the new limit to what is left.
         if self.opts.regulation == "speed" and role != "claw":  # the firmware holds the wheel's speed
-            return [self._reset_count(port), self._set_output(port, power, Mode.ON | Mode.BRAKE | Mode.REGULATED,
+            return [reset_count_telegram(port), set_output_telegram(port, power, Mode.ON | Mode.BRAKE | Mode.REGULATED,
                                                               RegulationMode.SPEED, limit)]
-        return [self._reset_count(port), self._set_output(port, power, Mode.ON | Mode.BRAKE, RegulationMode.IDLE, limit)]
-
-    @staticmethod
-    def _set_output(port: nxt.motor.Port, power: int, mode: Mode, regulation: RegulationMode, limit: int) -> bytes:
-        """SET_OUTPUT_STATE without a reply, as nxt-python's Brick.set_output_state builds it."""
-        tgram = nxt.telegram.Telegram(Opcode.DIRECT_SET_OUT_STATE, reply_req=False)
-        for add, value in ((tgram.add_u8, port.value), (tgram.add_s8, power), (tgram.add_u8, mode.value),
-                           (tgram.add_u8, regulation.value), (tgram.add_s8, 0), (tgram.add_u8, RunState.RUNNING.value)):
-            add(value)
-        tgram.add_u32(limit)
-        return tgram.to_bytes()
-
-    @staticmethod
-    def _reset_count(port: nxt.motor.Port) -> bytes:
-        """UPDATE_RESET_COUNT without a reply (nxt-python has the opcode, not the call)."""
-        tgram = nxt.telegram.Telegram(Opcode.DIRECT_UPDATE_RESET_COUNT, reply_req=False)
-        tgram.add_u8(port.value)
-        return tgram.to_bytes()
-
-    @staticmethod
-    def _send(brick: nxt.brick.Brick, telegrams: list[bytes]) -> None:
-        """No-reply telegrams in one write where the link allows (the brick gets them together:
-        a wheel is never left between its reset and its new command)."""
-        sock = brick._sock
-        if isinstance(sock, nxt.backend.devfile.DevFileSock) and sock._device is not None:
-            with brick._lock:
-                sock._device.write(b"".join(struct.pack("<H", len(t)) + t for t in telegrams))
-            return
-        for t in telegrams:
-            with brick._lock:
-                sock.send(t)
+        return [reset_count_telegram(port), set_output_telegram(port, power, Mode.ON | Mode.BRAKE, RegulationMode.IDLE, limit)]
 
     def _booted_since(self, brick: nxt.brick.Brick) -> bool:
         """Whether the brick started again since this driver set it up: its input types are in
@@ -405,7 +406,7 @@ class NxtRobot(LinkedDriver):
             # The self-stop: the brick halts the wheel after deadman_s of travel without a new command.
             limit = max(10, round(abs(power) / 100.0 * self.opts.max_wheel_dps * self.opts.deadman_s))
             telegrams += self._out_telegrams(role, power, limit)
-        self._send(self._need(), telegrams)  # both wheels at once
+        send_no_reply(self._need(), telegrams)  # both wheels at once
 
     async def stop(self) -> None:
         if self.link_state() is LinkState.LOST:

@@ -103,6 +103,22 @@ def paper_testbed() -> Layout:
     )
 
 
+_DRIVE_THROUGH_ZONES: dict[str, Rect] = {
+    "bay_exit": (60, 100, 140, 139),
+    "spot_line": (140, 100, 157, 135),
+    "line_zone": (157, 100, 215, 215),
+    "rack": (135, 215, 215, 300),
+    "detour": (135, 248, 170, 290),  # the detour T2A of Fig. 7: north off the rack spot and back
+    "wall_zone": (45, 206, 135, 300),
+    "packaging_zone": (0, 222, 45, 300),
+    "return_line": (0, 85, 45, 222),
+    "bay_lane": (0, 58, 45, 85),
+    "bay_corner": (0, 24, 52, 58),
+    "bay_entry": (0, 0, 200, 24),
+}
+"""The zones of :func:`drive_through_testbed` (see its map)."""
+
+
 def drive_through_testbed() -> Layout:
     """The test bed with a drive-through bay: every slot is as near the exit as the others.
 
@@ -165,23 +181,11 @@ def drive_through_testbed() -> Layout:
     for x, y, _ in slots:
         markers.append((Colour.BLUE, (x + 5, 2, x + 9, 22)))           # turn here for this column
         markers.append((Colour.YELLOW, (x - 8, y + 5, x + 8, y + 11)))  # the slot itself
-    zones: dict[str, Rect] = {
-        "bay_exit": (60, 100, 140, 139),
-        "spot_line": (140, 100, 157, 135),
-        "line_zone": (157, 100, 215, 215),
-        "rack": (135, 215, 215, 300),
-        "detour": (135, 248, 170, 290),  # the detour T2A of Fig. 7: north off the rack spot and back
-        "wall_zone": (45, 206, 135, 300),
-        "packaging_zone": (0, 222, 45, 300),
-        "return_line": (0, 85, 45, 222),
-        "bay_lane": (0, 58, 45, 85),
-        "bay_corner": (0, 24, 52, 58),
-        "bay_entry": (0, 0, 200, 24),
-    }
     bay: Rect = (60, 26, 145, 104)
     return Layout(
         name="drive-through", width_cm=w, height_cm=h, walls=walls,
-        lines=(to_rack, return_line) + columns, line_width_cm=2.0, markers=tuple(markers), zones=zones,
+        lines=(to_rack, return_line) + columns, line_width_cm=2.0, markers=tuple(markers),
+        zones=dict(_DRIVE_THROUGH_ZONES),
         handoff_zones=frozenset({"spot_line", "rack", "packaging_zone", "bay_lane"}),
         bay=bay, slots=slots, rack_cm=(134.0, top_y), packaging=(0, 212, 45, 300), charger=bay,
         colours=frozenset({Colour.BLACK, Colour.WHITE} | {c for c, _ in markers}),

@@ -320,6 +320,33 @@ def load_site(path: str | Path) -> Site:
     return site_from_dict(read_toml(path), path)
 
 
+def _tasks(top: _Reader, resources: Mapping[str, Resource]) -> dict[str, Task]:
+    """The ``[[tasks]]`` tables: ids, resources of the site, programs that release only their own."""
+    tasks: dict[str, Task] = {}
+    for t in top.tables("tasks"):
+        tid = t.ident("id")
+        if tid in tasks:
+            t.fail("id", f"duplicate task id {show_id(tid)}")
+        t.where = f"tasks.{tid}"
+        tt = t.shape(TaskTable)
+        res = t.check_ids("resources", tt.resources)
+        if not res:
+            t.fail("resources", "a task must hold at least one resource")
+        for i, rid in enumerate(res):
+            if rid not in resources:
+                t.fail(f"resources[{i}]", f"unknown resource {show_id(rid)}")
+        program, sub, reason = parse_program(tt.program)
+        if program is None:
+            t.fail("program" + sub, reason)
+        assert program is not None
+        for i, step in enumerate(program):
+            for j, rid in enumerate(step.arg("resources") or () if step.op == "release" else ()):
+                if rid not in res:
+                    t.fail(f"program[{i}].resources[{j}]", f"{show_id(rid)} is not a resource of this task")
+        tasks[tid] = Task(tid, frozenset(res), program, tt.duration_s, tt.description, tt.idempotent)
+    return tasks
+
+
 def site_from_dict(data: Mapping[str, Any], path: str | Path = "<site>") -> Site:
     """Validate an already-parsed site (benchmarks build sites this way)."""
     file = str(path)
@@ -358,28 +385,7 @@ def site_from_dict(data: Mapping[str, Any], path: str | Path = "<site>") -> Site
         rt = r.shape(ResourceTable)
         resources[rid] = Resource(rid, rt.description, rt.handoff, rt.physical)
 
-    tasks: dict[str, Task] = {}
-    for t in top.tables("tasks"):
-        tid = t.ident("id")
-        if tid in tasks:
-            t.fail("id", f"duplicate task id {show_id(tid)}")
-        t.where = f"tasks.{tid}"
-        tt = t.shape(TaskTable)
-        res = t.check_ids("resources", tt.resources)
-        if not res:
-            t.fail("resources", "a task must hold at least one resource")
-        for i, rid in enumerate(res):
-            if rid not in resources:
-                t.fail(f"resources[{i}]", f"unknown resource {show_id(rid)}")
-        program, sub, reason = parse_program(tt.program)
-        if program is None:
-            t.fail("program" + sub, reason)
-        assert program is not None
-        for i, step in enumerate(program):
-            for j, rid in enumerate(step.arg("resources") or () if step.op == "release" else ()):
-                if rid not in res:
-                    t.fail(f"program[{i}].resources[{j}]", f"{show_id(rid)} is not a resource of this task")
-        tasks[tid] = Task(tid, frozenset(res), program, tt.duration_s, tt.description, tt.idempotent)
+    tasks = _tasks(top, resources)
 
     nodes = _nodes(top, file, resources)
     dist = _Reader(file, top.get("distributor", dict), "distributor")

@@ -18,7 +18,7 @@ from nxt.backend.devfile import DevFileSock
 from nxt.motor import Mode, Port, RegulationMode, RunState
 
 from drivers import make_driver
-from drivers.nxt import NxtRobot
+from drivers.nxt import reset_count_telegram, send_no_reply
 from sim_backend.backing import WHEEL_DPS_AT_100, BenchBacking
 from sim_backend.nxt_brick import EmulatedNxtBrick
 
@@ -161,7 +161,7 @@ def _drive(sock: DevFileSock, brick, *, reset: bool, seconds: float) -> None:
     end = time.monotonic() + seconds
     while time.monotonic() < end:
         if reset:
-            NxtRobot._send(brick, [NxtRobot._reset_count(Port.B)])
+            send_no_reply(brick, [reset_count_telegram(Port.B)])
         brick.set_output_state(Port.B, int(SPEED_PCT), Mode.ON | Mode.BRAKE, RegulationMode.IDLE, 0,
                                RunState.RUNNING, limit)
         time.sleep(0.05)
