@@ -241,6 +241,28 @@ def format_result(res: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def add_parser(bsub: Any) -> None:
+    """``teop bench soak`` (registered by cli.py)."""
+    p = bsub.add_parser("soak", help="memory of J_Dist and the hosts as jobs finish (flat in history?)",
+                        description="Runs teop jdist --events and teop host processes for a generated ring, "
+                                    "submits N jobs in batches, samples every process's RSS as jobs finish "
+                                    "and prints the growth in KB per finished job after the warm-up.")
+    p.add_argument("--jobs", type=int, default=5000, metavar="N", help="jobs to run (default 5000)")
+    p.add_argument("--nodes", type=int, default=100, help="ring size, a multiple of 10 (default 100)")
+    p.add_argument("--tasks", type=int, default=10, help="tasks per job (default 10)")
+    p.add_argument("--task-seconds", type=float, default=0.001, metavar="S", help="per task (default 0.001)")
+    p.add_argument("--host-processes", type=int, default=1, metavar="P",
+                   help="teop host processes the nodes are split over (default 1)")
+    p.add_argument("--batch", type=int, default=200, help="jobs per submission (default 200)")
+    p.add_argument("--warmup", type=int, default=1000, metavar="J",
+                   help="finished jobs before the growth is measured (default 1000)")
+    p.add_argument("--samples", type=int, default=40, help="memory samples over the run (default 40)")
+    p.add_argument("--dir", type=Path, metavar="DIR", help="keep the site and the event log here")
+    p.add_argument("--no-check", action="store_true", help="skip the checker on the log (long soaks)")
+    p.add_argument("--state", action="store_true", help="run J_Dist with --state (its SQLite file in the directory)")
+    p.add_argument("--json", type=Path, metavar="FILE", help="write the result (with every sample) as JSON")
+
+
 async def run_cli(args: argparse.Namespace, out: TextIO | None = None) -> int:
     out = out or sys.stdout
     for flag, value, lo in (("--jobs", args.jobs, 1), ("--tasks", args.tasks, 1), ("--batch", args.batch, 1),
