@@ -51,7 +51,7 @@ from teop_hw.errors import DriverError
 
 from . import nxt_rfcomm
 from .base import Colour, LinkState
-from .link import Emulation, LinkedDriver
+from .link import Emulator, LinkedDriver
 from .options import NxtOptions
 
 BATTERY_POLL_S = 3.0
@@ -67,6 +67,37 @@ COLOURS = {1: Colour.BLACK, 2: Colour.BLUE, 3: Colour.GREEN, 4: Colour.YELLOW, 5
            6: Colour.WHITE}
 _MOTOR = {"A": nxt.motor.Port.A, "B": nxt.motor.Port.B, "C": nxt.motor.Port.C}
 _INPUT = {1: nxt.sensor.Port.S1, 2: nxt.sensor.Port.S2, 3: nxt.sensor.Port.S3, 4: nxt.sensor.Port.S4}
+
+
+# -- the no-reply telegrams of the wheel commands (the self-stop's wire format) ---------------------
+def set_output_telegram(port: nxt.motor.Port, power: int, mode: Mode, regulation: RegulationMode, limit: int) -> bytes:
+    """SET_OUTPUT_STATE without a reply, as nxt-python's Brick.set_output_state builds it."""
+    tgram = nxt.telegram.Telegram(Opcode.DIRECT_SET_OUT_STATE, reply_req=False)
+    for add, value in ((tgram.add_u8, port.value), (tgram.add_s8, power), (tgram.add_u8, mode.value),
+                       (tgram.add_u8, regulation.value), (tgram.add_s8, 0), (tgram.add_u8, RunState.RUNNING.value)):
+        add(value)
+    tgram.add_u32(limit)
+    return tgram.to_bytes()
+
+
+def reset_count_telegram(port: nxt.motor.Port) -> bytes:
+    """UPDATE_RESET_COUNT without a reply (nxt-python has the opcode, not the call)."""
+    tgram = nxt.telegram.Telegram(Opcode.DIRECT_UPDATE_RESET_COUNT, reply_req=False)
+    tgram.add_u8(port.value)
+    return tgram.to_bytes()
+
+
+def send_no_reply(brick: nxt.brick.Brick, telegrams: list[bytes]) -> None:
+    """No-reply telegrams in one write where the link allows (the brick gets them together:
+    a wheel is never left between its reset and its new command)."""
+    sock = brick._sock
+    if isinstance(sock, nxt.backend.devfile.DevFileSock) and sock._device is not None:
+        with brick._lock:
+            sock._device.write(b"".join(struct.pack("<H", len(t)) + t for t in telegrams))
+        return
+    for t in telegrams:
+        with brick._lock:
+            sock.send(t)
 
 
 class _SideUltrasonic(nxt.sensor.generic.Ultrasonic):
@@ -88,8 +119,9 @@ class _DevFileSock(nxt.backend.devfile.DevFileSock):
 class NxtRobot(LinkedDriver):
     opts: NxtOptions
 
-    def __init__(self, robot_id: str, opts: NxtOptions, *, world: Any = None) -> None:
-        super().__init__(robot_id, opts, world=world)
+    def __init__(self, robot_id: str, opts: NxtOptions, *, world: Any = None,
+                 emulator: Emulator | None = None) -> None:
+        super().__init__(robot_id, opts, world=world, emulator=emulator)
         self._brick: nxt.brick.Brick | None = None
         self._sensors: dict[str, Any] = {}
         self._motors: dict[str, nxt.motor.Motor] = {}
@@ -107,11 +139,6 @@ class NxtRobot(LinkedDriver):
         self.keep_alives = 0
 
     # -- link ------------------------------------------------------------------------------------
-    async def _start_emulation(self) -> Emulation:
-        from sim_backend.nxt_brick import start_world_brick
-
-        return await start_world_brick(self.world, self.robot_id, self.opts)
-
     def _is_link_error(self, exc: BaseException) -> bool:
         if isinstance(exc, (nxt.error.DirectProtocolError, nxt.error.SystemProtocolError)):
             return False  # the brick answered: it refused a command
@@ -227,7 +254,7 @@ class NxtRobot(LinkedDriver):
     def _stop_blocking(self) -> None:
         brick = self._need()
         self._wheels_idle = True
-        self._send(brick, [t for role in self._motors for t in self._out_telegrams(role, 0, 0, True)])
+        send_no_reply(brick, [t for role in self._motors for t in self._out_telegrams(role, 0, 0, True)])
 
     def _need(self) -> nxt.brick.Brick:
         if self._brick is None:
@@ -249,47 +276,17 @@ class NxtRobot(LinkedDriver):
     # Blocking helpers: each looks its brick and sensor up on the worker thread, so a call
     # queued before a reconnect uses the new connection.
     def _out(self, role: str, power: int, limit: int, brake_hold: bool = False) -> None:
-        self._send(self._need(), self._out_telegrams(role, power, limit, brake_hold))
+        send_no_reply(self._need(), self._out_telegrams(role, power, limit, brake_hold))
 
     def _out_telegrams(self, role: str, power: int, limit: int, brake_hold: bool = False) -> list[bytes]:
         port = self._port(role)
         if brake_hold:
-            return [self._set_output(port, 0, Mode.ON | Mode.BRAKE | Mode.REGULATED, RegulationMode.SPEED, 0)]
+            return [set_output_telegram(port, 0, Mode.ON | Mode.BRAKE | Mode.REGULATED, RegulationMode.SPEED, 0)]
         # The target counts from here: the firmware adds the new limit to what is left.
         if self.opts.regulation == "speed" and role != "claw":  # the firmware holds the wheel's speed
-            return [self._reset_count(port), self._set_output(port, power, Mode.ON | Mode.BRAKE | Mode.REGULATED,
+            return [reset_count_telegram(port), set_output_telegram(port, power, Mode.ON | Mode.BRAKE | Mode.REGULATED,
                                                               RegulationMode.SPEED, limit)]
-        return [self._reset_count(port), self._set_output(port, power, Mode.ON | Mode.BRAKE, RegulationMode.IDLE, limit)]
-
-    @staticmethod
-    def _set_output(port: nxt.motor.Port, power: int, mode: Mode, regulation: RegulationMode, limit: int) -> bytes:
-        """SET_OUTPUT_STATE without a reply, as nxt-python's Brick.set_output_state builds it."""
-        tgram = nxt.telegram.Telegram(Opcode.DIRECT_SET_OUT_STATE, reply_req=False)
-        for add, value in ((tgram.add_u8, port.value), (tgram.add_s8, power), (tgram.add_u8, mode.value),
-                           (tgram.add_u8, regulation.value), (tgram.add_s8, 0), (tgram.add_u8, RunState.RUNNING.value)):
-            add(value)
-        tgram.add_u32(limit)
-        return tgram.to_bytes()
-
-    @staticmethod
-    def _reset_count(port: nxt.motor.Port) -> bytes:
-        """UPDATE_RESET_COUNT without a reply (nxt-python has the opcode, not the call)."""
-        tgram = nxt.telegram.Telegram(Opcode.DIRECT_UPDATE_RESET_COUNT, reply_req=False)
-        tgram.add_u8(port.value)
-        return tgram.to_bytes()
-
-    @staticmethod
-    def _send(brick: nxt.brick.Brick, telegrams: list[bytes]) -> None:
-        """No-reply telegrams in one write where the link allows (the brick gets them together:
-        a wheel is never left between its reset and its new command)."""
-        sock = brick._sock
-        if isinstance(sock, nxt.backend.devfile.DevFileSock) and sock._device is not None:
-            with brick._lock:
-                sock._device.write(b"".join(struct.pack("<H", len(t)) + t for t in telegrams))
-            return
-        for t in telegrams:
-            with brick._lock:
-                sock.send(t)
+        return [reset_count_telegram(port), set_output_telegram(port, power, Mode.ON | Mode.BRAKE, RegulationMode.IDLE, limit)]
 
     def _booted_since(self, brick: nxt.brick.Brick) -> bool:
         """Whether the brick started again since this driver set it up: its input types are in
@@ -409,7 +406,7 @@ class NxtRobot(LinkedDriver):
             # The self-stop: the brick halts the wheel after deadman_s of travel without a new command.
             limit = max(10, round(abs(power) / 100.0 * self.opts.max_wheel_dps * self.opts.deadman_s))
             telegrams += self._out_telegrams(role, power, limit)
-        self._send(self._need(), telegrams)  # both wheels at once
+        send_no_reply(self._need(), telegrams)  # both wheels at once
 
     async def stop(self) -> None:
         if self.link_state() is LinkState.LOST:

@@ -23,10 +23,12 @@ load.
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import contextlib
 import dataclasses
 import json
+import os
 import resource
 import statistics
 import sys
@@ -35,16 +37,17 @@ import time
 from collections import Counter
 from contextlib import AsyncExitStack
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, AsyncIterator, Callable, Sequence, TextIO
+from typing import Any, AsyncIterator, Callable, Mapping, Sequence, TextIO
 
+from . import cliargs
+from .bench import write_json
+from .central import CentralRun
 from .checker import check_records
 from .config import site_from_dict
 from .errors import ConfigError, RunError
 from .model import Job, Site
-
-if TYPE_CHECKING:  # the runner and Zenoh load only when a bench runs (cli.py imports this module)
-    from .central import CentralRun
-    from .runner import SiteRun
+from .runner import SiteRun
+from .transport import Outcome, Transport
 
 OPS = ("sort", "merge", "add", "sub", "div")
 TASK_SECONDS = 2.0  # the paper's emulated tasks (Section 7.1)
@@ -167,8 +170,6 @@ class WireCounter:
         self.counts[(prefix, kind, what)] += n
 
     def __enter__(self) -> "WireCounter":
-        from .transport import Outcome, Transport
-
         ask, gather, publish, subscribe = Transport.ask, Transport.gather, Transport.publish, Transport.subscribe
         self._saved = {"ask": ask, "gather": gather, "publish": publish, "subscribe": subscribe}
         counter = self
@@ -204,8 +205,6 @@ class WireCounter:
         return self
 
     def __exit__(self, *exc: Any) -> None:
-        from .transport import Transport
-
         for name, fn in self._saved.items():
             setattr(Transport, name, fn)
 
@@ -310,9 +309,6 @@ async def bench_central(tasks_per_job: Sequence[int], *, nodes: int = 100, jobs:
                         policy: str | None = None, processes: int = 1,
                         out: TextIO = sys.stdout) -> dict[str, Any]:
     """The three systems on one site, batch after batch; one row per tasks-per-job."""
-    from .central import CentralRun
-    from .runner import SiteRun
-
     counts = list(dict.fromkeys(tasks_per_job))
     with tempfile.TemporaryDirectory(prefix="teop-central-") as tmp:
         site = build_site(emulation_site_dict(nodes, max(counts), robots=robots, policy=policy), Path(tmp))
@@ -353,31 +349,7 @@ async def bench_central(tasks_per_job: Sequence[int], *, nodes: int = 100, jobs:
                               f"{a['msgs']:.1f} msgs/task ({a['hops']:.1f} hops/task), central "
                               f"{c['spt']:.3f} s/task {c['msgs']:.1f} msgs/task, batched central "
                               f"{b['spt']:.3f} s/task {b['msgs']:.1f} msgs/task", file=out, flush=True)
-                    row: dict[str, Any] = {"tasks_per_job": n,
-                           "agents_s_per_task": _r(_median(res["a_spt"])),
-                           "central_s_per_task": _r(_median(res["c_spt"])),
-                           "agents_msgs_per_task": _r(_median(res["a_msg"]), 2),
-                           "central_msgs_per_task": _r(_median(res["c_msg"]), 2),
-                           "agents_log_msgs_per_task": _r(_median(res["a_log"]), 2),
-                           "agents_deliveries_per_task": _r(_median(res["a_del"]), 2),
-                           "central_deliveries_per_task": _r(_median(res["c_del"]), 2),
-                           "agents_hops_per_task": _r(_median(res["a_hops"]), 2),
-                           "agents_makespan_s": _r(_median(res["a_mk"]), 3),
-                           "central_makespan_s": _r(_median(res["c_mk"]), 3),
-                           "agents_s_per_task_runs": [_r(x) for x in res["a_spt"]],
-                           "central_s_per_task_runs": [_r(x) for x in res["c_spt"]],
-                           "central_batched_s_per_task": _r(_median(res["b_spt"])),
-                           "central_batched_msgs_per_task": _r(_median(res["b_msg"]), 2),
-                           "central_batched_makespan_s": _r(_median(res["b_mk"]), 3),
-                           "nominal_s_per_task": TASK_SECONDS}
-                    a_spt, c_spt = row["agents_s_per_task"], row["central_s_per_task"]
-                    for side, spt in (("agents", a_spt), ("central", c_spt)):  # wall-clock ms a task costs
-                        row[f"{side}_overhead_ms_per_task"] = (
-                            round((spt - TASK_SECONDS) * time_scale * 1e3, 2) if spt else None)
-                    row["agents_over_central"] = _r(a_spt / c_spt) if a_spt and c_spt else None
-                    b_spt = row["central_batched_s_per_task"]
-                    row["agents_over_central_batched"] = _r(a_spt / b_spt) if a_spt and b_spt else None
-                    rows.append(row)
+                    rows.append(_row(n, res, time_scale))
                 agents_records = list(agents.log.records) if agents.log else []
                 central_records = list(central.records)
                 batched_records = list(batched.records)
@@ -397,6 +369,35 @@ async def bench_central(tasks_per_job: Sequence[int], *, nodes: int = 100, jobs:
             "central_batched_check": "ok" if b_check.ok else b_check.violations[:20],
             "central_overlaps": grant_overlaps(grants), "central_batched_overlaps": grant_overlaps(b_grants),
             "verdict": verdict, "paper": PAPER_FIG3}
+
+
+def _row(n: int, res: Mapping[str, list[float]], time_scale: float) -> dict[str, Any]:
+    """One tasks-per-job point of the bench: the medians of its repeats, the overheads, the ratios."""
+    row: dict[str, Any] = {"tasks_per_job": n,
+           "agents_s_per_task": _r(_median(res["a_spt"])),
+           "central_s_per_task": _r(_median(res["c_spt"])),
+           "agents_msgs_per_task": _r(_median(res["a_msg"]), 2),
+           "central_msgs_per_task": _r(_median(res["c_msg"]), 2),
+           "agents_log_msgs_per_task": _r(_median(res["a_log"]), 2),
+           "agents_deliveries_per_task": _r(_median(res["a_del"]), 2),
+           "central_deliveries_per_task": _r(_median(res["c_del"]), 2),
+           "agents_hops_per_task": _r(_median(res["a_hops"]), 2),
+           "agents_makespan_s": _r(_median(res["a_mk"]), 3),
+           "central_makespan_s": _r(_median(res["c_mk"]), 3),
+           "agents_s_per_task_runs": [_r(x) for x in res["a_spt"]],
+           "central_s_per_task_runs": [_r(x) for x in res["c_spt"]],
+           "central_batched_s_per_task": _r(_median(res["b_spt"])),
+           "central_batched_msgs_per_task": _r(_median(res["b_msg"]), 2),
+           "central_batched_makespan_s": _r(_median(res["b_mk"]), 3),
+           "nominal_s_per_task": TASK_SECONDS}
+    a_spt, c_spt = row["agents_s_per_task"], row["central_s_per_task"]
+    for side, spt in (("agents", a_spt), ("central", c_spt)):  # wall-clock ms a task costs
+        row[f"{side}_overhead_ms_per_task"] = (
+            round((spt - TASK_SECONDS) * time_scale * 1e3, 2) if spt else None)
+    row["agents_over_central"] = _r(a_spt / c_spt) if a_spt and c_spt else None
+    b_spt = row["central_batched_s_per_task"]
+    row["agents_over_central_batched"] = _r(a_spt / b_spt) if a_spt and b_spt else None
+    return row
 
 
 def _verdict(rows: Sequence[dict[str, Any]]) -> str:
@@ -468,8 +469,6 @@ def _figures(records: Sequence[dict[str, Any]], ids: set[str], n: int, jobs: int
 
 def _children_cpu() -> float:
     """CPU seconds used so far by this process's live child processes (from /proc; 0 elsewhere)."""
-    import os
-
     total, me = 0, str(os.getpid())
     tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
     for entry in Path("/proc").iterdir() if Path("/proc").is_dir() else ():
@@ -525,8 +524,6 @@ async def bench_sweep(robot_counts: Sequence[int], task_seconds: Sequence[float]
 async def _central_point(central_site: Site, jobs: Sequence[Job], timeout: float, processes: int,
                          mode: str) -> dict[str, Any]:
     """One central design at one sweep point: tasks/s, its server's CPU and its robots' processes'."""
-    from .central import CentralRun
-
     async with bounded(CentralRun(central_site, robot_processes=processes, mode=mode),
                        f"the {mode} central run", sys.stderr) as central:
         s0 = await central.server_stats()
@@ -549,8 +546,6 @@ def _per_core(rate: float, cpu_s: float, wall_s: float) -> float | None:
 
 async def _sweep_point(site: Site, central_site: Site, batched_site: Site, r: int, d: float,
                        processes: int) -> dict[str, Any]:
-    from .runner import SiteRun
-
     timeout = 120.0 + 6.0 * 4 * r * d
     jobs = pipeline_jobs(r, 3 * r, f"{r}d{d:g}")
     tasks = r * 3 * r
@@ -592,7 +587,7 @@ async def _sweep_point(site: Site, central_site: Site, batched_site: Site, r: in
 
 def plot_central(data: dict[str, Any], out: str | Path) -> Path:
     """Fig. 3: average time per task against tasks per job, both systems (and messages)."""
-    import matplotlib
+    import matplotlib  # here: ~0.5 s to import, only the plots need it
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -636,7 +631,7 @@ def plot_central(data: dict[str, Any], out: str | Path) -> Path:
 
 
 def plot_sweep(rows: Sequence[dict[str, Any]], out: str | Path) -> Path:
-    import matplotlib
+    import matplotlib  # here: ~0.5 s to import, only the plots need it
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -667,8 +662,6 @@ def plot_sweep(rows: Sequence[dict[str, Any]], out: str | Path) -> Path:
 
 
 def _floats(text: str) -> list[float]:
-    import argparse
-
     try:
         values = [float(x) for x in text.split(",") if x.strip()]
     except ValueError:
@@ -680,35 +673,31 @@ def _floats(text: str) -> list[float]:
 
 def add_parser(bsub: Any) -> None:
     """``teop bench central`` (registered by cli.py)."""
-    from .cli import _count, _counts, _ranged
-
     p = bsub.add_parser("central", help="Fig. 3: mobile agents against a central scheduler",
                         description="Runs the mobile-agent system and a central scheduler over Zenoh "
                                     "request/reply on the same generated site and jobs, batch after "
                                     "batch; per tasks-per-job the average time per task and the "
                                     "messages per task of both.")
-    p.add_argument("--tasks-per-job", type=_counts, default=[5, 10, 20, 30, 50], metavar="5,10,20,30,50")
-    p.add_argument("--nodes", type=_count, default=100)
-    p.add_argument("--robots", type=_count, default=None, help="robots (default: 10%% of the nodes)")
-    p.add_argument("--jobs", type=_count, default=10, help="jobs per batch (default 10)")
-    p.add_argument("--time-scale", type=_ranged("time_scale"), default=0.05, metavar="X")
-    p.add_argument("--repeats", type=_count, default=1, help="runs per point; the median is reported")
+    p.add_argument("--tasks-per-job", type=cliargs.counts, default=[5, 10, 20, 30, 50], metavar="5,10,20,30,50")
+    p.add_argument("--nodes", type=cliargs.count, default=100)
+    p.add_argument("--robots", type=cliargs.count, default=None, help="robots (default: 10%% of the nodes)")
+    p.add_argument("--jobs", type=cliargs.count, default=10, help="jobs per batch (default 10)")
+    p.add_argument("--time-scale", type=cliargs.ranged("time_scale"), default=0.05, metavar="X")
+    p.add_argument("--repeats", type=cliargs.count, default=1, help="runs per point; the median is reported")
     p.add_argument("--policy", choices=("conscientious", "guided"), default=None,
                    help="the agents' walk (default: the site default)")
-    p.add_argument("--processes", type=_ranged("processes"), default=1, metavar="N",
+    p.add_argument("--processes", type=cliargs.ranged("processes"), default=1, metavar="N",
                    help="agents' hosts in N worker processes (messages are then counted only here); "
                         "in the sweep, the processes of the agents' hosts and of the central robots (at least 2)")
     p.add_argument("--sweep", action="store_true",
                    help="also grow robots and the task rate to find where the server saturates a core")
-    p.add_argument("--sweep-robots", type=_counts, default=[10, 40], metavar="10,40")
+    p.add_argument("--sweep-robots", type=cliargs.counts, default=[10, 40], metavar="10,40")
     p.add_argument("--sweep-task-seconds", type=_floats, default=[0.05, 0.01, 0.002], metavar="0.05,0.01,0.002")
     p.add_argument("--json", type=Path, metavar="FILE", help="write the rows (a JSON list)")
     p.add_argument("--plot", type=Path, metavar="FILE.png", help="draw Fig. 3")
 
 
 async def run_cli(args: Any, out: TextIO = sys.stdout) -> int:
-    from .bench import write_json
-
     data = await bench_central(args.tasks_per_job, nodes=args.nodes, jobs=args.jobs, robots=args.robots,
                                time_scale=args.time_scale, repeats=args.repeats, policy=args.policy,
                                processes=args.processes, out=out)

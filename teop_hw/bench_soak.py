@@ -30,6 +30,7 @@ from .errors import ConfigError, RunError
 from .events import records_of
 from .gen import write_ring
 from .keys import open_site_transport
+from .model import Site
 from .runner import free_port, split_nodes
 from .site_api import ControlError, SiteControl
 
@@ -111,6 +112,56 @@ class _Counter:
         return self.done + self.failed
 
 
+def _start_daemons(site: Site, site_path: Path, endpoint: str, events: Path, errors: Any, *,
+                   host_processes: int, state: Path | None) -> dict[str, subprocess.Popen]:
+    """``teop jdist`` listening on ``endpoint`` and the ``teop host`` processes of the ring."""
+    py = [sys.executable, "-m", "teop_hw"]
+    procs: dict[str, subprocess.Popen] = {
+        "jdist": subprocess.Popen(py + ["jdist", str(site_path), "--listen", endpoint, "--events", str(events)]
+                                  + (["--state", str(state)] if state is not None else []),
+                                  stdin=subprocess.DEVNULL, stdout=errors, stderr=errors)}
+    for i, part in enumerate(split_nodes(site, host_processes)):
+        cmd = py + ["host", str(site_path), "--connect", endpoint]
+        for nid in part:
+            cmd += ["--node", nid]
+        procs[f"hosts{i + 1}" if host_processes > 1 else "hosts"] = subprocess.Popen(
+            cmd, stdin=subprocess.DEVNULL, stdout=errors, stderr=errors)
+    return procs
+
+
+async def _robots_joined(control: SiteControl, site: Site, procs: dict[str, subprocess.Popen]) -> None:
+    """Until J_Dist's status lists every robot of the site (RunError if a daemon dies first)."""
+    robots = {n.id for n in site.robot_nodes}
+    deadline = time.monotonic() + START_TIMEOUT_S
+    while True:
+        for name, p in procs.items():
+            if p.poll() is not None:
+                raise RunError(f"soak: {name} exited with {p.returncode} before the jobs started")
+        try:
+            status = await control.status(timeout_s=5.0)
+            if robots <= set(status.get("robots") or ()):
+                return
+        except ControlError as exc:
+            if exc.refused:
+                raise
+        if time.monotonic() > deadline:
+            raise RunError(f"soak: the robots did not all join in {START_TIMEOUT_S:g} s")
+        await asyncio.sleep(0.3)
+
+
+async def _stop_daemons(procs: dict[str, subprocess.Popen]) -> None:
+    """SIGINT to each, as an operator's Ctrl-C; killed if one is not gone in 30 s."""
+    for p in procs.values():
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+    for p in procs.values():
+        try:
+            await asyncio.to_thread(p.wait, 30.0)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
 async def soak(*, jobs: int, nodes: int = 100, tasks: int = 10, task_s: float = 0.001, host_processes: int = 1,
                batch: int = 200, samples: int = 40, warmup: int = 1000, directory: Path,
                check: bool = True, state: bool = False, out: TextIO | None = None) -> dict[str, Any]:
@@ -119,18 +170,9 @@ async def soak(*, jobs: int, nodes: int = 100, tasks: int = 10, task_s: float = 
     site = load_site(site_path)
     events = directory / "events.jsonl"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    py = [sys.executable, "-m", "teop_hw"]
     errors = (directory / "daemons.err").open("ab")  # what the daemons say, if one fails
-    procs: dict[str, subprocess.Popen] = {
-        "jdist": subprocess.Popen(py + ["jdist", str(site_path), "--listen", endpoint, "--events", str(events)]
-                                  + (["--state", str(directory / "state.sqlite")] if state else []),
-                                  stdin=subprocess.DEVNULL, stdout=errors, stderr=errors)}
-    for i, part in enumerate(split_nodes(site, host_processes)):
-        cmd = py + ["host", str(site_path), "--connect", endpoint]
-        for nid in part:
-            cmd += ["--node", nid]
-        procs[f"hosts{i + 1}" if host_processes > 1 else "hosts"] = subprocess.Popen(
-            cmd, stdin=subprocess.DEVNULL, stdout=errors, stderr=errors)
+    procs = _start_daemons(site, site_path, endpoint, events, errors, host_processes=host_processes,
+                           state=directory / "state.sqlite" if state else None)
     names = list(procs)
     count = _Counter()
     sampled: list[dict[str, Any]] = []
@@ -142,22 +184,7 @@ async def soak(*, jobs: int, nodes: int = 100, tasks: int = 10, task_s: float = 
         transport = await open_site_transport(site, "operator", connect=[endpoint])
         transport.subscribe(transport.key(wire.LOG_ALL), count)
         control = SiteControl.client(site, transport, endpoints=[endpoint])
-        robots = {n.id for n in site.robot_nodes}
-        deadline = time.monotonic() + START_TIMEOUT_S
-        while True:
-            for name, p in procs.items():
-                if p.poll() is not None:
-                    raise RunError(f"soak: {name} exited with {p.returncode} before the jobs started")
-            try:
-                status = await control.status(timeout_s=5.0)
-                if robots <= set(status.get("robots") or ()):
-                    break
-            except ControlError as exc:
-                if exc.refused:
-                    raise
-            if time.monotonic() > deadline:
-                raise RunError(f"soak: the robots did not all join in {START_TIMEOUT_S:g} s")
-            await asyncio.sleep(0.3)
+        await _robots_joined(control, site, procs)
         sequence = [f"T{t}" for t in range(1, tasks + 1)]
         submitted = 0
         next_sample = 0
@@ -188,15 +215,7 @@ async def soak(*, jobs: int, nodes: int = 100, tasks: int = 10, task_s: float = 
     finally:
         if transport is not None:
             await transport.close()
-        for p in procs.values():
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
-        for p in procs.values():
-            try:
-                await asyncio.to_thread(p.wait, 30.0)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+        await _stop_daemons(procs)
         errors.close()
     result: dict[str, Any] = {
         "bench": "soak", "jobs": jobs, "nodes": nodes, "tasks": tasks, "task_s": task_s,
@@ -221,6 +240,28 @@ def format_result(res: dict[str, Any]) -> str:
     if "check" in res:
         lines.append(f"check of {res['events']}: {res['check'] if res['check'] != 'ok' else 'clean'}")
     return "\n".join(lines)
+
+
+def add_parser(bsub: Any) -> None:
+    """``teop bench soak`` (registered by cli.py)."""
+    p = bsub.add_parser("soak", help="memory of J_Dist and the hosts as jobs finish (flat in history?)",
+                        description="Runs teop jdist --events and teop host processes for a generated ring, "
+                                    "submits N jobs in batches, samples every process's RSS as jobs finish "
+                                    "and prints the growth in KB per finished job after the warm-up.")
+    p.add_argument("--jobs", type=int, default=5000, metavar="N", help="jobs to run (default 5000)")
+    p.add_argument("--nodes", type=int, default=100, help="ring size, a multiple of 10 (default 100)")
+    p.add_argument("--tasks", type=int, default=10, help="tasks per job (default 10)")
+    p.add_argument("--task-seconds", type=float, default=0.001, metavar="S", help="per task (default 0.001)")
+    p.add_argument("--host-processes", type=int, default=1, metavar="P",
+                   help="teop host processes the nodes are split over (default 1)")
+    p.add_argument("--batch", type=int, default=200, help="jobs per submission (default 200)")
+    p.add_argument("--warmup", type=int, default=1000, metavar="J",
+                   help="finished jobs before the growth is measured (default 1000)")
+    p.add_argument("--samples", type=int, default=40, help="memory samples over the run (default 40)")
+    p.add_argument("--dir", type=Path, metavar="DIR", help="keep the site and the event log here")
+    p.add_argument("--no-check", action="store_true", help="skip the checker on the log (long soaks)")
+    p.add_argument("--state", action="store_true", help="run J_Dist with --state (its SQLite file in the directory)")
+    p.add_argument("--json", type=Path, metavar="FILE", help="write the result (with every sample) as JSON")
 
 
 async def run_cli(args: argparse.Namespace, out: TextIO | None = None) -> int:

@@ -34,6 +34,7 @@ import msgspec
 
 import drivers
 from drivers import DRIVERS, NEEDS_WORLD, check_fleet, check_options
+from sim_backend.layout import LAYOUTS
 
 from .errors import ConfigError
 from .model import (
@@ -62,6 +63,7 @@ from .model import (
     type_name,
 )
 from .programs import parse_program, step_needs
+from .security_spec import parse_security
 from .sequence import EDIT_KINDS, MalformedEdit, check_edit
 
 _ID = re.compile(ID_PATTERN)
@@ -318,6 +320,33 @@ def load_site(path: str | Path) -> Site:
     return site_from_dict(read_toml(path), path)
 
 
+def _tasks(top: _Reader, resources: Mapping[str, Resource]) -> dict[str, Task]:
+    """The ``[[tasks]]`` tables: ids, resources of the site, programs that release only their own."""
+    tasks: dict[str, Task] = {}
+    for t in top.tables("tasks"):
+        tid = t.ident("id")
+        if tid in tasks:
+            t.fail("id", f"duplicate task id {show_id(tid)}")
+        t.where = f"tasks.{tid}"
+        tt = t.shape(TaskTable)
+        res = t.check_ids("resources", tt.resources)
+        if not res:
+            t.fail("resources", "a task must hold at least one resource")
+        for i, rid in enumerate(res):
+            if rid not in resources:
+                t.fail(f"resources[{i}]", f"unknown resource {show_id(rid)}")
+        program, sub, reason = parse_program(tt.program)
+        if program is None:
+            t.fail("program" + sub, reason)
+        assert program is not None
+        for i, step in enumerate(program):
+            for j, rid in enumerate(step.arg("resources") or () if step.op == "release" else ()):
+                if rid not in res:
+                    t.fail(f"program[{i}].resources[{j}]", f"{show_id(rid)} is not a resource of this task")
+        tasks[tid] = Task(tid, frozenset(res), program, tt.duration_s, tt.description, tt.idempotent)
+    return tasks
+
+
 def site_from_dict(data: Mapping[str, Any], path: str | Path = "<site>") -> Site:
     """Validate an already-parsed site (benchmarks build sites this way)."""
     file = str(path)
@@ -327,8 +356,6 @@ def site_from_dict(data: Mapping[str, Any], path: str | Path = "<site>") -> Site
     top.allow("site", "migration", "distributor", "resources", "tasks", "nodes", "jobs", "world",
               "script", "security")
     if "security" in data:  # validated here; teop_hw.keys.site_security reads it for the sessions
-        from .keys import parse_security
-
         parse_security(data["security"], file)
     site_t = _Reader(file, top.get("site", dict), "site").shape(SiteTable)
     name = site_t.name
@@ -358,28 +385,7 @@ def site_from_dict(data: Mapping[str, Any], path: str | Path = "<site>") -> Site
         rt = r.shape(ResourceTable)
         resources[rid] = Resource(rid, rt.description, rt.handoff, rt.physical)
 
-    tasks: dict[str, Task] = {}
-    for t in top.tables("tasks"):
-        tid = t.ident("id")
-        if tid in tasks:
-            t.fail("id", f"duplicate task id {show_id(tid)}")
-        t.where = f"tasks.{tid}"
-        tt = t.shape(TaskTable)
-        res = t.check_ids("resources", tt.resources)
-        if not res:
-            t.fail("resources", "a task must hold at least one resource")
-        for i, rid in enumerate(res):
-            if rid not in resources:
-                t.fail(f"resources[{i}]", f"unknown resource {show_id(rid)}")
-        program, sub, reason = parse_program(tt.program)
-        if program is None:
-            t.fail("program" + sub, reason)
-        assert program is not None
-        for i, step in enumerate(program):
-            for j, rid in enumerate(step.arg("resources") or () if step.op == "release" else ()):
-                if rid not in res:
-                    t.fail(f"program[{i}].resources[{j}]", f"{show_id(rid)} is not a resource of this task")
-        tasks[tid] = Task(tid, frozenset(res), program, tt.duration_s, tt.description, tt.idempotent)
+    tasks = _tasks(top, resources)
 
     nodes = _nodes(top, file, resources)
     dist = _Reader(file, top.get("distributor", dict), "distributor")
@@ -507,8 +513,6 @@ def _check_when(w: _Reader, when: Mapping[str, str], tasks: Mapping[str, Task],
 
 
 def _world(top: _Reader, file: str) -> WorldSpec:
-    from sim_backend.layout import LAYOUTS
-
     w = _Reader(file, top.get("world", dict), "world")
     wt = w.shape(WorldTable)
     if wt.layout not in LAYOUTS:
@@ -532,8 +536,6 @@ def _check_fleet(file: str, nodes: Mapping[str, NodeSpec], world: WorldSpec | No
     for driver, robots in by_driver.items():
         slots = None
         if world is not None and driver in NEEDS_WORLD:
-            from sim_backend.layout import LAYOUTS
-
             slots = len(LAYOUTS[world.layout]().slots)
         problem = check_fleet(driver, robots, slots)
         if problem:
@@ -578,8 +580,6 @@ def _check_programs(file: str, tasks: Mapping[str, Task], nodes: Mapping[str, No
     """Conditions a program waits for must be reachable; robot options it names must exist."""
     colours = None
     if world is not None:
-        from sim_backend.layout import LAYOUTS
-
         colours = {c.value for c in LAYOUTS[world.layout]().colours}
     robots = [n for n in nodes.values() if n.robot is not None]
     for task in tasks.values():

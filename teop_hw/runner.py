@@ -26,7 +26,7 @@ from typing import Any, Mapping, Sequence
 
 import zenoh
 
-from drivers import make_driver, needs_world
+from drivers import needs_world
 
 from . import event_catalogue as ev
 from . import protocol as wire
@@ -38,6 +38,7 @@ from .fleet import ClearCommand, clearer, hold_text
 from .host import Host
 from .keys import embedded_security, open_site_transport, site_guard
 from .model import Job, NodeKind, Site
+from .robotfactory import make_driver
 from .sequence import Edit
 from .telemetry import publish_telemetry
 from .transport import Transport, open_session, sessions_for
