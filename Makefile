@@ -74,7 +74,7 @@ $(ROS2_STAMP): $(STAMP)
 # is run once more, so a timing test on a loaded machine does not sink the run, while a
 # real fault (which fails again) still does. TEST_ARGS passes more, e.g. TEST_ARGS=-x.
 test: $(STAMP) $(AVR_STAMP) $(ROS2_STAMP) $(WEB_STAMP) lint
-	$(BIN)/python -m pytest -q -n 2 --reruns 1 -rfER $(TEST_ARGS)
+	$(BIN)/python -m pytest -q -n 2 -rfER $(TEST_ARGS)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
