@@ -34,6 +34,7 @@ from .errors import ConfigError, NothingListens, RunError, TeopError
 from .events import EventLog, EventSink
 from .fleet import ClearCommand, clearer, hold_text
 from .host import Host
+from .memory_transport import MemoryNetwork
 from .model import Job, NodeKind, Site
 from .transport import Transport, open_session, sessions_for
 
@@ -254,8 +255,10 @@ class SiteRun:
 
     def __init__(self, site: Site, *, events_path: Path | None, time_scale: float = 1.0,
                  processes: int = 1, snapshot: tuple[Path, float] | None = None,
-                 port: int | None = None, security: Any = None, tls: Mapping[str, str] | None = None) -> None:
+                 port: int | None = None, security: Any = None, tls: Mapping[str, str] | None = None,
+                 network: MemoryNetwork | None = None) -> None:
         self.site = site
+        self.network = network  # an in-memory wire instead of a Zenoh router (tests; one process)
         self.security = security  # a teop_hw.security.SiteSecurity: every handle guarded
         self.tls = tls  # Zenoh config insertions (teop_hw.keys.zenoh_tls): the router listens on tls/
         self.port = port
@@ -293,12 +296,17 @@ class SiteRun:
         return t
 
     async def _start(self) -> None:
-        scheme = "tls" if self.tls else "tcp"
-        self.endpoint = f"{scheme}/127.0.0.1:{self.port or free_port()}"
-        router: zenoh.Session = await asyncio.to_thread(
-            open_session, mode="router", listen=[self.endpoint],
-            max_sessions=sessions_for(len(self.site.nodes)), extra=self.tls)
-        self._base = Transport(self.site.prefix, router, asyncio.get_running_loop())
+        if self.network is not None:
+            if self.processes > 1:
+                raise RunError("an in-memory site runs in one process")
+            self._base = await self.network.open(self.site.prefix)
+        else:
+            scheme = "tls" if self.tls else "tcp"
+            self.endpoint = f"{scheme}/127.0.0.1:{self.port or free_port()}"
+            router: zenoh.Session = await asyncio.to_thread(
+                open_session, mode="router", listen=[self.endpoint],
+                max_sessions=sessions_for(len(self.site.nodes)), extra=self.tls)
+            self._base = Transport(self.site.prefix, router, asyncio.get_running_loop())
         log_t = await self._open("log")
         self.log = EventLog(log_t, self.events_path)
         self.log.start()

@@ -10,7 +10,9 @@ import pytest
 from hypothesis import settings
 
 from teop_hw.config import site_from_dict
+from teop_hw.memory_transport import MemoryNetwork
 from teop_hw.model import Site
+from teop_hw.runner import SiteRun
 
 # The same examples every run (the suite must not pass or fail by luck); `--hypothesis-profile
 # explore` draws new ones, as to look for bugs.
@@ -71,3 +73,9 @@ def chain_site(*, robots: int = 2, jobs: int = 2, tasks: int = 3, seconds: float
 
 def kinds(records: list[dict[str, Any]], kind: str) -> list[dict[str, Any]]:
     return [r for r in records if r["kind"] == kind]
+
+
+def memory_run(site: Site, **kw: Any) -> SiteRun:
+    """A :class:`SiteRun` on an in-memory wire (no router): for tests of what the job book,
+    the distributor and the hosts decide, not of how Zenoh carries it."""
+    return SiteRun(site, network=MemoryNetwork(seed=0), **kw)

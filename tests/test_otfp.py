@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import asyncio
 import json
 import subprocess
 
@@ -13,10 +12,10 @@ from teop_hw.config import site_from_dict
 from teop_hw.distributor import JobDistributor
 from teop_hw.errors import ConfigError, MigrationError
 from teop_hw.model import Job
-from teop_hw.runner import SiteRun
 from teop_hw.sequence import Edit, EditError, apply_edits, successor
 
-from .conftest import ROOT, chain_site, kinds
+from . import waits
+from .conftest import ROOT, chain_site, kinds, memory_run
 
 X = dict(program=({"op": "merge"},), resources=("psiX",), duration_s=0.1)
 
@@ -37,14 +36,11 @@ def _plan(n=3):
 
 
 async def _wait(run, kind, timeout=10.0, **match):
-    end = asyncio.get_running_loop().time() + timeout
-    while True:
-        for r in run.log.records:
-            if r["kind"] == kind and all(r.get(k) == v for k, v in match.items()):
-                return r
-        if asyncio.get_running_loop().time() > end:
-            raise AssertionError(f"no {kind} {match}")
-        await asyncio.sleep(0.005)
+    def first():
+        return next((r for r in run.log.records if r["kind"] == kind and all(r.get(k) == v for k, v in match.items())),
+                    None)
+
+    return await waits.until(first, timeout, f"{kind} {match}", every=0.005)
 
 
 def _ran(records, job):
@@ -75,7 +71,7 @@ def test_successor_follows_the_database_and_never_goes_back():
 
 async def test_a_task_deleted_before_the_robot_reaches_it_is_skipped():
     site = _site()
-    async with SiteRun(site, events_path=None) as run:
+    async with memory_run(site, events_path=None) as run:
         run.distributor.submit([Job("J1", (_plan(),))])
         await _wait(run, "task_start", job="J1", task="T1")
         run.distributor.edit(Edit("delete", "T2"))
@@ -87,7 +83,7 @@ async def test_a_task_deleted_before_the_robot_reaches_it_is_skipped():
 
 async def test_an_insert_runs_next_if_the_robot_has_not_passed_it_and_not_otherwise():
     site = _site(robots=2)
-    async with SiteRun(site, events_path=None) as run:
+    async with memory_run(site, events_path=None) as run:
         run.distributor.submit([Job("J1", (_plan(),))])
         await _wait(run, "task_start", job="J1", task="T2")   # J1 has passed T1
         run.distributor.submit([Job("J2", (_plan(),))])       # J2 has not started
@@ -99,7 +95,7 @@ async def test_an_insert_runs_next_if_the_robot_has_not_passed_it_and_not_otherw
 
 async def test_an_insert_after_the_running_task_is_picked_up_by_that_robot():
     site = _site()
-    async with SiteRun(site, events_path=None) as run:
+    async with memory_run(site, events_path=None) as run:
         run.distributor.submit([Job("J1", (_plan(),))])
         await _wait(run, "task_start", job="J1", task="T1")
         run.distributor.edit(Edit("insert", "X", after="T1", **X))
@@ -110,7 +106,7 @@ async def test_an_insert_after_the_running_task_is_picked_up_by_that_robot():
 
 async def test_a_reorder_takes_effect_for_the_next_task():
     site = _site()
-    async with SiteRun(site, events_path=None) as run:
+    async with memory_run(site, events_path=None) as run:
         run.distributor.submit([Job("J1", (_plan(),))])
         await _wait(run, "task_start", job="J1", task="T1")
         run.distributor.edit(Edit("move", "T3", after="T1"))
@@ -120,7 +116,7 @@ async def test_a_reorder_takes_effect_for_the_next_task():
 
 async def test_bad_edits_are_refused_and_change_nothing():
     site = _site()
-    async with SiteRun(site, events_path=None) as run:
+    async with memory_run(site, events_path=None) as run:
         run.distributor.submit([Job("J1", (_plan(),))])
         await _wait(run, "task_start", job="J1", task="T1")
         bad = [(Edit("insert", "T1", after="T3"), "cyclic"),
@@ -142,7 +138,7 @@ async def test_bad_edits_are_refused_and_change_nothing():
 
 async def test_the_sequence_agent_reaches_every_robot():
     site = chain_site(robots=4, relays=4, jobs=0)
-    async with SiteRun(site, events_path=None) as run:
+    async with memory_run(site, events_path=None) as run:
         version = run.distributor.edit(Edit("delete", "T2"))
         await _wait(run, "sequence_done", version=version)
         await run.log.settle()
@@ -156,7 +152,7 @@ async def test_the_sequence_agent_reaches_every_robot():
 async def test_a_robot_joining_mid_run_takes_work_at_once():
     site = _site(robots=2)
     site = site.__class__(**{**site.__dict__, "deferred": ("R2",)})
-    async with SiteRun(site, events_path=None) as run:
+    async with memory_run(site, events_path=None) as run:
         assert run.distributor.pool == {"R1"}
         run.distributor.submit([Job(f"J{i}", (_plan(),)) for i in range(1, 4)])
         await _wait(run, "task_start", job="J1", task="T1")
@@ -170,7 +166,7 @@ async def test_a_robot_joining_mid_run_takes_work_at_once():
 
 async def test_an_operator_drain_takes_the_robot_out_after_its_job():
     site = _site(robots=2)
-    async with SiteRun(site, events_path=None) as run:
+    async with memory_run(site, events_path=None) as run:
         run.distributor.submit([Job(f"J{i}", (_plan(),)) for i in range(1, 5)])
         start = await _wait(run, "task_start", task="T1")
         robot = start["robot"]
@@ -189,7 +185,7 @@ async def test_an_operator_drain_takes_the_robot_out_after_its_job():
 
 async def test_a_task_deleted_while_it_runs_and_inserted_again_runs_once():
     site = _site()
-    async with SiteRun(site, events_path=None) as run:
+    async with memory_run(site, events_path=None) as run:
         run.distributor.submit([Job("J1", (_plan(),))])
         await _wait(run, "task_start", job="J1", task="T2")
         run.distributor.edit(Edit("delete", "T2"))         # too late: T2 is running
@@ -200,7 +196,7 @@ async def test_a_task_deleted_while_it_runs_and_inserted_again_runs_once():
 
 async def test_deleting_the_first_task_of_a_queued_job_still_books_a_robot():
     site = _site()
-    async with SiteRun(site, events_path=None) as run:
+    async with memory_run(site, events_path=None) as run:
         run.distributor.submit([Job("J1", (_plan(),)), Job("J2", (_plan(),))])  # one robot: J2 waits
         await _wait(run, "task_start", job="J1", task="T1")
         run.distributor.edit(Edit("delete", "T1"))
@@ -210,7 +206,7 @@ async def test_deleting_the_first_task_of_a_queued_job_still_books_a_robot():
 
 async def test_a_batch_with_a_bad_edit_still_carries_the_good_ones_to_the_robots():
     site = _site()
-    async with SiteRun(site, events_path=None) as run:
+    async with memory_run(site, events_path=None) as run:
         run.distributor.submit([Job("J1", (_plan(),))])
         await _wait(run, "task_start", job="J1", task="T1")
         with pytest.raises(EditError):
@@ -238,7 +234,7 @@ async def test_an_edit_that_would_start_a_task_away_from_its_hand_off_spot_is_re
     # issue 8: `teop edit move T1 --after T4` on the warehouse made queued jobs start with T2,
     # which begins where T1 ends; their agents waited for a state no robot could be in.
     site = _handoff_site(release=True)
-    async with SiteRun(site, events_path=None) as run:
+    async with memory_run(site, events_path=None) as run:
         run.distributor.submit([Job("J1", (_plan(),)), Job("J2", (_plan(),))])
         await _wait(run, "task_start", job="J1", task="T1")
         with pytest.raises(EditError, match="would make job J1 run T2 first .* begins at hand-off spot spot"):
@@ -258,7 +254,7 @@ async def test_a_move_that_changes_the_first_task_of_queued_jobs_is_applied_and_
     # from their new first task (before, their T2 agent went out first, held the spot the
     # T1 agent needed and waited for a state no robot reached: every job stalled).
     site = _handoff_site(release=False)
-    async with SiteRun(site, events_path=None) as run:
+    async with memory_run(site, events_path=None) as run:
         run.distributor.submit([Job(f"J{i}", (_plan(),)) for i in (1, 2, 3)])
         await _wait(run, "task_start", job="J1", task="T1")
         assert run.distributor.edit(Edit("move", "T1", after="T3")) == 1
@@ -269,7 +265,7 @@ async def test_a_move_that_changes_the_first_task_of_queued_jobs_is_applied_and_
 
 async def test_a_jobs_file_naming_a_deleted_task_is_refused_with_its_field():
     site = _site()
-    async with SiteRun(site, events_path=None) as run:
+    async with memory_run(site, events_path=None) as run:
         run.distributor.edit(Edit("delete", "T2"))
         t = run.distributor.transport
         with pytest.raises(MigrationError, match=r"jobs\.J1\.sequences\[0\]\[1\]: task T2 was deleted by an edit"):
@@ -286,7 +282,7 @@ async def test_a_new_distributor_learns_the_edits_from_the_robots():
     # issue 8: a J_Dist restarted without --state started again at version 0 while the robots
     # kept the edited sequence; a new job's agents then waited for states no robot set.
     site = _site()
-    async with SiteRun(site, events_path=None) as run:
+    async with memory_run(site, events_path=None) as run:
         run.distributor.edit(Edit("insert", "X", after="T1", **X))
         await _wait(run, "sequence_updated", robot="R1", version=1)
         fresh = JobDistributor(site, run.distributor.transport)  # knows nothing, as after a restart
@@ -338,10 +334,7 @@ def _run_and_edit(tmp_path, site_file: str, *edit: str, time_scale: str):
                                      "--events", str(events), "--timeout", "120"),
                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        for _ in range(300):
-            if events.exists() and '"task_start"' in events.read_text():
-                break
-            __import__("time").sleep(0.05)
+        waits.until_sync(lambda: events.exists() and '"task_start"' in events.read_text(), 15.0, "a task start")
         ed = subprocess.run(teop_argv("edit", *edit, "--site", str(site), "--connect", f"tcp/127.0.0.1:{port}"),
                             cwd=ROOT, capture_output=True, text=True, timeout=30)
         out, err = run.communicate(timeout=180)
@@ -376,7 +369,7 @@ async def test_ended_jobs_are_compacted_and_survive_a_restart_from_the_state_fil
     from teop_hw.state_store import StateStore
 
     site = _site(robots=2)
-    async with SiteRun(site, events_path=None) as run:
+    async with memory_run(site, events_path=None) as run:
         jd = run.distributor
         jd.store = StateStore(tmp_path / "jd.state")
         jd.submit([Job("J1", (_plan(),)), Job("J2", (_plan(),))])
@@ -414,7 +407,7 @@ async def test_moving_a_task_before_the_agent_holding_its_spot_recalls_that_agen
     # while T2 runs puts T3 (a, c) before it: without wound-wait the robot waited for T3's
     # agent and T3's agent for c for ever. T5's agent is called back and queued again.
     site = _wound_site()
-    async with SiteRun(site, events_path=None) as run:
+    async with memory_run(site, events_path=None) as run:
         run.distributor.submit([Job("J1", (("T2", "T5", "T3"),))])
         await _wait(run, "agent_released", agent="J1:0:T5")
         await _wait(run, "task_start", job="J1", task="T2")
@@ -438,7 +431,7 @@ async def test_an_insert_into_an_older_job_recalls_the_younger_jobs_agent_holdin
     # already and holds psiX. Inserting X after T1 puts J0's new X agent first in line for psiX:
     # without wound-wait J0's robot waited for it, and J1's X agent for J1's turn, for ever.
     site = _site(tasks=4, seconds=0.5)
-    async with SiteRun(site, events_path=None) as run:
+    async with memory_run(site, events_path=None) as run:
         jd = run.distributor
         jd.edit(Edit("insert", "X", after="T2", **X))
         jd.submit([Job("J0", (("T1", "T4"),)), Job("J1", (("T2", "T3"),))])
