@@ -9,13 +9,13 @@ from __future__ import annotations
 import asyncio
 import socket
 import threading
-import time
 from typing import Any, AsyncIterator
 
 import pytest
 
 from teop_hw.errors import AgentRejected, MessageRejected
 from teop_hw.transport import Outcome, Transport, open_session
+from tests import waits
 
 PREFIX = "teop/tr-test"
 
@@ -67,12 +67,7 @@ async def net() -> AsyncIterator[Net]:
         await asyncio.to_thread(n.router.close)
 
 
-async def _served(t: Transport, key: str, timeout: float = 5.0) -> None:
-    """Wait until a query on ``key`` finds a receiver (declarations propagate)."""
-    end = time.monotonic() + timeout
-    while (await t.ask(key, b"ping", timeout=1.0)).outcome is Outcome.NO_RECEIVER:
-        assert time.monotonic() < end, f"nobody serves {key}"
-        await asyncio.sleep(0.05)
+_served = waits.served
 
 
 async def test_guarded_sessions_seal_and_open_every_payload(net: Net) -> None:
@@ -98,11 +93,10 @@ async def test_guarded_sessions_seal_and_open_every_payload(net: Net) -> None:
 
     got: list[tuple[str, bytes]] = []
     b.subscribe(b.key("news", "*"), lambda k, p: got.append((k, p)))
-    await asyncio.sleep(0.3)
+    await waits.heard(lambda p: a.publish(a.key("news", "0"), p), lambda: [p for _k, p in got])
+    got.clear()
     a.publish(a.key("news", "1"), b"fresh")
-    end = time.monotonic() + 5
-    while not got and time.monotonic() < end:
-        await asyncio.sleep(0.02)
+    await waits.until(lambda: got, 5.0, "the publication")
     assert got == [(a.key("news", "1"), b"fresh")]
     assert rejects == []
 
@@ -132,11 +126,11 @@ async def test_a_message_the_guard_rejects_is_dropped_and_reported(net: Net) -> 
     rejects.clear()
     got: list[bytes] = []
     good.subscribe(good.key("beacon"), lambda _k, p: got.append(p))
-    await asyncio.sleep(0.3)
+    friend = await net.open(guard=Tagged(b"k1"))
+    await waits.heard(lambda p: friend.publish(friend.key("beacon"), p), lambda: got)
+    got.clear()
     plain.publish(plain.key("beacon"), b"spoofed")
-    end = time.monotonic() + 5
-    while not rejects and time.monotonic() < end:
-        await asyncio.sleep(0.02)
+    await waits.until(lambda: rejects, 5.0, "the rejection")
     assert got == [] and rejects == [(good.key("beacon"), "bad tag")]
 
 
@@ -202,11 +196,12 @@ async def test_handles_share_one_session_and_a_local_query_stays_in_the_process(
     a.subscribe(a.key("state", "*"), lambda _k, p: got_a.append(p))
     b.subscribe(b.key("state", "*"), lambda _k, p: got_b.append(p))
     assert base.stats()["subscribers"] == 1
-    await asyncio.sleep(0.3)
+    await waits.heard(lambda p: remote.publish(remote.key("state", "R0"), p), lambda: got_b)
+    await waits.until(lambda: got_a[-1:] == got_b[-1:], 5.0, "both listeners")
+    got_a.clear()
+    got_b.clear()
     remote.publish(remote.key("state", "R1"), b"free")
-    end = time.monotonic() + 5
-    while not (got_a and got_b) and time.monotonic() < end:
-        await asyncio.sleep(0.02)
+    await waits.until(lambda: got_a and got_b, 5.0, "the publication")
     assert got_a == [b"free"] and got_b == [b"free"]
 
     # A handle that closes takes only its own: B's inbox and token go, A still hears.
@@ -214,23 +209,16 @@ async def test_handles_share_one_session_and_a_local_query_stays_in_the_process(
     b.declare_token(b.key("alive", "node", "B"))
     a.watch_tokens(a.key("alive", "node", "*"), lambda k, alive: seen.append((k, alive)))
     late: list[tuple[str, bool]] = []
-    end = time.monotonic() + 5
-    while not seen and time.monotonic() < end:
-        await asyncio.sleep(0.02)
+    await waits.until(lambda: seen, 5.0, "the token")
     base.watch_tokens(base.key("alive", "node", "*"), lambda k, alive: late.append((k, alive)))
-    await asyncio.sleep(0.05)
+    await waits.until(lambda: late, 5.0, "the token's history")
     assert late == [(b.key("alive", "node", "B"), True)]  # a later watcher learns what is there
     await b.close()
-    end = time.monotonic() + 5
-    while (b.key("alive", "node", "B"), False) not in seen and time.monotonic() < end:
-        await asyncio.sleep(0.02)
-    assert (b.key("alive", "node", "B"), False) in seen
+    await waits.until(lambda: (b.key("alive", "node", "B"), False) in seen, 5.0, "the token vanishing")
     gone = await a.ask(a.key("node", "B", "inbox"), b"agent", timeout=1.0)
     assert gone.outcome is Outcome.NO_RECEIVER
     remote.publish(remote.key("state", "R1"), b"busy")
-    end = time.monotonic() + 5
-    while len(got_a) < 2 and time.monotonic() < end:
-        await asyncio.sleep(0.02)
+    await waits.until(lambda: len(got_a) >= 2, 5.0, "the next publication")
     assert got_a == [b"free", b"busy"] and got_b == [b"free"]
     await a.close()
     await base.close()
@@ -241,17 +229,18 @@ async def test_a_local_receiver_that_answers_late_is_an_unknown_outcome(net: Net
     base = await net.open()
     a, b = base.share(), base.share()
     took: list[bytes] = []
+    go = asyncio.Event()
 
     async def slow(payload: bytes, _key: str) -> bytes:
-        await asyncio.sleep(0.3)
+        await go.wait()
         took.append(payload)  # it acts after the asker stopped waiting
         return b"ack"
 
     b.serve(b.key("slow"), slow)
     answer = await a.ask(a.key("slow"), b"x", timeout=0.1)
     assert answer.outcome is Outcome.UNKNOWN
-    await asyncio.sleep(0.4)
-    assert took == [b"x"]
+    go.set()
+    await waits.until(lambda: took == [b"x"], 5.0, "the late receiver acting")
     await a.close()
     await b.close()
 
@@ -277,10 +266,10 @@ async def test_a_site_spread_over_two_routers_reaches_across() -> None:
         await _served(tb, tb.key("node", "A", "inbox"))
         answer = await tb.ask(tb.key("node", "A", "inbox"), b"agent", timeout=2.0)
         assert answer.ok and answer.payload == b"A got agent"
+        await waits.heard(lambda p: tb.publish(tb.key("state", "R0"), p), lambda: got)
+        got.clear()
         tb.publish(tb.key("state", "R1"), b"free")
-        end = time.monotonic() + 5
-        while not (got and tokens) and time.monotonic() < end:
-            await asyncio.sleep(0.02)
+        await waits.until(lambda: got and tokens, 5.0, "the publication and the token")
         assert got == [b"free"] and tokens == [(tb.key("alive", "node", "B"), True)]
     finally:
         await ta.close()
@@ -303,7 +292,11 @@ async def test_gather_returns_every_reply_even_on_one_key(net: Net) -> None:
     a.serve(a.key("node", "R1", "owner"), mine)
     b.serve(b.key("node", "R1", "owner"), theirs)
     await _served(a, a.key("node", "R1", "owner"))
-    await asyncio.sleep(0.3)
+
+    async def both() -> bool:
+        return len(await b.gather(b.key("node", "R1", "owner"), timeout=1.0)) == 2
+
+    await waits.until(both, 10.0, "both owners answering")  # b's own queryable is local; a's travels
     for _ in range(10):
         got = sorted(p for _k, p in await b.gather(b.key("node", "R1", "owner"), timeout=1.0))
         assert got == [b"A", b"B"]
