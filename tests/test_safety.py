@@ -32,13 +32,7 @@ def _site(*, idempotent: bool, robots: int = 3, jobs: int = 4, physical: bool = 
 
 
 async def _first(run: SiteRun, pred, timeout: float = 10.0) -> dict:
-    end = asyncio.get_running_loop().time() + timeout
-    while asyncio.get_running_loop().time() < end:
-        for r in run.log.records:
-            if pred(r):
-                return r
-        await asyncio.sleep(0.01)
-    raise AssertionError("no such record")
+    return await until(lambda: next((r for r in run.log.records if pred(r)), None), timeout, "such a record")
 
 
 async def _crash(run: SiteRun, robot: str) -> None:
@@ -104,7 +98,7 @@ async def test_a_stale_copy_is_refused_by_hosts_and_by_the_claim_before_a_task()
         agent = next(iter(jd._jobs["J1"].agents.values()))
         stale = MobileAgent.from_bytes(agent.to_bytes(), site=site.prefix)
         jd.fence(agent.id, 1)  # as if re-issued with epoch 1
-        await asyncio.sleep(0.3)  # the standing orders reach the hosts
+        await until(lambda: run.host("R2").fenced(stale), 5.0, "the standing orders reaching R2")
         t = jd.transport
         with pytest.raises(MigrationError, match="stale"):
             await t.request(t.key("node", "R2", "inbox"), stale.to_bytes(), timeout=2.0)
@@ -136,7 +130,7 @@ async def test_operator_orders_are_answered_once_applied_or_refused():
             await order(op="explode")
         assert "paused" in (await order(op="pause"))["applied"]
         run.distributor.submit(site.jobs)
-        await asyncio.sleep(0.3)
+        await asyncio.sleep(0.3)  # the behaviour under test: for a while nothing happens
         assert not kinds(run.log.records, "agent_released")  # paused: nothing goes out
         await order(op="unpause")
         assert await run.log.wait_finished({"J1"}, timeout=10)
