@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import time
 
 import pytest
 from bleak import BleakClient
@@ -15,6 +14,7 @@ from drivers.options import BleOptions
 from sim_backend.backing import BenchBacking
 from sim_backend.ble_robot import EmulatedBleakClient, EmulatedBleakScanner, EmulatedBleRobot
 from teop_hw.errors import DriverError
+from tests.waits import until
 
 FAST = {"call_timeout_s": 0.5, "link_timeout_s": 1.5, "reconnect_max_s": 0.2, "scan_timeout_s": 1.0}
 
@@ -29,13 +29,6 @@ async def _peripheral(address: str = "C0:FF:EE:00:01:01", name: str = "teop-t1",
 def _driver(**opts) -> BleRobot:
     return BleRobot("B1", BleOptions(**{**FAST, **opts}), backend=EmulatedBleakClient,
                     scanner_backend=EmulatedBleakScanner)
-
-
-async def _until(pred, timeout: float = 5.0) -> None:
-    end = time.monotonic() + timeout
-    while not pred():
-        assert time.monotonic() < end, "condition not reached in time"
-        await asyncio.sleep(0.02)
 
 
 async def test_the_backend_seam_is_bleaks_own_client():
@@ -92,7 +85,7 @@ async def test_out_of_range_then_back():
         with pytest.raises(DriverError, match="link lost"):
             await robot.distance_cm()
         emu.restore()
-        await _until(lambda: robot.link_state() is LinkState.OK)
+        await until(lambda: robot.link_state() is LinkState.OK)
         assert robot.reconnects == 1
         assert await robot.distance_cm() == 42.0
     finally:
@@ -106,7 +99,7 @@ async def test_reset_mid_session_reconnects():
     await robot.connect()
     try:
         emu.reset()
-        await _until(lambda: robot.resets == 1)
+        await until(lambda: robot.resets == 1)
         assert await robot.battery_mv() == 8000
         assert robot.link_state() is LinkState.OK
     finally:
@@ -159,7 +152,7 @@ async def test_odometry_survives_a_board_reset():
         robot._snap = None
         assert await robot.wheel_odometry_deg() == (400.0, 380.0)
         emu.reset()  # boots: its counts restart at 0
-        await _until(lambda: robot.link_state() is LinkState.OK and robot.resets == 1)
+        await until(lambda: robot.link_state() is LinkState.OK and robot.resets == 1)
         backing.tacho = [450.0, 420.0]  # then the wheels turn 50 / 40 degrees more
         robot._snap = None
         assert await robot.wheel_odometry_deg() == (450.0, 420.0)

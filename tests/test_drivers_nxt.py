@@ -20,6 +20,7 @@ from drivers.options import NxtOptions
 from sim_backend.backing import BenchBacking
 from sim_backend.nxt_brick import BATTERY_COUNT_TO_MV, NO_REPLY, EmulatedNxtBrick
 from teop_hw.errors import DriverError, UnsupportedError
+from tests.waits import until
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -42,13 +43,6 @@ async def _brick(tmp_path: Path, **kw) -> tuple[EmulatedNxtBrick, BenchBacking]:
                              build=build, **kw)
     await brick.start()
     return brick, backing
-
-
-async def _until(pred, timeout: float = 5.0) -> None:
-    end = time.monotonic() + timeout
-    while not pred():
-        assert time.monotonic() < end, "condition not reached in time"
-        await asyncio.sleep(0.02)
 
 
 async def test_info_battery_and_every_sensor_of_the_warehouse_build(tmp_path):
@@ -152,7 +146,7 @@ async def test_the_brick_stops_the_wheels_itself_when_commands_stop(tmp_path):
         await asyncio.sleep(0.05)
         assert backing.left_pct == 60
         brick.pull()  # the link drops right after a motor command
-        await _until(lambda: backing.left_pct == 0 and backing.right_pct == 0, timeout=2.0)
+        await until(lambda: backing.left_pct == 0 and backing.right_pct == 0, timeout=2.0)
         moved = backing.tacho[0]
         assert moved < 60 / 100 * 614 * 0.2 + 15  # no more than the tacho limit (plus a step)
     finally:
@@ -173,9 +167,9 @@ async def test_pulled_link_is_lost_then_reconnects_and_stops_the_motors(tmp_path
         assert robot.link_state() is LinkState.LOST
         backing.set_wheels(30, 30)  # whatever the brick did meanwhile ...
         brick.restore()
-        await _until(lambda: robot.link_state() is LinkState.OK)
+        await until(lambda: robot.link_state() is LinkState.OK)
         assert robot.reconnects == 1
-        await _until(lambda: backing.left_pct == 0)  # ... the reconnect stopped it first
+        await until(lambda: backing.left_pct == 0)  # ... the reconnect stopped it first
         assert await robot.distance_cm() == 42.0
     finally:
         await robot.close()
@@ -210,7 +204,7 @@ async def test_silent_brick_times_out_with_the_robot_named(tmp_path):
         assert err.value.robot == "R7"
         assert robot.link_state() is LinkState.LOST
         brick.muted = False
-        await _until(lambda: robot.link_state() is LinkState.OK)
+        await until(lambda: robot.link_state() is LinkState.OK)
     finally:
         await robot.close()
         await brick.stop()
@@ -328,7 +322,7 @@ async def test_killing_the_emulator_process_mid_task_and_starting_it_again(tmp_p
                 await asyncio.sleep(0.05)
         assert robot.link_state() is LinkState.LOST
         proc = _emulator(link)
-        await _until(lambda: robot.link_state() is LinkState.OK, timeout=10.0)
+        await until(lambda: robot.link_state() is LinkState.OK, timeout=10.0)
         assert await robot.distance_cm() == 42.0
     finally:
         await robot.close()
@@ -404,7 +398,7 @@ async def test_odometry_carries_on_across_a_power_cycle_and_a_dropped_link(tmp_p
     try:
         async def drive_to(deg: float) -> tuple[float, float]:
             await robot.set_wheel_speeds(50, 50)
-            await _until(lambda: backing.tacho[0] >= deg, timeout=5.0)
+            await until(lambda: backing.tacho[0] >= deg, timeout=5.0)
             await robot.stop()
             await asyncio.sleep(0.1)
             return await robot.wheel_odometry_deg()
@@ -414,7 +408,7 @@ async def test_odometry_carries_on_across_a_power_cycle_and_a_dropped_link(tmp_p
         brick.power_cycle()
         with contextlib.suppress(DriverError):  # a call finds the link gone (or rides it out)
             await robot.distance_cm()
-        await _until(lambda: robot.reconnects == 1 and robot.link_state() is LinkState.OK)
+        await until(lambda: robot.reconnects == 1 and robot.link_state() is LinkState.OK)
         assert brick.boots == 1 and robot.brick_restarts == 1
         after = await robot.wheel_odometry_deg()
         assert after[0] == pytest.approx(first[0], abs=2)  # not back at 0
@@ -424,7 +418,7 @@ async def test_odometry_carries_on_across_a_power_cycle_and_a_dropped_link(tmp_p
         with contextlib.suppress(DriverError):
             await robot.distance_cm()
         brick.restore()
-        await _until(lambda: robot.reconnects == 2 and robot.link_state() is LinkState.OK)
+        await until(lambda: robot.reconnects == 2 and robot.link_state() is LinkState.OK)
         assert robot.brick_restarts == 1 and brick.boots == 1
         assert (await robot.wheel_odometry_deg())[0] == pytest.approx(second[0], abs=2)
         assert (await robot.info())["brick_restarts"] == 1

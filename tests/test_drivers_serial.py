@@ -6,7 +6,6 @@ import asyncio
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -17,6 +16,7 @@ from drivers.lineproto import LineAssembler, Snapshot, crc8, frame, parse
 from sim_backend.backing import BenchBacking
 from sim_backend.serial_robot import EmulatedSerialRobot
 from teop_hw.errors import DriverError
+from tests.waits import until
 
 ROOT = Path(__file__).resolve().parent.parent
 FAST = {"call_timeout_s": 0.4, "link_timeout_s": 1.5, "reconnect_max_s": 0.2, "reset_wait_s": 0.1}
@@ -27,13 +27,6 @@ async def _robot(tmp_path: Path, **kw) -> tuple[EmulatedSerialRobot, BenchBackin
     robot = EmulatedSerialRobot(backing, link=str(tmp_path / "ttyACM0"), latency_ms=kw.pop("latency_ms", 4.0))
     await robot.start()
     return robot, backing
-
-
-async def _until(pred, timeout: float = 5.0) -> None:
-    end = time.monotonic() + timeout
-    while not pred():
-        assert time.monotonic() < end, "condition not reached in time"
-        await asyncio.sleep(0.02)
 
 
 def test_frames_carry_a_crc_and_garbage_is_refused():
@@ -89,7 +82,7 @@ async def test_deadman_stops_the_wheels(tmp_path):
         await robot.set_wheel_speeds(40, 40)
         await asyncio.sleep(0.05)
         assert backing.left_pct == 40
-        await _until(lambda: backing.left_pct == 0, timeout=1.0)
+        await until(lambda: backing.left_pct == 0, timeout=1.0)
         assert emu.firmware.deadman_stops == 1
     finally:
         await robot.close()
@@ -140,7 +133,7 @@ async def test_cable_pulled_mid_task_then_replugged(tmp_path):
                 await asyncio.sleep(0.05)
         assert err.value.robot == "A1" and "link lost" in err.value.reason
         emu.restore()
-        await _until(lambda: robot.link_state() is LinkState.OK)
+        await until(lambda: robot.link_state() is LinkState.OK)
         assert await robot.distance_cm() == 42.0
     finally:
         await robot.close()
@@ -163,7 +156,7 @@ async def test_odometry_carries_on_after_the_replug_reset_the_board(tmp_path):
                 await robot.distance_cm()
                 await asyncio.sleep(0.05)
         emu.restore()  # the board boots: HELLO, its counts from 0
-        await _until(lambda: robot.link_state() is LinkState.OK)
+        await until(lambda: robot.link_state() is LinkState.OK)
         backing.tacho = [760.0, 730.0]  # 40 / 30 degrees more since the reboot
         robot._snap = None
         assert await robot.wheel_odometry_deg() == (760.0, 730.0)
@@ -190,7 +183,7 @@ async def test_a_reboot_whose_hello_was_lost_is_told_by_the_uptime(tmp_path):
                 await robot.distance_cm()
                 await asyncio.sleep(0.05)
         emu.pty.open()  # no HELLO on this open
-        await _until(lambda: robot.link_state() is LinkState.OK)
+        await until(lambda: robot.link_state() is LinkState.OK)
         backing.tacho = [310.0, 320.0]
         robot._snap = None
         assert await robot.wheel_odometry_deg() == (310.0, 320.0)
@@ -213,7 +206,7 @@ async def test_a_reconnect_without_a_reboot_keeps_the_counts_as_they_are(tmp_pat
                 await robot.distance_cm()
                 await asyncio.sleep(0.05)
         emu.pty.open()
-        await _until(lambda: robot.link_state() is LinkState.OK)
+        await until(lambda: robot.link_state() is LinkState.OK)
         robot._snap = None
         assert await robot.wheel_odometry_deg() == (300.0, 300.0)
         assert robot.board_restarts == 0
@@ -231,7 +224,7 @@ async def test_a_cr_before_the_newline_is_ignored_by_the_emulated_firmware():
     fw = LineFirmware(backing, lambda _: None, latency_ms=1.0)
     line = frame("@", 0, ["M", "10", "10", "500"])
     fw.feed(line[:-1] + b"\r\n")
-    await _until(lambda: backing.left_pct == 10)
+    await until(lambda: backing.left_pct == 10)
     fw.feed(line[:5] + b"\r" + line[5:])  # a CR inside a line is garbage
     assert fw.garbage == 1
 

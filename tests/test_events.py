@@ -26,6 +26,7 @@ from teop_hw.events import EventLog, EventSink, read_log, records_of
 from teop_hw.transport import Transport, open_session
 
 from .conftest import ROOT
+from .waits import until
 
 PREFIX = "teop/ev-test"
 
@@ -70,13 +71,6 @@ async def site() -> AsyncIterator[Site]:
         yield s
     finally:
         await s.close()
-
-
-async def _until(cond, timeout: float = 10.0) -> None:
-    end = time.monotonic() + timeout
-    while not cond():
-        assert time.monotonic() < end, "condition not met in time"
-        await asyncio.sleep(0.01)
 
 
 async def _ask(t: Transport, key: str, payload: bytes) -> bytes:
@@ -145,7 +139,7 @@ async def test_a_lone_record_reaches_the_log_within_milliseconds(site):
     for i in range(20):
         t0 = time.monotonic()
         sink.emit("agent_hop", i=i)
-        await _until(lambda n=i + 1: log.counts["agent_hop"] == n, timeout=5.0)
+        await until(lambda n=i + 1: log.counts["agent_hop"] == n, timeout=5.0)
         delays.append(time.monotonic() - t0)
     # gathered for FLUSH_DELAY_S (5 ms), then one query: well under 50 ms
     assert sorted(delays)[10] < 0.05, delays
@@ -163,7 +157,7 @@ async def test_a_sink_waits_for_a_late_log_without_spinning(site, tmp_path):
     await asyncio.sleep(0.5)
     log = EventLog(await site.session(), tmp_path / "late.jsonl")
     log.start()  # `teop jdist` comes up after the hosts
-    await _until(lambda: len(log.records) == 6)  # header + 5, without a flush: retries find it
+    await until(lambda: len(log.records) == 6)  # header + 5, without a flush: retries find it
     assert [r.get("i") for r in log.records[1:]] == list(range(5))
     log.close()
 
@@ -176,7 +170,7 @@ async def test_records_emitted_while_the_log_is_away_arrive_exactly_once(site, t
     sink = EventSink(await site.session(), "R1")
     for i in range(10):
         sink.emit("task_end", robot="R1", n=i)
-    await _until(lambda: len(log.records) == 11)
+    await until(lambda: len(log.records) == 11)
     # The log's session goes away (its PC reboots)...
     log.close()
     await log_t.close()
@@ -203,7 +197,7 @@ async def test_records_emitted_while_the_router_restarts_arrive_exactly_once(sit
     log.start()
     sink = EventSink(await site.session(), "R1")
     sink.emit("task_start", robot="R1", n=0)
-    await _until(lambda: len(log.records) == 2)
+    await until(lambda: len(log.records) == 2)
     await site.stop_router()  # both sessions lose their link
     for i in range(1, 20):
         sink.emit("task_start", robot="R1", n=i)

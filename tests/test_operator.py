@@ -16,7 +16,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import pytest
 
@@ -31,6 +31,7 @@ from tui.app import TeopApp
 from tui.widgets import HoldsNote, ResourcesTable, RobotsTable
 
 from .conftest import ROOT, chain_site
+from .waits import until, until_sync
 
 SITE = """\
 [site]
@@ -82,14 +83,6 @@ async def _teop(*args: str) -> tuple[int, str, str]:
     return proc.returncode, out.decode(), err.decode()
 
 
-async def _until(cond: Callable[[], Any], timeout: float = 15.0) -> Any:
-    end = time.monotonic() + timeout
-    while not (value := cond()):
-        assert time.monotonic() < end, "timed out"
-        await asyncio.sleep(0.05)
-    return value
-
-
 async def test_fleet_status_names_every_robot_with_why_link_and_battery(tmp_path: Path) -> None:
     path = tmp_path / "site.toml"
     path.write_text(SITE)
@@ -98,11 +91,11 @@ async def test_fleet_status_names_every_robot_with_why_link_and_battery(tmp_path
         jd = run.distributor
         assert jd is not None
         # R2's battery (6900 mV) is below the threshold an operator sets: it leaves the pool by itself
-        await _until(lambda: "R2" in jd.pool)
+        await until(lambda: "R2" in jd.pool, 15.0)
         await jd.order({"op": "threshold", "robot": "R2", "mv": 7000})
-        await _until(lambda: "R2" not in jd.pool and "battery" in jd.fleet()["R2"]["why"])
+        await until(lambda: "R2" not in jd.pool and "battery" in jd.fleet()["R2"]["why"], 15.0)
         await jd.order({"op": "drain", "robot": "R3"})
-        await _until(lambda: "R3" not in jd.pool and jd.fleet()["R3"]["why"].startswith("drained"))
+        await until(lambda: "R3" not in jd.pool and jd.fleet()["R3"]["why"].startswith("drained"), 15.0)
         code, out, err = await _teop("fleet", "status", "--site", str(path), "--connect", run.endpoint)
         assert code == 0, err
         lines = out.splitlines()
@@ -181,22 +174,18 @@ neighbours = ["R1"]
 
 
 def _wait(proc: Proc, text: str, timeout: float, what: str = "") -> str:
-    end = time.monotonic() + timeout
-    while text not in proc.stderr:
+    def said() -> bool:
         assert proc.alive, f"{proc.name} exited ({proc.returncode}):\n{proc.stderr}"
-        assert time.monotonic() < end, f"no {text!r} from {proc.name} {what}:\n{proc.stderr}"
-        time.sleep(0.05)
+        return text in proc.stderr
+
+    until_sync(said, timeout, f"{text!r} from {proc.name} {what}")
     return proc.stderr
 
 
 def _event(path: Path, kind: str, timeout: float) -> dict[str, Any]:
-    end = time.monotonic() + timeout
-    while True:
-        found = [r for r in read_jsonl(path) if r.get("kind") == kind]
-        if found:
-            return found[-1]
-        assert time.monotonic() < end, f"no {kind} in {path}"
-        time.sleep(0.1)
+    found = until_sync(lambda: [r for r in read_jsonl(path) if r.get("kind") == kind], timeout, f"{kind} in {path}",
+                       every=0.1)
+    return found[-1]
 
 
 @pytest.mark.slow
@@ -254,10 +243,8 @@ def test_a_host_waits_for_its_router_and_tells_of_its_brick_and_link(tmp_path: P
         assert restored["robot"] == "R1" and restored["down_s"] > 0 and restored["ts"] > lost["ts"]
         print(f"link_restored logged {restored['ts'] - t_back:.2f} s after the brick was started again")
         assert restored["ts"] - t_back < 5.0  # the emulator's start-up, then a reconnect every 0.2 s
-        end = time.monotonic() + 10
-        while "link ok" not in (out := _fleet_status(site, ep)):
-            assert time.monotonic() < end, out
-            time.sleep(0.3)
+        out = until_sync(lambda: next((o for o in [_fleet_status(site, ep)] if "link ok" in o), ""), 10.0,
+                         "link ok in the fleet status", every=0.3)
         assert "robot R1: in the pool; link ok; battery " in out, out
         assert "Traceback" not in host.stderr + jdist.stderr
     except AssertionError:
@@ -272,10 +259,7 @@ def test_a_host_waits_for_its_router_and_tells_of_its_brick_and_link(tmp_path: P
 
 
 def _until_file(path: Path, timeout: float = 10.0) -> None:
-    end = time.monotonic() + timeout
-    while not path.exists():
-        assert time.monotonic() < end, f"{path} never appeared"
-        time.sleep(0.05)
+    until_sync(path.exists, timeout, f"{path} appearing")
 
 
 def _fleet_status(site: Path, ep: str) -> str:
@@ -294,7 +278,7 @@ async def test_submit_wait_names_the_held_robot_and_the_command_that_clears_it(t
     async with SiteRun(site, events_path=tmp_path / "e.jsonl") as run:
         assert run.distributor is not None and run.log is not None
         run.distributor.submit([BAD])
-        await _until(lambda: [r for r in run.log.records if r["kind"] == "resources_held"])
+        await until(lambda: [r for r in run.log.records if r["kind"] == "resources_held"], 15.0)
         robot = next(r for r in run.log.records if r["kind"] == "resources_held")["robot"]
         code, js, err = await _teop("fleet", "status", "--json", "--site", str(path), "--connect", run.endpoint)
         assert code == 0, err

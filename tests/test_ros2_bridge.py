@@ -19,6 +19,7 @@ import pytest
 
 from teop_hw.config import load_site
 from teop_hw.site_api import open_embedded
+from tests import waits
 from tests.conftest import kinds
 from tui.widgets.colours import job_colour
 
@@ -106,10 +107,7 @@ class Watcher:
         client = self.node.create_client(Trigger, service)
         assert client.wait_for_service(timeout_sec=timeout), f"{service} never appeared"
         fut = client.call_async(Trigger.Request())
-        end = time.monotonic() + timeout
-        while not fut.done() and time.monotonic() < end:
-            time.sleep(0.05)
-        assert fut.done(), f"{service} never answered"
+        waits.until_sync(fut.done, timeout, f"an answer from {service}")
         return fut.result()
 
     def close(self) -> None:
@@ -119,11 +117,7 @@ class Watcher:
 
 
 async def wait_for(cond, timeout: float = 30.0, what: str = "") -> None:
-    end = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > end:
-            raise AssertionError(f"timed out waiting for {what}")
-        await asyncio.sleep(0.05)
+    await waits.until(cond, timeout, what, every=0.05)
 
 
 def _rgb(hex_colour: str) -> tuple[float, float, float]:

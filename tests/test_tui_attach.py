@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import asyncio
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -88,16 +87,13 @@ async def test_console_attached_to_separate_jdist_and_host_processes(tmp_path: P
     path.write_text(SITE)
     site = load_site(path)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    teop = [sys.executable, "-m", "teop_hw"]
     logs = (tmp_path / "jdist.err").open("w"), (tmp_path / "hosts.err").open("w")
-    jdist = subprocess.Popen([*teop, "jdist", str(path), "--listen", endpoint, "--events", str(tmp_path / "e.jsonl")],
-                             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=logs[0])
-    hosts = None
-    try:
+    with waits.daemons() as procs:
+        procs.append(waits.teop("jdist", str(path), "--listen", endpoint, "--events", str(tmp_path / "e.jsonl"),
+                                stdout=subprocess.DEVNULL, stderr=logs[0]))
         await waits.until(lambda: listening(endpoint), 60.0, "teop jdist listening", every=0.1)
-        hosts = subprocess.Popen([*teop, "host", str(path), "--node", "R1", "--node", "R2", "--node", "X1",
-                                  "--connect", endpoint], stdin=subprocess.DEVNULL,
-                                 stdout=subprocess.DEVNULL, stderr=logs[1])
+        procs.append(waits.teop("host", str(path), "--node", "R1", "--node", "R2", "--node", "X1",
+                                "--connect", endpoint, stdout=subprocess.DEVNULL, stderr=logs[1]))
         async with open_remote(site, [endpoint]) as control:
             app = TeopApp(control)
             async with app.run_test(size=(120, 40)) as pilot:
@@ -126,16 +122,6 @@ async def test_console_attached_to_separate_jdist_and_host_processes(tmp_path: P
                 assert await until(lambda: state.jobs.keys() == {"J9-1", "J9-2"})
                 assert {j.status for j in state.jobs.values()} == {"done"}
                 assert not state.robots["R1"].in_pool and state.robots["R2"].in_pool
-    finally:
-        for proc in (hosts, jdist):
-            if proc is not None:
-                proc.terminate()
-        for proc in (hosts, jdist):
-            if proc is not None:
-                try:
-                    proc.wait(10)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
 
 
 async def test_attached_console_shows_the_same_state_as_the_embedded_one(tmp_path: Path) -> None:
@@ -147,7 +133,11 @@ async def test_attached_console_shows_the_same_state_as_the_embedded_one(tmp_pat
             await embedded.submit([{"id": "late", "sequences": [["T1", "T2", "T3"]]}])
             assert await until(lambda: attached.events.state.jobs.get("late") is not None
                                and attached.events.state.jobs["late"].status == "done")
-            await asyncio.sleep(0.5)  # last beacons
+            def beacons_agree() -> bool:  # the last beacons have reached both consoles
+                a, e = view(attached.events.state), view(embedded.events.state)
+                return {r: v[:3] for r, v in a["robots"].items()} == {r: v[:3] for r, v in e["robots"].items()}
+
+            assert await until(beacons_agree), (view(attached.events.state), view(embedded.events.state))
             a, e = view(attached.events.state), view(embedded.events.state)
             # The attached console joined after the site's own jobs ran: it knows their end
             # state (status), and everything from then on record by record.

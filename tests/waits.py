@@ -92,11 +92,12 @@ def teop(*args: str, cwd: Path | None = None, env: dict[str, str] | None = None,
 
 
 def stop(procs: Sequence[subprocess.Popen], grace_s: float = 20.0) -> None:
-    """Stop daemons as an operator would (SIGINT), then kill what outlives ``grace_s``."""
+    """Stop daemons one by one in this order as an operator would (SIGINT), killing one that
+    outlives ``grace_s``."""
     for p in procs:
-        if p.poll() is None:
-            p.send_signal(signal.SIGINT)
-    for p in procs:
+        if p.poll() is not None:
+            continue
+        p.send_signal(signal.SIGINT)
         try:
             p.wait(grace_s)
         except subprocess.TimeoutExpired:
@@ -106,12 +107,13 @@ def stop(procs: Sequence[subprocess.Popen], grace_s: float = 20.0) -> None:
 
 @contextmanager
 def daemons() -> Iterator[list[subprocess.Popen]]:
-    """A list to start daemons into; every one is stopped (SIGINT, then kill) on the way out."""
+    """A list to start daemons into; on the way out each is stopped (SIGINT, then kill), the
+    last started first (hosts before the distributor they drain to)."""
     procs: list[subprocess.Popen] = []
     try:
         yield procs
     finally:
-        stop(procs)
+        stop(procs[::-1])
 
 
 def started(proc: subprocess.Popen, endpoint: str, timeout: float = 60.0, what: str = "") -> None:

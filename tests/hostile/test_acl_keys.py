@@ -18,7 +18,6 @@ import io
 import json
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import time
@@ -52,6 +51,7 @@ from teop_hw.runner import free_port
 from teop_hw.security import SitePlan
 from teop_hw.transport import open_session
 
+from .. import waits
 from ..conftest import ROOT, chain_site
 
 SITE = """
@@ -124,34 +124,9 @@ def _teop(tmp: Path, keys: Path, *args: str) -> subprocess.Popen:
                             stdout=subprocess.DEVNULL, stderr=err, text=True)
 
 
-def _stop(procs: list[subprocess.Popen]) -> None:
-    for p in reversed(procs):
-        if p.poll() is None:
-            p.send_signal(2)
-            try:
-                p.wait(20)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
-
-
-def _wait_port(port: int, timeout: float = 20.0) -> None:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.1)
-    raise AssertionError(f"nothing listens on {port}")
-
-
-def _wait_text(path_glob: list[Path], text: str, timeout: float) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if any(text in p.read_text() for p in path_glob if p.exists()):
-            return True
-        time.sleep(0.1)
-    return False
+def _wait_text(paths: list[Path], text: str, timeout: float) -> bool:
+    return waits.until_sync(lambda: any(text in p.read_text() for p in paths if p.exists()), timeout,
+                            f"{text!r} in {[p.name for p in paths]}", every=0.1)
 
 
 def test_stolen_pc_certificate_cannot_fake_robots_jdist_or_its_queryables_and_a_rogue_router_gets_nothing(tmp_path):
@@ -167,7 +142,7 @@ def test_stolen_pc_certificate_cannot_fake_robots_jdist_or_its_queryables_and_a_
     held: list[Any] = []
     try:
         procs.append(_teop(tmp_path, ca / "hub", "router", "site.toml", "--listen", ep))
-        _wait_port(port)
+        waits.started(procs[-1], ep, 20.0, "teop router")
         # No key: TLS with mutual authentication lets no session in (attacks 11-13 without a key).
         with pytest.raises(TransportError):
             open_session(mode="client", connect=[ep], extra={
@@ -191,14 +166,15 @@ def test_stolen_pc_certificate_cannot_fake_robots_jdist_or_its_queryables_and_a_
                     "jdist/freed", "jdist/control", "jdist/**", "node/*/custody", "node/R2/custody", "state/*",
                     "node/R2/inbox"):
             held.append(thief.declare_queryable(f"{PREFIX}/{key}", swallow, complete=True))
-        time.sleep(1.0)
+        time.sleep(1.0)  # the attacks come first: the thief's declarations reach the router before J_Dist
         procs.append(_teop(tmp_path, ca / "jdist", "jdist", "site.toml", "--connect", ep, "--events", str(events)))
         jd_err = [tmp_path / p.name for p in tmp_path.glob("jdist-jdist-*.stderr")]
         assert _wait_text(jd_err, "up on", 30), [p.read_text() for p in jd_err]
         rows.append(("12 alive/jdist token (pc1's key)", "J_Dist starts", "ACL: token denied"))
         procs.append(_teop(tmp_path, ca / "pc1", "host", "site.toml", "--node", "R1", "--connect", ep))
         procs.append(_teop(tmp_path, ca / "pc2", "host", "site.toml", "--node", "R2", "--node", "X1", "--connect", ep))
-        time.sleep(2.0)
+        for pc in ("pc1", "pc2"):
+            _wait_text(list(tmp_path.glob(f"host-{pc}-*.stderr")), "teop host: hosting", 30)
         env = dict(os.environ, TEOP_KEYS=str(ca / "operator"), PYTHONPATH=str(ROOT))
         submit = subprocess.run([sys.executable, "-m", "teop_hw", "submit", "jobs.toml", "--site", "site.toml",
                                  "--connect", ep, "--wait", "--timeout", "60"], cwd=tmp_path, env=env,
@@ -221,12 +197,12 @@ def test_stolen_pc_certificate_cannot_fake_robots_jdist_or_its_queryables_and_a_
         held.append(rogue.declare_queryable(f"{PREFIX}/**", lambda q: seen.append(str(q.key_expr))))
         lured = _teop(tmp_path, ca / "pc2", "host", "site.toml", "--node", "R2", "--connect", rogue_ep)
         procs.append(lured)
-        time.sleep(4.0)
+        time.sleep(4.0)  # the behaviour under test: a host lured to the rogue router says nothing there for 4 s
         assert seen == [], seen[:5]
         rows.append(("17 operator's certificate as a router, a host on it", "it hears nothing",
                      "pinned to routers jdist, hub"))
     finally:
-        _stop(procs)
+        waits.stop(procs[::-1])
         for entity in reversed(held):
             try:
                 (entity.close if isinstance(entity, zenoh.Session) else entity.undeclare)()
@@ -329,7 +305,7 @@ def test_off_loopback_without_tls_is_refused_in_one_line_and_insecure_says_so(tm
         first = proc.stderr.readline()
         assert first.startswith("INSECURE: tcp/0.0.0.0:") and "--insecure" in first, first
     finally:
-        _stop([proc])
+        waits.stop([proc])
 
 
 def test_revoked_keys_are_refused_by_who_loads_the_deny_list_and_issue_wants_renew_or_replace(tmp_path):

@@ -7,12 +7,12 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-import time
 
 from teop_hw.checker import check_file
 from teop_hw.keys import init, issue
 from teop_hw.runner import free_port
 
+from .. import waits
 from ..conftest import ROOT
 
 SITE = """
@@ -63,9 +63,9 @@ sequences = [["T1", "T2"]]
 """
 
 
-def _teop(*args: str, **kw) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "teop_hw", *args], cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, **kw)
+def _teop(*args: str) -> subprocess.Popen:
+    # Nobody reads their output: a pipe left full would block the daemon.
+    return waits.teop(*args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
 def test_jdist_host_and_submit_over_tls_with_their_own_keys(tmp_path):
@@ -80,12 +80,10 @@ def test_jdist_host_and_submit_over_tls_with_their_own_keys(tmp_path):
     (tmp_path / "jobs.toml").write_text(JOBS)
     ep = f"tls/127.0.0.1:{free_port()}"
     events = tmp_path / "ev.jsonl"
-    jdist = _teop("jdist", str(sites["jdist"]), "--listen", ep, "--events", str(events))
-    host = None
-    try:
-        time.sleep(1.5)
-        host = _teop("host", str(sites["pc1"]), "--connect", ep, "--node", "R1", "--node", "R2", "--node", "X1")
-        time.sleep(1.5)
+    with waits.daemons() as procs:
+        procs.append(_teop("jdist", str(sites["jdist"]), "--listen", ep, "--events", str(events)))
+        waits.started(procs[-1], ep, 30.0, "teop jdist")
+        procs.append(_teop("host", str(sites["pc1"]), "--connect", ep, "--node", "R1", "--node", "R2", "--node", "X1"))
         submit = subprocess.run([sys.executable, "-m", "teop_hw", "submit", str(tmp_path / "jobs.toml"),
                                  "--site", str(sites["operator"]), "--connect", ep, "--wait", "--timeout", "40"],
                                 cwd=ROOT, capture_output=True, text=True, timeout=60)
@@ -97,15 +95,6 @@ def test_jdist_host_and_submit_over_tls_with_their_own_keys(tmp_path):
         rogue = subprocess.run([sys.executable, "-m", "teop_hw", "cancel", "order-1", "--site", str(plain),
                                 "--connect", ep], cwd=ROOT, capture_output=True, text=True, timeout=60)
         assert rogue.returncode != 0 and "Traceback" not in rogue.stderr, rogue.stderr
-    finally:
-        for proc in (host, jdist):
-            if proc is not None and proc.poll() is None:
-                proc.send_signal(2)
-                try:
-                    proc.wait(20)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait()
     records = [json.loads(line) for line in events.read_text().splitlines()]
     assert sorted(r["job"] for r in records if r["kind"] == "job_done") == ["order-1", "order-2", "order-3"]
     assert not [r for r in records if r["kind"] == "message_rejected"]  # nothing legitimate refused
