@@ -66,6 +66,12 @@ async def served(transport: Any, key: str, timeout: float = 10.0) -> None:
     await until(reached, timeout, f"a receiver on {key}", every=0.05)
 
 
+async def routed(transport: Any, key_expr: str, timeout: float = 10.0) -> list[str]:
+    """Until ``transport``'s session sees a liveliness token matching ``key_expr`` through the
+    router (it is connected and routed); the tokens seen."""
+    return await until(lambda: transport.alive(key_expr), timeout, f"a token on {key_expr}", every=0.05)
+
+
 async def heard(send: Callable[[bytes], Any], payloads: Callable[[], Collection[bytes]],
                 timeout: float = 10.0, what: str = "a subscription") -> None:
     """Until a subscription is live end to end: ``send`` probes (``b"probe-1"``, ...) until one

@@ -11,7 +11,7 @@ import asyncio
 import json
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import pytest
 
@@ -27,6 +27,7 @@ from teop_hw.security import SiteSecurity
 from teop_hw.site_api import open_embedded
 from teop_hw.transport import Transport, open_session
 
+from .. import waits
 from ..conftest import chain_site, kinds
 from .conftest import attackers, refused
 
@@ -54,7 +55,8 @@ async def test_forged_evidence_and_a_flood_of_streams_are_refused_logged_and_the
         assert run.log is not None and run.distributor is not None
         anon, thief = await attackers(sec, run.endpoint)
         world = await sec.open_transport("world", connect=[run.endpoint])
-        await asyncio.sleep(0.3)  # the sessions reach the router
+        for t in (anon, thief, world):
+            await waits.routed(t, f"{p}/alive/node/*")
         inbox = f"{p}/events/inbox"
         try:
             run.distributor.submit(site.jobs)
@@ -66,9 +68,10 @@ async def test_forged_evidence_and_a_flood_of_streams_are_refused_logged_and_the
                      ("R1", "e7.4", {"ts": now, "kind": "log_started", "site": p}),
                      ("R1", "e7.5", {"ts": now, "kind": "live_status", "status": {"jobs": {"J1": "done"}}})]
             for source, stream, rec in tries:
+                before = len(_refusals(run.log.records))
                 answer = await thief.ask(inbox, _batch(source, stream, rec), timeout=2.0)
                 assert refused(answer), (source, rec["kind"], answer)
-                await asyncio.sleep(0.15)  # under the guard's 10 reports a second: each one logged
+                await _logged(run, before)  # one at a time, under the guard's report budget: each one logged
             # The world's own key writes its records, and only those.
             poses = {"ts": now, "kind": "world_poses", "sim_time_s": 0.0, "robots": {}}
             assert (await world.ask(inbox, _batch("world", "w.0", poses), timeout=2.0)).ok
@@ -138,9 +141,23 @@ def _signed(tmp_path: Path) -> Any:
 
 
 async def _until_finished(run: Any, jobs: int, timeout: float = 90.0) -> None:
-    deadline = time.monotonic() + timeout
-    while len(run.log.finished) < jobs and time.monotonic() < deadline:
-        await asyncio.sleep(0.2)
+    await waits.until(lambda: len(run.log.finished) >= jobs, timeout, f"{jobs} jobs finished", every=0.2)
+
+
+async def _logged(run: Any, before: int) -> None:
+    """Until more refusals are in the log than ``before``."""
+    await waits.until(lambda: len(_refusals(run.log.records)) > before, 10.0, "the refusal logged")
+
+
+async def _refused_publication(run: Any, send: Callable[[], None], text: str, timeout: float = 20.0) -> None:
+    """Publish again until the log holds a refusal naming ``text`` (the first may find no route yet)."""
+    def logged() -> bool:
+        if any(text in r["reason"] for r in _refusals(run.log.records)):
+            return True
+        send()
+        return False
+
+    await waits.until(logged, timeout, f"a refusal naming {text!r}", every=0.2)
 
 
 async def test_telemetry_and_beacons_cannot_set_a_record_kind_or_speak_for_other_robots(tmp_path):
@@ -151,19 +168,18 @@ async def test_telemetry_and_beacons_cannot_set_a_record_kind_or_speak_for_other
     async with open_embedded(site, events_path=tmp_path / "ev.jsonl", time_scale=0.1) as (control, run):
         assert run.security is not None and run.log is not None
         anon, thief = await attackers(run.security, run.endpoint)
-        await asyncio.sleep(0.3)
         p = site.prefix
         try:
-            fakes = [("telemetry/robots", {"kind": "job_done", "job": first, "robots": {}}),
-                     ("telemetry/robots", {"robots": {"R2": {"battery_mv": 1, "link": "forged"}}}),
-                     ("telemetry/robots", {"robots": {}, "sim_time_s": 1e6}),
+            fakes = [("telemetry/robots", {"kind": "job_done", "job": first, "robots": {}}, "telemetry with 'kind'"),
+                     ("telemetry/robots", {"robots": {"R2": {"battery_mv": 1, "link": "forged"}}}, "telemetry of 'R2'"),
+                     ("telemetry/robots", {"robots": {}, "sim_time_s": 1e6}, "the world's sim_time_s"),
                      ("state/R1", {"robot": "R1", "kind": "job_failed", "job": second, "reason": "forged",
-                                   "state": None, "busy": False, "accepting": True}),
-                     ("state/R1", {"robot": "R1", "state": None, "busy": False, "id": "jdist/x.0/1"})]
-            for key, d in fakes:
-                thief.publish(f"{p}/{key}", json.dumps(d).encode())
-                await asyncio.sleep(0.15)  # under the guard's report budget: each refusal logged
-            await asyncio.sleep(0.5)
+                                   "state": None, "busy": False, "accepting": True}, "a beacon with 'kind'"),
+                     ("state/R1", {"robot": "R1", "state": None, "busy": False, "id": "jdist/x.0/1"},
+                      "a beacon with 'id'")]
+            for key, d, text in fakes:  # one at a time, under the guard's report budget: each refusal logged
+                await _refused_publication(run, lambda key=key, d=d: thief.publish(f"{p}/{key}", json.dumps(d).encode()),
+                                           text)
             state = control.events.state
             assert state.jobs[first].status not in ("done", "failed"), state.jobs[first]
             assert state.jobs[second].status != "failed", state.jobs[second]
@@ -191,16 +207,16 @@ async def test_the_console_keeps_its_own_kind_for_beacons_and_telemetry_on_a_pla
         assert run.log is not None
         t = await Transport.open(site.prefix, connect=[run.endpoint])
         try:
-            await asyncio.sleep(0.3)
-            t.publish(f"{site.prefix}/telemetry/robots",
-                      json.dumps({"kind": "job_done", "job": first, "robots": {"R1": {"link": "seen"}}}).encode())
-            t.publish(f"{site.prefix}/state/R2", json.dumps({"robot": "R2", "kind": "job_failed", "job": first,
-                                                             "state": None, "busy": False}).encode())
             state = control.events.state
-            deadline = time.monotonic() + 5
-            while state.robots["R1"].link != "seen" and time.monotonic() < deadline:
-                await asyncio.sleep(0.05)
-            assert state.robots["R1"].link == "seen"  # the telemetry arrived, as telemetry
+
+            def sent_and_seen() -> bool:  # again until it arrives: the first may find no route yet
+                t.publish(f"{site.prefix}/telemetry/robots",
+                          json.dumps({"kind": "job_done", "job": first, "robots": {"R1": {"link": "seen"}}}).encode())
+                t.publish(f"{site.prefix}/state/R2", json.dumps({"robot": "R2", "kind": "job_failed", "job": first,
+                                                                 "state": None, "busy": False}).encode())
+                return state.robots["R1"].link == "seen"
+
+            await waits.until(sent_and_seen, 10.0, "the telemetry arriving", every=0.1)  # as telemetry
             assert state.jobs[first].status not in ("done", "failed")
         finally:
             await t.close()
@@ -227,9 +243,9 @@ async def test_a_new_stream_waits_for_an_idle_one_to_be_forgotten(tmp_path, monk
 
             assert all([await send("a"), await send("b"), await send("c")])
             assert not await send("d")  # three streams of RX, none silent yet
-            await asyncio.sleep(0.6)
+            await asyncio.sleep(0.6)  # the behaviour under test: time passes, a falls silent
             assert await send("b", 2) and await send("c", 2)  # b and c keep talking
-            await asyncio.sleep(0.5)  # a has been silent 1.1 s, b and c 0.5 s
+            await asyncio.sleep(0.5)  # the behaviour under test: a has been silent 1.1 s, b and c 0.5 s
             assert await send("d")  # a is forgotten to make room
             assert not await send("e")
             assert run.log.streams <= 3 + 3  # RX's three, the site's own sinks
@@ -341,14 +357,15 @@ async def test_a_follower_remembers_a_bounded_number_of_streams(tmp_path, monkey
     follower = EventLog(ft, None, follow=True)
     try:
         follower.start()
-        await asyncio.sleep(0.3)
+        await waits.heard(lambda probe: pub.publish("teop/follow/log/R0", json.dumps(
+            {"ts": time.time(), "kind": probe.decode(), "id": f"R0/{probe.decode()}.0/1"}).encode()),
+            lambda: [r["kind"].encode() for r in follower.records])
+        probes = len(follower.records)
         for i in range(200):
             pub.publish("teop/follow/log/R1", json.dumps({"ts": time.time(), "kind": "noise",
                                                           "id": f"R1/s{i}.0/1"}).encode())
-        deadline = time.monotonic() + 10
-        while len(follower.records) < 200 and time.monotonic() < deadline:
-            await asyncio.sleep(0.05)
-        assert len(follower.records) == 200 and follower.streams <= 20
+        await waits.until(lambda: len(follower.records) >= probes + 200, 10.0, "200 records followed")
+        assert len(follower.records) == probes + 200 and follower.streams <= 20
     finally:
         await pub.close()
         await ft.close()
@@ -391,13 +408,14 @@ async def test_in_the_physical_warehouse_forged_evidence_is_refused_and_the_phys
         assert run.log is not None and run.distributor is not None and run.world is not None
         anon, thief = await attackers(sec, run.endpoint)
         try:
-            await asyncio.sleep(0.3)
+            await waits.routed(thief, f"{site.prefix}/alive/node/*")
             run.distributor.submit(site.jobs[:2])
             inbox = f"{site.prefix}/events/inbox"
             for i, (source, kind) in enumerate((("R1", "collision"), ("R1", "zone_shared"), ("world", "zone_shared"))):
                 rec = {"ts": time.time(), "kind": kind, "robots": ["R1", "R2"], "zone": "rack", "sim_time_s": 1.0}
+                before = len(_refusals(run.log.records))
                 assert refused(await thief.ask(inbox, _batch(source, f"w7.{i}", rec), timeout=2.0))
-                await asyncio.sleep(0.15)
+                await _logged(run, before)  # one at a time: each refusal is logged
             assert await run.log.wait_finished(jobs, timeout=240)
             await run.log.settle(quiet_s=0.3)
             breaches = list(run.world.breaches)
