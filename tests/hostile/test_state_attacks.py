@@ -26,6 +26,7 @@ from teop_hw.runner import SiteRun, free_port
 from teop_hw.security import Limits, SiteSecurity
 from teop_hw.transport import Transport
 
+from .. import waits
 from ..conftest import ROOT, chain_site, kinds
 from .conftest import attackers, refused
 
@@ -42,18 +43,22 @@ async def _running_elsewhere(run: SiteRun, seen: set[str], timeout: float = 20.0
     """The next task_start on R2 or R3 whose agent is still out (None once every job ended)."""
     assert run.log is not None and run.distributor is not None
     jd = run.distributor
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
+    ended = {"kind": "every job ended"}
+
+    def next_one() -> dict[str, Any] | None:
         for r in run.log.records:
             if r["kind"] == "task_start" and r["robot"] != "R1" and r["id"] not in seen:
                 seen.add(r["id"])
                 js = jd.book.jobs.get(r["job"])
                 if js is not None and r["agent"] in js.out:
                     return r
-        if {j.id for j in run.site.jobs} <= run.log.finished.keys():
-            return None
-        await asyncio.sleep(0.02)
-    return None
+        return ended if {j.id for j in run.site.jobs} <= run.log.finished.keys() else None
+
+    try:
+        found = await waits.until(next_one, timeout, "a task started elsewhere")
+    except AssertionError:  # none for a while: the attack is over
+        return None
+    return None if found is ended else found
 
 
 async def _ask(thief: Transport, run: SiteRun, key: str, payload: bytes) -> bool:
@@ -80,7 +85,7 @@ async def _under_attack(tmp_path: Path, name: str, attack: Attack, *, site: Site
         assert run.distributor is not None and run.log is not None
         anon, thief = await attackers(sec, run.endpoint)
         try:
-            await asyncio.sleep(0.3)  # the thief's session reaches the router
+            await waits.routed(thief, f"{site.prefix}/alive/node/*")  # the thief's session reaches the router
             counts = await attack(run, sec, thief)
             assert await run.log.wait_finished({j.id for j in site.jobs}, timeout=120), run.log.finished
             await run.log.settle(quiet_s=0.3)
@@ -212,10 +217,13 @@ async def test_attack_3_an_outcome_naming_r3_sent_with_r1s_key_is_rejected_by_th
         seen: set[str] = set()
         while (rec := await _running_elsewhere(run, seen)) is not None:
             n["tried"] += 1
+            before = len(_rejected_r1(run.log.records))
             n["refused"] += await _ask(thief, run, "jdist/inbox", _granted(
                 sec, run, rec["job"], rec["agent"], mode="returning",
                 outcome={"ok": False, "robot": rec["robot"], "task": rec["task"], "reason": "forged"}))
-            await asyncio.sleep(0.15)  # under the guard's 10 reports a second
+            # one at a time, under the guard's 10 reports a second: each is logged
+            await waits.until(lambda before=before: len(_rejected_r1(run.log.records)) > before, 10.0,
+                              "the rejection logged")
         return n
 
     site = _site()
@@ -232,7 +240,7 @@ async def _under_attack_guarded(tmp_path: Path, name: str, attack: Attack, site:
         assert run.log is not None
         anon, thief = await attackers(sec, run.endpoint)
         try:
-            await asyncio.sleep(0.3)
+            await waits.routed(thief, f"{site.prefix}/alive/node/*")
             counts = await attack(run, sec, thief)
             assert await run.log.wait_finished({j.id for j in site.jobs}, timeout=90)
             await run.log.settle(quiet_s=0.3)
@@ -245,8 +253,12 @@ async def _under_attack_guarded(tmp_path: Path, name: str, attack: Attack, site:
     TABLE.append((name, counts["tried"], counts["refused"], len(done), report.ok))
     assert counts["tried"] > 0 and counts["refused"] == counts["tried"], counts
     assert done == {j.id for j in site.jobs} and report.ok, (done, report.violations)
-    assert len([r for r in kinds(records, "message_rejected") if r["signer"] == "R1"]) >= counts["tried"]
+    assert len(_rejected_r1(records)) >= counts["tried"]
     return records
+
+
+def _rejected_r1(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    return [r for r in kinds(records, "message_rejected") if r["signer"] == "R1"]
 
 
 # -- 5: freed for another robot's job; 6: a lease naming other robots' agents resident ------------------
@@ -279,24 +291,30 @@ async def test_attack_6_a_lease_naming_other_robots_agents_resident_harms_no_cla
         named: set[tuple[str, str, int]] = set()
         # Every agent out, as soon as it is out (before its own robot claims it), named resident on R1.
         end = time.monotonic() + 60.0  # the jobs stall for good if a false name sticks
-        while not {j.id for j in run.site.jobs} <= run.log.finished.keys() and time.monotonic() < end:
-            for js in list(jd.book.jobs.values()):
-                for aid in sorted(js.out):
-                    a = js.agents[aid]
-                    key = (a.id, a.inc, a.epoch)
-                    if key in named or js.robot_of.get(a.seq) == "R1":
-                        continue
-                    named.add(key)
-                    lease = {"robot": "R1", "state": None, "resident": list(key), "in_pool": True}
-                    answer = await thief.ask(f"{run.site.prefix}/jdist/lease", json.dumps(lease).encode(), timeout=3.0)
-                    assert answer.ok  # R1's own lease is renewed; only the false name is refused
-                    if js.robot_of.get(a.seq) == "R1":
-                        continue  # R1's own robot took that sequence meanwhile: its name is true now
-                    n["tried"] += 1
-                    n["refused"] += jd.recovery.resident.get("R1") != key  # the false name did not stick
-                    if jd.book.current(*key) is not None and js.robot_of.get(a.seq) is not None:
-                        n["must_log"] = n.get("must_log", 0) + 1  # still another robot's: a refusal to log
-            await asyncio.sleep(0.02)
+
+        def finished() -> bool:
+            return {j.id for j in run.site.jobs} <= run.log.finished.keys()
+
+        def fresh() -> list[tuple[Any, Any]]:  # agents out not named yet, and not R1's own
+            return [(js, js.agents[aid]) for js in list(jd.book.jobs.values()) for aid in sorted(js.out)
+                    if (js.agents[aid].id, js.agents[aid].inc, js.agents[aid].epoch) not in named
+                    and js.robot_of.get(js.agents[aid].seq) != "R1"]
+
+        while not finished():
+            for js, a in fresh():
+                key = (a.id, a.inc, a.epoch)
+                named.add(key)
+                lease = {"robot": "R1", "state": None, "resident": list(key), "in_pool": True}
+                answer = await thief.ask(f"{run.site.prefix}/jdist/lease", json.dumps(lease).encode(), timeout=3.0)
+                assert answer.ok  # R1's own lease is renewed; only the false name is refused
+                if js.robot_of.get(a.seq) == "R1":
+                    continue  # R1's own robot took that sequence meanwhile: its name is true now
+                n["tried"] += 1
+                n["refused"] += jd.recovery.resident.get("R1") != key  # the false name did not stick
+                if jd.book.current(*key) is not None and js.robot_of.get(a.seq) is not None:
+                    n["must_log"] = n.get("must_log", 0) + 1  # still another robot's: a refusal to log
+            await waits.until(lambda: finished() or fresh(), max(0.1, end - time.monotonic()),
+                              "an agent out or every job done")
         return n
 
     records = await _under_attack(tmp_path, "6 lease naming others resident", attack)
@@ -324,7 +342,7 @@ async def test_attack_4_a_database_without_j_dists_grant_is_not_adopted(tmp_path
             return json.dumps(answer).encode()
 
         thief.serve(f"{p}/node/R1/stdb", stdb)
-        await asyncio.sleep(0.5)  # the queryable reaches the router
+        await waits.served(jd.transport, f"{p}/node/R1/stdb")  # the queryable reaches the router
         jdist = sec.guard("jdist")
         real_grant = jdist.grant({"type": "sequence", "site": p, "id": "mu_seq-v1-1", "db": harmless})
         mine = thief.guard.grant({"type": "sequence", "site": p, "id": "mu_seq-v7-1", "db": forged_db})  # type: ignore[attr-defined]
@@ -338,11 +356,12 @@ async def test_attack_4_a_database_without_j_dists_grant_is_not_adopted(tmp_path
             before = len([r for r in run.log.records if r["kind"] == "message_refused"])
             n["tried"] += 1
             version = await jd.learn_edits("R1", timeout=3.0)
-            for _ in range(100):  # the record reaches the log
-                logged = len([r for r in run.log.records if r["kind"] == "message_refused"]) > before
-                if logged:
-                    break
-                await asyncio.sleep(0.02)
+            try:  # the record reaches the log
+                logged = await waits.until(
+                    lambda before=before: len([r for r in run.log.records if r["kind"] == "message_refused"]) > before,
+                    2.0, "the refusal logged")
+            except AssertionError:
+                logged = False
             n["refused"] += version == 0 and logged
         jd.submit(run.site.jobs)
         return n
@@ -373,7 +392,7 @@ async def test_a_database_under_j_dists_grant_is_adopted_from_a_robot(tmp_path):
                 return body
 
             r1.serve(f"{site.prefix}/node/R1/stdb", stdb)
-            await asyncio.sleep(0.3)
+            await waits.served(jd.transport, f"{site.prefix}/node/R1/stdb")
             assert await jd.learn_edits("R1", timeout=3.0) == 1
         finally:
             for t in (_anon, r1):
@@ -400,25 +419,15 @@ def test_a_restarted_teop_jdist_adopts_the_edit_the_hosts_keep_under_its_grant(t
     procs: list[subprocess.Popen] = []
 
     def wait_for(path: Path, pred: Callable[[dict[str, Any]], bool], what: str, timeout: float = 30.0) -> None:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if path.exists() and any(pred(json.loads(line)) for line in path.read_text().splitlines() if line.strip()):
-                return
-            time.sleep(0.1)
-        raise AssertionError(f"no {what} in {path.name}")
+        waits.until_sync(lambda: path.exists() and any(pred(json.loads(line)) for line in path.read_text().splitlines()
+                                                       if line.strip()), timeout, f"{what} in {path.name}", every=0.1)
 
     def stop(proc: subprocess.Popen) -> None:
-        if proc.poll() is None:
-            proc.send_signal(2)
-            try:
-                proc.wait(20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        waits.stop([proc])
 
     try:
         procs.append(jdist := _teop("jdist", str(sites["jdist"]), "--listen", ep, "--events", str(first)))
-        time.sleep(1.5)
+        waits.started(jdist, ep, 30.0, "teop jdist")
         procs.append(_teop("host", str(sites["pc1"]), "--connect", ep, "--node", "R1", "--node", "R2",
                            "--node", "X1"))
         wait_for(first, lambda r: r["kind"] == "robot_joined" and r.get("robot") == "R2", "R2 joining")
