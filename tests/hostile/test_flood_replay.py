@@ -35,6 +35,7 @@ from teop_hw.security import ALG_ED25519, MAGIC, Limits, SiteGuard, SitePlan, Si
 from teop_hw.state_store import ClockMarks
 from teop_hw.transport import Transport, zenoh_config
 
+from .. import waits
 from ..conftest import chain_site
 from ..faults.harness import CONFIGS, PYTHON, Proc, free_port, read_jsonl, teop_argv
 
@@ -92,26 +93,26 @@ class SignedSite:
     @staticmethod
     def _up(proc: Proc) -> None:
         """J_Dist says "up on" once it serves."""
-        end = time.monotonic() + 30
-        while time.monotonic() < end and "up on" not in proc.stdout + proc.stderr:
+        def up() -> bool:
             assert proc.alive, f"{proc.name} exited with {proc.returncode}:\n{proc.diagnostics()}"
-            time.sleep(0.05)
-        assert "up on" in proc.stdout + proc.stderr, proc.diagnostics()
+            return "up on" in proc.stdout + proc.stderr
+
+        waits.until_sync(up, 30.0, f"{proc.name} up")
 
     def records(self) -> list[dict[str, Any]]:
         return read_jsonl(self.events)
 
     def wait(self, pred: Any, timeout: float, what: str) -> dict[str, Any]:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            for rec in self.records():
-                if pred(rec):
-                    return rec
+        def found() -> dict[str, Any] | None:
             for p in self.procs:
                 if p.name in ("jdist", "host-pc1") and p.starts and not p.alive:
                     raise AssertionError(f"{p.name} exited with {p.returncode}:\n{p.diagnostics()}")
-            time.sleep(0.1)
-        raise AssertionError(f"no {what} within {timeout:.0f} s\n" + "\n".join(p.diagnostics() for p in self.procs))
+            return next((rec for rec in self.records() if pred(rec)), None)
+
+        try:
+            return waits.until_sync(found, timeout, what, every=0.1)
+        except AssertionError as exc:
+            raise AssertionError(f"{exc}\n" + "\n".join(p.diagnostics() for p in self.procs)) from None
 
     def batch(self, name: str, count: int = 4) -> float:
         """``teop submit --wait`` of ``count`` paper jobs; their makespan from the log (first
@@ -157,10 +158,7 @@ def test_a_lease_flood_leaves_every_lease_renewed_and_the_makespan_within_1_5x(t
         flood = Proc("flood", [PYTHON, "-m", "tests.hostile.flood", "--connect", site.endpoint,
                                "--key", f"{site.site.prefix}/jdist/lease", "--seconds", "30", "--max", "175000",
                                "--cred", str(site.keys / "pc1" / "cred")], tmp_path).start()
-        end = time.monotonic() + 20
-        while "ready" not in flood.stdout and time.monotonic() < end:
-            time.sleep(0.05)
-        assert "ready" in flood.stdout, flood.diagnostics()
+        waits.until_sync(lambda: "ready" in flood.stdout, 20.0, f"the flood ready\n{flood.diagnostics()}")
         t_flood = time.time()
         time.sleep(1.0)  # the flood is on before the jobs go
         flooded = site.batch("flooded")
@@ -213,7 +211,8 @@ def test_a_copied_pause_is_refused_after_4100_incarnations_and_by_a_restarted_jd
         thief = load_pc(site.keys / "pc1", plan)
         stolen = thief.signer_for("pc1")
         try:
-            await asyncio.sleep(0.5)  # the queryable reaches the router
+            # No event says a listen-only queryable reached the router: a probe would pause J_Dist twice.
+            await asyncio.sleep(0.5)
             for op in ("pause", "unpause"):
                 answer = await operator.ask(control, json.dumps({"op": op}).encode(), timeout=5.0)
                 assert answer.ok, answer
@@ -223,7 +222,6 @@ def test_a_copied_pause_is_refused_after_4100_incarnations_and_by_a_restarted_jd
                 answer = await spy.ask(control, pause, timeout=5.0)
                 assert answer.outcome.value == "refused", (what, answer)
                 rows.append(f"{what}: refused ({answer.reason.rsplit('rejected: ', 1)[-1]})")
-                await asyncio.sleep(0.2)
 
             await replay("copied pause, replayed")
             # 4,100 fresh incarnations of the stolen key, each a valid signed status query.
@@ -252,7 +250,7 @@ def test_a_copied_pause_is_refused_after_4100_incarnations_and_by_a_restarted_jd
         async def after_restart() -> None:
             spy = await Transport.open(p, connect=[site.endpoint])
             try:
-                await asyncio.sleep(0.5)
+                await waits.routed(spy, f"{p}/alive/node/*")
                 answer = await spy.ask(control, site.stash, timeout=5.0)  # type: ignore[attr-defined]
                 assert answer.outcome.value == "refused", answer
                 rows.append(f"copied pause to J_Dist restarted {time.time() - restarted:.1f} s ago: refused "
@@ -261,7 +259,6 @@ def test_a_copied_pause_is_refused_after_4100_incarnations_and_by_a_restarted_jd
                 await spy.close()
 
         asyncio.run(after_restart())
-        time.sleep(0.3)
         site.batch("after", 2)  # the site was not paused by the replay
         rejected = _judge(site)
     finally:
@@ -372,7 +369,7 @@ async def test_refusals_of_unsigned_input_are_not_signed_and_a_verified_senders_
             return b"granted"
 
         server.serve(LEASE, lease)
-        await asyncio.sleep(0.3)
+        await waits.served(client, LEASE)
         got: list[bytes] = []
         for reply in raw.get(LEASE, payload=BODY, timeout=2.0):
             got.append(reply.err.payload.to_bytes() if reply.err is not None else b"ok")
