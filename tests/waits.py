@@ -68,7 +68,8 @@ async def served(transport: Any, key: str, timeout: float = 10.0) -> None:
 
 async def routed(transport: Any, key_expr: str, timeout: float = 10.0) -> list[str]:
     """Until ``transport``'s session sees a liveliness token matching ``key_expr`` through the
-    router (it is connected and routed); the tokens seen."""
+    router: it is connected, and what it declared before (subscribers, queryables) has reached
+    the router, which takes one session's messages in order. The tokens seen."""
     return await until(lambda: transport.alive(key_expr), timeout, f"a token on {key_expr}", every=0.05)
 
 

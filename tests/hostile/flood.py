@@ -52,6 +52,8 @@ def main(argv: Sequence[str]) -> int:
     session = zenoh.open(cfg)
     counts = {"sent": 0, "unsigned": 0, "forged": 0, "ok": 0, "refused": 0, "timeout": 0}
     lock = threading.Lock()
+    ended = threading.Condition(lock)
+    done = [0]  # queries Zenoh has finished (replied or timed out)
 
     def on_reply(reply: zenoh.Reply) -> None:
         if reply.ok is not None:
@@ -61,7 +63,12 @@ def main(argv: Sequence[str]) -> int:
         with lock:
             counts[what] += 1
 
-    handler = zenoh.handlers.Callback(on_reply, indirect=False)
+    def on_done() -> None:
+        with ended:
+            done[0] += 1
+            ended.notify_all()
+
+    handler = zenoh.handlers.Callback(on_reply, on_done, indirect=False)
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -73,7 +80,7 @@ def main(argv: Sequence[str]) -> int:
             if elapsed >= args.seconds:
                 break
             if counts["sent"] > args.rate * elapsed:  # paced: the flood's rate, not this machine's
-                time.sleep(0.002)
+                time.sleep(0.002)  # the pacing is the behaviour: the flood's rate, not this machine's
                 continue
             for _ in range(100):
                 signed = cred is not None and counts["sent"] % 2 == 1
@@ -82,7 +89,8 @@ def main(argv: Sequence[str]) -> int:
                 counts["sent"] += 1
                 counts["forged" if signed else "unsigned"] += 1
         seconds = time.monotonic() - t0
-        time.sleep(1.0)  # the last replies land
+        with ended:  # the last replies land: every query ends within its 1 s timeout
+            ended.wait_for(lambda: done[0] >= counts["sent"], timeout=5.0)
     finally:
         session.close()
     with lock:

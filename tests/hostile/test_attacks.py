@@ -18,6 +18,7 @@ from teop_hw.runner import SiteRun
 from teop_hw.security import SiteSecurity
 from teop_hw.transport import Transport
 
+from .. import waits
 from ..conftest import chain_site, kinds
 from .conftest import agent, attackers, refused
 
@@ -52,7 +53,8 @@ async def test_every_attack_of_the_issue_is_refused_logged_and_the_jobs_finish(t
         naive_saw: list[bytes] = []
         follower.subscribe(f"{p}/log/**", lambda _k, b: followed.extend(records_of(b)))
         naive.subscribe(f"{p}/log/**", lambda _k, b: naive_saw.append(b))
-        await asyncio.sleep(0.3)  # the sessions reach the router
+        for t in (anon, thief, follower, naive):  # each session's declarations before it reached the router
+            await waits.routed(t, f"{p}/alive/node/*")
 
         async def attempt(name: str, who: str, t: Transport, key: str, payload: bytes) -> None:
             answer = await t.ask(f"{p}/{key}", payload, timeout=2.0)
@@ -61,7 +63,7 @@ async def test_every_attack_of_the_issue_is_refused_logged_and_the_jobs_finish(t
             rows.append((name, who, "refused", reason))
             # A guard logs at most 10 refusals a second (the flood below tests that); paced
             # under it, every refusal here must reach the log with its reason.
-            await asyncio.sleep(0.15)
+            await asyncio.sleep(0.15)  # the pacing is the point: under the budget, each refusal is logged
 
         try:
             # Before submission: a forged J4 agent with hop number 10^12 (duplicate-filter poisoning).
@@ -102,7 +104,9 @@ async def test_every_attack_of_the_issue_is_refused_logged_and_the_jobs_finish(t
             rows.append(("job_done on log/jdist (submit --wait)", "both", "dropped", "see log"))
             # Those two go through other sessions than the flood's: let them be refused and
             # logged before the flood spends the guards' report budget (10 a second).
-            await asyncio.sleep(1.0)
+            await waits.until(lambda: all(any(text in r.get("reason", "") for r in kinds(run.log.records, "message_rejected"))
+                                          for text in ("may not speak for the distributor", "may not speak for the log")),
+                              10.0, "both forged publications refused and logged")
             # A flood from both: the site keeps going.
             flood_end = time.monotonic() + 1.0
             sent = 0
@@ -111,7 +115,7 @@ async def test_every_attack_of_the_issue_is_refused_logged_and_the_jobs_finish(t
                     anon.publish(f"{p}/control/state", b"{}")
                     thief.publish(f"{p}/state/R1", b'{"robot":"R1","state":null,"busy":true}')
                     sent += 2
-                await asyncio.sleep(0)
+                await asyncio.sleep(0)  # a yield, not a wait: the site runs between the flood's bursts
             rows.append(("flood", "both", f"{sent} messages in 1 s", "rate limit / not signed"))
             assert await run.log.wait_finished({"J1", "J2", "J3", "J4"}, timeout=60)
             run.distributor.submit([Job("late", site.jobs[0].sequences)])

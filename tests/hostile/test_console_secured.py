@@ -3,11 +3,12 @@ runs every session guarded, the console's own included, and its orders are appli
 
 from __future__ import annotations
 
-import asyncio
 from pathlib import Path
 
 from teop_hw.config import load_site
 from teop_hw.site_api import open_embedded
+
+from .. import waits
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -20,9 +21,7 @@ async def test_console_drives_a_signed_site(tmp_path):
         assert run.distributor is not None and run.log is not None
         reply = await control.drain("R2")  # an operator order, signed by the console's session
         assert "R2" in str(reply)
-        deadline = asyncio.get_running_loop().time() + 60
-        while len(run.log.finished) < len(site.jobs) and asyncio.get_running_loop().time() < deadline:
-            await asyncio.sleep(0.2)
+        await waits.until(lambda: len(run.log.finished) >= len(site.jobs), 60.0, "every job finished", every=0.2)
         records = list(run.log.records)
     assert len([r for r in records if r["kind"] == "job_done"]) == len(site.jobs)
     assert not [r for r in records if r["kind"] == "message_rejected"], "the site's own sessions were refused"

@@ -4,7 +4,6 @@ no certificate cannot connect; one with the hosts' stolen certificate and key ca
 
 from __future__ import annotations
 
-import asyncio
 import json
 
 import pytest
@@ -18,6 +17,7 @@ from teop_hw.runner import free_port, start_hosts, stop_hosts
 from teop_hw.security import SiteGuard
 from teop_hw.transport import Transport
 
+from .. import waits
 from ..conftest import chain_site, kinds
 
 
@@ -42,8 +42,7 @@ async def test_a_tls_site_runs_and_keeps_out_who_has_no_certificate(tmp_path):
     hosts = []
     try:
         hosts = await start_hosts(site, nodes, [ep], time_scale=1.0, transport=pc, security=pc_sec)
-        while not {"R1", "R2"} <= dist.pool:
-            await asyncio.sleep(0.05)
+        await waits.until(lambda: {"R1", "R2"} <= dist.pool, 30.0, "R1 and R2 in the pool")
         with pytest.raises(TransportError):  # no certificate: no session at all
             await Transport.open(site.prefix, connect=[ep], extra={
                 "transport/link/tls/root_ca_certificate": json.dumps(str(keys / "ca.crt"))})

@@ -9,17 +9,13 @@ import asyncio
 from teop_hw.runner import SiteRun
 from teop_hw.security import SiteSecurity
 
+from .. import waits
 from ..conftest import chain_site, kinds
 from .conftest import attackers
 
 
 async def _settle(check, timeout: float = 5.0) -> bool:
-    deadline = asyncio.get_running_loop().time() + timeout
-    while asyncio.get_running_loop().time() < deadline:
-        if check():
-            return True
-        await asyncio.sleep(0.05)
-    return check()
+    return bool(await waits.until(check, timeout, "the pool settling", every=0.05))
 
 
 async def test_fake_tokens_never_enter_the_pool(tmp_path):
@@ -35,7 +31,7 @@ async def test_fake_tokens_never_enter_the_pool(tmp_path):
         p = site.prefix
         for fake in ("R3", "R9", "X1"):  # a site robot that is down, a stranger, a relay
             anon.declare_token(f"{p}/alive/robot/{fake}")
-        await asyncio.sleep(1.5)  # longer than a lease renewal period of the real robots
+        await asyncio.sleep(1.5)  # the behaviour under test: nothing joins for longer than a lease renewal period
         assert dist.pool == {"R1", "R2"}, dist.pool
         ids = set(dist.submit(site.jobs))
         assert await run.log.wait_finished(ids, timeout=30)

@@ -13,7 +13,6 @@ import re
 import shlex
 import subprocess
 import sys
-import time
 import tomllib
 from pathlib import Path
 
@@ -21,6 +20,7 @@ import pytest
 
 from teop_hw.checker import check_file
 
+from .. import waits
 from ..conftest import ROOT
 from ..faults.harness import Netns, netns_unavailable
 
@@ -92,8 +92,12 @@ def test_the_secured_two_pc_recipe_across_network_namespaces(tmp_path):
                 err = (tmp_path / f"{i}.stderr").open("wb")
                 procs.append(subprocess.Popen(cmd, cwd=tmp_path, env=env, stdin=subprocess.DEVNULL,
                                               stdout=subprocess.DEVNULL, stderr=err, start_new_session=True))
-                time.sleep(2.0)  # the router first; a host waits for it anyway
-                assert procs[-1].poll() is None, (line, (tmp_path / f"{i}.stderr").read_text())
+                def up(i: int = i, line: str = line) -> bool:  # a daemon says it is up before the next starts
+                    said = (tmp_path / f"{i}.stderr").read_text()
+                    assert procs[-1].poll() is None, (line, said)
+                    return "up on" in said or "teop host: hosting" in said
+
+                waits.until_sync(up, 60.0, f"{line} up", every=0.1)
             else:
                 done = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
                 ran[line] = done
