@@ -26,6 +26,7 @@ from teop_hw.events import EventLog, EventSink, read_log, records_of
 from teop_hw.transport import Transport, open_session
 
 from .conftest import ROOT
+from .waits import routed as waits_routed
 from .waits import until
 
 PREFIX = "teop/ev-test"
@@ -75,14 +76,13 @@ async def site() -> AsyncIterator[Site]:
 
 async def _ask(t: Transport, key: str, payload: bytes) -> bytes:
     """A query, retried while the queryable's declaration is still on its way to us."""
-    end = time.monotonic() + 10.0
-    while True:
+    async def answer() -> tuple[bytes] | None:
         try:
-            return await t.request(key, payload, timeout=2.0)
+            return (await t.request(key, payload, timeout=2.0),)
         except MigrationError:
-            if time.monotonic() > end:
-                raise
-            await asyncio.sleep(0.05)
+            return None
+
+    return (await until(answer, 10.0, f"an answer on {key}", every=0.05))[0]
 
 
 def _lines(path: Path) -> list[dict[str, Any]]:
@@ -154,7 +154,6 @@ async def test_a_sink_waits_for_a_late_log_without_spinning(site, tmp_path):
     cpu = time.process_time() - cpu0
     assert sink.pending == 5
     assert sink.attempts <= 40 and cpu < 0.5, (sink.attempts, cpu)  # back-off, no busy loop
-    await asyncio.sleep(0.5)
     log = EventLog(await site.session(), tmp_path / "late.jsonl")
     log.start()  # `teop jdist` comes up after the hosts
     await until(lambda: len(log.records) == 6)  # header + 5, without a flush: retries find it
@@ -174,9 +173,10 @@ async def test_records_emitted_while_the_log_is_away_arrive_exactly_once(site, t
     # The log's session goes away (its PC reboots)...
     log.close()
     await log_t.close()
+    tried = sink.attempts
     for i in range(10, 30):
         sink.emit("task_end", robot="R1", n=i)
-        await asyncio.sleep(0.01)
+    await until(lambda: sink.attempts > tried, 10.0, "the sink trying the absent log")
     assert sink.pending > 0
     # ... and comes back, appending to the same file.
     log2 = EventLog(await site.session(), path)
@@ -199,9 +199,10 @@ async def test_records_emitted_while_the_router_restarts_arrive_exactly_once(sit
     sink.emit("task_start", robot="R1", n=0)
     await until(lambda: len(log.records) == 2)
     await site.stop_router()  # both sessions lose their link
+    tried = sink.attempts
     for i in range(1, 20):
         sink.emit("task_start", robot="R1", n=i)
-        await asyncio.sleep(0.02)
+    await until(lambda: sink.attempts > tried, 10.0, "the sink trying without a router")
     await site.start_router()  # the clients reconnect on their own
     assert await sink.flush(20.0)
     log.close()
@@ -250,7 +251,7 @@ async def test_a_late_acknowledgement_makes_a_duplicate_that_is_dropped(site, tm
     for i in range(1, 5):
         sink.emit("fast", n=i)
     assert await sink.flush(10.0)
-    await asyncio.sleep(0.3)
+    await until(lambda: log.duplicates >= 1, 5.0, "the late batch's copy dropped")
     log.close()
     assert sink.attempts >= 2 and log.duplicates >= 1  # the batch came again and was dropped
     _ids_once(path)
@@ -276,7 +277,7 @@ async def test_followers_see_each_accepted_record_once_and_serve_nothing(site, t
     follower.start()
     sink = EventSink(await site.session(), "R1")
     sink.emit("job_submitted", job="J1", tasks=["T1"])
-    await asyncio.sleep(0.5)
+    await until(lambda: sink.attempts >= 2, 10.0, "the sink trying again")  # unacknowledged: it tries again
     assert sink.pending == 1 and not follower.records  # a follower acknowledges nothing
     log = EventLog(await site.session(), None)
     log.start()
@@ -331,7 +332,7 @@ async def main():
     log = EventLog(t, sys.argv[3])
     log.start()
     print("up", flush=True)
-    await asyncio.sleep(60)
+    await asyncio.Event().wait()  # serves until the test kills it
 
 asyncio.run(main())
 """
@@ -364,11 +365,14 @@ async def test_a_batch_is_re_published_as_one_message_and_followers_take_every_r
     follower_t = await site.session()
     messages: list[bytes] = []
     follower_t.subscribe(follower_t.key("log", "**"), lambda _k, b: messages.append(b))
-    follower = EventLog(await site.session(), None, follow=True)
+    follower_log_t = await site.session()
+    follower = EventLog(follower_log_t, None, follow=True)
     follower.start()
     log = EventLog(await site.session(), None)
     log.start()
-    await asyncio.sleep(0.3)  # the subscribers reach the router
+    follower_t.declare_token(follower_t.key("alive", "probe"))
+    for t in (follower_t, follower_log_t):  # the subscribers reach the router
+        await waits_routed(t, t.key("alive", "probe"))
     sink = EventSink(await site.session(), "R1")
     for i in range(40):
         sink.emit("robot_joined", robot="R1", reason=f"r{i}")
