@@ -113,14 +113,14 @@ async def test_motors_count_tacho_without_replies_and_the_claw_moves(tmp_path):
     try:
         t0 = await robot.wheel_odometry_deg()
         await robot.set_wheel_speeds(50, -50)
-        await asyncio.sleep(0.3)
+        await until(lambda: backing.tacho[0] - t0[0] > 40 and backing.tacho[1] - t0[1] < -40, 5.0, "the wheels turning")
         await robot.stop()
         t1 = await robot.wheel_odometry_deg()
         assert t1[0] - t0[0] > 40 and t1[1] - t0[1] < -40
         # Wheel commands ask for no reply: a SET_OUTPUT_STATE telegram of type 0x80.
         replies_before = brick.pty.bytes_out
         await robot.set_wheel_speeds(20, 20)
-        await asyncio.sleep(0.05)
+        await until(lambda: backing.left_pct == 20 and backing.right_pct == 20, 2.0, "the wheel command taken")
         assert brick.pty.bytes_out == replies_before
         await robot.stop()
         await robot.set_claw(open_claw=True)
@@ -143,8 +143,7 @@ async def test_the_brick_stops_the_wheels_itself_when_commands_stop(tmp_path):
     await robot.connect()
     try:
         await robot.set_wheel_speeds(60, 60)
-        await asyncio.sleep(0.05)
-        assert backing.left_pct == 60
+        await until(lambda: backing.left_pct == 60, 2.0, "the wheels driven")
         brick.pull()  # the link drops right after a motor command
         await until(lambda: backing.left_pct == 0 and backing.right_pct == 0, timeout=2.0)
         moved = backing.tacho[0]
@@ -234,7 +233,7 @@ async def _idle_host_keeps_the_brick_awake(tmp_path: Path, sleep_s: float, idle_
     await robot.connect()
     try:
         assert (await robot.info())["sleep_timeout_s"] == sleep_s
-        await asyncio.sleep(idle_s)
+        await asyncio.sleep(idle_s)  # the behaviour under test: an idle host, for idle_s
         assert not brick.asleep and robot.link_state() is LinkState.OK
         # KEEP_ALIVE (0x0D) at a quarter of the setting kept it up, nothing else did.
         assert list(brick.opcodes).count(0x0D) >= idle_s / sleep_s * 4 - 2
@@ -316,10 +315,15 @@ async def test_killing_the_emulator_process_mid_task_and_starting_it_again(tmp_p
         await robot.set_wheel_speeds(40, 40)
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=10)
-        with pytest.raises(DriverError, match="robot R1: .*link lost"):
-            for _ in range(20):  # the control loop of a task: it ends with the reason
+        async def failed() -> DriverError | None:  # the control loop of a task: it ends with the reason
+            try:
                 await robot.wheel_odometry_deg()
-                await asyncio.sleep(0.05)
+            except DriverError as exc:
+                return exc
+            return None
+
+        err = await until(failed, 5.0, "the link lost", every=0.05)
+        assert re.search("robot R1: .*link lost", str(err)), err
         assert robot.link_state() is LinkState.LOST
         proc = _emulator(link)
         await until(lambda: robot.link_state() is LinkState.OK, timeout=10.0)
@@ -368,14 +372,16 @@ async def test_an_auto_speed_follows_the_loops_measured_rate(tmp_path):
         robot = make_driver("nxt", "R1", {"device": brick.device, **opts})
         await robot.connect()
         try:
+            frames = brick.frames
             await robot.set_wheel_speeds(100, 100)
-            await asyncio.sleep(latency_ms / 1000 + 0.05)
+            await until(lambda frames=frames, brick=brick: brick.frames > frames, 5.0, "the left wheel's telegram")
             powers[name, "first"] = backing.left_pct  # no loop measured yet
             for _ in range(12):  # a closed loop: one look at the floor a period
                 await robot.control_tick()
                 await robot.floor_colour()
+            frames = brick.frames
             await robot.set_wheel_speeds(100, 100)
-            await asyncio.sleep(latency_ms / 1000 + 0.05)
+            await until(lambda frames=frames, brick=brick: brick.frames > frames, 5.0, "the left wheel's telegram")
             powers[name] = backing.left_pct
             hz = robot.loop_rate_hz()
         finally:
@@ -400,7 +406,7 @@ async def test_odometry_carries_on_across_a_power_cycle_and_a_dropped_link(tmp_p
             await robot.set_wheel_speeds(50, 50)
             await until(lambda: backing.tacho[0] >= deg, timeout=5.0)
             await robot.stop()
-            await asyncio.sleep(0.1)
+            await until(lambda: backing.left_pct == 0 and backing.right_pct == 0, 2.0, "the wheels stopped")
             return await robot.wheel_odometry_deg()
 
         first = await drive_to(200)

@@ -29,6 +29,18 @@ async def _robot(tmp_path: Path, **kw) -> tuple[EmulatedSerialRobot, BenchBackin
     return robot, backing
 
 
+async def _link_lost(robot) -> DriverError:
+    """Until a reading fails: the driver has noticed the link is gone."""
+    async def failed() -> DriverError | None:
+        try:
+            await robot.distance_cm()
+        except DriverError as exc:
+            return exc
+        return None
+
+    return await until(failed, 5.0, "the link lost", every=0.05)
+
+
 def test_frames_carry_a_crc_and_garbage_is_refused():
     line = frame("@", 17, ["S"])
     assert line.endswith(b"\n") and parse(line[:-1]) is not None
@@ -62,9 +74,8 @@ async def test_handshake_sensors_motors_claw(tmp_path):
         assert emu.firmware.requests == requests  # one S request serves a control period
         t0 = await robot.wheel_odometry_deg()
         await robot.set_wheel_speeds(50, 50)
-        await asyncio.sleep(0.3)
+        await until(lambda: backing.wheel_tacho_deg()[0] - t0[0] > 40, 5.0, "the wheels turning")
         await robot.stop()
-        await asyncio.sleep(0.05)
         t1 = await robot.wheel_odometry_deg()
         assert t1[0] - t0[0] > 40
         await robot.set_claw(open_claw=True)
@@ -80,8 +91,7 @@ async def test_deadman_stops_the_wheels(tmp_path):
     await robot.connect()
     try:
         await robot.set_wheel_speeds(40, 40)
-        await asyncio.sleep(0.05)
-        assert backing.left_pct == 40
+        await until(lambda: backing.left_pct == 40, 1.0, "the wheels driven")
         await until(lambda: backing.left_pct == 0, timeout=1.0)
         assert emu.firmware.deadman_stops == 1
     finally:
@@ -127,11 +137,8 @@ async def test_cable_pulled_mid_task_then_replugged(tmp_path):
         await robot.set_wheel_speeds(30, 30)
         emu.pull()
         assert backing.left_pct == 0
-        with pytest.raises(DriverError) as err:
-            for _ in range(20):
-                await robot.distance_cm()
-                await asyncio.sleep(0.05)
-        assert err.value.robot == "A1" and "link lost" in err.value.reason
+        err = await _link_lost(robot)
+        assert err.robot == "A1" and "link lost" in err.reason
         emu.restore()
         await until(lambda: robot.link_state() is LinkState.OK)
         assert await robot.distance_cm() == 42.0
@@ -145,16 +152,13 @@ async def test_odometry_carries_on_after_the_replug_reset_the_board(tmp_path):
     HELLO comes before pyserial's open flushes the input, so the handshake's uptime tells."""
     emu, backing = await _robot(tmp_path)
     robot = make_driver("serial", "A1", {"device": emu.device, **FAST, "link_timeout_s": 0.5})
-    await asyncio.sleep(1.3)  # the board has been up a while (beyond the 1 s slack)
+    await asyncio.sleep(1.3)  # the behaviour under test: the board has been up a while (beyond the 1 s slack)
     await robot.connect()
     try:
         backing.tacho = [720.0, 700.0]
         assert await robot.wheel_odometry_deg() == (720.0, 700.0)
         emu.pull()
-        with pytest.raises(DriverError):
-            for _ in range(20):
-                await robot.distance_cm()
-                await asyncio.sleep(0.05)
+        await _link_lost(robot)
         emu.restore()  # the board boots: HELLO, its counts from 0
         await until(lambda: robot.link_state() is LinkState.OK)
         backing.tacho = [760.0, 730.0]  # 40 / 30 degrees more since the reboot
@@ -171,17 +175,14 @@ async def test_a_reboot_whose_hello_was_lost_is_told_by_the_uptime(tmp_path):
     reopening the port does not reset it; the handshake's uptime says it restarted."""
     emu, backing = await _robot(tmp_path)
     robot = make_driver("serial", "A1", {"device": emu.device, **FAST, "link_timeout_s": 0.5})
-    await asyncio.sleep(1.3)  # the board has been up a while (beyond the 1 s slack)
+    await asyncio.sleep(1.3)  # the behaviour under test: the board has been up a while (beyond the 1 s slack)
     await robot.connect()
     try:
         backing.tacho = [300.0, 300.0]
         assert await robot.wheel_odometry_deg() == (300.0, 300.0)
         emu.pty.pull()
         emu.firmware.hello()  # reboots into the void
-        with pytest.raises(DriverError):
-            for _ in range(20):
-                await robot.distance_cm()
-                await asyncio.sleep(0.05)
+        await _link_lost(robot)
         emu.pty.open()  # no HELLO on this open
         await until(lambda: robot.link_state() is LinkState.OK)
         backing.tacho = [310.0, 320.0]
@@ -201,10 +202,7 @@ async def test_a_reconnect_without_a_reboot_keeps_the_counts_as_they_are(tmp_pat
         backing.tacho = [300.0, 300.0]
         assert await robot.wheel_odometry_deg() == (300.0, 300.0)
         emu.pty.pull()  # the link drops, the board runs on (an HC-05 out of range)
-        with pytest.raises(DriverError):
-            for _ in range(20):
-                await robot.distance_cm()
-                await asyncio.sleep(0.05)
+        await _link_lost(robot)
         emu.pty.open()
         await until(lambda: robot.link_state() is LinkState.OK)
         robot._snap = None
