@@ -26,6 +26,7 @@ from sim_backend.layout import paper_testbed
 from sim_backend.nxt_brick import BATTERY_COUNT_TO_MV, SAG_MV_AT_FULL_POWER, EmulatedNxtBrick
 from sim_backend.world import World
 from teop_hw.errors import DriverError
+from tests.waits import until
 
 FAST = {"call_timeout_s": 0.5, "link_timeout_s": 1.0, "reconnect_max_s": 0.2}
 
@@ -76,13 +77,17 @@ async def test_readings_are_invalid_after_setinputmode_until_the_sensor_settles(
         await asyncio.to_thread(lib.set_input_mode, Port.S3, Type.COLOR_FULL, Mode.RAW)
         first = await asyncio.to_thread(lib.get_input_values, Port.S3)
         assert first[1] is False  # valid?
-        await asyncio.sleep(0.2)
+        await asyncio.sleep(0.2)  # the behaviour under test: still invalid 0.2 s later
         assert (await asyncio.to_thread(lib.get_input_values, Port.S3))[1] is False
-        await asyncio.sleep(0.3)
-        settled = await asyncio.to_thread(lib.get_input_values, Port.S3)
+
+        async def valid() -> tuple | None:
+            values = await asyncio.to_thread(lib.get_input_values, Port.S3)
+            return values if values[1] else None
+
+        settled = await until(valid, 5.0, "the colour sensor settled")
         assert settled[1] is True and settled[7] == 3  # GREENCOLOR
         await asyncio.to_thread(lib.set_input_mode, Port.S3, Type.COLOR_FULL, Mode.RAW)
-        await asyncio.sleep(0.03)
+        await asyncio.sleep(0.03)  # the behaviour under test: the same type again, a moment later
         assert (await asyncio.to_thread(lib.get_input_values, Port.S3))[1] is True
     finally:
         sock.close()
@@ -98,17 +103,31 @@ async def test_i2c_is_pending_for_its_bus_time_and_an_absent_device_is_a_bus_err
         with pytest.raises(nxt.error.I2CError, match="not configured"):
             await asyncio.to_thread(lib.ls_write, Port.S4, bytes((0x02, 0x00)), 8)
         await asyncio.to_thread(lib.set_input_mode, Port.S4, Type.LOW_SPEED_9V, Mode.RAW)
-        await asyncio.sleep(0.05)
+        await asyncio.sleep(0.05)  # the sensor's power-up after SETINPUTMODE (the firmware's, emulated)
         await asyncio.to_thread(lib.ls_write, Port.S4, bytes((0x02, 0x00)), 16)
         with pytest.raises(nxt.error.I2CPendingError):
             await asyncio.to_thread(lib.ls_get_status, Port.S4)
-        await asyncio.sleep(0.05)
-        assert await asyncio.to_thread(lib.ls_get_status, Port.S4) == 16
+
+        async def status() -> int | None:
+            try:
+                return await asyncio.to_thread(lib.ls_get_status, Port.S4)
+            except nxt.error.I2CPendingError:
+                return None
+
+        assert await until(status, 5.0, "the I2C transfer done") == 16
         assert (await asyncio.to_thread(lib.ls_read, Port.S4))[:4] == b"V1.0"
         await asyncio.to_thread(lib.ls_write, Port.S4, bytes((0x04, 0x42)), 1)  # nobody at 0x04
-        await asyncio.sleep(0.05)
-        with pytest.raises(nxt.error.DirectProtocolError, match="communication bus error"):
-            await asyncio.to_thread(lib.ls_get_status, Port.S4)
+
+        async def bus_error() -> str | None:
+            try:
+                await asyncio.to_thread(lib.ls_get_status, Port.S4)
+            except nxt.error.I2CPendingError:
+                return None
+            except nxt.error.DirectProtocolError as exc:
+                return str(exc)
+            return None
+
+        assert "communication bus error" in await until(bus_error, 5.0, "the bus error")
     finally:
         sock.close()
         await brick.stop()
@@ -118,11 +137,15 @@ async def test_only_keep_alive_resets_the_sleep_timer(tmp_path):
     """c_ui.c cUiCtrl: commands other than KEEP_ALIVE leave the sleep timer running."""
     brick, backing, sock, lib = await _brick(tmp_path, sleep_after_s=1.0)
     try:
-        with pytest.raises((OSError, EOFError, ValueError, nxt.error.ProtocolError)):  # switched off: no link
-            for _ in range(20):
+        async def off() -> bool:  # switched off: no link
+            try:
                 await asyncio.to_thread(lib.get_battery_level)
                 await asyncio.to_thread(lib.get_output_state, MotorPort.B)
-                await asyncio.sleep(0.1)
+            except (OSError, EOFError, ValueError, nxt.error.ProtocolError):
+                return True
+            return False
+
+        await until(off, 5.0, "the brick switched off", every=0.1)
         assert brick.asleep and backing.left_pct == 0
     finally:
         sock.close()
@@ -131,7 +154,7 @@ async def test_only_keep_alive_resets_the_sleep_timer(tmp_path):
     try:
         for _ in range(20):
             assert await asyncio.to_thread(lib.keep_alive) == 1000
-            await asyncio.sleep(0.1)
+            await asyncio.sleep(0.1)  # the behaviour under test: 2 s of KEEP_ALIVEs alone
         assert not awake.asleep
     finally:
         sock.close()
@@ -163,14 +186,17 @@ async def test_the_battery_reads_in_ad_steps_and_sags_under_load(tmp_path):
     brick, backing, sock, lib = await _brick(tmp_path)
     try:
         backing.battery, backing.drain = 7421.0, 0.0
-        await asyncio.sleep(0.2)  # the UI refreshes the reading every 167 ms
-        idle = await asyncio.to_thread(lib.get_battery_level)
-        assert idle == round(round(7421 / BATTERY_COUNT_TO_MV) * BATTERY_COUNT_TO_MV)
+        want = round(round(7421 / BATTERY_COUNT_TO_MV) * BATTERY_COUNT_TO_MV)
+
+        async def reading(ok) -> int | None:  # the UI refreshes the reading every 167 ms
+            mv = await asyncio.to_thread(lib.get_battery_level)
+            return mv if ok(mv) else None
+
+        idle = await until(lambda: reading(lambda mv: mv == want), 5.0, "the idle reading")
         for motor in (MotorPort.B, MotorPort.C):  # both wheels at 100 %
             await asyncio.to_thread(lib.set_output_state, motor, 100, MotorMode.ON, RegulationMode.IDLE, 0,
                                     RunState.RUNNING, 0)
-        await asyncio.sleep(0.2)
-        loaded = await asyncio.to_thread(lib.get_battery_level)
+        loaded = await until(lambda: reading(lambda mv: mv < idle - SAG_MV_AT_FULL_POWER), 5.0, "the sagging reading")
         assert loaded == pytest.approx(idle - 2 * SAG_MV_AT_FULL_POWER, abs=BATTERY_COUNT_TO_MV)
     finally:
         sock.close()
@@ -210,7 +236,7 @@ async def test_the_battery_is_read_every_few_seconds_with_the_wheels_idle_and_me
             end = world.sim_time_s + sim_s
             while world.sim_time_s < end:
                 await robot.battery_mv()
-                await asyncio.sleep(0.25 * world.time_scale)
+                await asyncio.sleep(0.25 * world.time_scale)  # the pacing is the behaviour: a poll every 0.25 s
             return list(brick.opcodes).count(0x0B) - before
 
         idle = await polls(30.0)
