@@ -21,6 +21,7 @@ from drivers import make_driver
 from drivers.nxt import NxtRobot
 from sim_backend.backing import WHEEL_DPS_AT_100, BenchBacking
 from sim_backend.nxt_brick import EmulatedNxtBrick
+from tests import waits
 
 ROOT = Path(__file__).resolve().parent.parent
 FAST = {"call_timeout_s": 0.5, "link_timeout_s": 1.0, "reconnect_max_s": 0.2}
@@ -92,18 +93,18 @@ def test_the_wheels_stop_within_half_a_second_of_travel_after_the_host_is_killed
     host = subprocess.Popen([sys.executable, "-m", "teop_hw", "run", str(site), "--headless"], cwd=ROOT,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 60
-        while not any(r["pct"][1] for r in _trace(trace)[-5:]):
+        def driving() -> bool:
             assert host.poll() is None, host.stderr.read() if host.stderr else ""
-            assert time.monotonic() < deadline, "the wheels never started"
-            time.sleep(0.1)
+            return any(r["pct"][1] for r in _trace(trace)[-5:])
+
+        waits.until_sync(driving, 60.0, "the wheels started", every=0.1)
         started = time.monotonic()
-        time.sleep(DRIVE_S)
+        time.sleep(DRIVE_S)  # the behaviour under test: the robot drives a while
         assert host.poll() is None, "the host ended before it was killed"
         os.kill(host.pid, signal.SIGKILL)
         killed = time.monotonic()
         host.wait(timeout=10)
-        time.sleep(3.0)
+        time.sleep(3.0)  # the behaviour under test: what the brick does alone for 3 s
     finally:
         if host.poll() is None:
             host.kill()
@@ -142,13 +143,12 @@ async def test_a_wheel_stalled_when_the_link_dies_goes_no_further_than_half_a_se
         backing.stalled[0] = True
         for _ in range(60):  # three seconds of commands into a blocked left wheel
             await robot.set_wheel_speeds(SPEED_PCT, SPEED_PCT)
-            await asyncio.sleep(0.05)
+            await asyncio.sleep(0.05)  # the behaviour under test: a command every 50 ms
         brick.muted = True  # the link dies: the brick hears nothing more
-        await asyncio.sleep(0.2)
+        await asyncio.sleep(0.2)  # the behaviour under test: silence, the wheel still blocked
         held = backing.tacho[0]
         backing.stalled[0] = False
-        await asyncio.sleep(1.5)
-        assert backing.left_pct == 0 and backing.right_pct == 0
+        await waits.until(lambda: backing.left_pct == 0 and backing.right_pct == 0, 5.0, "the brick's self-stop")
         assert 0 < backing.tacho[0] - held <= HALF_SECOND_DEG * 1.1
     finally:
         brick.muted = False
@@ -164,7 +164,7 @@ def _drive(sock: DevFileSock, brick, *, reset: bool, seconds: float) -> None:
             NxtRobot._send(brick, [NxtRobot._reset_count(Port.B)])
         brick.set_output_state(Port.B, int(SPEED_PCT), Mode.ON | Mode.BRAKE, RegulationMode.IDLE, 0,
                                RunState.RUNNING, limit)
-        time.sleep(0.05)
+        time.sleep(0.05)  # the behaviour under test: a command every 50 ms
 
 
 @pytest.mark.parametrize("reset", [False, True])
@@ -178,7 +178,7 @@ async def test_the_firmware_adds_tacho_limits_up_unless_the_count_is_reset(tmp_p
     try:
         await asyncio.to_thread(_drive, sock, nxt_brick, reset=reset, seconds=2.0)
         at_silence = backing.tacho[0]
-        await asyncio.sleep(1.5)
+        await asyncio.sleep(1.5)  # the behaviour under test: how far the wheel runs on alone
         run_on = backing.tacho[0] - at_silence
         if reset:
             assert run_on <= HALF_SECOND_DEG * 1.1 and backing.left_pct == 0

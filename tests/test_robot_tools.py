@@ -31,6 +31,7 @@ from teop_hw.robotcheck import robot_calibrate
 from teop_hw.robotjog import parse_keys
 from teop_hw.robotscan import Scanner, robot_scan
 from teop_hw.siteedit import set_robot_options
+from tests import waits
 from tests.conftest import CONFIGS, ROOT
 
 LAB = CONFIGS / "lab-nxt.toml"
@@ -264,14 +265,16 @@ def test_jog_in_a_real_terminal(tmp_path: Path) -> None:
         t0 = time.monotonic()
         while time.monotonic() - t0 < 1.5:  # the key held: the terminal repeats it ~30 times a second
             pane.keys("Up")
-            time.sleep(0.05)
+            time.sleep(0.05)  # the behaviour under test: a key held for 1.5 s
         screen = pane.screen()
         assert "↑ forward at 50 %" in screen, screen
         assert pane.wait_for(r"stopped at 50 %", timeout=3) is not None, pane.screen()
-        time.sleep(0.5)
-        m = re.search(r"tacho L \+(\d+) R \+(\d+)", pane.screen())
-        assert m and int(m[1]) > 100 and int(m[2]) > 100, pane.screen()
-        time.sleep(0.6)  # stopped: the tachos stay
+        def far() -> re.Match | None:
+            m = re.search(r"tacho L \+(\d+) R \+(\d+)", pane.screen())
+            return m if m and int(m[1]) > 100 and int(m[2]) > 100 else None
+
+        m = waits.until_sync(far, 5.0, "both tachos past 100")
+        time.sleep(0.6)  # the behaviour under test: stopped, the tachos stay
         again = re.search(r"tacho L \+(\d+) R \+(\d+)", pane.screen())
         assert again and abs(int(again[1]) - int(m[1])) <= 10, pane.screen()
         pane.keys("Left")
@@ -359,8 +362,8 @@ async def test_one_wheel_reversed(tmp_path: Path) -> None:
     await robot.connect()
     try:
         await robot.set_wheel_speeds(30, 30)
-        await asyncio.sleep(0.05)
-        assert (backing.left_pct, backing.right_pct) == (-30, 30)  # the left motor is mounted mirrored
+        # the left motor is mounted mirrored
+        await waits.until(lambda: (backing.left_pct, backing.right_pct) == (-30, 30), 2.0, "the wheels driven")
         await robot.stop()
         backing.tacho = [-100.0, 100.0]
         robot._snap = None
@@ -379,7 +382,7 @@ async def test_nxt_speed_regulation(tmp_path: Path) -> None:
             await robot.connect()
             try:
                 await robot.set_wheel_speeds(50, 50)
-                await asyncio.sleep(0.05)
+                await waits.until(lambda: brick.motors[2].speed == -50, 2.0, "the command taken")  # both telegrams
                 left, right = brick.motors[1], brick.motors[2]  # B and C
                 assert (left.mode & 0x04, left.reg_mode) == (mode_bit, reg)
                 assert left.speed == 50 and right.speed == -50
@@ -401,16 +404,16 @@ async def test_a_killed_jog_leaves_the_robot_stopped_by_its_self_stop(tmp_path: 
         assert pane.wait_for(r"stopped at 50 %", timeout=20) is not None, pane.screen()
         for _ in range(10):
             pane.keys("Up")
-            await asyncio.sleep(0.05)
+            await asyncio.sleep(0.05)  # the behaviour under test: a key held, as a terminal repeats it
         assert pane.wait_for(r"↑ forward", timeout=3) is not None, pane.screen()
         jog_pid = int(pane.run("display", "-p", "-t", "t", "#{pane_pid}"))
         os.kill(jog_pid, signal.SIGKILL)  # mid-drive: no stop is ever sent
-        await asyncio.sleep(1.0)  # the self-stop (deadman_s = 0.5 s of travel) has run out
+        await asyncio.sleep(1.0)  # the behaviour under test: the self-stop (deadman_s = 0.5 s of travel) runs out
         robot = make_driver("nxt", "R1", {"device": str(link), "call_timeout_s": 0.5})
         await robot.connect()
         try:
             first = await robot.wheel_odometry_deg()
-            await asyncio.sleep(0.5)
+            await asyncio.sleep(0.5)  # the behaviour under test: for 0.5 s nothing moves
             assert await robot.wheel_odometry_deg() == first  # the wheels stand still
         finally:
             await robot.close()
