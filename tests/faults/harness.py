@@ -33,6 +33,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
+from tests import waits
+
 ROOT = Path(__file__).resolve().parents[2]
 CONFIGS = ROOT / "configs"
 PYTHON = sys.executable
@@ -382,18 +384,15 @@ class FaultSite:
 
     def _wait_listening(self, proc: Proc, timeout: float) -> None:
         """The distributor is up once its port listens."""
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
+        def up() -> bool:
             if not proc.alive:
                 raise AssertionError(f"{proc.name} exited with {proc.returncode} at start-up:\n"
                                      f"{proc.diagnostics()}")
             if self.netns is None:
-                with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", self.port), 0.2):
-                    return
-            elif self._listening_in_netns():
-                return
-            time.sleep(0.05)
-        raise AssertionError(f"{proc.name} not listening after {timeout:.0f} s:\n{proc.diagnostics()}")
+                return waits.listening(f"tcp/127.0.0.1:{self.port}")
+            return self._listening_in_netns()
+
+        waits.until_sync(up, timeout, f"{proc.name} listening\n{proc.diagnostics()}")
 
     def _listening_in_netns(self) -> bool:
         assert self.netns is not None
@@ -402,14 +401,14 @@ class FaultSite:
         return bool(out.stdout.strip())
 
     def _wait_for_line(self, proc: Proc, word: str, timeout: float) -> None:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
+        def said() -> bool:
             if word in proc.stdout:
-                return
+                return True
             if not proc.alive:
                 raise AssertionError(f"{proc.name} exited with {proc.returncode}:\n{proc.diagnostics()}")
-            time.sleep(0.05)
-        raise AssertionError(f"{proc.name} did not say {word!r} within {timeout:.0f} s:\n{proc.diagnostics()}")
+            return False
+
+        waits.until_sync(said, timeout, f"{proc.name} saying {word!r}")
 
     def alive_nodes(self) -> set[str]:
         """Nodes whose host liveliness token the watcher last saw present."""
@@ -422,19 +421,24 @@ class FaultSite:
 
     def wait_alive(self, nodes: Iterable[str], timeout: float) -> None:
         want = set(nodes)
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
+
+        def up() -> bool:
             self.tail.poll()
             if want <= self.alive_nodes():
-                time.sleep(0.3)  # the distributor's pool hears the same tokens
-                return
+                return True
             for p in self.procs.values():
                 if p.name.startswith("host-") and not p.alive and p.starts and \
                         any(self.hosts.get(n) is p for n in want):
                     raise AssertionError(f"{p.name} exited with {p.returncode} at start-up:\n{p.diagnostics()}")
-            time.sleep(0.05)
-        raise AssertionError(f"hosts not up after {timeout:.0f} s: {sorted(want - self.alive_nodes())}\n"
-                             + self.diagnostics())
+            return False
+
+        try:
+            waits.until_sync(up, timeout, "the hosts up")
+        except AssertionError:
+            raise AssertionError(f"hosts not up after {timeout:.0f} s: {sorted(want - self.alive_nodes())}\n"
+                                 + self.diagnostics()) from None
+        # No record says the distributor's pool has heard the same tokens: a moment for it.
+        time.sleep(0.3)
 
     # -- jobs ----------------------------------------------------------------------------------------
     def jobs_file(self, count: int, sequence: Sequence[str] = ("T1", "T2", "T3"), *, name: str = "J") -> Path:
@@ -480,13 +484,13 @@ class FaultSite:
         for rec in self.tail.records:
             if pred(rec):
                 return rec
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            for rec in self.tail.poll():
-                if pred(rec):
-                    return rec
-            time.sleep(0.005)
-        raise AssertionError(f"no {what} within {timeout:.0f} s\n" + self.diagnostics())
+        def found() -> Record | None:
+            return next((rec for rec in self.tail.poll() if pred(rec)), None)
+
+        try:
+            return waits.until_sync(found, timeout, what, every=0.005)
+        except AssertionError:
+            raise AssertionError(f"no {what} within {timeout:.0f} s\n" + self.diagnostics()) from None
 
     def records(self) -> list[Record]:
         """The distributor's event log (what the checker judges)."""
@@ -565,12 +569,8 @@ class Nemesis:
     def pause(self, proc: Proc, seconds: float) -> threading.Thread:
         """SIGSTOP now, SIGCONT ``seconds`` later (in the background)."""
         self.stop(proc)
-
-        def later() -> None:
-            time.sleep(seconds)
-            self.cont(proc)
-
-        th = threading.Thread(target=later, daemon=True)
+        th = threading.Timer(seconds, self.cont, (proc,))
+        th.daemon = True
         th.start()
         self._threads.append(th)
         return th
@@ -659,7 +659,7 @@ def held_then_cleared(fs: FaultSite, robot: str, job: str, t_fault: float, then:
     it meanwhile (a moment past the decision), then clear it as the operator would."""
     held = fs.wait_event(lambda r: r.get("kind") == "resources_held" and r.get("robot") == robot
                          and r.get("job") == job and r.get("cause") == "lost", 30, what=f"{robot}'s ground held")
-    time.sleep(1.0)  # the other jobs go on; none of them may enter the held zone
+    time.sleep(1.0)  # the behaviour under test: the other jobs go on; none of them may enter the held zone
     zones = set(held["resources"])
     intruders = [r for r in fs.records() if r.get("kind") == "task_start" and r.get("robot") != robot
                  and float(r["ts"]) > t_fault and zones & set(r.get("resources") or ())]
@@ -709,16 +709,16 @@ def _watch_main(argv: Sequence[str]) -> int:
     cfg.insert_json5("connect/endpoints", json.dumps([args.connect]))
     cfg.insert_json5("scouting/multicast/enabled", "false")
     cfg.insert_json5("scouting/gossip/enabled", "false")
-    session = None
-    end = time.monotonic() + 20.0
-    while session is None:
-        try:
-            session = zenoh.open(cfg)
-        except zenoh.ZError:
-            if time.monotonic() > end:
-                print("watch: cannot reach the router", file=sys.stderr)
-                return 1
-            time.sleep(0.2)
+    def opened() -> zenoh.Session | None:
+        with contextlib.suppress(zenoh.ZError):
+            return zenoh.open(cfg)
+        return None
+
+    try:
+        session = waits.until_sync(opened, 20.0, "the router", every=0.2)
+    except AssertionError:
+        print("watch: cannot reach the router", file=sys.stderr)
+        return 1
     lock = threading.Lock()
     fh = args.out.open("a", encoding="utf-8")
 
