@@ -35,7 +35,7 @@ def _nth_start(fs: FaultSite, n: int, *, task: str | None = None, robots: set[st
 def _mid_task(fs: FaultSite, **kw) -> Record:
     """A task that has just started (and not ended): the moment to hurt its robot."""
     start = _nth_start(fs, 1, **kw)
-    time.sleep(0.1)  # a task lasts 0.4 s: well inside it
+    time.sleep(0.1)  # the fault's moment: a task lasts 0.4 s, well inside it
     ended = [r for r in fs.tail.poll() + fs.tail.records if r.get("kind") == "task_end"
              and (r.get("job"), r.get("task"), r.get("robot")) == (start["job"], start["task"], start["robot"])]
     assert not ended, f"the task ended before the fault could hit it: {start}"
@@ -98,7 +98,7 @@ def test_relay_host_killed_and_restarted(make_site, where):
     fs.wait_event(lambda r: r.get("kind") == "agent_hop" and r.get("dst") == "X1" and
                   float(r.get("ts", 0)) > time.time() - 0.05, 20, what="an agent entering the relay")
     nem.kill9(relay)
-    time.sleep(1.0)
+    time.sleep(1.0)  # the fault's length: the relay is down a second
     nem.restart(relay)
     res = fs.submit_result(sub, BOUND_S + 5)
     v = judge(fs, JOBS, res)
@@ -112,7 +112,7 @@ def test_distributor_killed_and_restarted_with_its_state(make_site, where):
     sub = fs.submit(fs.jobs_file(len(JOBS)), timeout_s=BOUND_S)
     _nth_start(fs, 5)
     nem.kill9(jd)
-    time.sleep(0.5)
+    time.sleep(0.5)  # the fault's length: J_Dist is down half a second
     nem.restart(jd)
     res = fs.submit_result(sub, BOUND_S + 5)
     v = judge(fs, JOBS, res)
@@ -155,7 +155,7 @@ def test_robot_link_down_and_up_again(make_site, down_s):
     sub = fs.submit(fs.jobs_file(len(JOBS)), timeout_s=BOUND_S)
     _mid_task(fs, task="T2", robots={"R1"})
     nem.link_down("R1")
-    time.sleep(down_s)
+    time.sleep(down_s)  # the fault's length
     nem.link_up("R1")
     v = judge(fs, JOBS, fs.submit_result(sub, BOUND_S + 5))
     assert v.done == JOBS, f"R1 came back after {down_s} s; no job may fail: {v.failed}"

@@ -47,7 +47,7 @@ class LateInbox(Transport):
             self.delayed += 1
             if self.take_first:  # owns the agent now, the ack is what is late
                 reply = await handler(payload, asked)
-                await asyncio.sleep(LATE_S)
+                await asyncio.sleep(LATE_S)  # the injected fault: the ack is late
                 return reply
             await asyncio.sleep(LATE_S)  # the whole receiver stalls, then takes it
             return await handler(payload, asked)

@@ -20,6 +20,7 @@ import pytest
 
 from teop_hw.events import read_log_lines
 
+from .. import waits
 from ..test_full_disk import fill, mount_tmpfs
 from .harness import CONFIGS, ROOT, EventTail, FaultSite, Nemesis, judge, teop_argv
 
@@ -62,7 +63,7 @@ def test_full_disk_refuses_what_it_cannot_save_and_loses_no_record(make_site, sm
     assert "no space left on " + str(small_disk) in told and "nothing accepted" in told, told
     assert "internal error" not in told and "Traceback" not in told and len(told.splitlines()) == 1, told
 
-    time.sleep(3.0)  # the site stands still meanwhile: nothing it could not save goes out
+    time.sleep(3.0)  # the behaviour under test: the site stands still meanwhile: nothing it could not save goes out
     (small_disk / "filler").unlink()
     t_room = time.time()
     res = fs.submit_result(a, 120)
@@ -101,11 +102,9 @@ def test_distributor_killed_while_the_disk_is_full_restarts_from_what_it_saved(m
     a = fs.submit(fs.jobs_file(len(jobs), name="A"), timeout_s=120)
     fs.wait_event(lambda r: r.get("kind") == "task_end", 30, what="the first task_end")
     fill(small_disk / "filler")
-    end = time.monotonic() + 20
-    while "no space left on" not in jd.stderr:  # J_Dist has hit the full disk
-        assert time.monotonic() < end, f"J_Dist never met the full disk:\n{jd.diagnostics()}"
-        time.sleep(0.05)
-    time.sleep(1.0)
+    waits.until_sync(lambda: "no space left on" in jd.stderr, 20.0,  # J_Dist has hit the full disk
+                     f"J_Dist meeting the full disk\n{jd.diagnostics()}")
+    time.sleep(1.0)  # the fault's length: J_Dist runs on the full disk for a second
     nem.kill9(jd)
     (small_disk / "filler").unlink()
     nem.restart(jd)

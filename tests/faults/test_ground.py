@@ -52,7 +52,7 @@ def test_kill_9_during_a_task_holds_the_zone_until_the_operator_clears_it(make_s
     sub = _submit(fs)
     hit = _first(fs, "task_start", "T2")
     R = hit["robot"]
-    time.sleep(0.2)
+    time.sleep(0.2)  # the fault's moment: 0.2 s into the task
     t_kill = Nemesis(fs).kill9(fs.hosts[R])
     held = held_then_cleared(fs, R, hit["job"], t_kill, "fail")
     m = fs.site.migration
@@ -81,7 +81,7 @@ def test_kill_9_between_two_tasks_holds_what_its_booked_agent_holds_and_no_agent
     t_kill = Nemesis(fs).kill9(fs.hosts[R])
     lost = fs.wait_event(lambda r: r.get("kind") == "robot_lost" and r.get("robot") == R, 30,
                          what="the robot declared lost")
-    time.sleep(0.5)
+    time.sleep(0.5)  # the decision after the loss has its moment to be logged (held or not: both are right)
     held = [r for r in fs.records() if r.get("kind") == "resources_held" and r.get("robot") == R
             and r.get("cause") == "lost"]
     if held:  # its T2 agent was out for it: started (its lease said so) or booked, maybe started unclaimed
@@ -102,7 +102,7 @@ def test_a_host_restarted_from_scratch_stays_held_and_restart_runs_the_task_agai
     sub = _submit(fs)
     hit = _first(fs, "task_start", "T2")
     R = hit["robot"]
-    time.sleep(0.2)
+    time.sleep(0.2)  # the fault's moment: 0.2 s into the task
     nem = Nemesis(fs)
     nem.kill9(fs.hosts[R])
     fs.wait_event(lambda r: r.get("kind") == "resources_held" and r.get("robot") == R
@@ -111,7 +111,7 @@ def test_a_host_restarted_from_scratch_stays_held_and_restart_runs_the_task_agai
     back = fs.wait_event(lambda r: r.get("kind") == "robot_reconnected" and r.get("robot") == R, 30,
                          what="the robot back")
     assert back["held"] is True
-    time.sleep(1.0)
+    time.sleep(1.0)  # the behaviour under test: for a second the held robot takes no work
     assert not [r for r in fs.records() if r.get("kind") == "task_start" and r.get("robot") == R
                 and float(r["ts"]) > float(back["ts"])], "a held robot took work before it was cleared"
     assert "stays out of service" in fs.hosts[R].stderr
@@ -131,10 +131,10 @@ def test_sigstop_mid_task_fails_no_job_and_nobody_enters_the_zone(make_site, fro
     sub = _submit(fs)
     hit = _first(fs, "task_start", "T2")
     R = hit["robot"]
-    time.sleep(0.2)
+    time.sleep(0.2)  # the fault's moment: 0.2 s into the task
     nem = Nemesis(fs)
     t_stop = nem.stop(fs.hosts[R])
-    time.sleep(frozen_s)
+    time.sleep(frozen_s)  # the fault's length
     t_cont = nem.cont(fs.hosts[R])
     v = judge(fs, JOBS, fs.submit_result(sub, BOUND_S + 5))
     assert v.done == JOBS, f"{R} was frozen {frozen_s:g} s and came back: no job may fail ({v.failed})"

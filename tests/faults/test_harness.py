@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import subprocess
-import time
 from pathlib import Path
 
 import pytest
 
+from .. import waits
 from .harness import CONFIGS, FaultSite, Nemesis, Netns, netns_unavailable
 
 
@@ -28,8 +28,7 @@ def test_a_namespaced_site_is_torn_down_completely(tmp_path):
         nem = Nemesis(fs)
         r1 = fs.hosts["R1"]
         nem.pause(r1, 0.5)
-        time.sleep(0.1)
-        assert _state(r1.pid) == "T", "SIGSTOP did not stop the host"
+        waits.until_sync(lambda: _state(r1.pid) == "T", 0.4, "SIGSTOP stopping the host", every=0.01)
         nem.join(5)
         assert _state(r1.pid) != "T", "SIGCONT did not resume the host"
         nem.link_down("R2")

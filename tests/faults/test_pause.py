@@ -18,7 +18,7 @@ JOBS = [f"J-{i}" for i in range(1, 5)]
 
 
 def _sleep_until(ts: float) -> None:
-    time.sleep(max(0.0, ts - time.time()))
+    time.sleep(max(0.0, ts - time.time()))  # the fault's schedule
 
 
 def _pause_across_first_release(fs: FaultSite, node: str, seconds_after_release: float, bound_s: float):
@@ -85,10 +85,10 @@ def test_robot_host_frozen_mid_task_holds_its_ground_and_carries_on(make_site, f
     sub = fs.submit(fs.jobs_file(len(jobs)), timeout_s=25 + frozen_s)
     hit = fs.wait_event(lambda r: r.get("kind") == "task_start" and r.get("robot") == "R1"
                         and r.get("task") == "T2", 20, what="T2 starting on R1")
-    time.sleep(0.1)
+    time.sleep(0.1)  # the fault's moment: 0.1 s into the task
     nem = Nemesis(fs)
     t_stop = nem.stop(fs.hosts["R1"])
-    time.sleep(frozen_s)
+    time.sleep(frozen_s)  # the fault's length
     t_cont = nem.cont(fs.hosts["R1"])
     v = judge(fs, jobs, fs.submit_result(sub, 30 + frozen_s))
     assert v.done == jobs, f"R1 came back; no job may fail: {v.failed}"

@@ -7,6 +7,7 @@ import time
 
 import pytest
 
+from .. import waits
 from .harness import CONFIGS, Nemesis, Record, judge
 
 JOBS = [f"J-{i}" for i in range(1, 9)]
@@ -56,9 +57,7 @@ def test_two_hosts_of_one_node_started_at_once_leave_one(make_site):
     b = fs.start_host(["R2"], name="host-R2-b")
     fs.hosts.pop("R2", None)  # either may be the one that steps back
     fs.wait_alive(["R2"], 20)
-    deadline = time.monotonic() + 15
-    while a.alive and b.alive and time.monotonic() < deadline:
-        time.sleep(0.1)
+    waits.until_sync(lambda: not (a.alive and b.alive), 15.0, "one of the two hosts of R2 stepping back", every=0.1)
     running = [p for p in (a, b) if p.alive]
     assert len(running) == 1, f"{len(running)} hosts of R2 run side by side" if running else "both hosts exited"
     refused = b if running[0] is a else a
@@ -90,7 +89,7 @@ def test_sigint_to_a_robot_host_mid_task_loses_no_job(make_site, where):
     fs = make_site(CONFIGS / "fault-chain4.toml", where=where).start(own=["X1", "R2"])
     sub = fs.submit(fs.jobs_file(len(JOBS)), timeout_s=BOUND_S)
     hit = _nth_start(fs, 1, robot="R2")  # R2 takes the second job
-    time.sleep(0.1)
+    time.sleep(0.1)  # the fault's moment: 0.1 s into the task
     host = fs.hosts[hit["robot"]]
     Nemesis(fs).interrupt(host)
     rc = host.wait(15)
