@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import asyncio
-
 import pytest
 
 from teop_hw.agent import AgentTask, MigrationPolicy, MobileAgent
@@ -11,7 +9,8 @@ from teop_hw.errors import AgentRejected, MigrationError
 from teop_hw.model import FREE, MigrationSpec, RobotState, Step
 from teop_hw.runner import SiteRun
 
-from .conftest import chain_site, kinds
+from .conftest import chain_site, kinds, memory_run
+from .waits import until
 
 
 def _agent(job="J1", serves=FREE, sets=FREE, site="teop/t", **kw) -> MobileAgent:
@@ -62,7 +61,7 @@ def test_payload_round_trip_and_rejections():
 
 async def test_a_robot_bound_to_one_job_is_never_served_by_another_jobs_agent():
     site = chain_site(robots=1)
-    async with SiteRun(site, events_path=None) as run:
+    async with memory_run(site, events_path=None) as run:  # the host's decision: no router needed
         host = run.host("R1")
         host.state = RobotState("J2", 0, "T2")  # did T1 of J2: waits for T2 *of J2*
         assert not await host.try_book(_agent(job="J1", serves=RobotState("J1", 0, "T2")))
@@ -87,11 +86,8 @@ async def test_forged_agent_is_refused_over_zenoh_and_logged():
             await t.request(t.key("node", "R1", "inbox"), b"\x00garbage", timeout=2.0)
         with pytest.raises(MigrationError, match="no one answers"):
             await t.request(t.key("node", "nowhere", "inbox"), _agent().to_bytes(), timeout=2.0)
-        for _ in range(100):  # the host's records reach the log in a batch, soon
-            rejected = kinds(run.log.records, "agent_rejected")
-            if len(rejected) >= 2:
-                break
-            await asyncio.sleep(0.05)
+        # the host's records reach the log in a batch, soon
+        await until(lambda: len(kinds(run.log.records, "agent_rejected")) >= 2, 5.0, "two agent_rejected records")
         await run.log.settle()
         rejected = kinds(run.log.records, "agent_rejected")
         assert len(rejected) == 2 and all(r["node"] == "R1" for r in rejected)
@@ -99,13 +95,14 @@ async def test_forged_agent_is_refused_over_zenoh_and_logged():
 
 async def test_duplicate_hand_over_is_acknowledged_but_not_run_twice():
     site = chain_site(robots=1)
-    async with SiteRun(site, events_path=None) as run:
+    async with memory_run(site, events_path=None) as run:
         t = run.distributor.transport
         # An agent nobody can serve: it roams; the same hop sent twice must make one copy.
         ghost = _agent(job="ghost", serves=RobotState("ghost", 0, "T2"), hop_seq=7)
         for _ in range(2):
             assert await t.request(t.key("node", "X1", "inbox"), ghost.to_bytes(), timeout=2.0) == b"ack"
-        await asyncio.sleep(0.3)
+        await until(lambda: any(r["agent"] == ghost.id and r["src"] == "X1" for r in kinds(run.log.records, "agent_hop")),
+                    5.0, "the ghost leaving X1")
         await run.log.settle()
         hops_from_x1 = [r for r in kinds(run.log.records, "agent_hop")
                         if r["agent"] == ghost.id and r["src"] == "X1"]
@@ -121,15 +118,15 @@ async def test_the_real_walk_is_free_for_one_round_then_backs_off():
     # round over the nodes is immediate (no dwell at any of them, issue 12 point 6); every
     # later miss waits, twice as long each time.
     site = chain_site(robots=1, relays=3, extra={"migration": {"backoff_base_s": 0.15, "backoff_max_s": 1.0}})
-    async with SiteRun(site, events_path=None) as run:
+    async with memory_run(site, events_path=None) as run:
         t = run.distributor.transport
         ghost = _agent(site=site.prefix, job="ghost", serves=RobotState("ghost", 0, "T2"), hop_seq=1)
         assert await t.request(t.key("node", "X1", "inbox"), ghost.to_bytes(), timeout=2.0) == b"ack"
-        for _ in range(80):
-            hops = [r for r in kinds(run.log.records, "agent_hop") if r["agent"] == ghost.id]
-            if len(hops) >= 6:
-                break
-            await asyncio.sleep(0.05)
+        def ghost_hops() -> list[dict]:
+            return [r for r in kinds(run.log.records, "agent_hop") if r["agent"] == ghost.id]
+
+        await until(lambda: len(ghost_hops()) >= 6, 10.0, "six hops of the ghost")
+        hops = ghost_hops()
         gaps = [b["ts"] - a["ts"] for a, b in zip(hops, hops[1:])]
         assert len(gaps) >= 5, hops
         # X1 -> X2 -> X3 -> R1 -> X1: the first round (three more nodes) goes without dwelling
@@ -150,10 +147,7 @@ async def test_a_robot_that_joins_says_at_once_that_it_takes_work():
         t.subscribe(t.key(protocol.state("R2")),
                     lambda _k, raw: beacons.append(protocol.decode(raw, protocol.Beacon, what="beacon")))
         await run.start_host("R2")
-        for _ in range(40):
-            if beacons:
-                break
-            await asyncio.sleep(0.005)
+        await until(lambda: beacons, 2.0, "R2's first beacon", every=0.005)
         assert beacons and beacons[0].accepting and beacons[0].state is None
         assert "R2" in run.host("X1").board.matches(FREE)
         await t.close()

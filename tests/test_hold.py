@@ -24,6 +24,7 @@ from teop_hw.sequence import Edit
 from teop_hw.state_store import StateStore
 
 from .conftest import ROOT, kinds
+from .waits import until
 
 # Three robots that all fail T2 (its program divides, and their driver injects a fault in
 # "div"); T4 needs T2's zone b, T5 needs none of it.
@@ -106,22 +107,16 @@ def _site_file(tmp_path: Path, on_failure: str = "hold") -> Path:
 
 async def _first(run: SiteRun, kind: str, timeout: float = 15.0, **match: Any) -> dict[str, Any]:
     assert run.log is not None
-    end = asyncio.get_running_loop().time() + timeout
-    while asyncio.get_running_loop().time() < end:
-        for r in run.log.records:
-            if r["kind"] == kind and all(r.get(k) == v for k, v in match.items()):
-                return r
-        await asyncio.sleep(0.01)
-    raise AssertionError(f"no {kind} record matching {match}")
+    return await until(lambda: next((r for r in run.log.records
+                                     if r["kind"] == kind and all(r.get(k) == v for k, v in match.items())), None),
+                       timeout, f"a {kind} record matching {match}", every=0.01)
 
 
 async def _home(run: SiteRun, timeout: float = 15.0) -> None:
     """Every agent is back (a failed job's recalled agents come home after its job_failed)."""
     assert run.distributor is not None and run.log is not None
-    end = asyncio.get_running_loop().time() + timeout
-    while run.distributor.agents_out():
-        assert asyncio.get_running_loop().time() < end, run.distributor.agents_out()
-        await asyncio.sleep(0.01)
+    jd = run.distributor
+    await until(lambda: not jd.agents_out(), timeout, "every agent home", every=0.01)
     await run.log.settle()
 
 
@@ -158,7 +153,7 @@ async def test_a_failed_task_holds_its_zone_and_robot_until_the_operator_clears_
         assert await run.log.wait_finished({"free"}, timeout=15)  # other jobs go on
         free = await _first(run, "task_start", job="free")
         assert free["robot"] != robot  # the robot out of service takes no new job
-        await asyncio.sleep(0.3)
+        await until(lambda: "next:0:T4" in jd.status()["waiting"], 5.0, "next waiting for b")
         status = jd.status()
         assert status["held"]["b"] == "bad:0:T2" and "next:0:T4" in status["waiting"]
         assert status["on_hold"][robot][0]["resources"] == ["b"]
@@ -272,10 +267,7 @@ async def test_standing_orders_of_an_ended_job_are_pruned_but_fences_stay(tmp_pa
         jd.submit([BAD])
         assert await run.log.wait_finished({"long", "bad"}, timeout=15)
         # the failed job's robot renews its lease as free: nothing can carry the cancel any more
-        for _ in range(300):
-            if "bad" not in jd._cancelled and not jd._recalled:
-                break
-            await asyncio.sleep(0.01)
+        await until(lambda: "bad" not in jd._cancelled and not jd._recalled, 3.0, "the cancel dropped", every=0.01)
         assert "bad" not in jd.control_state().cancelled and not jd._cancelled
         assert not jd._recalled
         assert ("long:0:T9", jd.inc, 1) in jd.control_state().fenced  # safety: a stale copy stays refused
@@ -395,9 +387,8 @@ async def test_in_the_warehouse_the_next_robot_waits_for_the_failed_one_to_be_cl
         assert set(held["resources"]) == {"line_zone", "rack"}  # spot_line was left behind mid-task
         assert "line_zone" in world.zone_of(robot)  # it stopped inside the zone it keeps
         await _first(run, "task_end", robot=other, task="T1", ok=True, timeout=60)
-        t = world.sim_time_s
-        while world.sim_time_s < t + 5.0:  # unheld, the next robot would be in line_zone in 0.5 s
-            await asyncio.sleep(0.05)
+        t = world.sim_time_s  # unheld, the next robot would be in line_zone in 0.5 s
+        await until(lambda: world.sim_time_s >= t + 5.0, 120.0, "5 s of simulated time", every=0.05)
         assert not [r for r in run.log.records if r["kind"] == "task_start" and r["task"] == "T2"
                     and r["robot"] == other]
         assert world.breaches == []
