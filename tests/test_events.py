@@ -139,7 +139,7 @@ async def test_a_lone_record_reaches_the_log_within_milliseconds(site):
     for i in range(20):
         t0 = time.monotonic()
         sink.emit("agent_hop", i=i)
-        await until(lambda n=i + 1: log.counts["agent_hop"] == n, timeout=5.0)
+        await until(lambda n=i + 1: log.counts["agent_hop"] == n, timeout=5.0, every=0.002)  # fine-grained: the wait is the measurement
         delays.append(time.monotonic() - t0)
     # gathered for FLUSH_DELAY_S (5 ms), then one query: well under 50 ms
     assert sorted(delays)[10] < 0.05, delays
