@@ -20,7 +20,7 @@ def test_a_waiter_for_the_booked_robot_wakes_when_a_robot_takes_its_job() -> Non
         other = asyncio.ensure_future(board.wait_for(RobotState("J9", 0, "T2"), 1.0, booked=True))
         mine = asyncio.ensure_future(board.wait_for(t2, 1.0, booked=True))
         plain = asyncio.ensure_future(board.wait_for(t2, 0.2))  # no booked: only a match wakes it
-        await asyncio.sleep(0)
+        await asyncio.sleep(0)  # a yield, not a wait: the three waiters register first
         board.update("R1", FREE, True, True, working=RobotState("J1", 0, "T1"))  # R1 runs J1's T1
         woke = await asyncio.wait_for(mine, 0.5)
         assert board.booked_for("J1", 0) == {"R1"} and board.matches(t2) == set()

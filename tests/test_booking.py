@@ -13,6 +13,7 @@ from teop_hw.runner import SiteRun
 from teop_hw.security import SiteSecurity
 
 from .conftest import chain_site, kinds
+from .waits import until
 
 
 def _pipeline(**kw):
@@ -87,11 +88,7 @@ def test_a_robot_lost_between_tasks_counts_its_first_booked_copy_as_running() ->
         async with SiteRun(site, events_path=None, time_scale=1.0) as r:
             jd = r.distributor
             jd.submit(site.jobs)
-            for _ in range(200):
-                starts = kinds(list(r.log.records), "task_start")
-                if starts:
-                    break
-                await asyncio.sleep(0.02)
+            starts = await until(lambda: kinds(list(r.log.records), "task_start"), 4.0, "a task start")
             robot = starts[0]["robot"]
             js = jd.book.jobs["J1"]
             t2 = next(a for a in js.agents.values() if a.task_ids == ["T2"])

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import asyncio
-
 import pytest
 from bleak import BleakClient
 
@@ -59,8 +57,7 @@ async def test_scan_by_name_handshake_and_sensors_over_small_mtu():
         # An S reply is ~40 bytes: the 20-byte notifications split it, the driver joined it.
         assert emu.notifications >= 6
         await robot.set_wheel_speeds(100, -100)  # "@0 M 100 -100 500*CC" is over 20 bytes: chunked
-        await asyncio.sleep(0.05)
-        assert backing.left_pct == 100 and backing.right_pct == -100
+        await until(lambda: backing.left_pct == 100 and backing.right_pct == -100, 2.0, "the chunked command taken")
         await robot.stop()
     finally:
         await robot.close()
@@ -120,9 +117,8 @@ async def test_writes_use_the_characteristics_size_not_bluezs_mtu_size():
         assert robot.write_size == 182
         writes.clear()
         await robot.set_wheel_speeds(100, -100)  # 21 bytes: one write, not two
-        await asyncio.sleep(0.05)
+        await until(lambda: backing.left_pct == 100 and backing.right_pct == -100, 2.0, "the command taken")
         assert writes == [len(b"@0 M 100 -100 500*CC\n")]
-        assert backing.left_pct == 100 and backing.right_pct == -100
     finally:
         await robot.close()
         await emu.stop()

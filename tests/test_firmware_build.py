@@ -194,7 +194,7 @@ async def test_the_serial_driver_against_the_running_sketch(nano: str) -> None:
         assert await robot.wheel_odometry_deg() == (0.0, 0.0)
         await robot.set_wheel_speeds(40, 40)  # sequence 0: the sketch sends nothing back
         await robot.stop()
-        await asyncio.sleep(0.3)
+        await asyncio.sleep(0.3)  # the behaviour under test: the board's uptime grows while it runs on
         again = await robot.info()
         assert again["uptime_s"] > first and again["board_restarts"] == 0
     finally:

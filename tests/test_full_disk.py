@@ -33,7 +33,8 @@ from teop_hw.runner import SiteRun
 from teop_hw.state_store import StateStore
 
 from .conftest import ROOT
-from .test_events import Site, _until
+from .test_events import Site
+from .waits import until
 
 PREFIX = "teop/ev-test"
 
@@ -95,7 +96,7 @@ async def test_a_full_disk_tears_no_line_and_loses_no_host_record(site, tmp_path
     for n in range(100):
         for s in sinks:
             s.emit("agent_hop", agent=f"{s.source}-a{n}", src=s.source, dst="X1")
-    await _until(lambda: disk.refused >= 6, 10)
+    await until(lambda: disk.refused >= 6, 10)
     before = _whole(path)  # mid-way: only whole records, and nothing refused is in it
     assert disk.short >= 1, "no write was cut short: the test did not hit the torn-line case"
     assert sum(s.pending for s in sinks) > 0
@@ -204,7 +205,7 @@ async def test_a_submission_that_cannot_be_saved_is_refused_and_never_runs(tmp_p
         assert not jd.paused
         assert jd.status()["jobs"] == {"a1": "done", "a2": "done"}  # asking how it is still works
         (small_disk / "filler").unlink()
-        await _until(lambda: jd.unsaved is None, 5)  # J_Dist retries by itself
+        await until(lambda: jd.unsaved is None, 5)  # J_Dist retries by itself
         assert len(said) == 2 and "takes writes again" in said[1]
         assert jd.submit(_jobs("d", 2)) == ["d1", "d2"]
         assert await run.log.wait_finished({"d1", "d2"}, timeout=20)
@@ -234,11 +235,10 @@ async def test_nothing_of_a_decision_leaves_before_it_is_saved(tmp_path, small_d
         await run.log.settle()
         _fill_under(store, small_disk)
         jd.paused = False  # the release decision, saved on the next loop turn: that fails
-        await asyncio.sleep(0.1)
-        assert jd.unsaved is not None
+        await until(lambda: jd.unsaved is not None, 5.0, "the failed save")
         released_in_memory = set(jd.agents_out())
         assert released_in_memory, "nothing was released: the test proves nothing"
-        await asyncio.sleep(1.5)
+        await asyncio.sleep(1.5)  # the behaviour under test: for 1.5 s nothing leaves J_Dist
         gone = [r for r in run.log.records if r["kind"] in ("agent_released", "agent_hop", "task_start")]
         assert not gone, f"left J_Dist before its release was saved: {gone[:3]}"
         t_room = time.time()

@@ -3,7 +3,6 @@ boundary that only ever fails as a typed project error, bounded agent payloads."
 
 from __future__ import annotations
 
-import asyncio
 import json
 
 import pytest
@@ -17,6 +16,7 @@ from teop_hw.model import FREE, RobotState, Step
 from teop_hw.runner import SiteRun
 
 from .conftest import chain_site
+from .waits import until
 
 SITE = "teop/t"
 
@@ -212,12 +212,12 @@ async def test_every_host_passes_the_grant_on_unchanged():
                        grant="distributor-signature")
         assert await t.request(t.key(wire.node_inbox("X1")), ghost.to_bytes(), timeout=2.0) == wire.ACK
         seen: set[str] = set()
-        for _ in range(100):  # it walks X1 -> R1 -> X1 ...: look at the copies the hosts hold
+        def held() -> set:  # it walks X1 -> R1 -> X1 ...: look at the copies the hosts hold
             for node in ("R1", "X1"):
-                seen |= {a.grant for k, a in run.host(node)._present.items() if k[0] == ghost.id and a.hops > 1}
-            if seen:
-                break
-            await asyncio.sleep(0.02)
+                seen.update(a.grant for k, a in run.host(node)._present.items() if k[0] == ghost.id and a.hops > 1)
+            return seen
+
+        await until(held, 2.0, "a copy of the ghost past its first hop")
         assert seen == {"distributor-signature"}
 
 

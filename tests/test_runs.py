@@ -15,6 +15,7 @@ from teop_hw.model import Job
 from teop_hw.runner import SiteRun, run_site
 
 from .conftest import CONFIGS, ROOT, chain_site, kinds
+from .waits import until
 
 
 def _ends(records):
@@ -54,8 +55,7 @@ async def test_a_job_arriving_while_others_run(tmp_path):
     site = chain_site(robots=2, jobs=1, tasks=3, seconds=0.1)
     async with SiteRun(site, events_path=tmp_path / "ev.jsonl") as run:
         run.distributor.submit(site.jobs)
-        while not kinds(run.log.records, "task_end"):
-            await asyncio.sleep(0.01)
+        await until(lambda: kinds(run.log.records, "task_end"), 20.0, "a task end", every=0.01)
         run.distributor.submit([Job("late", site.jobs[0].sequences)])
         assert await run.log.wait_finished({"J1", "late"}, timeout=20)
         await run.log.settle()

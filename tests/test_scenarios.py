@@ -10,6 +10,7 @@ from sim_backend.layout import LAYOUTS, inside
 from teop_hw.config import load_site, read_toml, site_from_dict
 from teop_hw.runner import run_site
 
+from . import waits
 from .conftest import CONFIGS, ROOT, kinds
 
 
@@ -98,10 +99,8 @@ def test_teop_edit_against_a_running_site(tmp_path):
                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         ep = f"tcp/127.0.0.1:{port}"
-        for _ in range(100):
-            if events.exists() and '"task_start"' in events.read_text():
-                break
-            __import__("time").sleep(0.1)
+        waits.until_sync(lambda: events.exists() and '"task_start"' in events.read_text(), 10.0, "a task start",
+                         every=0.1)
         bad = subprocess.run([sys.executable, "-m", "teop_hw", "edit", "insert", "T1", "--after", "T4",
                               "--site", str(site), "--connect", ep], capture_output=True, text=True, timeout=30)
         assert bad.returncode == 2 and "cyclic" in bad.stderr and bad.stderr.count("\n") == 1

@@ -4,12 +4,12 @@ control facade on a real embedded site (every action acknowledged or refused wit
 from __future__ import annotations
 
 import asyncio
-import time
 
 import pytest
 
 from teop_hw.sequence import Edit
 from teop_hw.site_api import ControlError, SiteState, SiteStream, open_embedded, open_replay
+from tests import waits
 from tests.conftest import chain_site, kinds
 
 
@@ -82,15 +82,9 @@ async def test_embedded_control_submit_drain_resume_edit_and_refusals(tmp_path) 
             await control.edit(Edit("delete", "nope"))
         applied = await control.drain("R2")
         assert "R2" in applied or "drain" in applied
-        deadline = time.monotonic() + 10
-        while control.events.state.robots["R2"].in_pool and time.monotonic() < deadline:
-            await asyncio.sleep(0.05)
-        assert not control.events.state.robots["R2"].in_pool
+        await waits.until(lambda: not control.events.state.robots["R2"].in_pool, 10.0, "R2 out of the pool")
         await control.resume("R2")
-        deadline = time.monotonic() + 10
-        while not control.events.state.robots["R2"].in_pool and time.monotonic() < deadline:
-            await asyncio.sleep(0.05)
-        assert control.events.state.robots["R2"].in_pool
+        await waits.until(lambda: control.events.state.robots["R2"].in_pool, 10.0, "R2 back in the pool")
         version = await control.edit(Edit("move", "T3", after="T1"))
         assert version >= 1
         status = await control.status()

@@ -263,7 +263,7 @@ async def test_keys_are_answered_fast_while_4_robots_run_20_jobs(tmp_path) -> No
             for i in range(24):
                 key = "21g"[i % 3]  # jobs tab, overview, Gantt rows
                 app.post_message(events.Key(key, key))
-                await asyncio.sleep(0.25)
+                await asyncio.sleep(0.25)  # the behaviour under test: an operator's pace, four keys a second
             assert await until(pilot, lambda: len(app.key_latency_ms) >= 24)  # the last ones answered too
             lat = sorted(app.key_latency_ms)
             print(app.latency_report())
