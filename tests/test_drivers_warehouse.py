@@ -9,7 +9,6 @@ import signal
 import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -18,6 +17,8 @@ from sim_backend.emulated_site import emulated_site
 from teop_hw.config import restrict_robots
 from teop_hw.report import makespan
 from teop_hw.runner import run_site
+from tests import waits
+from tests.waits import until
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "configs" / "paper-warehouse.toml"
@@ -68,24 +69,22 @@ async def test_pulling_a_bricks_link_mid_task():
     before = BRICKS.get("R1")
 
     async def drill() -> None:
-        while BRICKS.get("R1") in (None, before):  # this run's brick, not an earlier test's
-            await asyncio.sleep(0.01)
+        await until(lambda: BRICKS.get("R1") not in (None, before), 60.0, "this run's brick", every=0.01)
         brick = BRICKS["R1"]
         world = brick.backing.world
-        while world.sim_time_s < 22.0:  # R1 is following the line to the rack (T2)
-            await asyncio.sleep(0.01)
+        # R1 is following the line to the rack (T2)
+        await until(lambda: world.sim_time_s >= 22.0, 120.0, "22 s of simulated time", every=0.01)
         body = world.robots["R1"]
         seen["moving"] = body.left_pct != 0 or body.right_pct != 0
         brick.pull()
         t = world.sim_time_s
-        while world.sim_time_s < t + 1.0:  # the brick's own tacho limit stops the wheels
-            await asyncio.sleep(0.01)
+        # the brick's own tacho limit stops the wheels
+        await until(lambda: world.sim_time_s >= t + 1.0, 30.0, "a simulated second", every=0.01)
         seen["stopped"] = body.left_pct == 0 and body.right_pct == 0
-        await asyncio.sleep(0.7)  # longer than link_timeout_s: the task has ended by now
+        await asyncio.sleep(0.7)  # the fault's length: longer than link_timeout_s, the task has ended by now
         frames = brick.frames
         brick.restore()
-        while brick.frames == frames:
-            await asyncio.sleep(0.01)
+        await until(lambda: brick.frames != frames, 30.0, "the host talking to the brick again", every=0.01)
         seen["reconnected"] = True
 
     task = asyncio.ensure_future(drill())
@@ -182,7 +181,7 @@ def test_multi_process_site_on_emulated_bricks(tmp_path):
         ep = f"tcp/127.0.0.1:{_free_port()}"
         quiet = {"cwd": ROOT, "stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
         procs.append(subprocess.Popen(teop + ["jdist", str(site), "--listen", ep, "--events", str(events)], **quiet))
-        time.sleep(1.0)
+        waits.started(procs[-1], ep, 30.0, "teop jdist")
         for node in ("R1", "R2"):
             procs.append(subprocess.Popen(teop + ["host", str(site), "--node", node, "--connect", ep], **quiet))
         out = subprocess.run(teop + ["submit", str(jobs_file), "--site", str(site), "--connect", ep, "--wait"],

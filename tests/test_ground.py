@@ -58,7 +58,7 @@ async def test_a_robot_lost_mid_task_keeps_its_zone_until_the_operator_clears_it
         (hold,) = status["on_hold"][victim]
         assert hold["cause"] == "lost" and hold["task"] == "T2" and hold["since"] <= held["ts"]
         assert victim in status["lost_robots"]
-        await asyncio.sleep(2.0)  # the others go on around the held zone
+        await asyncio.sleep(2.0)  # the behaviour under test: the others go on around the held zone
         recs = list(run.log.records)
         assert not _intruders(recs, victim, {"psi2"}, start["ts"], 1e18), "psi2 given away while held"
         assert not kinds(recs, "job_failed"), "a lost robot fails no job by itself"
@@ -84,7 +84,7 @@ async def test_clear_then_rerun_runs_an_idempotent_task_again_on_another_robot()
     async with SiteRun(site, events_path=None) as run:
         start, held = await _lost_mid_t2(run, site)
         victim = start["robot"]
-        await asyncio.sleep(0.5)
+        await asyncio.sleep(0.5)  # the behaviour under test: no re-run meanwhile
         assert not [r for r in run.log.records if r["kind"] == "task_start" and r.get("rerun")], \
             "re-run before the operator cleared the zone"
         await _order(run, op="clear", robot=victim, then="rerun")
@@ -112,7 +112,7 @@ async def test_a_robot_cut_off_past_its_lease_comes_back_and_carries_on():
         loop_task = next(t for t in host._tasks if t.get_coro().__name__ == "_lease_loop")  # type: ignore[union-attr]
         loop_task.cancel()
         held = await _first(run, lambda r: r["kind"] == "resources_held" and r.get("cause") == "lost", timeout=10)
-        await asyncio.sleep(1.0)
+        await asyncio.sleep(1.0)  # the fault's length: a second without leases
         host._spawn(host._lease_loop())  # the link is back
         back = await _first(run, lambda r: r["kind"] == "robot_resumed", timeout=10)
         assert back["robot"] == start["robot"] and back["agent"] == held["agent"]

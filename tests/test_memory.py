@@ -28,9 +28,9 @@ def test_the_hop_filter_forgets_a_hand_over_once_its_retry_window_passed() -> No
         hops.take((f"a{i}", "inc", 0), 3)
     assert hops.taken(("a7", "inc", 0), 3) and hops.taken(("a7", "inc", 0), 2)  # a retry, an older copy
     assert not hops.taken(("a7", "inc", 0), 4)  # its next hop is new
-    time.sleep(0.12)
+    time.sleep(0.12)  # the behaviour under test: the filter's window is time (HopFilter reads the clock)
     assert hops.taken(("a9", "inc", 0), 3)  # a retry keeps its entry while retries come
-    time.sleep(0.12)
+    time.sleep(0.12)  # the behaviour under test: the window runs out
     hops.take(("b", "inc", 0), 1)
     assert len(hops) == 2  # a9 (retried 0.12 s ago) and b: the other 99 are forgotten
     assert hops.taken(("a9", "inc", 0), 3) and not hops.taken(("a1", "inc", 0), 3)
@@ -45,7 +45,7 @@ def test_a_paused_node_still_knows_the_hand_overs_it_took_just_before() -> None:
     end = time.monotonic() + 0.5
     while time.monotonic() < end:  # traffic again: the window runs
         hops.take(("b", "inc", 0), 1)
-        time.sleep(0.01)
+        time.sleep(0.01)  # the behaviour under test: traffic spread over 0.5 s
     assert not hops.taken(("a", "inc", 0), 3) and len(hops) == 1
 
 

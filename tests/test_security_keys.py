@@ -18,6 +18,7 @@ from teop_hw.keys import check_keys, init, issue, load_pc, parse_security, plain
 from teop_hw.security import SitePlan
 from teop_hw.transport import open_session
 
+from . import waits
 from .conftest import chain_site
 
 
@@ -160,10 +161,8 @@ def test_tls_needs_a_certificate_of_the_site_and_acl_keeps_tokens_to_their_node(
                     thief.liveliness().declare_token(f"{plan.prefix}/alive/node/R2"),  # fake: R2 is not R1's
                     thief.liveliness().declare_token(f"{plan.prefix}/alive/robot/R2"),
                     thief.declare_queryable(f"{plan.prefix}/node/R2/inbox", lambda q: q.reply(q.key_expr, b"ack"))]
-            end = time.monotonic() + 2.0
-            while f"{plan.prefix}/alive/node/R1" not in seen and time.monotonic() < end:
-                time.sleep(0.05)
-            time.sleep(0.3)
+            waits.until_sync(lambda: f"{plan.prefix}/alive/node/R1" in seen, 2.0, "R1's own token")
+            time.sleep(0.3)  # the behaviour under test: nothing else arrives meanwhile
             assert seen == [f"{plan.prefix}/alive/node/R1"]
             assert list(router.get(f"{plan.prefix}/node/R2/inbox", timeout=0.5)) == []
             assert len(held) == 4
@@ -235,18 +234,19 @@ async def test_teop_run_of_a_secured_site_guards_every_session(tmp_path):
     run = asyncio.ensure_future(run_site(site, events_path=tmp_path / "ev.jsonl", port=port))
     anon = None
     try:
-        for _ in range(100):  # the router comes up, then the site runs its jobs for a few seconds
-            await asyncio.sleep(0.05)
+        async def connected() -> Transport | None:  # the router comes up, then the site runs its jobs a few seconds
             try:
-                anon = await Transport.open(site.prefix, connect=[f"tcp/127.0.0.1:{port}"])
-                break
+                return await Transport.open(site.prefix, connect=[f"tcp/127.0.0.1:{port}"])
             except TransportError:
-                continue
-        assert anon is not None
-        answer = await anon.ask(f"{site.prefix}/jdist/status", b"", timeout=2.0)
-        while answer.outcome.value == "no receiver" and not run.done():
-            await asyncio.sleep(0.05)
+                return None
+
+        anon = await waits.until(connected, 5.0, "the site's router", every=0.05)
+
+        async def answered() -> object:
             answer = await anon.ask(f"{site.prefix}/jdist/status", b"", timeout=2.0)
+            return answer if answer.outcome.value != "no receiver" or run.done() else None
+
+        answer = await waits.until(answered, 30.0, "an answer from J_Dist", every=0.05)
         assert answer.outcome.value == "refused" and "not signed" in answer.reason
     finally:
         if anon is not None:

@@ -26,6 +26,7 @@ from teop_hw.errors import ConfigError, DriverError, RunError
 from teop_hw.events import EventLog
 from teop_hw.runner import free_port
 from teop_hw.transport import Transport, open_session
+from tests import waits
 
 ROOT = Path(__file__).resolve().parents[1]
 SITE = ROOT / "configs" / "paper-warehouse.toml"
@@ -174,10 +175,11 @@ def test_a_host_frozen_past_its_call_timeout_reads_the_answer_waiting_for_it(soc
                              "--time-scale", "0.1"], cwd=ROOT, env=env, stderr=subprocess.DEVNULL)
 
     async def main() -> None:
-        end = time.monotonic() + 30
-        while not sock.exists():
-            assert time.monotonic() < end and proc.poll() is None, "teop world did not listen"
-            await asyncio.sleep(0.05)
+        def listening() -> bool:
+            assert proc.poll() is None, "teop world exited"
+            return sock.exists()
+
+        await waits.until(listening, 30.0, "teop world listening", every=0.05)
         r1 = _robot(sock, "R1", 1, call_timeout_s=0.5)
         await r1.connect()
         try:
@@ -205,14 +207,11 @@ def test_the_device_link_pulled_and_plugged_back(sock: Path) -> None:
             await r1.connect()
             async with WorldClient(sock) as op:
                 await op.call("unplug", robot="R1", seconds=1.5)
-                await asyncio.sleep(0.1)
-                assert r1.link_state() is LinkState.LOST
+                await waits.until(lambda: r1.link_state() is LinkState.LOST, 1.0, "R1's link lost")
                 with pytest.raises(DriverError, match="link lost"):
                     await r1.distance_cm()  # waits link_timeout_s, then fails naming the robot
-                deadline = time.monotonic() + 5
-                while r1.link_state() is not LinkState.OK and time.monotonic() < deadline:
-                    await asyncio.sleep(0.05)
-                assert r1.link_state() is LinkState.OK and r1.reconnects == 1
+                await waits.until(lambda: r1.link_state() is LinkState.OK, 5.0, "R1's link back")
+                assert r1.reconnects == 1
                 assert await r1.distance_cm() > 0
                 await op.call("battery", robot="R1", mv=FLAT_MV)
                 y = srv.world.robots["R1"].pose[1]
@@ -292,11 +291,11 @@ def test_teop_world_cli_serves_and_carries(tmp_path: Path) -> None:
     proc = subprocess.Popen([sys.executable, "-m", "teop_hw", "world", str(SITE), "--socket", str(sock),
                              "--time-scale", "0.1"], cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
     try:
-        end = time.monotonic() + 30
-        while not sock.exists():
+        def listening() -> bool:
             assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
-            assert time.monotonic() < end, "teop world did not listen"
-            time.sleep(0.05)
+            return sock.exists()
+
+        waits.until_sync(listening, 30.0, "teop world listening")
 
         async def drive() -> None:
             r3 = _robot(sock, "R3", 3)
