@@ -194,7 +194,7 @@ async def test_a_submission_that_cannot_be_saved_is_refused_and_never_runs(tmp_p
             jd.submit(_jobs("b", 30))
         msg = str(err.value)
         assert msg == f"no space left on {small_disk} ({small_disk / 'jdist.state'})", msg
-        assert not [j for j in jd._jobs if j.startswith("b")] and jd.book.next_order == orders
+        assert not [j for j in (*jd.book.ended, *jd.book.jobs) if j.startswith("b")] and jd.book.next_order == orders
         assert not jd.book.waiting() and not jd.agents_out()
         assert len(said) == 1 and "nothing new is accepted" in said[0]
         with pytest.raises(StorageError):  # still full: the next one is refused before it is applied
@@ -212,7 +212,8 @@ async def test_a_submission_that_cannot_be_saved_is_refused_and_never_runs(tmp_p
         await run.log.settle()
         again = JobDistributor(site, jd.transport)  # what a restart would find
         assert StateStore(small_disk / "jdist.state").load(again)
-        assert not [j for j in again._jobs if j[0] in "bc"] and {"a1", "a2", "d1", "d2"} <= set(again._jobs)
+        assert not [j for j in (*again.book.ended, *again.book.jobs) if j[0] in "bc"] and \
+            {"a1", "a2", "d1", "d2"} <= {*again.book.ended, *again.book.jobs}
         jd.store = None
         store.close()
     recs, problems = read_log_lines(tmp_path / "ev.jsonl")

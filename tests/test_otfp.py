@@ -310,7 +310,7 @@ def test_teop_jdist_restarted_without_state_runs_new_jobs_with_the_sites_edits(t
                           and r.get("version") == 1, 20, what=f"version 1 on {robot}")
         assert fs.stop_jdist() == 0
         fs.procs["jdist"].start()  # the same command: no --state
-        fs._wait_listening(fs.procs["jdist"], 30)
+        fs.wait_listening(fs.procs["jdist"], 30)
         fs.wait_event(lambda r: r["kind"] == "sequence_adopted" and r.get("version") == 1, 30,
                       what="the new J_Dist adopting version 1")
         res = fs.submit_result(fs.submit(fs.jobs_file(2, name="K"), timeout_s=40), 45)

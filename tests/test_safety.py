@@ -37,11 +37,10 @@ async def _first(run: SiteRun, pred, timeout: float = 10.0) -> dict:
 
 async def _crash(run: SiteRun, robot: str) -> None:
     """The robot's PC dies: its host stops mid-task without a word (no drain, no return)."""
-    for host, transport in run._hosts:
-        if host.node_id == robot:
-            for task in list(host._tasks):
-                task.cancel()
-            await transport.close()
+    host = run.host(robot)
+    for task in list(host._tasks):
+        task.cancel()
+    await host.transport.close()
 
 
 async def _crash_mid_t2(site: Site, *, clear: str | None = None) -> tuple[list[dict], float, str]:
@@ -95,7 +94,7 @@ async def test_a_stale_copy_is_refused_by_hosts_and_by_the_claim_before_a_task()
         jd = run.distributor
         jd.paused = True  # nothing is released: the agent below is the only one about
         jd.submit(site.jobs)
-        agent = next(iter(jd._jobs["J1"].agents.values()))
+        agent = next(iter(jd.book.jobs["J1"].agents.values()))
         stale = MobileAgent.from_bytes(agent.to_bytes(), site=site.prefix)
         jd.fence(agent.id, 1)  # as if re-issued with epoch 1
         await until(lambda: run.host("R2").fenced(stale), 5.0, "the standing orders reaching R2")
@@ -179,7 +178,7 @@ async def test_a_closing_host_refuses_a_retried_hand_over_too():
         jd = run.distributor
         jd.paused = True
         jd.submit(site.jobs)
-        agent = next(iter(jd._jobs["J1"].agents.values()))
+        agent = next(iter(jd.book.jobs["J1"].agents.values()))
         agent.hop_seq = 5
         run.host("X1").closing = True
         t = jd.transport

@@ -353,7 +353,7 @@ class FaultSite:
         groups = [list(g) for g in (groups or [[n] for n in self.site.nodes])]
         jd = self.procs["jdist"] = Proc("jdist", self.jdist_argv(), self.workdir,
                                         prefix=self._prefix("jdist")).start()
-        self._wait_listening(jd, timeout)
+        self.wait_listening(jd, timeout)
         watch = Proc("watch", [PYTHON, "-m", "tests.faults.harness", "watch", "--prefix", self.site.prefix,
                                "--connect", self.endpoint, "--out", str(self.watch_file)],
                      self.workdir, prefix=self._prefix("jdist"))
@@ -382,7 +382,7 @@ class FaultSite:
             self.hosts.setdefault(n, proc)
         return proc
 
-    def _wait_listening(self, proc: Proc, timeout: float) -> None:
+    def wait_listening(self, proc: Proc, timeout: float) -> None:
         """The distributor is up once its port listens."""
         def up() -> bool:
             if not proc.alive:

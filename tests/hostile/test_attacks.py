@@ -88,7 +88,8 @@ async def test_every_attack_of_the_issue_is_refused_logged_and_the_jobs_finish(t
                 await attempt("drain order to R2", who, t, "node/R2/control", b'{"op":"drain"}')
                 await attempt("deeply nested JSON", who, t, "jdist/status", b"[" * 100_000 + b"]" * 100_000)
             # Replay: a message R1's key really signed, sent twice.
-            sealed = thief._guard.seal(f"{p}/jdist/status", b"")  # type: ignore[union-attr]
+            assert thief.guard is not None
+            sealed = thief.guard.seal(f"{p}/jdist/status", b"")
             first = await anon.ask(f"{p}/jdist/status", sealed, timeout=2.0)
             assert first.ok
             await attempt("replayed message", "R1 key (copy)", anon, "jdist/status", sealed)
