@@ -14,6 +14,7 @@ from typing import Iterator
 
 import pytest
 
+from tests import waits
 from tests.faults.harness import free_port
 from tests.faults.harness import teop_argv as teop
 
@@ -36,18 +37,15 @@ def daemons(tmp: Path, port: int, hosts: list[list[str]]) -> Iterator[Path]:
         procs.append(subprocess.Popen(teop("jdist", SITE, "--listen", f"tcp/127.0.0.1:{port}", "--events",
                                            str(events)), stdout=open(tmp / "jdist.out", "w"),
                                       stderr=subprocess.STDOUT, cwd=tmp, env=ENV))
-        time.sleep(1.0)
+        waits.started(procs[-1], f"tcp/127.0.0.1:{port}", 30.0, "teop jdist")
         for nodes in hosts:
             argv = teop("host", SITE, *[a for n in nodes for a in ("--node", n)],
                         "--connect", f"tcp/127.0.0.1:{port}", *SCALE)
             procs.append(subprocess.Popen(argv, stdout=open(tmp / f"host-{nodes[0]}.out", "w"),
                                           stderr=subprocess.STDOUT, cwd=tmp, env=ENV))
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline:  # every daemon says what it serves once it is up
-            outs = [(tmp / f"host-{n[0]}.out").read_text() for n in hosts]
-            if all("hosting" in o for o in outs):
-                break
-            time.sleep(0.2)
+        # every daemon says what it serves once it is up
+        waits.until_sync(lambda: all("hosting" in (tmp / f"host-{n[0]}.out").read_text() for n in hosts), 30.0,
+                         "every host hosting", every=0.2)
         yield events
     finally:
         for p in procs:

@@ -16,6 +16,7 @@ from teop_hw.runner import SiteRun
 from teop_hw.transport import Transport
 from teop_hw.walk import hop_table, next_hop
 
+from . import waits
 from .conftest import CONFIGS
 
 
@@ -108,7 +109,6 @@ def test_a_site_over_two_routers_runs_its_jobs(tmp_path: Path) -> None:
     import socket
     import subprocess
     import sys
-    import time
 
     from teop_hw.checker import check_records
     from teop_hw.events import read_log
@@ -133,16 +133,11 @@ def test_a_site_over_two_routers_runs_its_jobs(tmp_path: Path) -> None:
         return p
 
     def listening(endpoint: str, timeout: float = 30.0) -> None:
-        host, _, p = endpoint.removeprefix("tcp/").rpartition(":")
-        end = time.monotonic() + timeout
-        while True:
+        def up() -> bool:
             assert all(pr.poll() is None for pr in procs), "a process exited early"
-            try:
-                socket.create_connection((host, int(p)), timeout=0.5).close()
-                return
-            except OSError:
-                assert time.monotonic() < end, f"nothing listens on {endpoint}"
-                time.sleep(0.1)
+            return waits.listening(endpoint)
+
+        waits.until_sync(up, timeout, f"a listener on {endpoint}", every=0.1)
 
     try:
         start("jdist", str(site_path), "--listen", a, "--events", str(events), "--submit-site-jobs", name="jdist")
@@ -151,16 +146,18 @@ def test_a_site_over_two_routers_runs_its_jobs(tmp_path: Path) -> None:
         listening(b)
         start("host", str(site_path), "--connect", a, *[x for n in ids[:10] for x in ("--node", n)], name="host-a")
         start("host", str(site_path), "--connect", b, *[x for n in ids[10:] for x in ("--node", n)], name="host-b")
-        deadline = time.monotonic() + 90
         done: set[str] = set()
-        while len(done) < 3 and time.monotonic() < deadline:
+
+        def ended() -> bool:
             assert all(p.poll() is None for p in procs), "a process exited early"
-            time.sleep(0.2)
             if events.is_file():
                 for line in events.read_text().splitlines():
                     rec = json.loads(line) if line.strip() else {}
                     if rec.get("kind") in ("job_done", "job_failed"):
                         done.add(rec["job"])
+            return len(done) >= 3
+
+        waits.until_sync(ended, 90.0, "three jobs ended", every=0.2)
         assert len(done) == 3, f"jobs ended: {sorted(done)}"
     finally:
         for p in reversed(procs):

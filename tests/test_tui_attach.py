@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import asyncio
 import subprocess
 import time
 from pathlib import Path
@@ -64,11 +63,17 @@ neighbours = ["R1"]
 
 
 async def until(cond, timeout: float = 20.0, pilot=None) -> bool:
+    """``waits.until`` as a bool; with a pilot, the app's own pause (it repaints meanwhile)."""
+    if pilot is None:
+        try:
+            return bool(await waits.until(cond, timeout, every=0.05))
+        except AssertionError:
+            return False
     end = time.monotonic() + timeout
     while not cond():
         if time.monotonic() > end:
             return False
-        await (pilot.pause(0.05) if pilot else asyncio.sleep(0.05))
+        await pilot.pause(0.05)
     return True
 
 

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from tests import waits
 from tests.conftest import CONFIGS, ROOT
 
 pytestmark = pytest.mark.skipif(shutil.which("tmux") is None, reason="needs tmux")
@@ -41,11 +42,11 @@ class Pane:
     def wait_for(self, pattern: str, timeout: float) -> float | None:
         """Seconds until ``pattern`` (a regex) is on the screen, or None."""
         t0 = time.monotonic()
-        while time.monotonic() - t0 < timeout:
-            if re.search(pattern, self.screen(), re.S):
-                return time.monotonic() - t0
-            time.sleep(0.05)
-        return None
+        try:
+            waits.until_sync(lambda: re.search(pattern, self.screen(), re.S), timeout, pattern)
+        except AssertionError:
+            return None
+        return time.monotonic() - t0
 
     def close(self) -> None:
         subprocess.run(["tmux", "-L", self.socket, "kill-server"], capture_output=True, timeout=10)
@@ -74,7 +75,7 @@ def test_demo_console_in_a_real_terminal(tmp_path: Path) -> None:
         assert pane.wait_for("Submit jobs", timeout=5) is not None, pane.screen()
         for keys in ("rush", "Tab", "T1 T2 T3 T4 T5", "Enter"):  # as a person types: focus moves first
             pane.keys(keys)
-            time.sleep(0.3)
+            time.sleep(0.3)  # the behaviour under test: a person's typing pace
         assert pane.wait_for("accepted: rush", timeout=10) is not None, pane.screen()
         pane.keys("d")
         assert pane.wait_for(r"Drain R1\?", timeout=5) is not None, pane.screen()
