@@ -9,12 +9,14 @@ from typing import Any, AsyncIterator
 
 import pytest
 
+from teop_hw.checker import check_records
 from teop_hw.errors import AgentRejected, MessageRejected, MigrationError
 from teop_hw.memory_transport import MemoryNetwork, intersects
 from teop_hw.migration import Delivery, hand_over
 from teop_hw.runner import free_port
 from teop_hw.transport import Outcome, Transport, open_session
 from tests import waits
+from tests.conftest import chain_site, kinds, memory_run
 
 PREFIX = "teop/contract"
 
@@ -343,3 +345,21 @@ def test_key_expressions_intersect_as_zenoh_says() -> None:
     assert intersects("a/*/c", "a/b/c") and intersects("a/**", "a") and intersects("a/**/d", "a/b/c/d")
     assert intersects("**", "x/y") and intersects("a/*", "a/**")
     assert not intersects("a/*", "a/b/c") and not intersects("a/*/c", "a/b/d") and not intersects("a/b", "a")
+
+
+async def test_a_site_runs_on_the_in_memory_wire_without_a_zenoh_session() -> None:
+    """What the memory wire is for: the distributor and the hosts, their whole protocol, and
+    not one Zenoh session (so no router, no port)."""
+    site = chain_site(robots=2, jobs=3, tasks=3, seconds=0.05)
+    sessions = Transport.sessions_open()
+    async with memory_run(site, events_path=None) as run:
+        assert run.endpoint == "" and Transport.sessions_open() == sessions
+        assert run.distributor.submit(site.jobs) == [j.id for j in site.jobs]
+        assert await run.log.wait_finished({j.id for j in site.jobs}, timeout=30)
+        await run.log.settle()
+        records = list(run.log.records)
+        assert Transport.sessions_open() == sessions
+    report = check_records(records)
+    assert report.ok, report.violations
+    assert {r["job"] for r in kinds(records, "job_done")} == {j.id for j in site.jobs}
+    assert kinds(records, "agent_hop")  # the agents walked the ring, hop by hop
