@@ -20,6 +20,8 @@ from typing import Any, Iterator
 
 import pytest
 
+from tests import waits
+
 ROOT = Path(__file__).resolve().parents[1]
 LAB = ROOT / "configs" / "lab-ros2.toml"
 
@@ -58,12 +60,15 @@ class Emulator:
                  "--domain-id", str(domain), "--events", str(self.events), "--time-scale", f"{time_scale:g}"],
                 stdout=out, stderr=err, cwd=ROOT, env=dict(os.environ, PYTHONUNBUFFERED="1"),
                 start_new_session=True)
-        end = time.monotonic() + 30
-        while '"ready"' not in self.out.read_text():
-            if self.proc.poll() is not None or time.monotonic() > end:
-                self.stop()
-                raise AssertionError(f"the emulator did not start:\n{self.err.read_text()[-2000:]}")
-            time.sleep(0.05)
+        def ready() -> bool:
+            assert self.proc.poll() is None, "the emulator exited"
+            return '"ready"' in self.out.read_text()
+
+        try:
+            waits.until_sync(ready, 30.0, "the emulator ready")
+        except AssertionError:
+            self.stop()
+            raise AssertionError(f"the emulator did not start:\n{self.err.read_text()[-2000:]}") from None
 
     def lines(self) -> list[dict[str, Any]]:
         out = []
@@ -126,15 +131,18 @@ class Listener:
     def wait(self, pred: Any, timeout: float, what: str) -> float:
         """The monotonic time of the first odometry sample after now that ``pred(v)`` accepts."""
         start = time.monotonic()
-        seen = len(self.odom)
-        while time.monotonic() - start < timeout:
+        seen = [len(self.odom)]
+
+        def found() -> float | None:
             n = len(self.odom)
-            for t, v, _x, _y in self.odom[seen:n]:
+            for t, v, _x, _y in self.odom[seen[0]:n]:
                 if pred(v):
                     return t
-            seen = n
-            time.sleep(0.005)
-        raise AssertionError(f"no odometry with {what} within {timeout:g} s")
+            seen[0] = n
+            return None
+
+        left = max(0.0, timeout - (time.monotonic() - start))
+        return waits.until_sync(found, left, f"odometry with {what}", every=0.005)
 
     def close(self) -> None:
         self.executor.shutdown(timeout_sec=1.0)

@@ -8,6 +8,7 @@ topics as ``ros2 topic echo`` would. Every test has a DDS domain of its own.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import os
 import random
@@ -24,6 +25,7 @@ from teop_hw.config import load_site, read_toml, restrict_robots, site_from_dict
 from teop_hw.errors import DriverError
 from teop_hw.runner import run_site
 
+from . import waits
 from .ros2_support import LAB, Emulator, fresh_domain, listening, needs_ros2
 
 pytestmark = [needs_ros2, pytest.mark.timeout(240)]
@@ -93,7 +95,7 @@ def test_goto_reaches_poses_on_the_floor(emulator: Emulator, domain: int) -> Non
             await behaviours.goto(d, x_cm=75, y_cm=118, speed_pct=100)
             for x, y, h in targets:
                 await behaviours.goto(d, x_cm=x, y_cm=y, heading_deg=h, speed_pct=100)
-                await asyncio.sleep(0.3)  # settled: the robot stands still
+                await asyncio.sleep(0.3)  # the behaviour under test: settled, the robot stands still
                 px, py, ph = await d.floor_pose()
                 dh = abs((ph - h + 180) % 360 - 180)
                 errors.append((math.hypot(px - x, py - y), dh))
@@ -124,10 +126,10 @@ def test_the_command_stream_has_a_deadline(emulator: Emulator, domain: int) -> N
         d = _driver(domain, deadman_s=0.4, stream_hz=20)
         await d.connect()
         try:
-            await asyncio.sleep(0.3)
+            await asyncio.sleep(0.3)  # a quiet stretch before the one command (what came before is not counted)
             t0 = time.monotonic()
             await d.set_wheel_speeds(50, 50)
-            await asyncio.sleep(1.5)  # the host says nothing more
+            await asyncio.sleep(1.5)  # the behaviour under test: the host says nothing more
             sent = [c for c in lis.cmd if c[0] >= t0 - 0.01]
             moving = [c for c in sent if c[1] != 0]
             assert len(moving) >= 3, sent  # repeated (20 Hz, fewer on a loaded machine) until the deadline
@@ -146,11 +148,11 @@ def test_the_command_stream_has_a_deadline(emulator: Emulator, domain: int) -> N
 def test_the_emulated_base_stops_itself_when_cmd_vel_goes_quiet(emulator: Emulator, domain: int) -> None:
     """As diff_drive_controller's cmd_vel_timeout (0.5 s): a last Twist, then silence."""
     with listening(domain, "/R1") as lis:
-        time.sleep(1.0)  # discovery
+        time.sleep(1.0)  # DDS discovery has no event to wait on here: the first Twists would go nowhere
         end = time.monotonic() + 1.0
         while time.monotonic() < end:
             lis.send(0.1)
-            time.sleep(0.05)
+            time.sleep(0.05)  # the behaviour under test: a stream of Twists for a second
         last = time.monotonic()  # the last Twist was sent just now
         assert any(v > 0.09 for _, v, _, _ in lis.odom[-5:]), lis.odom[-5:]  # the robot moves
         stopped = lis.wait(lambda v: abs(v) < 1e-3, 3.0, "the robot stopped")
@@ -173,9 +175,13 @@ def test_link_lost_when_the_robot_goes_silent(tmp_path: Path, domain: int) -> No
             emu.proc.kill()  # the robot's PC is gone: no more odometry
             t0 = time.monotonic()
             seen = []
-            while d.link_state() is not LinkState.LOST and time.monotonic() - t0 < 3.0:
+
+            def lost() -> bool:
                 seen.append(d.link_state())
-                await asyncio.sleep(0.02)
+                return d.link_state() is LinkState.LOST
+
+            with contextlib.suppress(AssertionError):
+                await waits.until(lost, 3.0, "the link lost")
             assert d.link_state() is LinkState.LOST and LinkState.DEGRADED in seen
             assert time.monotonic() - t0 <= 3 * 0.3 + 0.2  # three stale periods
             with pytest.raises(DriverError, match="robot R1: set wheel speeds: link lost"):

@@ -66,13 +66,13 @@ def test_host_killed_mid_task_robot_stops_within_the_base_timeout(tmp_path: Path
             fs.wait_event(lambda r: r.get("kind") == "task_start" and r.get("robot") == "R1", 60,
                           what="R1 starting K1")
             lis.wait(lambda v: v > 0.1, 10, "R1 driving")  # 50 % of 0.22 m/s
-            time.sleep(1.0)  # well into the drive (100 cm take 9 s)
+            time.sleep(1.0)  # the fault's moment: well into the drive (100 cm take 9 s)
             killed, killed_wall = time.monotonic(), time.time()
             fs.hosts["R1"].kill9()
             stopped = lis.wait(lambda v: abs(v) < 1e-3, 5, "R1 stopped")
             last_cmd = max(t for t, _v, _w in lis.cmd)
             moved_at_stop = lis.odom[-1][2]
-            time.sleep(1.0)
+            time.sleep(1.0)  # the behaviour under test: a second later it still stands
             still = lis.odom[-1][2]
             late = [c for c in lis.cmd if c[0] > stopped]
         after_kill = stopped - killed
@@ -114,7 +114,7 @@ def test_lease_lost_mid_task_host_publishes_zero_and_the_job_still_ends(tmp_path
             fs.procs["jdist"].send(signal.SIGSTOP)
             stopped = lis.wait(lambda v: abs(v) < 1e-3, 10, "R1 stopped by its host")
             zeros = [c for c in lis.cmd if c[0] > frozen and c[1] == 0 and c[2] == 0]
-            time.sleep(0.5)
+            time.sleep(0.5)  # the fault's length: J_Dist frozen half a second more
             fs.procs["jdist"].send(signal.SIGCONT)
             result = fs.submit_result(sub, 90)
         print(f"R1 stopped {stopped - frozen:.2f} s after J_Dist froze (lease 1.5 s)")

@@ -437,8 +437,7 @@ class FaultSite:
         except AssertionError:
             raise AssertionError(f"hosts not up after {timeout:.0f} s: {sorted(want - self.alive_nodes())}\n"
                                  + self.diagnostics()) from None
-        # No record says the distributor's pool has heard the same tokens: a moment for it.
-        time.sleep(0.3)
+        time.sleep(0.3)  # no record says the distributor's pool has heard the same tokens: a moment for it
 
     # -- jobs ----------------------------------------------------------------------------------------
     def jobs_file(self, count: int, sequence: Sequence[str] = ("T1", "T2", "T3"), *, name: str = "J") -> Path:

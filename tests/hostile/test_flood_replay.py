@@ -211,8 +211,7 @@ def test_a_copied_pause_is_refused_after_4100_incarnations_and_by_a_restarted_jd
         thief = load_pc(site.keys / "pc1", plan)
         stolen = thief.signer_for("pc1")
         try:
-            # No event says a listen-only queryable reached the router: a probe would pause J_Dist twice.
-            await asyncio.sleep(0.5)
+            await asyncio.sleep(0.5)  # no event says a listen-only queryable reached the router (a probe would pause J_Dist)
             for op in ("pause", "unpause"):
                 answer = await operator.ask(control, json.dumps({"op": op}).encode(), timeout=5.0)
                 assert answer.ok, answer
