@@ -25,6 +25,7 @@ import pytest
 from teop_hw.config import load_site
 from teop_hw.errors import ConfigError
 from teop_hw.runner import free_port
+from tests import waits
 from tui.web import web_options
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -112,16 +113,13 @@ class BrowserScreen:
                     return 0.0
             if time.monotonic() > end:
                 raise AssertionError(f"the browser never showed it; the screen was:\n{self.text}")
-            await asyncio.sleep(0.02)
+            await asyncio.sleep(0.02)  # this poll reads the page's frames between sleeps (waits.until cannot return a paint time)
 
     async def _painted(self, k: int, arrived: float) -> float:
         """When the browser painted frame ``k`` (the second animation frame after it came)."""
-        for _ in range(250):
-            painted = await self.page.evaluate(f"window.__teop.frames[{k}][2]")
-            if painted:
-                return float(painted)
-            await asyncio.sleep(0.02)
-        raise AssertionError(f"frame {k} (arrived at {arrived:.0f} ms) was never painted")
+        painted = await waits.until(lambda: self.page.evaluate(f"window.__teop.frames[{k}][2]"), 5.0,
+                                    f"frame {k} (arrived at {arrived:.0f} ms) painted")
+        return float(painted)
 
     @property
     def text(self) -> str:
@@ -197,7 +195,7 @@ async def test_the_console_in_headless_chromium_drains_a_robot(tmp_path) -> None
             # The lightest key: the cursor moving in the robots table (back on the overview, R1 selected).
             await asyncio.sleep(1.0)  # the table takes the focus after the tab is painted: the cursor's focused colour
             await shown.wait(lambda t: shown.row_bg("R1") != "", timeout=10)
-            await asyncio.sleep(0.5)
+            await asyncio.sleep(0.5)  # the page's frames of that repaint arrive: nothing to wait on but their end
             await shown.wait(lambda t: True, timeout=10)  # every frame so far read
             cursor = shown.row_bg("R1")
             assert cursor != shown.row_bg("R2"), (cursor, shown.text)
