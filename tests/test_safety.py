@@ -1,6 +1,6 @@
-"""The safe core at its seams, in one process: lost robots, fencing, claims, the control
-plane and the distributor's saved state. The same faults on real processes (kill -9,
-SIGSTOP, network namespaces) are in tests/faults/."""
+"""The safe core at its seams, in one process on the in-memory wire: lost robots, fencing,
+claims, the control plane and the distributor's saved state. The same faults on real
+processes over Zenoh (kill -9, SIGSTOP, network namespaces) are in tests/faults/."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ from teop_hw.model import Site
 from teop_hw.runner import SiteRun
 from teop_hw.state_store import StateStore
 
-from .conftest import chain_site, kinds
+from .conftest import chain_site, kinds, memory_run
 from .waits import until
 
 FAST = {"migration": {"ack_timeout_s": 0.5, "lease_s": 1.0, "safety_delay_s": 0.5}}
@@ -44,7 +44,7 @@ async def _crash(run: SiteRun, robot: str) -> None:
 
 
 async def _crash_mid_t2(site: Site, *, clear: str | None = None) -> tuple[list[dict], float, str]:
-    async with SiteRun(site, events_path=None) as run:
+    async with memory_run(site, events_path=None) as run:
         run.distributor.submit(site.jobs)
         # R1 is the distributor's entry: crash another robot while it runs T2
         start = await _first(run, lambda r: r["kind"] == "task_start" and r["task"] == "T2"
@@ -90,7 +90,7 @@ async def test_a_robot_lost_mid_task_fails_only_its_job_when_the_task_is_not_ide
 
 async def test_a_stale_copy_is_refused_by_hosts_and_by_the_claim_before_a_task():
     site = _site(idempotent=True, robots=2, jobs=1)
-    async with SiteRun(site, events_path=None) as run:
+    async with memory_run(site, events_path=None) as run:
         jd = run.distributor
         jd.paused = True  # nothing is released: the agent below is the only one about
         jd.submit(site.jobs)
@@ -110,7 +110,7 @@ async def test_a_stale_copy_is_refused_by_hosts_and_by_the_claim_before_a_task()
 
 async def test_operator_orders_are_answered_once_applied_or_refused():
     site = _site(idempotent=True, robots=2, jobs=1)
-    async with SiteRun(site, events_path=None) as run:
+    async with memory_run(site, events_path=None) as run:
         t = run.distributor.transport
 
         async def order(**d):
@@ -137,7 +137,7 @@ async def test_operator_orders_are_answered_once_applied_or_refused():
 
 async def test_a_late_joining_host_learns_standing_orders(tmp_path):
     site = _site(idempotent=True, robots=2, jobs=1)
-    async with SiteRun(site, events_path=None) as run:
+    async with memory_run(site, events_path=None) as run:
         run.distributor.paused = True
         run.distributor.submit(site.jobs)
         run.distributor.fence("J1:0:T1", 3)
@@ -151,7 +151,7 @@ async def test_a_late_joining_host_learns_standing_orders(tmp_path):
 async def test_the_saved_state_restores_the_job_book_ledger_and_orders(tmp_path):
     site = _site(idempotent=True, robots=2, jobs=3)
     path = tmp_path / "jdist.sqlite"
-    async with SiteRun(site, events_path=None) as run:
+    async with memory_run(site, events_path=None) as run:
         jd = run.distributor
         jd.store = StateStore(path)
         jd.submit(site.jobs)
@@ -174,7 +174,7 @@ async def test_a_closing_host_refuses_a_retried_hand_over_too():
     """A refusal takes nothing: the same hop sent again is refused again, never acked
     (an ack would make the sender drop an agent nobody holds)."""
     site = _site(idempotent=True, robots=2, jobs=1)
-    async with SiteRun(site, events_path=None) as run:
+    async with memory_run(site, events_path=None) as run:
         jd = run.distributor
         jd.paused = True
         jd.submit(site.jobs)
@@ -190,7 +190,7 @@ async def test_a_closing_host_refuses_a_retried_hand_over_too():
 
 async def test_standing_orders_of_a_new_distributor_replace_the_old_ones():
     site = _site(idempotent=True, robots=2, jobs=1)
-    async with SiteRun(site, events_path=None) as run:
+    async with memory_run(site, events_path=None) as run:
         host = run.host("R1")
 
         def orders(inc: str, version: int, cancelled: list[str]) -> bytes:
