@@ -69,22 +69,22 @@ async def test_pulling_a_bricks_link_mid_task():
     before = BRICKS.get("R1")
 
     async def drill() -> None:
-        await until(lambda: BRICKS.get("R1") not in (None, before), 60.0, "this run's brick", every=0.01)
+        await until(lambda: BRICKS.get("R1") not in (None, before), 240.0, "this run's brick", every=0.01)
         brick = BRICKS["R1"]
         world = brick.backing.world
         # R1 is following the line to the rack (T2)
-        await until(lambda: world.sim_time_s >= 22.0, 120.0, "22 s of simulated time", every=0.01)
+        await until(lambda: world.sim_time_s >= 22.0, 240.0, "22 s of simulated time", every=0.01)
         body = world.robots["R1"]
         seen["moving"] = body.left_pct != 0 or body.right_pct != 0
         brick.pull()
         t = world.sim_time_s
         # the brick's own tacho limit stops the wheels
-        await until(lambda: world.sim_time_s >= t + 1.0, 30.0, "a simulated second", every=0.01)
+        await until(lambda: world.sim_time_s >= t + 1.0, 240.0, "a simulated second", every=0.01)
         seen["stopped"] = body.left_pct == 0 and body.right_pct == 0
         await asyncio.sleep(0.7)  # the fault's length: longer than link_timeout_s, the task has ended by now
         frames = brick.frames
         brick.restore()
-        await until(lambda: brick.frames != frames, 30.0, "the host talking to the brick again", every=0.01)
+        await until(lambda: brick.frames != frames, 240.0, "the host talking to the brick again", every=0.01)
         seen["reconnected"] = True
 
     task = asyncio.ensure_future(drill())

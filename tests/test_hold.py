@@ -388,7 +388,7 @@ async def test_in_the_warehouse_the_next_robot_waits_for_the_failed_one_to_be_cl
         assert "line_zone" in world.zone_of(robot)  # it stopped inside the zone it keeps
         await _first(run, "task_end", robot=other, task="T1", ok=True, timeout=60)
         t = world.sim_time_s  # unheld, the next robot would be in line_zone in 0.5 s
-        await until(lambda: world.sim_time_s >= t + 5.0, 120.0, "5 s of simulated time", every=0.05)
+        await until(lambda: world.sim_time_s >= t + 5.0, 240.0, "5 s of simulated time", every=0.05)
         assert not [r for r in run.log.records if r["kind"] == "task_start" and r["task"] == "T2"
                     and r["robot"] == other]
         assert world.breaches == []

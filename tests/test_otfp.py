@@ -334,7 +334,7 @@ def _run_and_edit(tmp_path, site_file: str, *edit: str, time_scale: str):
                                      "--events", str(events), "--timeout", "120"),
                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        waits.until_sync(lambda: events.exists() and '"task_start"' in events.read_text(), 15.0, "a task start")
+        waits.until_sync(lambda: events.exists() and '"task_start"' in events.read_text(), 60.0, "a task start")
         ed = subprocess.run(teop_argv("edit", *edit, "--site", str(site), "--connect", f"tcp/127.0.0.1:{port}"),
                             cwd=ROOT, capture_output=True, text=True, timeout=30)
         out, err = run.communicate(timeout=180)

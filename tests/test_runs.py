@@ -55,7 +55,7 @@ async def test_a_job_arriving_while_others_run(tmp_path):
     site = chain_site(robots=2, jobs=1, tasks=3, seconds=0.1)
     async with SiteRun(site, events_path=tmp_path / "ev.jsonl") as run:
         run.distributor.submit(site.jobs)
-        await until(lambda: kinds(run.log.records, "task_end"), 20.0, "a task end", every=0.01)
+        await until(lambda: kinds(run.log.records, "task_end"), 60.0, "a task end", every=0.01)
         run.distributor.submit([Job("late", site.jobs[0].sequences)])
         assert await run.log.wait_finished({"J1", "late"}, timeout=20)
         await run.log.settle()

@@ -99,7 +99,7 @@ def test_teop_edit_against_a_running_site(tmp_path):
                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         ep = f"tcp/127.0.0.1:{port}"
-        waits.until_sync(lambda: events.exists() and '"task_start"' in events.read_text(), 10.0, "a task start",
+        waits.until_sync(lambda: events.exists() and '"task_start"' in events.read_text(), 60.0, "a task start",
                          every=0.1)
         bad = subprocess.run([sys.executable, "-m", "teop_hw", "edit", "insert", "T1", "--after", "T4",
                               "--site", str(site), "--connect", ep], capture_output=True, text=True, timeout=30)

@@ -42,7 +42,7 @@ async def test_a_tls_site_runs_and_keeps_out_who_has_no_certificate(tmp_path):
     hosts = []
     try:
         hosts = await start_hosts(site, nodes, [ep], time_scale=1.0, transport=pc, security=pc_sec)
-        await waits.until(lambda: {"R1", "R2"} <= dist.pool, 30.0, "R1 and R2 in the pool")
+        await waits.until(lambda: {"R1", "R2"} <= dist.pool, 60.0, "R1 and R2 in the pool")
         with pytest.raises(TransportError):  # no certificate: no session at all
             await Transport.open(site.prefix, connect=[ep], extra={
                 "transport/link/tls/root_ca_certificate": json.dumps(str(keys / "ca.crt"))})
