@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import asyncio
-import time
-
 import pytest
 from bleak import BleakClient
 
@@ -15,6 +12,7 @@ from drivers.options import BleOptions
 from sim_backend.backing import BenchBacking
 from sim_backend.ble_robot import EmulatedBleakClient, EmulatedBleakScanner, EmulatedBleRobot
 from teop_hw.errors import DriverError
+from tests.waits import until
 
 FAST = {"call_timeout_s": 0.5, "link_timeout_s": 1.5, "reconnect_max_s": 0.2, "scan_timeout_s": 1.0}
 
@@ -29,13 +27,6 @@ async def _peripheral(address: str = "C0:FF:EE:00:01:01", name: str = "teop-t1",
 def _driver(**opts) -> BleRobot:
     return BleRobot("B1", BleOptions(**{**FAST, **opts}), backend=EmulatedBleakClient,
                     scanner_backend=EmulatedBleakScanner)
-
-
-async def _until(pred, timeout: float = 5.0) -> None:
-    end = time.monotonic() + timeout
-    while not pred():
-        assert time.monotonic() < end, "condition not reached in time"
-        await asyncio.sleep(0.02)
 
 
 async def test_the_backend_seam_is_bleaks_own_client():
@@ -66,8 +57,7 @@ async def test_scan_by_name_handshake_and_sensors_over_small_mtu():
         # An S reply is ~40 bytes: the 20-byte notifications split it, the driver joined it.
         assert emu.notifications >= 6
         await robot.set_wheel_speeds(100, -100)  # "@0 M 100 -100 500*CC" is over 20 bytes: chunked
-        await asyncio.sleep(0.05)
-        assert backing.left_pct == 100 and backing.right_pct == -100
+        await until(lambda: backing.left_pct == 100 and backing.right_pct == -100, 2.0, "the chunked command taken")
         await robot.stop()
     finally:
         await robot.close()
@@ -92,7 +82,7 @@ async def test_out_of_range_then_back():
         with pytest.raises(DriverError, match="link lost"):
             await robot.distance_cm()
         emu.restore()
-        await _until(lambda: robot.link_state() is LinkState.OK)
+        await until(lambda: robot.link_state() is LinkState.OK)
         assert robot.reconnects == 1
         assert await robot.distance_cm() == 42.0
     finally:
@@ -106,7 +96,7 @@ async def test_reset_mid_session_reconnects():
     await robot.connect()
     try:
         emu.reset()
-        await _until(lambda: robot.resets == 1)
+        await until(lambda: robot.resets == 1)
         assert await robot.battery_mv() == 8000
         assert robot.link_state() is LinkState.OK
     finally:
@@ -127,9 +117,8 @@ async def test_writes_use_the_characteristics_size_not_bluezs_mtu_size():
         assert robot.write_size == 182
         writes.clear()
         await robot.set_wheel_speeds(100, -100)  # 21 bytes: one write, not two
-        await asyncio.sleep(0.05)
+        await until(lambda: backing.left_pct == 100 and backing.right_pct == -100, 2.0, "the command taken")
         assert writes == [len(b"@0 M 100 -100 500*CC\n")]
-        assert backing.left_pct == 100 and backing.right_pct == -100
     finally:
         await robot.close()
         await emu.stop()
@@ -159,7 +148,7 @@ async def test_odometry_survives_a_board_reset():
         robot._snap = None
         assert await robot.wheel_odometry_deg() == (400.0, 380.0)
         emu.reset()  # boots: its counts restart at 0
-        await _until(lambda: robot.link_state() is LinkState.OK and robot.resets == 1)
+        await until(lambda: robot.link_state() is LinkState.OK and robot.resets == 1)
         backing.tacho = [450.0, 420.0]  # then the wheels turn 50 / 40 degrees more
         robot._snap = None
         assert await robot.wheel_odometry_deg() == (450.0, 420.0)

@@ -6,7 +6,6 @@ import asyncio
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -17,6 +16,7 @@ from drivers.lineproto import LineAssembler, Snapshot, crc8, frame, parse
 from sim_backend.backing import BenchBacking
 from sim_backend.serial_robot import EmulatedSerialRobot
 from teop_hw.errors import DriverError
+from tests.waits import until
 
 ROOT = Path(__file__).resolve().parent.parent
 FAST = {"call_timeout_s": 0.4, "link_timeout_s": 1.5, "reconnect_max_s": 0.2, "reset_wait_s": 0.1}
@@ -29,11 +29,16 @@ async def _robot(tmp_path: Path, **kw) -> tuple[EmulatedSerialRobot, BenchBackin
     return robot, backing
 
 
-async def _until(pred, timeout: float = 5.0) -> None:
-    end = time.monotonic() + timeout
-    while not pred():
-        assert time.monotonic() < end, "condition not reached in time"
-        await asyncio.sleep(0.02)
+async def _link_lost(robot) -> DriverError:
+    """Until a reading fails: the driver has noticed the link is gone."""
+    async def failed() -> DriverError | None:
+        try:
+            await robot.distance_cm()
+        except DriverError as exc:
+            return exc
+        return None
+
+    return await until(failed, 5.0, "the link lost", every=0.05)
 
 
 def test_frames_carry_a_crc_and_garbage_is_refused():
@@ -69,9 +74,8 @@ async def test_handshake_sensors_motors_claw(tmp_path):
         assert emu.firmware.requests == requests  # one S request serves a control period
         t0 = await robot.wheel_odometry_deg()
         await robot.set_wheel_speeds(50, 50)
-        await asyncio.sleep(0.3)
+        await until(lambda: backing.wheel_tacho_deg()[0] - t0[0] > 40, 5.0, "the wheels turning")
         await robot.stop()
-        await asyncio.sleep(0.05)
         t1 = await robot.wheel_odometry_deg()
         assert t1[0] - t0[0] > 40
         await robot.set_claw(open_claw=True)
@@ -87,9 +91,8 @@ async def test_deadman_stops_the_wheels(tmp_path):
     await robot.connect()
     try:
         await robot.set_wheel_speeds(40, 40)
-        await asyncio.sleep(0.05)
-        assert backing.left_pct == 40
-        await _until(lambda: backing.left_pct == 0, timeout=1.0)
+        await until(lambda: backing.left_pct == 40, 1.0, "the wheels driven")
+        await until(lambda: backing.left_pct == 0, timeout=1.0)
         assert emu.firmware.deadman_stops == 1
     finally:
         await robot.close()
@@ -134,13 +137,10 @@ async def test_cable_pulled_mid_task_then_replugged(tmp_path):
         await robot.set_wheel_speeds(30, 30)
         emu.pull()
         assert backing.left_pct == 0
-        with pytest.raises(DriverError) as err:
-            for _ in range(20):
-                await robot.distance_cm()
-                await asyncio.sleep(0.05)
-        assert err.value.robot == "A1" and "link lost" in err.value.reason
+        err = await _link_lost(robot)
+        assert err.robot == "A1" and "link lost" in err.reason
         emu.restore()
-        await _until(lambda: robot.link_state() is LinkState.OK)
+        await until(lambda: robot.link_state() is LinkState.OK)
         assert await robot.distance_cm() == 42.0
     finally:
         await robot.close()
@@ -152,18 +152,15 @@ async def test_odometry_carries_on_after_the_replug_reset_the_board(tmp_path):
     HELLO comes before pyserial's open flushes the input, so the handshake's uptime tells."""
     emu, backing = await _robot(tmp_path)
     robot = make_driver("serial", "A1", {"device": emu.device, **FAST, "link_timeout_s": 0.5})
-    await asyncio.sleep(1.3)  # the board has been up a while (beyond the 1 s slack)
+    await asyncio.sleep(1.3)  # the behaviour under test: the board has been up a while (beyond the 1 s slack)
     await robot.connect()
     try:
         backing.tacho = [720.0, 700.0]
         assert await robot.wheel_odometry_deg() == (720.0, 700.0)
         emu.pull()
-        with pytest.raises(DriverError):
-            for _ in range(20):
-                await robot.distance_cm()
-                await asyncio.sleep(0.05)
+        await _link_lost(robot)
         emu.restore()  # the board boots: HELLO, its counts from 0
-        await _until(lambda: robot.link_state() is LinkState.OK)
+        await until(lambda: robot.link_state() is LinkState.OK)
         backing.tacho = [760.0, 730.0]  # 40 / 30 degrees more since the reboot
         robot._snap = None
         assert await robot.wheel_odometry_deg() == (760.0, 730.0)
@@ -178,19 +175,16 @@ async def test_a_reboot_whose_hello_was_lost_is_told_by_the_uptime(tmp_path):
     reopening the port does not reset it; the handshake's uptime says it restarted."""
     emu, backing = await _robot(tmp_path)
     robot = make_driver("serial", "A1", {"device": emu.device, **FAST, "link_timeout_s": 0.5})
-    await asyncio.sleep(1.3)  # the board has been up a while (beyond the 1 s slack)
+    await asyncio.sleep(1.3)  # the behaviour under test: the board has been up a while (beyond the 1 s slack)
     await robot.connect()
     try:
         backing.tacho = [300.0, 300.0]
         assert await robot.wheel_odometry_deg() == (300.0, 300.0)
         emu.pty.pull()
         emu.firmware.hello()  # reboots into the void
-        with pytest.raises(DriverError):
-            for _ in range(20):
-                await robot.distance_cm()
-                await asyncio.sleep(0.05)
+        await _link_lost(robot)
         emu.pty.open()  # no HELLO on this open
-        await _until(lambda: robot.link_state() is LinkState.OK)
+        await until(lambda: robot.link_state() is LinkState.OK)
         backing.tacho = [310.0, 320.0]
         robot._snap = None
         assert await robot.wheel_odometry_deg() == (310.0, 320.0)
@@ -208,12 +202,9 @@ async def test_a_reconnect_without_a_reboot_keeps_the_counts_as_they_are(tmp_pat
         backing.tacho = [300.0, 300.0]
         assert await robot.wheel_odometry_deg() == (300.0, 300.0)
         emu.pty.pull()  # the link drops, the board runs on (an HC-05 out of range)
-        with pytest.raises(DriverError):
-            for _ in range(20):
-                await robot.distance_cm()
-                await asyncio.sleep(0.05)
+        await _link_lost(robot)
         emu.pty.open()
-        await _until(lambda: robot.link_state() is LinkState.OK)
+        await until(lambda: robot.link_state() is LinkState.OK)
         robot._snap = None
         assert await robot.wheel_odometry_deg() == (300.0, 300.0)
         assert robot.board_restarts == 0
@@ -231,7 +222,7 @@ async def test_a_cr_before_the_newline_is_ignored_by_the_emulated_firmware():
     fw = LineFirmware(backing, lambda _: None, latency_ms=1.0)
     line = frame("@", 0, ["M", "10", "10", "500"])
     fw.feed(line[:-1] + b"\r\n")
-    await _until(lambda: backing.left_pct == 10)
+    await until(lambda: backing.left_pct == 10)
     fw.feed(line[:5] + b"\r" + line[5:])  # a CR inside a line is garbage
     assert fw.garbage == 1
 

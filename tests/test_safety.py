@@ -1,6 +1,6 @@
-"""The safe core at its seams, in one process: lost robots, fencing, claims, the control
-plane and the distributor's saved state. The same faults on real processes (kill -9,
-SIGSTOP, network namespaces) are in tests/faults/."""
+"""The safe core at its seams, in one process on the in-memory wire: lost robots, fencing,
+claims, the control plane and the distributor's saved state. The same faults on real
+processes over Zenoh (kill -9, SIGSTOP, network namespaces) are in tests/faults/."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ from teop_hw.model import Site
 from teop_hw.runner import SiteRun
 from teop_hw.state_store import StateStore
 
-from .conftest import chain_site, kinds
+from .conftest import chain_site, kinds, memory_run
 from .waits import until
 
 FAST = {"migration": {"ack_timeout_s": 0.5, "lease_s": 1.0, "safety_delay_s": 0.5}}
@@ -32,25 +32,18 @@ def _site(*, idempotent: bool, robots: int = 3, jobs: int = 4, physical: bool = 
 
 
 async def _first(run: SiteRun, pred, timeout: float = 10.0) -> dict:
-    end = asyncio.get_running_loop().time() + timeout
-    while asyncio.get_running_loop().time() < end:
-        for r in run.log.records:
-            if pred(r):
-                return r
-        await asyncio.sleep(0.01)
-    raise AssertionError("no such record")
+    return await until(lambda: next((r for r in run.log.records if pred(r)), None), timeout, "such a record")
 
 
 async def _crash(run: SiteRun, robot: str) -> None:
     """The robot's PC dies: its host stops mid-task without a word (no drain, no return)."""
-    for host, transport in run._hosts:
-        if host.node_id == robot:
-            host.abort()
-            await transport.close()
+    host = run.host(robot)
+    host.abort()
+    await host.transport.close()
 
 
 async def _crash_mid_t2(site: Site, *, clear: str | None = None) -> tuple[list[dict], float, str]:
-    async with SiteRun(site, events_path=None) as run:
+    async with memory_run(site, events_path=None) as run:
         run.distributor.submit(site.jobs)
         # R1 is the distributor's entry: crash another robot while it runs T2
         start = await _first(run, lambda r: r["kind"] == "task_start" and r["task"] == "T2"
@@ -96,14 +89,14 @@ async def test_a_robot_lost_mid_task_fails_only_its_job_when_the_task_is_not_ide
 
 async def test_a_stale_copy_is_refused_by_hosts_and_by_the_claim_before_a_task():
     site = _site(idempotent=True, robots=2, jobs=1)
-    async with SiteRun(site, events_path=None) as run:
+    async with memory_run(site, events_path=None) as run:
         jd = run.distributor
         jd.book.pause(True)  # nothing is released: the agent below is the only one about
         jd.submit(site.jobs)
         agent = next(iter(jd.book.jobs["J1"].agents.values()))
         stale = MobileAgent.from_bytes(agent.to_bytes(), site=site.prefix)
         jd.book.fence(agent.id, 1)  # as if re-issued with epoch 1
-        await asyncio.sleep(0.3)  # the standing orders reach the hosts
+        await until(lambda: run.host("R2").fenced(stale), 5.0, "the standing orders reaching R2")
         t = jd.transport
         with pytest.raises(MigrationError, match="stale"):
             await t.request(t.key("node", "R2", "inbox"), stale.to_bytes(), timeout=2.0)
@@ -116,7 +109,7 @@ async def test_a_stale_copy_is_refused_by_hosts_and_by_the_claim_before_a_task()
 
 async def test_operator_orders_are_answered_once_applied_or_refused():
     site = _site(idempotent=True, robots=2, jobs=1)
-    async with SiteRun(site, events_path=None) as run:
+    async with memory_run(site, events_path=None) as run:
         t = run.distributor.transport
 
         async def order(**d):
@@ -135,7 +128,7 @@ async def test_operator_orders_are_answered_once_applied_or_refused():
             await order(op="explode")
         assert "paused" in (await order(op="pause"))["applied"]
         run.distributor.submit(site.jobs)
-        await asyncio.sleep(0.3)
+        await asyncio.sleep(0.3)  # the behaviour under test: for a while nothing happens
         assert not kinds(run.log.records, "agent_released")  # paused: nothing goes out
         await order(op="unpause")
         assert await run.log.wait_finished({"J1"}, timeout=10)
@@ -143,7 +136,7 @@ async def test_operator_orders_are_answered_once_applied_or_refused():
 
 async def test_a_late_joining_host_learns_standing_orders(tmp_path):
     site = _site(idempotent=True, robots=2, jobs=1)
-    async with SiteRun(site, events_path=None) as run:
+    async with memory_run(site, events_path=None) as run:
         run.distributor.book.pause(True)
         run.distributor.submit(site.jobs)
         run.distributor.book.fence("J1:0:T1", 3)
@@ -157,7 +150,7 @@ async def test_a_late_joining_host_learns_standing_orders(tmp_path):
 async def test_the_saved_state_restores_the_job_book_ledger_and_orders(tmp_path):
     site = _site(idempotent=True, robots=2, jobs=3)
     path = tmp_path / "jdist.sqlite"
-    async with SiteRun(site, events_path=None) as run:
+    async with memory_run(site, events_path=None) as run:
         jd = run.distributor
         jd.store = StateStore(path)
         jd.submit(site.jobs)
@@ -180,7 +173,7 @@ async def test_a_closing_host_refuses_a_retried_hand_over_too():
     """A refusal takes nothing: the same hop sent again is refused again, never acked
     (an ack would make the sender drop an agent nobody holds)."""
     site = _site(idempotent=True, robots=2, jobs=1)
-    async with SiteRun(site, events_path=None) as run:
+    async with memory_run(site, events_path=None) as run:
         jd = run.distributor
         jd.book.pause(True)
         jd.submit(site.jobs)
@@ -196,7 +189,7 @@ async def test_a_closing_host_refuses_a_retried_hand_over_too():
 
 async def test_standing_orders_of_a_new_distributor_replace_the_old_ones():
     site = _site(idempotent=True, robots=2, jobs=1)
-    async with SiteRun(site, events_path=None) as run:
+    async with memory_run(site, events_path=None) as run:
         host = run.host("R1")
 
         def orders(inc: str, version: int, cancelled: list[str]) -> bytes:
