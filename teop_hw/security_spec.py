@@ -35,7 +35,7 @@ class SecuritySpec:
         return self.mode != "off"
 
 
-_LIMIT_FIELDS = {"max_payload": int, "max_depth": int, "skew_s": float, "rate_per_s": float, "burst": float,
+LIMIT_FIELDS = {"max_payload": int, "max_depth": int, "skew_s": float, "rate_per_s": float, "burst": float,
                  "fresh_per_s": float, "fresh_burst": float, "signer_windows": int, "start_grace_s": float}
 
 
@@ -43,7 +43,7 @@ def parse_security(table: Any, file: str, base: Path | None = None) -> SecurityS
     """Validate a ``[security]`` table; ConfigError names the field."""
     if not isinstance(table, Mapping):
         raise ConfigError(file, "security", "must be a table")
-    known = {"mode", "keys", "tls", "acl", "pcs", "routers", *_LIMIT_FIELDS}
+    known = {"mode", "keys", "tls", "acl", "pcs", "routers", *LIMIT_FIELDS}
     for k in table:
         if k not in known:
             raise ConfigError(file, f"security.{k}", f"unknown field (known: {', '.join(sorted(known))})")
@@ -59,7 +59,7 @@ def parse_security(table: Any, file: str, base: Path | None = None) -> SecurityS
         if not isinstance(table.get(flag, False), bool):
             raise ConfigError(file, f"security.{flag}", "must be true or false")
     limits: dict[str, Any] = {}
-    for k, kind in _LIMIT_FIELDS.items():
+    for k, kind in LIMIT_FIELDS.items():
         if k in table:
             v = table[k]
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0 or v > 1e9:

@@ -26,7 +26,7 @@ from typing import Any, Callable, Iterable, Mapping
 import msgspec
 
 import drivers
-from teop_hw import checker, config, events, keys, programs
+from teop_hw import checker, config, events, programs, security_spec
 from teop_hw import event_catalogue as catalogue
 from teop_hw.cli import build_parser
 from teop_hw.model import LIMITS
@@ -108,7 +108,7 @@ TABLES: list[tuple[str, type]] = [
     ("[[nodes]]", config.NodeTable),
     ("[[jobs]]", config.JobTable),
     ("[[script]]", config.ScriptTable),
-    ("[security]", keys.SecuritySpec),
+    ("[security]", security_spec.SecuritySpec),
 ]
 
 FIELD_DOCS: dict[str, str] = {
@@ -239,7 +239,7 @@ def _fields_of(schema: type) -> list[tuple[str, Any, Any]]:
     out: list[tuple[str, Any, Any]] = []
     for f in dataclasses.fields(schema):
         if dataclasses.is_dataclass(hints[f.name]):  # the bounds a [security] table may set (keys.parse_security)
-            out += [row for row in _fields_of(hints[f.name]) if row[0] in keys._LIMIT_FIELDS]
+            out += [row for row in _fields_of(hints[f.name]) if row[0] in security_spec.LIMIT_FIELDS]
         else:
             out.append((f.name, hints[f.name], f.default))
     return out
