@@ -6,11 +6,16 @@ from __future__ import annotations
 import asyncio
 from pathlib import Path
 
+from teop_hw import protocol as wire
 from teop_hw import walk
 from teop_hw.bench_central import build_site, emulation_site_dict, pipeline_jobs
 from teop_hw.host import StateBoard
+from teop_hw.host_board import BeaconBoard
+from teop_hw.memory_transport import MemoryNetwork
 from teop_hw.model import FREE, RobotState
 from teop_hw.runner import SiteRun
+
+from .waits import until
 
 
 def test_a_waiter_for_the_booked_robot_wakes_when_a_robot_takes_its_job() -> None:
@@ -91,3 +96,30 @@ def test_the_hosts_records_reach_the_log_once_through_one_stream_per_process(tmp
     assert {r["id"].rsplit("/", 2)[0] for r in hosts} == {"hosts"}  # one stream for the process
     ids = [r["id"] for r in recs]
     assert len(ids) == len(set(ids))  # and every record once
+
+
+def test_a_board_that_missed_an_idle_robots_beacon_asks_the_robot() -> None:
+    """An idle robot beacons once: a board whose process missed that beacon (lost on the wire,
+    or its subscription not yet at the router) learns the robot's state from its token coming,
+    by asking the robot; without it, agents waiting there would never hear of a free robot."""
+    async def scenario() -> set[str]:
+        net = MemoryNetwork(seed=3)
+        gateway, robot = await net.open("teop/t"), await net.open("teop/t")
+        board = BeaconBoard.of(gateway)
+        await board.join("gateway", robot=False)  # before the robot's host starts: nothing to gather
+        net.fault(robot.key(wire.state("R1")), lose_samples=1.0)  # its one beacon is lost
+        beacon = wire.encode(wire.Beacon("R1", wire.state_wire(FREE), False, True))
+
+        async def on_state(_payload: bytes, _key: str) -> bytes:
+            return beacon
+
+        robot.serve(robot.key(wire.state("R1")), on_state)
+        robot.publish(robot.key(wire.state("R1")), beacon)
+        robot.declare_token(robot.key(wire.alive_node("R1")))
+        try:
+            return set(await until(lambda: board.matches(FREE), 5.0, "R1 on the board"))
+        finally:
+            await board.leave("gateway")
+            await robot.close()
+
+    assert asyncio.run(scenario()) == {"R1"}
