@@ -27,6 +27,9 @@ from typing import Any, Mapping, Sequence
 import zenoh
 
 from drivers import needs_world
+from sim_backend.layout import LAYOUTS
+from sim_backend.render import render_png
+from sim_backend.world import World
 
 from . import event_catalogue as ev
 from . import protocol as wire
@@ -93,9 +96,6 @@ def build_world(site: Site):
     """The site's simulated world, or None when it has none."""
     if site.world is None:
         return None
-    from sim_backend.layout import LAYOUTS
-    from sim_backend.world import World
-
     w = site.world
     return World(LAYOUTS[w.layout](), seed=w.seed, noise=w.noise, physics_hz=w.physics_hz,
                  items=w.items, charger=w.charger)
@@ -337,8 +337,6 @@ class SiteRun:
                 raise RunError(f"the simulated world stopped: {type(exc).__name__}: {exc}") from exc
 
     async def _snapshot(self, path: Path, at_s: float) -> None:
-        from sim_backend.render import render_png
-
         while self.world.sim_time_s < at_s:
             await self.world.wait_ticks(10)
         await asyncio.to_thread(render_png, self.world, path)
