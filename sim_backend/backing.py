@@ -44,16 +44,21 @@ class WorldClock:
 
 
 class HostClock(WorldClock):
-    """The world's clock as a driver sees it: going to sleep on it tells the device
-    that its host has finished working out the next command."""
+    """The world's clock as a driver sees it: going to sleep on it tells the device that its
+    host has finished working out the next command, and waking from it that the host's turn
+    has come again (the world then waits for its next request as it does after a reply)."""
 
-    def __init__(self, world: World, on_sleep: Callable[[], None]) -> None:
+    def __init__(self, world: World, on_sleep: Callable[[], None],
+                 on_wake: Callable[[], None] | None = None) -> None:
         super().__init__(world)
         self.on_sleep = on_sleep
+        self.on_wake = on_wake
 
     async def sleep(self, seconds: float) -> None:
         self.on_sleep()
         await super().sleep(seconds)
+        if self.on_wake is not None:
+            self.on_wake()
 
 
 class HostWait:
@@ -156,7 +161,7 @@ class WorldBacking(Backing):
         self._hooks: list[Callable[[], None]] = []
         self.host_wait = HostWait(moving=lambda: bool(self.body.left_pct or self.body.right_pct))
         world.holds.append(self.host_wait)
-        self.host_clock = HostClock(world, self.host_wait.heard)
+        self.host_clock = HostClock(world, self.host_wait.heard, self.host_wait.replied)
         """The clock to give the driver of this robot."""
 
     def replied(self) -> None:

@@ -38,7 +38,8 @@ class EmulatedBleRobot:
                  latency_ms: float = 15.0, mtu: int = 23, connect_s: float = 0.0) -> None:
         self.backing, self.address, self.name, self.mtu = backing, address.upper(), name, mtu
         self.connect_s = connect_s
-        self.clock = backing.clock
+        # what the driver keeps time by (the world's, which waits for a host's turn); the firmware keeps backing.clock
+        self.clock = getattr(backing, "host_clock", backing.clock)
         self.firmware = LineFirmware(backing, self._notify, name=name, latency_ms=latency_ms)
         self.client: EmulatedBleakClient | None = None
         self.advertising = False

@@ -50,6 +50,7 @@ class LineFirmware:
 
     def feed(self, data: bytes) -> None:
         arrived = self.clock.now()
+        self.backing.heard()  # the host's request: the world need not wait for it any longer
         for line in self.lines.feed(data):
             msg = parse(line)
             if msg is None or msg.kind != "@":
@@ -68,6 +69,7 @@ class LineFirmware:
             await self.clock.sleep(arrived + self.latency_s - self.clock.now())
             if not self.muted:
                 self.send(frame("=", msg.seq, words))
+                self.backing.replied()  # the host's turn: the world waits a moment for its next request
 
     def handle(self, words: tuple[str, ...]) -> list[str]:
         self.requests += 1

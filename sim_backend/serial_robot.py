@@ -27,7 +27,8 @@ class EmulatedSerialRobot:
     def __init__(self, backing: Backing, *, name: str = "ardu", latency_ms: float = 10.0,
                  link: str | None = None) -> None:
         self.backing = backing
-        self.clock = backing.clock
+        # what the driver keeps time by (the world's, which waits for a host's turn); the firmware keeps backing.clock
+        self.clock = getattr(backing, "host_clock", backing.clock)
         self.pty = PtyLink(self._on_bytes, link=link)
         self.firmware = LineFirmware(backing, self.pty.write, name=name, latency_ms=latency_ms)
 

@@ -259,7 +259,7 @@ def _policies(text: str) -> list[str]:
 def add_parser(bsub: Any) -> None:
     """``teop bench scale`` (registered by :mod:`teop_hw.cli`)."""
     b = bsub.add_parser("scale", help="generated rings of growing size, both walks (issue 12's table)",
-                        description="Generate a ring with chords per size (10%% robots, 10%% resource nodes, "
+                        description="Generate a ring with chords per size (10% robots, 10% resource nodes, "
                                     "10 jobs of 10 tasks), run each in its own process, report start-up, "
                                     "idle CPU, memory, hops/task and hand-over latency.")
     b.add_argument("--nodes", type=_sizes, default=[10, 100, 300, 1000], metavar="N,N,...")

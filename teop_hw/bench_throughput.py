@@ -164,7 +164,7 @@ def add_parser(bsub: Any) -> None:
     """``teop bench throughput`` (registered by cli.py)."""
     p = bsub.add_parser("throughput", help="jobs per second through a generated ring",
                         description="Runs a generated ring (teop gen ring) with many short jobs, as "
-                                    "teop run does, and reports jobs/s over the middle 80%% of "
+                                    "teop run does, and reports jobs/s over the middle 80% of "
                                     "completions, what bounds it and where a stage's time goes.")
     p.add_argument("--nodes", type=cliargs.count, default=100)
     p.add_argument("--jobs", type=cliargs.count, default=200)
