@@ -183,7 +183,9 @@ async def test_the_firmware_adds_tacho_limits_up_unless_the_count_is_reset(tmp_p
         if reset:
             assert run_on <= HALF_SECOND_DEG * 1.1 and backing.left_pct == 0
         else:
-            assert run_on > 1.4 * DPS and backing.left_pct == SPEED_PCT  # still driving 1.5 s later
+            # still driving 1.5 s later, far past the half second a reset count allows (the bench's
+            # wall-clock firmware, starved on a loaded machine, covers less than the full 1.5 s)
+            assert run_on > 2.5 * HALF_SECOND_DEG and backing.left_pct == SPEED_PCT
     finally:
         sock.close()
         await brick.stop()

@@ -232,7 +232,7 @@ def test_a_host_waits_for_its_router_and_tells_of_its_brick_and_link(tmp_path: P
         assert lost["robot"] == "R1" and lost["reason"]
         # the battery poll (every 0.25 s) hits the dead link; a reply is awaited call_timeout_s = 0.5 s
         print(f"link_lost logged {lost['ts'] - t_kill:.2f} s after the brick was killed")
-        assert lost["ts"] - t_kill < 3.0
+        assert lost["ts"] - t_kill < 5.0  # about 1 s here; four processes on two loaded cores take longer
         out = _fleet_status(site, ep)
         assert "robot R1:" in out and "link lost" in out, out
         # back at the same device path: the driver reconnects, and that is said and logged too
