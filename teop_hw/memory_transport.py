@@ -334,7 +334,7 @@ class MemoryTransport(Transport):
         local = self._proc.served.get(key)
         if local is not None:
             self._proc.local_asks += 1
-            return await self._in_process(local, key, payload, timeout)
+            return await self._run_local(local, key, payload, timeout)
         self._proc.remote_asks += 1
         found = self.network.server(key, self._proc)
         if found is None:
@@ -350,23 +350,6 @@ class MemoryTransport(Transport):
         finally:
             if wire.done() and not wire.cancelled() and wire.exception() is not None:
                 log.error("in-memory query on %s failed: %r", key, wire.exception())
-
-    async def _in_process(self, local: tuple["MemoryTransport", ReplyHandler], key: str, payload: bytes,
-                          timeout: float) -> Answer:
-        """As transport.Transport._ask_local: the receiver's handler as its own task, unsealed."""
-        server, handler = local
-        task = server._spawn(self._run(handler, key, payload, key))
-        try:
-            ok, body = await asyncio.wait_for(asyncio.shield(task), timeout)
-        except asyncio.TimeoutError:  # it may still act: as unknown as a remote timeout
-            return Answer(Outcome.UNKNOWN, reason="Timeout")
-        except asyncio.CancelledError:
-            if task.cancelled():  # the receiver stopped mid-query
-                return Answer(Outcome.UNKNOWN, reason="the receiver stopped")
-            raise
-        if ok:
-            return Answer(Outcome.ACKED, body)
-        return Answer(Outcome.REFUSED, reason=body.decode("utf-8", "replace"))
 
     async def _carry(self, found: tuple[_Process, str], key: str, sealed: bytes, fate: _Fate,
                      fut: asyncio.Future[Answer]) -> None:

@@ -517,6 +517,11 @@ class Transport:
                          timeout: float) -> Answer:
         """The receiver's handler, run as its own task as a received query would be."""
         self._wire.local_asks += 1
+        return await self._run_local(local, key, payload, timeout)
+
+    async def _run_local(self, local: tuple["Transport", ReplyHandler], key: str, payload: bytes,
+                         timeout: float) -> Answer:
+        """A query served in this process: the handler as its own task, its four outcomes."""
         server, handler = local
         task = server._spawn(self._run(handler, key, payload, key))
         try:
